@@ -1,0 +1,123 @@
+"""Seed -> house spec for the PyBullet pretraining domain (pure: numpy only).
+
+Layout distribution: a rectangular footprint split recursively into 1-6 rooms (binary space
+partition), rooms joined by doorways along a random spanning tree, each room furnished by
+its kind. Splits are disjoint seed ranges, so a house is named by (split, index).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from domains.assets import Palette
+from domains.layout import Placer, connect_rooms, door_keepouts, jitter_color, room_walls
+from domains.spec import House, Room
+
+SPLITS: dict[str, tuple[int, int]] = {"train": (0, 100_000), "val": (100_000, 101_000), "test": (101_000, 102_000)}
+WALL_HEIGHT = 2.5
+PALETTE = Palette()
+
+FLOORS = [(0.62, 0.47, 0.32), (0.75, 0.72, 0.66), (0.45, 0.45, 0.48), (0.82, 0.78, 0.7), (0.5, 0.35, 0.25), (0.7, 0.7, 0.75)]
+WALLS = [(0.92, 0.9, 0.85), (0.8, 0.85, 0.9), (0.88, 0.82, 0.7), (0.75, 0.8, 0.72), (0.95, 0.95, 0.95), (0.85, 0.75, 0.75)]
+
+# (category, role, how, probability): how is "wall", "free" or "on" (a random support placed earlier).
+RECIPES: dict[str, list[tuple[str, str, str, float]]] = {
+    "LivingRoom": [
+        ("Sofa", "goal", "wall", 0.9), ("TVStand", "furniture", "wall", 0.8), ("Television", "goal", "on:TVStand", 0.95),
+        ("Table", "furniture", "free", 0.8), ("Laptop", "goal", "on", 0.4), ("Vase", "goal", "on", 0.4), ("Bowl", "goal", "on", 0.3),
+        ("HousePlant", "goal", "free", 0.6), ("Chair", "goal", "free", 0.5), ("FloorLamp", "distractor", "free", 0.5),
+        ("Shelf", "distractor", "wall", 0.4), ("Book", "distractor", "on", 0.4), ("BasketBall", "goal", "free", 0.2),
+    ],
+    "Kitchen": [
+        ("Counter", "furniture", "wall", 0.95), ("Fridge", "distractor", "wall", 0.7), ("Table", "furniture", "free", 0.6),
+        ("Chair", "goal", "free", 0.6), ("Chair", "goal", "free", 0.4), ("Apple", "goal", "on", 0.7), ("Bowl", "goal", "on", 0.5),
+        ("Mug", "goal", "on", 0.6), ("SprayBottle", "goal", "on", 0.4), ("GarbageCan", "goal", "free", 0.7),
+        ("HousePlant", "goal", "free", 0.3), ("Box", "distractor", "free", 0.3),
+    ],
+    "Bedroom": [
+        ("Bed", "goal", "wall", 0.95), ("Nightstand", "furniture", "wall", 0.8), ("AlarmClock", "goal", "on:Nightstand", 0.8),
+        ("Dresser", "furniture", "wall", 0.6), ("Vase", "goal", "on", 0.3), ("Laptop", "goal", "on", 0.3), ("Mug", "goal", "on", 0.2),
+        ("BaseballBat", "goal", "free", 0.35), ("BasketBall", "goal", "free", 0.35), ("HousePlant", "goal", "free", 0.3),
+        ("GarbageCan", "goal", "free", 0.3), ("Chair", "goal", "free", 0.3), ("Box", "distractor", "free", 0.3),
+    ],
+    "Bathroom": [
+        ("Toilet", "goal", "wall", 0.95), ("SinkCabinet", "furniture", "wall", 0.8), ("SprayBottle", "goal", "on:SinkCabinet", 0.5),
+        ("GarbageCan", "goal", "free", 0.6), ("HousePlant", "goal", "free", 0.2),
+    ],
+}
+
+
+def split_rooms(rng: np.random.Generator, n: int) -> list[tuple[float, float, float, float]]:
+    """A footprint sized for `n` rooms, split by binary space partition along long sides."""
+    area = n * rng.uniform(10.0, 18.0)
+    aspect = rng.uniform(0.7, 1.5)
+    w = float(np.sqrt(area * aspect))
+    h = float(area / w)
+    rects = [(0.0, 0.0, round(w, 2), round(h, 2))]
+    while len(rects) < n:
+        rects.sort(key=lambda r: (r[2] - r[0]) * (r[3] - r[1]))
+        x0, y0, x1, y1 = rects.pop()
+        f = rng.uniform(0.38, 0.62)
+        if x1 - x0 >= y1 - y0:
+            xm = round(x0 + f * (x1 - x0), 2)
+            rects += [(x0, y0, xm, y1), (xm, y0, x1, y1)]
+        else:
+            ym = round(y0 + f * (y1 - y0), 2)
+            rects += [(x0, y0, x1, ym), (x0, ym, x1, y1)]
+    return rects
+
+
+def room_kinds(rng: np.random.Generator, rects: list[tuple[float, float, float, float]]) -> list[str]:
+    """Largest room is the living room, then kitchen, bedroom, bathroom (smallest); others random."""
+    order = np.argsort([-(r[2] - r[0]) * (r[3] - r[1]) for r in rects])
+    base = ["LivingRoom", "Kitchen", "Bedroom", "Bathroom"]
+    kinds = [""] * len(rects)
+    if len(rects) >= 4:
+        kinds[order[-1]] = "Bathroom"
+    for rank, i in enumerate(order):
+        if not kinds[i]:
+            kinds[i] = base[rank] if rank < 3 else str(rng.choice(["Bedroom", "LivingRoom", "Kitchen", "Bedroom"]))
+    return kinds
+
+
+def generate_house(seed: int, split: str) -> House:
+    """The house of a seed. Same seed, same house, on every machine (numpy's PCG64)."""
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(1, 7))
+    rects = split_rooms(rng, n)
+    kinds = room_kinds(rng, rects)
+    rooms = [
+        Room(id=i, kind=k, x0=r[0], y0=r[1], x1=r[2], y1=r[3], floor_color=jitter_color(rng, FLOORS[int(rng.integers(len(FLOORS)))]),
+             wall_color=jitter_color(rng, WALLS[int(rng.integers(len(WALLS)))], 0.04))  # type: ignore[arg-type]
+        for i, (r, k) in enumerate(zip(rects, kinds))
+    ]
+    doors = connect_rooms(rooms, rng)
+    walls = [w for room in rooms for w in room_walls(room, doors, WALL_HEIGHT)]
+    placer = Placer(rng, PALETTE, door_keepouts(doors))
+    for room in rooms:
+        furnish(placer, room, rng)
+    return House(seed=seed, split=split, rooms=tuple(rooms), walls=tuple(walls), objects=tuple(placer.objects), wall_height=WALL_HEIGHT)  # type: ignore[arg-type]
+
+
+def furnish(placer: Placer, room: Room, rng: np.random.Generator) -> None:
+    supports = []
+    for category, role, how, p in RECIPES[room.kind]:
+        if rng.random() >= p:
+            continue
+        if how.startswith("on"):
+            wanted = how.partition(":")[2]
+            options = [s for s in supports if not wanted or s.category == wanted]
+            if options:
+                placer.on_support(options[int(rng.integers(len(options)))], category, role)
+            continue
+        place = placer.against_wall if how == "wall" else placer.free_standing
+        obj = place(room, category, role)
+        if obj is not None and category in ("Table", "Counter", "Nightstand", "Dresser", "TVStand", "SinkCabinet"):
+            supports.append(obj)
+
+
+def house_seed(split: str, index: int) -> int:
+    lo, hi = SPLITS[split]
+    if not 0 <= index < hi - lo:
+        raise IndexError(index)
+    return lo + index

@@ -1,0 +1,118 @@
+"""PyBullet rendering of a house spec: the only module that imports pybullet.
+
+Bodies are visual only (no collision shapes): collisions are decided on the spec's
+footprints in `domains.geometry`, the same numbers these bodies are built from.
+Rendering is PyBullet's CPU TinyRenderer in a DIRECT client.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pybullet as p
+
+from domains.geometry import Pose
+from domains.sim import Camera, Frame
+from domains.spec import House, ObjectSpec, Part
+
+_YAW_AXIS_ROT = {"x": (0.0, np.pi / 2, 0.0), "y": (np.pi / 2, 0.0, 0.0), "z": (0.0, 0.0, 0.0)}
+
+
+def _visual(client: int, part: Part) -> int:
+    rgba = [*part.color, 1.0]
+    if part.shape == "box":
+        return p.createVisualShape(p.GEOM_BOX, halfExtents=[s / 2 for s in part.size], rgbaColor=rgba, physicsClientId=client)
+    if part.shape == "sphere":
+        return p.createVisualShape(p.GEOM_SPHERE, radius=part.size[0] / 2, rgbaColor=rgba, physicsClientId=client)
+    length = {"x": part.size[0], "y": part.size[1], "z": part.size[2]}[part.axis]
+    radius = {"x": part.size[1], "y": part.size[0], "z": part.size[0]}[part.axis] / 2
+    return p.createVisualShape(p.GEOM_CYLINDER, radius=radius, length=length, rgbaColor=rgba, physicsClientId=client)
+
+
+class PyBulletHouseSim:
+    """NavSim over PyBullet's TinyRenderer."""
+
+    def __init__(self, camera: Camera) -> None:
+        self.camera = camera
+        self._client = p.connect(p.DIRECT)
+        self._body_to_object: dict[int, int] = {}
+        self._proj = p.computeProjectionMatrixFOV(camera.vfov_deg, 1.0, camera.near, camera.far, physicsClientId=self._client)
+
+    def load(self, house: House) -> None:
+        c = self._client
+        p.resetSimulation(physicsClientId=c)
+        self._body_to_object = {}
+        for room in house.rooms:
+            v = p.createVisualShape(p.GEOM_BOX, halfExtents=[(room.x1 - room.x0) / 2, (room.y1 - room.y0) / 2, 0.01], rgbaColor=[*room.floor_color, 1], physicsClientId=c)
+            p.createMultiBody(baseVisualShapeIndex=v, basePosition=[(room.x0 + room.x1) / 2, (room.y0 + room.y1) / 2, -0.01], physicsClientId=c)
+        for w in house.walls:
+            v = p.createVisualShape(p.GEOM_BOX, halfExtents=[(w.x1 - w.x0) / 2, (w.y1 - w.y0) / 2, w.height / 2], rgbaColor=[*w.color, 1], physicsClientId=c)
+            p.createMultiBody(baseVisualShapeIndex=v, basePosition=[(w.x0 + w.x1) / 2, (w.y0 + w.y1) / 2, w.height / 2], physicsClientId=c)
+        for obj in house.objects:
+            self._body_to_object[self._build_object(obj)] = obj.id
+
+    def _build_object(self, obj: ObjectSpec) -> int:
+        """One multibody per object, a fixed link per part, so segmentation names the object."""
+        c = self._client
+        yaw = np.deg2rad(obj.yaw)
+        rot = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
+        origin = np.asarray(obj.position)
+        shapes, positions, orientations = [], [], []
+        for part in obj.parts:
+            shapes.append(_visual(c, part))
+            positions.append((origin + rot @ np.asarray(part.offset)).tolist())
+            ax, ay, az = _YAW_AXIS_ROT[part.axis] if part.shape == "cylinder" else (0.0, 0.0, 0.0)
+            orientations.append(p.getQuaternionFromEuler([ax, ay, az + yaw]))
+        base = positions[0]
+        n = len(shapes) - 1
+        return p.createMultiBody(
+            baseVisualShapeIndex=shapes[0],
+            basePosition=base,
+            baseOrientation=orientations[0],
+            linkMasses=[0.0] * n,
+            linkCollisionShapeIndices=[-1] * n,
+            linkVisualShapeIndices=shapes[1:],
+            # Link frames are given relative to the base frame: undo the base rotation.
+            linkPositions=[p.multiplyTransforms(*p.invertTransform(base, orientations[0]), q, o)[0] for q, o in zip(positions[1:], orientations[1:])],
+            linkOrientations=[p.multiplyTransforms(*p.invertTransform(base, orientations[0]), q, o)[1] for q, o in zip(positions[1:], orientations[1:])],
+            linkInertialFramePositions=[[0, 0, 0]] * n,
+            linkInertialFrameOrientations=[[0, 0, 0, 1]] * n,
+            linkParentIndices=[0] * n,
+            linkJointTypes=[p.JOINT_FIXED] * n,
+            linkJointAxis=[[0, 0, 1]] * n,
+            physicsClientId=c,
+        )
+
+    def view_matrix(self, pose: Pose, turn_deg: int) -> list[float]:
+        yaw, pitch = np.deg2rad(pose.heading * turn_deg), np.deg2rad(pose.horizon)
+        eye = np.array([pose.x, pose.y, self.camera.height])
+        fwd = np.array([np.cos(yaw) * np.cos(pitch), np.sin(yaw) * np.cos(pitch), -np.sin(pitch)])
+        up = np.array([np.cos(yaw) * np.sin(pitch), np.sin(yaw) * np.sin(pitch), np.cos(pitch)])
+        return p.computeViewMatrix(eye.tolist(), (eye + fwd).tolist(), up.tolist(), physicsClientId=self._client)
+
+    def render(self, pose: Pose, turn_deg: int, segmentation: bool = False) -> Frame:
+        res = self.camera.resolution
+        _, _, rgba, _, seg = p.getCameraImage(
+            res,
+            res,
+            self.view_matrix(pose, turn_deg),
+            self._proj,
+            renderer=p.ER_TINY_RENDERER,
+            flags=0 if segmentation else p.ER_NO_SEGMENTATION_MASK,
+            lightDirection=[0.4, 0.3, 1.0],
+            lightAmbientCoeff=0.55,
+            lightDiffuseCoeff=0.45,
+            lightSpecularCoeff=0.05,
+            shadow=0,
+            physicsClientId=self._client,
+        )
+        rgb = np.ascontiguousarray(np.asarray(rgba, dtype=np.uint8).reshape(res, res, 4)[:, :, :3])
+        visible = None
+        if segmentation:
+            ids, counts = np.unique(np.asarray(seg).reshape(-1), return_counts=True)
+            visible = {self._body_to_object[int(i)]: int(n) for i, n in zip(ids, counts) if int(i) in self._body_to_object}
+        return Frame(rgb=rgb, visible=visible)
+
+    def close(self) -> None:
+        if self._client >= 0 and p.isConnected(self._client):
+            p.disconnect(self._client)
+        self._client = -1

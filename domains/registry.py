@@ -1,0 +1,57 @@
+"""Domains by name, and `make_env`: the one way to get an ObjectNav env.
+
+Unknown names, splits and resolutions fail here, at construction, with the allowed values.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import replace
+
+import gymnasium as gym
+
+from domains.sim import Camera
+from domains.task import DomainSpec, ObjectNavEnv
+
+
+class DomainError(ValueError):
+    """Bad domain arguments; the message is one line naming the allowed values."""
+
+
+def _pybullet_houses() -> DomainSpec:
+    from domains import pybullet_houses as d
+
+    return DomainSpec(name="pybullet-houses", splits=d.SPLITS, generate=d.generate_house, make_sim=d.make_sim)
+
+
+DOMAINS: dict[str, Callable[[], DomainSpec]] = {"pybullet-houses": _pybullet_houses}
+
+
+def domain_spec(name: str, resolution: int | None = None) -> DomainSpec:
+    if name not in DOMAINS:
+        raise DomainError(f"unknown domain {name!r}; allowed: {', '.join(DOMAINS)}")
+    spec = DOMAINS[name]()
+    if resolution is not None:
+        if not isinstance(resolution, int) or not Camera.MIN_RESOLUTION <= resolution <= Camera.MAX_RESOLUTION:
+            raise DomainError(f"resolution {resolution!r} px is not supported; allowed: integers {Camera.MIN_RESOLUTION} to {Camera.MAX_RESOLUTION}")
+        spec = replace(spec, camera=replace(spec.camera, resolution=resolution))
+    return spec
+
+
+def check_split(spec: DomainSpec, split: str, house: int | None = None) -> None:
+    if split not in spec.splits:
+        raise DomainError(f"unknown split {split!r}; allowed: {', '.join(spec.splits)}")
+    lo, hi = spec.splits[split]
+    if house is not None and not 0 <= house < hi - lo:
+        raise DomainError(f"house {house} is out of range for split {split!r}; allowed: 0 to {hi - lo - 1}")
+
+
+def make_env(name: str, split: str = "train", *, resolution: int | None = None, house: int | None = None, render_mode: str | None = None) -> ObjectNavEnv:
+    """An ObjectNav env of a registered domain. Seeding is gymnasium's: `env.reset(seed=...)`."""
+    spec = domain_spec(name, resolution)
+    check_split(spec, split, house)
+    return ObjectNavEnv(spec, split, house=house, render_mode=render_mode)
+
+
+for _name in DOMAINS:
+    gym.register(id=f"transfer/{_name}-v0", entry_point=make_env, kwargs={"name": _name}, disable_env_checker=True)

@@ -1,0 +1,43 @@
+"""The one interface every simulator offers the ObjectNav task."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from domains.geometry import Pose
+from domains.spec import House
+
+
+@dataclass(frozen=True)
+class Camera:
+    """An egocentric pinhole camera. Defaults: ProcTHOR's LoCoBot (height 0.87 m, vertical FOV 63.45)."""
+
+    resolution: int = 64
+    height: float = 0.87
+    vfov_deg: float = 63.45
+    near: float = 0.02
+    far: float = 30.0
+
+    MIN_RESOLUTION = 16
+    MAX_RESOLUTION = 1024
+
+
+@dataclass(frozen=True)
+class Frame:
+    rgb: np.ndarray  # uint8 (H, W, 3)
+    visible: dict[int, int] | None  # object id -> visible pixel count, when asked for
+
+
+class NavSim(Protocol):
+    """Builds a house once, then renders egocentric frames for any pose in it."""
+
+    camera: Camera
+
+    def load(self, house: House) -> None: ...
+
+    def render(self, pose: Pose, turn_deg: int, segmentation: bool = False) -> Frame: ...
+
+    def close(self) -> None: ...

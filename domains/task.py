@@ -1,0 +1,210 @@
+"""The ObjectNav task as one gymnasium env over any NavSim.
+
+Spaces, actions, reward, success and episode sampling live here, so every domain shares them
+by construction; a domain brings only a house generator, its splits and a simulator.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import gymnasium as gym
+import numpy as np
+
+from domains.expert import Plan, plan
+from domains.geometry import Motion, Pose, apply_action
+from domains.navscene import SUCCESS_DISTANCE, NavScene, build_navscene
+from domains.sim import Camera, NavSim
+from domains.spec import GOAL_CATEGORIES, House
+
+# ProcTHOR's action order (procthor-rl ObjectNav), carried by name so adaptation can map them.
+ACTIONS: tuple[str, ...] = ("MoveAhead", "RotateLeft", "RotateRight", "Done", "LookUp", "LookDown")
+
+
+@dataclass(frozen=True)
+class Reward:
+    """procthor-rl / AllenAct ObjectNav reward."""
+
+    step_penalty: float = -0.01
+    success: float = 10.0
+    shaping_weight: float = 1.0
+
+
+@dataclass(frozen=True)
+class DomainSpec:
+    """Everything that makes a domain a domain; the env reads nothing else."""
+
+    name: str
+    splits: dict[str, tuple[int, int]]
+    generate: Callable[[int, str], House]
+    make_sim: Callable[[Camera], NavSim]
+    camera: Camera = Camera()
+    motion: Motion = Motion()
+    goal_categories: tuple[str, ...] = GOAL_CATEGORIES
+    max_steps: int = 500
+    reward: Reward = Reward()
+    min_visible_pixels: int = 1
+    houses_cached: int = 8
+
+
+@dataclass
+class EpisodeState:
+    house_index: int
+    goal: str
+    pose: Pose
+    start: Pose
+    steps: int = 0
+    invalid: int = 0
+    path_length: float = 0.0
+    distance: float = 0.0
+    positions: list[tuple[float, float]] = field(default_factory=list)
+    actions: list[int] = field(default_factory=list)
+    success: bool = False
+    _reference: tuple[float, int] | None = None
+
+
+class ObjectNavEnv(gym.Env):
+    """Find an instance of the goal category and call Done within 1.0 m of it, while it is seen."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 8}
+
+    def __init__(self, domain: DomainSpec, split: str = "train", house: int | None = None, render_mode: str | None = None) -> None:
+        self.domain = domain
+        self.split = split
+        self.fixed_house = house
+        self.render_mode = render_mode
+        self.actions = ACTIONS
+        lo, hi = domain.splits[split]
+        self.n_houses = hi - lo
+        res = domain.camera.resolution
+        self.observation_space = gym.spaces.Dict(
+            {"rgb": gym.spaces.Box(0, 255, (res, res, 3), np.uint8), "goal": gym.spaces.Discrete(len(domain.goal_categories))}
+        )
+        self.action_space = gym.spaces.Discrete(len(ACTIONS))
+        self.sim: NavSim = domain.make_sim(domain.camera)
+        self._scenes: OrderedDict[int, NavScene] = OrderedDict()
+        self._loaded: int | None = None
+        self.scene: NavScene | None = None
+        self.episode: EpisodeState | None = None
+        self._frame: np.ndarray | None = None
+
+    # -- houses ---------------------------------------------------------------------------
+
+    def house_seed(self, index: int) -> int:
+        return self.domain.splits[self.split][0] + index
+
+    def _use_house(self, index: int) -> NavScene:
+        if index not in self._scenes:
+            house = self.domain.generate(self.house_seed(index), self.split)
+            self._scenes[index] = build_navscene(house, self.domain.motion, self.domain.camera.height)
+            while len(self._scenes) > self.domain.houses_cached:
+                self._scenes.popitem(last=False)
+        self._scenes.move_to_end(index)
+        scene = self._scenes[index]
+        if self._loaded != index:
+            self.sim.load(scene.house)
+            self._loaded = index
+        return scene
+
+    # -- episodes ---------------------------------------------------------------------------
+
+    def _sample_episode(self, rng: np.random.Generator) -> EpisodeState:
+        """House, goal and start pose: the goal is present, its view reachable, not yet in reach."""
+        for _ in range(100):
+            index = self.fixed_house if self.fixed_house is not None else int(rng.integers(self.n_houses))
+            scene = self._use_house(index)
+            goals = [c for c in self.domain.goal_categories if c in scene.instances]
+            if not goals:
+                continue
+            goal = goals[int(rng.integers(len(goals)))]
+            field = scene.goal_field(goal)
+            starts = np.flatnonzero(scene.grid.free & np.isfinite(field) & (field > 0.5))
+            if len(starts) == 0:
+                continue
+            r, c = np.unravel_index(int(starts[int(rng.integers(len(starts)))]), scene.grid.shape)
+            cx, cy = scene.grid.centers()
+            pose = Pose(float(cx[r, c]), float(cy[r, c]), int(rng.integers(self.domain.motion.n_headings)), 0)
+            self.scene = scene
+            return EpisodeState(index, goal, pose, pose, distance=scene.distance(goal, pose.x, pose.y), positions=[(pose.x, pose.y)])
+        raise RuntimeError(f"no valid episode found in split {self.split!r}")
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
+        super().reset(seed=seed)
+        self.episode = self._sample_episode(self.np_random)
+        self._frame = self.sim.render(self.episode.pose, self.domain.motion.turn_deg).rgb
+        return self._obs(), self._info(False)
+
+    def step(self, action: int) -> tuple[dict, float, bool, bool, dict]:
+        ep, scene = self.episode, self.scene
+        assert ep is not None and scene is not None, "call reset() first"
+        if not self.action_space.contains(action):
+            raise ValueError(f"action must be an int in [0, {len(ACTIONS)}), got {action!r}")
+        name = ACTIONS[int(action)]
+        pose, ok = apply_action(ep.pose, name, self.domain.motion, scene.obstacles)
+        ep.path_length += float(np.hypot(pose.x - ep.pose.x, pose.y - ep.pose.y))
+        ep.pose, ep.steps = pose, ep.steps + 1
+        ep.invalid += not ok
+        ep.positions.append((pose.x, pose.y))
+        ep.actions.append(int(action))
+        rw = self.domain.reward
+        distance = scene.distance(ep.goal, pose.x, pose.y)
+        reward = rw.step_penalty + rw.shaping_weight * (ep.distance - distance)
+        ep.distance = distance
+        frame = self.sim.render(pose, self.domain.motion.turn_deg, segmentation=name == "Done")
+        self._frame = frame.rgb
+        terminated = name == "Done"
+        if terminated:
+            ep.success = self._goal_seen(frame.visible or {})
+            reward += rw.success if ep.success else 0.0
+        truncated = not terminated and ep.steps >= self.domain.max_steps
+        return self._obs(), float(reward), terminated, truncated, self._info(not ok)
+
+    def _goal_seen(self, visible: dict[int, int]) -> bool:
+        ep, scene = self.episode, self.scene
+        h = self.domain.camera.height
+        return any(
+            visible.get(inst.object_id, 0) >= self.domain.min_visible_pixels and inst.camera_distance(ep.pose.x, ep.pose.y, h) <= SUCCESS_DISTANCE
+            for inst in scene.instances[ep.goal]
+        )
+
+    def _obs(self) -> dict:
+        return {"rgb": self._frame, "goal": self.domain.goal_categories.index(self.episode.goal)}
+
+    def _info(self, invalid: bool) -> dict:
+        ep = self.episode
+        return {
+            "goal": ep.goal,
+            "house": ep.house_index,
+            "position": (ep.pose.x, ep.pose.y),
+            "heading_deg": ep.pose.heading * self.domain.motion.turn_deg,
+            "horizon_deg": ep.pose.horizon,
+            "distance": ep.distance,
+            "invalid": invalid,
+            "success": ep.success,
+        }
+
+    def render(self) -> np.ndarray | None:
+        return self._frame if self.render_mode == "rgb_array" else None
+
+    def close(self) -> None:
+        self.sim.close()
+
+    # -- privileged -------------------------------------------------------------------------
+
+    def half_fov_deg(self) -> float:
+        return self.domain.camera.vfov_deg / 2
+
+    def expert_plan(self, objective: str = "actions") -> Plan:
+        """Shortest plan from the current pose (privileged state: for the expert and metrics)."""
+        return plan(self.scene, self.episode.pose, self.episode.goal, self.half_fov_deg(), objective)  # type: ignore[arg-type]
+
+    def reference(self) -> tuple[float, int]:
+        """(l_i, w_i) of this episode: shortest travelable path (m) and fewest actions from its start."""
+        ep = self.episode
+        if ep._reference is None:
+            moves = plan(self.scene, ep.start, ep.goal, self.half_fov_deg(), "moves")
+            fewest = plan(self.scene, ep.start, ep.goal, self.half_fov_deg(), "actions")
+            ep._reference = (moves.moves * self.domain.motion.step, fewest.length)
+        return ep._reference
