@@ -23,6 +23,10 @@ from domains.spec import GOAL_CATEGORIES, House
 ACTIONS: tuple[str, ...] = ("MoveAhead", "RotateLeft", "RotateRight", "Done", "LookUp", "LookDown")
 
 
+class EpisodeError(ValueError):
+    """No valid episode can be drawn (no goal present, or none reachable)."""
+
+
 @dataclass(frozen=True)
 class Reward:
     """procthor-rl / AllenAct ObjectNav reward."""
@@ -70,10 +74,13 @@ class ObjectNavEnv(gym.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 8}
 
-    def __init__(self, domain: DomainSpec, split: str = "train", house: int | None = None, render_mode: str | None = None) -> None:
+    def __init__(self, domain: DomainSpec, split: str = "train", house: int | None = None, render_mode: str | None = None,
+                 house_spec: House | None = None) -> None:
         self.domain = domain
         self.split = split
-        self.fixed_house = house
+        # A given spec (e.g. a user's house JSON) replaces the generator: it is house 0.
+        self.house_spec = house_spec
+        self.fixed_house = 0 if house_spec is not None else house
         self.render_mode = render_mode
         self.actions = ACTIONS
         lo, hi = domain.splits[split]
@@ -93,11 +100,13 @@ class ObjectNavEnv(gym.Env):
     # -- houses ---------------------------------------------------------------------------
 
     def house_seed(self, index: int) -> int:
+        if self.house_spec is not None:
+            return self.house_spec.seed
         return self.domain.splits[self.split][0] + index
 
     def _use_house(self, index: int) -> NavScene:
         if index not in self._scenes:
-            house = self.domain.generate(self.house_seed(index), self.split)
+            house = self.house_spec or self.domain.generate(self.house_seed(index), self.split)
             self._scenes[index] = build_navscene(house, self.domain.motion, self.domain.camera.height)
             while len(self._scenes) > self.domain.houses_cached:
                 self._scenes.popitem(last=False)
@@ -128,7 +137,8 @@ class ObjectNavEnv(gym.Env):
             pose = Pose(float(cx[r, c]), float(cy[r, c]), int(rng.integers(self.domain.motion.n_headings)), 0)
             self.scene = scene
             return EpisodeState(index, goal, pose, pose, distance=scene.distance(goal, pose.x, pose.y), positions=[(pose.x, pose.y)])
-        raise RuntimeError(f"no valid episode found in split {self.split!r}")
+        where = f"house {self.fixed_house}" if self.fixed_house is not None else f"split {self.split!r}"
+        raise EpisodeError(f"{where} has no goal of {', '.join(self.domain.goal_categories)} reachable from a free start")
 
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
         super().reset(seed=seed)

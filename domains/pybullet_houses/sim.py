@@ -7,8 +7,31 @@ Rendering is PyBullet's CPU TinyRenderer in a DIRECT client.
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
+import os
+
 import numpy as np
-import pybullet as p
+
+
+@contextlib.contextmanager
+def _quiet_stderr():
+    """pybullet prints its build time from C at import; keep that line out of every command's output."""
+    libc = ctypes.CDLL(None)
+    saved = os.dup(2)
+    try:
+        with open(os.devnull, "w") as null:
+            libc.fflush(None)
+            os.dup2(null.fileno(), 2)
+            yield
+            libc.fflush(None)
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+
+
+with _quiet_stderr():
+    import pybullet as p
 
 from domains.geometry import Pose
 from domains.sim import Camera, Frame
@@ -44,6 +67,10 @@ class PyBulletHouseSim:
         for room in house.rooms:
             v = p.createVisualShape(p.GEOM_BOX, halfExtents=[(room.x1 - room.x0) / 2, (room.y1 - room.y0) / 2, 0.01], rgbaColor=[*room.floor_color, 1], physicsClientId=c)
             p.createMultiBody(baseVisualShapeIndex=v, basePosition=[(room.x0 + room.x1) / 2, (room.y0 + room.y1) / 2, -0.01], physicsClientId=c)
+            # A ceiling, so looking up sees a room and not the renderer's empty background.
+            ceiling = [min(1.0, 0.15 + 0.9 * ch) for ch in room.wall_color]
+            v = p.createVisualShape(p.GEOM_BOX, halfExtents=[(room.x1 - room.x0) / 2, (room.y1 - room.y0) / 2, 0.01], rgbaColor=[*ceiling, 1], physicsClientId=c)
+            p.createMultiBody(baseVisualShapeIndex=v, basePosition=[(room.x0 + room.x1) / 2, (room.y0 + room.y1) / 2, house.wall_height + 0.01], physicsClientId=c)
         for w in house.walls:
             v = p.createVisualShape(p.GEOM_BOX, halfExtents=[(w.x1 - w.x0) / 2, (w.y1 - w.y0) / 2, w.height / 2], rgbaColor=[*w.color, 1], physicsClientId=c)
             p.createMultiBody(baseVisualShapeIndex=v, basePosition=[(w.x0 + w.x1) / 2, (w.y0 + w.y1) / 2, w.height / 2], physicsClientId=c)
