@@ -5,10 +5,10 @@ VENV := .venv
 STAMP := $(VENV)/.bootstrapped
 PY := $(VENV)/bin/python
 DEMO_OUT := outputs/demo
+comma := ,
 # jemalloc with decay off: the PPO update runs 1.6-2.2x faster than with glibc malloc here.
 JEMALLOC := $(wildcard /usr/lib/x86_64-linux-gnu/libjemalloc.so.2)
 RUN_ENV := $(if $(JEMALLOC),LD_PRELOAD=$(JEMALLOC) MALLOC_CONF=dirty_decay_ms:-1$(comma)muzzy_decay_ms:-1)
-comma := ,
 
 .PHONY: setup test demo bench clean
 

@@ -1,0 +1,113 @@
+"""The ObjectNav env contract on the real PyBullet domain."""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+from domains.expert import plan
+from domains.geometry import collides
+from domains.registry import DomainError, domain_spec, make_env
+from domains.task import ACTIONS, ObjectNavEnv
+
+
+def _hash(frame: np.ndarray) -> str:
+    return hashlib.sha256(frame.tobytes()).hexdigest()
+
+
+def test_passes_gymnasium_env_checker(env: ObjectNavEnv) -> None:
+    check_env(env, skip_render_check=True)
+
+
+def test_same_seed_same_first_frame() -> None:
+    a, b = make_env("pybullet-houses", "val", resolution=48), make_env("pybullet-houses", "val", resolution=48)
+    fa, ia = a.reset(seed=11)
+    fb, ib = b.reset(seed=11)
+    assert _hash(fa["rgb"]) == _hash(fb["rgb"]) and fa["goal"] == fb["goal"] and ia == ib
+    fc, _ = a.reset(seed=12)
+    assert _hash(fc["rgb"]) != _hash(fa["rgb"])
+    assert fa["rgb"].shape == (48, 48, 3) and fa["rgb"].dtype == np.uint8
+    assert fa["rgb"].std() > 5  # a real rendered view, not a blank image
+
+
+def test_actions_travel_by_name(env: ObjectNavEnv) -> None:
+    assert env.actions == ("MoveAhead", "RotateLeft", "RotateRight", "Done", "LookUp", "LookDown")
+    assert env.action_space.n == 6 and env.observation_space["goal"].n == 16
+
+
+def test_no_agent_walks_through_a_wall() -> None:
+    """Random walkers never end a step overlapping an obstacle, nor jump across a wall."""
+    env = make_env("pybullet-houses", "train", resolution=16)
+    rng = np.random.default_rng(0)
+    blocked = 0
+    for episode in range(6):
+        env.reset(seed=episode)
+        walls = np.array([[w.x0, w.y0, w.x1, w.y1] for w in env.scene.house.walls])
+        prev = env.episode.pose
+        for _ in range(250):
+            _, _, term, trunc, info = env.step(int(rng.choice([0, 0, 0, 1, 2])))
+            pose = env.episode.pose
+            assert not collides(pose.x, pose.y, env.scene.obstacles.rects, env.domain.motion.radius)
+            # The segment walked crosses no wall: sample it densely.
+            for t in np.linspace(0, 1, 11):
+                x, y = prev.x + t * (pose.x - prev.x), prev.y + t * (pose.y - prev.y)
+                assert not collides(x, y, walls, 0.0 + 1e-9)
+            blocked += info["invalid"]
+            prev = pose
+    assert blocked > 0  # the walkers did run into things, and were stopped
+    assert env.episode.invalid >= 0
+
+
+def test_every_sampled_episode_goal_is_reachable() -> None:
+    env = make_env("pybullet-houses", "train", resolution=16)
+    for seed in range(60):
+        env.reset(seed=seed)
+        ep = env.episode
+        assert ep.goal in env.scene.instances
+        assert np.isfinite(ep.distance) and ep.distance > 0.5
+    for seed in range(12):  # and the motion lattice really gets there
+        env.reset(seed=seed)
+        assert plan(env.scene, env.episode.start, env.episode.goal, env.half_fov_deg(), "moves").moves > 0
+
+
+def test_reward_success_and_invalid_accounting(env: ObjectNavEnv) -> None:
+    env.reset(seed=3)
+    d0 = env.episode.distance
+    _, r, term, trunc, info = env.step(ACTIONS.index("RotateLeft"))
+    assert r == pytest.approx(-0.01) and not term and not info["invalid"]
+    _, r, term, _, info = env.step(ACTIONS.index("Done"))  # far from the goal: failure, no bonus
+    assert term and not info["success"] and r == pytest.approx(-0.01)
+    assert env.episode.distance == pytest.approx(d0)
+    env.reset(seed=3)
+    total = 0.0
+    for a in env.expert_plan().actions:
+        _, r, term, _, info = env.step(ACTIONS.index(a))
+        total += r
+    assert term and info["success"]
+    steps = env.episode.steps
+    # -0.01 a step, +10, and the shaping telescopes to the initial geodesic distance.
+    assert total == pytest.approx(-0.01 * steps + 10 + d0, abs=1e-6)
+
+
+def test_truncates_at_max_steps() -> None:
+    spec = replace(domain_spec("pybullet-houses", 16), max_steps=5)
+    env = ObjectNavEnv(spec, "val")
+    env.reset(seed=0)
+    for i in range(5):
+        _, _, term, trunc, _ = env.step(ACTIONS.index("RotateLeft"))
+    assert trunc and not term
+
+
+@pytest.mark.parametrize(
+    "kwargs, fragment",
+    [({"name": "habitat"}, "unknown domain 'habitat'; allowed: pybullet-houses"), ({"split": "dev"}, "allowed: train, val, test"),
+     ({"resolution": 2000}, "allowed: integers 16 to 1024"), ({"house": 5000, "split": "val"}, "allowed: 0 to 999")],
+)
+def test_bad_arguments_fail_at_construction(kwargs: dict, fragment: str) -> None:
+    args = {"name": "pybullet-houses", **kwargs}
+    with pytest.raises(DomainError, match=fragment):
+        make_env(**args)

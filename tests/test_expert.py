@@ -1,0 +1,21 @@
+"""The privileged expert bounds the task from above, the random agent from below."""
+
+from __future__ import annotations
+
+from transfer import api
+
+
+def test_expert_is_near_perfect_on_50_val_episodes() -> None:
+    result = api.evaluate("pybullet-houses", "expert", "val", episodes=50, resolution=32)
+    m = result.summary
+    assert m["episodes"] == 50
+    assert m["success_rate"] == 1.0
+    assert m["spl"] >= 0.98 and m["sel"] >= 0.98
+    assert m["invalid_action_pct"] == 0.0
+    assert len({r.goal for r in result.records}) >= 8  # many goal categories, not one easy one
+
+
+def test_random_agent_rarely_succeeds() -> None:
+    m = api.evaluate("pybullet-houses", "random", "val", episodes=40, resolution=32, seed=1).summary
+    assert m["success_rate"] <= 0.05
+    assert 0.1 < m["action_histogram"]["Done"] < 0.3  # uniform over 6 actions: about 1/6 per step
