@@ -10,7 +10,7 @@ comma := ,
 JEMALLOC := $(wildcard /usr/lib/x86_64-linux-gnu/libjemalloc.so.2)
 RUN_ENV := $(if $(JEMALLOC),LD_PRELOAD=$(JEMALLOC) MALLOC_CONF=dirty_decay_ms:-1$(comma)muzzy_decay_ms:-1)
 
-.PHONY: setup test demo bench clean
+.PHONY: setup test demo bench clean docs-pictures
 
 $(STAMP): pyproject.toml scripts/bootstrap.sh scripts/system-deps.sh
 	bash scripts/bootstrap.sh
@@ -33,3 +33,9 @@ bench: setup
 
 clean:
 	rm -rf $(VENV) outputs .pytest_cache
+
+# The pictures README shows: the demo's episode, rendered again into docs/.
+docs-pictures: setup
+	$(VENV)/bin/transfer render --domain pybullet-houses --split val --house 3 --out outputs/docs-render
+	cp outputs/docs-render/topdown.png docs/demo-topdown.png
+	cp outputs/docs-render/frames.png docs/demo-frames.png
