@@ -6,13 +6,13 @@ STAMP := $(VENV)/.bootstrapped
 PY := $(VENV)/bin/python
 DEMO_OUT := outputs/demo
 comma := ,
-# jemalloc with decay off: the PPO update runs 1.6-2.2x faster than with glibc malloc here.
+# jemalloc with decay off: measured 1.6-2.2x faster large-tensor updates than glibc malloc here (for the coming PPO trainer).
 JEMALLOC := $(wildcard /usr/lib/x86_64-linux-gnu/libjemalloc.so.2)
 RUN_ENV := $(if $(JEMALLOC),LD_PRELOAD=$(JEMALLOC) MALLOC_CONF=dirty_decay_ms:-1$(comma)muzzy_decay_ms:-1)
 
 .PHONY: setup test demo bench clean docs-pictures
 
-$(STAMP): pyproject.toml scripts/bootstrap.sh scripts/system-deps.sh
+$(STAMP): pyproject.toml scripts/bootstrap.sh scripts/system-deps.sh scripts/vulkan-deps.sh
 	bash scripts/bootstrap.sh
 	touch $@
 

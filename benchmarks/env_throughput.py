@@ -68,11 +68,34 @@ def _pybullet_render_rate(env: ObjectNavEnv, poses: list[Pose]) -> float:
     return len(views) / total
 
 
+def _sapien_render_rate(env: ObjectNavEnv, poses: list[Pose]) -> float:
+    import math
+
+    import sapien
+
+    from domains.sapien_scenes.sim import _quat
+
+    sim, turn = env.sim, env.domain.motion.turn_deg
+    cam, scene, h = sim._cam, sim._scene, sim.camera.height  # type: ignore[attr-defined]
+    targets = [sapien.Pose([q.x, q.y, h], _quat(math.radians(q.heading * turn), math.radians(q.horizon))) for q in poses]
+    total = 0.0
+    for target in targets:  # what SapienSceneSim.render does, minus the uint8 conversion
+        t0 = time.perf_counter()
+        cam.entity.set_pose(target)
+        scene.update_render()
+        cam.take_picture()
+        cam.get_picture("Color")
+        total += time.perf_counter() - t0
+    return len(targets) / total
+
+
 def bare_render_rate(env: ObjectNavEnv, poses: list[Pose]) -> float:
     """Frames/s of the env's raw renderer over `poses` in its loaded house (no task logic)."""
     kind = type(env.sim).__name__
     if kind == "PyBulletHouseSim":
         return _pybullet_render_rate(env, poses)
+    if kind == "SapienSceneSim":
+        return _sapien_render_rate(env, poses)
     raise NotImplementedError(f"bare_render_rate has no branch for sim {kind!r}; add one that calls its renderer directly")
 
 

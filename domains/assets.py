@@ -185,7 +185,7 @@ def toilet(rng: np.random.Generator, pal: Palette) -> list[Part]:
 def vase(rng: np.random.Generator, pal: Palette) -> list[Part]:
     c = pal.color(rng, _pick(rng, CERAMIC + [(0.6, 0.2, 0.55)]))
     h = rng.uniform(0.2, 0.32)
-    return [sphere(0.15, (0, 0, 0.08), c), cyl(0.08, h - 0.08, (0, 0, 0.08 + (h - 0.08) / 2), c)]
+    return [sphere(0.15, (0, 0, 0.075), c), cyl(0.08, h - 0.08, (0, 0, 0.08 + (h - 0.08) / 2), c)]
 
 
 # -- furniture (supports and obstacles, never goals) and distractors ---------------------------

@@ -89,7 +89,8 @@ def _look_actions(start: int, end: int, look_deg: int) -> list[str]:
     return ["LookDown" if end > start else "LookUp"] * n
 
 
-def plan(scene: NavScene, start: Pose, category: str, half_fov_deg: float, objective: Literal["actions", "moves"] = "actions", max_expansions: int = 300_000) -> Plan:
+def plan(scene: NavScene, start: Pose, category: str, half_fov_deg: float, objective: Literal["actions", "moves"] = "actions",
+         max_expansions: int = 300_000, move_cost: float = 1.0) -> Plan:
     """A* over the motion lattice; `objective` says what one step costs (see module docstring).
 
     "actions": states are (position, heading), every action costs 1, Done and looks included.
@@ -103,7 +104,7 @@ def plan(scene: NavScene, start: Pose, category: str, half_fov_deg: float, objec
     headings = range(m.n_headings)
 
     def heuristic(p: Pose) -> float:
-        return field_at(scene.grid, field, p.x, p.y) / m.step / 1.09  # grid paths overestimate by <= 8%
+        return move_cost * field_at(scene.grid, field, p.x, p.y) / m.step / 1.09  # grid paths overestimate by <= 8%
 
     def key(p: Pose) -> tuple[int, int, int]:
         return round(p.x / KEY_RESOLUTION), round(p.y / KEY_RESOLUTION), (0 if moves_only else p.heading)
@@ -116,7 +117,7 @@ def plan(scene: NavScene, start: Pose, category: str, half_fov_deg: float, objec
         for action in MOVES:
             q, ok = apply_action(p, action, m, scene.obstacles)
             if ok:
-                out.append((action, q, 1))
+                out.append((action, q, move_cost if action == "MoveAhead" else 1))
         return out
 
     def goal(p: Pose) -> int | None:

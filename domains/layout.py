@@ -40,12 +40,15 @@ def shared_edge(a: Room, b: Room, min_overlap: float) -> tuple[str, float, float
     return (axis, line, lo, hi) if hi - lo >= min_overlap else None
 
 
-def connect_rooms(rooms: list[Room], rng: np.random.Generator, extra_door_p: float = 0.3) -> list[Door]:
-    """Doors along a random spanning tree of the rooms' adjacency, plus some extra loops."""
+def connect_rooms(rooms: list[Room], rng: np.random.Generator, extra_door_p: float = 0.3, width: tuple[float, float] = (DOOR_WIDTH, DOOR_WIDTH)) -> list[Door]:
+    """Doors along a random spanning tree of the rooms' adjacency, plus some extra loops.
+
+    `width` is the range door widths are drawn from; an edge too short for the door is skipped.
+    """
     edges = []
     for i in range(len(rooms)):
         for j in range(i + 1, len(rooms)):
-            e = shared_edge(rooms[i], rooms[j], DOOR_WIDTH + 0.6)
+            e = shared_edge(rooms[i], rooms[j], width[0] + 0.6)
             if e:
                 edges.append((i, j, e))
     order = rng.permutation(len(edges))
@@ -62,8 +65,10 @@ def connect_rooms(rooms: list[Room], rng: np.random.Generator, extra_door_p: flo
         joined = root(i) != root(j)
         if joined or rng.random() < extra_door_p:
             parent[root(i)] = root(j)
-            center = rng.uniform(lo + 0.3 + DOOR_WIDTH / 2, hi - 0.3 - DOOR_WIDTH / 2)
-            doors.append(Door(axis, line, float(center)))
+            # A fixed width draws nothing, so houses made before widths could vary stay the same.
+            w = width[0] if width[0] == width[1] else float(min(rng.uniform(*width), hi - lo - 0.6))
+            center = rng.uniform(lo + 0.3 + w / 2, hi - 0.3 - w / 2)
+            doors.append(Door(axis, line, float(center), w))
     return doors
 
 
@@ -189,3 +194,54 @@ class Placer:
 
 def jitter_color(rng: np.random.Generator, base: RGB, amount: float = 0.08) -> RGB:
     return tuple(float(v) for v in np.clip(np.asarray(base) + rng.uniform(-amount, amount, 3), 0.02, 0.98))  # type: ignore[return-value]
+
+
+def split_rooms(rng: np.random.Generator, n: int, area_per_room: tuple[float, float] = (10.0, 18.0)) -> list[tuple[float, float, float, float]]:
+    """A footprint sized for `n` rooms, split by binary space partition along long sides."""
+    area = n * rng.uniform(*area_per_room)
+    aspect = rng.uniform(0.7, 1.5)
+    w = float(np.sqrt(area * aspect))
+    h = float(area / w)
+    rects = [(0.0, 0.0, round(w, 2), round(h, 2))]
+    while len(rects) < n:
+        rects.sort(key=lambda r: (r[2] - r[0]) * (r[3] - r[1]))
+        x0, y0, x1, y1 = rects.pop()
+        f = rng.uniform(0.38, 0.62)
+        if x1 - x0 >= y1 - y0:
+            xm = round(x0 + f * (x1 - x0), 2)
+            rects += [(x0, y0, xm, y1), (xm, y0, x1, y1)]
+        else:
+            ym = round(y0 + f * (y1 - y0), 2)
+            rects += [(x0, y0, x1, ym), (x0, ym, x1, y1)]
+    return rects
+
+
+def room_kinds(rng: np.random.Generator, rects: list[tuple[float, float, float, float]]) -> list[str]:
+    """Largest room is the living room, then kitchen, bedroom, bathroom (smallest); others random."""
+    order = np.argsort([-(r[2] - r[0]) * (r[3] - r[1]) for r in rects])
+    base = ["LivingRoom", "Kitchen", "Bedroom", "Bathroom"]
+    kinds = [""] * len(rects)
+    if len(rects) >= 4:
+        kinds[order[-1]] = "Bathroom"
+    for rank, i in enumerate(order):
+        if not kinds[i]:
+            kinds[i] = base[rank] if rank < 3 else str(rng.choice(["Bedroom", "LivingRoom", "Kitchen", "Bedroom"]))
+    return kinds
+
+
+def furnish(placer: Placer, room: Room, rng: np.random.Generator, recipes: dict[str, list[tuple[str, str, str, float]]]) -> None:
+    """Place a room's recipe: each line with its probability, small objects on earlier supports."""
+    supports = []
+    for category, role, how, p in recipes[room.kind]:
+        if rng.random() >= p:
+            continue
+        if how.startswith("on"):
+            wanted = how.partition(":")[2]
+            options = [s for s in supports if not wanted or s.category == wanted]
+            if options:
+                placer.on_support(options[int(rng.integers(len(options)))], category, role)
+            continue
+        place = placer.against_wall if how == "wall" else placer.free_standing
+        obj = place(room, category, role)
+        if obj is not None and category in ("Table", "Counter", "Nightstand", "Dresser", "TVStand", "SinkCabinet"):
+            supports.append(obj)

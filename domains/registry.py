@@ -11,6 +11,7 @@ from dataclasses import replace
 import gymnasium as gym
 
 from domains.sim import Camera
+from domains.spec import GOAL_CATEGORIES
 from domains.task import DomainSpec, ObjectNavEnv
 
 
@@ -24,13 +25,33 @@ def _pybullet_houses() -> DomainSpec:
     return DomainSpec(name="pybullet-houses", splits=d.SPLITS, generate=d.generate_house, make_sim=d.make_sim)
 
 
-DOMAINS: dict[str, Callable[[], DomainSpec]] = {"pybullet-houses": _pybullet_houses}
+def _sapien_scenes() -> DomainSpec:
+    from domains import sapien_scenes as d
+
+    return DomainSpec(name="sapien-scenes", splits=d.SPLITS, generate=d.generate_scene, make_sim=d.make_sim, camera=d.CAMERA, goal_categories=d.GOAL_CATEGORIES)
 
 
-def domain_spec(name: str, resolution: int | None = None) -> DomainSpec:
+DOMAINS: dict[str, Callable[[], DomainSpec]] = {"pybullet-houses": _pybullet_houses, "sapien-scenes": _sapien_scenes}
+
+
+def check_goals(goals: tuple[str, ...]) -> tuple[str, ...]:
+    """A goal set must be a non-empty subset of the 16 pretraining categories, without repeats."""
+    if not goals:
+        raise DomainError(f"the goal set is empty; allowed: a subset of {', '.join(GOAL_CATEGORIES)}")
+    unknown = [g for g in goals if g not in GOAL_CATEGORIES]
+    if unknown:
+        raise DomainError(f"unknown goal categor{'y' if len(unknown) == 1 else 'ies'} {', '.join(map(repr, unknown))}; allowed: {', '.join(GOAL_CATEGORIES)}")
+    if len(set(goals)) != len(goals):
+        raise DomainError(f"the goal set {', '.join(goals)} names a category twice")
+    return tuple(goals)
+
+
+def domain_spec(name: str, resolution: int | None = None, goals: tuple[str, ...] | None = None) -> DomainSpec:
     if name not in DOMAINS:
         raise DomainError(f"unknown domain {name!r}; allowed: {', '.join(DOMAINS)}")
     spec = DOMAINS[name]()
+    if goals is not None:
+        spec = replace(spec, goal_categories=check_goals(tuple(goals)))
     if resolution is not None:
         if not isinstance(resolution, int) or not Camera.MIN_RESOLUTION <= resolution <= Camera.MAX_RESOLUTION:
             raise DomainError(f"resolution {resolution!r} px is not supported; allowed: integers {Camera.MIN_RESOLUTION} to {Camera.MAX_RESOLUTION}")
@@ -46,9 +67,13 @@ def check_split(spec: DomainSpec, split: str, house: int | None = None) -> None:
         raise DomainError(f"house {house} is out of range for split {split!r}; allowed: 0 to {hi - lo - 1}")
 
 
-def make_env(name: str, split: str = "train", *, resolution: int | None = None, house: int | None = None, render_mode: str | None = None) -> ObjectNavEnv:
-    """An ObjectNav env of a registered domain. Seeding is gymnasium's: `env.reset(seed=...)`."""
-    spec = domain_spec(name, resolution)
+def make_env(name: str, split: str = "train", *, resolution: int | None = None, house: int | None = None, render_mode: str | None = None,
+             goals: tuple[str, ...] | None = None) -> ObjectNavEnv:
+    """An ObjectNav env of a registered domain. Seeding is gymnasium's: `env.reset(seed=...)`.
+
+    `goals` narrows the domain's goal set (a subset of the 16 pretraining categories).
+    """
+    spec = domain_spec(name, resolution, goals)
     check_split(spec, split, house)
     return ObjectNavEnv(spec, split, house=house, render_mode=render_mode)
 

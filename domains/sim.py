@@ -16,6 +16,9 @@ class Camera:
     """An egocentric pinhole camera. Defaults: ProcTHOR's LoCoBot (height 0.87 m, vertical FOV 63.45)."""
 
     resolution: int = 64
+    # Visibility for success is judged on a segmentation of this size, whatever the frame size,
+    # so that a small goal seen from 1 m counts the same at 16 px as at 256 px.
+    visibility_resolution: int = 128
     height: float = 0.87
     vfov_deg: float = 63.45
     near: float = 0.02
@@ -28,7 +31,6 @@ class Camera:
 @dataclass(frozen=True)
 class Frame:
     rgb: np.ndarray  # uint8 (H, W, 3)
-    visible: dict[int, int] | None  # object id -> visible pixel count, when asked for
 
 
 class NavSim(Protocol):
@@ -38,6 +40,14 @@ class NavSim(Protocol):
 
     def load(self, house: House) -> None: ...
 
-    def render(self, pose: Pose, turn_deg: int, segmentation: bool = False) -> Frame: ...
+    def render(self, pose: Pose, turn_deg: int) -> Frame: ...
+
+    def visible(self, pose: Pose, turn_deg: int) -> dict[int, int]:
+        """Object id -> pixels it covers in a `visibility_resolution` segmentation from `pose`."""
+        ...
 
     def close(self) -> None: ...
+
+
+class SimUnavailable(RuntimeError):
+    """The simulator cannot run on this machine; the message says what to install, in one line."""

@@ -14,7 +14,9 @@ from __future__ import annotations
 import json
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from typing import Annotated
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 # The 16 ProcTHOR ObjectNav goal categories used by the paper, in its (alphabetical) order.
 GOAL_CATEGORIES: tuple[str, ...] = (
@@ -36,7 +38,8 @@ GOAL_CATEGORIES: tuple[str, ...] = (
     "Vase",
 )
 
-RGB = tuple[float, float, float]
+Unit = Annotated[float, Field(ge=0.0, le=1.0)]
+RGB = tuple[Unit, Unit, Unit]
 Vec3 = tuple[float, float, float]
 
 
@@ -73,32 +76,43 @@ class ObjectSpec(_Frozen):
     role: Literal["goal", "furniture", "distractor"]
     position: Vec3 = Field(description="floor origin of the object (z is the height it stands on)")
     yaw: Literal[0, 90, 180, 270] = 0
-    parts: tuple[Part, ...]
+    parts: tuple[Part, ...] = Field(min_length=1)
     blocks: bool = Field(True, description="whether the agent collides with its footprint")
+
+    @model_validator(mode="after")
+    def _goal_is_a_goal_category(self) -> "ObjectSpec":
+        if self.role == "goal" and self.category not in GOAL_CATEGORIES:
+            raise ValueError(f"unknown goal category {self.category!r}; allowed: {', '.join(GOAL_CATEGORIES)}")
+        return self
 
     @property
     def is_goal(self) -> bool:
         return self.category in GOAL_CATEGORIES
 
 
-class Wall(_Frozen):
-    """An axis-aligned wall box (x0<x1, y0<y1), floor to height."""
-
+class _Rect(_Frozen):
     x0: float
     y0: float
     x1: float
     y1: float
-    height: float
+
+    @model_validator(mode="after")
+    def _ordered(self) -> "_Rect":
+        if not (self.x0 < self.x1 and self.y0 < self.y1):
+            raise ValueError(f"needs x0 < x1 and y0 < y1, got ({self.x0}, {self.y0}, {self.x1}, {self.y1})")
+        return self
+
+
+class Wall(_Rect):
+    """An axis-aligned wall box (x0<x1, y0<y1), floor to height."""
+
+    height: float = Field(gt=0)
     color: RGB
 
 
-class Room(_Frozen):
+class Room(_Rect):
     id: int
     kind: Literal["LivingRoom", "Kitchen", "Bedroom", "Bathroom"]
-    x0: float
-    y0: float
-    x1: float
-    y1: float
     floor_color: RGB
     wall_color: RGB
 
@@ -108,7 +122,7 @@ class House(_Frozen):
 
     seed: int
     split: Literal["train", "val", "test"]
-    rooms: tuple[Room, ...]
+    rooms: tuple[Room, ...] = Field(min_length=1)
     walls: tuple[Wall, ...]
     objects: tuple[ObjectSpec, ...]
     wall_height: float = 2.5
@@ -134,7 +148,8 @@ class House(_Frozen):
         except ValidationError as e:
             first = e.errors()[0]
             where = ".".join(str(p) for p in first["loc"]) or "<root>"
-            raise SpecError(f"malformed house JSON at {where}: {first['msg']}") from None
+            msg = first["msg"].removeprefix("Value error, ").replace("\n", " ")
+            raise SpecError(f"malformed house JSON at {where}: {msg}") from None
         except json.JSONDecodeError as e:  # pragma: no cover - pydantic wraps these
             raise SpecError(f"malformed house JSON: {e}") from None
 

@@ -23,6 +23,9 @@ from domains.spec import GOAL_CATEGORIES, House
 ACTIONS: tuple[str, ...] = ("MoveAhead", "RotateLeft", "RotateRight", "Done", "LookUp", "LookDown")
 
 
+EXPERT_MOVE_COST = 1.2
+
+
 class EpisodeError(ValueError):
     """No valid episode can be drawn (no goal present, or none reachable)."""
 
@@ -104,26 +107,28 @@ class ObjectNavEnv(gym.Env):
             return self.house_spec.seed
         return self.domain.splits[self.split][0] + index
 
-    def _use_house(self, index: int) -> NavScene:
+    def _navscene(self, index: int) -> NavScene:
+        """The house's derived geometry, cached; the simulator is not touched (sampling stays cheap)."""
         if index not in self._scenes:
             house = self.house_spec or self.domain.generate(self.house_seed(index), self.split)
             self._scenes[index] = build_navscene(house, self.domain.motion, self.domain.camera.height)
             while len(self._scenes) > self.domain.houses_cached:
                 self._scenes.popitem(last=False)
         self._scenes.move_to_end(index)
-        scene = self._scenes[index]
+        return self._scenes[index]
+
+    def _load(self, index: int) -> None:
         if self._loaded != index:
-            self.sim.load(scene.house)
+            self.sim.load(self._scenes[index].house)
             self._loaded = index
-        return scene
 
     # -- episodes ---------------------------------------------------------------------------
 
-    def _sample_episode(self, rng: np.random.Generator) -> EpisodeState:
+    def sample_episode(self, rng: np.random.Generator) -> EpisodeState:
         """House, goal and start pose: the goal is present, its view reachable, not yet in reach."""
         for _ in range(100):
             index = self.fixed_house if self.fixed_house is not None else int(rng.integers(self.n_houses))
-            scene = self._use_house(index)
+            scene = self._navscene(index)
             goals = [c for c in self.domain.goal_categories if c in scene.instances]
             if not goals:
                 continue
@@ -137,12 +142,13 @@ class ObjectNavEnv(gym.Env):
             pose = Pose(float(cx[r, c]), float(cy[r, c]), int(rng.integers(self.domain.motion.n_headings)), 0)
             self.scene = scene
             return EpisodeState(index, goal, pose, pose, distance=scene.distance(goal, pose.x, pose.y), positions=[(pose.x, pose.y)])
-        where = f"house {self.fixed_house}" if self.fixed_house is not None else f"split {self.split!r}"
+        where = "the house" if self.house_spec is not None else f"house {self.fixed_house}" if self.fixed_house is not None else f"split {self.split!r}"
         raise EpisodeError(f"{where} has no goal of {', '.join(self.domain.goal_categories)} reachable from a free start")
 
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
         super().reset(seed=seed)
-        self.episode = self._sample_episode(self.np_random)
+        self.episode = self.sample_episode(self.np_random)
+        self._load(self.episode.house_index)
         self._frame = self.sim.render(self.episode.pose, self.domain.motion.turn_deg).rgb
         return self._obs(), self._info(False)
 
@@ -162,11 +168,10 @@ class ObjectNavEnv(gym.Env):
         distance = scene.distance(ep.goal, pose.x, pose.y)
         reward = rw.step_penalty + rw.shaping_weight * (ep.distance - distance)
         ep.distance = distance
-        frame = self.sim.render(pose, self.domain.motion.turn_deg, segmentation=name == "Done")
-        self._frame = frame.rgb
+        self._frame = self.sim.render(pose, self.domain.motion.turn_deg).rgb
         terminated = name == "Done"
         if terminated:
-            ep.success = self._goal_seen(frame.visible or {})
+            ep.success = self._goal_seen(self.sim.visible(pose, self.domain.motion.turn_deg))
             reward += rw.success if ep.success else 0.0
         truncated = not terminated and ep.steps >= self.domain.max_steps
         return self._obs(), float(reward), terminated, truncated, self._info(not ok)
@@ -203,12 +208,19 @@ class ObjectNavEnv(gym.Env):
 
     # -- privileged -------------------------------------------------------------------------
 
+    def goal_mapping(self) -> dict[str, int]:
+        """This env's goal set by name, with each category's index among the 16 pretraining ones,
+        so an agent's goal embedder can be pruned by name, not by position."""
+        return {name: GOAL_CATEGORIES.index(name) for name in self.domain.goal_categories}
+
     def half_fov_deg(self) -> float:
         return self.domain.camera.vfov_deg / 2
 
     def expert_plan(self, objective: str = "actions") -> Plan:
         """Shortest plan from the current pose (privileged state: for the expert and metrics)."""
-        return plan(self.scene, self.episode.pose, self.episode.goal, self.half_fov_deg(), objective)  # type: ignore[arg-type]
+        # Moves cost a little more than turns: among near-fewest-action plans the expert walks the
+        # shortest way, so it scores close to 1 on SPL and SEL at once.
+        return plan(self.scene, self.episode.pose, self.episode.goal, self.half_fov_deg(), objective, move_cost=EXPERT_MOVE_COST)  # type: ignore[arg-type]
 
     def reference(self) -> tuple[float, int]:
         """(l_i, w_i) of this episode: shortest travelable path (m) and fewest actions from its start."""

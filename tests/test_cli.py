@@ -13,7 +13,7 @@ from typer.testing import CliRunner
 from cli import app
 
 runner = CliRunner()
-COMMANDS = ["eval", "render", "house"]
+COMMANDS = ["eval", "render", "house", "gap"]
 
 
 @pytest.mark.parametrize("command", COMMANDS)
@@ -84,4 +84,71 @@ def test_house_json_round_trip_and_malformed_json(tmp_path: Path) -> None:
     bad.write_text(spec.read_text().replace('"split": "val"', '"split": "holdout"'))
     result = runner.invoke(app, ["render", "--out", str(tmp_path / "never"), "--house-json", str(bad)])
     assert result.exit_code == 2 and "malformed house JSON at split" in result.stderr
+    assert not (tmp_path / "never").exists()
+
+
+def test_usage_errors_are_one_line_exit_2() -> None:
+    """Through the real console entry (typer's own errors would otherwise draw a box)."""
+    import subprocess
+    import sys
+
+    for args in (["eval", "--resolution", "abc"], ["evaluate"]):
+        proc = subprocess.run([sys.executable, "-c", "from cli import main; main()", *args], capture_output=True, text=True)
+        assert proc.returncode == 2
+        assert len(proc.stderr.strip().splitlines()) == 1 and proc.stderr.startswith("error: ")
+
+
+def test_long_errors_stay_on_one_line() -> None:
+    result = runner.invoke(app, ["eval", "--goals", "Bed,Unicorn"])
+    assert result.exit_code == 2
+    assert result.stderr.count("\n") == 1 and "allowed: AlarmClock, Apple" in result.stderr and "Vase" in result.stderr
+
+
+def test_negative_seed_and_bad_out_paths(tmp_path: Path) -> None:
+    f = tmp_path / "file.txt"
+    f.write_text("keep me")
+    cases = [
+        (["eval", "--seed", "-1"], "seed must be at least 0"),
+        (["render", "--out", str(f)], "exists and is not a folder"),
+        (["render", "--out", str(f / "sub")], "is not a folder"),
+        (["house", "--out", str(tmp_path)], "is a folder"),
+    ]
+    for args, fragment in cases:
+        result = runner.invoke(app, args)
+        assert result.exit_code == 2 and fragment in result.stderr, (args, result.output)
+    assert f.read_text() == "keep me"
+
+
+def test_rerender_into_a_used_folder_leaves_no_stale_frames(tmp_path: Path) -> None:
+    out = tmp_path / "r"
+    counts = []
+    for seed in (0, 1):
+        result = runner.invoke(app, ["render", "--out", str(out), "--house", "2", "--seed", str(seed), "--resolution", "16"])
+        assert result.exit_code == 0, result.output
+        counts.append(len(list((out / "frames").glob("*.png"))))
+        assert f"wrote {counts[-1]} frames" in " ".join(result.stdout.split())
+    assert counts[0] != counts[1]  # different episodes; each left exactly its own frames
+
+
+def test_unreachable_goal_is_one_line_error(tmp_path: Path) -> None:
+    """A bed shut in a closet with no door: no episode can be drawn."""
+    from domains.assets import Palette, build_parts
+    from domains.layout import room_walls
+    from domains.spec import House, ObjectSpec, Room, Wall, object_aabb
+
+    room = Room(id=0, kind="Bedroom", x0=0, y0=0, x1=9, y1=6, floor_color=(0.5, 0.4, 0.3), wall_color=(0.9, 0.9, 0.9))
+    bed = ObjectSpec(id=0, category="Bed", role="goal", position=(5.5, 3.0, 0.0), parts=build_parts("Bed", np.random.default_rng(0), Palette()))
+    (x0, y0, _), (x1, y1, _) = object_aabb(bed)
+    g, t, grey = 0.25, 0.1, (0.3, 0.3, 0.3)  # too tight for the agent's 0.18 m radius inside
+    closet = [Wall(x0=x0 - g - t, y0=y0 - g - t, x1=x1 + g + t, y1=y0 - g, height=2.5, color=grey),
+              Wall(x0=x0 - g - t, y0=y1 + g, x1=x1 + g + t, y1=y1 + g + t, height=2.5, color=grey),
+              Wall(x0=x0 - g - t, y0=y0 - g, x1=x0 - g, y1=y1 + g, height=2.5, color=grey),
+              Wall(x0=x1 + g, y0=y0 - g, x1=x1 + g + t, y1=y1 + g, height=2.5, color=grey)]
+    house = House(seed=7, split="val", rooms=(room,), walls=tuple(room_walls(room, [], 2.5)) + tuple(closet), objects=(bed,))
+    spec = tmp_path / "closet.json"
+    spec.write_text(house.to_json())
+    result = runner.invoke(app, ["render", "--out", str(tmp_path / "never"), "--house-json", str(spec)])
+    assert result.exit_code == 2, result.output
+    line = result.stderr.strip()
+    assert "\n" not in line and "closet.json" in line and "reachable" in line
     assert not (tmp_path / "never").exists()

@@ -52,6 +52,10 @@ def test_no_agent_walks_through_a_wall() -> None:
             _, _, term, trunc, info = env.step(int(rng.choice([0, 0, 0, 1, 2])))
             pose = env.episode.pose
             assert not collides(pose.x, pose.y, env.scene.obstacles.rects, env.domain.motion.radius)
+            # Independently of the obstacle list: the agent is inside some room, clear of its walls.
+            assert any(r.x0 + 0.06 + 0.18 <= pose.x + 1e-9 <= r.x1 - 0.06 - 0.18 + 2e-9 or
+                       r.y0 + 0.06 + 0.18 <= pose.y + 1e-9 <= r.y1 - 0.06 - 0.18 + 2e-9
+                       for r in env.scene.house.rooms if r.x0 < pose.x < r.x1 and r.y0 < pose.y < r.y1)
             # The segment walked crosses no wall: sample it densely.
             for t in np.linspace(0, 1, 11):
                 x, y = prev.x + t * (pose.x - prev.x), prev.y + t * (pose.y - prev.y)
@@ -59,7 +63,6 @@ def test_no_agent_walks_through_a_wall() -> None:
             blocked += info["invalid"]
             prev = pose
     assert blocked > 0  # the walkers did run into things, and were stopped
-    assert env.episode.invalid >= 0
 
 
 def test_every_sampled_episode_goal_is_reachable() -> None:
@@ -69,9 +72,12 @@ def test_every_sampled_episode_goal_is_reachable() -> None:
         ep = env.episode
         assert ep.goal in env.scene.instances
         assert np.isfinite(ep.distance) and ep.distance > 0.5
-    for seed in range(12):  # and the motion lattice really gets there
+    for seed in range(12):  # and the motion lattice really gets there: the plan, replayed, succeeds
         env.reset(seed=seed)
         assert plan(env.scene, env.episode.start, env.episode.goal, env.half_fov_deg(), "moves").moves > 0
+        for a in env.expert_plan().actions:
+            _, _, term, _, info = env.step(ACTIONS.index(a))
+        assert term and info["success"]
 
 
 def test_reward_success_and_invalid_accounting(env: ObjectNavEnv) -> None:

@@ -15,6 +15,12 @@ def test_expert_is_near_perfect_on_50_val_episodes() -> None:
     assert len({r.goal for r in result.records}) >= 8  # many goal categories, not one easy one
 
 
+def test_expert_succeeds_at_any_resolution_on_train_houses() -> None:
+    """Visibility is judged on a fixed-size segmentation, so a 16 px agent sees what a 128 px one does."""
+    m = api.evaluate("pybullet-houses", "expert", "train", episodes=30, resolution=16, seed=40).summary
+    assert m["success_rate"] == 1.0
+
+
 def test_random_agent_rarely_succeeds() -> None:
     m = api.evaluate("pybullet-houses", "random", "val", episodes=40, resolution=32, seed=1).summary
     assert m["success_rate"] <= 0.05

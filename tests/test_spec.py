@@ -47,12 +47,40 @@ def test_every_room_is_reachable_from_every_other() -> None:
             assert np.isfinite(field[mask]).any(), f"house {seed}: a room is cut off"
 
 
+_GOOD = generate_house(100_001, "val").model_dump(mode="json")
+
+
+def _mutate(fn) -> str:  # noqa: ANN001
+    import copy
+    import json
+
+    data = copy.deepcopy(_GOOD)
+    fn(data)
+    return json.dumps(data)
+
+
+def _set(path: list, value: object):  # noqa: ANN202
+    def apply(d: dict) -> None:
+        for k in path[:-1]:
+            d = d[k]
+        d[path[-1]] = value
+
+    return apply
+
+
+_first_goal = next(i for i, o in enumerate(_GOOD["objects"]) if o["role"] == "goal")
+
+
 @pytest.mark.parametrize(
     "text, fragment",
     [
         ("{not json", "malformed house JSON"),
         ('{"seed": 1}', "malformed house JSON at split"),
-        ('{"seed": 1, "split": "val", "rooms": [], "walls": [], "objects": [{"id": 0}]}', "objects.0"),
+        (_mutate(_set(["rooms"], [])), "at rooms: Tuple should have at least 1 item"),
+        (_mutate(_set(["objects", _first_goal, "category"], "Unicorn")), f"at objects.{_first_goal}: unknown goal category 'Unicorn'; allowed: AlarmClock"),
+        (_mutate(_set(["objects", 0, "parts"], [])), "at objects.0.parts"),
+        (_mutate(_set(["rooms", 0, "x1"], -5.0)), "at rooms.0: needs x0 < x1 and y0 < y1"),
+        (_mutate(_set(["walls", 0, "color"], [5, -1, 0])), "at walls.0.color.0: Input should be less than or equal to 1"),
     ],
 )
 def test_malformed_json_is_one_line_error(text: str, fragment: str) -> None:

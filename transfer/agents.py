@@ -6,7 +6,6 @@ from typing import Protocol
 
 import numpy as np
 
-from domains.geometry import Pose, apply_action
 from domains.task import ObjectNavEnv
 
 
@@ -34,25 +33,27 @@ class RandomAgent:
 
 
 class ExpertAgent:
-    """Follows the shortest plan from privileged state; replans if the world disagrees."""
+    """Follows the shortest plan from privileged state; replans if a step fails or the plan runs out.
+
+    The plan is made with the env's own `apply_action`, so a replan means the world changed
+    under it (a different simulator's env, say): cheap insurance, not the normal path.
+    """
 
     name = "expert"
 
     def __init__(self) -> None:
         self._queue: list[str] = []
-        self._expected: Pose | None = None
+        self._invalid = 0
 
     def reset(self, env: ObjectNavEnv) -> None:
         self._queue = list(env.expert_plan().actions)
-        self._expected = None
+        self._invalid = 0
 
     def act(self, obs: dict, env: ObjectNavEnv) -> int:
-        if not self._queue or (self._expected is not None and env.episode.pose != self._expected):
+        if not self._queue or env.episode.invalid > self._invalid:
             self._queue = list(env.expert_plan().actions)
-        action = self._queue.pop(0)
-        # Remember where the plan expects to be, so a blocked step triggers a replan.
-        self._expected, _ = apply_action(env.episode.pose, action, env.domain.motion, env.scene.obstacles)
-        return env.actions.index(action)
+            self._invalid = env.episode.invalid
+        return env.actions.index(self._queue.pop(0))
 
 
 AGENTS = {"expert": ExpertAgent, "random": RandomAgent}

@@ -11,13 +11,20 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
+from domains.expert import NoPlan
 from domains.metrics import EpisodeRecord, summarize
 from domains.registry import DomainError, check_split, domain_spec
+from domains.sim import SimUnavailable
 from domains.spec import House, SpecError
 from domains.task import EpisodeError, ObjectNavEnv
 from transfer.agents import AGENTS, Agent
 from transfer.errors import UserError
+from transfer.io import atomic_write_bytes
 from transfer.report.pictures import draw_topdown, frame_strip, save_frames
+
+__all__ = ["UserError", "evaluate", "export_house", "render"]
 
 
 @dataclass(frozen=True)
@@ -38,22 +45,23 @@ def make_agent(name: str, seed: int = 0) -> Agent:
     return AGENTS[name](seed=seed) if name == "random" else AGENTS[name]()
 
 
-def open_env(domain: str, split: str, resolution: int | None = None, house: int | None = None, house_spec: House | None = None) -> ObjectNavEnv:
+def open_env(domain: str, split: str, resolution: int | None = None, house: int | None = None, house_spec: House | None = None,
+             goals: tuple[str, ...] | None = None) -> ObjectNavEnv:
     try:
-        spec = domain_spec(domain, resolution)
+        spec = domain_spec(domain, resolution, goals)
         check_split(spec, split, house)
-    except DomainError as e:
+        return ObjectNavEnv(spec, split, house=house, house_spec=house_spec)
+    except (DomainError, SimUnavailable) as e:
         raise UserError(str(e)) from None
-    return ObjectNavEnv(spec, split, house=house, house_spec=house_spec)
 
 
 def run_episode(env: ObjectNavEnv, agent: Agent, seed: int, on_step: Callable[[dict, int], None] | None = None) -> EpisodeRecord:
     """One seeded episode; the seed fixes house, goal and start, so agents meet the same episodes."""
     try:
         obs, _ = env.reset(seed=seed)
-    except EpisodeError as e:
+        shortest_path, shortest_length = env.reference()
+    except (EpisodeError, NoPlan) as e:
         raise UserError(str(e)) from None
-    shortest_path, shortest_length = env.reference()
     agent.reset(env)
     if on_step:
         on_step(obs, -1)
@@ -80,11 +88,13 @@ def run_episode(env: ObjectNavEnv, agent: Agent, seed: int, on_step: Callable[[d
 
 
 def evaluate(domain: str, agent: str, split: str = "val", episodes: int = 50, resolution: int | None = None, seed: int = 0,
-             on_episode: Callable[[int, EpisodeRecord], None] | None = None) -> EvalResult:
+             on_episode: Callable[[int, EpisodeRecord], None] | None = None, goals: tuple[str, ...] | None = None) -> EvalResult:
     """Score an agent on `episodes` seeded episodes (seed, seed+1, ...) of a split."""
     if episodes < 1:
         raise UserError(f"episodes must be at least 1, got {episodes}")
-    env = open_env(domain, split, resolution)
+    if seed < 0:
+        raise UserError(f"seed must be at least 0, got {seed}")
+    env = open_env(domain, split, resolution, goals=goals)
     actor = make_agent(agent, seed)
     records = []
     try:
@@ -106,6 +116,23 @@ class RenderResult:
     record: EpisodeRecord
 
 
+def _check_out_dir(out: Path) -> None:
+    """Fail before any work if `out` cannot be the output folder."""
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out} exists and is not a folder; allowed: a folder or a new path")
+    parent = next((p for p in out.parents if p.exists()), Path("."))
+    if not parent.is_dir():
+        raise UserError(f"--out {out}: {parent} is not a folder")
+
+
+def _check_out_file(out: Path) -> None:
+    if out.is_dir():
+        raise UserError(f"--out {out} is a folder; allowed: a file path")
+    parent = next((p for p in out.parents if p.exists()), Path("."))
+    if not parent.is_dir():
+        raise UserError(f"--out {out}: {parent} is not a folder")
+
+
 def load_house(path: Path) -> House:
     try:
         return House.from_json(Path(path).read_text())
@@ -116,14 +143,18 @@ def load_house(path: Path) -> House:
 
 
 def render(domain: str, out: Path, house: int | None = 0, split: str = "val", agent: str = "expert", resolution: int | None = None,
-           seed: int = 0, house_json: Path | None = None) -> RenderResult:
+           seed: int = 0, house_json: Path | None = None, goals: tuple[str, ...] | None = None) -> RenderResult:
     """One episode in one house: egocentric frames, a contact sheet and a top-down map, as PNG.
 
     Everything is written to a temporary folder beside `out` and moved in at the end, so an
     interrupted render leaves nothing half-written in `out`.
     """
     spec = load_house(house_json) if house_json else None
-    env = open_env(domain, split, resolution, house=None if spec else house, house_spec=spec)
+    if seed < 0:
+        raise UserError(f"seed must be at least 0, got {seed}")
+    out = Path(out)
+    _check_out_dir(out)
+    env = open_env(domain, split, resolution, house=None if spec else house, house_spec=spec, goals=goals)
     frames, labels, poses = [], [], []
 
     def keep(obs: dict, action: int) -> None:
@@ -133,34 +164,61 @@ def render(domain: str, out: Path, house: int | None = 0, split: str = "val", ag
         poses.append((pose.x, pose.y, float(pose.heading * env.domain.motion.turn_deg)))
 
     try:
-        record = run_episode(env, make_agent(agent, seed), seed, on_step=keep)
+        try:
+            record = run_episode(env, make_agent(agent, seed), seed, on_step=keep)
+        except UserError as e:
+            raise UserError(f"{house_json}: {e}" if house_json else str(e)) from None
         scene = env.scene
-        out = Path(out)
         out.parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
         try:
-            save_frames(frames, tmp / "frames")
+            written = save_frames(frames, tmp / "frames")
             frame_strip(frames, tmp / "frames.png", labels=labels)
             draw_topdown(scene.house, poses, tmp / "topdown.png",
                          goal_category=record.goal, success=record.success, free=scene.grid.free, free_origin=scene.grid.origin, free_cell=scene.grid.cell)
             (tmp / "house.json").write_text(scene.house.to_json())
             out.mkdir(exist_ok=True)
-            for item in sorted(tmp.rglob("*")):
-                if item.is_file():
-                    dest = out / item.relative_to(tmp)
-                    dest.parent.mkdir(parents=True, exist_ok=True)
-                    item.replace(dest)
+            # frames/ is replaced whole, so no frame of an earlier, longer episode survives.
+            shutil.rmtree(out / "frames", ignore_errors=True)
+            for item in tmp.iterdir():
+                item.replace(out / item.name)
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
     finally:
         env.close()
-    return RenderResult(out, sorted((out / "frames").glob("*.png")), out / "frames.png", out / "topdown.png", record)
+    return RenderResult(out, [out / "frames" / p.name for p in written], out / "frames.png", out / "topdown.png", record)
+
+
+def domain_gap(category: str, out: Path, domains: tuple[str, ...] = ("pybullet-houses", "sapien-scenes"), resolution: int = 128, split: str = "val") -> Path:
+    """One picture of the visual gap: per domain, a view halfway along the expert's last view
+    of `category`, side by side, as PNG."""
+    from domains.spec import GOAL_CATEGORIES
+
+    if category not in GOAL_CATEGORIES:
+        raise UserError(f"unknown category {category!r}; allowed: {', '.join(GOAL_CATEGORIES)}")
+    frames, labels = [], []
+    for name in domains:
+        env = open_env(name, split, resolution)
+        try:
+            if category not in env.domain.goal_categories:
+                raise UserError(f"{category} is not a goal of {name}; allowed: {', '.join(env.domain.goal_categories)}")
+            seed = next((s for s in range(500) if env.sample_episode(np.random.default_rng(s)).goal == category), None)
+            if seed is None:
+                raise UserError(f"no {category} episode in the first 500 seeds of {name}/{split}")
+            env.reset(seed=seed)  # gymnasium seeds np_random the same way: same episode
+            shots: list[np.ndarray] = []
+            run_episode(env, make_agent("expert"), seed, on_step=lambda obs, a: shots.append(obs["rgb"]))
+            frames += [shots[len(shots) // 2], shots[-1]]
+            labels += [f"{name}: on the way", f"{name}: {category}"]
+        finally:
+            env.close()
+    _check_out_file(Path(out))
+    return frame_strip(frames, Path(out), columns=2, scale=max(1, 256 // resolution), labels=labels)
 
 
 def export_house(domain: str, split: str, house: int, out: Path) -> Path:
     """Write the spec of a generated house as JSON, atomically."""
-    from transfer.report.pictures import atomic_write_bytes
-
+    _check_out_file(Path(out))
     try:
         spec = domain_spec(domain)
         check_split(spec, split, house)

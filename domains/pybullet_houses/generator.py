@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from domains.assets import Palette
-from domains.layout import Placer, connect_rooms, door_keepouts, jitter_color, room_walls
+from domains.layout import Placer, connect_rooms, door_keepouts, furnish, jitter_color, room_kinds, room_walls, split_rooms
 from domains.spec import House, Room
 
 SPLITS: dict[str, tuple[int, int]] = {"train": (0, 100_000), "val": (100_000, 101_000), "test": (101_000, 102_000)}
@@ -47,39 +47,6 @@ RECIPES: dict[str, list[tuple[str, str, str, float]]] = {
 }
 
 
-def split_rooms(rng: np.random.Generator, n: int) -> list[tuple[float, float, float, float]]:
-    """A footprint sized for `n` rooms, split by binary space partition along long sides."""
-    area = n * rng.uniform(10.0, 18.0)
-    aspect = rng.uniform(0.7, 1.5)
-    w = float(np.sqrt(area * aspect))
-    h = float(area / w)
-    rects = [(0.0, 0.0, round(w, 2), round(h, 2))]
-    while len(rects) < n:
-        rects.sort(key=lambda r: (r[2] - r[0]) * (r[3] - r[1]))
-        x0, y0, x1, y1 = rects.pop()
-        f = rng.uniform(0.38, 0.62)
-        if x1 - x0 >= y1 - y0:
-            xm = round(x0 + f * (x1 - x0), 2)
-            rects += [(x0, y0, xm, y1), (xm, y0, x1, y1)]
-        else:
-            ym = round(y0 + f * (y1 - y0), 2)
-            rects += [(x0, y0, x1, ym), (x0, ym, x1, y1)]
-    return rects
-
-
-def room_kinds(rng: np.random.Generator, rects: list[tuple[float, float, float, float]]) -> list[str]:
-    """Largest room is the living room, then kitchen, bedroom, bathroom (smallest); others random."""
-    order = np.argsort([-(r[2] - r[0]) * (r[3] - r[1]) for r in rects])
-    base = ["LivingRoom", "Kitchen", "Bedroom", "Bathroom"]
-    kinds = [""] * len(rects)
-    if len(rects) >= 4:
-        kinds[order[-1]] = "Bathroom"
-    for rank, i in enumerate(order):
-        if not kinds[i]:
-            kinds[i] = base[rank] if rank < 3 else str(rng.choice(["Bedroom", "LivingRoom", "Kitchen", "Bedroom"]))
-    return kinds
-
-
 def generate_house(seed: int, split: str) -> House:
     """The house of a seed. Same seed, same house, on every machine (numpy's PCG64)."""
     rng = np.random.default_rng(seed)
@@ -95,25 +62,8 @@ def generate_house(seed: int, split: str) -> House:
     walls = [w for room in rooms for w in room_walls(room, doors, WALL_HEIGHT)]
     placer = Placer(rng, PALETTE, door_keepouts(doors))
     for room in rooms:
-        furnish(placer, room, rng)
+        furnish(placer, room, rng, RECIPES)
     return House(seed=seed, split=split, rooms=tuple(rooms), walls=tuple(walls), objects=tuple(placer.objects), wall_height=WALL_HEIGHT)  # type: ignore[arg-type]
-
-
-def furnish(placer: Placer, room: Room, rng: np.random.Generator) -> None:
-    supports = []
-    for category, role, how, p in RECIPES[room.kind]:
-        if rng.random() >= p:
-            continue
-        if how.startswith("on"):
-            wanted = how.partition(":")[2]
-            options = [s for s in supports if not wanted or s.category == wanted]
-            if options:
-                placer.on_support(options[int(rng.integers(len(options)))], category, role)
-            continue
-        place = placer.against_wall if how == "wall" else placer.free_standing
-        obj = place(room, category, role)
-        if obj is not None and category in ("Table", "Counter", "Nightstand", "Dresser", "TVStand", "SinkCabinet"):
-            supports.append(obj)
 
 
 def house_seed(split: str, index: int) -> int:

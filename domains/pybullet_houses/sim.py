@@ -116,8 +116,17 @@ class PyBulletHouseSim:
         up = np.array([np.cos(yaw) * np.sin(pitch), np.sin(yaw) * np.sin(pitch), np.cos(pitch)])
         return p.computeViewMatrix(eye.tolist(), (eye + fwd).tolist(), up.tolist(), physicsClientId=self._client)
 
-    def render(self, pose: Pose, turn_deg: int, segmentation: bool = False) -> Frame:
+    def render(self, pose: Pose, turn_deg: int) -> Frame:
         res = self.camera.resolution
+        rgba = self._image(pose, turn_deg, res, segmentation=False)[0]
+        return Frame(rgb=np.ascontiguousarray(np.asarray(rgba, dtype=np.uint8).reshape(res, res, 4)[:, :, :3]))
+
+    def visible(self, pose: Pose, turn_deg: int) -> dict[int, int]:
+        seg = self._image(pose, turn_deg, self.camera.visibility_resolution, segmentation=True)[1]
+        ids, counts = np.unique(np.asarray(seg).reshape(-1), return_counts=True)
+        return {self._body_to_object[int(i)]: int(n) for i, n in zip(ids, counts) if int(i) in self._body_to_object}
+
+    def _image(self, pose: Pose, turn_deg: int, res: int, segmentation: bool) -> tuple:
         _, _, rgba, _, seg = p.getCameraImage(
             res,
             res,
@@ -132,12 +141,7 @@ class PyBulletHouseSim:
             shadow=0,
             physicsClientId=self._client,
         )
-        rgb = np.ascontiguousarray(np.asarray(rgba, dtype=np.uint8).reshape(res, res, 4)[:, :, :3])
-        visible = None
-        if segmentation:
-            ids, counts = np.unique(np.asarray(seg).reshape(-1), return_counts=True)
-            visible = {self._body_to_object[int(i)]: int(n) for i, n in zip(ids, counts) if int(i) in self._body_to_object}
-        return Frame(rgb=rgb, visible=visible)
+        return rgba, seg
 
     def close(self) -> None:
         if self._client >= 0 and p.isConnected(self._client):

@@ -23,27 +23,13 @@ from matplotlib.patches import Patch, Rectangle
 from PIL import Image, ImageDraw, ImageFont
 
 from domains.spec import GOAL_CATEGORIES, House, object_aabb
+from transfer.io import atomic_write_bytes
 
 WALL_COLOR = (0.22, 0.22, 0.24)
 OTHER_COLOR = (0.55, 0.55, 0.55)
 GOLD = (0.95, 0.72, 0.05)
 STRIP_PAD = 2  # pixels around and between tiles of a frame strip
 STRIP_LABEL_H = 12  # pixels of label band under each tile, when labels are given
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> Path:
-    """Write `data` to `path` via a temp file in the same directory and os.replace."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
 
 
 def _category_color(category: str) -> tuple[float, float, float]:

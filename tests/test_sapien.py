@@ -1,0 +1,108 @@
+"""The SAPIEN target domain: real Vulkan frames, the reduced goal set, the same task contract."""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+from domains.registry import DomainError, make_env
+from domains.spec import GOAL_CATEGORIES
+from domains.task import ObjectNavEnv
+from transfer import api
+
+TARGET = ("Bed", "Chair", "HousePlant", "Sofa", "Television", "Toilet")
+
+
+@pytest.fixture(scope="module")
+def sapien_env() -> ObjectNavEnv:
+    env = make_env("sapien-scenes", "val", resolution=32)
+    yield env
+    env.close()
+
+
+def test_passes_gymnasium_env_checker(sapien_env: ObjectNavEnv) -> None:
+    check_env(sapien_env, skip_render_check=True)
+
+
+def test_renders_real_frames_and_same_seed_same_first_frame() -> None:
+    a, b = make_env("sapien-scenes", "val", resolution=48), make_env("sapien-scenes", "val", resolution=48)
+    fa, _ = a.reset(seed=5)
+    fb, _ = b.reset(seed=5)
+    assert hashlib.sha256(fa["rgb"].tobytes()).digest() == hashlib.sha256(fb["rgb"].tobytes()).digest()
+    assert fa["rgb"].shape == (48, 48, 3) and fa["rgb"].dtype == np.uint8 and fa["rgb"].std() > 5
+    fc, _ = a.reset(seed=6)
+    assert not np.array_equal(fc["rgb"], fa["rgb"])
+
+
+def test_goal_set_is_the_six_and_maps_by_name(sapien_env: ObjectNavEnv) -> None:
+    assert sapien_env.domain.goal_categories == TARGET
+    assert sapien_env.observation_space["goal"].n == 6
+    mapping = sapien_env.goal_mapping()
+    assert list(mapping) == list(TARGET)
+    assert all(GOAL_CATEGORIES[i] == name for name, i in mapping.items())
+    assert sapien_env.actions == ("MoveAhead", "RotateLeft", "RotateRight", "Done", "LookUp", "LookDown")
+
+
+def test_only_the_six_are_ever_targets_over_500_episodes(sapien_env: ObjectNavEnv) -> None:
+    goals = [sapien_env.sample_episode(np.random.default_rng(s)).goal for s in range(500)]
+    assert set(goals) == set(TARGET)  # all six occur, nothing else
+    houses = [sapien_env.domain.generate(s, "val") for s in range(1_050_000, 1_050_040)]
+    others = {o.category for h in houses for o in h.objects if o.role == "goal"} - set(TARGET)
+    assert others, "other categories appear as distractors"
+
+
+def test_expert_is_near_perfect_on_50_val_episodes() -> None:
+    m = api.evaluate("sapien-scenes", "expert", "val", episodes=50, resolution=32).summary
+    assert m["success_rate"] == 1.0
+    assert m["spl"] >= 0.98 and m["sel"] >= 0.98
+
+
+def _shading_richness(frame: np.ndarray) -> float:
+    """Distinct colours per pixel: flat-shaded primitives give few, lit PBR surfaces many."""
+    return len(np.unique(frame.reshape(-1, 3), axis=0)) / (frame.shape[0] * frame.shape[1])
+
+
+def _goal_frames(domain: str, category: str, n: int) -> list[np.ndarray]:
+    """The expert's last frame (the goal in view) in the first `n` episodes with that goal."""
+    env = make_env(domain, "val", resolution=64)
+    frames = []
+    for seed in range(400):
+        if env.sample_episode(np.random.default_rng(seed)).goal != category:
+            continue
+        shots: list[np.ndarray] = []
+        api.run_episode(env, api.make_agent("expert"), seed, on_step=lambda obs, a: shots.append(obs["rgb"]))
+        frames.append(shots[-1])
+        if len(frames) == n:
+            break
+    env.close()
+    return frames
+
+
+@pytest.mark.parametrize("category", ["Sofa", "Bed", "Chair"])
+def test_visual_gap_between_domains_dwarfs_the_gap_within_one(category: str) -> None:
+    """Frames showing the same goal category: the shading statistic differs far more across
+    domains than within one. (Colour histograms do not separate them: both domains draw
+    per-house palettes from wide ranges, so two houses of one domain differ as much in colour.)"""
+    stat = {d: [_shading_richness(f) for f in _goal_frames(d, category, 6)] for d in ("pybullet-houses", "sapien-scenes")}
+    within = max(np.mean([abs(a - b) for a, b in itertools.combinations(v, 2)]) for v in stat.values())
+    between = np.mean([abs(a - b) for a in stat["pybullet-houses"] for b in stat["sapien-scenes"]])
+    assert between > 1.5 * within, (between, within)
+
+
+@pytest.mark.parametrize(
+    "goals, fragment",
+    [((), "the goal set is empty"), (("Bed", "Dragon"), "unknown goal category 'Dragon'"), (("Bed", "Bed"), "names a category twice")],
+)
+def test_bad_goal_sets_fail_at_construction(goals: tuple[str, ...], fragment: str) -> None:
+    with pytest.raises(DomainError, match=fragment):
+        make_env("sapien-scenes", "val", goals=goals)
+
+
+def test_custom_goal_subset_narrows_targets() -> None:
+    env = make_env("sapien-scenes", "val", resolution=16, goals=("Bed", "Toilet"))
+    assert {env.sample_episode(np.random.default_rng(s)).goal for s in range(60)} <= {"Bed", "Toilet"}
+    assert env.goal_mapping() == {"Bed": 4, "Toilet": 14}
