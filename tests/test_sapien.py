@@ -106,3 +106,18 @@ def test_custom_goal_subset_narrows_targets() -> None:
     env = make_env("sapien-scenes", "val", resolution=16, goals=("Bed", "Toilet"))
     assert {env.sample_episode(np.random.default_rng(s)).goal for s in range(60)} <= {"Bed", "Toilet"}
     assert env.goal_mapping() == {"Bed": 4, "Toilet": 14}
+
+
+def test_missing_vulkan_driver_is_one_line_exit_2() -> None:
+    """No device (the Vulkan loader pointed at no driver): the user sees what to install, no traceback."""
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "VK_ICD_FILENAMES": "/nonexistent/icd.json", "VK_DRIVER_FILES": "/nonexistent/icd.json"}
+    proc = subprocess.run([sys.executable, "-c", "from cli import main; main()", "eval", "--domain", "sapien-scenes", "--episodes", "1"],
+                          capture_output=True, text=True, env=env)
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "no Vulkan device" in lines[0] and "mesa-vulkan-drivers" in lines[0]
+    assert "Traceback" not in proc.stderr + proc.stdout
