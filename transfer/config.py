@@ -1,0 +1,183 @@
+"""One config tree for every run: domain, model, ppo, run. Frozen, extra keys forbidden.
+
+`load_config(preset, path, overrides)` starts from a preset, merges a TOML/JSON/YAML file, then
+`key=value` overrides (`ppo.lr=1e-4`); any typo or out-of-range value fails here, at load time,
+with one line naming the key and what is allowed.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import tomllib
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from transfer.errors import UserError
+
+Bottleneck = Literal["none", "codebook", "codebook_topk", "codebook_nodropout", "codebook_visual", "ae"]
+BackboneName = Literal["random_cnn", "trained_cnn", "resnet18", "clip_rn50", "dinov2_vits14"]
+
+
+class _Config(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+
+class DomainConfig(_Config):
+    name: str = Field("pybullet-houses", description="Domain to train in.")
+    resolution: int = Field(64, ge=16, le=1024, description="Square frame size in pixels.")
+    split: Literal["train", "val", "test"] = Field("train", description="Split episodes are drawn from.")
+
+
+class ModelConfig(_Config):
+    bottleneck: Bottleneck = Field("codebook", description="none is EmbCLIP; codebook is EmbCLIP-Codebook; the rest are the paper's ablations.")
+    backbone: BackboneName = Field("trained_cnn", description="Visual encoder giving a C x 7 x 7 map.")
+    backbone_weights: Path | None = Field(None, description="Local weights file for resnet18, clip_rn50, dinov2_vits14.")
+    codebook_size: int = Field(256, ge=2, le=65536, description="K, number of latent codes.")
+    code_dim: int = Field(10, ge=1, le=4096, description="D_c, dimension of each code.")
+    codebook_dropout: float = Field(0.1, ge=0.0, lt=1.0, description="Dropout on the code probabilities.")
+    topk: int = Field(32, ge=1, description="Codes kept by the top-k gating ablation.")
+    goal_dim: int = Field(32, ge=1, description="Goal embedding size.")
+    action_dim: int = Field(6, ge=1, description="Previous-action embedding size (E = 32*7*7 + this).")
+    hidden: int = Field(512, ge=8, description="GRU units.")
+
+    @model_validator(mode="after")
+    def _topk_fits(self) -> "ModelConfig":
+        if self.topk > self.codebook_size:
+            raise ValueError(f"topk ({self.topk}) must not exceed codebook_size ({self.codebook_size})")
+        return self
+
+
+class PPOConfig(_Config):
+    lr: float = Field(3e-4, gt=0, lt=1, description="Adam learning rate.")
+    num_envs: int = Field(16, ge=1, le=256, description="Parallel environments.")
+    workers: int = Field(2, ge=1, le=64, description="Sampler processes the environments are spread over.")
+    rollout_stages: tuple[tuple[int, int], ...] = Field(
+        ((32, 1_000_000), (64, 1_000_000), (128, 0)),
+        description="(rollout length, env steps) warm-up stages; the last stage (0 steps) runs to the end.",
+    )
+    total_steps: int = Field(2_000_000, ge=1, description="Env steps to train for.")
+    epochs: int = Field(4, ge=1, le=64, description="PPO epochs per rollout.")
+    minibatches: int = Field(1, ge=1, description="Minibatches per epoch (split over environments, whole sequences).")
+    gamma: float = Field(0.99, gt=0, le=1)
+    gae_lambda: float = Field(0.95, ge=0, le=1)
+    clip: float = Field(0.1, gt=0, lt=1, description="PPO ratio clip.")
+    value_coef: float = Field(0.5, ge=0)
+    entropy_coef: float = Field(0.01, ge=0)
+    max_grad_norm: float = Field(0.5, gt=0)
+    bf16: bool = Field(False, description="bf16 autocast for the update (CPU AMX); convergence unchecked.")
+
+
+class RunConfig(_Config):
+    seed: int = Field(0, ge=0, description="Seeds parameters, sampling and episodes.")
+    checkpoint_every: int = Field(50_000, ge=1, description="Env steps between checkpoints.")
+    eval_episodes: int = Field(20, ge=0, description="Val episodes scored at the end of training.")
+    log_every: int = Field(1, ge=1, description="Updates between metric rows.")
+
+
+class Config(_Config):
+    domain: DomainConfig = DomainConfig()
+    model: ModelConfig = ModelConfig()
+    ppo: PPOConfig = PPOConfig()
+    run: RunConfig = RunConfig()
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    # Seconds: for tests and the smoke check.
+    "smoke": {
+        "domain": {"resolution": 32},
+        "model": {"hidden": 64, "codebook_size": 32, "topk": 8},
+        "ppo": {"num_envs": 4, "workers": 1, "rollout_stages": [[16, 0]], "total_steps": 256, "epochs": 2},
+        "run": {"checkpoint_every": 128, "eval_episodes": 2},
+    },
+    # Minutes on this 2-core machine.
+    "demo": {
+        "ppo": {"num_envs": 16, "workers": 2, "rollout_stages": [[32, 20_000], [64, 20_000], [128, 0]], "total_steps": 100_000},
+        "run": {"checkpoint_every": 25_000, "eval_episodes": 20},
+    },
+    # A longer run for the learning-curve benchmark.
+    "bench": {
+        "ppo": {"num_envs": 16, "workers": 2, "rollout_stages": [[32, 100_000], [64, 100_000], [128, 0]], "total_steps": 2_000_000},
+        "run": {"checkpoint_every": 100_000, "eval_episodes": 50},
+    },
+    # The paper's settings (96 samplers, 435M steps, warm-up 1M + 1M): documented, not run here.
+    "paper": {
+        "ppo": {"num_envs": 96, "workers": 16, "rollout_stages": [[32, 1_000_000], [64, 1_000_000], [128, 0]], "total_steps": 435_000_000},
+        "run": {"checkpoint_every": 5_000_000, "eval_episodes": 200},
+    },
+}
+
+
+def _merge(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in extra.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def _read(path: Path) -> dict[str, Any]:
+    try:
+        text = Path(path).read_text()
+    except OSError as e:
+        raise UserError(f"cannot read config {path}: {e.strerror}") from None
+    try:
+        if path.suffix == ".toml":
+            return tomllib.loads(text)
+        if path.suffix == ".json":
+            return json.loads(text)
+        if path.suffix in (".yaml", ".yml"):
+            import yaml  # optional: only for YAML configs
+
+            return yaml.safe_load(text) or {}
+    except (tomllib.TOMLDecodeError, json.JSONDecodeError) as e:
+        raise UserError(f"config {path} is malformed: {e}") from None
+    except ImportError:
+        raise UserError(f"config {path}: YAML needs PyYAML (pip install pyyaml); allowed without it: .toml, .json") from None
+    raise UserError(f"config {path}: unknown format {path.suffix!r}; allowed: .toml, .json, .yaml")
+
+
+def _parse_value(text: str) -> Any:
+    """`3e-4` -> float, `true` -> bool, `[[32, 0]]` -> list; anything else stays a string."""
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
+
+
+def _set(tree: dict[str, Any], dotted: str, value: Any) -> None:
+    keys = dotted.split(".")
+    node: Any = tree
+    schema: Any = Config
+    for i, key in enumerate(keys):
+        fields = schema.model_fields if isinstance(schema, type) and issubclass(schema, BaseModel) else {}
+        if key not in fields:
+            where = ".".join(keys[:i]) or "the config"
+            raise UserError(f"unknown config key {dotted!r}; allowed in {where}: {', '.join(fields)}")
+        schema = fields[key].annotation
+        if i == len(keys) - 1:
+            node[key] = value
+        else:
+            node = node.setdefault(key, {})
+
+
+def load_config(preset: str | None = None, path: Path | None = None, overrides: list[str] | tuple[str, ...] = (), base: dict | None = None) -> Config:
+    """Preset, then file, then `key=value` overrides, validated once at the end."""
+    if preset is not None and preset not in PRESETS:
+        raise UserError(f"unknown preset {preset!r}; allowed: {', '.join(PRESETS)}")
+    # Deep copies: overrides write into the tree, never into PRESETS.
+    tree: dict[str, Any] = copy.deepcopy(_merge(base or {}, PRESETS[preset] if preset else {}))
+    if path is not None:
+        tree = _merge(tree, _read(Path(path)))
+    for item in overrides:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise UserError(f"override {item!r} is not key=value (e.g. ppo.lr=1e-4)")
+        _set(tree, key.strip(), _parse_value(value.strip()))
+    try:
+        return Config.model_validate(tree)
+    except ValidationError as e:
+        first = e.errors()[0]
+        where = ".".join(str(p) for p in first["loc"])
+        raise UserError(f"config {where}: {first['msg'].removeprefix('Value error, ')} (got {first.get('input')!r})") from None
