@@ -22,6 +22,8 @@ out = Console()
 Domain = Annotated[str, typer.Option(help="Domain name: pybullet-houses or sapien-scenes.")]
 Goals = Annotated[str | None, typer.Option(help="Comma-separated goal set, a subset of the 16 categories; default the domain's.")]
 Split = Annotated[str, typer.Option(help="Split: train, val or test.")]
+Db = Annotated[Path, typer.Option("--db", help="The run registry (SQLite file).")]
+DEFAULT_DB = Path("runs.db")
 Resolution = Annotated[int | None, typer.Option(help="Square frame size in pixels (16 to 1024); default the domain's 64.")]
 
 
@@ -36,8 +38,11 @@ def _goals(text: str | None) -> tuple[str, ...] | None:
 
 @app.command("eval")
 def eval_cmd(
-    domain: Domain = "pybullet-houses",
-    agent: Annotated[str, typer.Option(help="Agent: expert or random.")] = "expert",
+    domain: Annotated[str | None, typer.Option(help="Domain name: pybullet-houses or sapien-scenes (default: pybullet-houses, or the run's).")] = None,
+    agent: Annotated[str, typer.Option(help="Agent: expert or random (ignored with --run).")] = "expert",
+    run: Annotated[str | None, typer.Option(help="Evaluate this trained run instead of a reference agent; stored as an eval run.")] = None,
+    checkpoint: Annotated[str, typer.Option(help="With --run: latest or a step.")] = "latest",
+    db: Db = DEFAULT_DB,
     split: Split = "val",
     episodes: Annotated[int, typer.Option(help="Number of seeded episodes.")] = 50,
     seed: Annotated[int, typer.Option(help="First episode seed; episode i uses seed + i.")] = 0,
@@ -46,6 +51,17 @@ def eval_cmd(
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object instead of a table.")] = False,
 ) -> None:
     """Evaluate an agent: SR, EL, SPL, SEL, curvature, invalid actions, action histogram."""
+    if run is not None:
+        try:
+            eval_id, summary = api.eval_run(run, db, domain, split, episodes, checkpoint, seed)
+        except UserError as e:
+            _fail(str(e))
+        if as_json:
+            sys.stdout.write(json.dumps({"run": run, "eval_run": eval_id, "split": split, "metrics": summary}) + "\n")
+        else:
+            _metrics_table(summary, f"run {run} ({eval_id}) / {split}")
+        return
+    domain = domain or "pybullet-houses"
     try:
         with Progress(TextColumn("[bold]eval"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), console=err, transient=True, disable=as_json or not err.is_terminal) as bar:
             task = bar.add_task("episodes", total=episodes)
@@ -55,8 +71,11 @@ def eval_cmd(
     if as_json:
         sys.stdout.write(json.dumps(result.to_json()) + "\n")
         return
-    m = result.summary
-    table = Table(title=f"{agent} on {domain} / {split}")
+    _metrics_table(result.summary, f"{agent} on {domain} / {split}")
+
+
+def _metrics_table(m: dict, title: str) -> None:
+    table = Table(title=title)
     table.add_column("metric")
     table.add_column("value", justify="right")
     rows = [("episodes", f"{m['episodes']}"), ("SR", f"{m['success_rate']:.3f}"), ("EL", f"{m['episode_length']:.1f}"), ("SPL", f"{m['spl']:.3f}"),
@@ -116,6 +135,88 @@ def gap_cmd(
     except UserError as e:
         _fail(str(e))
     out.print(f"wrote {path}")
+
+
+def _progress(total: int):  # noqa: ANN202
+    bar = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
+                   TimeElapsedColumn(), console=err, transient=False, disable=not err.is_terminal)
+    return bar, bar.add_task("train", total=total, info="")
+
+
+def _on_update(bar: Progress, task: int):  # noqa: ANN202
+    def update(stats) -> None:  # noqa: ANN001
+        m = stats.metrics
+        info = f"{stats.fps:.0f} steps/s  SR {m.get('train/success_rate', 0):.2f}  return {m.get('train/episode_return', 0):.2f}"
+        bar.update(task, completed=stats.step, info=info)
+
+    return update
+
+
+@app.command("pretrain")
+def pretrain_cmd(
+    domain: Domain = "pybullet-houses",
+    model: Annotated[str, typer.Option(help="baseline (EmbCLIP), codebook (EmbCLIP-Codebook), or an ablation: codebook-topk, codebook-nodropout, codebook-visual, ae.")] = "codebook",
+    preset: Annotated[str | None, typer.Option(help="smoke (seconds), demo (minutes), bench (2M steps), paper (documented only).")] = None,
+    config: Annotated[Path | None, typer.Option(help="A TOML, JSON or YAML config file.")] = None,
+    sets: Annotated[list[str] | None, typer.Option("--set", help="Override a config key, e.g. --set ppo.lr=1e-4 (repeatable).")] = None,
+    db: Db = DEFAULT_DB,
+) -> None:
+    """Pretrain an agent with PPO; prints the run id, then progress (steps/s, rolling SR, reward)."""
+    try:
+        cfg = api.resolve_config(domain, model, preset, config, list(sets or []))
+        bar, task = _progress(cfg.ppo.total_steps)
+        with bar:
+            run = api.pretrain(cfg, db, on_update=_on_update(bar, task), on_start=lambda r: out.print(f"run {r}"))
+    except UserError as e:
+        _fail(str(e))
+    s = {r["id"]: r for r in api.list_runs(db)}[run]["summary"]
+    out.print(f"run {run} finished: {s['steps']} steps, train SR {s.get('train/success_rate', 0):.3f}, val SR {s.get('val/success_rate', float('nan')):.3f} "
+              f"(`transfer runs --json --db {db}` has every metric)", soft_wrap=True)
+
+
+@app.command("resume")
+def resume_cmd(run: Annotated[str, typer.Argument(help="The run id.")], db: Db = DEFAULT_DB) -> None:
+    """Continue a crashed or failed run from its last complete checkpoint."""
+    try:
+        row = {r["id"]: r for r in api.list_runs(db)}.get(run)
+        bar, task = _progress(row["config"]["ppo"]["total_steps"] if row else 1)
+        with bar:
+            api.resume(run, db, on_update=_on_update(bar, task))
+    except UserError as e:
+        _fail(str(e))
+    out.print(f"run {run} finished")
+
+
+@app.command("runs")
+def runs_cmd(
+    db: Db = DEFAULT_DB,
+    kind: Annotated[str | None, typer.Option(help="Only runs of this kind: pretrain, adapt, eval, sweep-trial.")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="One JSON list instead of a table.")] = False,
+) -> None:
+    """List the runs in the registry."""
+    try:
+        rows = api.list_runs(db, kind)
+    except UserError as e:
+        _fail(str(e))
+    if as_json:
+        from transfer.runs.store import RunStore
+
+        store = RunStore.open(db) if rows else None
+        for r in rows:
+            r["checkpoints"] = [{"step": c["step"], "path": c["path"]} for c in store.checkpoints(r["id"])] if store else []
+        sys.stdout.write(json.dumps(rows, default=str) + "\n")
+        return
+    table = Table(title=str(db))
+    for col in ("id", "kind", "parent", "status", "model", "steps", "SR", "started"):
+        table.add_column(col, no_wrap=True)
+    import datetime
+
+    for r in rows:
+        s, c = r.get("summary") or {}, r.get("config") or {}
+        sr = s.get("val/success_rate", s.get("success_rate"))
+        table.add_row(r["id"], r["kind"], r["parent"] or "", r["status"], str(c.get("model", {}).get("bottleneck", c.get("domain", ""))),
+                      str(s.get("steps", "")), "" if sr is None else f"{sr:.3f}", datetime.datetime.fromtimestamp(r["started"]).strftime("%m-%d %H:%M"))
+    out.print(table)
 
 
 def main() -> None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import Protocol
 
 import numpy as np
+import torch
 
 from domains.task import ObjectNavEnv
 
@@ -54,6 +55,37 @@ class ExpertAgent:
             self._queue = list(env.expert_plan().actions)
             self._invalid = env.episode.invalid
         return env.actions.index(self._queue.pop(0))
+
+
+class PolicyAgent:
+    """A trained policy acting from pixels: samples its actions, keeps its GRU state per episode.
+
+    The env's goal index is mapped to the policy's goal row by name, so an agent trained on the
+    16 categories can act in a domain that asks for a subset.
+    """
+
+    name = "policy"
+
+    def __init__(self, policy, seed: int = 0) -> None:  # noqa: ANN001 - an EmbCLIPPolicy
+        self.policy = policy.eval()
+        self._gen = torch.Generator().manual_seed(seed)
+        self._rows: list[int] = []
+
+    def reset(self, env: ObjectNavEnv) -> None:
+        names = self.policy.goal_names
+        self._rows = [names.index(g) for g in env.domain.goal_categories]
+        self._hidden = self.policy.initial_hidden(1)
+        self._prev = torch.tensor([self.policy.n_actions])
+        self._mask = torch.zeros(1)
+
+    @torch.no_grad()
+    def act(self, obs: dict, env: ObjectNavEnv) -> int:
+        feats = self.policy.encode(torch.from_numpy(obs["rgb"])[None])
+        goal = torch.tensor([self._rows[int(obs["goal"])]])
+        out = self.policy.act(feats, goal, self._prev, self._hidden, self._mask)
+        action = torch.multinomial(torch.softmax(out.logits.reshape(1, -1), -1), 1, generator=self._gen).reshape(1)
+        self._hidden, self._prev, self._mask = out.hidden, action, torch.ones(1)
+        return int(action)
 
 
 AGENTS = {"expert": ExpertAgent, "random": RandomAgent}

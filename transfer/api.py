@@ -24,7 +24,24 @@ from transfer.errors import UserError
 from transfer.io import atomic_write_bytes
 from transfer.report.pictures import draw_topdown, frame_strip, save_frames
 
-__all__ = ["UserError", "evaluate", "export_house", "render"]
+__all__ = ["UserError", "domain_gap", "evaluate", "eval_run", "export_house", "list_runs", "pretrain", "render", "resolve_config", "resume"]
+
+
+def list_runs(db: Path, kind: str | None = None) -> list[dict]:
+    """Every run in the registry, crashed ones marked as such."""
+    from transfer.runs.store import RunStore
+
+    if not Path(db).exists():
+        return []
+    return RunStore.open(db).list_runs(kind)  # type: ignore[arg-type]
+
+
+def __getattr__(name: str):  # noqa: ANN202 - training pulls in torch: only when asked for
+    if name in ("pretrain", "resume", "eval_run", "resolve_config", "MODELS"):
+        from transfer import training
+
+        return getattr(training, name)
+    raise AttributeError(name)
 
 
 @dataclass(frozen=True)
@@ -94,8 +111,13 @@ def evaluate(domain: str, agent: str, split: str = "val", episodes: int = 50, re
         raise UserError(f"episodes must be at least 1, got {episodes}")
     if seed < 0:
         raise UserError(f"seed must be at least 0, got {seed}")
+    return evaluate_agent(domain, make_agent(agent, seed), split, episodes, resolution, seed, on_episode, goals)
+
+
+def evaluate_agent(domain: str, actor: Agent, split: str, episodes: int, resolution: int | None = None, seed: int = 0,
+                   on_episode: Callable[[int, EpisodeRecord], None] | None = None, goals: tuple[str, ...] | None = None) -> EvalResult:
+    """Score any agent object on seeded episodes: the same episodes for every agent."""
     env = open_env(domain, split, resolution, goals=goals)
-    actor = make_agent(agent, seed)
     records = []
     try:
         for i in range(episodes):
@@ -104,7 +126,7 @@ def evaluate(domain: str, agent: str, split: str = "val", episodes: int = 50, re
                 on_episode(i, records[-1])
     finally:
         env.close()
-    return EvalResult(domain, split, agent, summarize(records, env.actions), records)
+    return EvalResult(domain, split, actor.name, summarize(records, env.actions), records)
 
 
 @dataclass(frozen=True)

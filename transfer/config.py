@@ -53,7 +53,7 @@ class ModelConfig(_Config):
 class PPOConfig(_Config):
     lr: float = Field(3e-4, gt=0, lt=1, description="Adam learning rate.")
     num_envs: int = Field(16, ge=1, le=256, description="Parallel environments.")
-    workers: int = Field(2, ge=1, le=64, description="Sampler processes the environments are spread over.")
+    workers: int = Field(2, ge=0, le=64, description="Sampler processes the environments are spread over (0: in this process).")
     rollout_stages: tuple[tuple[int, int], ...] = Field(
         ((32, 1_000_000), (64, 1_000_000), (128, 0)),
         description="(rollout length, env steps) warm-up stages; the last stage (0 steps) runs to the end.",

@@ -1,0 +1,26 @@
+"""The learner check: PPO + GRU + episode masks solve a task that needs memory, in seconds."""
+
+from __future__ import annotations
+
+import torch
+
+from transfer.config import load_config
+from transfer.policy import EmbCLIPPolicy
+from transfer.ppo.cue_env import make_cue_env
+from transfer.ppo.sampler import Sampler
+from transfer.ppo.trainer import Trainer, rollout_length
+
+
+def test_rollout_length_follows_the_warm_up_stages() -> None:
+    stages = ((32, 100), (64, 50), (128, 0))
+    assert [rollout_length(stages, s) for s in (0, 99, 100, 149, 150, 10**9)] == [32, 32, 64, 64, 128, 128]
+
+
+def test_ppo_with_a_gru_learns_a_memory_task() -> None:
+    """The cue is shown only on the first frame; a memoryless policy earns 0.5 an episode."""
+    cfg = load_config(None, overrides=["model.backbone=random_cnn", "model.bottleneck=none", "model.hidden=32", "ppo.num_envs=16",
+                                       "ppo.workers=0", "ppo.rollout_stages=[[16,0]]", "ppo.lr=1e-3", "ppo.minibatches=2"])
+    torch.manual_seed(0)
+    trainer = Trainer(cfg, EmbCLIPPolicy(cfg.model, ["cue"], image_size=16), Sampler(make_cue_env, 16, 0, seed=0))
+    trainer.run(16 * 16 * 70)
+    assert trainer.episode_metrics()["train/episode_return"] >= 0.9

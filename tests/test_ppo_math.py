@@ -1,0 +1,54 @@
+"""GAE and the PPO loss against hand-computed values."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from transfer.ppo.gae import compute_gae
+from transfer.ppo.loss import ppo_loss
+
+
+def test_gae_matches_hand_computation() -> None:
+    # One env, 3 steps, episode ends at t=1; gamma 0.9, lambda 0.5.
+    r = torch.tensor([[1.0], [2.0], [3.0]])
+    v = torch.tensor([[0.5], [1.0], [1.5], [2.0]])
+    d = torch.tensor([[0.0], [1.0], [0.0]])
+    adv, ret = compute_gae(r, v, d, gamma=0.9, lam=0.5)
+    d2 = 3 + 0.9 * 2.0 - 1.5  # bootstrap from the value after the rollout
+    d1 = 2 - 1.0  # episode ended: no bootstrap
+    d0 = 1 + 0.9 * 1.0 - 0.5
+    a1 = d1
+    a0 = d0 + 0.9 * 0.5 * a1
+    assert torch.allclose(adv[:, 0], torch.tensor([a0, a1, d2]))
+    assert torch.allclose(ret, adv + v[:-1])
+
+
+def test_gae_lambda_one_is_discounted_return_minus_value() -> None:
+    r = torch.ones(4, 2)
+    v = torch.zeros(5, 2)
+    adv, _ = compute_gae(r, v, torch.zeros(4, 2), gamma=0.5, lam=1.0)
+    assert torch.allclose(adv[0], torch.full((2,), 1 + 0.5 + 0.25 + 0.125))
+
+
+def test_gae_rejects_bad_shapes() -> None:
+    with pytest.raises(ValueError, match="T \\+ 1"):
+        compute_gae(torch.zeros(3, 1), torch.zeros(3, 1), torch.zeros(3, 1), 0.9, 0.9)
+
+
+def test_ppo_loss_clips_the_ratio() -> None:
+    old = torch.zeros(2)
+    new = torch.log(torch.tensor([1.5, 0.5]))  # ratios 1.5 and 0.5
+    adv = torch.tensor([1.0, -1.0])
+    terms = ppo_loss(new, old, adv, torch.zeros(2), torch.zeros(2), torch.zeros(2), clip=0.2, value_coef=0.5, entropy_coef=0.0, normalize=False)
+    # min(1.5*1, 1.2*1) = 1.2 ; min(0.5*-1, 0.8*-1) = -0.8 -> mean 0.2, loss -0.2
+    assert terms.policy.item() == pytest.approx(-0.2)
+    assert terms.clip_fraction.item() == 1.0
+
+
+def test_ppo_loss_value_and_entropy_terms() -> None:
+    z = torch.zeros(3)
+    terms = ppo_loss(z, z, z, torch.tensor([0.0, 1.0, 2.0]), torch.tensor([1.0, 1.0, 1.0]), torch.full((3,), 2.0),
+                     clip=0.1, value_coef=0.5, entropy_coef=0.01, normalize=False)
+    assert terms.value.item() == pytest.approx(0.5 * (1 + 0 + 1) / 3)
+    assert terms.total.item() == pytest.approx(0.5 * terms.value.item() - 0.01 * 2.0)

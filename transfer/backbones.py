@@ -1,0 +1,251 @@
+"""Visual encoders mapping frames (B, 3, H, W) in [0, 1] to a C x 7 x 7 map.
+
+Pretrained weights only come from local files (no hub downloads); every way a file can be wrong
+raises `BackboneError` with one line naming the file. Pickles are read with `weights_only=True`,
+so a checkpoint holding arbitrary objects is refused, never executed.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import pickle
+import re
+from pathlib import Path
+from typing import Iterator
+
+import torch
+from torch import Tensor, nn
+from torch.nn import functional as F
+
+from transfer.config import ModelConfig
+from transfer.errors import UserError
+
+RANDOM_CNN_SEED = 20240507  # any constant: the random baseline must be the same network in every run
+IMAGENET_MEAN, IMAGENET_STD = (0.485, 0.456, 0.406), (0.229, 0.224, 0.225)
+CLIP_MEAN, CLIP_STD = (0.48145466, 0.4578275, 0.40821073), (0.26862954, 0.26130258, 0.27577711)
+HOW_TO_GET = {
+    "resnet18": "download torchvision's resnet18 ImageNet weights (resnet18-f37072fd.pth) on a machine with internet",
+    "clip_rn50": "save open_clip's RN50 'openai' weights (open_clip.create_model('RN50', pretrained='openai').state_dict()) with safetensors on a machine with internet",
+    "dinov2_vits14": "download timm's vit_small_patch14_dinov2.lvd142m weights (model.safetensors from the Hugging Face repo timm/vit_small_patch14_dinov2.lvd142m) on a machine with internet",
+}
+
+
+class BackboneError(UserError):
+    """A backbone cannot be built: missing package, missing or unreadable weights. One line."""
+
+
+class Backbone(nn.Module):
+    """(B, 3, H, W) floats in [0, 1] -> (B, out_channels, 7, 7)."""
+
+    out_channels: int
+    trainable: bool
+
+    def __init__(self, out_channels: int, trainable: bool) -> None:
+        super().__init__()
+        self.out_channels, self.trainable = out_channels, trainable
+        self.pool = nn.AdaptiveAvgPool2d((7, 7))  # so any resolution 16..1024 gives the paper's 7 x 7
+
+    def freeze(self) -> "Backbone":
+        self.requires_grad_(False)
+        return self.eval()
+
+    def train(self, mode: bool = True) -> "Backbone":
+        # Frozen encoders keep eval mode (BatchNorm running stats, no dropout) whatever the parent asks.
+        return super().train(mode and self.trainable)
+
+
+class SmallCNN(Backbone):
+    """3 -> 32 -> 64 -> 128 conv stack; the random (frozen) and trained-from-scratch baselines."""
+
+    def __init__(self, trainable: bool, generator: torch.Generator | None = None) -> None:
+        super().__init__(128, trainable)
+        self.net = nn.Sequential(
+            nn.Conv2d(3, 32, 5, stride=2, padding=2), nn.ReLU(),
+            nn.Conv2d(32, 64, 3, stride=2, padding=1), nn.ReLU(),
+            nn.Conv2d(64, 128, 3, stride=1, padding=1), nn.ReLU(),
+        )  # fmt: skip
+        # He init for ReLU (from `generator` when given, so the random CNN is the same everywhere):
+        # PyTorch's default shrinks activations ~3x a layer, and a frozen random CNN's features
+        # then carry almost nothing to the policy (measured: embeddings of two opposite frames
+        # differed by 0.07%).
+        for conv in self.net:
+            if isinstance(conv, nn.Conv2d):
+                nn.init.kaiming_normal_(conv.weight, nonlinearity="relu", generator=generator)
+                nn.init.zeros_(conv.bias)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.pool(self.net(x))
+
+
+class BasicBlock(nn.Module):
+    def __init__(self, cin: int, cout: int, stride: int) -> None:
+        super().__init__()
+        self.conv1 = nn.Conv2d(cin, cout, 3, stride, 1, bias=False)
+        self.bn1 = nn.BatchNorm2d(cout)
+        self.conv2 = nn.Conv2d(cout, cout, 3, 1, 1, bias=False)
+        self.bn2 = nn.BatchNorm2d(cout)
+        self.downsample: nn.Module | None = None
+        if stride != 1 or cin != cout:
+            self.downsample = nn.Sequential(nn.Conv2d(cin, cout, 1, stride, bias=False), nn.BatchNorm2d(cout))
+
+    def forward(self, x: Tensor) -> Tensor:
+        out = self.bn2(self.conv2(F.relu(self.bn1(self.conv1(x)))))
+        return F.relu(out + (x if self.downsample is None else self.downsample(x)))
+
+
+class ResNet18(Backbone):
+    """torchvision's ResNet-18 up to layer4 (512 channels); state-dict keys match torchvision's."""
+
+    def __init__(self) -> None:
+        super().__init__(512, trainable=False)
+        self.conv1 = nn.Conv2d(3, 64, 7, 2, 3, bias=False)
+        self.bn1 = nn.BatchNorm2d(64)
+        self.maxpool = nn.MaxPool2d(3, 2, 1)
+        widths = [(64, 64, 1), (64, 128, 2), (128, 256, 2), (256, 512, 2)]
+        for i, (cin, cout, stride) in enumerate(widths, 1):
+            setattr(self, f"layer{i}", nn.Sequential(BasicBlock(cin, cout, stride), BasicBlock(cout, cout, 1)))
+        # Not persistent: the state dict stays exactly torchvision's (fc.* aside).
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+
+    def forward(self, x: Tensor) -> Tensor:
+        x = self.maxpool(F.relu(self.bn1(self.conv1((x - self.mean) / self.std))))
+        x = self.layer4(self.layer3(self.layer2(self.layer1(x))))
+        return self.pool(x)
+
+
+class ClipRN50(Backbone):
+    """CLIP ResNet-50 visual trunk, layer4 output (2048 x 7 x 7 at 224 px), as in EmbCLIP."""
+
+    def __init__(self, visual: nn.Module) -> None:
+        super().__init__(2048, trainable=False)
+        self.visual = visual
+        self.register_buffer("mean", torch.tensor(CLIP_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(CLIP_STD).view(1, 3, 1, 1), persistent=False)
+
+    def forward(self, x: Tensor) -> Tensor:
+        v = self.visual
+        x = v.stem((x - self.mean) / self.std)  # open_clip's ModifiedResNet: 3 convs + avgpool
+        return self.pool(v.layer4(v.layer3(v.layer2(v.layer1(x)))))
+
+
+class DinoV2S14(Backbone):
+    """DINOv2 ViT-S/14 patch tokens as a 384 x h x w map (the paper's DINOv2 experiment)."""
+
+    def __init__(self, vit: nn.Module, image_size: int) -> None:
+        super().__init__(384, trainable=False)
+        self.vit = vit
+        self.side = max(14, round(image_size / 14) * 14)  # patch 14 needs a multiple of 14
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+
+    def forward(self, x: Tensor) -> Tensor:
+        x = F.interpolate(x, size=(self.side, self.side), mode="bilinear", align_corners=False)
+        tokens = self.vit.forward_features((x - self.mean) / self.std)[:, self.vit.num_prefix_tokens :]
+        g = self.side // 14
+        return self.pool(tokens.transpose(1, 2).reshape(x.shape[0], -1, g, g))
+
+
+@contextlib.contextmanager
+def _as_backbone_error(path: Path, what: str) -> Iterator[None]:
+    try:
+        yield
+    except BackboneError:
+        raise
+    except Exception as e:  # noqa: BLE001 - any failure to parse a foreign file is the file's problem
+        raise BackboneError(f"weights file {path}: {what} ({_first_line(e)})") from None
+
+
+def _first_line(e: Exception) -> str:
+    return (str(e).strip().splitlines() or [type(e).__name__])[0][:200]
+
+
+def read_state_dict(path: Path) -> dict[str, Tensor]:
+    """Tensors from a .safetensors or .pt/.pth/.bin file; never runs code from the file."""
+    if path.suffix == ".safetensors":
+        from safetensors.torch import load_file
+
+        with _as_backbone_error(path, "not a readable safetensors file"):
+            sd = load_file(str(path))
+    elif path.suffix in (".pt", ".pth", ".bin"):
+        with _as_backbone_error(path, "not a readable torch file"):
+            try:
+                sd = torch.load(path, map_location="cpu", weights_only=True)
+            except pickle.UnpicklingError as e:
+                # weights_only=True refuses any global outside torch's allow-list instead of calling it.
+                found = re.search(r"Unsupported global: GLOBAL (\S+)", str(e))
+                what = f"holds a non-tensor object ({found.group(1)})" if found else "is not a plain tensor checkpoint"
+                raise BackboneError(f"weights file {path}: refused, it {what}; save it as .safetensors on a machine you trust") from None
+        if isinstance(sd, dict) and isinstance(sd.get("state_dict"), dict):
+            sd = sd["state_dict"]  # common training-checkpoint wrapper
+    else:
+        raise BackboneError(f"weights file {path}: unknown format {path.suffix!r}; allowed: .safetensors, .pt, .pth, .bin")
+    if not isinstance(sd, dict) or not all(isinstance(k, str) and isinstance(v, Tensor) for k, v in sd.items()):
+        raise BackboneError(f"weights file {path}: not a state dict of named tensors")
+    return sd
+
+
+def load_into(module: nn.Module, sd: dict[str, Tensor], path: Path, ignore: tuple[str, ...] = ()) -> None:
+    """Strict load with one-line errors: every expected key present, shapes equal, no strays."""
+    sd = {k: v for k, v in sd.items() if not k.startswith(ignore)}
+    expected = module.state_dict()
+    # Old torchvision files have no BatchNorm step counters; they are unused in eval mode.
+    missing = [k for k in expected if k not in sd and not k.endswith("num_batches_tracked")]
+    stray = [k for k in sd if k not in expected]
+    if missing or stray:
+        raise BackboneError(f"weights file {path}: keys do not match the model ({len(missing)} missing, e.g. {missing[:3]}; {len(stray)} unexpected, e.g. {stray[:3]})")
+    for k, v in sd.items():
+        if v.shape != expected[k].shape:
+            raise BackboneError(f"weights file {path}: {k} has shape {tuple(v.shape)}, expected {tuple(expected[k].shape)}")
+    module.load_state_dict(sd, strict=False)
+
+
+def _weights_path(cfg: ModelConfig) -> Path:
+    how = f"{HOW_TO_GET[cfg.backbone]} and pass --set model.backbone_weights=PATH"
+    if cfg.backbone_weights is None:
+        raise BackboneError(f"backbone {cfg.backbone} needs a weights file: {how}")
+    path = Path(cfg.backbone_weights)
+    if not path.is_file():
+        raise BackboneError(f"backbone {cfg.backbone}: weights file {path} not found; {how}")
+    return path
+
+
+def _missing_package(cfg: ModelConfig, package: str, extra: str) -> BackboneError:
+    return BackboneError(f"backbone {cfg.backbone} needs the {package} package: pip install -e .[{extra}]; weights: {HOW_TO_GET[cfg.backbone]}")
+
+
+def make_backbone(cfg: ModelConfig, image_size: int) -> Backbone:
+    """The encoder named by cfg.backbone; pretrained ones are frozen and in eval mode."""
+    if cfg.backbone == "random_cnn":
+        return SmallCNN(trainable=False, generator=torch.Generator().manual_seed(RANDOM_CNN_SEED)).freeze()
+    if cfg.backbone == "trained_cnn":
+        return SmallCNN(trainable=True)
+    if cfg.backbone == "resnet18":
+        path = _weights_path(cfg)
+        net = ResNet18()
+        load_into(net, read_state_dict(path), path, ignore=("fc.",))
+        return net.freeze()
+    if cfg.backbone == "clip_rn50":
+        try:
+            import open_clip  # optional extra: needs torchvision
+        except ImportError:
+            raise _missing_package(cfg, "open_clip_torch", "clip") from None
+        path = _weights_path(cfg)
+        # Our own safe reader instead of pretrained=path: open_clip may torch.load full pickles.
+        visual = open_clip.create_model("RN50").visual
+        sd = read_state_dict(path)
+        if any(k.startswith("visual.") for k in sd):  # a whole CLIP model: keep the image tower
+            sd = {k.removeprefix("visual."): v for k, v in sd.items() if k.startswith("visual.")}
+        load_into(visual, sd, path)
+        return ClipRN50(visual).freeze()
+    if cfg.backbone == "dinov2_vits14":
+        try:
+            import timm  # optional extra
+        except ImportError:
+            raise _missing_package(cfg, "timm", "dino") from None
+        path = _weights_path(cfg)
+        # dynamic_img_size: the 518-px position embeddings in the file are resampled per input size.
+        vit = timm.create_model("vit_small_patch14_dinov2", pretrained=False, num_classes=0, dynamic_img_size=True)
+        load_into(vit, read_state_dict(path), path, ignore=("mask_token",))
+        return DinoV2S14(vit, image_size).freeze()
+    raise BackboneError(f"unknown backbone {cfg.backbone!r}")  # unreachable: config validates the name

@@ -1,0 +1,145 @@
+"""Vectorised samplers: N envs spread over W worker processes, stepped in lockstep.
+
+On a 2-core machine one process per env (gymnasium's AsyncVectorEnv) would mean 16 processes
+fighting over 2 cores; W workers that each step their share of envs in turn keep the renderers
+busy with little context switching. Episodes auto-reset inside the workers; `workers=0` runs
+every env in this process (deterministic and easy to debug).
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import traceback
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+EnvFactory = Callable[[], object]  # returns a gymnasium env with obs {"rgb", "goal"}
+
+
+@dataclass
+class StepBatch:
+    rgb: np.ndarray  # uint8 (N, H, W, 3): the observation to act on next (a new episode's first after a done)
+    goal: np.ndarray  # int64 (N,)
+    reward: np.ndarray  # float32 (N,)
+    done: np.ndarray  # bool (N,): the episode ended at this step (terminated or truncated)
+    success: np.ndarray  # bool (N,): for ended episodes, whether they succeeded
+    length: np.ndarray  # int64 (N,): for ended episodes, their length
+
+
+class SamplerError(RuntimeError):
+    """A worker died or raised; the message carries its last line."""
+
+
+def _reset(env, seed: int | None) -> tuple[np.ndarray, int]:  # noqa: ANN001
+    obs, _ = env.reset(seed=seed)
+    return obs["rgb"], int(obs["goal"])
+
+
+def _step_all(envs: list, actions: np.ndarray) -> tuple:  # noqa: ANN001
+    rgb, goal, rew, done, succ, length = [], [], [], [], [], []
+    for env, a in zip(envs, actions):
+        obs, r, term, trunc, info = env.step(int(a))
+        ended = term or trunc
+        steps = env.episode.steps if hasattr(env, "episode") else info.get("steps", 0)
+        if ended:
+            obs_rgb, obs_goal = _reset(env, None)
+        else:
+            obs_rgb, obs_goal = obs["rgb"], int(obs["goal"])
+        rgb.append(obs_rgb)
+        goal.append(obs_goal)
+        rew.append(r)
+        done.append(ended)
+        succ.append(bool(info.get("success", False)) and ended)
+        length.append(steps if ended else 0)
+    return np.stack(rgb), np.array(goal, np.int64), np.array(rew, np.float32), np.array(done), np.array(succ), np.array(length, np.int64)
+
+
+def _worker(conn, factory: EnvFactory, seeds: list[int]) -> None:  # noqa: ANN001
+    try:
+        envs = [factory() for _ in seeds]
+        while True:
+            cmd, arg = conn.recv()
+            if cmd == "reset":
+                pairs = [_reset(env, s) for env, s in zip(envs, seeds)]
+                conn.send(("ok", (np.stack([p[0] for p in pairs]), np.array([p[1] for p in pairs], np.int64))))
+            elif cmd == "step":
+                conn.send(("ok", _step_all(envs, arg)))
+            elif cmd == "close":
+                for env in envs:
+                    env.close()
+                conn.send(("ok", None))
+                return
+    except Exception as e:  # noqa: BLE001 - reported to the parent, which raises
+        conn.send(("error", f"{type(e).__name__}: {e} | {traceback.format_exc().splitlines()[-2].strip()}"))
+
+
+class Sampler:
+    """`num_envs` envs from `factory`, env k first reset with seed `seed * 10_000 + k`."""
+
+    def __init__(self, factory: EnvFactory, num_envs: int, workers: int, seed: int) -> None:
+        if workers > num_envs:
+            workers = num_envs
+        self.num_envs = num_envs
+        seeds = [seed * 10_000 + k for k in range(num_envs)]
+        self._local = None
+        self._conns = []
+        self._procs = []
+        if workers == 0:
+            self._local = [factory() for _ in seeds]
+            self._seeds = seeds
+            return
+        ctx = mp.get_context("spawn")  # torch in the parent: never fork it
+        for chunk in np.array_split(np.arange(num_envs), workers):
+            parent, child = ctx.Pipe()
+            proc = ctx.Process(target=_worker, args=(child, factory, [seeds[i] for i in chunk]), daemon=True)
+            proc.start()
+            self._conns.append(parent)
+            self._procs.append(proc)
+
+    def _ask(self, cmd: str, args: list) -> list:
+        for conn, arg in zip(self._conns, args):
+            conn.send((cmd, arg))
+        out = []
+        for conn, proc in zip(self._conns, self._procs):
+            try:
+                status, payload = conn.recv()
+            except EOFError:
+                raise SamplerError(f"sampler worker {proc.pid} died (exit code {proc.exitcode})") from None
+            if status != "ok":
+                raise SamplerError(f"sampler worker failed: {payload}")
+            out.append(payload)
+        return out
+
+    def reset(self) -> tuple[np.ndarray, np.ndarray]:
+        if self._local is not None:
+            pairs = [_reset(env, s) for env, s in zip(self._local, self._seeds)]
+            return np.stack([p[0] for p in pairs]), np.array([p[1] for p in pairs], np.int64)
+        parts = self._ask("reset", [None] * len(self._conns))
+        return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+
+    def step(self, actions: np.ndarray) -> StepBatch:
+        if self._local is not None:
+            return StepBatch(*_step_all(self._local, actions))
+        splits = np.cumsum([0] + [len(a) for a in np.array_split(np.arange(self.num_envs), len(self._conns))])
+        parts = self._ask("step", [actions[splits[i] : splits[i + 1]] for i in range(len(self._conns))])
+        return StepBatch(*(np.concatenate([p[k] for p in parts]) for k in range(6)))
+
+    def close(self) -> None:
+        if self._local is not None:
+            for env in self._local:
+                env.close()
+            self._local = None
+            return
+        for conn in self._conns:
+            try:
+                conn.send(("close", None))
+                conn.recv()
+            except (OSError, EOFError):
+                pass
+        for proc in self._procs:
+            proc.join(timeout=5)
+            if proc.is_alive():
+                proc.kill()
+        self._conns, self._procs = [], []

@@ -1,0 +1,246 @@
+"""The run registry: one SQLite file (WAL) with `runs`, `metrics` and `checkpoints`.
+
+Several processes (trainer, sweep trials, `transfer runs`) share one file, so every write is one
+`BEGIN IMMEDIATE` transaction and every connection waits up to 30 s for the write lock. A process
+killed at any moment leaves its run `running`; the next read of the registry marks it `crashed`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import functools
+import importlib.metadata
+import json
+import os
+import secrets
+import socket
+import sqlite3
+import subprocess
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any, Literal, get_args
+
+from sqlite_utils import Database
+from sqlite_utils.migrations import Migrations
+
+from transfer.errors import UserError
+from transfer.runs.checkpoints import is_complete, to_json as _json
+
+Kind = Literal["pretrain", "adapt", "eval", "sweep-trial"]
+Status = Literal["running", "finished", "crashed", "failed"]
+BUSY_TIMEOUT_S = 30.0
+
+migrations = Migrations("transfer.runs")
+
+
+@migrations()
+def create_tables(db: Database) -> None:
+    # CHECK constraints keep a typo'd kind or status out of the file even if a caller skips Python.
+    kinds, statuses = (", ".join(f"'{v}'" for v in get_args(t)) for t in (Kind, Status))
+    db.execute(f"""CREATE TABLE runs (
+        id TEXT PRIMARY KEY, kind TEXT NOT NULL CHECK (kind IN ({kinds})), parent TEXT REFERENCES runs(id),
+        config TEXT NOT NULL, status TEXT NOT NULL CHECK (status IN ({statuses})), code_version TEXT NOT NULL,
+        started REAL NOT NULL, ended REAL, seed INTEGER NOT NULL, pid INTEGER NOT NULL, host TEXT NOT NULL,
+        summary TEXT, error TEXT)""")
+    # value is nullable because SQLite stores NaN as NULL; reads turn NULL back into NaN.
+    db.execute("""CREATE TABLE metrics (run TEXT NOT NULL REFERENCES runs(id), step INTEGER NOT NULL,
+        name TEXT NOT NULL, value REAL, UNIQUE (run, step, name))""")
+    db.execute("""CREATE TABLE checkpoints (run TEXT NOT NULL REFERENCES runs(id), step INTEGER NOT NULL,
+        path TEXT NOT NULL, metrics TEXT NOT NULL, created REAL NOT NULL, UNIQUE (run, step))""")
+
+
+class RunNotFound(UserError):
+    """A run id that is not in the registry."""
+
+
+@functools.cache
+def code_version() -> str:
+    """`git describe --always --dirty` of this checkout, else the installed package version."""
+    root = Path(__file__).resolve().parents[2]
+    # Only ask git when this package sits at the top of a checkout: an installed copy inside some
+    # other repository would otherwise report that repository's commit.
+    if (root / ".git").exists():
+        with contextlib.suppress(OSError, subprocess.SubprocessError):
+            cmd = ["git", "describe", "--always", "--dirty"]
+            return subprocess.run(cmd, cwd=root, capture_output=True, text=True, timeout=10, check=True).stdout.strip()
+    with contextlib.suppress(importlib.metadata.PackageNotFoundError):
+        return importlib.metadata.version("transfer")
+    return "unknown"
+
+
+def pid_alive(pid: int) -> bool:
+    """Whether a process with this id runs on this host (a reaped or zombie process does not)."""
+    try:
+        os.kill(pid, 0)  # signal 0: existence check only
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True  # exists, owned by someone else
+    # A killed child its parent has not reaped yet still answers signals but will never write again.
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] not in ("Z", "X")
+    except (OSError, IndexError):
+        return True
+
+
+def _check_kind(kind: str) -> None:
+    if kind not in get_args(Kind):
+        raise UserError(f"unknown run kind {kind!r}; allowed: {', '.join(get_args(Kind))}")
+
+
+def _parse_run(row: dict[str, Any]) -> dict[str, Any]:
+    row["config"] = json.loads(row["config"])
+    row["summary"] = None if row["summary"] is None else json.loads(row["summary"])
+    return row
+
+
+@dataclasses.dataclass
+class RunStore:
+    """Runs, their metrics and checkpoints, in one SQLite file shared by many processes."""
+
+    db: Database
+    name: str  # the file name, for error messages
+
+    @classmethod
+    def open(cls, path: Path | str) -> RunStore:
+        """Open (creating or migrating) the registry at `path`; `":memory:"` for a throwaway one."""
+        memory = str(path) == ":memory:"
+        if not memory:
+            Path(path).parent.mkdir(parents=True, exist_ok=True)
+        db = Database(sqlite3.connect(str(path), timeout=BUSY_TIMEOUT_S))  # timeout= is SQLite's busy timeout
+        db.execute("PRAGMA foreign_keys = ON")
+        if not memory:
+            db.enable_wal()
+            # synchronous=NORMAL is durable across process crashes in WAL mode and avoids an fsync
+            # per metric row; only a power cut can lose the last transactions.
+            db.execute("PRAGMA synchronous = NORMAL")
+        store = cls(db, "memory" if memory else Path(path).name)
+        if migrations.pending(db):
+            # Two processes opening a new file at once: the write lock makes the second one wait,
+            # then apply() re-reads what is applied and finds nothing left to do.
+            with store._write():
+                migrations.apply(db)
+        return store
+
+    def close(self) -> None:
+        self.db.close()
+
+    @contextlib.contextmanager
+    def _write(self) -> Iterator[Database]:
+        # Not db.atomic(): its deferred BEGIN reads the schema before writing, and in WAL mode a
+        # concurrent commit then fails the write at once with SQLITE_BUSY instead of waiting.
+        # IMMEDIATE takes the write lock up front and waits up to the busy timeout.
+        self.db.conn.execute("BEGIN IMMEDIATE")
+        try:
+            yield self.db  # sqlite-utils calls inside nest as savepoints
+        except BaseException:
+            self.db.rollback()
+            raise
+        self.db.commit()
+
+    def _missing(self, run: str) -> RunNotFound:
+        return RunNotFound(f"no run {run!r} in {self.name}; see `transfer runs`")
+
+    def _require(self, run: str) -> None:
+        if not self.db.execute("SELECT 1 FROM runs WHERE id = ?", [run]).fetchone():
+            raise self._missing(run)
+
+    def create_run(self, kind: Kind, config: dict[str, Any], seed: int, parent: str | None = None) -> str:
+        """Register a `running` run owned by this process; returns its id (`r-<8 hex>`)."""
+        _check_kind(kind)
+        if parent is not None:
+            self._require(parent)
+        row = {"kind": kind, "parent": parent, "config": _json(config), "status": "running", "code_version": code_version(),
+               "started": time.time(), "seed": int(seed), "pid": os.getpid(), "host": socket.gethostname()}
+        while True:
+            run = f"r-{secrets.token_hex(4)}"
+            with self._write() as db:
+                # OR IGNORE: an id already taken (one in 4 billion) inserts nothing, and we draw again.
+                if db.execute(f"INSERT OR IGNORE INTO runs (id, {', '.join(row)}) VALUES (?{', ?' * len(row)})",
+                              [run, *row.values()]).rowcount:
+                    return run
+
+    def _set(self, run: str, values: dict[str, Any], where: str = "") -> bool:
+        sets = ", ".join(f"{k} = ?" for k in values)
+        with self._write() as db:
+            changed = db.execute(f"UPDATE runs SET {sets} WHERE id = ? {where}", [*values.values(), run]).rowcount
+        if not changed:
+            self._require(run)
+        return bool(changed)
+
+    def finish(self, run: str, summary: dict[str, Any]) -> None:
+        """Mark a run finished with its final metrics."""
+        self._set(run, {"status": "finished", "ended": time.time(), "summary": _json(summary), "error": None})
+
+    def fail(self, run: str, error: str) -> None:
+        """Mark a run failed (an exception the process saw, unlike a crash it did not survive)."""
+        self._set(run, {"status": "failed", "ended": time.time(), "error": error})
+
+    def reopen(self, run: str) -> None:
+        """Hand a crashed or failed run to this process again, to resume it."""
+        self.mark_crashed()
+        values = {"status": "running", "ended": None, "error": None, "pid": os.getpid(), "host": socket.gethostname()}
+        if not self._set(run, values, where="AND status IN ('crashed', 'failed')"):
+            raise UserError(f"run {run!r} is {self.get(run)['status']}; only a crashed or failed run can be reopened")
+
+    def mark_crashed(self) -> list[str]:
+        """Mark `crashed` every running run of this host whose process is gone; returns their ids."""
+        host = socket.gethostname()
+        rows = self.db.execute("SELECT id, pid FROM runs WHERE status = 'running' AND host = ?", [host]).fetchall()
+        dead = [(run, pid) for run, pid in rows if not pid_alive(pid)]
+        if dead:
+            with self._write() as db:
+                for run, pid in dead:
+                    # pid in the WHERE: a run another process reopened meanwhile is left alone.
+                    db.execute("UPDATE runs SET status = 'crashed', ended = ? WHERE id = ? AND status = 'running' AND pid = ?",
+                               [time.time(), run, pid])
+        return [run for run, _ in dead]
+
+    def get(self, run: str) -> dict[str, Any]:
+        """One run, with config and summary parsed."""
+        self.mark_crashed()
+        rows = list(self.db["runs"].rows_where("id = ?", [run]))
+        if not rows:
+            raise self._missing(run)
+        return _parse_run(rows[0])
+
+    def list_runs(self, kind: Kind | None = None) -> list[dict[str, Any]]:
+        """All runs (of one kind), oldest first."""
+        if kind is not None:
+            _check_kind(kind)
+        self.mark_crashed()
+        where, args = ("kind = ?", [kind]) if kind else (None, [])
+        return [_parse_run(r) for r in self.db["runs"].rows_where(where, args, order_by="started, id")]
+
+    def log_metrics(self, run: str, step: int, values: dict[str, float]) -> None:
+        """Write one step's metrics in one transaction; a re-logged (run, step, name) overwrites."""
+        self._require(run)  # a clear error; the foreign key would only say "constraint failed"
+        rows = [{"run": run, "step": int(step), "name": name, "value": float(v)} for name, v in values.items()]
+        with self._write() as db:
+            db["metrics"].insert_all(rows, replace=True)
+
+    def metrics(self, run: str, name: str | None = None) -> list[dict[str, Any]]:
+        """Metric rows of a run (one name, or all), ordered by step."""
+        self._require(run)
+        where, args = ("run = ? AND name = ?", [run, name]) if name else ("run = ?", [run])
+        rows = self.db["metrics"].rows_where(where, args, order_by="step, name")
+        return [{**r, "value": float("nan") if r["value"] is None else r["value"]} for r in rows]
+
+    def add_checkpoint(self, run: str, step: int, path: Path | str, metrics: dict[str, float]) -> None:
+        """Record a saved checkpoint folder; saving the same step again replaces the row."""
+        self._require(run)
+        row = {"run": run, "step": int(step), "path": str(Path(path).resolve()), "metrics": _json(metrics), "created": time.time()}
+        with self._write() as db:
+            db["checkpoints"].insert(row, replace=True)
+
+    def checkpoints(self, run: str) -> list[dict[str, Any]]:
+        """Checkpoint rows of a run, ordered by step, metrics parsed."""
+        self._require(run)
+        rows = self.db["checkpoints"].rows_where("run = ?", [run], order_by="step")
+        return [{**r, "metrics": json.loads(r["metrics"])} for r in rows]
+
+    def latest_checkpoint(self, run: str) -> dict[str, Any] | None:
+        """The newest checkpoint whose folder exists and whose hashes verify, else None."""
+        return next((r for r in reversed(self.checkpoints(run)) if is_complete(Path(r["path"]))), None)

@@ -1,0 +1,185 @@
+"""Training runs end to end: config -> policy, samplers, trainer -> registry rows and checkpoints.
+
+The CLI's `pretrain`, `resume` and `eval --run` land here (through transfer.api). Every run is
+a row in the registry from its first step; a failure marks it failed, a kill leaves a pid that
+the registry marks crashed on its next read, and `resume` continues from the newest complete
+checkpoint.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+from pathlib import Path
+
+import torch
+
+from domains.registry import DomainError, check_split, domain_spec, make_env
+from domains.sim import SimUnavailable
+from transfer.agents import PolicyAgent
+from transfer.config import Config, load_config
+from transfer.errors import UserError
+from transfer.policy import EmbCLIPPolicy
+from transfer.ppo.sampler import Sampler
+from transfer.ppo.trainer import Trainer, UpdateStats
+from transfer.runs.checkpoints import load_checkpoint, save_checkpoint
+from transfer.runs.store import RunStore
+
+# CLI model names -> bottlenecks: the paper's two agents and its ablations.
+MODELS: dict[str, str] = {
+    "baseline": "none",
+    "codebook": "codebook",
+    "codebook-topk": "codebook_topk",
+    "codebook-nodropout": "codebook_nodropout",
+    "codebook-visual": "codebook_visual",
+    "ae": "ae",
+}
+
+OnUpdate = Callable[[UpdateStats], None]
+
+
+def resolve_config(domain: str, model: str, preset: str | None, config_path: Path | None, overrides: list[str]) -> Config:
+    if model not in MODELS:
+        raise UserError(f"unknown model {model!r}; allowed: {', '.join(MODELS)}")
+    base = {"domain": {"name": domain}, "model": {"bottleneck": MODELS[model]}}
+    cfg = load_config(preset, config_path, overrides, base=base)
+    try:
+        spec = domain_spec(cfg.domain.name, cfg.domain.resolution)
+        check_split(spec, cfg.domain.split)
+    except DomainError as e:
+        raise UserError(str(e)) from None
+    return cfg
+
+
+def build_policy(cfg: Config) -> EmbCLIPPolicy:
+    torch.manual_seed(cfg.run.seed)  # same seed, same initial parameters
+    goals = domain_spec(cfg.domain.name).goal_categories
+    return EmbCLIPPolicy(cfg.model, goals, image_size=cfg.domain.resolution)
+
+
+def checkpoint_dir(db: Path, run: str) -> Path:
+    return Path(db).resolve().parent / "checkpoints" / run
+
+
+def pretrain(cfg: Config, db: Path, on_update: OnUpdate | None = None, on_start: Callable[[str], None] | None = None) -> str:
+    """Train a new run; returns its id. Bad config fails before any row is written."""
+    policy = build_policy(cfg)  # a missing backbone file fails here, before the run exists
+    store = RunStore.open(db)
+    run = store.create_run("pretrain", cfg.model_dump(mode="json"), cfg.run.seed)
+    if on_start:
+        on_start(run)
+    _train(store, run, cfg, policy, db, None, on_update)
+    return run
+
+
+def resume(run: str, db: Path, on_update: OnUpdate | None = None) -> str:
+    """Continue a crashed or failed run from its newest complete checkpoint."""
+    store = RunStore.open(db)
+    row = store.get(run)
+    if row["status"] == "finished":
+        raise UserError(f"run {run} is finished; nothing to resume")
+    if row["status"] == "running":
+        raise UserError(f"run {run} is still running (pid {row['pid']}); resume it after it stops")
+    cfg = Config.model_validate(row["config"])
+    latest = store.latest_checkpoint(run)
+    policy = build_policy(cfg)
+    store.reopen(run)
+    _train(store, run, cfg, policy, db, Path(latest["path"]) if latest else None, on_update)
+    return run
+
+
+def _train(store: RunStore, run: str, cfg: Config, policy: EmbCLIPPolicy, db: Path, start: Path | None, on_update: OnUpdate | None) -> None:
+    sampler = None
+    try:
+        factory = functools.partial(make_env, cfg.domain.name, cfg.domain.split, resolution=cfg.domain.resolution)
+        sampler = Sampler(factory, cfg.ppo.num_envs, cfg.ppo.workers, cfg.run.seed + (0 if start is None else 7919))
+        trainer = Trainer(cfg, policy, sampler)
+        if start is not None:
+            ck = load_checkpoint(start)
+            policy.load_state_dict(ck.model_state)
+            trainer.load_state(ck.extra, ck.optimizer_state)
+        every = cfg.run.checkpoint_every
+        next_save = (trainer.step // every + 1) * every
+        folder = checkpoint_dir(db, run)
+
+        def save(metrics: dict[str, float]) -> None:
+            path = save_checkpoint(folder, trainer.step, policy.state_dict(), trainer.opt.state_dict(), cfg.model_dump(mode="json"), trainer.state())
+            store.add_checkpoint(run, trainer.step, path, metrics)
+
+        def step(stats: UpdateStats) -> None:
+            nonlocal next_save
+            if stats.update % cfg.run.log_every == 0:
+                store.log_metrics(run, stats.step, stats.metrics)
+            if stats.step >= next_save:
+                save(stats.metrics)
+                next_save = (stats.step // every + 1) * every
+            if on_update:
+                on_update(stats)
+
+        trainer.run(cfg.ppo.total_steps, step)
+        if not store.checkpoints(run) or store.checkpoints(run)[-1]["step"] != trainer.step:
+            save(trainer.episode_metrics())
+        sampler.close()
+        sampler = None
+        summary = {"steps": trainer.step, **trainer.episode_metrics()}
+        if cfg.run.eval_episodes:
+            summary.update({f"val/{k}": v for k, v in evaluate_policy(policy, cfg, "val", cfg.run.eval_episodes).items() if k != "action_histogram"})
+        store.finish(run, summary)
+    except BaseException as e:
+        store.fail(run, f"{type(e).__name__}: {e}".splitlines()[0])
+        raise
+    finally:
+        if sampler is not None:
+            sampler.close()
+
+
+def evaluate_policy(policy: EmbCLIPPolicy, cfg: Config, split: str, episodes: int, domain: str | None = None, seed: int = 0) -> dict:
+    """The foundation's metrics for a trained policy on seeded episodes (agent samples its actions)."""
+    from transfer.api import evaluate_agent
+
+    return evaluate_agent(domain or cfg.domain.name, PolicyAgent(policy, seed=seed), split, episodes, cfg.domain.resolution, seed).summary
+
+
+def load_run_policy(store: RunStore, run: str, checkpoint: str = "latest") -> tuple[EmbCLIPPolicy, Config, int]:
+    """A run's policy at a checkpoint ('latest' or a step)."""
+    row = store.get(run)
+    cfg = Config.model_validate(row["config"])
+    cks = store.checkpoints(run)
+    if checkpoint == "latest":
+        chosen = store.latest_checkpoint(run)
+    else:
+        try:
+            wanted = int(checkpoint)
+        except ValueError:
+            raise UserError(f"checkpoint {checkpoint!r} is not 'latest' or a step; allowed: latest, {', '.join(str(c['step']) for c in cks)}") from None
+        chosen = next((c for c in cks if c["step"] == wanted), None)
+        if chosen is None:
+            raise UserError(f"run {run} has no checkpoint at step {wanted}; allowed: latest, {', '.join(str(c['step']) for c in cks)}")
+    if chosen is None:
+        raise UserError(f"run {run} has no complete checkpoint")
+    ck = load_checkpoint(chosen["path"])
+    policy = build_policy(cfg)
+    policy.load_state_dict(ck.model_state)
+    return policy, cfg, ck.step
+
+
+def eval_run(run: str, db: Path, domain: str | None, split: str, episodes: int, checkpoint: str = "latest", seed: int = 0) -> tuple[str, dict]:
+    """Evaluate a run's checkpoint and record the result as an eval run (its parent: `run`)."""
+    store = RunStore.open(db)
+    policy, cfg, step = load_run_policy(store, run, checkpoint)
+    target = domain or cfg.domain.name
+    try:
+        missing = [g for g in domain_spec(target).goal_categories if g not in policy.goal_names]
+    except (DomainError, SimUnavailable) as e:
+        raise UserError(str(e)) from None
+    if missing:
+        raise UserError(f"run {run} knows no goal {', '.join(missing)} of {target}; adapt it first (its goals: {', '.join(policy.goal_names)})")
+    config = {"run": run, "checkpoint": step, "domain": target, "split": split, "episodes": episodes, "seed": seed}
+    eval_id = store.create_run("eval", config, seed, parent=run)
+    try:
+        summary = evaluate_policy(policy, cfg, split, episodes, target, seed)
+    except BaseException as e:
+        store.fail(eval_id, f"{type(e).__name__}: {e}".splitlines()[0])
+        raise
+    store.finish(eval_id, summary)
+    return eval_id, summary
