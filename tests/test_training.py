@@ -1,0 +1,110 @@
+"""Pretraining end to end: real PPO in the real houses, runs and checkpoints in a real SQLite file."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from cli import app
+from transfer.config import load_config
+from transfer.runs.store import RunStore
+from transfer.training import build_policy, resolve_config
+
+runner = CliRunner()
+
+
+@pytest.mark.parametrize("model", ["codebook", "baseline"])
+def test_smoke_pretrain_finishes_with_metrics_and_a_checkpoint(tmp_path: Path, model: str) -> None:
+    db = tmp_path / "runs.db"
+    t0 = time.perf_counter()
+    result = runner.invoke(app, ["pretrain", "--model", model, "--preset", "smoke", "--db", str(db)])
+    assert result.exit_code == 0, result.output
+    assert time.perf_counter() - t0 < 60
+    listed = json.loads(runner.invoke(app, ["runs", "--json", "--db", str(db)]).stdout)
+    assert len(listed) == 1
+    run = listed[0]
+    assert run["status"] == "finished" and run["kind"] == "pretrain"
+    assert run["config"]["model"]["bottleneck"] == ("none" if model == "baseline" else "codebook")
+    assert run["summary"]["steps"] == 256 and "val/success_rate" in run["summary"]
+    assert run["checkpoints"] and Path(run["checkpoints"][-1]["path"], "model.safetensors").exists()
+    names = {m["name"] for m in RunStore.open(db).metrics(run["id"])}
+    assert {"losses/policy", "losses/value", "train/fps"} <= names
+    assert ("codebook/perplexity" in names) == (model == "codebook")
+
+
+def test_bad_config_leaves_no_run_behind(tmp_path: Path) -> None:
+    db = tmp_path / "runs.db"
+    for args, fragment in ((["--set", "ppo.clipp=0.2"], "unknown config key 'ppo.clipp'; allowed in ppo:"),
+                           (["--set", "ppo.lr=-1"], "config ppo.lr: Input should be greater than 0"),
+                           (["--model", "transformer"], "unknown model 'transformer'; allowed: baseline, codebook"),
+                           (["--preset", "huge"], "unknown preset 'huge'; allowed: smoke, demo, bench, paper")):
+        result = runner.invoke(app, ["pretrain", "--preset", "smoke", "--db", str(db), *args])
+        assert result.exit_code == 2 and fragment in result.stderr and result.stderr.count("\n") == 1, result.output
+    assert RunStore.open(db).list_runs() == [] if db.exists() else True
+
+
+def test_seeded_runs_reproduce_the_same_first_update() -> None:
+    from transfer.ppo.cue_env import make_cue_env
+    from transfer.ppo.sampler import Sampler
+    from transfer.ppo.trainer import Trainer
+
+    cfg = load_config("smoke", overrides=["ppo.workers=0"])
+    params = []
+    for _ in range(2):
+        trainer = Trainer(cfg, build_policy(cfg), Sampler(make_cue_env, cfg.ppo.num_envs, 0, cfg.run.seed))
+        trainer.update(trainer.collect(16))
+        params.append(torch.cat([p.detach().flatten() for p in trainer.policy.parameters()]))
+    assert torch.equal(params[0], params[1])
+    other = load_config("smoke", overrides=["ppo.workers=0", "run.seed=1"])
+    assert not torch.equal(torch.cat([p.detach().flatten() for p in build_policy(other).parameters()]), params[0])
+
+
+def test_killed_run_is_crashed_and_resume_completes_it(tmp_path: Path) -> None:
+    db = tmp_path / "runs.db"
+    args = ["pretrain", "--preset", "smoke", "--db", str(db), "--set", "ppo.total_steps=1024", "--set", "run.checkpoint_every=64",
+            "--set", "run.eval_episodes=0"]
+    proc = subprocess.Popen([sys.executable, "-c", "from cli import main; main()", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, start_new_session=True)
+    deadline = time.time() + 90
+    store = None
+    while time.time() < deadline:
+        if db.exists():
+            store = RunStore.open(db)
+            runs = store.list_runs()
+            if runs and len(store.checkpoints(runs[0]["id"])) >= 2:
+                break
+        time.sleep(0.2)
+    os.killpg(proc.pid, signal.SIGKILL)  # the trainer and its sampler workers, mid-run
+    proc.wait()
+    assert store is not None
+    run = store.list_runs()[0]
+    assert run["status"] == "crashed"
+    killed_at = store.checkpoints(run["id"])[-1]["step"]
+    assert killed_at < 1024
+    result = runner.invoke(app, ["resume", run["id"], "--db", str(db)])
+    assert result.exit_code == 0, result.output
+    done = RunStore.open(db).get(run["id"])
+    assert done["status"] == "finished" and done["summary"]["steps"] == 1024
+    rows = RunStore.open(db).metrics(run["id"])
+    keys = [(r["step"], r["name"]) for r in rows]
+    assert len(keys) == len(set(keys))  # no duplicated metric rows
+    steps = sorted({r["step"] for r in rows if r["name"] == "train/fps"})
+    assert steps[-1] == 1024 and steps == sorted(set(steps))
+    again = runner.invoke(app, ["resume", run["id"], "--db", str(db)])
+    assert again.exit_code == 2 and "is finished" in again.stderr
+
+
+def test_resolve_config_rejects_an_unknown_domain() -> None:
+    from transfer.errors import UserError
+
+    with pytest.raises(UserError, match="unknown domain 'habitat'"):
+        resolve_config("habitat", "codebook", "smoke", None, [])
