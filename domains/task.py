@@ -78,12 +78,14 @@ class ObjectNavEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 8}
 
     def __init__(self, domain: DomainSpec, split: str = "train", house: int | None = None, render_mode: str | None = None,
-                 house_spec: House | None = None) -> None:
+                 house_spec: House | None = None, episodes_per_house: int = 1) -> None:
         self.domain = domain
         self.split = split
         # A given spec (e.g. a user's house JSON) replaces the generator: it is house 0.
         self.house_spec = house_spec
         self.fixed_house = 0 if house_spec is not None else house
+        self.episodes_per_house = episodes_per_house
+        self._house_episodes = 0
         self.render_mode = render_mode
         self.actions = ACTIONS
         lo, hi = domain.splits[split]
@@ -124,10 +126,10 @@ class ObjectNavEnv(gym.Env):
 
     # -- episodes ---------------------------------------------------------------------------
 
-    def sample_episode(self, rng: np.random.Generator) -> EpisodeState:
+    def sample_episode(self, rng: np.random.Generator, house: int | None = None) -> EpisodeState:
         """House, goal and start pose: the goal is present, its view reachable, not yet in reach."""
-        for _ in range(100):
-            index = self.fixed_house if self.fixed_house is not None else int(rng.integers(self.n_houses))
+        for attempt in range(100):
+            index = self.fixed_house if self.fixed_house is not None else house if house is not None and attempt == 0 else int(rng.integers(self.n_houses))
             scene = self._navscene(index)
             goals = [c for c in self.domain.goal_categories if c in scene.instances]
             if not goals:
@@ -146,8 +148,13 @@ class ObjectNavEnv(gym.Env):
         raise EpisodeError(f"{where} has no goal of {', '.join(self.domain.goal_categories)} reachable from a free start")
 
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
+        """A seeded reset always draws the seed's own episode (evaluation). An unseeded one (a
+        training sampler's auto-reset) stays in the current house for `episodes_per_house`
+        episodes: building a house costs ~25 resets' worth of steps, so training amortises it."""
         super().reset(seed=seed)
-        self.episode = self.sample_episode(self.np_random)
+        stay = seed is None and self.episode is not None and self._house_episodes < self.episodes_per_house
+        self.episode = self.sample_episode(self.np_random, self.episode.house_index if stay else None)
+        self._house_episodes = self._house_episodes + 1 if stay else 1
         self._load(self.episode.house_index)
         self._frame = self.sim.render(self.episode.pose, self.domain.motion.turn_deg).rgb
         return self._obs(), self._info(False)

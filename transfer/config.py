@@ -29,11 +29,12 @@ class DomainConfig(_Config):
     name: str = Field("pybullet-houses", description="Domain to train in.")
     resolution: int = Field(64, ge=16, le=1024, description="Square frame size in pixels.")
     split: Literal["train", "val", "test"] = Field("train", description="Split episodes are drawn from.")
+    episodes_per_house: int = Field(8, ge=1, le=10_000, description="Training episodes in a house before a sampler moves on (building one costs ~25 steps).")
 
 
 class ModelConfig(_Config):
     bottleneck: Bottleneck = Field("codebook", description="none is EmbCLIP; codebook is EmbCLIP-Codebook; the rest are the paper's ablations.")
-    backbone: BackboneName = Field("trained_cnn", description="Visual encoder giving a C x 7 x 7 map.")
+    backbone: BackboneName = Field("random_cnn", description="Visual encoder giving a C x 7 x 7 map (random_cnn: frozen, its features cached in the rollout; see README).")
     backbone_weights: Path | None = Field(None, description="Local weights file for resnet18, clip_rn50, dinov2_vits14.")
     codebook_size: int = Field(256, ge=2, le=65536, description="K, number of latent codes.")
     code_dim: int = Field(10, ge=1, le=4096, description="D_c, dimension of each code.")

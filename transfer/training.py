@@ -91,7 +91,7 @@ def resume(run: str, db: Path, on_update: OnUpdate | None = None) -> str:
 def _train(store: RunStore, run: str, cfg: Config, policy: EmbCLIPPolicy, db: Path, start: Path | None, on_update: OnUpdate | None) -> None:
     sampler = None
     try:
-        factory = functools.partial(make_env, cfg.domain.name, cfg.domain.split, resolution=cfg.domain.resolution)
+        factory = functools.partial(make_env, cfg.domain.name, cfg.domain.split, resolution=cfg.domain.resolution, episodes_per_house=cfg.domain.episodes_per_house)
         sampler = Sampler(factory, cfg.ppo.num_envs, cfg.ppo.workers, cfg.run.seed + (0 if start is None else 7919))
         trainer = Trainer(cfg, policy, sampler)
         if start is not None:
