@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from domains.assets import SUPPORT_HEIGHT, Palette, build_parts
-from domains.spec import RGB, ObjectSpec, Part, Room, Wall, object_aabb
+from domains.spec import RGB, House, ObjectSpec, Part, Room, Wall, object_aabb
 
 WALL_THICKNESS = 0.06  # each room owns the inner half of a shared wall
 DOOR_WIDTH = 1.0
@@ -245,3 +245,35 @@ def furnish(placer: Placer, room: Room, rng: np.random.Generator, recipes: dict[
         obj = place(room, category, role)
         if obj is not None and category in ("Table", "Counter", "Nightstand", "Dresser", "TVStand", "SinkCabinet"):
             supports.append(obj)
+
+
+@dataclass(frozen=True)
+class Style:
+    """What a generator chooses beyond the room rectangles: colours, doors, spacing, recipes."""
+
+    floors: list[RGB]
+    walls: list[RGB]
+    wall_height: float
+    palette: Palette
+    recipes: dict[str, list[tuple[str, str, str, float]]]
+    floor_jitter: float = 0.08
+    wall_jitter: float = 0.04
+    extra_door_p: float = 0.3
+    door_width: tuple[float, float] = (DOOR_WIDTH, DOOR_WIDTH)
+    gap: float = 0.45
+
+
+def assemble_house(rng: np.random.Generator, seed: int, split: str, rects: list[tuple[float, float, float, float]], kinds: list[str], style: Style) -> House:
+    """Rooms coloured, joined by doors, walled and furnished: the part every generator shares."""
+    rooms = [
+        Room(id=i, kind=k, x0=r[0], y0=r[1], x1=r[2], y1=r[3],  # type: ignore[arg-type]
+             floor_color=jitter_color(rng, style.floors[int(rng.integers(len(style.floors)))], style.floor_jitter),
+             wall_color=jitter_color(rng, style.walls[int(rng.integers(len(style.walls)))], style.wall_jitter))
+        for i, (r, k) in enumerate(zip(rects, kinds))
+    ]
+    doors = connect_rooms(rooms, rng, extra_door_p=style.extra_door_p, width=style.door_width)
+    walls = [w for room in rooms for w in room_walls(room, doors, style.wall_height)]
+    placer = Placer(rng, style.palette, door_keepouts(doors), gap=style.gap)
+    for room in rooms:
+        furnish(placer, room, rng, style.recipes)
+    return House(seed=seed, split=split, rooms=tuple(rooms), walls=tuple(walls), objects=tuple(placer.objects), wall_height=style.wall_height)  # type: ignore[arg-type]

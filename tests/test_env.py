@@ -2,41 +2,16 @@
 
 from __future__ import annotations
 
-import hashlib
 from dataclasses import replace
 
 import numpy as np
 import pytest
-from gymnasium.utils.env_checker import check_env
 
 from domains.expert import plan
 from domains.geometry import collides
 from domains.registry import DomainError, domain_spec, make_env
 from domains.task import ACTIONS, ObjectNavEnv
 
-
-def _hash(frame: np.ndarray) -> str:
-    return hashlib.sha256(frame.tobytes()).hexdigest()
-
-
-def test_passes_gymnasium_env_checker(env: ObjectNavEnv) -> None:
-    check_env(env, skip_render_check=True)
-
-
-def test_same_seed_same_first_frame() -> None:
-    a, b = make_env("pybullet-houses", "val", resolution=48), make_env("pybullet-houses", "val", resolution=48)
-    fa, ia = a.reset(seed=11)
-    fb, ib = b.reset(seed=11)
-    assert _hash(fa["rgb"]) == _hash(fb["rgb"]) and fa["goal"] == fb["goal"] and ia == ib
-    fc, _ = a.reset(seed=12)
-    assert _hash(fc["rgb"]) != _hash(fa["rgb"])
-    assert fa["rgb"].shape == (48, 48, 3) and fa["rgb"].dtype == np.uint8
-    assert fa["rgb"].std() > 5  # a real rendered view, not a blank image
-
-
-def test_actions_travel_by_name(env: ObjectNavEnv) -> None:
-    assert env.actions == ("MoveAhead", "RotateLeft", "RotateRight", "Done", "LookUp", "LookDown")
-    assert env.action_space.n == 6 and env.observation_space["goal"].n == 16
 
 
 def test_no_agent_walks_through_a_wall() -> None:

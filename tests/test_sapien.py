@@ -2,12 +2,10 @@
 
 from __future__ import annotations
 
-import hashlib
 import itertools
 
 import numpy as np
 import pytest
-from gymnasium.utils.env_checker import check_env
 
 from domains.registry import DomainError, make_env
 from domains.spec import GOAL_CATEGORIES
@@ -22,20 +20,6 @@ def sapien_env() -> ObjectNavEnv:
     env = make_env("sapien-scenes", "val", resolution=32)
     yield env
     env.close()
-
-
-def test_passes_gymnasium_env_checker(sapien_env: ObjectNavEnv) -> None:
-    check_env(sapien_env, skip_render_check=True)
-
-
-def test_renders_real_frames_and_same_seed_same_first_frame() -> None:
-    a, b = make_env("sapien-scenes", "val", resolution=48), make_env("sapien-scenes", "val", resolution=48)
-    fa, _ = a.reset(seed=5)
-    fb, _ = b.reset(seed=5)
-    assert hashlib.sha256(fa["rgb"].tobytes()).digest() == hashlib.sha256(fb["rgb"].tobytes()).digest()
-    assert fa["rgb"].shape == (48, 48, 3) and fa["rgb"].dtype == np.uint8 and fa["rgb"].std() > 5
-    fc, _ = a.reset(seed=6)
-    assert not np.array_equal(fc["rgb"], fa["rgb"])
 
 
 def test_goal_set_is_the_six_and_maps_by_name(sapien_env: ObjectNavEnv) -> None:

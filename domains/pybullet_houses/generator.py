@@ -10,8 +10,8 @@ from __future__ import annotations
 import numpy as np
 
 from domains.assets import Palette
-from domains.layout import Placer, connect_rooms, door_keepouts, furnish, jitter_color, room_kinds, room_walls, split_rooms
-from domains.spec import House, Room
+from domains.layout import Style, assemble_house, room_kinds, split_rooms
+from domains.spec import House
 
 SPLITS: dict[str, tuple[int, int]] = {"train": (0, 100_000), "val": (100_000, 101_000), "test": (101_000, 102_000)}
 WALL_HEIGHT = 2.5
@@ -47,23 +47,16 @@ RECIPES: dict[str, list[tuple[str, str, str, float]]] = {
 }
 
 
+STYLE = Style(floors=FLOORS, walls=WALLS, wall_height=WALL_HEIGHT, palette=PALETTE, recipes=RECIPES)
+
+
 def generate_house(seed: int, split: str) -> House:
     """The house of a seed. Same seed, same house, on every machine (numpy's PCG64)."""
     rng = np.random.default_rng(seed)
     n = int(rng.integers(1, 7))
     rects = split_rooms(rng, n)
     kinds = room_kinds(rng, rects)
-    rooms = [
-        Room(id=i, kind=k, x0=r[0], y0=r[1], x1=r[2], y1=r[3], floor_color=jitter_color(rng, FLOORS[int(rng.integers(len(FLOORS)))]),
-             wall_color=jitter_color(rng, WALLS[int(rng.integers(len(WALLS)))], 0.04))  # type: ignore[arg-type]
-        for i, (r, k) in enumerate(zip(rects, kinds))
-    ]
-    doors = connect_rooms(rooms, rng)
-    walls = [w for room in rooms for w in room_walls(room, doors, WALL_HEIGHT)]
-    placer = Placer(rng, PALETTE, door_keepouts(doors))
-    for room in rooms:
-        furnish(placer, room, rng, RECIPES)
-    return House(seed=seed, split=split, rooms=tuple(rooms), walls=tuple(walls), objects=tuple(placer.objects), wall_height=WALL_HEIGHT)  # type: ignore[arg-type]
+    return assemble_house(rng, seed, split, rects, kinds, STYLE)
 
 
 def house_seed(split: str, index: int) -> int:

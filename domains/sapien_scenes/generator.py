@@ -11,8 +11,8 @@ from __future__ import annotations
 import numpy as np
 
 from domains.assets import Palette
-from domains.layout import Placer, connect_rooms, door_keepouts, furnish, jitter_color, room_kinds, room_walls, split_rooms
-from domains.spec import House, Room
+from domains.layout import Style, assemble_house, room_kinds, split_rooms
+from domains.spec import House
 
 SPLITS: dict[str, tuple[int, int]] = {"train": (1_000_000, 1_050_000), "val": (1_050_000, 1_050_500), "test": (1_050_500, 1_051_000)}
 WALL_HEIGHT = 2.7
@@ -48,6 +48,10 @@ RECIPES: dict[str, list[tuple[str, str, str, float]]] = {
 }
 
 
+STYLE = Style(floors=FLOORS, walls=WALLS, wall_height=WALL_HEIGHT, palette=PALETTE, recipes=RECIPES, floor_jitter=0.05, wall_jitter=0.05,
+              extra_door_p=0.6, door_width=(1.6, 2.6), gap=0.5)
+
+
 def generate_scene(seed: int, split: str) -> House:
     """The apartment of a seed (same seed, same spec)."""
     rng = np.random.default_rng(seed)
@@ -56,14 +60,4 @@ def generate_scene(seed: int, split: str) -> House:
     kinds = room_kinds(rng, rects)
     if n >= 3 and "Bedroom" not in kinds:
         kinds[kinds.index("Kitchen")] = "Bedroom"
-    rooms = [
-        Room(id=i, kind=k, x0=r[0], y0=r[1], x1=r[2], y1=r[3], floor_color=jitter_color(rng, FLOORS[int(rng.integers(len(FLOORS)))], 0.05),
-             wall_color=jitter_color(rng, WALLS[int(rng.integers(len(WALLS)))], 0.05))  # type: ignore[arg-type]
-        for i, (r, k) in enumerate(zip(rects, kinds))
-    ]
-    doors = connect_rooms(rooms, rng, extra_door_p=0.6, width=(1.6, 2.6))
-    walls = [w for room in rooms for w in room_walls(room, doors, WALL_HEIGHT)]
-    placer = Placer(rng, PALETTE, door_keepouts(doors), gap=0.5)
-    for room in rooms:
-        furnish(placer, room, rng, RECIPES)
-    return House(seed=seed, split=split, rooms=tuple(rooms), walls=tuple(walls), objects=tuple(placer.objects), wall_height=WALL_HEIGHT)  # type: ignore[arg-type]
+    return assemble_house(rng, seed, split, rects, kinds, STYLE)
