@@ -78,13 +78,15 @@ class ObjectNavEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 8}
 
     def __init__(self, domain: DomainSpec, split: str = "train", house: int | None = None, render_mode: str | None = None,
-                 house_spec: House | None = None, episodes_per_house: int = 1) -> None:
+                 house_spec: House | None = None, episodes_per_house: int = 1, max_start_distance: float | None = None) -> None:
         self.domain = domain
         self.split = split
         # A given spec (e.g. a user's house JSON) replaces the generator: it is house 0.
         self.house_spec = house_spec
         self.fixed_house = 0 if house_spec is not None else house
         self.episodes_per_house = episodes_per_house
+        # A training curriculum's cap on the start's geodesic distance to the goal (None: any).
+        self.max_start_distance = max_start_distance
         self._house_episodes = 0
         self.render_mode = render_mode
         self.actions = ACTIONS
@@ -136,7 +138,8 @@ class ObjectNavEnv(gym.Env):
                 continue
             goal = goals[int(rng.integers(len(goals)))]
             field = scene.goal_field(goal)
-            starts = np.flatnonzero(scene.grid.free & np.isfinite(field) & (field > 0.5))
+            near = field <= self.max_start_distance if self.max_start_distance is not None else True
+            starts = np.flatnonzero(scene.grid.free & np.isfinite(field) & (field > 0.5) & near)
             if len(starts) == 0:
                 continue
             r, c = np.unravel_index(int(starts[int(rng.integers(len(starts)))]), scene.grid.shape)

@@ -92,3 +92,10 @@ def test_bad_arguments_fail_at_construction(kwargs: dict, fragment: str) -> None
     args = {"name": "pybullet-houses", **kwargs}
     with pytest.raises(DomainError, match=fragment):
         make_env(**args)
+
+
+def test_max_start_distance_caps_the_starts() -> None:
+    env = make_env("pybullet-houses", "train", resolution=16, max_start_distance=1.5)
+    for seed in range(30):
+        env.reset(seed=seed)
+        assert 0.5 < env.episode.distance <= 1.5 + 1e-9
