@@ -195,15 +195,10 @@ def runs_cmd(
 ) -> None:
     """List the runs in the registry."""
     try:
-        rows = api.list_runs(db, kind)
+        rows = api.list_runs(db, kind, checkpoints=as_json)
     except UserError as e:
         _fail(str(e))
     if as_json:
-        from transfer.runs.store import RunStore
-
-        store = RunStore.open(db) if rows else None
-        for r in rows:
-            r["checkpoints"] = [{"step": c["step"], "path": c["path"]} for c in store.checkpoints(r["id"])] if store else []
         sys.stdout.write(json.dumps(rows, default=str) + "\n")
         return
     table = Table(title=str(db))

@@ -27,13 +27,18 @@ from transfer.report.pictures import draw_topdown, frame_strip, save_frames
 __all__ = ["UserError", "domain_gap", "evaluate", "eval_run", "export_house", "list_runs", "pretrain", "render", "resolve_config", "resume"]
 
 
-def list_runs(db: Path, kind: str | None = None) -> list[dict]:
-    """Every run in the registry, crashed ones marked as such."""
+def list_runs(db: Path, kind: str | None = None, checkpoints: bool = False) -> list[dict]:
+    """Every run in the registry, crashed ones marked as such; with each run's checkpoints if asked."""
     from transfer.runs.store import RunStore
 
     if not Path(db).exists():
         return []
-    return RunStore.open(db).list_runs(kind)  # type: ignore[arg-type]
+    store = RunStore.open(db)
+    rows = store.list_runs(kind)  # type: ignore[arg-type]
+    if checkpoints:
+        for r in rows:
+            r["checkpoints"] = [{"step": c["step"], "path": c["path"]} for c in store.checkpoints(r["id"])]
+    return rows
 
 
 def __getattr__(name: str):  # noqa: ANN202 - training pulls in torch: only when asked for

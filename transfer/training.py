@@ -92,6 +92,7 @@ def _train(store: RunStore, run: str, cfg: Config, policy: EmbCLIPPolicy, db: Pa
     sampler = None
     try:
         factory = functools.partial(make_env, cfg.domain.name, cfg.domain.split, resolution=cfg.domain.resolution, episodes_per_house=cfg.domain.episodes_per_house)
+        # A resumed run's envs start on fresh episodes, not on replays of those before the kill.
         sampler = Sampler(factory, cfg.ppo.num_envs, cfg.ppo.workers, cfg.run.seed + (0 if start is None else 7919))
         trainer = Trainer(cfg, policy, sampler)
         if start is not None:
