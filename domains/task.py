@@ -78,7 +78,8 @@ class ObjectNavEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 8}
 
     def __init__(self, domain: DomainSpec, split: str = "train", house: int | None = None, render_mode: str | None = None,
-                 house_spec: House | None = None, episodes_per_house: int = 1, max_start_distance: float | None = None) -> None:
+                 house_spec: House | None = None, episodes_per_house: int = 1, max_start_distance: float | None = None,
+                 min_start_distance: float = 0.5) -> None:
         self.domain = domain
         self.split = split
         # A given spec (e.g. a user's house JSON) replaces the generator: it is house 0.
@@ -87,6 +88,7 @@ class ObjectNavEnv(gym.Env):
         self.episodes_per_house = episodes_per_house
         # A training curriculum's cap on the start's geodesic distance to the goal (None: any).
         self.max_start_distance = max_start_distance
+        self.min_start_distance = min_start_distance  # a start closer than this would be no task
         self._house_episodes = 0
         self.render_mode = render_mode
         self.actions = ACTIONS
@@ -139,7 +141,7 @@ class ObjectNavEnv(gym.Env):
             goal = goals[int(rng.integers(len(goals)))]
             field = scene.goal_field(goal)
             near = field <= self.max_start_distance if self.max_start_distance is not None else True
-            starts = np.flatnonzero(scene.grid.free & np.isfinite(field) & (field > 0.5) & near)
+            starts = np.flatnonzero(scene.grid.free & np.isfinite(field) & (field > self.min_start_distance) & near)
             if len(starts) == 0:
                 continue
             r, c = np.unravel_index(int(starts[int(rng.integers(len(starts)))]), scene.grid.shape)

@@ -99,3 +99,12 @@ def test_max_start_distance_caps_the_starts() -> None:
     for seed in range(30):
         env.reset(seed=seed)
         assert 0.5 < env.episode.distance <= 1.5 + 1e-9
+
+
+def test_min_start_distance_can_admit_starts_inside_the_reach_region() -> None:
+    env = make_env("pybullet-houses", "train", resolution=16, max_start_distance=0.3, min_start_distance=-1.0)
+    distances = []
+    for seed in range(30):
+        env.reset(seed=seed)
+        distances.append(env.episode.distance)
+    assert max(distances) <= 0.3 + 1e-9 and min(distances) == 0.0
