@@ -22,6 +22,7 @@ out = Console()
 Domain = Annotated[str, typer.Option(help="Domain name: pybullet-houses or sapien-scenes.")]
 Goals = Annotated[str | None, typer.Option(help="Comma-separated goal set, a subset of the 16 categories; default the domain's.")]
 Split = Annotated[str, typer.Option(help="Split: train, val or test.")]
+HouseIndex = Annotated[int, typer.Option(help="House index within the split.")]
 Db = Annotated[Path, typer.Option("--db", help="The run registry (SQLite file).")]
 DEFAULT_DB = Path("runs.db")
 Resolution = Annotated[int | None, typer.Option(help="Square frame size in pixels (16 to 1024); default the domain's 64.")]
@@ -90,7 +91,7 @@ def _metrics_table(m: dict, title: str) -> None:
 def render_cmd(
     out_dir: Annotated[Path, typer.Option("--out", help="Folder for frames/, frames.png, topdown.png, house.json.")],
     domain: Domain = "pybullet-houses",
-    house: Annotated[int, typer.Option(help="House index within the split.")] = 0,
+    house: HouseIndex = 0,
     split: Split = "val",
     agent: Annotated[str, typer.Option(help="Agent: expert or random.")] = "expert",
     seed: Annotated[int, typer.Option(help="Episode seed (goal and start).")] = 0,
@@ -112,7 +113,7 @@ def render_cmd(
 def house_cmd(
     out_file: Annotated[Path, typer.Option("--out", help="Where to write the house spec JSON.")],
     domain: Domain = "pybullet-houses",
-    house: Annotated[int, typer.Option(help="House index within the split.")] = 0,
+    house: HouseIndex = 0,
     split: Split = "val",
 ) -> None:
     """Write a generated house's spec as JSON (the input `render --house-json` takes)."""

@@ -196,12 +196,6 @@ def field_at(grid: OccupancyGrid, field: np.ndarray, x: float, y: float) -> floa
     return float(win.min())
 
 
-def near_mask(grid: OccupancyGrid, rect: np.ndarray, distance: float) -> np.ndarray:
-    """Cells whose centre lies within `distance` of a rectangle (horizontally)."""
-    cx, cy = grid.centers()
-    return point_rect_distance(cx, cy, rect) <= distance
-
-
 def line_of_sight(
     eye: tuple[float, float, float],
     target: tuple[float, float, float],

@@ -85,10 +85,6 @@ class ObjectSpec(_Frozen):
             raise ValueError(f"unknown goal category {self.category!r}; allowed: {', '.join(GOAL_CATEGORIES)}")
         return self
 
-    @property
-    def is_goal(self) -> bool:
-        return self.category in GOAL_CATEGORIES
-
 
 class _Rect(_Frozen):
     x0: float

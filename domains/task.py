@@ -11,6 +11,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import gymnasium as gym
+from gymnasium.utils import seeding
 import numpy as np
 
 from domains.expert import Plan, plan
@@ -54,6 +55,10 @@ class DomainSpec:
     reward: Reward = Reward()
     min_visible_pixels: int = 1
     houses_cached: int = 8
+
+    def house_seed(self, split: str, index: int) -> int:
+        """The generator seed of the `index`-th house of a split (splits are disjoint seed ranges)."""
+        return self.splits[split][0] + index
 
 
 @dataclass
@@ -111,7 +116,7 @@ class ObjectNavEnv(gym.Env):
     def house_seed(self, index: int) -> int:
         if self.house_spec is not None:
             return self.house_spec.seed
-        return self.domain.splits[self.split][0] + index
+        return self.domain.house_seed(self.split, index)
 
     def _navscene(self, index: int) -> NavScene:
         """The house's derived geometry, cached; the simulator is not touched (sampling stays cheap)."""
@@ -129,6 +134,10 @@ class ObjectNavEnv(gym.Env):
             self._loaded = index
 
     # -- episodes ---------------------------------------------------------------------------
+
+    def preview(self, seed: int) -> EpisodeState:
+        """The episode `reset(seed=seed)` would draw, without loading or rendering anything."""
+        return self.sample_episode(seeding.np_random(seed)[0])
 
     def sample_episode(self, rng: np.random.Generator, house: int | None = None) -> EpisodeState:
         """House, goal and start pose: the goal is present, its view reachable, not yet in reach."""

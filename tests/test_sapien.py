@@ -32,7 +32,7 @@ def test_goal_set_is_the_six_and_maps_by_name(sapien_env: ObjectNavEnv) -> None:
 
 
 def test_only_the_six_are_ever_targets_over_500_episodes(sapien_env: ObjectNavEnv) -> None:
-    goals = [sapien_env.sample_episode(np.random.default_rng(s)).goal for s in range(500)]
+    goals = [sapien_env.preview(s).goal for s in range(500)]
     assert set(goals) == set(TARGET)  # all six occur, nothing else
     houses = [sapien_env.domain.generate(s, "val") for s in range(1_050_000, 1_050_040)]
     others = {o.category for h in houses for o in h.objects if o.role == "goal"} - set(TARGET)
@@ -55,7 +55,7 @@ def _goal_frames(domain: str, category: str, n: int) -> list[np.ndarray]:
     env = make_env(domain, "val", resolution=64)
     frames = []
     for seed in range(400):
-        if env.sample_episode(np.random.default_rng(seed)).goal != category:
+        if env.preview(seed).goal != category:
             continue
         shots: list[np.ndarray] = []
         api.run_episode(env, api.make_agent("expert"), seed, on_step=lambda obs, a: shots.append(obs["rgb"]))
@@ -88,7 +88,7 @@ def test_bad_goal_sets_fail_at_construction(goals: tuple[str, ...], fragment: st
 
 def test_custom_goal_subset_narrows_targets() -> None:
     env = make_env("sapien-scenes", "val", resolution=16, goals=("Bed", "Toilet"))
-    assert {env.sample_episode(np.random.default_rng(s)).goal for s in range(60)} <= {"Bed", "Toilet"}
+    assert {env.preview(s).goal for s in range(60)} <= {"Bed", "Toilet"}
     assert env.goal_mapping() == {"Bed": 4, "Toilet": 14}
 
 

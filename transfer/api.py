@@ -143,17 +143,11 @@ class RenderResult:
     record: EpisodeRecord
 
 
-def _check_out_dir(out: Path) -> None:
-    """Fail before any work if `out` cannot be the output folder."""
-    if out.exists() and not out.is_dir():
+def _check_out(out: Path, folder: bool) -> None:
+    """Fail before any work if `out` cannot be the output folder (or file)."""
+    if folder and out.exists() and not out.is_dir():
         raise UserError(f"--out {out} exists and is not a folder; allowed: a folder or a new path")
-    parent = next((p for p in out.parents if p.exists()), Path("."))
-    if not parent.is_dir():
-        raise UserError(f"--out {out}: {parent} is not a folder")
-
-
-def _check_out_file(out: Path) -> None:
-    if out.is_dir():
+    if not folder and out.is_dir():
         raise UserError(f"--out {out} is a folder; allowed: a file path")
     parent = next((p for p in out.parents if p.exists()), Path("."))
     if not parent.is_dir():
@@ -180,7 +174,7 @@ def render(domain: str, out: Path, house: int | None = 0, split: str = "val", ag
     if seed < 0:
         raise UserError(f"seed must be at least 0, got {seed}")
     out = Path(out)
-    _check_out_dir(out)
+    _check_out(out, folder=True)
     env = open_env(domain, split, resolution, house=None if spec else house, house_spec=spec, goals=goals)
     frames, labels, poses = [], [], []
 
@@ -229,27 +223,25 @@ def domain_gap(category: str, out: Path, domains: tuple[str, ...] = ("pybullet-h
         try:
             if category not in env.domain.goal_categories:
                 raise UserError(f"{category} is not a goal of {name}; allowed: {', '.join(env.domain.goal_categories)}")
-            seed = next((s for s in range(500) if env.sample_episode(np.random.default_rng(s)).goal == category), None)
+            seed = next((s for s in range(500) if env.preview(s).goal == category), None)
             if seed is None:
                 raise UserError(f"no {category} episode in the first 500 seeds of {name}/{split}")
-            env.reset(seed=seed)  # gymnasium seeds np_random the same way: same episode
             shots: list[np.ndarray] = []
             run_episode(env, make_agent("expert"), seed, on_step=lambda obs, a: shots.append(obs["rgb"]))
             frames += [shots[len(shots) // 2], shots[-1]]
             labels += [f"{name}: on the way", f"{name}: {category}"]
         finally:
             env.close()
-    _check_out_file(Path(out))
+    _check_out(Path(out), folder=False)
     return frame_strip(frames, Path(out), columns=2, scale=max(1, 256 // resolution), labels=labels)
 
 
 def export_house(domain: str, split: str, house: int, out: Path) -> Path:
     """Write the spec of a generated house as JSON, atomically."""
-    _check_out_file(Path(out))
+    _check_out(Path(out), folder=False)
     try:
         spec = domain_spec(domain)
         check_split(spec, split, house)
     except DomainError as e:
         raise UserError(str(e)) from None
-    lo, _ = spec.splits[split]
-    return atomic_write_bytes(Path(out), spec.generate(lo + house, split).to_json().encode())
+    return atomic_write_bytes(Path(out), spec.generate(spec.house_seed(split, house), split).to_json().encode())

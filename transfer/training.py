@@ -118,7 +118,8 @@ def _train(store: RunStore, run: str, cfg: Config, policy: EmbCLIPPolicy, db: Pa
                 on_update(stats)
 
         trainer.run(cfg.ppo.total_steps, step)
-        if not store.checkpoints(run) or store.checkpoints(run)[-1]["step"] != trainer.step:
+        saved = store.checkpoints(run)
+        if not saved or saved[-1]["step"] != trainer.step:
             save(trainer.episode_metrics())
         sampler.close()
         sampler = None

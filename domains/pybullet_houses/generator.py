@@ -57,10 +57,3 @@ def generate_house(seed: int, split: str) -> House:
     rects = split_rooms(rng, n)
     kinds = room_kinds(rng, rects)
     return assemble_house(rng, seed, split, rects, kinds, STYLE)
-
-
-def house_seed(split: str, index: int) -> int:
-    lo, hi = SPLITS[split]
-    if not 0 <= index < hi - lo:
-        raise IndexError(index)
-    return lo + index

@@ -33,10 +33,6 @@ class Rollout:
             rewards=z(steps, envs), dones=z(steps, envs), hidden0=z(envs, hidden),
         )
 
-    @property
-    def steps(self) -> int:
-        return self.goal.shape[0]
-
     def envs_slice(self, idx: torch.Tensor) -> dict[str, torch.Tensor]:
         """Whole sequences of a subset of envs: recurrent minibatches keep time order."""
         return {

@@ -91,7 +91,9 @@ class Sampler:
             self._seeds = seeds
             return
         ctx = mp.get_context("spawn")  # torch in the parent: never fork it
-        for chunk in np.array_split(np.arange(num_envs), workers):
+        chunks = np.array_split(np.arange(num_envs), workers)
+        self._bounds = [(int(c[0]), int(c[-1]) + 1) for c in chunks]  # each worker's slice of the actions
+        for chunk in chunks:
             parent, child = ctx.Pipe()
             proc = ctx.Process(target=_worker, args=(child, factory, [seeds[i] for i in chunk]), daemon=True)
             proc.start()
@@ -122,8 +124,7 @@ class Sampler:
     def step(self, actions: np.ndarray) -> StepBatch:
         if self._local is not None:
             return StepBatch(*_step_all(self._local, actions))
-        splits = np.cumsum([0] + [len(a) for a in np.array_split(np.arange(self.num_envs), len(self._conns))])
-        parts = self._ask("step", [actions[splits[i] : splits[i + 1]] for i in range(len(self._conns))])
+        parts = self._ask("step", [actions[lo:hi] for lo, hi in self._bounds])
         return StepBatch(*(np.concatenate([p[k] for p in parts]) for k in range(6)))
 
     def close(self) -> None:
