@@ -215,6 +215,112 @@ def runs_cmd(
     out.print(table)
 
 
+Sets = Annotated[list[str] | None, typer.Option("--set", help="Override a config key, e.g. --set ppo.total_steps=20000 (repeatable).")]
+Preset = Annotated[str | None, typer.Option(help="PPO and run settings of a preset: smoke, demo, bench, paper.")]
+Freeze = Annotated[str, typer.Option(help="Groups kept frozen: comma list of backbone, adaptation, codebook, policy, or none (the paper's Entire Model).")]
+Unfreeze = Annotated[list[str] | None, typer.Option("--unfreeze", help="Finetune a group that is frozen by default (backbone).")]
+
+
+@app.command("adapt")
+def adapt_cmd(
+    source: Annotated[str, typer.Option("--from", help="A finished pretrain run, RUN or RUN:STEP.")],
+    domain: Domain = "sapien-scenes",
+    freeze: Freeze = "policy,codebook",
+    unfreeze: Unfreeze = None,
+    lr: Annotated[float | None, typer.Option(help="Adam learning rate (default: the preset's).")] = None,
+    preset: Preset = None,
+    sets: Sets = None,
+    seed: Annotated[int | None, typer.Option(help="Seed of the adaptation (default: the source run's).")] = None,
+    db: Db = DEFAULT_DB,
+) -> None:
+    """Adapt a pretrained agent to another domain, finetuning only the unfrozen groups."""
+    from transfer import experiments as ex
+
+    try:
+        plan = ex.plan_adaptation(db, source, domain, freeze, list(unfreeze or []), lr, preset, list(sets or []), seed)
+        out.print(ex.format_diff(plan.diff), markup=False, highlight=False, soft_wrap=True)
+        out.print(f"frozen: {', '.join(plan.freeze.frozen) or 'none'}; trainable: {', '.join(plan.freeze.trainable)}")
+        bar, task = _progress(plan.cfg.ppo.total_steps)
+        with bar:
+            run = ex.adapt(plan, db, on_update=_on_update(bar, task), on_start=lambda r: out.print(f"run {r}"))
+    except UserError as e:
+        _fail(str(e))
+    s = {r["id"]: r for r in api.list_runs(db)}[run]["summary"]
+    out.print(f"run {run} finished: frozen tensors bit-identical: {s['adapt/frozen_identical']}; val SR {s.get('val/success_rate', float('nan')):.3f}", soft_wrap=True)
+
+
+@app.command("sweep")
+def sweep_cmd(
+    source: Annotated[str, typer.Option("--from", help="A finished pretrain run, RUN or RUN:STEP.")],
+    domain: Domain = "sapien-scenes",
+    freeze: Freeze = "policy,codebook",
+    unfreeze: Unfreeze = None,
+    lrs: Annotated[str, typer.Option(help="Comma list of learning rates.")] = "1e-4,2e-4,3e-4,4e-4",
+    seeds: Annotated[str, typer.Option(help="Comma list of seeds.")] = "0,1,2",
+    jobs: Annotated[int, typer.Option(help="Trials run at once, each in its own process.")] = 1,
+    preset: Preset = None,
+    sets: Sets = None,
+    val_episodes: Annotated[int, typer.Option(help="Val manifest episodes per trial (chooses the lr).")] = 20,
+    test_episodes: Annotated[int, typer.Option(help="Test manifest episodes for the best lr and zero-shot.")] = 50,
+    db: Db = DEFAULT_DB,
+) -> None:
+    """Sweep adaptation learning rates over seeds; re-running the same command resumes it."""
+    from transfer import experiments as ex
+    from transfer.sweep import parse_floats, parse_ints
+
+    try:
+        if val_episodes < 1 or test_episodes < 1:
+            raise UserError(f"--val-episodes and --test-episodes must be at least 1, got {val_episodes} and {test_episodes}")
+        spec = ex.SweepSpec(source, domain, freeze, parse_floats(lrs, "--lrs"), parse_ints(seeds, "--seeds"), tuple(unfreeze or ()), preset,
+                            tuple(sets or ()), val_episodes, test_episodes)
+        result = ex.run_sweep(db, spec, jobs, on_sweep=lambda s: out.print(f"sweep {s}: {len(spec.lrs) * len(spec.seeds)} trials"))
+    except UserError as e:
+        _fail(str(e))
+    for t in result.trials:
+        out.print(f"  lr {t['lr']:g} seed {t['seed']}: {t['status']}, val SR {t['val_sr']:.3f} SPL {t['val_spl']:.3f} (run {t['run']})")
+    out.print(f"sweep {result.sweep} {result.status}: best lr {result.best_lr:g} (on val SR); `transfer export --sweep {result.sweep}` prints the table")
+
+
+@app.command("export")
+def export_cmd(
+    sweep: Annotated[list[str] | None, typer.Option("--sweep", help="A finished sweep (repeatable).")] = None,
+    runs: Annotated[list[str] | None, typer.Option("--runs", help="A finished eval run (repeatable).")] = None,
+    fmt: Annotated[str, typer.Option("--format", help="md, csv, latex or json.")] = "md",
+    out_file: Annotated[Path | None, typer.Option("--out", help="Write to this file (atomically) instead of printing.")] = None,
+    db: Db = DEFAULT_DB,
+) -> None:
+    """The comparison table: SR, EL, SPL, SEL, invalid %, curvature, 95% bootstrap intervals, n."""
+    from transfer import experiments as ex
+
+    try:
+        text = ex.export(db, list(sweep or []), list(runs or []), fmt, out_file)
+    except UserError as e:
+        _fail(str(e))
+    if out_file is None:
+        sys.stdout.write(text if text.endswith("\n") else text + "\n")
+    else:
+        out.print(f"wrote {out_file}")
+
+
+@app.command("plot")
+def plot_cmd(
+    sweep: Annotated[list[str], typer.Option("--sweep", help="A finished sweep (repeatable).")],
+    out_dir: Annotated[Path, typer.Option("--out", help="Folder for the PNGs.")] = Path("outputs/plots"),
+    db: Db = DEFAULT_DB,
+) -> None:
+    """PNGs: SR curves (pretraining, adaptation), code-usage heatmaps, top-down maps of each model."""
+    from transfer import experiments as ex
+
+    if out_dir.exists() and not out_dir.is_dir():
+        _fail(f"--out {out_dir} is a file; give a folder")
+    try:
+        paths = ex.plot(db, list(sweep), out_dir)
+    except UserError as e:
+        _fail(str(e))
+    for name, path in paths.items():
+        out.print(f"{name}: {path}")
+
+
 def main() -> None:
     """Console entry: usage errors (a bad option value, an unknown option) become one line, exit 2."""
     # typer vendors click; its public names are Exit, Abort and BadParameter, whose base

@@ -70,6 +70,8 @@ class PolicyAgent:
         self.policy = policy.eval()
         self._gen = torch.Generator().manual_seed(seed)
         self._rows: list[int] = []
+        self._usage_sum: torch.Tensor | None = None  # summed code probabilities over every step
+        self._usage_steps = 0
 
     def reset(self, env: ObjectNavEnv) -> None:
         names = self.policy.goal_names
@@ -85,7 +87,15 @@ class PolicyAgent:
         out = self.policy.act(feats, goal, self._prev, self._hidden, self._mask)
         action = torch.multinomial(torch.softmax(out.logits.reshape(1, -1), -1), 1, generator=self._gen).reshape(1)
         self._hidden, self._prev, self._mask = out.hidden, action, torch.ones(1)
+        if out.probs is not None:
+            p = out.probs.reshape(-1).double()
+            self._usage_sum = p if self._usage_sum is None else self._usage_sum + p
+            self._usage_steps += 1
         return int(action)
+
+    def usage(self):  # noqa: ANN201 - numpy (K,) or None
+        """Mean code probabilities over every step acted so far (None without a codebook)."""
+        return None if self._usage_sum is None else (self._usage_sum / self._usage_steps).numpy()
 
 
 AGENTS = {"expert": ExpertAgent, "random": RandomAgent}

@@ -30,6 +30,18 @@ class DomainConfig(_Config):
     resolution: int = Field(64, ge=16, le=1024, description="Square frame size in pixels.")
     split: Literal["train", "val", "test"] = Field("train", description="Split episodes are drawn from.")
     episodes_per_house: int = Field(8, ge=1, le=10_000, description="Training episodes in a house before a sampler moves on (building one costs ~25 steps).")
+    curriculum: tuple[tuple[float, float, int], ...] = Field(
+        (),
+        description="(min, max start distance to the goal's reach region in m, env steps) stages for training resets; the last stage "
+        "(0 steps) runs to the end; empty: the task's own starts (at least 0.5 m, no cap). A min below 0 allows starts already in reach.",
+    )
+
+    @model_validator(mode="after")
+    def _curriculum_is_ordered(self) -> "DomainConfig":
+        for lo, hi, steps in self.curriculum:
+            if not lo < hi or steps < 0:
+                raise ValueError(f"curriculum stage ({lo}, {hi}, {steps}) needs min < max and steps >= 0")
+        return self
 
 
 class ModelConfig(_Config):
@@ -78,11 +90,22 @@ class RunConfig(_Config):
     log_every: int = Field(1, ge=1, description="Updates between metric rows.")
 
 
+class AdaptConfig(_Config):
+    """Where an adapted run comes from and what it keeps fixed (set by `transfer adapt`, not by hand)."""
+
+    source: str = Field(description="The pretrain run adapted from.")
+    checkpoint: int = Field(ge=0, description="Its checkpoint's step.")
+    frozen: tuple[str, ...] = Field(description="Parameter groups kept bit-identical.")
+    trainable: tuple[str, ...] = Field(description="Parameter groups finetuned.")
+    goals_dropped: tuple[str, ...] = Field((), description="Pretraining goal categories whose embedding rows were pruned.")
+
+
 class Config(_Config):
     domain: DomainConfig = DomainConfig()
     model: ModelConfig = ModelConfig()
     ppo: PPOConfig = PPOConfig()
     run: RunConfig = RunConfig()
+    adapt: AdaptConfig | None = None
 
 
 PRESETS: dict[str, dict[str, Any]] = {

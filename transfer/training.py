@@ -16,7 +16,7 @@ import torch
 
 from domains.registry import DomainError, check_split, domain_spec, make_env
 from domains.sim import SimUnavailable
-from transfer.agents import PolicyAgent
+from transfer.evaluation import eval_run, record_eval  # noqa: F401 - eval_run re-exported for transfer.api
 from transfer.config import Config, load_config
 from transfer.errors import UserError
 from transfer.policy import EmbCLIPPolicy
@@ -88,7 +88,9 @@ def resume(run: str, db: Path, on_update: OnUpdate | None = None) -> str:
     return run
 
 
-def _train(store: RunStore, run: str, cfg: Config, policy: EmbCLIPPolicy, db: Path, start: Path | None, on_update: OnUpdate | None) -> None:
+def _train(store: RunStore, run: str, cfg: Config, policy: EmbCLIPPolicy, db: Path, start: Path | None, on_update: OnUpdate | None,
+           after: Callable[[], dict] | None = None) -> None:
+    """Train `run` to cfg.ppo.total_steps; `after` checks the trained policy (and adds to the summary)."""
     sampler = None
     try:
         factory = functools.partial(make_env, cfg.domain.name, cfg.domain.split, resolution=cfg.domain.resolution, episodes_per_house=cfg.domain.episodes_per_house)
@@ -123,9 +125,10 @@ def _train(store: RunStore, run: str, cfg: Config, policy: EmbCLIPPolicy, db: Pa
             save(trainer.episode_metrics())
         sampler.close()
         sampler = None
-        summary = {"steps": trainer.step, **trainer.episode_metrics()}
+        summary = {"steps": trainer.step, **trainer.episode_metrics(), **(after() if after else {})}
         if cfg.run.eval_episodes:
-            summary.update({f"val/{k}": v for k, v in evaluate_policy(policy, cfg, "val", cfg.run.eval_episodes).items() if k != "action_histogram"})
+            eval_id, scores = record_eval(store, run, trainer.step, policy, cfg.domain.name, "val", cfg.run.eval_episodes, cfg.domain.resolution)
+            summary.update({f"val/{k}": v for k, v in scores.items() if isinstance(v, float | int) and k != "episodes"}, val_eval=eval_id)
         store.finish(run, summary)
     except BaseException as e:
         store.fail(run, f"{type(e).__name__}: {e}".splitlines()[0])
@@ -133,13 +136,6 @@ def _train(store: RunStore, run: str, cfg: Config, policy: EmbCLIPPolicy, db: Pa
     finally:
         if sampler is not None:
             sampler.close()
-
-
-def evaluate_policy(policy: EmbCLIPPolicy, cfg: Config, split: str, episodes: int, domain: str | None = None, seed: int = 0) -> dict:
-    """The foundation's metrics for a trained policy on seeded episodes (agent samples its actions)."""
-    from transfer.api import evaluate_agent
-
-    return evaluate_agent(domain or cfg.domain.name, PolicyAgent(policy, seed=seed), split, episodes, cfg.domain.resolution, seed).summary
 
 
 def load_run_policy(store: RunStore, run: str, checkpoint: str = "latest") -> tuple[EmbCLIPPolicy, Config, int]:
@@ -163,25 +159,3 @@ def load_run_policy(store: RunStore, run: str, checkpoint: str = "latest") -> tu
     policy = build_policy(cfg)
     policy.load_state_dict(ck.model_state)
     return policy, cfg, ck.step
-
-
-def eval_run(run: str, db: Path, domain: str | None, split: str, episodes: int, checkpoint: str = "latest", seed: int = 0) -> tuple[str, dict]:
-    """Evaluate a run's checkpoint and record the result as an eval run (its parent: `run`)."""
-    store = RunStore.open(db)
-    policy, cfg, step = load_run_policy(store, run, checkpoint)
-    target = domain or cfg.domain.name
-    try:
-        missing = [g for g in domain_spec(target).goal_categories if g not in policy.goal_names]
-    except (DomainError, SimUnavailable) as e:
-        raise UserError(str(e)) from None
-    if missing:
-        raise UserError(f"run {run} knows no goal {', '.join(missing)} of {target}; adapt it first (its goals: {', '.join(policy.goal_names)})")
-    config = {"run": run, "checkpoint": step, "domain": target, "split": split, "episodes": episodes, "seed": seed}
-    eval_id = store.create_run("eval", config, seed, parent=run)
-    try:
-        summary = evaluate_policy(policy, cfg, split, episodes, target, seed)
-    except BaseException as e:
-        store.fail(eval_id, f"{type(e).__name__}: {e}".splitlines()[0])
-        raise
-    store.finish(eval_id, summary)
-    return eval_id, summary

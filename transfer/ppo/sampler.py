@@ -56,6 +56,14 @@ def _step_all(envs: list, actions: np.ndarray) -> tuple:  # noqa: ANN001
     return np.stack(rgb), np.array(goal, np.int64), np.array(rew, np.float32), np.array(done), np.array(succ), np.array(length, np.int64)
 
 
+def _configure(envs: list, attrs: dict) -> None:  # noqa: ANN001
+    for env in envs:
+        for name, value in attrs.items():
+            if not hasattr(env, name):
+                raise AttributeError(f"env has no option {name!r}")
+            setattr(env, name, value)
+
+
 def _worker(conn, factory: EnvFactory, seeds: list[int]) -> None:  # noqa: ANN001
     try:
         envs = [factory() for _ in seeds]
@@ -66,6 +74,9 @@ def _worker(conn, factory: EnvFactory, seeds: list[int]) -> None:  # noqa: ANN00
                 conn.send(("ok", (np.stack([p[0] for p in pairs]), np.array([p[1] for p in pairs], np.int64))))
             elif cmd == "step":
                 conn.send(("ok", _step_all(envs, arg)))
+            elif cmd == "configure":
+                _configure(envs, arg)
+                conn.send(("ok", None))
             elif cmd == "close":
                 for env in envs:
                     env.close()
@@ -126,6 +137,13 @@ class Sampler:
             return StepBatch(*_step_all(self._local, actions))
         parts = self._ask("step", [actions[lo:hi] for lo, hi in self._bounds])
         return StepBatch(*(np.concatenate([p[k] for p in parts]) for k in range(6)))
+
+    def configure(self, **attrs: object) -> None:
+        """Set env options (a curriculum's start distances) on every env; they apply from the next reset."""
+        if self._local is not None:
+            _configure(self._local, attrs)
+            return
+        self._ask("configure", [attrs] * len(self._conns))
 
     def close(self) -> None:
         if self._local is not None:

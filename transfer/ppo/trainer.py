@@ -42,6 +42,16 @@ def rollout_length(stages: tuple[tuple[int, int], ...], step: int) -> int:
     return stages[-1][0]
 
 
+def curriculum_stage(stages: tuple[tuple[float, float, int], ...], step: int) -> tuple[float, float] | None:
+    """The (min, max) start distance of a curriculum at env step `step`; None without one."""
+    done = 0
+    for lo, hi, steps in stages:
+        if steps == 0 or step < done + steps:
+            return lo, hi
+        done += steps
+    return (stages[-1][0], stages[-1][1]) if stages else None
+
+
 class Trainer:
     def __init__(self, cfg: Config, policy: nn.Module, sampler: Sampler, n_actions: int = 6) -> None:
         self.cfg, self.policy, self.sampler, self.n_actions = cfg, policy, sampler, n_actions
@@ -52,6 +62,8 @@ class Trainer:
         self.step = 0
         self.updates = 0
         n = sampler.num_envs
+        self._stage: tuple[float, float] | None = None
+        self._apply_curriculum()  # before the first reset, so the first episodes follow it too
         rgb, goal = sampler.reset()
         self._rgb, self._goal = torch.from_numpy(rgb), torch.from_numpy(goal)
         self._hidden = torch.zeros(n, cfg.model.hidden)
@@ -61,6 +73,13 @@ class Trainer:
         self.recent: deque[tuple[float, float, float]] = deque(maxlen=100)  # success, return, length
 
     # -- acting -------------------------------------------------------------------------
+
+    def _apply_curriculum(self) -> None:
+        """Move the samplers to the curriculum's stage for the current step (from their next resets)."""
+        stage = curriculum_stage(self.cfg.domain.curriculum, self.step)
+        if stage is not None and stage != self._stage:
+            self.sampler.configure(min_start_distance=stage[0], max_start_distance=stage[1])
+            self._stage = stage
 
     @torch.no_grad()
     def collect(self, steps: int) -> Rollout:
@@ -148,11 +167,14 @@ class Trainer:
         while self.step < total_steps:
             t0 = time.perf_counter()
             steps = rollout_length(self.cfg.ppo.rollout_stages, self.step)
+            self._apply_curriculum()
             ro = self.collect(steps)
             metrics = self.update(ro)
             fps = steps * self.sampler.num_envs / (time.perf_counter() - t0)
             metrics.update(self.episode_metrics())
             metrics["train/fps"] = fps
+            if self._stage is not None:
+                metrics["train/max_start_distance"] = self._stage[1]
             if on_update:
                 on_update(UpdateStats(self.step, self.updates, steps, fps, metrics))
 

@@ -51,6 +51,24 @@ def create_tables(db: Database) -> None:
         path TEXT NOT NULL, metrics TEXT NOT NULL, created REAL NOT NULL, UNIQUE (run, step))""")
 
 
+@migrations()
+def add_episodes_and_sweeps(db: Database) -> None:
+    # One row per evaluated episode, keyed by its index in the split's fixed manifest, so tables
+    # pair agents episode by episode and bootstrap over episodes.
+    db.execute("""CREATE TABLE episodes (run TEXT NOT NULL REFERENCES runs(id), episode INTEGER NOT NULL,
+        seed INTEGER NOT NULL, house INTEGER, goal TEXT NOT NULL, success INTEGER NOT NULL, length INTEGER NOT NULL,
+        path_length REAL NOT NULL, shortest_path REAL NOT NULL, shortest_length INTEGER NOT NULL, invalid INTEGER NOT NULL,
+        curvature REAL NOT NULL, spl REAL NOT NULL, sel REAL NOT NULL, positions TEXT NOT NULL, actions TEXT NOT NULL,
+        UNIQUE (run, episode))""")
+    db.execute("""CREATE TABLE sweeps (id TEXT PRIMARY KEY, key TEXT NOT NULL UNIQUE, config TEXT NOT NULL,
+        status TEXT NOT NULL CHECK (status IN ('running', 'finished', 'failed')), created REAL NOT NULL, ended REAL,
+        best_lr REAL, summary TEXT, finalizer INTEGER, finalizer_host TEXT)""")
+    db.execute("""CREATE TABLE trials (sweep TEXT NOT NULL REFERENCES sweeps(id), lr REAL NOT NULL, seed INTEGER NOT NULL,
+        status TEXT NOT NULL CHECK (status IN ('pending', 'running', 'finished', 'crashed')), run TEXT REFERENCES runs(id),
+        val_eval TEXT REFERENCES runs(id), test_eval TEXT REFERENCES runs(id), pid INTEGER, host TEXT, attempts INTEGER NOT NULL DEFAULT 0,
+        started REAL, ended REAL, val_sr REAL, val_spl REAL, error TEXT, UNIQUE (sweep, lr, seed))""")
+
+
 class RunNotFound(UserError):
     """A run id that is not in the registry."""
 
@@ -240,6 +258,18 @@ class RunStore:
         self._require(run)
         rows = self.db["checkpoints"].rows_where("run = ?", [run], order_by="step")
         return [{**r, "metrics": json.loads(r["metrics"])} for r in rows]
+
+    def add_episodes(self, run: str, rows: list[dict[str, Any]]) -> None:
+        """Per-episode results of an eval run, in one transaction."""
+        self._require(run)
+        with self._write() as db:
+            db["episodes"].insert_all([{"run": run, **r} for r in rows], replace=True)
+
+    def episodes(self, run: str) -> list[dict[str, Any]]:
+        """An eval run's episodes, by manifest index, positions and actions parsed."""
+        self._require(run)
+        rows = self.db["episodes"].rows_where("run = ?", [run], order_by="episode")
+        return [{**r, "success": bool(r["success"]), "positions": json.loads(r["positions"]), "actions": json.loads(r["actions"])} for r in rows]
 
     def latest_checkpoint(self, run: str) -> dict[str, Any] | None:
         """The newest checkpoint whose folder exists and whose hashes verify, else None."""

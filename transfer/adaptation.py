@@ -1,0 +1,148 @@
+"""`transfer adapt`: carry a pretrained agent into a new domain and finetune only some of it.
+
+    source run's checkpoint -> goal rows pruned by name -> freeze plan by group -> PPO in the
+    target domain -> check every frozen tensor is bit-identical -> an `adapt` run (parent: source)
+
+Everything that can be wrong (run, checkpoint, groups, goals, actions, camera) fails before the
+run row exists. Frozen groups are excluded from the optimiser; the frozen backbone also stays in
+eval mode. Dropout on the code probabilities stays active while training, because it acts on
+the (trainable) scorer's output, not on frozen weights.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+
+from adapters.diff import DiffLine, domain_diff, errors
+from adapters.errors import AdaptError
+from adapters.freeze import FreezePlan, apply_freeze, changed, parse_freeze, snapshot
+from adapters.goals import action_map, goal_pruning, prune_rows
+from domains.registry import DomainError, domain_spec
+from domains.task import ACTIONS
+from transfer.config import PRESETS, AdaptConfig, Config, _merge, load_config
+from transfer.errors import UserError
+from transfer.policy import GROUPS, EmbCLIPPolicy
+from transfer.runs.checkpoints import load_checkpoint
+from transfer.runs.store import RunStore
+from transfer.training import OnUpdate, _train
+
+
+@dataclass(frozen=True)
+class AdaptPlan:
+    """What `adapt` will do, decided before any training: shown to the user, stored with the run."""
+
+    source: str
+    checkpoint: int
+    cfg: Config
+    freeze: FreezePlan
+    diff: list[DiffLine]
+    state: dict[str, torch.Tensor]  # the source weights, goal rows already pruned
+
+
+def describe_domain(name: str, resolution: int) -> dict:
+    """A domain as the plain description adapters.diff compares."""
+    spec = domain_spec(name, resolution)
+    return {"goals": list(spec.goal_categories), "actions": list(ACTIONS),
+            "camera": {"resolution": spec.camera.resolution, "vfov_deg": spec.camera.vfov_deg, "height": spec.camera.height},
+            "motion": {"step": spec.motion.step, "turn_deg": spec.motion.turn_deg, "look_deg": spec.motion.look_deg},
+            "reward": asdict(spec.reward), "max_steps": spec.max_steps}
+
+
+def _source_checkpoint(store: RunStore, source: str) -> tuple[dict, dict]:
+    """`RUN` or `RUN:STEP` -> (the run's row, its checkpoint row); a finished pretrain only."""
+    run, _, step = source.partition(":")
+    row = store.get(run)
+    if row["kind"] != "pretrain" or row["status"] != "finished":
+        raise UserError(f"--from {run}: a {row['status']} {row['kind']} run; allowed: a finished pretrain run (see `transfer runs --kind pretrain`)")
+    cks = store.checkpoints(run)
+    if step:
+        chosen = next((c for c in cks if str(c["step"]) == step), None)
+        if chosen is None:
+            raise UserError(f"--from {source}: no checkpoint at step {step}; allowed: {', '.join(str(c['step']) for c in cks)}")
+    else:
+        chosen = store.latest_checkpoint(run)
+        if chosen is None:
+            raise UserError(f"--from {run}: no complete checkpoint")
+    return row, chosen
+
+
+def _target_config(source_cfg: Config, domain: str, lr: float | None, preset: str | None, overrides: list[str]) -> Config:
+    """The source's model and resolution; the preset's PPO and run settings; then overrides."""
+    tree = source_cfg.model_dump(mode="json")
+    tree["domain"] = {**tree["domain"], "name": domain, "split": "train", "curriculum": []}
+    if preset is not None:
+        if preset not in PRESETS:
+            raise UserError(f"unknown preset {preset!r}; allowed: {', '.join(PRESETS)}")
+        tree = _merge(tree, {k: v for k, v in PRESETS[preset].items() if k in ("ppo", "run")})
+    if lr is not None:
+        overrides = [*overrides, f"ppo.lr={lr}"]
+    cfg = load_config(None, None, overrides, base=tree)
+    if cfg.model != source_cfg.model or cfg.domain.resolution != source_cfg.domain.resolution:
+        raise UserError("model.* and domain.resolution come from the pretrained run and cannot be overridden in adapt")
+    return cfg
+
+
+def plan_adaptation(db: Path, source: str, domain: str, freeze: str, unfreeze: list[str], lr: float | None = None,
+                    preset: str | None = None, overrides: list[str] = (), seed: int | None = None) -> AdaptPlan:
+    """Every check of `adapt`, and the pruned weights; raises UserError before anything is written."""
+    store = RunStore.open(db)
+    row, ck_row = _source_checkpoint(store, source)
+    source_cfg = Config.model_validate(row["config"])
+    try:
+        target = domain_spec(domain)
+        fplan = parse_freeze(freeze, GROUPS, unfreeze)
+        diff = domain_diff(describe_domain(source_cfg.domain.name, source_cfg.domain.resolution), describe_domain(domain, source_cfg.domain.resolution))
+        bad = errors(diff)
+        if bad:
+            raise AdaptError(f"cannot adapt across {', '.join(f'{d.aspect} ({d.source} -> {d.target})' for d in bad)}")
+        source_goals = domain_spec(source_cfg.domain.name).goal_categories
+        pruning = goal_pruning(source_goals, target.goal_categories)
+        action_map(ACTIONS, ACTIONS)  # both domains use the task's action names; kept as the check a new domain would hit
+    except (AdaptError, DomainError) as e:
+        raise UserError(str(e)) from None
+    cfg = _target_config(source_cfg, domain, lr, preset, list(overrides))
+    if seed is not None:
+        cfg = cfg.model_copy(update={"run": cfg.run.model_copy(update={"seed": seed})})
+    ck = load_checkpoint(ck_row["path"])
+    state = dict(ck.model_state)
+    if "goal_embed.weight" not in state or state["goal_embed.weight"].shape[0] != len(source_goals):
+        raise UserError(f"--from {source}: checkpoint {ck_row['path']} is not of this run's architecture (goal embedder rows differ)")
+    state["goal_embed.weight"] = prune_rows(state["goal_embed.weight"], pruning)
+    adapt = AdaptConfig(source=row["id"], checkpoint=ck.step, frozen=fplan.frozen, trainable=fplan.trainable, goals_dropped=pruning.dropped)
+    return AdaptPlan(row["id"], ck.step, cfg.model_copy(update={"adapt": adapt}), fplan, diff, state)
+
+
+def build_adapted(plan: AdaptPlan) -> tuple[EmbCLIPPolicy, dict[str, dict[str, int]]]:
+    """The target-domain policy with the source's weights, frozen by plan; parameter counts per group."""
+    torch.manual_seed(plan.cfg.run.seed)
+    policy = EmbCLIPPolicy(plan.cfg.model, domain_spec(plan.cfg.domain.name).goal_categories, image_size=plan.cfg.domain.resolution)
+    try:
+        policy.load_state_dict(plan.state, strict=True)
+    except RuntimeError as e:
+        raise UserError(f"--from {plan.source}: checkpoint is of another architecture ({str(e).splitlines()[1].strip() if len(str(e).splitlines()) > 1 else e})") from None
+    return policy, apply_freeze(policy, policy.parameter_groups(), plan.freeze)
+
+
+def adapt(plan: AdaptPlan, db: Path, on_update: OnUpdate | None = None, on_start=None) -> str:  # noqa: ANN001
+    """Run the plan: PPO in the target domain; fails the run if a frozen tensor moved."""
+    policy, counts = build_adapted(plan)
+    groups = policy.parameter_groups()
+    frozen_names = [n for g in plan.freeze.frozen for n in groups[g]]
+    before = snapshot(policy, frozen_names)
+    store = RunStore.open(db)
+    run = store.create_run("adapt", plan.cfg.model_dump(mode="json"), plan.cfg.run.seed, parent=plan.source)
+    if on_start:
+        on_start(run)
+
+    def check() -> dict:
+        moved = changed(policy, before)
+        if moved:
+            raise RuntimeError(f"frozen parameters changed during adaptation: {', '.join(moved[:5])}")
+        return {"adapt/frozen_identical": True, "adapt/frozen_tensors": len(before),
+                **{f"params/{g}/{k}": v for g, c in counts.items() for k, v in c.items()}}
+
+    _train(store, run, plan.cfg, policy, db, None, on_update, after=check)
+    return run

@@ -1,0 +1,103 @@
+"""Scoring trained agents: every evaluation runs a split's fixed episode manifest and records
+each episode, so later tables pair runs episode by episode.
+
+`eval_run` is `transfer eval --run`: it loads a run's checkpoint, plays manifest episodes
+0..N-1 (the agent's sampling seed is separate from the episodes), and stores an `eval` run with
+the manifest's digest, its summary, per-episode rows and, for codebook agents, code usage.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from domains.manifest import episode_manifest, manifest_digest
+from domains.metrics import EpisodeRecord
+from domains.registry import DomainError, domain_spec
+from domains.sim import SimUnavailable
+from transfer.agents import PolicyAgent
+from transfer.errors import UserError
+from transfer.policy import EmbCLIPPolicy
+from transfer.report.codebook import summarize_usage
+from transfer.report.table import score_from_record
+from transfer.runs.store import RunStore
+
+
+@dataclass(frozen=True)
+class PolicyEval:
+    summary: dict
+    records: list[EpisodeRecord]
+    digest: str  # of the episode manifest played
+    usage: np.ndarray | None  # mean code probabilities (K,), None without a codebook
+
+
+def evaluate_policy(policy: EmbCLIPPolicy, domain: str, split: str, episodes: int, resolution: int, seed: int = 0) -> PolicyEval:
+    """Manifest episodes 0..episodes-1 of a split; `seed` seeds only the agent's action sampling."""
+    from transfer.api import evaluate_agent, open_env
+
+    env = open_env(domain, split, resolution)
+    try:
+        digest = manifest_digest(episode_manifest(env, episodes))
+    finally:
+        env.close()
+    agent = PolicyAgent(policy, seed=seed)
+    result = evaluate_agent(domain, agent, split, episodes, resolution, 0)
+    summary = dict(result.summary)
+    usage = agent.usage()
+    if usage is not None:
+        summary.update(summarize_usage(usage))
+    return PolicyEval(summary, result.records, digest, usage)
+
+
+def episode_rows(records: list[EpisodeRecord]) -> list[dict]:
+    """Registry rows for manifest episodes 0..n-1 (episode i was drawn by seed i)."""
+    rows = []
+    for i, r in enumerate(records):
+        s = score_from_record(i, r)
+        rows.append({"episode": i, "seed": i, "house": r.house, "goal": r.goal, "success": int(r.success), "length": r.length,
+                     "path_length": r.path_length, "shortest_path": r.shortest_path, "shortest_length": r.shortest_length,
+                     "invalid": r.invalid, "curvature": s.curvature, "spl": s.spl, "sel": s.sel,
+                     "positions": [list(p) for p in r.positions], "actions": list(r.actions)})
+    return rows
+
+
+def check_goals_known(policy: EmbCLIPPolicy, run: str, domain: str) -> None:
+    """A policy can be scored in a domain only if it has an embedding row for each of its goals."""
+    try:
+        missing = [g for g in domain_spec(domain).goal_categories if g not in policy.goal_names]
+    except (DomainError, SimUnavailable) as e:
+        raise UserError(str(e)) from None
+    if missing:
+        raise UserError(f"run {run} knows no goal {', '.join(missing)} of {domain}; adapt it first (its goals: {', '.join(policy.goal_names)})")
+
+
+def record_eval(store: RunStore, run: str, step: int, policy: EmbCLIPPolicy, domain: str, split: str, episodes: int, resolution: int,
+                seed: int = 0) -> tuple[str, dict]:
+    """Evaluate `policy` (run `run` at checkpoint `step`) and store it as an eval run; returns (id, summary)."""
+    if episodes < 1:
+        raise UserError(f"episodes must be at least 1, got {episodes}")
+    check_goals_known(policy, run, domain)
+    config = {"run": run, "checkpoint": step, "domain": domain, "split": split, "episodes": episodes, "seed": seed}
+    eval_id = store.create_run("eval", config, seed, parent=run)
+    try:
+        result = evaluate_policy(policy, domain, split, episodes, resolution, seed)
+        store.add_episodes(eval_id, episode_rows(result.records))
+        summary = {**result.summary, "manifest": result.digest}
+        if result.usage is not None:
+            summary["codebook/usage"] = [float(u) for u in result.usage]
+    except BaseException as e:
+        store.fail(eval_id, f"{type(e).__name__}: {e}".splitlines()[0])
+        raise
+    store.finish(eval_id, summary)
+    return eval_id, summary
+
+
+def eval_run(run: str, db: Path, domain: str | None, split: str, episodes: int, checkpoint: str = "latest", seed: int = 0) -> tuple[str, dict]:
+    """`transfer eval --run`: a run's checkpoint on manifest episodes, recorded as an eval run."""
+    from transfer.training import load_run_policy
+
+    store = RunStore.open(db)
+    policy, cfg, step = load_run_policy(store, run, checkpoint)
+    return record_eval(store, run, step, policy, domain or cfg.domain.name, split, episodes, cfg.domain.resolution, seed)

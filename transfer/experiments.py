@@ -1,0 +1,95 @@
+"""The experiment commands' wiring (`adapt`, `sweep`, `export`, `plot`): registry in, files out.
+
+Kept apart from api.py so that commands which never train do not import torch.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from adapters.diff import format_diff
+from transfer.adaptation import AdaptPlan, adapt, plan_adaptation
+from transfer.errors import UserError
+from transfer.io import atomic_write_bytes
+from transfer.report import plots
+from transfer.report.codebook import dead_codes, perplexity, usage_drift
+from transfer.report.collect import MODEL_NAMES, curves, sweep_config, table_rows, usage
+from transfer.report.table import FORMATS, build_table, to_markdown
+from transfer.runs.store import RunStore
+from transfer.sweep import SweepResult, SweepSpec, run_sweep
+
+__all__ = ["AdaptPlan", "adapt", "export", "format_diff", "plan_adaptation", "plot", "run_sweep", "SweepResult", "SweepSpec"]
+
+
+def export(db: Path, sweeps: list[str], runs: list[str], fmt: str, out: Path | None = None) -> str:
+    """The comparison table in one format (md, csv, latex, json); written atomically to `out` if given."""
+    if fmt not in FORMATS:
+        raise UserError(f"unknown format {fmt!r}; allowed: {', '.join(FORMATS)}")
+    if out is not None and Path(out).is_dir():
+        raise UserError(f"--out {out} is a directory; give a file path")
+    if not Path(db).exists():
+        raise UserError(f"no registry at {db}; run `transfer pretrain` first or pass --db")
+    text = FORMATS[fmt](build_table(table_rows(RunStore.open(db), sweeps, runs)))
+    if out is not None:
+        atomic_write_bytes(Path(out), text.encode())
+    return text
+
+
+def export_all(db: Path, sweeps: list[str], out_dir: Path) -> tuple[str, dict[str, Path]]:
+    """Every format of one table into `out_dir`; returns the markdown and the paths."""
+    table = build_table(table_rows(RunStore.open(db), sweeps, []))
+    ext = {"md": "md", "csv": "csv", "latex": "tex", "json": "json"}
+    paths = {f: atomic_write_bytes(Path(out_dir) / f"table.{ext[f]}", FORMATS[f](table).encode()) for f in FORMATS}
+    return to_markdown(table), paths
+
+
+def plot(db: Path, sweeps: list[str], out_dir: Path) -> dict[str, Path]:
+    """Curves (pretraining and adaptation SR), code usage heatmaps, top-down maps, codebook.json."""
+    if not sweeps:
+        raise UserError("give at least one --sweep ID (see `transfer sweep`)")
+    store = RunStore.open(db)
+    out_dir = Path(out_dir)
+    cfgs = {s: sweep_config(store, s) for s in sweeps}
+    pre: dict[str, list[str]] = {}
+    ada: dict[str, list[str]] = {}
+    usages: dict[str, object] = {}
+    diag: dict[str, dict] = {}
+    maps: list[tuple[str, Path]] = []
+    for s, c in cfgs.items():
+        source = c["source"].partition(":")[0]
+        src = store.get(source)
+        name = MODEL_NAMES[src["config"]["model"]["bottleneck"]]
+        pre.setdefault(name, []).append(source)
+        best = [dict(t) for t in store.db["trials"].rows_where("sweep = ? AND lr = ?", [s, c["best_lr"]], order_by="seed")]
+        ada.setdefault(f"{name} (lr {c['best_lr']:g})", []).extend(t["run"] for t in best)
+        u_src = usage(store, src["summary"].get("val_eval"))
+        u_zero = usage(store, next(iter(c["summary"]["zero_shot"].values())))
+        u_ada = usage(store, best[0]["test_eval"])
+        if u_src is not None:
+            usages.update({f"{name}: pretrain ({src['config']['domain']['name']})": u_src, f"{name}: zero-shot ({c['domain']})": u_zero,
+                           f"{name}: adapted ({c['domain']})": u_ada})
+            diag[name] = {"pretrain_perplexity": perplexity(u_src), "pretrain_dead_codes": dead_codes(u_src),
+                          "adapted_perplexity": perplexity(u_ada), "adapted_dead_codes": dead_codes(u_ada),
+                          "drift_zero_shot_bits": usage_drift(u_src, u_zero), "drift_adapted_bits": usage_drift(u_src, u_ada)}
+        maps.append((f"{name}, adapted", _topdown(store, best[0]["test_eval"], out_dir / f"topdown-{source}.png")))
+    paths = {"pretrain_curves": plots.plot_curves(curves(store, pre), out_dir / "pretrain-curves.png", title="pretraining (train SR, last 100 episodes)"),
+             "adapt_curves": plots.plot_curves(curves(store, ada), out_dir / "adapt-curves.png", title="adaptation (train SR, last 100 episodes)"),
+             "topdown": plots.plot_topdown_grid(maps, out_dir / "topdown.png")}
+    if usages:
+        paths["codebook_usage"] = plots.plot_usage_heatmap(usages, out_dir / "codebook-usage.png", title="mean code usage (16 x 16)")
+        paths["codebook"] = atomic_write_bytes(out_dir / "codebook.json", json.dumps(diag, indent=1).encode())
+    return paths
+
+
+def _topdown(store: RunStore, eval_run: str, out: Path) -> Path:
+    """Episode 0 of an eval run, drawn on its house."""
+    from domains.registry import domain_spec
+    from transfer.report.pictures import draw_topdown
+
+    c = store.get(eval_run)["config"]
+    ep = store.episodes(eval_run)[0]
+    spec = domain_spec(c["domain"])
+    house = spec.generate(ep["house"], c["split"])
+    traj = [(x, y, 0.0) for x, y in ep["positions"]]
+    return draw_topdown(house, traj, out, goal_category=ep["goal"], success=ep["success"], title=f"{c['domain']} {c['split']} episode 0, goal {ep['goal']}")

@@ -1,0 +1,116 @@
+"""From registry rows to what tables and plots draw: table rows per sweep or eval run, curves,
+code usage. Reads only; every number comes from the SQLite file.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from transfer.errors import UserError
+from transfer.report.table import EpisodeScore, TableRow
+from transfer.runs.store import RunStore
+
+MODEL_NAMES = {"none": "EmbCLIP", "codebook": "EmbCLIP-Codebook", "codebook_topk": "EmbCLIP-Codebook (top-k)",
+               "codebook_nodropout": "EmbCLIP-Codebook (no dropout)", "codebook_visual": "EmbCLIP-Codebook (visual)", "ae": "EmbCLIP-AE"}
+
+
+def finetuned_label(trainable: list[str] | tuple[str, ...]) -> str:
+    """The paper's row names: only the adaptation module, or everything but the backbone."""
+    t = set(trainable)
+    if t == {"adaptation"}:
+        return "Adaptation Module"
+    if t >= {"adaptation", "codebook", "policy"}:
+        return "Entire Model" + (" + backbone" if "backbone" in t else "")
+    return " + ".join(sorted(t)) or "nothing"
+
+
+def model_name(store: RunStore, run: str) -> str:
+    cfg = store.get(run)["config"]
+    return MODEL_NAMES[cfg["model"]["bottleneck"]]
+
+
+def scores(store: RunStore, eval_run: str) -> list[EpisodeScore]:
+    return [EpisodeScore(e["episode"], e["success"], e["length"], e["spl"], e["sel"], e["invalid"], e["curvature"]) for e in store.episodes(eval_run)]
+
+
+def _row(store: RunStore, benchmark: str, finetuned: str, model: str, lr: float | None, evals: dict[int, str]) -> tuple[TableRow, set[str]]:
+    digests = {store.get(e)["summary"].get("manifest", "?") for e in evals.values()}
+    return TableRow(benchmark, finetuned, model, lr, {seed: scores(store, e) for seed, e in sorted(evals.items())}), digests
+
+
+def sweep_config(store: RunStore, sweep: str) -> dict:
+    row = store.db.execute("SELECT config, status, best_lr, summary FROM sweeps WHERE id = ?", [sweep]).fetchone()
+    if row is None:
+        ids = [r[0] for r in store.db.execute("SELECT id FROM sweeps ORDER BY created")]
+        raise UserError(f"no sweep {sweep!r}; allowed: {', '.join(ids) or 'none yet (run transfer sweep)'}")
+    if row[1] != "finished":
+        raise UserError(f"sweep {sweep} is {row[1]}; run its `transfer sweep` command again to finish it")
+    return {**json.loads(row[0]), "best_lr": row[2], "summary": json.loads(row[3] or "{}")}
+
+
+def sweep_rows(store: RunStore, sweep: str) -> list[tuple[TableRow, set[str]]]:
+    """Zero-shot and adapted (best lr) rows of a finished sweep, test episodes, one entry per seed."""
+    cfg = sweep_config(store, sweep)
+    source = cfg["source"].partition(":")[0]
+    model = model_name(store, source)
+    trials = [dict(t) for t in store.db["trials"].rows_where("sweep = ? AND lr = ?", [sweep, cfg["best_lr"]])]
+    adapted = store.get(trials[0]["run"])["config"]["adapt"]
+    zero = {int(s): e for s, e in cfg["summary"]["zero_shot"].items()}
+    return [_row(store, cfg["domain"], "Zero-shot", model, None, zero),
+            _row(store, cfg["domain"], finetuned_label(adapted["trainable"]), model, cfg["best_lr"], {t["seed"]: t["test_eval"] for t in trials})]
+
+
+def eval_rows(store: RunStore, runs: list[str]) -> list[tuple[TableRow, set[str]]]:
+    """Eval runs grouped into rows by (domain, split, what was trained, model, lr); seeds become the row's seeds."""
+    groups: dict[tuple, dict[int, str]] = {}
+    for run in runs:
+        row = store.get(run)
+        if row["kind"] != "eval" or row["status"] != "finished":
+            raise UserError(f"--runs {run}: a {row['status']} {row['kind']} run; allowed: finished eval runs (see `transfer runs --kind eval`)")
+        c = row["config"]
+        parent = store.get(c["run"])
+        adapt = parent["config"].get("adapt")
+        trained = finetuned_label(adapt["trainable"]) if adapt else ("Pretrained" if c["domain"] == parent["config"]["domain"]["name"] else "Zero-shot")
+        lr = parent["config"]["ppo"]["lr"] if adapt else None
+        bench = c["domain"] if c["split"] == "test" else f"{c['domain']} ({c['split']})"
+        seeds = groups.setdefault((bench, trained, MODEL_NAMES[parent["config"]["model"]["bottleneck"]], lr), {})
+        seeds[row["seed"] if row["seed"] not in seeds else max(seeds) + 1] = run
+    return [_row(store, *key, evals) for key, evals in groups.items()]
+
+
+def table_rows(store: RunStore, sweeps: list[str], runs: list[str]) -> list[TableRow]:
+    """Rows of sweeps then eval runs; rows of one benchmark must be scored on one episode manifest."""
+    pairs = [p for s in sweeps for p in sweep_rows(store, s)] + eval_rows(store, runs)
+    if not pairs:
+        raise UserError("nothing to export; give --sweep ID or --runs ID (see `transfer runs`)")
+    by_bench: dict[str, set[str]] = {}
+    for row, digests in pairs:
+        by_bench.setdefault(row.benchmark, set()).update(digests)
+    mixed = [b for b, d in by_bench.items() if len(d) > 1]
+    if mixed:
+        raise UserError(f"rows of {', '.join(mixed)} were scored on different episode manifests (different episode counts?); export them separately")
+    return [row for row, _ in pairs]
+
+
+def curves(store: RunStore, runs_by_label: dict[str, list[str]], metric: str = "train/success_rate") -> dict[str, dict[int, list[tuple[int, float]]]]:
+    """label -> seed -> [(step, value)] from the runs' metric history."""
+    out: dict[str, dict[int, list[tuple[int, float]]]] = {}
+    for label, runs in runs_by_label.items():
+        for run in runs:
+            pts = [(m["step"], m["value"]) for m in store.metrics(run, metric) if np.isfinite(m["value"])]
+            if pts:
+                seeds = out.setdefault(label, {})
+                key = store.get(run)["seed"]
+                while key in seeds:  # two runs of one seed stay two curves
+                    key += 1
+                seeds[key] = pts
+    return out
+
+
+def usage(store: RunStore, eval_run: str | None) -> np.ndarray | None:
+    if eval_run is None:
+        return None
+    u = store.get(eval_run)["summary"].get("codebook/usage")
+    return None if u is None else np.asarray(u, float)

@@ -1,0 +1,201 @@
+"""Figures for comparing agents: training curves over seeds, codebook usage heatmaps, map grids.
+
+Like pictures.py, everything renders off-screen (matplotlib's Agg canvas, pillow) and every PNG is
+written atomically through transfer.io.atomic_write_bytes; each function returns the path it wrote.
+Inputs are plain numbers the caller read from the registry, so these functions touch no database.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+from matplotlib import colormaps, font_manager
+from matplotlib.colors import PowerNorm
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from matplotlib.ticker import EngFormatter
+from PIL import Image, ImageDraw, ImageFont
+
+from transfer.io import atomic_write_bytes
+from transfer.report.codebook import dead_codes, perplexity, usage_grid
+
+UNIT_INTERVAL_YLABELS = frozenset({"SR"})  # metrics drawn on a fixed 0..1 axis so figures compare
+GRID_PAD = 24  # pixels around and between the tiles of a top-down grid
+CAPTION_BG = (255, 255, 255)
+
+
+def _figure_png(fig: Figure) -> bytes:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    fig.clear()
+    return buf.getvalue()
+
+
+# --- training curves -----------------------------------------------------------------------
+
+def _seed_curve(label: str, seed: int, points: Sequence[tuple[int, float]]) -> tuple[np.ndarray, np.ndarray]:
+    """One seed's points as sorted (steps, values); a step logged twice keeps its last value."""
+    if len(points) == 0:
+        raise ValueError(f"series {label!r} seed {seed} has no points")
+    by_step: dict[float, float] = {}
+    for step, value in points:  # last write wins: a resumed run re-logs the step it resumed from
+        by_step[float(step)] = float(value)
+    steps = np.array(sorted(by_step))
+    values = np.array([by_step[s] for s in steps])
+    if not (np.all(np.isfinite(steps)) and np.all(np.isfinite(values))):
+        raise ValueError(f"series {label!r} seed {seed} has NaN or infinite steps or values")
+    return steps, values
+
+
+def _mean_band(label: str, seeds: Mapping[int, Sequence[tuple[int, float]]]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(grid, mean, low, high) over seeds, on the union of their steps within the range all cover.
+
+    Seeds log at different steps (rollout lengths, resumed runs), so each curve is linearly
+    interpolated onto a shared grid; outside the overlap a mean would silently mix fewer seeds.
+    """
+    if not seeds:
+        raise ValueError(f"series {label!r} has no seeds")
+    curves = [_seed_curve(label, seed, pts) for seed, pts in seeds.items()]
+    lo, hi = max(s[0] for s, _ in curves), min(s[-1] for s, _ in curves)
+    if lo > hi:
+        raise ValueError(f"series {label!r}: the seeds' step ranges do not overlap (latest start {lo:g} > earliest end {hi:g})")
+    union = np.unique(np.concatenate([s for s, _ in curves]))
+    grid = union[(union >= lo) & (union <= hi)]
+    ys = np.stack([np.interp(grid, s, v) for s, v in curves])  # (n_seeds, len(grid))
+    return grid, ys.mean(axis=0), ys.min(axis=0), ys.max(axis=0)
+
+
+def plot_curves(
+    series: Mapping[str, Mapping[int, Sequence[tuple[int, float]]]],
+    out: Path,
+    *,
+    ylabel: str = "SR",
+    title: str | None = None,
+) -> Path:
+    """Training curves: per label, the mean over seeds and (2+ seeds) a min..max band; returns `out`.
+
+    `series` maps label (model) -> seed -> [(step, value), ...]. Seeds may use different steps.
+    """
+    if not series:
+        raise ValueError("plot_curves needs at least one series")
+    curves = {label: (_mean_band(label, seeds), len(seeds)) for label, seeds in series.items()}  # validate before drawing
+    fig = Figure(figsize=(7.0, 4.2), dpi=120, layout="constrained")
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    colors = colormaps["tab10"]
+    for i, (label, ((grid, mean, low, high), n)) in enumerate(curves.items()):
+        color = colors(i % 10)
+        marker = "o" if len(grid) == 1 else None  # a single point would draw nothing as a line
+        ax.plot(grid, mean, color=color, lw=2, marker=marker, label=f"{label} ({n} seed{'s' if n != 1 else ''})")
+        if n >= 2:
+            ax.fill_between(grid, low, high, color=color, alpha=0.2, lw=0)
+    if ylabel in UNIT_INTERVAL_YLABELS:
+        ax.set_ylim(0.0, 1.0)
+    ax.xaxis.set_major_formatter(EngFormatter(sep=""))  # 2M, 500k: training steps run to millions
+    ax.set_xlabel("training steps")
+    ax.set_ylabel(ylabel)
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8, loc="best", frameon=True, framealpha=0.85)
+    if title is not None:
+        ax.set_title(title, fontsize=11)
+    return atomic_write_bytes(Path(out), _figure_png(fig))
+
+
+# --- codebook usage ------------------------------------------------------------------------
+
+def plot_usage_heatmap(usages: Mapping[str, np.ndarray], out: Path, *, title: str | None = None) -> Path:
+    """One heatmap of mean code probability per entry (K codes on a near-square grid); returns `out`.
+
+    The colour scale is shared (0 .. the largest usage of any panel), so a collapsed codebook shows
+    as a few bright cells against dark ones rather than each panel stretching to its own range. It
+    is a square-root scale: one hot code can be 40x the uniform 1/K, and on a linear scale it would
+    paint every evenly used codebook the same flat dark colour.
+    """
+    if not usages:
+        raise ValueError("plot_usage_heatmap needs at least one usage vector")
+    dists: dict[str, np.ndarray] = {}
+    for name, u in usages.items():
+        a = np.asarray(u, dtype=np.float64)
+        if a.ndim != 1 or a.size == 0:
+            raise ValueError(f"usage {name!r} must be a non-empty 1-D array of K codes, got shape {a.shape}")
+        if not np.all(np.isfinite(a)) or np.any(a < 0) or a.sum() <= 0:
+            raise ValueError(f"usage {name!r} must be finite, non-negative and not all zero")
+        dists[name] = a / a.sum()
+    ks = {name: a.size for name, a in dists.items()}
+    if len(set(ks.values())) > 1:
+        raise ValueError(f"usages must share one codebook size K, got {', '.join(f'{n}: {k}' for n, k in ks.items())}")
+    k = next(iter(ks.values()))
+    vmax = max(float(a.max()) for a in dists.values())
+    n = len(dists)
+    fig = Figure(figsize=(3.3 * n + 1.1, 3.9 if title else 3.6), dpi=120, layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(1, n, squeeze=False)[0]
+    cmap = colormaps["viridis"].with_extremes(bad=(0.85, 0.85, 0.85))  # NaN padding cells in light grey
+    norm = PowerNorm(gamma=0.5, vmin=0.0, vmax=vmax)  # one norm object: the panels share it
+    im = None
+    for ax, (name, a) in zip(axes, dists.items()):
+        im = ax.imshow(usage_grid(a), cmap=cmap, norm=norm, interpolation="nearest")
+        ax.set_xticks([])
+        ax.set_yticks([])
+        ax.set_title(f"{name}\nperplexity {perplexity(a):.1f} / {k}, {dead_codes(a)} dead", fontsize=9)
+    fig.colorbar(im, ax=list(axes), fraction=0.046 if n == 1 else 0.03, pad=0.02, label="mean code probability (sqrt scale)")
+    if title is not None:
+        fig.suptitle(title, fontsize=11)
+    return atomic_write_bytes(Path(out), _figure_png(fig))
+
+
+# --- top-down grid -------------------------------------------------------------------------
+
+def _font(size: int) -> ImageFont.ImageFont | ImageFont.FreeTypeFont:
+    """DejaVu Sans, which matplotlib ships, so captions match the figures' own text."""
+    try:
+        return ImageFont.truetype(font_manager.findfont("DejaVu Sans", fallback_to_default=True), size)
+    except (OSError, ValueError):
+        try:
+            return ImageFont.load_default(size=size)
+        except TypeError:  # pillow < 10.1 has one bitmap size
+            return ImageFont.load_default()
+
+
+def _fit(draw: ImageDraw.ImageDraw, text: str, font: ImageFont.ImageFont | ImageFont.FreeTypeFont, width: float) -> str:
+    """`text`, cut with an ellipsis until it fits `width` pixels."""
+    if draw.textlength(text, font=font) <= width:
+        return text
+    while text and draw.textlength(text + "...", font=font) > width:
+        text = text[:-1]
+    return text + "..."
+
+
+def plot_topdown_grid(images: Sequence[tuple[str, Path]], out: Path, *, height: int | None = None) -> Path:
+    """Existing PNGs side by side, each scaled to one height with its caption above; returns `out`.
+
+    `images` is [(caption, path), ...], e.g. one draw_topdown map per model. `height` defaults to
+    the tallest image, so nothing is shrunk below the resolution it was drawn at.
+    """
+    if not images:
+        raise ValueError("plot_topdown_grid needs at least one image")
+    if height is not None and height < 1:
+        raise ValueError(f"height must be a positive number of pixels, got {height}")
+    tiles: list[tuple[str, Image.Image]] = []
+    for caption, path in images:
+        with Image.open(Path(path)) as img:
+            tiles.append((str(caption), img.convert("RGB")))
+    h = height or max(img.height for _, img in tiles)
+    scaled = [(c, img.resize((max(1, round(img.width * h / img.height)), h), Image.Resampling.LANCZOS)) for c, img in tiles]
+    font = _font(max(14, h // 40))
+    band = math.ceil(font.size * 1.8) if hasattr(font, "size") else 24  # caption band above each tile
+    width = sum(img.width for _, img in scaled) + GRID_PAD * (len(scaled) + 1)
+    sheet = Image.new("RGB", (width, h + band + 2 * GRID_PAD), CAPTION_BG)
+    draw = ImageDraw.Draw(sheet)
+    x = GRID_PAD
+    for caption, img in scaled:
+        sheet.paste(img, (x, GRID_PAD + band))
+        draw.text((x + img.width / 2, GRID_PAD + band / 2), _fit(draw, caption, font, img.width), fill=(0, 0, 0), font=font, anchor="mm")
+        x += img.width + GRID_PAD
+    buf = io.BytesIO()
+    sheet.save(buf, format="PNG")
+    return atomic_write_bytes(Path(out), buf.getvalue())

@@ -1,0 +1,410 @@
+"""The comparison table a researcher pastes into a paper: one row per (benchmark, fine-tuned
+parts, model), columns SR, EL, SPL, SEL, invalid-action % and curvature, each a mean with a
+hierarchical-bootstrap 95% interval, plus n (episodes), seeds and the chosen learning rate.
+
+build_table computes every number once, into a Table whose cells already hold the rounded
+strings; each format only lays those strings out, so markdown, csv, LaTeX and JSON cannot
+disagree. Pure functions: no files, no database.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from domains import metrics
+from domains.metrics import EpisodeRecord
+
+NO_LR = "—"  # shown for a row that was not trained (zero-shot), instead of a learning rate
+LABELS = ("Benchmark", "Fine-tuned", "Model", "LR")
+_CHUNK = 1 << 22  # bootstrap draws held at once: bounds memory for rows with many episodes
+
+
+@dataclass(frozen=True)
+class EpisodeScore:
+    """One evaluated episode, reduced to what the table's columns need."""
+
+    episode: int  # index in the split's fixed episode manifest (pairs episodes across agents)
+    success: bool
+    length: int  # EL: actions taken
+    spl: float  # per-episode S_i * l_i / max(l_i, p_i), in [0, 1]
+    sel: float  # per-episode S_i * w_i / max(w_i, e_i), in [0, 1]
+    invalid: int  # invalid actions in the episode
+    curvature: float  # mean |k| of the path
+
+    def __post_init__(self) -> None:
+        # A bad score would be averaged silently into a published number: stop it here.
+        problem = _score_problem(self)
+        if problem:
+            raise ValueError(f"EpisodeScore(episode={self.episode}): {problem}")
+
+
+def _score_problem(s: EpisodeScore) -> str | None:
+    if s.length < 0:
+        return f"length={s.length} is negative"
+    if not 0 <= s.invalid <= s.length:
+        return f"invalid={s.invalid} not in [0, length={s.length}]"
+    for name, value in (("spl", s.spl), ("sel", s.sel)):
+        if not 0.0 <= value <= 1.0:  # also rejects NaN
+            return f"{name}={value} not in [0, 1]"
+        if value > 0 and not s.success:
+            return f"{name}={value} > 0 for a failed episode (S_i = 0)"
+    if not (math.isfinite(s.curvature) and s.curvature >= 0):
+        return f"curvature={s.curvature} is not a finite mean |k| >= 0"
+    return None
+
+
+@dataclass(frozen=True)
+class TableRow:
+    """One line of the table: an agent evaluated on a benchmark over one or more seeds."""
+
+    benchmark: str  # e.g. "sapien-scenes"
+    finetuned: str  # e.g. "Adaptation Module"
+    model: str  # e.g. "EmbCLIP-Codebook"
+    lr: float | None  # best learning rate chosen for this row (None for zero-shot)
+    scores: dict[int, list[EpisodeScore]]  # seed -> that seed's episodes (non-empty)
+
+
+@dataclass(frozen=True)
+class Column:
+    """A metric column. Its statistic is sum(numerator) / sum(denominator) over pooled
+    episodes: a plain mean has denominator "episodes"; invalid % pools actions instead."""
+
+    key: str  # key in summarize_row's dict and in the JSON
+    header: str  # markdown / csv header
+    latex: str  # LaTeX header, already LaTeX source
+    higher_is_better: bool  # which way "best" (bold) points
+    numerator: str  # a name in _FEATURES
+    denominator: str  # a name in _FEATURES
+    scale: float  # display units = statistic * scale (100 for percentages)
+    decimals: int  # decimals shown
+
+
+# Per-episode quantities summed by the bootstrap; "episodes" is 1 per episode (the count).
+_FEATURES = ("success", "length", "spl", "sel", "invalid", "curvature", "episodes")
+
+COLUMNS: tuple[Column, ...] = (
+    Column("sr", "SR", r"SR $\uparrow$", True, "success", "episodes", 100.0, 1),
+    Column("el", "EL", r"EL $\downarrow$", False, "length", "episodes", 1.0, 1),
+    Column("spl", "SPL", r"SPL $\uparrow$", True, "spl", "episodes", 100.0, 1),
+    Column("sel", "SEL", r"SEL $\uparrow$", True, "sel", "episodes", 100.0, 1),
+    # Pooled like domains.metrics.invalid_action_pct: long episodes weigh by their actions.
+    Column("invalid_pct", "Invalid %", r"Invalid \% $\downarrow$", False, "invalid", "length", 100.0, 1),
+    Column("curvature", "Curvature", r"Curvature $\downarrow$", False, "curvature", "episodes", 1.0, 3),
+)
+
+
+@dataclass(frozen=True)
+class Stat:
+    """A column's value for one row, in display units: the mean and its 95% interval."""
+
+    mean: float
+    lo: float
+    hi: float
+
+
+@dataclass(frozen=True)
+class Cell:
+    """A Stat plus the rounded strings every format prints, and whether it is the best."""
+
+    stat: Stat
+    mean: str
+    lo: str
+    hi: str
+    best: bool  # best (rounded) mean of its column within its benchmark
+
+
+@dataclass(frozen=True)
+class RowSummary:
+    """A TableRow after summarising: labels, counts and one Cell per column key."""
+
+    benchmark: str
+    finetuned: str
+    model: str
+    lr: float | None
+    lr_text: str  # e.g. "3e-4", or NO_LR
+    episodes: int  # n: all episodes over all seeds
+    seeds: int
+    cells: dict[str, Cell]  # Column.key -> Cell
+
+
+@dataclass(frozen=True)
+class Table:
+    """Everything a format needs, computed once by build_table."""
+
+    columns: tuple[Column, ...]
+    rows: tuple[RowSummary, ...]
+    resamples: int  # bootstrap resamples behind every interval
+    seed: int  # the bootstrap's generator seed, so the table can be reproduced
+
+
+# --- statistics --------------------------------------------------------------------------------
+
+
+def _label(row: TableRow) -> str:
+    return f"{row.benchmark} / {row.finetuned} / {row.model}"
+
+
+def _features(episodes: Sequence[EpisodeScore]) -> np.ndarray:
+    """(n, F) matrix of _FEATURES, one line per episode."""
+    return np.array(
+        [[e.success, e.length, e.spl, e.sel, e.invalid, e.curvature, 1.0] for e in episodes],
+        dtype=float,
+    )
+
+
+def _per_seed_features(row: TableRow) -> list[np.ndarray]:
+    """Each seed's (n_s, F) features, seeds and episodes sorted so input order cannot matter."""
+    if not row.scores:
+        raise ValueError(f"row {_label(row)}: no scores (needs at least one seed with episodes)")
+    out = []
+    for seed in sorted(row.scores):
+        episodes = row.scores[seed]
+        if not episodes:
+            raise ValueError(f"row {_label(row)}: seed {seed} has no episodes")
+        ids = [e.episode for e in episodes]
+        if len(set(ids)) != len(ids):
+            dup = next(i for i in ids if ids.count(i) > 1)
+            raise ValueError(f"row {_label(row)}: seed {seed} lists episode {dup} more than once")
+        out.append(_features(sorted(episodes, key=lambda e: e.episode)))
+    return out
+
+
+def _ratio(totals: np.ndarray, col: Column) -> np.ndarray:
+    """The column statistic from summed features (last axis), in display units; 0 if no
+    denominator (e.g. no actions at all), as domains.metrics.invalid_action_pct does."""
+    num = totals[..., _FEATURES.index(col.numerator)]
+    den = totals[..., _FEATURES.index(col.denominator)]
+    return np.divide(num, den, out=np.zeros_like(num), where=den > 0) * col.scale
+
+
+def _episode_sums(x: np.ndarray, m: int, rng: np.random.Generator) -> np.ndarray:
+    """(m, F) sums of m independent with-replacement resamples of the n episodes in x."""
+    n = len(x)
+    out = np.empty((m, x.shape[1]))
+    step = max(1, _CHUNK // n)
+    for start in range(0, m, step):
+        k = min(step, m - start)
+        draws = rng.integers(0, n, size=(k, n))  # (k, n) episode indices
+        # Counts per (resample, episode), then one matmul: cheaper than gathering (k, n, F).
+        flat = (draws + n * np.arange(k)[:, None]).ravel()
+        counts = np.bincount(flat, minlength=k * n).reshape(k, n)
+        out[start : start + k] = counts @ x
+    return out
+
+
+def _bootstrap_totals(per_seed: list[np.ndarray], resamples: int, rng: np.random.Generator) -> np.ndarray:
+    """(resamples, F) pooled feature sums. Each resample draws seeds with replacement, then
+    each drawn seed's episodes with replacement: seed-to-seed variation (training noise) widens
+    the interval, not just episode noise. With one seed this is an episode bootstrap."""
+    n_seeds = len(per_seed)
+    picks = rng.integers(0, n_seeds, size=(resamples, n_seeds))  # (R, S): seed in each slot
+    slot_sums = np.zeros((resamples, n_seeds, len(_FEATURES)))  # (R, S, F)
+    for s, x in enumerate(per_seed):
+        slots = picks == s
+        slot_sums[slots] = _episode_sums(x, int(slots.sum()), rng)
+    return slot_sums.sum(axis=1)
+
+
+def summarize_row(row: TableRow, resamples: int = 2000, seed: int = 0) -> dict[str, Stat]:
+    """Column key -> Stat (mean over all episodes, 95% percentile interval), display units.
+
+    The generator is seeded per row, so a row's interval does not depend on the other rows.
+    """
+    if resamples < 1:
+        raise ValueError(f"summarize_row: resamples={resamples} must be >= 1")
+    per_seed = _per_seed_features(row)
+    full = np.concatenate(per_seed).sum(axis=0)  # (F,)
+    boot = _bootstrap_totals(per_seed, resamples, np.random.default_rng(seed))  # (R, F)
+    out = {}
+    for col in COLUMNS:
+        lo, hi = np.percentile(_ratio(boot, col), [2.5, 97.5])
+        out[col.key] = Stat(float(_ratio(full, col)), float(lo), float(hi))
+    return out
+
+
+# --- the table, computed once ------------------------------------------------------------------
+
+
+def _fmt(x: float, decimals: int) -> str:
+    s = f"{x:.{decimals}f}"
+    return s[1:] if s.startswith("-") and float(s) == 0 else s  # no "-0.0" in a paper
+
+
+def format_lr(lr: float | None) -> str:
+    """3e-4 style (mantissa without trailing zeros, exponent without padding); NO_LR if None."""
+    if lr is None:
+        return NO_LR
+    mantissa, exponent = f"{lr:e}".split("e")
+    mantissa = mantissa.rstrip("0").rstrip(".")
+    return f"{mantissa}e{int(exponent)}"
+
+
+def _best_flags(rows: Sequence[TableRow], means: list[dict[str, str]]) -> list[dict[str, bool]]:
+    """Best per column within each benchmark (numbers across benchmarks are not comparable),
+    on the rounded means a reader sees, so displayed ties are all bold. A benchmark with one
+    row has nothing to be best against, so nothing in it is bold."""
+    groups: dict[str, list[int]] = {}
+    for i, row in enumerate(rows):
+        groups.setdefault(row.benchmark, []).append(i)
+    flags = [{c.key: False for c in COLUMNS} for _ in rows]
+    for members in groups.values():
+        if len(members) < 2:
+            continue
+        for col in COLUMNS:
+            shown = {i: float(means[i][col.key]) for i in members}
+            target = max(shown.values()) if col.higher_is_better else min(shown.values())
+            for i, value in shown.items():
+                flags[i][col.key] = value == target
+    return flags
+
+
+def build_table(rows: Sequence[TableRow], resamples: int = 2000, seed: int = 0) -> Table:
+    """Summarise every row once; every format renders the resulting Table."""
+    if not rows:
+        raise ValueError("build_table: no rows to tabulate")
+    stats = [summarize_row(row, resamples, seed) for row in rows]
+    means = [{c.key: _fmt(s[c.key].mean, c.decimals) for c in COLUMNS} for s in stats]
+    flags = _best_flags(rows, means)
+    summaries = []
+    for row, stat, mean, best in zip(rows, stats, means, flags):
+        cells = {
+            c.key: Cell(stat[c.key], mean[c.key], _fmt(stat[c.key].lo, c.decimals),
+                        _fmt(stat[c.key].hi, c.decimals), best[c.key])
+            for c in COLUMNS
+        }
+        summaries.append(RowSummary(
+            benchmark=row.benchmark, finetuned=row.finetuned, model=row.model, lr=row.lr,
+            lr_text=format_lr(row.lr), episodes=sum(len(v) for v in row.scores.values()),
+            seeds=len(row.scores), cells=cells,
+        ))
+    return Table(columns=COLUMNS, rows=tuple(summaries), resamples=resamples, seed=seed)
+
+
+# --- formats: layout only, every number comes from the Table's strings -------------------------
+
+
+def _md_escape(text: str) -> str:
+    return text.replace("\\", "\\\\").replace("|", "\\|")  # a bare | would split the cell
+
+
+def to_markdown(t: Table) -> str:
+    """GitHub markdown: `mean [lo, hi]` per cell, the best mean in **bold**."""
+    head = [*LABELS, *(c.header for c in t.columns), "n", "seeds"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * 4 + "---:|" * (len(t.columns) + 2)]
+    for r in t.rows:
+        cells = [_md_escape(x) for x in (r.benchmark, r.finetuned, r.model, r.lr_text)]
+        for c in t.columns:
+            cell = r.cells[c.key]
+            mean = f"**{cell.mean}**" if cell.best else cell.mean
+            cells.append(f"{mean} [{cell.lo}, {cell.hi}]")
+        cells += [str(r.episodes), str(r.seeds)]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def to_csv(t: Table) -> str:
+    """One column per number (SR, SR_lo, SR_hi, ...), no bold; LR empty when there is none."""
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    stat_heads = [f"{c.header}{suffix}" for c in t.columns for suffix in ("", "_lo", "_hi")]
+    writer.writerow([*LABELS, *stat_heads, "n", "seeds"])
+    for r in t.rows:
+        stats = [x for c in t.columns for x in (r.cells[c.key].mean, r.cells[c.key].lo, r.cells[c.key].hi)]
+        lr = "" if r.lr is None else r.lr_text
+        writer.writerow([r.benchmark, r.finetuned, r.model, lr, *stats, r.episodes, r.seeds])
+    return buf.getvalue()
+
+
+_TEX = {
+    "\\": r"\textbackslash{}", "&": r"\&", "%": r"\%", "$": r"\$", "#": r"\#", "_": r"\_",
+    "{": r"\{", "}": r"\}", "~": r"\textasciitilde{}", "^": r"\textasciicircum{}", NO_LR: "---",
+}
+
+
+def latex_escape(text: str) -> str:
+    """Plain text -> LaTeX source: the characters LaTeX treats specially, one by one."""
+    return "".join(_TEX.get(ch, ch) for ch in text)
+
+
+def to_latex(t: Table) -> str:
+    """A booktabs tabular (wrap it in your own table float): the benchmark is named on its
+    first row, a \\midrule separates benchmarks, the best mean is \\textbf."""
+    head = [*LABELS, *(c.latex for c in t.columns), "$n$", "Seeds"]
+    out = [rf"\begin{{tabular}}{{llll{'r' * (len(t.columns) + 2)}}}", r"\toprule",
+           " & ".join(head) + r" \\", r"\midrule"]
+    previous: str | None = None
+    for r in t.rows:
+        if previous is not None and r.benchmark != previous:
+            out.append(r"\midrule")
+        cells = [latex_escape(r.benchmark) if r.benchmark != previous else ""]
+        cells += [latex_escape(x) for x in (r.finetuned, r.model, r.lr_text)]
+        for c in t.columns:
+            cell = r.cells[c.key]
+            mean = rf"\textbf{{{cell.mean}}}" if cell.best else cell.mean
+            cells.append(rf"{mean} {{\scriptsize [{cell.lo}, {cell.hi}]}}")
+        cells += [str(r.episodes), str(r.seeds)]
+        out.append(" & ".join(cells) + r" \\")
+        previous = r.benchmark
+    out += [r"\bottomrule", r"\end{tabular}"]
+    return "\n".join(out) + "\n"
+
+
+def to_json(t: Table) -> str:
+    """The same rounded numbers as JSON numbers (float of the printed string), a `best` flag
+    per cell, and how the intervals were made."""
+    doc = {
+        "interval": "95% percentile, hierarchical bootstrap (seeds, then episodes within seeds)",
+        "resamples": t.resamples,
+        "seed": t.seed,
+        "columns": [
+            {"key": c.key, "header": c.header, "higher_is_better": c.higher_is_better,
+             "scale": c.scale, "decimals": c.decimals}
+            for c in t.columns
+        ],
+        "rows": [
+            {"benchmark": r.benchmark, "finetuned": r.finetuned, "model": r.model, "lr": r.lr,
+             "n": r.episodes, "seeds": r.seeds,
+             "cells": {c.key: {"mean": float(r.cells[c.key].mean), "lo": float(r.cells[c.key].lo),
+                               "hi": float(r.cells[c.key].hi), "best": r.cells[c.key].best}
+                       for c in t.columns}}
+            for r in t.rows
+        ],
+    }
+    return json.dumps(doc, indent=2, ensure_ascii=False) + "\n"
+
+
+FORMATS: dict[str, Callable[[Table], str]] = {
+    "md": to_markdown,
+    "csv": to_csv,
+    "latex": to_latex,
+    "json": to_json,
+}
+
+
+# --- from the evaluator's records --------------------------------------------------------------
+
+
+def score_from_record(episode: int, record: EpisodeRecord) -> EpisodeScore:
+    """An EpisodeScore from a domains.metrics.EpisodeRecord, by domains.metrics' own formulas.
+
+    SPL and SEL are one-episode calls of metrics.spl / metrics.sel: each per-episode term is
+    then exactly S_i b_i / max(b_i, g_i) with the same zero-denominator rule, so the mean over a
+    row's scores equals metrics.spl over the same records.
+    """
+    s = [record.success]
+    return EpisodeScore(
+        episode=episode,
+        success=bool(record.success),
+        length=record.length,
+        spl=metrics.spl(s, [record.shortest_path], [record.path_length]),
+        sel=metrics.sel(s, [record.shortest_length], [record.length]),
+        invalid=record.invalid,
+        curvature=metrics.trajectory_curvature(np.asarray(record.positions, dtype=float)),
+    )

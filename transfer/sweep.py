@@ -1,0 +1,270 @@
+"""`transfer sweep`: a learning-rate sweep of adaptation, as rows in the registry.
+
+    sweeps(id, key, config) -- one per distinct command (the key hashes its settings)
+    trials(sweep, lr, seed, status, run, val_eval, test_eval) -- one per (lr, seed)
+
+Workers (processes) claim pending trials one at a time in a write transaction, so two workers,
+or two sweeps on one file, never run a trial twice. A trial whose worker died is marked crashed
+and rerun when the same command is run again; a finished trial is never rerun. When every
+trial is done, one process (the finaliser, also claimed) picks the best learning rate on val SR
+(SPL breaks ties), scores it on test, and scores the source agent zero-shot on test.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import multiprocessing as mp
+import os
+import socket
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from transfer.errors import UserError
+from transfer.runs.store import RunStore, pid_alive
+
+
+@dataclass(frozen=True)
+class SweepSpec:
+    source: str  # RUN or RUN:STEP
+    domain: str
+    freeze: str
+    lrs: tuple[float, ...]
+    seeds: tuple[int, ...]
+    unfreeze: tuple[str, ...] = ()
+    preset: str | None = None
+    overrides: tuple[str, ...] = ()
+    val_episodes: int = 20
+    test_episodes: int = 50
+
+    def key(self) -> str:
+        blob = json.dumps({**asdict(self), "lrs": sorted(self.lrs), "seeds": sorted(self.seeds)}, sort_keys=True)
+        return hashlib.sha256(blob.encode()).hexdigest()
+
+
+@dataclass
+class SweepResult:
+    sweep: str
+    best_lr: float | None
+    trials: list[dict] = field(default_factory=list)
+    zero_shot: list[str] = field(default_factory=list)  # eval run ids
+    status: str = "running"
+
+
+def parse_floats(text: str, what: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise UserError(f"{what} {text!r} is not a comma list of numbers (e.g. 1e-4,3e-4)") from None
+    if not values or any(not 0 < v < 1 for v in values):
+        raise UserError(f"{what} {text!r}: each learning rate must be in (0, 1)")
+    return values
+
+
+def parse_ints(text: str, what: str) -> tuple[int, ...]:
+    try:
+        values = tuple(int(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise UserError(f"{what} {text!r} is not a comma list of integers (e.g. 0,1,2)") from None
+    if not values or any(v < 0 for v in values) or len(set(values)) != len(values):
+        raise UserError(f"{what} {text!r}: seeds must be distinct integers >= 0")
+    return values
+
+
+# -- registry rows ---------------------------------------------------------------------------
+
+def open_sweep(store: RunStore, spec: SweepSpec) -> str:
+    """The sweep of this spec (created with its pending trials if new); crashed trials go back to pending."""
+    key = spec.key()
+    with store._write() as db:
+        row = db.execute("SELECT id FROM sweeps WHERE key = ?", [key]).fetchone()
+        sweep = row[0] if row else f"s-{key[:8]}"
+        if not row:
+            db["sweeps"].insert({"id": sweep, "key": key, "config": json.dumps(asdict(spec)), "status": "running", "created": time.time()})
+        db["trials"].insert_all([{"sweep": sweep, "lr": lr, "seed": s, "status": "pending"} for lr in spec.lrs for s in spec.seeds],
+                                ignore=True)
+    _mark_dead(store, sweep)
+    with store._write() as db:
+        db.execute("UPDATE trials SET status = 'pending', pid = NULL WHERE sweep = ? AND status = 'crashed'", [sweep])
+        db.execute("UPDATE sweeps SET status = 'running' WHERE id = ? AND status = 'failed'", [sweep])
+    return sweep
+
+
+def _mark_dead(store: RunStore, sweep: str) -> None:
+    """Trials `running` in a process of this host that is gone: crashed (the registry marks their runs too)."""
+    host = socket.gethostname()
+    rows = store.db.execute("SELECT lr, seed, pid FROM trials WHERE sweep = ? AND status = 'running' AND host = ?", [sweep, host]).fetchall()
+    dead = [(lr, seed, pid) for lr, seed, pid in rows if not pid_alive(pid)]
+    if dead:
+        with store._write() as db:
+            for lr, seed, pid in dead:
+                db.execute("UPDATE trials SET status = 'crashed', error = 'worker died' WHERE sweep = ? AND lr = ? AND seed = ? AND status = 'running' AND pid = ?",
+                           [sweep, lr, seed, pid])
+    store.mark_crashed()
+
+
+def claim_trial(store: RunStore, sweep: str) -> tuple[float, int] | None:
+    """Atomically take one pending trial for this process; None when none is left."""
+    with store._write() as db:
+        row = db.execute("SELECT lr, seed FROM trials WHERE sweep = ? AND status = 'pending' ORDER BY lr, seed LIMIT 1", [sweep]).fetchone()
+        if row is None:
+            return None
+        db.execute("UPDATE trials SET status = 'running', pid = ?, host = ?, started = ?, attempts = attempts + 1, run = NULL, val_eval = NULL, error = NULL "
+                   "WHERE sweep = ? AND lr = ? AND seed = ?", [os.getpid(), socket.gethostname(), time.time(), sweep, *row])
+    return float(row[0]), int(row[1])
+
+
+def _set_trial(store: RunStore, sweep: str, lr: float, seed: int, values: dict) -> None:
+    sets = ", ".join(f"{k} = ?" for k in values)
+    with store._write() as db:
+        db.execute(f"UPDATE trials SET {sets} WHERE sweep = ? AND lr = ? AND seed = ? AND pid = ?", [*values.values(), sweep, lr, seed, os.getpid()])
+
+
+def trials(store: RunStore, sweep: str) -> list[dict]:
+    return [dict(r) for r in store.db["trials"].rows_where("sweep = ?", [sweep], order_by="lr, seed")]
+
+
+# -- trials ----------------------------------------------------------------------------------
+
+def run_trial(db: Path, spec: SweepSpec, sweep: str, lr: float, seed: int) -> None:
+    """Adapt with (lr, seed), score the result on val, record both on the trial row."""
+    from transfer.adaptation import adapt, plan_adaptation
+    store = RunStore.open(db)
+    try:
+        # The adapt run's own end-of-training evaluation is the trial's val score (its last checkpoint).
+        overrides = [*spec.overrides, f"run.eval_episodes={spec.val_episodes}"]
+        plan = plan_adaptation(db, spec.source, spec.domain, spec.freeze, list(spec.unfreeze), lr, spec.preset, overrides, seed)
+        run = adapt(plan, db, on_start=lambda r: _set_trial(store, sweep, lr, seed, {"run": r}))
+        eval_id = store.get(run)["summary"]["val_eval"]
+        summary = store.get(eval_id)["summary"]
+    except Exception as e:
+        _set_trial(store, sweep, lr, seed, {"status": "crashed", "ended": time.time(), "error": f"{type(e).__name__}: {e}".splitlines()[0]})
+        raise
+    # One transaction: a trial is finished with its val score, or not finished at all.
+    _set_trial(store, sweep, lr, seed, {"status": "finished", "ended": time.time(), "val_eval": eval_id,
+                                         "val_sr": summary["success_rate"], "val_spl": summary["spl"]})
+
+
+def work(db: Path, spec: SweepSpec, sweep: str) -> int:
+    """Claim and run trials until none is pending; returns how many this process ran."""
+    store = RunStore.open(db)
+    done = 0
+    while (trial := claim_trial(store, sweep)) is not None:
+        try:
+            run_trial(db, spec, sweep, *trial)
+        except Exception:  # noqa: BLE001 - recorded on the trial; the sweep reports it at the end
+            pass
+        done += 1
+    return done
+
+
+def _worker(db: str, spec: dict, sweep: str) -> None:
+    work(Path(db), SweepSpec(**{**spec, "lrs": tuple(spec["lrs"]), "seeds": tuple(spec["seeds"])}), sweep)
+
+
+# -- the sweep -------------------------------------------------------------------------------
+
+def best_lr(rows: list[dict]) -> float:
+    """The learning rate with the highest mean val SR over seeds; mean val SPL breaks ties, then the smaller lr."""
+    by_lr: dict[float, list[dict]] = {}
+    for r in rows:
+        by_lr.setdefault(r["lr"], []).append(r)
+    score = {lr: (sum(t["val_sr"] for t in ts) / len(ts), sum(t["val_spl"] for t in ts) / len(ts), -lr) for lr, ts in by_lr.items()}
+    return max(score, key=score.__getitem__)
+
+
+def _claim_finaliser(store: RunStore, sweep: str) -> bool:
+    with store._write() as db:
+        pid, host = db.execute("SELECT finalizer, finalizer_host FROM sweeps WHERE id = ?", [sweep]).fetchone()
+        if pid is not None and (pid == os.getpid() or (host == socket.gethostname() and pid_alive(pid)) or host != socket.gethostname()):
+            return pid == os.getpid()
+        db.execute("UPDATE sweeps SET finalizer = ?, finalizer_host = ? WHERE id = ?", [os.getpid(), socket.gethostname(), sweep])
+    return True
+
+
+def finalise(db: Path, spec: SweepSpec, sweep: str) -> None:
+    """Best lr on val; its trials and the zero-shot source on test (only what is not scored yet)."""
+    from transfer.evaluation import record_eval
+    from transfer.training import load_run_policy
+
+    store = RunStore.open(db)
+    rows = trials(store, sweep)
+    lr = best_lr(rows)
+    for t in (t for t in rows if t["lr"] == lr and t["test_eval"] is None):
+        policy, cfg, step = load_run_policy(store, t["run"])
+        eval_id, _ = record_eval(store, t["run"], step, policy, spec.domain, "test", spec.test_episodes, cfg.domain.resolution, t["seed"])
+        with store._write() as d:
+            d.execute("UPDATE trials SET test_eval = ? WHERE sweep = ? AND lr = ? AND seed = ?", [eval_id, sweep, lr, t["seed"]])
+    summary = json.loads(store.db.execute("SELECT summary FROM sweeps WHERE id = ?", [sweep]).fetchone()[0] or "{}")
+    zero = dict(summary.get("zero_shot", {}))
+    source, _, step_text = spec.source.partition(":")
+    for seed in spec.seeds:
+        if str(seed) not in zero:
+            policy, cfg, step = load_run_policy(store, source, step_text or "latest")
+            zero[str(seed)], _ = record_eval(store, source, step, policy, spec.domain, "test", spec.test_episodes, cfg.domain.resolution, seed)
+            with store._write() as d:  # after each: a kill here loses no finished evaluation
+                d.execute("UPDATE sweeps SET summary = ? WHERE id = ?", [json.dumps({**summary, "zero_shot": zero}), sweep])
+    summary = {**summary, "zero_shot": zero, "val": {str(k): v for k, v in _val_means(rows).items()}}
+    with store._write() as d:
+        d.execute("UPDATE sweeps SET status = 'finished', best_lr = ?, ended = ?, summary = ? WHERE id = ?", [lr, time.time(), json.dumps(summary), sweep])
+
+
+def _val_means(rows: list[dict]) -> dict[float, dict[str, float]]:
+    out: dict[float, dict[str, float]] = {}
+    for lr in sorted({r["lr"] for r in rows}):
+        ts = [r for r in rows if r["lr"] == lr]
+        out[lr] = {"sr": sum(t["val_sr"] for t in ts) / len(ts), "spl": sum(t["val_spl"] for t in ts) / len(ts), "seeds": len(ts)}
+    return out
+
+
+def run_sweep(db: Path, spec: SweepSpec, jobs: int = 1, on_sweep=None, wait_s: float = 3600.0) -> SweepResult:  # noqa: ANN001
+    """Create or resume the sweep, run its trials `jobs` at a time, then finalise it."""
+    from transfer.adaptation import plan_adaptation
+
+    if jobs < 1:
+        raise UserError(f"--jobs must be at least 1, got {jobs}")
+    plan_adaptation(db, spec.source, spec.domain, spec.freeze, list(spec.unfreeze), spec.lrs[0], spec.preset, list(spec.overrides))  # bad input fails here
+    store = RunStore.open(db)
+    sweep = open_sweep(store, spec)
+    if on_sweep:
+        on_sweep(sweep)
+    if jobs == 1:
+        work(db, spec, sweep)
+    else:
+        ctx = mp.get_context("spawn")
+        procs = [ctx.Process(target=_worker, args=(str(db), asdict(spec), sweep)) for _ in range(jobs)]
+        for p in procs:
+            p.start()
+        for p in procs:
+            p.join()
+    return _finish(db, spec, sweep, wait_s)
+
+
+def _finish(db: Path, spec: SweepSpec, sweep: str, wait_s: float) -> SweepResult:
+    store = RunStore.open(db)
+    deadline = time.time() + wait_s
+    while True:
+        _mark_dead(store, sweep)
+        rows = trials(store, sweep)
+        open_ = [r for r in rows if r["status"] in ("pending", "running")]
+        crashed = [r for r in rows if r["status"] == "crashed"]
+        if crashed and not open_:
+            with store._write() as d:
+                d.execute("UPDATE sweeps SET status = 'failed' WHERE id = ?", [sweep])
+            first = crashed[0]
+            raise UserError(f"sweep {sweep}: {len(crashed)} trial(s) crashed (lr {first['lr']:g}, seed {first['seed']}: {first['error']}); "
+                            "run the same command again to rerun them")
+        if not open_:
+            status = store.db.execute("SELECT status FROM sweeps WHERE id = ?", [sweep]).fetchone()[0]
+            if status == "finished":
+                break
+            if _claim_finaliser(store, sweep):
+                finalise(db, spec, sweep)
+                break
+        if time.time() > deadline:
+            raise UserError(f"sweep {sweep}: other processes still hold trials after {wait_s:.0f} s")
+        time.sleep(0.5)
+    row = store.db.execute("SELECT best_lr, summary, status FROM sweeps WHERE id = ?", [sweep]).fetchone()
+    summary = json.loads(row[1] or "{}")
+    return SweepResult(sweep, row[0], trials(store, sweep), list(summary.get("zero_shot", {}).values()), row[2])
