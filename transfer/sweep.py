@@ -170,7 +170,7 @@ def best_lr(rows: list[dict]) -> float:
     by_lr: dict[float, list[dict]] = {}
     for r in rows:
         by_lr.setdefault(r["lr"], []).append(r)
-    score = {lr: (sum(t["val_sr"] for t in ts) / len(ts), sum(t["val_spl"] for t in ts) / len(ts), -lr) for lr, ts in by_lr.items()}
+    score = {lr: (round(sum(t["val_sr"] for t in ts) / len(ts), 9), round(sum(t["val_spl"] for t in ts) / len(ts), 9), -lr) for lr, ts in by_lr.items()}  # rounded: 0.1 + 0.2 ties 0.15 + 0.15
     return max(score, key=score.__getitem__)
 
 
@@ -220,11 +220,11 @@ def _val_means(rows: list[dict]) -> dict[float, dict[str, float]]:
 
 def run_sweep(db: Path, spec: SweepSpec, jobs: int = 1, on_sweep=None, wait_s: float = 3600.0) -> SweepResult:  # noqa: ANN001
     """Create or resume the sweep, run its trials `jobs` at a time, then finalise it."""
-    from transfer.adaptation import plan_adaptation
+    from transfer.adaptation import build_adapted, plan_adaptation
 
     if jobs < 1:
         raise UserError(f"--jobs must be at least 1, got {jobs}")
-    plan_adaptation(db, spec.source, spec.domain, spec.freeze, list(spec.unfreeze), spec.lrs[0], spec.preset, list(spec.overrides))  # bad input fails here
+    build_adapted(plan_adaptation(db, spec.source, spec.domain, spec.freeze, list(spec.unfreeze), spec.lrs[0], spec.preset, list(spec.overrides)))  # bad input (and a checkpoint of another architecture) fails here
     store = RunStore.open(db)
     sweep = open_sweep(store, spec)
     if on_sweep:

@@ -44,6 +44,12 @@ def _floor_texture(color: tuple[float, float, float], seed: int) -> np.ndarray:
     return (rgba * 255).astype(np.uint8)
 
 
+# SAPIEN tears its Vulkan device down when a process's last render system goes away and builds
+# it again on the next one: 5-11 s each time here. One kept for the process's life makes opening
+# an env after another (evaluation after training, one sweep trial after the next) take ~0.02 s.
+_RENDER_SYSTEM: "sapien.render.RenderSystem | None" = None
+
+
 class SapienSceneSim:
     """NavSim over SAPIEN 3's Vulkan renderer."""
 
@@ -52,8 +58,10 @@ class SapienSceneSim:
         self._scene: sapien.Scene | None = None
         self._cam = self._vis_cam = None
         self._entity_to_object: dict[int, int] = {}
+        global _RENDER_SYSTEM
         try:
-            sapien.render.RenderSystem()  # fails here, not mid-episode, when no device can render
+            if _RENDER_SYSTEM is None:
+                _RENDER_SYSTEM = sapien.render.RenderSystem()  # fails here, not mid-episode, when no device can render
         except RuntimeError as e:
             raise SimUnavailable(
                 "SAPIEN found no Vulkan device that can render "

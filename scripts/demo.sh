@@ -1,0 +1,45 @@
+#!/usr/bin/env bash
+# `make demo`: the paper's experiment on the embedded default, end to end, on this machine.
+#   pretrain EmbCLIP and EmbCLIP-Codebook in pybullet-houses -> sweep --freeze policy,codebook
+#   adaptation over a small lr grid in sapien-scenes -> export the table (md, tex, csv, json) -> plots.
+# Everything lands in outputs/demo/ (registry: outputs/demo/runs.db). A finished pretrain of the
+# same model is reused and a finished sweep is only re-read, so a second run takes seconds.
+set -euo pipefail
+T=${TRANSFER:-.venv/bin/transfer}
+OUT=${DEMO_OUT:-outputs/demo}
+DB="$OUT/runs.db"
+LRS=${DEMO_LRS:-1e-4,4e-4}
+ADAPT_STEPS=${DEMO_ADAPT_STEPS:-12000}
+mkdir -p "$OUT"
+
+finished_pretrain() {  # id of the newest finished pretrain run of bottleneck $1, or nothing
+  "$T" runs --json --kind pretrain --db "$DB" | .venv/bin/python -c '
+import json, sys
+rows = [r for r in json.load(sys.stdin) if r["status"] == "finished" and r["config"]["model"]["bottleneck"] == sys.argv[1]]
+print(rows[-1]["id"] if rows else "")' "$1"
+}
+
+sweeps=()
+for model in baseline codebook; do
+  bottleneck=$([ "$model" = baseline ] && echo none || echo codebook)
+  run=$(finished_pretrain "$bottleneck")
+  if [ -z "$run" ]; then
+    echo "== pretrain $model (pybullet-houses, demo preset)"
+    "$T" pretrain --model "$model" --preset demo --db "$DB"
+    run=$(finished_pretrain "$bottleneck")
+  else
+    echo "== pretrain $model: reusing finished run $run"
+  fi
+  echo "== sweep: adapt $run to sapien-scenes, --freeze policy,codebook, lrs $LRS"
+  "$T" sweep --from "$run" --domain sapien-scenes --freeze policy,codebook --lrs "$LRS" --seeds 0 --preset demo \
+    --set ppo.total_steps="$ADAPT_STEPS" --val-episodes 10 --test-episodes 20 --db "$DB" | tee "$OUT/sweep-$model.log"
+  sweeps+=(--sweep "$(grep -o 's-[0-9a-f]\{8\}' "$OUT/sweep-$model.log" | tail -1)")
+done
+
+echo "== the comparison table (sapien-scenes test episodes)"
+"$T" export "${sweeps[@]}" --format md --db "$DB" | tee "$OUT/table.md"
+"$T" export "${sweeps[@]}" --format latex --out "$OUT/table.tex" --db "$DB"
+"$T" export "${sweeps[@]}" --format csv --out "$OUT/table.csv" --db "$DB"
+"$T" export "${sweeps[@]}" --format json --out "$OUT/table.json" --db "$DB"
+"$T" plot "${sweeps[@]}" --out "$OUT/plots" --db "$DB"
+echo "demo outputs in $OUT/: table.md, table.tex, table.csv, table.json, plots/*.png, runs.db (transfer runs --db $DB)"

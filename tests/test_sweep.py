@@ -1,0 +1,447 @@
+"""`transfer sweep`, `export` and `plot` end to end: real smoke adaptations in SAPIEN scenes, sweeps
+killed with SIGKILL and resumed, concurrent sweeps on one SQLite file, tables and plots from it.
+
+Speed on a 2-core machine: sweeps train in their own process (`ppo.workers=0`) with one torch
+thread (OpenMP's spin-waiting threads otherwise starve lavapipe's render threads), and the
+launcher keeps one SAPIEN render system alive, because SAPIEN rebuilds its Vulkan device (~5 s)
+every time the last scene of a process is closed, which a sweep does several times per trial.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+import re
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+from typer.testing import CliRunner
+
+from cli import app
+from transfer.report.codebook import dead_codes, perplexity
+from transfer.runs.checkpoints import load_checkpoint, save_checkpoint
+from transfer.runs.store import RunStore
+from transfer.sweep import SweepSpec, best_lr, claim_trial, open_sweep, trials
+from transfer.training import checkpoint_dir
+
+ROOT = Path(__file__).resolve().parents[1]
+runner = CliRunner()
+LAUNCH = "import sapien; _keep = sapien.render.RenderSystem(); from cli import main; main()"
+ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
+SMALL = ["--preset", "smoke", "--set", "ppo.workers=0", "--seeds", "0", "--val-episodes", "2", "--test-episodes", "3", "--jobs", "1"]
+LRS = "1e-4,3e-4"
+
+
+@pytest.fixture(scope="module")
+def source(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
+    """One finished smoke pretrain shared by the module: (db, run id). Tests copy the db."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        db = tmp_path_factory.mktemp("source") / "runs.db"
+        result = runner.invoke(app, ["pretrain", "--preset", "smoke", "--db", str(db)])
+        assert result.exit_code == 0, result.output
+    finally:
+        torch.set_num_threads(before)
+    (run,) = RunStore.open(db).list_runs("pretrain")
+    return db, run["id"]
+
+
+def _copy(db: Path, folder: Path) -> Path:
+    """A consistent copy of the registry (checkpoint paths are absolute, so they stay valid)."""
+    dst = folder / "runs.db"
+    with sqlite3.connect(db) as a, sqlite3.connect(dst) as b:
+        a.backup(b)
+    return dst
+
+
+def _raw(db: Path) -> sqlite3.Connection:
+    """A plain connection: asserts read the file, not the store's (crash-marking) view of it."""
+    con = sqlite3.connect(db, timeout=30)
+    con.row_factory = sqlite3.Row
+    return con
+
+
+def _trial_rows(db: Path) -> list[dict]:
+    with _raw(db) as con:
+        return [dict(r) for r in con.execute("SELECT * FROM trials ORDER BY sweep, lr, seed")]
+
+
+def _run_rows(db: Path) -> dict[str, dict]:
+    with _raw(db) as con:
+        return {r["id"]: {**dict(r), "config": json.loads(r["config"])} for r in con.execute("SELECT * FROM runs")}
+
+
+def _sweep_cmd(db: Path, src: str, lrs: str = LRS) -> list[str]:
+    return [sys.executable, "-c", LAUNCH, "sweep", "--from", src, "--lrs", lrs, *SMALL, "--db", str(db)]
+
+
+def _spawn(cmd: list[str]) -> subprocess.Popen:
+    return subprocess.Popen(cmd, cwd=ROOT, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+
+
+def _run(cmd: list[str], timeout: float = 300) -> subprocess.CompletedProcess:
+    return subprocess.run(cmd, cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=timeout)
+
+
+def _sweep_id(stdout: str) -> str:
+    found = re.search(r"^sweep (s-[0-9a-f]{8}): \d+ trials$", stdout, re.M)
+    assert found, stdout
+    return found.group(1)
+
+
+# --- kill and resume ----------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def resumed(source: tuple[Path, str], tmp_path_factory: pytest.TempPathFactory) -> dict:
+    """A sweep killed (SIGKILL, whole process group) with one trial finished and one running,
+    then the same command run to completion, then once more. What each step left behind."""
+    src_db, src = source
+    db = _copy(src_db, tmp_path_factory.mktemp("kill"))
+    cmd = _sweep_cmd(db, src)
+    proc = _spawn(cmd)
+    seen = None
+    try:
+        deadline = time.time() + 180
+        while time.time() < deadline and proc.poll() is None:
+            rows = _trial_rows(db)
+            if any(t["status"] == "finished" for t in rows) and any(t["status"] == "running" and t["run"] for t in rows):
+                seen = rows
+                break
+            time.sleep(0.05)
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)
+        _, stderr = proc.communicate()
+    assert seen is not None, f"never saw a finished and a running trial (rc {proc.returncode}): {stderr[-3000:]}"
+    at_kill = _trial_rows(db)
+    runs_at_kill = _run_rows(db)
+    second = _run(cmd)
+    runs_after = _run_rows(db)
+    trials_after = _trial_rows(db)
+    third = _run(cmd)
+    return {"db": db, "src": src, "seen": seen, "at_kill": at_kill, "runs_at_kill": runs_at_kill, "second": second,
+            "runs_after": runs_after, "trials_after": trials_after, "third": third, "sweep": _sweep_id(second.stdout)}
+
+
+def test_sweep_resumes_after_a_kill_with_no_lost_or_duplicated_trial(resumed: dict) -> None:
+    r = resumed
+    assert r["second"].returncode == 0, r["second"].stderr[-3000:]
+    finished_before = next(t for t in r["at_kill"] if t["status"] == "finished")
+    killed = next(t for t in r["at_kill"] if t["status"] != "finished")
+    assert killed["status"] == "running" and killed["run"], "the running trial finished before the kill landed; nothing was tested"
+    assert r["runs_at_kill"][killed["run"]]["status"] == "running"  # killed mid-run, not after it ended
+
+    rows = r["trials_after"]
+    assert [(t["lr"], t["seed"]) for t in rows] == [(1e-4, 0), (3e-4, 0)]
+    assert all(t["status"] == "finished" for t in rows)
+    by_lr = {t["lr"]: t for t in rows}
+    kept, rerun = by_lr[finished_before["lr"]], by_lr[killed["lr"]]
+    assert kept["run"] == finished_before["run"] and kept["val_eval"] == finished_before["val_eval"] and kept["attempts"] == 1
+    assert rerun["attempts"] == 2 and rerun["run"] != killed["run"]
+
+    runs = r["runs_after"]
+    assert runs[killed["run"]]["status"] == "crashed" and runs[killed["run"]]["kind"] == "adapt"
+    adapt_runs = [x for x in runs.values() if x["kind"] == "adapt"]
+    assert sorted(x["id"] for x in adapt_runs) == sorted([kept["run"], rerun["run"], killed["run"]])
+    assert not [x["id"] for x in runs.values() if x["status"] == "running"]
+    with _raw(r["db"]) as con:
+        for run in (kept["run"], rerun["run"]):
+            assert con.execute("SELECT COUNT(*) FROM metrics WHERE run = ?", [run]).fetchone()[0] > 0
+            dup = con.execute("SELECT step, name, COUNT(*) FROM metrics WHERE run = ? GROUP BY step, name HAVING COUNT(*) > 1", [run]).fetchall()
+            assert not dup, dup
+        sweep = dict(con.execute("SELECT * FROM sweeps WHERE id = ?", [r["sweep"]]).fetchone())
+    assert sweep["status"] == "finished" and sweep["best_lr"] in (1e-4, 3e-4)
+    assert list(json.loads(sweep["summary"])["zero_shot"]) == ["0"]
+
+
+def test_rerunning_a_finished_sweep_does_no_new_work(resumed: dict) -> None:
+    r = resumed
+    assert r["third"].returncode == 0, r["third"].stderr[-3000:]
+    assert _sweep_id(r["third"].stdout) == r["sweep"]
+    assert _run_rows(r["db"]).keys() == r["runs_after"].keys()
+    assert _trial_rows(r["db"]) == r["trials_after"]
+
+
+# --- concurrency --------------------------------------------------------------------------------
+
+
+def test_concurrent_sweeps_leave_a_consistent_registry(source: tuple[Path, str], tmp_path: Path) -> None:
+    src_db, src = source
+    db = _copy(src_db, tmp_path)
+    same, other = _sweep_cmd(db, src), _sweep_cmd(db, src, "5e-4")
+    procs = [_spawn(same), _spawn(same), _spawn(other)]
+    outs = [p.communicate(timeout=400) for p in procs]
+    for p, (stdout, stderr) in zip(procs, outs):
+        assert p.returncode == 0, stderr[-3000:]
+    ids = [_sweep_id(stdout) for stdout, _ in outs]
+    assert ids[0] == ids[1] != ids[2]
+
+    rows, runs = _trial_rows(db), _run_rows(db)
+    assert sorted((t["sweep"], t["lr"], t["seed"]) for t in rows) == sorted([(ids[0], 1e-4, 0), (ids[0], 3e-4, 0), (ids[2], 5e-4, 0)])
+    assert all(t["status"] == "finished" and t["attempts"] == 1 for t in rows), rows
+    trial_runs = [t["run"] for t in rows]
+    assert len(set(trial_runs)) == len(rows) and None not in trial_runs
+    adapt_runs = [x for x in runs.values() if x["kind"] == "adapt"]
+    assert sorted(x["id"] for x in adapt_runs) == sorted(trial_runs)
+    assert all(x["status"] == "finished" and x["parent"] == src for x in adapt_runs)
+    assert not [x["id"] for x in runs.values() if x["status"] != "finished"]
+
+    evals = [x for x in runs.values() if x["kind"] == "eval"]
+    zero_shot = [e for e in evals if e["parent"] == src and e["config"]["split"] == "test"]
+    assert len(zero_shot) == 2  # one per seed of each sweep
+    with _raw(db) as con:
+        sweeps = {s["id"]: dict(s) for s in con.execute("SELECT * FROM sweeps")}
+        assert con.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+        assert con.execute("PRAGMA foreign_key_check").fetchall() == []
+    assert sorted(json.loads(sweeps[s]["summary"])["zero_shot"]["0"] for s in (ids[0], ids[2])) == sorted(e["id"] for e in zero_shot)
+    for t in rows:
+        val = [e for e in evals if e["parent"] == t["run"] and e["config"]["split"] == "val"]
+        test = [e for e in evals if e["parent"] == t["run"] and e["config"]["split"] == "test"]
+        assert [e["id"] for e in val] == [t["val_eval"]]
+        best = sweeps[t["sweep"]]["best_lr"] == t["lr"]
+        assert [e["id"] for e in test] == ([t["test_eval"]] if best else []), t
+    assert all(s["status"] == "finished" for s in sweeps.values())
+
+
+# --- export -------------------------------------------------------------------------------------
+
+STAT = r"([-\d.]+)"
+
+
+def _stat(cell: str, pattern: str) -> tuple[str, str, str, bool]:
+    found = re.fullmatch(pattern, cell)
+    assert found, cell
+    bold, plain, lo, hi = found.groups()
+    return (bold or plain, lo, hi, bold is not None)
+
+
+def _parse_md(text: str) -> list[dict]:
+    rows = []
+    for line in text.strip().splitlines()[2:]:
+        cells = line.strip().strip("|").split(" | ")
+        cells = [c.strip() for c in cells]
+        stats = [_stat(c, rf"(?:\*\*{STAT}\*\*|{STAT}) \[{STAT}, {STAT}\]") for c in cells[4:10]]
+        rows.append({"labels": cells[:3], "lr": None if cells[3] == "—" else cells[3], "stats": [s[:3] for s in stats],
+                     "best": [s[3] for s in stats], "n": cells[10], "seeds": cells[11]})
+    return rows
+
+
+def _parse_csv(text: str) -> list[dict]:
+    lines = list(csv.reader(io.StringIO(text)))
+    assert lines[0][:4] == ["Benchmark", "Fine-tuned", "Model", "LR"] and lines[0][-2:] == ["n", "seeds"]
+    return [{"labels": line[:3], "lr": line[3] or None, "stats": [tuple(line[4 + 3 * i: 7 + 3 * i]) for i in range(6)], "best": None,
+             "n": line[22], "seeds": line[23]} for line in lines[1:]]
+
+
+def _parse_latex(text: str) -> list[dict]:
+    lines = text.strip().splitlines()
+    body = lines[lines.index(r"\midrule") + 1: lines.index(r"\bottomrule")]
+    rows, bench = [], None
+    for line in body:
+        if line == r"\midrule":
+            continue
+        assert line.endswith(r" \\"), line
+        cells = line[:-3].split(" & ")
+        bench = cells[0] or bench
+        stats = [_stat(c, rf"(?:\\textbf\{{{STAT}\}}|{STAT}) \{{\\scriptsize \[{STAT}, {STAT}\]\}}") for c in cells[4:10]]
+        rows.append({"labels": [bench, *cells[1:3]], "lr": None if cells[3] == "---" else cells[3], "stats": [s[:3] for s in stats],
+                     "best": [s[3] for s in stats], "n": cells[10], "seeds": cells[11]})
+    return rows
+
+
+def _parse_json(text: str) -> list[dict]:
+    doc = json.loads(text)
+    keys = [c["key"] for c in doc["columns"]]
+    return [{"labels": [r["benchmark"], r["finetuned"], r["model"]], "lr": r["lr"],
+             "stats": [(r["cells"][k]["mean"], r["cells"][k]["lo"], r["cells"][k]["hi"]) for k in keys],
+             "best": [r["cells"][k]["best"] for k in keys], "n": r["n"], "seeds": r["seeds"]} for r in doc["rows"]]
+
+
+def _numbers(row: dict) -> list[float]:
+    return [float(x) for s in row["stats"] for x in s] + [int(row["n"]), int(row["seeds"])]
+
+
+def test_exported_formats_agree_on_every_number(resumed: dict, tmp_path: Path) -> None:
+    db, sweep = str(resumed["db"]), resumed["sweep"]
+    texts = {}
+    for fmt in ("md", "csv", "latex", "json"):
+        result = runner.invoke(app, ["export", "--sweep", sweep, "--format", fmt, "--db", db])
+        assert result.exit_code == 0, result.output
+        texts[fmt] = result.stdout
+    parsed = {"md": _parse_md(texts["md"]), "csv": _parse_csv(texts["csv"]), "latex": _parse_latex(texts["latex"]), "json": _parse_json(texts["json"])}
+    ref = parsed["json"]
+    best = RunStore.open(db).db.execute("SELECT best_lr FROM sweeps WHERE id = ?", [sweep]).fetchone()[0]
+    assert [r["labels"][1] for r in ref] == ["Zero-shot", "Adaptation Module"]
+    assert [r["lr"] for r in ref] == [None, best]
+    assert all(r["labels"][0] == "sapien-scenes" and r["labels"][2] == "EmbCLIP-Codebook" and r["n"] == 3 and r["seeds"] == 1 for r in ref)
+    for fmt, rows in parsed.items():
+        assert len(rows) == len(ref), fmt
+        for row, want in zip(rows, ref):
+            assert row["labels"] == want["labels"], fmt
+            assert (None if row["lr"] is None else float(row["lr"])) == want["lr"], fmt
+            assert _numbers(row) == _numbers(want), fmt
+            if row["best"] is not None:
+                assert row["best"] == want["best"], fmt
+    # The text formats print the very same strings.
+    assert [r["stats"] for r in parsed["md"]] == [r["stats"] for r in parsed["csv"]] == [r["stats"] for r in parsed["latex"]]
+    # And they are the episodes' numbers: SR and EL of the zero-shot row from its episode rows.
+    store = RunStore.open(db)
+    zero = json.loads(store.db.execute("SELECT summary FROM sweeps WHERE id = ?", [sweep]).fetchone()[0])["zero_shot"]["0"]
+    eps = store.episodes(zero)
+    assert ref[0]["stats"][0][0] == round(100 * np.mean([e["success"] for e in eps]), 1)
+    assert ref[0]["stats"][1][0] == float(f"{np.mean([e['length'] for e in eps]):.1f}")
+
+
+def test_export_out_writes_the_file_and_bad_format_is_refused(resumed: dict, tmp_path: Path) -> None:
+    db, sweep = str(resumed["db"]), resumed["sweep"]
+    printed = runner.invoke(app, ["export", "--sweep", sweep, "--format", "csv", "--db", db]).stdout
+    out = tmp_path / "table.csv"
+    result = runner.invoke(app, ["export", "--sweep", sweep, "--format", "csv", "--out", str(out), "--db", db])
+    assert result.exit_code == 0, result.output
+    assert out.read_text() == printed
+    bad = runner.invoke(app, ["export", "--sweep", sweep, "--format", "bogus", "--db", db])
+    assert bad.exit_code == 2
+    lines = bad.stderr.strip().splitlines()
+    assert len(lines) == 1 and "unknown format 'bogus'; allowed: md, csv, latex, json" in lines[0]
+    missing = runner.invoke(app, ["export", "--sweep", "s-00000000", "--db", db])
+    assert missing.exit_code == 2 and f"no sweep 's-00000000'; allowed: {sweep}" in missing.stderr
+
+
+# --- plots --------------------------------------------------------------------------------------
+
+
+def test_plot_writes_pngs_and_codebook_stats(resumed: dict, tmp_path: Path) -> None:
+    db, sweep = str(resumed["db"]), resumed["sweep"]
+    out = tmp_path / "plots"
+    result = runner.invoke(app, ["plot", "--sweep", sweep, "--out", str(out), "--db", db])
+    assert result.exit_code == 0, result.output
+    for name in ("pretrain-curves.png", "adapt-curves.png", "topdown.png", "codebook-usage.png"):
+        with Image.open(out / name) as im:
+            assert im.format == "PNG" and im.width >= 200 and im.height >= 150, name
+            pixels = np.asarray(im.convert("RGB")).reshape(-1, 3)
+        assert len(np.unique(pixels, axis=0)) > 20, f"{name} is nearly blank"
+    stats = json.loads((out / "codebook.json").read_text())
+    assert list(stats) == ["EmbCLIP-Codebook"]
+    s = stats["EmbCLIP-Codebook"]
+    assert set(s) == {"pretrain_perplexity", "pretrain_dead_codes", "adapted_perplexity", "adapted_dead_codes", "drift_zero_shot_bits", "drift_adapted_bits"}
+    k = 32  # the smoke preset's codebook_size
+    assert 1 <= s["pretrain_perplexity"] <= k and 1 <= s["adapted_perplexity"] <= k
+    assert 0 <= s["pretrain_dead_codes"] <= k and isinstance(s["adapted_dead_codes"], int)
+    assert all(math.isfinite(s[x]) and s[x] >= 0 for x in ("drift_zero_shot_bits", "drift_adapted_bits"))
+    store = RunStore.open(db)
+    u = np.asarray(store.get(store.get(resumed["src"])["summary"]["val_eval"])["summary"]["codebook/usage"])
+    assert s["pretrain_perplexity"] == pytest.approx(perplexity(u)) and s["pretrain_dead_codes"] == dead_codes(u)
+    as_file = tmp_path / "a-file"
+    as_file.write_text("x")
+    refused = runner.invoke(app, ["plot", "--sweep", sweep, "--out", str(as_file), "--db", db])
+    assert refused.exit_code == 2 and "is a file" in refused.stderr
+
+
+# --- bad input ----------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "args, fragment",
+    [
+        (["--lrs", "1e-4,abc"], "--lrs '1e-4,abc' is not a comma list of numbers"),
+        (["--lrs", "0,1e-4"], "each learning rate must be in (0, 1)"),
+        (["--seeds", "0,0"], "seeds must be distinct integers >= 0"),
+        (["--jobs", "0"], "--jobs must be at least 1"),
+        (["--val-episodes", "0"], "--val-episodes and --test-episodes must be at least 1"),
+        (["--freeze", "decoder"], "unknown group 'decoder'; allowed: backbone, adaptation, codebook, policy or none"),
+        (["--set", "model.hidden=32"], "model.* and domain.resolution come from the pretrained run"),
+    ],
+)
+def test_bad_sweep_input_exits_2_and_writes_nothing(source: tuple[Path, str], tmp_path: Path, args: list[str], fragment: str) -> None:
+    src_db, src = source
+    db = _copy(src_db, tmp_path)
+    runs_before = _run_rows(db).keys()
+    result = runner.invoke(app, ["sweep", "--from", src, "--lrs", LRS, "--seeds", "0", "--preset", "smoke", "--db", str(db), *args])
+    assert result.exit_code == 2, result.output
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and fragment in lines[0], result.stderr
+    assert _run_rows(db).keys() == runs_before and _trial_rows(db) == []
+
+
+def test_sweep_from_a_checkpoint_of_another_architecture_fails_before_the_sweep_exists(source: tuple[Path, str], tmp_path: Path) -> None:
+    """The config says EmbCLIP but the weights are EmbCLIP-Codebook's: refused like bad input, not as crashed trials to rerun."""
+    src_db, src = source
+    db = _copy(src_db, tmp_path)
+    store = RunStore.open(db)
+    config = store.get(src)["config"]
+    state = load_checkpoint(store.checkpoints(src)[-1]["path"]).model_state
+    config = {**config, "model": {**config["model"], "bottleneck": "none"}}
+    run = store.create_run("pretrain", config, seed=0)
+    store.add_checkpoint(run, 256, save_checkpoint(checkpoint_dir(db, run), 256, state, {}, config, {}), {})
+    store.finish(run, {"steps": 256})
+    result = runner.invoke(app, ["sweep", "--from", run, "--lrs", LRS, "--seeds", "0", "--preset", "smoke", "--db", str(db)])
+    assert result.exit_code == 2, result.output
+    assert f"--from {run}: checkpoint is of another architecture" in result.stderr
+    with _raw(db) as con:
+        assert con.execute("SELECT COUNT(*) FROM sweeps").fetchone()[0] == 0
+
+
+# --- units --------------------------------------------------------------------------------------
+
+
+def _t(lr: float, sr: float, spl: float) -> dict:
+    return {"lr": lr, "val_sr": sr, "val_spl": spl}
+
+
+def test_best_lr_takes_the_highest_mean_val_sr() -> None:
+    rows = [_t(1e-4, 1.0, 0.9), _t(1e-4, 0.0, 0.0),  # the best single seed, but mean 0.5
+            _t(2e-4, 0.6, 0.1), _t(2e-4, 0.5, 0.1),  # mean 0.55
+            _t(3e-4, 0.4, 0.4), _t(3e-4, 0.4, 0.4)]
+    assert best_lr(rows) == 2e-4
+
+
+def test_best_lr_breaks_sr_ties_on_spl_then_on_the_smaller_lr() -> None:
+    assert best_lr([_t(3e-4, 0.5, 0.30), _t(1e-4, 0.5, 0.20), _t(2e-4, 0.5, 0.25)]) == 3e-4
+    assert best_lr([_t(3e-4, 0.5, 0.2), _t(2e-4, 0.5, 0.2), _t(4e-4, 0.5, 0.2)]) == 2e-4
+
+
+def test_best_lr_sees_a_tie_in_mean_sr_through_float_rounding() -> None:
+    # 0.1 + 0.2 != 0.15 + 0.15 in binary floats, yet both lrs solved the same share of val episodes.
+    rows = [_t(1e-4, 0.1, 0.1), _t(1e-4, 0.2, 0.1), _t(2e-4, 0.15, 0.3), _t(2e-4, 0.15, 0.3)]
+    assert best_lr(rows) == 2e-4
+
+
+def test_sweep_key_ignores_the_order_of_lrs_and_seeds() -> None:
+    a = SweepSpec("r-1", "sapien-scenes", "policy,codebook", (3e-4, 1e-4), (1, 0))
+    b = SweepSpec("r-1", "sapien-scenes", "policy,codebook", (1e-4, 3e-4), (0, 1))
+    assert a.key() == b.key()
+    assert a.key() != SweepSpec("r-1", "sapien-scenes", "none", (1e-4, 3e-4), (0, 1)).key()
+
+
+def test_claims_are_exclusive_and_reopening_requeues_only_dead_trials() -> None:
+    store = RunStore.open(":memory:")
+    spec = SweepSpec("r-1", "sapien-scenes", "none", (1e-4, 3e-4), (0, 1))
+    sweep = open_sweep(store, spec)
+    assert open_sweep(store, spec) == sweep  # same command, same sweep
+    claimed = [claim_trial(store, sweep) for _ in range(4)]
+    assert sorted(claimed) == [(1e-4, 0), (1e-4, 1), (3e-4, 0), (3e-4, 1)]
+    assert claim_trial(store, sweep) is None
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    with store._write() as db:
+        db.execute("UPDATE trials SET status = 'finished' WHERE lr = ? AND seed = 0", [1e-4])
+        db.execute("UPDATE trials SET pid = ? WHERE lr = ? AND seed = 1", [dead.pid, 1e-4])  # its worker died
+        db.execute("UPDATE trials SET status = 'crashed' WHERE lr = ? AND seed = 0", [3e-4])
+    open_sweep(store, spec)
+    status = {(t["lr"], t["seed"]): t["status"] for t in trials(store, sweep)}
+    assert status == {(1e-4, 0): "finished", (1e-4, 1): "pending", (3e-4, 0): "pending", (3e-4, 1): "running"}
+    assert sorted([claim_trial(store, sweep), claim_trial(store, sweep)]) == [(1e-4, 1), (3e-4, 0)]
+    attempts = {(t["lr"], t["seed"]): t["attempts"] for t in trials(store, sweep)}
+    assert attempts == {(1e-4, 0): 1, (1e-4, 1): 2, (3e-4, 0): 2, (3e-4, 1): 1}
