@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import json
+import os
 import sys
+import time
 from pathlib import Path
 from typing import Annotated
 
@@ -28,9 +30,51 @@ DEFAULT_DB = Path("runs.db")
 Resolution = Annotated[int | None, typer.Option(help="Square frame size in pixels (16 to 1024); default the domain's 64.")]
 
 
-def _fail(message: str) -> None:
-    err.print(f"error: {message}", markup=False, highlight=False)
-    raise typer.Exit(2)
+# Under torchrun (or --nproc) every rank runs the command; only rank 0 speaks.
+MAIN_RANK = os.environ.get("RANK", "0") == "0"
+IN_RANK = int(os.environ.get("WORLD_SIZE", "1")) > 1
+Nproc = Annotated[int, typer.Option(help="Local ranks (DD-PPO on torch.distributed, started by torch's elastic launcher like torchrun); "
+                                         "ignored inside torchrun, which sets the world.")]
+Device = Annotated[str | None, typer.Option(help="Learner and acting device: auto, cpu or cuda (sets run.device; default cpu).")]
+
+
+def _fail(message: str, code: int = 2) -> None:
+    if MAIN_RANK:
+        err.print(f"error: {message}", markup=False, highlight=False)
+    raise typer.Exit(code)
+
+
+def _argv(ctx: typer.Context) -> list[str]:
+    """This command's arguments as given (less --nproc): what every rank runs."""
+    args = [ctx.info_name]
+    for param in ctx.command.params:
+        value = ctx.params.get(param.name)
+        if param.name == "nproc" or value is None or (param.multiple and not value):
+            continue
+        if param.param_type_name == "argument":
+            args.append(str(value))
+            continue
+        flag = next(o for o in param.opts if o.startswith("--"))
+        if param.is_flag:
+            args += [flag] if value else list(param.secondary_opts[:1])
+        else:
+            args += [a for v in (value if param.multiple else [value]) for a in (flag, str(v))]
+    return args
+
+
+def _spawn(ctx: typer.Context, nproc: int, db: Path, run: str | None = None) -> None:
+    """Run this command on `nproc` local ranks; a crash names the run to resume, exit 1."""
+    from transfer import launch
+
+    started = time.time()
+    try:
+        launch.spawn(_argv(ctx), nproc)
+    except launch.RanksFailed as e:
+        if e.user_error:
+            raise typer.Exit(2) from None  # rank 0 printed it
+        rows = [r for r in api.list_runs(db) if r["id"] == run or (run is None and r["started"] >= started)]  # marks dead runs crashed
+        hint = "; ".join(f"run {r['id']} is {r['status']}: `transfer resume {r['id']} --nproc {nproc} --db {db}` continues it" for r in rows)
+        _fail(f"{e}{'; ' + hint if hint else ''}", code=1)
 
 
 def _goals(text: str | None) -> tuple[str, ...] | None:
@@ -140,7 +184,7 @@ def gap_cmd(
 
 def _progress(total: int):  # noqa: ANN202
     bar = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
-                   TimeElapsedColumn(), console=err, transient=False, disable=not err.is_terminal)
+                   TimeElapsedColumn(), console=err, transient=False, disable=not err.is_terminal or not MAIN_RANK)
     return bar, bar.add_task("train", total=total, info="")
 
 
@@ -155,37 +199,49 @@ def _on_update(bar: Progress, task: int):  # noqa: ANN202
 
 @app.command("pretrain")
 def pretrain_cmd(
+    ctx: typer.Context,
     domain: Domain = "pybullet-houses",
     model: Annotated[str, typer.Option(help="baseline (EmbCLIP), codebook (EmbCLIP-Codebook), or an ablation: codebook-topk, codebook-nodropout, codebook-visual, ae.")] = "codebook",
     preset: Annotated[str | None, typer.Option(help="smoke (seconds), demo (minutes), bench (2M steps), paper (documented only).")] = None,
     config: Annotated[Path | None, typer.Option(help="A TOML, JSON or YAML config file.")] = None,
     sets: Annotated[list[str] | None, typer.Option("--set", help="Override a config key, e.g. --set ppo.lr=1e-4 (repeatable).")] = None,
     db: Db = DEFAULT_DB,
+    nproc: Nproc = 1,
+    device: Device = None,
 ) -> None:
     """Pretrain an agent with PPO; prints the run id, then progress (steps/s, rolling SR, reward)."""
     try:
-        cfg = api.resolve_config(domain, model, preset, config, list(sets or []))
+        cfg = api.resolve_config(domain, model, preset, config, [*(sets or []), *([f"run.device={device}"] if device else [])])
+        if nproc > 1 and not IN_RANK:
+            api.check_scale_out(cfg, nproc)
+            return _spawn(ctx, nproc, db)
         bar, task = _progress(cfg.ppo.total_steps)
         with bar:
             run = api.pretrain(cfg, db, on_update=_on_update(bar, task), on_start=lambda r: out.print(f"run {r}"))
     except UserError as e:
         _fail(str(e))
+    if not MAIN_RANK:
+        return
     s = {r["id"]: r for r in api.list_runs(db)}[run]["summary"]
     out.print(f"run {run} finished: {s['steps']} steps, train SR {s.get('train/success_rate', 0):.3f}, val SR {s.get('val/success_rate', float('nan')):.3f} "
               f"(`transfer runs --json --db {db}` has every metric)", soft_wrap=True)
 
 
 @app.command("resume")
-def resume_cmd(run: Annotated[str, typer.Argument(help="The run id.")], db: Db = DEFAULT_DB) -> None:
-    """Continue a crashed or failed run from its last complete checkpoint."""
+def resume_cmd(ctx: typer.Context, run: Annotated[str, typer.Argument(help="The run id.")], db: Db = DEFAULT_DB, nproc: Nproc = 1) -> None:
+    """Continue a crashed or failed run from its last complete checkpoint (on any world size that divides its envs)."""
     try:
-        row = {r["id"]: r for r in api.list_runs(db)}.get(run)
+        if nproc > 1 and not IN_RANK:
+            api.check_resume(run, db, nproc)
+            return _spawn(ctx, nproc, db, run)
+        row = {r["id"]: r for r in api.list_runs(db)}.get(run) if MAIN_RANK else None  # the registry is rank 0's
         bar, task = _progress(row["config"]["ppo"]["total_steps"] if row else 1)
         with bar:
             api.resume(run, db, on_update=_on_update(bar, task))
     except UserError as e:
         _fail(str(e))
-    out.print(f"run {run} finished")
+    if MAIN_RANK:
+        out.print(f"run {run} finished")
 
 
 @app.command("runs")
@@ -223,6 +279,7 @@ Unfreeze = Annotated[list[str] | None, typer.Option("--unfreeze", help="Finetune
 
 @app.command("adapt")
 def adapt_cmd(
+    ctx: typer.Context,
     source: Annotated[str, typer.Option("--from", help="A finished pretrain run, RUN or RUN:STEP.")],
     domain: Domain = "sapien-scenes",
     freeze: Freeze = "policy,codebook",
@@ -232,19 +289,34 @@ def adapt_cmd(
     sets: Sets = None,
     seed: Annotated[int | None, typer.Option(help="Seed of the adaptation (default: the source run's).")] = None,
     db: Db = DEFAULT_DB,
+    nproc: Nproc = 1,
+    device: Device = None,
 ) -> None:
     """Adapt a pretrained agent to another domain, finetuning only the unfrozen groups."""
     from transfer import experiments as ex
+    from transfer import launch
+
+    sets = [*(sets or []), *([f"run.device={device}"] if device else [])]
+    plan_args = {"source": source, "domain": domain, "freeze": freeze, "unfreeze": list(unfreeze or []), "lr": lr, "preset": preset,
+                 "overrides": sets, "seed": seed}
+    bar, task = _progress(1)
+
+    def show(plan: ex.AdaptPlan) -> None:
+        if MAIN_RANK:
+            out.print(ex.format_diff(plan.diff), markup=False, highlight=False, soft_wrap=True)
+            out.print(f"frozen: {', '.join(plan.freeze.frozen) or 'none'}; trainable: {', '.join(plan.freeze.trainable)}")
+        bar.update(task, total=plan.cfg.ppo.total_steps)
 
     try:
-        plan = ex.plan_adaptation(db, source, domain, freeze, list(unfreeze or []), lr, preset, list(sets or []), seed)
-        out.print(ex.format_diff(plan.diff), markup=False, highlight=False, soft_wrap=True)
-        out.print(f"frozen: {', '.join(plan.freeze.frozen) or 'none'}; trainable: {', '.join(plan.freeze.trainable)}")
-        bar, task = _progress(plan.cfg.ppo.total_steps)
+        if nproc > 1 and not IN_RANK:
+            api.check_scale_out(ex.plan_adaptation(db, **plan_args).cfg, nproc)  # every check before any rank starts
+            return _spawn(ctx, nproc, db)
         with bar:
-            run = ex.adapt(plan, db, on_update=_on_update(bar, task), on_start=lambda r: out.print(f"run {r}"))
+            run = launch.adapt(db, plan_args, on_plan=show, on_update=_on_update(bar, task), on_start=lambda r: out.print(f"run {r}"))
     except UserError as e:
         _fail(str(e))
+    if not MAIN_RANK:
+        return
     s = {r["id"]: r for r in api.list_runs(db)}[run]["summary"]
     out.print(f"run {run} finished: frozen tensors bit-identical: {s['adapt/frozen_identical']}; val SR {s.get('val/success_rate', float('nan')):.3f}", soft_wrap=True)
 

@@ -30,8 +30,9 @@ def test_smoke_pretrain_finishes_with_metrics_and_a_checkpoint(tmp_path: Path, m
     assert result.exit_code == 0, result.output
     assert time.perf_counter() - t0 < 60
     listed = json.loads(runner.invoke(app, ["runs", "--json", "--db", str(db)]).stdout)
-    assert len(listed) == 1
+    assert [r["kind"] for r in listed] == ["pretrain", "eval"]  # the end-of-training val score is an eval run
     run = listed[0]
+    assert listed[1]["parent"] == run["id"] and run["summary"]["val_eval"] == listed[1]["id"]
     assert run["status"] == "finished" and run["kind"] == "pretrain"
     assert run["config"]["model"]["bottleneck"] == ("none" if model == "baseline" else "codebook")
     assert run["summary"]["steps"] == 256 and "val/success_rate" in run["summary"]

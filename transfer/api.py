@@ -42,7 +42,7 @@ def list_runs(db: Path, kind: str | None = None, checkpoints: bool = False) -> l
 
 
 def __getattr__(name: str):  # noqa: ANN202 - training pulls in torch: only when asked for
-    if name in ("pretrain", "resume", "eval_run", "resolve_config", "MODELS"):
+    if name in ("pretrain", "resume", "eval_run", "resolve_config", "MODELS", "check_scale_out", "check_resume"):
         from transfer import training
 
         return getattr(training, name)

@@ -81,6 +81,11 @@ class PPOConfig(_Config):
     entropy_coef: float = Field(0.01, ge=0)
     max_grad_norm: float = Field(0.5, gt=0)
     bf16: bool = Field(False, description="bf16 autocast for the update (CPU AMX); convergence unchecked.")
+    sync_fraction: float = Field(
+        1.0, gt=0, le=1,
+        description="DD-PPO straggler rule with several ranks: a rank stops collecting (after at least a quarter of its rollout) once this "
+        "fraction of ranks has finished theirs; 1.0 turns it off.",
+    )
 
 
 class RunConfig(_Config):
@@ -88,6 +93,8 @@ class RunConfig(_Config):
     checkpoint_every: int = Field(50_000, ge=1, description="Env steps between checkpoints.")
     eval_episodes: int = Field(20, ge=0, description="Val episodes scored at the end of training.")
     log_every: int = Field(1, ge=1, description="Updates between metric rows.")
+    device: Literal["auto", "cpu", "cuda"] = Field("cpu", description="Learner and acting device; auto takes CUDA when there is one.")
+    dist_timeout_s: float = Field(120.0, gt=0, le=86_400, description="With several ranks: seconds a collective waits for a peer before the rank fails.")
 
 
 class AdaptConfig(_Config):

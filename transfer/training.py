@@ -4,6 +4,10 @@ The CLI's `pretrain`, `resume` and `eval --run` land here (through transfer.api)
 a row in the registry from its first step; a failure marks it failed, a kill leaves a pid that
 the registry marks crashed on its next read, and `resume` continues from the newest complete
 checkpoint.
+
+With several ranks (torchrun, or `--nproc`; see transfer.ppo.distributed) every rank runs these
+functions alike; rank 0 alone opens the registry, writes rows, metrics and checkpoints, and
+tells the others what they need (the run id, the checkpoint to resume from) by broadcast.
 """
 
 from __future__ import annotations
@@ -20,8 +24,9 @@ from transfer.evaluation import eval_run, record_eval  # noqa: F401 - eval_run r
 from transfer.config import Config, load_config
 from transfer.errors import UserError
 from transfer.policy import EmbCLIPPolicy
+from transfer.ppo import distributed
 from transfer.ppo.sampler import Sampler
-from transfer.ppo.trainer import Trainer, UpdateStats
+from transfer.ppo.trainer import RANK_SEED_STRIDE, Trainer, UpdateStats
 from transfer.runs.checkpoints import load_checkpoint, save_checkpoint
 from transfer.runs.store import RunStore
 
@@ -61,57 +66,108 @@ def checkpoint_dir(db: Path, run: str) -> Path:
     return Path(db).resolve().parent / "checkpoints" / run
 
 
+def check_scale_out(cfg: Config, world: int | None = None) -> None:
+    """What ranks need of a config, checked before any row exists: a device, and envs the world size divides."""
+    distributed.resolve_device(cfg.run.device)
+    distributed.shard(cfg.ppo.num_envs, cfg.ppo.workers, world)
+
+
 def pretrain(cfg: Config, db: Path, on_update: OnUpdate | None = None, on_start: Callable[[str], None] | None = None) -> str:
     """Train a new run; returns its id. Bad config fails before any row is written."""
-    policy = build_policy(cfg)  # a missing backbone file fails here, before the run exists
-    store = RunStore.open(db)
-    run = store.create_run("pretrain", cfg.model_dump(mode="json"), cfg.run.seed)
-    if on_start:
-        on_start(run)
-    _train(store, run, cfg, policy, db, None, on_update)
-    return run
+    try:
+        distributed.setup(cfg.run.dist_timeout_s, cfg.run.device)  # a no-op outside torchrun / --nproc
+        check_scale_out(cfg)
+        policy = build_policy(cfg)  # a missing backbone file fails here, before the run exists
+        store = run = None
+        if distributed.is_main():
+            store = RunStore.open(db)
+            run = store.create_run("pretrain", cfg.model_dump(mode="json"), cfg.run.seed)
+            if on_start:
+                on_start(run)
+        return _train(store, run, cfg, policy, db, None, on_update)
+    finally:
+        distributed.shutdown()
 
 
-def resume(run: str, db: Path, on_update: OnUpdate | None = None) -> str:
-    """Continue a crashed or failed run from its newest complete checkpoint."""
+def check_resume(run: str, db: Path, world: int | None = None) -> tuple[RunStore, dict]:
+    """The store and row of a run that can be resumed (on `world` ranks); UserError otherwise."""
     store = RunStore.open(db)
     row = store.get(run)
     if row["status"] == "finished":
         raise UserError(f"run {run} is finished; nothing to resume")
     if row["status"] == "running":
         raise UserError(f"run {run} is still running (pid {row['pid']}); resume it after it stops")
-    cfg = Config.model_validate(row["config"])
+    check_scale_out(Config.model_validate(row["config"]), world)
+    return store, row
+
+
+def _reopen(run: str, db: Path) -> tuple[RunStore, dict, Path | None]:
+    store, row = check_resume(run, db)
     latest = store.latest_checkpoint(run)
-    policy = build_policy(cfg)
     store.reopen(run)
-    _train(store, run, cfg, policy, db, Path(latest["path"]) if latest else None, on_update)
-    return run
+    return store, row["config"], Path(latest["path"]) if latest else None
 
 
-def _train(store: RunStore, run: str, cfg: Config, policy: EmbCLIPPolicy, db: Path, start: Path | None, on_update: OnUpdate | None,
-           after: Callable[[], dict] | None = None) -> None:
-    """Train `run` to cfg.ppo.total_steps; `after` checks the trained policy (and adds to the summary)."""
+def resume(run: str, db: Path, on_update: OnUpdate | None = None) -> str:
+    """Continue a crashed or failed run from its newest complete checkpoint (on every rank of this launch)."""
+    try:
+        distributed.setup()
+        store, found, error = None, None, None
+        if distributed.is_main():
+            try:
+                store, *found = _reopen(run, db)
+            except UserError as e:
+                error = str(e)
+        found, error = distributed.broadcast_object((found, error))  # the others read the config and checkpoint rank 0 found
+        if error:
+            raise UserError(error)
+        cfg, start = Config.model_validate(found[0]), found[1]
+        distributed.setup(cfg.run.dist_timeout_s, cfg.run.device)
+        return _train(store, run, cfg, build_policy(cfg), db, start, on_update)
+    finally:
+        distributed.shutdown()
+
+
+def _train(store: RunStore | None, run: str | None, cfg: Config, policy: EmbCLIPPolicy, db: Path, start: Path | None,
+           on_update: OnUpdate | None, after: Callable[[], dict] | None = None) -> str:
+    """Train `run` to cfg.ppo.total_steps; `after` checks the trained policy (and adds to the summary).
+
+    On every rank of a distributed run: rank 0 passes its store and run, the others None (they
+    learn the run id here). Only rank 0 writes; checkpoints are taken on every rank alike.
+    """
+    run = distributed.broadcast_object(run)
     sampler = None
     try:
+        envs, first_env, workers = distributed.shard(cfg.ppo.num_envs, cfg.ppo.workers)
+        policy.to(distributed.resolve_device(cfg.run.device))
+        if distributed.world_size() > 1:
+            torch.manual_seed(cfg.run.seed + RANK_SEED_STRIDE * distributed.rank())  # dropout masks differ across ranks
         factory = functools.partial(make_env, cfg.domain.name, cfg.domain.split, resolution=cfg.domain.resolution, episodes_per_house=cfg.domain.episodes_per_house)
         # A resumed run's envs start on fresh episodes, not on replays of those before the kill.
-        sampler = Sampler(factory, cfg.ppo.num_envs, cfg.ppo.workers, cfg.run.seed + (0 if start is None else 7919))
+        sampler = Sampler(factory, envs, workers, cfg.run.seed + (0 if start is None else 7919), first_env=first_env)
         trainer = Trainer(cfg, policy, sampler)
         if start is not None:
-            ck = load_checkpoint(start)
+            ck = load_checkpoint(start)  # every rank reads the same folder (a shared filesystem across machines)
             policy.load_state_dict(ck.model_state)
             trainer.load_state(ck.extra, ck.optimizer_state)
+        distributed.broadcast_parameters(policy)  # rank 0's weights everywhere, checksums compared
         every = cfg.run.checkpoint_every
         next_save = (trainer.step // every + 1) * every
+        saved_at = trainer.step if start is not None else -1
         folder = checkpoint_dir(db, run)
 
         def save(metrics: dict[str, float]) -> None:
-            path = save_checkpoint(folder, trainer.step, policy.state_dict(), trainer.opt.state_dict(), cfg.model_dump(mode="json"), trainer.state())
-            store.add_checkpoint(run, trainer.step, path, metrics)
+            nonlocal saved_at
+            extra = trainer.state()  # gathers every rank's sampling RNG
+            distributed.verify_identical(policy)  # a checkpoint stands for every rank
+            if store is not None:
+                path = save_checkpoint(folder, trainer.step, policy.state_dict(), trainer.opt.state_dict(), cfg.model_dump(mode="json"), extra)
+                store.add_checkpoint(run, trainer.step, path, metrics)
+            saved_at = trainer.step
 
         def step(stats: UpdateStats) -> None:
             nonlocal next_save
-            if stats.update % cfg.run.log_every == 0:
+            if store is not None and stats.update % cfg.run.log_every == 0:
                 store.log_metrics(run, stats.step, stats.metrics)
             if stats.step >= next_save:
                 save(stats.metrics)
@@ -120,18 +176,22 @@ def _train(store: RunStore, run: str, cfg: Config, policy: EmbCLIPPolicy, db: Pa
                 on_update(stats)
 
         trainer.run(cfg.ppo.total_steps, step)
-        saved = store.checkpoints(run)
-        if not saved or saved[-1]["step"] != trainer.step:
-            save(trainer.episode_metrics())
+        if saved_at != trainer.step:
+            save(distributed.allreduce_metrics(trainer.episode_metrics()))
         sampler.close()
         sampler = None
-        summary = {"steps": trainer.step, **trainer.episode_metrics(), **(after() if after else {})}
-        if cfg.run.eval_episodes:
-            eval_id, scores = record_eval(store, run, trainer.step, policy, cfg.domain.name, "val", cfg.run.eval_episodes, cfg.domain.resolution)
-            summary.update({f"val/{k}": v for k, v in scores.items() if isinstance(v, float | int) and k != "episodes"}, val_eval=eval_id)
-        store.finish(run, summary)
+        policy.to("cpu")  # evaluation and the caller's checks read CPU tensors
+        episodes = distributed.allreduce_metrics(trainer.episode_metrics())  # on every rank: the summary covers all
+        if store is not None:
+            summary = {"steps": trainer.step, **episodes, **(after() if after else {})}
+            if cfg.run.eval_episodes:
+                eval_id, scores = record_eval(store, run, trainer.step, policy, cfg.domain.name, "val", cfg.run.eval_episodes, cfg.domain.resolution)
+                summary.update({f"val/{k}": v for k, v in scores.items() if isinstance(v, float | int) and k != "episodes"}, val_eval=eval_id)
+            store.finish(run, summary)
+        return run
     except BaseException as e:
-        store.fail(run, f"{type(e).__name__}: {e}".splitlines()[0])
+        if store is not None:
+            store.fail(run, f"{type(e).__name__}: {e}".splitlines()[0])
         raise
     finally:
         if sampler is not None:

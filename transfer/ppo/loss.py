@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -17,17 +18,43 @@ class LossTerms:
     clip_fraction: torch.Tensor
 
 
+Reduce = Callable[[torch.Tensor], torch.Tensor]  # a sum over every rank's batch (identity in one process)
+
+
+def normalize_advantages(advantages: torch.Tensor, weights: torch.Tensor | None = None, reduce: Reduce | None = None) -> torch.Tensor:
+    """(A - mean) / (std + 1e-8) over the batch's elements (unbiased std, as torch.std).
+
+    weights (0/1, A's shape) leave padding out; `reduce` sums the statistics over every rank's
+    share, so a batch split across ranks is normalised as the whole batch would be.
+    """
+    if weights is None and reduce is None:  # one process: exactly torch's mean and std
+        return (advantages - advantages.mean()) / (advantages.std() + 1e-8) if advantages.numel() > 1 else advantages
+    w = torch.ones_like(advantages) if weights is None else weights
+    reduce = reduce or (lambda x: x)
+    count_sum = reduce(torch.stack([w.sum(), (advantages * w).sum()]))
+    count, mean = count_sum[0], count_sum[1] / count_sum[0]
+    if count <= 1:
+        return advantages - mean
+    var = reduce(((advantages - mean).pow(2) * w).sum()) / (count - 1)
+    return (advantages - mean) / (var.sqrt() + 1e-8)
+
+
 def ppo_loss(new_logp: torch.Tensor, old_logp: torch.Tensor, advantages: torch.Tensor, values: torch.Tensor, returns: torch.Tensor,
-             entropy: torch.Tensor, clip: float, value_coef: float, entropy_coef: float, normalize: bool = True) -> LossTerms:
-    """Clipped surrogate + value error + entropy bonus, all means over the batch's elements."""
-    if normalize and advantages.numel() > 1:
-        advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+             entropy: torch.Tensor, clip: float, value_coef: float, entropy_coef: float, normalize: bool = True,
+             weights: torch.Tensor | None = None) -> LossTerms:
+    """Clipped surrogate + value error + entropy bonus, all means over the batch's elements.
+
+    weights (0/1) make every mean a weighted one: rows a cut-short rollout did not collect count 0.
+    """
+    if normalize:
+        advantages = normalize_advantages(advantages, weights)
+    mean = torch.mean if weights is None else (lambda x: (x * weights).sum() / weights.sum())
     ratio = torch.exp(new_logp - old_logp)
     surrogate = torch.min(ratio * advantages, torch.clamp(ratio, 1 - clip, 1 + clip) * advantages)
-    policy = -surrogate.mean()
-    value = 0.5 * (returns - values).pow(2).mean()
-    ent = entropy.mean()
+    policy = -mean(surrogate)
+    value = 0.5 * mean((returns - values).pow(2))
+    ent = mean(entropy)
     with torch.no_grad():
-        approx_kl = ((ratio - 1) - (new_logp - old_logp)).mean()
-        clip_fraction = ((ratio - 1).abs() > clip).float().mean()
+        approx_kl = mean((ratio - 1) - (new_logp - old_logp))
+        clip_fraction = mean(((ratio - 1).abs() > clip).float())
     return LossTerms(policy + value_coef * value - entropy_coef * ent, policy, value, ent, approx_kl, clip_fraction)

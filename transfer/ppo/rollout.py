@@ -23,15 +23,22 @@ class Rollout:
     rewards: torch.Tensor  # (T, N)
     dones: torch.Tensor  # (T, N) float; the episode ended at step t
     hidden0: torch.Tensor  # (N, H) GRU state before step 0
+    collected: int = -1  # steps actually collected (< T when the straggler rule cut it short); -1: all T
 
     @classmethod
-    def empty(cls, steps: int, envs: int, obs_shape: tuple[int, ...], obs_dtype: torch.dtype, hidden: int) -> "Rollout":
-        z = lambda *s, dtype=torch.float32: torch.zeros(*s, dtype=dtype)  # noqa: E731
+    def empty(cls, steps: int, envs: int, obs_shape: tuple[int, ...], obs_dtype: torch.dtype, hidden: int,
+              device: torch.device | str = "cpu") -> "Rollout":
+        z = lambda *s, dtype=torch.float32: torch.zeros(*s, dtype=dtype, device=device)  # noqa: E731
         return cls(
             obs=z(steps, envs, *obs_shape, dtype=obs_dtype), goal=z(steps, envs, dtype=torch.long), prev_action=z(steps, envs, dtype=torch.long),
             masks=z(steps, envs), actions=z(steps, envs, dtype=torch.long), logp=z(steps, envs), values=z(steps + 1, envs),
-            rewards=z(steps, envs), dones=z(steps, envs), hidden0=z(envs, hidden),
+            rewards=z(steps, envs), dones=z(steps, envs), hidden0=z(envs, hidden), collected=steps,
         )
+
+    @property
+    def steps(self) -> int:
+        """Valid time steps: rows past them are padding (zeros) that the loss weighs 0."""
+        return self.goal.shape[0] if self.collected < 0 else self.collected
 
     def envs_slice(self, idx: torch.Tensor) -> dict[str, torch.Tensor]:
         """Whole sequences of a subset of envs: recurrent minibatches keep time order."""

@@ -8,6 +8,7 @@ every env in this process (deterministic and easy to debug).
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing as mp
 import traceback
 from collections.abc import Callable
@@ -68,7 +69,10 @@ def _worker(conn, factory: EnvFactory, seeds: list[int]) -> None:  # noqa: ANN00
     try:
         envs = [factory() for _ in seeds]
         while True:
-            cmd, arg = conn.recv()
+            try:
+                cmd, arg = conn.recv()
+            except EOFError:  # the parent died (a killed trainer or rank): nobody to answer
+                return
             if cmd == "reset":
                 pairs = [_reset(env, s) for env, s in zip(envs, seeds)]
                 conn.send(("ok", (np.stack([p[0] for p in pairs]), np.array([p[1] for p in pairs], np.int64))))
@@ -83,17 +87,22 @@ def _worker(conn, factory: EnvFactory, seeds: list[int]) -> None:  # noqa: ANN00
                 conn.send(("ok", None))
                 return
     except Exception as e:  # noqa: BLE001 - reported to the parent, which raises
-        conn.send(("error", f"{type(e).__name__}: {e} | {traceback.format_exc().splitlines()[-2].strip()}"))
+        with contextlib.suppress(OSError):  # unless the parent is gone
+            conn.send(("error", f"{type(e).__name__}: {e} | {traceback.format_exc().splitlines()[-2].strip()}"))
 
 
 class Sampler:
-    """`num_envs` envs from `factory`, env k first reset with seed `seed * 10_000 + k`."""
+    """`num_envs` envs from `factory`, env k first reset with seed `seed * 10_000 + first_env + k`.
 
-    def __init__(self, factory: EnvFactory, num_envs: int, workers: int, seed: int) -> None:
+    A DD-PPO rank passes the index of its first env in the job (`first_env`), so ranks step
+    different episodes and N ranks together reset the envs one process with all of them would.
+    """
+
+    def __init__(self, factory: EnvFactory, num_envs: int, workers: int, seed: int, first_env: int = 0) -> None:
         if workers > num_envs:
             workers = num_envs
         self.num_envs = num_envs
-        seeds = [seed * 10_000 + k for k in range(num_envs)]
+        seeds = [seed * 10_000 + first_env + k for k in range(num_envs)]
         self._local = None
         self._conns = []
         self._procs = []

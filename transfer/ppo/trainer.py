@@ -3,10 +3,16 @@
 Reads top to bottom like CleanRL's: one object holds the optimiser, the sampler and the agent's
 running state (GRU state, previous action, episode-start masks); `run` alternates `collect` and
 `update` and reports each update through a callback, so files and terminals stay outside.
+
+DD-PPO (several ranks, `transfer.ppo.distributed`): each rank collects its own rollout with its
+own samplers and sampling seed; `update` averages gradients over ranks before clipping, so Adam
+keeps every rank's parameters bit-identical; advantages are normalised over the whole job's
+batch; `step` counts env steps of all ranks; metrics are averaged over ranks.
 """
 
 from __future__ import annotations
 
+import math
 import time
 from collections import deque
 from collections.abc import Callable
@@ -17,15 +23,20 @@ import torch
 from torch import nn
 
 from transfer.config import Config
+from transfer.ppo import distributed
 from transfer.ppo.gae import compute_gae
-from transfer.ppo.loss import ppo_loss
+from transfer.ppo.loss import normalize_advantages, ppo_loss
 from transfer.ppo.rollout import Rollout
 from transfer.ppo.sampler import Sampler
 
 
+RANK_SEED_STRIDE = 1_000_003  # rank r samples actions from seed + r * stride (rank 0: the single-process seed)
+MIN_ROLLOUT_FRACTION = 0.25  # the straggler rule never cuts a rollout below a quarter (DD-PPO's choice)
+
+
 @dataclass
 class UpdateStats:
-    step: int  # env steps so far
+    step: int  # env steps so far (all ranks)
     update: int
     rollout_length: int
     fps: float
@@ -55,20 +66,23 @@ def curriculum_stage(stages: tuple[tuple[float, float, int], ...], step: int) ->
 class Trainer:
     def __init__(self, cfg: Config, policy: nn.Module, sampler: Sampler, n_actions: int = 6) -> None:
         self.cfg, self.policy, self.sampler, self.n_actions = cfg, policy, sampler, n_actions
+        self.device = next(policy.parameters()).device  # the learner's and acting device (the policy is moved first)
         self.params = [p for p in policy.parameters() if p.requires_grad]
         self.opt = torch.optim.Adam(self.params, lr=cfg.ppo.lr, eps=1e-5)
-        self.gen = torch.Generator().manual_seed(cfg.run.seed)
+        self.gen = torch.Generator(self.device).manual_seed(cfg.run.seed + RANK_SEED_STRIDE * distributed.rank())
         self.cache_features = not policy.backbone.trainable or not any(p.requires_grad for p in policy.backbone.parameters())
-        self.step = 0
+        self.step = 0  # env steps of the whole job (every rank)
         self.updates = 0
+        self.last_collected = 0  # env steps of the whole job in the last rollout
+        self.collected_fraction = 1.0  # this rank's share of the last rollout's T that it collected
         n = sampler.num_envs
         self._stage: tuple[float, float] | None = None
         self._apply_curriculum()  # before the first reset, so the first episodes follow it too
         rgb, goal = sampler.reset()
-        self._rgb, self._goal = torch.from_numpy(rgb), torch.from_numpy(goal)
-        self._hidden = torch.zeros(n, cfg.model.hidden)
-        self._prev = torch.full((n,), n_actions, dtype=torch.long)
-        self._mask = torch.zeros(n)
+        self._rgb, self._goal = self._tensor(rgb), self._tensor(goal)
+        self._hidden = torch.zeros(n, cfg.model.hidden, device=self.device)
+        self._prev = torch.full((n,), n_actions, dtype=torch.long, device=self.device)
+        self._mask = torch.zeros(n, device=self.device)
         self._return = torch.zeros(n)
         self.recent: deque[tuple[float, float, float]] = deque(maxlen=100)  # success, return, length
 
@@ -81,14 +95,29 @@ class Trainer:
             self.sampler.configure(min_start_distance=stage[0], max_start_distance=stage[1])
             self._stage = stage
 
+    def _tensor(self, array: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(array).to(self.device)
+
+    def _stop_early(self, steps: int) -> Callable[[int], bool]:
+        """The straggler rule: stop at step t once enough ranks finished this rollout (never before a quarter)."""
+        needed = distributed.ranks_needed(self.cfg.ppo.sync_fraction)
+        if needed is None:
+            return lambda t: False
+        floor, key = max(1, math.ceil(MIN_ROLLOUT_FRACTION * steps)), f"rollout-{self.updates}"
+        return lambda t: t >= floor and distributed.rollouts_finished(key) >= needed
+
     @torch.no_grad()
     def collect(self, steps: int) -> Rollout:
         n = self.sampler.num_envs
         feats = self.policy.encode(self._rgb)
         obs_shape, obs_dtype = (tuple(feats.shape[1:]), torch.float32) if self.cache_features else (tuple(self._rgb.shape[1:]), torch.uint8)
-        ro = Rollout.empty(steps, n, obs_shape, obs_dtype, self.cfg.model.hidden)
+        ro = Rollout.empty(steps, n, obs_shape, obs_dtype, self.cfg.model.hidden, self.device)
         ro.hidden0.copy_(self._hidden)
+        stop = self._stop_early(steps)
         for t in range(steps):
+            if stop(t):
+                ro.collected = t  # rows t.. stay zero: padding the update weighs 0
+                break
             ro.obs[t] = feats if self.cache_features else self._rgb
             ro.goal[t], ro.prev_action[t], ro.masks[t] = self._goal, self._prev, self._mask
             out = self.policy.act(feats, self._goal, self._prev, self._hidden, self._mask)
@@ -96,18 +125,28 @@ class Trainer:
             action = torch.multinomial(torch.softmax(logits, -1), 1, generator=self.gen).squeeze(1)
             ro.actions[t], ro.values[t] = action, out.value.reshape(n)
             ro.logp[t] = torch.log_softmax(logits, -1).gather(1, action[:, None]).squeeze(1)
-            batch = self.sampler.step(action.numpy())
-            done = torch.from_numpy(batch.done)
-            ro.rewards[t], ro.dones[t] = torch.from_numpy(batch.reward), done.float()
+            batch = self.sampler.step(action.cpu().numpy())
+            done = self._tensor(batch.done)
+            ro.rewards[t], ro.dones[t] = self._tensor(batch.reward), done.float()
             self._track(batch)
             self._hidden = out.hidden
-            self._rgb, self._goal = torch.from_numpy(batch.rgb), torch.from_numpy(batch.goal)
+            self._rgb, self._goal = self._tensor(batch.rgb), self._tensor(batch.goal)
             self._prev = torch.where(done, torch.full_like(action, self.n_actions), action)
             self._mask = 1.0 - done.float()
             feats = self.policy.encode(self._rgb)
-        ro.values[steps] = self.policy.act(feats, self._goal, self._prev, self._hidden, self._mask).value.reshape(n)
-        self.step += steps * n
+        ro.values[ro.steps] = self.policy.act(feats, self._goal, self._prev, self._hidden, self._mask).value.reshape(n)
+        self._count_steps(ro, steps)
         return ro
+
+    def _count_steps(self, ro: Rollout, steps: int) -> None:
+        """Add the job's env steps of this rollout to `step` (one all-reduce: the same count on every rank)."""
+        if distributed.ranks_needed(self.cfg.ppo.sync_fraction) is not None:
+            distributed.finish_rollout(f"rollout-{self.updates}")
+        total = int(distributed.allreduce_sum(torch.tensor([ro.steps * ro.goal.shape[1]], dtype=torch.float64, device=self.device)).item())
+        if distributed.ranks_needed(self.cfg.ppo.sync_fraction) is not None:
+            distributed.forget_rollout(f"rollout-{self.updates}")  # every rank is past it: the all-reduce above waited for all
+        self.step += total
+        self.last_collected, self.collected_fraction = total, ro.steps / steps
 
     def _track(self, batch) -> None:  # noqa: ANN001
         self._return += torch.from_numpy(batch.reward)
@@ -117,26 +156,44 @@ class Trainer:
 
     # -- learning -----------------------------------------------------------------------
 
+    def _advantages(self, ro: Rollout) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """GAE over the collected rows; (T, N) advantages and returns, and 0/1 weights when rows are padding."""
+        p, t = self.cfg.ppo, ro.steps
+        if t == ro.goal.shape[0]:
+            return *compute_gae(ro.rewards, ro.values, ro.dones, p.gamma, p.gae_lambda), None
+        adv, ret = torch.zeros_like(ro.rewards), torch.zeros_like(ro.rewards)
+        adv[:t], ret[:t] = compute_gae(ro.rewards[:t], ro.values[:t + 1], ro.dones[:t], p.gamma, p.gae_lambda)
+        valid = torch.zeros_like(ro.rewards)
+        valid[:t] = 1.0
+        return adv, ret, valid
+
     def update(self, ro: Rollout) -> dict[str, float]:
         p = self.cfg.ppo
-        adv, ret = compute_gae(ro.rewards, ro.values, ro.dones, p.gamma, p.gae_lambda)
-        n = ro.goal.shape[1]
+        adv, ret, valid = self._advantages(ro)
+        n, world = ro.goal.shape[1], distributed.world_size()
+        reduce = distributed.allreduce_sum if world > 1 else None
         sums: dict[str, float] = {}
         count = 0
         for _ in range(p.epochs):
-            order = torch.randperm(n, generator=self.gen)
+            order = torch.randperm(n, generator=self.gen, device=self.device)
             for idx in torch.tensor_split(order, min(p.minibatches, n)):
                 mb = ro.envs_slice(idx)
-                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=p.bf16):
+                weights = None if valid is None else valid[:, idx]
+                with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=p.bf16):
                     feats = mb["obs"] if self.cache_features else self._encode_seq(mb["obs"])
                     out = self.policy(feats, mb["goal"], mb["prev_action"], mb["hidden0"], mb["masks"])
                 logits = out.logits.float()
                 logp_all = torch.log_softmax(logits, -1)
                 new_logp = logp_all.gather(-1, mb["actions"][..., None]).squeeze(-1)
                 entropy = -(logp_all.exp() * logp_all).sum(-1)
-                terms = ppo_loss(new_logp, mb["logp"], adv[:, idx], out.value.float(), ret[:, idx], entropy, p.clip, p.value_coef, p.entropy_coef)
+                # Advantages normalised over the whole job's minibatch (every rank's share), as one process would.
+                adv_mb = normalize_advantages(adv[:, idx], weights, reduce)
+                terms = ppo_loss(new_logp, mb["logp"], adv_mb, out.value.float(), ret[:, idx], entropy, p.clip, p.value_coef, p.entropy_coef,
+                                 normalize=False, weights=weights)
                 self.opt.zero_grad(set_to_none=True)
-                terms.total.backward()
+                share = self._loss_share(weights, adv_mb)
+                (terms.total if share == 1.0 else terms.total * share).backward()
+                distributed.allreduce_gradients(self.params)  # the job's mean gradient, before clipping: identical bits on every rank
                 grad_norm = nn.utils.clip_grad_norm_(self.params, p.max_grad_norm)
                 self.opt.step()
                 for k, v in (("policy", terms.policy), ("value", terms.value), ("entropy", terms.entropy), ("approx_kl", terms.approx_kl),
@@ -149,6 +206,18 @@ class Trainer:
                 count += 1
         self.updates += 1
         return {k: v / count for k, v in sums.items()}
+
+    def _loss_share(self, weights: torch.Tensor | None, adv_mb: torch.Tensor) -> float:
+        """This rank's weight in the job's loss, so the averaged gradient is that of the mean over all elements.
+
+        Ranks with equal element counts weigh 1 (the mean of the ranks' means is the job's mean);
+        when the straggler rule left ranks with fewer rows, rank r weighs count_r * world / total.
+        """
+        if distributed.ranks_needed(self.cfg.ppo.sync_fraction) is None:
+            return 1.0
+        mine = torch.tensor([float(adv_mb.numel()) if weights is None else float(weights.sum())], dtype=torch.float64, device=self.device)
+        total = float(distributed.allreduce_sum(mine).item())
+        return float(mine.item()) * distributed.world_size() / total
 
     def _encode_seq(self, frames: torch.Tensor) -> torch.Tensor:
         t, b = frames.shape[:2]
@@ -170,21 +239,37 @@ class Trainer:
             self._apply_curriculum()
             ro = self.collect(steps)
             metrics = self.update(ro)
-            fps = steps * self.sampler.num_envs / (time.perf_counter() - t0)
+            fps = self.last_collected / (time.perf_counter() - t0)  # the job's env steps per second
             metrics.update(self.episode_metrics())
             metrics["train/fps"] = fps
             if self._stage is not None:
                 metrics["train/max_start_distance"] = self._stage[1]
+            if distributed.ranks_needed(self.cfg.ppo.sync_fraction) is not None:
+                metrics["dist/collected_fraction"] = self.collected_fraction
+            metrics = distributed.allreduce_metrics(metrics)  # mean over ranks (episode counts summed)
+            fps = metrics["train/fps"]
             if on_update:
                 on_update(UpdateStats(self.step, self.updates, steps, fps, metrics))
 
     # -- checkpoints ----------------------------------------------------------------------
 
     def state(self) -> dict:
-        """What a checkpoint needs beyond the weights: counters and the sampling RNG."""
-        return {"step": self.step, "updates": self.updates, "generator": self.gen.get_state().tolist()}
+        """What a checkpoint needs beyond the weights: counters and the sampling RNG (of every rank).
+
+        With several ranks this gathers each rank's generator: call it on every rank alike.
+        """
+        mine = self.gen.get_state().tolist()
+        extra = {"step": self.step, "updates": self.updates, "generator": mine}
+        if distributed.world_size() > 1:
+            extra.update(world_size=distributed.world_size(), generators=distributed.gather_objects(mine))
+        return extra
 
     def load_state(self, extra: dict, optimizer_state: dict) -> None:
         self.step, self.updates = int(extra["step"]), int(extra["updates"])
-        self.gen.set_state(torch.tensor(extra["generator"], dtype=torch.uint8))
+        r, gens = distributed.rank(), extra.get("generators")
+        if gens is not None and extra.get("world_size") == distributed.world_size():
+            self.gen.set_state(torch.tensor(gens[r], dtype=torch.uint8))
+        elif r == 0:
+            self.gen.set_state(torch.tensor(extra["generator"], dtype=torch.uint8))
+        # else: a world size the checkpoint did not have: this rank keeps its own seed's stream
         self.opt.load_state_dict(optimizer_state)
