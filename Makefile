@@ -23,9 +23,8 @@ test: setup
 	$(RUN_ENV) $(PY) -m pytest -q -n 2
 
 demo: setup
-	$(RUN_ENV) $(VENV)/bin/transfer eval --domain pybullet-houses --agent expert --split val --episodes 20
-	$(RUN_ENV) $(VENV)/bin/transfer render --domain pybullet-houses --split val --house 3 --out $(DEMO_OUT)
-	@echo "demo outputs: $(DEMO_OUT)/topdown.png (top-down map), $(DEMO_OUT)/frames.png (egocentric frames)"
+	$(RUN_ENV) $(VENV)/bin/transfer render --domain pybullet-houses --split val --house 3 --out $(DEMO_OUT)/expert-episode
+	$(RUN_ENV) DEMO_OUT=$(DEMO_OUT) bash scripts/demo.sh
 
 bench: setup
 	$(PY) benchmarks/env_throughput.py --domain pybullet-houses --resolution 64 --json

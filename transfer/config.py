@@ -125,8 +125,9 @@ PRESETS: dict[str, dict[str, Any]] = {
     },
     # Minutes on this 2-core machine.
     "demo": {
-        "ppo": {"num_envs": 16, "workers": 2, "rollout_stages": [[32, 20_000], [64, 20_000], [128, 0]], "total_steps": 100_000},
-        "run": {"checkpoint_every": 25_000, "eval_episodes": 20},
+        # Sized so that `make demo` (two pretrains, two adaptation sweeps, evaluations) fits in 30 min here.
+        "ppo": {"num_envs": 16, "workers": 2, "rollout_stages": [[32, 10_000], [64, 10_000], [128, 0]], "total_steps": 32_000},
+        "run": {"checkpoint_every": 16_000, "eval_episodes": 20},
     },
     # A longer run for the learning-curve benchmark.
     "bench": {
