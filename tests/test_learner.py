@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import torch
 
 from transfer.config import load_config
@@ -24,3 +26,13 @@ def test_ppo_with_a_gru_learns_a_memory_task() -> None:
     trainer = Trainer(cfg, EmbCLIPPolicy(cfg.model, ["cue"], image_size=16), Sampler(make_cue_env, 16, 0, seed=0))
     trainer.run(16 * 16 * 70)
     assert trainer.episode_metrics()["train/episode_return"] >= 0.9
+
+
+def test_sampler_workers_start_without_the_learners_never_purge_allocator_setting(monkeypatch) -> None:  # noqa: ANN001
+    # dirty_decay_ms:-1 made SAPIEN workers grow to 12 GB (OOM) in a demo adaptation; workers must not inherit it.
+    from transfer.ppo.sampler import _allocator_decay_on
+
+    monkeypatch.setenv("MALLOC_CONF", "dirty_decay_ms:-1,muzzy_decay_ms:-1")
+    with _allocator_decay_on():
+        assert "MALLOC_CONF" not in os.environ
+    assert os.environ["MALLOC_CONF"] == "dirty_decay_ms:-1,muzzy_decay_ms:-1"

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import multiprocessing as mp
+import os
 import traceback
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -91,6 +92,24 @@ def _worker(conn, factory: EnvFactory, seeds: list[int]) -> None:  # noqa: ANN00
             conn.send(("error", f"{type(e).__name__}: {e} | {traceback.format_exc().splitlines()[-2].strip()}"))
 
 
+@contextlib.contextmanager
+def _allocator_decay_on():  # noqa: ANN202
+    """Spawn workers without the learner's jemalloc setting `dirty_decay_ms:-1` (never purge).
+
+    That setting speeds up the learner's large-tensor updates, but in a SAPIEN worker (lavapipe's
+    allocations) it made memory grow without bound: 8 envs calling Done every step went from
+    324 MB to 7.4 GB in 200 steps, and a demo adaptation's workers were OOM-killed at 12 GB each;
+    with jemalloc's default decay the same loop stays at about 500 MB. Workers read MALLOC_CONF
+    at start-up, so it is cleared for the spawn and restored after.
+    """
+    saved = os.environ.pop("MALLOC_CONF", None)
+    try:
+        yield
+    finally:
+        if saved is not None:
+            os.environ["MALLOC_CONF"] = saved
+
+
 class Sampler:
     """`num_envs` envs from `factory`, env k first reset with seed `seed * 10_000 + first_env + k`.
 
@@ -113,12 +132,13 @@ class Sampler:
         ctx = mp.get_context("spawn")  # torch in the parent: never fork it
         chunks = np.array_split(np.arange(num_envs), workers)
         self._bounds = [(int(c[0]), int(c[-1]) + 1) for c in chunks]  # each worker's slice of the actions
-        for chunk in chunks:
-            parent, child = ctx.Pipe()
-            proc = ctx.Process(target=_worker, args=(child, factory, [seeds[i] for i in chunk]), daemon=True)
-            proc.start()
-            self._conns.append(parent)
-            self._procs.append(proc)
+        with _allocator_decay_on():
+            for chunk in chunks:
+                parent, child = ctx.Pipe()
+                proc = ctx.Process(target=_worker, args=(child, factory, [seeds[i] for i in chunk]), daemon=True)
+                proc.start()
+                self._conns.append(parent)
+                self._procs.append(proc)
 
     def _ask(self, cmd: str, args: list) -> list:
         for conn, arg in zip(self._conns, args):
