@@ -83,13 +83,15 @@ def plot(db: Path, sweeps: list[str], out_dir: Path) -> dict[str, Path]:
 
 
 def _topdown(store: RunStore, eval_run: str, out: Path) -> Path:
-    """Episode 0 of an eval run, drawn on its house."""
+    """The eval run's episode that travelled furthest (the first such), drawn on its house."""
     from domains.registry import domain_spec
     from transfer.report.pictures import draw_topdown
 
     c = store.get(eval_run)["config"]
-    ep = store.episodes(eval_run)[0]
+    episodes = store.episodes(eval_run)
+    ep = max(episodes, key=lambda e: (len({tuple(p) for p in e["positions"]}), -e["episode"]))
     spec = domain_spec(c["domain"])
     house = spec.generate(ep["house"], c["split"])
-    traj = [(x, y, 0.0) for x, y in ep["positions"]]
-    return draw_topdown(house, traj, out, goal_category=ep["goal"], success=ep["success"], title=f"{c['domain']} {c['split']} episode 0, goal {ep['goal']}")
+    traj = [(x, y, float("nan")) for x, y in ep["positions"]]  # episodes keep positions, not headings
+    return draw_topdown(house, traj, out, goal_category=ep["goal"], success=ep["success"],
+                        title=f"{c['domain']} {c['split']} episode {ep['episode']}, goal {ep['goal']}, {ep['length']} steps")

@@ -114,7 +114,8 @@ def draw_topdown(
             lc = LineCollection(seg, cmap="plasma", linewidths=2.2, zorder=9)
             lc.set_array(np.arange(len(seg), dtype=float))
             ax.add_collection(lc)
-            fig.colorbar(lc, ax=ax, fraction=0.035, pad=0.02, label="step")
+            if len(seg) > 1:  # one segment has no range of steps to show
+                fig.colorbar(lc, ax=ax, fraction=0.035, pad=0.02, label="step")
         sx, sy, _ = traj[0]
         ex, ey, eyaw = traj[-1]
         ax.plot(sx, sy, "o", ms=9, color="limegreen", mec="black", zorder=10)
@@ -123,8 +124,9 @@ def draw_topdown(
         ax.plot(ex, ey, end_style[0], ms=end_style[1], color=end_style[2], mec="black", zorder=11)
         handles.append(Line2D([], [], marker=end_style[0], ls="", ms=10 if success else 7, color=end_style[2], mec="black", label=end_style[3]))
         yaw = math.radians(eyaw)
-        ax.annotate("", xy=(ex + 0.45 * math.cos(yaw), ey + 0.45 * math.sin(yaw)), xytext=(ex, ey), zorder=12,
-                    arrowprops=dict(arrowstyle="-|>", color="black", lw=1.5, mutation_scale=12))
+        if math.isfinite(yaw):  # NaN: the caller knows positions only, so no heading is drawn
+            ax.annotate("", xy=(ex + 0.45 * math.cos(yaw), ey + 0.45 * math.sin(yaw)), xytext=(ex, ey), zorder=12,
+                        arrowprops=dict(arrowstyle="-|>", color="black", lw=1.5, mutation_scale=12))
     if goal_category is not None:
         handles.append(Patch(facecolor=_category_color(goal_category), edgecolor=GOLD, lw=2.5, label=f"goal: {goal_category}"))
     handles.append(Patch(facecolor=OTHER_COLOR, label="furniture / distractor"))
