@@ -120,9 +120,11 @@ def evaluate(domain: str, agent: str, split: str = "val", episodes: int = 50, re
 
 
 def evaluate_agent(domain: str, actor: Agent, split: str, episodes: int, resolution: int | None = None, seed: int = 0,
-                   on_episode: Callable[[int, EpisodeRecord], None] | None = None, goals: tuple[str, ...] | None = None) -> EvalResult:
-    """Score any agent object on seeded episodes: the same episodes for every agent."""
-    env = open_env(domain, split, resolution, goals=goals)
+                   on_episode: Callable[[int, EpisodeRecord], None] | None = None, goals: tuple[str, ...] | None = None,
+                   env: ObjectNavEnv | None = None) -> EvalResult:
+    """Score any agent object on seeded episodes: the same episodes for every agent. An `env`
+    given (opened by the caller with the same arguments) is used and closed here."""
+    env = env if env is not None else open_env(domain, split, resolution, goals=goals)
     records = []
     try:
         for i in range(episodes):

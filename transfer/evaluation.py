@@ -40,10 +40,11 @@ def evaluate_policy(policy: EmbCLIPPolicy, domain: str, split: str, episodes: in
     env = open_env(domain, split, resolution)
     try:
         digest = manifest_digest(episode_manifest(env, episodes))
-    finally:
+    except BaseException:
         env.close()
+        raise
     agent = PolicyAgent(policy, seed=seed)
-    result = evaluate_agent(domain, agent, split, episodes, resolution, 0)
+    result = evaluate_agent(domain, agent, split, episodes, resolution, 0, env=env)  # one env for the manifest and the play
     summary = dict(result.summary)
     usage = agent.usage()
     if usage is not None:
