@@ -1,4 +1,6 @@
-"""Goal and action remapping by name: the pretrained agent's rows and indices, in the target's order."""
+"""Goal remapping by name: the pretrained agent's embedding rows, in the target's order.
+
+Actions are matched by name in adapters.diff (unmatched names are an error there)."""
 
 from __future__ import annotations
 
@@ -30,13 +32,3 @@ def prune_rows(weight: torch.Tensor, pruning: GoalPruning) -> torch.Tensor:
     """(n_source, d) embedding weight -> (n_target, d), row i = the source row of target goal i."""
     return weight[list(pruning.rows)].clone()
 
-
-def action_map(source: Sequence[str], target: Sequence[str]) -> tuple[int, ...]:
-    """Source index of each target action, by name; the heads cannot act for an unknown action,
-    and an action the target lacks would leave the agent choosing something it cannot do."""
-    missing = [a for a in target if a not in source]
-    extra = [a for a in source if a not in target]
-    if missing or extra:
-        detail = "; ".join(s for s in (f"target-only: {', '.join(missing)}" if missing else "", f"source-only: {', '.join(extra)}" if extra else "") if s)
-        raise AdaptError(f"actions cannot be mapped by name ({detail}); source actions: {', '.join(source)}")
-    return tuple(source.index(a) for a in target)

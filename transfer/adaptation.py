@@ -19,7 +19,7 @@ import torch
 from adapters.diff import DiffLine, domain_diff, errors
 from adapters.errors import AdaptError
 from adapters.freeze import FreezePlan, apply_freeze, changed, parse_freeze, snapshot
-from adapters.goals import action_map, goal_pruning, prune_rows
+from adapters.goals import goal_pruning, prune_rows
 from domains.registry import DomainError, domain_spec
 from domains.task import ACTIONS
 from transfer.config import PRESETS, AdaptConfig, Config, _merge, load_config
@@ -100,7 +100,6 @@ def plan_adaptation(db: Path, source: str, domain: str, freeze: str, unfreeze: l
             raise AdaptError(f"cannot adapt across {', '.join(f'{d.aspect} ({d.source} -> {d.target})' for d in bad)}")
         source_goals = domain_spec(source_cfg.domain.name).goal_categories
         pruning = goal_pruning(source_goals, target.goal_categories)
-        action_map(ACTIONS, ACTIONS)  # both domains use the task's action names; kept as the check a new domain would hit
     except (AdaptError, DomainError) as e:
         raise UserError(str(e)) from None
     cfg = _target_config(source_cfg, domain, lr, preset, list(overrides))

@@ -14,8 +14,8 @@ from transfer.errors import UserError
 from transfer.io import atomic_write_bytes
 from transfer.report import plots
 from transfer.report.codebook import dead_codes, perplexity, usage_drift
-from transfer.report.collect import MODEL_NAMES, curves, sweep_config, table_rows, usage
-from transfer.report.table import FORMATS, build_table, to_markdown
+from transfer.report.collect import MODEL_NAMES, best_trials, curves, sweep_config, table_rows, usage
+from transfer.report.table import FORMATS, build_table
 from transfer.runs.store import RunStore
 from transfer.sweep import SweepResult, SweepSpec, run_sweep
 
@@ -36,14 +36,6 @@ def export(db: Path, sweeps: list[str], runs: list[str], fmt: str, out: Path | N
     return text
 
 
-def export_all(db: Path, sweeps: list[str], out_dir: Path) -> tuple[str, dict[str, Path]]:
-    """Every format of one table into `out_dir`; returns the markdown and the paths."""
-    table = build_table(table_rows(RunStore.open(db), sweeps, []))
-    ext = {"md": "md", "csv": "csv", "latex": "tex", "json": "json"}
-    paths = {f: atomic_write_bytes(Path(out_dir) / f"table.{ext[f]}", FORMATS[f](table).encode()) for f in FORMATS}
-    return to_markdown(table), paths
-
-
 def plot(db: Path, sweeps: list[str], out_dir: Path) -> dict[str, Path]:
     """Curves (pretraining and adaptation SR), code usage heatmaps, top-down maps, codebook.json."""
     if not sweeps:
@@ -61,7 +53,7 @@ def plot(db: Path, sweeps: list[str], out_dir: Path) -> dict[str, Path]:
         src = store.get(source)
         name = MODEL_NAMES[src["config"]["model"]["bottleneck"]]
         pre.setdefault(name, []).append(source)
-        best = [dict(t) for t in store.db["trials"].rows_where("sweep = ? AND lr = ?", [s, c["best_lr"]], order_by="seed")]
+        best = best_trials(store, s, c["best_lr"])
         ada.setdefault(f"{name} (lr {c['best_lr']:g})", []).extend(t["run"] for t in best)
         u_src = usage(store, src["summary"].get("val_eval"))
         u_zero = usage(store, next(iter(c["summary"]["zero_shot"].values())))

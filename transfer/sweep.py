@@ -177,7 +177,9 @@ def best_lr(rows: list[dict]) -> float:
 def _claim_finaliser(store: RunStore, sweep: str) -> bool:
     with store._write() as db:
         pid, host = db.execute("SELECT finalizer, finalizer_host FROM sweeps WHERE id = ?", [sweep]).fetchone()
-        if pid is not None and (pid == os.getpid() or (host == socket.gethostname() and pid_alive(pid)) or host != socket.gethostname()):
+        # Held while its process lives (a process on another host cannot be checked: assume it does).
+        held = pid is not None and (host != socket.gethostname() or pid_alive(pid))
+        if held:
             return pid == os.getpid()
         db.execute("UPDATE sweeps SET finalizer = ?, finalizer_host = ? WHERE id = ?", [os.getpid(), socket.gethostname(), sweep])
     return True

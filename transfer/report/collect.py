@@ -11,6 +11,7 @@ import numpy as np
 from transfer.errors import UserError
 from transfer.report.table import EpisodeScore, TableRow
 from transfer.runs.store import RunStore
+from transfer.sweep import trials
 
 MODEL_NAMES = {"none": "EmbCLIP", "codebook": "EmbCLIP-Codebook", "codebook_topk": "EmbCLIP-Codebook (top-k)",
                "codebook_nodropout": "EmbCLIP-Codebook (no dropout)", "codebook_visual": "EmbCLIP-Codebook (visual)", "ae": "EmbCLIP-AE"}
@@ -50,12 +51,17 @@ def sweep_config(store: RunStore, sweep: str) -> dict:
     return {**json.loads(row[0]), "best_lr": row[2], "summary": json.loads(row[3] or "{}")}
 
 
+def best_trials(store: RunStore, sweep: str, lr: float) -> list[dict]:
+    """A sweep's trials at one learning rate (its best), by seed."""
+    return [t for t in trials(store, sweep) if t["lr"] == lr]
+
+
 def sweep_rows(store: RunStore, sweep: str) -> list[tuple[TableRow, set[str]]]:
     """Zero-shot and adapted (best lr) rows of a finished sweep, test episodes, one entry per seed."""
     cfg = sweep_config(store, sweep)
     source = cfg["source"].partition(":")[0]
     model = model_name(store, source)
-    trials = [dict(t) for t in store.db["trials"].rows_where("sweep = ? AND lr = ?", [sweep, cfg["best_lr"]])]
+    trials = best_trials(store, sweep, cfg["best_lr"])
     adapted = store.get(trials[0]["run"])["config"]["adapt"]
     zero = {int(s): e for s, e in cfg["summary"]["zero_shot"].items()}
     return [_row(store, cfg["domain"], "Zero-shot", model, None, zero),
