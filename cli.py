@@ -227,6 +227,28 @@ def pretrain_cmd(
               f"(`transfer runs --json --db {db}` has every metric)", soft_wrap=True)
 
 
+@app.command("backbone")
+def backbone_cmd(
+    out_file: Annotated[Path, typer.Option("--out", help="Where to write the weights (.safetensors).")] = Path("transfer/weights/seg_cnn.safetensors"),
+    frames: Annotated[int, typer.Option(min=1, help="Training-split frames to fit on.")] = 24_000,
+    val_frames: Annotated[int, typer.Option(min=0, help="Val-split frames to score each epoch on (0: none).")] = 2_000,
+    epochs: Annotated[int, typer.Option(min=1, help="Passes over the frames.")] = 8,
+    seed: Annotated[int, typer.Option(min=0, help="Seeds houses, poses and the network.")] = 0,
+    workers: Annotated[int, typer.Option(min=1, max=64, help="Processes rendering frames.")] = 2,
+) -> None:
+    """Pretrain the seg_cnn backbone: a small CNN taught, from pybullet-houses segmentations, which goal category covers each 7 x 7 cell."""
+    if out_file.suffix != ".safetensors":
+        _fail(f"--out {out_file}: the weights are written as safetensors; allowed: a path ending in .safetensors")
+    try:
+        meta = api.pretrain_backbone(out_file, frames=frames, val_frames=val_frames, epochs=epochs, seed=seed, workers=workers,
+                                     log=lambda s: err.print(s, markup=False, highlight=False))
+    except UserError as e:
+        _fail(str(e))
+    last = meta["history"][-1]
+    scores = f", val precision {last['val_precision']:.3f}, recall {last['val_recall']:.3f}" if "val_precision" in last else ""
+    out.print(f"wrote {out_file} ({meta['seconds']:.0f} s{scores}); use it with --set model.backbone=seg_cnn", soft_wrap=True)
+
+
 @app.command("resume")
 def resume_cmd(ctx: typer.Context, run: Annotated[str, typer.Argument(help="The run id.")], db: Db = DEFAULT_DB, nproc: Nproc = 1) -> None:
     """Continue a crashed or failed run from its last complete checkpoint (on any world size that divides its envs)."""

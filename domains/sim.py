@@ -46,7 +46,17 @@ class NavSim(Protocol):
         """Object id -> pixels it covers in a `visibility_resolution` segmentation from `pose`."""
         ...
 
+    def segment(self, pose: Pose, turn_deg: int) -> np.ndarray:
+        """(R, R) int32 object ids of a `visibility_resolution` segmentation, -1 where no object is."""
+        ...
+
     def close(self) -> None: ...
+
+
+def count_pixels(ids: np.ndarray) -> dict[int, int]:
+    """Object id -> pixel count of a segmentation from `NavSim.segment` (-1, no object, left out)."""
+    values, counts = np.unique(ids, return_counts=True)
+    return {int(v): int(n) for v, n in zip(values, counts) if v >= 0}
 
 
 class SimUnavailable(RuntimeError):

@@ -46,6 +46,10 @@ def __getattr__(name: str):  # noqa: ANN202 - training pulls in torch: only when
         from transfer import training
 
         return getattr(training, name)
+    if name == "pretrain_backbone":
+        from transfer import visual_pretraining
+
+        return visual_pretraining.pretrain_backbone
     raise AttributeError(name)
 
 

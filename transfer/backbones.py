@@ -20,6 +20,8 @@ from torch.nn import functional as F
 from transfer.config import ModelConfig
 from transfer.errors import UserError
 
+# The shipped seg_cnn weights (`transfer backbone` remakes them; see transfer/visual_pretraining.py).
+SEG_CNN_WEIGHTS = Path(__file__).parent / "weights" / "seg_cnn.safetensors"
 RANDOM_CNN_SEED = 20240507  # any constant: the random baseline must be the same network in every run
 IMAGENET_MEAN, IMAGENET_STD = (0.485, 0.456, 0.406), (0.229, 0.224, 0.225)
 CLIP_MEAN, CLIP_STD = (0.48145466, 0.4578275, 0.40821073), (0.26862954, 0.26130258, 0.27577711)
@@ -216,6 +218,13 @@ def _missing_package(cfg: ModelConfig, package: str, extra: str) -> BackboneErro
 
 def make_backbone(cfg: ModelConfig, image_size: int) -> Backbone:
     """The encoder named by cfg.backbone; pretrained ones are frozen and in eval mode."""
+    if cfg.backbone == "seg_cnn":
+        path = Path(cfg.backbone_weights) if cfg.backbone_weights is not None else SEG_CNN_WEIGHTS
+        if not path.is_file():
+            raise BackboneError(f"backbone seg_cnn: weights file {path} not found; make it with `transfer backbone --out {path}` (minutes, no download)")
+        net = SmallCNN(trainable=False)
+        load_into(net, read_state_dict(path), path)
+        return net.freeze()
     if cfg.backbone == "random_cnn":
         return SmallCNN(trainable=False, generator=torch.Generator().manual_seed(RANDOM_CNN_SEED)).freeze()
     if cfg.backbone == "trained_cnn":

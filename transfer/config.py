@@ -18,7 +18,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 from transfer.errors import UserError
 
 Bottleneck = Literal["none", "codebook", "codebook_topk", "codebook_nodropout", "codebook_visual", "ae"]
-BackboneName = Literal["random_cnn", "trained_cnn", "resnet18", "clip_rn50", "dinov2_vits14"]
+BackboneName = Literal["seg_cnn", "random_cnn", "trained_cnn", "resnet18", "clip_rn50", "dinov2_vits14"]
 
 
 class _Config(BaseModel):
@@ -47,7 +47,7 @@ class DomainConfig(_Config):
 class ModelConfig(_Config):
     bottleneck: Bottleneck = Field("codebook", description="none is EmbCLIP; codebook is EmbCLIP-Codebook; the rest are the paper's ablations.")
     backbone: BackboneName = Field("random_cnn", description="Visual encoder giving a C x 7 x 7 map (random_cnn: frozen, its features cached in the rollout; see README).")
-    backbone_weights: Path | None = Field(None, description="Local weights file for resnet18, clip_rn50, dinov2_vits14.")
+    backbone_weights: Path | None = Field(None, description="Local weights file for resnet18, clip_rn50, dinov2_vits14; for seg_cnn, instead of the shipped one.")
     codebook_size: int = Field(256, ge=2, le=65536, description="K, number of latent codes.")
     code_dim: int = Field(10, ge=1, le=4096, description="D_c, dimension of each code.")
     codebook_dropout: float = Field(0.1, ge=0.0, lt=1.0, description="Dropout on the code probabilities.")

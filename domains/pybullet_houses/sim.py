@@ -34,7 +34,7 @@ with _quiet_stderr():
     import pybullet as p
 
 from domains.geometry import Pose
-from domains.sim import Camera, Frame
+from domains.sim import Camera, Frame, count_pixels
 from domains.spec import House, ObjectSpec, Part
 
 _YAW_AXIS_ROT = {"x": (0.0, np.pi / 2, 0.0), "y": (np.pi / 2, 0.0, 0.0), "z": (0.0, 0.0, 0.0)}
@@ -122,9 +122,16 @@ class PyBulletHouseSim:
         return Frame(rgb=np.ascontiguousarray(np.asarray(rgba, dtype=np.uint8).reshape(res, res, 4)[:, :, :3]))
 
     def visible(self, pose: Pose, turn_deg: int) -> dict[int, int]:
-        seg = self._image(pose, turn_deg, self.camera.visibility_resolution, segmentation=True)[1]
-        ids, counts = np.unique(np.asarray(seg).reshape(-1), return_counts=True)
-        return {self._body_to_object[int(i)]: int(n) for i, n in zip(ids, counts) if int(i) in self._body_to_object}
+        return count_pixels(self.segment(pose, turn_deg))
+
+    def segment(self, pose: Pose, turn_deg: int) -> np.ndarray:
+        res = self.camera.visibility_resolution
+        bodies = np.asarray(self._image(pose, turn_deg, res, segmentation=True)[1], dtype=np.int64).reshape(res, res)
+        # Body unique ids -> object ids through a lookup table (walls, floors, ceilings: -1).
+        table = np.full(max(self._body_to_object, default=0) + 2, -1, dtype=np.int32)
+        for body, obj in self._body_to_object.items():
+            table[body] = obj
+        return table[np.clip(bodies, -1, len(table) - 1)]
 
     def _image(self, pose: Pose, turn_deg: int, res: int, segmentation: bool) -> tuple:
         _, _, rgba, _, seg = p.getCameraImage(

@@ -13,7 +13,7 @@ import math
 import numpy as np
 
 from domains.geometry import Pose
-from domains.sim import Camera, Frame, SimUnavailable
+from domains.sim import Camera, Frame, SimUnavailable, count_pixels
 from domains.spec import House, ObjectSpec, Part
 
 try:
@@ -138,9 +138,16 @@ class SapienSceneSim:
         return Frame(rgb=(np.clip(self._cam.get_picture("Color")[:, :, :3], 0, 1) * 255 + 0.5).astype(np.uint8))
 
     def visible(self, pose: Pose, turn_deg: int) -> dict[int, int]:
+        return count_pixels(self.segment(pose, turn_deg))
+
+    def segment(self, pose: Pose, turn_deg: int) -> np.ndarray:
         self._shoot(self._vis_cam, pose, turn_deg)
-        ids, counts = np.unique(self._vis_cam.get_picture("Segmentation")[:, :, 1], return_counts=True)
-        return {self._entity_to_object[int(i)]: int(n) for i, n in zip(ids, counts) if int(i) in self._entity_to_object}
+        entities = self._vis_cam.get_picture("Segmentation")[:, :, 1].astype(np.int64)
+        # Entity ids -> object ids through a lookup table (walls, floors: -1).
+        table = np.full(max(self._entity_to_object, default=0) + 2, -1, dtype=np.int32)
+        for entity, obj in self._entity_to_object.items():
+            table[entity] = obj
+        return table[np.clip(entities, 0, len(table) - 1)]
 
     def close(self) -> None:
         self._cam = self._vis_cam = None
