@@ -80,6 +80,11 @@ class PPOConfig(_Config):
     value_coef: float = Field(0.5, ge=0)
     entropy_coef: float = Field(0.01, ge=0)
     max_grad_norm: float = Field(0.5, gt=0)
+    imitation_steps: int = Field(
+        0, ge=0,
+        description="Env steps of an imitation warm-up before PPO (DAgger: the privileged expert labels every visited state and acts with a "
+        "probability falling from 1 to 0; the loss is behaviour cloning plus the value loss); 0: PPO from the first step, as in the paper.",
+    )
     bf16: bool = Field(False, description="bf16 autocast for the update (CPU AMX); convergence unchecked.")
     sync_fraction: float = Field(
         1.0, gt=0, le=1,

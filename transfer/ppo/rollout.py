@@ -23,7 +23,9 @@ class Rollout:
     rewards: torch.Tensor  # (T, N)
     dones: torch.Tensor  # (T, N) float; the episode ended at step t
     hidden0: torch.Tensor  # (N, H) GRU state before step 0
+    expert: torch.Tensor  # (T, N) long: the expert's action at each visited state (imitation rollouts; else zeros)
     collected: int = -1  # steps actually collected (< T when the straggler rule cut it short); -1: all T
+    imitation: bool = False  # an imitation rollout: the loss is behaviour cloning on `expert`
 
     @classmethod
     def empty(cls, steps: int, envs: int, obs_shape: tuple[int, ...], obs_dtype: torch.dtype, hidden: int,
@@ -32,7 +34,7 @@ class Rollout:
         return cls(
             obs=z(steps, envs, *obs_shape, dtype=obs_dtype), goal=z(steps, envs, dtype=torch.long), prev_action=z(steps, envs, dtype=torch.long),
             masks=z(steps, envs), actions=z(steps, envs, dtype=torch.long), logp=z(steps, envs), values=z(steps + 1, envs),
-            rewards=z(steps, envs), dones=z(steps, envs), hidden0=z(envs, hidden), collected=steps,
+            rewards=z(steps, envs), dones=z(steps, envs), hidden0=z(envs, hidden), expert=z(steps, envs, dtype=torch.long), collected=steps,
         )
 
     @property
@@ -44,5 +46,5 @@ class Rollout:
         """Whole sequences of a subset of envs: recurrent minibatches keep time order."""
         return {
             "obs": self.obs[:, idx], "goal": self.goal[:, idx], "prev_action": self.prev_action[:, idx], "masks": self.masks[:, idx],
-            "actions": self.actions[:, idx], "logp": self.logp[:, idx], "hidden0": self.hidden0[idx],
+            "actions": self.actions[:, idx], "logp": self.logp[:, idx], "hidden0": self.hidden0[idx], "expert": self.expert[:, idx],
         }

@@ -58,6 +58,41 @@ def _step_all(envs: list, actions: np.ndarray) -> tuple:  # noqa: ANN001
     return np.stack(rgb), np.array(goal, np.int64), np.array(rew, np.float32), np.array(done), np.array(succ), np.array(length, np.int64)
 
 
+class _Teacher:
+    """The expert's next action for one env, from a plan made once and followed while it holds.
+
+    A plan costs ~90 ms (A* over poses) against ~1.5 ms for a step, so it is made when an
+    episode starts and kept while the env did what it said; it is remade only when the episode
+    changed, an action other than the offered one was taken, or a move failed.
+    """
+
+    def __init__(self) -> None:
+        self._queue: list[str] = []
+        self._offered: tuple[int, int, int] | None = None  # (episode id, steps, invalid) when queue[0] was offered
+
+    def action(self, env) -> int:  # noqa: ANN001 - an ObjectNavEnv
+        from domains.expert import NoPlan
+
+        ep = env.episode
+        if self._offered is not None and self._queue:
+            eid, steps, invalid = self._offered
+            if eid == id(ep) and ep.steps == steps + 1 and ep.invalid == invalid and ep.actions[-1] == env.actions.index(self._queue[0]):
+                self._queue.pop(0)  # the offered action was taken and moved as planned
+            else:
+                self._queue = []
+        if not self._queue:
+            try:
+                self._queue = list(env.expert_plan().actions) or ["Done"]
+            except NoPlan:  # no view of the goal is reachable from here: nothing left to find
+                self._queue = ["Done"]
+        self._offered = (id(ep), ep.steps, ep.invalid)
+        return env.actions.index(self._queue[0])
+
+
+def _expert_all(envs: list, teachers: list[_Teacher]) -> np.ndarray:  # noqa: ANN001
+    return np.array([t.action(env) for env, t in zip(envs, teachers)], np.int64)
+
+
 def _configure(envs: list, attrs: dict) -> None:  # noqa: ANN001
     for env in envs:
         for name, value in attrs.items():
@@ -69,6 +104,7 @@ def _configure(envs: list, attrs: dict) -> None:  # noqa: ANN001
 def _worker(conn, factory: EnvFactory, seeds: list[int]) -> None:  # noqa: ANN001
     try:
         envs = [factory() for _ in seeds]
+        teachers = [_Teacher() for _ in envs]
         while True:
             try:
                 cmd, arg = conn.recv()
@@ -79,6 +115,8 @@ def _worker(conn, factory: EnvFactory, seeds: list[int]) -> None:  # noqa: ANN00
                 conn.send(("ok", (np.stack([p[0] for p in pairs]), np.array([p[1] for p in pairs], np.int64))))
             elif cmd == "step":
                 conn.send(("ok", _step_all(envs, arg)))
+            elif cmd == "expert":
+                conn.send(("ok", _expert_all(envs, teachers)))
             elif cmd == "configure":
                 _configure(envs, arg)
                 conn.send(("ok", None))
@@ -127,6 +165,7 @@ class Sampler:
         self._procs = []
         if workers == 0:
             self._local = [factory() for _ in seeds]
+            self._teachers = [_Teacher() for _ in seeds]
             self._seeds = seeds
             return
         ctx = mp.get_context("spawn")  # torch in the parent: never fork it
@@ -166,6 +205,12 @@ class Sampler:
             return StepBatch(*_step_all(self._local, actions))
         parts = self._ask("step", [actions[lo:hi] for lo, hi in self._bounds])
         return StepBatch(*(np.concatenate([p[k] for p in parts]) for k in range(6)))
+
+    def expert_actions(self) -> np.ndarray:
+        """(N,) the expert's next action in each env (privileged: for the imitation warm-up only)."""
+        if self._local is not None:
+            return _expert_all(self._local, self._teachers)
+        return np.concatenate(self._ask("expert", [None] * len(self._conns)))
 
     def configure(self, **attrs: object) -> None:
         """Set env options (a curriculum's start distances) on every env; they apply from the next reset."""

@@ -85,6 +85,7 @@ class Trainer:
         self._mask = torch.zeros(n, device=self.device)
         self._return = torch.zeros(n)
         self.recent: deque[tuple[float, float, float]] = deque(maxlen=100)  # success, return, length
+        self._imitated = False  # the last rollout was the expert's
 
     # -- acting -------------------------------------------------------------------------
 
@@ -94,6 +95,10 @@ class Trainer:
         if stage is not None and stage != self._stage:
             self.sampler.configure(min_start_distance=stage[0], max_start_distance=stage[1])
             self._stage = stage
+
+    def _beta(self) -> float:
+        """The probability the expert acts in an imitation rollout: 1 at step 0, 0 at the end of the warm-up."""
+        return max(0.0, 1.0 - self.step / max(1, self.cfg.ppo.imitation_steps))
 
     def _tensor(self, array: np.ndarray) -> torch.Tensor:
         return torch.from_numpy(array).to(self.device)
@@ -113,6 +118,7 @@ class Trainer:
         obs_shape, obs_dtype = (tuple(feats.shape[1:]), torch.float32) if self.cache_features else (tuple(self._rgb.shape[1:]), torch.uint8)
         ro = Rollout.empty(steps, n, obs_shape, obs_dtype, self.cfg.model.hidden, self.device)
         ro.hidden0.copy_(self._hidden)
+        ro.imitation = self.step < self.cfg.ppo.imitation_steps
         stop = self._stop_early(steps)
         for t in range(steps):
             if stop(t):
@@ -123,6 +129,13 @@ class Trainer:
             out = self.policy.act(feats, self._goal, self._prev, self._hidden, self._mask)
             logits = out.logits.reshape(n, -1)
             action = torch.multinomial(torch.softmax(logits, -1), 1, generator=self.gen).squeeze(1)
+            if ro.imitation:
+                # DAgger: the expert labels every visited state; it also acts with probability beta,
+                # which falls from 1 to 0 over the warm-up, so the policy learns to recover from
+                # the states its own mistakes lead to, not only the expert's.
+                ro.expert[t] = self._tensor(self.sampler.expert_actions())
+                forced = torch.rand(n, generator=self.gen, device=self.device) < self._beta()
+                action = torch.where(forced, ro.expert[t], action)
             ro.actions[t], ro.values[t] = action, out.value.reshape(n)
             ro.logp[t] = torch.log_softmax(logits, -1).gather(1, action[:, None]).squeeze(1)
             batch = self.sampler.step(action.cpu().numpy())
@@ -190,9 +203,20 @@ class Trainer:
                 adv_mb = normalize_advantages(adv[:, idx], weights, reduce)
                 terms = ppo_loss(new_logp, mb["logp"], adv_mb, out.value.float(), ret[:, idx], entropy, p.clip, p.value_coef, p.entropy_coef,
                                  normalize=False, weights=weights)
+                total = terms.total
+                if ro.imitation:
+                    # Behaviour cloning on the expert's labels, plus the value loss on the returns of
+                    # what was done (the mixed policy's), so PPO does not start from an untrained critic.
+                    label_logp = logp_all.gather(-1, mb["expert"][..., None]).squeeze(-1)
+                    nll = -label_logp if weights is None else -label_logp * weights
+                    bc = nll.mean() if weights is None else nll.sum() / weights.sum().clamp(min=1.0)
+                    total = bc + p.value_coef * terms.value
+                    sums["losses/imitation"] = sums.get("losses/imitation", 0.0) + float(bc.detach())
+                    sums["losses/expert_agreement"] = sums.get("losses/expert_agreement", 0.0) + float(
+                        (logits.argmax(-1) == mb["expert"]).float().mean())
                 self.opt.zero_grad(set_to_none=True)
                 share = self._loss_share(weights, adv_mb)
-                (terms.total if share == 1.0 else terms.total * share).backward()
+                (total if share == 1.0 else total * share).backward()
                 distributed.allreduce_gradients(self.params)  # the job's mean gradient, before clipping: identical bits on every rank
                 grad_norm = nn.utils.clip_grad_norm_(self.params, p.max_grad_norm)
                 self.opt.step()
@@ -238,10 +262,16 @@ class Trainer:
             steps = rollout_length(self.cfg.ppo.rollout_stages, self.step)
             self._apply_curriculum()
             ro = self.collect(steps)
+            if not ro.imitation and self._imitated:
+                self.recent.clear()  # the rolling SR was the expert's: from here on it is the policy's own
+            self._imitated = ro.imitation
             metrics = self.update(ro)
             fps = self.last_collected / (time.perf_counter() - t0)  # the job's env steps per second
             metrics.update(self.episode_metrics())
             metrics["train/fps"] = fps
+            metrics["train/imitation"] = float(ro.imitation)
+            if ro.imitation:
+                metrics["train/expert_beta"] = self._beta()
             if self._stage is not None:
                 metrics["train/max_start_distance"] = self._stage[1]
             if distributed.ranks_needed(self.cfg.ppo.sync_fraction) is not None:

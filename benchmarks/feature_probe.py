@@ -1,0 +1,99 @@
+"""Can the policy's encoder path tell, from one frame, that Done would succeed? A supervised probe per backbone.
+
+Frames are drawn at starts within 1 m of the goal's reach region (train houses to fit, val houses
+to score), each labelled with the task's own success test (goal seen and within 1 m). For each
+backbone the policy's trainable encoder path (compressor, goal embedding, combiner) plus one
+linear unit is fitted with class-balanced BCE; the score is val balanced accuracy (0.5 = chance).
+It isolates the features from RL: a backbone that scores near chance here cannot teach PPO when
+to call Done. Prints JSON.
+
+    python benchmarks/feature_probe.py --backbones random_cnn,seg_cnn --frames 6000 --epochs 9
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+import torch
+from torch.nn import functional as F
+
+from domains.registry import make_env
+from domains.spec import GOAL_CATEGORIES
+from transfer.config import ModelConfig
+from transfer.policy import EmbCLIPPolicy
+
+
+def collect(split: str, n: int, resolution: int, seed: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """n frames (4 headings at each of n/4 starts near a goal), goal indices, success labels."""
+    env = make_env("pybullet-houses", split, resolution=resolution, episodes_per_house=40, max_start_distance=1.0, min_start_distance=-1)
+    frames, goals, labels = [], [], []
+    env.reset(seed=seed)
+    while len(labels) < n:
+        obs, _ = env.reset()
+        for _ in range(4):
+            ep = env.episode
+            frames.append(env.sim.render(ep.pose, env.domain.motion.turn_deg).rgb)
+            goals.append(int(obs["goal"]))
+            labels.append(env._goal_seen(env.sim.visible(ep.pose, env.domain.motion.turn_deg)))
+            obs = env.step(env.actions.index("RotateLeft"))[0]
+    env.close()
+    return torch.from_numpy(np.stack(frames[:n])), torch.tensor(goals[:n]), torch.tensor(labels[:n], dtype=torch.float32)
+
+
+def balanced_accuracy(pred: torch.Tensor, y: torch.Tensor) -> float:
+    y = y > 0.5
+    return float(((pred & y).sum() / y.sum().clamp(min=1) + (~pred & ~y).sum() / (~y).sum().clamp(min=1)) / 2)
+
+
+def probe(backbone: str, train: tuple, val: tuple, resolution: int, epochs: int, lr: float, seed: int) -> dict:
+    torch.manual_seed(seed)
+    policy = EmbCLIPPolicy(ModelConfig(bottleneck="none", backbone=backbone), GOAL_CATEGORIES, image_size=resolution)
+    head = torch.nn.Linear(policy.embed_dim, 1)
+    params = [p for p in [*policy.parameters(), *head.parameters()] if p.requires_grad]
+    opt = torch.optim.Adam(params, lr)
+    with torch.no_grad():  # frozen backbones: features once
+        feats = [torch.cat([policy.encode(d[0][i : i + 500]) for i in range(0, len(d[0]), 500)]) for d in (train, val)]
+    no_action = torch.full((1,), policy.n_actions, dtype=torch.long)
+
+    def logits(f: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+        return head(policy.embed(f, g, no_action.expand(len(g)))[0]).squeeze(-1)
+
+    pos = train[2].mean()
+    t0, history = time.perf_counter(), []
+    for epoch in range(epochs):
+        policy.train()
+        for idx in torch.randperm(len(train[2])).split(128):
+            loss = F.binary_cross_entropy_with_logits(logits(feats[0][idx], train[1][idx]), train[2][idx], pos_weight=(1 - pos) / pos)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        policy.eval()
+        with torch.no_grad():
+            history.append({"epoch": epoch + 1, **{name: round(balanced_accuracy(logits(f, d[1]) > 0, d[2]), 4)
+                                                   for name, f, d in (("train", feats[0], train), ("val", feats[1], val))}})
+    return {"backbone": backbone, "val_balanced_accuracy": history[-1]["val"], "history": history, "seconds": round(time.perf_counter() - t0, 1)}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--backbones", default="random_cnn,seg_cnn")
+    ap.add_argument("--frames", type=int, default=6000)
+    ap.add_argument("--val-frames", type=int, default=1500)
+    ap.add_argument("--epochs", type=int, default=9)
+    ap.add_argument("--lr", type=float, default=3e-4)
+    ap.add_argument("--resolution", type=int, default=64)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    t0 = time.perf_counter()
+    train, val = collect("train", args.frames, args.resolution, args.seed), collect("val", args.val_frames, args.resolution, args.seed + 1)
+    result = {"frames": args.frames, "val_frames": args.val_frames, "positive_fraction": {"train": round(float(train[2].mean()), 4), "val": round(float(val[2].mean()), 4)},
+              "collect_seconds": round(time.perf_counter() - t0, 1),
+              "probes": [probe(b, train, val, args.resolution, args.epochs, args.lr, args.seed) for b in args.backbones.split(",")]}
+    print(json.dumps(result, indent=1))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,78 @@
+"""The imitation warm-up: the sampler's teacher is the expert, the trainer clones it, then PPO takes over."""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+import torch
+
+from domains.registry import make_env
+from domains.spec import GOAL_CATEGORIES
+from domains.task import ACTIONS
+from transfer.config import load_config
+from transfer.policy import EmbCLIPPolicy
+from transfer.ppo.sampler import Sampler
+from transfer.ppo.trainer import Trainer
+
+FACTORY = functools.partial(make_env, "pybullet-houses", "train", resolution=32, episodes_per_house=4)
+
+
+def test_acting_on_the_teachers_actions_finds_every_goal() -> None:
+    sampler = Sampler(FACTORY, 3, 0, seed=0)
+    sampler.reset()
+    ended, successes = 0, 0
+    for _ in range(400):
+        batch = sampler.step(sampler.expert_actions())
+        ended += int(batch.done.sum())
+        successes += int(batch.success.sum())
+    sampler.close()
+    assert ended >= 6 and successes == ended  # the expert's plans end in a successful Done
+
+
+def test_the_teacher_replans_when_another_action_was_taken() -> None:
+    sampler = Sampler(FACTORY, 1, 0, seed=1)
+    sampler.reset()
+    env = sampler._local[0]
+    first = int(sampler.expert_actions()[0])
+    other = ACTIONS.index("RotateLeft") if ACTIONS[first] != "RotateLeft" else ACTIONS.index("RotateRight")
+    sampler.step(np.array([other]))
+    assert int(sampler.expert_actions()[0]) == ACTIONS.index(env.expert_plan().actions[0])
+    sampler.close()
+
+
+def test_worker_teachers_give_the_same_actions_as_local_ones() -> None:
+    local, remote = Sampler(FACTORY, 2, 0, seed=2), Sampler(FACTORY, 2, 2, seed=2)
+    local.reset(), remote.reset()
+    for _ in range(30):
+        a, b = local.expert_actions(), remote.expert_actions()
+        assert np.array_equal(a, b)
+        local.step(a), remote.step(b)
+    local.close(), remote.close()
+
+
+def test_the_trainer_clones_the_expert_then_switches_to_ppo() -> None:
+    cfg = load_config("smoke", overrides=["ppo.workers=0", "ppo.num_envs=4", "ppo.rollout_stages=[[16,0]]", "ppo.imitation_steps=128", "ppo.epochs=4",
+                                          "ppo.lr=1e-3"])
+    torch.manual_seed(0)
+    policy = EmbCLIPPolicy(cfg.model, GOAL_CATEGORIES, image_size=32)
+    sampler = Sampler(FACTORY, 4, 0, seed=0)
+    trainer = Trainer(cfg, policy, sampler)
+    first = trainer.collect(16)
+    assert first.imitation
+    # Every action in an imitation rollout is the expert's: replay it on a twin sampler's teachers.
+    twin = Sampler(FACTORY, 4, 0, seed=0)
+    twin.reset()
+    for t in range(16):
+        expert = twin.expert_actions()
+        assert np.array_equal(first.actions[t].numpy(), expert)
+        twin.step(expert)
+    twin.close()
+    stats: list = []
+    losses = [trainer.update(first)["losses/imitation"] for _ in range(3)]
+    assert losses[-1] < losses[0]  # cloning the same rollout lowers its loss
+    trainer.run(256, on_update=stats.append)
+    flags = [s.metrics["train/imitation"] for s in stats]
+    assert flags[0] == 1.0 and flags[-1] == 0.0 and "losses/imitation" not in stats[-1].metrics
+    assert "losses/imitation" in stats[0].metrics
+    sampler.close()
