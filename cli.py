@@ -229,7 +229,7 @@ def pretrain_cmd(
 
 @app.command("backbone")
 def backbone_cmd(
-    out_file: Annotated[Path, typer.Option("--out", help="Where to write the weights (.safetensors).")] = Path("transfer/weights/seg_cnn.safetensors"),
+    out_file: Annotated[Path | None, typer.Option("--out", help="Where to write the weights (.safetensors); default the shipped file seg_cnn loads.")] = None,
     frames: Annotated[int, typer.Option(min=1, help="Training-split frames to fit on.")] = 24_000,
     val_frames: Annotated[int, typer.Option(min=0, help="Val-split frames to score each epoch on (0: none).")] = 2_000,
     epochs: Annotated[int, typer.Option(min=1, help="Passes over the frames.")] = 8,
@@ -237,6 +237,7 @@ def backbone_cmd(
     workers: Annotated[int, typer.Option(min=1, max=64, help="Processes rendering frames.")] = 2,
 ) -> None:
     """Pretrain the seg_cnn backbone: a small CNN taught, from pybullet-houses segmentations, which goal category covers each 7 x 7 cell."""
+    out_file = out_file or api.SEG_CNN_WEIGHTS
     if out_file.suffix != ".safetensors":
         _fail(f"--out {out_file}: the weights are written as safetensors; allowed: a path ending in .safetensors")
     try:

@@ -94,3 +94,9 @@ def test_backbone_command_refuses_another_format(tmp_path: Path) -> None:
     r = runner.invoke(app, ["backbone", "--out", str(tmp_path / "w.pt")])
     assert r.exit_code == 2 and "allowed: a path ending in .safetensors" in r.output
     assert not (tmp_path / "w.pt").exists()
+
+
+def test_the_cli_default_is_the_file_seg_cnn_loads() -> None:
+    from transfer import api
+
+    assert api.SEG_CNN_WEIGHTS == SEG_CNN_WEIGHTS

@@ -21,7 +21,7 @@ from transfer.config import ModelConfig
 from transfer.errors import UserError
 
 # The shipped seg_cnn weights (`transfer backbone` remakes them; see transfer/visual_pretraining.py).
-SEG_CNN_WEIGHTS = Path(__file__).parent / "weights" / "seg_cnn.safetensors"
+SEG_CNN_WEIGHTS = Path(__file__).parent / "weights" / "seg_cnn.safetensors"  # transfer.api names the same file (without torch)
 RANDOM_CNN_SEED = 20240507  # any constant: the random baseline must be the same network in every run
 IMAGENET_MEAN, IMAGENET_STD = (0.485, 0.456, 0.406), (0.229, 0.224, 0.225)
 CLIP_MEAN, CLIP_STD = (0.48145466, 0.4578275, 0.40821073), (0.26862954, 0.26130258, 0.27577711)

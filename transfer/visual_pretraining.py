@@ -1,9 +1,10 @@
 """Pretrain a small CNN backbone on the pretraining domain's own segmentation: `seg_cnn`.
 
 Why: the paper's agents see through a frozen CLIP, which already tells a television from a
-bed. A frozen *random* CNN does not: a supervised probe on 6,000 house frames (goal visible
-and in reach, balanced accuracy) reached 0.65 through the policy's own encoder path, and
-PPO never got past calling Done at once (see README, "Why the agents did not learn").
+bed. A frozen *random* CNN does not: a supervised probe (benchmarks/feature_probe.py: is the
+goal seen and in reach, from one frame, through the policy's own encoder path) scores 0.65
+balanced accuracy on val houses, where this backbone scores 0.755; and PPO on the random CNN
+never got past calling Done at once (README, "Learning, measured").
 With no hub download allowed, the stand-in for CLIP is a CNN taught, from the simulator's
 segmentation, which of the 16 goal categories covers each cell of the 7 x 7 map the policy
 reads. It is trained once on training-split houses only, then frozen like any backbone.
