@@ -55,7 +55,7 @@ def ranks(tmp_path_factory: pytest.TempPathFactory) -> Path:
     cfg = load_config("smoke", overrides=EQUIV)
     trainer = Trainer(cfg, build_policy(cfg), Sampler(make_cue_env, 4, 0, cfg.run.seed))
     ro = fixed_rollout(cfg, trainer)
-    fields = {f.name: getattr(ro, f.name) for f in dataclasses.fields(ro) if f.name != "collected"}
+    fields = {f.name: getattr(ro, f.name) for f in dataclasses.fields(ro) if isinstance(getattr(ro, f.name), torch.Tensor)}  # not collected, imitation
     torch.save({"overrides": EQUIV, "rollout": fields}, out / "equiv.pt")
     single = Trainer(cfg, build_policy(cfg), Sampler(make_cue_env, 4, 0, cfg.run.seed))
     single.update(ro)

@@ -39,6 +39,21 @@ def test_only_the_six_are_ever_targets_over_500_episodes(sapien_env: ObjectNavEn
     assert others, "other categories appear as distractors"
 
 
+def test_segmentation_names_scene_objects_and_agrees_with_visibility(sapien_env: ObjectNavEnv) -> None:
+    from domains.sim import count_pixels
+
+    seen = False
+    for seed in range(5):
+        sapien_env.reset(seed=seed)
+        pose, turn = sapien_env.episode.pose, sapien_env.domain.motion.turn_deg
+        ids = sapien_env.sim.segment(pose, turn)
+        assert ids.shape == (sapien_env.domain.camera.visibility_resolution,) * 2
+        assert count_pixels(ids) == sapien_env.sim.visible(pose, turn)
+        assert set(np.unique(ids)) - {-1} <= {o.id for o in sapien_env.scene.house.objects}
+        seen |= bool((ids >= 0).any())
+    assert seen  # some object is in view in some first frame
+
+
 def test_expert_is_near_perfect_on_50_val_episodes() -> None:
     m = api.evaluate("sapien-scenes", "expert", "val", episodes=50, resolution=32).summary
     assert m["success_rate"] == 1.0
