@@ -280,3 +280,13 @@ def test_new_commands_have_help() -> None:
         result = runner.invoke(app, [command, "--help"])
         assert result.exit_code == 0 and len(result.output.strip()) > 50, command
 
+
+
+def test_a_sources_imitation_warm_up_is_not_repeated_in_the_target() -> None:
+    from transfer.adaptation import _target_config
+    from transfer.config import load_config
+
+    source = load_config("smoke", overrides=["ppo.imitation_steps=16000"])
+    for preset in (None, "demo"):
+        assert _target_config(source, "sapien-scenes", None, preset, []).ppo.imitation_steps == 0
+    assert _target_config(source, "sapien-scenes", None, None, ["ppo.imitation_steps=100"]).ppo.imitation_steps == 100

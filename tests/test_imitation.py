@@ -76,4 +76,7 @@ def test_the_trainer_clones_the_expert_then_switches_to_ppo() -> None:
     flags = [s.metrics["train/imitation"] for s in stats]
     assert flags[0] == 1.0 and flags[-1] == 0.0 and "losses/imitation" not in stats[-1].metrics
     assert "losses/imitation" in stats[0].metrics
+    # The beta logged is the one the rollout used: it started at step 64 of a 128-step warm-up.
+    assert stats[0].metrics["train/expert_beta"] == 0.5
+    assert all(0.0 <= s.metrics["losses/expert_agreement"] <= 1.0 for s in stats if "losses/expert_agreement" in s.metrics)
     sampler.close()

@@ -48,7 +48,10 @@ def test_segmentation_names_scene_objects_and_agrees_with_visibility(sapien_env:
         pose, turn = sapien_env.episode.pose, sapien_env.domain.motion.turn_deg
         ids = sapien_env.sim.segment(pose, turn)
         assert ids.shape == (sapien_env.domain.camera.visibility_resolution,) * 2
-        assert count_pixels(ids) == sapien_env.sim.visible(pose, turn)
+        # Counted independently from the camera's raw entity ids (visible() is count_pixels(segment())).
+        entities = sapien_env.sim._vis_cam.get_picture("Segmentation")[:, :, 1].reshape(-1)
+        lookup = sapien_env.sim._entity_to_object
+        assert count_pixels(ids) == {lookup[int(e)]: int(n) for e, n in zip(*np.unique(entities, return_counts=True)) if int(e) in lookup}
         assert set(np.unique(ids)) - {-1} <= {o.id for o in sapien_env.scene.house.objects}
         seen |= bool((ids >= 0).any())
     assert seen  # some object is in view in some first frame

@@ -42,8 +42,12 @@ def test_segmentation_agrees_with_visibility_in_the_houses() -> None:
     env.reset(seed=3)
     ep, turn = env.episode, env.domain.motion.turn_deg
     ids = env.sim.segment(ep.pose, turn)
-    assert ids.shape == (env.domain.camera.visibility_resolution,) * 2 and ids.dtype == np.int32
-    assert count_pixels(ids) == env.sim.visible(ep.pose, turn)
+    res = env.domain.camera.visibility_resolution
+    assert ids.shape == (res, res) and ids.dtype == np.int32
+    # Counted independently from the renderer's raw body ids (visible() is count_pixels(segment())).
+    bodies = np.asarray(env.sim._image(ep.pose, turn, res, segmentation=True)[1]).reshape(-1)
+    raw = {env.sim._body_to_object[int(b)]: int(n) for b, n in zip(*np.unique(bodies, return_counts=True)) if int(b) in env.sim._body_to_object}
+    assert raw and count_pixels(ids) == raw
     objects = {o.id for o in env.scene.house.objects}
     assert set(np.unique(ids)) - {-1} <= objects
     env.close()

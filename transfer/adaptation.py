@@ -73,6 +73,9 @@ def _target_config(source_cfg: Config, domain: str, lr: float | None, preset: st
     """The source's model and resolution; the preset's PPO and run settings; then overrides."""
     tree = source_cfg.model_dump(mode="json")
     tree["domain"] = {**tree["domain"], "name": domain, "split": "train", "curriculum": []}
+    # The paper adapts by RL alone: a source's imitation warm-up is not repeated in the target
+    # (its expert would label the target domain); `--set ppo.imitation_steps=N` asks for one.
+    tree["ppo"] = {**tree["ppo"], "imitation_steps": 0}
     if preset is not None:
         if preset not in PRESETS:
             raise UserError(f"unknown preset {preset!r}; allowed: {', '.join(PRESETS)}")

@@ -5,6 +5,7 @@ Each CLI command calls one function here; library code below never prints or exi
 
 from __future__ import annotations
 
+import os
 import shutil
 import tempfile
 from collections.abc import Callable
@@ -51,7 +52,11 @@ def __getattr__(name: str):  # noqa: ANN202 - training pulls in torch: only when
     if name == "pretrain_backbone":
         from transfer import visual_pretraining
 
-        return visual_pretraining.pretrain_backbone
+        def checked(out: Path, **kw):  # noqa: ANN202 - fail on a bad --out before minutes of rendering
+            _check_out(Path(out), folder=False)
+            return visual_pretraining.pretrain_backbone(Path(out), **kw)
+
+        return checked
     raise AttributeError(name)
 
 
@@ -160,6 +165,8 @@ def _check_out(out: Path, folder: bool) -> None:
     parent = next((p for p in out.parents if p.exists()), Path("."))
     if not parent.is_dir():
         raise UserError(f"--out {out}: {parent} is not a folder")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise UserError(f"--out {out}: {parent} is not writable")
 
 
 def load_house(path: Path) -> House:

@@ -44,8 +44,10 @@ class FrameSet:
 def cell_targets(ids: np.ndarray, category_of: dict[int, int], n_categories: int, grid: int = GRID) -> np.ndarray:
     """(R, R) object ids (-1: none) -> (K, grid, grid) fraction of each cell's pixels of category k.
 
-    Cells are adaptive-average-pool bins, the same bins `Backbone.pool` uses, so target cell
-    (i, j) covers exactly the pixels feature cell (i, j) is pooled from.
+    Cells are adaptive-average-pool bins of the segmentation. They approximate, not equal, the
+    pixels feature cell (i, j) sees: SmallCNN pools a 16 x 16 map (64 px frames) into 7 x 7
+    overlapping bins, and its receptive field is wider still; at 128 px a target cell is about
+    19 px wide where a feature bin spans 24-32 px.
     """
     # Objects of no goal category (furniture, distractors) and no object (-1) map to the spare last slot.
     lut = np.full(max(max(category_of, default=0), int(ids.max(initial=0))) + 2, -1, dtype=np.int64)

@@ -61,9 +61,12 @@ def _step_all(envs: list, actions: np.ndarray) -> tuple:  # noqa: ANN001
 class _Teacher:
     """The expert's next action for one env, from a plan made once and followed while it holds.
 
-    A plan costs ~90 ms (A* over poses) against ~1.5 ms for a step, so it is made when an
+    A plan costs 20-500 ms (A* over poses; median 137 ms from a fresh training start) against
+    ~1.5 ms for a step, so it is made when an
     episode starts and kept while the env did what it said; it is remade only when the episode
-    changed, an action other than the offered one was taken, or a move failed.
+    changed, an action other than the offered one was taken, or a move failed. A continued plan
+    and a fresh one from the same state may break ties differently, so a run resumed mid-warm-up
+    (its teachers start empty) gets equally short but not always identical labels.
     """
 
     def __init__(self) -> None:

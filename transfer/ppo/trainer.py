@@ -212,8 +212,9 @@ class Trainer:
                     bc = nll.mean() if weights is None else nll.sum() / weights.sum().clamp(min=1.0)
                     total = bc + p.value_coef * terms.value
                     sums["losses/imitation"] = sums.get("losses/imitation", 0.0) + float(bc.detach())
-                    sums["losses/expert_agreement"] = sums.get("losses/expert_agreement", 0.0) + float(
-                        (logits.argmax(-1) == mb["expert"]).float().mean())
+                    agree = (logits.argmax(-1) == mb["expert"]).float()
+                    agree = agree.mean() if weights is None else (agree * weights).sum() / weights.sum().clamp(min=1.0)
+                    sums["losses/expert_agreement"] = sums.get("losses/expert_agreement", 0.0) + float(agree)
                 self.opt.zero_grad(set_to_none=True)
                 share = self._loss_share(weights, adv_mb)
                 (total if share == 1.0 else total * share).backward()
@@ -261,9 +262,10 @@ class Trainer:
             t0 = time.perf_counter()
             steps = rollout_length(self.cfg.ppo.rollout_stages, self.step)
             self._apply_curriculum()
+            if self._imitated and self.step >= self.cfg.ppo.imitation_steps:
+                self.recent.clear()  # the rolling SR was the expert-led one: from here on it is the policy's own
+            beta = self._beta()
             ro = self.collect(steps)
-            if not ro.imitation and self._imitated:
-                self.recent.clear()  # the rolling SR was the expert's: from here on it is the policy's own
             self._imitated = ro.imitation
             metrics = self.update(ro)
             fps = self.last_collected / (time.perf_counter() - t0)  # the job's env steps per second
@@ -271,7 +273,7 @@ class Trainer:
             metrics["train/fps"] = fps
             metrics["train/imitation"] = float(ro.imitation)
             if ro.imitation:
-                metrics["train/expert_beta"] = self._beta()
+                metrics["train/expert_beta"] = beta  # the probability the expert acted in this rollout
             if self._stage is not None:
                 metrics["train/max_start_distance"] = self._stage[1]
             if distributed.ranks_needed(self.cfg.ppo.sync_fraction) is not None:
