@@ -104,3 +104,13 @@ def test_the_cli_default_is_the_file_seg_cnn_loads() -> None:
     from transfer import api
 
     assert api.SEG_CNN_WEIGHTS == SEG_CNN_WEIGHTS
+
+
+def test_seg_cnn_warns_when_frames_differ_from_the_ones_it_learnt() -> None:
+    with pytest.warns(UserWarning, match="trained on 64 px frames, this run's are 32 px"):
+        make_backbone(ModelConfig(backbone="seg_cnn"), 32)
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        make_backbone(ModelConfig(backbone="seg_cnn"), 64)

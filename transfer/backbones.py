@@ -8,6 +8,7 @@ so a checkpoint holding arbitrary objects is refused, never executed.
 from __future__ import annotations
 
 import contextlib
+import warnings
 import pickle
 import re
 from pathlib import Path
@@ -202,6 +203,23 @@ def load_into(module: nn.Module, sd: dict[str, Tensor], path: Path, ignore: tupl
     module.load_state_dict(sd, strict=False)
 
 
+def _recorded_resolution(path: Path) -> int | None:
+    """The frame size `transfer backbone` recorded in a safetensors file's metadata, if any."""
+    import json
+
+    if path.suffix != ".safetensors":
+        return None
+
+    from safetensors import safe_open
+
+    with _as_backbone_error(path, "not a readable safetensors file"), safe_open(str(path), framework="pt") as f:
+        meta = (f.metadata() or {}).get("transfer")
+    try:
+        return int(json.loads(meta)["resolution"]) if meta else None
+    except (ValueError, KeyError, TypeError):
+        return None
+
+
 def _weights_path(cfg: ModelConfig) -> Path:
     how = f"{HOW_TO_GET[cfg.backbone]} and pass --set model.backbone_weights=PATH"
     if cfg.backbone_weights is None:
@@ -224,6 +242,10 @@ def make_backbone(cfg: ModelConfig, image_size: int) -> Backbone:
             raise BackboneError(f"backbone seg_cnn: weights file {path} not found; make it with `transfer backbone --out {path}` (minutes, no download)")
         net = SmallCNN(trainable=False)
         load_into(net, read_state_dict(path), path)
+        trained_at = _recorded_resolution(path)
+        if trained_at is not None and trained_at != image_size:
+            # Not an error (the map is 7 x 7 at any size), but objects appear at another scale than it learnt.
+            warnings.warn(f"backbone seg_cnn: {path} was trained on {trained_at} px frames, this run's are {image_size} px", stacklevel=2)
         return net.freeze()
     if cfg.backbone == "random_cnn":
         return SmallCNN(trainable=False, generator=torch.Generator().manual_seed(RANDOM_CNN_SEED)).freeze()
