@@ -378,3 +378,16 @@ def test_score_from_record_matches_domains_metrics() -> None:
     assert stats["sel"].mean == pytest.approx(100 * summary["sel"])
     assert stats["invalid_pct"].mean == pytest.approx(summary["invalid_action_pct"])
     assert stats["curvature"].mean == pytest.approx(summary["curvature"])
+
+
+def test_agents_pretrained_another_way_get_their_own_label() -> None:
+    from transfer.config import load_config
+    from transfer.report.collect import agent_label
+
+    def label(*overrides: str) -> str:
+        return agent_label(load_config("smoke", overrides=list(overrides)).model_dump(mode="json"))
+
+    assert label() == "EmbCLIP-Codebook" and label("model.bottleneck=none") == "EmbCLIP"
+    assert label("model.backbone=seg_cnn") == "EmbCLIP-Codebook [seg_cnn]"
+    assert label("ppo.imitation_steps=100", "model.bottleneck=none") == "EmbCLIP + DAgger"
+    assert len({label(), label("model.backbone=seg_cnn"), label("ppo.imitation_steps=100")}) == 3  # never one row

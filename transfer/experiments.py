@@ -14,7 +14,7 @@ from transfer.errors import UserError
 from transfer.io import atomic_write_bytes
 from transfer.report import plots
 from transfer.report.codebook import dead_codes, perplexity, usage_drift
-from transfer.report.collect import MODEL_NAMES, best_trials, curves, sweep_config, table_rows, usage
+from transfer.report.collect import agent_label, best_trials, curves, sweep_config, table_rows, usage
 from transfer.report.table import FORMATS, build_table
 from transfer.runs.store import RunStore
 from transfer.sweep import SweepResult, SweepSpec, run_sweep
@@ -51,7 +51,7 @@ def plot(db: Path, sweeps: list[str], out_dir: Path) -> dict[str, Path]:
     for s, c in cfgs.items():
         source = c["source"].partition(":")[0]
         src = store.get(source)
-        name = MODEL_NAMES[src["config"]["model"]["bottleneck"]]
+        name = agent_label(src["config"])
         pre.setdefault(name, []).append(source)
         best = best_trials(store, s, c["best_lr"])
         ada.setdefault(f"{name} (lr {c['best_lr']:g})", []).extend(t["run"] for t in best)

@@ -27,9 +27,27 @@ def finetuned_label(trainable: list[str] | tuple[str, ...]) -> str:
     return " + ".join(sorted(t)) or "nothing"
 
 
-def model_name(store: RunStore, run: str) -> str:
+def agent_label(cfg: dict) -> str:
+    """The paper's model name, plus how it was pretrained where that is not the paper's way, so
+    that runs with another backbone or an imitation warm-up never share a row (or pool as seeds)
+    with the default ones. `cfg` is a pretrain run's config."""
+    name = MODEL_NAMES[cfg["model"]["bottleneck"]]
+    if cfg["model"].get("backbone", "random_cnn") != "random_cnn":
+        name += f" [{cfg['model']['backbone']}]"
+    if cfg["ppo"].get("imitation_steps", 0) > 0:
+        name += " + DAgger"
+    return name
+
+
+def pretrain_config(store: RunStore, run: str) -> dict:
+    """The config of the pretraining behind a run: its own, or its adaptation source's."""
     cfg = store.get(run)["config"]
-    return MODEL_NAMES[cfg["model"]["bottleneck"]]
+    adapt = cfg.get("adapt")
+    return store.get(adapt["source"].partition(":")[0])["config"] if adapt else cfg
+
+
+def model_name(store: RunStore, run: str) -> str:
+    return agent_label(pretrain_config(store, run))
 
 
 def scores(store: RunStore, eval_run: str) -> list[EpisodeScore]:
@@ -81,7 +99,7 @@ def eval_rows(store: RunStore, runs: list[str]) -> list[tuple[TableRow, set[str]
         trained = finetuned_label(adapt["trainable"]) if adapt else ("Pretrained" if c["domain"] == parent["config"]["domain"]["name"] else "Zero-shot")
         lr = parent["config"]["ppo"]["lr"] if adapt else None
         bench = c["domain"] if c["split"] == "test" else f"{c['domain']} ({c['split']})"
-        seeds = groups.setdefault((bench, trained, MODEL_NAMES[parent["config"]["model"]["bottleneck"]], lr), {})
+        seeds = groups.setdefault((bench, trained, model_name(store, c["run"]), lr), {})
         seeds[row["seed"] if row["seed"] not in seeds else max(seeds) + 1] = run
     return [_row(store, *key, evals) for key, evals in groups.items()]
 
