@@ -53,6 +53,15 @@ class NavSim(Protocol):
     def close(self) -> None: ...
 
 
+def relabel(ids: np.ndarray, mapping: dict[int, int]) -> np.ndarray:
+    """Map each id through `mapping` (a renderer's body ids to object ids, objects to categories);
+    ids it lacks, and negative ones, become -1. int32, the shape of `ids`."""
+    table = np.full(max(max(mapping, default=0), int(ids.max(initial=0))) + 2, -1, dtype=np.int32)
+    for key, value in mapping.items():
+        table[key] = value
+    return table[np.where(ids >= 0, ids, len(table) - 1)]  # the last slot is never a key: -1
+
+
 def count_pixels(ids: np.ndarray) -> dict[int, int]:
     """Object id -> pixel count of a segmentation from `NavSim.segment` (-1, no object, left out)."""
     values, counts = np.unique(ids, return_counts=True)

@@ -21,10 +21,10 @@ from domains.sim import SimUnavailable
 from domains.spec import House, SpecError
 from domains.task import EpisodeError, ObjectNavEnv
 from transfer.agents import AGENTS, Agent
+from transfer.config import SEG_CNN_WEIGHTS  # noqa: F401 - the CLI's default for `transfer backbone --out`
 from transfer.errors import UserError
 from transfer.io import atomic_write_bytes
 
-SEG_CNN_WEIGHTS = Path(__file__).parent / "weights" / "seg_cnn.safetensors"  # the file transfer.backbones loads for seg_cnn
 from transfer.report.pictures import draw_topdown, frame_strip, save_frames
 
 __all__ = ["UserError", "domain_gap", "evaluate", "eval_run", "export_house", "list_runs", "pretrain", "render", "resolve_config", "resume"]

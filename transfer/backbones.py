@@ -18,11 +18,9 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
-from transfer.config import ModelConfig
+from transfer.config import SEG_CNN_WEIGHTS, ModelConfig
 from transfer.errors import UserError
 
-# The shipped seg_cnn weights (`transfer backbone` remakes them; see transfer/visual_pretraining.py).
-SEG_CNN_WEIGHTS = Path(__file__).parent / "weights" / "seg_cnn.safetensors"  # transfer.api names the same file (without torch)
 RANDOM_CNN_SEED = 20240507  # any constant: the random baseline must be the same network in every run
 IMAGENET_MEAN, IMAGENET_STD = (0.485, 0.456, 0.406), (0.229, 0.224, 0.225)
 CLIP_MEAN, CLIP_STD = (0.48145466, 0.4578275, 0.40821073), (0.26862954, 0.26130258, 0.27577711)
@@ -203,21 +201,21 @@ def load_into(module: nn.Module, sd: dict[str, Tensor], path: Path, ignore: tupl
     module.load_state_dict(sd, strict=False)
 
 
-def _recorded_resolution(path: Path) -> int | None:
-    """The frame size `transfer backbone` recorded in a safetensors file's metadata, if any."""
+def provenance(path: Path) -> dict:
+    """What `transfer backbone` recorded in a safetensors file's metadata (empty for a file from elsewhere)."""
     import json
 
-    if path.suffix != ".safetensors":
-        return None
-
+    if Path(path).suffix != ".safetensors":
+        return {}
     from safetensors import safe_open
 
-    with _as_backbone_error(path, "not a readable safetensors file"), safe_open(str(path), framework="pt") as f:
+    with _as_backbone_error(Path(path), "not a readable safetensors file"), safe_open(str(path), framework="pt") as f:
         meta = (f.metadata() or {}).get("transfer")
     try:
-        return int(json.loads(meta)["resolution"]) if meta else None
-    except (ValueError, KeyError, TypeError):
-        return None
+        found = json.loads(meta) if meta else {}
+    except ValueError:
+        return {}  # metadata written by something else: no provenance, not a broken file
+    return found if isinstance(found, dict) else {}
 
 
 def _weights_path(cfg: ModelConfig) -> Path:
@@ -242,7 +240,7 @@ def make_backbone(cfg: ModelConfig, image_size: int) -> Backbone:
             raise BackboneError(f"backbone seg_cnn: weights file {path} not found; make it with `transfer backbone --out {path}` (minutes, no download)")
         net = SmallCNN(trainable=False)
         load_into(net, read_state_dict(path), path)
-        trained_at = _recorded_resolution(path)
+        trained_at = provenance(path).get("resolution")
         if trained_at is not None and trained_at != image_size:
             # Not an error (the map is 7 x 7 at any size), but objects appear at another scale than it learnt.
             warnings.warn(f"backbone seg_cnn: {path} was trained on {trained_at} px frames, this run's are {image_size} px", stacklevel=2)

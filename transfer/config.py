@@ -18,6 +18,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 from transfer.errors import UserError
 
 Bottleneck = Literal["none", "codebook", "codebook_topk", "codebook_nodropout", "codebook_visual", "ae"]
+# The shipped seg_cnn weights (`transfer backbone` remakes them; see transfer/visual_pretraining.py).
+SEG_CNN_WEIGHTS = Path(__file__).parent / "weights" / "seg_cnn.safetensors"
 BackboneName = Literal["seg_cnn", "random_cnn", "trained_cnn", "resnet18", "clip_rn50", "dinov2_vits14"]
 
 

@@ -26,8 +26,9 @@ from torch import nn
 from torch.nn import functional as F
 
 from domains.geometry import Pose
+from domains.sim import relabel
 from domains.spec import GOAL_CATEGORIES
-from transfer.backbones import RANDOM_CNN_SEED, SmallCNN
+from transfer.backbones import RANDOM_CNN_SEED, SmallCNN, provenance  # noqa: F401 - provenance reads what save writes
 from transfer.io import atomic_write_bytes
 
 GRID = 7  # the policy's map is 7 x 7 whatever the frame size
@@ -49,11 +50,7 @@ def cell_targets(ids: np.ndarray, category_of: dict[int, int], n_categories: int
     overlapping bins, and its receptive field is wider still; at 128 px a target cell is about
     19 px wide where a feature bin spans 24-32 px.
     """
-    # Objects of no goal category (furniture, distractors) and no object (-1) map to the spare last slot.
-    lut = np.full(max(max(category_of, default=0), int(ids.max(initial=0))) + 2, -1, dtype=np.int64)
-    for obj, cat in category_of.items():
-        lut[obj] = cat
-    cats = lut[np.where(ids >= 0, ids, len(lut) - 1)]
+    cats = relabel(ids, category_of)  # furniture, distractors and no object: -1, in no channel
     onehot = torch.from_numpy(np.stack([cats == k for k in range(n_categories)]).astype(np.float32))
     return F.adaptive_avg_pool2d(onehot[None], (grid, grid))[0].numpy()
 
@@ -156,15 +153,6 @@ def save(net: SmallCNN, path: Path, meta: dict) -> Path:
 
     blob = save({k: v.contiguous() for k, v in net.state_dict().items()}, metadata={"transfer": json.dumps(meta, sort_keys=True)})
     return atomic_write_bytes(Path(path), blob)
-
-
-def provenance(path: Path) -> dict:
-    """The metadata `save` wrote (empty for a file from elsewhere)."""
-    from safetensors import safe_open
-
-    with safe_open(str(path), framework="pt") as f:
-        meta = f.metadata() or {}
-    return json.loads(meta["transfer"]) if "transfer" in meta else {}
 
 
 def _merge(parts: list[FrameSet]) -> FrameSet:

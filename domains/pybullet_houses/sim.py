@@ -34,7 +34,7 @@ with _quiet_stderr():
     import pybullet as p
 
 from domains.geometry import Pose
-from domains.sim import Camera, Frame, count_pixels
+from domains.sim import Camera, Frame, count_pixels, relabel
 from domains.spec import House, ObjectSpec, Part
 
 _YAW_AXIS_ROT = {"x": (0.0, np.pi / 2, 0.0), "y": (np.pi / 2, 0.0, 0.0), "z": (0.0, 0.0, 0.0)}
@@ -127,11 +127,7 @@ class PyBulletHouseSim:
     def segment(self, pose: Pose, turn_deg: int) -> np.ndarray:
         res = self.camera.visibility_resolution
         bodies = np.asarray(self._image(pose, turn_deg, res, segmentation=True)[1], dtype=np.int64).reshape(res, res)
-        # Body unique ids -> object ids through a lookup table (walls, floors, ceilings: -1).
-        table = np.full(max(self._body_to_object, default=0) + 2, -1, dtype=np.int32)
-        for body, obj in self._body_to_object.items():
-            table[body] = obj
-        return table[np.clip(bodies, -1, len(table) - 1)]
+        return relabel(bodies, self._body_to_object)  # walls, floors, ceilings, background: -1
 
     def _image(self, pose: Pose, turn_deg: int, res: int, segmentation: bool) -> tuple:
         _, _, rgba, _, seg = p.getCameraImage(

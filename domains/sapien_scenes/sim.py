@@ -13,7 +13,7 @@ import math
 import numpy as np
 
 from domains.geometry import Pose
-from domains.sim import Camera, Frame, SimUnavailable, count_pixels
+from domains.sim import Camera, Frame, SimUnavailable, count_pixels, relabel
 from domains.spec import House, ObjectSpec, Part
 
 try:
@@ -143,11 +143,7 @@ class SapienSceneSim:
     def segment(self, pose: Pose, turn_deg: int) -> np.ndarray:
         self._shoot(self._vis_cam, pose, turn_deg)
         entities = self._vis_cam.get_picture("Segmentation")[:, :, 1].astype(np.int64)
-        # Entity ids -> object ids through a lookup table (walls, floors: -1).
-        table = np.full(max(self._entity_to_object, default=0) + 2, -1, dtype=np.int32)
-        for entity, obj in self._entity_to_object.items():
-            table[entity] = obj
-        return table[np.clip(entities, 0, len(table) - 1)]
+        return relabel(entities, self._entity_to_object)  # walls, floors: -1
 
     def close(self) -> None:
         self._cam = self._vis_cam = None
