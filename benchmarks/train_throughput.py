@@ -1,12 +1,19 @@
 """Training throughput: pretrain steps/s against the env alone and the learner alone, one run.
 
-  env      -- the samplers stepping random actions (same envs, workers, resolution): the ceiling
-              set by simulation;
+  env (replay) -- a fresh sampler with the training loop's seeds stepping the very actions the
+              loop took (its Dones, resets and house changes included): the env work of the
+              measured training, alone. The replay's rewards are checked equal to the loop's.
+  env (moves)  -- the samplers stepping random moves, Done excluded (as env_throughput): the
+              ceiling of rendering alone, without a single reset;
   learner  -- PPO updates (epochs x minibatches) on a rollout of the same (T, N) shapes, frozen
               features cached or frames re-encoded exactly as in training: the ceiling set by
               learning;
   train    -- the real loop (collect + update) for a few updates.
-Prints one JSON object with the three rates and the ratios train/env and train/learner.
+Prints one JSON object with the rates and the ratios of train to each.
+
+Why two env figures: an untrained policy calls Done one step in six, so its episodes are short
+and resets and house builds are a large part of its env time; a moves-only figure is a ceiling
+the loop can never reach at the start of training, the replay is the same work.
 """
 
 from __future__ import annotations
@@ -22,10 +29,33 @@ import numpy as np
 import torch
 
 from domains.registry import make_env
+from domains.task import ACTIONS
 from transfer.config import load_config
 from transfer.ppo.sampler import Sampler
 from transfer.ppo.trainer import Trainer, rollout_length
 from transfer.training import MODELS, build_policy
+
+
+def factory_of(cfg):  # noqa: ANN001, ANN201
+    return functools.partial(make_env, cfg.domain.name, cfg.domain.split, resolution=cfg.domain.resolution, episodes_per_house=cfg.domain.episodes_per_house)
+
+
+def replay_rate(cfg, actions: list[np.ndarray], timed_from: int) -> tuple[float, np.ndarray]:  # noqa: ANN001
+    """Steps/s of stepping `actions` (T, N) blocks in a sampler seeded as the trainer's; rewards of the timed part."""
+    sampler = Sampler(factory_of(cfg), cfg.ppo.num_envs, cfg.ppo.workers, cfg.run.seed)
+    sampler.reset()
+    rewards, steps, t0 = [], 0, 0.0
+    for k, block in enumerate(actions):
+        if k == timed_from:
+            t0 = time.perf_counter()
+        for a in block:
+            r = sampler.step(a).reward
+            if k >= timed_from:
+                rewards.append(r)
+                steps += len(a)
+    rate = steps / (time.perf_counter() - t0)
+    sampler.close()
+    return rate, np.stack(rewards)
 
 
 def env_rate(cfg, steps: int) -> float:  # noqa: ANN001
@@ -52,24 +82,32 @@ def main() -> None:
     steps = rollout_length(cfg.ppo.rollout_stages, 10**12)  # the post-warm-up rollout length
     torch.manual_seed(0)
     env_sps = env_rate(cfg, steps)
-    factory = functools.partial(make_env, cfg.domain.name, cfg.domain.split, resolution=cfg.domain.resolution, episodes_per_house=cfg.domain.episodes_per_house)
-    sampler = Sampler(factory, cfg.ppo.num_envs, cfg.ppo.workers, cfg.run.seed)
+    sampler = Sampler(factory_of(cfg), cfg.ppo.num_envs, cfg.ppo.workers, cfg.run.seed)
     trainer = Trainer(cfg, build_policy(cfg), sampler)
     trainer.policy.train()
     ro = trainer.collect(steps)  # warms up too
+    actions = [ro.actions.cpu().numpy()]
     t0 = time.perf_counter()
     trainer.update(ro)
     learner_sps = steps * cfg.ppo.num_envs / (time.perf_counter() - t0)
+    rewards = []
     t0 = time.perf_counter()
     for _ in range(args.updates):
-        trainer.update(trainer.collect(steps))
+        ro = trainer.collect(steps)
+        trainer.update(ro)
+        actions.append(ro.actions.cpu().numpy())
+        rewards.append(ro.rewards.cpu().numpy())
     train_sps = args.updates * steps * cfg.ppo.num_envs / (time.perf_counter() - t0)
     sampler.close()
+    replay_sps, replay_rewards = replay_rate(cfg, actions, timed_from=1)
+    done_fraction = float(np.mean(np.concatenate(actions[1:]) == ACTIONS.index("Done")))
     print(json.dumps({
         "preset": args.preset, "model": args.model, "backbone": cfg.model.backbone, "num_envs": cfg.ppo.num_envs, "workers": cfg.ppo.workers,
         "rollout": steps, "epochs": cfg.ppo.epochs, "resolution": cfg.domain.resolution, "bf16": cfg.ppo.bf16,
-        "env_steps_per_s": round(env_sps, 1), "learner_steps_per_s": round(learner_sps, 1), "train_steps_per_s": round(train_sps, 1),
-        "train_over_env": round(train_sps / env_sps, 3), "train_over_learner": round(train_sps / learner_sps, 3),
+        "env_replay_steps_per_s": round(replay_sps, 1), "env_moves_steps_per_s": round(env_sps, 1), "learner_steps_per_s": round(learner_sps, 1),
+        "train_steps_per_s": round(train_sps, 1), "train_over_env_replay": round(train_sps / replay_sps, 3), "train_over_env_moves": round(train_sps / env_sps, 3),
+        "train_over_learner": round(train_sps / learner_sps, 3), "done_fraction": round(done_fraction, 3),
+        "replay_matches_training": bool(np.allclose(replay_rewards, np.concatenate(rewards))),
         "jemalloc": "jemalloc" in os.environ.get("LD_PRELOAD", ""), "torch_threads": torch.get_num_threads(), "machine": platform.machine(),
     }))
 

@@ -179,7 +179,8 @@ class ObjectNavEnv(gym.Env):
         if not self.action_space.contains(action):
             raise ValueError(f"action must be an int in [0, {len(ACTIONS)}), got {action!r}")
         name = ACTIONS[int(action)]
-        pose, ok = apply_action(ep.pose, name, self.domain.motion, scene.obstacles)
+        previous = ep.pose
+        pose, ok = apply_action(previous, name, self.domain.motion, scene.obstacles)
         ep.path_length += float(np.hypot(pose.x - ep.pose.x, pose.y - ep.pose.y))
         ep.pose, ep.steps = pose, ep.steps + 1
         ep.invalid += not ok
@@ -189,21 +190,26 @@ class ObjectNavEnv(gym.Env):
         distance = scene.distance(ep.goal, pose.x, pose.y)
         reward = rw.step_penalty + rw.shaping_weight * (ep.distance - distance)
         ep.distance = distance
-        self._frame = self.sim.render(pose, self.domain.motion.turn_deg).rgb
+        if pose != previous:
+            # Done, a blocked move and a look past the pitch limit leave the pose as it was, and so
+            # the frame: rendering it again cost a third of a random agent's env time.
+            self._frame = self.sim.render(pose, self.domain.motion.turn_deg).rgb
         terminated = name == "Done"
         if terminated:
-            ep.success = self._goal_seen(self.sim.visible(pose, self.domain.motion.turn_deg))
+            ep.success = self._goal_seen()
             reward += rw.success if ep.success else 0.0
         truncated = not terminated and ep.steps >= self.domain.max_steps
         return self._obs(), float(reward), terminated, truncated, self._info(not ok)
 
-    def _goal_seen(self, visible: dict[int, int]) -> bool:
+    def _goal_seen(self) -> bool:
+        """A goal instance within reach has enough pixels in the visibility segmentation."""
         ep, scene = self.episode, self.scene
         h = self.domain.camera.height
-        return any(
-            visible.get(inst.object_id, 0) >= self.domain.min_visible_pixels and inst.camera_distance(ep.pose.x, ep.pose.y, h) <= SUCCESS_DISTANCE
-            for inst in scene.instances[ep.goal]
-        )
+        near = [inst for inst in scene.instances[ep.goal] if inst.camera_distance(ep.pose.x, ep.pose.y, h) <= SUCCESS_DISTANCE]
+        if not near:
+            return False  # the distance test is free; the segmentation render (~6 ms at 128 px) is not
+        visible = self.sim.visible(ep.pose, self.domain.motion.turn_deg)
+        return any(visible.get(inst.object_id, 0) >= self.domain.min_visible_pixels for inst in near)
 
     def _obs(self) -> dict:
         return {"rgb": self._frame, "goal": self.domain.goal_categories.index(self.episode.goal)}

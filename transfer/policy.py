@@ -19,6 +19,7 @@ from torch.nn import functional as F
 
 from transfer.backbones import make_backbone
 from transfer.config import ModelConfig
+from transfer.gru import masked_gru
 
 GROUPS = ("backbone", "adaptation", "codebook", "policy")
 MAP = 32 * 7 * 7  # flattened compressed / combined map, 1568 as in EmbCLIP
@@ -141,18 +142,12 @@ class EmbCLIPPolicy(nn.Module):
         t_len, b = goal.shape
         e, probs = self.embed(feats.flatten(0, 1), goal.flatten(), prev_action.flatten())
         e = e.view(t_len, b, -1)
-        # Run the GRU on stretches where all masks are 1 (one call each); multiply at each start.
-        starts = [0] + ((masks[1:] != 1).any(dim=1).nonzero().flatten() + 1).tolist() + [t_len]
-        h = hidden.unsqueeze(0)  # (1, B, H), nn.GRU's layout
-        outs = []
-        for s, end in zip(starts[:-1], starts[1:]):
-            out, h = self.gru(e[s:end], h * masks[s].view(1, b, 1))
-            outs.append(out)
-        x = torch.cat(outs)  # (T, B, H)
+        # nn.GRU's parameters, our loop: masks applied inside, weight gradients in one product (transfer/gru.py).
+        x, h = masked_gru(self.gru, e, hidden, masks)  # (T, B, H), (B, H)
         return PolicyOutput(
             logits=self.actor(x),
             value=self.critic(x).squeeze(-1),
-            hidden=h.squeeze(0),
+            hidden=h,
             probs=None if probs is None else probs.view(t_len, b, -1),
         )
 
