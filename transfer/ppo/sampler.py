@@ -164,6 +164,7 @@ class Sampler:
         self.num_envs = num_envs
         seeds = [seed * 10_000 + first_env + k for k in range(num_envs)]
         self._local = None
+        self._pending: np.ndarray | None = None  # a local group's actions between step_async and step_wait
         self._conns = []
         self._procs = []
         if workers == 0:
@@ -182,19 +183,44 @@ class Sampler:
                 self._conns.append(parent)
                 self._procs.append(proc)
 
+    def _receive(self, i: int):  # noqa: ANN202
+        conn, proc = self._conns[i], self._procs[i]
+        try:
+            status, payload = conn.recv()
+        except EOFError:
+            raise SamplerError(f"sampler worker {proc.pid} died (exit code {proc.exitcode})") from None
+        if status != "ok":
+            raise SamplerError(f"sampler worker failed: {payload}")
+        return payload
+
     def _ask(self, cmd: str, args: list) -> list:
         for conn, arg in zip(self._conns, args):
             conn.send((cmd, arg))
-        out = []
-        for conn, proc in zip(self._conns, self._procs):
-            try:
-                status, payload = conn.recv()
-            except EOFError:
-                raise SamplerError(f"sampler worker {proc.pid} died (exit code {proc.exitcode})") from None
-            if status != "ok":
-                raise SamplerError(f"sampler worker failed: {payload}")
-            out.append(payload)
-        return out
+        return [self._receive(i) for i in range(len(self._conns))]
+
+    # -- groups: one per worker, stepped one at a time so that acting overlaps rendering --------
+
+    @property
+    def groups(self) -> list[tuple[int, int]]:
+        """The [lo, hi) env slices that `step_async` / `step_wait` / `expert_actions` take as a group."""
+        return [(0, self.num_envs)] if self._local is not None else list(self._bounds)
+
+    def step_async(self, group: int, actions: np.ndarray) -> None:
+        """Start stepping one group's envs; `step_wait(group)` returns the batch.
+
+        A trainer acts for the next group while this one renders: on 2 cores the policy's
+        forward pass and the renderers then share the CPU instead of taking turns.
+        """
+        if self._local is not None:
+            self._pending = actions  # stepped in step_wait: one process, nothing to overlap
+            return
+        self._conns[group].send(("step", actions))
+
+    def step_wait(self, group: int) -> StepBatch:
+        if self._local is not None:
+            actions, self._pending = self._pending, None
+            return StepBatch(*_step_all(self._local, actions))
+        return StepBatch(*self._receive(group))
 
     def reset(self) -> tuple[np.ndarray, np.ndarray]:
         if self._local is not None:
@@ -209,10 +235,13 @@ class Sampler:
         parts = self._ask("step", [actions[lo:hi] for lo, hi in self._bounds])
         return StepBatch(*(np.concatenate([p[k] for p in parts]) for k in range(6)))
 
-    def expert_actions(self) -> np.ndarray:
-        """(N,) the expert's next action in each env (privileged: for the imitation warm-up only)."""
+    def expert_actions(self, group: int | None = None) -> np.ndarray:
+        """The expert's next action in each env, or in one group's (privileged: for the imitation warm-up only)."""
         if self._local is not None:
             return _expert_all(self._local, self._teachers)
+        if group is not None:
+            self._conns[group].send(("expert", None))
+            return self._receive(group)
         return np.concatenate(self._ask("expert", [None] * len(self._conns)))
 
     def configure(self, **attrs: object) -> None:

@@ -12,10 +12,11 @@ batch; `step` counts env steps of all ranks; metrics are averaged over ranks.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -61,6 +62,24 @@ def curriculum_stage(stages: tuple[tuple[float, float, int], ...], step: int) ->
             return lo, hi
         done += steps
     return (stages[-1][0], stages[-1][1]) if stages else None
+
+
+@contextlib.contextmanager
+def _torch_threads(n: int | None) -> Iterator[None]:
+    """Run the block with n torch threads (None: unchanged).
+
+    While acting overlaps rendering, a second torch thread only competes with a renderer for
+    the same cores: one thread made a 2-worker, 16-env rollout of 128 steps take 5.5 s instead
+    of 6.9 s here (2 cores). The update, which runs alone, keeps every thread.
+    """
+    saved = torch.get_num_threads()
+    if n is not None and n != saved:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        if torch.get_num_threads() != saved:
+            torch.set_num_threads(saved)
 
 
 class Trainer:
@@ -113,43 +132,80 @@ class Trainer:
 
     @torch.no_grad()
     def collect(self, steps: int) -> Rollout:
+        """A (steps, N) rollout, acting for one sampler group while the others render.
+
+        Each group (a worker's envs) is stepped asynchronously: the loop waits for group g's
+        step t-1, acts for it at t and sends its actions, then moves to group g+1, so the
+        policy's forward pass for one group overlaps the rendering of the rest. Per env the
+        sequence of observations, actions and GRU states is what a lockstep loop gives; the
+        sampling generator is drawn group by group (with one group, as with `workers=0`, in the
+        lockstep order exactly).
+        """
         n = self.sampler.num_envs
-        feats = self.policy.encode(self._rgb)
-        obs_shape, obs_dtype = (tuple(feats.shape[1:]), torch.float32) if self.cache_features else (tuple(self._rgb.shape[1:]), torch.uint8)
-        ro = Rollout.empty(steps, n, obs_shape, obs_dtype, self.cfg.model.hidden, self.device)
+        groups = self.sampler.groups
+        obs_shape = (self.policy.backbone.out_channels, 7, 7) if self.cache_features else tuple(self._rgb.shape[1:])
+        ro = Rollout.empty(steps, n, obs_shape, torch.float32 if self.cache_features else torch.uint8, self.cfg.model.hidden, self.device)
         ro.hidden0.copy_(self._hidden)
         ro.imitation = self.step < self.cfg.ppo.imitation_steps
         stop = self._stop_early(steps)
-        for t in range(steps):
-            if stop(t):
-                ro.collected = t  # rows t.. stay zero: padding the update weighs 0
-                break
-            ro.obs[t] = feats if self.cache_features else self._rgb
-            ro.goal[t], ro.prev_action[t], ro.masks[t] = self._goal, self._prev, self._mask
-            out = self.policy.act(feats, self._goal, self._prev, self._hidden, self._mask)
-            logits = out.logits.reshape(n, -1)
-            action = torch.multinomial(torch.softmax(logits, -1), 1, generator=self.gen).squeeze(1)
-            if ro.imitation:
-                # DAgger: the expert labels every visited state; it also acts with probability beta,
-                # which falls from 1 to 0 over the warm-up, so the policy learns to recover from
-                # the states its own mistakes lead to, not only the expert's.
-                ro.expert[t] = self._tensor(self.sampler.expert_actions())
-                forced = torch.rand(n, generator=self.gen, device=self.device) < self._beta()
-                action = torch.where(forced, ro.expert[t], action)
-            ro.actions[t], ro.values[t] = action, out.value.reshape(n)
-            ro.logp[t] = torch.log_softmax(logits, -1).gather(1, action[:, None]).squeeze(1)
-            batch = self.sampler.step(action.cpu().numpy())
-            done = self._tensor(batch.done)
-            ro.rewards[t], ro.dones[t] = self._tensor(batch.reward), done.float()
-            self._track(batch)
-            self._hidden = out.hidden
-            self._rgb, self._goal = self._tensor(batch.rgb), self._tensor(batch.goal)
-            self._prev = torch.where(done, torch.full_like(action, self.n_actions), action)
-            self._mask = 1.0 - done.float()
-            feats = self.policy.encode(self._rgb)
+        pending = [False] * len(groups)  # group g's last step was sent and not yet received
+        with _torch_threads(1 if len(groups) > 1 else None):
+            for t in range(steps):
+                if stop(t):
+                    self._drain(ro, t, groups, pending)
+                    ro.collected = t  # rows t.. stay zero: padding the update weighs 0
+                    break
+                for g, (lo, hi) in enumerate(groups):
+                    if pending[g]:
+                        self._receive(ro, t - 1, g, lo, hi)
+                    self._act(ro, t, g, lo, hi)
+                    pending[g] = True
+            else:
+                self._drain(ro, steps, groups, pending)
+        feats = self.policy.encode(self._rgb)
         ro.values[ro.steps] = self.policy.act(feats, self._goal, self._prev, self._hidden, self._mask).value.reshape(n)
         self._count_steps(ro, steps)
         return ro
+
+    def _act(self, ro: Rollout, t: int, group: int, lo: int, hi: int) -> None:
+        """Choose step t's actions for envs lo:hi and send them to their sampler group."""
+        rows = slice(lo, hi)
+        feats = self.policy.encode(self._rgb[rows])
+        ro.obs[t, rows] = feats if self.cache_features else self._rgb[rows]
+        ro.goal[t, rows], ro.prev_action[t, rows], ro.masks[t, rows] = self._goal[rows], self._prev[rows], self._mask[rows]
+        out = self.policy.act(feats, self._goal[rows], self._prev[rows], self._hidden[rows], self._mask[rows])
+        logits = out.logits.reshape(hi - lo, -1)
+        action = torch.multinomial(torch.softmax(logits, -1), 1, generator=self.gen).squeeze(1)
+        if ro.imitation:
+            # DAgger: the expert labels every visited state; it also acts with probability beta,
+            # which falls from 1 to 0 over the warm-up, so the policy learns to recover from
+            # the states its own mistakes lead to, not only the expert's.
+            ro.expert[t, rows] = self._tensor(self.sampler.expert_actions(group))
+            forced = torch.rand(hi - lo, generator=self.gen, device=self.device) < self._beta()
+            action = torch.where(forced, ro.expert[t, rows], action)
+        ro.actions[t, rows], ro.values[t, rows] = action, out.value.reshape(hi - lo)
+        ro.logp[t, rows] = torch.log_softmax(logits, -1).gather(1, action[:, None]).squeeze(1)
+        self._hidden[rows] = out.hidden
+        self.sampler.step_async(group, action.cpu().numpy())
+
+    def _receive(self, ro: Rollout, t: int, group: int, lo: int, hi: int) -> None:
+        """Record the outcome of step t for envs lo:hi and take their next observations."""
+        rows = slice(lo, hi)
+        batch = self.sampler.step_wait(group)
+        done = self._tensor(batch.done)
+        ro.rewards[t, rows], ro.dones[t, rows] = self._tensor(batch.reward), done.float()
+        self._track(batch, lo)
+        self._rgb[rows], self._goal[rows] = self._tensor(batch.rgb), self._tensor(batch.goal)
+        action = ro.actions[t, rows]
+        self._prev[rows] = torch.where(done, torch.full_like(action, self.n_actions), action)
+        self._mask[rows] = 1.0 - done.float()
+
+    def _drain(self, ro: Rollout, t: int, groups: list[tuple[int, int]], pending: list[bool]) -> None:
+        """Receive every group's outstanding step t-1, so the rollout ends with all envs in step."""
+        for g, (lo, hi) in enumerate(groups):
+            if pending[g]:
+                self._receive(ro, t - 1, g, lo, hi)
+                pending[g] = False
 
     def _count_steps(self, ro: Rollout, steps: int) -> None:
         """Add the job's env steps of this rollout to `step` (one all-reduce: the same count on every rank)."""
@@ -161,11 +217,13 @@ class Trainer:
         self.step += total
         self.last_collected, self.collected_fraction = total, ro.steps / steps
 
-    def _track(self, batch) -> None:  # noqa: ANN001
-        self._return += torch.from_numpy(batch.reward)
+    def _track(self, batch, lo: int = 0) -> None:  # noqa: ANN001
+        """Episode returns and ends of envs lo:lo+len(batch) (one sampler group)."""
+        rows = slice(lo, lo + len(batch.reward))
+        self._return[rows] += torch.from_numpy(batch.reward)
         for i in np.flatnonzero(batch.done):
-            self.recent.append((float(batch.success[i]), float(self._return[i]), float(batch.length[i])))
-            self._return[i] = 0.0
+            self.recent.append((float(batch.success[i]), float(self._return[lo + i]), float(batch.length[i])))
+            self._return[lo + i] = 0.0
 
     # -- learning -----------------------------------------------------------------------
 
