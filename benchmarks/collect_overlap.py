@@ -42,7 +42,7 @@ class LockstepSampler(Sampler):
 
 
 def collect_seconds(cls: type[Sampler], cfg, threads: int, repeats: int, steps: int) -> float:  # noqa: ANN001
-    factory = functools.partial(make_env, cfg.domain.name, cfg.domain.split, resolution=cfg.domain.resolution, episodes_per_house=cfg.domain.episodes_per_house)
+    factory = functools.partial(make_env, cfg.domain.name, cfg.domain.split, resolution=cfg.domain.resolution, episodes_per_house=cfg.domain.episodes_per_house, min_steps_per_house=cfg.domain.min_steps_per_house)
     sampler = cls(factory, cfg.ppo.num_envs, cfg.ppo.workers, cfg.run.seed)
     trainer = Trainer(cfg, build_policy(cfg), sampler)
     trainer.policy.train()

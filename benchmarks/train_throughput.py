@@ -37,7 +37,7 @@ from transfer.training import MODELS, build_policy
 
 
 def factory_of(cfg):  # noqa: ANN001, ANN201
-    return functools.partial(make_env, cfg.domain.name, cfg.domain.split, resolution=cfg.domain.resolution, episodes_per_house=cfg.domain.episodes_per_house)
+    return functools.partial(make_env, cfg.domain.name, cfg.domain.split, resolution=cfg.domain.resolution, episodes_per_house=cfg.domain.episodes_per_house, min_steps_per_house=cfg.domain.min_steps_per_house)
 
 
 def replay_rate(cfg, actions: list[np.ndarray], timed_from: int) -> tuple[float, np.ndarray]:  # noqa: ANN001

@@ -69,7 +69,7 @@ def check_split(spec: DomainSpec, split: str, house: int | None = None) -> None:
 
 def make_env(name: str, split: str = "train", *, resolution: int | None = None, house: int | None = None, render_mode: str | None = None,
              goals: tuple[str, ...] | None = None, episodes_per_house: int = 1, max_start_distance: float | None = None,
-             min_start_distance: float = 0.5) -> ObjectNavEnv:
+             min_start_distance: float = 0.5, min_steps_per_house: int = 0) -> ObjectNavEnv:
     """An ObjectNav env of a registered domain. Seeding is gymnasium's: `env.reset(seed=...)`.
 
     `goals` narrows the domain's goal set (a subset of the 16 pretraining categories).
@@ -77,7 +77,7 @@ def make_env(name: str, split: str = "train", *, resolution: int | None = None, 
     spec = domain_spec(name, resolution, goals)
     check_split(spec, split, house)
     return ObjectNavEnv(spec, split, house=house, render_mode=render_mode, episodes_per_house=episodes_per_house, max_start_distance=max_start_distance,
-                        min_start_distance=min_start_distance)
+                        min_start_distance=min_start_distance, min_steps_per_house=min_steps_per_house)
 
 
 for _name in DOMAINS:

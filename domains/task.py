@@ -84,17 +84,19 @@ class ObjectNavEnv(gym.Env):
 
     def __init__(self, domain: DomainSpec, split: str = "train", house: int | None = None, render_mode: str | None = None,
                  house_spec: House | None = None, episodes_per_house: int = 1, max_start_distance: float | None = None,
-                 min_start_distance: float = 0.5) -> None:
+                 min_start_distance: float = 0.5, min_steps_per_house: int = 0) -> None:
         self.domain = domain
         self.split = split
         # A given spec (e.g. a user's house JSON) replaces the generator: it is house 0.
         self.house_spec = house_spec
         self.fixed_house = 0 if house_spec is not None else house
         self.episodes_per_house = episodes_per_house
+        self.min_steps_per_house = min_steps_per_house
         # A training curriculum's cap on the start's geodesic distance to the goal (None: any).
         self.max_start_distance = max_start_distance
         self.min_start_distance = min_start_distance  # a start closer than this would be no task
         self._house_episodes = 0
+        self._house_steps = 0  # steps taken in the current house (a training sampler's auto-resets)
         self.render_mode = render_mode
         self.actions = ACTIONS
         lo, hi = domain.splits[split]
@@ -164,11 +166,16 @@ class ObjectNavEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
         """A seeded reset always draws the seed's own episode (evaluation). An unseeded one (a
         training sampler's auto-reset) stays in the current house for `episodes_per_house`
-        episodes: building a house costs ~25 resets' worth of steps, so training amortises it."""
+        episodes and at least `min_steps_per_house` steps: building a house costs ~25 steps'
+        worth of time, so training amortises it even when its episodes last one step (an agent
+        that learned to call Done at once built a house every 8 steps)."""
         super().reset(seed=seed)
-        stay = seed is None and self.episode is not None and self._house_episodes < self.episodes_per_house
+        stay = seed is None and self.episode is not None and (
+            self._house_episodes < self.episodes_per_house or self._house_steps < self.min_steps_per_house)
         self.episode = self.sample_episode(self.np_random, self.episode.house_index if stay else None)
         self._house_episodes = self._house_episodes + 1 if stay else 1
+        if not stay:
+            self._house_steps = 0
         self._load(self.episode.house_index)
         self._frame = self.sim.render(self.episode.pose, self.domain.motion.turn_deg).rgb
         return self._obs(), self._info(False)
@@ -183,6 +190,7 @@ class ObjectNavEnv(gym.Env):
         pose, ok = apply_action(previous, name, self.domain.motion, scene.obstacles)
         ep.path_length += float(np.hypot(pose.x - ep.pose.x, pose.y - ep.pose.y))
         ep.pose, ep.steps = pose, ep.steps + 1
+        self._house_steps += 1
         ep.invalid += not ok
         ep.positions.append((pose.x, pose.y))
         ep.actions.append(int(action))

@@ -108,3 +108,46 @@ def test_min_start_distance_can_admit_starts_inside_the_reach_region() -> None:
         env.reset(seed=seed)
         distances.append(env.episode.distance)
     assert max(distances) <= 0.3 + 1e-9 and min(distances) == 0.0
+
+
+def test_a_done_out_of_reach_renders_no_segmentation_and_a_done_in_reach_does(env: ObjectNavEnv, monkeypatch) -> None:  # noqa: ANN001
+    calls = []
+    real = env.sim.visible
+    monkeypatch.setattr(env.sim, "visible", lambda *a: calls.append(a) or real(*a))
+    env.reset(seed=3)  # starts are out of reach by construction
+    _, _, term, _, info = env.step(ACTIONS.index("Done"))
+    assert term and not info["success"] and calls == []
+    env.reset(seed=3)
+    for a in env.expert_plan().actions:
+        _, _, term, _, info = env.step(ACTIONS.index(a))
+    assert term and info["success"] and len(calls) == 1  # in reach: the segmentation decides
+
+
+def test_an_unchanged_pose_keeps_a_frame_equal_to_a_fresh_render(env: ObjectNavEnv) -> None:
+    env.reset(seed=5)
+    blocked = 0
+    for _ in range(60):  # walk ahead into whatever is in the way
+        obs, _, _, _, info = env.step(ACTIONS.index("MoveAhead"))
+        if info["invalid"]:
+            blocked += 1
+            assert np.array_equal(obs["rgb"], env.sim.render(env.episode.pose, env.domain.motion.turn_deg).rgb)
+    assert blocked > 0
+    before = obs["rgb"].copy()
+    obs, *_ = env.step(ACTIONS.index("Done"))
+    assert np.array_equal(obs["rgb"], before)
+
+
+@pytest.mark.parametrize("min_steps, houses_after_12_dones", [(0, 6), (5, 3)])
+def test_a_house_is_kept_for_its_episodes_and_at_least_its_minimum_steps(min_steps: int, houses_after_12_dones: int) -> None:
+    env = make_env("pybullet-houses", "train", resolution=16, episodes_per_house=2, min_steps_per_house=min_steps)
+    env.reset(seed=0)
+    houses = [env.episode.house_index]
+    for _ in range(11):  # one-step episodes, as a policy collapsed onto Done plays them
+        env.step(ACTIONS.index("Done"))
+        env.reset()
+        houses.append(env.episode.house_index)
+    changes = sum(a != b for a, b in zip(houses, houses[1:]))
+    # min 0: a new house every 2 episodes (6 houses; a redraw of the same index is possible but not with this seed);
+    # min 5: a house is left at the first reset after 5 steps there (5 one-step episodes): 5 + 5 + 2.
+    assert changes + 1 == houses_after_12_dones
+    env.close()

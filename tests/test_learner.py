@@ -36,3 +36,38 @@ def test_sampler_workers_start_without_the_learners_never_purge_allocator_settin
     with _allocator_decay_on():
         assert "MALLOC_CONF" not in os.environ
     assert os.environ["MALLOC_CONF"] == "dirty_decay_ms:-1,muzzy_decay_ms:-1"
+
+
+def test_a_rollout_collected_group_by_group_is_each_envs_own_consistent_sequence() -> None:
+    """Two worker groups, stepped in turn: replaying the rollout's actions in one process gives the
+    same rewards and ends, and the policy run over the recorded inputs gives the recorded values."""
+    import functools
+
+    import numpy as np
+
+    from domains.registry import make_env
+    from transfer.training import build_policy
+
+    cfg = load_config("smoke", overrides=["ppo.workers=2", "ppo.num_envs=4", "model.bottleneck=codebook"])
+    factory = functools.partial(make_env, "pybullet-houses", "train", resolution=32, episodes_per_house=2)
+    sampler = Sampler(factory, 4, 2, seed=3)
+    assert sampler.groups == [(0, 2), (2, 4)]
+    trainer = Trainer(cfg, build_policy(cfg), sampler)
+    trainer.policy.eval()  # no codebook dropout: the recorded values are reproducible
+    try:
+        ro = trainer.collect(24)
+    finally:
+        sampler.close()
+    assert ro.dones.sum() > 0  # episodes ended inside the rollout (an untrained agent calls Done often)
+    local = Sampler(factory, 4, 0, seed=3)
+    local.reset()
+    try:
+        for t in range(24):
+            batch = local.step(ro.actions[t].numpy())
+            assert np.allclose(batch.reward, ro.rewards[t].numpy()) and np.array_equal(batch.done, ro.dones[t].numpy() > 0), f"step {t}"
+    finally:
+        local.close()
+    with torch.no_grad():
+        out = trainer.policy(ro.obs, ro.goal, ro.prev_action, ro.hidden0, ro.masks)
+    torch.testing.assert_close(out.value, ro.values[:24], rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(torch.log_softmax(out.logits, -1).gather(-1, ro.actions[..., None]).squeeze(-1), ro.logp, rtol=1e-4, atol=1e-4)

@@ -32,6 +32,10 @@ class DomainConfig(_Config):
     resolution: int = Field(64, ge=16, le=1024, description="Square frame size in pixels.")
     split: Literal["train", "val", "test"] = Field("train", description="Split episodes are drawn from.")
     episodes_per_house: int = Field(8, ge=1, le=10_000, description="Training episodes in a house before a sampler moves on (building one costs ~25 steps).")
+    min_steps_per_house: int = Field(
+        256, ge=0, le=1_000_000,
+        description="And at least this many steps in it: a policy that calls Done at once would otherwise build a house every few steps.",
+    )
     curriculum: tuple[tuple[float, float, int], ...] = Field(
         (),
         description="(min, max start distance to the goal's reach region in m, env steps) stages for training resets; the last stage "

@@ -142,7 +142,8 @@ def _train(store: RunStore | None, run: str | None, cfg: Config, policy: EmbCLIP
         policy.to(distributed.resolve_device(cfg.run.device))
         if distributed.world_size() > 1:
             torch.manual_seed(cfg.run.seed + RANK_SEED_STRIDE * distributed.rank())  # dropout masks differ across ranks
-        factory = functools.partial(make_env, cfg.domain.name, cfg.domain.split, resolution=cfg.domain.resolution, episodes_per_house=cfg.domain.episodes_per_house)
+        factory = functools.partial(make_env, cfg.domain.name, cfg.domain.split, resolution=cfg.domain.resolution, episodes_per_house=cfg.domain.episodes_per_house,
+                                min_steps_per_house=cfg.domain.min_steps_per_house)
         # A resumed run's envs start on fresh episodes, not on replays of those before the kill.
         sampler = Sampler(factory, envs, workers, cfg.run.seed + (0 if start is None else 7919), first_env=first_env)
         trainer = Trainer(cfg, policy, sampler)
