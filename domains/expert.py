@@ -15,6 +15,7 @@ from __future__ import annotations
 import heapq
 import math
 import itertools
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
 
@@ -90,12 +91,15 @@ def _look_actions(start: int, end: int, look_deg: int) -> list[str]:
 
 
 def plan(scene: NavScene, start: Pose, category: str, half_fov_deg: float, objective: Literal["actions", "moves"] = "actions",
-         max_expansions: int = 300_000, move_cost: float = 1.0) -> Plan:
+         max_expansions: int = 300_000, move_cost: float = 1.0, guide: Callable[[Pose], float] | None = None) -> Plan:
     """A* over the motion lattice; `objective` says what one step costs (see module docstring).
 
     "actions": states are (position, heading), every action costs 1, Done and looks included.
     "moves": rotations are free, so a state is a position and its successors are one move along
     each of the 12 headings; only the number of moves is returned.
+    `guide` replaces the heuristic (the imitation teacher passes a cost-to-go table's lookup:
+    nearly exact, so the search expands little more than the path; no longer admissible by the
+    table's snapping, so a plan may be a step or two longer than the optimum).
     """
     m = scene.motion
     field = scene.goal_field(category)
@@ -104,6 +108,8 @@ def plan(scene: NavScene, start: Pose, category: str, half_fov_deg: float, objec
     headings = range(m.n_headings)
 
     def heuristic(p: Pose) -> float:
+        if guide is not None:
+            return guide(p)
         return move_cost * field_at(scene.grid, field, p.x, p.y) / m.step / 1.09  # grid paths overestimate by <= 8%
 
     def key(p: Pose) -> tuple[int, int, int]:

@@ -14,7 +14,8 @@ import gymnasium as gym
 from gymnasium.utils import seeding
 import numpy as np
 
-from domains.expert import Plan, plan
+from domains.cost_to_go import CostToGo
+from domains.expert import NoPlan, Plan, plan
 from domains.geometry import Motion, Pose, apply_action
 from domains.navscene import SUCCESS_DISTANCE, NavScene, build_navscene
 from domains.sim import Camera, NavSim
@@ -25,6 +26,7 @@ ACTIONS: tuple[str, ...] = ("MoveAhead", "RotateLeft", "RotateRight", "Done", "L
 
 
 EXPERT_MOVE_COST = 1.2
+TABLES_CACHED = 6  # cost-to-go tables an env keeps (a house's goals; ~1 MB each)
 
 
 class EpisodeError(ValueError):
@@ -108,6 +110,7 @@ class ObjectNavEnv(gym.Env):
         self.action_space = gym.spaces.Discrete(len(ACTIONS))
         self.sim: NavSim = domain.make_sim(domain.camera)
         self._scenes: OrderedDict[int, NavScene] = OrderedDict()
+        self._tables: dict[tuple[int, str], CostToGo] = {}  # the teacher's cost-to-go tables, by (house, goal)
         self._loaded: int | None = None
         self.scene: NavScene | None = None
         self.episode: EpisodeState | None = None
@@ -256,6 +259,22 @@ class ObjectNavEnv(gym.Env):
         # Moves cost a little more than turns: among near-fewest-action plans the expert walks the
         # shortest way, so it scores close to 1 on SPL and SEL at once.
         return plan(self.scene, self.episode.pose, self.episode.goal, self.half_fov_deg(), objective, move_cost=EXPERT_MOVE_COST)  # type: ignore[arg-type]
+
+    def teacher_plan(self) -> Plan:
+        """The expert's plan from the current pose, found by A* guided by this goal's cost-to-go table
+        (built once per house and goal, ~0.2 s): what the imitation teacher replans with, in a few ms."""
+        ep = self.episode
+        key = (ep.house_index, ep.goal)
+        table = self._tables.get(key)
+        if table is None:
+            while len(self._tables) >= TABLES_CACHED:
+                self._tables.pop(next(iter(self._tables)))
+            table = self._tables[key] = CostToGo(self.scene, ep.goal, self.half_fov_deg(), EXPERT_MOVE_COST)
+        try:
+            return plan(self.scene, ep.pose, ep.goal, self.half_fov_deg(), "actions", move_cost=EXPERT_MOVE_COST,  # type: ignore[arg-type]
+                        guide=lambda p: table.value(p.x, p.y, p.heading))
+        except NoPlan:  # the snapped table can miss a way the real motion has: search without it
+            return self.expert_plan()
 
     def reference(self) -> tuple[float, int]:
         """(l_i, w_i) of this episode: shortest travelable path (m) and fewest actions from its start."""

@@ -35,10 +35,10 @@ def test_the_teacher_replans_when_another_action_was_taken() -> None:
     sampler.reset()
     env = sampler._local[0]
     first = int(sampler.expert_actions()[0])
-    assert first == ACTIONS.index(env.expert_plan().actions[0])
+    assert first == ACTIONS.index(env.teacher_plan().actions[0])
     other = ACTIONS.index("RotateLeft") if ACTIONS[first] != "RotateLeft" else ACTIONS.index("RotateRight")
     sampler.step(np.array([other]))
-    assert int(sampler.expert_actions()[0]) == ACTIONS.index(env.expert_plan().actions[0])
+    assert int(sampler.expert_actions()[0]) == ACTIONS.index(env.teacher_plan().actions[0])
     sampler.close()
 
 

@@ -61,12 +61,12 @@ def _step_all(envs: list, actions: np.ndarray) -> tuple:  # noqa: ANN001
 class _Teacher:
     """The expert's next action for one env, from a plan made once and followed while it holds.
 
-    A plan costs 20-500 ms (A* over poses; median 137 ms from a fresh training start) against
-    ~1.5 ms for a step, so it is made when an
-    episode starts and kept while the env did what it said; it is remade only when the episode
-    changed, an action other than the offered one was taken, or a move failed. A continued plan
-    and a fresh one from the same state may break ties differently, so a run resumed mid-warm-up
-    (its teachers start empty) gets equally short but not always identical labels.
+    Plans come from `env.teacher_plan()`: A* guided by a cost-to-go table built once per house
+    and goal (~0.2 s), about 0.6 ms a plan (median; the unguided A* takes 40-60 ms from a start,
+    150-230 ms on average). A plan is kept while the env did what it said and remade when the
+    episode changed, an action other than the offered one was taken, or a move failed. A
+    continued plan and a fresh one from the same state may break ties differently, so a run
+    resumed mid-warm-up (its teachers start empty) gets equally short but not always identical labels.
     """
 
     def __init__(self) -> None:
@@ -85,7 +85,7 @@ class _Teacher:
                 self._queue = []
         if not self._queue:
             try:
-                self._queue = list(env.expert_plan().actions) or ["Done"]
+                self._queue = list(env.teacher_plan().actions) or ["Done"]
             except NoPlan:  # no view of the goal is reachable from here: nothing left to find
                 self._queue = ["Done"]
         self._offered = (id(ep), ep.steps, ep.invalid)

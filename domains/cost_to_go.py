@@ -1,0 +1,121 @@
+"""A cost-to-go table over the motion lattice: the expert's next action at any pose, in microseconds.
+
+The A* expert (`domains.expert`) plans one start at a time, 20-500 ms each. An imitation
+teacher is asked for the best action at every state an agent visits, and a learning agent
+leaves the plan at most steps, so a teacher that replans is the cost of the whole warm-up.
+This table is computed once per (house, goal) by one backward Dijkstra over the lattice
+states (grid cell, heading), from the states where Done succeeds, with the expert's own costs
+(a turn 1, a move `move_cost`, Done and the looks it needs at the end). Looking it up is a
+few array reads.
+
+The lattice is the scene's occupancy grid (5 cm cells): a move from a cell's centre lands in
+the cell its 0.25 m step reaches, so the table is the true cost-to-go up to that snapping (at
+most half a cell a step). The table is therefore used as A*'s heuristic
+(`ObjectNavEnv.teacher_plan`), not followed greedily: the search keeps the real motion model
+and the expert's goal test, and with a nearly exact heuristic it expands little more than the
+path. (Followed greedily, the snapped table looped in 1 of 5 episodes: a move the table allows
+can be blocked from the real, off-centre position.)
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra
+
+from domains.expert import DISTANCE_MARGIN, in_view
+from domains.geometry import Pose, line_of_sight
+from domains.navscene import SUCCESS_DISTANCE, NavScene
+
+
+def goal_states(scene: NavScene, category: str, half_fov_deg: float) -> np.ndarray:
+    """(headings, H, W) float: the cost of finishing (looks + Done) where Done succeeds from a cell centre; inf elsewhere.
+
+    Per cell and instance the line of sight is tested once (it does not depend on the heading),
+    then the view for each heading at the horizons nearest level first, as the expert does.
+    """
+    m, grid = scene.motion, scene.grid
+    cost = np.full((m.n_headings, *grid.shape), np.inf)
+    cx, cy = grid.centers()
+    h = scene.camera_height
+    horizons = sorted(range(m.min_horizon, m.max_horizon + 1, m.look_deg), key=abs)
+    for inst in scene.instances.get(category, []):
+        (x0, y0, z0), (x1, y1, z1) = inst.lo, inst.hi
+        dz = max(z0 - h, 0.0, h - z1)
+        dx = np.maximum(np.maximum(x0 - cx, 0.0), cx - x1)
+        dy = np.maximum(np.maximum(y0 - cy, 0.0), cy - y1)
+        near = grid.free & (np.sqrt(dx * dx + dy * dy + dz * dz) <= SUCCESS_DISTANCE - DISTANCE_MARGIN)
+        keep = scene.occluder_ids != inst.object_id
+        occ, tops = scene.occluders[keep], scene.occluder_tops[keep]
+        for r, c in zip(*np.nonzero(near)):
+            x, y = float(cx[r, c]), float(cy[r, c])
+            if not line_of_sight((x, y, h), inst.center, occ, tops):
+                continue
+            for k in range(m.n_headings):
+                pose = Pose(x, y, k, 0)
+                for z in horizons:
+                    if in_view(pose, z, m.turn_deg, h, inst.center, half_fov_deg):
+                        cost[k, r, c] = min(cost[k, r, c], abs(z) // m.look_deg + 1)
+                        break
+    return cost
+
+
+def lattice_graph(scene: NavScene, move_cost: float) -> tuple[csr_matrix, np.ndarray]:
+    """The reversed lattice graph (edge v -> u for each action u -> v) and each heading's move offsets (rows, cols).
+
+    Node (k, r, c) is index k * H * W + r * W + c. A move is kept when the landing cell and
+    the midpoint's cell are free, as the motion model checks the landing point and the midpoint.
+    """
+    m, grid = scene.motion, scene.grid
+    hh, ww = grid.shape
+    n = hh * ww
+    cells = np.flatnonzero(grid.free.ravel())
+    r, c = np.divmod(cells, ww)
+    src, dst, wts = [], [], []
+    offsets = np.zeros((m.n_headings, 2), int)
+    for k in range(m.n_headings):
+        yaw = math.radians(k * m.turn_deg)
+        dr, dc = m.step * math.sin(yaw) / grid.cell, m.step * math.cos(yaw) / grid.cell
+        offsets[k] = round(dr), round(dc)
+        # Turns: to the neighbouring headings, same cell.
+        for turn in (1, -1):
+            src.append(k * n + cells)
+            dst.append(((k + turn) % m.n_headings) * n + cells)
+            wts.append(np.ones(len(cells)))
+        lr, lc = r + offsets[k, 0], c + offsets[k, 1]
+        mr, mc = r + int(round(dr / 2)), c + int(round(dc / 2))
+        inside = (lr >= 0) & (lr < hh) & (lc >= 0) & (lc < ww)
+        ok = inside.copy()
+        ok[inside] = grid.free[lr[inside], lc[inside]] & grid.free[np.clip(mr[inside], 0, hh - 1), np.clip(mc[inside], 0, ww - 1)]
+        src.append(k * n + cells[ok])
+        dst.append(k * n + lr[ok] * ww + lc[ok])
+        wts.append(np.full(int(ok.sum()), move_cost))
+    s, d, w = np.concatenate(src), np.concatenate(dst), np.concatenate(wts)
+    size = m.n_headings * n + 1  # the last node is a virtual source joined to every goal state
+    return csr_matrix((w, (d, s)), shape=(size, size)), offsets  # reversed: d -> s
+
+
+class CostToGo:
+    """The expert's cost from every lattice state to a successful Done, for one goal category of a scene."""
+
+    def __init__(self, scene: NavScene, category: str, half_fov_deg: float, move_cost: float) -> None:
+        self.scene, self.category, self.half_fov_deg, self.move_cost = scene, category, half_fov_deg, move_cost
+        m, grid = scene.motion, scene.grid
+        finish = goal_states(scene, category, half_fov_deg)
+        graph, _ = lattice_graph(scene, move_cost)
+        size = graph.shape[0]
+        goals = np.flatnonzero(np.isfinite(finish.ravel()))
+        # A virtual source with an edge of each goal state's finishing cost: one Dijkstra run.
+        extra = csr_matrix((finish.ravel()[goals], (np.full(len(goals), size - 1), goals)), shape=graph.shape)
+        dist = dijkstra(graph + extra, directed=True, indices=size - 1)
+        self.values = dist[:-1].reshape(m.n_headings, *grid.shape).astype(np.float32)  # (headings, H, W)
+
+    def value(self, x: float, y: float, heading: int) -> float:
+        """Cost-to-go at a continuous position: its cell, or the best neighbour when that cell's centre is blocked."""
+        r, c = self.scene.grid.cell_of(x, y)
+        v = self.values[heading, r, c]
+        if np.isfinite(v):
+            return float(v)
+        return float(self.values[heading, max(r - 1, 0) : r + 2, max(c - 1, 0) : c + 2].min())
