@@ -25,40 +25,63 @@ import numpy as np
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from domains.expert import DISTANCE_MARGIN, in_view
-from domains.geometry import Pose, line_of_sight
+from domains.expert import DISTANCE_MARGIN, VIEW_MARGIN_DEG
 from domains.navscene import SUCCESS_DISTANCE, NavScene
+
+
+def _clear_lines(eyes: np.ndarray, target: tuple[float, float, float], occluders: np.ndarray, tops: np.ndarray, spacing: float = 0.02) -> np.ndarray:
+    """`geometry.line_of_sight` for many eyes (N, 3) at once: the same samples per segment, grouped by their count."""
+    clear = np.ones(len(eyes), bool)
+    if len(occluders) == 0 or len(eyes) == 0:
+        return clear
+    t = np.asarray(target, float)
+    counts = np.maximum((np.linalg.norm(t[:2] - eyes[:, :2], axis=1) / spacing).astype(int), 2)
+    for n in np.unique(counts):
+        rows = np.flatnonzero(counts == n)
+        s = np.linspace(0.0, 1.0, n)[1:-1]  # (S,), as line_of_sight: the eye and the target's own end dropped
+        if len(s) == 0:
+            continue
+        pts = eyes[rows, None, :] + s[None, :, None] * (t - eyes[rows, None, :])  # (R, S, 3)
+        px, py, pz = (pts[..., i, None] for i in range(3))  # (R, S, 1) against (M,)
+        inside = (px >= occluders[:, 0]) & (px <= occluders[:, 2]) & (py >= occluders[:, 1]) & (py <= occluders[:, 3]) & (pz <= tops)
+        clear[rows] = ~inside.any(axis=(1, 2))
+    return clear
 
 
 def goal_states(scene: NavScene, category: str, half_fov_deg: float) -> np.ndarray:
     """(headings, H, W) float: the cost of finishing (looks + Done) where Done succeeds from a cell centre; inf elsewhere.
 
-    Per cell and instance the line of sight is tested once (it does not depend on the heading),
-    then the view for each heading at the horizons nearest level first, as the expert does.
+    The expert's own goal test (`expert.view_horizon`: in reach, centre in view with its margin
+    at the horizon nearest level, clear line of sight), vectorised over cells and headings.
     """
     m, grid = scene.motion, scene.grid
     cost = np.full((m.n_headings, *grid.shape), np.inf)
     cx, cy = grid.centers()
     h = scene.camera_height
-    horizons = sorted(range(m.min_horizon, m.max_horizon + 1, m.look_deg), key=abs)
+    horizons = np.array(sorted(range(m.min_horizon, m.max_horizon + 1, m.look_deg), key=abs))  # nearest level first
+    yaw = np.radians(np.arange(m.n_headings) * m.turn_deg)[None, :, None]  # (1, K, 1)
+    pitch = np.radians(horizons)[None, None, :]  # (1, 1, Z)
+    lim = math.tan(math.radians(half_fov_deg - VIEW_MARGIN_DEG))
+    finish = np.abs(horizons) // m.look_deg + 1  # looks to that horizon, then Done
     for inst in scene.instances.get(category, []):
         (x0, y0, z0), (x1, y1, z1) = inst.lo, inst.hi
         dz = max(z0 - h, 0.0, h - z1)
         dx = np.maximum(np.maximum(x0 - cx, 0.0), cx - x1)
         dy = np.maximum(np.maximum(y0 - cy, 0.0), cy - y1)
-        near = grid.free & (np.sqrt(dx * dx + dy * dy + dz * dz) <= SUCCESS_DISTANCE - DISTANCE_MARGIN)
+        rr, cc = np.nonzero(grid.free & (np.sqrt(dx * dx + dy * dy + dz * dz) <= SUCCESS_DISTANCE - DISTANCE_MARGIN))
         keep = scene.occluder_ids != inst.object_id
-        occ, tops = scene.occluders[keep], scene.occluder_tops[keep]
-        for r, c in zip(*np.nonzero(near)):
-            x, y = float(cx[r, c]), float(cy[r, c])
-            if not line_of_sight((x, y, h), inst.center, occ, tops):
-                continue
-            for k in range(m.n_headings):
-                pose = Pose(x, y, k, 0)
-                for z in horizons:
-                    if in_view(pose, z, m.turn_deg, h, inst.center, half_fov_deg):
-                        cost[k, r, c] = min(cost[k, r, c], abs(z) // m.look_deg + 1)
-                        break
+        eyes = np.stack([cx[rr, cc], cy[rr, cc], np.full(len(rr), h)], axis=1)
+        seen = _clear_lines(eyes, inst.center, scene.occluders[keep], scene.occluder_tops[keep])
+        rr, cc, eyes = rr[seen], cc[seen], eyes[seen]
+        tx, ty, tz = inst.center
+        vx, vy, vz = (tx - eyes[:, 0])[:, None, None], (ty - eyes[:, 1])[:, None, None], tz - h
+        depth = vx * np.cos(yaw) * np.cos(pitch) + vy * np.sin(yaw) * np.cos(pitch) - vz * np.sin(pitch)  # (N, K, Z)
+        right = vx * np.sin(yaw) - vy * np.cos(yaw)
+        up = vx * np.cos(yaw) * np.sin(pitch) + vy * np.sin(yaw) * np.sin(pitch) + vz * np.cos(pitch)
+        ok = (depth > 0.05) & (np.abs(right) <= lim * depth) & (np.abs(up) <= lim * depth)
+        first = ok.argmax(axis=2)  # the first horizon in nearest-level order that sees it
+        cells_cost = np.where(ok.any(axis=2), finish[first], np.inf)  # (N, K)
+        cost[:, rr, cc] = np.minimum(cost[:, rr, cc], cells_cost.T)
     return cost
 
 

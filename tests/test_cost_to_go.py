@@ -56,3 +56,22 @@ def test_the_table_is_the_finishing_cost_at_goal_states_and_grows_with_distance(
     v0 = table.value(start.x, start.y, start.heading)
     assert np.isfinite(v0) and v0 >= env.expert_plan().length * 0.8  # far from the goal, about the expert's own cost
     env.close()
+
+
+def test_goal_states_are_the_experts_own_goal_test_at_every_cell_centre() -> None:
+    from domains.cost_to_go import goal_states
+
+    env = make_env("pybullet-houses", "train", resolution=16)
+    env.reset(seed=3)
+    scene, goal, fov = env.scene, env.episode.goal, env.half_fov_deg()
+    cost = goal_states(scene, goal, fov)
+    cx, cy = scene.grid.centers()
+    near = np.argwhere(scene.grid.free & (scene.goal_field(goal) <= 0.3))  # the reach region and a margin around it
+    assert len(near) > 20
+    look = scene.motion.look_deg
+    for r, c in near:
+        for k in range(scene.motion.n_headings):
+            z = goal_horizon(scene, Pose(float(cx[r, c]), float(cy[r, c]), k, 0), goal, fov)
+            expected = np.inf if z is None else abs(z) // look + 1
+            assert cost[k, r, c] == expected, (r, c, k)
+    env.close()
