@@ -91,7 +91,7 @@ class PPOConfig(_Config):
         description="Env steps of an imitation warm-up before PPO (DAgger: the privileged expert labels every visited state and acts with a "
         "probability falling from 1 to 0; the loss is behaviour cloning plus the value loss); 0: PPO from the first step, as in the paper.",
     )
-    bf16: bool = Field(False, description="bf16 autocast for the update (CPU AMX); convergence unchecked.")
+    bf16: bool = Field(False, description="bf16 autocast for the update, for CPUs with AMX or GPUs; convergence unchecked (10.7x slower on an AVX2-only CPU, see README).")
     sync_fraction: float = Field(
         1.0, gt=0, le=1,
         description="DD-PPO straggler rule with several ranks: a rank stops collecting (after at least a quarter of its rollout) once this "
