@@ -15,7 +15,9 @@ from __future__ import annotations
 import argparse
 import functools
 import json
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -77,10 +79,18 @@ def main() -> None:
     ap.add_argument("--val-steps", type=int, default=512)
     ap.add_argument("--epochs", type=int, default=12)
     ap.add_argument("--lr", type=float, default=3e-4)
+    ap.add_argument("--max-grad-norm", type=float, default=0.5, help="gradient clipping (the PPO default is 0.5)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--cache", type=Path, help="an .npz to keep the recorded sequences in and reuse (same sizes and seed)")
     args = ap.parse_args()
     t0 = time.perf_counter()
-    raw = {"train": record("train", args.train_steps, 16, 2, args.seed, 64), "val": record("val", args.val_steps, 16, 2, args.seed + 1, 64)}
+    if args.cache is not None and args.cache.exists():
+        with np.load(args.cache) as z:
+            raw = {split: {k: z[f"{split}/{k}"] for k in ("rgb", "goal", "prev", "mask", "expert")} for split in ("train", "val")}
+    else:
+        raw = {"train": record("train", args.train_steps, 16, 2, args.seed, 64), "val": record("val", args.val_steps, 16, 2, args.seed + 1, 64)}
+        if args.cache is not None:
+            np.savez(args.cache, **{f"{split}/{k}": v for split, d in raw.items() for k, v in d.items()})
     record_s = time.perf_counter() - t0
     tensors = {split: {k: torch.from_numpy(v).long() if k != "mask" else torch.from_numpy(v) for k, v in d.items() if k != "rgb"} for split, d in raw.items()}
     counts = np.bincount(raw["train"]["expert"].ravel(), minlength=len(ACTIONS))
@@ -88,7 +98,7 @@ def main() -> None:
     result: dict = {
         "train_frames": int(raw["train"]["expert"].size), "val_frames": int(raw["val"]["expert"].size), "record_s": round(record_s, 1),
         "expert_action_share": {a: round(float(c / counts.sum()), 3) for a, c in zip(ACTIONS, counts)},
-        "majority_agreement_val": round(float((raw["val"]["expert"] == majority).mean()), 3), "epochs": args.epochs, "lr": args.lr, "variants": {},
+        "majority_agreement_val": round(float((raw["val"]["expert"] == majority).mean()), 3), "epochs": args.epochs, "lr": args.lr, "max_grad_norm": args.max_grad_norm, "variants": {},
     }
     for variant in args.variants.split(","):
         backbone, bottleneck = variant.split(":")
@@ -112,9 +122,10 @@ def main() -> None:
                 loss = F.cross_entropy(out.logits.reshape(-1, out.logits.shape[-1]), train["expert"][w][:, envs].reshape(-1))
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
-                torch.nn.utils.clip_grad_norm_(params, 0.5)
+                torch.nn.utils.clip_grad_norm_(params, args.max_grad_norm)
                 opt.step()
                 losses.append(float(loss.detach()))
+            print(json.dumps({"variant": variant, "epoch": epoch + 1}), file=sys.stderr, flush=True)  # progress
             curve.append({"epoch": epoch + 1, "loss": round(float(np.mean(losses)), 3),
                           "train_agreement": round(agreement(policy, feats["train"], train), 3),
                           "val_agreement": round(agreement(policy, feats["val"], tensors["val"]), 3)})
