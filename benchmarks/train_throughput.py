@@ -13,7 +13,8 @@ Prints one JSON object with the rates and the ratios of train to each.
 
 Why two env figures: an untrained policy calls Done one step in six, so its episodes are short
 and resets and house builds are a large part of its env time; a moves-only figure is a ceiling
-the loop can never reach at the start of training, the replay is the same work.
+the loop can never reach at the start of training, the replay is the same work (less the
+teacher's planning, with `ppo.imitation_steps`: the replay asks no expert).
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ from domains.registry import make_env
 from domains.task import ACTIONS
 from transfer.config import load_config
 from transfer.ppo.sampler import Sampler
-from transfer.ppo.trainer import Trainer, rollout_length
+from transfer.ppo.trainer import Trainer, curriculum_stage, rollout_length
 from transfer.training import MODELS, build_policy
 
 
@@ -43,6 +44,9 @@ def factory_of(cfg):  # noqa: ANN001, ANN201
 def replay_rate(cfg, actions: list[np.ndarray], timed_from: int) -> tuple[float, np.ndarray]:  # noqa: ANN001
     """Steps/s of stepping `actions` (T, N) blocks in a sampler seeded as the trainer's; rewards of the timed part."""
     sampler = Sampler(factory_of(cfg), cfg.ppo.num_envs, cfg.ppo.workers, cfg.run.seed)
+    stage = curriculum_stage(cfg.domain.curriculum, 0)
+    if stage is not None:  # as Trainer.__init__ before its first reset (later stage changes are not replayed)
+        sampler.configure(min_start_distance=stage[0], max_start_distance=stage[1])
     sampler.reset()
     rewards, steps, t0 = [], 0, 0.0
     for k, block in enumerate(actions):

@@ -108,8 +108,9 @@ def plan(scene: NavScene, start: Pose, category: str, half_fov_deg: float, objec
     headings = range(m.n_headings)
 
     def heuristic(p: Pose) -> float:
-        if guide is not None:
-            return guide(p)
+        if guide is not None and math.isfinite(v := guide(p)):
+            return v
+        # (where the guide has no value, e.g. an off-centre pose its snapped lattice cannot reach, the field's: never prune)
         return move_cost * field_at(scene.grid, field, p.x, p.y) / m.step / 1.09  # grid paths overestimate by <= 8%
 
     def key(p: Pose) -> tuple[int, int, int]:

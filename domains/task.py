@@ -161,7 +161,6 @@ class ObjectNavEnv(gym.Env):
             r, c = np.unravel_index(int(starts[int(rng.integers(len(starts)))]), scene.grid.shape)
             cx, cy = scene.grid.centers()
             pose = Pose(float(cx[r, c]), float(cy[r, c]), int(rng.integers(self.domain.motion.n_headings)), 0)
-            self.scene = scene
             return EpisodeState(index, goal, pose, pose, distance=scene.distance(goal, pose.x, pose.y), positions=[(pose.x, pose.y)])
         where = "the house" if self.house_spec is not None else f"house {self.fixed_house}" if self.fixed_house is not None else f"split {self.split!r}"
         raise EpisodeError(f"{where} has no goal of {', '.join(self.domain.goal_categories)} reachable from a free start")
@@ -175,10 +174,14 @@ class ObjectNavEnv(gym.Env):
         super().reset(seed=seed)
         stay = seed is None and self.episode is not None and (
             self._house_episodes < self.episodes_per_house or self._house_steps < self.min_steps_per_house)
-        self.episode = self.sample_episode(self.np_random, self.episode.house_index if stay else None)
-        self._house_episodes = self._house_episodes + 1 if stay else 1
-        if not stay:
+        previous = self.episode.house_index if self.episode is not None else None
+        self.episode = self.sample_episode(self.np_random, previous if stay else None)
+        # The counters follow the house actually drawn: a stay that found no start moved on.
+        stayed = stay and self.episode.house_index == previous
+        self._house_episodes = self._house_episodes + 1 if stayed else 1
+        if not stayed:
             self._house_steps = 0
+        self.scene = self._navscene(self.episode.house_index)  # here, not in sample_episode: preview() must not move it
         self._load(self.episode.house_index)
         self._frame = self.sim.render(self.episode.pose, self.domain.motion.turn_deg).rgb
         return self._obs(), self._info(False)
@@ -269,7 +272,7 @@ class ObjectNavEnv(gym.Env):
         if table is None:
             while len(self._tables) >= TABLES_CACHED:
                 self._tables.pop(next(iter(self._tables)))
-            table = self._tables[key] = CostToGo(self.scene, ep.goal, self.half_fov_deg(), EXPERT_MOVE_COST)
+            table = self._tables[key] = CostToGo(self._navscene(ep.house_index), ep.goal, self.half_fov_deg(), EXPERT_MOVE_COST)
         try:
             return plan(self.scene, ep.pose, ep.goal, self.half_fov_deg(), "actions", move_cost=EXPERT_MOVE_COST,  # type: ignore[arg-type]
                         guide=lambda p: table.value(p.x, p.y, p.heading))

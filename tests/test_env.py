@@ -151,3 +151,13 @@ def test_a_house_is_kept_for_its_episodes_and_at_least_its_minimum_steps(min_ste
     # min 5: a house is left at the first reset after 5 steps there (5 one-step episodes): 5 + 5 + 2.
     assert changes + 1 == houses_after_12_dones
     env.close()
+
+
+def test_a_preview_leaves_the_running_episodes_scene_alone() -> None:
+    env = make_env("pybullet-houses", "val", resolution=16)
+    env.reset(seed=0)
+    scene = env.scene
+    other = next(s for s in range(1, 50) if env.preview(s).house_index != env.episode.house_index)
+    env.preview(other)
+    assert env.scene is scene
+    env.close()

@@ -71,3 +71,30 @@ def test_a_rollout_collected_group_by_group_is_each_envs_own_consistent_sequence
         out = trainer.policy(ro.obs, ro.goal, ro.prev_action, ro.hidden0, ro.masks)
     torch.testing.assert_close(out.value, ro.values[:24], rtol=1e-4, atol=1e-4)
     torch.testing.assert_close(torch.log_softmax(out.logits, -1).gather(-1, ro.actions[..., None]).squeeze(-1), ro.logp, rtol=1e-4, atol=1e-4)
+
+
+def test_a_sampler_refuses_to_mix_up_a_pending_steps_reply() -> None:
+    import functools
+
+    import numpy as np
+    import pytest
+
+    from domains.registry import make_env
+
+    sampler = Sampler(functools.partial(make_env, "pybullet-houses", "train", resolution=16), 2, 2, seed=0)
+    try:
+        sampler.reset()
+        sampler.step_async(0, np.array([1]))
+        with pytest.raises(RuntimeError, match="in flight"):
+            sampler.step_async(0, np.array([1]))
+        with pytest.raises(RuntimeError, match="in flight"):
+            sampler.expert_actions(0)  # its reply would be read as the step's
+        with pytest.raises(RuntimeError, match="in flight"):
+            sampler.step(np.array([1, 1]))
+        with pytest.raises(RuntimeError, match="no step in flight"):
+            sampler.step_wait(1)
+        assert sampler.step_wait(0).rgb.shape == (1, 16, 16, 3)
+        sampler.step_async(1, np.array([2]))
+    finally:
+        sampler.close()  # with group 1's step unread: close reads it first and still shuts down
+    assert sampler._procs == []

@@ -82,7 +82,7 @@ def masked_gru(gru: nn.GRU, x: Tensor, h0: Tensor, masks: Tensor) -> tuple[Tenso
     if gru.num_layers != 1 or gru.bidirectional or gru.batch_first or not gru.bias:
         raise ValueError("masked_gru supports a one-layer, unidirectional, sequence-first GRU with biases")
     dtype = x.dtype
-    if torch.is_autocast_enabled(x.device.type):  # custom Functions see no autocast: match the weights' dtype
+    if torch.is_autocast_enabled(x.device.type):  # under autocast, run in its dtype: inputs and weights cast alike
         dtype = torch.get_autocast_dtype(x.device.type)
     w = [p.to(dtype) for p in (gru.weight_ih_l0, gru.weight_hh_l0, gru.bias_ih_l0, gru.bias_hh_l0)]
     return _MaskedGRU.apply(x.to(dtype), h0.to(dtype), masks.to(dtype), *w)

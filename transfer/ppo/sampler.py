@@ -165,6 +165,7 @@ class Sampler:
         seeds = [seed * 10_000 + first_env + k for k in range(num_envs)]
         self._local = None
         self._pending: np.ndarray | None = None  # a local group's actions between step_async and step_wait
+        self._in_flight: set[int] = set()  # groups whose step was sent and not yet received
         self._conns = []
         self._procs = []
         if workers == 0:
@@ -194,6 +195,7 @@ class Sampler:
         return payload
 
     def _ask(self, cmd: str, args: list) -> list:
+        self._idle(range(len(self._conns)))
         for conn, arg in zip(self._conns, args):
             conn.send((cmd, arg))
         return [self._receive(i) for i in range(len(self._conns))]
@@ -211,16 +213,28 @@ class Sampler:
         A trainer acts for the next group while this one renders: on 2 cores the policy's
         forward pass and the renderers then share the CPU instead of taking turns.
         """
+        if group in self._in_flight:
+            raise RuntimeError(f"sampler group {group} already has a step in flight: step_wait({group}) first")
         if self._local is not None:
             self._pending = actions  # stepped in step_wait: one process, nothing to overlap
-            return
-        self._conns[group].send(("step", actions))
+        else:
+            self._conns[group].send(("step", actions))
+        self._in_flight.add(group)
 
     def step_wait(self, group: int) -> StepBatch:
+        if group not in self._in_flight:
+            raise RuntimeError(f"sampler group {group} has no step in flight")
+        self._in_flight.discard(group)
         if self._local is not None:
             actions, self._pending = self._pending, None
             return StepBatch(*_step_all(self._local, actions))
         return StepBatch(*self._receive(group))
+
+    def _idle(self, groups: list[int] | range) -> None:
+        """Refuse a command to a worker whose step reply is still unread (it would be read as this command's)."""
+        busy = sorted(self._in_flight.intersection(groups))
+        if busy:
+            raise RuntimeError(f"sampler groups {busy} have steps in flight: step_wait them first")
 
     def reset(self) -> tuple[np.ndarray, np.ndarray]:
         if self._local is not None:
@@ -240,6 +254,7 @@ class Sampler:
         if self._local is not None:
             return _expert_all(self._local, self._teachers)
         if group is not None:
+            self._idle([group])
             self._conns[group].send(("expert", None))
             return self._receive(group)
         return np.concatenate(self._ask("expert", [None] * len(self._conns)))
@@ -255,14 +270,18 @@ class Sampler:
         if self._local is not None:
             for env in self._local:
                 env.close()
-            self._local = None
+            self._local, self._pending = None, None
+            self._in_flight.clear()
             return
-        for conn in self._conns:
+        for i, conn in enumerate(self._conns):
             try:
+                if i in self._in_flight:  # a step sent before an error: its reply is not the close's
+                    conn.recv()
                 conn.send(("close", None))
                 conn.recv()
             except (OSError, EOFError):
                 pass
+        self._in_flight.clear()
         for proc in self._procs:
             proc.join(timeout=5)
             if proc.is_alive():
