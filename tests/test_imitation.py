@@ -80,3 +80,27 @@ def test_the_trainer_clones_the_expert_then_switches_to_ppo() -> None:
     assert stats[0].metrics["train/expert_beta"] == 0.5
     assert all(0.0 <= s.metrics["losses/expert_agreement"] <= 1.0 for s in stats if "losses/expert_agreement" in s.metrics)
     sampler.close()
+
+
+def test_a_critic_warm_up_after_imitation_moves_only_the_critic() -> None:
+    cfg = load_config("smoke", overrides=["ppo.workers=0", "ppo.num_envs=2", "ppo.rollout_stages=[[16,0]]", "ppo.imitation_steps=32",
+                                          "ppo.critic_warmup_steps=64", "ppo.lr=1e-3"])
+    torch.manual_seed(0)
+    policy = EmbCLIPPolicy(cfg.model, GOAL_CATEGORIES, image_size=32)
+    sampler = Sampler(FACTORY, 2, 0, seed=0)
+    trainer = Trainer(cfg, policy, sampler)
+    stats: list = []
+    snapshots: dict[int, dict[str, torch.Tensor]] = {}
+
+    def record(s) -> None:  # noqa: ANN001
+        stats.append(s)
+        snapshots[s.step] = {k: v.detach().clone() for k, v in policy.state_dict().items()}
+
+    trainer.run(32 + 64 + 32, on_update=record)
+    sampler.close()
+    phases = [(s.step, s.metrics["train/imitation"], s.metrics["train/critic_only"]) for s in stats]
+    assert phases == [(32, 1.0, 0.0), (64, 0.0, 1.0), (96, 0.0, 1.0), (128, 0.0, 0.0)]
+    before, after = snapshots[32], snapshots[96]  # across the two critic-only updates
+    moved = {k for k in before if not torch.equal(before[k], after[k])}
+    assert moved == {"critic.weight", "critic.bias"}
+    assert any(not torch.equal(after[k], snapshots[128][k]) for k in after if k.startswith("actor"))  # PPO moves the actor again

@@ -91,6 +91,11 @@ class PPOConfig(_Config):
         description="Env steps of an imitation warm-up before PPO (DAgger: the privileged expert labels every visited state and acts with a "
         "probability falling from 1 to 0; the loss is behaviour cloning plus the value loss); 0: PPO from the first step, as in the paper.",
     )
+    critic_warmup_steps: int = Field(
+        0, ge=0,
+        description="Env steps after the imitation warm-up in which only the critic learns (the policy acts and is left as it is), so "
+        "PPO starts from a critic of the policy's own returns (PIRLNav's recipe); 0: none.",
+    )
     bf16: bool = Field(False, description="bf16 autocast for the update, for CPUs with AMX or GPUs; convergence unchecked (10.7x slower on an AVX2-only CPU, see README).")
     sync_fraction: float = Field(
         1.0, gt=0, le=1,

@@ -89,6 +89,8 @@ class Trainer:
         self.params = [p for p in policy.parameters() if p.requires_grad]
         self.opt = torch.optim.Adam(self.params, lr=cfg.ppo.lr, eps=1e-5)
         self.gen = torch.Generator(self.device).manual_seed(cfg.run.seed + RANK_SEED_STRIDE * distributed.rank())
+        critic = {id(prm) for prm in policy.critic.parameters()}
+        self._not_critic = [prm for prm in self.params if id(prm) not in critic]  # what a critic warm-up leaves alone
         self.cache_features = not policy.backbone.trainable or not any(p.requires_grad for p in policy.backbone.parameters())
         self.step = 0  # env steps of the whole job (every rank)
         self.updates = 0
@@ -238,8 +240,14 @@ class Trainer:
         valid[:t] = 1.0
         return adv, ret, valid
 
+    def _critic_only(self, start_step: int) -> bool:
+        """Whether a rollout that began at `start_step` falls in the critic warm-up after imitation."""
+        p = self.cfg.ppo
+        return p.critic_warmup_steps > 0 and p.imitation_steps <= start_step < p.imitation_steps + p.critic_warmup_steps
+
     def update(self, ro: Rollout) -> dict[str, float]:
         p = self.cfg.ppo
+        critic_only = not ro.imitation and self._critic_only(self.step - self.last_collected)
         adv, ret, valid = self._advantages(ro)
         n, world = ro.goal.shape[1], distributed.world_size()
         reduce = distributed.allreduce_sum if world > 1 else None
@@ -262,6 +270,8 @@ class Trainer:
                 terms = ppo_loss(new_logp, mb["logp"], adv_mb, out.value.float(), ret[:, idx], entropy, p.clip, p.value_coef, p.entropy_coef,
                                  normalize=False, weights=weights)
                 total = terms.total
+                if critic_only:  # the critic learns the policy's returns; the actor is left as the warm-up made it
+                    total = p.value_coef * terms.value
                 if ro.imitation:
                     # Behaviour cloning on the expert's labels, plus the value loss on the returns of
                     # what was done (the mixed policy's), so PPO does not start from an untrained critic.
@@ -276,6 +286,11 @@ class Trainer:
                 self.opt.zero_grad(set_to_none=True)
                 share = self._loss_share(weights, adv_mb)
                 (total if share == 1.0 else total * share).backward()
+                if critic_only:
+                    # Only the critic's head moves: the value loss's gradient through the shared trunk
+                    # would change the policy too. Adam skips a parameter whose gradient is None.
+                    for prm in self._not_critic:
+                        prm.grad = None
                 distributed.allreduce_gradients(self.params)  # the job's mean gradient, before clipping: identical bits on every rank
                 grad_norm = nn.utils.clip_grad_norm_(self.params, p.max_grad_norm)
                 self.opt.step()
@@ -330,6 +345,8 @@ class Trainer:
             metrics.update(self.episode_metrics())
             metrics["train/fps"] = fps
             metrics["train/imitation"] = float(ro.imitation)
+            if self.cfg.ppo.critic_warmup_steps > 0:
+                metrics["train/critic_only"] = float(not ro.imitation and self._critic_only(self.step - self.last_collected))
             if ro.imitation:
                 metrics["train/expert_beta"] = beta  # the probability the expert acted in this rollout
             if self._stage is not None:
