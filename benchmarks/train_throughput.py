@@ -41,8 +41,23 @@ def factory_of(cfg):  # noqa: ANN001, ANN201
     return functools.partial(make_env, cfg.domain.name, cfg.domain.split, resolution=cfg.domain.resolution, episodes_per_house=cfg.domain.episodes_per_house, min_steps_per_house=cfg.domain.min_steps_per_house)
 
 
-def replay_rate(cfg, actions: list[np.ndarray], timed_from: int) -> tuple[float, np.ndarray]:  # noqa: ANN001
-    """Steps/s of stepping `actions` (T, N) blocks in a sampler seeded as the trainer's; rewards of the timed part."""
+def cpu_seconds(pids: list[int]) -> float:
+    """User + system CPU time so far of these processes (Linux /proc), for the core-time accounting."""
+    ticks = os.sysconf("SC_CLK_TCK")
+    total = 0
+    for pid in pids:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        total += int(fields[11]) + int(fields[12])  # utime, stime (fields 14 and 15 of stat)
+    return total / ticks
+
+
+def _pids(sampler: Sampler) -> list[int]:
+    return [os.getpid(), *(p.pid for p in sampler._procs)]
+
+
+def replay_rate(cfg, actions: list[np.ndarray], timed_from: int) -> tuple[float, np.ndarray, float]:  # noqa: ANN001
+    """Steps/s of stepping `actions` (T, N) blocks in a sampler seeded as the trainer's; rewards and CPU seconds of the timed part."""
     sampler = Sampler(factory_of(cfg), cfg.ppo.num_envs, cfg.ppo.workers, cfg.run.seed)
     stage = curriculum_stage(cfg.domain.curriculum, 0)
     if stage is not None:  # as Trainer.__init__ before its first reset (later stage changes are not replayed)
@@ -51,15 +66,16 @@ def replay_rate(cfg, actions: list[np.ndarray], timed_from: int) -> tuple[float,
     rewards, steps, t0 = [], 0, 0.0
     for k, block in enumerate(actions):
         if k == timed_from:
-            t0 = time.perf_counter()
+            t0, cpu0 = time.perf_counter(), cpu_seconds(_pids(sampler))
         for a in block:
             r = sampler.step(a).reward
             if k >= timed_from:
                 rewards.append(r)
                 steps += len(a)
     rate = steps / (time.perf_counter() - t0)
+    cpu = cpu_seconds(_pids(sampler)) - cpu0
     sampler.close()
-    return rate, np.stack(rewards)
+    return rate, np.stack(rewards), cpu
 
 
 def env_rate(cfg, steps: int) -> float:  # noqa: ANN001
@@ -95,15 +111,22 @@ def main() -> None:
     trainer.update(ro)
     learner_sps = steps * cfg.ppo.num_envs / (time.perf_counter() - t0)
     rewards = []
-    t0 = time.perf_counter()
+    t0, cpu0 = time.perf_counter(), cpu_seconds(_pids(sampler))
     for _ in range(args.updates):
         ro = trainer.collect(steps)
         trainer.update(ro)
         actions.append(ro.actions.cpu().numpy())
         rewards.append(ro.rewards.cpu().numpy())
-    train_sps = args.updates * steps * cfg.ppo.num_envs / (time.perf_counter() - t0)
+    train_wall = time.perf_counter() - t0
+    train_cpu = cpu_seconds(_pids(sampler)) - cpu0
+    train_sps = args.updates * steps * cfg.ppo.num_envs / train_wall
     sampler.close()
-    replay_sps, replay_rewards = replay_rate(cfg, actions, timed_from=1)
+    replay_sps, replay_rewards, replay_cpu = replay_rate(cfg, actions, timed_from=1)
+    n_steps = args.updates * steps * cfg.ppo.num_envs
+    cores = os.cpu_count() or 1
+    # With every core busy the loop could do no better than its CPU time spread over all cores:
+    # the best train/env ratio this work allows here, however it were overlapped.
+    bound = (n_steps / (train_cpu / cores)) / replay_sps
     done_fraction = float(np.mean(np.concatenate(actions[1:]) == ACTIONS.index("Done")))
     print(json.dumps({
         "preset": args.preset, "model": args.model, "backbone": cfg.model.backbone, "num_envs": cfg.ppo.num_envs, "workers": cfg.ppo.workers,
@@ -112,6 +135,9 @@ def main() -> None:
         "train_steps_per_s": round(train_sps, 1), "train_over_env_replay": round(train_sps / replay_sps, 3), "train_over_env_moves": round(train_sps / env_sps, 3),
         "train_over_learner": round(train_sps / learner_sps, 3), "done_fraction": round(done_fraction, 3),
         "replay_matches_training": bool(np.allclose(replay_rewards, np.concatenate(rewards))),
+        "cores": cores, "train_cores_busy": round(train_cpu / train_wall, 2), "replay_cores_busy": round(replay_cpu * replay_sps / n_steps, 2),
+        "train_cpu_ms_per_step": round(1e3 * train_cpu / n_steps, 3), "replay_cpu_ms_per_step": round(1e3 * replay_cpu / n_steps, 3),
+        "train_over_env_replay_bound": round(bound, 3),
         "jemalloc": "jemalloc" in os.environ.get("LD_PRELOAD", ""), "torch_threads": torch.get_num_threads(), "machine": platform.machine(),
     }))
 
