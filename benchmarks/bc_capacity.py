@@ -13,7 +13,6 @@ training data and on val houses, next to the majority-action rate. One JSON obje
 from __future__ import annotations
 
 import argparse
-import functools
 import json
 import sys
 import time
@@ -23,19 +22,17 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
-from domains.registry import make_env
 from domains.task import ACTIONS
 from transfer.config import load_config
 from transfer.ppo.sampler import Sampler
-from transfer.training import build_policy
+from transfer.training import build_policy, env_factory
 
 WINDOW = 128
 
 
-def record(split: str, steps: int, envs: int, workers: int, seed: int, resolution: int) -> dict[str, np.ndarray]:
-    """(T, N) sequences of the expert driving: frames, goals, previous actions, masks, expert actions."""
-    factory = functools.partial(make_env, "pybullet-houses", split, resolution=resolution, episodes_per_house=8, min_steps_per_house=256)
-    sampler = Sampler(factory, envs, workers, seed)
+def record(split: str, steps: int, envs: int, workers: int, seed: int) -> dict[str, np.ndarray]:
+    """(T, N) sequences of the expert driving (the demo preset's envs): frames, goals, previous actions, masks, expert actions."""
+    sampler = Sampler(env_factory(load_config("demo"), split), envs, workers, seed)
     rgb, goal = sampler.reset()
     prev, mask = np.full(envs, len(ACTIONS)), np.zeros(envs, np.float32)
     out: dict[str, list] = {k: [] for k in ("rgb", "goal", "prev", "mask", "expert")}
@@ -88,7 +85,7 @@ def main() -> None:
         with np.load(args.cache) as z:
             raw = {split: {k: z[f"{split}/{k}"] for k in ("rgb", "goal", "prev", "mask", "expert")} for split in ("train", "val")}
     else:
-        raw = {"train": record("train", args.train_steps, 16, 2, args.seed, 64), "val": record("val", args.val_steps, 16, 2, args.seed + 1, 64)}
+        raw = {"train": record("train", args.train_steps, 16, 2, args.seed), "val": record("val", args.val_steps, 16, 2, args.seed + 1)}
         if args.cache is not None:
             np.savez(args.cache, **{f"{split}/{k}": v for split, d in raw.items() for k, v in d.items()})
     record_s = time.perf_counter() - t0

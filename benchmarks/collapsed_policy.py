@@ -9,22 +9,19 @@ run in this process, in turn, with the demo preset's envs and workers; prints on
 from __future__ import annotations
 
 import argparse
-import functools
 import json
 import time
 
 import numpy as np
 
-from domains.registry import make_env
 from domains.task import ACTIONS
 from transfer.config import load_config
 from transfer.ppo.sampler import Sampler
+from transfer.training import env_factory
 
 
-def rate(cfg, min_steps: int, steps: int) -> float:  # noqa: ANN001
-    factory = functools.partial(make_env, cfg.domain.name, cfg.domain.split, resolution=cfg.domain.resolution,
-                                episodes_per_house=cfg.domain.episodes_per_house, min_steps_per_house=min_steps)
-    sampler = Sampler(factory, cfg.ppo.num_envs, cfg.ppo.workers, cfg.run.seed)
+def rate(cfg, steps: int) -> float:  # noqa: ANN001
+    sampler = Sampler(env_factory(cfg), cfg.ppo.num_envs, cfg.ppo.workers, cfg.run.seed)
     sampler.reset()
     done = np.full(cfg.ppo.num_envs, ACTIONS.index("Done"))
     for _ in range(16):  # warm-up
@@ -42,8 +39,8 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=256)
     args = ap.parse_args()
     cfg = load_config("demo")
-    by_episodes = rate(cfg, 0, args.steps)
-    with_minimum = rate(cfg, cfg.domain.min_steps_per_house, args.steps)
+    by_episodes = rate(load_config("demo", overrides=["domain.min_steps_per_house=0"]), args.steps)
+    with_minimum = rate(cfg, args.steps)
     print(json.dumps({
         "episodes_per_house": cfg.domain.episodes_per_house, "min_steps_per_house": cfg.domain.min_steps_per_house,
         "num_envs": cfg.ppo.num_envs, "workers": cfg.ppo.workers, "steps": args.steps,

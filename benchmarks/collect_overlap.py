@@ -11,18 +11,16 @@ Prints the fastest of `--repeats` rollouts per variant as one JSON object.
 from __future__ import annotations
 
 import argparse
-import functools
 import json
 import time
 
 import numpy as np
 import torch
 
-from domains.registry import make_env
 from transfer.config import load_config
 from transfer.ppo.sampler import Sampler, StepBatch
 from transfer.ppo.trainer import Trainer
-from transfer.training import build_policy
+from transfer.training import build_policy, env_factory
 
 
 class LockstepSampler(Sampler):
@@ -42,8 +40,7 @@ class LockstepSampler(Sampler):
 
 
 def collect_seconds(cls: type[Sampler], cfg, threads: int, repeats: int, steps: int) -> float:  # noqa: ANN001
-    factory = functools.partial(make_env, cfg.domain.name, cfg.domain.split, resolution=cfg.domain.resolution, episodes_per_house=cfg.domain.episodes_per_house, min_steps_per_house=cfg.domain.min_steps_per_house)
-    sampler = cls(factory, cfg.ppo.num_envs, cfg.ppo.workers, cfg.run.seed)
+    sampler = cls(env_factory(cfg), cfg.ppo.num_envs, cfg.ppo.workers, cfg.run.seed)
     trainer = Trainer(cfg, build_policy(cfg), sampler)
     trainer.policy.train()
     trainer.collect(32)  # warm-up

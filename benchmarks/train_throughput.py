@@ -34,11 +34,7 @@ from domains.task import ACTIONS
 from transfer.config import load_config
 from transfer.ppo.sampler import Sampler
 from transfer.ppo.trainer import Trainer, curriculum_stage, rollout_length
-from transfer.training import MODELS, build_policy
-
-
-def factory_of(cfg):  # noqa: ANN001, ANN201
-    return functools.partial(make_env, cfg.domain.name, cfg.domain.split, resolution=cfg.domain.resolution, episodes_per_house=cfg.domain.episodes_per_house, min_steps_per_house=cfg.domain.min_steps_per_house)
+from transfer.training import MODELS, build_policy, env_factory
 
 
 def cpu_seconds(pids: list[int]) -> float:
@@ -58,7 +54,7 @@ def _pids(sampler: Sampler) -> list[int]:
 
 def replay_rate(cfg, actions: list[np.ndarray], timed_from: int) -> tuple[float, np.ndarray, float]:  # noqa: ANN001
     """Steps/s of stepping `actions` (T, N) blocks in a sampler seeded as the trainer's; rewards and CPU seconds of the timed part."""
-    sampler = Sampler(factory_of(cfg), cfg.ppo.num_envs, cfg.ppo.workers, cfg.run.seed)
+    sampler = Sampler(env_factory(cfg), cfg.ppo.num_envs, cfg.ppo.workers, cfg.run.seed)
     stage = curriculum_stage(cfg.domain.curriculum, 0)
     if stage is not None:  # as Trainer.__init__ before its first reset (later stage changes are not replayed)
         sampler.configure(min_start_distance=stage[0], max_start_distance=stage[1])
@@ -102,7 +98,7 @@ def main() -> None:
     steps = rollout_length(cfg.ppo.rollout_stages, 10**12)  # the post-warm-up rollout length
     torch.manual_seed(0)
     env_sps = env_rate(cfg, steps)
-    sampler = Sampler(factory_of(cfg), cfg.ppo.num_envs, cfg.ppo.workers, cfg.run.seed)
+    sampler = Sampler(env_factory(cfg), cfg.ppo.num_envs, cfg.ppo.workers, cfg.run.seed)
     trainer = Trainer(cfg, build_policy(cfg), sampler)
     trainer.policy.train()
     ro = trainer.collect(steps)  # warms up too

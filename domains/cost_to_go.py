@@ -85,8 +85,8 @@ def goal_states(scene: NavScene, category: str, half_fov_deg: float) -> np.ndarr
     return cost
 
 
-def lattice_graph(scene: NavScene, move_cost: float) -> tuple[csr_matrix, np.ndarray]:
-    """The reversed lattice graph (edge v -> u for each action u -> v) and each heading's move offsets (rows, cols).
+def lattice_graph(scene: NavScene, move_cost: float) -> csr_matrix:
+    """The reversed lattice graph: edge v -> u for each action u -> v.
 
     Node (k, r, c) is index k * H * W + r * W + c. A move is kept when the landing cell and
     the midpoint's cell are free, as the motion model checks the landing point and the midpoint.
@@ -97,17 +97,15 @@ def lattice_graph(scene: NavScene, move_cost: float) -> tuple[csr_matrix, np.nda
     cells = np.flatnonzero(grid.free.ravel())
     r, c = np.divmod(cells, ww)
     src, dst, wts = [], [], []
-    offsets = np.zeros((m.n_headings, 2), int)
     for k in range(m.n_headings):
         yaw = math.radians(k * m.turn_deg)
         dr, dc = m.step * math.sin(yaw) / grid.cell, m.step * math.cos(yaw) / grid.cell
-        offsets[k] = round(dr), round(dc)
         # Turns: to the neighbouring headings, same cell.
         for turn in (1, -1):
             src.append(k * n + cells)
             dst.append(((k + turn) % m.n_headings) * n + cells)
             wts.append(np.ones(len(cells)))
-        lr, lc = r + offsets[k, 0], c + offsets[k, 1]
+        lr, lc = r + round(dr), c + round(dc)
         mr, mc = r + int(round(dr / 2)), c + int(round(dc / 2))
         inside = (lr >= 0) & (lr < hh) & (lc >= 0) & (lc < ww)
         ok = inside.copy()
@@ -117,7 +115,7 @@ def lattice_graph(scene: NavScene, move_cost: float) -> tuple[csr_matrix, np.nda
         wts.append(np.full(int(ok.sum()), move_cost))
     s, d, w = np.concatenate(src), np.concatenate(dst), np.concatenate(wts)
     size = m.n_headings * n + 1  # the last node is a virtual source joined to every goal state
-    return csr_matrix((w, (d, s)), shape=(size, size)), offsets  # reversed: d -> s
+    return csr_matrix((w, (d, s)), shape=(size, size))  # reversed: d -> s
 
 
 class CostToGo:
@@ -127,7 +125,7 @@ class CostToGo:
         self.scene, self.category, self.half_fov_deg, self.move_cost = scene, category, half_fov_deg, move_cost
         m, grid = scene.motion, scene.grid
         finish = goal_states(scene, category, half_fov_deg)
-        graph, _ = lattice_graph(scene, move_cost)
+        graph = lattice_graph(scene, move_cost)
         size = graph.shape[0]
         goals = np.flatnonzero(np.isfinite(finish.ravel()))
         # A virtual source with an edge of each goal state's finishing cost: one Dijkstra run.

@@ -19,7 +19,6 @@ from pathlib import Path
 import torch
 
 from domains.registry import DomainError, check_split, domain_spec, make_env
-from domains.sim import SimUnavailable
 from transfer.evaluation import eval_run, record_eval  # noqa: F401 - eval_run re-exported for transfer.api
 from transfer.config import Config, load_config
 from transfer.errors import UserError
@@ -31,6 +30,13 @@ from transfer.runs.checkpoints import load_checkpoint, save_checkpoint
 from transfer.runs.store import RunStore
 
 # CLI model names -> bottlenecks: the paper's two agents and its ablations.
+def env_factory(cfg: Config, split: str | None = None) -> Callable[[], object]:
+    """The training envs' factory for a config (sampler workers call it): its domain, frame size and house reuse."""
+    d = cfg.domain
+    return functools.partial(make_env, d.name, split or d.split, resolution=d.resolution, episodes_per_house=d.episodes_per_house,
+                             min_steps_per_house=d.min_steps_per_house)
+
+
 MODELS: dict[str, str] = {
     "baseline": "none",
     "codebook": "codebook",
@@ -142,10 +148,8 @@ def _train(store: RunStore | None, run: str | None, cfg: Config, policy: EmbCLIP
         policy.to(distributed.resolve_device(cfg.run.device))
         if distributed.world_size() > 1:
             torch.manual_seed(cfg.run.seed + RANK_SEED_STRIDE * distributed.rank())  # dropout masks differ across ranks
-        factory = functools.partial(make_env, cfg.domain.name, cfg.domain.split, resolution=cfg.domain.resolution, episodes_per_house=cfg.domain.episodes_per_house,
-                                min_steps_per_house=cfg.domain.min_steps_per_house)
         # A resumed run's envs start on fresh episodes, not on replays of those before the kill.
-        sampler = Sampler(factory, envs, workers, cfg.run.seed + (0 if start is None else 7919), first_env=first_env)
+        sampler = Sampler(env_factory(cfg), envs, workers, cfg.run.seed + (0 if start is None else 7919), first_env=first_env)
         trainer = Trainer(cfg, policy, sampler)
         if start is not None:
             ck = load_checkpoint(start)  # every rank reads the same folder (a shared filesystem across machines)

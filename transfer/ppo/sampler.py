@@ -244,10 +244,13 @@ class Sampler:
         return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
 
     def step(self, actions: np.ndarray) -> StepBatch:
-        if self._local is not None:
-            return StepBatch(*_step_all(self._local, actions))
-        parts = self._ask("step", [actions[lo:hi] for lo, hi in self._bounds])
-        return StepBatch(*(np.concatenate([p[k] for p in parts]) for k in range(6)))
+        """Step every env at once: each group started, then each waited for."""
+        groups = range(len(self.groups))
+        self._idle(groups)
+        for g, (lo, hi) in zip(groups, self.groups):
+            self.step_async(g, actions[lo:hi])
+        parts = [self.step_wait(g) for g in groups]
+        return parts[0] if len(parts) == 1 else StepBatch(*(np.concatenate([getattr(p, f) for p in parts]) for f in StepBatch.__dataclass_fields__))
 
     def expert_actions(self, group: int | None = None) -> np.ndarray:
         """The expert's next action in each env, or in one group's (privileged: for the imitation warm-up only)."""

@@ -303,7 +303,10 @@ class Trainer:
                     sums["codebook/perplexity"] = sums.get("codebook/perplexity", 0.0) + float(perplexity)
                 count += 1
         self.updates += 1
-        return {k: v / count for k, v in sums.items()}
+        out = {k: v / count for k, v in sums.items()}
+        if p.critic_warmup_steps > 0:
+            out["train/critic_only"] = float(critic_only)
+        return out
 
     def _loss_share(self, weights: torch.Tensor | None, adv_mb: torch.Tensor) -> float:
         """This rank's weight in the job's loss, so the averaged gradient is that of the mean over all elements.
@@ -345,8 +348,6 @@ class Trainer:
             metrics.update(self.episode_metrics())
             metrics["train/fps"] = fps
             metrics["train/imitation"] = float(ro.imitation)
-            if self.cfg.ppo.critic_warmup_steps > 0:
-                metrics["train/critic_only"] = float(not ro.imitation and self._critic_only(self.step - self.last_collected))
             if ro.imitation:
                 metrics["train/expert_beta"] = beta  # the probability the expert acted in this rollout
             if self._stage is not None:
