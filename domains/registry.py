@@ -12,7 +12,7 @@ import gymnasium as gym
 
 from domains.sim import Camera
 from domains.spec import GOAL_CATEGORIES
-from domains.task import DomainSpec, ObjectNavEnv
+from domains.task import DomainSpec, ObjectNavEnv, Reward
 
 
 class DomainError(ValueError):
@@ -69,12 +69,15 @@ def check_split(spec: DomainSpec, split: str, house: int | None = None) -> None:
 
 def make_env(name: str, split: str = "train", *, resolution: int | None = None, house: int | None = None, render_mode: str | None = None,
              goals: tuple[str, ...] | None = None, episodes_per_house: int = 1, max_start_distance: float | None = None,
-             min_start_distance: float = 0.5, min_steps_per_house: int = 0) -> ObjectNavEnv:
+             min_start_distance: float = 0.5, min_steps_per_house: int = 0, reward: Reward | None = None) -> ObjectNavEnv:
     """An ObjectNav env of a registered domain. Seeding is gymnasium's: `env.reset(seed=...)`.
 
-    `goals` narrows the domain's goal set (a subset of the 16 pretraining categories).
+    `goals` narrows the domain's goal set (a subset of the 16 pretraining categories); `reward`
+    replaces the domain's (the paper's) training reward.
     """
     spec = domain_spec(name, resolution, goals)
+    if reward is not None:
+        spec = replace(spec, reward=reward)
     check_split(spec, split, house)
     return ObjectNavEnv(spec, split, house=house, render_mode=render_mode, episodes_per_house=episodes_per_house, max_start_distance=max_start_distance,
                         min_start_distance=min_start_distance, min_steps_per_house=min_steps_per_house)

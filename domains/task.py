@@ -35,11 +35,24 @@ class EpisodeError(ValueError):
 
 @dataclass(frozen=True)
 class Reward:
-    """procthor-rl / AllenAct ObjectNav reward."""
+    """procthor-rl / AllenAct ObjectNav reward (its training defaults: the paper's).
+
+    `positive_only` is procthor-rl's other shaping: only a new closest distance to the goal is
+    rewarded, so walking away (exploring) costs nothing but the step penalty; the default pays
+    the change in distance both ways. `failed_stop` is added when Done does not succeed.
+    """
 
     step_penalty: float = -0.01
     success: float = 10.0
     shaping_weight: float = 1.0
+    failed_stop: float = 0.0
+    positive_only: bool = False
+
+    def shaping(self, last: float, closest: float, distance: float) -> float:
+        """The shaping term of a step that moved the geodesic distance from `last` to `distance`
+        (`closest`: the least distance of the episode before it)."""
+        gain = max(closest - distance, 0.0) if self.positive_only else last - distance
+        return self.shaping_weight * gain
 
 
 @dataclass(frozen=True)
@@ -73,6 +86,7 @@ class EpisodeState:
     invalid: int = 0
     path_length: float = 0.0
     distance: float = 0.0
+    closest: float = 0.0  # the least geodesic distance to the goal so far (positive-only shaping)
     positions: list[tuple[float, float]] = field(default_factory=list)
     actions: list[int] = field(default_factory=list)
     success: bool = False
@@ -161,7 +175,8 @@ class ObjectNavEnv(gym.Env):
             r, c = np.unravel_index(int(starts[int(rng.integers(len(starts)))]), scene.grid.shape)
             cx, cy = scene.grid.centers()
             pose = Pose(float(cx[r, c]), float(cy[r, c]), int(rng.integers(self.domain.motion.n_headings)), 0)
-            return EpisodeState(index, goal, pose, pose, distance=scene.distance(goal, pose.x, pose.y), positions=[(pose.x, pose.y)])
+            distance = scene.distance(goal, pose.x, pose.y)
+            return EpisodeState(index, goal, pose, pose, distance=distance, closest=distance, positions=[(pose.x, pose.y)])
         where = "the house" if self.house_spec is not None else f"house {self.fixed_house}" if self.fixed_house is not None else f"split {self.split!r}"
         raise EpisodeError(f"{where} has no goal of {', '.join(self.domain.goal_categories)} reachable from a free start")
 
@@ -202,8 +217,8 @@ class ObjectNavEnv(gym.Env):
         ep.actions.append(int(action))
         rw = self.domain.reward
         distance = scene.distance(ep.goal, pose.x, pose.y)
-        reward = rw.step_penalty + rw.shaping_weight * (ep.distance - distance)
-        ep.distance = distance
+        reward = rw.step_penalty + rw.shaping(ep.distance, ep.closest, distance)
+        ep.distance, ep.closest = distance, min(ep.closest, distance)
         if pose != previous:
             # Done, a blocked move and a look past the pitch limit leave the pose as it was, and so
             # the frame: rendering it again cost a third of a random agent's env time.
@@ -211,7 +226,7 @@ class ObjectNavEnv(gym.Env):
         terminated = name == "Done"
         if terminated:
             ep.success = self._goal_seen()
-            reward += rw.success if ep.success else 0.0
+            reward += rw.success if ep.success else rw.failed_stop
         truncated = not terminated and ep.steps >= self.domain.max_steps
         return self._obs(), float(reward), terminated, truncated, self._info(not ok)
 

@@ -10,7 +10,7 @@ import pytest
 from domains.expert import plan
 from domains.geometry import collides
 from domains.registry import DomainError, domain_spec, make_env
-from domains.task import ACTIONS, ObjectNavEnv
+from domains.task import ACTIONS, ObjectNavEnv, Reward
 
 
 
@@ -72,6 +72,29 @@ def test_reward_success_and_invalid_accounting(env: ObjectNavEnv) -> None:
     steps = env.episode.steps
     # -0.01 a step, +10, and the shaping telescopes to the initial geodesic distance.
     assert total == pytest.approx(-0.01 * steps + 10 + d0, abs=1e-6)
+
+
+@pytest.mark.parametrize("positive_only", [False, True])
+def test_shaping_telescopes_to_the_distance_gained(positive_only: bool) -> None:
+    """Over an episode the delta shaping sums to d0 - d_end, the positive-only one to d0 - min d:
+    walking away and back earns nothing twice. A failed Done adds `failed_stop`."""
+    env = make_env("pybullet-houses", "val", resolution=32, reward=Reward(positive_only=positive_only, failed_stop=-0.5))
+    env.reset(seed=4)
+    rng = np.random.default_rng(0)
+    distances, total = [env.episode.distance], 0.0
+    for a in rng.choice([ACTIONS.index(n) for n in ("MoveAhead", "RotateLeft", "RotateRight")], size=60, p=[0.6, 0.2, 0.2]):
+        _, r, term, trunc, info = env.step(int(a))
+        assert not (term or trunc)
+        distances.append(info["distance"])
+        total += r
+    _, r, term, _, info = env.step(ACTIONS.index("Done"))
+    total += r
+    assert term
+    gained = distances[0] - (min(distances) if positive_only else distances[-1])
+    bonus = 10.0 if info["success"] else -0.5
+    assert total == pytest.approx(-0.01 * 61 + gained + bonus, abs=1e-6)
+    assert max(distances) > distances[0] + 0.5  # the walk did move away, so the two shapings differ here
+    env.close()
 
 
 def test_truncates_at_max_steps() -> None:

@@ -47,10 +47,25 @@ def test_bad_config_leaves_no_run_behind(tmp_path: Path) -> None:
     for args, fragment in ((["--set", "ppo.clipp=0.2"], "unknown config key 'ppo.clipp'; allowed in ppo:"),
                            (["--set", "ppo.lr=-1"], "config ppo.lr: Input should be greater than 0"),
                            (["--model", "transformer"], "unknown model 'transformer'; allowed: baseline, codebook"),
-                           (["--preset", "huge"], "unknown preset 'huge'; allowed: smoke, demo, bench, paper")):
+                           (["--preset", "huge"], "unknown preset 'huge'; allowed: smoke, demo, bench, paper"),
+                           (["--set", "domain.reward.shaping=closest"], "config domain.reward.shaping: Input should be 'delta' or 'positive_only'"),
+                           (["--set", "domain.reward.failed_stop=1"], "config domain.reward.failed_stop: Input should be less than or equal to 0")):
         result = runner.invoke(app, ["pretrain", "--preset", "smoke", "--db", str(db), *args])
         assert result.exit_code == 2 and fragment in result.stderr and result.stderr.count("\n") == 1, result.output
     assert RunStore.open(db).list_runs() == [] if db.exists() else True
+
+
+def test_the_configured_reward_reaches_the_training_envs() -> None:
+    from transfer.training import env_factory
+
+    cfg = load_config("smoke", overrides=["domain.reward.shaping=positive_only", "domain.reward.failed_stop=-0.2", "domain.reward.success=5"])
+    env = env_factory(cfg)()
+    r = env.domain.reward
+    assert (r.positive_only, r.failed_stop, r.success, r.step_penalty, r.shaping_weight) == (True, -0.2, 5.0, -0.01, 1.0)
+    env.close()
+    default = env_factory(load_config("smoke"))()
+    assert default.domain.reward == type(r)()  # the paper's reward unless configured
+    default.close()
 
 
 def test_seeded_runs_reproduce_the_same_first_update() -> None:

@@ -27,6 +27,20 @@ class _Config(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
 
+class RewardConfig(_Config):
+    """The training reward; the defaults are the paper's (procthor-rl's training reward)."""
+
+    step_penalty: float = Field(-0.01, le=0, description="Added every step.")
+    success: float = Field(10.0, ge=0, description="Added when Done succeeds.")
+    failed_stop: float = Field(0.0, le=0, description="Added when Done fails (procthor-rl's failed_stop_reward; 0 in the paper).")
+    shaping_weight: float = Field(1.0, ge=0, description="Weight of the geodesic-distance shaping.")
+    shaping: Literal["delta", "positive_only"] = Field(
+        "delta",
+        description="delta: the change in distance to the goal, both ways (the paper); positive_only: only a new closest distance, "
+        "so exploring away from the goal is not penalised (procthor-rl's positive_only_reward).",
+    )
+
+
 class DomainConfig(_Config):
     name: str = Field("pybullet-houses", description="Domain to train in.")
     resolution: int = Field(64, ge=16, le=1024, description="Square frame size in pixels.")
@@ -36,6 +50,7 @@ class DomainConfig(_Config):
         256, ge=0, le=1_000_000,
         description="And at least this many steps in it: a policy that calls Done at once would otherwise build a house every few steps.",
     )
+    reward: RewardConfig = RewardConfig()
     curriculum: tuple[tuple[float, float, int], ...] = Field(
         (),
         description="(min, max start distance to the goal's reach region in m, env steps) stages for training resets; the last stage "

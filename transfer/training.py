@@ -19,6 +19,7 @@ from pathlib import Path
 import torch
 
 from domains.registry import DomainError, check_split, domain_spec, make_env
+from domains.task import Reward
 from transfer.evaluation import eval_run, record_eval  # noqa: F401 - eval_run re-exported for transfer.api
 from transfer.config import Config, load_config
 from transfer.errors import UserError
@@ -31,10 +32,12 @@ from transfer.runs.store import RunStore
 
 # CLI model names -> bottlenecks: the paper's two agents and its ablations.
 def env_factory(cfg: Config, split: str | None = None) -> Callable[[], object]:
-    """The training envs' factory for a config (sampler workers call it): its domain, frame size and house reuse."""
-    d = cfg.domain
+    """The training envs' factory for a config (sampler workers call it): its domain, frame size, house reuse and reward."""
+    d, r = cfg.domain, cfg.domain.reward
+    reward = Reward(step_penalty=r.step_penalty, success=r.success, shaping_weight=r.shaping_weight, failed_stop=r.failed_stop,
+                    positive_only=r.shaping == "positive_only")
     return functools.partial(make_env, d.name, split or d.split, resolution=d.resolution, episodes_per_house=d.episodes_per_house,
-                             min_steps_per_house=d.min_steps_per_house)
+                             min_steps_per_house=d.min_steps_per_house, reward=reward)
 
 
 MODELS: dict[str, str] = {
