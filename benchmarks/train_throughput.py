@@ -9,7 +9,10 @@
               features cached or frames re-encoded exactly as in training: the ceiling set by
               learning;
   train    -- the real loop (collect + update) for a few updates.
-Prints one JSON object with the rates and the ratios of train to each.
+Prints one JSON object with the rates and the ratios of train to each, and two ceilings on the
+train/env ratio: the loop's measured CPU time spread over every core (`..._bound`), and its
+arithmetic (acting forward and update, counted by torch's FlopCounterMode) run at this machine's
+float32 matmul peak on top of the env's CPU time (`..._bound_at_sgemm_peak`).
 
 Why two env figures: an untrained policy calls Done one step in six, so its episodes are short
 and resets and house builds are a large part of its env time; a moves-only figure is a ceiling
@@ -28,6 +31,7 @@ import time
 
 import numpy as np
 import torch
+from torch.utils.flop_counter import FlopCounterMode
 
 from domains.registry import make_env
 from domains.task import ACTIONS
@@ -87,6 +91,17 @@ def env_rate(cfg, steps: int) -> float:  # noqa: ANN001
     return rate
 
 
+def sgemm_gflops(m: int, k: int, n: int, repeats: int = 20) -> float:
+    """This machine's float32 matmul rate (all torch threads) at one shape: the ceiling for dense math here."""
+    a, b = torch.randn(m, k), torch.randn(k, n)
+    for _ in range(3):
+        a @ b
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        a @ b
+    return repeats * 2 * m * k * n / (time.perf_counter() - t0) / 1e9
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--preset", default="demo")
@@ -101,11 +116,14 @@ def main() -> None:
     sampler = Sampler(env_factory(cfg), cfg.ppo.num_envs, cfg.ppo.workers, cfg.run.seed)
     trainer = Trainer(cfg, build_policy(cfg), sampler)
     trainer.policy.train()
-    ro = trainer.collect(steps)  # warms up too
+    with FlopCounterMode(display=False) as acting:
+        ro = trainer.collect(steps)  # warms up too
     actions = [ro.actions.cpu().numpy()]
     t0 = time.perf_counter()
     trainer.update(ro)
     learner_sps = steps * cfg.ppo.num_envs / (time.perf_counter() - t0)
+    with FlopCounterMode(display=False) as learning:  # counted apart: the counter slows an update by ~1.7x
+        trainer.update(ro)
     rewards = []
     t0, cpu0 = time.perf_counter(), cpu_seconds(_pids(sampler))
     for _ in range(args.updates):
@@ -123,6 +141,12 @@ def main() -> None:
     # With every core busy the loop could do no better than its CPU time spread over all cores:
     # the best train/env ratio this work allows here, however it were overlapped.
     bound = (n_steps / (train_cpu / cores)) / replay_sps
+    # The arithmetic the loop cannot skip (acting forward, update), spread over every core at this
+    # machine's matmul peak, on top of the env's own CPU time: a ceiling no overlap can beat.
+    flops = (acting.get_total_flops() + learning.get_total_flops()) / (steps * cfg.ppo.num_envs)
+    peak = sgemm_gflops(steps * cfg.ppo.num_envs, cfg.model.action_dim + 32 * 49, 3 * cfg.model.hidden)  # the GRU input projection's shape
+    peak_cpu_s_per_step = replay_cpu / n_steps + flops / (peak * 1e9 / torch.get_num_threads())
+    bound_at_peak = (cores / peak_cpu_s_per_step) / replay_sps
     done_fraction = float(np.mean(np.concatenate(actions[1:]) == ACTIONS.index("Done")))
     print(json.dumps({
         "preset": args.preset, "model": args.model, "backbone": cfg.model.backbone, "num_envs": cfg.ppo.num_envs, "workers": cfg.ppo.workers,
@@ -134,6 +158,9 @@ def main() -> None:
         "cores": cores, "train_cores_busy": round(train_cpu / train_wall, 2), "replay_cores_busy": round(replay_cpu * replay_sps / n_steps, 2),
         "train_cpu_ms_per_step": round(1e3 * train_cpu / n_steps, 3), "replay_cpu_ms_per_step": round(1e3 * replay_cpu / n_steps, 3),
         "train_over_env_replay_bound": round(bound, 3),
+        "acting_mflop_per_step": round(acting.get_total_flops() / (steps * cfg.ppo.num_envs) / 1e6, 1),
+        "update_mflop_per_step": round(learning.get_total_flops() / (steps * cfg.ppo.num_envs) / 1e6, 1),
+        "sgemm_gflops": round(peak, 1), "train_over_env_replay_bound_at_sgemm_peak": round(bound_at_peak, 3),
         "jemalloc": "jemalloc" in os.environ.get("LD_PRELOAD", ""), "torch_threads": torch.get_num_threads(), "machine": platform.machine(),
     }))
 
