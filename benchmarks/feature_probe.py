@@ -37,7 +37,7 @@ def collect(split: str, n: int, resolution: int, seed: int) -> tuple[torch.Tenso
             ep = env.episode
             frames.append(env.sim.render(ep.pose, env.domain.motion.turn_deg).rgb)
             goals.append(int(obs["goal"]))
-            labels.append(env._goal_seen())
+            labels.append(env.would_succeed())
             obs = env.step(env.actions.index("RotateLeft"))[0]
     env.close()
     return torch.from_numpy(np.stack(frames[:n])), torch.tensor(goals[:n]), torch.tensor(labels[:n], dtype=torch.float32)

@@ -272,6 +272,11 @@ class ObjectNavEnv(gym.Env):
     def half_fov_deg(self) -> float:
         return self.domain.camera.vfov_deg / 2
 
+    def would_succeed(self) -> bool:
+        """Whether Done from the current pose would succeed (privileged: for probes and diagnoses)."""
+        assert self.episode is not None and self.scene is not None, "call reset() first"
+        return self._goal_seen()
+
     def expert_plan(self, objective: str = "actions") -> Plan:
         """Shortest plan from the current pose (privileged state: for the expert and metrics)."""
         # Moves cost a little more than turns: among near-fewest-action plans the expert walks the

@@ -97,6 +97,17 @@ def test_shaping_telescopes_to_the_distance_gained(positive_only: bool) -> None:
     env.close()
 
 
+def test_would_succeed_is_the_outcome_a_done_would_have(env: ObjectNavEnv) -> None:
+    env.reset(seed=3)
+    assert not env.would_succeed()  # the start is at least 0.5 m out of reach
+    *moves, last = env.expert_plan().actions
+    for a in moves:
+        env.step(ACTIONS.index(a))
+    assert last == "Done" and env.would_succeed()
+    *_, info = env.step(ACTIONS.index("Done"))
+    assert info["success"]
+
+
 def test_truncates_at_max_steps() -> None:
     spec = replace(domain_spec("pybullet-houses", 16), max_steps=5)
     env = ObjectNavEnv(spec, "val")
