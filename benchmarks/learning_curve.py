@@ -3,6 +3,7 @@
 Every run is a real `pretrain` into one registry (default benchmarks/out/curves.db), so the
 curves are read back from the same SQLite rows `transfer runs` shows. Writes a PNG and a JSON
 (per run: model, backbone, steps, train SR by step, final val metrics) and prints the JSON.
+`--runs ID,ID` plots runs already in the registry (finished or stopped) instead of training.
 """
 
 from __future__ import annotations
@@ -13,10 +14,11 @@ from pathlib import Path
 
 from transfer.io import atomic_write_bytes
 from transfer.runs.store import RunStore
-from transfer.training import pretrain, resolve_config
+from transfer.config import Config
+from transfer.training import MODELS, pretrain, resolve_config
 
 
-def plot(curves: list[dict], out: Path) -> Path:
+def plot(curves: list[dict], out: Path, goal: float | None = None) -> Path:
     import io
 
     from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -26,7 +28,13 @@ def plot(curves: list[dict], out: Path) -> Path:
     FigureCanvasAgg(fig)
     ax = fig.add_subplot()
     for c in curves:
-        ax.plot([p[0] for p in c["train_sr"]], [p[1] for p in c["train_sr"]], label=f"{c['model']} ({c['backbone']})")
+        steps, sr = [p[0] for p in c["train_sr"]], [p[1] for p in c["train_sr"]]
+        line, = ax.plot(steps, sr, alpha=0.25, lw=0.8)
+        k = max(1, len(sr) // 40)  # a running mean over ~1/40 of the run: the raw rolling SR is noisy
+        smooth = [sum(sr[max(0, i - k + 1):i + 1]) / len(sr[max(0, i - k + 1):i + 1]) for i in range(len(sr))]
+        ax.plot(steps, smooth, color=line.get_color(), label=f"{c['model']} ({c['backbone']}, {c['shaping']} shaping)")
+    if goal is not None:
+        ax.axhline(goal, color="grey", ls="--", lw=1, label=f"goal: SR {goal:g}")
     ax.set_xlabel("env steps")
     ax.set_ylabel("train SR (last 100 episodes)")
     ax.set_ylim(0, 1)
@@ -45,20 +53,26 @@ def main() -> None:
     ap.add_argument("--set", dest="sets", action="append", default=[])
     ap.add_argument("--db", type=Path, default=Path("benchmarks/out/curves.db"))
     ap.add_argument("--out", type=Path, default=Path("benchmarks/out/learning_curve"))
+    ap.add_argument("--goal", type=float, default=None, help="draw this SR as a dashed line")
+    ap.add_argument("--runs", default="", help="plot these registry runs (comma-separated ids) instead of training")
     args = ap.parse_args()
     args.db.parent.mkdir(parents=True, exist_ok=True)
+    runs = [r for r in args.runs.split(",") if r]
+    if not runs:
+        for model in args.models.split(","):
+            runs.append(pretrain(resolve_config("pybullet-houses", model, args.preset, None, args.sets), args.db))
+    store = RunStore.open(args.db)
     curves = []
-    for model in args.models.split(","):
-        cfg = resolve_config("pybullet-houses", model, args.preset, None, args.sets)
-        run = pretrain(cfg, args.db)
-        store = RunStore.open(args.db)
+    for run in runs:
         row = store.get(run)
-        curves.append({"run": run, "model": model, "backbone": cfg.model.backbone, "preset": args.preset,
+        cfg = Config.model_validate(row["config"])
+        model = next(name for name, b in MODELS.items() if b == cfg.model.bottleneck)
+        curves.append({"run": run, "model": model, "backbone": cfg.model.backbone, "shaping": cfg.domain.reward.shaping, "status": row["status"],
                        "train_sr": [(m["step"], m["value"]) for m in store.metrics(run, "train/success_rate")],
                        "summary": row["summary"]})
-    result = {"png": str(plot(curves, args.out.with_suffix(".png"))), "runs": curves}
+    result = {"png": str(plot(curves, args.out.with_suffix(".png"), args.goal)), "runs": curves}
     atomic_write_bytes(args.out.with_suffix(".json"), json.dumps(result, indent=1).encode())
-    print(json.dumps({"png": result["png"], "runs": [{k: c[k] for k in ("run", "model", "backbone", "summary")} for c in curves]}))
+    print(json.dumps({"png": result["png"], "runs": [{k: c[k] for k in ("run", "model", "backbone", "shaping", "status", "summary")} for c in curves]}))
 
 
 if __name__ == "__main__":
