@@ -12,9 +12,9 @@ import argparse
 import json
 from pathlib import Path
 
+from transfer.config import Config
 from transfer.io import atomic_write_bytes
 from transfer.runs.store import RunStore
-from transfer.config import Config
 from transfer.training import MODELS, pretrain, resolve_config
 
 
@@ -56,9 +56,11 @@ def main() -> None:
     ap.add_argument("--goal", type=float, default=None, help="draw this SR as a dashed line")
     ap.add_argument("--runs", default="", help="plot these registry runs (comma-separated ids) instead of training")
     args = ap.parse_args()
+    runs = [r.strip() for r in args.runs.split(",") if r.strip()]
+    if runs and not args.db.exists():
+        raise SystemExit(f"--db {args.db}: no such registry")
     args.db.parent.mkdir(parents=True, exist_ok=True)
-    runs = [r for r in args.runs.split(",") if r]
-    if not runs:
+    if not runs:  # --models, --preset and --set apply only here
         for model in args.models.split(","):
             runs.append(pretrain(resolve_config("pybullet-houses", model, args.preset, None, args.sets), args.db))
     store = RunStore.open(args.db)
@@ -68,6 +70,7 @@ def main() -> None:
         cfg = Config.model_validate(row["config"])
         model = next(name for name, b in MODELS.items() if b == cfg.model.bottleneck)
         curves.append({"run": run, "model": model, "backbone": cfg.model.backbone, "shaping": cfg.domain.reward.shaping, "status": row["status"],
+                       "preset": None if args.runs else args.preset,
                        "train_sr": [(m["step"], m["value"]) for m in store.metrics(run, "train/success_rate")],
                        "summary": row["summary"]})
     result = {"png": str(plot(curves, args.out.with_suffix(".png"), args.goal)), "runs": curves}

@@ -22,7 +22,7 @@ import numpy as np
 
 from domains.task import ACTIONS, ObjectNavEnv
 from transfer.agents import Agent, PolicyAgent, RandomAgent
-from transfer.api import evaluate_agent
+from transfer.api import evaluate_agent, open_env
 from transfer.runs.store import RunStore
 from transfer.training import load_run_policy
 
@@ -53,6 +53,7 @@ class Episode:
     done_in_success: int = 0
     done_elsewhere: int = 0
     min_distance: float = float("inf")
+    reached_at_end: bool = False
 
 
 class Watched:
@@ -76,14 +77,21 @@ class Watched:
             e.done_elsewhere += not ok
         return action
 
+    def finish(self, env: ObjectNavEnv) -> None:
+        """The pose after the last action (a truncated episode's, say) counts as reached too."""
+        e = self.episodes[-1]
+        e.reached_at_end = env.would_succeed()
+        e.min_distance = min(e.min_distance, env.episode.distance)
+
 
 def diagnose(agent: Agent, domain: str, split: str, episodes: int, resolution: int) -> dict:
     watched = Watched(agent)
-    result = evaluate_agent(domain, watched, split, episodes, resolution)
+    env = open_env(domain, split, resolution)
+    result = evaluate_agent(domain, watched, split, episodes, resolution, env=env, on_episode=lambda i, record: watched.finish(env))
     eps = watched.episodes
     success_steps = sum(e.success_steps for e in eps)
     other_steps = sum(e.steps - e.success_steps for e in eps)
-    reached = [e.success_steps > 0 for e in eps]
+    reached = [e.success_steps > 0 or e.reached_at_end for e in eps]
     return {
         "agent": agent.name, "episodes": len(eps), "success_rate": result.summary["success_rate"],
         "mean_length": float(np.mean([e.steps for e in eps])),

@@ -12,7 +12,8 @@
 Prints one JSON object with the rates and the ratios of train to each, and two ceilings on the
 train/env ratio: the loop's measured CPU time spread over every core (`..._bound`), and its
 arithmetic (acting forward and update, counted by torch's FlopCounterMode) run at this machine's
-float32 matmul peak on top of the env's CPU time (`..._bound_at_sgemm_peak`).
+float32 matmul peak per core on top of the env's CPU time (`..._bound_at_sgemm_peak`; only matmuls
+and convolutions are counted, so it is an optimistic ceiling).
 
 Why two env figures: an untrained policy calls Done one step in six, so its episodes are short
 and resets and house builds are a large part of its env time; a moves-only figure is a ceiling
@@ -91,8 +92,17 @@ def env_rate(cfg, steps: int) -> float:  # noqa: ANN001
     return rate
 
 
-def sgemm_gflops(m: int, k: int, n: int, repeats: int = 20) -> float:
-    """This machine's float32 matmul rate (all torch threads) at one shape: the ceiling for dense math here."""
+def sgemm_gflops(m: int, k: int, n: int, threads: int, repeats: int = 20) -> float:
+    """This machine's float32 matmul rate on `threads` torch threads at one shape: the ceiling for dense math here."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        return _time_matmul(m, k, n, repeats)
+    finally:
+        torch.set_num_threads(before)
+
+
+def _time_matmul(m: int, k: int, n: int, repeats: int) -> float:
     a, b = torch.randn(m, k), torch.randn(k, n)
     for _ in range(3):
         a @ b
@@ -100,6 +110,28 @@ def sgemm_gflops(m: int, k: int, n: int, repeats: int = 20) -> float:
     for _ in range(repeats):
         a @ b
     return repeats * 2 * m * k * n / (time.perf_counter() - t0) / 1e9
+
+
+def flop_ceiling(policy, cfg, acting_flops: float, update_flops: float, env_cpu_s: float, non_env_cpu_s: float,  # noqa: ANN001
+                 env_sps: float) -> dict:
+    """The loop's matmuls and convolutions (what FlopCounterMode counts: elementwise work, Adam and
+    Python are left out) done at this machine's matmul peak per core, on top of the env's own CPU
+    time (`env_cpu_s` a step), spread over every core: a train/env ceiling no tuning of the rest
+    could beat. Figures per env step."""
+    threads, cores = torch.get_num_threads(), os.cpu_count() or 1
+    shape = (2048, cfg.model.action_dim + 32 * 49, 3 * cfg.model.hidden)  # the GRU input projection's, one rollout
+    peak_all, peak_one = sgemm_gflops(*shape, threads=threads), sgemm_gflops(*shape, threads=1)
+    per_core = 1e9 * max(peak_one, peak_all / threads)
+    math_s = (acting_flops + update_flops) / per_core
+    with FlopCounterMode(display=False) as cnn:
+        policy.encode(torch.zeros(16, cfg.domain.resolution, cfg.domain.resolution, 3, dtype=torch.uint8))
+    return {
+        "acting_mflop_per_step": round(acting_flops / 1e6, 1), "update_mflop_per_step": round(update_flops / 1e6, 1),
+        "backbone_mflop_per_frame": round(cnn.get_total_flops() / 16 / 1e6, 1),
+        "sgemm_gflops": round(peak_all, 1), "sgemm_gflops_1_thread": round(peak_one, 1),
+        "non_env_cpu_over_counted_flops_at_peak": round(non_env_cpu_s / math_s, 2),
+        "train_over_env_replay_bound_at_sgemm_peak": round(cores / (env_cpu_s + math_s) / env_sps, 3),
+    }
 
 
 def main() -> None:
@@ -136,17 +168,13 @@ def main() -> None:
     train_sps = args.updates * steps * cfg.ppo.num_envs / train_wall
     sampler.close()
     replay_sps, replay_rewards, replay_cpu = replay_rate(cfg, actions, timed_from=1)
-    n_steps = args.updates * steps * cfg.ppo.num_envs
+    n_steps, n_one = args.updates * steps * cfg.ppo.num_envs, steps * cfg.ppo.num_envs  # the timed steps; one rollout's
     cores = os.cpu_count() or 1
     # With every core busy the loop could do no better than its CPU time spread over all cores:
     # the best train/env ratio this work allows here, however it were overlapped.
     bound = (n_steps / (train_cpu / cores)) / replay_sps
-    # The arithmetic the loop cannot skip (acting forward, update), spread over every core at this
-    # machine's matmul peak, on top of the env's own CPU time: a ceiling no overlap can beat.
-    flops = (acting.get_total_flops() + learning.get_total_flops()) / (steps * cfg.ppo.num_envs)
-    peak = sgemm_gflops(steps * cfg.ppo.num_envs, cfg.model.action_dim + 32 * 49, 3 * cfg.model.hidden)  # the GRU input projection's shape
-    peak_cpu_s_per_step = replay_cpu / n_steps + flops / (peak * 1e9 / torch.get_num_threads())
-    bound_at_peak = (cores / peak_cpu_s_per_step) / replay_sps
+    ceiling = flop_ceiling(trainer.policy, cfg, acting.get_total_flops() / n_one, learning.get_total_flops() / n_one,
+                           replay_cpu / n_steps, (train_cpu - replay_cpu) / n_steps, replay_sps)
     done_fraction = float(np.mean(np.concatenate(actions[1:]) == ACTIONS.index("Done")))
     print(json.dumps({
         "preset": args.preset, "model": args.model, "backbone": cfg.model.backbone, "num_envs": cfg.ppo.num_envs, "workers": cfg.ppo.workers,
@@ -158,9 +186,7 @@ def main() -> None:
         "cores": cores, "train_cores_busy": round(train_cpu / train_wall, 2), "replay_cores_busy": round(replay_cpu * replay_sps / n_steps, 2),
         "train_cpu_ms_per_step": round(1e3 * train_cpu / n_steps, 3), "replay_cpu_ms_per_step": round(1e3 * replay_cpu / n_steps, 3),
         "train_over_env_replay_bound": round(bound, 3),
-        "acting_mflop_per_step": round(acting.get_total_flops() / (steps * cfg.ppo.num_envs) / 1e6, 1),
-        "update_mflop_per_step": round(learning.get_total_flops() / (steps * cfg.ppo.num_envs) / 1e6, 1),
-        "sgemm_gflops": round(peak, 1), "train_over_env_replay_bound_at_sgemm_peak": round(bound_at_peak, 3),
+        **ceiling,
         "jemalloc": "jemalloc" in os.environ.get("LD_PRELOAD", ""), "torch_threads": torch.get_num_threads(), "machine": platform.machine(),
     }))
 

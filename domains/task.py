@@ -9,6 +9,7 @@ from __future__ import annotations
 from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Literal
 
 import gymnasium as gym
 from gymnasium.utils import seeding
@@ -37,21 +38,25 @@ class EpisodeError(ValueError):
 class Reward:
     """procthor-rl / AllenAct ObjectNav reward (its training defaults: the paper's).
 
-    `positive_only` is procthor-rl's other shaping: only a new closest distance to the goal is
-    rewarded, so walking away (exploring) costs nothing but the step penalty; the default pays
-    the change in distance both ways. `failed_stop` is added when Done does not succeed.
+    `shaping`: "delta" pays the change in geodesic distance to the goal both ways (the paper);
+    "positive_only" pays only a new closest distance, so walking away (exploring) costs nothing
+    but the step penalty: after procthor-rl's `positive_only_reward`, without its 0.5 m gate and
+    its clip to the distance moved (here a step changes the geodesic distance by at most about
+    its length anyway). `failed_stop` is added when Done does not succeed.
     """
 
     step_penalty: float = -0.01
     success: float = 10.0
     shaping_weight: float = 1.0
     failed_stop: float = 0.0
-    positive_only: bool = False
+    shaping: Literal["delta", "positive_only"] = "delta"
 
-    def shaping(self, last: float, closest: float, distance: float) -> float:
-        """The shaping term of a step that moved the geodesic distance from `last` to `distance`
+    def shaping_term(self, last: float, closest: float, distance: float) -> float:
+        """The shaping of a step that moved the geodesic distance from `last` to `distance`
         (`closest`: the least distance of the episode before it)."""
-        gain = max(closest - distance, 0.0) if self.positive_only else last - distance
+        if self.shaping not in ("delta", "positive_only"):
+            raise ValueError(f"unknown shaping {self.shaping!r}; allowed: delta, positive_only")
+        gain = max(closest - distance, 0.0) if self.shaping == "positive_only" else last - distance
         return self.shaping_weight * gain
 
 
@@ -86,11 +91,15 @@ class EpisodeState:
     invalid: int = 0
     path_length: float = 0.0
     distance: float = 0.0
-    closest: float = 0.0  # the least geodesic distance to the goal so far (positive-only shaping)
+    closest: float | None = None  # the least geodesic distance to the goal so far (positive-only shaping); starts at `distance`
     positions: list[tuple[float, float]] = field(default_factory=list)
     actions: list[int] = field(default_factory=list)
     success: bool = False
     _reference: tuple[float, int] | None = None
+
+    def __post_init__(self) -> None:
+        if self.closest is None:
+            self.closest = self.distance
 
 
 class ObjectNavEnv(gym.Env):
@@ -176,7 +185,7 @@ class ObjectNavEnv(gym.Env):
             cx, cy = scene.grid.centers()
             pose = Pose(float(cx[r, c]), float(cy[r, c]), int(rng.integers(self.domain.motion.n_headings)), 0)
             distance = scene.distance(goal, pose.x, pose.y)
-            return EpisodeState(index, goal, pose, pose, distance=distance, closest=distance, positions=[(pose.x, pose.y)])
+            return EpisodeState(index, goal, pose, pose, distance=distance, positions=[(pose.x, pose.y)])
         where = "the house" if self.house_spec is not None else f"house {self.fixed_house}" if self.fixed_house is not None else f"split {self.split!r}"
         raise EpisodeError(f"{where} has no goal of {', '.join(self.domain.goal_categories)} reachable from a free start")
 
@@ -217,7 +226,7 @@ class ObjectNavEnv(gym.Env):
         ep.actions.append(int(action))
         rw = self.domain.reward
         distance = scene.distance(ep.goal, pose.x, pose.y)
-        reward = rw.step_penalty + rw.shaping(ep.distance, ep.closest, distance)
+        reward = rw.step_penalty + rw.shaping_term(ep.distance, ep.closest, distance)
         ep.distance, ep.closest = distance, min(ep.closest, distance)
         if pose != previous:
             # Done, a blocked move and a look past the pitch limit leave the pose as it was, and so

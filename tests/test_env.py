@@ -78,7 +78,7 @@ def test_reward_success_and_invalid_accounting(env: ObjectNavEnv) -> None:
 def test_shaping_telescopes_to_the_distance_gained(positive_only: bool) -> None:
     """Over an episode the delta shaping sums to d0 - d_end, the positive-only one to d0 - min d:
     walking away and back earns nothing twice. A failed Done adds `failed_stop`."""
-    env = make_env("pybullet-houses", "val", resolution=32, reward=Reward(positive_only=positive_only, failed_stop=-0.5))
+    env = make_env("pybullet-houses", "val", resolution=32, reward=Reward(shaping="positive_only" if positive_only else "delta", failed_stop=-0.5))
     env.reset(seed=4)
     rng = np.random.default_rng(0)
     distances, total = [env.episode.distance], 0.0
@@ -91,9 +91,9 @@ def test_shaping_telescopes_to_the_distance_gained(positive_only: bool) -> None:
     total += r
     assert term
     gained = distances[0] - (min(distances) if positive_only else distances[-1])
-    bonus = 10.0 if info["success"] else -0.5
-    assert total == pytest.approx(-0.01 * 61 + gained + bonus, abs=1e-6)
-    assert max(distances) > distances[0] + 0.5  # the walk did move away, so the two shapings differ here
+    assert not info["success"]
+    assert total == pytest.approx(-0.01 * 61 + gained - 0.5, abs=1e-6)
+    assert distances[-1] > min(distances) + 0.5  # the walk ended away from its closest point, so the two shapings differ here
     env.close()
 
 

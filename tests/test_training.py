@@ -61,7 +61,7 @@ def test_the_configured_reward_reaches_the_training_envs() -> None:
     cfg = load_config("smoke", overrides=["domain.reward.shaping=positive_only", "domain.reward.failed_stop=-0.2", "domain.reward.success=5"])
     env = env_factory(cfg)()
     r = env.domain.reward
-    assert (r.positive_only, r.failed_stop, r.success, r.step_penalty, r.shaping_weight) == (True, -0.2, 5.0, -0.01, 1.0)
+    assert (r.shaping, r.failed_stop, r.success, r.step_penalty, r.shaping_weight) == ("positive_only", -0.2, 5.0, -0.01, 1.0)
     env.close()
     default = env_factory(load_config("smoke"))()
     assert default.domain.reward == type(r)()  # the paper's reward unless configured

@@ -11,7 +11,7 @@ the (trainable) scorer's output, not on frozen weights.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -22,7 +22,7 @@ from adapters.freeze import FreezePlan, apply_freeze, changed, parse_freeze, sna
 from adapters.goals import goal_pruning, prune_rows
 from domains.registry import DomainError, domain_spec
 from domains.task import ACTIONS
-from transfer.config import PRESETS, AdaptConfig, Config, _merge, load_config
+from transfer.config import PRESETS, AdaptConfig, Config, RewardConfig, _merge, load_config
 from transfer.errors import UserError
 from transfer.policy import GROUPS, EmbCLIPPolicy
 from transfer.runs.checkpoints import load_checkpoint
@@ -42,13 +42,14 @@ class AdaptPlan:
     state: dict[str, torch.Tensor]  # the source weights, goal rows already pruned
 
 
-def describe_domain(name: str, resolution: int) -> dict:
-    """A domain as the plain description adapters.diff compares."""
+def describe_domain(name: str, resolution: int, reward: RewardConfig) -> dict:
+    """A domain as the plain description adapters.diff compares; `reward` is the one a run trains
+    with (its config's `domain.reward`), not the domain's built-in default."""
     spec = domain_spec(name, resolution)
     return {"goals": list(spec.goal_categories), "actions": list(ACTIONS),
             "camera": {"resolution": spec.camera.resolution, "vfov_deg": spec.camera.vfov_deg, "height": spec.camera.height},
             "motion": {"step": spec.motion.step, "turn_deg": spec.motion.turn_deg, "look_deg": spec.motion.look_deg},
-            "reward": asdict(spec.reward), "max_steps": spec.max_steps}
+            "reward": reward.model_dump(mode="json"), "max_steps": spec.max_steps}
 
 
 def _source_checkpoint(store: RunStore, source: str) -> tuple[dict, dict]:
@@ -97,7 +98,9 @@ def plan_adaptation(db: Path, source: str, domain: str, freeze: str, unfreeze: l
     try:
         target = domain_spec(domain)
         fplan = parse_freeze(freeze, GROUPS, unfreeze)
-        diff = domain_diff(describe_domain(source_cfg.domain.name, source_cfg.domain.resolution), describe_domain(domain, source_cfg.domain.resolution))
+        cfg = _target_config(source_cfg, domain, lr, preset, list(overrides))  # inherits the source's domain.reward unless overridden
+        diff = domain_diff(describe_domain(source_cfg.domain.name, source_cfg.domain.resolution, source_cfg.domain.reward),
+                           describe_domain(domain, source_cfg.domain.resolution, cfg.domain.reward))
         bad = errors(diff)
         if bad:
             raise AdaptError(f"cannot adapt across {', '.join(f'{d.aspect} ({d.source} -> {d.target})' for d in bad)}")
@@ -105,7 +108,6 @@ def plan_adaptation(db: Path, source: str, domain: str, freeze: str, unfreeze: l
         pruning = goal_pruning(source_goals, target.goal_categories)
     except (AdaptError, DomainError) as e:
         raise UserError(str(e)) from None
-    cfg = _target_config(source_cfg, domain, lr, preset, list(overrides))
     if seed is not None:
         cfg = cfg.model_copy(update={"run": cfg.run.model_copy(update={"seed": seed})})
     ck = load_checkpoint(ck_row["path"])
