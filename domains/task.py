@@ -51,11 +51,13 @@ class Reward:
     failed_stop: float = 0.0
     shaping: Literal["delta", "positive_only"] = "delta"
 
+    def __post_init__(self) -> None:  # checked once here, not on every step
+        if self.shaping not in ("delta", "positive_only"):
+            raise ValueError(f"unknown shaping {self.shaping!r}; allowed: delta, positive_only")
+
     def shaping_term(self, last: float, closest: float, distance: float) -> float:
         """The shaping of a step that moved the geodesic distance from `last` to `distance`
         (`closest`: the least distance of the episode before it)."""
-        if self.shaping not in ("delta", "positive_only"):
-            raise ValueError(f"unknown shaping {self.shaping!r}; allowed: delta, positive_only")
         gain = max(closest - distance, 0.0) if self.shaping == "positive_only" else last - distance
         return self.shaping_weight * gain
 
