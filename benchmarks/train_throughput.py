@@ -112,14 +112,14 @@ def _time_matmul(m: int, k: int, n: int, repeats: int) -> float:
     return repeats * 2 * m * k * n / (time.perf_counter() - t0) / 1e9
 
 
-def flop_ceiling(policy, cfg, acting_flops: float, update_flops: float, env_cpu_s: float, non_env_cpu_s: float,  # noqa: ANN001
+def flop_ceiling(policy, cfg, rows: int, acting_flops: float, update_flops: float, env_cpu_s: float, non_env_cpu_s: float,  # noqa: ANN001
                  env_sps: float) -> dict:
     """The loop's matmuls and convolutions (what FlopCounterMode counts: elementwise work, Adam and
     Python are left out) done at this machine's matmul peak per core, on top of the env's own CPU
     time (`env_cpu_s` a step), spread over every core: a train/env ceiling no tuning of the rest
     could beat. Figures per env step."""
     threads, cores = torch.get_num_threads(), os.cpu_count() or 1
-    shape = (2048, cfg.model.action_dim + 32 * 49, 3 * cfg.model.hidden)  # the GRU input projection's, one rollout
+    shape = (rows, cfg.model.action_dim + 32 * 49, 3 * cfg.model.hidden)  # the GRU input projection's over one rollout
     peak_all, peak_one = sgemm_gflops(*shape, threads=threads), sgemm_gflops(*shape, threads=1)
     per_core = 1e9 * max(peak_one, peak_all / threads)
     math_s = (acting_flops + update_flops) / per_core
@@ -173,7 +173,7 @@ def main() -> None:
     # With every core busy the loop could do no better than its CPU time spread over all cores:
     # the best train/env ratio this work allows here, however it were overlapped.
     bound = (n_steps / (train_cpu / cores)) / replay_sps
-    ceiling = flop_ceiling(trainer.policy, cfg, acting.get_total_flops() / n_one, learning.get_total_flops() / n_one,
+    ceiling = flop_ceiling(trainer.policy, cfg, n_one, acting.get_total_flops() / n_one, learning.get_total_flops() / n_one,
                            replay_cpu / n_steps, (train_cpu - replay_cpu) / n_steps, replay_sps)
     done_fraction = float(np.mean(np.concatenate(actions[1:]) == ACTIONS.index("Done")))
     print(json.dumps({

@@ -186,8 +186,7 @@ class ObjectNavEnv(gym.Env):
             r, c = np.unravel_index(int(starts[int(rng.integers(len(starts)))]), scene.grid.shape)
             cx, cy = scene.grid.centers()
             pose = Pose(float(cx[r, c]), float(cy[r, c]), int(rng.integers(self.domain.motion.n_headings)), 0)
-            distance = scene.distance(goal, pose.x, pose.y)
-            return EpisodeState(index, goal, pose, pose, distance=distance, positions=[(pose.x, pose.y)])
+            return EpisodeState(index, goal, pose, pose, distance=scene.distance(goal, pose.x, pose.y), positions=[(pose.x, pose.y)])
         where = "the house" if self.house_spec is not None else f"house {self.fixed_house}" if self.fixed_house is not None else f"split {self.split!r}"
         raise EpisodeError(f"{where} has no goal of {', '.join(self.domain.goal_categories)} reachable from a free start")
 

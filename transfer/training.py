@@ -35,7 +35,7 @@ def env_factory(cfg: Config, split: str | None = None) -> Callable[[], object]:
     """The training envs' factory for a config (sampler workers call it): its domain, frame size, house reuse and reward."""
     d, r = cfg.domain, cfg.domain.reward
     # The config is the training reward's one source: it replaces the domain's built-in (the paper's).
-    reward = Reward(step_penalty=r.step_penalty, success=r.success, shaping_weight=r.shaping_weight, failed_stop=r.failed_stop, shaping=r.shaping)
+    reward = Reward(**r.model_dump())  # the same field names
     return functools.partial(make_env, d.name, split or d.split, resolution=d.resolution, episodes_per_house=d.episodes_per_house,
                              min_steps_per_house=d.min_steps_per_house, reward=reward)
 
