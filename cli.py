@@ -298,6 +298,7 @@ Sets = Annotated[list[str] | None, typer.Option("--set", help="Override a config
 Preset = Annotated[str | None, typer.Option(help="PPO and run settings of a preset: smoke, demo, bench, paper.")]
 Freeze = Annotated[str, typer.Option(help="Groups kept frozen: comma list of backbone, adaptation, codebook, policy, or none (the paper's Entire Model).")]
 Unfreeze = Annotated[list[str] | None, typer.Option("--unfreeze", help="Finetune a group that is frozen by default (backbone).")]
+AllowOracle = Annotated[bool, typer.Option("--allow-oracle", help="Accept an agent pretrained on privileged perception (backbone semantic_oracle, a diagnostic).")]
 
 
 @app.command("adapt")
@@ -314,6 +315,7 @@ def adapt_cmd(
     db: Db = DEFAULT_DB,
     nproc: Nproc = 1,
     device: Device = None,
+    allow_oracle: AllowOracle = False,
 ) -> None:
     """Adapt a pretrained agent to another domain, finetuning only the unfrozen groups."""
     from transfer import experiments as ex
@@ -321,7 +323,7 @@ def adapt_cmd(
 
     sets = [*(sets or []), *([f"run.device={device}"] if device else [])]
     plan_args = {"source": source, "domain": domain, "freeze": freeze, "unfreeze": list(unfreeze or []), "lr": lr, "preset": preset,
-                 "overrides": sets, "seed": seed}
+                 "overrides": sets, "seed": seed, "allow_oracle": allow_oracle}
     bar, task = _progress(1)
 
     def show(plan: ex.AdaptPlan) -> None:
@@ -358,6 +360,7 @@ def sweep_cmd(
     val_episodes: Annotated[int, typer.Option(help="Val manifest episodes per trial (chooses the lr).")] = 20,
     test_episodes: Annotated[int, typer.Option(help="Test manifest episodes for the best lr and zero-shot.")] = 50,
     db: Db = DEFAULT_DB,
+    allow_oracle: AllowOracle = False,
 ) -> None:
     """Sweep adaptation learning rates over seeds; re-running the same command resumes it."""
     from transfer import experiments as ex
@@ -367,7 +370,7 @@ def sweep_cmd(
         if val_episodes < 1 or test_episodes < 1:
             raise UserError(f"--val-episodes and --test-episodes must be at least 1, got {val_episodes} and {test_episodes}")
         spec = ex.SweepSpec(source, domain, freeze, parse_floats(lrs, "--lrs"), parse_ints(seeds, "--seeds"), tuple(unfreeze or ()), preset,
-                            tuple(sets or ()), val_episodes, test_episodes)
+                            tuple(sets or ()), val_episodes, test_episodes, allow_oracle)
         result = ex.run_sweep(db, spec, jobs, on_sweep=lambda s: out.print(f"sweep {s}: {len(spec.lrs) * len(spec.seeds)} trials"))
     except UserError as e:
         _fail(str(e))
@@ -383,12 +386,13 @@ def export_cmd(
     fmt: Annotated[str, typer.Option("--format", help="md, csv, latex or json.")] = "md",
     out_file: Annotated[Path | None, typer.Option("--out", help="Write to this file (atomically) instead of printing.")] = None,
     db: Db = DEFAULT_DB,
+    allow_oracle: AllowOracle = False,
 ) -> None:
     """The comparison table: SR, EL, SPL, SEL, invalid %, curvature, 95% bootstrap intervals, n."""
     from transfer import experiments as ex
 
     try:
-        text = ex.export(db, list(sweep or []), list(runs or []), fmt, out_file)
+        text = ex.export(db, list(sweep or []), list(runs or []), fmt, out_file, allow_oracle)
     except UserError as e:
         _fail(str(e))
     if out_file is None:

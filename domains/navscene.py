@@ -14,6 +14,7 @@ import numpy as np
 from scipy.sparse import csr_matrix
 
 from domains.geometry import Motion, Obstacles, OccupancyGrid, build_grid, field_at, geodesic_field, grid_graph, point_rect_distance
+from domains.semantic import class_table
 from domains.spec import House, object_aabb
 
 SUCCESS_DISTANCE = 1.0  # metres from the camera to the goal's box, as AI2-THOR's visibilityDistance
@@ -60,6 +61,7 @@ class NavScene:
     grid: OccupancyGrid
     graph: csr_matrix
     instances: dict[str, list[Instance]]
+    classes: dict[int, int]  # object id -> semantic-frame class (domains.semantic)
     _fields: dict[str, np.ndarray] = field(default_factory=dict)
 
     def goal_field(self, category: str) -> np.ndarray:
@@ -74,6 +76,11 @@ class NavScene:
 
     def distance(self, category: str, x: float, y: float) -> float:
         return field_at(self.grid, self.goal_field(category), x, y)
+
+    def straight_distance(self, category: str, x: float, y: float) -> float:
+        """3D distance from the camera at (x, y) to the nearest centre of an instance's box (procthor-rl's l2 shaping distance)."""
+        h = self.camera_height
+        return min((math.dist((x, y, h), inst.center) for inst in self.instances.get(category, [])), default=math.inf)
 
 
 def build_navscene(house: House, motion: Motion, camera_height: float, cell: float = 0.05) -> NavScene:
@@ -91,4 +98,5 @@ def build_navscene(house: House, motion: Motion, camera_height: float, cell: flo
     for o in house.objects:
         if o.role == "goal":
             instances.setdefault(o.category, []).append(Instance(o.id, o.category, boxes[o.id][0], boxes[o.id][1]))
-    return NavScene(house, motion, camera_height, blocked, occluders, np.asarray(tops, float), ids, grid, grid_graph(grid), instances)
+    classes = class_table({o.id: o.category for o in house.objects})
+    return NavScene(house, motion, camera_height, blocked, occluders, np.asarray(tops, float), ids, grid, grid_graph(grid), instances, classes)

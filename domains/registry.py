@@ -12,7 +12,7 @@ import gymnasium as gym
 
 from domains.sim import Camera
 from domains.spec import GOAL_CATEGORIES
-from domains.task import DomainSpec, ObjectNavEnv, Reward
+from domains.task import OBSERVATIONS, SEMANTIC_DOMAINS, DomainSpec, ObjectNavEnv, Reward
 
 
 class DomainError(ValueError):
@@ -69,7 +69,8 @@ def check_split(spec: DomainSpec, split: str, house: int | None = None) -> None:
 
 def make_env(name: str, split: str = "train", *, resolution: int | None = None, house: int | None = None, render_mode: str | None = None,
              goals: tuple[str, ...] | None = None, episodes_per_house: int = 1, max_start_distance: float | None = None,
-             min_start_distance: float = 0.5, min_steps_per_house: int = 0, reward: Reward | None = None) -> ObjectNavEnv:
+             min_start_distance: float = 0.5, min_steps_per_house: int = 0, reward: Reward | None = None, observation: str = "rgb",
+             failed_done_ends: bool = True) -> ObjectNavEnv:
     """An ObjectNav env of a registered domain. Seeding is gymnasium's: `env.reset(seed=...)`.
 
     `goals` narrows the domain's goal set (a subset of the 16 pretraining categories); `reward`
@@ -79,8 +80,13 @@ def make_env(name: str, split: str = "train", *, resolution: int | None = None, 
     if reward is not None:
         spec = replace(spec, reward=reward)
     check_split(spec, split, house)
+    if observation not in OBSERVATIONS:
+        raise DomainError(f"unknown observation {observation!r}; allowed: {', '.join(OBSERVATIONS)}")
+    if observation == "semantic" and name not in SEMANTIC_DOMAINS:
+        raise DomainError(f"domain {name} renders no semantic frames; allowed with observation semantic: {', '.join(SEMANTIC_DOMAINS)}")
     return ObjectNavEnv(spec, split, house=house, render_mode=render_mode, episodes_per_house=episodes_per_house, max_start_distance=max_start_distance,
-                        min_start_distance=min_start_distance, min_steps_per_house=min_steps_per_house)
+                        min_start_distance=min_start_distance, min_steps_per_house=min_steps_per_house, observation=observation,  # type: ignore[arg-type] - checked above
+                        failed_done_ends=failed_done_ends)
 
 
 for _name in DOMAINS:

@@ -6,6 +6,7 @@ by construction; a domain brings only a house generator, its splits and a simula
 
 from __future__ import annotations
 
+import math
 from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -19,11 +20,15 @@ from domains.cost_to_go import CostToGo
 from domains.expert import NoPlan, Plan, plan
 from domains.geometry import Motion, Pose, apply_action
 from domains.navscene import SUCCESS_DISTANCE, NavScene, build_navscene
+from domains.semantic import semantic_frame
 from domains.sim import Camera, NavSim
 from domains.spec import GOAL_CATEGORIES, House
 
 # ProcTHOR's action order (procthor-rl ObjectNav), carried by name so adaptation can map them.
 ACTIONS: tuple[str, ...] = ("MoveAhead", "RotateLeft", "RotateRight", "Done", "LookUp", "LookDown")
+Observation = Literal["rgb", "semantic"]
+OBSERVATIONS: tuple[str, ...] = ("rgb", "semantic")
+SEMANTIC_DOMAINS: tuple[str, ...] = ("pybullet-houses",)  # whose simulators render semantic frames
 
 
 EXPERT_MOVE_COST = 1.2
@@ -34,32 +39,59 @@ class EpisodeError(ValueError):
     """No valid episode can be drawn (no goal present, or none reachable)."""
 
 
+Shaping = Literal["l2_positive_only", "delta", "positive_only"]
+SHAPINGS: tuple[str, ...] = ("l2_positive_only", "delta", "positive_only")
+
+
 @dataclass(frozen=True)
 class Reward:
-    """procthor-rl / AllenAct ObjectNav reward (its training defaults: the paper's).
+    """The training reward: procthor-rl's ObjectNav reward, as its training code computes it, by default.
 
-    `shaping`: "delta" pays the change in geodesic distance to the goal both ways (the paper);
-    "positive_only" pays only a new closest distance, so walking away (exploring) costs nothing
-    but the step penalty: after procthor-rl's `positive_only_reward`, without its 0.5 m gate and
-    its clip to the distance moved (here a step changes the geodesic distance by at most about
-    its length anyway). `failed_stop` is added when Done does not succeed.
+    `shaping` names what the per-step shaping pays:
+    - "l2_positive_only" (the paper's, as procthor-rl trains): only a new closest straight-line
+      distance, max(closest - d, 0), where d is the 3D distance from the camera to the centre of
+      the nearest goal instance's box. procthor-rl's training sampler builds every task with
+      `distance_type="l2"` (procthor_objectnav/tasks/object_nav.py, `next_task`), and its
+      `shaping()` takes that branch: no gate, no clip.
+    - "delta": the change in geodesic distance to the goal's reach region, both ways (its geodesic branch).
+    - "positive_only": only a new closest geodesic distance (the geodesic branch with
+      `positive_only_reward`, without its 0.5 m gate and its clip to the distance moved).
+    `failed_stop` is added when Done does not succeed. `coverage` > 0 adds Ye et al.'s (ICCV
+    2021) exploration bonus: coverage / n * coverage_decay**t on each step, where n counts the
+    episode's steps so far in the agent's `coverage_cell` x `coverage_cell` m cell, this one
+    included (0: none, the paper).
     """
 
     step_penalty: float = -0.01
     success: float = 10.0
     shaping_weight: float = 1.0
     failed_stop: float = 0.0
-    shaping: Literal["delta", "positive_only"] = "delta"
+    shaping: Shaping = "l2_positive_only"
+    coverage: float = 0.0
+    coverage_cell: float = 2.5
+    coverage_decay: float = 0.995
 
     def __post_init__(self) -> None:  # checked once here, not on every step
-        if self.shaping not in ("delta", "positive_only"):
-            raise ValueError(f"unknown shaping {self.shaping!r}; allowed: delta, positive_only")
+        if self.shaping not in SHAPINGS:
+            raise ValueError(f"unknown shaping {self.shaping!r}; allowed: {', '.join(SHAPINGS)}")
+
+    @property
+    def straight_line(self) -> bool:
+        """Whether the shaping measures the straight-line distance to a goal's centre (else the geodesic one)."""
+        return self.shaping == "l2_positive_only"
 
     def shaping_term(self, last: float, closest: float, distance: float) -> float:
-        """The shaping of a step that moved the geodesic distance from `last` to `distance`
-        (`closest`: the least distance of the episode before it)."""
-        gain = max(closest - distance, 0.0) if self.shaping == "positive_only" else last - distance
+        """The shaping of a step that moved the shaping's distance from `last` to `distance`
+        (`closest`: the least such distance of the episode before it)."""
+        gain = last - distance if self.shaping == "delta" else max(closest - distance, 0.0)
         return self.shaping_weight * gain
+
+    def coverage_cell_of(self, x: float, y: float) -> tuple[int, int]:
+        return (math.floor(x / self.coverage_cell), math.floor(y / self.coverage_cell))
+
+    def coverage_term(self, visits: int, step: int) -> float:
+        """The bonus of the episode's `step`-th step (1-based), its `visits`-th in the cell it ends in."""
+        return self.coverage / visits * self.coverage_decay**step if self.coverage else 0.0
 
 
 @dataclass(frozen=True)
@@ -93,7 +125,10 @@ class EpisodeState:
     invalid: int = 0
     path_length: float = 0.0
     distance: float = 0.0
-    closest: float | None = None  # the least geodesic distance to the goal so far (positive-only shaping); starts at `distance`
+    # The shaping's own distance (geodesic, or straight-line to a goal's centre) now and its least so far.
+    measure: float = 0.0
+    closest: float | None = None  # starts at `measure`
+    visits: dict[tuple[int, int], int] = field(default_factory=dict)  # coverage-bonus cell -> steps ended in it
     positions: list[tuple[float, float]] = field(default_factory=list)
     actions: list[int] = field(default_factory=list)
     success: bool = False
@@ -101,7 +136,7 @@ class EpisodeState:
 
     def __post_init__(self) -> None:
         if self.closest is None:
-            self.closest = self.distance
+            self.closest = self.measure
 
 
 class ObjectNavEnv(gym.Env):
@@ -111,8 +146,17 @@ class ObjectNavEnv(gym.Env):
 
     def __init__(self, domain: DomainSpec, split: str = "train", house: int | None = None, render_mode: str | None = None,
                  house_spec: House | None = None, episodes_per_house: int = 1, max_start_distance: float | None = None,
-                 min_start_distance: float = 0.5, min_steps_per_house: int = 0) -> None:
+                 min_start_distance: float = 0.5, min_steps_per_house: int = 0, observation: Observation = "rgb",
+                 failed_done_ends: bool = True) -> None:
+        if observation not in OBSERVATIONS:
+            raise ValueError(f"unknown observation {observation!r}; allowed: {', '.join(OBSERVATIONS)}")
         self.domain = domain
+        # "semantic": the frame slot carries the simulator's category segmentation and depth
+        # (domains.semantic), a privileged diagnostic for the semantic_oracle backbone.
+        self.observation = observation
+        # False: a Done that fails costs domain.reward.failed_stop and the episode goes on (a
+        # training-only lever, after rmrl's not-terminate-if-incorrect-done); evaluation keeps True.
+        self.failed_done_ends = failed_done_ends
         self.split = split
         # A given spec (e.g. a user's house JSON) replaces the generator: it is house 0.
         self.house_spec = house_spec
@@ -134,6 +178,9 @@ class ObjectNavEnv(gym.Env):
         )
         self.action_space = gym.spaces.Discrete(len(ACTIONS))
         self.sim: NavSim = domain.make_sim(domain.camera)
+        if observation == "semantic" and not hasattr(self.sim, "semantic"):
+            self.sim.close()
+            raise ValueError(f"domain {domain.name} renders no semantic frames; allowed with observation semantic: {', '.join(SEMANTIC_DOMAINS)}")
         self._scenes: OrderedDict[int, NavScene] = OrderedDict()
         self._tables: dict[tuple[int, str], CostToGo] = {}  # the teacher's cost-to-go tables, by (house, goal)
         self._loaded: int | None = None
@@ -186,7 +233,9 @@ class ObjectNavEnv(gym.Env):
             r, c = np.unravel_index(int(starts[int(rng.integers(len(starts)))]), scene.grid.shape)
             cx, cy = scene.grid.centers()
             pose = Pose(float(cx[r, c]), float(cy[r, c]), int(rng.integers(self.domain.motion.n_headings)), 0)
-            return EpisodeState(index, goal, pose, pose, distance=scene.distance(goal, pose.x, pose.y), positions=[(pose.x, pose.y)])
+            distance = scene.distance(goal, pose.x, pose.y)
+            measure = scene.straight_distance(goal, pose.x, pose.y) if self.domain.reward.straight_line else distance
+            return EpisodeState(index, goal, pose, pose, distance=distance, measure=measure, positions=[(pose.x, pose.y)])
         where = "the house" if self.house_spec is not None else f"house {self.fixed_house}" if self.fixed_house is not None else f"split {self.split!r}"
         raise EpisodeError(f"{where} has no goal of {', '.join(self.domain.goal_categories)} reachable from a free start")
 
@@ -208,7 +257,7 @@ class ObjectNavEnv(gym.Env):
             self._house_steps = 0
         self.scene = self._navscene(self.episode.house_index)  # here, not in sample_episode: preview() must not move it
         self._load(self.episode.house_index)
-        self._frame = self.sim.render(self.episode.pose, self.domain.motion.turn_deg).rgb
+        self._frame = self._observe(self.episode.pose)
         return self._obs(), self._info(False)
 
     def step(self, action: int) -> tuple[dict, float, bool, bool, dict]:
@@ -227,18 +276,31 @@ class ObjectNavEnv(gym.Env):
         ep.actions.append(int(action))
         rw = self.domain.reward
         distance = scene.distance(ep.goal, pose.x, pose.y)
-        reward = rw.step_penalty + rw.shaping_term(ep.distance, ep.closest, distance)
-        ep.distance, ep.closest = distance, min(ep.closest, distance)
+        measure = scene.straight_distance(ep.goal, pose.x, pose.y) if rw.straight_line else distance
+        reward = rw.step_penalty + rw.shaping_term(ep.measure, ep.closest, measure)
+        ep.distance, ep.measure, ep.closest = distance, measure, min(ep.closest, measure)
+        if rw.coverage:
+            cell = rw.coverage_cell_of(pose.x, pose.y)
+            ep.visits[cell] = ep.visits.get(cell, 0) + 1
+            reward += rw.coverage_term(ep.visits[cell], ep.steps)
         if pose != previous:
             # Done, a blocked move and a look past the pitch limit leave the pose as it was, and so
             # the frame: rendering it again cost a third of a random agent's env time.
-            self._frame = self.sim.render(pose, self.domain.motion.turn_deg).rgb
-        terminated = name == "Done"
-        if terminated:
+            self._frame = self._observe(pose)
+        terminated = False
+        if name == "Done":
             ep.success = self._goal_seen()
             reward += rw.success if ep.success else rw.failed_stop
+            terminated = ep.success or self.failed_done_ends
         truncated = not terminated and ep.steps >= self.domain.max_steps
         return self._obs(), float(reward), terminated, truncated, self._info(not ok)
+
+    def _observe(self, pose: Pose) -> np.ndarray:
+        """The frame slot's content at `pose`: the RGB frame, or the semantic frame (privileged)."""
+        if self.observation == "rgb":
+            return self.sim.render(pose, self.domain.motion.turn_deg).rgb
+        ids, depth = self.sim.semantic(pose, self.domain.motion.turn_deg)  # type: ignore[attr-defined] - checked in __init__
+        return semantic_frame(ids, depth, self.scene.classes)
 
     def _goal_seen(self) -> bool:
         """A goal instance within reach has enough pixels in the visibility segmentation."""

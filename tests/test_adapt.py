@@ -297,10 +297,10 @@ def test_the_plan_shows_the_reward_the_adapted_run_trains_with(source: tuple[Pat
     db, src = source
     inherited = plan_adaptation(db, src, "sapien-scenes", "policy,codebook", [], preset="smoke")
     lines = {d.aspect: d for d in inherited.diff}
-    assert inherited.cfg.domain.reward.shaping == "delta" and lines["reward.shaping"].status == "same"
+    assert inherited.cfg.domain.reward.shaping == "l2_positive_only" and lines["reward.shaping"].status == "same"
     changed_plan = plan_adaptation(db, src, "sapien-scenes", "policy,codebook", [], preset="smoke",
                                    overrides=["domain.reward.shaping=positive_only", "domain.reward.failed_stop=-0.1"])
     lines = {d.aspect: d for d in changed_plan.diff}
     assert changed_plan.cfg.domain.reward.shaping == "positive_only"
-    assert (lines["reward.shaping"].source, lines["reward.shaping"].target, lines["reward.shaping"].status) == ("delta", "positive_only", "changed")
+    assert (lines["reward.shaping"].source, lines["reward.shaping"].target, lines["reward.shaping"].status) == ("l2_positive_only", "positive_only", "changed")
     assert (lines["reward.failed_stop"].source, lines["reward.failed_stop"].target) == (0.0, -0.1)

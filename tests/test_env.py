@@ -55,7 +55,8 @@ def test_every_sampled_episode_goal_is_reachable() -> None:
         assert term and info["success"]
 
 
-def test_reward_success_and_invalid_accounting(env: ObjectNavEnv) -> None:
+def test_reward_success_and_invalid_accounting() -> None:
+    env = make_env("pybullet-houses", "val", resolution=32, reward=Reward(shaping="delta"))
     env.reset(seed=3)
     d0 = env.episode.distance
     _, r, term, trunc, info = env.step(ACTIONS.index("RotateLeft"))
@@ -72,6 +73,7 @@ def test_reward_success_and_invalid_accounting(env: ObjectNavEnv) -> None:
     steps = env.episode.steps
     # -0.01 a step, +10, and the shaping telescopes to the initial geodesic distance.
     assert total == pytest.approx(-0.01 * steps + 10 + d0, abs=1e-6)
+    env.close()
 
 
 @pytest.mark.parametrize("positive_only", [False, True])
@@ -194,4 +196,61 @@ def test_a_preview_leaves_the_running_episodes_scene_alone() -> None:
     other = next(s for s in range(1, 50) if env.preview(s).house_index != env.episode.house_index)
     env.preview(other)
     assert env.scene is scene
+    env.close()
+
+
+def test_the_l2_shaping_pays_only_a_new_closest_straight_line_distance_to_a_goal_centre() -> None:
+    """procthor-rl's training shaping: max(closest - d, 0), d the camera's 3D distance to the nearest instance's box centre."""
+    import math
+
+    env = make_env("pybullet-houses", "val", resolution=32)  # the default reward is this one
+    assert env.domain.reward.shaping == "l2_positive_only"
+    env.reset(seed=4)
+    ep, scene, h = env.episode, env.scene, env.domain.camera.height
+
+    def by_hand(x: float, y: float) -> float:
+        return min(math.dist((x, y, h), inst.center) for inst in scene.instances[ep.goal])
+
+    closest = by_hand(ep.pose.x, ep.pose.y)
+    assert ep.measure == pytest.approx(closest)
+    rng, paid, both = np.random.default_rng(1), [], 0
+    for a in rng.choice([0, 0, 1, 2], size=80):
+        _, r, term, trunc, _ = env.step(int(a))
+        d = by_hand(env.episode.pose.x, env.episode.pose.y)
+        expected = max(closest - d, 0.0)
+        assert r == pytest.approx(-0.01 + expected, abs=1e-9)
+        paid.append(expected > 0)
+        both += d > closest + 1e-9  # steps that moved away: paid nothing, not a negative
+        closest = min(closest, d)
+    assert any(paid) and both > 0
+    env.close()
+
+
+def test_a_failed_done_can_leave_the_episode_running() -> None:
+    """failed_done_ends=False: a failed Done costs failed_stop and the episode goes on; a good Done still ends it."""
+    env = make_env("pybullet-houses", "val", resolution=32, reward=Reward(shaping="delta", failed_stop=-0.05), failed_done_ends=False)
+    env.reset(seed=3)
+    _, r, term, trunc, info = env.step(ACTIONS.index("Done"))
+    assert not term and not trunc and not info["success"] and r == pytest.approx(-0.01 - 0.05)
+    assert env.episode.steps == 1
+    for a in env.expert_plan().actions:
+        _, r, term, _, info = env.step(ACTIONS.index(a))
+    assert term and info["success"] and r > 9
+    env.close()
+
+
+def test_the_coverage_bonus_counts_visits_per_cell() -> None:
+    """coverage / n * decay^t, n the steps so far ending in the agent's cell (this one included)."""
+    reward = Reward(shaping="delta", shaping_weight=0.0, coverage=0.25, coverage_cell=2.5, coverage_decay=0.995)
+    assert reward.coverage_cell_of(0.1, 0.1) == (0, 0) and reward.coverage_cell_of(-0.1, 2.6) == (-1, 1)
+    assert reward.coverage_term(1, 1) == pytest.approx(0.25 * 0.995)
+    assert reward.coverage_term(4, 10) == pytest.approx(0.25 / 4 * 0.995**10)
+    env = make_env("pybullet-houses", "val", resolution=32, reward=reward)
+    env.reset(seed=3)
+    cell = reward.coverage_cell_of(env.episode.pose.x, env.episode.pose.y)
+    for t in range(1, 4):  # turning in place: the same cell, visits 1, 2, 3
+        _, r, *_ = env.step(ACTIONS.index("RotateLeft"))
+        assert r == pytest.approx(-0.01 + 0.25 / t * 0.995**t)
+    assert env.episode.visits == {cell: 3}
+    assert Reward().coverage_term(1, 1) == 0.0  # off by default (the paper)
     env.close()

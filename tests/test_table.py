@@ -391,3 +391,9 @@ def test_agents_pretrained_another_way_get_their_own_label() -> None:
     assert label("model.backbone=seg_cnn") == "EmbCLIP-Codebook [seg_cnn]"
     assert label("ppo.imitation_steps=100", "model.bottleneck=none") == "EmbCLIP + DAgger"
     assert len({label(), label("model.backbone=seg_cnn"), label("ppo.imitation_steps=100")}) == 3  # never one row
+    assert label("model.backbone=semantic_oracle") == "EmbCLIP-Codebook [semantic_oracle, privileged]"
+    # Lever switches that are not the paper's are named; coverage's cell and decay only when the bonus is on.
+    assert label("domain.reward.shaping=delta") == "EmbCLIP-Codebook {shaping=delta}"
+    assert label("domain.failed_done_ends=false", "domain.reward.failed_stop=-0.05") == "EmbCLIP-Codebook {failed_stop=-0.05, failed_done_ends=False}"
+    assert label("domain.reward.coverage_cell=1.0") == "EmbCLIP-Codebook"
+    assert label("domain.reward.coverage=0.25") == "EmbCLIP-Codebook {coverage=0.25}"

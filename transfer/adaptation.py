@@ -22,7 +22,7 @@ from adapters.freeze import FreezePlan, apply_freeze, changed, parse_freeze, sna
 from adapters.goals import goal_pruning, prune_rows
 from domains.registry import DomainError, domain_spec
 from domains.task import ACTIONS
-from transfer.config import PRESETS, AdaptConfig, Config, RewardConfig, _merge, load_config
+from transfer.config import PRESETS, AdaptConfig, Config, RewardConfig, _merge, is_oracle, load_config
 from transfer.errors import UserError
 from transfer.policy import GROUPS, EmbCLIPPolicy
 from transfer.runs.checkpoints import load_checkpoint
@@ -50,6 +50,13 @@ def describe_domain(name: str, resolution: int, reward: RewardConfig) -> dict:
             "camera": {"resolution": spec.camera.resolution, "vfov_deg": spec.camera.vfov_deg, "height": spec.camera.height},
             "motion": {"step": spec.motion.step, "turn_deg": spec.motion.turn_deg, "look_deg": spec.motion.look_deg},
             "reward": reward.model_dump(mode="json"), "max_steps": spec.max_steps}
+
+
+def refuse_oracle(row: dict, allow: bool, flag: str = "--allow-oracle") -> None:
+    """A source that learnt on privileged perception is a diagnostic, not an agent to transfer: refused unless asked."""
+    if is_oracle(row["config"]) and not allow:
+        raise UserError(f"run {row['id']} was trained on privileged perception (backbone {row['config']['model']['backbone']}, a diagnostic); "
+                        f"pass {flag} to use it anyway")
 
 
 def _source_checkpoint(store: RunStore, source: str) -> tuple[dict, dict]:
@@ -90,10 +97,11 @@ def _target_config(source_cfg: Config, domain: str, lr: float | None, preset: st
 
 
 def plan_adaptation(db: Path, source: str, domain: str, freeze: str, unfreeze: list[str], lr: float | None = None,
-                    preset: str | None = None, overrides: list[str] = (), seed: int | None = None) -> AdaptPlan:
+                    preset: str | None = None, overrides: list[str] = (), seed: int | None = None, allow_oracle: bool = False) -> AdaptPlan:
     """Every check of `adapt`, and the pruned weights; raises UserError before anything is written."""
     store = RunStore.open(db)
     row, ck_row = _source_checkpoint(store, source)
+    refuse_oracle(row, allow_oracle)
     source_cfg = Config.model_validate(row["config"])
     try:
         target = domain_spec(domain)

@@ -79,12 +79,12 @@ def make_agent(name: str, seed: int = 0) -> Agent:
 
 
 def open_env(domain: str, split: str, resolution: int | None = None, house: int | None = None, house_spec: House | None = None,
-             goals: tuple[str, ...] | None = None) -> ObjectNavEnv:
+             goals: tuple[str, ...] | None = None, observation: str = "rgb") -> ObjectNavEnv:
     try:
         spec = domain_spec(domain, resolution, goals)
         check_split(spec, split, house)
-        return ObjectNavEnv(spec, split, house=house, house_spec=house_spec)
-    except (DomainError, SimUnavailable) as e:
+        return ObjectNavEnv(spec, split, house=house, house_spec=house_spec, observation=observation)  # type: ignore[arg-type] - the env checks it
+    except (DomainError, SimUnavailable, ValueError) as e:
         raise UserError(str(e)) from None
 
 

@@ -18,6 +18,9 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
+from domains.navscene import SUCCESS_DISTANCE
+from domains.semantic import DEPTH_UNIT, N_CLASSES, SEMANTIC_MARK
+from domains.spec import GOAL_CATEGORIES
 from transfer.config import SEG_CNN_WEIGHTS, ModelConfig
 from transfer.errors import UserError
 
@@ -147,6 +150,31 @@ class DinoV2S14(Backbone):
         return self.pool(tokens.transpose(1, 2).reshape(x.shape[0], -1, g, g))
 
 
+class SemanticOracle(Backbone):
+    """Privileged perception, a diagnostic: the simulator's category segmentation and depth (a
+    semantic frame, domains.semantic) pooled into the 7 x 7 map, with no learning at all.
+
+    Channels, each a cell's fraction of pixels: the 19 classes (floor, the 16 goal categories,
+    other objects, structure); then, for each goal category, its pixels nearer than the success
+    distance (Done's reach); then the cell's mean depth / 5.1 m. Its learning curve bounds what a
+    learned backbone can give the same RL recipe.
+    """
+
+    NEAR = SUCCESS_DISTANCE  # metres along the view axis: Done's reach (a pixel's depth is at most its 3D distance)
+
+    def __init__(self) -> None:
+        super().__init__(N_CLASSES + len(GOAL_CATEGORIES) + 1, trainable=False)
+
+    def forward(self, x: Tensor) -> Tensor:
+        if not torch.all(torch.round(x[:, 2] * 255) == SEMANTIC_MARK):
+            raise BackboneError("backbone semantic_oracle got frames that are not semantic frames (RGB?); it needs an env with observation semantic")
+        classes = torch.round(x[:, 0] * 255).long().clamp_(0, N_CLASSES - 1)
+        depth = torch.round(x[:, 1] * 255) * DEPTH_UNIT
+        onehot = F.one_hot(classes, N_CLASSES).permute(0, 3, 1, 2).float()
+        near = onehot[:, 1 : 1 + len(GOAL_CATEGORIES)] * (depth <= self.NEAR).float()[:, None]
+        return self.pool(torch.cat([onehot, near, (depth / (255 * DEPTH_UNIT))[:, None]], dim=1))
+
+
 @contextlib.contextmanager
 def _as_backbone_error(path: Path, what: str) -> Iterator[None]:
     try:
@@ -245,6 +273,8 @@ def make_backbone(cfg: ModelConfig, image_size: int) -> Backbone:
             # Not an error (the map is 7 x 7 at any size), but objects appear at another scale than it learnt.
             warnings.warn(f"backbone seg_cnn: {path} was trained on {trained_at} px frames, this run's are {image_size} px", stacklevel=2)
         return net.freeze()
+    if cfg.backbone == "semantic_oracle":
+        return SemanticOracle().freeze()
     if cfg.backbone == "random_cnn":
         return SmallCNN(trainable=False, generator=torch.Generator().manual_seed(RANDOM_CNN_SEED)).freeze()
     if cfg.backbone == "trained_cnn":

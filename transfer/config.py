@@ -17,10 +17,14 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from transfer.errors import UserError
 
+SEMANTIC_DOMAINS: tuple[str, ...] = ("pybullet-houses",)  # as domains.task.SEMANTIC_DOMAINS (checked equal by a test): kept torch- and sim-free here
+
 Bottleneck = Literal["none", "codebook", "codebook_topk", "codebook_nodropout", "codebook_visual", "ae"]
 # The shipped seg_cnn weights (`transfer backbone` remakes them; see transfer/visual_pretraining.py).
 SEG_CNN_WEIGHTS = Path(__file__).parent / "weights" / "seg_cnn.safetensors"
-BackboneName = Literal["seg_cnn", "random_cnn", "trained_cnn", "resnet18", "clip_rn50", "dinov2_vits14"]
+BackboneName = Literal["seg_cnn", "random_cnn", "trained_cnn", "resnet18", "clip_rn50", "dinov2_vits14", "semantic_oracle"]
+# Backbones that read privileged frames rather than RGB ones (domains.semantic): diagnostics, never defaults.
+ORACLE_BACKBONES: dict[str, str] = {"semantic_oracle": "semantic"}
 
 
 class _Config(BaseModel):
@@ -28,17 +32,21 @@ class _Config(BaseModel):
 
 
 class RewardConfig(_Config):
-    """The training reward; the defaults are the paper's (procthor-rl's training reward)."""
+    """The training reward; the defaults are the paper's (procthor-rl's training reward, as its code computes it)."""
 
     step_penalty: float = Field(-0.01, le=0, description="Added every step.")
     success: float = Field(10.0, ge=0, description="Added when Done succeeds.")
     failed_stop: float = Field(0.0, le=0, description="Added when Done fails (procthor-rl's failed_stop_reward; 0 in the paper).")
-    shaping_weight: float = Field(1.0, ge=0, description="Weight of the geodesic-distance shaping.")
-    shaping: Literal["delta", "positive_only"] = Field(
-        "delta",
-        description="delta: the change in distance to the goal, both ways (the paper); positive_only: only a new closest distance, "
-        "so exploring away from the goal is not penalised (procthor-rl's positive_only_reward).",
+    shaping_weight: float = Field(1.0, ge=0, description="Weight of the distance shaping.")
+    shaping: Literal["l2_positive_only", "delta", "positive_only"] = Field(
+        "l2_positive_only",
+        description="l2_positive_only: only a new closest straight-line distance to a goal's centre (the paper: procthor-rl trains "
+        "with distance_type l2); delta: the change in geodesic distance, both ways; positive_only: only a new closest geodesic distance.",
     )
+    coverage: float = Field(0.0, ge=0, description="Exploration bonus weight (Ye et al. 2021 use 0.25): weight / visits to the agent's cell, "
+                            "times coverage_decay^t; 0: none (the paper).")
+    coverage_cell: float = Field(2.5, gt=0, le=100, description="Side of the coverage bonus's square cells, m.")
+    coverage_decay: float = Field(0.995, gt=0, le=1, description="Per-step decay of the coverage bonus.")
 
 
 class DomainConfig(_Config):
@@ -51,6 +59,9 @@ class DomainConfig(_Config):
         description="And at least this many steps in it: a policy that calls Done at once would otherwise build a house every few steps.",
     )
     reward: RewardConfig = RewardConfig()
+    failed_done_ends: bool = Field(
+        True, description="False: a failed Done costs reward.failed_stop and the episode goes on (training envs only; evaluation always "
+        "ends on Done). True: the paper.")
     curriculum: tuple[tuple[float, float, int], ...] = Field(
         (),
         description="(min, max start distance to the goal's reach region in m, env steps) stages for training resets; the last stage "
@@ -144,6 +155,25 @@ class Config(_Config):
     ppo: PPOConfig = PPOConfig()
     run: RunConfig = RunConfig()
     adapt: AdaptConfig | None = None
+
+    @model_validator(mode="after")
+    def _oracle_has_its_frames(self) -> "Config":
+        if self.model.backbone in ORACLE_BACKBONES and self.domain.name not in SEMANTIC_DOMAINS:
+            raise ValueError(f"backbone {self.model.backbone} reads semantic frames, which domain {self.domain.name} does not render; "
+                             f"allowed: {', '.join(SEMANTIC_DOMAINS)}")
+        return self
+
+
+def observation_of(model: ModelConfig) -> str:
+    """What the frame slot must carry for a model: "rgb", or an oracle backbone's privileged frames."""
+    return ORACLE_BACKBONES.get(model.backbone, "rgb")
+
+
+def is_oracle(config: dict | Config) -> bool:
+    """Whether a run's config trains on privileged perception (refused as a source unless asked, labelled in tables)."""
+    model = config.model if isinstance(config, Config) else (config.get("model") or {})
+    backbone = model.backbone if isinstance(model, ModelConfig) else model.get("backbone")
+    return backbone in ORACLE_BACKBONES
 
 
 PRESETS: dict[str, dict[str, Any]] = {
@@ -243,4 +273,5 @@ def load_config(preset: str | None = None, path: Path | None = None, overrides: 
     except ValidationError as e:
         first = e.errors()[0]
         where = ".".join(str(p) for p in first["loc"])
-        raise UserError(f"config {where}: {first['msg'].removeprefix('Value error, ')} (got {first.get('input')!r})") from None
+        got = f" (got {first.get('input')!r})" if where else ""  # a whole-config check's input is the whole tree
+        raise UserError(f"config{' ' + where if where else ''}: {first['msg'].removeprefix('Value error, ')}{got}") from None

@@ -18,6 +18,7 @@ from domains.metrics import EpisodeRecord
 from domains.registry import DomainError, domain_spec
 from domains.sim import SimUnavailable
 from transfer.agents import PolicyAgent
+from transfer.config import observation_of
 from transfer.errors import UserError
 from transfer.policy import EmbCLIPPolicy
 from transfer.report.codebook import summarize_usage
@@ -37,7 +38,7 @@ def evaluate_policy(policy: EmbCLIPPolicy, domain: str, split: str, episodes: in
     """Manifest episodes 0..episodes-1 of a split; `seed` seeds only the agent's action sampling."""
     from transfer.api import evaluate_agent, open_env
 
-    env = open_env(domain, split, resolution)
+    env = open_env(domain, split, resolution, observation=observation_of(policy.cfg))  # an oracle's privileged frames
     try:
         digest = manifest_digest(episode_manifest(env, episodes))
     except BaseException:

@@ -9,12 +9,12 @@ import json
 from pathlib import Path
 
 from adapters.diff import format_diff
-from transfer.adaptation import AdaptPlan, adapt, plan_adaptation
+from transfer.adaptation import AdaptPlan, adapt, plan_adaptation, refuse_oracle
 from transfer.errors import UserError
 from transfer.io import atomic_write_bytes
 from transfer.report import plots
 from transfer.report.codebook import dead_codes, perplexity, usage_drift
-from transfer.report.collect import agent_label, best_trials, curves, sweep_config, table_rows, usage
+from transfer.report.collect import agent_label, best_trials, curves, pretrain_id, sweep_config, table_rows, usage
 from transfer.report.table import FORMATS, build_table
 from transfer.runs.store import RunStore
 from transfer.sweep import SweepResult, SweepSpec, run_sweep
@@ -22,15 +22,21 @@ from transfer.sweep import SweepResult, SweepSpec, run_sweep
 __all__ = ["AdaptPlan", "adapt", "export", "format_diff", "plan_adaptation", "plot", "run_sweep", "SweepResult", "SweepSpec"]
 
 
-def export(db: Path, sweeps: list[str], runs: list[str], fmt: str, out: Path | None = None) -> str:
-    """The comparison table in one format (md, csv, latex, json); written atomically to `out` if given."""
+def export(db: Path, sweeps: list[str], runs: list[str], fmt: str, out: Path | None = None, allow_oracle: bool = False) -> str:
+    """The comparison table in one format (md, csv, latex, json); written atomically to `out` if given.
+
+    Rows whose agent was pretrained on privileged perception (an oracle backbone) are refused
+    unless `allow_oracle`; allowed, their model name carries the backbone's name."""
     if fmt not in FORMATS:
         raise UserError(f"unknown format {fmt!r}; allowed: {', '.join(FORMATS)}")
     if out is not None and Path(out).is_dir():
         raise UserError(f"--out {out} is a directory; give a file path")
     if not Path(db).exists():
         raise UserError(f"no registry at {db}; run `transfer pretrain` first or pass --db")
-    text = FORMATS[fmt](build_table(table_rows(RunStore.open(db), sweeps, runs)))
+    store = RunStore.open(db)
+    for source in [sweep_config(store, s)["source"].partition(":")[0] for s in sweeps] + [pretrain_id(store, r) for r in runs]:
+        refuse_oracle(store.get(source), allow_oracle)
+    text = FORMATS[fmt](build_table(table_rows(store, sweeps, runs)))
     if out is not None:
         atomic_write_bytes(Path(out), text.encode())
     return text

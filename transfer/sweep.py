@@ -37,9 +37,13 @@ class SweepSpec:
     overrides: tuple[str, ...] = ()
     val_episodes: int = 20
     test_episodes: int = 50
+    allow_oracle: bool = False  # a source trained on privileged perception (a diagnostic) is refused unless set
 
     def key(self) -> str:
-        blob = json.dumps({**asdict(self), "lrs": sorted(self.lrs), "seeds": sorted(self.seeds)}, sort_keys=True)
+        fields = asdict(self)
+        if not self.allow_oracle:
+            del fields["allow_oracle"]  # so sweeps opened before the field existed keep their keys (and resume)
+        blob = json.dumps({**fields, "lrs": sorted(self.lrs), "seeds": sorted(self.seeds)}, sort_keys=True)
         return hashlib.sha256(blob.encode()).hexdigest()
 
 
@@ -134,7 +138,7 @@ def run_trial(db: Path, spec: SweepSpec, sweep: str, lr: float, seed: int) -> No
     try:
         # The adapt run's own end-of-training evaluation is the trial's val score (its last checkpoint).
         overrides = [*spec.overrides, f"run.eval_episodes={spec.val_episodes}"]
-        plan = plan_adaptation(db, spec.source, spec.domain, spec.freeze, list(spec.unfreeze), lr, spec.preset, overrides, seed)
+        plan = plan_adaptation(db, spec.source, spec.domain, spec.freeze, list(spec.unfreeze), lr, spec.preset, overrides, seed, spec.allow_oracle)
         run = adapt(plan, db, on_start=lambda r: _set_trial(store, sweep, lr, seed, {"run": r}))
         eval_id = store.get(run)["summary"]["val_eval"]
         summary = store.get(eval_id)["summary"]
@@ -226,7 +230,8 @@ def run_sweep(db: Path, spec: SweepSpec, jobs: int = 1, on_sweep=None, wait_s: f
 
     if jobs < 1:
         raise UserError(f"--jobs must be at least 1, got {jobs}")
-    build_adapted(plan_adaptation(db, spec.source, spec.domain, spec.freeze, list(spec.unfreeze), spec.lrs[0], spec.preset, list(spec.overrides)))  # bad input (and a checkpoint of another architecture) fails here
+    build_adapted(plan_adaptation(db, spec.source, spec.domain, spec.freeze, list(spec.unfreeze), spec.lrs[0], spec.preset, list(spec.overrides),
+                                  allow_oracle=spec.allow_oracle))  # bad input (and a checkpoint of another architecture) fails here
     store = RunStore.open(db)
     sweep = open_sweep(store, spec)
     if on_sweep:

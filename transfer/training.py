@@ -21,7 +21,7 @@ import torch
 from domains.registry import DomainError, check_split, domain_spec, make_env
 from domains.task import Reward
 from transfer.evaluation import eval_run, record_eval  # noqa: F401 - eval_run re-exported for transfer.api
-from transfer.config import Config, load_config
+from transfer.config import Config, load_config, observation_of
 from transfer.errors import UserError
 from transfer.policy import EmbCLIPPolicy
 from transfer.ppo import distributed
@@ -37,7 +37,8 @@ def env_factory(cfg: Config, split: str | None = None) -> Callable[[], object]:
     # The config is the training reward's one source: it replaces the domain's built-in (the paper's).
     reward = Reward(**r.model_dump())  # the same field names
     return functools.partial(make_env, d.name, split or d.split, resolution=d.resolution, episodes_per_house=d.episodes_per_house,
-                             min_steps_per_house=d.min_steps_per_house, reward=reward)
+                             min_steps_per_house=d.min_steps_per_house, reward=reward, observation=observation_of(cfg.model),
+                             failed_done_ends=d.failed_done_ends)
 
 
 MODELS: dict[str, str] = {

@@ -34,6 +34,7 @@ with _quiet_stderr():
     import pybullet as p
 
 from domains.geometry import Pose
+from domains.semantic import FLOOR_ID, STRUCTURE_ID
 from domains.sim import Camera, Frame, count_pixels, relabel
 from domains.spec import House, ObjectSpec, Part
 
@@ -64,9 +65,10 @@ class PyBulletHouseSim:
         c = self._client
         p.resetSimulation(physicsClientId=c)
         self._body_to_object = {}
+        self._floors: list[int] = []  # body ids of the floors (the semantic frame's free-space class)
         for room in house.rooms:
             v = p.createVisualShape(p.GEOM_BOX, halfExtents=[(room.x1 - room.x0) / 2, (room.y1 - room.y0) / 2, 0.01], rgbaColor=[*room.floor_color, 1], physicsClientId=c)
-            p.createMultiBody(baseVisualShapeIndex=v, basePosition=[(room.x0 + room.x1) / 2, (room.y0 + room.y1) / 2, -0.01], physicsClientId=c)
+            self._floors.append(p.createMultiBody(baseVisualShapeIndex=v, basePosition=[(room.x0 + room.x1) / 2, (room.y0 + room.y1) / 2, -0.01], physicsClientId=c))
             # A ceiling, so looking up sees a room and not the renderer's empty background.
             ceiling = [min(1.0, 0.15 + 0.9 * ch) for ch in room.wall_color]
             v = p.createVisualShape(p.GEOM_BOX, halfExtents=[(room.x1 - room.x0) / 2, (room.y1 - room.y0) / 2, 0.01], rgbaColor=[*ceiling, 1], physicsClientId=c)
@@ -129,8 +131,21 @@ class PyBulletHouseSim:
         bodies = np.asarray(self._image(pose, turn_deg, res, segmentation=True)[1], dtype=np.int64).reshape(res, res)
         return relabel(bodies, self._body_to_object)  # walls, floors, ceilings, background: -1
 
-    def _image(self, pose: Pose, turn_deg: int, res: int, segmentation: bool) -> tuple:
-        _, _, rgba, _, seg = p.getCameraImage(
+    def semantic(self, pose: Pose, turn_deg: int) -> tuple[np.ndarray, np.ndarray]:
+        """(R, R) object ids (FLOOR_ID on floors, STRUCTURE_ID elsewhere) and depth in metres, at the frame's
+        resolution, from one render: TinyRenderer fills its depth and segmentation buffers in the same pass."""
+        res, cam = self.camera.resolution, self.camera
+        _, _, _, zbuf, seg = self._image(pose, turn_deg, res, segmentation=True, everything=True)
+        bodies = np.asarray(seg, dtype=np.int64).reshape(res, res)
+        mapping = {**self._body_to_object, **{b: FLOOR_ID for b in self._floors}}
+        ids = relabel(bodies, {k: v + 2 for k, v in mapping.items()}) - 2  # relabel's -1 (unknown) -> -3, then structure
+        ids = np.where(ids < FLOOR_ID, STRUCTURE_ID, ids)
+        z = np.asarray(zbuf, dtype=np.float64).reshape(res, res)
+        depth = cam.far * cam.near / (cam.far - (cam.far - cam.near) * z)  # OpenGL's depth buffer -> metres along the view axis
+        return ids.astype(np.int32), depth
+
+    def _image(self, pose: Pose, turn_deg: int, res: int, segmentation: bool, everything: bool = False) -> tuple:
+        out = p.getCameraImage(
             res,
             res,
             self.view_matrix(pose, turn_deg),
@@ -144,7 +159,7 @@ class PyBulletHouseSim:
             shadow=0,
             physicsClientId=self._client,
         )
-        return rgba, seg
+        return out if everything else (out[2], out[4])
 
     def close(self) -> None:
         if self._client >= 0 and p.isConnected(self._client):

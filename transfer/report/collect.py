@@ -8,6 +8,7 @@ import json
 
 import numpy as np
 
+from transfer.config import RewardConfig, is_oracle
 from transfer.errors import UserError
 from transfer.report.table import EpisodeScore, TableRow
 from transfer.runs.store import RunStore
@@ -33,10 +34,25 @@ def agent_label(cfg: dict) -> str:
     with the default ones. `cfg` is a pretrain run's config."""
     name = MODEL_NAMES[cfg["model"]["bottleneck"]]
     if cfg["model"].get("backbone", "random_cnn") != "random_cnn":
-        name += f" [{cfg['model']['backbone']}]"
+        name += f" [{cfg['model']['backbone']}{', privileged' if is_oracle(cfg) else ''}]"
     if cfg["ppo"].get("imitation_steps", 0) > 0:
         name += " + DAgger"
-    return name
+    switches = lever_switches(cfg)
+    return name + (f" {{{', '.join(switches)}}}" if switches else "")
+
+
+def lever_switches(cfg: dict) -> list[str]:
+    """`key=value` for each training switch of a pretrain config that is not the paper's (the reward,
+    the task's Done, the curriculum), so such agents never share a row with the paper's."""
+    paper = RewardConfig().model_dump(mode="json")
+    reward = {**paper, **cfg.get("domain", {}).get("reward", {})}
+    out = [f"{k}={reward[k]}" for k in paper if reward[k] != paper[k] and not (k.startswith("coverage_") and not reward["coverage"])]
+    domain = cfg.get("domain", {})
+    if domain.get("failed_done_ends", True) is False:
+        out.append("failed_done_ends=False")
+    if domain.get("curriculum"):
+        out.append("curriculum")
+    return out
 
 
 def pretrain_config(store: RunStore, run: str) -> dict:
@@ -44,6 +60,15 @@ def pretrain_config(store: RunStore, run: str) -> dict:
     cfg = store.get(run)["config"]
     adapt = cfg.get("adapt")
     return store.get(adapt["source"].partition(":")[0])["config"] if adapt else cfg
+
+
+def pretrain_id(store: RunStore, run: str) -> str:
+    """The pretrain run behind a run: itself, an eval run's scored run's, or an adapted run's source."""
+    row = store.get(run)
+    if row["kind"] == "eval":
+        row = store.get(row["config"]["run"])
+    adapt = row["config"].get("adapt")
+    return adapt["source"].partition(":")[0] if adapt else row["id"]
 
 
 def model_name(store: RunStore, run: str) -> str:
