@@ -229,25 +229,39 @@ def pretrain_cmd(
 
 @app.command("backbone")
 def backbone_cmd(
-    out_file: Annotated[Path | None, typer.Option("--out", help="Where to write the weights (.safetensors); default the shipped file seg_cnn loads.")] = None,
-    frames: Annotated[int, typer.Option(min=1, help="Training-split frames to fit on.")] = 24_000,
+    kind: Annotated[str, typer.Option(help="sem_cnn (the oracle map, distilled) or seg_cnn (goal-category cells).")] = "sem_cnn",
+    out_file: Annotated[Path | None, typer.Option("--out", help="Where to write the weights (.safetensors); default the shipped file the backbone loads.")] = None,
+    frames: Annotated[int | None, typer.Option(min=1, help="Training-split frames to fit on (default: sem_cnn 60000, seg_cnn 24000).")] = None,
     val_frames: Annotated[int, typer.Option(min=0, help="Val-split frames to score each epoch on (0: none).")] = 2_000,
-    epochs: Annotated[int, typer.Option(min=1, help="Passes over the frames.")] = 8,
+    epochs: Annotated[int | None, typer.Option(min=1, help="Passes over the frames (default: sem_cnn 10, seg_cnn 8).")] = None,
+    resolution: Annotated[int, typer.Option(min=16, max=1024, help="Frame size the backbone is made for (sem_cnn; seg_cnn: 64).")] = 64,
     seed: Annotated[int, typer.Option(min=0, help="Seeds houses, poses and the network.")] = 0,
     workers: Annotated[int, typer.Option(min=1, max=64, help="Processes rendering frames.")] = 2,
 ) -> None:
-    """Pretrain the seg_cnn backbone: a small CNN taught, from pybullet-houses segmentations, which goal category covers each 7 x 7 cell."""
-    out_file = out_file or api.SEG_CNN_WEIGHTS
+    """Pretrain a backbone on pybullet-houses training frames, from the simulator's own segmentation and depth (no download)."""
+    kinds = {"sem_cnn": api.SEM_CNN_WEIGHTS, "seg_cnn": api.SEG_CNN_WEIGHTS}
+    if kind not in kinds:
+        _fail(f"unknown --kind {kind!r}; allowed: {', '.join(kinds)}")
+    out_file = out_file or kinds[kind]
     if out_file.suffix != ".safetensors":
         _fail(f"--out {out_file}: the weights are written as safetensors; allowed: a path ending in .safetensors")
+    log = lambda s: err.print(s, markup=False, highlight=False)  # noqa: E731
     try:
-        meta = api.pretrain_backbone(out_file, frames=frames, val_frames=val_frames, epochs=epochs, seed=seed, workers=workers,
-                                     log=lambda s: err.print(s, markup=False, highlight=False))
+        if kind == "sem_cnn":
+            frames, epochs = frames or 60_000, epochs or 10
+            # The provenance's command: every option spelt out, so running it again makes these weights again.
+            command = (f"transfer backbone --kind sem_cnn --out {out_file} --frames {frames} --val-frames {val_frames} --epochs {epochs} "
+                       f"--resolution {resolution} --seed {seed} --workers {workers}")
+            meta = api.distill_backbone(out_file, frames=frames, val_frames=val_frames, epochs=epochs, resolution=resolution,
+                                        seed=seed, workers=workers, command=command, log=log)
+        else:
+            meta = api.pretrain_backbone(out_file, frames=frames or 24_000, val_frames=val_frames, epochs=epochs or 8, seed=seed, workers=workers, log=log)
     except UserError as e:
         _fail(str(e))
     last = meta["history"][-1]
-    scores = f", val precision {last['val_precision']:.3f}, recall {last['val_recall']:.3f}" if "val_precision" in last else ""
-    out.print(f"wrote {out_file} ({meta['seconds']:.0f} s{scores}); use it with --set model.backbone=seg_cnn", soft_wrap=True)
+    keys = ("val_goal_precision", "val_goal_recall") if kind == "sem_cnn" else ("val_precision", "val_recall")
+    scores = f", val precision {last[keys[0]]:.3f}, recall {last[keys[1]]:.3f}" if keys[0] in last else ""
+    out.print(f"wrote {out_file} ({meta['seconds']:.0f} s{scores}); use it with --set model.backbone={kind}", soft_wrap=True)
 
 
 @app.command("resume")

@@ -21,7 +21,7 @@ from domains.sim import SimUnavailable
 from domains.spec import House, SpecError
 from domains.task import EpisodeError, ObjectNavEnv
 from transfer.agents import AGENTS, Agent
-from transfer.config import SEG_CNN_WEIGHTS  # noqa: F401 - the CLI's default for `transfer backbone --out`
+from transfer.config import SEG_CNN_WEIGHTS, SEM_CNN_WEIGHTS  # noqa: F401 - the CLI's defaults for `transfer backbone --out`
 from transfer.errors import UserError
 from transfer.io import atomic_write_bytes
 
@@ -57,6 +57,14 @@ def __getattr__(name: str):  # noqa: ANN202 - training pulls in torch: only when
             return visual_pretraining.pretrain_backbone(Path(out), **kw)
 
         return checked
+    if name == "distill_backbone":
+        from transfer import distill
+
+        def checked_distill(out: Path, **kw):  # noqa: ANN202 - fail on a bad --out before minutes of rendering
+            _check_out(Path(out), folder=False)
+            return distill.distill_backbone(Path(out), **kw)
+
+        return checked_distill
     raise AttributeError(name)
 
 

@@ -21,7 +21,7 @@ from torch.nn import functional as F
 from domains.navscene import SUCCESS_DISTANCE
 from domains.semantic import DEPTH_UNIT, N_CLASSES, SEMANTIC_MARK
 from domains.spec import GOAL_CATEGORIES
-from transfer.config import SEG_CNN_WEIGHTS, ModelConfig
+from transfer.config import SEG_CNN_WEIGHTS, SEM_CNN_WEIGHTS, ModelConfig
 from transfer.errors import UserError
 
 RANDOM_CNN_SEED = 20240507  # any constant: the random baseline must be the same network in every run
@@ -175,6 +175,72 @@ class SemanticOracle(Backbone):
         return self.pool(torch.cat([onehot, near, (depth / (255 * DEPTH_UNIT))[:, None]], dim=1))
 
 
+class SemCNN(Backbone):
+    """The distilled oracle (transfer/distill.py): RGB -> the semantic_oracle map it predicts, and the features behind it.
+
+    64 px: 5x5/2 conv to 32 x 32, then 3x3 convs to 16 x 16 and 8 x 8 (128 channels), pooled to
+    7 x 7; a 1 x 1 head predicts the oracle's 36 channels. Output: the predicted map (class
+    softmax, near-goal and depth sigmoids, in the oracle's own units) followed by the 128 hidden
+    channels, 164 in all. About 65 MFLOP a 64 px frame (random_cnn: 52).
+    """
+
+    HIDDEN = 128
+    MAP = N_CLASSES + len(GOAL_CATEGORIES) + 1
+
+    def __init__(self, trainable: bool = False) -> None:
+        super().__init__(self.MAP + self.HIDDEN, trainable)
+        self.net = nn.Sequential(
+            nn.Conv2d(3, 32, 5, stride=2, padding=2), nn.ReLU(),
+            nn.Conv2d(32, 64, 3, stride=2, padding=1), nn.ReLU(),
+            nn.Conv2d(64, 64, 3, padding=1), nn.ReLU(),
+            nn.Conv2d(64, 128, 3, stride=2, padding=1), nn.ReLU(),
+            nn.Conv2d(128, self.HIDDEN, 3, padding=1), nn.ReLU(),
+        )  # fmt: skip
+        self.head = nn.Sequential(nn.Conv2d(self.HIDDEN, self.HIDDEN, 1), nn.ReLU(), nn.Conv2d(self.HIDDEN, self.MAP, 1))
+        for conv in [*self.net, *self.head]:
+            if isinstance(conv, nn.Conv2d):
+                nn.init.kaiming_normal_(conv.weight, nonlinearity="relu")
+                nn.init.zeros_(conv.bias)
+
+    def _hidden(self, x: Tensor) -> Tensor:
+        return self.pool(self.net(x))
+
+    def logits(self, x: Tensor) -> Tensor:
+        """(B, 36, 7, 7) logits of the oracle map: class scores, then near-goal and depth log-odds."""
+        return self.head(self._hidden(x))
+
+    def forward(self, x: Tensor) -> Tensor:
+        h = self._hidden(x)
+        z = self.head(h)
+        n = N_CLASSES
+        return torch.cat([torch.softmax(z[:, :n], 1), torch.sigmoid(z[:, n:]), h], dim=1)
+
+
+def tensors_sha256(tensors: dict[str, Tensor]) -> str:
+    """sha256 over a state dict's names, dtypes, shapes and bytes, in name order (what shipped weights are checked against)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for name in sorted(tensors):
+        t = tensors[name].detach().cpu().contiguous()
+        h.update(f"{name}|{t.dtype}|{tuple(t.shape)}|".encode())
+        h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    return h.hexdigest()
+
+
+def check_provenance(path: Path, sd: dict[str, Tensor], backbone: str) -> dict:
+    """A shipped backbone's metadata must be there, name this backbone, and hash its tensors: else one line, refused."""
+    meta = provenance(path)
+    how = f"remake it with `transfer backbone --kind {backbone} --out {path}`"
+    if not meta or "tensors_sha256" not in meta:
+        raise BackboneError(f"weights file {path}: no provenance (command, commit, frames, tensors_sha256) in its metadata; {how}")
+    if meta.get("backbone") != backbone:
+        raise BackboneError(f"weights file {path}: made for backbone {meta.get('backbone')!r}, not {backbone}; {how}")
+    if tensors_sha256(sd) != meta["tensors_sha256"]:
+        raise BackboneError(f"weights file {path}: its tensors do not match the sha256 in its provenance (changed after it was made?); {how}")
+    return meta
+
+
 @contextlib.contextmanager
 def _as_backbone_error(path: Path, what: str) -> Iterator[None]:
     try:
@@ -272,6 +338,18 @@ def make_backbone(cfg: ModelConfig, image_size: int) -> Backbone:
         if trained_at is not None and trained_at != image_size:
             # Not an error (the map is 7 x 7 at any size), but objects appear at another scale than it learnt.
             warnings.warn(f"backbone seg_cnn: {path} was trained on {trained_at} px frames, this run's are {image_size} px", stacklevel=2)
+        return net.freeze()
+    if cfg.backbone == "sem_cnn":
+        path = Path(cfg.backbone_weights) if cfg.backbone_weights is not None else SEM_CNN_WEIGHTS
+        if not path.is_file():
+            raise BackboneError(f"backbone sem_cnn: weights file {path} not found; make it with `transfer backbone --kind sem_cnn --out {path}` (no download)")
+        sd = read_state_dict(path)
+        meta = check_provenance(path, sd, "sem_cnn")
+        if meta.get("resolution") != image_size:
+            raise BackboneError(f"backbone sem_cnn: {path} was made for {meta.get('resolution')} px frames, this run's are {image_size} px; "
+                                f"allowed: domain.resolution={meta.get('resolution')}, or remake it with --resolution {image_size}")
+        net = SemCNN()
+        load_into(net, sd, path)
         return net.freeze()
     if cfg.backbone == "semantic_oracle":
         return SemanticOracle().freeze()

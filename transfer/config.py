@@ -22,7 +22,9 @@ SEMANTIC_DOMAINS: tuple[str, ...] = ("pybullet-houses",)  # as domains.task.SEMA
 Bottleneck = Literal["none", "codebook", "codebook_topk", "codebook_nodropout", "codebook_visual", "ae"]
 # The shipped seg_cnn weights (`transfer backbone` remakes them; see transfer/visual_pretraining.py).
 SEG_CNN_WEIGHTS = Path(__file__).parent / "weights" / "seg_cnn.safetensors"
-BackboneName = Literal["seg_cnn", "random_cnn", "trained_cnn", "resnet18", "clip_rn50", "dinov2_vits14", "semantic_oracle"]
+# The shipped sem_cnn weights, the distilled oracle (`transfer backbone --kind sem_cnn` remakes them; transfer/distill.py).
+SEM_CNN_WEIGHTS = Path(__file__).parent / "weights" / "sem_cnn.safetensors"
+BackboneName = Literal["sem_cnn", "seg_cnn", "random_cnn", "trained_cnn", "resnet18", "clip_rn50", "dinov2_vits14", "semantic_oracle"]
 # Backbones that read privileged frames rather than RGB ones (domains.semantic): diagnostics, never defaults.
 ORACLE_BACKBONES: dict[str, str] = {"semantic_oracle": "semantic"}
 
