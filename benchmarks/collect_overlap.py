@@ -36,7 +36,7 @@ class LockstepSampler(Sampler):
 
     def step_wait(self, group: int) -> StepBatch:
         parts = [self._receive(i) for i in range(len(self._conns))]
-        return StepBatch(*(np.concatenate([p[k] for p in parts]) for k in range(6)))
+        return StepBatch(*(np.concatenate([p[k] for p in parts]) for k in range(7)))
 
 
 def collect_seconds(cls: type[Sampler], cfg, threads: int, repeats: int, steps: int) -> float:  # noqa: ANN001

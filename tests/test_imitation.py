@@ -104,3 +104,32 @@ def test_a_critic_warm_up_after_imitation_moves_only_the_critic() -> None:
     moved = {k for k in before if not torch.equal(before[k], after[k])}
     assert moved == {"critic.weight", "critic.bias"}
     assert any(not torch.equal(after[k], snapshots[128][k]) for k in after if k.startswith("actor"))  # PPO moves the actor again
+
+
+def test_stop_labels_are_the_envs_would_succeed_and_reach_the_rollout() -> None:
+    """With label_stops the sampler labels every observation with would_succeed(): on the expert's way,
+    false until the state where its Done succeeds, true there; the trainer stores them per step."""
+    sampler = Sampler(FACTORY, 2, 0, seed=3)
+    sampler.configure(label_stops=True)
+    sampler.reset()
+    assert not sampler.reset_labels.any()  # starts are out of reach
+    seen = []
+    for _ in range(300):
+        actions = sampler.expert_actions()
+        labels_before = [env.would_succeed() for env in sampler._local]
+        batch = sampler.step(actions)
+        seen += [(bool(a == ACTIONS.index("Done")), lb) for a, lb in zip(actions, labels_before)]
+        assert batch.label.tolist() == [env.would_succeed() for env in sampler._local]
+    sampler.close()
+    dones = [lb for is_done, lb in seen if is_done]
+    assert dones and all(dones)  # every expert Done was taken in a state labelled true
+    assert sum(lb for _, lb in seen) < len(seen) / 2
+
+    cfg = load_config("smoke", overrides=["ppo.stop_aux_coef=1.0", "ppo.workers=0"])
+    policy = EmbCLIPPolicy(cfg.model, GOAL_CATEGORIES, image_size=cfg.domain.resolution)
+    trainer = Trainer(cfg, policy, Sampler(functools.partial(make_env, "pybullet-houses", "train", resolution=32), 4, 0, seed=0))
+    ro = trainer.collect(16)
+    assert ro.labels.shape == (16, 4) and set(ro.labels.unique().tolist()) <= {0.0, 1.0}
+    metrics = trainer.update(ro)
+    assert "losses/stop_aux" in metrics and np.isfinite(metrics["losses/stop_aux"])
+    trainer.sampler.close()

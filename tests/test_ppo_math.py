@@ -52,3 +52,23 @@ def test_ppo_loss_value_and_entropy_terms() -> None:
                      clip=0.1, value_coef=0.5, entropy_coef=0.01, normalize=False)
     assert terms.value.item() == pytest.approx(0.5 * (1 + 0 + 1) / 3)
     assert terms.total.item() == pytest.approx(0.5 * terms.value.item() - 0.01 * 2.0)
+
+
+def test_the_stop_loss_is_class_balanced_bce_on_the_done_probability() -> None:
+    import math
+
+    from domains.task import ACTIONS
+    from transfer.ppo.loss import DONE, stop_loss
+
+    assert DONE == ACTIONS.index("Done")
+    p_done = torch.tensor([0.5, 0.2, 0.1, 0.9])
+    rest = (1 - p_done) / 5
+    probs = rest[:, None].repeat(1, 6)
+    probs[:, DONE] = p_done
+    labels = torch.tensor([1.0, 0.0, 0.0, 0.0])
+    got = stop_loss(probs.log(), labels)
+    by_hand = 0.5 * -math.log(0.5) + 0.5 * -(math.log(0.8) + math.log(0.9) + math.log(0.1)) / 3
+    assert float(got) == pytest.approx(by_hand, rel=1e-5)
+    weights = torch.tensor([1.0, 1.0, 0.0, 0.0])  # padding rows weigh nothing
+    assert float(stop_loss(probs.log(), labels, weights)) == pytest.approx(0.5 * -math.log(0.5) + 0.5 * -math.log(0.8), rel=1e-5)
+    assert float(stop_loss(probs.log(), torch.zeros(4))) == pytest.approx(-(math.log(0.5) + math.log(0.8) + math.log(0.9) + math.log(0.1)) / 4, rel=1e-5)

@@ -124,6 +124,11 @@ class PPOConfig(_Config):
         description="Env steps after the imitation warm-up in which only the critic learns (the policy acts and is left as it is), so "
         "PPO starts from a critic of the policy's own returns (PIRLNav's recipe); 0: none.",
     )
+    stop_aux_coef: float = Field(
+        0.0, ge=0,
+        description="Weight of a supervised stop loss during training (a lever, not the paper's): class-balanced BCE of the actor's Done "
+        "probability against the simulator's label of whether Done would succeed in each visited state; 0: none (the paper).",
+    )
     bf16: bool = Field(False, description="bf16 autocast for the update, for CPUs with AMX or GPUs; convergence unchecked (10.7x slower on an AVX2-only CPU, see README).")
     sync_fraction: float = Field(
         1.0, gt=0, le=1,

@@ -58,3 +58,24 @@ def ppo_loss(new_logp: torch.Tensor, old_logp: torch.Tensor, advantages: torch.T
         approx_kl = mean((ratio - 1) - (new_logp - old_logp))
         clip_fraction = mean(((ratio - 1).abs() > clip).float())
     return LossTerms(policy + value_coef * value - entropy_coef * ent, policy, value, ent, approx_kl, clip_fraction)
+
+
+DONE = 3  # the Done action's index (domains.task.ACTIONS, ProcTHOR's order)
+
+
+def stop_loss(logp_all: torch.Tensor, labels: torch.Tensor, weights: torch.Tensor | None = None, done: int = DONE) -> torch.Tensor:
+    """Class-balanced BCE of the policy's Done probability against 0/1 labels (1: Done would succeed there).
+
+    logp_all (..., A) log-probabilities; labels and weights (...). The mean over positives and the
+    mean over negatives weigh half each, so the rare states where Done pays count as much as the
+    many where it does not; a class absent from the batch contributes nothing.
+    """
+    log_done = logp_all[..., done]
+    log_not = torch.logsumexp(torch.cat([logp_all[..., :done], logp_all[..., done + 1 :]], dim=-1), dim=-1)
+    w = torch.ones_like(labels) if weights is None else weights
+    pos, neg = labels * w, (1 - labels) * w
+    terms = []
+    for mask, logp in ((pos, log_done), (neg, log_not)):
+        if float(mask.sum()) > 0:
+            terms.append(-(logp * mask).sum() / mask.sum())
+    return torch.stack(terms).mean() if terms else logp_all.sum() * 0.0

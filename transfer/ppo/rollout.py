@@ -24,6 +24,7 @@ class Rollout:
     dones: torch.Tensor  # (T, N) float; the episode ended at step t
     hidden0: torch.Tensor  # (N, H) GRU state before step 0
     expert: torch.Tensor  # (T, N) long: the expert's action at each visited state (imitation rollouts; else zeros)
+    labels: torch.Tensor  # (T, N) float: 1 where Done would succeed at step t's observation (ppo.stop_aux_coef > 0; else zeros)
     collected: int = -1  # steps actually collected (< T when the straggler rule cut it short); -1: all T
     imitation: bool = False  # an imitation rollout: the loss is behaviour cloning on `expert`
 
@@ -34,7 +35,7 @@ class Rollout:
         return cls(
             obs=z(steps, envs, *obs_shape, dtype=obs_dtype), goal=z(steps, envs, dtype=torch.long), prev_action=z(steps, envs, dtype=torch.long),
             masks=z(steps, envs), actions=z(steps, envs, dtype=torch.long), logp=z(steps, envs), values=z(steps + 1, envs),
-            rewards=z(steps, envs), dones=z(steps, envs), hidden0=z(envs, hidden), expert=z(steps, envs, dtype=torch.long), collected=steps,
+            rewards=z(steps, envs), dones=z(steps, envs), hidden0=z(envs, hidden), expert=z(steps, envs, dtype=torch.long), labels=z(steps, envs), collected=steps,
         )
 
     @property
@@ -47,4 +48,5 @@ class Rollout:
         return {
             "obs": self.obs[:, idx], "goal": self.goal[:, idx], "prev_action": self.prev_action[:, idx], "masks": self.masks[:, idx],
             "actions": self.actions[:, idx], "logp": self.logp[:, idx], "hidden0": self.hidden0[idx], "expert": self.expert[:, idx],
+            "labels": self.labels[:, idx],
         }

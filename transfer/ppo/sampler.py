@@ -28,34 +28,43 @@ class StepBatch:
     done: np.ndarray  # bool (N,): the episode ended at this step (terminated or truncated)
     success: np.ndarray  # bool (N,): for ended episodes, whether they succeeded
     length: np.ndarray  # int64 (N,): for ended episodes, their length
+    label: np.ndarray  # bool (N,): whether Done would succeed at the observation to act on next (envs with `label_stops`; else False)
 
 
 class SamplerError(RuntimeError):
     """A worker died or raised; the message carries its last line."""
 
 
-def _reset(env, seed: int | None) -> tuple[np.ndarray, int]:  # noqa: ANN001
+def _label(env) -> bool:  # noqa: ANN001
+    """The privileged stop label of the env's current state, for envs asked for it (`label_stops`, set by
+    `Sampler.configure`): a segmentation render only where a goal is within reach, else a distance test."""
+    return bool(getattr(env, "label_stops", False)) and env.would_succeed()
+
+
+def _reset(env, seed: int | None) -> tuple[np.ndarray, int, bool]:  # noqa: ANN001
     obs, _ = env.reset(seed=seed)
-    return obs["rgb"], int(obs["goal"])
+    return obs["rgb"], int(obs["goal"]), _label(env)
 
 
 def _step_all(envs: list, actions: np.ndarray) -> tuple:  # noqa: ANN001
-    rgb, goal, rew, done, succ, length = [], [], [], [], [], []
+    rgb, goal, rew, done, succ, length, label = [], [], [], [], [], [], []
     for env, a in zip(envs, actions):
         obs, r, term, trunc, info = env.step(int(a))
         ended = term or trunc
         steps = env.episode.steps if hasattr(env, "episode") else info.get("steps", 0)
         if ended:
-            obs_rgb, obs_goal = _reset(env, None)
+            obs_rgb, obs_goal, obs_label = _reset(env, None)
         else:
-            obs_rgb, obs_goal = obs["rgb"], int(obs["goal"])
+            obs_rgb, obs_goal, obs_label = obs["rgb"], int(obs["goal"]), _label(env)
         rgb.append(obs_rgb)
         goal.append(obs_goal)
         rew.append(r)
         done.append(ended)
         succ.append(bool(info.get("success", False)) and ended)
         length.append(steps if ended else 0)
-    return np.stack(rgb), np.array(goal, np.int64), np.array(rew, np.float32), np.array(done), np.array(succ), np.array(length, np.int64)
+        label.append(obs_label)
+    return (np.stack(rgb), np.array(goal, np.int64), np.array(rew, np.float32), np.array(done), np.array(succ), np.array(length, np.int64),
+            np.array(label, bool))
 
 
 class _Teacher:
@@ -115,7 +124,7 @@ def _worker(conn, factory: EnvFactory, seeds: list[int]) -> None:  # noqa: ANN00
                 return
             if cmd == "reset":
                 pairs = [_reset(env, s) for env, s in zip(envs, seeds)]
-                conn.send(("ok", (np.stack([p[0] for p in pairs]), np.array([p[1] for p in pairs], np.int64))))
+                conn.send(("ok", (np.stack([p[0] for p in pairs]), np.array([p[1] for p in pairs], np.int64), np.array([p[2] for p in pairs], bool))))
             elif cmd == "step":
                 conn.send(("ok", _step_all(envs, arg)))
             elif cmd == "expert":
@@ -166,6 +175,7 @@ class Sampler:
         self._local = None
         self._pending: np.ndarray | None = None  # a local group's actions between step_async and step_wait
         self._in_flight: set[int] = set()  # groups whose step was sent and not yet received
+        self.reset_labels = np.zeros(num_envs, bool)  # the stop labels of the last reset's observations
         self._conns = []
         self._procs = []
         if workers == 0:
@@ -237,10 +247,13 @@ class Sampler:
             raise RuntimeError(f"sampler groups {busy} have steps in flight: step_wait them first")
 
     def reset(self) -> tuple[np.ndarray, np.ndarray]:
+        """Every env's first observation and goal; their stop labels (see `_label`) land in `reset_labels`."""
         if self._local is not None:
             pairs = [_reset(env, s) for env, s in zip(self._local, self._seeds)]
+            self.reset_labels = np.array([p[2] for p in pairs], bool)
             return np.stack([p[0] for p in pairs]), np.array([p[1] for p in pairs], np.int64)
         parts = self._ask("reset", [None] * len(self._conns))
+        self.reset_labels = np.concatenate([p[2] for p in parts])
         return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
 
     def step(self, actions: np.ndarray) -> StepBatch:

@@ -26,7 +26,7 @@ from torch import nn
 from transfer.config import Config
 from transfer.ppo import distributed
 from transfer.ppo.gae import compute_gae
-from transfer.ppo.loss import normalize_advantages, ppo_loss
+from transfer.ppo.loss import normalize_advantages, ppo_loss, stop_loss
 from transfer.ppo.rollout import Rollout
 from transfer.ppo.sampler import Sampler
 
@@ -99,8 +99,11 @@ class Trainer:
         n = sampler.num_envs
         self._stage: tuple[float, float] | None = None
         self._apply_curriculum()  # before the first reset, so the first episodes follow it too
+        if cfg.ppo.stop_aux_coef > 0:
+            sampler.configure(label_stops=True)  # the envs then label each state with whether Done would succeed there
         rgb, goal = sampler.reset()
         self._rgb, self._goal = self._tensor(rgb), self._tensor(goal)
+        self._label = self._tensor(sampler.reset_labels).float()
         self._hidden = torch.zeros(n, cfg.model.hidden, device=self.device)
         self._prev = torch.full((n,), n_actions, dtype=torch.long, device=self.device)
         self._mask = torch.zeros(n, device=self.device)
@@ -175,6 +178,7 @@ class Trainer:
         feats = self.policy.encode(self._rgb[rows])
         ro.obs[t, rows] = feats if self.cache_features else self._rgb[rows]
         ro.goal[t, rows], ro.prev_action[t, rows], ro.masks[t, rows] = self._goal[rows], self._prev[rows], self._mask[rows]
+        ro.labels[t, rows] = self._label[rows]
         out = self.policy.act(feats, self._goal[rows], self._prev[rows], self._hidden[rows], self._mask[rows])
         logits = out.logits.reshape(hi - lo, -1)
         action = torch.multinomial(torch.softmax(logits, -1), 1, generator=self.gen).squeeze(1)
@@ -198,6 +202,7 @@ class Trainer:
         ro.rewards[t, rows], ro.dones[t, rows] = self._tensor(batch.reward), done.float()
         self._track(batch, lo)
         self._rgb[rows], self._goal[rows] = self._tensor(batch.rgb), self._tensor(batch.goal)
+        self._label[rows] = self._tensor(batch.label).float()
         action = ro.actions[t, rows]
         self._prev[rows] = torch.where(done, torch.full_like(action, self.n_actions), action)
         self._mask[rows] = 1.0 - done.float()
@@ -270,6 +275,11 @@ class Trainer:
                 terms = ppo_loss(new_logp, mb["logp"], adv_mb, out.value.float(), ret[:, idx], entropy, p.clip, p.value_coef, p.entropy_coef,
                                  normalize=False, weights=weights)
                 total = terms.total
+                if p.stop_aux_coef > 0 and not ro.imitation:
+                    stop = stop_loss(logp_all, mb["labels"], weights)
+                    total = total + p.stop_aux_coef * stop
+                    sums["losses/stop_aux"] = sums.get("losses/stop_aux", 0.0) + float(stop.detach())
+                    sums["train/stop_label_rate"] = sums.get("train/stop_label_rate", 0.0) + float(mb["labels"].mean())
                 if critic_only:  # the critic learns the policy's returns; the actor is left as the warm-up made it
                     total = p.value_coef * terms.value
                 if ro.imitation:

@@ -52,6 +52,8 @@ def lever_switches(cfg: dict) -> list[str]:
         out.append("failed_done_ends=False")
     if domain.get("curriculum"):
         out.append("curriculum")
+    if cfg.get("ppo", {}).get("stop_aux_coef", 0):
+        out.append(f"stop_aux={cfg['ppo']['stop_aux_coef']}")
     return out
 
 
