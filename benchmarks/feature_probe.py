@@ -7,7 +7,7 @@ linear unit is fitted with class-balanced BCE; the score is val balanced accurac
 It isolates the features from RL: a backbone that scores near chance here cannot teach PPO when
 to call Done. Prints JSON.
 
-    python benchmarks/feature_probe.py --backbones random_cnn,seg_cnn --frames 6000 --epochs 9
+    python benchmarks/feature_probe.py --backbones random_cnn,seg_cnn,sem_cnn,semantic_oracle --frames 6000 --epochs 9
 """
 
 from __future__ import annotations
@@ -22,25 +22,29 @@ from torch.nn import functional as F
 
 from domains.registry import make_env
 from domains.spec import GOAL_CATEGORIES
-from transfer.config import ModelConfig
+from transfer.config import ModelConfig, observation_of
 from transfer.policy import EmbCLIPPolicy
 
 
-def collect(split: str, n: int, resolution: int, seed: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """n frames (4 headings at each of n/4 starts near a goal), goal indices, success labels."""
-    env = make_env("pybullet-houses", split, resolution=resolution, episodes_per_house=40, max_start_distance=1.0, min_start_distance=-1)
-    frames, goals, labels = [], [], []
+def collect(split: str, n: int, resolution: int, seed: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """n frames (4 headings at each of n/4 starts near a goal), goal indices, success labels, and the
+    semantic frames of the same poses (what the semantic_oracle backbone reads)."""
+    env = make_env("pybullet-houses", split, resolution=resolution, episodes_per_house=40, max_start_distance=1.0, min_start_distance=-1,
+                   observation="semantic")
+    frames, semantic, goals, labels = [], [], [], []
     env.reset(seed=seed)
     while len(labels) < n:
         obs, _ = env.reset()
         for _ in range(4):
             ep = env.episode
             frames.append(env.sim.render(ep.pose, env.domain.motion.turn_deg).rgb)
+            semantic.append(obs["rgb"])  # this env's frame slot carries the semantic frame
             goals.append(int(obs["goal"]))
             labels.append(env.would_succeed())
             obs = env.step(env.actions.index("RotateLeft"))[0]
     env.close()
-    return torch.from_numpy(np.stack(frames[:n])), torch.tensor(goals[:n]), torch.tensor(labels[:n], dtype=torch.float32)
+    return (torch.from_numpy(np.stack(frames[:n])), torch.tensor(goals[:n]), torch.tensor(labels[:n], dtype=torch.float32),
+            torch.from_numpy(np.stack(semantic[:n])))
 
 
 def balanced_accuracy(pred: torch.Tensor, y: torch.Tensor) -> float:
@@ -51,11 +55,12 @@ def balanced_accuracy(pred: torch.Tensor, y: torch.Tensor) -> float:
 def probe(backbone: str, train: tuple, val: tuple, resolution: int, epochs: int, lr: float, seed: int) -> dict:
     torch.manual_seed(seed)
     policy = EmbCLIPPolicy(ModelConfig(bottleneck="none", backbone=backbone), GOAL_CATEGORIES, image_size=resolution)
+    frames = 3 if observation_of(policy.cfg) == "semantic" else 0  # which frames of the set this backbone reads
     head = torch.nn.Linear(policy.embed_dim, 1)
     params = [p for p in [*policy.parameters(), *head.parameters()] if p.requires_grad]
     opt = torch.optim.Adam(params, lr)
     with torch.no_grad():  # frozen backbones: features once
-        feats = [torch.cat([policy.encode(d[0][i : i + 500]) for i in range(0, len(d[0]), 500)]) for d in (train, val)]
+        feats = [torch.cat([policy.encode(d[frames][i : i + 500]) for i in range(0, len(d[frames]), 500)]) for d in (train, val)]
     no_action = torch.full((1,), policy.n_actions, dtype=torch.long)
 
     def logits(f: torch.Tensor, g: torch.Tensor) -> torch.Tensor:

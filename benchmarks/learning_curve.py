@@ -3,7 +3,9 @@
 Every run is a real `pretrain` into one registry (default benchmarks/out/curves.db), so the
 curves are read back from the same SQLite rows `transfer runs` shows. Writes a PNG and a JSON
 (per run: model, backbone, steps, train SR by step, final val metrics) and prints the JSON.
-`--runs ID,ID` plots runs already in the registry (finished or stopped) instead of training.
+`--runs ID,ID` plots runs already in the registry (finished or stopped) instead of training; an
+item `FILE.db#ID` takes that run from another registry, so screens kept apart plot together.
+Curves are labelled as tables label agents (model, backbone, and every switch not the paper's).
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ from pathlib import Path
 
 from transfer.config import Config
 from transfer.io import atomic_write_bytes
+from transfer.report.collect import agent_label
 from transfer.runs.store import RunStore
 from transfer.training import MODELS, pretrain, resolve_config
 
@@ -32,7 +35,7 @@ def plot(curves: list[dict], out: Path, goal: float | None = None) -> Path:
         line, = ax.plot(steps, sr, alpha=0.25, lw=0.8)
         k = max(1, len(sr) // 40)  # a running mean over ~1/40 of the run: the raw rolling SR is noisy
         smooth = [sum(sr[max(0, i - k + 1):i + 1]) / len(sr[max(0, i - k + 1):i + 1]) for i in range(len(sr))]
-        ax.plot(steps, smooth, color=line.get_color(), label=f"{c['model']} ({c['backbone']}, {c['shaping']} shaping)")
+        ax.plot(steps, smooth, color=line.get_color(), label=c["label"])
     if goal is not None:
         ax.axhline(goal, color="grey", ls="--", lw=1, label=f"goal: SR {goal:g}")
     ax.set_xlabel("env steps")
@@ -56,26 +59,28 @@ def main() -> None:
     ap.add_argument("--goal", type=float, default=None, help="draw this SR as a dashed line")
     ap.add_argument("--runs", default="", help="plot these registry runs (comma-separated ids) instead of training")
     args = ap.parse_args()
-    runs = [r.strip() for r in args.runs.split(",") if r.strip()]
-    if runs and not args.db.exists():
-        raise SystemExit(f"--db {args.db}: no such registry")
+    items = [r.strip() for r in args.runs.split(",") if r.strip()]
+    runs = [(Path(i.rpartition("#")[0]) if "#" in i else args.db, i.rpartition("#")[2]) for i in items]
+    for db in {db for db, _ in runs}:
+        if not db.exists():
+            raise SystemExit(f"registry {db}: no such file")
     args.db.parent.mkdir(parents=True, exist_ok=True)
     if not runs:  # --models, --preset and --set apply only here
         for model in args.models.split(","):
-            runs.append(pretrain(resolve_config("pybullet-houses", model, args.preset, None, args.sets), args.db))
-    store = RunStore.open(args.db)
+            runs.append((args.db, pretrain(resolve_config("pybullet-houses", model, args.preset, None, args.sets), args.db)))
     curves = []
-    for run in runs:
+    for db, run in runs:
+        store = RunStore.open(db)
         row = store.get(run)
         cfg = Config.model_validate(row["config"])
         model = next(name for name, b in MODELS.items() if b == cfg.model.bottleneck)
-        curves.append({"run": run, "model": model, "backbone": cfg.model.backbone, "shaping": cfg.domain.reward.shaping, "status": row["status"],
+        curves.append({"run": run, "label": agent_label(row["config"]), "model": model, "backbone": cfg.model.backbone, "shaping": cfg.domain.reward.shaping, "status": row["status"],
                        "preset": None if args.runs else args.preset,
                        "train_sr": [(m["step"], m["value"]) for m in store.metrics(run, "train/success_rate")],
                        "summary": row["summary"]})
     result = {"png": str(plot(curves, args.out.with_suffix(".png"), args.goal)), "runs": curves}
     atomic_write_bytes(args.out.with_suffix(".json"), json.dumps(result, indent=1).encode())
-    print(json.dumps({"png": result["png"], "runs": [{k: c[k] for k in ("run", "model", "backbone", "shaping", "status", "summary")} for c in curves]}))
+    print(json.dumps({"png": result["png"], "runs": [{k: c[k] for k in ("run", "label", "model", "backbone", "shaping", "status", "summary")} for c in curves]}))
 
 
 if __name__ == "__main__":

@@ -96,3 +96,14 @@ def test_the_targets_are_the_oracle_and_a_perfect_prediction_costs_least() -> No
     loss_good, _ = distill_loss(good, t)
     loss_bad, _ = distill_loss(torch.zeros_like(good), t)
     assert float(loss_good) < float(loss_bad)
+
+
+def test_the_shipped_weights_load_by_name_with_their_provenance() -> None:
+    from transfer.config import SEM_CNN_WEIGHTS
+
+    meta = provenance(SEM_CNN_WEIGHTS)
+    assert meta["backbone"] == "sem_cnn" and meta["split"] == "train" and meta["domain"] == "pybullet-houses"
+    assert meta["command"].startswith("transfer backbone --kind sem_cnn") and meta["frames"] >= 30_000
+    assert meta["history"][-1]["val_goal_precision"] > 0.85  # scored on val-split houses it never trained on
+    net = make_backbone(ModelConfig(backbone="sem_cnn"), 64)  # the default path, checked against its sha256
+    assert isinstance(net, SemCNN)

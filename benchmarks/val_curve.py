@@ -1,0 +1,91 @@
+"""Val SR and SPL against env steps: score each checkpoint of pretrain runs on the val manifest, then plot.
+
+The paper's convergence claim is about this curve. Each checkpoint is scored with `transfer eval`'s
+own code (`record_eval`: manifest episodes 0..N-1, recorded as an eval run in the run's registry),
+and a checkpoint already scored on as many episodes is read back, not played again. Runs may come
+from several registries (`FILE.db#RUN`). Writes a PNG and a JSON, prints the JSON.
+
+    python benchmarks/val_curve.py --runs /tmp/exp/a.db#r-1,/tmp/exp/b.db#r-2 --episodes 50 --out docs/val-curve
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+from pathlib import Path
+
+from transfer.evaluation import record_eval
+from transfer.io import atomic_write_bytes
+from transfer.report.collect import agent_label
+from transfer.runs.store import RunStore
+from transfer.training import load_run_policy
+
+
+def scored(store: RunStore, run: str, step: int, episodes: int) -> dict | None:
+    """The summary of a finished val eval of `run` at `step` on `episodes` episodes, if one exists."""
+    for row in store.list_runs("eval"):
+        c = row["config"]
+        if row["status"] == "finished" and c["run"] == run and c["checkpoint"] == step and c["split"] == "val" and c["episodes"] == episodes:
+            return row["summary"]
+    return None
+
+
+def curve(db: Path, run: str, episodes: int, every: int = 1) -> dict:
+    store = RunStore.open(db)
+    points = []
+    for ck in store.checkpoints(run)[every - 1 :: every]:
+        summary = scored(store, run, ck["step"], episodes)
+        if summary is None:
+            policy, cfg, step = load_run_policy(store, run, str(ck["step"]))
+            _, summary = record_eval(store, run, step, policy, cfg.domain.name, "val", episodes, cfg.domain.resolution)
+        points.append({"step": ck["step"], "success_rate": summary["success_rate"], "spl": summary["spl"]})
+    return {"db": str(db), "run": run, "label": agent_label(store.get(run)["config"]), "episodes": episodes, "points": points}
+
+
+def plot(curves: list[dict], out: Path, goal: float | None) -> Path:
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(11, 4.2), dpi=110)
+    FigureCanvasAgg(fig)
+    for i, (key, name) in enumerate((("success_rate", "val SR"), ("spl", "val SPL"))):
+        ax = fig.add_subplot(1, 2, i + 1)
+        for c in curves:
+            ax.plot([p["step"] for p in c["points"]], [p[key] for p in c["points"]], marker="o", label=f"{c['label']} ({c['run']})")
+        if goal is not None and key == "success_rate":
+            ax.axhline(goal, color="grey", ls="--", lw=1, label=f"goal: SR {goal:g}")
+        ax.set_xlabel("env steps")
+        ax.set_ylabel(f"{name} ({curves[0]['episodes']} episodes)" if curves else name)
+        ax.set_ylim(0, 1)
+        ax.grid(alpha=0.3)
+    fig.axes[0].legend(fontsize=7)
+    fig.suptitle("pybullet-houses pretraining, val manifest")
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", bbox_inches="tight")
+    return atomic_write_bytes(out, buf.getvalue())
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--runs", required=True, help="comma list of RUN (from --db) or FILE.db#RUN")
+    ap.add_argument("--db", type=Path, default=Path("runs.db"))
+    ap.add_argument("--episodes", type=int, default=50)
+    ap.add_argument("--every", type=int, default=1, help="score every k-th checkpoint")
+    ap.add_argument("--goal", type=float, default=None)
+    ap.add_argument("--out", type=Path, default=Path("benchmarks/out/val_curve"))
+    args = ap.parse_args()
+    items = [i.strip() for i in args.runs.split(",") if i.strip()]
+    pairs = [(Path(i.rpartition("#")[0]) if "#" in i else args.db, i.rpartition("#")[2]) for i in items]
+    for db, _ in pairs:
+        if not db.exists():
+            raise SystemExit(f"registry {db}: no such file")
+    curves = [curve(db, run, args.episodes, args.every) for db, run in pairs]
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    result = {"png": str(plot(curves, args.out.with_suffix(".png"), args.goal)), "curves": curves}
+    atomic_write_bytes(args.out.with_suffix(".json"), json.dumps(result, indent=1).encode())
+    print(json.dumps(result))
+
+
+if __name__ == "__main__":
+    main()
