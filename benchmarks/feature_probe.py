@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -91,9 +92,15 @@ def main() -> None:
     ap.add_argument("--lr", type=float, default=3e-4)
     ap.add_argument("--resolution", type=int, default=64)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--cache", default=None, help="a .pt file: the collected frames are read from it if it exists, else written to it")
     args = ap.parse_args()
     t0 = time.perf_counter()
-    train, val = collect("train", args.frames, args.resolution, args.seed), collect("val", args.val_frames, args.resolution, args.seed + 1)
+    if args.cache and Path(args.cache).exists():
+        train, val = torch.load(args.cache, weights_only=True)
+    else:
+        train, val = collect("train", args.frames, args.resolution, args.seed), collect("val", args.val_frames, args.resolution, args.seed + 1)
+        if args.cache:
+            torch.save((train, val), args.cache)
     result = {"frames": args.frames, "val_frames": args.val_frames, "positive_fraction": {"train": round(float(train[2].mean()), 4), "val": round(float(val[2].mean()), 4)},
               "collect_seconds": round(time.perf_counter() - t0, 1),
               "probes": [probe(b, train, val, args.resolution, args.epochs, args.lr, args.seed) for b in args.backbones.split(",")]}

@@ -23,6 +23,7 @@ import numpy as np
 from domains.task import ACTIONS, ObjectNavEnv
 from transfer.agents import Agent, PolicyAgent, RandomAgent
 from transfer.api import evaluate_agent, open_env
+from transfer.config import observation_of
 from transfer.runs.store import RunStore
 from transfer.training import load_run_policy
 
@@ -84,9 +85,9 @@ class Watched:
         e.min_distance = min(e.min_distance, env.episode.distance)
 
 
-def diagnose(agent: Agent, domain: str, split: str, episodes: int, resolution: int) -> dict:
+def diagnose(agent: Agent, domain: str, split: str, episodes: int, resolution: int, observation: str = "rgb") -> dict:
     watched = Watched(agent)
-    env = open_env(domain, split, resolution)
+    env = open_env(domain, split, resolution, observation=observation)  # an oracle agent's privileged frames
     result = evaluate_agent(domain, watched, split, episodes, resolution, env=env, on_episode=lambda i, record: watched.finish(env))
     eps = watched.episodes
     success_steps = sum(e.success_steps for e in eps)
@@ -115,7 +116,7 @@ def main() -> None:
     args = ap.parse_args()
     policy, cfg, step = load_run_policy(RunStore.open(args.db), args.run, args.checkpoint)
     d = cfg.domain
-    rows = [diagnose(PolicyAgent(policy), d.name, args.split, args.episodes, d.resolution),
+    rows = [diagnose(PolicyAgent(policy), d.name, args.split, args.episodes, d.resolution, observation_of(cfg.model)),
             diagnose(RandomAgent(), d.name, args.split, args.episodes, d.resolution),
             diagnose(RandomWalk(), d.name, args.split, args.episodes, d.resolution)]
     print(json.dumps({"run": args.run, "step": step, "split": args.split, "agents": rows}))

@@ -59,7 +59,7 @@ def plot(curves: list[dict], out: Path, goal: float | None) -> Path:
         ax.set_ylabel(f"{name} ({curves[0]['episodes']} episodes)" if curves else name)
         ax.set_ylim(0, 1)
         ax.grid(alpha=0.3)
-    fig.axes[0].legend(fontsize=7)
+    fig.axes[0].legend(fontsize=7, loc="upper center", bbox_to_anchor=(1.1, -0.14))
     fig.suptitle("pybullet-houses pretraining, val manifest")
     buf = io.BytesIO()
     fig.savefig(buf, format="png", bbox_inches="tight")

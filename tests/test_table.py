@@ -397,3 +397,4 @@ def test_agents_pretrained_another_way_get_their_own_label() -> None:
     assert label("domain.failed_done_ends=false", "domain.reward.failed_stop=-0.05") == "EmbCLIP-Codebook {failed_stop=-0.05, failed_done_ends=False}"
     assert label("domain.reward.coverage_cell=1.0") == "EmbCLIP-Codebook"
     assert label("domain.reward.coverage=0.25") == "EmbCLIP-Codebook {coverage=0.25}"
+    assert label("ppo.minibatches=4", "ppo.stop_aux_coef=1.0") == "EmbCLIP-Codebook {minibatches=4, stop_aux=1.0}"

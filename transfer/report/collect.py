@@ -8,7 +8,7 @@ import json
 
 import numpy as np
 
-from transfer.config import RewardConfig, is_oracle
+from transfer.config import PPOConfig, RewardConfig, is_oracle
 from transfer.errors import UserError
 from transfer.report.table import EpisodeScore, TableRow
 from transfer.runs.store import RunStore
@@ -43,7 +43,8 @@ def agent_label(cfg: dict) -> str:
 
 def lever_switches(cfg: dict) -> list[str]:
     """`key=value` for each training switch of a pretrain config that is not the paper's (the reward,
-    the task's Done, the curriculum), so such agents never share a row with the paper's."""
+    the task's Done, the curriculum, the update-to-data ratio, the stop loss), so such agents never
+    share a row with the paper's."""
     paper = RewardConfig().model_dump(mode="json")
     reward = {**paper, **cfg.get("domain", {}).get("reward", {})}
     out = [f"{k}={reward[k]}" for k in paper if reward[k] != paper[k] and not (k.startswith("coverage_") and not reward["coverage"])]
@@ -52,8 +53,12 @@ def lever_switches(cfg: dict) -> list[str]:
         out.append("failed_done_ends=False")
     if domain.get("curriculum"):
         out.append("curriculum")
-    if cfg.get("ppo", {}).get("stop_aux_coef", 0):
-        out.append(f"stop_aux={cfg['ppo']['stop_aux_coef']}")
+    ppo = cfg.get("ppo", {})
+    for key in ("minibatches", "epochs"):  # the update-to-data ratio
+        if key in ppo and ppo[key] != PPOConfig.model_fields[key].default:
+            out.append(f"{key}={ppo[key]}")
+    if ppo.get("stop_aux_coef", 0):
+        out.append(f"stop_aux={ppo['stop_aux_coef']}")
     return out
 
 
