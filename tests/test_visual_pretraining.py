@@ -81,23 +81,26 @@ def test_the_shipped_weights_load_and_say_where_they_came_from() -> None:
 
 
 def test_a_missing_seg_cnn_file_says_how_to_make_it(tmp_path: Path) -> None:
-    with pytest.raises(BackboneError, match=r"transfer backbone --out") as info:
+    with pytest.raises(BackboneError, match=r"transfer backbone --kind seg_cnn --out") as info:
         make_backbone(ModelConfig(backbone="seg_cnn", backbone_weights=tmp_path / "none.safetensors"), 64)
     assert "\n" not in str(info.value)
 
 
 def test_backbone_command_writes_loadable_weights(tmp_path: Path) -> None:
     out = tmp_path / "w.safetensors"
-    r = runner.invoke(app, ["backbone", "--out", str(out), "--frames", "32", "--val-frames", "8", "--epochs", "1", "--workers", "1"])
+    r = runner.invoke(app, ["backbone", "--kind", "seg_cnn", "--out", str(out), "--frames", "32", "--val-frames", "8", "--epochs", "1", "--workers", "1"])
     assert r.exit_code == 0, r.output
     assert "val precision" in r.output
     make_backbone(ModelConfig(backbone="seg_cnn", backbone_weights=out), 64)
 
 
-def test_backbone_command_refuses_another_format(tmp_path: Path) -> None:
+def test_backbone_command_refuses_another_format_and_an_unknown_kind(tmp_path: Path) -> None:
     r = runner.invoke(app, ["backbone", "--out", str(tmp_path / "w.pt")])
     assert r.exit_code == 2 and "allowed: a path ending in .safetensors" in r.output
     assert not (tmp_path / "w.pt").exists()
+    r = runner.invoke(app, ["backbone", "--kind", "clip", "--out", str(tmp_path / "w.safetensors")])
+    assert r.exit_code == 2 and "unknown --kind 'clip'; allowed: sem_cnn, seg_cnn" in r.output
+    assert not (tmp_path / "w.safetensors").exists()
 
 
 def test_the_cli_default_is_the_file_seg_cnn_loads() -> None:

@@ -331,7 +331,7 @@ def make_backbone(cfg: ModelConfig, image_size: int) -> Backbone:
     if cfg.backbone == "seg_cnn":
         path = Path(cfg.backbone_weights) if cfg.backbone_weights is not None else SEG_CNN_WEIGHTS
         if not path.is_file():
-            raise BackboneError(f"backbone seg_cnn: weights file {path} not found; make it with `transfer backbone --out {path}` (minutes, no download)")
+            raise BackboneError(f"backbone seg_cnn: weights file {path} not found; make it with `transfer backbone --kind seg_cnn --out {path}` (minutes, no download)")
         net = SmallCNN(trainable=False)
         load_into(net, read_state_dict(path), path)
         trained_at = provenance(path).get("resolution")

@@ -43,7 +43,7 @@ def agent_label(cfg: dict) -> str:
 
 def lever_switches(cfg: dict) -> list[str]:
     """`key=value` for each training switch of a pretrain config that is not the paper's (the reward,
-    the task's Done, the curriculum, the update-to-data ratio, the stop loss), so such agents never
+    the task's Done, the curriculum, PPO minibatches, the stop loss), so such agents never
     share a row with the paper's."""
     paper = RewardConfig().model_dump(mode="json")
     reward = {**paper, **cfg.get("domain", {}).get("reward", {})}
@@ -54,9 +54,9 @@ def lever_switches(cfg: dict) -> list[str]:
     if domain.get("curriculum"):
         out.append("curriculum")
     ppo = cfg.get("ppo", {})
-    for key in ("minibatches", "epochs"):  # the update-to-data ratio
-        if key in ppo and ppo[key] != PPOConfig.model_fields[key].default:
-            out.append(f"{key}={ppo[key]}")
+    # The update-to-data ratio's lever (presets leave it alone; epochs they do set, for speed, so not named).
+    if ppo.get("minibatches", PPOConfig.model_fields["minibatches"].default) != PPOConfig.model_fields["minibatches"].default:
+        out.append(f"minibatches={ppo['minibatches']}")
     if ppo.get("stop_aux_coef", 0):
         out.append(f"stop_aux={ppo['stop_aux_coef']}")
     return out
