@@ -14,6 +14,7 @@ import argparse
 import json
 from pathlib import Path
 
+from registry_refs import run_refs
 from transfer.config import Config
 from transfer.io import atomic_write_bytes
 from transfer.report.collect import agent_label
@@ -59,11 +60,7 @@ def main() -> None:
     ap.add_argument("--goal", type=float, default=None, help="draw this SR as a dashed line")
     ap.add_argument("--runs", default="", help="plot these registry runs (comma-separated ids) instead of training")
     args = ap.parse_args()
-    items = [r.strip() for r in args.runs.split(",") if r.strip()]
-    runs = [(Path(i.rpartition("#")[0]) if "#" in i else args.db, i.rpartition("#")[2]) for i in items]
-    for db in {db for db, _ in runs}:
-        if not db.exists():
-            raise SystemExit(f"registry {db}: no such file")
+    runs = run_refs(args.runs, args.db)
     args.db.parent.mkdir(parents=True, exist_ok=True)
     if not runs:  # --models, --preset and --set apply only here
         for model in args.models.split(","):

@@ -15,6 +15,7 @@ import io
 import json
 from pathlib import Path
 
+from registry_refs import run_refs
 from transfer.evaluation import record_eval
 from transfer.io import atomic_write_bytes
 from transfer.report.collect import agent_label
@@ -75,11 +76,7 @@ def main() -> None:
     ap.add_argument("--goal", type=float, default=None)
     ap.add_argument("--out", type=Path, default=Path("benchmarks/out/val_curve"))
     args = ap.parse_args()
-    items = [i.strip() for i in args.runs.split(",") if i.strip()]
-    pairs = [(Path(i.rpartition("#")[0]) if "#" in i else args.db, i.rpartition("#")[2]) for i in items]
-    for db, _ in pairs:
-        if not db.exists():
-            raise SystemExit(f"registry {db}: no such file")
+    pairs = run_refs(args.runs, args.db)
     curves = [curve(db, run, args.episodes, args.every) for db, run in pairs]
     args.out.parent.mkdir(parents=True, exist_ok=True)
     result = {"png": str(plot(curves, args.out.with_suffix(".png"), args.goal)), "curves": curves}

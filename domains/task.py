@@ -258,7 +258,7 @@ class ObjectNavEnv(gym.Env):
             self._house_steps = 0
         self.scene = self._navscene(self.episode.house_index)  # here, not in sample_episode: preview() must not move it
         self._load(self.episode.house_index)
-        self._frame = self._observe(self.episode.pose)
+        self._frame = self.observe(self.episode.pose)
         return self._obs(), self._info(False)
 
     def step(self, action: int) -> tuple[dict, float, bool, bool, dict]:
@@ -287,7 +287,7 @@ class ObjectNavEnv(gym.Env):
         if pose != previous:
             # Done, a blocked move and a look past the pitch limit leave the pose as it was, and so
             # the frame: rendering it again cost a third of a random agent's env time.
-            self._frame = self._observe(pose)
+            self._frame = self.observe(pose)
         terminated = False
         if name == "Done":
             ep.success = self._goal_seen()
@@ -296,7 +296,7 @@ class ObjectNavEnv(gym.Env):
         truncated = not terminated and ep.steps >= self.domain.max_steps
         return self._obs(), float(reward), terminated, truncated, self._info(not ok)
 
-    def _observe(self, pose: Pose) -> np.ndarray:
+    def observe(self, pose: Pose) -> np.ndarray:
         """The frame slot's content at `pose`: the RGB frame, or the semantic frame (privileged)."""
         if self.observation == "rgb":
             return self.sim.render(pose, self.domain.motion.turn_deg).rgb

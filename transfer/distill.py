@@ -32,6 +32,7 @@ from domains.semantic import N_CLASSES
 from domains.spec import GOAL_CATEGORIES
 from transfer.backbones import SemanticOracle, SemCNN, tensors_sha256
 from transfer.io import atomic_write_bytes
+from transfer.visual_pretraining import collect_sharded
 
 HORIZONS = (0, 0, 0, 30, -30)  # mostly level, as agents mostly look; some up and down views
 N_NEAR = len(GOAL_CATEGORIES)
@@ -60,24 +61,19 @@ def collect(domain: str = "pybullet-houses", split: str = "train", frames: int =
             assert ep is not None
             pose = Pose(ep.pose.x, ep.pose.y, ep.pose.heading, int(rng.choice(HORIZONS)))
             rgb[i] = env.sim.render(pose, env.domain.motion.turn_deg).rgb
-            sem[i] = env._observe(pose)  # the semantic frame of the same pose
+            sem[i] = env.observe(pose)  # the semantic frame of the same pose
     finally:
         env.close()
     return PairSet(rgb, sem)
 
 
-def collect_parallel(domain: str, split: str, frames: int, resolution: int, seed: int, workers: int) -> PairSet:
-    """`collect` split over `workers` processes (seeds seed*1000 + w, so each draws its own houses and poses)."""
-    if workers <= 1:
-        return collect(domain, split, frames, resolution, seed * 1000)
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor
+def _merge(parts: list[PairSet]) -> PairSet:
+    return PairSet(np.concatenate([p.rgb for p in parts]), np.concatenate([p.semantic for p in parts]))
 
-    shares = [frames // workers + (w < frames % workers) for w in range(workers)]
-    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as ex:  # spawn: the parent holds torch threads
-        parts = [ex.submit(collect, domain, split, n, resolution, seed * 1000 + w) for w, n in enumerate(shares) if n]
-        done = [p.result() for p in parts]
-    return PairSet(np.concatenate([d.rgb for d in done]), np.concatenate([d.semantic for d in done]))
+
+def collect_parallel(domain: str, split: str, frames: int, resolution: int, seed: int, workers: int) -> PairSet:
+    """`collect` split over `workers` processes, as seg_cnn's frames are."""
+    return collect_sharded(collect, _merge, domain, split, frames, resolution, seed, workers)
 
 
 def augment(x: torch.Tensor, gen: torch.Generator) -> torch.Tensor:

@@ -17,6 +17,7 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Callable
+from typing import TypeVar
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -31,6 +32,7 @@ from domains.spec import GOAL_CATEGORIES
 from transfer.backbones import RANDOM_CNN_SEED, SmallCNN, provenance  # noqa: F401 - provenance reads what save writes
 from transfer.io import atomic_write_bytes
 
+T = TypeVar("T")
 GRID = 7  # the policy's map is 7 x 7 whatever the frame size
 HORIZONS = (0, 0, 0, 30, -30)  # mostly level, as agents mostly look; some up and down views
 
@@ -159,18 +161,25 @@ def _merge(parts: list[FrameSet]) -> FrameSet:
     return FrameSet(*(np.concatenate([getattr(p, k) for p in parts]) for k in ("frames", "targets", "goals")))
 
 
-def collect_parallel(domain: str, split: str, frames: int, resolution: int, seed: int, workers: int) -> FrameSet:
-    """`collect` split over `workers` processes (seeds seed*1000 + w, so each draws its own houses and poses)."""
+def collect_sharded(collect_fn: Callable[..., T], merge: Callable[[list[T]], T], domain: str, split: str, frames: int, resolution: int,
+                    seed: int, workers: int) -> T:
+    """`collect_fn(domain, split, n, resolution, seed)` split over `workers` processes (seeds seed*1000 + w,
+    so each draws its own houses and poses), the parts joined by `merge`; seg_cnn's and sem_cnn's frames alike."""
     if workers <= 1:
-        return collect(domain, split, frames, resolution, seed * 1000)
+        return collect_fn(domain, split, frames, resolution, seed * 1000)
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
     shares = [frames // workers + (w < frames % workers) for w in range(workers)]
     # spawn, not fork: the parent may already hold a renderer and torch's thread pool.
     with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as ex:
-        parts = [ex.submit(collect, domain, split, n, resolution, seed * 1000 + w) for w, n in enumerate(shares) if n]
-        return _merge([p.result() for p in parts])
+        parts = [ex.submit(collect_fn, domain, split, n, resolution, seed * 1000 + w) for w, n in enumerate(shares) if n]
+        return merge([p.result() for p in parts])
+
+
+def collect_parallel(domain: str, split: str, frames: int, resolution: int, seed: int, workers: int) -> FrameSet:
+    """`collect` split over `workers` processes."""
+    return collect_sharded(collect, _merge, domain, split, frames, resolution, seed, workers)
 
 
 def pretrain_backbone(out: Path, frames: int = 24_000, val_frames: int = 2_000, epochs: int = 8, resolution: int = 64, seed: int = 0,

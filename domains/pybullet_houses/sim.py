@@ -78,6 +78,8 @@ class PyBulletHouseSim:
             p.createMultiBody(baseVisualShapeIndex=v, basePosition=[(w.x0 + w.x1) / 2, (w.y0 + w.y1) / 2, w.height / 2], physicsClientId=c)
         for obj in house.objects:
             self._body_to_object[self._build_object(obj)] = obj.id
+        # Body id -> object id + 2 (floors FLOOR_ID + 2 = 0), once a house: `semantic` runs every step.
+        self._semantic_ids = {b: o + 2 for b, o in {**self._body_to_object, **{f: FLOOR_ID for f in self._floors}}.items()}
 
     def _build_object(self, obj: ObjectSpec) -> int:
         """One multibody per object, a fixed link per part, so segmentation names the object."""
@@ -137,8 +139,7 @@ class PyBulletHouseSim:
         res, cam = self.camera.resolution, self.camera
         _, _, _, zbuf, seg = self._image(pose, turn_deg, res, segmentation=True, everything=True)
         bodies = np.asarray(seg, dtype=np.int64).reshape(res, res)
-        mapping = {**self._body_to_object, **{b: FLOOR_ID for b in self._floors}}
-        ids = relabel(bodies, {k: v + 2 for k, v in mapping.items()}) - 2  # relabel's -1 (unknown) -> -3, then structure
+        ids = relabel(bodies, self._semantic_ids) - 2  # relabel's -1 (unknown) -> -3, then structure
         ids = np.where(ids < FLOOR_ID, STRUCTURE_ID, ids)
         z = np.asarray(zbuf, dtype=np.float64).reshape(res, res)
         depth = cam.far * cam.near / (cam.far - (cam.far - cam.near) * z)  # OpenGL's depth buffer -> metres along the view axis
