@@ -6,11 +6,11 @@ STAMP := $(VENV)/.bootstrapped
 PY := $(VENV)/bin/python
 DEMO_OUT := outputs/demo
 comma := ,
-# jemalloc with decay off: measured 1.6-2.2x faster large-tensor updates than glibc malloc here (for the coming PPO trainer).
+# jemalloc with decay off: measured 1.6-2.2x faster large-tensor updates than glibc malloc here (PPO updates).
 JEMALLOC := $(wildcard /usr/lib/x86_64-linux-gnu/libjemalloc.so.2)
 RUN_ENV := $(if $(JEMALLOC),LD_PRELOAD=$(JEMALLOC) MALLOC_CONF=dirty_decay_ms:-1$(comma)muzzy_decay_ms:-1)
 
-.PHONY: setup test demo bench clean docs-pictures
+.PHONY: setup lint test test-fast demo bench clean docs-pictures
 
 $(STAMP): pyproject.toml scripts/bootstrap.sh scripts/system-deps.sh scripts/vulkan-deps.sh
 	bash scripts/bootstrap.sh
@@ -19,8 +19,19 @@ $(STAMP): pyproject.toml scripts/bootstrap.sh scripts/system-deps.sh scripts/vul
 setup: $(STAMP)
 	@bash scripts/system-deps.sh
 
-test: setup
+# Seconds: style, format, the import layers (pyproject's [tool.importlinter]) and types.
+lint: setup
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
+	$(VENV)/bin/lint-imports
+	$(VENV)/bin/mypy
+
+test: lint
 	$(RUN_ENV) $(PY) -m pytest -q -n 2
+
+# The pure units (no simulator, no training run): under a minute.
+test-fast: setup
+	$(PY) -m pytest -q -n 2 -m fast
 
 demo: setup
 	$(RUN_ENV) $(VENV)/bin/transfer render --domain pybullet-houses --split val --house 3 --out $(DEMO_OUT)/expert-episode

@@ -1,21 +1,24 @@
-"""`transfer`: typer wiring only. Each command calls one function of transfer.api and prints."""
+"""`transfer`: typer wiring only. Each command calls functions of transfer.api, the one module
+it imports, and prints; a UserError anywhere becomes one line on stderr and exit code 2."""
 
 from __future__ import annotations
 
+import datetime
+import functools
 import json
 import os
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any, NoReturn, TypeVar
 
 import typer
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TaskID, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from transfer import api
-from transfer.api import UserError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Pretrain an ObjectNav agent in one simulator, adapt it to another, compare agents.")
 err = Console(stderr=True, soft_wrap=True)
@@ -33,20 +36,44 @@ Resolution = Annotated[int | None, typer.Option(help="Square frame size in pixel
 # Under torchrun (or --nproc) every rank runs the command; only rank 0 speaks.
 MAIN_RANK = os.environ.get("RANK", "0") == "0"
 IN_RANK = int(os.environ.get("WORLD_SIZE", "1")) > 1
-Nproc = Annotated[int, typer.Option(help="Local ranks (DD-PPO on torch.distributed, started by torch's elastic launcher like torchrun); "
-                                         "ignored inside torchrun, which sets the world.")]
+Nproc = Annotated[
+    int,
+    typer.Option(
+        help="Local ranks (DD-PPO on torch.distributed, started by torch's elastic launcher like torchrun); ignored inside torchrun, which sets the world."
+    ),
+]
 Device = Annotated[str | None, typer.Option(help="Learner and acting device: auto, cpu or cuda (sets run.device; default cpu).")]
 
 
-def _fail(message: str, code: int = 2) -> None:
+def _fail(message: str, code: int = 2) -> NoReturn:
     if MAIN_RANK:
         err.print(f"error: {message}", markup=False, highlight=False)
     raise typer.Exit(code)
 
 
+F = TypeVar("F", bound=Callable[..., Any])
+
+
+def command(name: str) -> Callable[[F], F]:
+    """`app.command(name)`, with the one place that turns a UserError into its line and exit 2."""
+
+    def register(fn: F) -> F:
+        @functools.wraps(fn)  # typer reads the options from the wrapped signature
+        def run(*args: Any, **kwargs: Any) -> Any:
+            try:
+                return fn(*args, **kwargs)
+            except api.UserError as e:
+                _fail(str(e))
+
+        app.command(name)(run)
+        return fn
+
+    return register
+
+
 def _argv(ctx: typer.Context) -> list[str]:
     """This command's arguments as given (less --nproc): what every rank runs."""
-    args = [ctx.info_name]
+    args = [ctx.info_name or ""]
     for param in ctx.command.params:
         value = ctx.params.get(param.name)
         if param.name == "nproc" or value is None or (param.multiple and not value):
@@ -55,7 +82,7 @@ def _argv(ctx: typer.Context) -> list[str]:
             args.append(str(value))
             continue
         flag = next(o for o in param.opts if o.startswith("--"))
-        if param.is_flag:
+        if getattr(param, "is_flag", False):  # an Option; arguments were handled above
             args += [flag] if value else list(param.secondary_opts[:1])
         else:
             args += [a for v in (value if param.multiple else [value]) for a in (flag, str(v))]
@@ -64,12 +91,10 @@ def _argv(ctx: typer.Context) -> list[str]:
 
 def _spawn(ctx: typer.Context, nproc: int, db: Path, run: str | None = None) -> None:
     """Run this command on `nproc` local ranks; a crash names the run to resume, exit 1."""
-    from transfer import launch
-
     started = time.time()
     try:
-        launch.spawn(_argv(ctx), nproc)
-    except launch.RanksFailed as e:
+        api.spawn(_argv(ctx), nproc)
+    except api.RanksFailed as e:
         if e.user_error:
             raise typer.Exit(2) from None  # rank 0 printed it
         rows = [r for r in api.list_runs(db) if r["id"] == run or (run is None and r["started"] >= started)]  # marks dead runs crashed
@@ -81,7 +106,7 @@ def _goals(text: str | None) -> tuple[str, ...] | None:
     return None if text is None else tuple(g.strip() for g in text.split(",") if g.strip())
 
 
-@app.command("eval")
+@command("eval")
 def eval_cmd(
     domain: Annotated[str | None, typer.Option(help="Domain name: pybullet-houses or sapien-scenes (default: pybullet-houses, or the run's).")] = None,
     agent: Annotated[str, typer.Option(help="Agent: expert or random (ignored with --run).")] = "expert",
@@ -97,22 +122,18 @@ def eval_cmd(
 ) -> None:
     """Evaluate an agent: SR, EL, SPL, SEL, curvature, invalid actions, action histogram."""
     if run is not None:
-        try:
-            eval_id, summary = api.eval_run(run, db, domain, split, episodes, checkpoint, seed)
-        except UserError as e:
-            _fail(str(e))
+        eval_id, summary = api.eval_run(run, db, domain, split, episodes, checkpoint, seed)
         if as_json:
             sys.stdout.write(json.dumps({"run": run, "eval_run": eval_id, "split": split, "metrics": summary}) + "\n")
         else:
             _metrics_table(summary, f"run {run} ({eval_id}) / {split}")
         return
     domain = domain or "pybullet-houses"
-    try:
-        with Progress(TextColumn("[bold]eval"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), console=err, transient=True, disable=as_json or not err.is_terminal) as bar:
-            task = bar.add_task("episodes", total=episodes)
-            result = api.evaluate(domain, agent, split, episodes, resolution, seed, on_episode=lambda i, r: bar.advance(task), goals=_goals(goals))
-    except UserError as e:
-        _fail(str(e))
+    with Progress(
+        TextColumn("[bold]eval"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), console=err, transient=True, disable=as_json or not err.is_terminal
+    ) as bar:
+        task = bar.add_task("episodes", total=episodes)
+        result = api.evaluate(domain, agent, split, episodes, resolution, seed, on_episode=lambda i, r: bar.advance(task), goals=_goals(goals))
     if as_json:
         sys.stdout.write(json.dumps(result.to_json()) + "\n")
         return
@@ -123,15 +144,22 @@ def _metrics_table(m: dict, title: str) -> None:
     table = Table(title=title)
     table.add_column("metric")
     table.add_column("value", justify="right")
-    rows = [("episodes", f"{m['episodes']}"), ("SR", f"{m['success_rate']:.3f}"), ("EL", f"{m['episode_length']:.1f}"), ("SPL", f"{m['spl']:.3f}"),
-            ("SEL", f"{m['sel']:.3f}"), ("Curvature", f"{m['curvature']:.3f}"), ("Invalid actions %", f"{m['invalid_action_pct']:.2f}")]
+    rows = [
+        ("episodes", f"{m['episodes']}"),
+        ("SR", f"{m['success_rate']:.3f}"),
+        ("EL", f"{m['episode_length']:.1f}"),
+        ("SPL", f"{m['spl']:.3f}"),
+        ("SEL", f"{m['sel']:.3f}"),
+        ("Curvature", f"{m['curvature']:.3f}"),
+        ("Invalid actions %", f"{m['invalid_action_pct']:.2f}"),
+    ]
     rows += [(f"  {name}", f"{frac:.3f}") for name, frac in m["action_histogram"].items()]
     for row in rows:
         table.add_row(*row)
     out.print(table)
 
 
-@app.command("render")
+@command("render")
 def render_cmd(
     out_dir: Annotated[Path, typer.Option("--out", help="Folder for frames/, frames.png, topdown.png, house.json.")],
     domain: Domain = "pybullet-houses",
@@ -144,16 +172,13 @@ def render_cmd(
     goals: Goals = None,
 ) -> None:
     """Run one episode in a house and write its egocentric frames and a top-down map as PNG."""
-    try:
-        r = api.render(domain, out_dir, house, split, agent, resolution, seed, house_json, _goals(goals))
-    except UserError as e:
-        _fail(str(e))
+    r = api.render(domain, out_dir, house, split, agent, resolution, seed, house_json, _goals(goals))
     rec = r.record
     out.print(f"goal {rec.goal}: {'success' if rec.success else 'failure'} in {rec.length} steps")
     out.print(f"wrote {len(r.frames)} frames to {r.out / 'frames'}, {r.strip}, {r.topdown}")
 
 
-@app.command("house")
+@command("house")
 def house_cmd(
     out_file: Annotated[Path, typer.Option("--out", help="Where to write the house spec JSON.")],
     domain: Domain = "pybullet-houses",
@@ -161,35 +186,37 @@ def house_cmd(
     split: Split = "val",
 ) -> None:
     """Write a generated house's spec as JSON (the input `render --house-json` takes)."""
-    try:
-        path = api.export_house(domain, split, house, out_file)
-    except UserError as e:
-        _fail(str(e))
+    path = api.export_house(domain, split, house, out_file)
     out.print(f"wrote {path}")
 
 
-@app.command("gap")
+@command("gap")
 def gap_cmd(
     out_file: Annotated[Path, typer.Option("--out", help="Where to write the PNG.")] = Path("docs/domain-gap.png"),
     category: Annotated[str, typer.Option(help="Goal category shown in both domains (a goal of both).")] = "Sofa",
     resolution: Annotated[int, typer.Option(help="Frame size in pixels.")] = 128,
 ) -> None:
     """Picture the visual gap: the same goal category and a first view in both domains, side by side."""
-    try:
-        path = api.domain_gap(category, out_file, resolution=resolution)
-    except UserError as e:
-        _fail(str(e))
+    path = api.domain_gap(category, out_file, resolution=resolution)
     out.print(f"wrote {path}")
 
 
-def _progress(total: int):  # noqa: ANN202
-    bar = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
-                   TimeElapsedColumn(), console=err, transient=False, disable=not err.is_terminal or not MAIN_RANK)
+def _progress(total: int) -> tuple[Progress, TaskID]:
+    bar = Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.fields[info]}"),
+        TimeElapsedColumn(),
+        console=err,
+        transient=False,
+        disable=not err.is_terminal or not MAIN_RANK,
+    )
     return bar, bar.add_task("train", total=total, info="")
 
 
-def _on_update(bar: Progress, task: int):  # noqa: ANN202
-    def update(stats) -> None:  # noqa: ANN001
+def _on_update(bar: Progress, task: TaskID) -> Callable[[Any], None]:
+    def update(stats: Any) -> None:  # a transfer.ppo.trainer.UpdateStats
         m = stats.metrics
         info = f"{stats.fps:.0f} steps/s  SR {m.get('train/success_rate', 0):.2f}  return {m.get('train/episode_return', 0):.2f}"
         bar.update(task, completed=stats.step, info=info)
@@ -197,11 +224,13 @@ def _on_update(bar: Progress, task: int):  # noqa: ANN202
     return update
 
 
-@app.command("pretrain")
+@command("pretrain")
 def pretrain_cmd(
     ctx: typer.Context,
     domain: Domain = "pybullet-houses",
-    model: Annotated[str, typer.Option(help="baseline (EmbCLIP), codebook (EmbCLIP-Codebook), or an ablation: codebook-topk, codebook-nodropout, codebook-visual, ae.")] = "codebook",
+    model: Annotated[
+        str, typer.Option(help="; ".join(f"{k}: {name}" for k, (_, name) in api.MODELS.items()) + " (the last four: the paper's ablations).")
+    ] = "codebook",
     preset: Annotated[str | None, typer.Option(help="smoke (seconds), demo (minutes), bench (2M steps), paper (documented only).")] = None,
     config: Annotated[Path | None, typer.Option(help="A TOML, JSON or YAML config file.")] = None,
     sets: Annotated[list[str] | None, typer.Option("--set", help="Override a config key, e.g. --set ppo.lr=1e-4 (repeatable).")] = None,
@@ -210,27 +239,29 @@ def pretrain_cmd(
     device: Device = None,
 ) -> None:
     """Pretrain an agent with PPO; prints the run id, then progress (steps/s, rolling SR, reward)."""
-    try:
-        cfg = api.resolve_config(domain, model, preset, config, [*(sets or []), *([f"run.device={device}"] if device else [])])
-        if nproc > 1 and not IN_RANK:
-            api.check_scale_out(cfg, nproc)
-            return _spawn(ctx, nproc, db)
-        bar, task = _progress(cfg.ppo.total_steps)
-        with bar:
-            run = api.pretrain(cfg, db, on_update=_on_update(bar, task), on_start=lambda r: out.print(f"run {r}"))
-    except UserError as e:
-        _fail(str(e))
+    cfg = api.resolve_config(domain, model, preset, config, [*(sets or []), *([f"run.device={device}"] if device else [])])
+    if nproc > 1 and not IN_RANK:
+        api.check_scale_out(cfg, nproc)
+        return _spawn(ctx, nproc, db)
+    bar, task = _progress(cfg.ppo.total_steps)
+    with bar:
+        run = api.pretrain(cfg, db, on_update=_on_update(bar, task), on_start=lambda r: out.print(f"run {r}"))
     if not MAIN_RANK:
         return
     s = {r["id"]: r for r in api.list_runs(db)}[run]["summary"]
-    out.print(f"run {run} finished: {s['steps']} steps, train SR {s.get('train/success_rate', 0):.3f}, val SR {s.get('val/success_rate', float('nan')):.3f} "
-              f"(`transfer runs --json --db {db}` has every metric)", soft_wrap=True)
+    out.print(
+        f"run {run} finished: {s['steps']} steps, train SR {s.get('train/success_rate', 0):.3f}, val SR {s.get('val/success_rate', float('nan')):.3f} "
+        f"(`transfer runs --json --db {db}` has every metric)",
+        soft_wrap=True,
+    )
 
 
-@app.command("backbone")
+@command("backbone")
 def backbone_cmd(
     kind: Annotated[str, typer.Option(help="sem_cnn (the oracle map, distilled) or seg_cnn (goal-category cells).")] = "sem_cnn",
-    out_file: Annotated[Path | None, typer.Option("--out", help="Where to write the weights (.safetensors); default the shipped file the backbone loads.")] = None,
+    out_file: Annotated[
+        Path | None, typer.Option("--out", help="Where to write the weights (.safetensors); default the shipped file the backbone loads.")
+    ] = None,
     frames: Annotated[int | None, typer.Option(min=1, help="Training-split frames to fit on (default: sem_cnn 60000, seg_cnn 24000).")] = None,
     val_frames: Annotated[int, typer.Option(min=0, help="Val-split frames to score each epoch on (0: none).")] = 2_000,
     epochs: Annotated[int | None, typer.Option(min=1, help="Passes over the frames (default: sem_cnn 10, seg_cnn 8).")] = None,
@@ -239,72 +270,70 @@ def backbone_cmd(
     workers: Annotated[int, typer.Option(min=1, max=64, help="Processes rendering frames.")] = 2,
 ) -> None:
     """Pretrain a backbone on pybullet-houses training frames, from the simulator's own segmentation and depth (no download)."""
-    kinds = {"sem_cnn": api.SEM_CNN_WEIGHTS, "seg_cnn": api.SEG_CNN_WEIGHTS}
-    if kind not in kinds:
-        _fail(f"unknown --kind {kind!r}; allowed: {', '.join(kinds)}")
-    out_file = out_file or kinds[kind]
+    shipped = api.backbone_weights(kind)  # refuses an unknown kind before anything else
+    out_file = out_file or shipped
     if out_file.suffix != ".safetensors":
         _fail(f"--out {out_file}: the weights are written as safetensors; allowed: a path ending in .safetensors")
-    log = lambda s: err.print(s, markup=False, highlight=False)  # noqa: E731
-    try:
-        if kind == "sem_cnn":
-            frames, epochs = frames or 60_000, epochs or 10
-            # The provenance's command: every option spelt out, so running it again makes these weights again.
-            command = (f"transfer backbone --kind sem_cnn --out {out_file} --frames {frames} --val-frames {val_frames} --epochs {epochs} "
-                       f"--resolution {resolution} --seed {seed} --workers {workers}")
-            meta = api.distill_backbone(out_file, frames=frames, val_frames=val_frames, epochs=epochs, resolution=resolution,
-                                        seed=seed, workers=workers, command=command, log=log)
-        else:
-            meta = api.pretrain_backbone(out_file, frames=frames or 24_000, val_frames=val_frames, epochs=epochs or 8, seed=seed, workers=workers, log=log)
-    except UserError as e:
-        _fail(str(e))
+    log = lambda s: err.print(s, markup=False, highlight=False)
+    if kind == "sem_cnn":
+        frames, epochs = frames or 60_000, epochs or 10
+        # The provenance's command: every option spelt out, so running it again makes these weights again.
+        command = (
+            f"transfer backbone --kind sem_cnn --out {out_file} --frames {frames} --val-frames {val_frames} --epochs {epochs} "
+            f"--resolution {resolution} --seed {seed} --workers {workers}"
+        )
+        meta = api.distill_backbone(
+            out_file, frames=frames, val_frames=val_frames, epochs=epochs, resolution=resolution, seed=seed, workers=workers, command=command, log=log
+        )
+    else:
+        meta = api.pretrain_backbone(out_file, frames=frames or 24_000, val_frames=val_frames, epochs=epochs or 8, seed=seed, workers=workers, log=log)
     last = meta["history"][-1]
     keys = ("val_goal_precision", "val_goal_recall") if kind == "sem_cnn" else ("val_precision", "val_recall")
     scores = f", val precision {last[keys[0]]:.3f}, recall {last[keys[1]]:.3f}" if keys[0] in last else ""
     out.print(f"wrote {out_file} ({meta['seconds']:.0f} s{scores}); use it with --set model.backbone={kind}", soft_wrap=True)
 
 
-@app.command("resume")
+@command("resume")
 def resume_cmd(ctx: typer.Context, run: Annotated[str, typer.Argument(help="The run id.")], db: Db = DEFAULT_DB, nproc: Nproc = 1) -> None:
     """Continue a crashed or failed run from its last complete checkpoint (on any world size that divides its envs)."""
-    try:
-        if nproc > 1 and not IN_RANK:
-            api.check_resume(run, db, nproc)
-            return _spawn(ctx, nproc, db, run)
-        row = {r["id"]: r for r in api.list_runs(db)}.get(run) if MAIN_RANK else None  # the registry is rank 0's
-        bar, task = _progress(row["config"]["ppo"]["total_steps"] if row else 1)
-        with bar:
-            api.resume(run, db, on_update=_on_update(bar, task))
-    except UserError as e:
-        _fail(str(e))
+    if nproc > 1 and not IN_RANK:
+        api.check_resume(run, db, nproc)
+        return _spawn(ctx, nproc, db, run)
+    row = {r["id"]: r for r in api.list_runs(db)}.get(run) if MAIN_RANK else None  # the registry is rank 0's
+    bar, task = _progress(row["config"]["ppo"]["total_steps"] if row else 1)
+    with bar:
+        api.resume(run, db, on_update=_on_update(bar, task))
     if MAIN_RANK:
         out.print(f"run {run} finished")
 
 
-@app.command("runs")
+@command("runs")
 def runs_cmd(
     db: Db = DEFAULT_DB,
     kind: Annotated[str | None, typer.Option(help="Only runs of this kind: pretrain, adapt, eval, sweep-trial.")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="One JSON list instead of a table.")] = False,
 ) -> None:
     """List the runs in the registry."""
-    try:
-        rows = api.list_runs(db, kind, checkpoints=as_json)
-    except UserError as e:
-        _fail(str(e))
+    rows = api.list_runs(db, kind, checkpoints=as_json)
     if as_json:
         sys.stdout.write(json.dumps(rows, default=str) + "\n")
         return
     table = Table(title=str(db))
     for col in ("id", "kind", "parent", "status", "model", "steps", "SR", "started"):
         table.add_column(col, no_wrap=True)
-    import datetime
-
     for r in rows:
         s, c = r.get("summary") or {}, r.get("config") or {}
         sr = s.get("val/success_rate", s.get("success_rate"))
-        table.add_row(r["id"], r["kind"], r["parent"] or "", r["status"], str(c.get("model", {}).get("bottleneck", c.get("domain", ""))),
-                      str(s.get("steps", "")), "" if sr is None else f"{sr:.3f}", datetime.datetime.fromtimestamp(r["started"]).strftime("%m-%d %H:%M"))
+        table.add_row(
+            r["id"],
+            r["kind"],
+            r["parent"] or "",
+            r["status"],
+            str(c.get("model", {}).get("bottleneck", c.get("domain", ""))),
+            str(s.get("steps", "")),
+            "" if sr is None else f"{sr:.3f}",
+            datetime.datetime.fromtimestamp(r["started"]).strftime("%m-%d %H:%M"),
+        )
     out.print(table)
 
 
@@ -312,10 +341,12 @@ Sets = Annotated[list[str] | None, typer.Option("--set", help="Override a config
 Preset = Annotated[str | None, typer.Option(help="PPO and run settings of a preset: smoke, demo, bench, paper.")]
 Freeze = Annotated[str, typer.Option(help="Groups kept frozen: comma list of backbone, adaptation, codebook, policy, or none (the paper's Entire Model).")]
 Unfreeze = Annotated[list[str] | None, typer.Option("--unfreeze", help="Finetune a group that is frozen by default (backbone).")]
-AllowOracle = Annotated[bool, typer.Option("--allow-oracle", help="Accept an agent pretrained on privileged perception (backbone semantic_oracle, a diagnostic).")]
+AllowOracle = Annotated[
+    bool, typer.Option("--allow-oracle", help="Accept an agent pretrained on privileged perception (backbone semantic_oracle, a diagnostic).")
+]
 
 
-@app.command("adapt")
+@command("adapt")
 def adapt_cmd(
     ctx: typer.Context,
     source: Annotated[str, typer.Option("--from", help="A finished pretrain run, RUN or RUN:STEP.")],
@@ -332,35 +363,40 @@ def adapt_cmd(
     allow_oracle: AllowOracle = False,
 ) -> None:
     """Adapt a pretrained agent to another domain, finetuning only the unfrozen groups."""
-    from transfer import experiments as ex
-    from transfer import launch
-
     sets = [*(sets or []), *([f"run.device={device}"] if device else [])]
-    plan_args = {"source": source, "domain": domain, "freeze": freeze, "unfreeze": list(unfreeze or []), "lr": lr, "preset": preset,
-                 "overrides": sets, "seed": seed, "allow_oracle": allow_oracle}
+    plan_args = {
+        "source": source,
+        "domain": domain,
+        "freeze": freeze,
+        "unfreeze": list(unfreeze or []),
+        "lr": lr,
+        "preset": preset,
+        "overrides": sets,
+        "seed": seed,
+        "allow_oracle": allow_oracle,
+    }
     bar, task = _progress(1)
 
-    def show(plan: ex.AdaptPlan) -> None:
+    def show(plan: Any) -> None:  # an api.AdaptPlan
         if MAIN_RANK:
-            out.print(ex.format_diff(plan.diff), markup=False, highlight=False, soft_wrap=True)
+            out.print(api.format_diff(plan.diff), markup=False, highlight=False, soft_wrap=True)
             out.print(f"frozen: {', '.join(plan.freeze.frozen) or 'none'}; trainable: {', '.join(plan.freeze.trainable)}")
         bar.update(task, total=plan.cfg.ppo.total_steps)
 
-    try:
-        if nproc > 1 and not IN_RANK:
-            api.check_scale_out(ex.plan_adaptation(db, **plan_args).cfg, nproc)  # every check before any rank starts
-            return _spawn(ctx, nproc, db)
-        with bar:
-            run = launch.adapt(db, plan_args, on_plan=show, on_update=_on_update(bar, task), on_start=lambda r: out.print(f"run {r}"))
-    except UserError as e:
-        _fail(str(e))
+    if nproc > 1 and not IN_RANK:
+        api.check_scale_out(api.plan_adaptation(db, **plan_args).cfg, nproc)  # every check before any rank starts
+        return _spawn(ctx, nproc, db)
+    with bar:
+        run = api.adapt(db, plan_args, on_plan=show, on_update=_on_update(bar, task), on_start=lambda r: out.print(f"run {r}"))
     if not MAIN_RANK:
         return
     s = {r["id"]: r for r in api.list_runs(db)}[run]["summary"]
-    out.print(f"run {run} finished: frozen tensors bit-identical: {s['adapt/frozen_identical']}; val SR {s.get('val/success_rate', float('nan')):.3f}", soft_wrap=True)
+    out.print(
+        f"run {run} finished: frozen tensors bit-identical: {s['adapt/frozen_identical']}; val SR {s.get('val/success_rate', float('nan')):.3f}", soft_wrap=True
+    )
 
 
-@app.command("sweep")
+@command("sweep")
 def sweep_cmd(
     source: Annotated[str, typer.Option("--from", help="A finished pretrain run, RUN or RUN:STEP.")],
     domain: Domain = "sapien-scenes",
@@ -377,23 +413,28 @@ def sweep_cmd(
     allow_oracle: AllowOracle = False,
 ) -> None:
     """Sweep adaptation learning rates over seeds; re-running the same command resumes it."""
-    from transfer import experiments as ex
-    from transfer.sweep import parse_floats, parse_ints
-
-    try:
-        if val_episodes < 1 or test_episodes < 1:
-            raise UserError(f"--val-episodes and --test-episodes must be at least 1, got {val_episodes} and {test_episodes}")
-        spec = ex.SweepSpec(source, domain, freeze, parse_floats(lrs, "--lrs"), parse_ints(seeds, "--seeds"), tuple(unfreeze or ()), preset,
-                            tuple(sets or ()), val_episodes, test_episodes, allow_oracle)
-        result = ex.run_sweep(db, spec, jobs, on_sweep=lambda s: out.print(f"sweep {s}: {len(spec.lrs) * len(spec.seeds)} trials"))
-    except UserError as e:
-        _fail(str(e))
+    result = api.sweep(
+        db,
+        source,
+        domain,
+        freeze,
+        lrs,
+        seeds,
+        tuple(unfreeze or ()),
+        preset,
+        tuple(sets or ()),
+        val_episodes,
+        test_episodes,
+        allow_oracle,
+        jobs,
+        on_sweep=lambda s, n: out.print(f"sweep {s}: {n} trials"),
+    )
     for t in result.trials:
         out.print(f"  lr {t['lr']:g} seed {t['seed']}: {t['status']}, val SR {t['val_sr']:.3f} SPL {t['val_spl']:.3f} (run {t['run']})")
     out.print(f"sweep {result.sweep} {result.status}: best lr {result.best_lr:g} (on val SR); `transfer export --sweep {result.sweep}` prints the table")
 
 
-@app.command("export")
+@command("export")
 def export_cmd(
     sweep: Annotated[list[str] | None, typer.Option("--sweep", help="A finished sweep (repeatable).")] = None,
     runs: Annotated[list[str] | None, typer.Option("--runs", help="A finished eval run (repeatable).")] = None,
@@ -403,33 +444,23 @@ def export_cmd(
     allow_oracle: AllowOracle = False,
 ) -> None:
     """The comparison table: SR, EL, SPL, SEL, invalid %, curvature, 95% bootstrap intervals, n."""
-    from transfer import experiments as ex
-
-    try:
-        text = ex.export(db, list(sweep or []), list(runs or []), fmt, out_file, allow_oracle)
-    except UserError as e:
-        _fail(str(e))
+    text = api.export(db, list(sweep or []), list(runs or []), fmt, out_file, allow_oracle)
     if out_file is None:
         sys.stdout.write(text if text.endswith("\n") else text + "\n")
     else:
         out.print(f"wrote {out_file}")
 
 
-@app.command("plot")
+@command("plot")
 def plot_cmd(
     sweep: Annotated[list[str], typer.Option("--sweep", help="A finished sweep (repeatable).")],
     out_dir: Annotated[Path, typer.Option("--out", help="Folder for the PNGs.")] = Path("outputs/plots"),
     db: Db = DEFAULT_DB,
 ) -> None:
     """PNGs: SR curves (pretraining, adaptation), code-usage heatmaps, top-down maps of each model."""
-    from transfer import experiments as ex
-
     if out_dir.exists() and not out_dir.is_dir():
         _fail(f"--out {out_dir} is a file; give a folder")
-    try:
-        paths = ex.plot(db, list(sweep), out_dir)
-    except UserError as e:
-        _fail(str(e))
+    paths = api.plot(db, list(sweep), out_dir)
     for name, path in paths.items():
         out.print(f"{name}: {path}")
 
@@ -438,7 +469,7 @@ def main() -> None:
     """Console entry: usage errors (a bad option value, an unknown option) become one line, exit 2."""
     # typer vendors click; its public names are Exit, Abort and BadParameter, whose base
     # (UsageError, itself a ClickException) covers every usage error.
-    usage_error = typer.BadParameter.__mro__[1]
+    usage_error: type[Exception] = typer.BadParameter.__mro__[1]
     try:
         code = app(standalone_mode=False)
     except typer.Exit as e:
@@ -446,7 +477,7 @@ def main() -> None:
     except typer.Abort:
         code = 130
     except usage_error as e:
-        err.print(f"error: {e.format_message()}", markup=False, highlight=False)
+        err.print(f"error: {e.format_message()}", markup=False, highlight=False)  # type: ignore[attr-defined]  # click's UsageError, reached through typer's BadParameter
         code = 2
     raise SystemExit(code or 0)
 

@@ -40,13 +40,26 @@ def domain_diff(source: Mapping[str, Any], target: Mapping[str, Any]) -> list[Di
     unknown = [g for g in tgt_goals if g not in src_goals]
     dropped = [g for g in src_goals if g not in tgt_goals]
     note = f"kept {len(kept)}: {', '.join(kept)}; dropped {len(dropped)}: {', '.join(dropped) or '-'}"
-    lines.append(DiffLine("goals", len(src_goals), len(tgt_goals), "error" if unknown else "same" if not dropped else "mapped",
-                          f"unknown to the agent: {', '.join(unknown)}" if unknown else note))
+    lines.append(
+        DiffLine(
+            "goals",
+            len(src_goals),
+            len(tgt_goals),
+            "error" if unknown else "same" if not dropped else "mapped",
+            f"unknown to the agent: {', '.join(unknown)}" if unknown else note,
+        )
+    )
     src_a, tgt_a = list(source["actions"]), list(target["actions"])
     ok = sorted(src_a) == sorted(tgt_a)
-    lines.append(DiffLine("actions", ", ".join(src_a), ", ".join(tgt_a), ("same" if src_a == tgt_a else "mapped") if ok else "error",
-                          "" if ok else "action names differ"))
-    flat_s, flat_t = _flat({k: v for k, v in source.items() if k not in ("goals", "actions")}), _flat({k: v for k, v in target.items() if k not in ("goals", "actions")})
+    lines.append(
+        DiffLine(
+            "actions", ", ".join(src_a), ", ".join(tgt_a), ("same" if src_a == tgt_a else "mapped") if ok else "error", "" if ok else "action names differ"
+        )
+    )
+    flat_s, flat_t = (
+        _flat({k: v for k, v in source.items() if k not in ("goals", "actions")}),
+        _flat({k: v for k, v in target.items() if k not in ("goals", "actions")}),
+    )
     for key in sorted(set(flat_s) | set(flat_t)):
         a, b = flat_s.get(key), flat_t.get(key)
         status: Status = "same" if a == b else "error" if key in _FATAL or a is None or b is None else "changed"

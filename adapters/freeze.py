@@ -30,7 +30,9 @@ def parse_freeze(text: str, groups: Sequence[str], unfreeze: Iterable[str] = (),
     for given, what in ((names, "--freeze"), (unfreeze, "--unfreeze")):
         unknown = [g for g in given if g not in groups]
         if unknown:
-            raise AdaptError(f"{what}: unknown group {', '.join(map(repr, unknown))}; allowed: {', '.join(groups)}" + (" or none" if what == "--freeze" else ""))
+            raise AdaptError(
+                f"{what}: unknown group {', '.join(map(repr, unknown))}; allowed: {', '.join(groups)}" + (" or none" if what == "--freeze" else "")
+            )
     if not names and text.strip() != "none":
         raise AdaptError(f"--freeze is empty; allowed: none or a comma list of {', '.join(groups)}")
     clash = set(names) & set(unfreeze)

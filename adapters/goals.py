@@ -31,4 +31,3 @@ def goal_pruning(source: Sequence[str], target: Sequence[str]) -> GoalPruning:
 def prune_rows(weight: torch.Tensor, pruning: GoalPruning) -> torch.Tensor:
     """(n_source, d) embedding weight -> (n_target, d), row i = the source row of target goal i."""
     return weight[list(pruning.rows)].clone()
-

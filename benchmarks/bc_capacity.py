@@ -24,15 +24,17 @@ from torch.nn import functional as F
 
 from domains.task import ACTIONS
 from transfer.config import load_config
+from transfer.policy import build_policy
 from transfer.ppo.sampler import Sampler
-from transfer.training import build_policy, env_factory
+from transfer.training import env_factory
 
+PRESET = "demo"  # the envs recorded and the models fitted; --smoke: "smoke"
 WINDOW = 128
 
 
 def record(split: str, steps: int, envs: int, workers: int, seed: int) -> dict[str, np.ndarray]:
     """(T, N) sequences of the expert driving (the demo preset's envs): frames, goals, previous actions, masks, expert actions."""
-    sampler = Sampler(env_factory(load_config("demo"), split), envs, workers, seed)
+    sampler = Sampler(env_factory(load_config(PRESET), split), envs, workers, seed)
     rgb, goal = sampler.reset()
     prev, mask = np.full(envs, len(ACTIONS)), np.zeros(envs, np.float32)
     out: dict[str, list] = {k: [] for k in ("rgb", "goal", "prev", "mask", "expert")}
@@ -48,15 +50,15 @@ def record(split: str, steps: int, envs: int, workers: int, seed: int) -> dict[s
     return {k: np.stack(v) for k, v in out.items()}
 
 
-def encode(policy, frames: np.ndarray) -> torch.Tensor:  # noqa: ANN001
+def encode(policy, frames: np.ndarray) -> torch.Tensor:
     t, n = frames.shape[:2]
     flat = torch.from_numpy(frames.reshape(t * n, *frames.shape[2:]))
     with torch.no_grad():
-        feats = torch.cat([policy.encode(flat[i:i + 512]) for i in range(0, len(flat), 512)])
+        feats = torch.cat([policy.encode(flat[i : i + 512]) for i in range(0, len(flat), 512)])
     return feats.view(t, n, *feats.shape[1:])
 
 
-def agreement(policy, feats: torch.Tensor, data: dict[str, torch.Tensor]) -> float:  # noqa: ANN001
+def agreement(policy, feats: torch.Tensor, data: dict[str, torch.Tensor]) -> float:
     policy.eval()
     hits = total = 0
     with torch.no_grad():
@@ -79,13 +81,19 @@ def main() -> None:
     ap.add_argument("--max-grad-norm", type=float, default=0.5, help="gradient clipping (the PPO default is 0.5)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--cache", type=Path, help="an .npz to keep the recorded sequences in and reuse (same sizes and seed)")
+    ap.add_argument("--smoke", action="store_true", help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)")
     args = ap.parse_args()
+    if args.smoke:
+        global PRESET
+        PRESET = "smoke"
+        args.train_steps, args.val_steps, args.epochs, args.variants = 32, 16, 1, "random_cnn:codebook"
     t0 = time.perf_counter()
     if args.cache is not None and args.cache.exists():
         with np.load(args.cache) as z:
             raw = {split: {k: z[f"{split}/{k}"] for k in ("rgb", "goal", "prev", "mask", "expert")} for split in ("train", "val")}
     else:
-        raw = {"train": record("train", args.train_steps, 16, 2, args.seed), "val": record("val", args.val_steps, 16, 2, args.seed + 1)}
+        envs, workers = (4, 1) if args.smoke else (16, 2)
+        raw = {"train": record("train", args.train_steps, envs, workers, args.seed), "val": record("val", args.val_steps, envs, workers, args.seed + 1)}
         if args.cache is not None:
             np.savez(args.cache, **{f"{split}/{k}": v for split, d in raw.items() for k, v in d.items()})
     record_s = time.perf_counter() - t0
@@ -93,14 +101,20 @@ def main() -> None:
     counts = np.bincount(raw["train"]["expert"].ravel(), minlength=len(ACTIONS))
     majority = int(counts.argmax())
     result: dict = {
-        "train_frames": int(raw["train"]["expert"].size), "val_frames": int(raw["val"]["expert"].size), "record_s": round(record_s, 1),
+        "train_frames": int(raw["train"]["expert"].size),
+        "val_frames": int(raw["val"]["expert"].size),
+        "record_s": round(record_s, 1),
         "expert_action_share": {a: round(float(c / counts.sum()), 3) for a, c in zip(ACTIONS, counts)},
-        "majority_agreement_val": round(float((raw["val"]["expert"] == majority).mean()), 3), "epochs": args.epochs, "lr": args.lr, "max_grad_norm": args.max_grad_norm, "variants": {},
+        "majority_agreement_val": round(float((raw["val"]["expert"] == majority).mean()), 3),
+        "epochs": args.epochs,
+        "lr": args.lr,
+        "max_grad_norm": args.max_grad_norm,
+        "variants": {},
     }
     for variant in args.variants.split(","):
         backbone, bottleneck = variant.split(":")
         torch.manual_seed(args.seed)
-        cfg = load_config("demo", overrides=[f"model.backbone={backbone}", f"model.bottleneck={bottleneck}"])
+        cfg = load_config(PRESET, overrides=[f"model.backbone={backbone}", f"model.bottleneck={bottleneck}"])
         policy = build_policy(cfg)
         feats = {split: encode(policy, d["rgb"]) for split, d in raw.items()}
         params = [p for p in policy.parameters() if p.requires_grad]
@@ -114,8 +128,13 @@ def main() -> None:
             for k in torch.randperm(len(order)).tolist():
                 s, envs = order[k]
                 w = slice(s, s + WINDOW)
-                out = policy(feats["train"][w][:, envs], train["goal"][w][:, envs], train["prev"][w][:, envs], torch.zeros(len(envs), cfg.model.hidden),
-                             train["mask"][w][:, envs])
+                out = policy(
+                    feats["train"][w][:, envs],
+                    train["goal"][w][:, envs],
+                    train["prev"][w][:, envs],
+                    torch.zeros(len(envs), cfg.model.hidden),
+                    train["mask"][w][:, envs],
+                )
                 loss = F.cross_entropy(out.logits.reshape(-1, out.logits.shape[-1]), train["expert"][w][:, envs].reshape(-1))
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
@@ -123,9 +142,14 @@ def main() -> None:
                 opt.step()
                 losses.append(float(loss.detach()))
             print(json.dumps({"variant": variant, "epoch": epoch + 1}), file=sys.stderr, flush=True)  # progress
-            curve.append({"epoch": epoch + 1, "loss": round(float(np.mean(losses)), 3),
-                          "train_agreement": round(agreement(policy, feats["train"], train), 3),
-                          "val_agreement": round(agreement(policy, feats["val"], tensors["val"]), 3)})
+            curve.append(
+                {
+                    "epoch": epoch + 1,
+                    "loss": round(float(np.mean(losses)), 3),
+                    "train_agreement": round(agreement(policy, feats["train"], train), 3),
+                    "val_agreement": round(agreement(policy, feats["val"], tensors["val"]), 3),
+                }
+            )
         result["variants"][variant] = {"curve": curve, "train_s": round(time.perf_counter() - t1, 1)}
     print(json.dumps(result))
 

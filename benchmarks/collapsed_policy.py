@@ -20,7 +20,7 @@ from transfer.ppo.sampler import Sampler
 from transfer.training import env_factory
 
 
-def rate(cfg, steps: int) -> float:  # noqa: ANN001
+def rate(cfg, steps: int) -> float:
     sampler = Sampler(env_factory(cfg), cfg.ppo.num_envs, cfg.ppo.workers, cfg.run.seed)
     sampler.reset()
     done = np.full(cfg.ppo.num_envs, ACTIONS.index("Done"))
@@ -37,16 +37,28 @@ def rate(cfg, steps: int) -> float:  # noqa: ANN001
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--steps", type=int, default=256)
+    ap.add_argument("--smoke", action="store_true", help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)")
     args = ap.parse_args()
-    cfg = load_config("demo")
-    by_episodes = rate(load_config("demo", overrides=["domain.min_steps_per_house=0"]), args.steps)
+    preset = "demo"
+    if args.smoke:
+        args.steps, preset = 16, "smoke"
+    cfg = load_config(preset)
+    by_episodes = rate(load_config(preset, overrides=["domain.min_steps_per_house=0"]), args.steps)
     with_minimum = rate(cfg, args.steps)
-    print(json.dumps({
-        "episodes_per_house": cfg.domain.episodes_per_house, "min_steps_per_house": cfg.domain.min_steps_per_house,
-        "num_envs": cfg.ppo.num_envs, "workers": cfg.ppo.workers, "steps": args.steps,
-        "episodes_only_steps_per_s": round(by_episodes, 1), "with_minimum_steps_per_s": round(with_minimum, 1),
-        "speedup": round(with_minimum / by_episodes, 2),
-    }))
+    print(
+        json.dumps(
+            {
+                "episodes_per_house": cfg.domain.episodes_per_house,
+                "min_steps_per_house": cfg.domain.min_steps_per_house,
+                "num_envs": cfg.ppo.num_envs,
+                "workers": cfg.ppo.workers,
+                "steps": args.steps,
+                "episodes_only_steps_per_s": round(by_episodes, 1),
+                "with_minimum_steps_per_s": round(with_minimum, 1),
+                "speedup": round(with_minimum / by_episodes, 2),
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

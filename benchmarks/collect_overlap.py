@@ -18,9 +18,10 @@ import numpy as np
 import torch
 
 from transfer.config import load_config
+from transfer.policy import build_policy
 from transfer.ppo.sampler import Sampler, StepBatch
 from transfer.ppo.trainer import Trainer
-from transfer.training import build_policy, env_factory
+from transfer.training import env_factory
 
 
 class LockstepSampler(Sampler):
@@ -39,7 +40,7 @@ class LockstepSampler(Sampler):
         return StepBatch(*(np.concatenate([p[k] for p in parts]) for k in range(7)))
 
 
-def collect_seconds(cls: type[Sampler], cfg, threads: int, repeats: int, steps: int) -> float:  # noqa: ANN001
+def collect_seconds(cls: type[Sampler], cfg, threads: int, repeats: int, steps: int) -> float:
     sampler = cls(env_factory(cfg), cfg.ppo.num_envs, cfg.ppo.workers, cfg.run.seed)
     trainer = Trainer(cfg, build_policy(cfg), sampler)
     trainer.policy.train()
@@ -62,8 +63,11 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--steps", type=int, default=128)
+    ap.add_argument("--smoke", action="store_true", help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)")
     args = ap.parse_args()
-    cfg = load_config("demo", overrides=["model.bottleneck=codebook"])
+    if args.smoke:
+        args.repeats, args.steps = 1, 16
+    cfg = load_config("smoke" if args.smoke else "demo", overrides=["model.bottleneck=codebook"])
     n = args.steps * cfg.ppo.num_envs
     variants = (("lockstep_2_threads", LockstepSampler, 2), ("lockstep_1_thread", LockstepSampler, 1), ("grouped", Sampler, 2))
     out = {f"{name}_steps_per_s": round(n / collect_seconds(cls, cfg, threads, args.repeats, args.steps), 1) for name, cls, threads in variants}

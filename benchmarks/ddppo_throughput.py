@@ -33,8 +33,14 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def measure(nproc: int, device: str, bf16: bool, args: argparse.Namespace, folder: Path) -> dict:
     db = folder / f"n{nproc}-{device}{'-bf16' if bf16 else ''}.db"
-    sets = [f"ppo.total_steps={args.total_steps}", "run.eval_episodes=0", f"run.checkpoint_every={args.total_steps}", f"run.device={device}",
-            f"ppo.bf16={'true' if bf16 else 'false'}", *args.sets]
+    sets = [
+        f"ppo.total_steps={args.total_steps}",
+        "run.eval_episodes=0",
+        f"run.checkpoint_every={args.total_steps}",
+        f"run.device={device}",
+        f"ppo.bf16={'true' if bf16 else 'false'}",
+        *args.sets,
+    ]
     cmd = [sys.executable, "-m", "cli", "pretrain", "--preset", args.preset, "--model", args.model, "--db", str(db), "--nproc", str(nproc)]
     cmd += [a for s in sets for a in ("--set", s)]
     t0 = time.perf_counter()
@@ -46,8 +52,16 @@ def measure(nproc: int, device: str, bf16: bool, args: argparse.Namespace, folde
         fps = [v for (v,) in c.execute("SELECT value FROM metrics WHERE name = 'train/fps' ORDER BY step")]
         steps = c.execute("SELECT MAX(step) FROM metrics").fetchone()[0]
     steady = fps[1:] or fps
-    return {"nproc": nproc, "device": device, "bf16": bf16, "steps": steps, "updates": len(fps), "steps_per_s": round(statistics.median(steady), 1),
-            "steps_per_s_range": [round(min(steady), 1), round(max(steady), 1)], "end_to_end_s": round(wall, 1)}
+    return {
+        "nproc": nproc,
+        "device": device,
+        "bf16": bf16,
+        "steps": steps,
+        "updates": len(fps),
+        "steps_per_s": round(statistics.median(steady), 1),
+        "steps_per_s_range": [round(min(steady), 1), round(max(steady), 1)],
+        "end_to_end_s": round(wall, 1),
+    }
 
 
 def main() -> None:
@@ -57,7 +71,10 @@ def main() -> None:
     ap.add_argument("--total-steps", type=int, default=8192)
     ap.add_argument("--configs", default="1:cpu,2:cpu", help="Comma list of NPROC:DEVICE[:bf16].")
     ap.add_argument("--set", dest="sets", action="append", default=[], help="Extra config override for every configuration.")
+    ap.add_argument("--smoke", action="store_true", help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)")
     args = ap.parse_args()
+    if args.smoke:
+        args.preset, args.total_steps, args.configs = "smoke", 128, "1:cpu"
     configs = []
     for item in args.configs.split(","):
         parts = item.split(":")
@@ -70,9 +87,23 @@ def main() -> None:
     import torch
 
     gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else None
-    print(json.dumps({"benchmark": "ddppo_throughput", "preset": args.preset, "model": args.model, "total_steps": args.total_steps,
-                      "overrides": args.sets, "cpu_cores": os.cpu_count(), "machine": platform.machine(), "torch": torch.__version__, "gpu": gpu,
-                      "results": results}, indent=2))
+    print(
+        json.dumps(
+            {
+                "benchmark": "ddppo_throughput",
+                "preset": args.preset,
+                "model": args.model,
+                "total_steps": args.total_steps,
+                "overrides": args.sets,
+                "cpu_cores": os.cpu_count(),
+                "machine": platform.machine(),
+                "torch": torch.__version__,
+                "gpu": gpu,
+                "results": results,
+            },
+            indent=2,
+        )
+    )
 
 
 if __name__ == "__main__":

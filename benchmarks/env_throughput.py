@@ -52,51 +52,15 @@ def env_step_time(env: ObjectNavEnv, steps: int, seed: int, poses: list[Pose] | 
     return total
 
 
-def _pybullet_render_rate(env: ObjectNavEnv, poses: list[Pose]) -> float:
-    import pybullet as p  # already imported (quietly) by the sim
-
-    sim, res, turn = env.sim, env.sim.camera.resolution, env.domain.motion.turn_deg  # type: ignore[attr-defined]
-    views = [sim.view_matrix(pose, turn) for pose in poses]
-    proj, client = sim._proj, sim._client
-    total = 0.0
-    for view in views:  # the same call as PyBulletHouseSim.render, replicated on purpose
-        t0 = time.perf_counter()
-        p.getCameraImage(res, res, view, proj, renderer=p.ER_TINY_RENDERER, flags=p.ER_NO_SEGMENTATION_MASK,
-                         lightDirection=[0.4, 0.3, 1.0], lightAmbientCoeff=0.55, lightDiffuseCoeff=0.45,
-                         lightSpecularCoeff=0.05, shadow=0, physicsClientId=client)
-        total += time.perf_counter() - t0
-    return len(views) / total
-
-
-def _sapien_render_rate(env: ObjectNavEnv, poses: list[Pose]) -> float:
-    import math
-
-    import sapien
-
-    from domains.sapien_scenes.sim import _quat
-
-    sim, turn = env.sim, env.domain.motion.turn_deg
-    cam, scene, h = sim._cam, sim._scene, sim.camera.height  # type: ignore[attr-defined]
-    targets = [sapien.Pose([q.x, q.y, h], _quat(math.radians(q.heading * turn), math.radians(q.horizon))) for q in poses]
-    total = 0.0
-    for target in targets:  # what SapienSceneSim.render does, minus the uint8 conversion
-        t0 = time.perf_counter()
-        cam.entity.set_pose(target)
-        scene.update_render()
-        cam.take_picture()
-        cam.get_picture("Color")
-        total += time.perf_counter() - t0
-    return len(targets) / total
-
-
 def bare_render_rate(env: ObjectNavEnv, poses: list[Pose]) -> float:
-    """Frames/s of the env's raw renderer over `poses` in its loaded house (no task logic)."""
-    kind = type(env.sim).__name__
-    if kind == "PyBulletHouseSim":
-        return _pybullet_render_rate(env, poses)
-    if kind == "SapienSceneSim":
-        return _sapien_render_rate(env, poses)
-    raise NotImplementedError(f"bare_render_rate has no branch for sim {kind!r}; add one that calls its renderer directly")
+    """Frames/s of the env's raw renderer (the sim's public `raw_render`) over `poses` in its loaded house (no task logic)."""
+    sim, turn = env.sim, env.domain.motion.turn_deg
+    total = 0.0
+    for pose in poses:
+        t0 = time.perf_counter()
+        sim.raw_render(pose, turn)  # type: ignore[attr-defined]  # both sims have it; benchmarks are not type-checked
+        total += time.perf_counter() - t0
+    return len(poses) / total
 
 
 @contextlib.contextmanager
@@ -120,8 +84,7 @@ def measure(domain: str, split: str, resolution: int, steps: int, houses: int, s
     env_times, render_times = [], []
     try:
         for r in range(ROUNDS):
-            env_times.append(sum(env_step_time(e, n, seed * 1000 + k, poses[k] if r == 0 else None)
-                                 for k, (e, n) in enumerate(zip(envs, per_house))))
+            env_times.append(sum(env_step_time(e, n, seed * 1000 + k, poses[k] if r == 0 else None) for k, (e, n) in enumerate(zip(envs, per_house))))
             render_times.append(sum(len(ps) / bare_render_rate(e, ps) for e, ps in zip(envs, poses)))
     finally:
         for e in envs:
@@ -133,12 +96,22 @@ def measure(domain: str, split: str, resolution: int, steps: int, houses: int, s
     except importlib.metadata.PackageNotFoundError:
         pb_version = None
     return {
-        "domain": domain, "split": split, "resolution": resolution, "steps": steps, "houses": houses, "seed": seed,
-        "actions": "random, Done excluded", "rounds": ROUNDS,
-        "env_steps_per_s": round(1 / env_per_step, 1), "render_frames_per_s": round(1 / render_per_frame, 1),
-        "overhead_ratio": round(ratio, 3), "overhead_pct": round(100 * (ratio - 1), 1),
-        "python": platform.python_version(), "pybullet_version": pb_version,
-        "machine": platform.machine(), "cpu_count": os.cpu_count(),
+        "domain": domain,
+        "split": split,
+        "resolution": resolution,
+        "steps": steps,
+        "houses": houses,
+        "seed": seed,
+        "actions": "random, Done excluded",
+        "rounds": ROUNDS,
+        "env_steps_per_s": round(1 / env_per_step, 1),
+        "render_frames_per_s": round(1 / render_per_frame, 1),
+        "overhead_ratio": round(ratio, 3),
+        "overhead_pct": round(100 * (ratio - 1), 1),
+        "python": platform.python_version(),
+        "pybullet_version": pb_version,
+        "machine": platform.machine(),
+        "cpu_count": os.cpu_count(),
     }
 
 
@@ -151,7 +124,10 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--split", default="val")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", action="store_true", help="print exactly one JSON object on stdout")
+    ap.add_argument("--smoke", action="store_true", help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)")
     a = ap.parse_args(argv)
+    if a.smoke:
+        a.steps, a.houses, a.resolution = 24, 1, 16
     if a.steps < a.houses or a.houses < 1:
         ap.error("need --houses >= 1 and --steps >= --houses")
     with _stdout_to_stderr() if a.json else contextlib.nullcontext():
@@ -159,12 +135,16 @@ def main(argv: list[str] | None = None) -> None:
     if a.json:
         print(json.dumps(res))
         return
-    print(f"{res['domain']} {res['resolution']}px, {res['steps']} steps over {res['houses']} houses ({res['split']}), "
-          f"actions {res['actions']}, best of {res['rounds']} rounds")
+    print(
+        f"{res['domain']} {res['resolution']}px, {res['steps']} steps over {res['houses']} houses ({res['split']}), "
+        f"actions {res['actions']}, best of {res['rounds']} rounds"
+    )
     print(f"  env.step     {res['env_steps_per_s']:9.1f} steps/s")
     print(f"  bare render  {res['render_frames_per_s']:9.1f} frames/s")
-    print(f"  overhead     x{res['overhead_ratio']:.3f} ({res['overhead_pct']:+.1f}%)  "
-          f"[{res['machine']}, {res['cpu_count']} CPUs, Python {res['python']}, pybullet {res['pybullet_version']}]")
+    print(
+        f"  overhead     x{res['overhead_ratio']:.3f} ({res['overhead_pct']:+.1f}%)  "
+        f"[{res['machine']}, {res['cpu_count']} CPUs, Python {res['python']}, pybullet {res['pybullet_version']}]"
+    )
 
 
 if __name__ == "__main__":

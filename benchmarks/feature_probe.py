@@ -30,8 +30,9 @@ from transfer.policy import EmbCLIPPolicy
 def collect(split: str, n: int, resolution: int, seed: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """n frames (4 headings at each of n/4 starts near a goal), goal indices, success labels, and the
     semantic frames of the same poses (what the semantic_oracle backbone reads)."""
-    env = make_env("pybullet-houses", split, resolution=resolution, episodes_per_house=40, max_start_distance=1.0, min_start_distance=-1,
-                   observation="semantic")
+    env = make_env(
+        "pybullet-houses", split, resolution=resolution, episodes_per_house=40, max_start_distance=1.0, min_start_distance=-1, observation="semantic"
+    )
     frames, semantic, goals, labels = [], [], [], []
     env.reset(seed=seed)
     while len(labels) < n:
@@ -44,8 +45,12 @@ def collect(split: str, n: int, resolution: int, seed: int) -> tuple[torch.Tenso
             labels.append(env.would_succeed())
             obs = env.step(env.actions.index("RotateLeft"))[0]
     env.close()
-    return (torch.from_numpy(np.stack(frames[:n])), torch.tensor(goals[:n]), torch.tensor(labels[:n], dtype=torch.float32),
-            torch.from_numpy(np.stack(semantic[:n])))
+    return (
+        torch.from_numpy(np.stack(frames[:n])),
+        torch.tensor(goals[:n]),
+        torch.tensor(labels[:n], dtype=torch.float32),
+        torch.from_numpy(np.stack(semantic[:n])),
+    )
 
 
 def balanced_accuracy(pred: torch.Tensor, y: torch.Tensor) -> float:
@@ -78,8 +83,12 @@ def probe(backbone: str, train: tuple, val: tuple, resolution: int, epochs: int,
             opt.step()
         policy.eval()
         with torch.no_grad():
-            history.append({"epoch": epoch + 1, **{name: round(balanced_accuracy(logits(f, d[1]) > 0, d[2]), 4)
-                                                   for name, f, d in (("train", feats[0], train), ("val", feats[1], val))}})
+            history.append(
+                {
+                    "epoch": epoch + 1,
+                    **{name: round(balanced_accuracy(logits(f, d[1]) > 0, d[2]), 4) for name, f, d in (("train", feats[0], train), ("val", feats[1], val))},
+                }
+            )
     return {"backbone": backbone, "val_balanced_accuracy": history[-1]["val"], "history": history, "seconds": round(time.perf_counter() - t0, 1)}
 
 
@@ -93,7 +102,10 @@ def main() -> None:
     ap.add_argument("--resolution", type=int, default=64)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--cache", default=None, help="a .pt file: the collected frames are read from it if it exists, else written to it")
+    ap.add_argument("--smoke", action="store_true", help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)")
     args = ap.parse_args()
+    if args.smoke:
+        args.frames, args.val_frames, args.epochs, args.backbones = 64, 32, 1, "random_cnn,semantic_oracle"
     t0 = time.perf_counter()
     if args.cache and Path(args.cache).exists():
         train, val = torch.load(args.cache, weights_only=True)
@@ -101,9 +113,13 @@ def main() -> None:
         train, val = collect("train", args.frames, args.resolution, args.seed), collect("val", args.val_frames, args.resolution, args.seed + 1)
         if args.cache:
             torch.save((train, val), args.cache)
-    result = {"frames": args.frames, "val_frames": args.val_frames, "positive_fraction": {"train": round(float(train[2].mean()), 4), "val": round(float(val[2].mean()), 4)},
-              "collect_seconds": round(time.perf_counter() - t0, 1),
-              "probes": [probe(b, train, val, args.resolution, args.epochs, args.lr, args.seed) for b in args.backbones.split(",")]}
+    result = {
+        "frames": args.frames,
+        "val_frames": args.val_frames,
+        "positive_fraction": {"train": round(float(train[2].mean()), 4), "val": round(float(val[2].mean()), 4)},
+        "collect_seconds": round(time.perf_counter() - t0, 1),
+        "probes": [probe(b, train, val, args.resolution, args.epochs, args.lr, args.seed) for b in args.backbones.split(",")],
+    }
     print(json.dumps(result, indent=1))
 
 

@@ -15,11 +15,12 @@ import json
 from pathlib import Path
 
 from registry_refs import run_refs
-from transfer.config import Config
+
+from transfer.config import MODELS, Config
 from transfer.io import atomic_write_bytes
 from transfer.report.collect import agent_label
 from transfer.runs.store import RunStore
-from transfer.training import MODELS, pretrain, resolve_config
+from transfer.training import pretrain, resolve_config
 
 
 def plot(curves: list[dict], out: Path, goal: float | None = None) -> Path:
@@ -33,9 +34,9 @@ def plot(curves: list[dict], out: Path, goal: float | None = None) -> Path:
     ax = fig.add_subplot()
     for c in curves:
         steps, sr = [p[0] for p in c["train_sr"]], [p[1] for p in c["train_sr"]]
-        line, = ax.plot(steps, sr, alpha=0.25, lw=0.8)
+        (line,) = ax.plot(steps, sr, alpha=0.25, lw=0.8)
         k = max(1, len(sr) // 40)  # a running mean over ~1/40 of the run: the raw rolling SR is noisy
-        smooth = [sum(sr[max(0, i - k + 1):i + 1]) / len(sr[max(0, i - k + 1):i + 1]) for i in range(len(sr))]
+        smooth = [sum(sr[max(0, i - k + 1) : i + 1]) / len(sr[max(0, i - k + 1) : i + 1]) for i in range(len(sr))]
         ax.plot(steps, smooth, color=line.get_color(), label=c["label"])
     if goal is not None:
         ax.axhline(goal, color="grey", ls="--", lw=1, label=f"goal: SR {goal:g}")
@@ -59,7 +60,10 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("benchmarks/out/learning_curve"))
     ap.add_argument("--goal", type=float, default=None, help="draw this SR as a dashed line")
     ap.add_argument("--runs", default="", help="plot these registry runs (comma-separated ids) instead of training")
+    ap.add_argument("--smoke", action="store_true", help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)")
     args = ap.parse_args()
+    if args.smoke:
+        args.preset, args.models = "smoke", "baseline,codebook"
     runs = run_refs(args.runs, args.db)
     args.db.parent.mkdir(parents=True, exist_ok=True)
     if not runs:  # --models, --preset and --set apply only here
@@ -70,14 +74,25 @@ def main() -> None:
         store = RunStore.open(db)
         row = store.get(run)
         cfg = Config.model_validate(row["config"])
-        model = next(name for name, b in MODELS.items() if b == cfg.model.bottleneck)
-        curves.append({"run": run, "label": agent_label(row["config"]), "model": model, "backbone": cfg.model.backbone, "shaping": cfg.domain.reward.shaping, "status": row["status"],
-                       "preset": None if args.runs else args.preset,
-                       "train_sr": [(m["step"], m["value"]) for m in store.metrics(run, "train/success_rate")],
-                       "summary": row["summary"]})
+        model = next(name for name, (b, _) in MODELS.items() if b == cfg.model.bottleneck)
+        curves.append(
+            {
+                "run": run,
+                "label": agent_label(row["config"]),
+                "model": model,
+                "backbone": cfg.model.backbone,
+                "shaping": cfg.domain.reward.shaping,
+                "status": row["status"],
+                "preset": None if args.runs else args.preset,
+                "train_sr": [(m["step"], m["value"]) for m in store.metrics(run, "train/success_rate")],
+                "summary": row["summary"],
+            }
+        )
     result = {"png": str(plot(curves, args.out.with_suffix(".png"), args.goal)), "runs": curves}
     atomic_write_bytes(args.out.with_suffix(".json"), json.dumps(result, indent=1).encode())
-    print(json.dumps({"png": result["png"], "runs": [{k: c[k] for k in ("run", "label", "model", "backbone", "shaping", "status", "summary")} for c in curves]}))
+    print(
+        json.dumps({"png": result["png"], "runs": [{k: c[k] for k in ("run", "label", "model", "backbone", "shaping", "status", "summary")} for c in curves]})
+    )
 
 
 if __name__ == "__main__":

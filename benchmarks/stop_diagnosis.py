@@ -21,11 +21,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from domains.task import ACTIONS, ObjectNavEnv
-from transfer.agents import Agent, PolicyAgent, RandomAgent
-from transfer.api import evaluate_agent, open_env
+from transfer.agents import Agent, RandomAgent
 from transfer.config import observation_of
+from transfer.episodes import evaluate_agent, open_env
+from transfer.evaluation import PolicyAgent, load_run_policy
 from transfer.runs.store import RunStore
-from transfer.training import load_run_policy
 
 DONE = ACTIONS.index("Done")
 
@@ -94,7 +94,9 @@ def diagnose(agent: Agent, domain: str, split: str, episodes: int, resolution: i
     other_steps = sum(e.steps - e.success_steps for e in eps)
     reached = [e.success_steps > 0 or e.reached_at_end for e in eps]
     return {
-        "agent": agent.name, "episodes": len(eps), "success_rate": result.summary["success_rate"],
+        "agent": agent.name,
+        "episodes": len(eps),
+        "success_rate": result.summary["success_rate"],
         "mean_length": float(np.mean([e.steps for e in eps])),
         "reached_success_state": float(np.mean(reached)),
         "success_given_reached": float(np.mean([r.success for r, hit in zip(result.records, reached) if hit])) if any(reached) else None,
@@ -113,12 +115,17 @@ def main() -> None:
     ap.add_argument("--checkpoint", default="latest")
     ap.add_argument("--split", default="val")
     ap.add_argument("--episodes", type=int, default=50)
+    ap.add_argument("--smoke", action="store_true", help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)")
     args = ap.parse_args()
+    if args.smoke:
+        args.episodes = 2
     policy, cfg, step = load_run_policy(RunStore.open(args.db), args.run, args.checkpoint)
     d = cfg.domain
-    rows = [diagnose(PolicyAgent(policy), d.name, args.split, args.episodes, d.resolution, observation_of(cfg.model)),
-            diagnose(RandomAgent(), d.name, args.split, args.episodes, d.resolution),
-            diagnose(RandomWalk(), d.name, args.split, args.episodes, d.resolution)]
+    rows = [
+        diagnose(PolicyAgent(policy), d.name, args.split, args.episodes, d.resolution, observation_of(cfg.model)),
+        diagnose(RandomAgent(), d.name, args.split, args.episodes, d.resolution),
+        diagnose(RandomWalk(), d.name, args.split, args.episodes, d.resolution),
+    ]
     print(json.dumps({"run": args.run, "step": step, "split": args.split, "agents": rows}))
 
 

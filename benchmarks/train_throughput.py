@@ -36,10 +36,11 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from domains.registry import make_env
 from domains.task import ACTIONS
-from transfer.config import load_config
+from transfer.config import MODELS, bottleneck_of, load_config
+from transfer.policy import build_policy
 from transfer.ppo.sampler import Sampler
 from transfer.ppo.trainer import Trainer, curriculum_stage, rollout_length
-from transfer.training import MODELS, build_policy, env_factory
+from transfer.training import env_factory
 
 
 def cpu_seconds(pids: list[int]) -> float:
@@ -54,10 +55,10 @@ def cpu_seconds(pids: list[int]) -> float:
 
 
 def _pids(sampler: Sampler) -> list[int]:
-    return [os.getpid(), *(p.pid for p in sampler._procs)]
+    return [os.getpid(), *sampler.worker_pids]
 
 
-def replay_rate(cfg, actions: list[np.ndarray], timed_from: int) -> tuple[float, np.ndarray, float]:  # noqa: ANN001
+def replay_rate(cfg, actions: list[np.ndarray], timed_from: int) -> tuple[float, np.ndarray, float]:
     """Steps/s of stepping `actions` (T, N) blocks in a sampler seeded as the trainer's; rewards and CPU seconds of the timed part."""
     sampler = Sampler(env_factory(cfg), cfg.ppo.num_envs, cfg.ppo.workers, cfg.run.seed)
     stage = curriculum_stage(cfg.domain.curriculum, 0)
@@ -79,7 +80,7 @@ def replay_rate(cfg, actions: list[np.ndarray], timed_from: int) -> tuple[float,
     return rate, np.stack(rewards), cpu
 
 
-def env_rate(cfg, steps: int) -> float:  # noqa: ANN001
+def env_rate(cfg, steps: int) -> float:
     factory = functools.partial(make_env, cfg.domain.name, cfg.domain.split, resolution=cfg.domain.resolution)
     sampler = Sampler(factory, cfg.ppo.num_envs, cfg.ppo.workers, cfg.run.seed + 1)
     rng = np.random.default_rng(0)
@@ -112,8 +113,7 @@ def _time_matmul(m: int, k: int, n: int, repeats: int) -> float:
     return repeats * 2 * m * k * n / (time.perf_counter() - t0) / 1e9
 
 
-def flop_ceiling(policy, cfg, rows: int, acting_flops: float, update_flops: float, env_cpu_s: float, non_env_cpu_s: float,  # noqa: ANN001
-                 env_sps: float) -> dict:
+def flop_ceiling(policy, cfg, rows: int, acting_flops: float, update_flops: float, env_cpu_s: float, non_env_cpu_s: float, env_sps: float) -> dict:
     """The loop's matmuls and convolutions (what FlopCounterMode counts: elementwise work, Adam and
     Python are left out) done at this machine's matmul peak per core, on top of the env's own CPU
     time (`env_cpu_s` a step), spread over every core: a train/env ceiling no tuning of the rest
@@ -126,9 +126,11 @@ def flop_ceiling(policy, cfg, rows: int, acting_flops: float, update_flops: floa
     with FlopCounterMode(display=False) as cnn:
         policy.encode(torch.zeros(16, cfg.domain.resolution, cfg.domain.resolution, 3, dtype=torch.uint8))
     return {
-        "acting_mflop_per_step": round(acting_flops / 1e6, 1), "update_mflop_per_step": round(update_flops / 1e6, 1),
+        "acting_mflop_per_step": round(acting_flops / 1e6, 1),
+        "update_mflop_per_step": round(update_flops / 1e6, 1),
         "backbone_mflop_per_frame": round(cnn.get_total_flops() / 16 / 1e6, 1),
-        "sgemm_gflops": round(peak_all, 1), "sgemm_gflops_1_thread": round(peak_one, 1),
+        "sgemm_gflops": round(peak_all, 1),
+        "sgemm_gflops_1_thread": round(peak_one, 1),
         "non_env_cpu_over_counted_flops_at_peak": round(non_env_cpu_s / math_s, 2),
         "train_over_env_replay_bound_at_sgemm_peak": round(cores / (env_cpu_s + math_s) / env_sps, 3),
     }
@@ -140,8 +142,11 @@ def main() -> None:
     ap.add_argument("--model", default="codebook", choices=list(MODELS))
     ap.add_argument("--updates", type=int, default=3)
     ap.add_argument("--set", dest="sets", action="append", default=[])
+    ap.add_argument("--smoke", action="store_true", help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)")
     args = ap.parse_args()
-    cfg = load_config(args.preset, overrides=[f"model.bottleneck={MODELS[args.model]}", *args.sets])
+    if args.smoke:
+        args.preset, args.updates = "smoke", 1
+    cfg = load_config(args.preset, overrides=[f"model.bottleneck={bottleneck_of(args.model)}", *args.sets])
     steps = rollout_length(cfg.ppo.rollout_stages, 10**12)  # the post-warm-up rollout length
     torch.manual_seed(0)
     env_sps = env_rate(cfg, steps)
@@ -173,22 +178,51 @@ def main() -> None:
     # With every core busy the loop could do no better than its CPU time spread over all cores:
     # the best train/env ratio this work allows here, however it were overlapped.
     bound = (n_steps / (train_cpu / cores)) / replay_sps
-    ceiling = flop_ceiling(trainer.policy, cfg, n_one, acting.get_total_flops() / n_one, learning.get_total_flops() / n_one,
-                           replay_cpu / n_steps, (train_cpu - replay_cpu) / n_steps, replay_sps)
+    ceiling = flop_ceiling(
+        trainer.policy,
+        cfg,
+        n_one,
+        acting.get_total_flops() / n_one,
+        learning.get_total_flops() / n_one,
+        replay_cpu / n_steps,
+        (train_cpu - replay_cpu) / n_steps,
+        replay_sps,
+    )
     done_fraction = float(np.mean(np.concatenate(actions[1:]) == ACTIONS.index("Done")))
-    print(json.dumps({
-        "preset": args.preset, "model": args.model, "backbone": cfg.model.backbone, "num_envs": cfg.ppo.num_envs, "workers": cfg.ppo.workers,
-        "rollout": steps, "epochs": cfg.ppo.epochs, "resolution": cfg.domain.resolution, "bf16": cfg.ppo.bf16,
-        "env_replay_steps_per_s": round(replay_sps, 1), "env_moves_steps_per_s": round(env_sps, 1), "learner_steps_per_s": round(learner_sps, 1),
-        "train_steps_per_s": round(train_sps, 1), "train_over_env_replay": round(train_sps / replay_sps, 3), "train_over_env_moves": round(train_sps / env_sps, 3),
-        "train_over_learner": round(train_sps / learner_sps, 3), "done_fraction": round(done_fraction, 3),
-        "replay_matches_training": bool(np.allclose(replay_rewards, np.concatenate(rewards))),
-        "cores": cores, "train_cores_busy": round(train_cpu / train_wall, 2), "replay_cores_busy": round(replay_cpu * replay_sps / n_steps, 2),
-        "train_cpu_ms_per_step": round(1e3 * train_cpu / n_steps, 3), "replay_cpu_ms_per_step": round(1e3 * replay_cpu / n_steps, 3),
-        "train_over_env_replay_bound": round(bound, 3),
-        **ceiling,
-        "jemalloc": "jemalloc" in os.environ.get("LD_PRELOAD", ""), "torch_threads": torch.get_num_threads(), "machine": platform.machine(),
-    }))
+    print(
+        json.dumps(
+            {
+                "preset": args.preset,
+                "model": args.model,
+                "backbone": cfg.model.backbone,
+                "num_envs": cfg.ppo.num_envs,
+                "workers": cfg.ppo.workers,
+                "rollout": steps,
+                "epochs": cfg.ppo.epochs,
+                "resolution": cfg.domain.resolution,
+                "bf16": cfg.ppo.bf16,
+                "env_replay_steps_per_s": round(replay_sps, 1),
+                "env_moves_steps_per_s": round(env_sps, 1),
+                "learner_steps_per_s": round(learner_sps, 1),
+                "train_steps_per_s": round(train_sps, 1),
+                "train_over_env_replay": round(train_sps / replay_sps, 3),
+                "train_over_env_moves": round(train_sps / env_sps, 3),
+                "train_over_learner": round(train_sps / learner_sps, 3),
+                "done_fraction": round(done_fraction, 3),
+                "replay_matches_training": bool(np.allclose(replay_rewards, np.concatenate(rewards))),
+                "cores": cores,
+                "train_cores_busy": round(train_cpu / train_wall, 2),
+                "replay_cores_busy": round(replay_cpu * replay_sps / n_steps, 2),
+                "train_cpu_ms_per_step": round(1e3 * train_cpu / n_steps, 3),
+                "replay_cpu_ms_per_step": round(1e3 * replay_cpu / n_steps, 3),
+                "train_over_env_replay_bound": round(bound, 3),
+                **ceiling,
+                "jemalloc": "jemalloc" in os.environ.get("LD_PRELOAD", ""),
+                "torch_threads": torch.get_num_threads(),
+                "machine": platform.machine(),
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -16,11 +16,11 @@ import json
 from pathlib import Path
 
 from registry_refs import run_refs
-from transfer.evaluation import record_eval
+
+from transfer.evaluation import load_run_policy, record_eval
 from transfer.io import atomic_write_bytes
 from transfer.report.collect import agent_label
 from transfer.runs.store import RunStore
-from transfer.training import load_run_policy
 
 
 def scored(store: RunStore, run: str, step: int, episodes: int) -> dict | None:
@@ -75,7 +75,10 @@ def main() -> None:
     ap.add_argument("--every", type=int, default=1, help="score every k-th checkpoint")
     ap.add_argument("--goal", type=float, default=None)
     ap.add_argument("--out", type=Path, default=Path("benchmarks/out/val_curve"))
+    ap.add_argument("--smoke", action="store_true", help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)")
     args = ap.parse_args()
+    if args.smoke:
+        args.episodes = 2
     pairs = run_refs(args.runs, args.db)
     curves = [curve(db, run, args.episodes, args.every) for db, run in pairs]
     args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -36,7 +36,7 @@ class Palette:
 
     def color(self, rng: np.random.Generator, base: RGB) -> RGB:
         c = np.asarray(base) * self.gain + np.asarray(self.bias) + rng.uniform(-self.jitter, self.jitter, 3)
-        return tuple(float(v) for v in np.clip(c, 0.02, 0.98))  # type: ignore[return-value]
+        return tuple(float(v) for v in np.clip(c, 0.02, 0.98))  # type: ignore[return-value]  # three floats: mypy cannot count a generator's items
 
 
 def _pick(rng: np.random.Generator, options: list[RGB]) -> RGB:
@@ -49,7 +49,7 @@ def box(size: tuple[float, float, float], offset: tuple[float, float, float], co
 
 def cyl(d: float, h: float, offset: tuple[float, float, float], color: RGB, axis: str = "z") -> Part:
     size = (h, d, d) if axis == "x" else (d, h, d) if axis == "y" else (d, d, h)
-    return Part(shape="cylinder", size=size, offset=offset, color=color, axis=axis)  # type: ignore[arg-type]
+    return Part(shape="cylinder", size=size, offset=offset, color=color, axis=axis)
 
 
 def sphere(d: float, offset: tuple[float, float, float], color: RGB) -> Part:
@@ -234,9 +234,7 @@ def book(rng: np.random.Generator, pal: Palette) -> list[Part]:
 
 def shelf(rng: np.random.Generator, pal: Palette) -> list[Part]:
     c = pal.color(rng, _pick(rng, WOOD))
-    return [box((0.35, 0.9, 0.03), (0, 0, z), c) for z in (0.02, 0.5, 1.0, 1.5)] + [
-        box((0.35, 0.03, 1.55), (0, y, 0.775), c) for y in (-0.435, 0.435)
-    ]
+    return [box((0.35, 0.9, 0.03), (0, 0, z), c) for z in (0.02, 0.5, 1.0, 1.5)] + [box((0.35, 0.03, 1.55), (0, y, 0.775), c) for y in (-0.435, 0.435)]
 
 
 BUILDERS: dict[str, Builder] = {

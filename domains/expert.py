@@ -13,8 +13,8 @@ box. The env's own success test renders the segmentation; the margins keep the t
 from __future__ import annotations
 
 import heapq
-import math
 import itertools
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
@@ -90,8 +90,16 @@ def _look_actions(start: int, end: int, look_deg: int) -> list[str]:
     return ["LookDown" if end > start else "LookUp"] * n
 
 
-def plan(scene: NavScene, start: Pose, category: str, half_fov_deg: float, objective: Literal["actions", "moves"] = "actions",
-         max_expansions: int = 300_000, move_cost: float = 1.0, guide: Callable[[Pose], float] | None = None) -> Plan:
+def plan(
+    scene: NavScene,
+    start: Pose,
+    category: str,
+    half_fov_deg: float,
+    objective: Literal["actions", "moves"] = "actions",
+    max_expansions: int = 300_000,
+    move_cost: float = 1.0,
+    guide: Callable[[Pose], float] | None = None,
+) -> Plan:
     """A* over the motion lattice; `objective` says what one step costs (see module docstring).
 
     "actions": states are (position, heading), every action costs 1, Done and looks included.
@@ -118,13 +126,13 @@ def plan(scene: NavScene, start: Pose, category: str, half_fov_deg: float, objec
 
     def successors(p: Pose) -> list[tuple[str, Pose, int]]:
         if moves_only:
-            out = [(apply_action(Pose(p.x, p.y, h, p.horizon), "MoveAhead", m, scene.obstacles), h) for h in headings]
-            return [("MoveAhead", q, 1) for (q, ok), _ in out if ok]
-        out = []
+            ahead = [apply_action(Pose(p.x, p.y, h, p.horizon), "MoveAhead", m, scene.obstacles) for h in headings]
+            return [("MoveAhead", q, 1) for q, ok in ahead if ok]
+        out: list[tuple[str, Pose, int]] = []
         for action in MOVES:
             q, ok = apply_action(p, action, m, scene.obstacles)
             if ok:
-                out.append((action, q, move_cost if action == "MoveAhead" else 1))
+                out.append((action, q, move_cost if action == "MoveAhead" else 1))  # type: ignore[arg-type]  # a float cost for MoveAhead: A* sums floats
         return out
 
     def goal(p: Pose) -> int | None:

@@ -70,7 +70,7 @@ class Obstacles:
         for r in self.rects.tolist():
             for i in range(int(np.floor((r[0] - radius) / bucket)), int(np.floor((r[2] + radius) / bucket)) + 1):
                 for j in range(int(np.floor((r[1] - radius) / bucket)), int(np.floor((r[3] + radius) / bucket)) + 1):
-                    self._cells.setdefault((i, j), []).append(tuple(r))  # type: ignore[arg-type]
+                    self._cells.setdefault((i, j), []).append(tuple(r))
 
     def collides(self, x: float, y: float) -> bool:
         r2 = self.radius * self.radius
@@ -116,7 +116,7 @@ class OccupancyGrid:
 
     @property
     def shape(self) -> tuple[int, int]:
-        return self.free.shape  # type: ignore[return-value]
+        return self.free.shape
 
     def centers(self) -> tuple[np.ndarray, np.ndarray]:
         h, w = self.shape

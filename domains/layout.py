@@ -4,6 +4,7 @@ that keeps footprints apart and doorways clear. Pure functions of a numpy Genera
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -88,7 +89,12 @@ def _cut(lo: float, hi: float, gaps: list[tuple[float, float]]) -> list[tuple[fl
 def room_walls(room: Room, doors: list[Door], height: float, t: float = WALL_THICKNESS) -> list[Wall]:
     """The four inner wall halves of a room, cut where a door lies on their line."""
     walls = []
-    sides = (("x", room.x0, room.y0, room.y1, +1), ("x", room.x1, room.y0, room.y1, -1), ("y", room.y0, room.x0, room.x1, +1), ("y", room.y1, room.x0, room.x1, -1))
+    sides = (
+        ("x", room.x0, room.y0, room.y1, +1),
+        ("x", room.x1, room.y0, room.y1, -1),
+        ("y", room.y0, room.x0, room.x1, +1),
+        ("y", room.y1, room.x0, room.x1, -1),
+    )
     for axis, line, lo, hi, inward in sides:
         gaps = [(d.center - d.width / 2, d.center + d.width / 2) for d in doors if d.axis == axis and abs(d.at - line) < 1e-6]
         for a, b in _cut(lo, hi, gaps):
@@ -111,12 +117,12 @@ def door_keepouts(doors: list[Door], depth: float = 0.9) -> list[tuple[float, fl
 
 
 def _footprint(parts: tuple[Part, ...], yaw: int, x: float, y: float, z: float) -> tuple[float, float, float, float, float]:
-    probe = ObjectSpec(id=0, category="probe", role="furniture", position=(x, y, z), yaw=yaw, parts=parts)  # type: ignore[arg-type]
+    probe = ObjectSpec(id=0, category="probe", role="furniture", position=(x, y, z), yaw=yaw, parts=parts)
     lo, hi = object_aabb(probe)
     return lo[0], lo[1], hi[0], hi[1], hi[2]
 
 
-def _overlaps(r: tuple[float, ...], others: list[tuple[float, ...]], gap: float) -> bool:
+def _overlaps(r: tuple[float, ...], others: Sequence[tuple[float, ...]], gap: float) -> bool:
     return any(r[0] < o[2] + gap and o[0] < r[2] + gap and r[1] < o[3] + gap and o[1] < r[3] + gap for o in others)
 
 
@@ -132,7 +138,7 @@ class Placer:
     _floor: list[tuple[float, ...]] = field(default_factory=list)
 
     def _add(self, category: str, role: str, parts: tuple[Part, ...], pos: tuple[float, float, float], yaw: int, blocks: bool) -> ObjectSpec:
-        obj = ObjectSpec(id=len(self.objects), category=category, role=role, position=pos, yaw=yaw, parts=parts, blocks=blocks)  # type: ignore[arg-type]
+        obj = ObjectSpec(id=len(self.objects), category=category, role=role, position=pos, yaw=yaw, parts=parts, blocks=blocks)
         self.objects.append(obj)
         return obj
 
@@ -166,7 +172,7 @@ class Placer:
         fp = _footprint(parts, yaw, x, y, 0.0)
         t = WALL_THICKNESS
         inside = fp[0] >= room.x0 + t and fp[2] <= room.x1 - t and fp[1] >= room.y0 + t and fp[3] <= room.y1 - t
-        if not inside or _overlaps(fp, self._floor, self.gap) or _overlaps(fp, self.keepouts, 0.0):  # type: ignore[arg-type]
+        if not inside or _overlaps(fp, self._floor, self.gap) or _overlaps(fp, self.keepouts, 0.0):
             return None
         self._floor.append(fp)
         return self._add(category, role, parts, (float(x), float(y), 0.0), yaw, blocks=True)
@@ -193,7 +199,7 @@ class Placer:
 
 
 def jitter_color(rng: np.random.Generator, base: RGB, amount: float = 0.08) -> RGB:
-    return tuple(float(v) for v in np.clip(np.asarray(base) + rng.uniform(-amount, amount, 3), 0.02, 0.98))  # type: ignore[return-value]
+    return tuple(float(v) for v in np.clip(np.asarray(base) + rng.uniform(-amount, amount, 3), 0.02, 0.98))  # type: ignore[return-value]  # three floats: mypy cannot count a generator's items
 
 
 def split_rooms(rng: np.random.Generator, n: int, area_per_room: tuple[float, float] = (10.0, 18.0)) -> list[tuple[float, float, float, float]]:
@@ -231,7 +237,7 @@ def room_kinds(rng: np.random.Generator, rects: list[tuple[float, float, float, 
 
 def furnish(placer: Placer, room: Room, rng: np.random.Generator, recipes: dict[str, list[tuple[str, str, str, float]]]) -> None:
     """Place a room's recipe: each line with its probability, small objects on earlier supports."""
-    supports = []
+    supports: list[ObjectSpec] = []
     for category, role, how, p in recipes[room.kind]:
         if rng.random() >= p:
             continue
@@ -266,9 +272,16 @@ class Style:
 def assemble_house(rng: np.random.Generator, seed: int, split: str, rects: list[tuple[float, float, float, float]], kinds: list[str], style: Style) -> House:
     """Rooms coloured, joined by doors, walled and furnished: the part every generator shares."""
     rooms = [
-        Room(id=i, kind=k, x0=r[0], y0=r[1], x1=r[2], y1=r[3],  # type: ignore[arg-type]
-             floor_color=jitter_color(rng, style.floors[int(rng.integers(len(style.floors)))], style.floor_jitter),
-             wall_color=jitter_color(rng, style.walls[int(rng.integers(len(style.walls)))], style.wall_jitter))
+        Room(
+            id=i,
+            kind=k,
+            x0=r[0],
+            y0=r[1],
+            x1=r[2],
+            y1=r[3],
+            floor_color=jitter_color(rng, style.floors[int(rng.integers(len(style.floors)))], style.floor_jitter),
+            wall_color=jitter_color(rng, style.walls[int(rng.integers(len(style.walls)))], style.wall_jitter),
+        )
         for i, (r, k) in enumerate(zip(rects, kinds))
     ]
     doors = connect_rooms(rooms, rng, extra_door_p=style.extra_door_p, width=style.door_width)
@@ -276,4 +289,4 @@ def assemble_house(rng: np.random.Generator, seed: int, split: str, rects: list[
     placer = Placer(rng, style.palette, door_keepouts(doors), gap=style.gap)
     for room in rooms:
         furnish(placer, room, rng, style.recipes)
-    return House(seed=seed, split=split, rooms=tuple(rooms), walls=tuple(walls), objects=tuple(placer.objects), wall_height=style.wall_height)  # type: ignore[arg-type]
+    return House(seed=seed, split=split, rooms=tuple(rooms), walls=tuple(walls), objects=tuple(placer.objects), wall_height=style.wall_height)

@@ -36,10 +36,7 @@ class EpisodeRecord:
         if len(self.actions) != self.length:
             raise ValueError(f"EpisodeRecord: length={self.length} but {len(self.actions)} actions")
         if len(self.positions) != self.length + 1:
-            raise ValueError(
-                f"EpisodeRecord: length={self.length} needs {self.length + 1} positions "
-                f"(start + one per action), got {len(self.positions)}"
-            )
+            raise ValueError(f"EpisodeRecord: length={self.length} needs {self.length + 1} positions (start + one per action), got {len(self.positions)}")
         if not 0 <= self.invalid <= self.length:
             raise ValueError(f"EpisodeRecord: invalid={self.invalid} not in [0, {self.length}]")
 
@@ -140,9 +137,7 @@ def action_histogram(actions: Iterable[Sequence[int]], names: Sequence[str]) -> 
     return {name: float(f) for name, f in zip(names, frac)}
 
 
-def summarize(
-    records: Sequence[EpisodeRecord], action_names: Sequence[str]
-) -> dict[str, float | int | dict]:
+def summarize(records: Sequence[EpisodeRecord], action_names: Sequence[str]) -> dict[str, float | int | dict]:
     """Every metric for a set of episodes, as one flat dict ready for a table or JSON."""
     succ = [r.success for r in records]
     lengths = [r.length for r in records]

@@ -6,9 +6,8 @@ and per-category geodesic fields to the success region, computed on first use.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-
 import math
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.sparse import csr_matrix
@@ -33,7 +32,7 @@ class Instance:
 
     @property
     def center(self) -> tuple[float, float, float]:
-        return tuple((a + b) / 2 for a, b in zip(self.lo, self.hi))  # type: ignore[return-value]
+        return tuple((a + b) / 2 for a, b in zip(self.lo, self.hi))  # type: ignore[return-value]  # three floats: mypy cannot count a generator's items
 
     def horizontal_reach(self, camera_height: float, distance: float = SUCCESS_DISTANCE) -> float:
         """Largest horizontal distance to the footprint at which the camera is within `distance` of the box."""

@@ -67,10 +67,22 @@ def check_split(spec: DomainSpec, split: str, house: int | None = None) -> None:
         raise DomainError(f"house {house} is out of range for split {split!r}; allowed: 0 to {hi - lo - 1}")
 
 
-def make_env(name: str, split: str = "train", *, resolution: int | None = None, house: int | None = None, render_mode: str | None = None,
-             goals: tuple[str, ...] | None = None, episodes_per_house: int = 1, max_start_distance: float | None = None,
-             min_start_distance: float = 0.5, min_steps_per_house: int = 0, reward: Reward | None = None, observation: str = "rgb",
-             failed_done_ends: bool = True) -> ObjectNavEnv:
+def make_env(
+    name: str,
+    split: str = "train",
+    *,
+    resolution: int | None = None,
+    house: int | None = None,
+    render_mode: str | None = None,
+    goals: tuple[str, ...] | None = None,
+    episodes_per_house: int = 1,
+    max_start_distance: float | None = None,
+    min_start_distance: float = 0.5,
+    min_steps_per_house: int = 0,
+    reward: Reward | None = None,
+    observation: str = "rgb",
+    failed_done_ends: bool = True,
+) -> ObjectNavEnv:
     """An ObjectNav env of a registered domain. Seeding is gymnasium's: `env.reset(seed=...)`.
 
     `goals` narrows the domain's goal set (a subset of the 16 pretraining categories); `reward`
@@ -84,9 +96,18 @@ def make_env(name: str, split: str = "train", *, resolution: int | None = None, 
         raise DomainError(f"unknown observation {observation!r}; allowed: {', '.join(OBSERVATIONS)}")
     if observation == "semantic" and name not in SEMANTIC_DOMAINS:
         raise DomainError(f"domain {name} renders no semantic frames; allowed with observation semantic: {', '.join(SEMANTIC_DOMAINS)}")
-    return ObjectNavEnv(spec, split, house=house, render_mode=render_mode, episodes_per_house=episodes_per_house, max_start_distance=max_start_distance,
-                        min_start_distance=min_start_distance, min_steps_per_house=min_steps_per_house, observation=observation,  # type: ignore[arg-type] - checked above
-                        failed_done_ends=failed_done_ends)
+    return ObjectNavEnv(
+        spec,
+        split,
+        house=house,
+        render_mode=render_mode,
+        episodes_per_house=episodes_per_house,
+        max_start_distance=max_start_distance,
+        min_start_distance=min_start_distance,
+        min_steps_per_house=min_steps_per_house,
+        observation=observation,
+        failed_done_ends=failed_done_ends,
+    )
 
 
 for _name in DOMAINS:

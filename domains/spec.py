@@ -12,9 +12,7 @@ multiples of 90 degrees so that every footprint is an axis-aligned rectangle.
 from __future__ import annotations
 
 import json
-from typing import Literal
-
-from typing import Annotated
+from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
@@ -80,7 +78,7 @@ class ObjectSpec(_Frozen):
     blocks: bool = Field(True, description="whether the agent collides with its footprint")
 
     @model_validator(mode="after")
-    def _goal_is_a_goal_category(self) -> "ObjectSpec":
+    def _goal_is_a_goal_category(self) -> ObjectSpec:
         if self.role == "goal" and self.category not in GOAL_CATEGORIES:
             raise ValueError(f"unknown goal category {self.category!r}; allowed: {', '.join(GOAL_CATEGORIES)}")
         return self
@@ -93,7 +91,7 @@ class _Rect(_Frozen):
     y1: float
 
     @model_validator(mode="after")
-    def _ordered(self) -> "_Rect":
+    def _ordered(self) -> _Rect:
         if not (self.x0 < self.x1 and self.y0 < self.y1):
             raise ValueError(f"needs x0 < x1 and y0 < y1, got ({self.x0}, {self.y0}, {self.x1}, {self.y1})")
         return self
@@ -137,7 +135,7 @@ class House(_Frozen):
         return self.model_dump_json(indent=1)
 
     @classmethod
-    def from_json(cls, text: str) -> "House":
+    def from_json(cls, text: str) -> House:
         """Parse a house; malformed input raises SpecError with a one-line reason."""
         try:
             return cls.model_validate_json(text)
@@ -169,4 +167,4 @@ def object_aabb(obj: ObjectSpec) -> tuple[Vec3, Vec3]:
     boxes = [part_world_aabb(obj, p) for p in obj.parts]
     lo = tuple(min(b[0][i] for b in boxes) for i in range(3))
     hi = tuple(max(b[1][i] for b in boxes) for i in range(3))
-    return lo, hi  # type: ignore[return-value]
+    return lo, hi  # type: ignore[return-value]  # two Vec3: mypy cannot count a generator's items

@@ -6,29 +6,26 @@ by construction; a domain brings only a house generator, its splits and a simula
 
 from __future__ import annotations
 
-import math
 from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Literal
 
 import gymnasium as gym
-from gymnasium.utils import seeding
 import numpy as np
+from gymnasium.utils import seeding
 
 from domains.cost_to_go import CostToGo
 from domains.expert import NoPlan, Plan, plan
 from domains.geometry import Motion, Pose, apply_action
 from domains.navscene import SUCCESS_DISTANCE, NavScene, build_navscene
+from domains.reward import OBSERVATIONS, SEMANTIC_DOMAINS, SHAPINGS, Observation, Reward, Shaping  # noqa: F401 - re-exported: the env's public names
 from domains.semantic import semantic_frame
 from domains.sim import Camera, NavSim
 from domains.spec import GOAL_CATEGORIES, House
 
 # ProcTHOR's action order (procthor-rl ObjectNav), carried by name so adaptation can map them.
 ACTIONS: tuple[str, ...] = ("MoveAhead", "RotateLeft", "RotateRight", "Done", "LookUp", "LookDown")
-Observation = Literal["rgb", "semantic"]
-OBSERVATIONS: tuple[str, ...] = ("rgb", "semantic")
-SEMANTIC_DOMAINS: tuple[str, ...] = ("pybullet-houses",)  # whose simulators render semantic frames
 
 
 EXPERT_MOVE_COST = 1.2
@@ -37,61 +34,6 @@ TABLES_CACHED = 6  # cost-to-go tables an env keeps (a house's goals; ~1 MB each
 
 class EpisodeError(ValueError):
     """No valid episode can be drawn (no goal present, or none reachable)."""
-
-
-Shaping = Literal["l2_positive_only", "delta", "positive_only"]
-SHAPINGS: tuple[str, ...] = ("l2_positive_only", "delta", "positive_only")
-
-
-@dataclass(frozen=True)
-class Reward:
-    """The training reward: procthor-rl's ObjectNav reward, as its training code computes it, by default.
-
-    `shaping` names what the per-step shaping pays:
-    - "l2_positive_only" (the paper's, as procthor-rl trains): only a new closest straight-line
-      distance, max(closest - d, 0), where d is the 3D distance from the camera to the centre of
-      the nearest goal instance's box. procthor-rl's training sampler builds every task with
-      `distance_type="l2"` (procthor_objectnav/tasks/object_nav.py, `next_task`), and its
-      `shaping()` takes that branch: no gate, no clip.
-    - "delta": the change in geodesic distance to the goal's reach region, both ways (its geodesic branch).
-    - "positive_only": only a new closest geodesic distance (the geodesic branch with
-      `positive_only_reward`, without its 0.5 m gate and its clip to the distance moved).
-    `failed_stop` is added when Done does not succeed. `coverage` > 0 adds Ye et al.'s (ICCV
-    2021) exploration bonus: coverage / n * coverage_decay**t on each step, where n counts the
-    episode's steps so far in the agent's `coverage_cell` x `coverage_cell` m cell, this one
-    included (0: none, the paper).
-    """
-
-    step_penalty: float = -0.01
-    success: float = 10.0
-    shaping_weight: float = 1.0
-    failed_stop: float = 0.0
-    shaping: Shaping = "l2_positive_only"
-    coverage: float = 0.0
-    coverage_cell: float = 2.5
-    coverage_decay: float = 0.995
-
-    def __post_init__(self) -> None:  # checked once here, not on every step
-        if self.shaping not in SHAPINGS:
-            raise ValueError(f"unknown shaping {self.shaping!r}; allowed: {', '.join(SHAPINGS)}")
-
-    @property
-    def straight_line(self) -> bool:
-        """Whether the shaping measures the straight-line distance to a goal's centre (else the geodesic one)."""
-        return self.shaping == "l2_positive_only"
-
-    def shaping_term(self, last: float, closest: float, distance: float) -> float:
-        """The shaping of a step that moved the shaping's distance from `last` to `distance`
-        (`closest`: the least such distance of the episode before it)."""
-        gain = last - distance if self.shaping == "delta" else max(closest - distance, 0.0)
-        return self.shaping_weight * gain
-
-    def coverage_cell_of(self, x: float, y: float) -> tuple[int, int]:
-        return (math.floor(x / self.coverage_cell), math.floor(y / self.coverage_cell))
-
-    def coverage_term(self, visits: int, step: int) -> float:
-        """The bonus of the episode's `step`-th step (1-based), its `visits`-th in the cell it ends in."""
-        return self.coverage / visits * self.coverage_decay**step if self.coverage else 0.0
 
 
 @dataclass(frozen=True)
@@ -144,10 +86,20 @@ class ObjectNavEnv(gym.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 8}
 
-    def __init__(self, domain: DomainSpec, split: str = "train", house: int | None = None, render_mode: str | None = None,
-                 house_spec: House | None = None, episodes_per_house: int = 1, max_start_distance: float | None = None,
-                 min_start_distance: float = 0.5, min_steps_per_house: int = 0, observation: Observation = "rgb",
-                 failed_done_ends: bool = True) -> None:
+    def __init__(
+        self,
+        domain: DomainSpec,
+        split: str = "train",
+        house: int | None = None,
+        render_mode: str | None = None,
+        house_spec: House | None = None,
+        episodes_per_house: int = 1,
+        max_start_distance: float | None = None,
+        min_start_distance: float = 0.5,
+        min_steps_per_house: int = 0,
+        observation: str = "rgb",  # checked below against OBSERVATIONS: it comes from users and configs
+        failed_done_ends: bool = True,
+    ) -> None:
         if observation not in OBSERVATIONS:
             raise ValueError(f"unknown observation {observation!r}; allowed: {', '.join(OBSERVATIONS)}")
         self.domain = domain
@@ -185,9 +137,23 @@ class ObjectNavEnv(gym.Env):
         self._scenes: OrderedDict[int, NavScene] = OrderedDict()
         self._tables: dict[tuple[int, str], CostToGo] = {}  # the teacher's cost-to-go tables, by (house, goal)
         self._loaded: int | None = None
-        self.scene: NavScene | None = None
-        self.episode: EpisodeState | None = None
+        self._scene: NavScene | None = None
+        self._episode: EpisodeState | None = None
         self._frame: np.ndarray | None = None
+
+    @property
+    def episode(self) -> EpisodeState:
+        """The current episode; a RuntimeError before the first reset()."""
+        if self._episode is None:
+            raise RuntimeError("call reset() first")
+        return self._episode
+
+    @property
+    def scene(self) -> NavScene:
+        """The current house's geometry; a RuntimeError before the first reset()."""
+        if self._scene is None:
+            raise RuntimeError("call reset() first")
+        return self._scene
 
     # -- houses ---------------------------------------------------------------------------
 
@@ -247,23 +213,21 @@ class ObjectNavEnv(gym.Env):
         worth of time, so training amortises it even when its episodes last one step (an agent
         that learned to call Done at once built a house every 8 steps)."""
         super().reset(seed=seed)
-        stay = seed is None and self.episode is not None and (
-            self._house_episodes < self.episodes_per_house or self._house_steps < self.min_steps_per_house)
-        previous = self.episode.house_index if self.episode is not None else None
-        self.episode = self.sample_episode(self.np_random, previous if stay else None)
+        stay = seed is None and self._episode is not None and (self._house_episodes < self.episodes_per_house or self._house_steps < self.min_steps_per_house)
+        previous = self._episode.house_index if self._episode is not None else None
+        self._episode = self.sample_episode(self.np_random, previous if stay else None)
         # The counters follow the house actually drawn: a stay that found no start moved on.
         stayed = stay and self.episode.house_index == previous
         self._house_episodes = self._house_episodes + 1 if stayed else 1
         if not stayed:
             self._house_steps = 0
-        self.scene = self._navscene(self.episode.house_index)  # here, not in sample_episode: preview() must not move it
+        self._scene = self._navscene(self.episode.house_index)  # here, not in sample_episode: preview() must not move it
         self._load(self.episode.house_index)
         self._frame = self.observe(self.episode.pose)
         return self._obs(), self._info(False)
 
     def step(self, action: int) -> tuple[dict, float, bool, bool, dict]:
         ep, scene = self.episode, self.scene
-        assert ep is not None and scene is not None, "call reset() first"
         if not self.action_space.contains(action):
             raise ValueError(f"action must be an int in [0, {len(ACTIONS)}), got {action!r}")
         name = ACTIONS[int(action)]
@@ -278,8 +242,9 @@ class ObjectNavEnv(gym.Env):
         rw = self.domain.reward
         distance = scene.distance(ep.goal, pose.x, pose.y)
         measure = scene.straight_distance(ep.goal, pose.x, pose.y) if rw.straight_line else distance
-        reward = rw.step_penalty + rw.shaping_term(ep.measure, ep.closest, measure)
-        ep.distance, ep.measure, ep.closest = distance, measure, min(ep.closest, measure)
+        closest = ep.measure if ep.closest is None else ep.closest
+        reward = rw.step_penalty + rw.shaping_term(ep.measure, closest, measure)
+        ep.distance, ep.measure, ep.closest = distance, measure, min(closest, measure)
         if rw.coverage:
             cell = rw.coverage_cell_of(pose.x, pose.y)
             ep.visits[cell] = ep.visits.get(cell, 0) + 1
@@ -300,7 +265,7 @@ class ObjectNavEnv(gym.Env):
         """The frame slot's content at `pose`: the RGB frame, or the semantic frame (privileged)."""
         if self.observation == "rgb":
             return self.sim.render(pose, self.domain.motion.turn_deg).rgb
-        ids, depth = self.sim.semantic(pose, self.domain.motion.turn_deg)  # type: ignore[attr-defined] - checked in __init__
+        ids, depth = self.sim.semantic(pose, self.domain.motion.turn_deg)  # type: ignore[attr-defined]  # only PyBullet's sim renders semantic frames, checked in __init__
         return semantic_frame(ids, depth, self.scene.classes)
 
     def _goal_seen(self) -> bool:
@@ -347,14 +312,13 @@ class ObjectNavEnv(gym.Env):
 
     def would_succeed(self) -> bool:
         """Whether Done from the current pose would succeed (privileged: for probes and diagnoses)."""
-        assert self.episode is not None and self.scene is not None, "call reset() first"
         return self._goal_seen()
 
-    def expert_plan(self, objective: str = "actions") -> Plan:
+    def expert_plan(self, objective: Literal["actions", "moves"] = "actions") -> Plan:
         """Shortest plan from the current pose (privileged state: for the expert and metrics)."""
         # Moves cost a little more than turns: among near-fewest-action plans the expert walks the
         # shortest way, so it scores close to 1 on SPL and SEL at once.
-        return plan(self.scene, self.episode.pose, self.episode.goal, self.half_fov_deg(), objective, move_cost=EXPERT_MOVE_COST)  # type: ignore[arg-type]
+        return plan(self.scene, self.episode.pose, self.episode.goal, self.half_fov_deg(), objective, move_cost=EXPERT_MOVE_COST)
 
     def teacher_plan(self) -> Plan:
         """The expert's plan from the current pose, found by A* guided by this goal's cost-to-go table
@@ -367,8 +331,15 @@ class ObjectNavEnv(gym.Env):
                 self._tables.pop(next(iter(self._tables)))
             table = self._tables[key] = CostToGo(self._navscene(ep.house_index), ep.goal, self.half_fov_deg(), EXPERT_MOVE_COST)
         try:
-            return plan(self.scene, ep.pose, ep.goal, self.half_fov_deg(), "actions", move_cost=EXPERT_MOVE_COST,  # type: ignore[arg-type]
-                        guide=lambda p: table.value(p.x, p.y, p.heading))
+            return plan(
+                self.scene,
+                ep.pose,
+                ep.goal,
+                self.half_fov_deg(),
+                "actions",
+                move_cost=EXPERT_MOVE_COST,
+                guide=lambda p: table.value(p.x, p.y, p.heading),
+            )
         except NoPlan:  # the snapped table can miss a way the real motion has: search without it
             return self.expert_plan()
 

@@ -1,8 +1,8 @@
 """One rank of tests/test_distributed.py's 2-process job (started by torchrun): writes what the tests compare.
 
-    equiv    -- Trainer.update on this rank's half of a fixed rollout (OUT/equiv.pt): parameters after it
-    sync     -- 4 PPO iterations on the cue task, 2 of the 4 envs here: parameter digest per update
-    preempt  -- the same with the straggler rule (sync_fraction 0.5) and this rank slow when it is rank 1
+equiv    -- Trainer.update on this rank's half of a fixed rollout (OUT/equiv.pt): parameters after it
+sync     -- 4 PPO iterations on the cue task, 2 of the 4 envs here: parameter digest per update
+preempt  -- the same with the straggler rule (sync_fraction 0.5) and this rank slow when it is rank 1
 """
 
 from __future__ import annotations
@@ -15,12 +15,12 @@ from pathlib import Path
 import torch
 
 from transfer.config import load_config
+from transfer.policy import build_policy
 from transfer.ppo import distributed
 from transfer.ppo.cue_env import CueMemoryEnv, make_cue_env
 from transfer.ppo.rollout import Rollout
 from transfer.ppo.sampler import Sampler
 from transfer.ppo.trainer import Trainer
-from transfer.training import build_policy
 
 
 class SlowCueEnv(CueMemoryEnv):
@@ -29,7 +29,7 @@ class SlowCueEnv(CueMemoryEnv):
         return super().step(action)
 
 
-def trainer_for(cfg, envs: int, factory=make_cue_env) -> Trainer:  # noqa: ANN001
+def trainer_for(cfg, envs: int, factory=make_cue_env) -> Trainer:
     n = envs // distributed.world_size()
     policy = build_policy(cfg)
     trainer = Trainer(cfg, policy, Sampler(factory, n, 0, cfg.run.seed, first_env=distributed.rank() * n))
@@ -49,7 +49,7 @@ def equiv(out: Path) -> None:
     torch.save(trainer.policy.state_dict(), out / f"equiv-rank{distributed.rank()}.pt")
 
 
-def iterate(out: Path, name: str, overrides: list[str], factory) -> None:  # noqa: ANN001
+def iterate(out: Path, name: str, overrides: list[str], factory) -> None:
     cfg = load_config("smoke", overrides=["ppo.workers=0", *overrides])
     trainer = trainer_for(cfg, cfg.ppo.num_envs, factory)
     trainer.policy.train()
@@ -57,8 +57,14 @@ def iterate(out: Path, name: str, overrides: list[str], factory) -> None:  # noq
     for _ in range(4):
         ro = trainer.collect(16)
         trainer.update(ro)
-        lines.append({"params": distributed.parameter_digest(trainer.policy), "data": float(ro.rewards.sum() + ro.actions.float().mean()),
-                      "collected": ro.steps, "step": trainer.step})
+        lines.append(
+            {
+                "params": distributed.parameter_digest(trainer.policy),
+                "data": float(ro.rewards.sum() + ro.actions.float().mean()),
+                "collected": ro.steps,
+                "step": trainer.step,
+            }
+        )
     (out / f"{name}-rank{distributed.rank()}.json").write_text(json.dumps(lines))
 
 

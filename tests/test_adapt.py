@@ -22,10 +22,11 @@ from cli import app
 from domains.registry import domain_spec, make_env
 from domains.spec import GOAL_CATEGORIES
 from transfer.adaptation import build_adapted, plan_adaptation
+from transfer.evaluation import load_run_policy
 from transfer.policy import GROUPS
 from transfer.runs.checkpoints import load_checkpoint, save_checkpoint
 from transfer.runs.store import RunStore
-from transfer.training import checkpoint_dir, load_run_policy
+from transfer.training import checkpoint_dir
 
 runner = CliRunner()
 TARGET = ("Bed", "Chair", "HousePlant", "Sofa", "Television", "Toilet")
@@ -49,7 +50,7 @@ def warm_renderer():
 
 
 @pytest.fixture(scope="module")
-def source(tmp_path_factory: pytest.TempPathFactory, one_thread) -> tuple[Path, str]:  # noqa: ANN001
+def source(tmp_path_factory: pytest.TempPathFactory, one_thread) -> tuple[Path, str]:
     """One finished smoke pretrain (codebook model) shared by the module: (db, run id)."""
     db = tmp_path_factory.mktemp("adapt") / "runs.db"
     result = runner.invoke(app, ["pretrain", "--preset", "smoke", "--db", str(db)])
@@ -82,7 +83,7 @@ def _row_of(name: str) -> int:
 # --- freezing -----------------------------------------------------------------------------------
 
 
-def test_frozen_groups_are_bit_identical_after_adaptation(source: tuple[Path, str], warm_renderer) -> None:  # noqa: ANN001
+def test_frozen_groups_are_bit_identical_after_adaptation(source: tuple[Path, str], warm_renderer) -> None:
     db, src = source
     run = _adapt(db, src, "--freeze", "policy,codebook")
     store = RunStore.open(db)
@@ -115,7 +116,7 @@ def test_frozen_groups_are_bit_identical_after_adaptation(source: tuple[Path, st
     assert total == sum(p.numel() for p in policy.parameters())
 
 
-def test_freeze_none_finetunes_policy_and_codebook_but_not_the_backbone(source: tuple[Path, str], warm_renderer) -> None:  # noqa: ANN001
+def test_freeze_none_finetunes_policy_and_codebook_but_not_the_backbone(source: tuple[Path, str], warm_renderer) -> None:
     db, src = source
     run = _adapt(db, src, "--freeze", "none")
     store = RunStore.open(db)
@@ -194,7 +195,7 @@ def test_plan_prunes_the_goal_embedder_to_the_targets_six_by_name(source: tuple[
     assert counts["adaptation"]["trainable"] == sum(p.numel() for n, p in policy.named_parameters() if n in policy.parameter_groups()["adaptation"])
 
 
-def test_adapted_run_keeps_each_target_goals_row(source: tuple[Path, str], warm_renderer) -> None:  # noqa: ANN001
+def test_adapted_run_keeps_each_target_goals_row(source: tuple[Path, str], warm_renderer) -> None:
     """With the adaptation module frozen, the trained run's goal rows are still the source's, by name."""
     db, src = source
     run = _adapt(db, src, "--freeze", "adaptation")
@@ -249,7 +250,7 @@ def test_from_must_be_a_finished_pretrain(source: tuple[Path, str]) -> None:
     _fails_cleanly(db, ["--from", eval_run], f"--from {eval_run}: a finished eval run", "allowed: a finished pretrain run")
     _fails_cleanly(db, ["--from", "r-00000000"], "no run 'r-00000000'", "transfer runs")
     steps = [c["step"] for c in RunStore.open(db).checkpoints(src)]
-    _fails_cleanly(db, ["--from", f"{src}:999"], "no checkpoint at step 999", f"allowed: {', '.join(map(str, steps))}")
+    _fails_cleanly(db, ["--from", f"{src}:999"], "no checkpoint at step 999", f"allowed: latest, {', '.join(map(str, steps))}")
 
 
 def _fake_pretrain(db: Path, config: dict, state: dict[str, torch.Tensor]) -> str:
@@ -281,7 +282,6 @@ def test_new_commands_have_help() -> None:
         assert result.exit_code == 0 and len(result.output.strip()) > 50, command
 
 
-
 def test_a_sources_imitation_warm_up_is_not_repeated_in_the_target() -> None:
     from transfer.adaptation import _target_config
     from transfer.config import load_config
@@ -298,8 +298,9 @@ def test_the_plan_shows_the_reward_the_adapted_run_trains_with(source: tuple[Pat
     inherited = plan_adaptation(db, src, "sapien-scenes", "policy,codebook", [], preset="smoke")
     lines = {d.aspect: d for d in inherited.diff}
     assert inherited.cfg.domain.reward.shaping == "l2_positive_only" and lines["reward.shaping"].status == "same"
-    changed_plan = plan_adaptation(db, src, "sapien-scenes", "policy,codebook", [], preset="smoke",
-                                   overrides=["domain.reward.shaping=positive_only", "domain.reward.failed_stop=-0.1"])
+    changed_plan = plan_adaptation(
+        db, src, "sapien-scenes", "policy,codebook", [], preset="smoke", overrides=["domain.reward.shaping=positive_only", "domain.reward.failed_stop=-0.1"]
+    )
     lines = {d.aspect: d for d in changed_plan.diff}
     assert changed_plan.cfg.domain.reward.shaping == "positive_only"
     assert (lines["reward.shaping"].source, lines["reward.shaping"].target, lines["reward.shaping"].status) == ("l2_positive_only", "positive_only", "changed")

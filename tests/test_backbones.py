@@ -44,10 +44,6 @@ def _error(cfg: ModelConfig) -> str:
     return msg
 
 
-def test_backbone_error_is_a_value_error() -> None:
-    assert issubclass(BackboneError, ValueError)
-
-
 def test_random_cnn_is_the_same_network_whatever_the_global_seed() -> None:
     torch.manual_seed(0)
     a = make_backbone(ModelConfig(backbone="random_cnn"), 32)

@@ -69,7 +69,9 @@ def test_render_writes_frames_and_topdown(tmp_path: Path) -> None:
     assert Image.open(frames[0]).size == (32, 32)
     top = Image.open(out / "topdown.png")
     assert top.size[0] > 300 and len(np.unique(np.asarray(top.convert("RGB")).reshape(-1, 3), axis=0)) > 20
-    assert (out / "frames.png").exists() and (out / "house.json").exists()
+    sheet = np.asarray(Image.open(out / "frames.png").convert("RGB"))
+    assert sheet.shape[1] > 2 * 32 and len(np.unique(sheet.reshape(-1, 3), axis=0)) > 20  # a contact sheet of several frames
+    assert json.loads((out / "house.json").read_text())["rooms"]
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # temp folder gone
 
 
@@ -140,10 +142,12 @@ def test_unreachable_goal_is_one_line_error(tmp_path: Path) -> None:
     bed = ObjectSpec(id=0, category="Bed", role="goal", position=(5.5, 3.0, 0.0), parts=build_parts("Bed", np.random.default_rng(0), Palette()))
     (x0, y0, _), (x1, y1, _) = object_aabb(bed)
     g, t, grey = 0.25, 0.1, (0.3, 0.3, 0.3)  # too tight for the agent's 0.18 m radius inside
-    closet = [Wall(x0=x0 - g - t, y0=y0 - g - t, x1=x1 + g + t, y1=y0 - g, height=2.5, color=grey),
-              Wall(x0=x0 - g - t, y0=y1 + g, x1=x1 + g + t, y1=y1 + g + t, height=2.5, color=grey),
-              Wall(x0=x0 - g - t, y0=y0 - g, x1=x0 - g, y1=y1 + g, height=2.5, color=grey),
-              Wall(x0=x1 + g, y0=y0 - g, x1=x1 + g + t, y1=y1 + g, height=2.5, color=grey)]
+    closet = [
+        Wall(x0=x0 - g - t, y0=y0 - g - t, x1=x1 + g + t, y1=y0 - g, height=2.5, color=grey),
+        Wall(x0=x0 - g - t, y0=y1 + g, x1=x1 + g + t, y1=y1 + g + t, height=2.5, color=grey),
+        Wall(x0=x0 - g - t, y0=y0 - g, x1=x0 - g, y1=y1 + g, height=2.5, color=grey),
+        Wall(x0=x1 + g, y0=y0 - g, x1=x1 + g + t, y1=y1 + g, height=2.5, color=grey),
+    ]
     house = House(seed=7, split="val", rooms=(room,), walls=tuple(room_walls(room, [], 2.5)) + tuple(closet), objects=(bed,))
     spec = tmp_path / "closet.json"
     spec.write_text(house.to_json())

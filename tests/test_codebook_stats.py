@@ -7,7 +7,14 @@ import math
 import numpy as np
 import pytest
 
-from transfer.report.codebook import dead_codes, perplexity, summarize_usage, usage, usage_drift, usage_grid
+from transfer.report.codebook import (
+    dead_codes,
+    perplexity,
+    summarize_usage,
+    usage,
+    usage_drift,
+    usage_grid,
+)
 
 
 def _one_hot(k: int, i: int) -> np.ndarray:
@@ -17,6 +24,7 @@ def _one_hot(k: int, i: int) -> np.ndarray:
 
 
 # --- usage ---------------------------------------------------------------------------------
+
 
 def test_usage_means_over_all_leading_axes() -> None:
     # (T=2, B=2, K=3): the four rows average to (0.25+0.5+0+0.25, ...)/4.
@@ -43,6 +51,7 @@ def test_usage_rejects_bad_shapes_and_values(bad: np.ndarray) -> None:
 
 # --- perplexity ----------------------------------------------------------------------------
 
+
 @pytest.mark.parametrize("k", [1, 2, 7, 256])
 def test_perplexity_of_uniform_is_k(k: int) -> None:
     assert perplexity(np.full(k, 1.0 / k)) == pytest.approx(k)
@@ -61,6 +70,7 @@ def test_perplexity_two_codes_by_hand() -> None:
 
 
 # --- dead codes ----------------------------------------------------------------------------
+
 
 def test_dead_codes_default_threshold_is_one_percent_of_uniform() -> None:
     k = 100  # threshold 0.01 / 100 = 1e-4
@@ -83,6 +93,7 @@ def test_dead_codes_explicit_threshold() -> None:
 
 
 # --- usage drift ---------------------------------------------------------------------------
+
 
 def test_usage_drift_identical_is_zero_and_disjoint_is_one() -> None:
     u = np.array([0.1, 0.2, 0.3, 0.4])
@@ -121,6 +132,7 @@ def test_usage_drift_validates(a: np.ndarray, b: np.ndarray, match: str) -> None
 
 
 # --- grid and summary ----------------------------------------------------------------------
+
 
 def test_usage_grid_square_k_is_row_major() -> None:
     u = np.arange(256, dtype=float)

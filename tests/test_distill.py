@@ -10,7 +10,14 @@ import torch
 from typer.testing import CliRunner
 
 from cli import app
-from transfer.backbones import BackboneError, SemanticOracle, SemCNN, make_backbone, provenance, tensors_sha256
+from transfer.backbones import (
+    BackboneError,
+    SemanticOracle,
+    SemCNN,
+    make_backbone,
+    provenance,
+    tensors_sha256,
+)
 from transfer.config import ModelConfig
 from transfer.distill import augment, distill_loss, oracle_targets
 
@@ -21,8 +28,10 @@ runner = CliRunner()
 def weights(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A tiny sem_cnn made by the real command (real renders, a real fit)."""
     out = tmp_path_factory.mktemp("semcnn") / "sem.safetensors"
-    result = runner.invoke(app, ["backbone", "--kind", "sem_cnn", "--out", str(out), "--frames", "96", "--val-frames", "32", "--epochs", "1",
-                                 "--workers", "1", "--resolution", "32"])
+    result = runner.invoke(
+        app,
+        ["backbone", "--kind", "sem_cnn", "--out", str(out), "--frames", "96", "--val-frames", "32", "--epochs", "1", "--workers", "1", "--resolution", "32"],
+    )
     assert result.exit_code == 0, result.output
     return out
 
@@ -64,8 +73,22 @@ def test_a_tampered_or_unproven_file_is_refused_in_one_line(weights: Path, tmp_p
         assert "\n" not in str(e.value)
     with pytest.raises(BackboneError, match="made for 32 px frames, this run's are 64 px"):
         make_backbone(ModelConfig(backbone="sem_cnn", backbone_weights=weights), 64)
-    result = runner.invoke(app, ["pretrain", "--preset", "smoke", "--set", "model.backbone=sem_cnn", "--set", f"model.backbone_weights={cases['do not match the sha256']}",
-                                 "--set", "domain.resolution=32", "--db", str(tmp_path / "runs.db")])
+    result = runner.invoke(
+        app,
+        [
+            "pretrain",
+            "--preset",
+            "smoke",
+            "--set",
+            "model.backbone=sem_cnn",
+            "--set",
+            f"model.backbone_weights={cases['do not match the sha256']}",
+            "--set",
+            "domain.resolution=32",
+            "--db",
+            str(tmp_path / "runs.db"),
+        ],
+    )
     assert result.exit_code == 2 and "do not match the sha256" in result.stderr and result.stderr.count("\n") == 1
 
 

@@ -17,13 +17,13 @@ from typer.testing import CliRunner
 
 from cli import app
 from transfer.config import load_config
+from transfer.policy import build_policy
 from transfer.ppo.cue_env import make_cue_env
 from transfer.ppo.loss import normalize_advantages, ppo_loss
 from transfer.ppo.rollout import Rollout
 from transfer.ppo.sampler import Sampler
 from transfer.ppo.trainer import Trainer
 from transfer.runs.store import RunStore
-from transfer.training import build_policy
 
 HERE = Path(__file__).resolve().parent
 EQUIV = ["ppo.workers=0", "ppo.num_envs=4", "ppo.minibatches=1", "model.bottleneck=none", "ppo.epochs=2"]
@@ -31,7 +31,7 @@ TORCHRUN = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--np
 runner = CliRunner()
 
 
-def fixed_rollout(cfg, trainer: Trainer, steps: int = 12) -> Rollout:  # noqa: ANN001
+def fixed_rollout(cfg, trainer: Trainer, steps: int = 12) -> Rollout:
     """Random observations and rewards, with actions and log-probabilities the policy itself gives."""
     g = torch.Generator().manual_seed(1)
     n, ro = cfg.ppo.num_envs, trainer.collect(steps)  # shapes and dtypes of a real rollout
@@ -165,8 +165,9 @@ def test_killed_rank_crashes_the_run_and_resume_on_two_ranks_completes_it(tmp_pa
     db = tmp_path / "runs.db"
     args = ["--db", str(db)]
     sets = ["--set", "ppo.total_steps=1024", "--set", "run.checkpoint_every=64", "--set", "run.eval_episodes=0", "--set", "ppo.workers=0"]
-    proc = subprocess.Popen(_cli("pretrain", "--preset", "smoke", "--nproc", "2", *args, *sets), stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, env=_env())
+    proc = subprocess.Popen(
+        _cli("pretrain", "--preset", "smoke", "--nproc", "2", *args, *sets), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env()
+    )
     deadline, victim = time.time() + 120, None
     while time.time() < deadline and victim is None:
         if db.exists():

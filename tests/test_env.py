@@ -13,7 +13,6 @@ from domains.registry import DomainError, domain_spec, make_env
 from domains.task import ACTIONS, ObjectNavEnv, Reward
 
 
-
 def test_no_agent_walks_through_a_wall() -> None:
     """Random walkers never end a step overlapping an obstacle, nor jump across a wall."""
     env = make_env("pybullet-houses", "train", resolution=16)
@@ -28,9 +27,11 @@ def test_no_agent_walks_through_a_wall() -> None:
             pose = env.episode.pose
             assert not collides(pose.x, pose.y, env.scene.obstacles.rects, env.domain.motion.radius)
             # Independently of the obstacle list: the agent is inside some room, clear of its walls.
-            assert any(r.x0 + 0.06 + 0.18 <= pose.x + 1e-9 <= r.x1 - 0.06 - 0.18 + 2e-9 or
-                       r.y0 + 0.06 + 0.18 <= pose.y + 1e-9 <= r.y1 - 0.06 - 0.18 + 2e-9
-                       for r in env.scene.house.rooms if r.x0 < pose.x < r.x1 and r.y0 < pose.y < r.y1)
+            assert any(
+                r.x0 + 0.06 + 0.18 <= pose.x + 1e-9 <= r.x1 - 0.06 - 0.18 + 2e-9 or r.y0 + 0.06 + 0.18 <= pose.y + 1e-9 <= r.y1 - 0.06 - 0.18 + 2e-9
+                for r in env.scene.house.rooms
+                if r.x0 < pose.x < r.x1 and r.y0 < pose.y < r.y1
+            )
             # The segment walked crosses no wall: sample it densely.
             for t in np.linspace(0, 1, 11):
                 x, y = prev.x + t * (pose.x - prev.x), prev.y + t * (pose.y - prev.y)
@@ -114,15 +115,19 @@ def test_truncates_at_max_steps() -> None:
     spec = replace(domain_spec("pybullet-houses", 16), max_steps=5)
     env = ObjectNavEnv(spec, "val")
     env.reset(seed=0)
-    for i in range(5):
+    for _ in range(5):
         _, _, term, trunc, _ = env.step(ACTIONS.index("RotateLeft"))
     assert trunc and not term
 
 
 @pytest.mark.parametrize(
     "kwargs, fragment",
-    [({"name": "habitat"}, "unknown domain 'habitat'; allowed: pybullet-houses"), ({"split": "dev"}, "allowed: train, val, test"),
-     ({"resolution": 2000}, "allowed: integers 16 to 1024"), ({"house": 5000, "split": "val"}, "allowed: 0 to 999")],
+    [
+        ({"name": "habitat"}, "unknown domain 'habitat'; allowed: pybullet-houses"),
+        ({"split": "dev"}, "allowed: train, val, test"),
+        ({"resolution": 2000}, "allowed: integers 16 to 1024"),
+        ({"house": 5000, "split": "val"}, "allowed: 0 to 999"),
+    ],
 )
 def test_bad_arguments_fail_at_construction(kwargs: dict, fragment: str) -> None:
     args = {"name": "pybullet-houses", **kwargs}
@@ -146,7 +151,7 @@ def test_min_start_distance_can_admit_starts_inside_the_reach_region() -> None:
     assert max(distances) <= 0.3 + 1e-9 and min(distances) == 0.0
 
 
-def test_a_done_out_of_reach_renders_no_segmentation_and_a_done_in_reach_does(env: ObjectNavEnv, monkeypatch) -> None:  # noqa: ANN001
+def test_a_done_out_of_reach_renders_no_segmentation_and_a_done_in_reach_does(env: ObjectNavEnv, monkeypatch) -> None:
     calls = []
     real = env.sim.visible
     monkeypatch.setattr(env.sim, "visible", lambda *a: calls.append(a) or real(*a))

@@ -4,7 +4,18 @@ from __future__ import annotations
 
 import numpy as np
 
-from domains.geometry import Motion, Obstacles, Pose, apply_action, build_grid, collides, field_at, geodesic_field, grid_graph, line_of_sight
+from domains.geometry import (
+    Motion,
+    Obstacles,
+    Pose,
+    apply_action,
+    build_grid,
+    collides,
+    field_at,
+    geodesic_field,
+    grid_graph,
+    line_of_sight,
+)
 
 
 def test_bucketed_obstacles_agree_with_exact_check() -> None:

@@ -8,24 +8,24 @@ from torch import nn
 
 from transfer.gru import masked_gru
 
-T, B, I, H = 12, 3, 7, 5
+T, B, I, H = 12, 3, 7, 5  # noqa: E741 - time, batch, input, hidden: the GRU papers' names
 
 
 def _reference(gru: nn.GRU, x: torch.Tensor, h0: torch.Tensor, masks: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """nn.GRU one step at a time, the state multiplied by masks[t] before step t."""
     h, outs = h0.unsqueeze(0), []
     for t in range(x.shape[0]):
-        out, h = gru(x[t:t + 1], h * masks[t].view(1, -1, 1))
+        out, h = gru(x[t : t + 1], h * masks[t].view(1, -1, 1))
         outs.append(out)
     return torch.cat(outs), h.squeeze(0)
 
 
-def _grads(fn, gru: nn.GRU, x: torch.Tensor, h0: torch.Tensor, masks: torch.Tensor) -> list[torch.Tensor]:  # noqa: ANN001
+def _grads(fn, gru: nn.GRU, x: torch.Tensor, h0: torch.Tensor, masks: torch.Tensor) -> list[torch.Tensor]:
     x, h0 = x.clone().requires_grad_(True), h0.clone().requires_grad_(True)
     gru.zero_grad(set_to_none=True)
     out, last = fn(gru, x, h0, masks)
     weights = torch.linspace(-1, 1, out.numel()).view_as(out)  # a loss that weighs every output differently
-    ((out * weights).sum() + (last ** 2).sum()).backward()
+    ((out * weights).sum() + (last**2).sum()).backward()
     return [out.detach(), last.detach(), x.grad, h0.grad, *(p.grad for p in gru.parameters())]
 
 

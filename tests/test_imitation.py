@@ -53,8 +53,9 @@ def test_worker_teachers_give_the_same_actions_as_local_ones() -> None:
 
 
 def test_the_trainer_clones_the_expert_then_switches_to_ppo() -> None:
-    cfg = load_config("smoke", overrides=["ppo.workers=0", "ppo.num_envs=4", "ppo.rollout_stages=[[16,0]]", "ppo.imitation_steps=128", "ppo.epochs=4",
-                                          "ppo.lr=1e-3"])
+    cfg = load_config(
+        "smoke", overrides=["ppo.workers=0", "ppo.num_envs=4", "ppo.rollout_stages=[[16,0]]", "ppo.imitation_steps=128", "ppo.epochs=4", "ppo.lr=1e-3"]
+    )
     torch.manual_seed(0)
     policy = EmbCLIPPolicy(cfg.model, GOAL_CATEGORIES, image_size=32)
     sampler = Sampler(FACTORY, 4, 0, seed=0)
@@ -83,8 +84,10 @@ def test_the_trainer_clones_the_expert_then_switches_to_ppo() -> None:
 
 
 def test_a_critic_warm_up_after_imitation_moves_only_the_critic() -> None:
-    cfg = load_config("smoke", overrides=["ppo.workers=0", "ppo.num_envs=2", "ppo.rollout_stages=[[16,0]]", "ppo.imitation_steps=32",
-                                          "ppo.critic_warmup_steps=64", "ppo.lr=1e-3"])
+    cfg = load_config(
+        "smoke",
+        overrides=["ppo.workers=0", "ppo.num_envs=2", "ppo.rollout_stages=[[16,0]]", "ppo.imitation_steps=32", "ppo.critic_warmup_steps=64", "ppo.lr=1e-3"],
+    )
     torch.manual_seed(0)
     policy = EmbCLIPPolicy(cfg.model, GOAL_CATEGORIES, image_size=32)
     sampler = Sampler(FACTORY, 2, 0, seed=0)
@@ -92,7 +95,7 @@ def test_a_critic_warm_up_after_imitation_moves_only_the_critic() -> None:
     stats: list = []
     snapshots: dict[int, dict[str, torch.Tensor]] = {}
 
-    def record(s) -> None:  # noqa: ANN001
+    def record(s) -> None:
         stats.append(s)
         snapshots[s.step] = {k: v.detach().clone() for k, v in policy.state_dict().items()}
 

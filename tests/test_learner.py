@@ -20,15 +20,26 @@ def test_rollout_length_follows_the_warm_up_stages() -> None:
 
 def test_ppo_with_a_gru_learns_a_memory_task() -> None:
     """The cue is shown only on the first frame; a memoryless policy earns 0.5 an episode."""
-    cfg = load_config(None, overrides=["model.backbone=random_cnn", "model.bottleneck=none", "model.hidden=32", "ppo.num_envs=16",
-                                       "ppo.workers=0", "ppo.rollout_stages=[[16,0]]", "ppo.lr=1e-3", "ppo.minibatches=2"])
+    cfg = load_config(
+        None,
+        overrides=[
+            "model.backbone=random_cnn",
+            "model.bottleneck=none",
+            "model.hidden=32",
+            "ppo.num_envs=16",
+            "ppo.workers=0",
+            "ppo.rollout_stages=[[16,0]]",
+            "ppo.lr=1e-3",
+            "ppo.minibatches=2",
+        ],
+    )
     torch.manual_seed(0)
     trainer = Trainer(cfg, EmbCLIPPolicy(cfg.model, ["cue"], image_size=16), Sampler(make_cue_env, 16, 0, seed=0))
     trainer.run(16 * 16 * 70)
     assert trainer.episode_metrics()["train/episode_return"] >= 0.9
 
 
-def test_sampler_workers_start_without_the_learners_never_purge_allocator_setting(monkeypatch) -> None:  # noqa: ANN001
+def test_sampler_workers_start_without_the_learners_never_purge_allocator_setting(monkeypatch) -> None:
     # dirty_decay_ms:-1 made SAPIEN workers grow to 12 GB (OOM) in a demo adaptation; workers must not inherit it.
     from transfer.ppo.sampler import _allocator_decay_on
 
@@ -46,7 +57,7 @@ def test_a_rollout_collected_group_by_group_is_each_envs_own_consistent_sequence
     import numpy as np
 
     from domains.registry import make_env
-    from transfer.training import build_policy
+    from transfer.policy import build_policy
 
     cfg = load_config("smoke", overrides=["ppo.workers=2", "ppo.num_envs=4", "model.bottleneck=codebook"])
     factory = functools.partial(make_env, "pybullet-houses", "train", resolution=32, episodes_per_house=2)

@@ -159,9 +159,7 @@ def test_turn_direction_sign_and_absolute_mean() -> None:
 def test_steps_without_motion_are_dropped() -> None:
     # Same right angle with rotations, a blocked move and Done in between (repeated positions,
     # one off by less than the 1e-9 tolerance).
-    xy = np.array(
-        [[0, 0], [0, 0], [1, 0], [1, 0], [1, 1e-12], [1, 0], [1, 1], [1, 1]], dtype=float
-    )
+    xy = np.array([[0, 0], [0, 0], [1, 0], [1, 0], [1, 1e-12], [1, 0], [1, 1], [1, 1]], dtype=float)
     assert trajectory_curvature(xy) == pytest.approx((1 + SQRT2) / 3)
 
 
@@ -198,13 +196,26 @@ NAMES = ["MoveAhead", "RotateLeft", "Done"]
 
 def _records() -> list[EpisodeRecord]:
     turn = EpisodeRecord(  # succeeds along the 3-point right angle (rotation in between)
-        success=True, length=4, path_length=2.0, shortest_path=1.5, shortest_length=2,
-        positions=((0, 0), (1, 0), (1, 0), (1, 1), (1, 1)), invalid=0,
-        actions=(0, 1, 0, 2), goal="Apple",
+        success=True,
+        length=4,
+        path_length=2.0,
+        shortest_path=1.5,
+        shortest_length=2,
+        positions=((0, 0), (1, 0), (1, 0), (1, 1), (1, 1)),
+        invalid=0,
+        actions=(0, 1, 0, 2),
+        goal="Apple",
     )
     blocked = EpisodeRecord(  # one move, one blocked move, gives up
-        success=False, length=3, path_length=1.0, shortest_path=3.0, shortest_length=5,
-        positions=((0, 0), (1, 0), (1, 0), (1, 0)), invalid=1, actions=(0, 0, 2), goal="Bed",
+        success=False,
+        length=3,
+        path_length=1.0,
+        shortest_path=3.0,
+        shortest_length=5,
+        positions=((0, 0), (1, 0), (1, 0), (1, 0)),
+        invalid=1,
+        actions=(0, 0, 2),
+        goal="Bed",
     )
     return [turn, blocked]
 
@@ -218,9 +229,7 @@ def test_summarize_two_records() -> None:
     assert out["sel"] == pytest.approx(0.25)  # (2 / max(2, 4) + 0) / 2
     assert out["curvature"] == pytest.approx((1 + SQRT2) / 6)  # ((1+sqrt2)/3 + 0) / 2
     assert out["invalid_action_pct"] == pytest.approx(100 / 7)  # 1 of 7 actions
-    assert out["action_histogram"] == pytest.approx(
-        {"MoveAhead": 4 / 7, "RotateLeft": 1 / 7, "Done": 2 / 7}
-    )
+    assert out["action_histogram"] == pytest.approx({"MoveAhead": 4 / 7, "RotateLeft": 1 / 7, "Done": 2 / 7})
 
 
 def test_summarize_empty() -> None:
@@ -241,8 +250,14 @@ def test_summarize_empty() -> None:
 )
 def test_record_rejects_inconsistent_counts(changes: dict, message: str) -> None:
     base = dict(
-        success=False, length=3, path_length=1.0, shortest_path=3.0, shortest_length=5,
-        positions=((0, 0), (1, 0), (1, 0), (1, 0)), invalid=1, actions=(0, 0, 2),
+        success=False,
+        length=3,
+        path_length=1.0,
+        shortest_path=3.0,
+        shortest_length=5,
+        positions=((0, 0), (1, 0), (1, 0), (1, 0)),
+        invalid=1,
+        actions=(0, 0, 2),
     )
     with pytest.raises(ValueError, match=message):
         EpisodeRecord(**{**base, **changes})

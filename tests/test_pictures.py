@@ -9,7 +9,14 @@ import pytest
 from PIL import Image
 
 from domains.pybullet_houses.generator import generate_house
-from transfer.report.pictures import STRIP_LABEL_H, STRIP_PAD, atomic_write_bytes, draw_topdown, frame_strip, save_frames
+from transfer.report.pictures import (
+    STRIP_LABEL_H,
+    STRIP_PAD,
+    atomic_write_bytes,
+    draw_topdown,
+    frame_strip,
+    save_frames,
+)
 
 
 @pytest.fixture(scope="module")
@@ -49,7 +56,10 @@ def test_draw_topdown_minimal_inputs(tmp_path: Path, house) -> None:
     draw_topdown(house, [], tmp_path / "none.png", title="empty")
     for name in ("one.png", "none.png"):
         with Image.open(tmp_path / name) as img:
-            img.verify()
+            arr = np.asarray(img.convert("RGB"))
+        assert arr.shape[0] > 200 and len(np.unique(arr.reshape(-1, 3), axis=0)) > 10, name  # the house is drawn either way
+    one, none = (np.asarray(Image.open(tmp_path / n).convert("RGB")) for n in ("one.png", "none.png"))
+    assert one.shape != none.shape or (one != none).any()  # the single pose (and the title) show
     _assert_only(tmp_path, {"one.png", "none.png"})
 
 

@@ -8,7 +8,12 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from transfer.report.plots import _mean_band, plot_curves, plot_topdown_grid, plot_usage_heatmap
+from transfer.report.plots import (
+    _mean_band,
+    plot_curves,
+    plot_topdown_grid,
+    plot_usage_heatmap,
+)
 
 
 def _pixels(path: Path) -> np.ndarray:
@@ -37,6 +42,7 @@ def _one_line(e: pytest.ExceptionInfo[ValueError]) -> None:
 
 
 # --- curves --------------------------------------------------------------------------------
+
 
 @pytest.mark.parametrize("n_seeds", [1, 3])
 def test_plot_curves_writes_png(tmp_path: Path, n_seeds: int) -> None:
@@ -90,6 +96,7 @@ def test_plot_curves_rejects_bad_input(tmp_path: Path, series: dict, match: str)
 
 # --- codebook heatmap ----------------------------------------------------------------------
 
+
 def test_plot_usage_heatmap_writes_png(tmp_path: Path) -> None:
     rng = np.random.default_rng(0)
     usages = {"pretrain (pybullet-houses)": rng.dirichlet(np.ones(256)), "adapted (sapien-scenes)": rng.dirichlet(np.full(256, 0.1))}
@@ -131,6 +138,7 @@ def test_plot_usage_heatmap_rejects_bad_input(tmp_path: Path, usages: dict, matc
 
 
 # --- top-down grid -------------------------------------------------------------------------
+
 
 def _png(path: Path, w: int, h: int, seed: int) -> Path:
     rng = np.random.default_rng(seed)

@@ -48,8 +48,18 @@ def test_ppo_loss_clips_the_ratio() -> None:
 
 def test_ppo_loss_value_and_entropy_terms() -> None:
     z = torch.zeros(3)
-    terms = ppo_loss(z, z, z, torch.tensor([0.0, 1.0, 2.0]), torch.tensor([1.0, 1.0, 1.0]), torch.full((3,), 2.0),
-                     clip=0.1, value_coef=0.5, entropy_coef=0.01, normalize=False)
+    terms = ppo_loss(
+        z,
+        z,
+        z,
+        torch.tensor([0.0, 1.0, 2.0]),
+        torch.tensor([1.0, 1.0, 1.0]),
+        torch.full((3,), 2.0),
+        clip=0.1,
+        value_coef=0.5,
+        entropy_coef=0.01,
+        normalize=False,
+    )
     assert terms.value.item() == pytest.approx(0.5 * (1 + 0 + 1) / 3)
     assert terms.total.item() == pytest.approx(0.5 * terms.value.item() - 0.01 * 2.0)
 

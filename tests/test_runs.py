@@ -20,14 +20,16 @@ import pytest
 import torch
 
 from transfer.errors import UserError
-from transfer.runs import CheckpointError, RunNotFound, RunStore, is_complete, load_checkpoint, save_checkpoint
+from transfer.runs.checkpoints import load_checkpoint, save_checkpoint
+from transfer.runs.folders import CheckpointError, is_complete
+from transfer.runs.store import RunNotFound, RunStore
 
 ROOT = Path(__file__).resolve().parents[1]
 
 # A process that registers a run and then hangs until it is killed.
 HANG = """
 import sys, time
-from transfer.runs import RunStore
+from transfer.runs.store import RunStore
 print(RunStore.open(sys.argv[1]).create_run("pretrain", {}, seed=0), flush=True)
 time.sleep(600)
 """
@@ -36,7 +38,7 @@ time.sleep(600)
 WRITER = """
 import sys, time
 from pathlib import Path
-from transfer.runs import RunStore
+from transfer.runs.store import RunStore
 db, go, worker = sys.argv[1], Path(sys.argv[2]), int(sys.argv[3])
 while not go.exists():
     time.sleep(0.005)
@@ -109,8 +111,9 @@ def test_schema_is_created_once_and_enforced(tmp_path: Path, store: RunStore) ->
     with pytest.raises(sqlite3.IntegrityError):  # the UNIQUE constraint lives in the file
         con.execute("INSERT INTO metrics VALUES (?, 1, 'a', 2.0)", [run])
     with pytest.raises(sqlite3.IntegrityError):  # so does the CHECK on kind
-        con.execute("INSERT INTO runs (id, kind, config, status, code_version, started, seed, pid, host) "
-                    "VALUES ('r-x', 'pretrian', '{}', 'running', 'v', 0, 0, 1, 'h')")
+        con.execute(
+            "INSERT INTO runs (id, kind, config, status, code_version, started, seed, pid, host) VALUES ('r-x', 'pretrian', '{}', 'running', 'v', 0, 0, 1, 'h')"
+        )
 
 
 def test_relogged_metric_overwrites_instead_of_duplicating(tmp_path: Path, store: RunStore) -> None:
@@ -123,9 +126,13 @@ def test_relogged_metric_overwrites_instead_of_duplicating(tmp_path: Path, store
 
 
 def test_unknown_run_and_kind_are_one_line_errors(store: RunStore) -> None:
-    for call in (lambda: store.get("r-nope"), lambda: store.log_metrics("r-nope", 0, {"a": 1.0}),
-                 lambda: store.finish("r-nope", {}), lambda: store.checkpoints("r-nope"),
-                 lambda: store.create_run("adapt", {}, seed=0, parent="r-nope")):
+    for call in (
+        lambda: store.get("r-nope"),
+        lambda: store.log_metrics("r-nope", 0, {"a": 1.0}),
+        lambda: store.finish("r-nope", {}),
+        lambda: store.checkpoints("r-nope"),
+        lambda: store.create_run("adapt", {}, seed=0, parent="r-nope"),
+    ):
         with pytest.raises(RunNotFound, match="no run 'r-nope' in runs.db") as e:
             call()
         assert isinstance(e.value, ValueError) and "\n" not in str(e.value)

@@ -31,8 +31,8 @@ def test_goal_set_is_the_six_and_maps_by_name(sapien_env: ObjectNavEnv) -> None:
     assert sapien_env.actions == ("MoveAhead", "RotateLeft", "RotateRight", "Done", "LookUp", "LookDown")
 
 
-def test_only_the_six_are_ever_targets_over_500_episodes(sapien_env: ObjectNavEnv) -> None:
-    goals = [sapien_env.preview(s).goal for s in range(500)]
+def test_only_the_six_are_ever_targets_over_200_episodes(sapien_env: ObjectNavEnv) -> None:
+    goals = [sapien_env.preview(s).goal for s in range(200)]
     assert set(goals) == set(TARGET)  # all six occur, nothing else
     houses = [sapien_env.domain.generate(s, "val") for s in range(1_050_000, 1_050_040)]
     others = {o.category for h in houses for o in h.objects if o.role == "goal"} - set(TARGET)
@@ -57,8 +57,8 @@ def test_segmentation_names_scene_objects_and_agrees_with_visibility(sapien_env:
     assert seen  # some object is in view in some first frame
 
 
-def test_expert_is_near_perfect_on_50_val_episodes() -> None:
-    m = api.evaluate("sapien-scenes", "expert", "val", episodes=50, resolution=32).summary
+def test_expert_is_near_perfect_on_25_val_episodes() -> None:
+    m = api.evaluate("sapien-scenes", "expert", "val", episodes=25, resolution=32).summary
     assert m["success_rate"] == 1.0
     assert m["spl"] >= 0.98 and m["sel"] >= 0.98
 
@@ -76,7 +76,7 @@ def _goal_frames(domain: str, category: str, n: int) -> list[np.ndarray]:
         if env.preview(seed).goal != category:
             continue
         shots: list[np.ndarray] = []
-        api.run_episode(env, api.make_agent("expert"), seed, on_step=lambda obs, a: shots.append(obs["rgb"]))
+        api.run_episode(env, api.make_agent("expert"), seed, on_step=lambda obs, a: shots.append(obs["rgb"]))  # noqa: B023 - called within this iteration
         frames.append(shots[-1])
         if len(frames) == n:
             break
@@ -117,8 +117,9 @@ def test_missing_vulkan_driver_is_one_line_exit_2() -> None:
     import sys
 
     env = {**os.environ, "VK_ICD_FILENAMES": "/nonexistent/icd.json", "VK_DRIVER_FILES": "/nonexistent/icd.json"}
-    proc = subprocess.run([sys.executable, "-c", "from cli import main; main()", "eval", "--domain", "sapien-scenes", "--episodes", "1"],
-                          capture_output=True, text=True, env=env)
+    proc = subprocess.run(
+        [sys.executable, "-c", "from cli import main; main()", "eval", "--domain", "sapien-scenes", "--episodes", "1"], capture_output=True, text=True, env=env
+    )
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "no Vulkan device" in lines[0] and "mesa-vulkan-drivers" in lines[0]

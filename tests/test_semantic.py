@@ -7,7 +7,18 @@ import pytest
 import torch
 
 from domains.registry import DomainError, make_env
-from domains.semantic import DEPTH_UNIT, FLOOR, FLOOR_ID, OTHER, SEMANTIC_MARK, STRUCTURE, STRUCTURE_ID, class_table, decode, semantic_frame
+from domains.semantic import (
+    DEPTH_UNIT,
+    FLOOR,
+    FLOOR_ID,
+    OTHER,
+    SEMANTIC_MARK,
+    STRUCTURE,
+    STRUCTURE_ID,
+    class_table,
+    decode,
+    semantic_frame,
+)
 from domains.spec import GOAL_CATEGORIES
 from transfer.backbones import BackboneError, SemanticOracle
 
@@ -78,14 +89,7 @@ def test_only_domains_with_semantic_frames_accept_the_observation() -> None:
         make_env("pybullet-houses", "val", resolution=32, observation="depth")
 
 
-def test_the_torch_free_list_of_semantic_domains_is_the_envs() -> None:
-    from domains.task import SEMANTIC_DOMAINS
-    from transfer import config
-
-    assert config.SEMANTIC_DOMAINS == SEMANTIC_DOMAINS
-
-
-def test_an_oracle_trained_source_is_refused_unless_asked(tmp_path) -> None:  # noqa: ANN001
+def test_an_oracle_trained_source_is_refused_unless_asked(tmp_path) -> None:
     """adapt, sweep and export refuse an agent pretrained on the oracle, in one line with exit 2; export
     takes it with --allow-oracle and labels it; adapt with --allow-oracle still cannot reach a domain without semantic frames."""
     from typer.testing import CliRunner
@@ -99,8 +103,11 @@ def test_an_oracle_trained_source_is_refused_unless_asked(tmp_path) -> None:  # 
     assert result.exit_code == 0, result.output
     (run,) = RunStore.open(db).list_runs("pretrain")
     refused = f"run {run['id']} was trained on privileged perception (backbone semantic_oracle, a diagnostic); pass --allow-oracle to use it anyway"
-    for args in (["adapt", "--from", run["id"], "--preset", "smoke"], ["sweep", "--from", run["id"], "--preset", "smoke", "--lrs", "1e-4", "--seeds", "0"],
-                 ["export", "--runs", run["summary"]["val_eval"]]):
+    for args in (
+        ["adapt", "--from", run["id"], "--preset", "smoke"],
+        ["sweep", "--from", run["id"], "--preset", "smoke", "--lrs", "1e-4", "--seeds", "0"],
+        ["export", "--runs", run["summary"]["val_eval"]],
+    ):
         result = runner.invoke(app, [*args, "--db", str(db)])
         assert result.exit_code == 2 and refused in result.stderr and result.stderr.count("\n") == 1, (args, result.output)
     result = runner.invoke(app, ["adapt", "--from", run["id"], "--preset", "smoke", "--allow-oracle", "--db", str(db)])

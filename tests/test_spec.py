@@ -50,7 +50,7 @@ def test_every_room_is_reachable_from_every_other() -> None:
 _GOOD = generate_house(100_001, "val").model_dump(mode="json")
 
 
-def _mutate(fn) -> str:  # noqa: ANN001
+def _mutate(fn) -> str:
     import copy
     import json
 
@@ -59,7 +59,7 @@ def _mutate(fn) -> str:  # noqa: ANN001
     return json.dumps(data)
 
 
-def _set(path: list, value: object):  # noqa: ANN202
+def _set(path: list, value: object):
     def apply(d: dict) -> None:
         for k in path[:-1]:
             d = d[k]

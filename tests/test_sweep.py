@@ -10,6 +10,7 @@ every time the last scene of a process is closed, which a sweep does several tim
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import json
 import math
@@ -32,7 +33,8 @@ from cli import app
 from transfer.report.codebook import dead_codes, perplexity
 from transfer.runs.checkpoints import load_checkpoint, save_checkpoint
 from transfer.runs.store import RunStore
-from transfer.sweep import SweepSpec, best_lr, claim_trial, open_sweep, trials
+from transfer.runs.sweeps import claim_trial, trials
+from transfer.sweep import SweepSpec, best_lr, open_sweep
 from transfer.training import checkpoint_dir
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -131,8 +133,18 @@ def resumed(source: tuple[Path, str], tmp_path_factory: pytest.TempPathFactory) 
     runs_after = _run_rows(db)
     trials_after = _trial_rows(db)
     third = _run(cmd)
-    return {"db": db, "src": src, "seen": seen, "at_kill": at_kill, "runs_at_kill": runs_at_kill, "second": second,
-            "runs_after": runs_after, "trials_after": trials_after, "third": third, "sweep": _sweep_id(second.stdout)}
+    return {
+        "db": db,
+        "src": src,
+        "seen": seen,
+        "at_kill": at_kill,
+        "runs_at_kill": runs_at_kill,
+        "second": second,
+        "runs_after": runs_after,
+        "trials_after": trials_after,
+        "third": third,
+        "sweep": _sweep_id(second.stdout),
+    }
 
 
 def test_sweep_resumes_after_a_kill_with_no_lost_or_duplicated_trial(resumed: dict) -> None:
@@ -183,7 +195,7 @@ def test_concurrent_sweeps_leave_a_consistent_registry(source: tuple[Path, str],
     same, other = _sweep_cmd(db, src), _sweep_cmd(db, src, "5e-4")
     procs = [_spawn(same), _spawn(same), _spawn(other)]
     outs = [p.communicate(timeout=400) for p in procs]
-    for p, (stdout, stderr) in zip(procs, outs):
+    for p, (_, stderr) in zip(procs, outs):
         assert p.returncode == 0, stderr[-3000:]
     ids = [_sweep_id(stdout) for stdout, _ in outs]
     assert ids[0] == ids[1] != ids[2]
@@ -233,21 +245,38 @@ def _parse_md(text: str) -> list[dict]:
         cells = line.strip().strip("|").split(" | ")
         cells = [c.strip() for c in cells]
         stats = [_stat(c, rf"(?:\*\*{STAT}\*\*|{STAT}) \[{STAT}, {STAT}\]") for c in cells[4:10]]
-        rows.append({"labels": cells[:3], "lr": None if cells[3] == "—" else cells[3], "stats": [s[:3] for s in stats],
-                     "best": [s[3] for s in stats], "n": cells[10], "seeds": cells[11]})
+        rows.append(
+            {
+                "labels": cells[:3],
+                "lr": None if cells[3] == "—" else cells[3],
+                "stats": [s[:3] for s in stats],
+                "best": [s[3] for s in stats],
+                "n": cells[10],
+                "seeds": cells[11],
+            }
+        )
     return rows
 
 
 def _parse_csv(text: str) -> list[dict]:
     lines = list(csv.reader(io.StringIO(text)))
     assert lines[0][:4] == ["Benchmark", "Fine-tuned", "Model", "LR"] and lines[0][-2:] == ["n", "seeds"]
-    return [{"labels": line[:3], "lr": line[3] or None, "stats": [tuple(line[4 + 3 * i: 7 + 3 * i]) for i in range(6)], "best": None,
-             "n": line[22], "seeds": line[23]} for line in lines[1:]]
+    return [
+        {
+            "labels": line[:3],
+            "lr": line[3] or None,
+            "stats": [tuple(line[4 + 3 * i : 7 + 3 * i]) for i in range(6)],
+            "best": None,
+            "n": line[22],
+            "seeds": line[23],
+        }
+        for line in lines[1:]
+    ]
 
 
 def _parse_latex(text: str) -> list[dict]:
     lines = text.strip().splitlines()
-    body = lines[lines.index(r"\midrule") + 1: lines.index(r"\bottomrule")]
+    body = lines[lines.index(r"\midrule") + 1 : lines.index(r"\bottomrule")]
     rows, bench = [], None
     for line in body:
         if line == r"\midrule":
@@ -256,17 +285,33 @@ def _parse_latex(text: str) -> list[dict]:
         cells = line[:-3].split(" & ")
         bench = cells[0] or bench
         stats = [_stat(c, rf"(?:\\textbf\{{{STAT}\}}|{STAT}) \{{\\scriptsize \[{STAT}, {STAT}\]\}}") for c in cells[4:10]]
-        rows.append({"labels": [bench, *cells[1:3]], "lr": None if cells[3] == "---" else cells[3], "stats": [s[:3] for s in stats],
-                     "best": [s[3] for s in stats], "n": cells[10], "seeds": cells[11]})
+        rows.append(
+            {
+                "labels": [bench, *cells[1:3]],
+                "lr": None if cells[3] == "---" else cells[3],
+                "stats": [s[:3] for s in stats],
+                "best": [s[3] for s in stats],
+                "n": cells[10],
+                "seeds": cells[11],
+            }
+        )
     return rows
 
 
 def _parse_json(text: str) -> list[dict]:
     doc = json.loads(text)
     keys = [c["key"] for c in doc["columns"]]
-    return [{"labels": [r["benchmark"], r["finetuned"], r["model"]], "lr": r["lr"],
-             "stats": [(r["cells"][k]["mean"], r["cells"][k]["lo"], r["cells"][k]["hi"]) for k in keys],
-             "best": [r["cells"][k]["best"] for k in keys], "n": r["n"], "seeds": r["seeds"]} for r in doc["rows"]]
+    return [
+        {
+            "labels": [r["benchmark"], r["finetuned"], r["model"]],
+            "lr": r["lr"],
+            "stats": [(r["cells"][k]["mean"], r["cells"][k]["lo"], r["cells"][k]["hi"]) for k in keys],
+            "best": [r["cells"][k]["best"] for k in keys],
+            "n": r["n"],
+            "seeds": r["seeds"],
+        }
+        for r in doc["rows"]
+    ]
 
 
 def _numbers(row: dict) -> list[float]:
@@ -401,9 +446,14 @@ def _t(lr: float, sr: float, spl: float) -> dict:
 
 
 def test_best_lr_takes_the_highest_mean_val_sr() -> None:
-    rows = [_t(1e-4, 1.0, 0.9), _t(1e-4, 0.0, 0.0),  # the best single seed, but mean 0.5
-            _t(2e-4, 0.6, 0.1), _t(2e-4, 0.5, 0.1),  # mean 0.55
-            _t(3e-4, 0.4, 0.4), _t(3e-4, 0.4, 0.4)]
+    rows = [
+        _t(1e-4, 1.0, 0.9),
+        _t(1e-4, 0.0, 0.0),  # the best single seed, but mean 0.5
+        _t(2e-4, 0.6, 0.1),
+        _t(2e-4, 0.5, 0.1),  # mean 0.55
+        _t(3e-4, 0.4, 0.4),
+        _t(3e-4, 0.4, 0.4),
+    ]
     assert best_lr(rows) == 2e-4
 
 
@@ -435,7 +485,7 @@ def test_claims_are_exclusive_and_reopening_requeues_only_dead_trials() -> None:
     assert claim_trial(store, sweep) is None
     dead = subprocess.Popen([sys.executable, "-c", "pass"])
     dead.wait()
-    with store._write() as db:
+    with store.write() as db:
         db.execute("UPDATE trials SET status = 'finished' WHERE lr = ? AND seed = 0", [1e-4])
         db.execute("UPDATE trials SET pid = ? WHERE lr = ? AND seed = 1", [dead.pid, 1e-4])  # its worker died
         db.execute("UPDATE trials SET status = 'crashed' WHERE lr = ? AND seed = 0", [3e-4])
@@ -445,3 +495,21 @@ def test_claims_are_exclusive_and_reopening_requeues_only_dead_trials() -> None:
     assert sorted([claim_trial(store, sweep), claim_trial(store, sweep)]) == [(1e-4, 1), (3e-4, 0)]
     attempts = {(t["lr"], t["seed"]): t["attempts"] for t in trials(store, sweep)}
     assert attempts == {(1e-4, 0): 1, (1e-4, 1): 2, (3e-4, 0): 2, (3e-4, 1): 1}
+
+
+@pytest.mark.fast
+def test_parallel_trials_split_the_cores_instead_of_oversubscribing_them(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A new user's `transfer sweep --jobs 2` ran each trial with every core's threads (5.7x slower here)."""
+    from transfer import sweep as sw
+
+    assert [sw.trial_threads(j, 2) for j in (1, 2, 3)] == [2, 1, 1]
+    assert sw.trial_threads(4, 16) == 4
+    seen: list[int] = []
+    monkeypatch.setattr(sw, "work", lambda db, spec, sweep: seen.append(torch.get_num_threads()))
+    before = torch.get_num_threads()
+    try:
+        spec = SweepSpec("r-1", "sapien-scenes", "policy,codebook", (1e-4,), (0,))
+        sw._worker("x.db", dataclasses.asdict(spec), "s-1", 1)
+    finally:
+        torch.set_num_threads(before)
+    assert seen == [1]

@@ -17,7 +17,6 @@ from transfer.report.table import (
     COLUMNS,
     FORMATS,
     EpisodeScore,
-    Table,
     TableRow,
     build_table,
     format_lr,
@@ -32,16 +31,21 @@ from transfer.report.table import (
 KEYS = [c.key for c in COLUMNS]
 
 
-def ep(i: int, success: bool = True, length: int = 10, spl: float | None = None, sel: float | None = None,
-       invalid: int = 0, curvature: float = 0.1) -> EpisodeScore:
+def ep(
+    i: int, success: bool = True, length: int = 10, spl: float | None = None, sel: float | None = None, invalid: int = 0, curvature: float = 0.1
+) -> EpisodeScore:
     """An episode score; spl/sel default to 0.5 on success, 0 on failure."""
     default = 0.5 if success else 0.0
-    return EpisodeScore(i, success, length, default if spl is None else spl,
-                        default if sel is None else sel, invalid, curvature)
+    return EpisodeScore(i, success, length, default if spl is None else spl, default if sel is None else sel, invalid, curvature)
 
 
-def row(scores: dict[int, list[EpisodeScore]], model: str = "EmbCLIP", benchmark: str = "sapien-scenes",
-        finetuned: str = "Adaptation Module", lr: float | None = 3e-4) -> TableRow:
+def row(
+    scores: dict[int, list[EpisodeScore]],
+    model: str = "EmbCLIP",
+    benchmark: str = "sapien-scenes",
+    finetuned: str = "Adaptation Module",
+    lr: float | None = 3e-4,
+) -> TableRow:
     return TableRow(benchmark, finetuned, model, lr, scores)
 
 
@@ -54,8 +58,7 @@ def random_row(rng: np.random.Generator, n: int, p: float, seeds: int = 1, model
             ok = bool(rng.random() < p)
             length = int(rng.integers(5, 100))
             eff = float(rng.uniform(0.2, 1.0)) if ok else 0.0
-            eps.append(EpisodeScore(i, ok, length, eff, eff * 0.9, int(rng.integers(0, length + 1)),
-                                    float(rng.uniform(0, 1))))
+            eps.append(EpisodeScore(i, ok, length, eff, eff * 0.9, int(rng.integers(0, length + 1)), float(rng.uniform(0, 1))))
         scores[s] = eps
     return row(scores, model=model)
 
@@ -73,10 +76,12 @@ def test_columns_directions_scales_and_decimals() -> None:
 
 
 def test_summarize_row_hand_values() -> None:
-    r = row({
-        0: [ep(0, True, 10, 0.5, 0.4, 1, 0.2), ep(1, False, 30, 0.0, 0.0, 9, 0.4)],
-        1: [ep(0, True, 20, 1.0, 0.8, 0, 0.1)],
-    })
+    r = row(
+        {
+            0: [ep(0, True, 10, 0.5, 0.4, 1, 0.2), ep(1, False, 30, 0.0, 0.0, 9, 0.4)],
+            1: [ep(0, True, 20, 1.0, 0.8, 0, 0.1)],
+        }
+    )
     s = summarize_row(r, resamples=200)
     assert s["sr"].mean == pytest.approx(100 * 2 / 3)
     assert s["el"].mean == pytest.approx(20.0)
@@ -104,8 +109,7 @@ def test_two_seeds_with_equal_values_give_a_degenerate_interval() -> None:
     same = [ep(i, True, 12, 0.75, 0.5, 3, 0.25) for i in range(5)]
     t = build_table([row({0: same, 1: same})], resamples=300)
     cells = t.rows[0].cells
-    expected = {"sr": "100.0", "el": "12.0", "spl": "75.0", "sel": "50.0", "invalid_pct": "25.0",
-                "curvature": "0.250"}
+    expected = {"sr": "100.0", "el": "12.0", "spl": "75.0", "sel": "50.0", "invalid_pct": "25.0", "curvature": "0.250"}
     for key, text in expected.items():
         assert (cells[key].mean, cells[key].lo, cells[key].hi) == (text, text, text), key
         assert cells[key].stat.hi - cells[key].stat.lo == pytest.approx(0.0, abs=1e-9)
@@ -147,8 +151,7 @@ def test_more_episodes_from_the_same_distribution_narrow_the_interval() -> None:
     pattern = [ep(0, True, 10), ep(1, False, 40, invalid=5), ep(2, True, 20, invalid=1), ep(3, True, 15)]
 
     def repeated(times: int) -> TableRow:
-        eps = [ep(4 * k + i, e.success, e.length, e.spl, e.sel, e.invalid, e.curvature)
-               for k in range(times) for i, e in enumerate(pattern)]
+        eps = [ep(4 * k + i, e.success, e.length, e.spl, e.sel, e.invalid, e.curvature) for k in range(times) for i, e in enumerate(pattern)]
         return row({0: eps})
 
     small, large = summarize_row(repeated(10)), summarize_row(repeated(100))
@@ -228,8 +231,15 @@ def parse_markdown(text: str) -> list[dict]:
     for line in lines[2:]:
         cells = [c.strip() for c in line.strip("|").split(" | ")]
         stats = [MEAN_CI.match(c) for c in cells[4:-2]]
-        out.append({"lr": cells[3], "n": int(cells[-2]), "seeds": int(cells[-1]),
-                    "stats": [m.groups() for m in stats], "best": [c.startswith("**") for c in cells[4:-2]]})
+        out.append(
+            {
+                "lr": cells[3],
+                "n": int(cells[-2]),
+                "seeds": int(cells[-1]),
+                "stats": [m.groups() for m in stats],
+                "best": [c.startswith("**") for c in cells[4:-2]],
+            }
+        )
     return out
 
 
@@ -241,22 +251,33 @@ def parse_latex(text: str) -> list[dict]:
             continue
         cells = line.removesuffix(r" \\").split(" & ")
         stats = [TEX_CI.match(c) for c in cells[4:-2]]
-        out.append({"lr": cells[3], "n": int(cells[-2]), "seeds": int(cells[-1]),
-                    "stats": [m.groups() for m in stats], "best": [c.startswith(r"\textbf") for c in cells[4:-2]]})
+        out.append(
+            {
+                "lr": cells[3],
+                "n": int(cells[-2]),
+                "seeds": int(cells[-1]),
+                "stats": [m.groups() for m in stats],
+                "best": [c.startswith(r"\textbf") for c in cells[4:-2]],
+            }
+        )
     return out
 
 
 def parse_csv(text: str) -> list[dict]:
     rows = list(csv.DictReader(io.StringIO(text)))
-    return [{"lr": r["LR"], "n": int(r["n"]), "seeds": int(r["seeds"]),
-             "stats": [(r[c.header], r[f"{c.header}_lo"], r[f"{c.header}_hi"]) for c in COLUMNS]}
-            for r in rows]
+    return [
+        {"lr": r["LR"], "n": int(r["n"]), "seeds": int(r["seeds"]), "stats": [(r[c.header], r[f"{c.header}_lo"], r[f"{c.header}_hi"]) for c in COLUMNS]}
+        for r in rows
+    ]
 
 
 def test_all_formats_print_the_same_numbers() -> None:
     rng = np.random.default_rng(6)
-    rows = [random_row(rng, 30, 0.4, seeds=2), random_row(rng, 25, 0.7, seeds=3, model="EmbCLIP-Codebook"),
-            row({0: [ep(0), ep(1, False)]}, finetuned="Zero-shot", lr=None)]
+    rows = [
+        random_row(rng, 30, 0.4, seeds=2),
+        random_row(rng, 25, 0.7, seeds=3, model="EmbCLIP-Codebook"),
+        row({0: [ep(0), ep(1, False)]}, finetuned="Zero-shot", lr=None),
+    ]
     t = build_table(rows, resamples=300)
     md, tex, table_csv = parse_markdown(to_markdown(t)), parse_latex(to_latex(t)), parse_csv(to_csv(t))
     js = json.loads(to_json(t))["rows"]
@@ -264,8 +285,7 @@ def test_all_formats_print_the_same_numbers() -> None:
     for i, summary in enumerate(t.rows):
         expected = [(summary.cells[k].mean, summary.cells[k].lo, summary.cells[k].hi) for k in KEYS]
         assert md[i]["stats"] == tex[i]["stats"] == table_csv[i]["stats"] == expected
-        assert [tuple(js[i]["cells"][k][f] for f in ("mean", "lo", "hi")) for k in KEYS] == \
-            [tuple(float(x) for x in triple) for triple in expected]
+        assert [tuple(js[i]["cells"][k][f] for f in ("mean", "lo", "hi")) for k in KEYS] == [tuple(float(x) for x in triple) for triple in expected]
         flags = [summary.cells[k].best for k in KEYS]
         assert md[i]["best"] == tex[i]["best"] == [js[i]["cells"][k]["best"] for k in KEYS] == flags
         assert md[i]["n"] == tex[i]["n"] == table_csv[i]["n"] == js[i]["n"] == summary.episodes
@@ -313,9 +333,12 @@ def test_format_lr() -> None:
     assert [format_lr(x) for x in (3e-4, 1e-3, 2.5e-4, 1.0, None)] == ["3e-4", "1e-3", "2.5e-4", "1e0", "—"]
 
 
-def test_table_fields() -> None:
-    t = build_table([row({0: [ep(0)]})], resamples=10, seed=3)
-    assert isinstance(t, Table) and t.columns == COLUMNS and (t.resamples, t.seed) == (10, 3)
+def test_the_bootstrap_seed_fixes_the_intervals_and_another_seed_moves_them() -> None:
+    rows = [row({0: [ep(i, i % 3 == 0) for i in range(30)], 1: [ep(i, i % 2 == 0) for i in range(30)]})]
+    a, b, c = (to_json(build_table(rows, resamples=200, seed=s)) for s in (3, 3, 4))
+    assert a == b and a != c
+    sr = build_table(rows, resamples=200, seed=3).rows[0].cells["sr"]
+    assert sr.stat.lo < sr.stat.mean < sr.stat.hi  # a real interval around the mean
 
 
 # --- bad input ---------------------------------------------------------------------------------
@@ -335,12 +358,15 @@ def test_empty_rows_and_empty_scores_are_one_line_errors() -> None:
         summarize_row(row({0: [ep(0)]}), resamples=0)
 
 
-@pytest.mark.parametrize("kwargs, message", [
-    ({"length": 3, "invalid": 4}, "invalid=4"),
-    ({"spl": 1.2}, "spl=1.2"),
-    ({"success": False, "sel": 0.3}, "failed episode"),
-    ({"curvature": float("nan")}, "curvature"),
-])
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"length": 3, "invalid": 4}, "invalid=4"),
+        ({"spl": 1.2}, "spl=1.2"),
+        ({"success": False, "sel": 0.3}, "failed episode"),
+        ({"curvature": float("nan")}, "curvature"),
+    ],
+)
 def test_episode_score_rejects_impossible_values(kwargs: dict, message: str) -> None:
     with pytest.raises(ValueError, match=message):
         ep(0, **kwargs)
@@ -349,14 +375,20 @@ def test_episode_score_rejects_impossible_values(kwargs: dict, message: str) -> 
 # --- from domains.metrics records --------------------------------------------------------------
 
 
-def make_record(success: bool, moves: list[tuple[float, float]], shortest_path: float,
-                shortest_length: int, invalid: int = 0) -> EpisodeRecord:
+def make_record(success: bool, moves: list[tuple[float, float]], shortest_path: float, shortest_length: int, invalid: int = 0) -> EpisodeRecord:
     positions = tuple(moves)
     length = len(positions) - 1
     path = float(sum(np.hypot(*np.subtract(b, a)) for a, b in zip(positions, positions[1:])))
-    return EpisodeRecord(success=success, length=length, path_length=path, shortest_path=shortest_path,
-                         shortest_length=shortest_length, positions=positions, invalid=invalid,
-                         actions=tuple([0] * length))
+    return EpisodeRecord(
+        success=success,
+        length=length,
+        path_length=path,
+        shortest_path=shortest_path,
+        shortest_length=shortest_length,
+        positions=positions,
+        invalid=invalid,
+        actions=tuple([0] * length),
+    )
 
 
 def test_score_from_record_matches_domains_metrics() -> None:

@@ -16,8 +16,9 @@ from typer.testing import CliRunner
 
 from cli import app
 from transfer.config import load_config
+from transfer.policy import build_policy
 from transfer.runs.store import RunStore
-from transfer.training import build_policy, resolve_config
+from transfer.training import resolve_config
 
 runner = CliRunner()
 
@@ -44,16 +45,20 @@ def test_smoke_pretrain_finishes_with_metrics_and_a_checkpoint(tmp_path: Path, m
 
 def test_bad_config_leaves_no_run_behind(tmp_path: Path) -> None:
     db = tmp_path / "runs.db"
-    for args, fragment in ((["--set", "ppo.clipp=0.2"], "unknown config key 'ppo.clipp'; allowed in ppo:"),
-                           (["--set", "ppo.lr=-1"], "config ppo.lr: Input should be greater than 0"),
-                           (["--model", "transformer"], "unknown model 'transformer'; allowed: baseline, codebook"),
-                           (["--preset", "huge"], "unknown preset 'huge'; allowed: smoke, demo, bench, paper"),
-                           (["--set", "domain.reward.shaping=closest"], "config domain.reward.shaping: Input should be 'l2_positive_only', 'delta' or 'positive_only'"),
-                           (["--set", "domain.reward.failed_stop=1"], "config domain.reward.failed_stop: Input should be less than or equal to 0"),
-                           (["--set", "domain.failed_done_ends=maybe"], "config domain.failed_done_ends: Input should be a valid boolean"),
-                           (["--set", "domain.reward.coverage=-1"], "config domain.reward.coverage: Input should be greater than or equal to 0"),
-                           (["--domain", "sapien-scenes", "--set", "model.backbone=semantic_oracle"],
-                            "backbone semantic_oracle reads semantic frames, which domain sapien-scenes does not render; allowed: pybullet-houses")):
+    for args, fragment in (
+        (["--set", "ppo.clipp=0.2"], "unknown config key 'ppo.clipp'; allowed in ppo:"),
+        (["--set", "ppo.lr=-1"], "config ppo.lr: Input should be greater than 0"),
+        (["--model", "transformer"], "unknown model 'transformer'; allowed: baseline, codebook"),
+        (["--preset", "huge"], "unknown preset 'huge'; allowed: smoke, demo, bench, paper"),
+        (["--set", "domain.reward.shaping=closest"], "config domain.reward.shaping: Input should be 'l2_positive_only', 'delta' or 'positive_only'"),
+        (["--set", "domain.reward.failed_stop=1"], "config domain.reward.failed_stop: Input should be less than or equal to 0"),
+        (["--set", "domain.failed_done_ends=maybe"], "config domain.failed_done_ends: Input should be a valid boolean"),
+        (["--set", "domain.reward.coverage=-1"], "config domain.reward.coverage: Input should be greater than or equal to 0"),
+        (
+            ["--domain", "sapien-scenes", "--set", "model.backbone=semantic_oracle"],
+            "backbone semantic_oracle reads semantic frames, which domain sapien-scenes does not render; allowed: pybullet-houses",
+        ),
+    ):
         result = runner.invoke(app, ["pretrain", "--preset", "smoke", "--db", str(db), *args])
         assert result.exit_code == 2 and fragment in result.stderr and result.stderr.count("\n") == 1, result.output
     assert RunStore.open(db).list_runs() == [] if db.exists() else True
@@ -90,10 +95,22 @@ def test_seeded_runs_reproduce_the_same_first_update() -> None:
 
 def test_killed_run_is_crashed_and_resume_completes_it(tmp_path: Path) -> None:
     db = tmp_path / "runs.db"
-    args = ["pretrain", "--preset", "smoke", "--db", str(db), "--set", "ppo.total_steps=1024", "--set", "run.checkpoint_every=64",
-            "--set", "run.eval_episodes=0"]
-    proc = subprocess.Popen([sys.executable, "-c", "from cli import main; main()", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, start_new_session=True)
+    args = [
+        "pretrain",
+        "--preset",
+        "smoke",
+        "--db",
+        str(db),
+        "--set",
+        "ppo.total_steps=1024",
+        "--set",
+        "run.checkpoint_every=64",
+        "--set",
+        "run.eval_episodes=0",
+    ]
+    proc = subprocess.Popen(
+        [sys.executable, "-c", "from cli import main; main()", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True
+    )
     deadline = time.time() + 90
     store = None
     while time.time() < deadline:

@@ -13,7 +13,7 @@ from cli import app
 from domains.registry import make_env
 from domains.sim import count_pixels
 from transfer import visual_pretraining as vp
-from transfer.backbones import SEG_CNN_WEIGHTS, BackboneError, SmallCNN, make_backbone
+from transfer.backbones import SEG_CNN_WEIGHTS, BackboneError, SmallCNN, make_backbone, provenance
 from transfer.config import ModelConfig
 
 runner = CliRunner()
@@ -66,7 +66,7 @@ def test_pretraining_lowers_the_loss_and_the_weights_load_as_seg_cnn(tmp_path: P
     net, history = vp.train(data, epochs=6, lr=1e-3, batch=32, val=data)
     assert history[-1]["val_bce"] < history[0]["val_bce"]
     path = vp.save(net, tmp_path / "seg.safetensors", {"frames": 96})
-    assert vp.provenance(path) == {"frames": 96}
+    assert provenance(path) == {"frames": 96}
     loaded = make_backbone(ModelConfig(backbone="seg_cnn", backbone_weights=path), 32)
     assert not loaded.trainable and not any(p.requires_grad for p in loaded.parameters())
     x = torch.rand(2, 3, 32, 32)
@@ -76,7 +76,7 @@ def test_pretraining_lowers_the_loss_and_the_weights_load_as_seg_cnn(tmp_path: P
 def test_the_shipped_weights_load_and_say_where_they_came_from() -> None:
     net = make_backbone(ModelConfig(backbone="seg_cnn"), 64)
     assert isinstance(net, SmallCNN) and net(torch.rand(1, 3, 64, 64)).shape == (1, 128, 7, 7)
-    meta = vp.provenance(SEG_CNN_WEIGHTS)
+    meta = provenance(SEG_CNN_WEIGHTS)
     assert meta["domain"] == "pybullet-houses" and meta["split"] == "train" and meta["frames"] > 0
 
 
@@ -103,10 +103,13 @@ def test_backbone_command_refuses_another_format_and_an_unknown_kind(tmp_path: P
     assert not (tmp_path / "w.safetensors").exists()
 
 
-def test_the_cli_default_is_the_file_seg_cnn_loads() -> None:
+def test_the_cli_default_is_the_shipped_file_each_backbone_loads() -> None:
     from transfer import api
 
-    assert api.SEG_CNN_WEIGHTS == SEG_CNN_WEIGHTS
+    shipped = Path(vp.__file__).parent / "weights"
+    assert api.backbone_weights("seg_cnn") == shipped / "seg_cnn.safetensors" == SEG_CNN_WEIGHTS
+    assert api.backbone_weights("sem_cnn") == shipped / "sem_cnn.safetensors"
+    assert provenance(api.backbone_weights("seg_cnn"))["frames"] > 0  # the file is there and carries its provenance
 
 
 def test_seg_cnn_warns_when_frames_differ_from_the_ones_it_learnt() -> None:

@@ -11,6 +11,7 @@ the (trainable) scorer's output, not on frozen weights.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -22,12 +23,13 @@ from adapters.freeze import FreezePlan, apply_freeze, changed, parse_freeze, sna
 from adapters.goals import goal_pruning, prune_rows
 from domains.registry import DomainError, domain_spec
 from domains.task import ACTIONS
-from transfer.config import PRESETS, AdaptConfig, Config, RewardConfig, _merge, is_oracle, load_config
+from transfer.config import PRESETS, AdaptConfig, Config, RewardConfig, load_config, merge_trees
 from transfer.errors import UserError
 from transfer.policy import GROUPS, EmbCLIPPolicy
 from transfer.runs.checkpoints import load_checkpoint
+from transfer.runs.refs import refuse_oracle, source_checkpoint
 from transfer.runs.store import RunStore
-from transfer.training import OnUpdate, _train
+from transfer.training import OnUpdate, train_run
 
 
 @dataclass(frozen=True)
@@ -46,35 +48,14 @@ def describe_domain(name: str, resolution: int, reward: RewardConfig) -> dict:
     """A domain as the plain description adapters.diff compares; `reward` is the one a run trains
     with (its config's `domain.reward`), not the domain's built-in default."""
     spec = domain_spec(name, resolution)
-    return {"goals": list(spec.goal_categories), "actions": list(ACTIONS),
-            "camera": {"resolution": spec.camera.resolution, "vfov_deg": spec.camera.vfov_deg, "height": spec.camera.height},
-            "motion": {"step": spec.motion.step, "turn_deg": spec.motion.turn_deg, "look_deg": spec.motion.look_deg},
-            "reward": reward.model_dump(mode="json"), "max_steps": spec.max_steps}
-
-
-def refuse_oracle(row: dict, allow: bool, flag: str = "--allow-oracle") -> None:
-    """A source that learnt on privileged perception is a diagnostic, not an agent to transfer: refused unless asked."""
-    if is_oracle(row["config"]) and not allow:
-        raise UserError(f"run {row['id']} was trained on privileged perception (backbone {row['config']['model']['backbone']}, a diagnostic); "
-                        f"pass {flag} to use it anyway")
-
-
-def _source_checkpoint(store: RunStore, source: str) -> tuple[dict, dict]:
-    """`RUN` or `RUN:STEP` -> (the run's row, its checkpoint row); a finished pretrain only."""
-    run, _, step = source.partition(":")
-    row = store.get(run)
-    if row["kind"] != "pretrain" or row["status"] != "finished":
-        raise UserError(f"--from {run}: a {row['status']} {row['kind']} run; allowed: a finished pretrain run (see `transfer runs --kind pretrain`)")
-    cks = store.checkpoints(run)
-    if step:
-        chosen = next((c for c in cks if str(c["step"]) == step), None)
-        if chosen is None:
-            raise UserError(f"--from {source}: no checkpoint at step {step}; allowed: {', '.join(str(c['step']) for c in cks)}")
-    else:
-        chosen = store.latest_checkpoint(run)
-        if chosen is None:
-            raise UserError(f"--from {run}: no complete checkpoint")
-    return row, chosen
+    return {
+        "goals": list(spec.goal_categories),
+        "actions": list(ACTIONS),
+        "camera": {"resolution": spec.camera.resolution, "vfov_deg": spec.camera.vfov_deg, "height": spec.camera.height},
+        "motion": {"step": spec.motion.step, "turn_deg": spec.motion.turn_deg, "look_deg": spec.motion.look_deg},
+        "reward": reward.model_dump(mode="json"),
+        "max_steps": spec.max_steps,
+    }
 
 
 def _target_config(source_cfg: Config, domain: str, lr: float | None, preset: str | None, overrides: list[str]) -> Config:
@@ -87,7 +68,7 @@ def _target_config(source_cfg: Config, domain: str, lr: float | None, preset: st
     if preset is not None:
         if preset not in PRESETS:
             raise UserError(f"unknown preset {preset!r}; allowed: {', '.join(PRESETS)}")
-        tree = _merge(tree, {k: v for k, v in PRESETS[preset].items() if k in ("ppo", "run")})
+        tree = merge_trees(tree, {k: v for k, v in PRESETS[preset].items() if k in ("ppo", "run")})
     if lr is not None:
         overrides = [*overrides, f"ppo.lr={lr}"]
     cfg = load_config(None, None, overrides, base=tree)
@@ -96,19 +77,31 @@ def _target_config(source_cfg: Config, domain: str, lr: float | None, preset: st
     return cfg
 
 
-def plan_adaptation(db: Path, source: str, domain: str, freeze: str, unfreeze: list[str], lr: float | None = None,
-                    preset: str | None = None, overrides: list[str] = (), seed: int | None = None, allow_oracle: bool = False) -> AdaptPlan:
+def plan_adaptation(
+    db: Path,
+    source: str,
+    domain: str,
+    freeze: str,
+    unfreeze: list[str],
+    lr: float | None = None,
+    preset: str | None = None,
+    overrides: tuple[str, ...] | list[str] = (),
+    seed: int | None = None,
+    allow_oracle: bool = False,
+) -> AdaptPlan:
     """Every check of `adapt`, and the pruned weights; raises UserError before anything is written."""
     store = RunStore.open(db)
-    row, ck_row = _source_checkpoint(store, source)
+    row, ck_row = source_checkpoint(store, source)
     refuse_oracle(row, allow_oracle)
     source_cfg = Config.model_validate(row["config"])
     try:
         target = domain_spec(domain)
         fplan = parse_freeze(freeze, GROUPS, unfreeze)
         cfg = _target_config(source_cfg, domain, lr, preset, list(overrides))  # inherits the source's domain.reward unless overridden
-        diff = domain_diff(describe_domain(source_cfg.domain.name, source_cfg.domain.resolution, source_cfg.domain.reward),
-                           describe_domain(domain, source_cfg.domain.resolution, cfg.domain.reward))
+        diff = domain_diff(
+            describe_domain(source_cfg.domain.name, source_cfg.domain.resolution, source_cfg.domain.reward),
+            describe_domain(domain, source_cfg.domain.resolution, cfg.domain.reward),
+        )
         bad = errors(diff)
         if bad:
             raise AdaptError(f"cannot adapt across {', '.join(f'{d.aspect} ({d.source} -> {d.target})' for d in bad)}")
@@ -134,11 +127,13 @@ def build_adapted(plan: AdaptPlan) -> tuple[EmbCLIPPolicy, dict[str, dict[str, i
     try:
         policy.load_state_dict(plan.state, strict=True)
     except RuntimeError as e:
-        raise UserError(f"--from {plan.source}: checkpoint is of another architecture ({str(e).splitlines()[1].strip() if len(str(e).splitlines()) > 1 else e})") from None
+        raise UserError(
+            f"--from {plan.source}: checkpoint is of another architecture ({str(e).splitlines()[1].strip() if len(str(e).splitlines()) > 1 else e})"
+        ) from None
     return policy, apply_freeze(policy, policy.parameter_groups(), plan.freeze)
 
 
-def adapt(plan: AdaptPlan, db: Path, on_update: OnUpdate | None = None, on_start=None) -> str:  # noqa: ANN001
+def adapt(plan: AdaptPlan, db: Path, on_update: OnUpdate | None = None, on_start: Callable[[str], None] | None = None) -> str:
     """Run the plan: PPO in the target domain; fails the run if a frozen tensor moved."""
     policy, counts = build_adapted(plan)
     groups = policy.parameter_groups()
@@ -153,8 +148,7 @@ def adapt(plan: AdaptPlan, db: Path, on_update: OnUpdate | None = None, on_start
         moved = changed(policy, before)
         if moved:
             raise RuntimeError(f"frozen parameters changed during adaptation: {', '.join(moved[:5])}")
-        return {"adapt/frozen_identical": True, "adapt/frozen_tensors": len(before),
-                **{f"params/{g}/{k}": v for g, c in counts.items() for k, v in c.items()}}
+        return {"adapt/frozen_identical": True, "adapt/frozen_tensors": len(before), **{f"params/{g}/{k}": v for g, c in counts.items() for k, v in c.items()}}
 
-    _train(store, run, plan.cfg, policy, db, None, on_update, after=check)
+    train_run(store, run, plan.cfg, policy, db, None, on_update, after=check)
     return run

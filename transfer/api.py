@@ -1,6 +1,10 @@
-"""The one place that wires domains, agents, files and (later) the run registry together.
+"""The one module the CLI calls: every command is one function here (or imported here by name).
 
-Each CLI command calls one function here; library code below never prints or exits.
+Library code below never prints or exits. Modules that import torch (training, evaluation of a
+trained run, adaptation, sweeps, launching ranks, backbone pretraining) are imported inside the
+functions that use them, so that the commands which never train (`runs`, `eval --agent`,
+`render`, `house`, `gap`, `export`, `plot`) start without torch's ~2 s import; a test checks.
+These in-function imports point down the layers like the others: none dodges a cycle.
 """
 
 from __future__ import annotations
@@ -11,148 +15,218 @@ import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from domains.expert import NoPlan
-from domains.metrics import EpisodeRecord, summarize
+from domains.metrics import EpisodeRecord
 from domains.registry import DomainError, check_split, domain_spec
-from domains.sim import SimUnavailable
-from domains.spec import House, SpecError
-from domains.task import EpisodeError, ObjectNavEnv
-from transfer.agents import AGENTS, Agent
-from transfer.config import SEG_CNN_WEIGHTS, SEM_CNN_WEIGHTS  # noqa: F401 - the CLI's defaults for `transfer backbone --out`
-from transfer.errors import UserError
+from domains.spec import GOAL_CATEGORIES, House, SpecError
+from transfer.config import MODELS, SEG_CNN_WEIGHTS, SEM_CNN_WEIGHTS, Config
+from transfer.episodes import EvalResult, evaluate, make_agent, open_env, run_episode
+from transfer.errors import RanksFailed, UserError
+from transfer.experiments import export, plot
 from transfer.io import atomic_write_bytes
-
 from transfer.report.pictures import draw_topdown, frame_strip, save_frames
+from transfer.runs.store import RunStore
 
-__all__ = ["UserError", "domain_gap", "evaluate", "eval_run", "export_house", "list_runs", "pretrain", "render", "resolve_config", "resume"]
+if TYPE_CHECKING:
+    from adapters.diff import DiffLine
+    from transfer.adaptation import AdaptPlan
+    from transfer.sweep import SweepResult
+    from transfer.training import OnUpdate
+
+__all__ = [
+    "MODELS",
+    "EvalResult",
+    "RanksFailed",
+    "UserError",
+    "adapt",
+    "backbone_weights",
+    "check_resume",
+    "check_scale_out",
+    "distill_backbone",
+    "domain_gap",
+    "eval_run",
+    "evaluate",
+    "export",
+    "export_house",
+    "format_diff",
+    "list_runs",
+    "plan_adaptation",
+    "plot",
+    "pretrain",
+    "pretrain_backbone",
+    "render",
+    "resolve_config",
+    "resume",
+    "spawn",
+    "sweep",
+]
 
 
 def list_runs(db: Path, kind: str | None = None, checkpoints: bool = False) -> list[dict]:
     """Every run in the registry, crashed ones marked as such; with each run's checkpoints if asked."""
-    from transfer.runs.store import RunStore
-
     if not Path(db).exists():
         return []
     store = RunStore.open(db)
-    rows = store.list_runs(kind)  # type: ignore[arg-type]
+    rows = store.list_runs(kind)
     if checkpoints:
         for r in rows:
             r["checkpoints"] = [{"step": c["step"], "path": c["path"]} for c in store.checkpoints(r["id"])]
     return rows
 
 
-def __getattr__(name: str):  # noqa: ANN202 - training pulls in torch: only when asked for
-    if name in ("pretrain", "resume", "eval_run", "resolve_config", "MODELS", "check_scale_out", "check_resume"):
-        from transfer import training
-
-        return getattr(training, name)
-    if name == "pretrain_backbone":
-        from transfer import visual_pretraining
-
-        def checked(out: Path, **kw):  # noqa: ANN202 - fail on a bad --out before minutes of rendering
-            _check_out(Path(out), folder=False)
-            return visual_pretraining.pretrain_backbone(Path(out), **kw)
-
-        return checked
-    if name == "distill_backbone":
-        from transfer import distill
-
-        def checked_distill(out: Path, **kw):  # noqa: ANN202 - fail on a bad --out before minutes of rendering
-            _check_out(Path(out), folder=False)
-            return distill.distill_backbone(Path(out), **kw)
-
-        return checked_distill
-    raise AttributeError(name)
+# -- training (torch) ---------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
-class EvalResult:
-    domain: str
-    split: str
-    agent: str
-    summary: dict
-    records: list[EpisodeRecord]
+def resolve_config(domain: str, model: str, preset: str | None, config_path: Path | None, overrides: list[str]) -> Config:
+    """A pretrain run's config from the CLI's model name, preset, file and `--set` overrides."""
+    from transfer import training
 
-    def to_json(self) -> dict:
-        return {"domain": self.domain, "split": self.split, "agent": self.agent, "metrics": self.summary}
+    return training.resolve_config(domain, model, preset, config_path, overrides)
 
 
-def make_agent(name: str, seed: int = 0) -> Agent:
-    if name not in AGENTS:
-        raise UserError(f"unknown agent {name!r}; allowed: {', '.join(AGENTS)}")
-    return AGENTS[name](seed=seed) if name == "random" else AGENTS[name]()
+def check_scale_out(cfg: Config, world: int | None = None) -> None:
+    """Fail before any rank starts if `world` ranks cannot run this config."""
+    from transfer import training
+
+    training.check_scale_out(cfg, world)
 
 
-def open_env(domain: str, split: str, resolution: int | None = None, house: int | None = None, house_spec: House | None = None,
-             goals: tuple[str, ...] | None = None, observation: str = "rgb") -> ObjectNavEnv:
-    try:
-        spec = domain_spec(domain, resolution, goals)
-        check_split(spec, split, house)
-        return ObjectNavEnv(spec, split, house=house, house_spec=house_spec, observation=observation)  # type: ignore[arg-type] - the env checks it
-    except (DomainError, SimUnavailable, ValueError) as e:
-        raise UserError(str(e)) from None
+def check_resume(run: str, db: Path, world: int | None = None) -> None:
+    """Fail before any rank starts if `run` cannot be resumed on `world` ranks."""
+    from transfer import training
+
+    training.check_resume(run, db, world)
 
 
-def run_episode(env: ObjectNavEnv, agent: Agent, seed: int, on_step: Callable[[dict, int], None] | None = None) -> EpisodeRecord:
-    """One seeded episode; the seed fixes house, goal and start, so agents meet the same episodes."""
-    try:
-        obs, _ = env.reset(seed=seed)
-        shortest_path, shortest_length = env.reference()
-    except (EpisodeError, NoPlan) as e:
-        raise UserError(str(e)) from None
-    agent.reset(env)
-    if on_step:
-        on_step(obs, -1)
-    done = False
-    while not done:
-        action = agent.act(obs, env)
-        obs, _, terminated, truncated, _ = env.step(action)
-        if on_step:
-            on_step(obs, action)
-        done = terminated or truncated
-    ep = env.episode
-    return EpisodeRecord(
-        success=ep.success,
-        length=ep.steps,
-        path_length=ep.path_length,
-        shortest_path=shortest_path,
-        shortest_length=shortest_length,
-        positions=tuple(ep.positions),
-        invalid=ep.invalid,
-        actions=tuple(ep.actions),
-        goal=ep.goal,
-        house=env.house_seed(ep.house_index),
+def pretrain(cfg: Config, db: Path, on_update: OnUpdate | None = None, on_start: Callable[[str], None] | None = None) -> str:
+    """Train a new pretrain run; returns its id."""
+    from transfer import training
+
+    return training.pretrain(cfg, db, on_update, on_start)
+
+
+def resume(run: str, db: Path, on_update: OnUpdate | None = None) -> str:
+    """Continue a crashed or failed run from its newest complete checkpoint."""
+    from transfer import training
+
+    return training.resume(run, db, on_update)
+
+
+def eval_run(run: str, db: Path, domain: str | None, split: str, episodes: int, checkpoint: str = "latest", seed: int = 0) -> tuple[str, dict]:
+    """`transfer eval --run`: a run's checkpoint on manifest episodes, recorded as an eval run."""
+    from transfer import evaluation
+
+    return evaluation.eval_run(run, db, domain, split, episodes, checkpoint, seed)
+
+
+def spawn(argv: list[str], nproc: int) -> None:
+    """Run this CLI command as `nproc` local ranks (torch's elastic launcher); RanksFailed if one fails."""
+    from transfer import launch
+
+    launch.spawn(argv, nproc)
+
+
+# -- adaptation and sweeps (torch) --------------------------------------------------------------
+
+
+def plan_adaptation(db: Path, **plan_args: Any) -> AdaptPlan:
+    """Every check of `transfer adapt`, before anything is written."""
+    from transfer import adaptation
+
+    return adaptation.plan_adaptation(db, **plan_args)
+
+
+def format_diff(diff: list[DiffLine]) -> str:
+    """The source-to-target domain differences an adaptation crosses, one line each."""
+    from adapters.diff import format_diff as fmt
+
+    return fmt(diff)
+
+
+def adapt(
+    db: Path,
+    plan_args: dict,
+    on_plan: Callable[[AdaptPlan], None] | None = None,
+    on_update: OnUpdate | None = None,
+    on_start: Callable[[str], None] | None = None,
+) -> str:
+    """`transfer adapt` on this process's rank(s): plan, train, check the frozen tensors; returns the run id."""
+    from transfer import launch
+
+    return launch.adapt(db, plan_args, on_plan, on_update, on_start)
+
+
+def sweep(
+    db: Path,
+    source: str,
+    domain: str,
+    freeze: str,
+    lrs: str,
+    seeds: str,
+    unfreeze: tuple[str, ...] = (),
+    preset: str | None = None,
+    overrides: tuple[str, ...] = (),
+    val_episodes: int = 20,
+    test_episodes: int = 50,
+    allow_oracle: bool = False,
+    jobs: int = 1,
+    on_sweep: Callable[[str, int], None] | None = None,
+) -> SweepResult:
+    """`transfer sweep`: create or resume the sweep of these settings, run its trials, finalise it.
+    `lrs` and `seeds` are the CLI's comma lists; `on_sweep(id, trials)` is told the sweep first."""
+    from transfer import sweep as sw
+
+    if val_episodes < 1 or test_episodes < 1:
+        raise UserError(f"--val-episodes and --test-episodes must be at least 1, got {val_episodes} and {test_episodes}")
+    spec = sw.SweepSpec(
+        source,
+        domain,
+        freeze,
+        sw.parse_floats(lrs, "--lrs"),
+        sw.parse_ints(seeds, "--seeds"),
+        tuple(unfreeze),
+        preset,
+        tuple(overrides),
+        val_episodes,
+        test_episodes,
+        allow_oracle,
     )
+    return sw.run_sweep(db, spec, jobs, on_sweep=(lambda s: on_sweep(s, len(spec.lrs) * len(spec.seeds))) if on_sweep else None)
 
 
-def evaluate(domain: str, agent: str, split: str = "val", episodes: int = 50, resolution: int | None = None, seed: int = 0,
-             on_episode: Callable[[int, EpisodeRecord], None] | None = None, goals: tuple[str, ...] | None = None) -> EvalResult:
-    """Score an agent on `episodes` seeded episodes (seed, seed+1, ...) of a split."""
-    if episodes < 1:
-        raise UserError(f"episodes must be at least 1, got {episodes}")
-    if seed < 0:
-        raise UserError(f"seed must be at least 0, got {seed}")
-    return evaluate_agent(domain, make_agent(agent, seed), split, episodes, resolution, seed, on_episode, goals)
+# -- backbones ----------------------------------------------------------------------------------
+
+BACKBONE_KINDS = ("sem_cnn", "seg_cnn")
 
 
-def evaluate_agent(domain: str, actor: Agent, split: str, episodes: int, resolution: int | None = None, seed: int = 0,
-                   on_episode: Callable[[int, EpisodeRecord], None] | None = None, goals: tuple[str, ...] | None = None,
-                   env: ObjectNavEnv | None = None) -> EvalResult:
-    """Score any agent object on seeded episodes: the same episodes for every agent. An `env`
-    given (opened by the caller with the same arguments) is used and closed here."""
-    env = env if env is not None else open_env(domain, split, resolution, goals=goals)
-    records = []
-    try:
-        for i in range(episodes):
-            records.append(run_episode(env, actor, seed + i))
-            if on_episode:
-                on_episode(i, records[-1])
-    finally:
-        env.close()
-    return EvalResult(domain, split, actor.name, summarize(records, env.actions), records)
+def backbone_weights(kind: str) -> Path:
+    """The shipped weights file a pretrained backbone kind loads (and `transfer backbone` writes by default)."""
+    weights = {"sem_cnn": SEM_CNN_WEIGHTS, "seg_cnn": SEG_CNN_WEIGHTS}
+    if kind not in weights:
+        raise UserError(f"unknown --kind {kind!r}; allowed: {', '.join(BACKBONE_KINDS)}")
+    return weights[kind]
+
+
+def pretrain_backbone(out: Path, **kw: Any) -> dict:
+    """seg_cnn from the simulator's segmentation; fails on a bad `out` before minutes of rendering."""
+    from transfer import visual_pretraining
+
+    _check_out(Path(out), folder=False)
+    return visual_pretraining.pretrain_backbone(Path(out), **kw)
+
+
+def distill_backbone(out: Path, **kw: Any) -> dict:
+    """sem_cnn, the oracle distilled; fails on a bad `out` before minutes of rendering."""
+    from transfer import distill
+
+    _check_out(Path(out), folder=False)
+    return distill.distill_backbone(Path(out), **kw)
+
+
+# -- pictures and houses ------------------------------------------------------------------------
 
 
 @dataclass(frozen=True)
@@ -186,8 +260,17 @@ def load_house(path: Path) -> House:
         raise UserError(str(e)) from None
 
 
-def render(domain: str, out: Path, house: int | None = 0, split: str = "val", agent: str = "expert", resolution: int | None = None,
-           seed: int = 0, house_json: Path | None = None, goals: tuple[str, ...] | None = None) -> RenderResult:
+def render(
+    domain: str,
+    out: Path,
+    house: int | None = 0,
+    split: str = "val",
+    agent: str = "expert",
+    resolution: int | None = None,
+    seed: int = 0,
+    house_json: Path | None = None,
+    goals: tuple[str, ...] | None = None,
+) -> RenderResult:
     """One episode in one house: egocentric frames, a contact sheet and a top-down map, as PNG.
 
     Everything is written to a temporary folder beside `out` and moved in at the end, so an
@@ -218,8 +301,16 @@ def render(domain: str, out: Path, house: int | None = 0, split: str = "val", ag
         try:
             written = save_frames(frames, tmp / "frames")
             frame_strip(frames, tmp / "frames.png", labels=labels)
-            draw_topdown(scene.house, poses, tmp / "topdown.png",
-                         goal_category=record.goal, success=record.success, free=scene.grid.free, free_origin=scene.grid.origin, free_cell=scene.grid.cell)
+            draw_topdown(
+                scene.house,
+                poses,
+                tmp / "topdown.png",
+                goal_category=record.goal,
+                success=record.success,
+                free=scene.grid.free,
+                free_origin=scene.grid.origin,
+                free_cell=scene.grid.cell,
+            )
             (tmp / "house.json").write_text(scene.house.to_json())
             out.mkdir(exist_ok=True)
             # frames/ is replaced whole, so no frame of an earlier, longer episode survives.
@@ -236,8 +327,6 @@ def render(domain: str, out: Path, house: int | None = 0, split: str = "val", ag
 def domain_gap(category: str, out: Path, domains: tuple[str, ...] = ("pybullet-houses", "sapien-scenes"), resolution: int = 128, split: str = "val") -> Path:
     """One picture of the visual gap: per domain, a view halfway along the expert's last view
     of `category`, side by side, as PNG."""
-    from domains.spec import GOAL_CATEGORIES
-
     if category not in GOAL_CATEGORIES:
         raise UserError(f"unknown category {category!r}; allowed: {', '.join(GOAL_CATEGORIES)}")
     frames, labels = [], []
@@ -250,7 +339,7 @@ def domain_gap(category: str, out: Path, domains: tuple[str, ...] = ("pybullet-h
             if seed is None:
                 raise UserError(f"no {category} episode in the first 500 seeds of {name}/{split}")
             shots: list[np.ndarray] = []
-            run_episode(env, make_agent("expert"), seed, on_step=lambda obs, a: shots.append(obs["rgb"]))
+            run_episode(env, make_agent("expert"), seed, on_step=lambda obs, a: shots.append(obs["rgb"]))  # noqa: B023 - called within this iteration
             frames += [shots[len(shots) // 2], shots[-1]]
             labels += [f"{name}: on the way", f"{name}: {category}"]
         finally:

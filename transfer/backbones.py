@@ -8,11 +8,11 @@ so a checkpoint holding arbitrary objects is refused, never executed.
 from __future__ import annotations
 
 import contextlib
-import warnings
 import pickle
 import re
+import warnings
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator
 
 import torch
 from torch import Tensor, nn
@@ -49,11 +49,11 @@ class Backbone(nn.Module):
         self.out_channels, self.trainable = out_channels, trainable
         self.pool = nn.AdaptiveAvgPool2d((7, 7))  # so any resolution 16..1024 gives the paper's 7 x 7
 
-    def freeze(self) -> "Backbone":
+    def freeze(self) -> Backbone:
         self.requires_grad_(False)
         return self.eval()
 
-    def train(self, mode: bool = True) -> "Backbone":
+    def train(self, mode: bool = True) -> Backbone:
         # Frozen encoders keep eval mode (BatchNorm running stats, no dropout) whatever the parent asks.
         return super().train(mode and self.trainable)
 
@@ -247,7 +247,7 @@ def _as_backbone_error(path: Path, what: str) -> Iterator[None]:
         yield
     except BackboneError:
         raise
-    except Exception as e:  # noqa: BLE001 - any failure to parse a foreign file is the file's problem
+    except Exception as e:
         raise BackboneError(f"weights file {path}: {what} ({_first_line(e)})") from None
 
 
@@ -288,7 +288,9 @@ def load_into(module: nn.Module, sd: dict[str, Tensor], path: Path, ignore: tupl
     missing = [k for k in expected if k not in sd and not k.endswith("num_batches_tracked")]
     stray = [k for k in sd if k not in expected]
     if missing or stray:
-        raise BackboneError(f"weights file {path}: keys do not match the model ({len(missing)} missing, e.g. {missing[:3]}; {len(stray)} unexpected, e.g. {stray[:3]})")
+        raise BackboneError(
+            f"weights file {path}: keys do not match the model ({len(missing)} missing, e.g. {missing[:3]}; {len(stray)} unexpected, e.g. {stray[:3]})"
+        )
     for k, v in sd.items():
         if v.shape != expected[k].shape:
             raise BackboneError(f"weights file {path}: {k} has shape {tuple(v.shape)}, expected {tuple(expected[k].shape)}")
@@ -331,7 +333,9 @@ def make_backbone(cfg: ModelConfig, image_size: int) -> Backbone:
     if cfg.backbone == "seg_cnn":
         path = Path(cfg.backbone_weights) if cfg.backbone_weights is not None else SEG_CNN_WEIGHTS
         if not path.is_file():
-            raise BackboneError(f"backbone seg_cnn: weights file {path} not found; make it with `transfer backbone --kind seg_cnn --out {path}` (minutes, no download)")
+            raise BackboneError(
+                f"backbone seg_cnn: weights file {path} not found; make it with `transfer backbone --kind seg_cnn --out {path}` (minutes, no download)"
+            )
         net = SmallCNN(trainable=False)
         load_into(net, read_state_dict(path), path)
         trained_at = provenance(path).get("resolution")
@@ -346,8 +350,10 @@ def make_backbone(cfg: ModelConfig, image_size: int) -> Backbone:
         sd = read_state_dict(path)
         meta = check_provenance(path, sd, "sem_cnn")
         if meta.get("resolution") != image_size:
-            raise BackboneError(f"backbone sem_cnn: {path} was made for {meta.get('resolution')} px frames, this run's are {image_size} px; "
-                                f"allowed: domain.resolution={meta.get('resolution')}, or remake it with --resolution {image_size}")
+            raise BackboneError(
+                f"backbone sem_cnn: {path} was made for {meta.get('resolution')} px frames, this run's are {image_size} px; "
+                f"allowed: domain.resolution={meta.get('resolution')}, or remake it with --resolution {image_size}"
+            )
         net = SemCNN()
         load_into(net, sd, path)
         return net.freeze()

@@ -15,11 +15,36 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from domains.reward import SEMANTIC_DOMAINS, Reward, Shaping
 from transfer.errors import UserError
 
-SEMANTIC_DOMAINS: tuple[str, ...] = ("pybullet-houses",)  # as domains.task.SEMANTIC_DOMAINS (checked equal by a test): kept torch- and sim-free here
+# The models, their one source: CLI name -> (bottleneck, the paper's name). "none" is EmbCLIP.
+MODELS: dict[str, tuple[str, str]] = {
+    "baseline": ("none", "EmbCLIP"),
+    "codebook": ("codebook", "EmbCLIP-Codebook"),
+    "codebook-topk": ("codebook_topk", "EmbCLIP-Codebook (top-k)"),
+    "codebook-nodropout": ("codebook_nodropout", "EmbCLIP-Codebook (no dropout)"),
+    "codebook-visual": ("codebook_visual", "EmbCLIP-Codebook (visual)"),
+    "ae": ("ae", "EmbCLIP-AE"),
+}
+BOTTLENECKS: tuple[str, ...] = tuple(b for b, _ in MODELS.values())
+Bottleneck = Literal[
+    "none", "codebook", "codebook_topk", "codebook_nodropout", "codebook_visual", "ae"
+]  # = BOTTLENECKS (a test checks): a Literal for the type checker
 
-Bottleneck = Literal["none", "codebook", "codebook_topk", "codebook_nodropout", "codebook_visual", "ae"]
+
+def paper_name(bottleneck: str) -> str:
+    """The paper's name of a model by its bottleneck ("none" -> "EmbCLIP")."""
+    return next(name for b, name in MODELS.values() if b == bottleneck)
+
+
+def bottleneck_of(model: str) -> str:
+    """A CLI model name's bottleneck; UserError naming the allowed names."""
+    if model not in MODELS:
+        raise UserError(f"unknown model {model!r}; allowed: {', '.join(MODELS)}")
+    return MODELS[model][0]
+
+
 # The shipped seg_cnn weights (`transfer backbone` remakes them; see transfer/visual_pretraining.py).
 SEG_CNN_WEIGHTS = Path(__file__).parent / "weights" / "seg_cnn.safetensors"
 # The shipped sem_cnn weights, the distilled oracle (`transfer backbone --kind sem_cnn` remakes them; transfer/distill.py).
@@ -33,22 +58,32 @@ class _Config(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
 
+_PAPER_REWARD = Reward()  # the reward's one source of fields and defaults (domains.reward): the config adds bounds and help
+
+
 class RewardConfig(_Config):
     """The training reward; the defaults are the paper's (procthor-rl's training reward, as its code computes it)."""
 
-    step_penalty: float = Field(-0.01, le=0, description="Added every step.")
-    success: float = Field(10.0, ge=0, description="Added when Done succeeds.")
-    failed_stop: float = Field(0.0, le=0, description="Added when Done fails (procthor-rl's failed_stop_reward; 0 in the paper).")
-    shaping_weight: float = Field(1.0, ge=0, description="Weight of the distance shaping.")
-    shaping: Literal["l2_positive_only", "delta", "positive_only"] = Field(
-        "l2_positive_only",
+    step_penalty: float = Field(_PAPER_REWARD.step_penalty, le=0, description="Added every step.")
+    success: float = Field(_PAPER_REWARD.success, ge=0, description="Added when Done succeeds.")
+    failed_stop: float = Field(_PAPER_REWARD.failed_stop, le=0, description="Added when Done fails (procthor-rl's failed_stop_reward; 0 in the paper).")
+    shaping_weight: float = Field(_PAPER_REWARD.shaping_weight, ge=0, description="Weight of the distance shaping.")
+    shaping: Shaping = Field(
+        _PAPER_REWARD.shaping,
         description="l2_positive_only: only a new closest straight-line distance to a goal's centre (the paper: procthor-rl trains "
         "with distance_type l2); delta: the change in geodesic distance, both ways; positive_only: only a new closest geodesic distance.",
     )
-    coverage: float = Field(0.0, ge=0, description="Exploration bonus weight (Ye et al. 2021 use 0.25): weight / visits to the agent's cell, "
-                            "times coverage_decay^t; 0: none (the paper).")
-    coverage_cell: float = Field(2.5, gt=0, le=100, description="Side of the coverage bonus's square cells, m.")
-    coverage_decay: float = Field(0.995, gt=0, le=1, description="Per-step decay of the coverage bonus.")
+    coverage: float = Field(
+        _PAPER_REWARD.coverage,
+        ge=0,
+        description="Exploration bonus weight (Ye et al. 2021 use 0.25): weight / visits to the agent's cell, times coverage_decay^t; 0: none (the paper).",
+    )
+    coverage_cell: float = Field(_PAPER_REWARD.coverage_cell, gt=0, le=100, description="Side of the coverage bonus's square cells, m.")
+    coverage_decay: float = Field(_PAPER_REWARD.coverage_decay, gt=0, le=1, description="Per-step decay of the coverage bonus.")
+
+    def to_reward(self) -> Reward:
+        """The domain's reward object this config stands for (the same field names)."""
+        return Reward(**self.model_dump())
 
 
 class DomainConfig(_Config):
@@ -57,13 +92,17 @@ class DomainConfig(_Config):
     split: Literal["train", "val", "test"] = Field("train", description="Split episodes are drawn from.")
     episodes_per_house: int = Field(8, ge=1, le=10_000, description="Training episodes in a house before a sampler moves on (building one costs ~25 steps).")
     min_steps_per_house: int = Field(
-        256, ge=0, le=1_000_000,
+        256,
+        ge=0,
+        le=1_000_000,
         description="And at least this many steps in it: a policy that calls Done at once would otherwise build a house every few steps.",
     )
     reward: RewardConfig = RewardConfig()
     failed_done_ends: bool = Field(
-        True, description="False: a failed Done costs reward.failed_stop and the episode goes on (training envs only; evaluation always "
-        "ends on Done). True: the paper.")
+        True,
+        description="False: a failed Done costs reward.failed_stop and the episode goes on (training envs only; evaluation always "
+        "ends on Done). True: the paper.",
+    )
     curriculum: tuple[tuple[float, float, int], ...] = Field(
         (),
         description="(min, max start distance to the goal's reach region in m, env steps) stages for training resets; the last stage "
@@ -71,7 +110,7 @@ class DomainConfig(_Config):
     )
 
     @model_validator(mode="after")
-    def _curriculum_is_ordered(self) -> "DomainConfig":
+    def _curriculum_is_ordered(self) -> DomainConfig:
         for lo, hi, steps in self.curriculum:
             if not lo < hi or steps < 0:
                 raise ValueError(f"curriculum stage ({lo}, {hi}, {steps}) needs min < max and steps >= 0")
@@ -80,8 +119,13 @@ class DomainConfig(_Config):
 
 class ModelConfig(_Config):
     bottleneck: Bottleneck = Field("codebook", description="none is EmbCLIP; codebook is EmbCLIP-Codebook; the rest are the paper's ablations.")
-    backbone: BackboneName = Field("random_cnn", description="Visual encoder giving a C x 7 x 7 map (random_cnn: frozen, its features cached in the rollout; see README).")
-    backbone_weights: Path | None = Field(None, description="Local weights file for resnet18, clip_rn50, dinov2_vits14; for seg_cnn, instead of the shipped one.")
+    backbone: BackboneName = Field(
+        "random_cnn",
+        description="Visual encoder giving a C x 7 x 7 map (random_cnn: frozen, its features cached in the rollout; see docs/agents-and-pretraining.md).",
+    )
+    backbone_weights: Path | None = Field(
+        None, description="Local weights file for resnet18, clip_rn50, dinov2_vits14; for seg_cnn, instead of the shipped one."
+    )
     codebook_size: int = Field(256, ge=2, le=65536, description="K, number of latent codes.")
     code_dim: int = Field(10, ge=1, le=4096, description="D_c, dimension of each code.")
     codebook_dropout: float = Field(0.1, ge=0.0, lt=1.0, description="Dropout on the code probabilities.")
@@ -91,7 +135,7 @@ class ModelConfig(_Config):
     hidden: int = Field(512, ge=8, description="GRU units.")
 
     @model_validator(mode="after")
-    def _topk_fits(self) -> "ModelConfig":
+    def _topk_fits(self) -> ModelConfig:
         if self.topk > self.codebook_size:
             raise ValueError(f"topk ({self.topk}) must not exceed codebook_size ({self.codebook_size})")
         return self
@@ -115,23 +159,31 @@ class PPOConfig(_Config):
     entropy_coef: float = Field(0.01, ge=0)
     max_grad_norm: float = Field(0.5, gt=0)
     imitation_steps: int = Field(
-        0, ge=0,
+        0,
+        ge=0,
         description="Env steps of an imitation warm-up before PPO (DAgger: the privileged expert labels every visited state and acts with a "
         "probability falling from 1 to 0; the loss is behaviour cloning plus the value loss); 0: PPO from the first step, as in the paper.",
     )
     critic_warmup_steps: int = Field(
-        0, ge=0,
+        0,
+        ge=0,
         description="Env steps after the imitation warm-up in which only the critic learns (the policy acts and is left as it is), so "
         "PPO starts from a critic of the policy's own returns (PIRLNav's recipe); 0: none.",
     )
     stop_aux_coef: float = Field(
-        0.0, ge=0,
+        0.0,
+        ge=0,
         description="Weight of a supervised stop loss during training (a lever, not the paper's): class-balanced BCE of the actor's Done "
         "probability against the simulator's label of whether Done would succeed in each visited state; 0: none (the paper).",
     )
-    bf16: bool = Field(False, description="bf16 autocast for the update, for CPUs with AMX or GPUs; convergence unchecked (10.7x slower on an AVX2-only CPU, see README).")
+    bf16: bool = Field(
+        False,
+        description="bf16 autocast for the update, for CPUs with AMX or GPUs; convergence unchecked (10.7x slower on an AVX2-only CPU, see docs/benchmarks.md).",
+    )
     sync_fraction: float = Field(
-        1.0, gt=0, le=1,
+        1.0,
+        gt=0,
+        le=1,
         description="DD-PPO straggler rule with several ranks: a rank stops collecting (after at least a quarter of its rollout) once this "
         "fraction of ranks has finished theirs; 1.0 turns it off.",
     )
@@ -164,10 +216,11 @@ class Config(_Config):
     adapt: AdaptConfig | None = None
 
     @model_validator(mode="after")
-    def _oracle_has_its_frames(self) -> "Config":
+    def _oracle_has_its_frames(self) -> Config:
         if self.model.backbone in ORACLE_BACKBONES and self.domain.name not in SEMANTIC_DOMAINS:
-            raise ValueError(f"backbone {self.model.backbone} reads semantic frames, which domain {self.domain.name} does not render; "
-                             f"allowed: {', '.join(SEMANTIC_DOMAINS)}")
+            raise ValueError(
+                f"backbone {self.model.backbone} reads semantic frames, which domain {self.domain.name} does not render; allowed: {', '.join(SEMANTIC_DOMAINS)}"
+            )
         return self
 
 
@@ -210,10 +263,10 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
-def _merge(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
+def merge_trees(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
     out = dict(base)
     for k, v in extra.items():
-        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+        out[k] = merge_trees(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
     return out
 
 
@@ -267,9 +320,9 @@ def load_config(preset: str | None = None, path: Path | None = None, overrides: 
     if preset is not None and preset not in PRESETS:
         raise UserError(f"unknown preset {preset!r}; allowed: {', '.join(PRESETS)}")
     # Deep copies: overrides write into the tree, never into PRESETS.
-    tree: dict[str, Any] = copy.deepcopy(_merge(base or {}, PRESETS[preset] if preset else {}))
+    tree: dict[str, Any] = copy.deepcopy(merge_trees(base or {}, PRESETS[preset] if preset else {}))
     if path is not None:
-        tree = _merge(tree, _read(Path(path)))
+        tree = merge_trees(tree, _read(Path(path)))
     for item in overrides:
         key, sep, value = item.partition("=")
         if not sep or not key.strip():

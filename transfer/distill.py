@@ -28,6 +28,7 @@ import torch
 from torch.nn import functional as F
 
 from domains.geometry import Pose
+from domains.registry import make_env
 from domains.semantic import N_CLASSES
 from domains.spec import GOAL_CATEGORIES
 from transfer.backbones import SemanticOracle, SemCNN, tensors_sha256
@@ -44,11 +45,8 @@ class PairSet:
     semantic: np.ndarray  # (N, R, R, 3) uint8 semantic frames of the same poses
 
 
-def collect(domain: str = "pybullet-houses", split: str = "train", frames: int = 20_000, resolution: int = 64, seed: int = 0,
-            per_house: int = 100) -> PairSet:
+def collect(domain: str = "pybullet-houses", split: str = "train", frames: int = 20_000, resolution: int = 64, seed: int = 0, per_house: int = 100) -> PairSet:
     """RGB and semantic frames at random free poses (and horizons) of random houses of a split."""
-    from domains.registry import make_env
-
     env = make_env(domain, split, resolution=resolution, episodes_per_house=per_house, min_start_distance=-1.0, observation="semantic")
     rng = np.random.default_rng(seed)
     rgb = np.zeros((frames, resolution, resolution, 3), np.uint8)
@@ -126,8 +124,15 @@ def evaluate(net: SemCNN, data: PairSet, batch: int = 512) -> dict[str, float]:
     return {**{k: v / n for k, v in sums.items()}, "goal_precision": tp / max(tp + fp, 1.0), "goal_recall": tp / max(tp + fn, 1.0)}
 
 
-def train(data: PairSet, epochs: int = 10, lr: float = 1e-3, batch: int = 128, seed: int = 0, val: PairSet | None = None,
-          on_epoch: Callable[[int, dict[str, float]], None] | None = None) -> tuple[SemCNN, list[dict[str, float]]]:
+def train(
+    data: PairSet,
+    epochs: int = 10,
+    lr: float = 1e-3,
+    batch: int = 128,
+    seed: int = 0,
+    val: PairSet | None = None,
+    on_epoch: Callable[[int, dict[str, float]], None] | None = None,
+) -> tuple[SemCNN, list[dict[str, float]]]:
     """Fit SemCNN to the oracle maps of `data` (augmented RGB in, exact oracle map out); returns the frozen net and per-epoch scores."""
     gen = torch.Generator().manual_seed(seed)
     torch.manual_seed(seed)
@@ -173,17 +178,43 @@ def save(net: SemCNN, path: Path, meta: dict) -> Path:
     return atomic_write_bytes(Path(path), to_bytes(tensors, metadata={"transfer": json.dumps(meta, sort_keys=True)}))
 
 
-def distill_backbone(out: Path, frames: int = 60_000, val_frames: int = 3_000, epochs: int = 10, resolution: int = 64, seed: int = 0,
-                     workers: int = 2, domain: str = "pybullet-houses", command: str = "", log: Callable[[str], None] = lambda s: None) -> dict:
+def distill_backbone(
+    out: Path,
+    frames: int = 60_000,
+    val_frames: int = 3_000,
+    epochs: int = 10,
+    resolution: int = 64,
+    seed: int = 0,
+    workers: int = 2,
+    domain: str = "pybullet-houses",
+    command: str = "",
+    log: Callable[[str], None] = lambda s: None,
+) -> dict:
     """Collect train-split pairs (val-split ones to score on), fit, save `out`; returns the provenance written."""
     t0 = time.perf_counter()
     data = collect_parallel(domain, "train", frames, resolution, seed, workers)
     val = collect_parallel(domain, "val", val_frames, resolution, seed + 1, workers) if val_frames else None
     log(f"collected {frames} train and {val_frames} val frame pairs in {time.perf_counter() - t0:.0f} s")
-    net, history = train(data, epochs=epochs, seed=seed, val=val,
-                         on_epoch=lambda e, r: log(f"epoch {e}/{epochs}: " + ", ".join(f"{k} {v:.4f}" for k, v in r.items() if k != "epoch")))
-    meta = {"backbone": "sem_cnn", "domain": domain, "split": "train", "frames": frames, "val_frames": val_frames, "resolution": resolution,
-            "epochs": epochs, "seed": seed, "command": command, "commit": _commit(), "history": history,
-            "seconds": round(time.perf_counter() - t0, 1)}
+    net, history = train(
+        data,
+        epochs=epochs,
+        seed=seed,
+        val=val,
+        on_epoch=lambda e, r: log(f"epoch {e}/{epochs}: " + ", ".join(f"{k} {v:.4f}" for k, v in r.items() if k != "epoch")),
+    )
+    meta = {
+        "backbone": "sem_cnn",
+        "domain": domain,
+        "split": "train",
+        "frames": frames,
+        "val_frames": val_frames,
+        "resolution": resolution,
+        "epochs": epochs,
+        "seed": seed,
+        "command": command,
+        "commit": _commit(),
+        "history": history,
+        "seconds": round(time.perf_counter() - t0, 1),
+    }
     save(net, out, meta)
     return meta

@@ -1,5 +1,37 @@
-"""The one exception type the CLI turns into a one-line message and exit code 2."""
+"""The exceptions the CLI turns into exit codes: UserError (one line, exit 2) and RanksFailed
+(a multi-rank launch that lost a rank, exit 1). Both torch-free, so the CLI can catch them
+without importing the launcher."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
 
 
 class UserError(ValueError):
     """Bad input from a user: the message names the problem and the allowed values."""
+
+
+@dataclass(frozen=True)
+class RankFailure:
+    rank: int
+    pid: int
+    exitcode: int  # negative: killed by that signal
+    signal: str | None
+
+
+class RanksFailed(RuntimeError):
+    """One or more ranks exited non-zero; the agent has stopped the rest."""
+
+    def __init__(self, failures: list[RankFailure]) -> None:
+        self.failures = failures
+        super().__init__(", ".join(describe(f) for f in failures))
+
+    @property
+    def user_error(self) -> bool:
+        """Every rank stopped on a usage error (exit 2), which rank 0 has already printed."""
+        return all(f.exitcode == 2 for f in self.failures)
+
+
+def describe(f: RankFailure) -> str:
+    how = f"signal {f.signal}" if f.signal else f"exit code {f.exitcode}"
+    return f"rank {f.rank} (pid {f.pid}) ended with {how}"

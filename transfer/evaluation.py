@@ -12,18 +12,72 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from domains.manifest import episode_manifest, manifest_digest
 from domains.metrics import EpisodeRecord
 from domains.registry import DomainError, domain_spec
 from domains.sim import SimUnavailable
-from transfer.agents import PolicyAgent
-from transfer.config import observation_of
+from domains.task import ObjectNavEnv
+from transfer.config import Config, observation_of
+from transfer.episodes import evaluate_agent, open_env
 from transfer.errors import UserError
-from transfer.policy import EmbCLIPPolicy
+from transfer.policy import EmbCLIPPolicy, build_policy
 from transfer.report.codebook import summarize_usage
 from transfer.report.table import score_from_record
+from transfer.runs.checkpoints import load_checkpoint
+from transfer.runs.refs import choose_checkpoint
 from transfer.runs.store import RunStore
+
+
+class PolicyAgent:
+    """A trained policy acting from pixels: samples its actions, keeps its GRU state per episode.
+
+    The env's goal index is mapped to the policy's goal row by name, so an agent trained on the
+    16 categories can act in a domain that asks for a subset.
+    """
+
+    name = "policy"
+
+    def __init__(self, policy, seed: int = 0) -> None:
+        self.policy = policy.eval()
+        self._gen = torch.Generator().manual_seed(seed)
+        self._rows: list[int] = []
+        self._usage_sum: torch.Tensor | None = None  # summed code probabilities over every step
+        self._usage_steps = 0
+
+    def reset(self, env: ObjectNavEnv) -> None:
+        names = self.policy.goal_names
+        self._rows = [names.index(g) for g in env.domain.goal_categories]
+        self._hidden = self.policy.initial_hidden(1)
+        self._prev = torch.tensor([self.policy.n_actions])
+        self._mask = torch.zeros(1)
+
+    @torch.no_grad()
+    def act(self, obs: dict, env: ObjectNavEnv) -> int:
+        feats = self.policy.encode(torch.from_numpy(obs["rgb"])[None])
+        goal = torch.tensor([self._rows[int(obs["goal"])]])
+        out = self.policy.act(feats, goal, self._prev, self._hidden, self._mask)
+        action = torch.multinomial(torch.softmax(out.logits.reshape(1, -1), -1), 1, generator=self._gen).reshape(1)
+        self._hidden, self._prev, self._mask = out.hidden, action, torch.ones(1)
+        if out.probs is not None:
+            p = out.probs.reshape(-1).double()
+            self._usage_sum = p if self._usage_sum is None else self._usage_sum + p
+            self._usage_steps += 1
+        return int(action)
+
+    def usage(self):
+        """Mean code probabilities over every step acted so far (None without a codebook)."""
+        return None if self._usage_sum is None else (self._usage_sum / self._usage_steps).numpy()
+
+
+def load_run_policy(store: RunStore, run: str, checkpoint: str = "latest") -> tuple[EmbCLIPPolicy, Config, int]:
+    """A run's policy at a checkpoint ('latest' or a step)."""
+    cfg = Config.model_validate(store.get(run)["config"])
+    ck = load_checkpoint(choose_checkpoint(store, run, checkpoint, f"run {run}")["path"])
+    policy = build_policy(cfg)
+    policy.load_state_dict(ck.model_state)
+    return policy, cfg, ck.step
 
 
 @dataclass(frozen=True)
@@ -36,8 +90,6 @@ class PolicyEval:
 
 def evaluate_policy(policy: EmbCLIPPolicy, domain: str, split: str, episodes: int, resolution: int, seed: int = 0) -> PolicyEval:
     """Manifest episodes 0..episodes-1 of a split; `seed` seeds only the agent's action sampling."""
-    from transfer.api import evaluate_agent, open_env
-
     env = open_env(domain, split, resolution, observation=observation_of(policy.cfg))  # an oracle's privileged frames
     try:
         digest = manifest_digest(episode_manifest(env, episodes))
@@ -58,10 +110,25 @@ def episode_rows(records: list[EpisodeRecord]) -> list[dict]:
     rows = []
     for i, r in enumerate(records):
         s = score_from_record(i, r)
-        rows.append({"episode": i, "seed": i, "house": r.house, "goal": r.goal, "success": int(r.success), "length": r.length,
-                     "path_length": r.path_length, "shortest_path": r.shortest_path, "shortest_length": r.shortest_length,
-                     "invalid": r.invalid, "curvature": s.curvature, "spl": s.spl, "sel": s.sel,
-                     "positions": [list(p) for p in r.positions], "actions": list(r.actions)})
+        rows.append(
+            {
+                "episode": i,
+                "seed": i,
+                "house": r.house,
+                "goal": r.goal,
+                "success": int(r.success),
+                "length": r.length,
+                "path_length": r.path_length,
+                "shortest_path": r.shortest_path,
+                "shortest_length": r.shortest_length,
+                "invalid": r.invalid,
+                "curvature": s.curvature,
+                "spl": s.spl,
+                "sel": s.sel,
+                "positions": [list(p) for p in r.positions],
+                "actions": list(r.actions),
+            }
+        )
     return rows
 
 
@@ -75,8 +142,9 @@ def check_goals_known(policy: EmbCLIPPolicy, run: str, domain: str) -> None:
         raise UserError(f"run {run} knows no goal {', '.join(missing)} of {domain}; adapt it first (its goals: {', '.join(policy.goal_names)})")
 
 
-def record_eval(store: RunStore, run: str, step: int, policy: EmbCLIPPolicy, domain: str, split: str, episodes: int, resolution: int,
-                seed: int = 0) -> tuple[str, dict]:
+def record_eval(
+    store: RunStore, run: str, step: int, policy: EmbCLIPPolicy, domain: str, split: str, episodes: int, resolution: int, seed: int = 0
+) -> tuple[str, dict]:
     """Evaluate `policy` (run `run` at checkpoint `step`) and store it as an eval run; returns (id, summary)."""
     if episodes < 1:
         raise UserError(f"episodes must be at least 1, got {episodes}")
@@ -98,8 +166,6 @@ def record_eval(store: RunStore, run: str, step: int, policy: EmbCLIPPolicy, dom
 
 def eval_run(run: str, db: Path, domain: str | None, split: str, episodes: int, checkpoint: str = "latest", seed: int = 0) -> tuple[str, dict]:
     """`transfer eval --run`: a run's checkpoint on manifest episodes, recorded as an eval run."""
-    from transfer.training import load_run_policy
-
     store = RunStore.open(db)
     policy, cfg, step = load_run_policy(store, run, checkpoint)
     return record_eval(store, run, step, policy, domain or cfg.domain.name, split, episodes, cfg.domain.resolution, seed)

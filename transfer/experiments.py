@@ -1,6 +1,6 @@
-"""The experiment commands' wiring (`adapt`, `sweep`, `export`, `plot`): registry in, files out.
+"""The reporting commands (`export`, `plot`): registry in, files out.
 
-Kept apart from api.py so that commands which never train do not import torch.
+Torch-free, like everything it imports: these commands never train (a test checks).
 """
 
 from __future__ import annotations
@@ -8,18 +8,18 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from adapters.diff import format_diff
-from transfer.adaptation import AdaptPlan, adapt, plan_adaptation, refuse_oracle
+import numpy as np
+
+from domains.registry import domain_spec
 from transfer.errors import UserError
 from transfer.io import atomic_write_bytes
 from transfer.report import plots
 from transfer.report.codebook import dead_codes, perplexity, usage_drift
 from transfer.report.collect import agent_label, best_trials, curves, pretrain_id, sweep_config, table_rows, usage
+from transfer.report.pictures import draw_topdown
 from transfer.report.table import FORMATS, build_table
+from transfer.runs.refs import refuse_oracle, run_of
 from transfer.runs.store import RunStore
-from transfer.sweep import SweepResult, SweepSpec, run_sweep
-
-__all__ = ["AdaptPlan", "adapt", "export", "format_diff", "plan_adaptation", "plot", "run_sweep", "SweepResult", "SweepSpec"]
 
 
 def export(db: Path, sweeps: list[str], runs: list[str], fmt: str, out: Path | None = None, allow_oracle: bool = False) -> str:
@@ -34,7 +34,7 @@ def export(db: Path, sweeps: list[str], runs: list[str], fmt: str, out: Path | N
     if not Path(db).exists():
         raise UserError(f"no registry at {db}; run `transfer pretrain` first or pass --db")
     store = RunStore.open(db)
-    for source in [sweep_config(store, s)["source"].partition(":")[0] for s in sweeps] + [pretrain_id(store, r) for r in runs]:
+    for source in [run_of(sweep_config(store, s)["source"]) for s in sweeps] + [pretrain_id(store, r) for r in runs]:
         refuse_oracle(store.get(source), allow_oracle)
     text = FORMATS[fmt](build_table(table_rows(store, sweeps, runs)))
     if out is not None:
@@ -51,11 +51,11 @@ def plot(db: Path, sweeps: list[str], out_dir: Path) -> dict[str, Path]:
     cfgs = {s: sweep_config(store, s) for s in sweeps}
     pre: dict[str, list[str]] = {}
     ada: dict[str, list[str]] = {}
-    usages: dict[str, object] = {}
+    usages: dict[str, np.ndarray] = {}
     diag: dict[str, dict] = {}
     maps: list[tuple[str, Path]] = []
     for s, c in cfgs.items():
-        source = c["source"].partition(":")[0]
+        source = run_of(c["source"])
         src = store.get(source)
         name = agent_label(src["config"])
         pre.setdefault(name, []).append(source)
@@ -64,16 +64,28 @@ def plot(db: Path, sweeps: list[str], out_dir: Path) -> dict[str, Path]:
         u_src = usage(store, src["summary"].get("val_eval"))
         u_zero = usage(store, next(iter(c["summary"]["zero_shot"].values())))
         u_ada = usage(store, best[0]["test_eval"])
-        if u_src is not None:
-            usages.update({f"{name}: pretrain ({src['config']['domain']['name']})": u_src, f"{name}: zero-shot ({c['domain']})": u_zero,
-                           f"{name}: adapted ({c['domain']})": u_ada})
-            diag[name] = {"pretrain_perplexity": perplexity(u_src), "pretrain_dead_codes": dead_codes(u_src),
-                          "adapted_perplexity": perplexity(u_ada), "adapted_dead_codes": dead_codes(u_ada),
-                          "drift_zero_shot_bits": usage_drift(u_src, u_zero), "drift_adapted_bits": usage_drift(u_src, u_ada)}
+        if u_src is not None and u_zero is not None and u_ada is not None:  # a codebook agent's evaluations all carry usage
+            usages.update(
+                {
+                    f"{name}: pretrain ({src['config']['domain']['name']})": u_src,
+                    f"{name}: zero-shot ({c['domain']})": u_zero,
+                    f"{name}: adapted ({c['domain']})": u_ada,
+                }
+            )
+            diag[name] = {
+                "pretrain_perplexity": perplexity(u_src),
+                "pretrain_dead_codes": dead_codes(u_src),
+                "adapted_perplexity": perplexity(u_ada),
+                "adapted_dead_codes": dead_codes(u_ada),
+                "drift_zero_shot_bits": usage_drift(u_src, u_zero),
+                "drift_adapted_bits": usage_drift(u_src, u_ada),
+            }
         maps.append((f"{name}, adapted", _topdown(store, best[0]["test_eval"], out_dir / f"topdown-{source}.png")))
-    paths = {"pretrain_curves": plots.plot_curves(curves(store, pre), out_dir / "pretrain-curves.png", title="pretraining (train SR, last 100 episodes)"),
-             "adapt_curves": plots.plot_curves(curves(store, ada), out_dir / "adapt-curves.png", title="adaptation (train SR, last 100 episodes)"),
-             "topdown": plots.plot_topdown_grid(maps, out_dir / "topdown.png")}
+    paths = {
+        "pretrain_curves": plots.plot_curves(curves(store, pre), out_dir / "pretrain-curves.png", title="pretraining (train SR, last 100 episodes)"),
+        "adapt_curves": plots.plot_curves(curves(store, ada), out_dir / "adapt-curves.png", title="adaptation (train SR, last 100 episodes)"),
+        "topdown": plots.plot_topdown_grid(maps, out_dir / "topdown.png"),
+    }
     if usages:
         paths["codebook_usage"] = plots.plot_usage_heatmap(usages, out_dir / "codebook-usage.png", title="mean code usage (16 x 16)")
         paths["codebook"] = atomic_write_bytes(out_dir / "codebook.json", json.dumps(diag, indent=1).encode())
@@ -82,14 +94,17 @@ def plot(db: Path, sweeps: list[str], out_dir: Path) -> dict[str, Path]:
 
 def _topdown(store: RunStore, eval_run: str, out: Path) -> Path:
     """The eval run's episode that travelled furthest (the first such), drawn on its house."""
-    from domains.registry import domain_spec
-    from transfer.report.pictures import draw_topdown
-
     c = store.get(eval_run)["config"]
     episodes = store.episodes(eval_run)
     ep = max(episodes, key=lambda e: (len({tuple(p) for p in e["positions"]}), -e["episode"]))
     spec = domain_spec(c["domain"])
     house = spec.generate(ep["house"], c["split"])
     traj = [(x, y, float("nan")) for x, y in ep["positions"]]  # episodes keep positions, not headings
-    return draw_topdown(house, traj, out, goal_category=ep["goal"], success=ep["success"],
-                        title=f"{c['domain']} {c['split']} episode {ep['episode']}, goal {ep['goal']}, {ep['length']} steps")
+    return draw_topdown(
+        house,
+        traj,
+        out,
+        goal_category=ep["goal"],
+        success=ep["success"],
+        title=f"{c['domain']} {c['split']} episode {ep['episode']}, goal {ep['goal']}, {ep['length']} steps",
+    )

@@ -21,7 +21,7 @@ from torch import Tensor, nn
 
 class _MaskedGRU(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, x: Tensor, h0: Tensor, masks: Tensor, w_ih: Tensor, w_hh: Tensor, b_ih: Tensor, b_hh: Tensor) -> tuple[Tensor, Tensor]:  # noqa: ANN001
+    def forward(ctx, x: Tensor, h0: Tensor, masks: Tensor, w_ih: Tensor, w_hh: Tensor, b_ih: Tensor, b_hh: Tensor) -> tuple[Tensor, Tensor]:
         t_len, b, _ = x.shape
         hid = h0.shape[1]
         gi = torch.addmm(b_ih, x.reshape(t_len * b, -1), w_ih.t()).view(t_len, b, 3 * hid)  # all input projections: one product
@@ -37,17 +37,17 @@ class _MaskedGRU(torch.autograd.Function):
             gh = torch.addmm(b_hh, h, w_hh_t)
             rz = torch.sigmoid(gi[t, :, : 2 * hid] + gh[:, : 2 * hid])
             r, z = rz[:, :hid], rz[:, hid:]
-            n = torch.tanh(gi[t, :, 2 * hid:] + r * gh[:, 2 * hid:])
+            n = torch.tanh(gi[t, :, 2 * hid :] + r * gh[:, 2 * hid :])
             h = n + z * (h - n)  # (1 - z) * n + z * h
             out[t] = h
             gates[t, :, : 2 * hid] = rz
-            gates[t, :, 2 * hid:] = n
-            hn[t] = gh[:, 2 * hid:]
+            gates[t, :, 2 * hid :] = n
+            hn[t] = gh[:, 2 * hid :]
         ctx.save_for_backward(x, masks, w_ih, w_hh, prev, gates, hn)
         return out, h
 
     @staticmethod
-    def backward(ctx, d_out: Tensor, d_last: Tensor | None) -> tuple:  # noqa: ANN001
+    def backward(ctx, d_out: Tensor, d_last: Tensor | None) -> tuple:
         x, masks, w_ih, w_hh, prev, gates, hn = ctx.saved_tensors
         t_len, b, hid = prev.shape
         d_gi = x.new_empty(t_len, b, 3 * hid)  # gradients of the gates' pre-activations, input side
@@ -56,13 +56,13 @@ class _MaskedGRU(torch.autograd.Function):
         for t in range(t_len - 1, -1, -1):
             if d_out is not None:
                 dh = dh + d_out[t]
-            r, z, n = gates[t, :, :hid], gates[t, :, hid: 2 * hid], gates[t, :, 2 * hid:]
+            r, z, n = gates[t, :, :hid], gates[t, :, hid : 2 * hid], gates[t, :, 2 * hid :]
             hp = prev[t]
             d_an = dh * (1 - z) * (1 - n * n)
             d_ar = d_an * hn[t] * r * (1 - r)
             d_az = dh * (hp - n) * z * (1 - z)
-            d_gi[t, :, :hid], d_gi[t, :, hid: 2 * hid], d_gi[t, :, 2 * hid:] = d_ar, d_az, d_an
-            d_gh[t, :, :hid], d_gh[t, :, hid: 2 * hid], d_gh[t, :, 2 * hid:] = d_ar, d_az, d_an * r
+            d_gi[t, :, :hid], d_gi[t, :, hid : 2 * hid], d_gi[t, :, 2 * hid :] = d_ar, d_az, d_an
+            d_gh[t, :, :hid], d_gh[t, :, hid : 2 * hid], d_gh[t, :, 2 * hid :] = d_ar, d_az, d_an * r
             dh = (dh * z + d_gh[t] @ w_hh) * masks[t].unsqueeze(1)  # through h = ... + z * hp, and hp = h_{t-1} * mask
         need = ctx.needs_input_grad
         rows_gi, rows_gh = d_gi.view(t_len * b, -1), d_gh.view(t_len * b, -1)

@@ -19,37 +19,17 @@ import os
 import socket
 import sys
 import uuid
-from collections.abc import Callable
-from dataclasses import dataclass
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
-from transfer.errors import UserError
+from torch.distributed.elastic.multiprocessing.errors import ChildFailedError
+from torch.distributed.launcher.api import LaunchConfig, elastic_launch
 
-
-@dataclass(frozen=True)
-class RankFailure:
-    rank: int
-    pid: int
-    exitcode: int  # negative: killed by that signal
-    signal: str | None
-
-
-class RanksFailed(RuntimeError):
-    """One or more ranks exited non-zero; the agent has stopped the rest."""
-
-    def __init__(self, failures: list[RankFailure]) -> None:
-        self.failures = failures
-        super().__init__(", ".join(describe(f) for f in failures))
-
-    @property
-    def user_error(self) -> bool:
-        """Every rank stopped on a usage error (exit 2), which rank 0 has already printed."""
-        return all(f.exitcode == 2 for f in self.failures)
-
-
-def describe(f: RankFailure) -> str:
-    how = f"signal {f.signal}" if f.signal else f"exit code {f.exitcode}"
-    return f"rank {f.rank} (pid {f.pid}) ended with {how}"
+from transfer import training
+from transfer.adaptation import adapt as adapt_run
+from transfer.adaptation import build_adapted, plan_adaptation
+from transfer.errors import RankFailure, RanksFailed, UserError
+from transfer.ppo import distributed
 
 
 def in_rank() -> bool:
@@ -64,7 +44,7 @@ def free_port(host: str = "127.0.0.1") -> int:
 
 
 @contextlib.contextmanager
-def _env(**values: str) -> object:
+def _env(**values: str) -> Iterator[None]:
     """Variables the ranks inherit (unless already set), restored afterwards."""
     old = {k: os.environ.get(k) for k in values}
     for k, v in values.items():
@@ -72,41 +52,40 @@ def _env(**values: str) -> object:
     try:
         yield
     finally:
-        for k, v in old.items():
-            if v is None:
+        for k, before in old.items():
+            if before is None:
                 os.environ.pop(k, None)
             else:
-                os.environ[k] = v
+                os.environ[k] = before
 
 
 def spawn(argv: list[str], nproc: int) -> None:
     """Run `python -m cli ARGV` as `nproc` local ranks; returns when all exit 0, else raises RanksFailed."""
-    from torch.distributed.elastic.multiprocessing.errors import ChildFailedError
-    from torch.distributed.launcher.api import LaunchConfig, elastic_launch
-
     if nproc < 1:
         raise UserError(f"--nproc {nproc}: allowed: 1 or more")
     logging.getLogger("torch.distributed.elastic").setLevel(logging.CRITICAL)  # its notes; a failure comes back as RanksFailed
-    config = LaunchConfig(min_nodes=1, max_nodes=1, nproc_per_node=nproc, run_id=f"transfer-{uuid.uuid4().hex[:8]}", rdzv_backend="c10d",
-                          rdzv_endpoint=f"127.0.0.1:{free_port()}", local_addr="127.0.0.1", max_restarts=0, monitor_interval=0.2)
+    config = LaunchConfig(
+        min_nodes=1,
+        max_nodes=1,
+        nproc_per_node=nproc,
+        run_id=f"transfer-{uuid.uuid4().hex[:8]}",
+        rdzv_backend="c10d",
+        rdzv_endpoint=f"127.0.0.1:{free_port()}",
+        local_addr="127.0.0.1",
+        max_restarts=0,
+        monitor_interval=0.2,
+    )
     # torchrun's rule: one intra-op thread per rank unless asked otherwise (ranks share the cores).
     threads = str(max(1, (os.cpu_count() or 1) // nproc))
     try:
         with _env(OMP_NUM_THREADS=threads):
             elastic_launch(config, sys.executable)("-m", "cli", *argv)
     except ChildFailedError as e:
-        raise RanksFailed([RankFailure(r, f.pid, f.exitcode, f.signal_name() if f.exitcode < 0 else None)
-                           for r, f in sorted(e.failures.items())]) from None
+        raise RanksFailed([RankFailure(r, f.pid, f.exitcode, f.signal_name() if f.exitcode < 0 else None) for r, f in sorted(e.failures.items())]) from None
 
 
-def adapt(db: Path, plan_args: dict, on_plan: Callable | None = None, on_update: Callable | None = None,
-          on_start: Callable[[str], None] | None = None) -> str:
+def adapt(db: Path, plan_args: dict, on_plan: Callable | None = None, on_update: Callable | None = None, on_start: Callable[[str], None] | None = None) -> str:
     """`transfer adapt` on every rank alike: rank 0 plans (reads the registry), all train, rank 0 writes."""
-    from transfer import training
-    from transfer.adaptation import adapt as adapt_run
-    from transfer.adaptation import build_adapted, plan_adaptation
-    from transfer.ppo import distributed
-
     try:
         distributed.setup()
         plan = error = None
@@ -125,6 +104,6 @@ def adapt(db: Path, plan_args: dict, on_plan: Callable | None = None, on_update:
         if distributed.is_main():
             return adapt_run(plan, db, on_update=on_update, on_start=on_start)
         policy, _ = build_adapted(plan)  # the same weights and freezing as rank 0's; the frozen check is rank 0's
-        return training._train(None, None, plan.cfg, policy, db, None, None)
+        return training.train_run(None, None, plan.cfg, policy, db, None, None)
     finally:
         distributed.shutdown()

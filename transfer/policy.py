@@ -10,15 +10,16 @@ Parameters fall in four named groups (`GROUPS`) so that adaptation can freeze by
 from __future__ import annotations
 
 import contextlib
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
+from domains.registry import domain_spec
 from transfer.backbones import make_backbone
-from transfer.config import ModelConfig
+from transfer.config import Config, ModelConfig
 from transfer.gru import masked_gru
 
 GROUPS = ("backbone", "adaptation", "codebook", "policy")
@@ -89,7 +90,7 @@ class EmbCLIPPolicy(nn.Module):
             groups[_GROUP_OF[name.split(".", 1)[0]]].append(name)
         return groups
 
-    def train(self, mode: bool = True) -> "EmbCLIPPolicy":
+    def train(self, mode: bool = True) -> EmbCLIPPolicy:
         super().train(mode)
         # Explicit as well as in Backbone.train: a frozen encoder never leaves eval mode.
         self.backbone.train(mode and self.backbone.trainable)
@@ -159,3 +160,9 @@ class EmbCLIPPolicy(nn.Module):
     def initial_hidden(self, batch: int) -> Tensor:
         """(B, hidden) zeros, on the policy's device."""
         return torch.zeros(batch, self.cfg.hidden, device=self.actor.weight.device)
+
+
+def build_policy(cfg: Config) -> EmbCLIPPolicy:
+    """A run's initial policy: the same seed gives the same initial parameters."""
+    torch.manual_seed(cfg.run.seed)
+    return EmbCLIPPolicy(cfg.model, domain_spec(cfg.domain.name).goal_categories, image_size=cfg.domain.resolution)

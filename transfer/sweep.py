@@ -16,13 +16,18 @@ import hashlib
 import json
 import multiprocessing as mp
 import os
-import socket
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+import torch
+
+from transfer.adaptation import adapt, build_adapted, plan_adaptation
 from transfer.errors import UserError
-from transfer.runs.store import RunStore, pid_alive
+from transfer.evaluation import load_run_policy, record_eval
+from transfer.runs import sweeps
+from transfer.runs.refs import split_ref
+from transfer.runs.store import RunStore
 
 
 @dataclass(frozen=True)
@@ -76,144 +81,94 @@ def parse_ints(text: str, what: str) -> tuple[int, ...]:
     return values
 
 
-# -- registry rows ---------------------------------------------------------------------------
+# -- registry rows (the SQL is transfer.runs.sweeps's) ----------------------------------------
+
 
 def open_sweep(store: RunStore, spec: SweepSpec) -> str:
     """The sweep of this spec (created with its pending trials if new); crashed trials go back to pending."""
-    key = spec.key()
-    with store._write() as db:
-        row = db.execute("SELECT id FROM sweeps WHERE key = ?", [key]).fetchone()
-        sweep = row[0] if row else f"s-{key[:8]}"
-        if not row:
-            db["sweeps"].insert({"id": sweep, "key": key, "config": json.dumps(asdict(spec)), "status": "running", "created": time.time()})
-        db["trials"].insert_all([{"sweep": sweep, "lr": lr, "seed": s, "status": "pending"} for lr in spec.lrs for s in spec.seeds],
-                                ignore=True)
-    _mark_dead(store, sweep)
-    with store._write() as db:
-        db.execute("UPDATE trials SET status = 'pending', pid = NULL WHERE sweep = ? AND status = 'crashed'", [sweep])
-        db.execute("UPDATE sweeps SET status = 'running' WHERE id = ? AND status = 'failed'", [sweep])
-    return sweep
-
-
-def _mark_dead(store: RunStore, sweep: str) -> None:
-    """Trials `running` in a process of this host that is gone: crashed (the registry marks their runs too)."""
-    host = socket.gethostname()
-    rows = store.db.execute("SELECT lr, seed, pid FROM trials WHERE sweep = ? AND status = 'running' AND host = ?", [sweep, host]).fetchall()
-    dead = [(lr, seed, pid) for lr, seed, pid in rows if not pid_alive(pid)]
-    if dead:
-        with store._write() as db:
-            for lr, seed, pid in dead:
-                db.execute("UPDATE trials SET status = 'crashed', error = 'worker died' WHERE sweep = ? AND lr = ? AND seed = ? AND status = 'running' AND pid = ?",
-                           [sweep, lr, seed, pid])
-    store.mark_crashed()
-
-
-def claim_trial(store: RunStore, sweep: str) -> tuple[float, int] | None:
-    """Atomically take one pending trial for this process; None when none is left."""
-    with store._write() as db:
-        row = db.execute("SELECT lr, seed FROM trials WHERE sweep = ? AND status = 'pending' ORDER BY lr, seed LIMIT 1", [sweep]).fetchone()
-        if row is None:
-            return None
-        db.execute("UPDATE trials SET status = 'running', pid = ?, host = ?, started = ?, attempts = attempts + 1, run = NULL, val_eval = NULL, error = NULL "
-                   "WHERE sweep = ? AND lr = ? AND seed = ?", [os.getpid(), socket.gethostname(), time.time(), sweep, *row])
-    return float(row[0]), int(row[1])
-
-
-def _set_trial(store: RunStore, sweep: str, lr: float, seed: int, values: dict) -> None:
-    sets = ", ".join(f"{k} = ?" for k in values)
-    with store._write() as db:
-        db.execute(f"UPDATE trials SET {sets} WHERE sweep = ? AND lr = ? AND seed = ? AND pid = ?", [*values.values(), sweep, lr, seed, os.getpid()])
-
-
-def trials(store: RunStore, sweep: str) -> list[dict]:
-    return [dict(r) for r in store.db["trials"].rows_where("sweep = ?", [sweep], order_by="lr, seed")]
+    return sweeps.open_sweep(store, spec.key(), asdict(spec), spec.lrs, spec.seeds)
 
 
 # -- trials ----------------------------------------------------------------------------------
 
+
 def run_trial(db: Path, spec: SweepSpec, sweep: str, lr: float, seed: int) -> None:
     """Adapt with (lr, seed), score the result on val, record both on the trial row."""
-    from transfer.adaptation import adapt, plan_adaptation
     store = RunStore.open(db)
     try:
         # The adapt run's own end-of-training evaluation is the trial's val score (its last checkpoint).
         overrides = [*spec.overrides, f"run.eval_episodes={spec.val_episodes}"]
         plan = plan_adaptation(db, spec.source, spec.domain, spec.freeze, list(spec.unfreeze), lr, spec.preset, overrides, seed, spec.allow_oracle)
-        run = adapt(plan, db, on_start=lambda r: _set_trial(store, sweep, lr, seed, {"run": r}))
+        run = adapt(plan, db, on_start=lambda r: sweeps.set_trial(store, sweep, lr, seed, {"run": r}))
         eval_id = store.get(run)["summary"]["val_eval"]
         summary = store.get(eval_id)["summary"]
     except Exception as e:
-        _set_trial(store, sweep, lr, seed, {"status": "crashed", "ended": time.time(), "error": f"{type(e).__name__}: {e}".splitlines()[0]})
+        sweeps.set_trial(store, sweep, lr, seed, {"status": "crashed", "ended": time.time(), "error": f"{type(e).__name__}: {e}".splitlines()[0]})
         raise
     # One transaction: a trial is finished with its val score, or not finished at all.
-    _set_trial(store, sweep, lr, seed, {"status": "finished", "ended": time.time(), "val_eval": eval_id,
-                                         "val_sr": summary["success_rate"], "val_spl": summary["spl"]})
+    sweeps.set_trial(
+        store, sweep, lr, seed, {"status": "finished", "ended": time.time(), "val_eval": eval_id, "val_sr": summary["success_rate"], "val_spl": summary["spl"]}
+    )
 
 
 def work(db: Path, spec: SweepSpec, sweep: str) -> int:
     """Claim and run trials until none is pending; returns how many this process ran."""
     store = RunStore.open(db)
     done = 0
-    while (trial := claim_trial(store, sweep)) is not None:
+    while (trial := sweeps.claim_trial(store, sweep)) is not None:
         try:
             run_trial(db, spec, sweep, *trial)
-        except Exception:  # noqa: BLE001 - recorded on the trial; the sweep reports it at the end
+        except Exception:
             pass
         done += 1
     return done
 
 
-def _worker(db: str, spec: dict, sweep: str) -> None:
+def trial_threads(jobs: int, cpus: int | None = None) -> int:
+    """Torch intra-op threads for each of `jobs` trial processes: a share of the cores. Two trials
+    with two threads each on this 2-core machine ran 5.7x slower than with one each (417 s against
+    73 s for the same pair of PPO runs): oversubscribed threads wait on each other."""
+    return max(1, (cpus if cpus is not None else os.cpu_count() or 1) // jobs)
+
+
+def _worker(db: str, spec: dict, sweep: str, threads: int) -> None:
+    torch.set_num_threads(threads)
     work(Path(db), SweepSpec(**{**spec, "lrs": tuple(spec["lrs"]), "seeds": tuple(spec["seeds"])}), sweep)
 
 
 # -- the sweep -------------------------------------------------------------------------------
+
 
 def best_lr(rows: list[dict]) -> float:
     """The learning rate with the highest mean val SR over seeds; mean val SPL breaks ties, then the smaller lr."""
     by_lr: dict[float, list[dict]] = {}
     for r in rows:
         by_lr.setdefault(r["lr"], []).append(r)
-    score = {lr: (round(sum(t["val_sr"] for t in ts) / len(ts), 9), round(sum(t["val_spl"] for t in ts) / len(ts), 9), -lr) for lr, ts in by_lr.items()}  # rounded: 0.1 + 0.2 ties 0.15 + 0.15
+    score = {
+        lr: (round(sum(t["val_sr"] for t in ts) / len(ts), 9), round(sum(t["val_spl"] for t in ts) / len(ts), 9), -lr) for lr, ts in by_lr.items()
+    }  # rounded: 0.1 + 0.2 ties 0.15 + 0.15
     return max(score, key=score.__getitem__)
-
-
-def _claim_finaliser(store: RunStore, sweep: str) -> bool:
-    with store._write() as db:
-        pid, host = db.execute("SELECT finalizer, finalizer_host FROM sweeps WHERE id = ?", [sweep]).fetchone()
-        # Held while its process lives (a process on another host cannot be checked: assume it does).
-        held = pid is not None and (host != socket.gethostname() or pid_alive(pid))
-        if held:
-            return pid == os.getpid()
-        db.execute("UPDATE sweeps SET finalizer = ?, finalizer_host = ? WHERE id = ?", [os.getpid(), socket.gethostname(), sweep])
-    return True
 
 
 def finalise(db: Path, spec: SweepSpec, sweep: str) -> None:
     """Best lr on val; its trials and the zero-shot source on test (only what is not scored yet)."""
-    from transfer.evaluation import record_eval
-    from transfer.training import load_run_policy
-
     store = RunStore.open(db)
-    rows = trials(store, sweep)
+    rows = sweeps.trials(store, sweep)
     lr = best_lr(rows)
     for t in (t for t in rows if t["lr"] == lr and t["test_eval"] is None):
         policy, cfg, step = load_run_policy(store, t["run"])
         eval_id, _ = record_eval(store, t["run"], step, policy, spec.domain, "test", spec.test_episodes, cfg.domain.resolution, t["seed"])
-        with store._write() as d:
-            d.execute("UPDATE trials SET test_eval = ? WHERE sweep = ? AND lr = ? AND seed = ?", [eval_id, sweep, lr, t["seed"]])
-    summary = json.loads(store.db.execute("SELECT summary FROM sweeps WHERE id = ?", [sweep]).fetchone()[0] or "{}")
+        sweeps.set_test_eval(store, sweep, lr, t["seed"], eval_id)
+    summary = sweeps.sweep_row(store, sweep)["summary"]
     zero = dict(summary.get("zero_shot", {}))
-    source, _, step_text = spec.source.partition(":")
+    source, step_text = split_ref(spec.source)
     for seed in spec.seeds:
         if str(seed) not in zero:
             policy, cfg, step = load_run_policy(store, source, step_text or "latest")
             zero[str(seed)], _ = record_eval(store, source, step, policy, spec.domain, "test", spec.test_episodes, cfg.domain.resolution, seed)
-            with store._write() as d:  # after each: a kill here loses no finished evaluation
-                d.execute("UPDATE sweeps SET summary = ? WHERE id = ?", [json.dumps({**summary, "zero_shot": zero}), sweep])
+            sweeps.set_summary(store, sweep, {**summary, "zero_shot": zero})  # after each: a kill here loses no finished evaluation
     summary = {**summary, "zero_shot": zero, "val": {str(k): v for k, v in _val_means(rows).items()}}
-    with store._write() as d:
-        d.execute("UPDATE sweeps SET status = 'finished', best_lr = ?, ended = ?, summary = ? WHERE id = ?", [lr, time.time(), json.dumps(summary), sweep])
+    sweeps.finish_sweep(store, sweep, lr, summary)
 
 
 def _val_means(rows: list[dict]) -> dict[float, dict[str, float]]:
@@ -224,14 +179,15 @@ def _val_means(rows: list[dict]) -> dict[float, dict[str, float]]:
     return out
 
 
-def run_sweep(db: Path, spec: SweepSpec, jobs: int = 1, on_sweep=None, wait_s: float = 3600.0) -> SweepResult:  # noqa: ANN001
+def run_sweep(db: Path, spec: SweepSpec, jobs: int = 1, on_sweep=None, wait_s: float = 3600.0) -> SweepResult:
     """Create or resume the sweep, run its trials `jobs` at a time, then finalise it."""
-    from transfer.adaptation import build_adapted, plan_adaptation
-
     if jobs < 1:
         raise UserError(f"--jobs must be at least 1, got {jobs}")
-    build_adapted(plan_adaptation(db, spec.source, spec.domain, spec.freeze, list(spec.unfreeze), spec.lrs[0], spec.preset, list(spec.overrides),
-                                  allow_oracle=spec.allow_oracle))  # bad input (and a checkpoint of another architecture) fails here
+    build_adapted(
+        plan_adaptation(
+            db, spec.source, spec.domain, spec.freeze, list(spec.unfreeze), spec.lrs[0], spec.preset, list(spec.overrides), allow_oracle=spec.allow_oracle
+        )
+    )  # bad input (and a checkpoint of another architecture) fails here
     store = RunStore.open(db)
     sweep = open_sweep(store, spec)
     if on_sweep:
@@ -240,7 +196,7 @@ def run_sweep(db: Path, spec: SweepSpec, jobs: int = 1, on_sweep=None, wait_s: f
         work(db, spec, sweep)
     else:
         ctx = mp.get_context("spawn")
-        procs = [ctx.Process(target=_worker, args=(str(db), asdict(spec), sweep)) for _ in range(jobs)]
+        procs = [ctx.Process(target=_worker, args=(str(db), asdict(spec), sweep, trial_threads(jobs))) for _ in range(jobs)]
         for p in procs:
             p.start()
         for p in procs:
@@ -252,26 +208,25 @@ def _finish(db: Path, spec: SweepSpec, sweep: str, wait_s: float) -> SweepResult
     store = RunStore.open(db)
     deadline = time.time() + wait_s
     while True:
-        _mark_dead(store, sweep)
-        rows = trials(store, sweep)
+        sweeps.mark_dead(store, sweep)
+        rows = sweeps.trials(store, sweep)
         open_ = [r for r in rows if r["status"] in ("pending", "running")]
         crashed = [r for r in rows if r["status"] == "crashed"]
         if crashed and not open_:
-            with store._write() as d:
-                d.execute("UPDATE sweeps SET status = 'failed' WHERE id = ?", [sweep])
+            sweeps.fail_sweep(store, sweep)
             first = crashed[0]
-            raise UserError(f"sweep {sweep}: {len(crashed)} trial(s) crashed (lr {first['lr']:g}, seed {first['seed']}: {first['error']}); "
-                            "run the same command again to rerun them")
+            raise UserError(
+                f"sweep {sweep}: {len(crashed)} trial(s) crashed (lr {first['lr']:g}, seed {first['seed']}: {first['error']}); "
+                "run the same command again to rerun them"
+            )
         if not open_:
-            status = store.db.execute("SELECT status FROM sweeps WHERE id = ?", [sweep]).fetchone()[0]
-            if status == "finished":
+            if sweeps.sweep_row(store, sweep)["status"] == "finished":
                 break
-            if _claim_finaliser(store, sweep):
+            if sweeps.claim_finaliser(store, sweep):
                 finalise(db, spec, sweep)
                 break
         if time.time() > deadline:
             raise UserError(f"sweep {sweep}: other processes still hold trials after {wait_s:.0f} s")
         time.sleep(0.5)
-    row = store.db.execute("SELECT best_lr, summary, status FROM sweeps WHERE id = ?", [sweep]).fetchone()
-    summary = json.loads(row[1] or "{}")
-    return SweepResult(sweep, row[0], trials(store, sweep), list(summary.get("zero_shot", {}).values()), row[2])
+    row = sweeps.sweep_row(store, sweep)
+    return SweepResult(sweep, row["best_lr"], sweeps.trials(store, sweep), list(row["summary"].get("zero_shot", {}).values()), row["status"])

@@ -1,6 +1,6 @@
 """Training runs end to end: config -> policy, samplers, trainer -> registry rows and checkpoints.
 
-The CLI's `pretrain`, `resume` and `eval --run` land here (through transfer.api). Every run is
+The CLI's `pretrain` and `resume` land here (through transfer.api); adaptation trains with `train_run`. Every run is
 a row in the registry from its first step; a failure marks it failed, a kill leaves a pid that
 the registry marks crashed on its next read, and `resume` continues from the newest complete
 checkpoint.
@@ -19,44 +19,40 @@ from pathlib import Path
 import torch
 
 from domains.registry import DomainError, check_split, domain_spec, make_env
-from domains.task import Reward
-from transfer.evaluation import eval_run, record_eval  # noqa: F401 - eval_run re-exported for transfer.api
-from transfer.config import Config, load_config, observation_of
+from transfer.config import Config, bottleneck_of, load_config, observation_of
 from transfer.errors import UserError
-from transfer.policy import EmbCLIPPolicy
+from transfer.evaluation import record_eval
+from transfer.policy import EmbCLIPPolicy, build_policy
 from transfer.ppo import distributed
 from transfer.ppo.sampler import Sampler
 from transfer.ppo.trainer import RANK_SEED_STRIDE, Trainer, UpdateStats
 from transfer.runs.checkpoints import load_checkpoint, save_checkpoint
 from transfer.runs.store import RunStore
 
-# CLI model names -> bottlenecks: the paper's two agents and its ablations.
+
 def env_factory(cfg: Config, split: str | None = None) -> Callable[[], object]:
     """The training envs' factory for a config (sampler workers call it): its domain, frame size, house reuse and reward."""
     d, r = cfg.domain, cfg.domain.reward
-    # The config is the training reward's one source: it replaces the domain's built-in (the paper's).
-    reward = Reward(**r.model_dump())  # the same field names
-    return functools.partial(make_env, d.name, split or d.split, resolution=d.resolution, episodes_per_house=d.episodes_per_house,
-                             min_steps_per_house=d.min_steps_per_house, reward=reward, observation=observation_of(cfg.model),
-                             failed_done_ends=d.failed_done_ends)
+    # The run's config, not the domain's built-in default (the paper's), says what the training reward is.
+    reward = r.to_reward()
+    return functools.partial(
+        make_env,
+        d.name,
+        split or d.split,
+        resolution=d.resolution,
+        episodes_per_house=d.episodes_per_house,
+        min_steps_per_house=d.min_steps_per_house,
+        reward=reward,
+        observation=observation_of(cfg.model),
+        failed_done_ends=d.failed_done_ends,
+    )
 
-
-MODELS: dict[str, str] = {
-    "baseline": "none",
-    "codebook": "codebook",
-    "codebook-topk": "codebook_topk",
-    "codebook-nodropout": "codebook_nodropout",
-    "codebook-visual": "codebook_visual",
-    "ae": "ae",
-}
 
 OnUpdate = Callable[[UpdateStats], None]
 
 
 def resolve_config(domain: str, model: str, preset: str | None, config_path: Path | None, overrides: list[str]) -> Config:
-    if model not in MODELS:
-        raise UserError(f"unknown model {model!r}; allowed: {', '.join(MODELS)}")
-    base = {"domain": {"name": domain}, "model": {"bottleneck": MODELS[model]}}
+    base = {"domain": {"name": domain}, "model": {"bottleneck": bottleneck_of(model)}}
     cfg = load_config(preset, config_path, overrides, base=base)
     try:
         spec = domain_spec(cfg.domain.name, cfg.domain.resolution)
@@ -64,12 +60,6 @@ def resolve_config(domain: str, model: str, preset: str | None, config_path: Pat
     except DomainError as e:
         raise UserError(str(e)) from None
     return cfg
-
-
-def build_policy(cfg: Config) -> EmbCLIPPolicy:
-    torch.manual_seed(cfg.run.seed)  # same seed, same initial parameters
-    goals = domain_spec(cfg.domain.name).goal_categories
-    return EmbCLIPPolicy(cfg.model, goals, image_size=cfg.domain.resolution)
 
 
 def checkpoint_dir(db: Path, run: str) -> Path:
@@ -94,7 +84,7 @@ def pretrain(cfg: Config, db: Path, on_update: OnUpdate | None = None, on_start:
             run = store.create_run("pretrain", cfg.model_dump(mode="json"), cfg.run.seed)
             if on_start:
                 on_start(run)
-        return _train(store, run, cfg, policy, db, None, on_update)
+        return train_run(store, run, cfg, policy, db, None, on_update)
     finally:
         distributed.shutdown()
 
@@ -133,13 +123,21 @@ def resume(run: str, db: Path, on_update: OnUpdate | None = None) -> str:
             raise UserError(error)
         cfg, start = Config.model_validate(found[0]), found[1]
         distributed.setup(cfg.run.dist_timeout_s, cfg.run.device)
-        return _train(store, run, cfg, build_policy(cfg), db, start, on_update)
+        return train_run(store, run, cfg, build_policy(cfg), db, start, on_update)
     finally:
         distributed.shutdown()
 
 
-def _train(store: RunStore | None, run: str | None, cfg: Config, policy: EmbCLIPPolicy, db: Path, start: Path | None,
-           on_update: OnUpdate | None, after: Callable[[], dict] | None = None) -> str:
+def train_run(
+    store: RunStore | None,
+    run: str | None,
+    cfg: Config,
+    policy: EmbCLIPPolicy,
+    db: Path,
+    start: Path | None,
+    on_update: OnUpdate | None,
+    after: Callable[[], dict] | None = None,
+) -> str:
     """Train `run` to cfg.ppo.total_steps; `after` checks the trained policy (and adds to the summary).
 
     On every rank of a distributed run: rank 0 passes its store and run, the others None (they
@@ -205,26 +203,3 @@ def _train(store: RunStore | None, run: str | None, cfg: Config, policy: EmbCLIP
     finally:
         if sampler is not None:
             sampler.close()
-
-
-def load_run_policy(store: RunStore, run: str, checkpoint: str = "latest") -> tuple[EmbCLIPPolicy, Config, int]:
-    """A run's policy at a checkpoint ('latest' or a step)."""
-    row = store.get(run)
-    cfg = Config.model_validate(row["config"])
-    cks = store.checkpoints(run)
-    if checkpoint == "latest":
-        chosen = store.latest_checkpoint(run)
-    else:
-        try:
-            wanted = int(checkpoint)
-        except ValueError:
-            raise UserError(f"checkpoint {checkpoint!r} is not 'latest' or a step; allowed: latest, {', '.join(str(c['step']) for c in cks)}") from None
-        chosen = next((c for c in cks if c["step"] == wanted), None)
-        if chosen is None:
-            raise UserError(f"run {run} has no checkpoint at step {wanted}; allowed: latest, {', '.join(str(c['step']) for c in cks)}")
-    if chosen is None:
-        raise UserError(f"run {run} has no complete checkpoint")
-    ck = load_checkpoint(chosen["path"])
-    policy = build_policy(cfg)
-    policy.load_state_dict(ck.model_state)
-    return policy, cfg, ck.step

@@ -17,9 +17,9 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Callable
-from typing import TypeVar
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TypeVar
 
 import numpy as np
 import torch
@@ -27,9 +27,10 @@ from torch import nn
 from torch.nn import functional as F
 
 from domains.geometry import Pose
+from domains.registry import make_env
 from domains.sim import relabel
 from domains.spec import GOAL_CATEGORIES
-from transfer.backbones import RANDOM_CNN_SEED, SmallCNN, provenance  # noqa: F401 - provenance reads what save writes
+from transfer.backbones import RANDOM_CNN_SEED, SmallCNN
 from transfer.io import atomic_write_bytes
 
 T = TypeVar("T")
@@ -57,11 +58,16 @@ def cell_targets(ids: np.ndarray, category_of: dict[int, int], n_categories: int
     return F.adaptive_avg_pool2d(onehot[None], (grid, grid))[0].numpy()
 
 
-def collect(domain: str = "pybullet-houses", split: str = "train", frames: int = 20_000, resolution: int = 64, seed: int = 0,
-            per_house: int = 200, progress: Callable[[int], None] | None = None) -> FrameSet:
+def collect(
+    domain: str = "pybullet-houses",
+    split: str = "train",
+    frames: int = 20_000,
+    resolution: int = 64,
+    seed: int = 0,
+    per_house: int = 200,
+    progress: Callable[[int], None] | None = None,
+) -> FrameSet:
     """Frames at random free poses of random houses of a split, each with its category targets."""
-    from domains.registry import make_env
-
     env = make_env(domain, split, resolution=resolution, episodes_per_house=per_house, min_start_distance=-1.0)
     categories = {name: k for k, name in enumerate(GOAL_CATEGORIES)}
     rng = np.random.default_rng(seed)
@@ -74,7 +80,6 @@ def collect(domain: str = "pybullet-houses", split: str = "train", frames: int =
         for i in range(frames):
             env.reset()  # a new start in the same house until `per_house` frames, then a new house
             ep, scene = env.episode, env.scene
-            assert ep is not None and scene is not None
             pose = Pose(ep.pose.x, ep.pose.y, ep.pose.heading, int(rng.choice(HORIZONS)))
             category_of = {inst.object_id: categories[c] for c, insts in scene.instances.items() if c in categories for inst in insts}
             rgb[i] = env.sim.render(pose, turn).rgb
@@ -120,8 +125,15 @@ def evaluate(net: SmallCNN, head: SegHead, data: FrameSet, batch: int = 512) -> 
     return {"bce": loss / data.targets.size, "precision": tp / max(tp + fp, 1.0), "recall": tp / max(tp + fn, 1.0)}
 
 
-def train(data: FrameSet, epochs: int = 8, lr: float = 1e-3, batch: int = 128, seed: int = 0, val: FrameSet | None = None,
-          on_epoch: Callable[[int, dict[str, float]], None] | None = None) -> tuple[SmallCNN, list[dict[str, float]]]:
+def train(
+    data: FrameSet,
+    epochs: int = 8,
+    lr: float = 1e-3,
+    batch: int = 128,
+    seed: int = 0,
+    val: FrameSet | None = None,
+    on_epoch: Callable[[int, dict[str, float]], None] | None = None,
+) -> tuple[SmallCNN, list[dict[str, float]]]:
     """Fit SmallCNN + SegHead to the cell targets (soft-label BCE); returns the backbone and per-epoch scores."""
     gen = torch.Generator().manual_seed(seed)
     torch.manual_seed(seed)
@@ -161,8 +173,9 @@ def _merge(parts: list[FrameSet]) -> FrameSet:
     return FrameSet(*(np.concatenate([getattr(p, k) for p in parts]) for k in ("frames", "targets", "goals")))
 
 
-def collect_sharded(collect_fn: Callable[..., T], merge: Callable[[list[T]], T], domain: str, split: str, frames: int, resolution: int,
-                    seed: int, workers: int) -> T:
+def collect_sharded(
+    collect_fn: Callable[..., T], merge: Callable[[list[T]], T], domain: str, split: str, frames: int, resolution: int, seed: int, workers: int
+) -> T:
     """`collect_fn(domain, split, n, resolution, seed)` split over `workers` processes (seeds seed*1000 + w,
     so each draws its own houses and poses), the parts joined by `merge`; seg_cnn's and sem_cnn's frames alike."""
     if workers <= 1:
@@ -182,17 +195,39 @@ def collect_parallel(domain: str, split: str, frames: int, resolution: int, seed
     return collect_sharded(collect, _merge, domain, split, frames, resolution, seed, workers)
 
 
-def pretrain_backbone(out: Path, frames: int = 24_000, val_frames: int = 2_000, epochs: int = 8, resolution: int = 64, seed: int = 0,
-                      workers: int = 2, domain: str = "pybullet-houses",
-                      log: Callable[[str], None] = lambda s: None) -> dict:
+def pretrain_backbone(
+    out: Path,
+    frames: int = 24_000,
+    val_frames: int = 2_000,
+    epochs: int = 8,
+    resolution: int = 64,
+    seed: int = 0,
+    workers: int = 2,
+    domain: str = "pybullet-houses",
+    log: Callable[[str], None] = lambda s: None,
+) -> dict:
     """Collect train-split frames (and val-split ones to score on), fit, save `out`; returns the provenance written."""
     t0 = time.perf_counter()
     data = collect_parallel(domain, "train", frames, resolution, seed, workers)
     val = collect_parallel(domain, "val", val_frames, resolution, seed + 1, workers) if val_frames else None
     log(f"collected {frames} train and {val_frames} val frames in {time.perf_counter() - t0:.0f} s")
-    net, history = train(data, epochs=epochs, seed=seed, val=val,
-                         on_epoch=lambda e, r: log(f"epoch {e}/{epochs}: " + ", ".join(f"{k} {v:.4f}" for k, v in r.items() if k != "epoch")))
-    meta = {"domain": domain, "split": "train", "frames": frames, "resolution": resolution, "epochs": epochs, "seed": seed,
-            "categories": list(GOAL_CATEGORIES), "history": history, "seconds": round(time.perf_counter() - t0, 1)}
+    net, history = train(
+        data,
+        epochs=epochs,
+        seed=seed,
+        val=val,
+        on_epoch=lambda e, r: log(f"epoch {e}/{epochs}: " + ", ".join(f"{k} {v:.4f}" for k, v in r.items() if k != "epoch")),
+    )
+    meta = {
+        "domain": domain,
+        "split": "train",
+        "frames": frames,
+        "resolution": resolution,
+        "epochs": epochs,
+        "seed": seed,
+        "categories": list(GOAL_CATEGORIES),
+        "history": history,
+        "seconds": round(time.perf_counter() - t0, 1),
+    }
     save(net, out, meta)
     return meta

@@ -33,10 +33,10 @@ def _quiet_stderr():
 with _quiet_stderr():
     import pybullet as p
 
-from domains.geometry import Pose
-from domains.semantic import FLOOR_ID, STRUCTURE_ID
-from domains.sim import Camera, Frame, count_pixels, relabel
-from domains.spec import House, ObjectSpec, Part
+from domains.geometry import Pose  # noqa: E402 - after pybullet, whose import banner the block above silences
+from domains.semantic import FLOOR_ID, STRUCTURE_ID  # noqa: E402 - after pybullet, whose import banner the block above silences
+from domains.sim import Camera, Frame, count_pixels, relabel  # noqa: E402 - after pybullet, whose import banner the block above silences
+from domains.spec import House, ObjectSpec, Part  # noqa: E402 - after pybullet, whose import banner the block above silences
 
 _YAW_AXIS_ROT = {"x": (0.0, np.pi / 2, 0.0), "y": (np.pi / 2, 0.0, 0.0), "z": (0.0, 0.0, 0.0)}
 
@@ -67,12 +67,20 @@ class PyBulletHouseSim:
         self._body_to_object = {}
         self._floors: list[int] = []  # body ids of the floors (the semantic frame's free-space class)
         for room in house.rooms:
-            v = p.createVisualShape(p.GEOM_BOX, halfExtents=[(room.x1 - room.x0) / 2, (room.y1 - room.y0) / 2, 0.01], rgbaColor=[*room.floor_color, 1], physicsClientId=c)
-            self._floors.append(p.createMultiBody(baseVisualShapeIndex=v, basePosition=[(room.x0 + room.x1) / 2, (room.y0 + room.y1) / 2, -0.01], physicsClientId=c))
+            v = p.createVisualShape(
+                p.GEOM_BOX, halfExtents=[(room.x1 - room.x0) / 2, (room.y1 - room.y0) / 2, 0.01], rgbaColor=[*room.floor_color, 1], physicsClientId=c
+            )
+            self._floors.append(
+                p.createMultiBody(baseVisualShapeIndex=v, basePosition=[(room.x0 + room.x1) / 2, (room.y0 + room.y1) / 2, -0.01], physicsClientId=c)
+            )
             # A ceiling, so looking up sees a room and not the renderer's empty background.
             ceiling = [min(1.0, 0.15 + 0.9 * ch) for ch in room.wall_color]
-            v = p.createVisualShape(p.GEOM_BOX, halfExtents=[(room.x1 - room.x0) / 2, (room.y1 - room.y0) / 2, 0.01], rgbaColor=[*ceiling, 1], physicsClientId=c)
-            p.createMultiBody(baseVisualShapeIndex=v, basePosition=[(room.x0 + room.x1) / 2, (room.y0 + room.y1) / 2, house.wall_height + 0.01], physicsClientId=c)
+            v = p.createVisualShape(
+                p.GEOM_BOX, halfExtents=[(room.x1 - room.x0) / 2, (room.y1 - room.y0) / 2, 0.01], rgbaColor=[*ceiling, 1], physicsClientId=c
+            )
+            p.createMultiBody(
+                baseVisualShapeIndex=v, basePosition=[(room.x0 + room.x1) / 2, (room.y0 + room.y1) / 2, house.wall_height + 0.01], physicsClientId=c
+            )
         for w in house.walls:
             v = p.createVisualShape(p.GEOM_BOX, halfExtents=[(w.x1 - w.x0) / 2, (w.y1 - w.y0) / 2, w.height / 2], rgbaColor=[*w.color, 1], physicsClientId=c)
             p.createMultiBody(baseVisualShapeIndex=v, basePosition=[(w.x0 + w.x1) / 2, (w.y0 + w.y1) / 2, w.height / 2], physicsClientId=c)
@@ -124,6 +132,10 @@ class PyBulletHouseSim:
         res = self.camera.resolution
         rgba = self._image(pose, turn_deg, res, segmentation=False)[0]
         return Frame(rgb=np.ascontiguousarray(np.asarray(rgba, dtype=np.uint8).reshape(res, res, 4)[:, :, :3]))
+
+    def raw_render(self, pose: Pose, turn_deg: int) -> None:
+        """The renderer's own call of `render`, without the frame conversion: what benchmarks time."""
+        self._image(pose, turn_deg, self.camera.resolution, segmentation=False)
 
     def visible(self, pose: Pose, turn_deg: int) -> dict[int, int]:
         return count_pixels(self.segment(pose, turn_deg))

@@ -24,32 +24,68 @@ WALLS = [(0.2, 0.45, 0.48), (0.7, 0.4, 0.3), (0.2, 0.25, 0.4), (0.92, 0.88, 0.75
 
 RECIPES: dict[str, list[tuple[str, str, str, float]]] = {
     "LivingRoom": [
-        ("Sofa", "goal", "wall", 0.95), ("Sofa", "goal", "wall", 0.3), ("TVStand", "furniture", "wall", 0.85),
-        ("Television", "goal", "on:TVStand", 0.95), ("Table", "furniture", "free", 0.7), ("Chair", "goal", "free", 0.7),
-        ("Chair", "goal", "free", 0.5), ("HousePlant", "goal", "free", 0.8), ("HousePlant", "goal", "free", 0.4),
-        ("Shelf", "distractor", "wall", 0.5), ("FloorLamp", "distractor", "free", 0.6), ("Vase", "goal", "on", 0.5),
-        ("Book", "distractor", "on", 0.5), ("BasketBall", "goal", "free", 0.2),
+        ("Sofa", "goal", "wall", 0.95),
+        ("Sofa", "goal", "wall", 0.3),
+        ("TVStand", "furniture", "wall", 0.85),
+        ("Television", "goal", "on:TVStand", 0.95),
+        ("Table", "furniture", "free", 0.7),
+        ("Chair", "goal", "free", 0.7),
+        ("Chair", "goal", "free", 0.5),
+        ("HousePlant", "goal", "free", 0.8),
+        ("HousePlant", "goal", "free", 0.4),
+        ("Shelf", "distractor", "wall", 0.5),
+        ("FloorLamp", "distractor", "free", 0.6),
+        ("Vase", "goal", "on", 0.5),
+        ("Book", "distractor", "on", 0.5),
+        ("BasketBall", "goal", "free", 0.2),
     ],
     "Kitchen": [
-        ("Counter", "furniture", "wall", 0.95), ("Counter", "furniture", "wall", 0.4), ("Fridge", "distractor", "wall", 0.8),
-        ("Table", "furniture", "free", 0.8), ("Chair", "goal", "free", 0.9), ("Chair", "goal", "free", 0.7), ("Chair", "goal", "free", 0.4),
-        ("Apple", "goal", "on", 0.6), ("Bowl", "goal", "on", 0.5), ("Mug", "goal", "on", 0.5), ("HousePlant", "goal", "free", 0.5),
+        ("Counter", "furniture", "wall", 0.95),
+        ("Counter", "furniture", "wall", 0.4),
+        ("Fridge", "distractor", "wall", 0.8),
+        ("Table", "furniture", "free", 0.8),
+        ("Chair", "goal", "free", 0.9),
+        ("Chair", "goal", "free", 0.7),
+        ("Chair", "goal", "free", 0.4),
+        ("Apple", "goal", "on", 0.6),
+        ("Bowl", "goal", "on", 0.5),
+        ("Mug", "goal", "on", 0.5),
+        ("HousePlant", "goal", "free", 0.5),
         ("GarbageCan", "goal", "free", 0.6),
     ],
     "Bedroom": [
-        ("Bed", "goal", "wall", 0.98), ("Nightstand", "furniture", "wall", 0.9), ("AlarmClock", "goal", "on:Nightstand", 0.6),
-        ("Dresser", "furniture", "wall", 0.5), ("Television", "goal", "on:Dresser", 0.4), ("Chair", "goal", "free", 0.4),
-        ("HousePlant", "goal", "free", 0.5), ("Box", "distractor", "free", 0.3), ("BaseballBat", "goal", "free", 0.2),
+        ("Bed", "goal", "wall", 0.98),
+        ("Nightstand", "furniture", "wall", 0.9),
+        ("AlarmClock", "goal", "on:Nightstand", 0.6),
+        ("Dresser", "furniture", "wall", 0.5),
+        ("Television", "goal", "on:Dresser", 0.4),
+        ("Chair", "goal", "free", 0.4),
+        ("HousePlant", "goal", "free", 0.5),
+        ("Box", "distractor", "free", 0.3),
+        ("BaseballBat", "goal", "free", 0.2),
     ],
     "Bathroom": [
-        ("Toilet", "goal", "wall", 0.98), ("SinkCabinet", "furniture", "wall", 0.9), ("SprayBottle", "goal", "on:SinkCabinet", 0.4),
-        ("HousePlant", "goal", "free", 0.4), ("GarbageCan", "goal", "free", 0.5),
+        ("Toilet", "goal", "wall", 0.98),
+        ("SinkCabinet", "furniture", "wall", 0.9),
+        ("SprayBottle", "goal", "on:SinkCabinet", 0.4),
+        ("HousePlant", "goal", "free", 0.4),
+        ("GarbageCan", "goal", "free", 0.5),
     ],
 }
 
 
-STYLE = Style(floors=FLOORS, walls=WALLS, wall_height=WALL_HEIGHT, palette=PALETTE, recipes=RECIPES, floor_jitter=0.05, wall_jitter=0.05,
-              extra_door_p=0.6, door_width=(1.6, 2.6), gap=0.5)
+STYLE = Style(
+    floors=FLOORS,
+    walls=WALLS,
+    wall_height=WALL_HEIGHT,
+    palette=PALETTE,
+    recipes=RECIPES,
+    floor_jitter=0.05,
+    wall_jitter=0.05,
+    extra_door_p=0.6,
+    door_width=(1.6, 2.6),
+    gap=0.5,
+)
 
 
 def generate_scene(seed: int, split: str) -> House:

@@ -9,6 +9,7 @@ Actors are visual only; collisions stay on the spec's footprints, so they agree 
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 
@@ -47,7 +48,7 @@ def _floor_texture(color: tuple[float, float, float], seed: int) -> np.ndarray:
 # SAPIEN tears its Vulkan device down when a process's last render system goes away and builds
 # it again on the next one: 5-11 s each time here. One kept for the process's life makes opening
 # an env after another (evaluation after training, one sweep trial after the next) take ~0.02 s.
-_RENDER_SYSTEM: "sapien.render.RenderSystem | None" = None
+_RENDER_SYSTEM: sapien.render.RenderSystem | None = None
 
 
 class SapienSceneSim:
@@ -56,7 +57,8 @@ class SapienSceneSim:
     def __init__(self, camera: Camera) -> None:
         self.camera = camera
         self._scene: sapien.Scene | None = None
-        self._cam = self._vis_cam = None
+        self._cam: Any = None  # sapien's camera components, made in load()
+        self._vis_cam: Any = None
         self._entity_to_object: dict[int, int] = {}
         global _RENDER_SYSTEM
         try:
@@ -69,10 +71,10 @@ class SapienSceneSim:
                 "(bash scripts/vulkan-deps.sh: mesa-vulkan-drivers and libvulkan1 from the backports suite), on a GPU its Vulkan driver"
             ) from None
 
-    def _material(self, color: tuple[float, float, float], roughness: float, metallic: float = 0.0) -> "sapien.render.RenderMaterial":
+    def _material(self, color: tuple[float, float, float], roughness: float, metallic: float = 0.0) -> sapien.render.RenderMaterial:
         return sapien.render.RenderMaterial(base_color=[*color, 1.0], roughness=roughness, metallic=metallic)
 
-    def _box(self, builder: "sapien.ActorBuilder", center: list[float], half: list[float], mat: "sapien.render.RenderMaterial") -> None:
+    def _box(self, builder: sapien.ActorBuilder, center: list[float], half: list[float], mat: sapien.render.RenderMaterial) -> None:
         builder.add_box_visual(sapien.Pose(center), half_size=half, material=mat)
 
     def load(self, house: House) -> None:
@@ -90,7 +92,12 @@ class SapienSceneSim:
             self._box(static, [cx, cy, house.wall_height + 0.01], [hx, hy, 0.01], self._material((0.93, 0.92, 0.9), 0.9))
             scene.add_point_light([cx, cy, house.wall_height - 0.3], [1.6 * hx * hy / 4 + 1.0, 1.4 * hx * hy / 4 + 0.9, 1.0 * hx * hy / 4 + 0.7])
         for w in house.walls:
-            self._box(static, [(w.x0 + w.x1) / 2, (w.y0 + w.y1) / 2, w.height / 2], [(w.x1 - w.x0) / 2, (w.y1 - w.y0) / 2, w.height / 2], self._material(w.color, 0.85))
+            self._box(
+                static,
+                [(w.x0 + w.x1) / 2, (w.y0 + w.y1) / 2, w.height / 2],
+                [(w.x1 - w.x0) / 2, (w.y1 - w.y0) / 2, w.height / 2],
+                self._material(w.color, 0.85),
+            )
         static.build_static(name="structure")
         for obj in house.objects:
             entity = self._build_object(scene, obj)
@@ -100,7 +107,7 @@ class SapienSceneSim:
         self._vis_cam = scene.add_camera("visibility", vis, vis, fov, self.camera.near, self.camera.far)
         self._scene = scene
 
-    def _build_object(self, scene: "sapien.Scene", obj: ObjectSpec) -> "sapien.Entity":
+    def _build_object(self, scene: sapien.Scene, obj: ObjectSpec) -> sapien.Entity:
         builder = scene.create_actor_builder()
         yaw = math.radians(obj.yaw)
         c, s = math.cos(yaw), math.sin(yaw)
@@ -113,7 +120,7 @@ class SapienSceneSim:
         return builder.build_static(name=f"{obj.category}-{obj.id}")
 
     @staticmethod
-    def _add_part(builder: "sapien.ActorBuilder", part: Part, pos: list[float], yaw: float, mat: "sapien.render.RenderMaterial") -> None:
+    def _add_part(builder: sapien.ActorBuilder, part: Part, pos: list[float], yaw: float, mat: sapien.render.RenderMaterial) -> None:
         sx, sy, sz = part.size
         if part.shape == "box":
             builder.add_box_visual(sapien.Pose(pos, _quat(yaw)), half_size=[sx / 2, sy / 2, sz / 2], material=mat)
@@ -125,7 +132,7 @@ class SapienSceneSim:
             q = {"x": _quat(yaw), "y": _quat(yaw + math.pi / 2), "z": _quat(yaw, -math.pi / 2)}[part.axis]
             builder.add_cylinder_visual(sapien.Pose(pos, q), radius=radius, half_length=length / 2, material=mat)
 
-    def _shoot(self, cam: "sapien.render.RenderCameraComponent", pose: Pose, turn_deg: int) -> None:
+    def _shoot(self, cam: sapien.render.RenderCameraComponent, pose: Pose, turn_deg: int) -> None:
         assert self._scene is not None, "load() a scene first"
         # SAPIEN cameras look along +x with z up; a positive pitch about y looks down.
         yaw, pitch = math.radians(pose.heading * turn_deg), math.radians(pose.horizon)
@@ -136,6 +143,11 @@ class SapienSceneSim:
     def render(self, pose: Pose, turn_deg: int) -> Frame:
         self._shoot(self._cam, pose, turn_deg)
         return Frame(rgb=(np.clip(self._cam.get_picture("Color")[:, :, :3], 0, 1) * 255 + 0.5).astype(np.uint8))
+
+    def raw_render(self, pose: Pose, turn_deg: int) -> None:
+        """The renderer's own work of `render` (pose, render, read back), without the uint8 conversion: what benchmarks time."""
+        self._shoot(self._cam, pose, turn_deg)
+        self._cam.get_picture("Color")
 
     def visible(self, pose: Pose, turn_deg: int) -> dict[int, int]:
         return count_pixels(self.segment(pose, turn_deg))

@@ -12,7 +12,7 @@ import numpy as np
 
 
 class CueMemoryEnv(gym.Env):
-    metadata = {"render_modes": []}
+    metadata: dict[str, list[str]] = {"render_modes": []}
 
     def __init__(self, length: int = 4, size: int = 16) -> None:
         self.length, self.size = length, size

@@ -98,8 +98,10 @@ def setup(timeout_s: float | None = None, device: str = "cpu") -> None:
             store, r, w = next(dist.rendezvous("env://", timeout=timeout))
             dist.init_process_group("gloo", store=dist.PrefixStore("pg", store), rank=r, world_size=w, timeout=timeout)
         except (RuntimeError, ValueError) as e:  # DistStoreError and friends are RuntimeErrors
-            raise UserError(f"cannot join the rendezvous at {addr}:{port} within {seconds:g} s "
-                            f"(RANK {os.environ.get('RANK')}, WORLD_SIZE {os.environ.get('WORLD_SIZE')}): {str(e).splitlines()[0]}") from None
+            raise UserError(
+                f"cannot join the rendezvous at {addr}:{port} within {seconds:g} s "
+                f"(RANK {os.environ.get('RANK')}, WORLD_SIZE {os.environ.get('WORLD_SIZE')}): {str(e).splitlines()[0]}"
+            ) from None
         _group.store, _group.timeout_s = dist.PrefixStore("ddppo", store), seconds
     if timeout_s is None:
         return
@@ -126,8 +128,9 @@ def shard(num_envs: int, workers: int, world: int | None = None) -> tuple[int, i
     w = world_size() if world is None else world
     if num_envs % w:
         divisors = ", ".join(str(d) for d in range(1, num_envs + 1) if num_envs % d == 0)
-        raise UserError(f"ppo.num_envs ({num_envs}) is not divisible by the world size ({w}); each rank steps num_envs / world size "
-                        f"envs; allowed world sizes: {divisors}")
+        raise UserError(
+            f"ppo.num_envs ({num_envs}) is not divisible by the world size ({w}); each rank steps num_envs / world size envs; allowed world sizes: {divisors}"
+        )
     n = num_envs // w
     return n, rank() * n, 0 if workers == 0 else min(n, max(1, workers // w))
 
@@ -160,7 +163,7 @@ def allreduce_gradients(params: list[nn.Parameter]) -> None:
     flat /= world_size()
     offset = 0
     for g in grads:
-        g.copy_(flat[offset:offset + g.numel()].view_as(g))
+        g.copy_(flat[offset : offset + g.numel()].view_as(g))
         offset += g.numel()
 
 
@@ -174,7 +177,7 @@ def broadcast_parameters(module: nn.Module) -> None:
     offset = 0
     with torch.no_grad():
         for t in tensors:
-            t.copy_(flat[offset:offset + t.numel()].view_as(t).to(t.dtype))
+            t.copy_(flat[offset : offset + t.numel()].view_as(t).to(t.dtype))
             offset += t.numel()
     verify_identical(module)
 

@@ -39,9 +39,19 @@ def normalize_advantages(advantages: torch.Tensor, weights: torch.Tensor | None 
     return (advantages - mean) / (var.sqrt() + 1e-8)
 
 
-def ppo_loss(new_logp: torch.Tensor, old_logp: torch.Tensor, advantages: torch.Tensor, values: torch.Tensor, returns: torch.Tensor,
-             entropy: torch.Tensor, clip: float, value_coef: float, entropy_coef: float, normalize: bool = True,
-             weights: torch.Tensor | None = None) -> LossTerms:
+def ppo_loss(
+    new_logp: torch.Tensor,
+    old_logp: torch.Tensor,
+    advantages: torch.Tensor,
+    values: torch.Tensor,
+    returns: torch.Tensor,
+    entropy: torch.Tensor,
+    clip: float,
+    value_coef: float,
+    entropy_coef: float,
+    normalize: bool = True,
+    weights: torch.Tensor | None = None,
+) -> LossTerms:
     """Clipped surrogate + value error + entropy bonus, all means over the batch's elements.
 
     weights (0/1) make every mean a weighted one: rows a cut-short rollout did not collect count 0.

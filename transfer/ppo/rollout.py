@@ -29,13 +29,22 @@ class Rollout:
     imitation: bool = False  # an imitation rollout: the loss is behaviour cloning on `expert`
 
     @classmethod
-    def empty(cls, steps: int, envs: int, obs_shape: tuple[int, ...], obs_dtype: torch.dtype, hidden: int,
-              device: torch.device | str = "cpu") -> "Rollout":
-        z = lambda *s, dtype=torch.float32: torch.zeros(*s, dtype=dtype, device=device)  # noqa: E731
+    def empty(cls, steps: int, envs: int, obs_shape: tuple[int, ...], obs_dtype: torch.dtype, hidden: int, device: torch.device | str = "cpu") -> Rollout:
+        z = lambda *s, dtype=torch.float32: torch.zeros(*s, dtype=dtype, device=device)
         return cls(
-            obs=z(steps, envs, *obs_shape, dtype=obs_dtype), goal=z(steps, envs, dtype=torch.long), prev_action=z(steps, envs, dtype=torch.long),
-            masks=z(steps, envs), actions=z(steps, envs, dtype=torch.long), logp=z(steps, envs), values=z(steps + 1, envs),
-            rewards=z(steps, envs), dones=z(steps, envs), hidden0=z(envs, hidden), expert=z(steps, envs, dtype=torch.long), labels=z(steps, envs), collected=steps,
+            obs=z(steps, envs, *obs_shape, dtype=obs_dtype),
+            goal=z(steps, envs, dtype=torch.long),
+            prev_action=z(steps, envs, dtype=torch.long),
+            masks=z(steps, envs),
+            actions=z(steps, envs, dtype=torch.long),
+            logp=z(steps, envs),
+            values=z(steps + 1, envs),
+            rewards=z(steps, envs),
+            dones=z(steps, envs),
+            hidden0=z(envs, hidden),
+            expert=z(steps, envs, dtype=torch.long),
+            labels=z(steps, envs),
+            collected=steps,
         )
 
     @property
@@ -46,7 +55,13 @@ class Rollout:
     def envs_slice(self, idx: torch.Tensor) -> dict[str, torch.Tensor]:
         """Whole sequences of a subset of envs: recurrent minibatches keep time order."""
         return {
-            "obs": self.obs[:, idx], "goal": self.goal[:, idx], "prev_action": self.prev_action[:, idx], "masks": self.masks[:, idx],
-            "actions": self.actions[:, idx], "logp": self.logp[:, idx], "hidden0": self.hidden0[idx], "expert": self.expert[:, idx],
+            "obs": self.obs[:, idx],
+            "goal": self.goal[:, idx],
+            "prev_action": self.prev_action[:, idx],
+            "masks": self.masks[:, idx],
+            "actions": self.actions[:, idx],
+            "logp": self.logp[:, idx],
+            "hidden0": self.hidden0[idx],
+            "expert": self.expert[:, idx],
             "labels": self.labels[:, idx],
         }

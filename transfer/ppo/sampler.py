@@ -14,10 +14,13 @@ import os
 import traceback
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
-EnvFactory = Callable[[], object]  # returns a gymnasium env with obs {"rgb", "goal"}
+from transfer.teacher import Teacher
+
+EnvFactory = Callable[[], Any]  # returns a gymnasium env with obs {"rgb", "goal"}
 
 
 @dataclass
@@ -35,18 +38,18 @@ class SamplerError(RuntimeError):
     """A worker died or raised; the message carries its last line."""
 
 
-def _label(env) -> bool:  # noqa: ANN001
+def _label(env) -> bool:
     """The privileged stop label of the env's current state, for envs asked for it (`label_stops`, set by
     `Sampler.configure`): a segmentation render only where a goal is within reach, else a distance test."""
     return bool(getattr(env, "label_stops", False)) and env.would_succeed()
 
 
-def _reset(env, seed: int | None) -> tuple[np.ndarray, int, bool]:  # noqa: ANN001
+def _reset(env, seed: int | None) -> tuple[np.ndarray, int, bool]:
     obs, _ = env.reset(seed=seed)
     return obs["rgb"], int(obs["goal"]), _label(env)
 
 
-def _step_all(envs: list, actions: np.ndarray) -> tuple:  # noqa: ANN001
+def _step_all(envs: list, actions: np.ndarray) -> tuple:
     rgb, goal, rew, done, succ, length, label = [], [], [], [], [], [], []
     for env, a in zip(envs, actions):
         obs, r, term, trunc, info = env.step(int(a))
@@ -63,49 +66,22 @@ def _step_all(envs: list, actions: np.ndarray) -> tuple:  # noqa: ANN001
         succ.append(bool(info.get("success", False)) and ended)
         length.append(steps if ended else 0)
         label.append(obs_label)
-    return (np.stack(rgb), np.array(goal, np.int64), np.array(rew, np.float32), np.array(done), np.array(succ), np.array(length, np.int64),
-            np.array(label, bool))
+    return (
+        np.stack(rgb),
+        np.array(goal, np.int64),
+        np.array(rew, np.float32),
+        np.array(done),
+        np.array(succ),
+        np.array(length, np.int64),
+        np.array(label, bool),
+    )
 
 
-class _Teacher:
-    """The expert's next action for one env, from a plan made once and followed while it holds.
-
-    Plans come from `env.teacher_plan()`: A* guided by a cost-to-go table built once per house
-    and goal (~0.2 s), about 0.6 ms a plan (median; the unguided A* takes 40-60 ms from a start,
-    150-230 ms on average). A plan is kept while the env did what it said and remade when the
-    episode changed, an action other than the offered one was taken, or a move failed. A
-    continued plan and a fresh one from the same state may break ties differently, so a run
-    resumed mid-warm-up (its teachers start empty) gets equally short but not always identical labels.
-    """
-
-    def __init__(self) -> None:
-        self._queue: list[str] = []
-        self._offered: tuple[int, int, int] | None = None  # (episode id, steps, invalid) when queue[0] was offered
-
-    def action(self, env) -> int:  # noqa: ANN001 - an ObjectNavEnv
-        from domains.expert import NoPlan
-
-        ep = env.episode
-        if self._offered is not None and self._queue:
-            eid, steps, invalid = self._offered
-            if eid == id(ep) and ep.steps == steps + 1 and ep.invalid == invalid and ep.actions[-1] == env.actions.index(self._queue[0]):
-                self._queue.pop(0)  # the offered action was taken and moved as planned
-            else:
-                self._queue = []
-        if not self._queue:
-            try:
-                self._queue = list(env.teacher_plan().actions) or ["Done"]
-            except NoPlan:  # no view of the goal is reachable from here: nothing left to find
-                self._queue = ["Done"]
-        self._offered = (id(ep), ep.steps, ep.invalid)
-        return env.actions.index(self._queue[0])
-
-
-def _expert_all(envs: list, teachers: list[_Teacher]) -> np.ndarray:  # noqa: ANN001
+def _expert_all(envs: list, teachers: list[Teacher]) -> np.ndarray:
     return np.array([t.action(env) for env, t in zip(envs, teachers)], np.int64)
 
 
-def _configure(envs: list, attrs: dict) -> None:  # noqa: ANN001
+def _configure(envs: list, attrs: dict) -> None:
     for env in envs:
         for name, value in attrs.items():
             if not hasattr(env, name):
@@ -113,10 +89,10 @@ def _configure(envs: list, attrs: dict) -> None:  # noqa: ANN001
             setattr(env, name, value)
 
 
-def _worker(conn, factory: EnvFactory, seeds: list[int]) -> None:  # noqa: ANN001
+def _worker(conn, factory: EnvFactory, seeds: list[int]) -> None:
     try:
         envs = [factory() for _ in seeds]
-        teachers = [_Teacher() for _ in envs]
+        teachers = [Teacher() for _ in envs]
         while True:
             try:
                 cmd, arg = conn.recv()
@@ -137,13 +113,13 @@ def _worker(conn, factory: EnvFactory, seeds: list[int]) -> None:  # noqa: ANN00
                     env.close()
                 conn.send(("ok", None))
                 return
-    except Exception as e:  # noqa: BLE001 - reported to the parent, which raises
+    except Exception as e:
         with contextlib.suppress(OSError):  # unless the parent is gone
             conn.send(("error", f"{type(e).__name__}: {e} | {traceback.format_exc().splitlines()[-2].strip()}"))
 
 
 @contextlib.contextmanager
-def _allocator_decay_on():  # noqa: ANN202
+def _allocator_decay_on():
     """Spawn workers without the learner's jemalloc setting `dirty_decay_ms:-1` (never purge).
 
     That setting speeds up the learner's large-tensor updates, but in a SAPIEN worker (lavapipe's
@@ -180,7 +156,7 @@ class Sampler:
         self._procs = []
         if workers == 0:
             self._local = [factory() for _ in seeds]
-            self._teachers = [_Teacher() for _ in seeds]
+            self._teachers = [Teacher() for _ in seeds]
             self._seeds = seeds
             return
         ctx = mp.get_context("spawn")  # torch in the parent: never fork it
@@ -194,7 +170,7 @@ class Sampler:
                 self._conns.append(parent)
                 self._procs.append(proc)
 
-    def _receive(self, i: int):  # noqa: ANN202
+    def _receive(self, i: int):
         conn, proc = self._conns[i], self._procs[i]
         try:
             status, payload = conn.recv()
@@ -211,6 +187,11 @@ class Sampler:
         return [self._receive(i) for i in range(len(self._conns))]
 
     # -- groups: one per worker, stepped one at a time so that acting overlaps rendering --------
+
+    @property
+    def worker_pids(self) -> list[int]:
+        """The worker processes' ids (none with workers=0): for CPU-time accounting in benchmarks."""
+        return [int(p.pid) for p in self._procs if p.pid is not None]
 
     @property
     def groups(self) -> list[tuple[int, int]]:
@@ -237,6 +218,7 @@ class Sampler:
         self._in_flight.discard(group)
         if self._local is not None:
             actions, self._pending = self._pending, None
+            assert actions is not None  # step_async stored them
             return StepBatch(*_step_all(self._local, actions))
         return StepBatch(*self._receive(group))
 

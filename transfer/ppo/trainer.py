@@ -29,7 +29,7 @@ from transfer.ppo.gae import compute_gae
 from transfer.ppo.loss import normalize_advantages, ppo_loss, stop_loss
 from transfer.ppo.rollout import Rollout
 from transfer.ppo.sampler import Sampler
-
+from transfer.report.codebook import perplexity, usage
 
 RANK_SEED_STRIDE = 1_000_003  # rank r samples actions from seed + r * stride (rank 0: the single-process seed)
 MIN_ROLLOUT_FRACTION = 0.25  # the straggler rule never cuts a rollout below a quarter (DD-PPO's choice)
@@ -224,7 +224,7 @@ class Trainer:
         self.step += total
         self.last_collected, self.collected_fraction = total, ro.steps / steps
 
-    def _track(self, batch, lo: int = 0) -> None:  # noqa: ANN001
+    def _track(self, batch, lo: int = 0) -> None:
         """Episode returns and ends of envs lo:lo+len(batch) (one sampler group)."""
         rows = slice(lo, lo + len(batch.reward))
         self._return[rows] += torch.from_numpy(batch.reward)
@@ -240,7 +240,7 @@ class Trainer:
         if t == ro.goal.shape[0]:
             return *compute_gae(ro.rewards, ro.values, ro.dones, p.gamma, p.gae_lambda), None
         adv, ret = torch.zeros_like(ro.rewards), torch.zeros_like(ro.rewards)
-        adv[:t], ret[:t] = compute_gae(ro.rewards[:t], ro.values[:t + 1], ro.dones[:t], p.gamma, p.gae_lambda)
+        adv[:t], ret[:t] = compute_gae(ro.rewards[:t], ro.values[: t + 1], ro.dones[:t], p.gamma, p.gae_lambda)
         valid = torch.zeros_like(ro.rewards)
         valid[:t] = 1.0
         return adv, ret, valid
@@ -272,8 +272,19 @@ class Trainer:
                 entropy = -(logp_all.exp() * logp_all).sum(-1)
                 # Advantages normalised over the whole job's minibatch (every rank's share), as one process would.
                 adv_mb = normalize_advantages(adv[:, idx], weights, reduce)
-                terms = ppo_loss(new_logp, mb["logp"], adv_mb, out.value.float(), ret[:, idx], entropy, p.clip, p.value_coef, p.entropy_coef,
-                                 normalize=False, weights=weights)
+                terms = ppo_loss(
+                    new_logp,
+                    mb["logp"],
+                    adv_mb,
+                    out.value.float(),
+                    ret[:, idx],
+                    entropy,
+                    p.clip,
+                    p.value_coef,
+                    p.entropy_coef,
+                    normalize=False,
+                    weights=weights,
+                )
                 total = terms.total
                 if p.stop_aux_coef > 0 and not ro.imitation:
                     stop = stop_loss(logp_all, mb["labels"], weights)
@@ -304,13 +315,18 @@ class Trainer:
                 distributed.allreduce_gradients(self.params)  # the job's mean gradient, before clipping: identical bits on every rank
                 grad_norm = nn.utils.clip_grad_norm_(self.params, p.max_grad_norm)
                 self.opt.step()
-                for k, v in (("policy", terms.policy), ("value", terms.value), ("entropy", terms.entropy), ("approx_kl", terms.approx_kl),
-                             ("clip_fraction", terms.clip_fraction), ("grad_norm", grad_norm)):
+                for k, v in (
+                    ("policy", terms.policy),
+                    ("value", terms.value),
+                    ("entropy", terms.entropy),
+                    ("approx_kl", terms.approx_kl),
+                    ("clip_fraction", terms.clip_fraction),
+                    ("grad_norm", grad_norm),
+                ):
                     sums[f"losses/{k}"] = sums.get(f"losses/{k}", 0.0) + float(v.detach())
                 if out.probs is not None:
-                    usage = out.probs.detach().float().reshape(-1, out.probs.shape[-1]).mean(0)
-                    perplexity = torch.exp(-(usage * torch.log(usage + 1e-12)).sum())
-                    sums["codebook/perplexity"] = sums.get("codebook/perplexity", 0.0) + float(perplexity)
+                    u = usage(out.probs.detach().double().reshape(-1, out.probs.shape[-1]).cpu().numpy())
+                    sums["codebook/perplexity"] = sums.get("codebook/perplexity", 0.0) + perplexity(u)
                 count += 1
         self.updates += 1
         out = {k: v / count for k, v in sums.items()}

@@ -4,18 +4,14 @@ code usage. Reads only; every number comes from the SQLite file.
 
 from __future__ import annotations
 
-import json
-
 import numpy as np
 
-from transfer.config import PPOConfig, RewardConfig, is_oracle
+from transfer.config import PPOConfig, RewardConfig, is_oracle, paper_name
 from transfer.errors import UserError
 from transfer.report.table import EpisodeScore, TableRow
+from transfer.runs.refs import run_of
 from transfer.runs.store import RunStore
-from transfer.sweep import trials
-
-MODEL_NAMES = {"none": "EmbCLIP", "codebook": "EmbCLIP-Codebook", "codebook_topk": "EmbCLIP-Codebook (top-k)",
-               "codebook_nodropout": "EmbCLIP-Codebook (no dropout)", "codebook_visual": "EmbCLIP-Codebook (visual)", "ae": "EmbCLIP-AE"}
+from transfer.runs.sweeps import sweep_row, trials
 
 
 def finetuned_label(trainable: list[str] | tuple[str, ...]) -> str:
@@ -32,7 +28,7 @@ def agent_label(cfg: dict) -> str:
     """The paper's model name, plus how it was pretrained where that is not the paper's way, so
     that runs with another backbone or an imitation warm-up never share a row (or pool as seeds)
     with the default ones. `cfg` is a pretrain run's config."""
-    name = MODEL_NAMES[cfg["model"]["bottleneck"]]
+    name = paper_name(cfg["model"]["bottleneck"])
     if cfg["model"].get("backbone", "random_cnn") != "random_cnn":
         name += f" [{cfg['model']['backbone']}{', privileged' if is_oracle(cfg) else ''}]"
     if cfg["ppo"].get("imitation_steps", 0) > 0:
@@ -66,7 +62,7 @@ def pretrain_config(store: RunStore, run: str) -> dict:
     """The config of the pretraining behind a run: its own, or its adaptation source's."""
     cfg = store.get(run)["config"]
     adapt = cfg.get("adapt")
-    return store.get(adapt["source"].partition(":")[0])["config"] if adapt else cfg
+    return store.get(run_of(adapt["source"]))["config"] if adapt else cfg
 
 
 def pretrain_id(store: RunStore, run: str) -> str:
@@ -75,7 +71,7 @@ def pretrain_id(store: RunStore, run: str) -> str:
     if row["kind"] == "eval":
         row = store.get(row["config"]["run"])
     adapt = row["config"].get("adapt")
-    return adapt["source"].partition(":")[0] if adapt else row["id"]
+    return run_of(adapt["source"]) if adapt else row["id"]
 
 
 def model_name(store: RunStore, run: str) -> str:
@@ -92,13 +88,11 @@ def _row(store: RunStore, benchmark: str, finetuned: str, model: str, lr: float 
 
 
 def sweep_config(store: RunStore, sweep: str) -> dict:
-    row = store.db.execute("SELECT config, status, best_lr, summary FROM sweeps WHERE id = ?", [sweep]).fetchone()
-    if row is None:
-        ids = [r[0] for r in store.db.execute("SELECT id FROM sweeps ORDER BY created")]
-        raise UserError(f"no sweep {sweep!r}; allowed: {', '.join(ids) or 'none yet (run transfer sweep)'}")
-    if row[1] != "finished":
-        raise UserError(f"sweep {sweep} is {row[1]}; run its `transfer sweep` command again to finish it")
-    return {**json.loads(row[0]), "best_lr": row[2], "summary": json.loads(row[3] or "{}")}
+    """A finished sweep's spec, best lr and summary."""
+    row = sweep_row(store, sweep)
+    if row["status"] != "finished":
+        raise UserError(f"sweep {sweep} is {row['status']}; run its `transfer sweep` command again to finish it")
+    return {**row["config"], "best_lr": row["best_lr"], "summary": row["summary"]}
 
 
 def best_trials(store: RunStore, sweep: str, lr: float) -> list[dict]:
@@ -109,18 +103,20 @@ def best_trials(store: RunStore, sweep: str, lr: float) -> list[dict]:
 def sweep_rows(store: RunStore, sweep: str) -> list[tuple[TableRow, set[str]]]:
     """Zero-shot and adapted (best lr) rows of a finished sweep, test episodes, one entry per seed."""
     cfg = sweep_config(store, sweep)
-    source = cfg["source"].partition(":")[0]
+    source = run_of(cfg["source"])
     model = model_name(store, source)
     trials = best_trials(store, sweep, cfg["best_lr"])
     adapted = store.get(trials[0]["run"])["config"]["adapt"]
     zero = {int(s): e for s, e in cfg["summary"]["zero_shot"].items()}
-    return [_row(store, cfg["domain"], "Zero-shot", model, None, zero),
-            _row(store, cfg["domain"], finetuned_label(adapted["trainable"]), model, cfg["best_lr"], {t["seed"]: t["test_eval"] for t in trials})]
+    return [
+        _row(store, cfg["domain"], "Zero-shot", model, None, zero),
+        _row(store, cfg["domain"], finetuned_label(adapted["trainable"]), model, cfg["best_lr"], {t["seed"]: t["test_eval"] for t in trials}),
+    ]
 
 
 def eval_rows(store: RunStore, runs: list[str]) -> list[tuple[TableRow, set[str]]]:
     """Eval runs grouped into rows by (domain, split, what was trained, model, lr); seeds become the row's seeds."""
-    groups: dict[tuple, dict[int, str]] = {}
+    groups: dict[tuple[str, str, str, float | None], dict[int, str]] = {}
     for run in runs:
         row = store.get(run)
         if row["kind"] != "eval" or row["status"] != "finished":

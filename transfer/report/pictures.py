@@ -8,8 +8,6 @@ from __future__ import annotations
 
 import io
 import math
-import os
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -75,8 +73,18 @@ def draw_topdown(
     ax.set_ylabel("y (m)")
     for room in house.rooms:
         ax.add_patch(Rectangle((room.x0, room.y0), room.x1 - room.x0, room.y1 - room.y0, facecolor=room.floor_color, edgecolor="none", zorder=0))
-        ax.text(room.x0 + 0.15, room.y1 - 0.15, room.kind, fontsize=7, style="italic", color="white", ha="left", va="top", zorder=6,
-                bbox=dict(boxstyle="round,pad=0.15", facecolor="black", alpha=0.35, edgecolor="none"))
+        ax.text(
+            room.x0 + 0.15,
+            room.y1 - 0.15,
+            room.kind,
+            fontsize=7,
+            style="italic",
+            color="white",
+            ha="left",
+            va="top",
+            zorder=6,
+            bbox=dict(boxstyle="round,pad=0.15", facecolor="black", alpha=0.35, edgecolor="none"),
+        )
     if free is not None:
         blocked = np.zeros((*free.shape, 4))
         blocked[~free.astype(bool)] = (0.0, 0.0, 0.0, 0.14)
@@ -99,19 +107,38 @@ def draw_topdown(
             if max(x1 - x0, y1 - y0) < 0.4:  # a ring keeps a small target findable
                 ax.plot(cx, cy, "o", ms=16, mfc="none", mec=GOLD, mew=2.5, zorder=5)
             ly = _label_y(placed, cx, max(y1, cy + 0.2) + 0.05 + 6 * m_per_pt, 0.3 * 8 * len(obj.category) * m_per_pt, 6 * m_per_pt)
-            ax.text(cx, ly, obj.category, fontsize=8, fontweight="bold", ha="center", va="center", zorder=8,
-                    bbox=dict(boxstyle="round,pad=0.15", facecolor=GOLD, alpha=0.9, edgecolor="none"))
+            ax.text(
+                cx,
+                ly,
+                obj.category,
+                fontsize=8,
+                fontweight="bold",
+                ha="center",
+                va="center",
+                zorder=8,
+                bbox=dict(boxstyle="round,pad=0.15", facecolor=GOLD, alpha=0.9, edgecolor="none"),
+            )
         else:
-            ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, facecolor=_category_color(obj.category), alpha=0.55, edgecolor=(0.2, 0.2, 0.2), lw=0.5, zorder=4))
+            ax.add_patch(
+                Rectangle((x0, y0), x1 - x0, y1 - y0, facecolor=_category_color(obj.category), alpha=0.55, edgecolor=(0.2, 0.2, 0.2), lw=0.5, zorder=4)
+            )
             ly = _label_y(placed, cx, cy, 0.3 * 6 * len(obj.category) * m_per_pt, 4.5 * m_per_pt)
-            ax.text(cx, ly, obj.category, fontsize=6, ha="center", va="center", zorder=7,
-                    bbox=dict(boxstyle="round,pad=0.1", facecolor="white", alpha=0.6, edgecolor="none"))
+            ax.text(
+                cx,
+                ly,
+                obj.category,
+                fontsize=6,
+                ha="center",
+                va="center",
+                zorder=7,
+                bbox=dict(boxstyle="round,pad=0.1", facecolor="white", alpha=0.6, edgecolor="none"),
+            )
     handles: list[Patch | Line2D] = []
     traj = np.asarray(trajectory, dtype=float).reshape(-1, 3)
     if len(traj):
         if len(traj) > 1:
             seg = np.stack([traj[:-1, :2], traj[1:, :2]], axis=1)
-            lc = LineCollection(seg, cmap="plasma", linewidths=2.2, zorder=9)
+            lc = LineCollection(list(seg), cmap="plasma", linewidths=2.2, zorder=9)
             lc.set_array(np.arange(len(seg), dtype=float))
             ax.add_collection(lc)
             if len(seg) > 1:  # one segment has no range of steps to show
@@ -120,13 +147,18 @@ def draw_topdown(
         ex, ey, eyaw = traj[-1]
         ax.plot(sx, sy, "o", ms=9, color="limegreen", mec="black", zorder=10)
         handles.append(Line2D([], [], marker="o", ls="", color="limegreen", mec="black", label="start"))
-        end_style = {True: ("*", 15, "limegreen", "end (success)"), False: ("X", 11, "red", "end (failure)")}.get(success, ("D", 8, "royalblue", "end"))
+        end_style = {True: ("*", 15, "limegreen", "end (success)"), False: ("X", 11, "red", "end (failure)"), None: ("D", 8, "royalblue", "end")}[success]
         ax.plot(ex, ey, end_style[0], ms=end_style[1], color=end_style[2], mec="black", zorder=11)
         handles.append(Line2D([], [], marker=end_style[0], ls="", ms=10 if success else 7, color=end_style[2], mec="black", label=end_style[3]))
         yaw = math.radians(eyaw)
         if math.isfinite(yaw):  # NaN: the caller knows positions only, so no heading is drawn
-            ax.annotate("", xy=(ex + 0.45 * math.cos(yaw), ey + 0.45 * math.sin(yaw)), xytext=(ex, ey), zorder=12,
-                        arrowprops=dict(arrowstyle="-|>", color="black", lw=1.5, mutation_scale=12))
+            ax.annotate(
+                "",
+                xy=(ex + 0.45 * math.cos(yaw), ey + 0.45 * math.sin(yaw)),
+                xytext=(ex, ey),
+                zorder=12,
+                arrowprops=dict(arrowstyle="-|>", color="black", lw=1.5, mutation_scale=12),
+            )
     if goal_category is not None:
         handles.append(Patch(facecolor=_category_color(goal_category), edgecolor=GOLD, lw=2.5, label=f"goal: {goal_category}"))
     handles.append(Patch(facecolor=OTHER_COLOR, label="furniture / distractor"))

@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 from matplotlib import colormaps, font_manager
-from matplotlib.colors import PowerNorm
 from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.colors import PowerNorm
 from matplotlib.figure import Figure
 from matplotlib.ticker import EngFormatter
 from PIL import Image, ImageDraw, ImageFont
@@ -36,6 +36,7 @@ def _figure_png(fig: Figure) -> bytes:
 
 
 # --- training curves -----------------------------------------------------------------------
+
 
 def _seed_curve(label: str, seed: int, points: Sequence[tuple[int, float]]) -> tuple[np.ndarray, np.ndarray]:
     """One seed's points as sorted (steps, values); a step logged twice keeps its last value."""
@@ -107,6 +108,7 @@ def plot_curves(
 
 # --- codebook usage ------------------------------------------------------------------------
 
+
 def plot_usage_heatmap(usages: Mapping[str, np.ndarray], out: Path, *, title: str | None = None) -> Path:
     """One heatmap of mean code probability per entry (K codes on a near-square grid); returns `out`.
 
@@ -142,6 +144,7 @@ def plot_usage_heatmap(usages: Mapping[str, np.ndarray], out: Path, *, title: st
         ax.set_xticks([])
         ax.set_yticks([])
         ax.set_title(f"{name}\nperplexity {perplexity(a):.1f} / {k}, {dead_codes(a)} dead", fontsize=9)
+    assert im is not None  # dists is not empty (checked above)
     fig.colorbar(im, ax=list(axes), fraction=0.046 if n == 1 else 0.03, pad=0.02, label="mean code probability (sqrt scale)")
     if title is not None:
         fig.suptitle(title, fontsize=11)
@@ -149,6 +152,7 @@ def plot_usage_heatmap(usages: Mapping[str, np.ndarray], out: Path, *, title: st
 
 
 # --- top-down grid -------------------------------------------------------------------------
+
 
 def _font(size: int) -> ImageFont.ImageFont | ImageFont.FreeTypeFont:
     """DejaVu Sans, which matplotlib ships, so captions match the figures' own text."""
@@ -182,8 +186,8 @@ def plot_topdown_grid(images: Sequence[tuple[str, Path]], out: Path, *, height: 
         raise ValueError(f"height must be a positive number of pixels, got {height}")
     tiles: list[tuple[str, Image.Image]] = []
     for caption, path in images:
-        with Image.open(Path(path)) as img:
-            tiles.append((str(caption), img.convert("RGB")))
+        with Image.open(Path(path)) as opened:
+            tiles.append((str(caption), opened.convert("RGB")))
     h = height or max(img.height for _, img in tiles)
     scaled = [(c, img.resize((max(1, round(img.width * h / img.height)), h), Image.Resampling.LANCZOS)) for c, img in tiles]
     font = _font(max(14, h // 40))

@@ -274,16 +274,19 @@ def build_table(rows: Sequence[TableRow], resamples: int = 2000, seed: int = 0) 
     flags = _best_flags(rows, means)
     summaries = []
     for row, stat, mean, best in zip(rows, stats, means, flags):
-        cells = {
-            c.key: Cell(stat[c.key], mean[c.key], _fmt(stat[c.key].lo, c.decimals),
-                        _fmt(stat[c.key].hi, c.decimals), best[c.key])
-            for c in COLUMNS
-        }
-        summaries.append(RowSummary(
-            benchmark=row.benchmark, finetuned=row.finetuned, model=row.model, lr=row.lr,
-            lr_text=format_lr(row.lr), episodes=sum(len(v) for v in row.scores.values()),
-            seeds=len(row.scores), cells=cells,
-        ))
+        cells = {c.key: Cell(stat[c.key], mean[c.key], _fmt(stat[c.key].lo, c.decimals), _fmt(stat[c.key].hi, c.decimals), best[c.key]) for c in COLUMNS}
+        summaries.append(
+            RowSummary(
+                benchmark=row.benchmark,
+                finetuned=row.finetuned,
+                model=row.model,
+                lr=row.lr,
+                lr_text=format_lr(row.lr),
+                episodes=sum(len(v) for v in row.scores.values()),
+                seeds=len(row.scores),
+                cells=cells,
+            )
+        )
     return Table(columns=COLUMNS, rows=tuple(summaries), resamples=resamples, seed=seed)
 
 
@@ -323,8 +326,17 @@ def to_csv(t: Table) -> str:
 
 
 _TEX = {
-    "\\": r"\textbackslash{}", "&": r"\&", "%": r"\%", "$": r"\$", "#": r"\#", "_": r"\_",
-    "{": r"\{", "}": r"\}", "~": r"\textasciitilde{}", "^": r"\textasciicircum{}", NO_LR: "---",
+    "\\": r"\textbackslash{}",
+    "&": r"\&",
+    "%": r"\%",
+    "$": r"\$",
+    "#": r"\#",
+    "_": r"\_",
+    "{": r"\{",
+    "}": r"\}",
+    "~": r"\textasciitilde{}",
+    "^": r"\textasciicircum{}",
+    NO_LR: "---",
 }
 
 
@@ -337,8 +349,7 @@ def to_latex(t: Table) -> str:
     """A booktabs tabular (wrap it in your own table float): the benchmark is named on its
     first row, a \\midrule separates benchmarks, the best mean is \\textbf."""
     head = [*LABELS, *(c.latex for c in t.columns), "$n$", "Seeds"]
-    out = [rf"\begin{{tabular}}{{llll{'r' * (len(t.columns) + 2)}}}", r"\toprule",
-           " & ".join(head) + r" \\", r"\midrule"]
+    out = [rf"\begin{{tabular}}{{llll{'r' * (len(t.columns) + 2)}}}", r"\toprule", " & ".join(head) + r" \\", r"\midrule"]
     previous: str | None = None
     for r in t.rows:
         if previous is not None and r.benchmark != previous:
@@ -363,17 +374,20 @@ def to_json(t: Table) -> str:
         "interval": "95% percentile, hierarchical bootstrap (seeds, then episodes within seeds)",
         "resamples": t.resamples,
         "seed": t.seed,
-        "columns": [
-            {"key": c.key, "header": c.header, "higher_is_better": c.higher_is_better,
-             "scale": c.scale, "decimals": c.decimals}
-            for c in t.columns
-        ],
+        "columns": [{"key": c.key, "header": c.header, "higher_is_better": c.higher_is_better, "scale": c.scale, "decimals": c.decimals} for c in t.columns],
         "rows": [
-            {"benchmark": r.benchmark, "finetuned": r.finetuned, "model": r.model, "lr": r.lr,
-             "n": r.episodes, "seeds": r.seeds,
-             "cells": {c.key: {"mean": float(r.cells[c.key].mean), "lo": float(r.cells[c.key].lo),
-                               "hi": float(r.cells[c.key].hi), "best": r.cells[c.key].best}
-                       for c in t.columns}}
+            {
+                "benchmark": r.benchmark,
+                "finetuned": r.finetuned,
+                "model": r.model,
+                "lr": r.lr,
+                "n": r.episodes,
+                "seeds": r.seeds,
+                "cells": {
+                    c.key: {"mean": float(r.cells[c.key].mean), "lo": float(r.cells[c.key].lo), "hi": float(r.cells[c.key].hi), "best": r.cells[c.key].best}
+                    for c in t.columns
+                },
+            }
             for r in t.rows
         ],
     }

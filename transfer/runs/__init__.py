@@ -1,7 +1,5 @@
-"""The SQLite run registry (runs, metrics, checkpoints) and checkpoint folders."""
+"""The run registry (SQLite: runs, metrics, checkpoints, episodes, sweeps) and checkpoint folders.
 
-from transfer.runs.checkpoints import Checkpoint, CheckpointError, is_complete, load_checkpoint, save_checkpoint
-from transfer.runs.store import Kind, RunNotFound, RunStore, Status, code_version
-
-__all__ = ["Checkpoint", "CheckpointError", "Kind", "RunNotFound", "RunStore", "Status", "code_version", "is_complete",
-           "load_checkpoint", "save_checkpoint"]
+store, folders, refs and sweeps are torch-free; checkpoints (load and save) imports torch, so
+this package's __init__ imports nothing: `transfer runs` and `export` stay light.
+"""

@@ -22,14 +22,7 @@ import safetensors.torch
 import torch
 from torch import Tensor
 
-from transfer.errors import UserError
-
-MODEL, OPTIMIZER, CONFIG, META = "model.safetensors", "optimizer.pt", "config.json", "meta.json"
-FORMAT = 1
-
-
-class CheckpointError(UserError):
-    """A checkpoint folder that is incomplete, corrupt, tampered with or unsafe to load."""
+from transfer.runs.folders import CONFIG, FORMAT, META, MODEL, OPTIMIZER, CheckpointError, read_verified, to_json
 
 
 @dataclass
@@ -40,18 +33,6 @@ class Checkpoint:
     config: dict[str, Any]
     extra: dict[str, Any]
     path: Path | None = None
-
-
-def _json_default(value: Any) -> str:
-    # Paths are the one non-JSON type a resolved config carries (model.backbone_weights).
-    if isinstance(value, Path):
-        return str(value)
-    raise TypeError(f"{type(value).__name__} is not JSON-serialisable")
-
-
-def to_json(value: Any, indent: int | None = None) -> str:
-    """JSON for configs, summaries and metrics (shared with the registry); Paths become strings."""
-    return json.dumps(value, sort_keys=True, indent=indent, default=_json_default)
 
 
 def _plain_tensors(state: dict[str, Tensor]) -> dict[str, Tensor]:
@@ -101,8 +82,9 @@ def _optimizer_bytes(optimizer_state: dict[str, Any]) -> bytes:
     return data
 
 
-def save_checkpoint(dir: Path, step: int, model_state: dict[str, Tensor], optimizer_state: dict[str, Any],
-                    config: dict[str, Any], extra: dict[str, Any]) -> Path:
+def save_checkpoint(
+    dir: Path, step: int, model_state: dict[str, Tensor], optimizer_state: dict[str, Any], config: dict[str, Any], extra: dict[str, Any]
+) -> Path:
     """Write `dir/step-<step:012d>/` atomically and return it; an existing folder for the step is replaced."""
     dir = Path(dir)
     dir.mkdir(parents=True, exist_ok=True)
@@ -138,34 +120,10 @@ def save_checkpoint(dir: Path, step: int, model_state: dict[str, Tensor], optimi
     return final
 
 
-def _read_verified(path: Path) -> tuple[dict[str, Any], dict[str, bytes]]:
-    """meta.json and the bytes of each file it lists, each checked against its sha256."""
-    if path.name.startswith(".tmp-"):
-        raise CheckpointError(f"checkpoint {path} was never finished (temporary folder)")
-    try:
-        meta = json.loads((path / META).read_text())
-        digests: dict[str, str] = meta["sha256"]
-        int(meta["step"])
-    except (OSError, ValueError, KeyError, TypeError) as e:
-        raise CheckpointError(f"checkpoint {path / META} is missing or malformed ({type(e).__name__})") from None
-    if missing := {MODEL, OPTIMIZER, CONFIG} - set(digests):
-        raise CheckpointError(f"checkpoint {path / META} lists no hash for {', '.join(sorted(missing))}")
-    blobs: dict[str, bytes] = {}
-    for name, digest in digests.items():
-        try:
-            # Read once and hash what is loaded, so the file cannot change between check and use.
-            blobs[name] = (path / name).read_bytes()
-        except OSError:
-            raise CheckpointError(f"checkpoint file {path / name} is missing") from None
-        if hashlib.sha256(blobs[name]).hexdigest() != digest:
-            raise CheckpointError(f"checkpoint file {path / name} does not match its sha256 in meta.json (corrupt or modified)")
-    return meta, blobs
-
-
 def load_checkpoint(path: Path | str) -> Checkpoint:
     """Verify and load a checkpoint folder; any problem raises CheckpointError naming the file."""
     path = Path(path)
-    meta, blobs = _read_verified(path)
+    meta, blobs = read_verified(path)
     try:
         model_state = safetensors.torch.load(blobs[MODEL])
     except Exception as e:  # safetensors raises its own (Rust) error type for any bad header
@@ -180,12 +138,3 @@ def load_checkpoint(path: Path | str) -> Checkpoint:
     except ValueError:
         raise CheckpointError(f"checkpoint file {path / CONFIG} is not JSON") from None
     return Checkpoint(int(meta["step"]), model_state, optimizer_state, config, meta.get("extra") or {}, path)
-
-
-def is_complete(path: Path | str) -> bool:
-    """Whether `path` is a finished checkpoint whose files all match their hashes."""
-    try:
-        _read_verified(Path(path))
-    except CheckpointError:
-        return False
-    return True

@@ -26,7 +26,8 @@ from sqlite_utils import Database
 from sqlite_utils.migrations import Migrations
 
 from transfer.errors import UserError
-from transfer.runs.checkpoints import is_complete, to_json as _json
+from transfer.runs.folders import is_complete
+from transfer.runs.folders import to_json as _json
 
 Kind = Literal["pretrain", "adapt", "eval", "sweep-trial"]
 Status = Literal["running", "finished", "crashed", "failed"]
@@ -138,7 +139,7 @@ class RunStore:
         if migrations.pending(db):
             # Two processes opening a new file at once: the write lock makes the second one wait,
             # then apply() re-reads what is applied and finds nothing left to do.
-            with store._write():
+            with store.write():
                 migrations.apply(db)
         return store
 
@@ -146,7 +147,7 @@ class RunStore:
         self.db.close()
 
     @contextlib.contextmanager
-    def _write(self) -> Iterator[Database]:
+    def write(self) -> Iterator[Database]:
         # Not db.atomic(): its deferred BEGIN reads the schema before writing, and in WAL mode a
         # concurrent commit then fails the write at once with SQLITE_BUSY instead of waiting.
         # IMMEDIATE takes the write lock up front and waits up to the busy timeout.
@@ -170,19 +171,27 @@ class RunStore:
         _check_kind(kind)
         if parent is not None:
             self._require(parent)
-        row = {"kind": kind, "parent": parent, "config": _json(config), "status": "running", "code_version": code_version(),
-               "started": time.time(), "seed": int(seed), "pid": os.getpid(), "host": socket.gethostname()}
+        row = {
+            "kind": kind,
+            "parent": parent,
+            "config": _json(config),
+            "status": "running",
+            "code_version": code_version(),
+            "started": time.time(),
+            "seed": int(seed),
+            "pid": os.getpid(),
+            "host": socket.gethostname(),
+        }
         while True:
             run = f"r-{secrets.token_hex(4)}"
-            with self._write() as db:
+            with self.write() as db:
                 # OR IGNORE: an id already taken (one in 4 billion) inserts nothing, and we draw again.
-                if db.execute(f"INSERT OR IGNORE INTO runs (id, {', '.join(row)}) VALUES (?{', ?' * len(row)})",
-                              [run, *row.values()]).rowcount:
+                if db.execute(f"INSERT OR IGNORE INTO runs (id, {', '.join(row)}) VALUES (?{', ?' * len(row)})", [run, *row.values()]).rowcount:
                     return run
 
     def _set(self, run: str, values: dict[str, Any], where: str = "") -> bool:
         sets = ", ".join(f"{k} = ?" for k in values)
-        with self._write() as db:
+        with self.write() as db:
             changed = db.execute(f"UPDATE runs SET {sets} WHERE id = ? {where}", [*values.values(), run]).rowcount
         if not changed:
             self._require(run)
@@ -203,18 +212,24 @@ class RunStore:
         if not self._set(run, values, where="AND status IN ('crashed', 'failed')"):
             raise UserError(f"run {run!r} is {self.get(run)['status']}; only a crashed or failed run can be reopened")
 
+    def reap_dead(self, table: str, keys: tuple[str, ...], updates: dict[str, Any], where: str = "", params: tuple[Any, ...] = ()) -> list[tuple]:
+        """Rows of `table` (runs or trials) `running` in a process of this host that is gone get
+        `updates`; returns their `keys`. The one dead-owner rule of the registry."""
+        host = socket.gethostname()
+        rows = self.db.execute(f"SELECT {', '.join(keys)}, pid FROM {table} WHERE status = 'running' AND host = ? {where}", [host, *params]).fetchall()
+        dead = [tuple(r) for r in rows if not pid_alive(r[-1])]
+        if dead:
+            sets = ", ".join(f"{k} = ?" for k in updates)
+            match = " AND ".join(f"{k} = ?" for k in keys)
+            with self.write() as db:
+                for *key, pid in dead:
+                    # pid in the WHERE: a row another process took over meanwhile is left alone.
+                    db.execute(f"UPDATE {table} SET {sets} WHERE {match} AND status = 'running' AND pid = ?", [*updates.values(), *key, pid])
+        return [r[:-1] for r in dead]
+
     def mark_crashed(self) -> list[str]:
         """Mark `crashed` every running run of this host whose process is gone; returns their ids."""
-        host = socket.gethostname()
-        rows = self.db.execute("SELECT id, pid FROM runs WHERE status = 'running' AND host = ?", [host]).fetchall()
-        dead = [(run, pid) for run, pid in rows if not pid_alive(pid)]
-        if dead:
-            with self._write() as db:
-                for run, pid in dead:
-                    # pid in the WHERE: a run another process reopened meanwhile is left alone.
-                    db.execute("UPDATE runs SET status = 'crashed', ended = ? WHERE id = ? AND status = 'running' AND pid = ?",
-                               [time.time(), run, pid])
-        return [run for run, _ in dead]
+        return [run for (run,) in self.reap_dead("runs", ("id",), {"status": "crashed", "ended": time.time()})]
 
     def get(self, run: str) -> dict[str, Any]:
         """One run, with config and summary parsed."""
@@ -224,7 +239,7 @@ class RunStore:
             raise self._missing(run)
         return _parse_run(rows[0])
 
-    def list_runs(self, kind: Kind | None = None) -> list[dict[str, Any]]:
+    def list_runs(self, kind: str | None = None) -> list[dict[str, Any]]:
         """All runs (of one kind), oldest first."""
         if kind is not None:
             _check_kind(kind)
@@ -236,7 +251,7 @@ class RunStore:
         """Write one step's metrics in one transaction; a re-logged (run, step, name) overwrites."""
         self._require(run)  # a clear error; the foreign key would only say "constraint failed"
         rows = [{"run": run, "step": int(step), "name": name, "value": float(v)} for name, v in values.items()]
-        with self._write() as db:
+        with self.write() as db:
             db["metrics"].insert_all(rows, replace=True)
 
     def metrics(self, run: str, name: str | None = None) -> list[dict[str, Any]]:
@@ -250,7 +265,7 @@ class RunStore:
         """Record a saved checkpoint folder; saving the same step again replaces the row."""
         self._require(run)
         row = {"run": run, "step": int(step), "path": str(Path(path).resolve()), "metrics": _json(metrics), "created": time.time()}
-        with self._write() as db:
+        with self.write() as db:
             db["checkpoints"].insert(row, replace=True)
 
     def checkpoints(self, run: str) -> list[dict[str, Any]]:
@@ -262,7 +277,7 @@ class RunStore:
     def add_episodes(self, run: str, rows: list[dict[str, Any]]) -> None:
         """Per-episode results of an eval run, in one transaction."""
         self._require(run)
-        with self._write() as db:
+        with self.write() as db:
             db["episodes"].insert_all([{"run": run, **r} for r in rows], replace=True)
 
     def episodes(self, run: str) -> list[dict[str, Any]]:

@@ -1,0 +1,80 @@
+"""Reference agents and episode play (transfer.agents, transfer.episodes), and a trained policy's
+agent and loading (transfer.evaluation), each tested directly."""
+
+from __future__ import annotations
+
+import types
+
+import numpy as np
+import pytest
+import torch
+
+from domains.manifest import episode_manifest, manifest_digest
+from domains.spec import GOAL_CATEGORIES
+from transfer import episodes, evaluation
+from transfer.config import load_config
+from transfer.errors import UserError
+from transfer.policy import build_policy
+from transfer.runs.checkpoints import save_checkpoint
+from transfer.runs.store import RunStore
+
+
+def test_unknown_agents_and_episode_counts_are_refused_in_one_line() -> None:
+    with pytest.raises(UserError, match=r"^unknown agent 'smart'; allowed: expert, random$"):
+        episodes.make_agent("smart")
+    with pytest.raises(UserError, match="episodes must be at least 1, got 0"):
+        episodes.evaluate("pybullet-houses", "random", episodes=0)
+
+
+def test_the_expert_succeeds_and_the_same_seed_replays_the_same_episode() -> None:
+    a = episodes.evaluate("pybullet-houses", "expert", "val", episodes=2, resolution=16, seed=5)
+    b = episodes.evaluate("pybullet-houses", "expert", "val", episodes=2, resolution=16, seed=5)
+    assert a.summary["success_rate"] == 1.0 and a.summary["episodes"] == 2
+    assert [r.positions for r in a.records] == [r.positions for r in b.records]
+    assert all(r.actions[-1] == 3 for r in a.records)  # each ends on Done (action 3)
+
+
+def test_the_random_agent_is_seeded() -> None:
+    env = episodes.open_env("pybullet-houses", "val", 16)
+    try:
+        runs = [episodes.run_episode(env, episodes.make_agent("random", seed=s), 0).actions for s in (1, 1, 2)]
+    finally:
+        env.close()
+    assert runs[0] == runs[1] != runs[2]
+
+
+def test_a_policy_agent_maps_the_envs_goals_to_its_rows_by_name() -> None:
+    cfg = load_config("smoke")
+    agent = evaluation.PolicyAgent(build_policy(cfg), seed=0)
+    subset = ("Sofa", "Bed", "Toilet")
+    agent.reset(types.SimpleNamespace(domain=types.SimpleNamespace(goal_categories=subset)))
+    assert agent._rows == [GOAL_CATEGORIES.index(g) for g in subset]
+
+
+def test_evaluate_policy_plays_the_manifest_and_reports_code_usage() -> None:
+    cfg = load_config("smoke")
+    result = evaluation.evaluate_policy(build_policy(cfg), "pybullet-houses", "val", 2, cfg.domain.resolution)
+    env = episodes.open_env("pybullet-houses", "val", cfg.domain.resolution)
+    try:
+        assert result.digest == manifest_digest(episode_manifest(env, 2))
+    finally:
+        env.close()
+    assert len(result.records) == 2 and result.usage is not None
+    assert result.usage.shape == (cfg.model.codebook_size,) and np.isclose(result.usage.sum(), 1.0)
+    assert 1.0 <= result.summary["codebook/perplexity"] <= cfg.model.codebook_size
+
+
+def test_load_run_policy_returns_the_checkpointed_weights(tmp_path) -> None:
+    cfg = load_config("smoke", overrides=["run.seed=3"])
+    trained = build_policy(cfg)
+    with torch.no_grad():
+        next(trained.parameters()).add_(1.0)  # differs from a fresh build_policy
+    store = RunStore.open(tmp_path / "runs.db")
+    run = store.create_run("pretrain", cfg.model_dump(mode="json"), 3)
+    store.add_checkpoint(run, 64, save_checkpoint(tmp_path / "ck", 64, trained.state_dict(), {}, cfg.model_dump(mode="json"), {}), {})
+    policy, loaded_cfg, step = evaluation.load_run_policy(store, run, "latest")
+    assert step == 64 and loaded_cfg == cfg
+    for a, b in zip(policy.state_dict().values(), trained.state_dict().values(), strict=True):
+        assert torch.equal(a, b)
+    with pytest.raises(UserError, match="no checkpoint at step 7; allowed: latest, 64"):
+        evaluation.load_run_policy(store, run, "7")

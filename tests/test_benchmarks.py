@@ -1,0 +1,59 @@
+"""Every benchmark's --smoke mode runs and prints its JSON, so that benchmarks cannot rot.
+
+Timings are not asserted (the machine is noisy); each script's own output keys are."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from transfer.config import load_config
+from transfer.training import pretrain
+
+ROOT = Path(__file__).resolve().parents[1]
+SCRIPTS = sorted(p.name for p in (ROOT / "benchmarks").glob("*.py") if p.name != "registry_refs.py")  # registry_refs: a helper module
+
+
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
+    db = tmp_path_factory.mktemp("bench") / "runs.db"
+    run = pretrain(load_config("smoke", overrides=["run.eval_episodes=0"]), db)
+    return db, run
+
+
+def _run(script: str, *args: str, cwd: Path) -> dict:
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / script), "--smoke", *args], cwd=cwd, capture_output=True, text=True, check=False, timeout=600
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    text = proc.stdout.strip()
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return json.loads(text.splitlines()[-1])  # a script that prints progress lines first ends with its JSON
+
+
+def test_every_benchmark_script_has_a_smoke_mode() -> None:
+    for name in SCRIPTS:
+        assert '"--smoke"' in (ROOT / "benchmarks" / name).read_text(), name
+
+
+@pytest.mark.parametrize("script", [s for s in SCRIPTS if s not in ("stop_diagnosis.py", "val_curve.py", "learning_curve.py")])
+def test_a_benchmark_smoke_run_prints_json(script: str, tmp_path: Path) -> None:
+    extra = ["--json"] if script == "env_throughput.py" else []
+    out = _run(script, *extra, cwd=tmp_path)
+    assert isinstance(out, dict) and out
+
+
+def test_the_registry_benchmarks_smoke_on_a_trained_run(smoke_run: tuple[Path, str], tmp_path: Path) -> None:
+    db, run = smoke_run
+    diag = _run("stop_diagnosis.py", "--db", str(db), "--run", run, cwd=tmp_path)
+    assert diag
+    curve = _run("val_curve.py", "--runs", f"{db}#{run}", "--out", str(tmp_path / "vc"), cwd=tmp_path)
+    assert Path(curve["png"]).exists() and curve["curves"]
+    lc = _run("learning_curve.py", "--runs", f"{db}#{run}", "--out", str(tmp_path / "lc"), "--db", str(tmp_path / "lc.db"), cwd=tmp_path)
+    assert Path(lc["png"]).exists() and lc["runs"][0]["run"] == run

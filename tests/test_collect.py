@@ -1,0 +1,116 @@
+"""transfer.report.collect on a registry built by hand: rows, labels, curves, usage (no training)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from transfer.config import load_config
+from transfer.errors import UserError
+from transfer.report import collect
+from transfer.runs.store import RunStore
+
+pytestmark = pytest.mark.fast
+
+
+def _pretrain(store: RunStore, bottleneck: str = "codebook", seed: int = 0, **sets: str) -> str:
+    cfg = load_config("smoke", overrides=[f"model.bottleneck={bottleneck}", *(f"{k}={v}" for k, v in sets.items())]).model_dump(mode="json")
+    run = store.create_run("pretrain", cfg, seed)
+    store.log_metrics(run, 100, {"train/success_rate": 0.25})
+    store.log_metrics(run, 200, {"train/success_rate": float("nan")})  # dropped: not finite
+    store.log_metrics(run, 300, {"train/success_rate": 0.5})
+    store.finish(run, {"steps": 300})
+    return run
+
+
+def _eval(store: RunStore, parent: str, domain: str, split: str, seed: int, successes: list[int], usage: list[float] | None = None) -> str:
+    run = store.create_run(
+        "eval", {"run": parent, "checkpoint": 300, "domain": domain, "split": split, "episodes": len(successes), "seed": seed}, seed, parent=parent
+    )
+    store.add_episodes(
+        run,
+        [
+            {
+                "episode": i,
+                "seed": i,
+                "house": 1,
+                "goal": "Bed",
+                "success": s,
+                "length": 10,
+                "path_length": 2.0,
+                "shortest_path": 1.0,
+                "shortest_length": 5,
+                "invalid": 1,
+                "curvature": 0.1,
+                "spl": 0.5 * s,
+                "sel": 0.5 * s,
+                "positions": [[0, 0]],
+                "actions": [0],
+            }
+            for i, s in enumerate(successes)
+        ],
+    )
+    summary: dict = {"manifest": f"m-{domain}-{split}-{len(successes)}"}
+    if usage is not None:
+        summary["codebook/usage"] = usage
+    store.finish(run, summary)
+    return run
+
+
+def test_eval_runs_group_into_rows_by_what_was_trained_and_pool_seeds() -> None:
+    store = RunStore.open(":memory:")
+    base, code = _pretrain(store, "none"), _pretrain(store, "codebook")
+    evals = [
+        _eval(store, base, "pybullet-houses", "test", 0, [1, 0]),
+        _eval(store, base, "pybullet-houses", "test", 1, [1, 1]),
+        _eval(store, code, "sapien-scenes", "test", 0, [0, 0]),
+    ]
+    rows = collect.table_rows(store, [], evals)
+    assert [(r.benchmark, r.finetuned, r.model, sorted(r.seeds)) for r in rows] == [
+        ("pybullet-houses", "Pretrained", "EmbCLIP", [0, 1]),
+        ("sapien-scenes", "Zero-shot", "EmbCLIP-Codebook", [0]),
+    ]
+    assert [e.success for e in rows[0].seeds[1]] == [True, True]
+
+
+def test_rows_of_one_benchmark_on_different_manifests_are_refused() -> None:
+    store = RunStore.open(":memory:")
+    run = _pretrain(store)
+    evals = [_eval(store, run, "pybullet-houses", "test", 0, [1, 0]), _eval(store, run, "pybullet-houses", "test", 1, [1, 0, 1])]
+    with pytest.raises(UserError, match="different episode manifests"):
+        collect.table_rows(store, [], evals)
+
+
+def test_only_finished_eval_runs_make_rows() -> None:
+    store = RunStore.open(":memory:")
+    run = _pretrain(store)
+    with pytest.raises(UserError, match="allowed: finished eval runs"):
+        collect.table_rows(store, [], [run])
+    with pytest.raises(UserError, match="nothing to export"):
+        collect.table_rows(store, [], [])
+
+
+def test_labels_name_the_paper_model_and_every_switch_that_is_not_the_papers() -> None:
+    paper = load_config("smoke").model_dump(mode="json")
+    assert collect.agent_label(paper) == "EmbCLIP-Codebook"
+    odd = load_config("smoke", overrides=["model.backbone=sem_cnn", "domain.reward.success=5", "ppo.minibatches=4", "domain.failed_done_ends=false"])
+    assert collect.agent_label(odd.model_dump(mode="json")) == "EmbCLIP-Codebook [sem_cnn] {success=5.0, failed_done_ends=False, minibatches=4}"
+    assert collect.finetuned_label(["adaptation"]) == "Adaptation Module"
+    assert collect.finetuned_label(["adaptation", "codebook", "policy"]) == "Entire Model"
+    assert collect.finetuned_label(["adaptation", "codebook", "policy", "backbone"]) == "Entire Model + backbone"
+
+
+def test_curves_drop_non_finite_points_and_keep_two_runs_of_one_seed_apart() -> None:
+    store = RunStore.open(":memory:")
+    a, b = _pretrain(store, seed=3), _pretrain(store, seed=3)
+    out = collect.curves(store, {"m": [a, b]})
+    assert out == {"m": {3: [(100, 0.25), (300, 0.5)], 4: [(100, 0.25), (300, 0.5)]}}
+
+
+def test_usage_and_the_pretrain_behind_an_eval_run() -> None:
+    store = RunStore.open(":memory:")
+    run = _pretrain(store)
+    ev = _eval(store, run, "pybullet-houses", "val", 0, [1], usage=[0.25, 0.75])
+    np.testing.assert_array_equal(collect.usage(store, ev), [0.25, 0.75])
+    assert collect.usage(store, None) is None
+    assert collect.pretrain_id(store, ev) == run

@@ -1,0 +1,60 @@
+"""How runs are named on the command line, in one place: `RUN`, `RUN:STEP` (an adaptation's
+source), and `latest` or a step (`eval --checkpoint`); and which runs may be a source at all.
+Torch-free: these checks run before anything is loaded.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from transfer.config import is_oracle
+from transfer.errors import UserError
+from transfer.runs.store import RunStore
+
+
+def split_ref(ref: str) -> tuple[str, str]:
+    """`RUN:STEP` -> (RUN, "STEP"); `RUN` -> (RUN, "")."""
+    run, _, step = ref.partition(":")
+    return run, step
+
+
+def run_of(ref: str) -> str:
+    """The run id of `RUN` or `RUN:STEP`."""
+    return split_ref(ref)[0]
+
+
+def choose_checkpoint(store: RunStore, run: str, step: str, what: str) -> dict[str, Any]:
+    """The checkpoint row of `run` at `step` ("" or "latest": its newest complete one);
+    UserError prefixed by `what` (the flag or run that named it) listing the allowed steps."""
+    cks = store.checkpoints(run)
+    allowed = f"allowed: latest, {', '.join(str(c['step']) for c in cks)}" if cks else "allowed: latest"
+    if step in ("", "latest"):
+        chosen = store.latest_checkpoint(run)
+        if chosen is None:
+            raise UserError(f"{what}: no complete checkpoint")
+        return chosen
+    try:
+        wanted = int(step)
+    except ValueError:
+        raise UserError(f"{what}: checkpoint {step!r} is not 'latest' or a step; {allowed}") from None
+    chosen = next((c for c in cks if c["step"] == wanted), None)
+    if chosen is None:
+        raise UserError(f"{what}: no checkpoint at step {wanted}; {allowed}")
+    return chosen
+
+
+def source_checkpoint(store: RunStore, ref: str) -> tuple[dict[str, Any], dict[str, Any]]:
+    """`RUN` or `RUN:STEP` -> (the run's row, its checkpoint row); a finished pretrain only."""
+    run, step = split_ref(ref)
+    row = store.get(run)
+    if row["kind"] != "pretrain" or row["status"] != "finished":
+        raise UserError(f"--from {run}: a {row['status']} {row['kind']} run; allowed: a finished pretrain run (see `transfer runs --kind pretrain`)")
+    return row, choose_checkpoint(store, run, step, f"--from {ref}")
+
+
+def refuse_oracle(row: dict[str, Any], allow: bool, flag: str = "--allow-oracle") -> None:
+    """A source that learnt on privileged perception is a diagnostic, not an agent to transfer: refused unless asked."""
+    if is_oracle(row["config"]) and not allow:
+        raise UserError(
+            f"run {row['id']} was trained on privileged perception (backbone {row['config']['model']['backbone']}, a diagnostic); pass {flag} to use it anyway"
+        )
