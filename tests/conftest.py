@@ -22,3 +22,30 @@ def env() -> ObjectNavEnv:
     e = make_env("pybullet-houses", "val", resolution=32)
     yield e
     e.close()
+
+
+# The fast tier (`make test-fast`): modules of pure units, no simulator episode and no training
+# run; single tests elsewhere may carry @pytest.mark.fast themselves.
+FAST_MODULES = {
+    "test_backbones",
+    "test_codebook_stats",
+    "test_collect",
+    "test_geometry",
+    "test_gru",
+    "test_launch",
+    "test_manifest",
+    "test_metrics",
+    "test_plots",
+    "test_policy",
+    "test_ppo_math",
+    "test_refs",
+    "test_runs",
+    "test_spec",
+    "test_table",
+}
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    for item in items:
+        if item.module is not None and item.module.__name__.rsplit(".", 1)[-1] in FAST_MODULES:
+            item.add_marker(pytest.mark.fast)

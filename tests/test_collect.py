@@ -10,8 +10,6 @@ from transfer.errors import UserError
 from transfer.report import collect
 from transfer.runs.store import RunStore
 
-pytestmark = pytest.mark.fast
-
 
 def _pretrain(store: RunStore, bottleneck: str = "codebook", seed: int = 0, **sets: str) -> str:
     cfg = load_config("smoke", overrides=[f"model.bottleneck={bottleneck}", *(f"{k}={v}" for k, v in sets.items())]).model_dump(mode="json")
@@ -66,11 +64,11 @@ def test_eval_runs_group_into_rows_by_what_was_trained_and_pool_seeds() -> None:
         _eval(store, code, "sapien-scenes", "test", 0, [0, 0]),
     ]
     rows = collect.table_rows(store, [], evals)
-    assert [(r.benchmark, r.finetuned, r.model, sorted(r.seeds)) for r in rows] == [
+    assert [(r.benchmark, r.finetuned, r.model, sorted(r.scores)) for r in rows] == [
         ("pybullet-houses", "Pretrained", "EmbCLIP", [0, 1]),
         ("sapien-scenes", "Zero-shot", "EmbCLIP-Codebook", [0]),
     ]
-    assert [e.success for e in rows[0].seeds[1]] == [True, True]
+    assert [e.success for e in rows[0].scores[1]] == [True, True]
 
 
 def test_rows_of_one_benchmark_on_different_manifests_are_refused() -> None:
@@ -95,6 +93,8 @@ def test_labels_name_the_paper_model_and_every_switch_that_is_not_the_papers() -
     assert collect.agent_label(paper) == "EmbCLIP-Codebook"
     odd = load_config("smoke", overrides=["model.backbone=sem_cnn", "domain.reward.success=5", "ppo.minibatches=4", "domain.failed_done_ends=false"])
     assert collect.agent_label(odd.model_dump(mode="json")) == "EmbCLIP-Codebook [sem_cnn] {success=5.0, failed_done_ends=False, minibatches=4}"
+    warm = load_config("smoke", overrides=["model.codebook_temperature=0.03"]).model_dump(mode="json")
+    assert collect.agent_label(warm) == "EmbCLIP-Codebook {codebook_temperature=0.03}"
     assert collect.finetuned_label(["adaptation"]) == "Adaptation Module"
     assert collect.finetuned_label(["adaptation", "codebook", "policy"]) == "Entire Model"
     assert collect.finetuned_label(["adaptation", "codebook", "policy", "backbone"]) == "Entire Model + backbone"

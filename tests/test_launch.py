@@ -10,8 +10,6 @@ import pytest
 from transfer import launch
 from transfer.errors import RankFailure, RanksFailed
 
-pytestmark = pytest.mark.fast
-
 
 def test_a_failure_names_rank_pid_and_exit_code_or_signal() -> None:
     e = RanksFailed([RankFailure(1, 4242, 1, None), RankFailure(0, 4241, -9, "SIGKILL")])

@@ -150,3 +150,19 @@ def test_goal_names_key_the_embedding_rows() -> None:
     assert p.action_embed.num_embeddings == A + 1  # + "no previous action"
     with pytest.raises(ValueError):
         EmbCLIPPolicy(p.cfg, ["Bed", "Bed"])
+
+
+def test_the_codebook_temperature_divides_the_code_scores_and_the_paper_is_one() -> None:
+    from torch.nn import functional as F
+
+    assert ModelConfig().codebook_temperature == 1.0  # the paper's softmax
+    cfg = ModelConfig(backbone="random_cnn", hidden=16, codebook_temperature=0.25, codebook_dropout=0.0)
+    torch.manual_seed(0)
+    policy = EmbCLIPPolicy(cfg, ["Bed", "Sofa"], image_size=32).eval()
+    x = torch.randn(5, policy.embed_dim)
+    mixed, probs = policy._codebook(x)
+    want = F.softmax(policy.scorer(x) * 4.0, dim=-1)
+    torch.testing.assert_close(probs, want)
+    torch.testing.assert_close(mixed, policy.upsample(want @ policy.codes))
+    with pytest.raises(ValueError, match="codebook_temperature"):
+        ModelConfig(codebook_temperature=0.0)

@@ -11,8 +11,6 @@ from transfer.errors import UserError
 from transfer.runs import refs
 from transfer.runs.store import RunStore
 
-pytestmark = pytest.mark.fast
-
 
 def _store_with_checkpoints(tmp_path, steps: list[int]) -> tuple[RunStore, str]:
     store = RunStore.open(tmp_path / "runs.db")

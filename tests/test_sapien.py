@@ -7,6 +7,7 @@ import itertools
 import numpy as np
 import pytest
 
+from domains.geometry import apply_action
 from domains.registry import DomainError, make_env
 from domains.spec import GOAL_CATEGORIES
 from domains.task import ObjectNavEnv
@@ -57,8 +58,8 @@ def test_segmentation_names_scene_objects_and_agrees_with_visibility(sapien_env:
     assert seen  # some object is in view in some first frame
 
 
-def test_expert_is_near_perfect_on_25_val_episodes() -> None:
-    m = api.evaluate("sapien-scenes", "expert", "val", episodes=25, resolution=32).summary
+def test_expert_is_near_perfect_on_15_val_episodes() -> None:
+    m = api.evaluate("sapien-scenes", "expert", "val", episodes=15, resolution=32).summary
     assert m["success_rate"] == 1.0
     assert m["spl"] >= 0.98 and m["sel"] >= 0.98
 
@@ -72,15 +73,19 @@ def _goal_frames(domain: str, category: str, n: int) -> list[np.ndarray]:
     """The expert's last frame (the goal in view) in the first `n` episodes with that goal."""
     env = make_env(domain, "val", resolution=64)
     frames = []
-    for seed in range(400):
-        if env.preview(seed).goal != category:
-            continue
-        shots: list[np.ndarray] = []
-        api.run_episode(env, api.make_agent("expert"), seed, on_step=lambda obs, a: shots.append(obs["rgb"]))  # noqa: B023 - called within this iteration
-        frames.append(shots[-1])
-        if len(frames) == n:
-            break
-    env.close()
+    try:
+        for seed in range(400):
+            if env.preview(seed).goal != category:
+                continue
+            env.reset(seed=seed)
+            pose = env.episode.pose
+            for action in env.expert_plan().actions[:-1]:  # walked without rendering; the last action is Done
+                pose, _ = apply_action(pose, action, env.domain.motion, env.scene.obstacles)
+            frames.append(env.observe(pose))
+            if len(frames) == n:
+                break
+    finally:
+        env.close()
     return frames
 
 

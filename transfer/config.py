@@ -129,6 +129,14 @@ class ModelConfig(_Config):
     codebook_size: int = Field(256, ge=2, le=65536, description="K, number of latent codes.")
     code_dim: int = Field(10, ge=1, le=4096, description="D_c, dimension of each code.")
     codebook_dropout: float = Field(0.1, ge=0.0, lt=1.0, description="Dropout on the code probabilities.")
+    codebook_temperature: float = Field(
+        1.0,
+        gt=0.0,
+        le=1.0,
+        description="Softmax temperature of the code scores (a lever, not the paper's: 1.0). At initialisation the paper's scorer gives "
+        "near-uniform code probabilities, so the GRU input varies across observations by under 1% of its size (docs/learning.md); "
+        "0.03 restores it to about half while about 58 codes stay in use.",
+    )
     topk: int = Field(32, ge=1, description="Codes kept by the top-k gating ablation.")
     goal_dim: int = Field(32, ge=1, description="Goal embedding size.")
     action_dim: int = Field(6, ge=1, description="Previous-action embedding size (E = 32*7*7 + this).")

@@ -108,7 +108,7 @@ class EmbCLIPPolicy(nn.Module):
 
     def _codebook(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """(N, W) -> upsampled convex combination of codes (N, W), probabilities (N, K) pre-dropout."""
-        probs = F.softmax(self.scorer(x), dim=-1)
+        probs = F.softmax(self.scorer(x) / self.cfg.codebook_temperature, dim=-1)
         if self.cfg.bottleneck == "codebook_topk":  # keep the k largest, renormalise onto the simplex
             top = probs.topk(self.cfg.topk, dim=-1)
             probs = torch.zeros_like(probs).scatter(-1, top.indices, top.values)

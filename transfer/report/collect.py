@@ -39,7 +39,7 @@ def agent_label(cfg: dict) -> str:
 
 def lever_switches(cfg: dict) -> list[str]:
     """`key=value` for each training switch of a pretrain config that is not the paper's (the reward,
-    the task's Done, the curriculum, PPO minibatches, the stop loss), so such agents never
+    the task's Done, the curriculum, PPO minibatches, the stop loss, the codebook temperature), so such agents never
     share a row with the paper's."""
     paper = RewardConfig().model_dump(mode="json")
     reward = {**paper, **cfg.get("domain", {}).get("reward", {})}
@@ -55,6 +55,9 @@ def lever_switches(cfg: dict) -> list[str]:
         out.append(f"minibatches={ppo['minibatches']}")
     if ppo.get("stop_aux_coef", 0):
         out.append(f"stop_aux={ppo['stop_aux_coef']}")
+    temperature = cfg.get("model", {}).get("codebook_temperature", 1.0)
+    if temperature != 1.0:
+        out.append(f"codebook_temperature={temperature}")
     return out
 
 
