@@ -7,6 +7,7 @@ import datetime
 import functools
 import json
 import os
+import sqlite3
 import sys
 import time
 from collections.abc import Callable
@@ -64,6 +65,8 @@ def command(name: str) -> Callable[[F], F]:
                 return fn(*args, **kwargs)
             except api.UserError as e:
                 _fail(str(e))
+            except sqlite3.DatabaseError as e:  # damage found past RunStore.open's checks (a registry cut short, say)
+                _fail(f"--db {kwargs.get('db', '')} is not a readable run registry ({e}); allowed: a registry file made by transfer, or a new file path")
 
         app.command(name)(run)
         return fn

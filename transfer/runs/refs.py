@@ -32,6 +32,13 @@ def choose_checkpoint(store: RunStore, run: str, step: str, what: str) -> dict[s
         chosen = store.latest_checkpoint(run)
         if chosen is None:
             raise UserError(f"{what}: no complete checkpoint")
+        newest = cks[-1]
+        if newest["step"] != chosen["step"]:
+            # Never fall back silently: an evaluation or adaptation of an older step must be asked for.
+            raise UserError(
+                f"{what}: the newest checkpoint (step {newest['step']}) is incomplete or fails its sha256 check; "
+                f"the newest complete one is step {chosen['step']}: name it to use it ({allowed})"
+            )
         return chosen
     try:
         wanted = int(step)

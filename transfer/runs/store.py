@@ -124,23 +124,37 @@ class RunStore:
 
     @classmethod
     def open(cls, path: Path | str) -> RunStore:
-        """Open (creating or migrating) the registry at `path`; `":memory:"` for a throwaway one."""
+        """Open (creating or migrating) the registry at `path`; `":memory:"` for a throwaway one.
+        A path that is a folder, not SQLite, or a damaged registry is a UserError naming it."""
         memory = str(path) == ":memory:"
+        if not memory and Path(path).is_dir():
+            raise UserError(f"--db {path} is a folder; allowed: a registry file made by transfer, or a new file path")
+        try:
+            return cls._open(path, memory)
+        except sqlite3.DatabaseError as e:  # "file is not a database", "database disk image is malformed", ...
+            raise UserError(f"--db {path} is not a readable run registry ({e}); allowed: a registry file made by transfer, or a new file path") from None
+
+    @classmethod
+    def _open(cls, path: Path | str, memory: bool) -> RunStore:
         if not memory:
             Path(path).parent.mkdir(parents=True, exist_ok=True)
         db = Database(sqlite3.connect(str(path), timeout=BUSY_TIMEOUT_S))  # timeout= is SQLite's busy timeout
-        db.execute("PRAGMA foreign_keys = ON")
-        if not memory:
-            db.enable_wal()
-            # synchronous=NORMAL is durable across process crashes in WAL mode and avoids an fsync
-            # per metric row; only a power cut can lose the last transactions.
-            db.execute("PRAGMA synchronous = NORMAL")
-        store = cls(db, "memory" if memory else Path(path).name)
-        if migrations.pending(db):
-            # Two processes opening a new file at once: the write lock makes the second one wait,
-            # then apply() re-reads what is applied and finds nothing left to do.
-            with store.write():
-                migrations.apply(db)
+        try:
+            db.execute("PRAGMA foreign_keys = ON")
+            if not memory:
+                db.enable_wal()
+                # synchronous=NORMAL is durable across process crashes in WAL mode and avoids an fsync
+                # per metric row; only a power cut can lose the last transactions.
+                db.execute("PRAGMA synchronous = NORMAL")
+            store = cls(db, "memory" if memory else Path(path).name)
+            if migrations.pending(db):
+                # Two processes opening a new file at once: the write lock makes the second one wait,
+                # then apply() re-reads what is applied and finds nothing left to do.
+                with store.write():
+                    migrations.apply(db)
+        except BaseException:
+            db.close()  # closing also removes the -wal and -shm files it made beside a file it could not read
+            raise
         return store
 
     def close(self) -> None:
