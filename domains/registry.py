@@ -8,8 +8,6 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import replace
 
-import gymnasium as gym
-
 from domains.sim import Camera
 from domains.spec import GOAL_CATEGORIES
 from domains.task import OBSERVATIONS, SEMANTIC_DOMAINS, DomainSpec, ObjectNavEnv, Reward
@@ -108,7 +106,3 @@ def make_env(
         observation=observation,
         failed_done_ends=failed_done_ends,
     )
-
-
-for _name in DOMAINS:
-    gym.register(id=f"transfer/{_name}-v0", entry_point=make_env, kwargs={"name": _name}, disable_env_checker=True)

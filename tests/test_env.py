@@ -259,3 +259,27 @@ def test_the_coverage_bonus_counts_visits_per_cell() -> None:
     assert env.episode.visits == {cell: 3}
     assert Reward().coverage_term(1, 1) == 0.0  # off by default (the paper)
     env.close()
+
+
+def test_importing_the_package_registers_envs_that_reuse_houses() -> None:
+    """A gymnasium client gets the project's house reuse, through gymnasium's `module:id` form."""
+    import gymnasium as gym
+
+    import domains
+    from domains.registry import DOMAINS
+    from transfer.config import DomainConfig
+
+    assert domains.DOMAIN_NAMES == tuple(DOMAINS)
+    assert (DomainConfig().episodes_per_house, DomainConfig().min_steps_per_house) == (domains.EPISODES_PER_HOUSE, domains.MIN_STEPS_PER_HOUSE)
+    env = gym.make("domains:transfer/pybullet-houses-v0", resolution=16)
+    try:
+        inner = env.unwrapped
+        assert (inner.episodes_per_house, inner.min_steps_per_house) == (domains.EPISODES_PER_HOUSE, domains.MIN_STEPS_PER_HOUSE)
+        env.reset(seed=0)
+        house = inner.episode.house_index
+        for _ in range(3):  # Done at once, three times: still the same house
+            env.step(3)
+            env.reset()
+            assert inner.episode.house_index == house
+    finally:
+        env.close()

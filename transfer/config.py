@@ -15,6 +15,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from domains import EPISODES_PER_HOUSE, MIN_STEPS_PER_HOUSE
 from domains.reward import SEMANTIC_DOMAINS, Reward, Shaping
 from transfer.errors import UserError
 
@@ -90,9 +91,11 @@ class DomainConfig(_Config):
     name: str = Field("pybullet-houses", description="Domain to train in.")
     resolution: int = Field(64, ge=16, le=1024, description="Square frame size in pixels.")
     split: Literal["train", "val", "test"] = Field("train", description="Split episodes are drawn from.")
-    episodes_per_house: int = Field(8, ge=1, le=10_000, description="Training episodes in a house before a sampler moves on (building one costs ~25 steps).")
+    episodes_per_house: int = Field(
+        EPISODES_PER_HOUSE, ge=1, le=10_000, description="Training episodes in a house before a sampler moves on (building one costs ~25 steps)."
+    )
     min_steps_per_house: int = Field(
-        256,
+        MIN_STEPS_PER_HOUSE,
         ge=0,
         le=1_000_000,
         description="And at least this many steps in it: a policy that calls Done at once would otherwise build a house every few steps.",
