@@ -66,7 +66,7 @@ def command(name: str) -> Callable[[F], F]:
             except api.UserError as e:
                 _fail(str(e))
             except sqlite3.DatabaseError as e:  # damage found past RunStore.open's checks (a registry cut short, say)
-                _fail(f"--db {kwargs.get('db', '')} is not a readable run registry ({e}); allowed: a registry file made by transfer, or a new file path")
+                _fail(str(api.unreadable_registry(kwargs.get("db", ""), e)))
 
         app.command(name)(run)
         return fn

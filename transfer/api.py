@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from adapters.diff import format_diff
 from domains.metrics import EpisodeRecord
 from domains.registry import DomainError, check_split, domain_spec
 from domains.spec import GOAL_CATEGORIES, House, SpecError
@@ -28,10 +29,9 @@ from transfer.errors import RanksFailed, UserError
 from transfer.experiments import export, plot
 from transfer.io import atomic_write_bytes
 from transfer.report.pictures import draw_topdown, frame_strip, save_frames
-from transfer.runs.store import RunStore
+from transfer.runs.store import RunStore, unreadable_registry
 
 if TYPE_CHECKING:
-    from adapters.diff import DiffLine
     from transfer.adaptation import AdaptPlan
     from transfer.sweep import SweepResult
     from transfer.training import OnUpdate
@@ -62,6 +62,7 @@ __all__ = [
     "resume",
     "spawn",
     "sweep",
+    "unreadable_registry",
 ]
 
 
@@ -137,13 +138,6 @@ def plan_adaptation(db: Path, **plan_args: Any) -> AdaptPlan:
     from transfer import adaptation
 
     return adaptation.plan_adaptation(db, **plan_args)
-
-
-def format_diff(diff: list[DiffLine]) -> str:
-    """The source-to-target domain differences an adaptation crosses, one line each."""
-    from adapters.diff import format_diff as fmt
-
-    return fmt(diff)
 
 
 def adapt(

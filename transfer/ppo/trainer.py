@@ -29,7 +29,7 @@ from transfer.ppo.gae import compute_gae
 from transfer.ppo.loss import normalize_advantages, ppo_loss, stop_loss
 from transfer.ppo.rollout import Rollout
 from transfer.ppo.sampler import Sampler
-from transfer.report.codebook import perplexity, usage
+from transfer.report.codebook import perplexity
 
 RANK_SEED_STRIDE = 1_000_003  # rank r samples actions from seed + r * stride (rank 0: the single-process seed)
 MIN_ROLLOUT_FRACTION = 0.25  # the straggler rule never cuts a rollout below a quarter (DD-PPO's choice)
@@ -325,8 +325,9 @@ class Trainer:
                 ):
                     sums[f"losses/{k}"] = sums.get(f"losses/{k}", 0.0) + float(v.detach())
                 if out.probs is not None:
-                    u = usage(out.probs.detach().double().reshape(-1, out.probs.shape[-1]).cpu().numpy())
-                    sums["codebook/perplexity"] = sums.get("codebook/perplexity", 0.0) + perplexity(u)
+                    # The mean over the batch in torch; only its K numbers go to report.codebook's formula.
+                    u = out.probs.detach().reshape(-1, out.probs.shape[-1]).double().mean(0)
+                    sums["codebook/perplexity"] = sums.get("codebook/perplexity", 0.0) + perplexity(u.cpu().numpy())
                 count += 1
         self.updates += 1
         out = {k: v / count for k, v in sums.items()}

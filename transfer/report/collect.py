@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from transfer.config import PPOConfig, RewardConfig, is_oracle, paper_name
+from transfer.config import ModelConfig, PPOConfig, RewardConfig, is_oracle, paper_name
 from transfer.errors import UserError
 from transfer.report.table import EpisodeScore, TableRow
 from transfer.runs.refs import run_of
@@ -55,8 +55,9 @@ def lever_switches(cfg: dict) -> list[str]:
         out.append(f"minibatches={ppo['minibatches']}")
     if ppo.get("stop_aux_coef", 0):
         out.append(f"stop_aux={ppo['stop_aux_coef']}")
-    temperature = cfg.get("model", {}).get("codebook_temperature", 1.0)
-    if temperature != 1.0:
+    paper_temperature = ModelConfig.model_fields["codebook_temperature"].default
+    temperature = cfg.get("model", {}).get("codebook_temperature", paper_temperature)
+    if temperature != paper_temperature:
         out.append(f"codebook_temperature={temperature}")
     return out
 

@@ -70,6 +70,11 @@ def add_episodes_and_sweeps(db: Database) -> None:
         started REAL, ended REAL, val_sr REAL, val_spl REAL, error TEXT, UNIQUE (sweep, lr, seed))""")
 
 
+def unreadable_registry(path: Path | str, reason: object) -> UserError:
+    """The one-line error for a --db that is not a readable registry (RunStore.open, and the CLI for damage found later)."""
+    return UserError(f"--db {path} is not a readable run registry ({reason}); allowed: a registry file made by transfer, or a new file path")
+
+
 class RunNotFound(UserError):
     """A run id that is not in the registry."""
 
@@ -132,7 +137,7 @@ class RunStore:
         try:
             return cls._open(path, memory)
         except sqlite3.DatabaseError as e:  # "file is not a database", "database disk image is malformed", ...
-            raise UserError(f"--db {path} is not a readable run registry ({e}); allowed: a registry file made by transfer, or a new file path") from None
+            raise unreadable_registry(path, e) from None
 
     @classmethod
     def _open(cls, path: Path | str, memory: bool) -> RunStore:
