@@ -26,8 +26,10 @@ lint: setup
 	$(VENV)/bin/lint-imports
 	$(VENV)/bin/mypy
 
+# loadscope: a module's tests share one worker, so its module-scoped fixtures (a smoke pretrain,
+# a killed sweep) run once, not once per worker.
 test: lint
-	$(RUN_ENV) $(PY) -m pytest -q -n 2
+	$(RUN_ENV) $(PY) -m pytest -q -n 2 --dist loadscope
 
 # The pure units (no simulator, no training run): under a minute.
 test-fast: setup

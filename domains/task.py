@@ -30,6 +30,12 @@ ACTIONS: tuple[str, ...] = ("MoveAhead", "RotateLeft", "RotateRight", "Done", "L
 
 EXPERT_MOVE_COST = 1.2
 TABLES_CACHED = 6  # cost-to-go tables an env keeps (a house's goals; ~1 MB each)
+# SPL's and SEL's references from an episode's start cost two exact A* searches, 1-2 s an
+# episode (92% of a random agent's val evaluation, measured with cProfile at 16 px). Every
+# evaluation of a manifest meets the same seeded episodes again (a sweep's trials, a run's val
+# checkpoints, one agent after another), so they are kept per process, keyed by what fixes them.
+REFERENCES_CACHED = 4096
+_REFERENCES: OrderedDict[tuple, tuple[float, int]] = OrderedDict()
 
 
 class EpisodeError(ValueError):
@@ -347,7 +353,20 @@ class ObjectNavEnv(gym.Env):
         """(l_i, w_i) of this episode: shortest travelable path (m) and fewest actions from its start."""
         ep = self.episode
         if ep._reference is None:
-            moves = plan(self.scene, ep.start, ep.goal, self.half_fov_deg(), "moves")
-            fewest = plan(self.scene, ep.start, ep.goal, self.half_fov_deg(), "actions")
-            ep._reference = (moves.moves * self.domain.motion.step, fewest.length)
+            d = self.domain
+            # The frame size does not enter (the expert plans on geometry); a user's house
+            # (house_spec) has no seed that fixes its geometry, so it is never shared.
+            fixed = (d.name, self.split, self.house_seed(ep.house_index), d.motion, d.camera.height, d.camera.vfov_deg, d.goal_categories, ep.goal, ep.start)
+            key = None if self.house_spec is not None else fixed
+            if key is not None and key in _REFERENCES:
+                _REFERENCES.move_to_end(key)
+                ep._reference = _REFERENCES[key]
+            else:
+                moves = plan(self.scene, ep.start, ep.goal, self.half_fov_deg(), "moves")
+                fewest = plan(self.scene, ep.start, ep.goal, self.half_fov_deg(), "actions")
+                ep._reference = (moves.moves * d.motion.step, fewest.length)
+                if key is not None:
+                    _REFERENCES[key] = ep._reference
+                    while len(_REFERENCES) > REFERENCES_CACHED:
+                        _REFERENCES.popitem(last=False)
         return ep._reference

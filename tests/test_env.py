@@ -7,6 +7,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+import domains.task as task
 from domains.expert import plan
 from domains.geometry import collides
 from domains.registry import DomainError, domain_spec, make_env
@@ -48,10 +49,10 @@ def test_every_sampled_episode_goal_is_reachable() -> None:
         ep = env.episode
         assert ep.goal in env.scene.instances
         assert np.isfinite(ep.distance) and ep.distance > 0.5
-    for seed in range(12):  # and the motion lattice really gets there: the plan, replayed, succeeds
+    for seed in range(12):  # and the motion lattice really gets there: a plan, replayed, succeeds
         env.reset(seed=seed)
         assert plan(env.scene, env.episode.start, env.episode.goal, env.half_fov_deg(), "moves").moves > 0
-        for a in env.expert_plan().actions:
+        for a in env.teacher_plan().actions:  # the guided expert's (ms a plan; the exact search's cost is SPL's, tested in test_expert)
             _, _, term, _, info = env.step(ACTIONS.index(a))
         assert term and info["success"]
 
@@ -283,3 +284,31 @@ def test_importing_the_package_registers_envs_that_reuse_houses() -> None:
             assert inner.episode.house_index == house
     finally:
         env.close()
+
+
+def test_references_are_shared_across_envs_by_what_fixes_them(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A second env meeting the same seeded episode (another agent, checkpoint or trial) reuses
+    SPL's and SEL's references instead of searching again; another frame size shares them too."""
+    monkeypatch.setattr(task, "_REFERENCES", type(task._REFERENCES)())
+    calls: list[str] = []
+    real = task.plan
+    monkeypatch.setattr(task, "plan", lambda *a, **k: calls.append(a[4] if len(a) > 4 else k.get("objective", "actions")) or real(*a, **k))
+    first = make_env("pybullet-houses", "val", resolution=16)
+    first.reset(seed=3)
+    ref = first.reference()
+    assert calls == ["moves", "actions"]
+    again = make_env("pybullet-houses", "val", resolution=32)
+    again.reset(seed=3)
+    assert again.reference() == ref and calls == ["moves", "actions"]  # served from the cache
+    plan_again = real(again.scene, again.episode.start, again.episode.goal, again.half_fov_deg(), "actions")
+    assert plan_again.length == ref[1]  # and it is what a fresh search finds
+    again.reset(seed=4)
+    again.reference()
+    assert calls == ["moves", "actions", "moves", "actions"]  # another episode: searched
+    # A user's house has no seed that fixes it: never taken from, nor put into, the cache.
+    custom = ObjectNavEnv(domain_spec("pybullet-houses", 16), "val", house_spec=first.scene.house)
+    custom.reset(seed=3)
+    custom.reference()
+    assert len(calls) == 6 and len(task._REFERENCES) == 2
+    for e in (first, again, custom):
+        e.close()

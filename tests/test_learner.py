@@ -35,8 +35,12 @@ def test_ppo_with_a_gru_learns_a_memory_task() -> None:
     )
     torch.manual_seed(0)
     trainer = Trainer(cfg, EmbCLIPPolicy(cfg.model, ["cue"], image_size=16), Sampler(make_cue_env, 16, 0, seed=0))
-    trainer.run(16 * 16 * 70)
-    assert trainer.episode_metrics()["train/episode_return"] >= 0.9
+    # Within 70 updates, checked every 5: the suite stops as soon as the task is learnt.
+    for updates in range(5, 71, 5):
+        trainer.run(16 * 16 * updates)
+        if trainer.episode_metrics()["train/episode_return"] >= 0.9:
+            break
+    assert trainer.episode_metrics()["train/episode_return"] >= 0.9, trainer.updates
 
 
 def test_sampler_workers_start_without_the_learners_never_purge_allocator_setting(monkeypatch) -> None:
