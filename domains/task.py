@@ -38,6 +38,11 @@ REFERENCES_CACHED = 4096
 _REFERENCES: OrderedDict[tuple, tuple[float, int]] = OrderedDict()
 
 
+def forget_references() -> None:
+    """Empty the process's reference cache (benchmarks measure a cold evaluation with it)."""
+    _REFERENCES.clear()
+
+
 class EpisodeError(ValueError):
     """No valid episode can be drawn (no goal present, or none reachable)."""
 
