@@ -86,7 +86,7 @@ def main() -> None:
     if args.smoke:
         global PRESET
         PRESET = "smoke"
-        args.train_steps, args.val_steps, args.epochs, args.variants = 32, 16, 1, "random_cnn:codebook"
+        args.train_steps, args.val_steps, args.epochs, args.variants = 16, 8, 1, "random_cnn:codebook"
     t0 = time.perf_counter()
     if args.cache is not None and args.cache.exists():
         with np.load(args.cache) as z:

@@ -20,11 +20,11 @@ from transfer.ppo.sampler import Sampler
 from transfer.training import env_factory
 
 
-def rate(cfg, steps: int) -> float:
+def rate(cfg, steps: int, warmup: int = 16) -> float:
     sampler = Sampler(env_factory(cfg), cfg.ppo.num_envs, cfg.ppo.workers, cfg.run.seed)
     sampler.reset()
     done = np.full(cfg.ppo.num_envs, ACTIONS.index("Done"))
-    for _ in range(16):  # warm-up
+    for _ in range(warmup):
         sampler.step(done)
     t0 = time.perf_counter()
     for _ in range(steps):
@@ -39,12 +39,12 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=256)
     ap.add_argument("--smoke", action="store_true", help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)")
     args = ap.parse_args()
-    preset = "demo"
+    preset, warmup = "demo", 16
     if args.smoke:
-        args.steps, preset = 16, "smoke"
+        args.steps, preset, warmup = 8, "smoke", 2
     cfg = load_config(preset)
-    by_episodes = rate(load_config(preset, overrides=["domain.min_steps_per_house=0"]), args.steps)
-    with_minimum = rate(cfg, args.steps)
+    by_episodes = rate(load_config(preset, overrides=["domain.min_steps_per_house=0"]), args.steps, warmup)
+    with_minimum = rate(cfg, args.steps, warmup)
     print(
         json.dumps(
             {
