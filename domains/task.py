@@ -321,6 +321,13 @@ class ObjectNavEnv(gym.Env):
     def half_fov_deg(self) -> float:
         return self.domain.camera.vfov_deg / 2
 
+    def goal_in_view(self) -> bool:
+        """Whether an instance of the goal category has pixels in the visibility segmentation, at
+        any distance (privileged: the exploring teacher's switch from searching to approaching)."""
+        ep, scene = self.episode, self.scene
+        visible = self.sim.visible(ep.pose, self.domain.motion.turn_deg)
+        return any(visible.get(inst.object_id, 0) >= self.domain.min_visible_pixels for inst in scene.instances.get(ep.goal, []))
+
     def would_succeed(self) -> bool:
         """Whether Done from the current pose would succeed (privileged: for probes and diagnoses)."""
         return self._goal_seen()

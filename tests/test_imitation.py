@@ -5,15 +5,18 @@ from __future__ import annotations
 import functools
 
 import numpy as np
+import pytest
 import torch
 
 from domains.registry import make_env
 from domains.spec import GOAL_CATEGORIES
 from domains.task import ACTIONS
 from transfer.config import load_config
+from transfer.errors import UserError
 from transfer.policy import EmbCLIPPolicy
 from transfer.ppo.sampler import Sampler
 from transfer.ppo.trainer import Trainer
+from transfer.teacher import make_teacher
 
 FACTORY = functools.partial(make_env, "pybullet-houses", "train", resolution=32, episodes_per_house=4)
 
@@ -42,8 +45,9 @@ def test_the_teacher_replans_when_another_action_was_taken() -> None:
     sampler.close()
 
 
-def test_worker_teachers_give_the_same_actions_as_local_ones() -> None:
-    local, remote = Sampler(FACTORY, 2, 0, seed=2), Sampler(FACTORY, 2, 2, seed=2)
+@pytest.mark.parametrize("teacher", ["expert", "explorer"])
+def test_worker_teachers_give_the_same_actions_as_local_ones(teacher: str) -> None:
+    local, remote = Sampler(FACTORY, 2, 0, seed=2, teacher=teacher), Sampler(FACTORY, 2, 2, seed=2, teacher=teacher)
     local.reset(), remote.reset()
     for _ in range(30):
         a, b = local.expert_actions(), remote.expert_actions()
@@ -136,3 +140,62 @@ def test_stop_labels_are_the_envs_would_succeed_and_reach_the_rollout() -> None:
     metrics = trainer.update(ro)
     assert "losses/stop_aux" in metrics and np.isfinite(metrics["losses/stop_aux"])
     trainer.sampler.close()
+
+
+def test_the_explorer_finds_every_goal_after_searching_for_it() -> None:
+    """Acted on, the exploring teacher succeeds in every episode, but walks further than the
+    map-knowing expert: it searches the rooms before it heads for the goal."""
+    env = make_env("pybullet-houses", "val", resolution=32)
+    lengths: dict[str, list[int]] = {"expert": [], "explorer": []}
+    for name in lengths:
+        for seed in range(8):
+            env.reset(seed=seed)
+            teacher, done = make_teacher(name), False
+            while not done:
+                _, _, term, trunc, _ = env.step(teacher.action(env))
+                done = term or trunc
+            assert env.episode.success, (name, seed)
+            lengths[name].append(env.episode.steps)
+    env.close()
+    assert sum(lengths["explorer"]) > 1.3 * sum(lengths["expert"]), lengths
+    assert all(x >= e for x, e in zip(lengths["explorer"], lengths["expert"]))  # never shorter than the shortest
+
+
+def test_the_explorer_does_not_know_where_the_goal_is_until_it_sees_it() -> None:
+    """The same house and start with another goal category: until one of the two goals has been
+    in view, the explorer takes the very same actions (the expert would head two ways at once)."""
+    env = make_env("pybullet-houses", "val", resolution=32)
+    compared = 0
+    for seed in range(60):
+        if compared == 3:
+            break
+        env.reset(seed=seed)
+        goals = [g for g in env.scene.instances if g in env.domain.goal_categories]
+        if len(goals) < 2:
+            continue
+        prefixes, experts = [], []
+        for goal in goals[:2]:
+            env.reset(seed=seed)
+            env.episode.goal = goal
+            if env.goal_in_view():
+                break
+            experts.append(env.teacher_plan().actions[:6])
+            teacher, actions = make_teacher("explorer"), []
+            while not env.goal_in_view() and len(actions) < 200:
+                a = teacher.action(env)
+                actions.append(a)
+                env.step(a)
+            prefixes.append(actions)
+        if len(prefixes) == 2 and experts[0] != experts[1] and min(map(len, prefixes)) >= 6:
+            n = min(map(len, prefixes))
+            assert prefixes[0][:n] == prefixes[1][:n], seed
+            compared += 1
+    env.close()
+    assert compared >= 3  # the property was put to the test, where the expert's paths part at once
+
+
+def test_an_unknown_teacher_is_refused_with_the_allowed_names() -> None:
+    with pytest.raises(ValueError, match="unknown teacher 'oracle'; allowed: expert, explorer"):
+        Sampler(FACTORY, 1, 0, seed=0, teacher="oracle")
+    with pytest.raises(UserError, match="teacher"):
+        load_config("smoke", overrides=["ppo.teacher=oracle"])

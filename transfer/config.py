@@ -19,6 +19,8 @@ from domains import EPISODES_PER_HOUSE, MIN_STEPS_PER_HOUSE
 from domains.reward import SEMANTIC_DOMAINS, Reward, Shaping
 from transfer.errors import UserError
 
+TeacherName = Literal["expert", "explorer"]  # transfer/teacher.py's make_teacher builds each
+
 # The models, their one source: CLI name -> (bottleneck, the paper's name). "none" is EmbCLIP.
 MODELS: dict[str, tuple[str, str]] = {
     "baseline": ("none", "EmbCLIP"),
@@ -174,6 +176,11 @@ class PPOConfig(_Config):
         ge=0,
         description="Env steps of an imitation warm-up before PPO (DAgger: the privileged expert labels every visited state and acts with a "
         "probability falling from 1 to 0; the loss is behaviour cloning plus the value loss); 0: PPO from the first step, as in the paper.",
+    )
+    teacher: TeacherName = Field(
+        "expert",
+        description="The imitation warm-up's teacher: expert (the map-knowing shortest path) or explorer (visits rooms and looks round "
+        "until the goal has been in view, then the expert's path; transfer/teacher.py). Only read with imitation_steps > 0.",
     )
     critic_warmup_steps: int = Field(
         0,

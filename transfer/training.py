@@ -151,7 +151,7 @@ def train_run(
         if distributed.world_size() > 1:
             torch.manual_seed(cfg.run.seed + RANK_SEED_STRIDE * distributed.rank())  # dropout masks differ across ranks
         # A resumed run's envs start on fresh episodes, not on replays of those before the kill.
-        sampler = Sampler(env_factory(cfg), envs, workers, cfg.run.seed + (0 if start is None else 7919), first_env=first_env)
+        sampler = Sampler(env_factory(cfg), envs, workers, cfg.run.seed + (0 if start is None else 7919), first_env=first_env, teacher=cfg.ppo.teacher)
         trainer = Trainer(cfg, policy, sampler)
         if start is not None:
             ck = load_checkpoint(start)  # every rank reads the same folder (a shared filesystem across machines)

@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from transfer.teacher import Teacher
+from transfer.teacher import ExplorerTeacher, Teacher, make_teacher
 
 EnvFactory = Callable[[], Any]  # returns a gymnasium env with obs {"rgb", "goal"}
 
@@ -77,7 +77,7 @@ def _step_all(envs: list, actions: np.ndarray) -> tuple:
     )
 
 
-def _expert_all(envs: list, teachers: list[Teacher]) -> np.ndarray:
+def _expert_all(envs: list, teachers: list[Teacher | ExplorerTeacher]) -> np.ndarray:
     return np.array([t.action(env) for env, t in zip(envs, teachers)], np.int64)
 
 
@@ -89,10 +89,10 @@ def _configure(envs: list, attrs: dict) -> None:
             setattr(env, name, value)
 
 
-def _worker(conn, factory: EnvFactory, seeds: list[int]) -> None:
+def _worker(conn, factory: EnvFactory, seeds: list[int], teacher: str) -> None:
     try:
         envs = [factory() for _ in seeds]
-        teachers = [Teacher() for _ in envs]
+        teachers = [make_teacher(teacher) for _ in envs]
         while True:
             try:
                 cmd, arg = conn.recv()
@@ -141,9 +141,11 @@ class Sampler:
 
     A DD-PPO rank passes the index of its first env in the job (`first_env`), so ranks step
     different episodes and N ranks together reset the envs one process with all of them would.
+    `teacher` names the imitation teacher of every env (`transfer.teacher.TEACHERS`).
     """
 
-    def __init__(self, factory: EnvFactory, num_envs: int, workers: int, seed: int, first_env: int = 0) -> None:
+    def __init__(self, factory: EnvFactory, num_envs: int, workers: int, seed: int, first_env: int = 0, teacher: str = "expert") -> None:
+        make_teacher(teacher)  # an unknown name fails here, not in a worker
         if workers > num_envs:
             workers = num_envs
         self.num_envs = num_envs
@@ -156,7 +158,7 @@ class Sampler:
         self._procs = []
         if workers == 0:
             self._local = [factory() for _ in seeds]
-            self._teachers = [Teacher() for _ in seeds]
+            self._teachers = [make_teacher(teacher) for _ in seeds]
             self._seeds = seeds
             return
         ctx = mp.get_context("spawn")  # torch in the parent: never fork it
@@ -165,7 +167,7 @@ class Sampler:
         with _allocator_decay_on():
             for chunk in chunks:
                 parent, child = ctx.Pipe()
-                proc = ctx.Process(target=_worker, args=(child, factory, [seeds[i] for i in chunk]), daemon=True)
+                proc = ctx.Process(target=_worker, args=(child, factory, [seeds[i] for i in chunk], teacher), daemon=True)
                 proc.start()
                 self._conns.append(parent)
                 self._procs.append(proc)
