@@ -113,7 +113,7 @@ def _goals(text: str | None) -> tuple[str, ...] | None:
 def eval_cmd(
     domain: Annotated[str | None, typer.Option(help="Domain name: pybullet-houses or sapien-scenes (default: pybullet-houses, or the run's).")] = None,
     agent: Annotated[str, typer.Option(help="Agent: expert or random (ignored with --run).")] = "expert",
-    run: Annotated[str | None, typer.Option(help="Evaluate this trained run instead of a reference agent; stored as an eval run.")] = None,
+    run: Annotated[str | None, typer.Option(help="Evaluate this trained run (RUN or RUN:STEP) instead of a reference agent; stored as an eval run.")] = None,
     checkpoint: Annotated[str, typer.Option(help="With --run: latest or a step.")] = "latest",
     db: Db = DEFAULT_DB,
     split: Split = "val",

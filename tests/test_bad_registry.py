@@ -83,3 +83,21 @@ def test_latest_refuses_to_fall_back_past_a_corrupt_newest_checkpoint(tmp_path: 
     shutil.rmtree(newest)  # a newest folder that is gone entirely: the same refusal
     with pytest.raises(UserError, match="step 128"):
         load_run_policy(store, run, "latest")
+
+
+def test_eval_takes_run_colon_step_as_adapt_does_and_refuses_two_steps(tmp_path: Path) -> None:
+    cfg = load_config("smoke")
+    policy = build_policy(cfg)
+    db = tmp_path / "runs.db"
+    store = RunStore.open(db)
+    run = store.create_run("pretrain", cfg.model_dump(mode="json"), 0)
+    for step in (64, 128):
+        store.add_checkpoint(run, step, save_checkpoint(tmp_path / "ck", step, policy.state_dict(), {}, cfg.model_dump(mode="json"), {}), {})
+    store.finish(run, {"steps": 128})
+    result = runner.invoke(app, ["eval", "--run", f"{run}:64", "--episodes", "1", "--json", "--db", str(db)])
+    assert result.exit_code == 0, result.output
+    (ev,) = RunStore.open(db).list_runs("eval")
+    assert ev["parent"] == run and ev["config"]["checkpoint"] == 64  # the step named, not the latest
+    both = runner.invoke(app, ["eval", "--run", f"{run}:64", "--checkpoint", "128", "--episodes", "1", "--db", str(db)])
+    assert both.exit_code == 2 and both.stderr.strip() == f"error: --run {run}:64 and --checkpoint 128 name two steps; give one"
+    assert len(RunStore.open(db).list_runs("eval")) == 1  # nothing written

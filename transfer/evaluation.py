@@ -26,7 +26,7 @@ from transfer.policy import EmbCLIPPolicy, build_policy
 from transfer.report.codebook import summarize_usage
 from transfer.report.table import score_from_record
 from transfer.runs.checkpoints import load_checkpoint
-from transfer.runs.refs import choose_checkpoint
+from transfer.runs.refs import choose_checkpoint, split_ref
 from transfer.runs.store import RunStore
 
 
@@ -165,7 +165,14 @@ def record_eval(
 
 
 def eval_run(run: str, db: Path, domain: str | None, split: str, episodes: int, checkpoint: str = "latest", seed: int = 0) -> tuple[str, dict]:
-    """`transfer eval --run`: a run's checkpoint on manifest episodes, recorded as an eval run."""
+    """`transfer eval --run`: a run's checkpoint on manifest episodes, recorded as an eval run.
+    `--run RUN:STEP` names the step as `adapt --from` and `sweep --from` do; with `--checkpoint`
+    as well, the two must agree."""
+    run, step_ref = split_ref(run)
+    if step_ref:
+        if checkpoint not in ("latest", step_ref):
+            raise UserError(f"--run {run}:{step_ref} and --checkpoint {checkpoint} name two steps; give one")
+        checkpoint = step_ref
     store = RunStore.open(db)
     policy, cfg, step = load_run_policy(store, run, checkpoint)
     return record_eval(store, run, step, policy, domain or cfg.domain.name, split, episodes, cfg.domain.resolution, seed)
