@@ -19,6 +19,7 @@ import torch
 from domains.registry import make_env
 from transfer.config import load_config, observation_of
 from transfer.policy import build_policy
+from transfer.report.codebook import perplexity
 
 
 def spread(e: torch.Tensor) -> float:
@@ -61,8 +62,8 @@ def main() -> None:
                 e, probs = policy.embed(policy.encode(x), g, start)
             row = {"bottleneck": bottleneck, "temperature": t, "seed": seed, "gru_input_spread": round(spread(e), 4)}
             if probs is not None:
-                u = probs.mean(0)
-                row.update(max_code_prob=round(float(probs.max(1).values.mean()), 4), perplexity=round(float(torch.exp(-(u * u.log()).sum())), 1))
+                u = probs.double().mean(0).numpy()
+                row.update(max_code_prob=round(float(probs.max(1).values.mean()), 4), perplexity=round(perplexity(u), 1))
             rows.append(row)
     print(json.dumps({"backbone": args.backbone, "episodes": args.episodes, "rows": rows}))
 

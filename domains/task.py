@@ -18,7 +18,7 @@ from gymnasium.utils import seeding
 from domains.cost_to_go import CostToGo
 from domains.expert import NoPlan, Plan, plan
 from domains.geometry import Motion, Pose, apply_action
-from domains.navscene import SUCCESS_DISTANCE, NavScene, build_navscene
+from domains.navscene import SUCCESS_DISTANCE, Instance, NavScene, build_navscene
 from domains.reward import OBSERVATIONS, SEMANTIC_DOMAINS, SHAPINGS, Observation, Reward, Shaping  # noqa: F401 - re-exported: the env's public names
 from domains.semantic import semantic_frame
 from domains.sim import Camera, NavSim
@@ -41,6 +41,21 @@ _REFERENCES: OrderedDict[tuple, tuple[float, int]] = OrderedDict()
 def forget_references() -> None:
     """Empty the process's reference cache (benchmarks measure a cold evaluation with it)."""
     _REFERENCES.clear()
+
+
+def _recall(key: tuple | None) -> tuple[float, int] | None:
+    """The cached references for `key`, freshened as the most recently used; None if absent (or no key)."""
+    if key is None or key not in _REFERENCES:
+        return None
+    _REFERENCES.move_to_end(key)
+    return _REFERENCES[key]
+
+
+def _remember(key: tuple | None, reference: tuple[float, int]) -> None:
+    if key is not None:
+        _REFERENCES[key] = reference
+        while len(_REFERENCES) > REFERENCES_CACHED:
+            _REFERENCES.popitem(last=False)
 
 
 class EpisodeError(ValueError):
@@ -284,10 +299,13 @@ class ObjectNavEnv(gym.Env):
         ep, scene = self.episode, self.scene
         h = self.domain.camera.height
         near = [inst for inst in scene.instances[ep.goal] if inst.camera_distance(ep.pose.x, ep.pose.y, h) <= SUCCESS_DISTANCE]
-        if not near:
-            return False  # the distance test is free; the segmentation render (~6 ms at 128 px) is not
-        visible = self.sim.visible(ep.pose, self.domain.motion.turn_deg)
-        return any(visible.get(inst.object_id, 0) >= self.domain.min_visible_pixels for inst in near)
+        # The distance test is free; the segmentation render (~6 ms at 128 px) is not.
+        return bool(near) and self._any_visible(near)
+
+    def _any_visible(self, instances: list[Instance]) -> bool:
+        """One segmentation render from the current pose: does any of `instances` show enough pixels?"""
+        visible = self.sim.visible(self.episode.pose, self.domain.motion.turn_deg)
+        return any(visible.get(inst.object_id, 0) >= self.domain.min_visible_pixels for inst in instances)
 
     def _obs(self) -> dict:
         return {"rgb": self._frame, "goal": self.domain.goal_categories.index(self.episode.goal)}
@@ -324,9 +342,7 @@ class ObjectNavEnv(gym.Env):
     def goal_in_view(self) -> bool:
         """Whether an instance of the goal category has pixels in the visibility segmentation, at
         any distance (privileged: the exploring teacher's switch from searching to approaching)."""
-        ep, scene = self.episode, self.scene
-        visible = self.sim.visible(ep.pose, self.domain.motion.turn_deg)
-        return any(visible.get(inst.object_id, 0) >= self.domain.min_visible_pixels for inst in scene.instances.get(ep.goal, []))
+        return self._any_visible(self.scene.instances.get(self.episode.goal, []))
 
     def would_succeed(self) -> bool:
         """Whether Done from the current pose would succeed (privileged: for probes and diagnoses)."""
@@ -363,22 +379,35 @@ class ObjectNavEnv(gym.Env):
 
     def reference(self) -> tuple[float, int]:
         """(l_i, w_i) of this episode: shortest travelable path (m) and fewest actions from its start."""
-        ep = self.episode
+        ep, d = self.episode, self.domain
         if ep._reference is None:
-            d = self.domain
             # The frame size does not enter (the expert plans on geometry); a user's house
             # (house_spec) has no seed that fixes its geometry, so it is never shared.
-            fixed = (d.name, self.split, self.house_seed(ep.house_index), d.motion, d.camera.height, d.camera.vfov_deg, d.goal_categories, ep.goal, ep.start)
-            key = None if self.house_spec is not None else fixed
-            if key is not None and key in _REFERENCES:
-                _REFERENCES.move_to_end(key)
-                ep._reference = _REFERENCES[key]
-            else:
+            key = None
+            if self.house_spec is None:
+                key = (d.name, self.split, self.house_seed(ep.house_index), d.motion, d.camera.height, d.camera.vfov_deg, d.goal_categories, ep.goal, ep.start)
+            ep._reference = _recall(key)
+            if ep._reference is None:
                 moves = plan(self.scene, ep.start, ep.goal, self.half_fov_deg(), "moves")
                 fewest = plan(self.scene, ep.start, ep.goal, self.half_fov_deg(), "actions")
                 ep._reference = (moves.moves * d.motion.step, fewest.length)
-                if key is not None:
-                    _REFERENCES[key] = ep._reference
-                    while len(_REFERENCES) > REFERENCES_CACHED:
-                        _REFERENCES.popitem(last=False)
+                _remember(key, ep._reference)
+        return ep._reference
+        # The frame size does not enter (the expert plans on geometry); a user's house
+        # (house_spec) has no seed that fixes its geometry, so it is never shared.
+        key = None
+        if self.house_spec is None:
+            key = (d.name, self.split, self.house_seed(ep.house_index), d.motion, d.camera.height, d.camera.vfov_deg, d.goal_categories, ep.goal, ep.start)
+        if key in _REFERENCES:
+            _REFERENCES.move_to_end(key)
+        else:
+            moves = plan(self.scene, ep.start, ep.goal, self.half_fov_deg(), "moves")
+            fewest = plan(self.scene, ep.start, ep.goal, self.half_fov_deg(), "actions")
+            if key is None:
+                ep._reference = (moves.moves * d.motion.step, fewest.length)
+                return ep._reference
+            _REFERENCES[key] = (moves.moves * d.motion.step, fewest.length)
+            while len(_REFERENCES) > REFERENCES_CACHED:
+                _REFERENCES.popitem(last=False)
+        ep._reference = _REFERENCES[key]
         return ep._reference

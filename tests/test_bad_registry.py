@@ -63,7 +63,8 @@ def test_a_bad_registry_is_one_line_and_exit_2_in_every_command(command: str, ki
     assert sorted(p.name for p in tmp_path.rglob("*")) == before  # nothing written beside it
 
 
-def test_latest_refuses_to_fall_back_past_a_corrupt_newest_checkpoint(tmp_path: Path) -> None:
+def _finished_run_at_64_and_128(tmp_path: Path) -> tuple[RunStore, str]:
+    """A finished smoke pretrain in tmp_path/runs.db with checkpoints at steps 64 and 128."""
     cfg = load_config("smoke")
     policy = build_policy(cfg)
     store = RunStore.open(tmp_path / "runs.db")
@@ -71,6 +72,11 @@ def test_latest_refuses_to_fall_back_past_a_corrupt_newest_checkpoint(tmp_path: 
     for step in (64, 128):
         store.add_checkpoint(run, step, save_checkpoint(tmp_path / "ck", step, policy.state_dict(), {}, cfg.model_dump(mode="json"), {}), {})
     store.finish(run, {"steps": 128})
+    return store, run
+
+
+def test_latest_refuses_to_fall_back_past_a_corrupt_newest_checkpoint(tmp_path: Path) -> None:
+    store, run = _finished_run_at_64_and_128(tmp_path)
     newest = Path(store.checkpoints(run)[-1]["path"])
     (newest / "model.safetensors").write_bytes(b"garbage")
     with pytest.raises(UserError, match=r"newest checkpoint \(step 128\) .* fails its sha256 check; the newest complete one is step 64"):
@@ -86,14 +92,8 @@ def test_latest_refuses_to_fall_back_past_a_corrupt_newest_checkpoint(tmp_path: 
 
 
 def test_eval_takes_run_colon_step_as_adapt_does_and_refuses_two_steps(tmp_path: Path) -> None:
-    cfg = load_config("smoke")
-    policy = build_policy(cfg)
+    _, run = _finished_run_at_64_and_128(tmp_path)
     db = tmp_path / "runs.db"
-    store = RunStore.open(db)
-    run = store.create_run("pretrain", cfg.model_dump(mode="json"), 0)
-    for step in (64, 128):
-        store.add_checkpoint(run, step, save_checkpoint(tmp_path / "ck", step, policy.state_dict(), {}, cfg.model_dump(mode="json"), {}), {})
-    store.finish(run, {"steps": 128})
     result = runner.invoke(app, ["eval", "--run", f"{run}:64", "--episodes", "1", "--json", "--db", str(db)])
     assert result.exit_code == 0, result.output
     (ev,) = RunStore.open(db).list_runs("eval")

@@ -70,7 +70,7 @@ class ExplorerTeacher:
         self._episode: int | None = None
         self._done_rooms: set[int] = set()
         self._spin = 0  # RotateLeft actions left in the current room's full turn
-        self._seen = False
+        self._approach = False  # the goal has been seen (or nothing is left to search): the expert leads
         self._fields: dict[tuple[int, int], np.ndarray] = {}
 
     def _field(self, env, room) -> np.ndarray:
@@ -90,10 +90,9 @@ class ExplorerTeacher:
     def action(self, env) -> int:
         ep = env.episode
         if self._episode != id(ep):
-            self._episode, self._done_rooms, self._spin, self._seen = id(ep), set(), 0, False
-        if not self._seen:
-            self._seen = env.goal_in_view()
-        if self._seen:
+            self._episode, self._done_rooms, self._spin, self._approach = id(ep), set(), 0, False
+        self._approach = self._approach or env.goal_in_view()
+        if self._approach:
             return self._expert.action(env)
         grid, pose = env.scene.grid, ep.pose
         rooms = {room.id: (room, field_at(grid, self._field(env, room), pose.x, pose.y)) for room in env.scene.house.rooms}
@@ -106,10 +105,10 @@ class ExplorerTeacher:
             return env.actions.index("RotateLeft")
         todo = [(d, rid) for rid, (_, d) in rooms.items() if rid not in self._done_rooms and np.isfinite(d)]
         if not todo:
-            self._seen = True  # nothing left to search: go to the goal
+            self._approach = True  # nothing left to search: go to the goal
             return self._expert.action(env)
-        field = self._field(env, rooms[min(todo)[1]][0])
-        here = field_at(grid, field, pose.x, pose.y)
+        here, target = min(todo)
+        field = self._field(env, rooms[target][0])
         motion, n = env.domain.motion, env.domain.motion.n_headings
         best, best_h = np.inf, None
         for turn in range(n):
@@ -122,7 +121,7 @@ class ExplorerTeacher:
                 if score < best:
                     best, best_h = score, h
         if best_h is None:  # no move gets closer (a corner the snapped field cannot see): the expert
-            self._seen = True
+            self._approach = True
             return self._expert.action(env)
         turn = (best_h - pose.heading) % n
         if turn == 0:
@@ -130,10 +129,11 @@ class ExplorerTeacher:
         return env.actions.index("RotateLeft" if turn <= n // 2 else "RotateRight")
 
 
+_CLASSES: dict[str, type[Teacher | ExplorerTeacher]] = {"expert": Teacher, "explorer": ExplorerTeacher}
+
+
 def make_teacher(name: str) -> Teacher | ExplorerTeacher:
     """The teacher `ppo.teacher` names."""
-    if name == "expert":
-        return Teacher()
-    if name == "explorer":
-        return ExplorerTeacher()
-    raise ValueError(f"unknown teacher {name!r}; allowed: {', '.join(TEACHERS)}")
+    if name not in _CLASSES:
+        raise ValueError(f"unknown teacher {name!r}; allowed: {', '.join(TEACHERS)}")
+    return _CLASSES[name]()

@@ -53,7 +53,8 @@ def lever_switches(cfg: dict) -> list[str]:
     # The update-to-data ratio's lever (presets leave it alone; epochs they do set, for speed, so not named).
     if ppo.get("minibatches", PPOConfig.model_fields["minibatches"].default) != PPOConfig.model_fields["minibatches"].default:
         out.append(f"minibatches={ppo['minibatches']}")
-    if ppo.get("imitation_steps", 0) and ppo.get("teacher", "expert") != "expert":
+    paper_teacher = PPOConfig.model_fields["teacher"].default
+    if ppo.get("imitation_steps", 0) and ppo.get("teacher", paper_teacher) != paper_teacher:
         out.append(f"teacher={ppo['teacher']}")
     if ppo.get("stop_aux_coef", 0):
         out.append(f"stop_aux={ppo['stop_aux_coef']}")
