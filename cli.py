@@ -113,7 +113,12 @@ def _goals(text: str | None) -> tuple[str, ...] | None:
 def eval_cmd(
     domain: Annotated[str | None, typer.Option(help="Domain name: pybullet-houses or sapien-scenes (default: pybullet-houses, or the run's).")] = None,
     agent: Annotated[str, typer.Option(help="Agent: expert or random (ignored with --run).")] = "expert",
-    run: Annotated[str | None, typer.Option(help="Evaluate this trained run (RUN or RUN:STEP) instead of a reference agent; stored as an eval run.")] = None,
+    run: Annotated[
+        str | None,
+        typer.Option(
+            help="Evaluate this trained run (RUN or RUN:STEP, or a shipped agent pretrained:NAME) instead of a reference agent; stored as an eval run."
+        ),
+    ] = None,
     checkpoint: Annotated[str, typer.Option(help="With --run: latest or a step.")] = "latest",
     db: Db = DEFAULT_DB,
     split: Split = "val",
@@ -344,6 +349,9 @@ Sets = Annotated[list[str] | None, typer.Option("--set", help="Override a config
 Preset = Annotated[str | None, typer.Option(help="PPO and run settings of a preset: smoke, demo, bench, paper.")]
 Freeze = Annotated[str, typer.Option(help="Groups kept frozen: comma list of backbone, adaptation, codebook, policy, or none (the paper's Entire Model).")]
 Unfreeze = Annotated[list[str] | None, typer.Option("--unfreeze", help="Finetune a group that is frozen by default (backbone).")]
+Source = Annotated[
+    str, typer.Option("--from", help="A finished pretrain run (RUN or RUN:STEP) or a shipped agent (pretrained:NAME; `transfer shipped` lists them).")
+]
 AllowOracle = Annotated[
     bool, typer.Option("--allow-oracle", help="Accept an agent pretrained on privileged perception (backbone semantic_oracle, a diagnostic).")
 ]
@@ -352,7 +360,7 @@ AllowOracle = Annotated[
 @command("adapt")
 def adapt_cmd(
     ctx: typer.Context,
-    source: Annotated[str, typer.Option("--from", help="A finished pretrain run, RUN or RUN:STEP.")],
+    source: Source,
     domain: Domain = "sapien-scenes",
     freeze: Freeze = "policy,codebook",
     unfreeze: Unfreeze = None,
@@ -401,7 +409,7 @@ def adapt_cmd(
 
 @command("sweep")
 def sweep_cmd(
-    source: Annotated[str, typer.Option("--from", help="A finished pretrain run, RUN or RUN:STEP.")],
+    source: Source,
     domain: Domain = "sapien-scenes",
     freeze: Freeze = "policy,codebook",
     unfreeze: Unfreeze = None,
@@ -435,6 +443,43 @@ def sweep_cmd(
     for t in result.trials:
         out.print(f"  lr {t['lr']:g} seed {t['seed']}: {t['status']}, val SR {t['val_sr']:.3f} SPL {t['val_spl']:.3f} (run {t['run']})")
     out.print(f"sweep {result.sweep} {result.status}: best lr {result.best_lr:g} (on val SR); `transfer export --sweep {result.sweep}` prints the table")
+
+
+@command("ship")
+def ship_cmd(
+    run: Annotated[str, typer.Option("--run", help="A finished pretrain run, RUN or RUN:STEP, with a val evaluation at that step.")],
+    name: Annotated[str, typer.Option(help="The agent's name: `pretrained:NAME` then names it.")],
+    out_dir: Annotated[Path | None, typer.Option("--out", help="The folder of shipped agents (default: the package's transfer/pretrained).")] = None,
+    replace: Annotated[bool, typer.Option("--replace", help="Overwrite a shipped agent of the same name.")] = False,
+    db: Db = DEFAULT_DB,
+) -> None:
+    """Write a run's checkpoint as a shipped agent, with its provenance (command, commit, env steps, val SR, sha256)."""
+    prov, folder = api.ship(db, run, name, out_dir, replace)
+    out.print(
+        f"pretrained:{prov.name} ({prov.model}, {prov.env_steps} env steps, val SR {prov.val['success_rate']:.3f} on {prov.val['episodes']:.0f} episodes) "
+        f"written to {folder}; sha256 {prov.sha256}",
+        soft_wrap=True,
+    )
+
+
+@command("shipped")
+def shipped_cmd() -> None:
+    """List the shipped agents and their provenance; one that fails its checks says why."""
+    agents = api.shipped_agents()
+    if not agents:
+        out.print("no shipped agents")
+        return
+    for name, prov, status in agents:
+        if prov is None:
+            out.print(f"{name}: {status}", soft_wrap=True, markup=False)
+            continue
+        v = prov.val
+        out.print(
+            f"{name}: {prov.model}, {prov.env_steps} env steps, val SR {v['success_rate']:.3f} SPL {v['spl']:.3f} on {v['episodes']:.0f} episodes, "
+            f"commit {prov.commit}, sha256 {prov.sha256[:12]}: ok",
+            soft_wrap=True,
+            markup=False,
+        )
 
 
 @command("export")

@@ -85,14 +85,14 @@ def test_no_module_forwards_names_or_hides_first_party_imports_in_functions() ->
 
 
 def test_commands_that_never_train_import_no_torch(tmp_path: Path) -> None:
-    """Each command in a fresh interpreter: `runs`, `eval --agent`, `house`, `export` and `plot` (on a
+    """Each command in a fresh interpreter: `runs`, `shipped`, `eval --agent`, `house`, `export` and `plot` (on a
     registry without their sweep: the same modules load before the one-line refusal)."""
     script = textwrap.dedent(f"""\
         import sys
         from typer.testing import CliRunner
         from cli import app
         db = {str(tmp_path / "runs.db")!r}
-        for args in (["runs", "--db", db], ["eval", "--agent", "random", "--episodes", "1", "--resolution", "16", "--json"],
+        for args in (["runs", "--db", db], ["shipped"], ["eval", "--agent", "random", "--episodes", "1", "--resolution", "16", "--json"],
                      ["house", "--out", {str(tmp_path / "h.json")!r}], ["export", "--sweep", "s-none", "--db", db],
                      ["plot", "--sweep", "s-none", "--db", db, "--out", {str(tmp_path / "plots")!r}]):
             result = CliRunner().invoke(app, args)

@@ -29,6 +29,7 @@ from transfer.errors import RanksFailed, UserError
 from transfer.experiments import export, plot
 from transfer.io import atomic_write_bytes
 from transfer.report.pictures import draw_topdown, frame_strip, save_frames
+from transfer.runs.shipped import PREFIX, Provenance, read_shipped, shipped_names
 from transfer.runs.store import RunStore, unreadable_registry
 
 if TYPE_CHECKING:
@@ -60,6 +61,8 @@ __all__ = [
     "render",
     "resolve_config",
     "resume",
+    "ship",
+    "shipped_agents",
     "spawn",
     "sweep",
     "unreadable_registry",
@@ -189,6 +192,27 @@ def sweep(
         allow_oracle,
     )
     return sw.run_sweep(db, spec, jobs, on_sweep=(lambda s: on_sweep(s, len(spec.lrs) * len(spec.seeds))) if on_sweep else None)
+
+
+# -- shipped agents -----------------------------------------------------------------------------
+
+
+def ship(db: Path, run: str, name: str, out: Path | None = None, replace: bool = False) -> tuple[Provenance, Path]:
+    """`transfer ship`: a finished pretrain run's checkpoint as the shipped agent `pretrained:NAME`."""
+    from transfer import shipping
+
+    return shipping.ship_run(db, run, name, out, replace)
+
+
+def shipped_agents() -> list[tuple[str, Provenance | None, str]]:
+    """Each shipped agent: (`pretrained:NAME`, its provenance, "ok") or (name, None, why it is refused)."""
+    found: list[tuple[str, Provenance | None, str]] = []
+    for name in shipped_names():
+        try:
+            found.append((PREFIX + name, read_shipped(PREFIX + name)[0], "ok"))
+        except UserError as e:
+            found.append((PREFIX + name, None, str(e)))
+    return found
 
 
 # -- backbones ----------------------------------------------------------------------------------

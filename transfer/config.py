@@ -281,6 +281,29 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
+def overrides_from_defaults(config: dict[str, Any]) -> list[str]:
+    """The `key=value` overrides that turn the defaults into `config` (a resolved config's JSON
+    dump), one per leaf that differs: `load_config(overrides=...)` rebuilds it exactly."""
+    out: list[str] = []
+
+    def walk(default: Any, value: Any, key: str) -> None:
+        if isinstance(default, dict) and isinstance(value, dict):
+            for k in value:
+                walk(default.get(k), value[k], f"{key}.{k}" if key else k)
+        elif value != default:
+            # A string stays bare unless `_parse_value` would read it as something else ("true", "3").
+            text = json.dumps(value)
+            if isinstance(value, str):
+                try:
+                    json.loads(value)
+                except json.JSONDecodeError:
+                    text = value
+            out.append(f"{key}={text}")
+
+    walk(Config().model_dump(mode="json"), config, "")
+    return out
+
+
 def merge_trees(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
     out = dict(base)
     for k, v in extra.items():

@@ -27,6 +27,7 @@ from transfer.report.codebook import summarize_usage
 from transfer.report.table import score_from_record
 from transfer.runs.checkpoints import load_checkpoint
 from transfer.runs.refs import choose_checkpoint, split_ref
+from transfer.runs.shipped import resolve
 from transfer.runs.store import RunStore
 
 
@@ -168,11 +169,11 @@ def eval_run(run: str, db: Path, domain: str | None, split: str, episodes: int, 
     """`transfer eval --run`: a run's checkpoint on manifest episodes, recorded as an eval run.
     `--run RUN:STEP` names the step as `adapt --from` and `sweep --from` do; with `--checkpoint`
     as well, the two must agree."""
-    run, step_ref = split_ref(run)
+    store = RunStore.open(db)
+    run, step_ref = split_ref(resolve(store, run))
     if step_ref:
         if checkpoint not in ("latest", step_ref):
             raise UserError(f"--run {run}:{step_ref} and --checkpoint {checkpoint} name two steps; give one")
         checkpoint = step_ref
-    store = RunStore.open(db)
     policy, cfg, step = load_run_policy(store, run, checkpoint)
     return record_eval(store, run, step, policy, domain or cfg.domain.name, split, episodes, cfg.domain.resolution, seed)

@@ -17,7 +17,7 @@ import json
 import multiprocessing as mp
 import os
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import torch
@@ -27,12 +27,13 @@ from transfer.errors import UserError
 from transfer.evaluation import load_run_policy, record_eval
 from transfer.runs import sweeps
 from transfer.runs.refs import split_ref
+from transfer.runs.shipped import resolve
 from transfer.runs.store import RunStore
 
 
 @dataclass(frozen=True)
 class SweepSpec:
-    source: str  # RUN or RUN:STEP
+    source: str  # RUN or RUN:STEP (or pretrained:NAME until run_sweep resolves it)
     domain: str
     freeze: str
     lrs: tuple[float, ...]
@@ -183,6 +184,9 @@ def run_sweep(db: Path, spec: SweepSpec, jobs: int = 1, on_sweep=None, wait_s: f
     """Create or resume the sweep, run its trials `jobs` at a time, then finalise it."""
     if jobs < 1:
         raise UserError(f"--jobs must be at least 1, got {jobs}")
+    # A shipped agent's name becomes its run id here, so the sweep's key, its trials and the
+    # table all name the run (and a rerun of the same command finds the same sweep).
+    spec = replace(spec, source=resolve(RunStore.open(db), spec.source))
     build_adapted(
         plan_adaptation(
             db, spec.source, spec.domain, spec.freeze, list(spec.unfreeze), spec.lrs[0], spec.preset, list(spec.overrides), allow_oracle=spec.allow_oracle

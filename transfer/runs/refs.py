@@ -1,5 +1,6 @@
-"""How runs are named on the command line, in one place: `RUN`, `RUN:STEP` (an adaptation's
-source), and `latest` or a step (`eval --checkpoint`); and which runs may be a source at all.
+"""How runs are named on the command line, in one place: `RUN`, `RUN:STEP` or `pretrained:NAME`
+(an adaptation's source; transfer.runs.shipped), and `latest` or a step (`eval --checkpoint`);
+and which runs may be a source at all.
 Torch-free: these checks run before anything is loaded.
 """
 
@@ -9,6 +10,7 @@ from typing import Any
 
 from transfer.config import is_oracle
 from transfer.errors import UserError
+from transfer.runs.shipped import resolve
 from transfer.runs.store import RunStore
 
 
@@ -51,7 +53,8 @@ def choose_checkpoint(store: RunStore, run: str, step: str, what: str) -> dict[s
 
 
 def source_checkpoint(store: RunStore, ref: str) -> tuple[dict[str, Any], dict[str, Any]]:
-    """`RUN` or `RUN:STEP` -> (the run's row, its checkpoint row); a finished pretrain only."""
+    """`RUN`, `RUN:STEP` or `pretrained:NAME` -> (the run's row, its checkpoint row); a finished pretrain only."""
+    ref = resolve(store, ref)
     run, step = split_ref(ref)
     row = store.get(run)
     if row["kind"] != "pretrain" or row["status"] != "finished":

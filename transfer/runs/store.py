@@ -208,6 +208,41 @@ class RunStore:
                 if db.execute(f"INSERT OR IGNORE INTO runs (id, {', '.join(row)}) VALUES (?{', ?' * len(row)})", [run, *row.values()]).rowcount:
                     return run
 
+    def import_pretrain(self, config: dict[str, Any], seed: int, summary: dict[str, Any], step: int, path: Path | str, key: str) -> str:
+        """A finished pretrain run made elsewhere (a shipped agent), with its one checkpoint at `path`:
+        registered once per `key` (summary["imported"] must hold it), and found again after that.
+        Check and insert are one transaction, so two processes importing at once make one run."""
+        if summary.get("imported") != key:
+            raise ValueError("summary['imported'] must be the import key")
+        now = time.time()
+        row = {
+            "kind": "pretrain",
+            "parent": None,
+            "config": _json(config),
+            "status": "finished",
+            "code_version": code_version(),
+            "started": now,
+            "ended": now,
+            "seed": int(seed),
+            "pid": os.getpid(),
+            "host": socket.gethostname(),
+            "summary": _json(summary),
+        }
+        checkpoint = {"step": int(step), "path": str(Path(path).resolve()), "metrics": _json({}), "created": now}
+        with self.write() as db:
+            found = db.execute(
+                "SELECT id FROM runs WHERE kind = 'pretrain' AND status = 'finished' AND json_extract(summary, '$.imported') = ? ORDER BY started, id",
+                [key],
+            ).fetchone()
+            if found:
+                return str(found[0])
+            while True:
+                run = f"r-{secrets.token_hex(4)}"
+                if db.execute(f"INSERT OR IGNORE INTO runs (id, {', '.join(row)}) VALUES (?{', ?' * len(row)})", [run, *row.values()]).rowcount:
+                    break
+            db["checkpoints"].insert({"run": run, **checkpoint}, replace=True)
+        return run
+
     def _set(self, run: str, values: dict[str, Any], where: str = "") -> bool:
         sets = ", ".join(f"{k} = ?" for k in values)
         with self.write() as db:

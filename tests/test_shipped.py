@@ -1,0 +1,222 @@
+"""Shipped agents: `transfer ship` writes one, `pretrained:NAME` loads it with no registry that
+trained it, and a tampered or unprovenanced one is refused with one line, exit 2."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shlex
+import shutil
+import sqlite3
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+from typer.testing import CliRunner
+
+from cli import app
+from transfer.config import Config, load_config, overrides_from_defaults
+from transfer.runs.checkpoints import load_checkpoint
+from transfer.runs.folders import MODEL, OPTIMIZER
+from transfer.runs.shipped import ROOT_ENV
+from transfer.runs.store import RunStore
+
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str, int]:
+    """One finished smoke pretrain (with its end-of-training val evaluation): (db, run id, step)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        db = tmp_path_factory.mktemp("trained") / "runs.db"
+        result = runner.invoke(app, ["pretrain", "--preset", "smoke", "--model", "codebook", "--db", str(db)])
+        assert result.exit_code == 0, result.output
+    finally:
+        torch.set_num_threads(before)
+    (run,) = RunStore.open(db).list_runs("pretrain")
+    return db, run["id"], run["summary"]["steps"]
+
+
+@pytest.fixture(scope="module")
+def shipped(trained: tuple[Path, str, int], tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The trained run shipped as `pretrained:smoke` into a folder of the test's own."""
+    db, run, _ = trained
+    root = tmp_path_factory.mktemp("pretrained")
+    result = runner.invoke(app, ["ship", "--run", run, "--name", "smoke", "--out", str(root), "--db", str(db)])
+    assert result.exit_code == 0, result.output
+    assert "pretrained:smoke (EmbCLIP-Codebook" in result.output
+    return root
+
+
+def _copy_root(root: Path, dst: Path) -> Path:
+    shutil.copytree(root, dst)
+    return dst
+
+
+def _invoke(args: list[str], root: Path, monkeypatch: pytest.MonkeyPatch):
+    monkeypatch.setenv(ROOT_ENV, str(root))
+    return runner.invoke(app, args)
+
+
+def _one_line_refusal(result, *fragments: str) -> None:
+    assert result.exit_code == 2, result.output
+    lines = result.output.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), result.output
+    for f in fragments:
+        assert f in lines[0], lines[0]
+
+
+def test_ship_keeps_the_weights_and_config_and_records_the_provenance(trained: tuple[Path, str, int], shipped: Path) -> None:
+    db, run, step = trained
+    store = RunStore.open(db)
+    row = store.get(run)
+    prov = json.loads((shipped / "smoke" / "provenance.json").read_text())
+    assert prov["name"] == "smoke" and prov["model"] == "EmbCLIP-Codebook" and prov["source_run"] == run
+    assert prov["env_steps"] == step and prov["commit"] == row["code_version"]
+    val = store.get(row["summary"]["val_eval"])
+    assert prov["val"] == {"success_rate": val["summary"]["success_rate"], "spl": val["summary"]["spl"], "episodes": 2.0}
+
+    source = load_checkpoint(store.latest_checkpoint(run)["path"])
+    ck = load_checkpoint(shipped / "smoke" / "checkpoint")
+    assert ck.step == step and ck.config == source.config and ck.optimizer_state == {}
+    assert source.model_state.keys() == ck.model_state.keys()
+    assert all(torch.equal(source.model_state[k], ck.model_state[k]) for k in ck.model_state)
+    assert prov["sha256"] == hashlib.sha256((shipped / "smoke" / "checkpoint" / MODEL).read_bytes()).hexdigest()
+    # Without the optimizer state the agent is the model's size, not three times it.
+    assert (shipped / "smoke" / "checkpoint" / OPTIMIZER).stat().st_size < 2000
+
+    # The recorded command rebuilds the run's config exactly.
+    argv = shlex.split(prov["command"])
+    assert argv[:2] == ["transfer", "pretrain"] and argv[2::2] == ["--set"] * len(argv[2::2])
+    assert load_config(overrides=argv[3::2]).model_dump(mode="json") == row["config"]
+
+
+@pytest.mark.fast
+def test_overrides_from_defaults_rebuild_any_config() -> None:
+    cfg = load_config(
+        "bench",
+        overrides=["model.bottleneck=none", "domain.curriculum=[[-1.0,0.5,150000]]", "ppo.teacher=explorer", "ppo.lr=1e-4", "model.codebook_temperature=0.03"],
+    ).model_dump(mode="json")
+    got = overrides_from_defaults(cfg)
+    assert "model.bottleneck=none" in got and "ppo.teacher=explorer" in got and "domain.curriculum=[[-1.0, 0.5, 150000]]" in got
+    assert load_config(overrides=got).model_dump(mode="json") == cfg
+    assert overrides_from_defaults(Config().model_dump(mode="json")) == []
+
+
+def test_a_shipped_agent_evaluates_and_adapts_by_name_in_a_new_registry(shipped: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    db = tmp_path / "fresh.db"
+    listed = _invoke(["shipped"], shipped, monkeypatch)
+    assert listed.exit_code == 0 and "pretrained:smoke" in listed.output and "ok" in listed.output, listed.output
+
+    first = _invoke(["eval", "--run", "pretrained:smoke", "--episodes", "2", "--db", str(db)], shipped, monkeypatch)
+    assert first.exit_code == 0, first.output
+    again = _invoke(["eval", "--run", "pretrained:smoke", "--episodes", "2", "--db", str(db)], shipped, monkeypatch)
+    assert again.exit_code == 0, again.output
+    store = RunStore.open(db)
+    (imported,) = store.list_runs("pretrain")  # imported once, found again the second time
+    assert imported["status"] == "finished" and imported["summary"]["shipped"]["name"] == "smoke"
+    assert [Path(c["path"]) for c in store.checkpoints(imported["id"])] == [(shipped / "smoke" / "checkpoint").resolve()]
+    evals = store.list_runs("eval")
+    assert len(evals) == 2 and {e["parent"] for e in evals} == {imported["id"]}
+    assert evals[0]["summary"]["success_rate"] == evals[1]["summary"]["success_rate"]
+
+    from transfer import api
+
+    plan = api.plan_adaptation(db, source="pretrained:smoke", domain="sapien-scenes", freeze="policy,codebook", unfreeze=[], preset="smoke")
+    assert plan.source == imported["id"] and plan.cfg.adapt is not None and plan.cfg.adapt.source == imported["id"]
+    assert len(RunStore.open(db).list_runs("pretrain")) == 1
+
+
+def test_the_sweep_names_the_imported_run_not_the_alias(shipped: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from dataclasses import replace
+
+    from transfer.runs.shipped import resolve
+    from transfer.sweep import SweepSpec
+
+    monkeypatch.setenv(ROOT_ENV, str(shipped))
+    store = RunStore.open(tmp_path / "runs.db")
+    spec = SweepSpec(source="pretrained:smoke", domain="sapien-scenes", freeze="policy,codebook", lrs=(1e-4,), seeds=(0,))
+    run = resolve(store, spec.source)
+    assert run.startswith("r-") and resolve(store, "pretrained:smoke") == run and resolve(store, run) == run
+    assert replace(spec, source=run).key() == replace(spec, source=resolve(store, spec.source)).key()
+
+
+def _tamper_weights(root: Path) -> None:
+    path = root / "smoke" / "checkpoint" / MODEL
+    state = load_file(str(path))
+    name = next(iter(state))
+    data = bytearray(path.read_bytes())
+    data[-1] ^= 0xFF  # the last byte of the last tensor's data
+    path.write_bytes(bytes(data))
+    assert name  # a real safetensors file was changed
+
+
+def _rehash_meta(root: Path) -> None:
+    """What a careful tamperer does: make meta.json agree with the changed file."""
+    ck = root / "smoke" / "checkpoint"
+    meta = json.loads((ck / "meta.json").read_text())
+    meta["sha256"][MODEL] = hashlib.sha256((ck / MODEL).read_bytes()).hexdigest()
+    (ck / "meta.json").write_text(json.dumps(meta))
+
+
+@pytest.mark.parametrize(
+    ("damage", "fragments"),
+    [
+        (_tamper_weights, ("pretrained:smoke: refused", "does not match its sha256")),
+        (lambda r: (_tamper_weights(r), _rehash_meta(r)), ("pretrained:smoke: refused", "does not match the sha256 in its provenance")),
+        (lambda r: (r / "smoke" / "provenance.json").unlink(), ("refused", "provenance.json is missing")),
+        (
+            lambda r: (r / "smoke" / "provenance.json").write_text(
+                json.dumps({k: v for k, v in json.loads((r / "smoke" / "provenance.json").read_text()).items() if k != "commit"})
+            ),
+            ("refused", "commit: Field required"),
+        ),
+    ],
+    ids=["weights", "weights-and-meta", "no-provenance", "provenance-without-commit"],
+)
+def test_a_tampered_or_unprovenanced_agent_is_refused(shipped: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, damage, fragments) -> None:
+    root = _copy_root(shipped, tmp_path / "pretrained")
+    damage(root)
+    db = tmp_path / "runs.db"
+    for args in (["eval", "--run", "pretrained:smoke", "--episodes", "1"], ["adapt", "--from", "pretrained:smoke", "--preset", "smoke"]):
+        _one_line_refusal(_invoke([*args, "--db", str(db)], root, monkeypatch), *fragments)
+    if db.exists():
+        with sqlite3.connect(db) as con:
+            assert con.execute("SELECT COUNT(*) FROM runs").fetchone()[0] == 0  # nothing half-written
+    assert "refused" in _invoke(["shipped"], root, monkeypatch).output
+
+
+def test_unknown_names_and_bad_ship_requests_are_one_line_errors(
+    trained: tuple[Path, str, int], shipped: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    db, run, step = trained
+    _one_line_refusal(
+        _invoke(["eval", "--run", "pretrained:nope", "--db", str(tmp_path / "a.db")], shipped, monkeypatch),
+        "no such shipped agent",
+        "allowed: pretrained:smoke",
+    )
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    _one_line_refusal(_invoke(["adapt", "--from", "pretrained:nope", "--db", str(tmp_path / "a.db")], empty, monkeypatch), "none ships in")
+    ship = ["ship", "--run", run, "--db", str(db), "--out", str(shipped)]
+    _one_line_refusal(runner.invoke(app, [*ship, "--name", "Bad Name"]), "allowed: lower-case letters")
+    _one_line_refusal(runner.invoke(app, [*ship, "--name", "smoke"]), "exists; pass --replace")
+    _one_line_refusal(runner.invoke(app, [*ship, "--name", "other", "--run", f"{run}:1"]), "no checkpoint at step 1")
+    assert sorted(p.name for p in shipped.iterdir()) == ["smoke"]  # nothing half-written
+
+
+def test_a_run_without_a_val_evaluation_or_on_the_oracle_is_not_shipped(tmp_path: Path) -> None:
+    db = tmp_path / "runs.db"
+    for model, extra in (("codebook", ["--set", "run.eval_episodes=0"]), ("baseline", ["--set", "model.backbone=semantic_oracle"])):
+        result = runner.invoke(app, ["pretrain", "--preset", "smoke", "--model", model, "--set", "ppo.total_steps=64", *extra, "--db", str(db)])
+        assert result.exit_code == 0, result.output
+    no_val, oracle = (r["id"] for r in RunStore.open(db).list_runs("pretrain"))
+    out = tmp_path / "pretrained"
+    _one_line_refusal(
+        runner.invoke(app, ["ship", "--run", no_val, "--name", "a", "--out", str(out), "--db", str(db)]), "no val evaluation", "transfer eval --run"
+    )
+    _one_line_refusal(runner.invoke(app, ["ship", "--run", oracle, "--name", "b", "--out", str(out), "--db", str(db)]), "privileged perception")
+    assert not out.exists() or not any(out.iterdir())

@@ -1,0 +1,117 @@
+"""Pretrained agents that ship with transfer: `pretrained:NAME` names one wherever a finished
+pretrain run is accepted (`adapt --from`, `sweep --from`, `eval --run`), with no registry that
+trained it.
+
+Each lives in `transfer/pretrained/NAME/` (or under `$TRANSFER_PRETRAINED`, a folder of your
+own): `checkpoint/`, a checkpoint folder as training writes one (model.safetensors, config.json
+with the resolved config, meta.json with each file's sha256; the optimizer state is left out),
+and `provenance.json`: the command that trained it, the commit, env steps, its val scores, and
+the sha256 of its model.safetensors. An agent with no provenance, or whose files do not match
+their hashes, is refused.
+
+On first use in a registry the agent is imported as a finished pretrain run whose checkpoint is
+the shipped folder, so every adaptation and evaluation of it keeps its lineage (`transfer runs`).
+Torch-free: this runs before anything is loaded.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+from pathlib import Path
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, ValidationError
+
+from transfer.config import Config
+from transfer.errors import UserError
+from transfer.runs.folders import MODEL, CheckpointError, read_verified
+from transfer.runs.store import RunStore
+
+PREFIX = "pretrained:"
+ROOT_ENV = "TRANSFER_PRETRAINED"
+PACKAGE_ROOT = Path(__file__).resolve().parents[1] / "pretrained"
+PROVENANCE, CHECKPOINT = "provenance.json", "checkpoint"
+NAME = re.compile(r"[a-z0-9][a-z0-9_-]{0,39}")
+
+
+class Provenance(BaseModel):
+    """What `provenance.json` must say about a shipped agent."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    name: str
+    model: str  # the paper's name (EmbCLIP, EmbCLIP-Codebook, ...)
+    command: str  # reproduces the training run
+    commit: str
+    env_steps: int
+    val: dict[str, float]  # sr, spl, episodes: the val scores it shipped with
+    sha256: str  # of checkpoint/model.safetensors
+    source_run: str  # its run id in the registry it was trained in
+    made: str  # ISO date
+
+
+def shipped_root() -> Path:
+    """The folder of shipped agents: $TRANSFER_PRETRAINED if set, else the package's own."""
+    return Path(os.environ[ROOT_ENV]) if os.environ.get(ROOT_ENV) else PACKAGE_ROOT
+
+
+def shipped_names(root: Path | None = None) -> list[str]:
+    root = shipped_root() if root is None else root
+    return sorted(p.name for p in root.iterdir() if p.is_dir() and NAME.fullmatch(p.name)) if root.is_dir() else []
+
+
+def is_shipped(ref: str) -> bool:
+    return ref.startswith(PREFIX)
+
+
+def _allowed() -> str:
+    names = shipped_names()
+    return f"allowed: {', '.join(PREFIX + n for n in names)}" if names else f"none ships in {shipped_root()}"
+
+
+def read_shipped(ref: str) -> tuple[Provenance, Path]:
+    """`pretrained:NAME` -> (its provenance, its checkpoint folder), every hash checked; else a UserError."""
+    name = ref.removeprefix(PREFIX)
+    folder = shipped_root() / name
+    if not NAME.fullmatch(name) or not folder.is_dir():
+        raise UserError(f"{ref}: no such shipped agent; {_allowed()}")
+    try:
+        raw = json.loads((folder / PROVENANCE).read_text())
+    except OSError:
+        raise UserError(f"{ref}: refused, {folder / PROVENANCE} is missing (a shipped agent needs its command, commit, env steps, val SR and sha256)") from None
+    except ValueError:
+        raise UserError(f"{ref}: refused, {folder / PROVENANCE} is not JSON") from None
+    try:
+        prov = Provenance.model_validate(raw)
+    except ValidationError as e:
+        first = e.errors()[0]
+        raise UserError(f"{ref}: refused, {folder / PROVENANCE}: {'.'.join(str(p) for p in first['loc'])}: {first['msg']}") from None
+    if prov.name != name:
+        raise UserError(f"{ref}: refused, its provenance names another agent ({prov.name!r})")
+    checkpoint = folder / CHECKPOINT
+    try:
+        meta, _ = read_verified(checkpoint)
+    except CheckpointError as e:
+        raise UserError(f"{ref}: refused, {e}") from None
+    if meta["sha256"][MODEL] != prov.sha256:
+        raise UserError(f"{ref}: refused, {checkpoint / MODEL} does not match the sha256 in its provenance (changed after it was shipped?)")
+    return prov, checkpoint
+
+
+def shipped_config(checkpoint: Path) -> dict[str, Any]:
+    """The resolved config a shipped agent was trained with (already hash-checked by read_shipped)."""
+    return Config.model_validate(json.loads((checkpoint / "config.json").read_text())).model_dump(mode="json")
+
+
+def resolve(store: RunStore, ref: str) -> str:
+    """A run reference with `pretrained:NAME` replaced by that agent's run id in `store` (imported on first use)."""
+    if not is_shipped(ref):
+        return ref
+    prov, checkpoint = read_shipped(ref)
+    meta, _ = read_verified(checkpoint)
+    config = shipped_config(checkpoint)
+    key = f"{prov.name}:{prov.sha256}"
+    summary = {"imported": key, "shipped": prov.model_dump(), "steps": prov.env_steps, **{f"val/{k}": v for k, v in prov.val.items()}}
+    return store.import_pretrain(config, config["run"]["seed"], summary, int(meta["step"]), checkpoint, key)
