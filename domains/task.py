@@ -136,6 +136,7 @@ class ObjectNavEnv(gym.Env):
         # training-only lever, after rmrl's not-terminate-if-incorrect-done); evaluation keeps True.
         self.failed_done_ends = failed_done_ends
         self.label_stops = False  # a training sampler sets it to label each state with would_succeed() (ppo.stop_aux_coef)
+        self.label_views = False  # ... and this to label each with goal_in_view() (ppo.goal_aux_coef)
         self.split = split
         # A given spec (e.g. a user's house JSON) replaces the generator: it is house 0.
         self.house_spec = house_spec

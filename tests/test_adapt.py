@@ -290,6 +290,8 @@ def test_a_sources_imitation_warm_up_is_not_repeated_in_the_target() -> None:
     for preset in (None, "demo"):
         assert _target_config(source, "sapien-scenes", None, preset, []).ppo.imitation_steps == 0
     assert _target_config(source, "sapien-scenes", None, None, ["ppo.imitation_steps=100"]).ppo.imitation_steps == 100
+    # Nor its goal-in-view loss: a pretraining lever, whose head stays with the source's trainer.
+    assert _target_config(load_config("smoke", overrides=["ppo.goal_aux_coef=0.5"]), "sapien-scenes", None, None, []).ppo.goal_aux_coef == 0.0
 
 
 def test_the_plan_shows_the_reward_the_adapted_run_trains_with(source: tuple[Path, str]) -> None:

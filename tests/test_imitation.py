@@ -142,6 +142,53 @@ def test_stop_labels_are_the_envs_would_succeed_and_reach_the_rollout() -> None:
     trainer.sampler.close()
 
 
+def test_view_labels_are_the_envs_goal_in_view_and_train_a_head_the_agent_does_not_keep() -> None:
+    """ppo.goal_aux_coef: each state's VIEW_BIT is env.goal_in_view() (beside the stop bit); the
+    trainer's head learns from them through the goal-conditioned embedding, round-trips through a
+    checkpoint's extra state, and is not in the policy's weights."""
+    from transfer.ppo.sampler import STOP_BIT, VIEW_BIT
+
+    sampler = Sampler(functools.partial(make_env, "pybullet-houses", "train", resolution=32), 2, 0, seed=0)
+    sampler.configure(label_stops=True, label_views=True)
+    sampler.reset()
+    bits = []
+    for _ in range(200):
+        actions = sampler.expert_actions()
+        batch = sampler.step(actions)
+        want = [(STOP_BIT if env.would_succeed() else 0) | (VIEW_BIT if env.goal_in_view() else 0) for env in sampler._local]
+        assert batch.label.tolist() == want
+        bits += want
+    sampler.close()
+    assert all(b & VIEW_BIT for b in bits if b & STOP_BIT)  # Done succeeds only with the goal in view
+    assert 0 < sum(1 for b in bits if b & VIEW_BIT) < len(bits)
+
+    cfg = load_config("smoke", overrides=["ppo.goal_aux_coef=1.0", "ppo.workers=0"])
+    torch.manual_seed(0)
+    policy = EmbCLIPPolicy(cfg.model, GOAL_CATEGORIES, image_size=cfg.domain.resolution)
+    trainer = Trainer(cfg, policy, Sampler(functools.partial(make_env, "pybullet-houses", "train", resolution=32), 4, 0, seed=0))
+    assert trainer.goal_head is not None and not any(k.startswith("goal_head") for k in policy.state_dict())
+    ro = trainer.collect(16)
+    assert ro.views.shape == (16, 4) and set(ro.views.unique().tolist()) <= {0.0, 1.0}
+    before = {k: v.clone() for k, v in trainer.goal_head.state_dict().items()}
+    combiner = [p.detach().clone() for p in policy.combiner.parameters()]
+    metrics = trainer.update(ro)
+    assert np.isfinite(metrics["losses/goal_aux"]) and 0.0 <= metrics["losses/goal_aux_balanced_acc"] <= 1.0
+    assert not torch.equal(before["weight"], trainer.goal_head.weight)
+    assert any(not torch.equal(a, b) for a, b in zip(combiner, policy.combiner.parameters()))
+    extra, opt_state = trainer.state(), trainer.opt.state_dict()
+    trainer.sampler.close()
+
+    other = Trainer(
+        cfg,
+        EmbCLIPPolicy(cfg.model, GOAL_CATEGORIES, image_size=cfg.domain.resolution),
+        Sampler(functools.partial(make_env, "pybullet-houses", "train", resolution=32), 4, 0, seed=0),
+    )
+    other.load_state(extra, opt_state)
+    assert other.goal_head is not None
+    assert all(torch.equal(a, b) for a, b in zip(other.goal_head.state_dict().values(), trainer.goal_head.state_dict().values()))
+    other.sampler.close()
+
+
 def test_the_explorer_finds_every_goal_after_searching_for_it() -> None:
     """Acted on, the exploring teacher succeeds in every episode, but walks further than the
     map-knowing expert: it searches the rooms before it heads for the goal."""

@@ -82,3 +82,20 @@ def test_the_stop_loss_is_class_balanced_bce_on_the_done_probability() -> None:
     weights = torch.tensor([1.0, 1.0, 0.0, 0.0])  # padding rows weigh nothing
     assert float(stop_loss(probs.log(), labels, weights)) == pytest.approx(0.5 * -math.log(0.5) + 0.5 * -math.log(0.8), rel=1e-5)
     assert float(stop_loss(probs.log(), torch.zeros(4))) == pytest.approx(-(math.log(0.5) + math.log(0.8) + math.log(0.9) + math.log(0.1)) / 4, rel=1e-5)
+
+
+def test_the_goal_in_view_loss_is_class_balanced_bce_on_the_heads_logit() -> None:
+    import math
+
+    from transfer.ppo.loss import balanced_accuracy, view_loss
+
+    logits = torch.tensor([0.0, math.log(4.0), -math.log(4.0), math.log(9.0)])  # sigmoid: 0.5, 0.8, 0.2, 0.9
+    labels = torch.tensor([1.0, 1.0, 0.0, 0.0])
+    by_hand = 0.5 * -(math.log(0.5) + math.log(0.8)) / 2 + 0.5 * -(math.log(0.8) + math.log(0.1)) / 2
+    assert float(view_loss(logits, labels)) == pytest.approx(by_hand, rel=1e-5)
+    weights = torch.tensor([1.0, 0.0, 1.0, 0.0])  # padding rows weigh nothing
+    assert float(view_loss(logits, labels, weights)) == pytest.approx(0.5 * -math.log(0.5) + 0.5 * -math.log(0.8), rel=1e-5)
+    # logit > 0 predicts "in view": positives 1 of 2 right (0.0 is not > 0), negatives 1 of 2.
+    assert balanced_accuracy(logits, labels) == pytest.approx(0.5)
+    assert balanced_accuracy(torch.tensor([1.0, 2.0, -1.0, -3.0]), labels) == 1.0
+    assert balanced_accuracy(torch.tensor([1.0, -2.0]), torch.tensor([1.0, 1.0])) == pytest.approx((0.5 + 1.0) / 2)  # no negatives: counts 1

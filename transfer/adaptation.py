@@ -64,7 +64,8 @@ def _target_config(source_cfg: Config, domain: str, lr: float | None, preset: st
     tree["domain"] = {**tree["domain"], "name": domain, "split": "train", "curriculum": []}
     # The paper adapts by RL alone: a source's imitation warm-up is not repeated in the target
     # (its expert would label the target domain); `--set ppo.imitation_steps=N` asks for one.
-    tree["ppo"] = {**tree["ppo"], "imitation_steps": 0, "critic_warmup_steps": 0}  # and its critic warm-up, which follows it
+    # The goal-in-view loss is a pretraining lever whose head stays with the source's trainer.
+    tree["ppo"] = {**tree["ppo"], "imitation_steps": 0, "critic_warmup_steps": 0, "goal_aux_coef": 0.0}  # and its critic warm-up, which follows it
     if preset is not None:
         if preset not in PRESETS:
             raise UserError(f"unknown preset {preset!r}; allowed: {', '.join(PRESETS)}")

@@ -194,6 +194,13 @@ class PPOConfig(_Config):
         description="Weight of a supervised stop loss during training (a lever, not the paper's): class-balanced BCE of the actor's Done "
         "probability against the simulator's label of whether Done would succeed in each visited state; 0: none (the paper).",
     )
+    goal_aux_coef: float = Field(
+        0.0,
+        ge=0,
+        description="Weight of a supervised goal-in-view loss during pretraining (a lever, not the paper's): class-balanced BCE of a linear "
+        "head on the goal-conditioned embedding (the adaptation module's output, before any bottleneck) against whether an instance of "
+        "the goal shows in the frame (the simulator's segmentation); the head lives in the trainer and is not part of the agent; 0: none.",
+    )
     bf16: bool = Field(
         False,
         description="bf16 autocast for the update, for CPUs with AMX or GPUs; convergence unchecked (10.7x slower on an AVX2-only CPU, see docs/benchmarks.md).",

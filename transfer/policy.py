@@ -117,16 +117,22 @@ class EmbCLIPPolicy(nn.Module):
         dropped = F.dropout(probs, self.dropout, training=self.training)
         return self.upsample(dropped @ self.codes), probs
 
-    def embed(self, feats: Tensor, goal: Tensor, prev_action: Tensor) -> tuple[Tensor, Tensor | None]:
-        """(N, C, 7, 7), (N,), (N,) -> GRU input (N, E) and code probabilities (N, K) or None."""
-        n, b = feats.shape[0], self.cfg.bottleneck
+    def condition(self, feats: Tensor, goal: Tensor, prev_action: Tensor) -> tuple[Tensor, Tensor | None]:
+        """(N, C, 7, 7), (N,), (N,) -> the goal-conditioned embedding (N, E) before the GRU's
+        bottleneck, and the code probabilities (N, K) of the visual-only ablation's codebook or None."""
+        n = feats.shape[0]
         v = self.compressor(feats)  # (N, 32, 7, 7)
         probs = None
-        if b == "codebook_visual":  # ablation: bottleneck the visual map alone, before the goal
+        if self.cfg.bottleneck == "codebook_visual":  # ablation: bottleneck the visual map alone, before the goal
             flat, probs = self._codebook(v.flatten(1))
             v = flat.view(n, 32, 7, 7)
         g = self.goal_embed(goal)[:, :, None, None].expand(-1, -1, *v.shape[-2:])  # tiled over 7 x 7
-        e = torch.cat([self.combiner(torch.cat([v, g], dim=1)).flatten(1), self.action_embed(prev_action)], dim=1)
+        return torch.cat([self.combiner(torch.cat([v, g], dim=1)).flatten(1), self.action_embed(prev_action)], dim=1), probs
+
+    def embed(self, feats: Tensor, goal: Tensor, prev_action: Tensor) -> tuple[Tensor, Tensor | None]:
+        """(N, C, 7, 7), (N,), (N,) -> GRU input (N, E) and code probabilities (N, K) or None."""
+        b = self.cfg.bottleneck
+        e, probs = self.condition(feats, goal, prev_action)
         if b in ("codebook", "codebook_nodropout", "codebook_topk"):
             e, probs = self._codebook(e)
         elif b == "ae":

@@ -6,6 +6,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
+from torch.nn import functional as F
 
 
 @dataclass(frozen=True)
@@ -73,19 +74,37 @@ def ppo_loss(
 DONE = 3  # the Done action's index (domains.task.ACTIONS, ProcTHOR's order)
 
 
-def stop_loss(logp_all: torch.Tensor, labels: torch.Tensor, weights: torch.Tensor | None = None, done: int = DONE) -> torch.Tensor:
-    """Class-balanced BCE of the policy's Done probability against 0/1 labels (1: Done would succeed there).
-
-    logp_all (..., A) log-probabilities; labels and weights (...). The mean over positives and the
-    mean over negatives weigh half each, so the rare states where Done pays count as much as the
-    many where it does not; a class absent from the batch contributes nothing.
-    """
-    log_done = logp_all[..., done]
-    log_not = torch.logsumexp(torch.cat([logp_all[..., :done], logp_all[..., done + 1 :]], dim=-1), dim=-1)
+def balanced_bce(log_pos: torch.Tensor, log_neg: torch.Tensor, labels: torch.Tensor, weights: torch.Tensor | None = None) -> torch.Tensor:
+    """Class-balanced binary cross-entropy: log_pos and log_neg (...) are the log-probabilities of
+    label 1 and 0, labels and weights (...). The mean over positives and the mean over negatives
+    weigh half each, so a rare class counts as much as a common one; a class absent from the batch
+    contributes nothing."""
     w = torch.ones_like(labels) if weights is None else weights
     pos, neg = labels * w, (1 - labels) * w
     terms = []
-    for mask, logp in ((pos, log_done), (neg, log_not)):
+    for mask, logp in ((pos, log_pos), (neg, log_neg)):
         if float(mask.sum()) > 0:
             terms.append(-(logp * mask).sum() / mask.sum())
-    return torch.stack(terms).mean() if terms else logp_all.sum() * 0.0
+    return torch.stack(terms).mean() if terms else log_pos.sum() * 0.0
+
+
+def stop_loss(logp_all: torch.Tensor, labels: torch.Tensor, weights: torch.Tensor | None = None, done: int = DONE) -> torch.Tensor:
+    """Class-balanced BCE of the policy's Done probability against 0/1 labels (1: Done would succeed
+    there): the rare states where Done pays count as much as the many where it does not.
+    logp_all (..., A) log-probabilities; labels and weights (...)."""
+    log_done = logp_all[..., done]
+    log_not = torch.logsumexp(torch.cat([logp_all[..., :done], logp_all[..., done + 1 :]], dim=-1), dim=-1)
+    return balanced_bce(log_done, log_not, labels, weights)
+
+
+def view_loss(logits: torch.Tensor, labels: torch.Tensor, weights: torch.Tensor | None = None) -> torch.Tensor:
+    """Class-balanced BCE of a goal-in-view head's logits (...) against 0/1 labels (1: an instance of the goal shows)."""
+    return balanced_bce(F.logsigmoid(logits), F.logsigmoid(-logits), labels, weights)
+
+
+def balanced_accuracy(logits: torch.Tensor, labels: torch.Tensor, weights: torch.Tensor | None = None) -> float:
+    """The mean of the true-positive and true-negative rates of `logits > 0` (0.5 is chance; a class absent counts as 1)."""
+    w = torch.ones_like(labels) if weights is None else weights
+    hit = ((logits > 0).float() == labels).float() * w
+    rates = [float((hit * m).sum() / m.sum()) if float(m.sum()) > 0 else 1.0 for m in (labels * w, (1 - labels) * w)]
+    return sum(rates) / 2

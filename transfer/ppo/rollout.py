@@ -25,6 +25,7 @@ class Rollout:
     hidden0: torch.Tensor  # (N, H) GRU state before step 0
     expert: torch.Tensor  # (T, N) long: the expert's action at each visited state (imitation rollouts; else zeros)
     labels: torch.Tensor  # (T, N) float: 1 where Done would succeed at step t's observation (ppo.stop_aux_coef > 0; else zeros)
+    views: torch.Tensor  # (T, N) float: 1 where an instance of the goal shows in step t's observation (ppo.goal_aux_coef > 0; else zeros)
     collected: int = -1  # steps actually collected (< T when the straggler rule cut it short); -1: all T
     imitation: bool = False  # an imitation rollout: the loss is behaviour cloning on `expert`
 
@@ -44,6 +45,7 @@ class Rollout:
             hidden0=z(envs, hidden),
             expert=z(steps, envs, dtype=torch.long),
             labels=z(steps, envs),
+            views=z(steps, envs),
             collected=steps,
         )
 
@@ -64,4 +66,5 @@ class Rollout:
             "hidden0": self.hidden0[idx],
             "expert": self.expert[:, idx],
             "labels": self.labels[:, idx],
+            "views": self.views[:, idx],
         }

@@ -31,20 +31,28 @@ class StepBatch:
     done: np.ndarray  # bool (N,): the episode ended at this step (terminated or truncated)
     success: np.ndarray  # bool (N,): for ended episodes, whether they succeeded
     length: np.ndarray  # int64 (N,): for ended episodes, their length
-    label: np.ndarray  # bool (N,): whether Done would succeed at the observation to act on next (envs with `label_stops`; else False)
+    label: np.ndarray  # uint8 (N,): `_label`'s bits for the observation to act on next (0 for envs asked for none)
 
 
 class SamplerError(RuntimeError):
     """A worker died or raised; the message carries its last line."""
 
 
-def _label(env) -> bool:
-    """The privileged stop label of the env's current state, for envs asked for it (`label_stops`, set by
-    `Sampler.configure`): a segmentation render only where a goal is within reach, else a distance test."""
-    return bool(getattr(env, "label_stops", False)) and env.would_succeed()
+STOP_BIT, VIEW_BIT = 1, 2  # the bits of a StepBatch label
 
 
-def _reset(env, seed: int | None) -> tuple[np.ndarray, int, bool]:
+def _label(env) -> int:
+    """Privileged labels of the env's current state as bits, for the envs asked for them (set by
+    `Sampler.configure`): STOP_BIT where Done would succeed (`label_stops`: a segmentation render only
+    where a goal is within reach, else a distance test), VIEW_BIT where an instance of the goal shows
+    at any distance (`label_views`: one segmentation render)."""
+    bits = STOP_BIT if getattr(env, "label_stops", False) and env.would_succeed() else 0
+    if getattr(env, "label_views", False) and env.goal_in_view():
+        bits |= VIEW_BIT
+    return bits
+
+
+def _reset(env, seed: int | None) -> tuple[np.ndarray, int, int]:
     obs, _ = env.reset(seed=seed)
     return obs["rgb"], int(obs["goal"]), _label(env)
 
@@ -73,7 +81,7 @@ def _step_all(envs: list, actions: np.ndarray) -> tuple:
         np.array(done),
         np.array(succ),
         np.array(length, np.int64),
-        np.array(label, bool),
+        np.array(label, np.uint8),
     )
 
 
@@ -100,7 +108,7 @@ def _worker(conn, factory: EnvFactory, seeds: list[int], teacher: str) -> None:
                 return
             if cmd == "reset":
                 pairs = [_reset(env, s) for env, s in zip(envs, seeds)]
-                conn.send(("ok", (np.stack([p[0] for p in pairs]), np.array([p[1] for p in pairs], np.int64), np.array([p[2] for p in pairs], bool))))
+                conn.send(("ok", (np.stack([p[0] for p in pairs]), np.array([p[1] for p in pairs], np.int64), np.array([p[2] for p in pairs], np.uint8))))
             elif cmd == "step":
                 conn.send(("ok", _step_all(envs, arg)))
             elif cmd == "expert":
@@ -153,7 +161,7 @@ class Sampler:
         self._local = None
         self._pending: np.ndarray | None = None  # a local group's actions between step_async and step_wait
         self._in_flight: set[int] = set()  # groups whose step was sent and not yet received
-        self.reset_labels = np.zeros(num_envs, bool)  # the stop labels of the last reset's observations
+        self.reset_labels = np.zeros(num_envs, np.uint8)  # the label bits (`_label`) of the last reset's observations
         self._conns = []
         self._procs = []
         if workers == 0:
@@ -231,10 +239,10 @@ class Sampler:
             raise RuntimeError(f"sampler groups {busy} have steps in flight: step_wait them first")
 
     def reset(self) -> tuple[np.ndarray, np.ndarray]:
-        """Every env's first observation and goal; their stop labels (see `_label`) land in `reset_labels`."""
+        """Every env's first observation and goal; their label bits (see `_label`) land in `reset_labels`."""
         if self._local is not None:
             pairs = [_reset(env, s) for env, s in zip(self._local, self._seeds)]
-            self.reset_labels = np.array([p[2] for p in pairs], bool)
+            self.reset_labels = np.array([p[2] for p in pairs], np.uint8)
             return np.stack([p[0] for p in pairs]), np.array([p[1] for p in pairs], np.int64)
         parts = self._ask("reset", [None] * len(self._conns))
         self.reset_labels = np.concatenate([p[2] for p in parts])

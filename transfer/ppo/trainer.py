@@ -24,11 +24,12 @@ import torch
 from torch import nn
 
 from transfer.config import Config
+from transfer.policy import MAP
 from transfer.ppo import distributed
 from transfer.ppo.gae import compute_gae
-from transfer.ppo.loss import normalize_advantages, ppo_loss, stop_loss
+from transfer.ppo.loss import balanced_accuracy, normalize_advantages, ppo_loss, stop_loss, view_loss
 from transfer.ppo.rollout import Rollout
-from transfer.ppo.sampler import Sampler
+from transfer.ppo.sampler import STOP_BIT, VIEW_BIT, Sampler
 from transfer.report.codebook import perplexity
 
 RANK_SEED_STRIDE = 1_000_003  # rank r samples actions from seed + r * stride (rank 0: the single-process seed)
@@ -87,6 +88,13 @@ class Trainer:
         self.cfg, self.policy, self.sampler, self.n_actions = cfg, policy, sampler, n_actions
         self.device = next(policy.parameters()).device  # the learner's and acting device (the policy is moved first)
         self.params = [p for p in policy.parameters() if p.requires_grad]
+        # The goal-in-view head (ppo.goal_aux_coef) is the trainer's, not the agent's: it shapes the
+        # goal-conditioned embedding during pretraining and is left behind (checkpoints keep it in
+        # their extra state, for resume only).
+        self.goal_head: nn.Linear | None = None
+        if cfg.ppo.goal_aux_coef > 0:
+            self.goal_head = nn.Linear(MAP + cfg.model.action_dim, 1).to(self.device)
+            self.params += list(self.goal_head.parameters())
         self.opt = torch.optim.Adam(self.params, lr=cfg.ppo.lr, eps=1e-5)
         self.gen = torch.Generator(self.device).manual_seed(cfg.run.seed + RANK_SEED_STRIDE * distributed.rank())
         critic = {id(prm) for prm in policy.critic.parameters()}
@@ -101,9 +109,11 @@ class Trainer:
         self._apply_curriculum()  # before the first reset, so the first episodes follow it too
         if cfg.ppo.stop_aux_coef > 0:
             sampler.configure(label_stops=True)  # the envs then label each state with whether Done would succeed there
+        if cfg.ppo.goal_aux_coef > 0:
+            sampler.configure(label_views=True)  # ... and with whether an instance of the goal shows
         rgb, goal = sampler.reset()
         self._rgb, self._goal = self._tensor(rgb), self._tensor(goal)
-        self._label = self._tensor(sampler.reset_labels).float()
+        self._label = self._tensor(sampler.reset_labels)  # uint8 bits: STOP_BIT, VIEW_BIT
         self._hidden = torch.zeros(n, cfg.model.hidden, device=self.device)
         self._prev = torch.full((n,), n_actions, dtype=torch.long, device=self.device)
         self._mask = torch.zeros(n, device=self.device)
@@ -178,7 +188,8 @@ class Trainer:
         feats = self.policy.encode(self._rgb[rows])
         ro.obs[t, rows] = feats if self.cache_features else self._rgb[rows]
         ro.goal[t, rows], ro.prev_action[t, rows], ro.masks[t, rows] = self._goal[rows], self._prev[rows], self._mask[rows]
-        ro.labels[t, rows] = self._label[rows]
+        ro.labels[t, rows] = (self._label[rows] & STOP_BIT).float()
+        ro.views[t, rows] = ((self._label[rows] & VIEW_BIT) > 0).float()
         out = self.policy.act(feats, self._goal[rows], self._prev[rows], self._hidden[rows], self._mask[rows])
         logits = out.logits.reshape(hi - lo, -1)
         action = torch.multinomial(torch.softmax(logits, -1), 1, generator=self.gen).squeeze(1)
@@ -202,7 +213,7 @@ class Trainer:
         ro.rewards[t, rows], ro.dones[t, rows] = self._tensor(batch.reward), done.float()
         self._track(batch, lo)
         self._rgb[rows], self._goal[rows] = self._tensor(batch.rgb), self._tensor(batch.goal)
-        self._label[rows] = self._tensor(batch.label).float()
+        self._label[rows] = self._tensor(batch.label)
         action = ro.actions[t, rows]
         self._prev[rows] = torch.where(done, torch.full_like(action, self.n_actions), action)
         self._mask[rows] = 1.0 - done.float()
@@ -304,6 +315,15 @@ class Trainer:
                     agree = (logits.argmax(-1) == mb["expert"]).float()
                     agree = agree.mean() if weights is None else (agree * weights).sum() / weights.sum().clamp(min=1.0)
                     sums["losses/expert_agreement"] = sums.get("losses/expert_agreement", 0.0) + float(agree)
+                if self.goal_head is not None and not critic_only:
+                    t_len, nb = mb["goal"].shape
+                    e_pre, _ = self.policy.condition(feats.flatten(0, 1), mb["goal"].flatten(), mb["prev_action"].flatten())
+                    z = self.goal_head(e_pre.float()).view(t_len, nb)
+                    view = view_loss(z, mb["views"], weights)
+                    total = total + p.goal_aux_coef * view
+                    sums["losses/goal_aux"] = sums.get("losses/goal_aux", 0.0) + float(view.detach())
+                    sums["losses/goal_aux_balanced_acc"] = sums.get("losses/goal_aux_balanced_acc", 0.0) + balanced_accuracy(z.detach(), mb["views"], weights)
+                    sums["train/view_label_rate"] = sums.get("train/view_label_rate", 0.0) + float(mb["views"].mean())
                 self.opt.zero_grad(set_to_none=True)
                 share = self._loss_share(weights, adv_mb)
                 (total if share == 1.0 else total * share).backward()
@@ -394,7 +414,9 @@ class Trainer:
         With several ranks this gathers each rank's generator: call it on every rank alike.
         """
         mine = self.gen.get_state().tolist()
-        extra = {"step": self.step, "updates": self.updates, "generator": mine}
+        extra: dict = {"step": self.step, "updates": self.updates, "generator": mine}
+        if self.goal_head is not None:
+            extra["goal_head"] = {k: v.detach().cpu().tolist() for k, v in self.goal_head.state_dict().items()}
         if distributed.world_size() > 1:
             extra.update(world_size=distributed.world_size(), generators=distributed.gather_objects(mine))
         return extra
@@ -407,4 +429,6 @@ class Trainer:
         elif r == 0:
             self.gen.set_state(torch.tensor(extra["generator"], dtype=torch.uint8))
         # else: a world size the checkpoint did not have: this rank keeps its own seed's stream
+        if self.goal_head is not None and "goal_head" in extra:
+            self.goal_head.load_state_dict({k: torch.tensor(v) for k, v in extra["goal_head"].items()})
         self.opt.load_state_dict(optimizer_state)

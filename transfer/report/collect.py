@@ -39,7 +39,7 @@ def agent_label(cfg: dict) -> str:
 
 def lever_switches(cfg: dict) -> list[str]:
     """`key=value` for each training switch of a pretrain config that is not the paper's (the reward,
-    the task's Done, the curriculum, PPO minibatches, the stop loss, the codebook temperature), so such agents never
+    the task's Done, the curriculum, PPO minibatches, the stop and goal-in-view losses, the codebook temperature), so such agents never
     share a row with the paper's."""
     paper = RewardConfig().model_dump(mode="json")
     reward = {**paper, **cfg.get("domain", {}).get("reward", {})}
@@ -58,6 +58,8 @@ def lever_switches(cfg: dict) -> list[str]:
         out.append(f"teacher={ppo['teacher']}")
     if ppo.get("stop_aux_coef", 0):
         out.append(f"stop_aux={ppo['stop_aux_coef']}")
+    if ppo.get("goal_aux_coef", 0):
+        out.append(f"goal_aux={ppo['goal_aux_coef']}")
     paper_temperature = ModelConfig.model_fields["codebook_temperature"].default
     temperature = cfg.get("model", {}).get("codebook_temperature", paper_temperature)
     if temperature != paper_temperature:
