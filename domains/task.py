@@ -136,6 +136,7 @@ class ObjectNavEnv(gym.Env):
         # training-only lever, after rmrl's not-terminate-if-incorrect-done); evaluation keeps True.
         self.failed_done_ends = failed_done_ends
         self.label_stops = False  # a training sampler sets it to label each state with would_succeed() (ppo.stop_aux_coef)
+        self._visible_at: tuple[object, Pose, dict[int, int]] | None = None  # (scene, pose, visible pixels): `_any_visible`'s last render
         self.label_views = False  # ... and this to label each with goal_in_view() (ppo.goal_aux_coef)
         self.split = split
         # A given spec (e.g. a user's house JSON) replaces the generator: it is house 0.
@@ -304,8 +305,13 @@ class ObjectNavEnv(gym.Env):
         return bool(near) and self._any_visible(near)
 
     def _any_visible(self, instances: list[Instance]) -> bool:
-        """One segmentation render from the current pose: does any of `instances` show enough pixels?"""
-        visible = self.sim.visible(self.episode.pose, self.domain.motion.turn_deg)
+        """Does any of `instances` show enough pixels from the current pose? One segmentation render
+        for the last scene and pose asked: the stop label, the view label and the exploring teacher
+        all ask at the same state."""
+        pose = self.episode.pose
+        if self._visible_at is None or self._visible_at[0] is not self.scene or self._visible_at[1] != pose:
+            self._visible_at = (self.scene, pose, self.sim.visible(pose, self.domain.motion.turn_deg))
+        visible = self._visible_at[2]
         return any(visible.get(inst.object_id, 0) >= self.domain.min_visible_pixels for inst in instances)
 
     def _obs(self) -> dict:
