@@ -449,14 +449,16 @@ def sweep_cmd(
 def ship_cmd(
     run: Annotated[str, typer.Option("--run", help="A finished pretrain run, RUN or RUN:STEP, with a val evaluation at that step.")],
     name: Annotated[str, typer.Option(help="The agent's name: `pretrained:NAME` then names it.")],
-    out_dir: Annotated[Path | None, typer.Option("--out", help="The folder of shipped agents (default: the package's transfer/pretrained).")] = None,
+    out_dir: Annotated[
+        Path | None, typer.Option("--out", help="The folder of shipped agents (default: $TRANSFER_PRETRAINED if set, else the package's transfer/pretrained).")
+    ] = None,
     replace: Annotated[bool, typer.Option("--replace", help="Overwrite a shipped agent of the same name.")] = False,
     db: Db = DEFAULT_DB,
 ) -> None:
     """Write a run's checkpoint as a shipped agent, with its provenance (command, commit, env steps, val SR, sha256)."""
     prov, folder = api.ship(db, run, name, out_dir, replace)
     out.print(
-        f"pretrained:{prov.name} ({prov.model}, {prov.env_steps} env steps, val SR {prov.val['success_rate']:.3f} on {prov.val['episodes']:.0f} episodes) "
+        f"pretrained:{prov.name} ({prov.model}, {prov.env_steps} env steps, val SR {prov.val.success_rate:.3f} on {prov.val.episodes} episodes) "
         f"written to {folder}; sha256 {prov.sha256}",
         soft_wrap=True,
     )
@@ -475,7 +477,7 @@ def shipped_cmd() -> None:
             continue
         v = prov.val
         out.print(
-            f"{name}: {prov.model}, {prov.env_steps} env steps, val SR {v['success_rate']:.3f} SPL {v['spl']:.3f} on {v['episodes']:.0f} episodes, "
+            f"{name}: {prov.model}, {prov.env_steps} env steps, val SR {v.success_rate:.3f} SPL {v.spl:.3f} on {v.episodes} episodes, "
             f"commit {prov.commit}, sha256 {prov.sha256[:12]}: ok",
             soft_wrap=True,
             markup=False,

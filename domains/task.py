@@ -136,8 +136,8 @@ class ObjectNavEnv(gym.Env):
         # training-only lever, after rmrl's not-terminate-if-incorrect-done); evaluation keeps True.
         self.failed_done_ends = failed_done_ends
         self.label_stops = False  # a training sampler sets it to label each state with would_succeed() (ppo.stop_aux_coef)
-        self._visible_at: tuple[object, Pose, dict[int, int]] | None = None  # (scene, pose, visible pixels): `_any_visible`'s last render
         self.label_views = False  # ... and this to label each with goal_in_view() (ppo.goal_aux_coef)
+        self._visible_at: tuple[object, Pose, dict[int, int]] | None = None  # (scene, pose, visible pixels): `_any_visible`'s last render
         self.split = split
         # A given spec (e.g. a user's house JSON) replaces the generator: it is house 0.
         self.house_spec = house_spec
@@ -204,6 +204,7 @@ class ObjectNavEnv(gym.Env):
         if self._loaded != index:
             self.sim.load(self._scenes[index].house)
             self._loaded = index
+            self._visible_at = None  # a render of the house that was loaded before
 
     # -- episodes ---------------------------------------------------------------------------
 

@@ -25,8 +25,8 @@ from transfer.adaptation import build_adapted, plan_adaptation
 from transfer.evaluation import load_run_policy
 from transfer.policy import GROUPS
 from transfer.runs.checkpoints import load_checkpoint, save_checkpoint
+from transfer.runs.folders import checkpoint_dir
 from transfer.runs.store import RunStore
-from transfer.training import checkpoint_dir
 
 runner = CliRunner()
 TARGET = ("Bed", "Chair", "HousePlant", "Sofa", "Television", "Toilet")

@@ -77,7 +77,7 @@ def test_ship_keeps_the_weights_and_config_and_records_the_provenance(trained: t
     assert prov["name"] == "smoke" and prov["model"] == "EmbCLIP-Codebook" and prov["source_run"] == run
     assert prov["env_steps"] == step and prov["commit"] == row["code_version"]
     val = store.get(row["summary"]["val_eval"])
-    assert prov["val"] == {"success_rate": val["summary"]["success_rate"], "spl": val["summary"]["spl"], "episodes": 2.0}
+    assert prov["val"] == {"success_rate": val["summary"]["success_rate"], "spl": val["summary"]["spl"], "episodes": 2}
 
     source = load_checkpoint(store.latest_checkpoint(run)["path"])
     ck = load_checkpoint(shipped / "smoke" / "checkpoint")
@@ -118,7 +118,11 @@ def test_a_shipped_agent_evaluates_and_adapts_by_name_in_a_new_registry(shipped:
     store = RunStore.open(db)
     (imported,) = store.list_runs("pretrain")  # imported once, found again the second time
     assert imported["status"] == "finished" and imported["summary"]["shipped"]["name"] == "smoke"
-    assert [Path(c["path"]) for c in store.checkpoints(imported["id"])] == [(shipped / "smoke" / "checkpoint").resolve()]
+    # The registry keeps its own copy: the run's weights stay what they were if the shipped folder moves or changes.
+    (ck,) = store.checkpoints(imported["id"])
+    assert Path(ck["path"]).parent == (tmp_path / "checkpoints" / imported["id"]).resolve() and ck["step"] == imported["summary"]["steps"]
+    assert (Path(ck["path"]) / MODEL).read_bytes() == (shipped / "smoke" / "checkpoint" / MODEL).read_bytes()
+    assert imported["code_version"] == json.loads((shipped / "smoke" / "provenance.json").read_text())["commit"]
     evals = store.list_runs("eval")
     assert len(evals) == 2 and {e["parent"] for e in evals} == {imported["id"]}
     assert evals[0]["summary"]["success_rate"] == evals[1]["summary"]["success_rate"]
@@ -131,17 +135,53 @@ def test_a_shipped_agent_evaluates_and_adapts_by_name_in_a_new_registry(shipped:
 
 
 def test_the_sweep_names_the_imported_run_not_the_alias(shipped: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    from dataclasses import replace
-
-    from transfer.runs.shipped import resolve
-    from transfer.sweep import SweepSpec
+    """run_sweep resolves `pretrained:NAME` before the sweep exists: its row, key and trials name the run."""
+    from transfer import sweep as sw
+    from transfer.runs.sweeps import sweep_row
 
     monkeypatch.setenv(ROOT_ENV, str(shipped))
-    store = RunStore.open(tmp_path / "runs.db")
-    spec = SweepSpec(source="pretrained:smoke", domain="sapien-scenes", freeze="policy,codebook", lrs=(1e-4,), seeds=(0,))
-    run = resolve(store, spec.source)
-    assert run.startswith("r-") and resolve(store, "pretrained:smoke") == run and resolve(store, run) == run
-    assert replace(spec, source=run).key() == replace(spec, source=resolve(store, spec.source)).key()
+    monkeypatch.setattr(sw, "work", lambda db, spec, sweep: 0)  # the trials themselves are test_sweep.py's
+    monkeypatch.setattr(sw, "_finish", lambda db, spec, sweep, wait_s: sw.SweepResult(sweep, None))
+    db = tmp_path / "runs.db"
+    spec = sw.SweepSpec(source="pretrained:smoke", domain="sapien-scenes", freeze="policy,codebook", lrs=(1e-4,), seeds=(0,), preset="smoke")
+    result = sw.run_sweep(db, spec)
+    store = RunStore.open(db)
+    (imported,) = store.list_runs("pretrain")
+    row = sweep_row(store, result.sweep)
+    assert row["config"]["source"] == imported["id"]
+    again = sw.run_sweep(db, spec)  # the same command finds the same sweep and the same imported run
+    assert again.sweep == result.sweep and len(RunStore.open(db).list_runs("pretrain")) == 1
+
+
+def test_replacing_a_shipped_agent_keeps_the_runs_made_from_the_old_one(
+    trained: tuple[Path, str, int], shipped: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    db, run, _ = trained
+    root = _copy_root(shipped, tmp_path / "pretrained")
+    fresh = tmp_path / "fresh.db"
+    assert _invoke(["eval", "--run", "pretrained:smoke", "--episodes", "1", "--db", str(fresh)], root, monkeypatch).exit_code == 0
+    (old,) = RunStore.open(fresh).list_runs("pretrain")
+    old_bytes = (Path(RunStore.open(fresh).checkpoints(old["id"])[0]["path"]) / MODEL).read_bytes()
+
+    # Ship another agent under the same name (the same run's weights, changed): a new sha256, a new run.
+    result = runner.invoke(app, ["ship", "--run", run, "--name", "smoke", "--out", str(root), "--db", str(db), "--replace"])
+    assert result.exit_code == 0, result.output
+    assert sorted(p.name for p in root.iterdir()) == ["smoke"]  # no temporary or old folder left
+    _tamper_weights(root)
+    _rehash_meta(root)
+    prov_path = root / "smoke" / "provenance.json"
+    prov = json.loads(prov_path.read_text())
+    prov["sha256"] = hashlib.sha256((root / "smoke" / "checkpoint" / MODEL).read_bytes()).hexdigest()
+    prov_path.write_text(json.dumps(prov))  # a re-release, as `ship` would have written it
+    assert _invoke(["eval", "--run", "pretrained:smoke", "--episodes", "1", "--db", str(fresh)], root, monkeypatch).exit_code == 0
+    store = RunStore.open(fresh)
+    runs = store.list_runs("pretrain")
+    assert len(runs) == 2 and runs[0]["id"] == old["id"]
+    assert (Path(store.checkpoints(old["id"])[0]["path"]) / MODEL).read_bytes() == old_bytes  # the old run's weights are its own
+
+    # The shipped folder moved away: runs already imported keep working from the registry's copy.
+    shutil.rmtree(root / "smoke")
+    assert _invoke(["eval", "--run", old["id"], "--episodes", "1", "--db", str(fresh)], root, monkeypatch).exit_code == 0
 
 
 def _tamper_weights(root: Path) -> None:

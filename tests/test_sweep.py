@@ -32,10 +32,10 @@ from typer.testing import CliRunner
 from cli import app
 from transfer.report.codebook import dead_codes, perplexity
 from transfer.runs.checkpoints import load_checkpoint, save_checkpoint
+from transfer.runs.folders import checkpoint_dir
 from transfer.runs.store import RunStore
 from transfer.runs.sweeps import claim_trial, trials
 from transfer.sweep import SweepSpec, best_lr, open_sweep
-from transfer.training import checkpoint_dir
 
 ROOT = Path(__file__).resolve().parents[1]
 runner = CliRunner()

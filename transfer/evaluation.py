@@ -27,7 +27,7 @@ from transfer.report.codebook import summarize_usage
 from transfer.report.table import score_from_record
 from transfer.runs.checkpoints import load_checkpoint
 from transfer.runs.refs import choose_checkpoint, split_ref
-from transfer.runs.shipped import resolve
+from transfer.runs.shipped import resolve_shipped
 from transfer.runs.store import RunStore
 
 
@@ -170,7 +170,7 @@ def eval_run(run: str, db: Path, domain: str | None, split: str, episodes: int, 
     `--run RUN:STEP` names the step as `adapt --from` and `sweep --from` do; with `--checkpoint`
     as well, the two must agree."""
     store = RunStore.open(db)
-    run, step_ref = split_ref(resolve(store, run))
+    run, step_ref = split_ref(resolve_shipped(store, run))
     if step_ref:
         if checkpoint not in ("latest", step_ref):
             raise UserError(f"--run {run}:{step_ref} and --checkpoint {checkpoint} name two steps; give one")

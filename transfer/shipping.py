@@ -17,26 +17,52 @@ import shutil
 from pathlib import Path
 from typing import Any
 
-from transfer.config import is_oracle, overrides_from_defaults, paper_name
+from transfer.config import is_oracle, overrides_from_defaults
 from transfer.errors import UserError
+from transfer.io import atomic_write_bytes
+from transfer.report.collect import agent_label
 from transfer.runs.checkpoints import load_checkpoint, save_checkpoint
 from transfer.runs.folders import MODEL, read_verified, to_json
 from transfer.runs.refs import source_checkpoint
-from transfer.runs.shipped import CHECKPOINT, NAME, PROVENANCE, Provenance, shipped_root
+from transfer.runs.shipped import CHECKPOINT, NAME, PROVENANCE, Provenance, ValScores, shipped_root
 from transfer.runs.store import RunStore
 
 
-def val_scores(store: RunStore, run: str, step: int) -> dict[str, float]:
-    """The run's val evaluation at `step` with the most episodes: success_rate, spl, episodes."""
+def val_scores(store: RunStore, run: str, step: int, domain: str) -> ValScores:
+    """The run's val evaluation at `step` in its own domain with the most episodes."""
     evals = [
         r
         for r in store.list_runs("eval")
-        if r["parent"] == run and r["status"] == "finished" and r["config"].get("checkpoint") == step and r["config"].get("split") == "val"
+        if r["parent"] == run
+        and r["status"] == "finished"
+        and r["config"].get("checkpoint") == step
+        and r["config"].get("split") == "val"
+        and r["config"].get("domain") == domain
     ]
     if not evals:
-        raise UserError(f"run {run} has no val evaluation at step {step}; score it first: `transfer eval --run {run}:{step} --split val --episodes 200`")
+        raise UserError(
+            f"run {run} has no val evaluation in {domain} at step {step}; score it first: `transfer eval --run {run}:{step} --split val --episodes 200`"
+        )
     best = max(evals, key=lambda r: (r["config"]["episodes"], r["started"]))
-    return {"success_rate": float(best["summary"]["success_rate"]), "spl": float(best["summary"]["spl"]), "episodes": float(best["config"]["episodes"])}
+    return ValScores(success_rate=best["summary"]["success_rate"], spl=best["summary"]["spl"], episodes=best["config"]["episodes"])
+
+
+def _swap_in(tmp: Path, final: Path, replace: bool, name: str) -> None:
+    """Rename the finished `tmp` folder to `final`; an old `final` is moved aside first and removed
+    only once the new one is in place (put back if the swap fails)."""
+    old = final.parent / f".old-{name}-{secrets.token_hex(4)}" if final.exists() else None
+    if old is not None:
+        if not replace:
+            raise UserError(f"--name {name}: {final} exists; pass --replace to overwrite it")
+        os.rename(final, old)
+    try:
+        os.rename(tmp, final)  # fails if another ship made `final` meanwhile: nothing is overwritten
+    except OSError:
+        if old is not None and not final.exists():
+            os.rename(old, final)
+        raise UserError(f"--name {name}: {final} appeared while this agent was written; pass --replace to overwrite it") from None
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
 
 
 def ship_run(db: Path, ref: str, name: str, root: Path | None = None, replace: bool = False) -> tuple[Provenance, Path]:
@@ -48,7 +74,7 @@ def ship_run(db: Path, ref: str, name: str, root: Path | None = None, replace: b
     if final.exists() and not replace:
         raise UserError(f"--name {name}: {final} exists; pass --replace to overwrite it")
     store = RunStore.open(db)
-    row, ck_row = source_checkpoint(store, ref)
+    row, ck_row = source_checkpoint(store, ref, "--run")
     config: dict[str, Any] = row["config"]
     if is_oracle(config):
         raise UserError(f"run {row['id']} was trained on privileged perception (backbone {config['model']['backbone']}); only agents that see frames ship")
@@ -57,17 +83,7 @@ def ship_run(db: Path, ref: str, name: str, root: Path | None = None, replace: b
             f"run {row['id']} loads its backbone from {config['model']['backbone_weights']}, a file that does not ship; allowed: the default weights"
         )
     ck = load_checkpoint(ck_row["path"])
-    prov = Provenance(
-        name=name,
-        model=paper_name(config["model"]["bottleneck"]),
-        command=shlex.join(["transfer", "pretrain", *[a for kv in overrides_from_defaults(config) for a in ("--set", kv)]]),
-        commit=row["code_version"],
-        env_steps=ck.step,
-        val=val_scores(store, row["id"], ck.step),
-        sha256="",
-        source_run=row["id"],
-        made=datetime.date.today().isoformat(),
-    )
+    val = val_scores(store, row["id"], ck.step, config["domain"]["name"])
     root.mkdir(parents=True, exist_ok=True)
     tmp = root / f".tmp-{name}-{secrets.token_hex(4)}"
     tmp.mkdir()
@@ -75,13 +91,19 @@ def ship_run(db: Path, ref: str, name: str, root: Path | None = None, replace: b
         written = save_checkpoint(tmp, ck.step, ck.model_state, {}, ck.config, {"shipped": name, "source_run": row["id"]})
         os.rename(written, tmp / CHECKPOINT)
         meta, _ = read_verified(tmp / CHECKPOINT)
-        prov = prov.model_copy(update={"sha256": meta["sha256"][MODEL]})
-        (tmp / PROVENANCE).write_text(to_json(prov.model_dump(), indent=1) + "\n")
-        if final.exists():
-            old = root / f".old-{name}-{secrets.token_hex(4)}"
-            os.rename(final, old)
-            shutil.rmtree(old)
-        os.rename(tmp, final)
+        prov = Provenance(
+            name=name,
+            model=agent_label(config),
+            command=shlex.join(["transfer", "pretrain", *[a for kv in overrides_from_defaults(config) for a in ("--set", kv)]]),
+            commit=row["code_version"],
+            env_steps=ck.step,
+            val=val,
+            sha256=meta["sha256"][MODEL],
+            source_run=row["id"],
+            made=datetime.date.today().isoformat(),
+        )
+        atomic_write_bytes(tmp / PROVENANCE, (to_json(prov.model_dump(), indent=1) + "\n").encode())
+        _swap_in(tmp, final, replace, name)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

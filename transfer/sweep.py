@@ -27,7 +27,7 @@ from transfer.errors import UserError
 from transfer.evaluation import load_run_policy, record_eval
 from transfer.runs import sweeps
 from transfer.runs.refs import split_ref
-from transfer.runs.shipped import resolve
+from transfer.runs.shipped import resolve_shipped
 from transfer.runs.store import RunStore
 
 
@@ -186,7 +186,7 @@ def run_sweep(db: Path, spec: SweepSpec, jobs: int = 1, on_sweep=None, wait_s: f
         raise UserError(f"--jobs must be at least 1, got {jobs}")
     # A shipped agent's name becomes its run id here, so the sweep's key, its trials and the
     # table all name the run (and a rerun of the same command finds the same sweep).
-    spec = replace(spec, source=resolve(RunStore.open(db), spec.source))
+    spec = replace(spec, source=resolve_shipped(RunStore.open(db), spec.source))
     build_adapted(
         plan_adaptation(
             db, spec.source, spec.domain, spec.freeze, list(spec.unfreeze), spec.lrs[0], spec.preset, list(spec.overrides), allow_oracle=spec.allow_oracle

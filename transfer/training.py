@@ -27,6 +27,7 @@ from transfer.ppo import distributed
 from transfer.ppo.sampler import Sampler
 from transfer.ppo.trainer import RANK_SEED_STRIDE, Trainer, UpdateStats
 from transfer.runs.checkpoints import load_checkpoint, save_checkpoint
+from transfer.runs.folders import checkpoint_dir
 from transfer.runs.store import RunStore
 
 
@@ -60,10 +61,6 @@ def resolve_config(domain: str, model: str, preset: str | None, config_path: Pat
     except DomainError as e:
         raise UserError(str(e)) from None
     return cfg
-
-
-def checkpoint_dir(db: Path, run: str) -> Path:
-    return Path(db).resolve().parent / "checkpoints" / run
 
 
 def check_scale_out(cfg: Config, world: int | None = None) -> None:

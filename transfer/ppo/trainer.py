@@ -24,7 +24,7 @@ import torch
 from torch import nn
 
 from transfer.config import Config
-from transfer.policy import MAP
+from transfer.errors import UserError
 from transfer.ppo import distributed
 from transfer.ppo.gae import compute_gae
 from transfer.ppo.loss import balanced_accuracy, normalize_advantages, ppo_loss, stop_loss, view_loss
@@ -93,7 +93,15 @@ class Trainer:
         # their extra state, for resume only).
         self.goal_head: nn.Linear | None = None
         if cfg.ppo.goal_aux_coef > 0:
-            self.goal_head = nn.Linear(MAP + cfg.model.action_dim, 1).to(self.device)
+            head = nn.Linear(policy.embed_dim, 1)
+            # Its own generator: the same initial head on every DD-PPO rank (the global RNG is
+            # seeded per rank), and the global stream the policy's dropout draws from is left as it was.
+            gen = torch.Generator().manual_seed(cfg.run.seed)
+            with torch.no_grad():
+                bound = 1.0 / math.sqrt(policy.embed_dim)
+                head.weight.uniform_(-bound, bound, generator=gen)
+                head.bias.uniform_(-bound, bound, generator=gen)
+            self.goal_head = head.to(self.device)
             self.params += list(self.goal_head.parameters())
         self.opt = torch.optim.Adam(self.params, lr=cfg.ppo.lr, eps=1e-5)
         self.gen = torch.Generator(self.device).manual_seed(cfg.run.seed + RANK_SEED_STRIDE * distributed.rank())
@@ -188,7 +196,7 @@ class Trainer:
         feats = self.policy.encode(self._rgb[rows])
         ro.obs[t, rows] = feats if self.cache_features else self._rgb[rows]
         ro.goal[t, rows], ro.prev_action[t, rows], ro.masks[t, rows] = self._goal[rows], self._prev[rows], self._mask[rows]
-        ro.labels[t, rows] = (self._label[rows] & STOP_BIT).float()
+        ro.labels[t, rows] = ((self._label[rows] & STOP_BIT) != 0).float()
         ro.views[t, rows] = ((self._label[rows] & VIEW_BIT) > 0).float()
         out = self.policy.act(feats, self._goal[rows], self._prev[rows], self._hidden[rows], self._mask[rows])
         logits = out.logits.reshape(hi - lo, -1)
@@ -429,6 +437,8 @@ class Trainer:
         elif r == 0:
             self.gen.set_state(torch.tensor(extra["generator"], dtype=torch.uint8))
         # else: a world size the checkpoint did not have: this rank keeps its own seed's stream
-        if self.goal_head is not None and "goal_head" in extra:
+        if (self.goal_head is not None) != ("goal_head" in extra):
+            raise UserError(f"checkpoint at step {extra['step']}: its goal-in-view head does not match ppo.goal_aux_coef={self.cfg.ppo.goal_aux_coef}")
+        if self.goal_head is not None:
             self.goal_head.load_state_dict({k: torch.tensor(v) for k, v in extra["goal_head"].items()})
         self.opt.load_state_dict(optimizer_state)

@@ -20,6 +20,11 @@ class CheckpointError(UserError):
     """A checkpoint folder that is incomplete, corrupt, tampered with or unsafe to load."""
 
 
+def checkpoint_dir(db: Path | str, run: str) -> Path:
+    """Where a run's checkpoint folders live: beside the registry, in checkpoints/RUN/."""
+    return Path(db).resolve().parent / "checkpoints" / run
+
+
 def _json_default(value: Any) -> str:
     # Paths are the one non-JSON type a resolved config carries (model.backbone_weights).
     if isinstance(value, Path):

@@ -10,7 +10,7 @@ from typing import Any
 
 from transfer.config import is_oracle
 from transfer.errors import UserError
-from transfer.runs.shipped import resolve
+from transfer.runs.shipped import resolve_shipped
 from transfer.runs.store import RunStore
 
 
@@ -52,14 +52,14 @@ def choose_checkpoint(store: RunStore, run: str, step: str, what: str) -> dict[s
     return chosen
 
 
-def source_checkpoint(store: RunStore, ref: str) -> tuple[dict[str, Any], dict[str, Any]]:
-    """`RUN`, `RUN:STEP` or `pretrained:NAME` -> (the run's row, its checkpoint row); a finished pretrain only."""
-    ref = resolve(store, ref)
-    run, step = split_ref(ref)
+def source_checkpoint(store: RunStore, ref: str, flag: str = "--from") -> tuple[dict[str, Any], dict[str, Any]]:
+    """`RUN`, `RUN:STEP` or `pretrained:NAME` -> (the run's row, its checkpoint row); a finished
+    pretrain only. Errors name `flag` and the reference as the user gave it."""
+    run, step = split_ref(resolve_shipped(store, ref))
     row = store.get(run)
     if row["kind"] != "pretrain" or row["status"] != "finished":
-        raise UserError(f"--from {run}: a {row['status']} {row['kind']} run; allowed: a finished pretrain run (see `transfer runs --kind pretrain`)")
-    return row, choose_checkpoint(store, run, step, f"--from {ref}")
+        raise UserError(f"{flag} {ref}: a {row['status']} {row['kind']} run; allowed: a finished pretrain run (see `transfer runs --kind pretrain`)")
+    return row, choose_checkpoint(store, run, step, f"{flag} {ref}")
 
 
 def refuse_oracle(row: dict[str, Any], allow: bool, flag: str = "--allow-oracle") -> None:

@@ -9,9 +9,10 @@ and `provenance.json`: the command that trained it, the commit, env steps, its v
 the sha256 of its model.safetensors. An agent with no provenance, or whose files do not match
 their hashes, is refused.
 
-On first use in a registry the agent is imported as a finished pretrain run whose checkpoint is
-the shipped folder, so every adaptation and evaluation of it keeps its lineage (`transfer runs`).
-Torch-free: this runs before anything is loaded.
+On first use in a registry the agent is imported as a finished pretrain run (keyed by its name
+and weights' sha256) with a copy of its checkpoint in the registry's own folder, so every
+adaptation and evaluation of it keeps its lineage (`transfer runs`), even after the shipped
+folder moves or is replaced. Torch-free: this runs before anything is loaded.
 """
 
 from __future__ import annotations
@@ -19,6 +20,8 @@ from __future__ import annotations
 import json
 import os
 import re
+import secrets
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -26,7 +29,7 @@ from pydantic import BaseModel, ConfigDict, ValidationError
 
 from transfer.config import Config
 from transfer.errors import UserError
-from transfer.runs.folders import MODEL, CheckpointError, read_verified
+from transfer.runs.folders import CONFIG, MODEL, CheckpointError, checkpoint_dir, read_verified
 from transfer.runs.store import RunStore
 
 PREFIX = "pretrained:"
@@ -36,17 +39,27 @@ PROVENANCE, CHECKPOINT = "provenance.json", "checkpoint"
 NAME = re.compile(r"[a-z0-9][a-z0-9_-]{0,39}")
 
 
+class ValScores(BaseModel):
+    """The val evaluation an agent shipped with, in the registry's summary keys."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    success_rate: float
+    spl: float
+    episodes: int
+
+
 class Provenance(BaseModel):
     """What `provenance.json` must say about a shipped agent."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     name: str
-    model: str  # the paper's name (EmbCLIP, EmbCLIP-Codebook, ...)
+    model: str  # its label in tables: the paper's name and any switch it was trained with
     command: str  # reproduces the training run
     commit: str
     env_steps: int
-    val: dict[str, float]  # sr, spl, episodes: the val scores it shipped with
+    val: ValScores
     sha256: str  # of checkpoint/model.safetensors
     source_run: str  # its run id in the registry it was trained in
     made: str  # ISO date
@@ -71,8 +84,9 @@ def _allowed() -> str:
     return f"allowed: {', '.join(PREFIX + n for n in names)}" if names else f"none ships in {shipped_root()}"
 
 
-def read_shipped(ref: str) -> tuple[Provenance, Path]:
-    """`pretrained:NAME` -> (its provenance, its checkpoint folder), every hash checked; else a UserError."""
+def read_shipped(ref: str) -> tuple[Provenance, Path, int, dict[str, Any]]:
+    """`pretrained:NAME` -> (its provenance, checkpoint folder, step, resolved config), every hash
+    and field checked; else a one-line UserError."""
     name = ref.removeprefix(PREFIX)
     folder = shipped_root() / name
     if not NAME.fullmatch(name) or not folder.is_dir():
@@ -92,26 +106,45 @@ def read_shipped(ref: str) -> tuple[Provenance, Path]:
         raise UserError(f"{ref}: refused, its provenance names another agent ({prov.name!r})")
     checkpoint = folder / CHECKPOINT
     try:
-        meta, _ = read_verified(checkpoint)
+        meta, blobs = read_verified(checkpoint)
     except CheckpointError as e:
         raise UserError(f"{ref}: refused, {e}") from None
     if meta["sha256"][MODEL] != prov.sha256:
         raise UserError(f"{ref}: refused, {checkpoint / MODEL} does not match the sha256 in its provenance (changed after it was shipped?)")
-    return prov, checkpoint
+    if int(meta["step"]) != prov.env_steps:
+        raise UserError(f"{ref}: refused, its checkpoint is at step {meta['step']} but its provenance says {prov.env_steps} env steps")
+    try:
+        config = Config.model_validate(json.loads(blobs[CONFIG])).model_dump(mode="json")
+    except (ValueError, ValidationError) as e:
+        why = (str(e).splitlines() or [type(e).__name__])[0]
+        raise UserError(f"{ref}: refused, {checkpoint / CONFIG} is not a config this version reads ({why})") from None
+    return prov, checkpoint, int(meta["step"]), config
 
 
-def shipped_config(checkpoint: Path) -> dict[str, Any]:
-    """The resolved config a shipped agent was trained with (already hash-checked by read_shipped)."""
-    return Config.model_validate(json.loads((checkpoint / "config.json").read_text())).model_dump(mode="json")
+def _copy_into(checkpoint: Path, folder: Path, step: int) -> Path:
+    """The shipped checkpoint copied to `folder/step-<step>/` (written aside, then renamed in)."""
+    final = folder / f"step-{step:012d}"
+    folder.mkdir(parents=True, exist_ok=True)
+    tmp = folder / f".tmp-step-{step:012d}-{secrets.token_hex(4)}"
+    try:
+        shutil.copytree(checkpoint, tmp)
+        os.rename(tmp, final)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return final
 
 
-def resolve(store: RunStore, ref: str) -> str:
+def resolve_shipped(store: RunStore, ref: str) -> str:
     """A run reference with `pretrained:NAME` replaced by that agent's run id in `store` (imported on first use)."""
     if not is_shipped(ref):
         return ref
-    prov, checkpoint = read_shipped(ref)
-    meta, _ = read_verified(checkpoint)
-    config = shipped_config(checkpoint)
+    prov, checkpoint, step, config = read_shipped(ref)
+    if store.path is None:
+        raise UserError(f"{ref}: a shipped agent is imported into a registry file; allowed: --db PATH")
     key = f"{prov.name}:{prov.sha256}"
-    summary = {"imported": key, "shipped": prov.model_dump(), "steps": prov.env_steps, **{f"val/{k}": v for k, v in prov.val.items()}}
-    return store.import_pretrain(config, config["run"]["seed"], summary, int(meta["step"]), checkpoint, key)
+    summary = {"imported": key, "shipped": prov.model_dump(), "steps": step, **{f"val/{k}": v for k, v in prov.val.model_dump().items() if k != "episodes"}}
+    db = store.path
+    return store.import_pretrain(
+        config, config["run"]["seed"], summary, step, lambda run: _copy_into(checkpoint, checkpoint_dir(db, run), step), key, prov.commit
+    )

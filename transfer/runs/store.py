@@ -18,7 +18,7 @@ import socket
 import sqlite3
 import subprocess
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any, Literal, get_args
 
@@ -126,6 +126,7 @@ class RunStore:
 
     db: Database
     name: str  # the file name, for error messages
+    path: Path | None = None  # the file (None for ":memory:"): checkpoint folders live beside it
 
     @classmethod
     def open(cls, path: Path | str) -> RunStore:
@@ -151,7 +152,7 @@ class RunStore:
                 # synchronous=NORMAL is durable across process crashes in WAL mode and avoids an fsync
                 # per metric row; only a power cut can lose the last transactions.
                 db.execute("PRAGMA synchronous = NORMAL")
-            store = cls(db, "memory" if memory else Path(path).name)
+            store = cls(db, "memory" if memory else Path(path).name, None if memory else Path(path).resolve())
             if migrations.pending(db):
                 # Two processes opening a new file at once: the write lock makes the second one wait,
                 # then apply() re-reads what is applied and finds nothing left to do.
@@ -208,19 +209,31 @@ class RunStore:
                 if db.execute(f"INSERT OR IGNORE INTO runs (id, {', '.join(row)}) VALUES (?{', ?' * len(row)})", [run, *row.values()]).rowcount:
                     return run
 
-    def import_pretrain(self, config: dict[str, Any], seed: int, summary: dict[str, Any], step: int, path: Path | str, key: str) -> str:
-        """A finished pretrain run made elsewhere (a shipped agent), with its one checkpoint at `path`:
-        registered once per `key` (summary["imported"] must hold it), and found again after that.
-        Check and insert are one transaction, so two processes importing at once make one run."""
+    def import_pretrain(
+        self, config: dict[str, Any], seed: int, summary: dict[str, Any], step: int, copy: Callable[[str], Path], key: str, version: str
+    ) -> str:
+        """A finished pretrain run made elsewhere (a shipped agent), trained at code `version`:
+        registered once per `key` (summary["imported"] must hold it) and found again after that.
+        `copy(run)` puts its one checkpoint into the registry's own folder for the new run id, so the
+        run keeps its weights whatever later happens to where they came from. Look-up, copy and
+        insert share one write transaction: two processes importing at once make one run."""
         if summary.get("imported") != key:
             raise ValueError("summary['imported'] must be the import key")
+        # json_valid first: one summary holding a NaN (allowed in summaries) would fail json_extract.
+        lookup = (
+            "SELECT id FROM runs WHERE kind = 'pretrain' AND status = 'finished' "
+            "AND CASE WHEN json_valid(summary) THEN json_extract(summary, '$.imported') END = ? ORDER BY started, id"
+        )
+        found = self.db.execute(lookup, [key]).fetchone()
+        if found:
+            return str(found[0])
         now = time.time()
         row = {
             "kind": "pretrain",
             "parent": None,
             "config": _json(config),
             "status": "finished",
-            "code_version": code_version(),
+            "code_version": version,
             "started": now,
             "ended": now,
             "seed": int(seed),
@@ -228,19 +241,16 @@ class RunStore:
             "host": socket.gethostname(),
             "summary": _json(summary),
         }
-        checkpoint = {"step": int(step), "path": str(Path(path).resolve()), "metrics": _json({}), "created": now}
         with self.write() as db:
-            found = db.execute(
-                "SELECT id FROM runs WHERE kind = 'pretrain' AND status = 'finished' AND json_extract(summary, '$.imported') = ? ORDER BY started, id",
-                [key],
-            ).fetchone()
+            found = db.execute(lookup, [key]).fetchone()
             if found:
                 return str(found[0])
             while True:
                 run = f"r-{secrets.token_hex(4)}"
                 if db.execute(f"INSERT OR IGNORE INTO runs (id, {', '.join(row)}) VALUES (?{', ?' * len(row)})", [run, *row.values()]).rowcount:
                     break
-            db["checkpoints"].insert({"run": run, **checkpoint}, replace=True)
+            path = copy(run)
+            db["checkpoints"].insert({"run": run, "step": int(step), "path": str(Path(path).resolve()), "metrics": _json({}), "created": now}, replace=True)
         return run
 
     def _set(self, run: str, values: dict[str, Any], where: str = "") -> bool:
