@@ -28,6 +28,7 @@ def plot(curves: list[dict], out: Path, goal: float | None = None) -> Path:
 
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
+    from matplotlib.ticker import EngFormatter
 
     fig = Figure(figsize=(7, 4.2), dpi=110)
     FigureCanvasAgg(fig)
@@ -41,6 +42,7 @@ def plot(curves: list[dict], out: Path, goal: float | None = None) -> Path:
     if goal is not None:
         ax.axhline(goal, color="grey", ls="--", lw=1, label=f"goal: SR {goal:g}")
     ax.set_xlabel("env steps")
+    ax.xaxis.set_major_formatter(EngFormatter(sep=""))  # 50k, 2M: tick labels that do not run together
     ax.set_ylabel("train SR (last 100 episodes)")
     ax.set_ylim(0, 1)
     ax.grid(alpha=0.3)

@@ -47,6 +47,7 @@ def curve(db: Path, run: str, episodes: int, every: int = 1) -> dict:
 def plot(curves: list[dict], out: Path, goal: float | None) -> Path:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
+    from matplotlib.ticker import EngFormatter
 
     fig = Figure(figsize=(11, 4.2), dpi=110)
     FigureCanvasAgg(fig)
@@ -57,6 +58,7 @@ def plot(curves: list[dict], out: Path, goal: float | None) -> Path:
         if goal is not None and key == "success_rate":
             ax.axhline(goal, color="grey", ls="--", lw=1, label=f"goal: SR {goal:g}")
         ax.set_xlabel("env steps")
+        ax.xaxis.set_major_formatter(EngFormatter(sep=""))  # 50k, 2M: tick labels that do not run together
         ax.set_ylabel(f"{name} ({curves[0]['episodes']} episodes)" if curves else name)
         ax.set_ylim(0, 1)
         ax.grid(alpha=0.3)

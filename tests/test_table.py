@@ -431,6 +431,7 @@ def test_agents_pretrained_another_way_get_their_own_label() -> None:
     assert label("domain.reward.coverage=0.25") == "EmbCLIP-Codebook {coverage=0.25}"
     assert label("ppo.minibatches=4", "ppo.stop_aux_coef=1.0") == "EmbCLIP-Codebook {minibatches=4, stop_aux=1.0}"
     assert label("ppo.goal_aux_coef=0.5") == "EmbCLIP-Codebook {goal_aux=0.5}"
+    assert label("ppo.lr=1e-3", "ppo.goal_aux_coef=1.0") == "EmbCLIP-Codebook {lr=0.001, goal_aux=1.0}"
     # The exploring teacher is named only where there is an imitation warm-up for it to teach.
     assert label("ppo.imitation_steps=100", "ppo.teacher=explorer") == "EmbCLIP-Codebook + DAgger {teacher=explorer}"
     assert label("ppo.teacher=explorer") == "EmbCLIP-Codebook"

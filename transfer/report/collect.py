@@ -39,7 +39,7 @@ def agent_label(cfg: dict) -> str:
 
 def lever_switches(cfg: dict) -> list[str]:
     """`key=value` for each training switch of a pretrain config that is not the paper's (the reward,
-    the task's Done, the curriculum, PPO minibatches, the stop and goal-in-view losses, the codebook temperature), so such agents never
+    the task's Done, the curriculum, the lr, PPO minibatches, the stop and goal-in-view losses, the codebook temperature), so such agents never
     share a row with the paper's."""
     paper = RewardConfig().model_dump(mode="json")
     reward = {**paper, **cfg.get("domain", {}).get("reward", {})}
@@ -50,6 +50,8 @@ def lever_switches(cfg: dict) -> list[str]:
     if domain.get("curriculum"):
         out.append("curriculum")
     ppo = cfg.get("ppo", {})
+    if ppo.get("lr", PPOConfig.model_fields["lr"].default) != PPOConfig.model_fields["lr"].default:
+        out.append(f"lr={ppo['lr']:g}")  # the pretraining lr (an adaptation's own lr is its row's LR column)
     # The update-to-data ratio's lever (presets leave it alone; epochs they do set, for speed, so not named).
     if ppo.get("minibatches", PPOConfig.model_fields["minibatches"].default) != PPOConfig.model_fields["minibatches"].default:
         out.append(f"minibatches={ppo['minibatches']}")
