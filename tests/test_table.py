@@ -20,6 +20,7 @@ from transfer.report.table import (
     TableRow,
     build_table,
     format_lr,
+    paired_difference,
     score_from_record,
     summarize_row,
     to_csv,
@@ -435,3 +436,39 @@ def test_agents_pretrained_another_way_get_their_own_label() -> None:
     # The exploring teacher is named only where there is an imitation warm-up for it to teach.
     assert label("ppo.imitation_steps=100", "ppo.teacher=explorer") == "EmbCLIP-Codebook + DAgger {teacher=explorer}"
     assert label("ppo.teacher=explorer") == "EmbCLIP-Codebook"
+
+
+# --- the paired difference (codebook minus baseline) --------------------------------------------
+
+
+def test_paired_difference_on_hand_built_episodes() -> None:
+    """b succeeds where a does on episodes 0 and 3, and also on 1: the per-episode differences are
+    0, 1, 0, 0, so the paired SR difference is +25 points with an interval of a Binomial(4, 1/4)
+    times 25: P(0 of 4) = 0.316 > 2.5% puts the low end at 0; P(<= 2) = 0.949 < 97.5% <= P(<= 3)
+    puts the high end at 75."""
+    a = row({0: [ep(0, True), ep(1, False), ep(2, False), ep(3, True)]})
+    b = row({0: [ep(0, True), ep(1, True), ep(2, False), ep(3, True)]}, model="EmbCLIP-Codebook")
+    d = paired_difference(a, b, resamples=20000, seed=0)
+    assert d["sr"].mean == pytest.approx(25.0) and d["sr"].lo == pytest.approx(0.0) and d["sr"].hi == pytest.approx(75.0)
+    assert d["spl"].mean == pytest.approx(12.5)  # 0.5 per success: (1.5 - 1.0) / 4
+    assert d["el"].mean == d["el"].lo == d["el"].hi == 0.0  # equal lengths episode by episode
+
+
+def test_pairing_cancels_what_both_agents_share() -> None:
+    """Two agents that fail and succeed on the same episodes differ by exactly 0, whatever the
+    spread of each alone; an unpaired reading of their two intervals would overlap widely."""
+    rng = np.random.default_rng(0)
+    a = random_row(rng, 40, 0.5, seeds=3)
+    b = TableRow(a.benchmark, a.finetuned, "EmbCLIP-Codebook", a.lr, a.scores)
+    d = paired_difference(a, b, resamples=500)
+    assert all(d[k].mean == d[k].lo == d[k].hi == 0.0 for k in KEYS)
+    alone = summarize_row(a, resamples=500)["sr"]
+    assert alone.hi - alone.lo > 10  # points
+
+
+def test_paired_difference_refuses_rows_not_scored_alike() -> None:
+    a = row({0: [ep(0), ep(1)], 1: [ep(0), ep(1)]})
+    with pytest.raises(ValueError, match="same seeds"):
+        paired_difference(a, row({0: [ep(0), ep(1)]}))
+    with pytest.raises(ValueError, match="seed 1 was scored on other episodes"):
+        paired_difference(a, row({0: [ep(0), ep(1)], 1: [ep(0), ep(2)]}))

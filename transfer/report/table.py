@@ -205,7 +205,7 @@ def _bootstrap_totals(per_seed: list[np.ndarray], resamples: int, rng: np.random
     the interval, not just episode noise. With one seed this is an episode bootstrap."""
     n_seeds = len(per_seed)
     picks = rng.integers(0, n_seeds, size=(resamples, n_seeds))  # (R, S): seed in each slot
-    slot_sums = np.zeros((resamples, n_seeds, len(_FEATURES)))  # (R, S, F)
+    slot_sums = np.zeros((resamples, n_seeds, per_seed[0].shape[1]))  # (R, S, F)
     for s, x in enumerate(per_seed):
         slots = picks == s
         slot_sums[slots] = _episode_sums(x, int(slots.sum()), rng)
@@ -226,6 +226,40 @@ def summarize_row(row: TableRow, resamples: int = 2000, seed: int = 0) -> dict[s
     for col in COLUMNS:
         lo, hi = np.percentile(_ratio(boot, col), [2.5, 97.5])
         out[col.key] = Stat(float(_ratio(full, col)), float(lo), float(hi))
+    return out
+
+
+def _paired_features(a: TableRow, b: TableRow) -> list[np.ndarray]:
+    """Each seed's (n_s, 2F) features of a then b, side by side on the same manifest episodes."""
+    if sorted(a.scores) != sorted(b.scores):
+        raise ValueError(f"paired difference: {_label(a)} has seeds {sorted(a.scores)}, {_label(b)} has {sorted(b.scores)}; pair rows with the same seeds")
+    for seed in sorted(a.scores):
+        ids_a, ids_b = sorted(e.episode for e in a.scores[seed]), sorted(e.episode for e in b.scores[seed])
+        if ids_a != ids_b:
+            raise ValueError(f"paired difference: seed {seed} was scored on other episodes in {_label(a)} and {_label(b)}; pair rows on the same manifest")
+    # _per_seed_features sorts each seed's episodes by manifest index: rows line up episode by episode.
+    return [np.concatenate([x, y], axis=1) for x, y in zip(_per_seed_features(a), _per_seed_features(b))]
+
+
+def paired_difference(a: TableRow, b: TableRow, resamples: int = 2000, seed: int = 0) -> dict[str, Stat]:
+    """Column key -> Stat of b minus a (display units: SR in points), with a paired 95% interval.
+
+    Both rows must hold the same seeds, each scored on the same manifest episodes (as a sweep's
+    test evaluations are): every resample draws seeds, then episodes within them, and applies the
+    same draws to both rows, so what the two agents share (an episode's difficulty) cancels and
+    the interval is that of the difference, not of two overlapping intervals.
+    """
+    if resamples < 1:
+        raise ValueError(f"paired_difference: resamples={resamples} must be >= 1")
+    joint = _paired_features(a, b)
+    f = len(_FEATURES)
+    full = np.concatenate(joint).sum(axis=0)  # (2F,)
+    boot = _bootstrap_totals(joint, resamples, np.random.default_rng(seed))  # (R, 2F)
+    out = {}
+    for col in COLUMNS:
+        diff = _ratio(boot[:, f:], col) - _ratio(boot[:, :f], col)
+        lo, hi = np.percentile(diff, [2.5, 97.5])
+        out[col.key] = Stat(float(_ratio(full[f:], col) - _ratio(full[:f], col)), float(lo), float(hi))
     return out
 
 
