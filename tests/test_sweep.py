@@ -256,7 +256,7 @@ def _stat(cell: str, pattern: str) -> tuple[str, str, str, bool]:
 
 def _parse_md(text: str) -> list[dict]:
     rows = []
-    for line in text.strip().splitlines()[2:]:
+    for line in text.strip().split("\n\n")[0].splitlines()[2:]:  # the main table (paired differences follow a blank line)
         cells = line.strip().strip("|").split(" | ")
         cells = [c.strip() for c in cells]
         stats = [_stat(c, rf"(?:\*\*{STAT}\*\*|{STAT}) \[{STAT}, {STAT}\]") for c in cells[4:10]]

@@ -472,3 +472,21 @@ def test_paired_difference_refuses_rows_not_scored_alike() -> None:
         paired_difference(a, row({0: [ep(0), ep(1)]}))
     with pytest.raises(ValueError, match="seed 1 was scored on other episodes"):
         paired_difference(a, row({0: [ep(0), ep(1)], 1: [ep(0), ep(2)]}))
+
+
+def test_the_table_pairs_each_codebook_row_with_its_embclip_twin() -> None:
+    rng = np.random.default_rng(1)
+    base = random_row(rng, 30, 0.3, seeds=2)
+    cb = random_row(rng, 30, 0.6, seeds=2, model="EmbCLIP-Codebook")
+    other = random_row(rng, 30, 0.6, seeds=2, model="EmbCLIP-Codebook [seg_cnn]")  # no EmbCLIP [seg_cnn] row: no pair
+    t = build_table([base, cb, other], resamples=300)
+    (d,) = t.differences
+    assert (d.model, d.baseline, d.episodes) == ("EmbCLIP-Codebook", "EmbCLIP", 60)
+    want = paired_difference(base, cb, resamples=300)
+    assert all(d.cells[k].stat == want[k] for k in KEYS)
+    md, latex, doc = to_markdown(t), to_latex(t), json.loads(to_json(t))
+    sr = d.cells["sr"]
+    assert f"| sapien-scenes | Adaptation Module | EmbCLIP-Codebook − EmbCLIP | {sr.mean} [{sr.lo}, {sr.hi}] |" in md
+    assert f"EmbCLIP-Codebook $-$ EmbCLIP & {sr.mean} {{\\scriptsize [{sr.lo}, {sr.hi}]}}" in latex
+    assert doc["differences"][0]["cells"]["sr"] == {"mean": float(sr.mean), "lo": float(sr.lo), "hi": float(sr.hi)}
+    assert build_table([base, other]).differences == ()

@@ -20,6 +20,7 @@ import numpy as np
 
 from domains import metrics
 from domains.metrics import EpisodeRecord
+from transfer.config import paper_name
 
 NO_LR = "—"  # shown for a row that was not trained (zero-shot), instead of a learning rate
 LABELS = ("Benchmark", "Fine-tuned", "Model", "LR")
@@ -135,6 +136,18 @@ class RowSummary:
 
 
 @dataclass(frozen=True)
+class Difference:
+    """The paired difference of two rows of one benchmark and fine-tuned part: `model` minus `baseline`."""
+
+    benchmark: str
+    finetuned: str
+    model: str
+    baseline: str
+    episodes: int  # pairs of episodes
+    cells: dict[str, Cell]  # Column.key -> Cell (best is always False)
+
+
+@dataclass(frozen=True)
 class Table:
     """Everything a format needs, computed once by build_table."""
 
@@ -142,6 +155,7 @@ class Table:
     rows: tuple[RowSummary, ...]
     resamples: int  # bootstrap resamples behind every interval
     seed: int  # the bootstrap's generator seed, so the table can be reproduced
+    differences: tuple[Difference, ...] = ()  # codebook minus baseline, where both rows are paired
 
 
 # --- statistics --------------------------------------------------------------------------------
@@ -321,7 +335,34 @@ def build_table(rows: Sequence[TableRow], resamples: int = 2000, seed: int = 0) 
                 cells=cells,
             )
         )
-    return Table(columns=COLUMNS, rows=tuple(summaries), resamples=resamples, seed=seed)
+    return Table(columns=COLUMNS, rows=tuple(summaries), resamples=resamples, seed=seed, differences=_differences(rows, resamples, seed))
+
+
+BASELINE, CODEBOOK = paper_name("none"), paper_name("codebook")  # "EmbCLIP", "EmbCLIP-Codebook"
+
+
+def _pairs(rows: Sequence[TableRow]) -> list[tuple[TableRow, TableRow]]:
+    """(EmbCLIP row, EmbCLIP-Codebook row) of one benchmark and fine-tuned part, trained alike
+    (their labels differ only in the model's name) and scored on the same seeds and episodes."""
+    out = []
+    for b in rows:
+        if not b.model.startswith(CODEBOOK):
+            continue
+        twin = BASELINE + b.model[len(CODEBOOK) :]
+        for a in rows:
+            same = {s: sorted(e.episode for e in v) for s, v in a.scores.items()} == {s: sorted(e.episode for e in v) for s, v in b.scores.items()}
+            if (a.benchmark, a.finetuned, a.model) == (b.benchmark, b.finetuned, twin) and same:
+                out.append((a, b))
+    return out
+
+
+def _differences(rows: Sequence[TableRow], resamples: int, seed: int) -> tuple[Difference, ...]:
+    out = []
+    for a, b in _pairs(rows):
+        d = paired_difference(a, b, resamples, seed)
+        cells = {c.key: Cell(d[c.key], _fmt(d[c.key].mean, c.decimals), _fmt(d[c.key].lo, c.decimals), _fmt(d[c.key].hi, c.decimals), False) for c in COLUMNS}
+        out.append(Difference(a.benchmark, a.finetuned, b.model, a.model, sum(len(v) for v in a.scores.values()), cells))
+    return tuple(out)
 
 
 # --- formats: layout only, every number comes from the Table's strings -------------------------
@@ -343,11 +384,22 @@ def to_markdown(t: Table) -> str:
             cells.append(f"{mean} [{cell.lo}, {cell.hi}]")
         cells += [str(r.episodes), str(r.seeds)]
         lines.append("| " + " | ".join(cells) + " |")
+    if t.differences:
+        lines += ["", "Paired difference, each codebook agent minus its EmbCLIP twin (same seeds and episodes), 95% interval:", ""]
+        lines += [
+            "| Benchmark | Fine-tuned | Model | " + " | ".join(c.header for c in t.columns) + " | pairs |",
+            "|" + "---|" * 3 + "---:|" * (len(t.columns) + 1),
+        ]
+        for d in t.differences:
+            cells = [_md_escape(x) for x in (d.benchmark, d.finetuned, f"{d.model} − {d.baseline}")]
+            cells += [f"{d.cells[c.key].mean} [{d.cells[c.key].lo}, {d.cells[c.key].hi}]" for c in t.columns]
+            lines.append("| " + " | ".join([*cells, str(d.episodes)]) + " |")
     return "\n".join(lines) + "\n"
 
 
 def to_csv(t: Table) -> str:
-    """One column per number (SR, SR_lo, SR_hi, ...), no bold; LR empty when there is none."""
+    """One column per number (SR, SR_lo, SR_hi, ...), no bold; LR empty when there is none. The
+    main table only: the paired differences are in the markdown, LaTeX and JSON."""
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")
     stat_heads = [f"{c.header}{suffix}" for c in t.columns for suffix in ("", "_lo", "_hi")]
@@ -398,6 +450,16 @@ def to_latex(t: Table) -> str:
         out.append(" & ".join(cells) + r" \\")
         previous = r.benchmark
     out += [r"\bottomrule", r"\end{tabular}"]
+    if t.differences:
+        # A second tabular: the paired differences (codebook minus its EmbCLIP twin).
+        out += ["", rf"\begin{{tabular}}{{lll{'r' * (len(t.columns) + 1)}}}", r"\toprule"]
+        out.append(" & ".join(["Benchmark", "Fine-tuned", r"Model $-$ baseline", *(c.latex for c in t.columns), "Pairs"]) + r" \\")
+        out.append(r"\midrule")
+        for d in t.differences:
+            cells = [latex_escape(d.benchmark), latex_escape(d.finetuned), rf"{latex_escape(d.model)} $-$ {latex_escape(d.baseline)}"]
+            cells += [rf"{d.cells[c.key].mean} {{\scriptsize [{d.cells[c.key].lo}, {d.cells[c.key].hi}]}}" for c in t.columns]
+            out.append(" & ".join([*cells, str(d.episodes)]) + r" \\")
+        out += [r"\bottomrule", r"\end{tabular}"]
     return "\n".join(out) + "\n"
 
 
@@ -424,6 +486,18 @@ def to_json(t: Table) -> str:
             }
             for r in t.rows
         ],
+        "differences": [
+            {
+                "benchmark": d.benchmark,
+                "finetuned": d.finetuned,
+                "model": d.model,
+                "baseline": d.baseline,
+                "pairs": d.episodes,
+                "cells": {c.key: {"mean": float(d.cells[c.key].mean), "lo": float(d.cells[c.key].lo), "hi": float(d.cells[c.key].hi)} for c in t.columns},
+            }
+            for d in t.differences
+        ],
+        "difference": "model minus baseline, paired over seeds and manifest episodes (the same bootstrap draws for both rows)",
     }
     return json.dumps(doc, indent=2, ensure_ascii=False) + "\n"
 
