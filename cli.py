@@ -462,6 +462,8 @@ def ship_cmd(
         f"written to {folder}; sha256 {prov.sha256}",
         soft_wrap=True,
     )
+    if folder.parent.resolve() != api.shipped_root().resolve():
+        out.print(f"it is outside the shipped agents' folder: set TRANSFER_PRETRAINED={folder.parent} for pretrained:{prov.name} to name it", soft_wrap=True)
 
 
 @command("shipped")

@@ -48,6 +48,7 @@ def shipped(trained: tuple[Path, str, int], tmp_path_factory: pytest.TempPathFac
     result = runner.invoke(app, ["ship", "--run", run, "--name", "smoke", "--out", str(root), "--db", str(db)])
     assert result.exit_code == 0, result.output
     assert "pretrained:smoke (EmbCLIP-Codebook" in result.output
+    assert f"set TRANSFER_PRETRAINED={root} for pretrained:smoke" in result.output.replace("\n", "")
     return root
 
 

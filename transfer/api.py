@@ -29,7 +29,7 @@ from transfer.errors import RanksFailed, UserError
 from transfer.experiments import export, plot
 from transfer.io import atomic_write_bytes
 from transfer.report.pictures import draw_topdown, frame_strip, save_frames
-from transfer.runs.shipped import PREFIX, Provenance, read_shipped, shipped_names
+from transfer.runs.shipped import PREFIX, Provenance, read_shipped, shipped_names, shipped_root
 from transfer.runs.store import RunStore, unreadable_registry
 
 if TYPE_CHECKING:
@@ -63,6 +63,7 @@ __all__ = [
     "resume",
     "ship",
     "shipped_agents",
+    "shipped_root",
     "spawn",
     "sweep",
     "unreadable_registry",
