@@ -40,6 +40,7 @@ class PolicyOutput:
     value: Tensor  # (T, B); (B,) from act()
     hidden: Tensor  # (B, hidden), the GRU state after the last step
     probs: Tensor | None  # (T, B, K) code probabilities before dropout; None without a codebook
+    conditioned: Tensor | None = None  # (T, B, E) the goal-conditioned embedding before the bottleneck (forward only)
 
 
 class EmbCLIPPolicy(nn.Module):
@@ -129,15 +130,18 @@ class EmbCLIPPolicy(nn.Module):
         g = self.goal_embed(goal)[:, :, None, None].expand(-1, -1, *v.shape[-2:])  # tiled over 7 x 7
         return torch.cat([self.combiner(torch.cat([v, g], dim=1)).flatten(1), self.action_embed(prev_action)], dim=1), probs
 
+    def _bottleneck(self, e: Tensor, probs: Tensor | None) -> tuple[Tensor, Tensor | None]:
+        """condition()'s output -> GRU input (N, E) and code probabilities (N, K) or None."""
+        b = self.cfg.bottleneck
+        if b in ("codebook", "codebook_nodropout", "codebook_topk"):
+            return self._codebook(e)
+        if b == "ae":
+            return self.ae_bottleneck(self.ae_encoder(e)), probs
+        return e, probs
+
     def embed(self, feats: Tensor, goal: Tensor, prev_action: Tensor) -> tuple[Tensor, Tensor | None]:
         """(N, C, 7, 7), (N,), (N,) -> GRU input (N, E) and code probabilities (N, K) or None."""
-        b = self.cfg.bottleneck
-        e, probs = self.condition(feats, goal, prev_action)
-        if b in ("codebook", "codebook_nodropout", "codebook_topk"):
-            e, probs = self._codebook(e)
-        elif b == "ae":
-            e = self.ae_bottleneck(self.ae_encoder(e))
-        return e, probs
+        return self._bottleneck(*self.condition(feats, goal, prev_action))
 
     # ----- recurrence ---------------------------------------------------------------------
     def forward(self, feats: Tensor, goal: Tensor, prev_action: Tensor, hidden: Tensor, masks: Tensor) -> PolicyOutput:
@@ -147,7 +151,8 @@ class EmbCLIPPolicy(nn.Module):
         before step t, so nothing flows across an episode boundary.
         """
         t_len, b = goal.shape
-        e, probs = self.embed(feats.flatten(0, 1), goal.flatten(), prev_action.flatten())
+        conditioned, visual_probs = self.condition(feats.flatten(0, 1), goal.flatten(), prev_action.flatten())
+        e, probs = self._bottleneck(conditioned, visual_probs)
         e = e.view(t_len, b, -1)
         # nn.GRU's parameters, our loop: masks applied inside, weight gradients in one product (transfer/gru.py).
         x, h = masked_gru(self.gru, e, hidden, masks)  # (T, B, H), (B, H)
@@ -156,6 +161,7 @@ class EmbCLIPPolicy(nn.Module):
             value=self.critic(x).squeeze(-1),
             hidden=h,
             probs=None if probs is None else probs.view(t_len, b, -1),
+            conditioned=conditioned.view(t_len, b, -1),
         )
 
     def act(self, feats: Tensor, goal: Tensor, prev_action: Tensor, hidden: Tensor, masks: Tensor) -> PolicyOutput:

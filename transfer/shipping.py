@@ -10,6 +10,7 @@ and its best-covered val evaluation at that step.
 from __future__ import annotations
 
 import datetime
+import json
 import os
 import secrets
 import shlex
@@ -22,7 +23,7 @@ from transfer.errors import UserError
 from transfer.io import atomic_write_bytes
 from transfer.report.collect import agent_label
 from transfer.runs.checkpoints import load_checkpoint, save_checkpoint
-from transfer.runs.folders import MODEL, read_verified, to_json
+from transfer.runs.folders import META, MODEL, to_json
 from transfer.runs.refs import source_checkpoint
 from transfer.runs.shipped import CHECKPOINT, NAME, PROVENANCE, Provenance, ValScores, shipped_root
 from transfer.runs.store import RunStore
@@ -90,7 +91,7 @@ def ship_run(db: Path, ref: str, name: str, root: Path | None = None, replace: b
     try:
         written = save_checkpoint(tmp, ck.step, ck.model_state, {}, ck.config, {"shipped": name, "source_run": row["id"]})
         os.rename(written, tmp / CHECKPOINT)
-        meta, _ = read_verified(tmp / CHECKPOINT)
+        meta = json.loads((tmp / CHECKPOINT / META).read_text())  # save_checkpoint hashed what it wrote
         prov = Provenance(
             name=name,
             model=agent_label(config),

@@ -93,14 +93,11 @@ class Trainer:
         # their extra state, for resume only).
         self.goal_head: nn.Linear | None = None
         if cfg.ppo.goal_aux_coef > 0:
-            head = nn.Linear(policy.embed_dim, 1)
-            # Its own generator: the same initial head on every DD-PPO rank (the global RNG is
-            # seeded per rank), and the global stream the policy's dropout draws from is left as it was.
-            gen = torch.Generator().manual_seed(cfg.run.seed)
-            with torch.no_grad():
-                bound = 1.0 / math.sqrt(policy.embed_dim)
-                head.weight.uniform_(-bound, bound, generator=gen)
-                head.bias.uniform_(-bound, bound, generator=gen)
+            # Seeded by the run alone: the same initial head on every DD-PPO rank (the global RNG is
+            # seeded per rank), and fork_rng leaves the stream the policy's dropout draws from as it was.
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(cfg.run.seed)
+                head = nn.Linear(policy.embed_dim, 1)
             self.goal_head = head.to(self.device)
             self.params += list(self.goal_head.parameters())
         self.opt = torch.optim.Adam(self.params, lr=cfg.ppo.lr, eps=1e-5)
@@ -197,7 +194,7 @@ class Trainer:
         ro.obs[t, rows] = feats if self.cache_features else self._rgb[rows]
         ro.goal[t, rows], ro.prev_action[t, rows], ro.masks[t, rows] = self._goal[rows], self._prev[rows], self._mask[rows]
         ro.labels[t, rows] = ((self._label[rows] & STOP_BIT) != 0).float()
-        ro.views[t, rows] = ((self._label[rows] & VIEW_BIT) > 0).float()
+        ro.views[t, rows] = ((self._label[rows] & VIEW_BIT) != 0).float()
         out = self.policy.act(feats, self._goal[rows], self._prev[rows], self._hidden[rows], self._mask[rows])
         logits = out.logits.reshape(hi - lo, -1)
         action = torch.multinomial(torch.softmax(logits, -1), 1, generator=self.gen).squeeze(1)
@@ -324,9 +321,8 @@ class Trainer:
                     agree = agree.mean() if weights is None else (agree * weights).sum() / weights.sum().clamp(min=1.0)
                     sums["losses/expert_agreement"] = sums.get("losses/expert_agreement", 0.0) + float(agree)
                 if self.goal_head is not None and not critic_only:
-                    t_len, nb = mb["goal"].shape
-                    e_pre, _ = self.policy.condition(feats.flatten(0, 1), mb["goal"].flatten(), mb["prev_action"].flatten())
-                    z = self.goal_head(e_pre.float()).view(t_len, nb)
+                    assert out.conditioned is not None  # forward always returns it
+                    z = self.goal_head(out.conditioned.float()).squeeze(-1)  # the forward pass's own embedding: no second encoder pass
                     view = view_loss(z, mb["views"], weights)
                     total = total + p.goal_aux_coef * view
                     sums["losses/goal_aux"] = sums.get("losses/goal_aux", 0.0) + float(view.detach())

@@ -243,13 +243,18 @@ def summarize_row(row: TableRow, resamples: int = 2000, seed: int = 0) -> dict[s
     return out
 
 
+def _episode_ids(row: TableRow) -> dict[int, list[int]]:
+    """Seed -> the manifest episodes it was scored on, sorted."""
+    return {seed: sorted(e.episode for e in episodes) for seed, episodes in row.scores.items()}
+
+
 def _paired_features(a: TableRow, b: TableRow) -> list[np.ndarray]:
     """Each seed's (n_s, 2F) features of a then b, side by side on the same manifest episodes."""
     if sorted(a.scores) != sorted(b.scores):
         raise ValueError(f"paired difference: {_label(a)} has seeds {sorted(a.scores)}, {_label(b)} has {sorted(b.scores)}; pair rows with the same seeds")
+    ids_a, ids_b = _episode_ids(a), _episode_ids(b)
     for seed in sorted(a.scores):
-        ids_a, ids_b = sorted(e.episode for e in a.scores[seed]), sorted(e.episode for e in b.scores[seed])
-        if ids_a != ids_b:
+        if ids_a[seed] != ids_b[seed]:
             raise ValueError(f"paired difference: seed {seed} was scored on other episodes in {_label(a)} and {_label(b)}; pair rows on the same manifest")
     # _per_seed_features sorts each seed's episodes by manifest index: rows line up episode by episode.
     return [np.concatenate([x, y], axis=1) for x, y in zip(_per_seed_features(a), _per_seed_features(b))]
@@ -350,8 +355,7 @@ def _pairs(rows: Sequence[TableRow]) -> list[tuple[TableRow, TableRow]]:
             continue
         twin = BASELINE + b.model[len(CODEBOOK) :]
         for a in rows:
-            same = {s: sorted(e.episode for e in v) for s, v in a.scores.items()} == {s: sorted(e.episode for e in v) for s, v in b.scores.items()}
-            if (a.benchmark, a.finetuned, a.model) == (b.benchmark, b.finetuned, twin) and same:
+            if (a.benchmark, a.finetuned, a.model) == (b.benchmark, b.finetuned, twin) and _episode_ids(a) == _episode_ids(b):
                 out.append((a, b))
     return out
 

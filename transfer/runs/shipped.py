@@ -142,9 +142,11 @@ def resolve_shipped(store: RunStore, ref: str) -> str:
     prov, checkpoint, step, config = read_shipped(ref)
     if store.path is None:
         raise UserError(f"{ref}: a shipped agent is imported into a registry file; allowed: --db PATH")
-    key = f"{prov.name}:{prov.sha256}"
-    summary = {"imported": key, "shipped": prov.model_dump(), "steps": step, **{f"val/{k}": v for k, v in prov.val.model_dump().items() if k != "episodes"}}
+    summary = {
+        "imported": f"{prov.name}:{prov.sha256}",
+        "shipped": prov.model_dump(),
+        "steps": step,
+        **{f"val/{k}": v for k, v in prov.val.model_dump().items() if k != "episodes"},
+    }
     db = store.path
-    return store.import_pretrain(
-        config, config["run"]["seed"], summary, step, lambda run: _copy_into(checkpoint, checkpoint_dir(db, run), step), key, prov.commit
-    )
+    return store.import_pretrain(config, summary, step, lambda run: _copy_into(checkpoint, checkpoint_dir(db, run), step), prov.commit)

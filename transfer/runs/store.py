@@ -120,6 +120,15 @@ def _parse_run(row: dict[str, Any]) -> dict[str, Any]:
     return row
 
 
+def _insert_run(db: Database, row: dict[str, Any]) -> str:
+    """Insert `row` into runs under a fresh id (`r-<8 hex>`), inside the caller's write transaction."""
+    while True:
+        run = f"r-{secrets.token_hex(4)}"
+        # OR IGNORE: an id already taken (one in 4 billion) inserts nothing, and we draw again.
+        if db.execute(f"INSERT OR IGNORE INTO runs (id, {', '.join(row)}) VALUES (?{', ?' * len(row)})", [run, *row.values()]).rowcount:
+            return run
+
+
 @dataclasses.dataclass
 class RunStore:
     """Runs, their metrics and checkpoints, in one SQLite file shared by many processes."""
@@ -202,23 +211,16 @@ class RunStore:
             "pid": os.getpid(),
             "host": socket.gethostname(),
         }
-        while True:
-            run = f"r-{secrets.token_hex(4)}"
-            with self.write() as db:
-                # OR IGNORE: an id already taken (one in 4 billion) inserts nothing, and we draw again.
-                if db.execute(f"INSERT OR IGNORE INTO runs (id, {', '.join(row)}) VALUES (?{', ?' * len(row)})", [run, *row.values()]).rowcount:
-                    return run
+        with self.write() as db:
+            return _insert_run(db, row)
 
-    def import_pretrain(
-        self, config: dict[str, Any], seed: int, summary: dict[str, Any], step: int, copy: Callable[[str], Path], key: str, version: str
-    ) -> str:
+    def import_pretrain(self, config: dict[str, Any], summary: dict[str, Any], step: int, copy: Callable[[str], Path], version: str) -> str:
         """A finished pretrain run made elsewhere (a shipped agent), trained at code `version`:
-        registered once per `key` (summary["imported"] must hold it) and found again after that.
-        `copy(run)` puts its one checkpoint into the registry's own folder for the new run id, so the
-        run keeps its weights whatever later happens to where they came from. Look-up, copy and
-        insert share one write transaction: two processes importing at once make one run."""
-        if summary.get("imported") != key:
-            raise ValueError("summary['imported'] must be the import key")
+        registered once per key `summary["imported"]` and found again after that. `copy(run)` puts
+        its one checkpoint into the registry's own folder for the new run id, so the run keeps its
+        weights whatever later happens to where they came from. Look-up, copy and insert share one
+        write transaction: two processes importing at once make one run."""
+        key = summary["imported"]
         # json_valid first: one summary holding a NaN (allowed in summaries) would fail json_extract.
         lookup = (
             "SELECT id FROM runs WHERE kind = 'pretrain' AND status = 'finished' "
@@ -236,7 +238,7 @@ class RunStore:
             "code_version": version,
             "started": now,
             "ended": now,
-            "seed": int(seed),
+            "seed": int(config["run"]["seed"]),
             "pid": os.getpid(),
             "host": socket.gethostname(),
             "summary": _json(summary),
@@ -245,10 +247,7 @@ class RunStore:
             found = db.execute(lookup, [key]).fetchone()
             if found:
                 return str(found[0])
-            while True:
-                run = f"r-{secrets.token_hex(4)}"
-                if db.execute(f"INSERT OR IGNORE INTO runs (id, {', '.join(row)}) VALUES (?{', ?' * len(row)})", [run, *row.values()]).rowcount:
-                    break
+            run = _insert_run(db, row)
             path = copy(run)
             db["checkpoints"].insert({"run": run, "step": int(step), "path": str(Path(path).resolve()), "metrics": _json({}), "created": now}, replace=True)
         return run
