@@ -30,6 +30,7 @@ FAST_MODULES = {
     "test_backbones",
     "test_codebook_stats",
     "test_collect",
+    "test_frontier",
     "test_geometry",
     "test_gru",
     "test_launch",

@@ -45,7 +45,7 @@ def test_the_teacher_replans_when_another_action_was_taken() -> None:
     sampler.close()
 
 
-@pytest.mark.parametrize("teacher", ["expert", "explorer"])
+@pytest.mark.parametrize("teacher", ["expert", "explorer", "frontier"])
 def test_worker_teachers_give_the_same_actions_as_local_ones(teacher: str) -> None:
     local, remote = Sampler(FACTORY, 2, 0, seed=2, teacher=teacher), Sampler(FACTORY, 2, 2, seed=2, teacher=teacher)
     local.reset(), remote.reset()
@@ -189,11 +189,12 @@ def test_view_labels_are_the_envs_goal_in_view_and_train_a_head_the_agent_does_n
     other.sampler.close()
 
 
-def test_the_explorer_finds_every_goal_after_searching_for_it() -> None:
-    """Acted on, the exploring teacher succeeds in every episode, but walks further than the
-    map-knowing expert: it searches the rooms before it heads for the goal."""
+@pytest.mark.parametrize("searcher", ["explorer", "frontier"])
+def test_the_searching_teachers_find_every_goal_after_searching_for_it(searcher: str) -> None:
+    """Acted on, an exploring teacher succeeds in every episode, but walks further than the
+    map-knowing expert: it searches before it heads for the goal."""
     env = make_env("pybullet-houses", "val", resolution=32)
-    lengths: dict[str, list[int]] = {"expert": [], "explorer": []}
+    lengths: dict[str, list[int]] = {"expert": [], searcher: []}
     for name in lengths:
         for seed in range(8):
             env.reset(seed=seed)
@@ -204,13 +205,14 @@ def test_the_explorer_finds_every_goal_after_searching_for_it() -> None:
             assert env.episode.success, (name, seed)
             lengths[name].append(env.episode.steps)
     env.close()
-    assert sum(lengths["explorer"]) > 1.3 * sum(lengths["expert"]), lengths
-    assert all(x >= e for x, e in zip(lengths["explorer"], lengths["expert"]))  # never shorter than the shortest
+    assert sum(lengths[searcher]) > 1.3 * sum(lengths["expert"]), lengths
+    assert all(x >= e for x, e in zip(lengths[searcher], lengths["expert"]))  # never shorter than the shortest
 
 
-def test_the_explorer_does_not_know_where_the_goal_is_until_it_sees_it() -> None:
+@pytest.mark.parametrize("searcher", ["explorer", "frontier"])
+def test_the_searching_teachers_do_not_know_where_the_goal_is_until_they_see_it(searcher: str) -> None:
     """The same house and start with another goal category: until one of the two goals has been
-    in view, the explorer takes the very same actions (the expert would head two ways at once)."""
+    in view, an exploring teacher takes the very same actions (the expert would head two ways at once)."""
     env = make_env("pybullet-houses", "val", resolution=32)
     compared = 0
     for seed in range(60):
@@ -227,7 +229,7 @@ def test_the_explorer_does_not_know_where_the_goal_is_until_it_sees_it() -> None
             if env.goal_in_view():
                 break
             experts.append(env.teacher_plan().actions[:6])
-            teacher, actions = make_teacher("explorer"), []
+            teacher, actions = make_teacher(searcher), []
             while not env.goal_in_view() and len(actions) < 200:
                 a = teacher.action(env)
                 actions.append(a)
@@ -241,8 +243,42 @@ def test_the_explorer_does_not_know_where_the_goal_is_until_it_sees_it() -> None
     assert compared >= 3  # the property was put to the test, where the expert's paths part at once
 
 
+class _Hidden:
+    """A view of an object without some of its attributes: reading one fails the test."""
+
+    def __init__(self, inner: object, hidden: tuple[str, ...], scene_hidden: tuple[str, ...] = ()) -> None:
+        self._inner, self._hidden, self._scene_hidden = inner, hidden, scene_hidden
+
+    def __getattr__(self, name: str) -> object:
+        if name in self._hidden:
+            raise AssertionError(f"the teacher read {name}")
+        value = getattr(self._inner, name)
+        return _Hidden(value, self._scene_hidden) if name == "scene" else value
+
+
+def test_the_frontier_teacher_reads_no_room_layout_and_no_goal_before_the_goal_shows() -> None:
+    """Up to the first view of the goal it reads neither the house (its rooms) nor the goal's
+    instances, fields or plans: only its pose, its motion and what its camera showed. The room
+    explorer, given the same view, fails at its first step."""
+    env = make_env("pybullet-houses", "val", resolution=32)
+    blind = _Hidden(env, ("teacher_plan", "expert_plan", "would_succeed"), ("house", "instances", "goal_field", "distance"))
+    walked = 0
+    for seed in range(20):
+        env.reset(seed=seed)
+        teacher = make_teacher("frontier")
+        while not env.goal_in_view() and env.episode.steps < 300:
+            env.step(teacher.action(blind))
+            walked += 1
+    seed = next(s for s in range(100) if not (env.reset(seed=s) and env.goal_in_view()))
+    env.reset(seed=seed)
+    with pytest.raises(AssertionError, match="the teacher read house"):
+        make_teacher("explorer").action(blind)
+    env.close()
+    assert walked > 100  # the searches were long enough to put the property to the test
+
+
 def test_an_unknown_teacher_is_refused_with_the_allowed_names() -> None:
-    with pytest.raises(ValueError, match="unknown teacher 'oracle'; allowed: expert, explorer"):
+    with pytest.raises(ValueError, match="unknown teacher 'oracle'; allowed: expert, explorer, frontier"):
         Sampler(FACTORY, 1, 0, seed=0, teacher="oracle")
     with pytest.raises(UserError, match="teacher"):
         load_config("smoke", overrides=["ppo.teacher=oracle"])

@@ -19,7 +19,7 @@ from domains import EPISODES_PER_HOUSE, MIN_STEPS_PER_HOUSE
 from domains.reward import SEMANTIC_DOMAINS, Reward, Shaping
 from transfer.errors import UserError
 
-TeacherName = Literal["expert", "explorer"]  # transfer/teacher.py's make_teacher builds each
+TeacherName = Literal["expert", "explorer", "frontier"]  # transfer/teacher.py's make_teacher builds each
 
 # The models, their one source: CLI name -> (bottleneck, the paper's name). "none" is EmbCLIP.
 MODELS: dict[str, tuple[str, str]] = {
@@ -180,7 +180,8 @@ class PPOConfig(_Config):
     teacher: TeacherName = Field(
         "expert",
         description="The imitation warm-up's teacher: expert (the map-knowing shortest path) or explorer (visits rooms and looks round "
-        "until the goal has been in view, then the expert's path; transfer/teacher.py). Only read with imitation_steps > 0.",
+        "until the goal has been in view, then the expert's path) or frontier (walks to the frontiers of what it has seen, never the room "
+        "layout, then the expert's path; transfer/teacher.py). Only read with imitation_steps > 0.",
     )
     critic_warmup_steps: int = Field(
         0,

@@ -4,7 +4,10 @@ an imitation warm-up (`ppo.imitation_steps`). `ppo.teacher` picks one:
 - expert: the privileged shortest path to the goal, from the first step (it knows the map);
 - explorer: searches as an agent that cannot see through walls would, then takes the expert's
   path once the goal has been in view (Habitat-Web, Ramrakhya et al. CVPR 2022: for ObjectNav,
-  demonstrations that explore teach better than shortest paths).
+  demonstrations that explore teach better than shortest paths). It reads the house's room
+  layout to pick where to search next;
+- frontier: searches by frontiers of what it has seen itself, then takes the expert's path once
+  the goal has been in view; before that it acts only on its own pose and what it has seen.
 """
 
 from __future__ import annotations
@@ -12,14 +15,18 @@ from __future__ import annotations
 from typing import get_args
 
 import numpy as np
+from scipy import ndimage
 
 from domains.expert import NoPlan
-from domains.geometry import Pose, apply_action, field_at, geodesic_field
+from domains.frontier import frontiers, opaque_mask, visible_cells
+from domains.geometry import OccupancyGrid, Pose, apply_action, field_at, geodesic_field, grid_graph
 from transfer.config import TeacherName
 
 TEACHERS: tuple[str, ...] = get_args(TeacherName)
 ROOM_CORE_M = 1.0  # an explorer has visited a room once within this distance of its centre
 TURN_COST_M = 0.05  # the explorer's walk: progress (m) a turn must buy
+FRONTIER_REACHED_M = 0.3  # within this of a frontier that still shows, the frontier teacher gives it up
+FRONTIER_PATIENCE = 80  # steps on the way to one frontier before it is given up (a loop it cannot leave)
 
 
 class Teacher:
@@ -108,31 +115,136 @@ class ExplorerTeacher:
             self._approach = True  # nothing left to search: go to the goal
             return self._expert.action(env)
         here, target = min(todo)
-        field = self._field(env, rooms[target][0])
-        motion, n = env.domain.motion, env.domain.motion.n_headings
-        best, best_h = np.inf, None
-        for turn in range(n):
-            h = (pose.heading + turn) % n
-            q, ok = apply_action(Pose(pose.x, pose.y, h, pose.horizon), "MoveAhead", motion, env.scene.obstacles)
-            if ok and (v := field_at(grid, field, q.x, q.y)) < here - 1e-9:
-                # Each turn costs TURN_COST_M of progress: otherwise a path between two headings
-                # zigzags, a turn before every move.
-                score = v + TURN_COST_M * min(turn, n - turn)
-                if score < best:
-                    best, best_h = score, h
-        if best_h is None:  # no move gets closer (a corner the snapped field cannot see): the expert
+        action = _descend(env, self._field(env, rooms[target][0]), here)
+        if action is None:  # no move gets closer (a corner the snapped field cannot see): the expert
             self._approach = True
             return self._expert.action(env)
-        turn = (best_h - pose.heading) % n
-        if turn == 0:
-            return env.actions.index("MoveAhead")
-        return env.actions.index("RotateLeft" if turn <= n // 2 else "RotateRight")
+        return action
 
 
-_CLASSES: dict[str, type[Teacher | ExplorerTeacher]] = {"expert": Teacher, "explorer": ExplorerTeacher}
+class FrontierTeacher:
+    """Search by frontiers (Yamauchi 1997), then approach. It keeps a map of the cells its camera
+    has seen (`domains.frontier`: rays within the field of view, stopped by walls and anything
+    as tall as the eye) and walks to the nearest frontier, a seen free cell next to unseen ones,
+    by a path through cells it has seen. It looks all round once at the start. Once an instance
+    of the goal has been in view, or when no frontier is left, the expert's plan (`Teacher`).
+
+    Unlike `ExplorerTeacher` it never reads the house's room layout: where it goes next depends
+    only on what it has seen from where it has been, which is what the student's own memory can
+    hold. A frontier it reached without clearing it, or could not get closer to, is given up.
+    """
+
+    def __init__(self) -> None:
+        self._expert = Teacher()
+        self._episode: int | None = None
+        self._opaque: tuple[int, np.ndarray] | None = None  # (house index, mask), per house
+        self._seen = np.zeros((0, 0), bool)
+        self._given_up = np.zeros((0, 0), bool)
+        self._target: np.ndarray | None = None  # the frontier being walked to, as a mask
+        self._field = np.zeros((0, 0))
+        self._target_steps = 0
+        self._spin = 0
+        self._approach = False
+
+    def _start(self, env) -> None:
+        scene, ep = env.scene, env.episode
+        if self._opaque is None or self._opaque[0] != ep.house_index:
+            self._opaque = (ep.house_index, opaque_mask(scene.grid, scene.occluders, scene.occluder_tops, scene.camera_height))
+        self._episode = id(ep)
+        self._seen = np.zeros(scene.grid.shape, bool)
+        self._given_up = np.zeros(scene.grid.shape, bool)
+        self._target, self._target_steps, self._approach = None, 0, False
+        self._spin = env.domain.motion.n_headings - 1
+
+    def action(self, env) -> int:
+        if self._episode != id(env.episode):
+            self._start(env)
+        self._approach = self._approach or env.goal_in_view()
+        if self._approach:
+            return self._expert.action(env)
+        scene, pose = env.scene, env.episode.pose
+        assert self._opaque is not None
+        opaque = self._opaque[1]
+        # Frames are square: the horizontal field of view is the vertical one.
+        self._seen |= visible_cells(scene.grid, opaque, pose.x, pose.y, pose.heading * env.domain.motion.turn_deg, env.half_fov_deg())
+        if self._spin > 0:
+            self._spin -= 1
+            return env.actions.index("RotateLeft")
+        for _ in range(3):  # a given-up frontier makes room for the next one
+            labels = frontiers(self._seen | self._given_up, scene.grid.free, opaque)
+            if self._target is not None:
+                here = field_at(scene.grid, self._field, pose.x, pose.y)
+                cleared = not (self._target & (labels > 0)).any()
+                if not cleared and (here <= FRONTIER_REACHED_M or self._target_steps >= FRONTIER_PATIENCE):
+                    self._given_up |= self._target  # at it, or long on the way, and still not seen past it
+                    labels = frontiers(self._seen | self._given_up, scene.grid.free, opaque)
+                    cleared = True
+                if cleared:
+                    self._target = None
+            if self._target is None:
+                self._target = self._nearest(scene, pose, labels)
+                if self._target is None:
+                    break  # nothing left to search
+                known = OccupancyGrid(scene.grid.origin, scene.grid.cell, scene.grid.free & (self._seen | self._near(scene, pose)))
+                self._field = geodesic_field(known, grid_graph(known), self._target)
+                self._target_steps = 0
+            action = _descend(env, self._field, field_at(scene.grid, self._field, pose.x, pose.y))
+            if action is not None:
+                self._target_steps += 1
+                return action
+            self._given_up |= self._target
+            self._target = None
+        self._approach = True
+        return self._expert.action(env)
+
+    @staticmethod
+    def _near(scene, pose: Pose) -> np.ndarray:
+        """The agent's own cell and its neighbours: known free, seen or not (it stands there)."""
+        out = np.zeros(scene.grid.shape, bool)
+        r, c = scene.grid.cell_of(pose.x, pose.y)
+        out[max(r - 2, 0) : r + 3, max(c - 2, 0) : c + 3] = True
+        return out
+
+    def _nearest(self, scene, pose: Pose, labels: np.ndarray) -> np.ndarray | None:
+        """Mask of the frontier nearest by a path through seen free cells; None when none is reachable."""
+        if labels.max() == 0:
+            return None
+        known = OccupancyGrid(scene.grid.origin, scene.grid.cell, scene.grid.free & (self._seen | self._near(scene, pose)))
+        dist = geodesic_field(known, grid_graph(known), self._near(scene, pose))
+        best = ndimage.minimum(dist, labels, index=np.arange(1, labels.max() + 1))
+        if not np.isfinite(np.min(best)):
+            return None
+        return labels == int(np.argmin(best)) + 1
 
 
-def make_teacher(name: str) -> Teacher | ExplorerTeacher:
+def _descend(env, field: np.ndarray, here: float) -> int | None:
+    """The action that starts the best one-move descent of `field` from the agent's pose: greedy
+    over the headings, each turn costing TURN_COST_M of progress; None when no move gets closer."""
+    pose, grid = env.episode.pose, env.scene.grid
+    motion = env.domain.motion
+    n = motion.n_headings
+    best, best_h = np.inf, None
+    for turn in range(n):
+        h = (pose.heading + turn) % n
+        q, ok = apply_action(Pose(pose.x, pose.y, h, pose.horizon), "MoveAhead", motion, env.scene.obstacles)
+        if ok and (v := field_at(grid, field, q.x, q.y)) < here - 1e-9:
+            # Without a cost per turn a path between two headings zigzags, a turn before every move.
+            score = v + TURN_COST_M * min(turn, n - turn)
+            if score < best:
+                best, best_h = score, h
+    if best_h is None:
+        return None
+    turn = (best_h - pose.heading) % n
+    if turn == 0:
+        return env.actions.index("MoveAhead")
+    return env.actions.index("RotateLeft" if turn <= n // 2 else "RotateRight")
+
+
+AnyTeacher = Teacher | ExplorerTeacher | FrontierTeacher
+_CLASSES: dict[str, type[AnyTeacher]] = {"expert": Teacher, "explorer": ExplorerTeacher, "frontier": FrontierTeacher}
+
+
+def make_teacher(name: str) -> AnyTeacher:
     """The teacher `ppo.teacher` names."""
     if name not in _CLASSES:
         raise ValueError(f"unknown teacher {name!r}; allowed: {', '.join(TEACHERS)}")

@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from transfer.teacher import ExplorerTeacher, Teacher, make_teacher
+from transfer.teacher import AnyTeacher, make_teacher
 
 EnvFactory = Callable[[], Any]  # returns a gymnasium env with obs {"rgb", "goal"}
 
@@ -85,7 +85,7 @@ def _step_all(envs: list, actions: np.ndarray) -> tuple:
     )
 
 
-def _expert_all(envs: list, teachers: list[Teacher | ExplorerTeacher]) -> np.ndarray:
+def _expert_all(envs: list, teachers: list[AnyTeacher]) -> np.ndarray:
     return np.array([t.action(env) for env, t in zip(envs, teachers)], np.int64)
 
 
