@@ -261,3 +261,13 @@ def test_a_run_without_a_val_evaluation_or_on_the_oracle_is_not_shipped(tmp_path
     )
     _one_line_refusal(runner.invoke(app, ["ship", "--run", oracle, "--name", "b", "--out", str(out), "--db", str(db)]), "privileged perception")
     assert not out.exists() or not any(out.iterdir())
+
+
+def test_a_long_curve_ships_thinned_with_its_ends() -> None:
+    from transfer.shipping import thin
+
+    points = [(i * 10, i / 1000) for i in range(1001)]
+    got = thin(points, 200)
+    assert len(got) == 200 and got[0] == points[0] and got[-1] == points[-1]
+    assert [s for s, _ in got] == sorted({s for s, _ in got})  # in order, no point twice
+    assert thin(points[:5], 200) == points[:5]

@@ -33,6 +33,7 @@ from cli import app
 from transfer.report.codebook import dead_codes, perplexity
 from transfer.runs.checkpoints import load_checkpoint, save_checkpoint
 from transfer.runs.folders import checkpoint_dir
+from transfer.runs.shipped import ROOT_ENV
 from transfer.runs.store import RunStore
 from transfer.runs.sweeps import claim_trial, trials
 from transfer.sweep import SweepSpec, best_lr, open_sweep
@@ -104,12 +105,12 @@ def _sweep_cmd(db: Path, src: str, lrs: str = LRS) -> list[str]:
     return [sys.executable, "-c", LAUNCH, "sweep", "--from", src, "--lrs", lrs, *SMALL, "--db", str(db)]
 
 
-def _spawn(cmd: list[str]) -> subprocess.Popen:
-    return subprocess.Popen(cmd, cwd=ROOT, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+def _spawn(cmd: list[str], env: dict[str, str] = ENV) -> subprocess.Popen:
+    return subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
 
 
-def _run(cmd: list[str], timeout: float = 300) -> subprocess.CompletedProcess:
-    return subprocess.run(cmd, cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=timeout)
+def _run(cmd: list[str], env: dict[str, str] = ENV, timeout: float = 300) -> subprocess.CompletedProcess:
+    return subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=timeout)
 
 
 def _sweep_id(stdout: str) -> str:
@@ -121,19 +122,15 @@ def _sweep_id(stdout: str) -> str:
 # --- kill and resume ----------------------------------------------------------------------------
 
 
-@pytest.fixture(scope="module")
-def resumed(source: tuple[Path, str], tmp_path_factory: pytest.TempPathFactory) -> dict:
-    """A sweep killed (SIGKILL, whole process group) with one trial finished and one running,
-    then the same command run to completion, then once more. What each step left behind."""
-    src_db, src = source
-    db = _copy(src_db, tmp_path_factory.mktemp("kill"))
-    cmd = _sweep_cmd(db, src)
-    proc = _spawn(cmd)
+def _kill_mid_sweep(cmd: list[str], db: Path, env: dict[str, str]) -> list[dict]:
+    """Start the sweep and SIGKILL its whole process group once one trial has finished and
+    another is running; the trial rows it saw then."""
+    proc = _spawn(cmd, env)
     seen = None
     try:
         deadline = time.time() + 180
         while time.time() < deadline and proc.poll() is None:
-            rows = _trial_rows(db)
+            rows = _trial_rows(db) if db.exists() else []
             if any(t["status"] == "finished" for t in rows) and any(t["status"] == "running" and t["run"] for t in rows):
                 seen = rows
                 break
@@ -142,15 +139,20 @@ def resumed(source: tuple[Path, str], tmp_path_factory: pytest.TempPathFactory) 
         os.killpg(proc.pid, signal.SIGKILL)
         _, stderr = proc.communicate()
     assert seen is not None, f"never saw a finished and a running trial (rc {proc.returncode}): {stderr[-3000:]}"
+    return seen
+
+
+def _kill_and_resume(cmd: list[str], db: Path, env: dict[str, str]) -> dict:
+    """The sweep killed mid-way, then the same command run to completion, then once more: what each step left behind."""
+    seen = _kill_mid_sweep(cmd, db, env)
     at_kill = _trial_rows(db)
     runs_at_kill = _run_rows(db)
-    second = _run(cmd)
+    second = _run(cmd, env)
     runs_after = _run_rows(db)
     trials_after = _trial_rows(db)
-    third = _run(cmd)
+    third = _run(cmd, env)
     return {
         "db": db,
-        "src": src,
         "seen": seen,
         "at_kill": at_kill,
         "runs_at_kill": runs_at_kill,
@@ -162,8 +164,29 @@ def resumed(source: tuple[Path, str], tmp_path_factory: pytest.TempPathFactory) 
     }
 
 
-def test_sweep_resumes_after_a_kill_with_no_lost_or_duplicated_trial(resumed: dict) -> None:
-    r = resumed
+@pytest.fixture(scope="module")
+def resumed(source: tuple[Path, str], tmp_path_factory: pytest.TempPathFactory) -> dict:
+    """A sweep from a registry's own pretrain run, killed with one trial finished and one running, then resumed."""
+    src_db, src = source
+    db = _copy(src_db, tmp_path_factory.mktemp("kill"))
+    return {**_kill_and_resume(_sweep_cmd(db, src), db, ENV), "src": src}
+
+
+@pytest.fixture(scope="module")
+def resumed_shipped(source: tuple[Path, str], tmp_path_factory: pytest.TempPathFactory) -> dict:
+    """The demo's path: the source shipped as `pretrained:smoke`, then a sweep from that name into
+    a new registry that never trained it, killed mid-way and resumed."""
+    src_db, src = source
+    root = tmp_path_factory.mktemp("pretrained")
+    shipped = runner.invoke(app, ["ship", "--run", src, "--name", "smoke", "--out", str(root), "--db", str(src_db)])
+    assert shipped.exit_code == 0, shipped.output
+    db = tmp_path_factory.mktemp("kill-shipped") / "runs.db"
+    return {**_kill_and_resume(_sweep_cmd(db, "pretrained:smoke"), db, {**ENV, ROOT_ENV: str(root)}), "root": root}
+
+
+@pytest.mark.parametrize("which", ["resumed", "resumed_shipped"])
+def test_sweep_resumes_after_a_kill_with_no_lost_or_duplicated_trial(which: str, request: pytest.FixtureRequest) -> None:
+    r = request.getfixturevalue(which)
     assert r["second"].returncode == 0, r["second"].stderr[-3000:]
     finished_before = next(t for t in r["at_kill"] if t["status"] == "finished")
     killed = next(t for t in r["at_kill"] if t["status"] != "finished")
@@ -193,12 +216,42 @@ def test_sweep_resumes_after_a_kill_with_no_lost_or_duplicated_trial(resumed: di
     assert list(json.loads(sweep["summary"])["zero_shot"]) == ["0"]
 
 
-def test_rerunning_a_finished_sweep_does_no_new_work(resumed: dict) -> None:
-    r = resumed
+@pytest.mark.parametrize("which", ["resumed", "resumed_shipped"])
+def test_rerunning_a_finished_sweep_does_no_new_work(which: str, request: pytest.FixtureRequest) -> None:
+    r = request.getfixturevalue(which)
     assert r["third"].returncode == 0, r["third"].stderr[-3000:]
     assert _sweep_id(r["third"].stdout) == r["sweep"]
     assert _run_rows(r["db"]).keys() == r["runs_after"].keys()
     assert _trial_rows(r["db"]) == r["trials_after"]
+
+
+def test_a_sweep_from_a_shipped_agent_imports_it_once_then_exports_and_plots(source: tuple[Path, str], resumed_shipped: dict, tmp_path: Path) -> None:
+    """Three sweep commands, one of them killed, import the shipped agent once; the table and the
+    plots, the pretraining's included, are then made from a registry that holds nothing but what
+    the sweep made."""
+    r = resumed_shipped
+    runs = _run_rows(r["db"])
+    (imported,) = [x for x in runs.values() if x["kind"] == "pretrain"]
+    summary = json.loads(imported["summary"])
+    assert summary["imported"].startswith("smoke:") and summary["shipped"]["name"] == "smoke"
+    with _raw(r["db"]) as con:
+        sources = {json.loads(row["config"])["adapt"]["source"] for row in con.execute("SELECT config FROM runs WHERE kind = 'adapt'")}
+    assert sources == {imported["id"]}
+    db, sweep = str(r["db"]), r["sweep"]
+    table = runner.invoke(app, ["export", "--sweep", sweep, "--format", "md", "--db", db])
+    assert table.exit_code == 0, table.output
+    assert "EmbCLIP-Codebook" in table.output
+    out = tmp_path / "plots"
+    plots = runner.invoke(app, ["plot", "--sweep", sweep, "--out", str(out), "--db", db])
+    assert plots.exit_code == 0, plots.output
+    assert all((out / f).exists() for f in ("pretrain-curves.png", "adapt-curves.png", "codebook-usage.png"))
+    src_db, src = source
+    trained = RunStore.open(src_db)
+    u = np.asarray(trained.get(trained.get(src)["summary"]["val_eval"])["summary"]["codebook/usage"])
+    stats = json.loads((out / "codebook.json").read_text())["EmbCLIP-Codebook"]
+    assert stats["pretrain_perplexity"] == pytest.approx(perplexity(u)) and stats["pretrain_dead_codes"] == dead_codes(u)
+    curve = [(m["step"], m["value"]) for m in RunStore.open(r["db"]).metrics(imported["id"], "train/success_rate")]
+    assert curve and curve == [(m["step"], m["value"]) for m in trained.metrics(src, "train/success_rate")]  # the smoke run logs < 200 points: all ship
 
 
 # --- concurrency --------------------------------------------------------------------------------

@@ -15,7 +15,7 @@ from transfer.errors import UserError
 from transfer.io import atomic_write_bytes
 from transfer.report import plots
 from transfer.report.codebook import dead_codes, perplexity, usage_drift
-from transfer.report.collect import agent_label, best_trials, curves, pretrain_id, sweep_config, table_rows, usage
+from transfer.report.collect import agent_label, best_trials, curves, pretrain_id, source_usage, sweep_config, table_rows, usage
 from transfer.report.pictures import draw_topdown
 from transfer.report.table import FORMATS, build_table
 from transfer.runs.refs import refuse_oracle, run_of
@@ -61,7 +61,7 @@ def plot(db: Path, sweeps: list[str], out_dir: Path) -> dict[str, Path]:
         pre.setdefault(name, []).append(source)
         best = best_trials(store, s, c["best_lr"])
         ada.setdefault(f"{name} (lr {c['best_lr']:g})", []).extend(t["run"] for t in best)
-        u_src = usage(store, src["summary"].get("val_eval"))
+        u_src = source_usage(store, src)
         u_zero = usage(store, next(iter(c["summary"]["zero_shot"].values())))
         u_ada = usage(store, best[0]["test_eval"])
         if u_src is not None and u_zero is not None and u_ada is not None:  # a codebook agent's evaluations all carry usage
@@ -81,11 +81,11 @@ def plot(db: Path, sweeps: list[str], out_dir: Path) -> dict[str, Path]:
                 "drift_adapted_bits": usage_drift(u_src, u_ada),
             }
         maps.append((f"{name}, adapted", _topdown(store, best[0]["test_eval"], out_dir / f"topdown-{source}.png")))
-    paths = {
-        "pretrain_curves": plots.plot_curves(curves(store, pre), out_dir / "pretrain-curves.png", title="pretraining (train SR, last 100 episodes)"),
-        "adapt_curves": plots.plot_curves(curves(store, ada), out_dir / "adapt-curves.png", title="adaptation (train SR, last 100 episodes)"),
-        "topdown": plots.plot_topdown_grid(maps, out_dir / "topdown.png"),
-    }
+    paths: dict[str, Path] = {}
+    if pre_curves := curves(store, pre):  # none when every source is a shipped agent that came without its curve
+        paths["pretrain_curves"] = plots.plot_curves(pre_curves, out_dir / "pretrain-curves.png", title="pretraining (train SR, last 100 episodes)")
+    paths["adapt_curves"] = plots.plot_curves(curves(store, ada), out_dir / "adapt-curves.png", title="adaptation (train SR, last 100 episodes)")
+    paths["topdown"] = plots.plot_topdown_grid(maps, out_dir / "topdown.png")
     if usages:
         paths["codebook_usage"] = plots.plot_usage_heatmap(usages, out_dir / "codebook-usage.png", title="mean code usage (16 x 16)")
         paths["codebook"] = atomic_write_bytes(out_dir / "codebook.json", json.dumps(diag, indent=1).encode())

@@ -4,13 +4,15 @@
 The model weights and the resolved config are kept bit for bit; the optimizer state is left out
 (an adaptation starts its own optimizer), which keeps an agent at about 15 MB. The provenance is
 read from the registry: the command rebuilt from the config, the commit the run was trained at,
-and its best-covered val evaluation at that step.
+its best-covered val evaluation at that step, and what `transfer plot` draws of the pretraining
+(its train SR curve, thinned, and the val evaluation's code usage).
 """
 
 from __future__ import annotations
 
 import datetime
 import json
+import math
 import os
 import secrets
 import shlex
@@ -25,12 +27,12 @@ from transfer.report.collect import agent_label
 from transfer.runs.checkpoints import load_checkpoint, save_checkpoint
 from transfer.runs.folders import META, MODEL, to_json
 from transfer.runs.refs import source_checkpoint
-from transfer.runs.shipped import CHECKPOINT, NAME, PROVENANCE, Provenance, ValScores, shipped_root
+from transfer.runs.shipped import CHECKPOINT, CURVE_METRIC, CURVE_POINTS, NAME, PROVENANCE, Provenance, ValScores, shipped_root
 from transfer.runs.store import RunStore
 
 
-def val_scores(store: RunStore, run: str, step: int, domain: str) -> ValScores:
-    """The run's val evaluation at `step` in its own domain with the most episodes."""
+def val_eval(store: RunStore, run: str, step: int, domain: str) -> dict[str, Any]:
+    """The run's val evaluation at `step` in its own domain with the most episodes (its row)."""
     evals = [
         r
         for r in store.list_runs("eval")
@@ -44,8 +46,15 @@ def val_scores(store: RunStore, run: str, step: int, domain: str) -> ValScores:
         raise UserError(
             f"run {run} has no val evaluation in {domain} at step {step}; score it first: `transfer eval --run {run}:{step} --split val --episodes 200`"
         )
-    best = max(evals, key=lambda r: (r["config"]["episodes"], r["started"]))
-    return ValScores(success_rate=best["summary"]["success_rate"], spl=best["summary"]["spl"], episodes=best["config"]["episodes"])
+    return max(evals, key=lambda r: (r["config"]["episodes"], r["started"]))
+
+
+def thin(points: list[tuple[int, float]], n: int) -> list[tuple[int, float]]:
+    """At most `n` of `points`, evenly spaced by index, the first and the last always kept."""
+    if len(points) <= n:
+        return list(points)
+    keep = sorted({round(i * (len(points) - 1) / (n - 1)) for i in range(n)})
+    return [points[i] for i in keep]
 
 
 def _swap_in(tmp: Path, final: Path, replace: bool, name: str) -> None:
@@ -84,7 +93,10 @@ def ship_run(db: Path, ref: str, name: str, root: Path | None = None, replace: b
             f"run {row['id']} loads its backbone from {config['model']['backbone_weights']}, a file that does not ship; allowed: the default weights"
         )
     ck = load_checkpoint(ck_row["path"])
-    val = val_scores(store, row["id"], ck.step, config["domain"]["name"])
+    scored = val_eval(store, row["id"], ck.step, config["domain"]["name"])
+    val = ValScores(success_rate=scored["summary"]["success_rate"], spl=scored["summary"]["spl"], episodes=scored["config"]["episodes"])
+    curve = [(m["step"], m["value"]) for m in store.metrics(row["id"], CURVE_METRIC) if m["step"] <= ck.step and math.isfinite(m["value"])]
+    usage = scored["summary"].get("codebook/usage")
     root.mkdir(parents=True, exist_ok=True)
     tmp = root / f".tmp-{name}-{secrets.token_hex(4)}"
     tmp.mkdir()
@@ -102,6 +114,8 @@ def ship_run(db: Path, ref: str, name: str, root: Path | None = None, replace: b
             sha256=meta["sha256"][MODEL],
             source_run=row["id"],
             made=datetime.date.today().isoformat(),
+            curve=tuple(thin(curve, CURVE_POINTS)),
+            codebook_usage=None if usage is None else tuple(float(u) for u in usage),
         )
         atomic_write_bytes(tmp / PROVENANCE, (to_json(prov.model_dump(), indent=1) + "\n").encode())
         _swap_in(tmp, final, replace, name)

@@ -172,6 +172,15 @@ def curves(store: RunStore, runs_by_label: dict[str, list[str]], metric: str = "
     return out
 
 
+def source_usage(store: RunStore, source: dict) -> np.ndarray | None:
+    """A pretrain run's code usage in its own domain: from its val evaluation, or, for a shipped
+    agent, the usage its provenance brought into the imported run's summary."""
+    found = usage(store, source["summary"].get("val_eval"))
+    if found is None and source["summary"].get("codebook/usage") is not None:
+        found = np.asarray(source["summary"]["codebook/usage"], float)
+    return found
+
+
 def usage(store: RunStore, eval_run: str | None) -> np.ndarray | None:
     if eval_run is None:
         return None

@@ -37,6 +37,8 @@ ROOT_ENV = "TRANSFER_PRETRAINED"
 PACKAGE_ROOT = Path(__file__).resolve().parents[1] / "pretrained"
 PROVENANCE, CHECKPOINT = "provenance.json", "checkpoint"
 NAME = re.compile(r"[a-z0-9][a-z0-9_-]{0,39}")
+CURVE_POINTS = 200
+CURVE_METRIC = "train/success_rate"
 
 
 class ValScores(BaseModel):
@@ -63,6 +65,11 @@ class Provenance(BaseModel):
     sha256: str  # of checkpoint/model.safetensors
     source_run: str  # its run id in the registry it was trained in
     made: str  # ISO date
+    # What `transfer plot` draws of the pretraining, which an importing registry cannot recompute:
+    # the train SR curve (last 100 episodes, at most CURVE_POINTS points) and, for a codebook
+    # agent, the mean code usage of the val evaluation above.
+    curve: tuple[tuple[int, float], ...] = ()
+    codebook_usage: tuple[float, ...] | None = None
 
 
 def shipped_root() -> Path:
@@ -147,6 +154,8 @@ def resolve_shipped(store: RunStore, ref: str) -> str:
         "shipped": prov.model_dump(),
         "steps": step,
         **{f"val/{k}": v for k, v in prov.val.model_dump().items() if k != "episodes"},
+        **({"codebook/usage": list(prov.codebook_usage)} if prov.codebook_usage is not None else {}),
     }
     db = store.path
-    return store.import_pretrain(config, summary, step, lambda run: _copy_into(checkpoint, checkpoint_dir(db, run), step), prov.commit)
+    curve = [(s, CURVE_METRIC, v) for s, v in prov.curve]
+    return store.import_pretrain(config, summary, step, lambda run: _copy_into(checkpoint, checkpoint_dir(db, run), step), prov.commit, curve)

@@ -18,7 +18,7 @@ import socket
 import sqlite3
 import subprocess
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any, Literal, get_args
 
@@ -214,12 +214,21 @@ class RunStore:
         with self.write() as db:
             return _insert_run(db, row)
 
-    def import_pretrain(self, config: dict[str, Any], summary: dict[str, Any], step: int, copy: Callable[[str], Path], version: str) -> str:
-        """A finished pretrain run made elsewhere (a shipped agent), trained at code `version`:
-        registered once per key `summary["imported"]` and found again after that. `copy(run)` puts
-        its one checkpoint into the registry's own folder for the new run id, so the run keeps its
-        weights whatever later happens to where they came from. Look-up, copy and insert share one
-        write transaction: two processes importing at once make one run."""
+    def import_pretrain(
+        self,
+        config: dict[str, Any],
+        summary: dict[str, Any],
+        step: int,
+        copy: Callable[[str], Path],
+        version: str,
+        metrics: Sequence[tuple[int, str, float]] = (),
+    ) -> str:
+        """A finished pretrain run made elsewhere (a shipped agent), trained at code `version`, with
+        the metric rows (step, name, value) it brought along: registered once per key
+        `summary["imported"]` and found again after that. `copy(run)` puts its one checkpoint into
+        the registry's own folder for the new run id, so the run keeps its weights whatever later
+        happens to where they came from. Look-up, copy and inserts share one write transaction:
+        two processes importing at once make one run."""
         key = summary["imported"]
         # json_valid first: one summary holding a NaN (allowed in summaries) would fail json_extract.
         lookup = (
@@ -250,6 +259,8 @@ class RunStore:
             run = _insert_run(db, row)
             path = copy(run)
             db["checkpoints"].insert({"run": run, "step": int(step), "path": str(Path(path).resolve()), "metrics": _json({}), "created": now}, replace=True)
+            if metrics:
+                db["metrics"].insert_all([{"run": run, "step": int(k), "name": n, "value": float(v)} for k, n, v in metrics], replace=True)
         return run
 
     def _set(self, run: str, values: dict[str, Any], where: str = "") -> bool:
