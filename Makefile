@@ -5,6 +5,8 @@ VENV := .venv
 STAMP := $(VENV)/.bootstrapped
 PY := $(VENV)/bin/python
 DEMO_OUT := outputs/demo
+# 1: the demo pretrains its own agents even where shipped ones exist.
+FROM_SCRATCH ?= 0
 comma := ,
 # jemalloc with decay off: measured 1.6-2.2x faster large-tensor updates than glibc malloc here (PPO updates).
 JEMALLOC := $(wildcard /usr/lib/x86_64-linux-gnu/libjemalloc.so.2)
@@ -37,7 +39,7 @@ test-fast: setup
 
 demo: setup
 	$(RUN_ENV) $(VENV)/bin/transfer render --domain pybullet-houses --split val --house 3 --out $(DEMO_OUT)/expert-episode
-	$(RUN_ENV) DEMO_OUT=$(DEMO_OUT) bash scripts/demo.sh
+	$(RUN_ENV) DEMO_OUT=$(DEMO_OUT) FROM_SCRATCH=$(FROM_SCRATCH) bash scripts/demo.sh
 
 bench: setup
 	$(PY) benchmarks/env_throughput.py --domain pybullet-houses --resolution 64 --json

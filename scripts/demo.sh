@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # `make demo`: the paper's experiment on the embedded default, end to end, on this machine.
-#   pretrain EmbCLIP and EmbCLIP-Codebook in pybullet-houses -> sweep --freeze policy,codebook
-#   adaptation over a small lr grid in sapien-scenes -> export the table (md, tex, csv, json) -> plots.
+#   EmbCLIP and EmbCLIP-Codebook: the shipped agents pretrained:baseline and pretrained:codebook
+#   where both ship (`transfer shipped`), else pretrained here in pybullet-houses (demo preset);
+#   FROM_SCRATCH=1 always pretrains -> sweep --freeze policy,codebook adaptation over a small lr
+#   grid in sapien-scenes -> export the table (md, tex, csv, json) -> plots.
 # Everything lands in outputs/demo/ (registry: outputs/demo/runs.db). A finished pretrain of the
 # same model is reused and a finished sweep is only re-read, so a second run takes seconds.
 set -euo pipefail
@@ -19,11 +21,27 @@ rows = [r for r in json.load(sys.stdin) if r["status"] == "finished" and r["conf
 print(rows[-1]["id"] if rows else "")' "$1"
 }
 
+ships() {  # whether the shipped agent pretrained:$1 is there and passes its checks
+  "$T" shipped | grep -q "^pretrained:$1: .*: ok$"
+}
+
+shipped=0
+if [ "${FROM_SCRATCH:-0}" != 1 ]; then
+  if ships baseline && ships codebook; then
+    shipped=1
+  else
+    echo "== pretrained:baseline and pretrained:codebook do not both ship yet: pretraining here (as FROM_SCRATCH=1)"
+  fi
+fi
+
 sweeps=()
 for model in baseline codebook; do
   bottleneck=$([ "$model" = baseline ] && echo none || echo codebook)
   run=$(finished_pretrain "$bottleneck")
-  if [ -z "$run" ]; then
+  if [ "$shipped" = 1 ]; then
+    run=pretrained:$model
+    echo "== $model: the shipped agent $run"
+  elif [ -z "$run" ]; then
     echo "== pretrain $model (pybullet-houses, demo preset)"
     "$T" pretrain --model "$model" --preset demo --db "$DB"
     run=$(finished_pretrain "$bottleneck")

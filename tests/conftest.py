@@ -30,6 +30,7 @@ FAST_MODULES = {
     "test_backbones",
     "test_codebook_stats",
     "test_collect",
+    "test_demo_script",
     "test_frontier",
     "test_geometry",
     "test_gru",
