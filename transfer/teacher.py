@@ -146,6 +146,17 @@ class FrontierTeacher:
         self._spin = 0
         self._approach = False
 
+    @property
+    def seen(self) -> np.ndarray:
+        """The cells seen so far this episode (read-only use: pictures, tests)."""
+        return self._seen
+
+    @property
+    def opaque(self) -> np.ndarray:
+        """The current house's cells that stop a ray."""
+        assert self._opaque is not None, "no episode yet"
+        return self._opaque[1]
+
     def _start(self, env) -> None:
         scene, ep = env.scene, env.episode
         if self._opaque is None or self._opaque[0] != ep.house_index:
