@@ -193,11 +193,12 @@ class FrontierTeacher:
                 if cleared:
                     self._target = None
             if self._target is None:
-                self._target = self._nearest(scene, pose, labels)
+                known = OccupancyGrid(scene.grid.origin, scene.grid.cell, scene.grid.free & (self._seen | self._near(scene, pose)))
+                graph = grid_graph(known)
+                self._target = self._nearest(known, graph, self._near(scene, pose), labels)
                 if self._target is None:
                     break  # nothing left to search
-                known = OccupancyGrid(scene.grid.origin, scene.grid.cell, scene.grid.free & (self._seen | self._near(scene, pose)))
-                self._field = geodesic_field(known, grid_graph(known), self._target)
+                self._field = geodesic_field(known, graph, self._target)
                 self._target_steps = 0
             action = _descend(env, self._field, field_at(scene.grid, self._field, pose.x, pose.y))
             if action is not None:
@@ -216,12 +217,13 @@ class FrontierTeacher:
         out[max(r - 2, 0) : r + 3, max(c - 2, 0) : c + 3] = True
         return out
 
-    def _nearest(self, scene, pose: Pose, labels: np.ndarray) -> np.ndarray | None:
-        """Mask of the frontier nearest by a path through seen free cells; None when none is reachable."""
+    @staticmethod
+    def _nearest(known: OccupancyGrid, graph, here: np.ndarray, labels: np.ndarray) -> np.ndarray | None:
+        """Mask of the frontier nearest to the cells `here` by a path through `known` (the seen
+        free cells); None when none is reachable."""
         if labels.max() == 0:
             return None
-        known = OccupancyGrid(scene.grid.origin, scene.grid.cell, scene.grid.free & (self._seen | self._near(scene, pose)))
-        dist = geodesic_field(known, grid_graph(known), self._near(scene, pose))
+        dist = geodesic_field(known, graph, here)
         best = ndimage.minimum(dist, labels, index=np.arange(1, labels.max() + 1))
         if not np.isfinite(np.min(best)):
             return None
