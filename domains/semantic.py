@@ -40,7 +40,9 @@ def semantic_frame(ids: np.ndarray, depth: np.ndarray, classes: dict[int, int]) 
     for oid, cls in classes.items():
         table[oid] = cls
     cls_map = np.where(ids >= 0, table[np.clip(ids, 0, None)], np.where(ids == FLOOR_ID, FLOOR, STRUCTURE)).astype(np.uint8)
-    levels = np.clip(np.rint(depth / DEPTH_UNIT), 0, 255).astype(np.uint8)
+    # A NaN depth (a degenerate pixel of the renderer's buffer) becomes level 0, as the unguarded
+    # cast gave on x86 in every run so far, now without the cast's warning and on any platform.
+    levels = np.clip(np.rint(np.nan_to_num(depth, nan=0.0) / DEPTH_UNIT), 0, 255).astype(np.uint8)
     return np.stack([cls_map, levels, np.full_like(cls_map, SEMANTIC_MARK)], axis=-1)
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 import torch
@@ -35,6 +37,10 @@ def test_a_semantic_frame_packs_classes_and_depth() -> None:
     assert np.all(frame[..., 2] == SEMANTIC_MARK)
     cls, d = decode(frame)
     assert d[0, 0] == pytest.approx(0.5) and d[0, 1] == pytest.approx(1.24)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no "invalid value encountered in cast"
+        odd = semantic_frame(ids, np.array([[np.nan, 1.234], [9.0, 2.0]]), classes)
+    assert odd[..., 1].tolist() == [[0, 62], [255, 100]]  # a NaN depth is level 0
 
 
 def test_the_oracle_pools_a_hand_built_frame_into_the_policy_map() -> None:
