@@ -100,7 +100,10 @@ def main() -> None:
     p.add_argument("--resolution", type=int, default=32, help="frame size: the teachers do not look at frames, the env still renders")
     p.add_argument("--map", type=Path, default=None, help="also draw the frontier teacher's seen map of one episode to this PNG")
     p.add_argument("--map-seed", type=int, default=16)
+    p.add_argument("--smoke", action="store_true", help="2 episodes and a map of episode 0 (teachers-smoke.png here): checks the script runs")
     args = p.parse_args()
+    if args.smoke:
+        args.episodes, args.map, args.map_seed = 2, Path("teachers-smoke.png"), 0
     names = [t for t in args.teachers.split(",") if t]
     unknown = [t for t in names if t not in TEACHERS]
     if unknown:

@@ -21,12 +21,14 @@ rows = [r for r in json.load(sys.stdin) if r["status"] == "finished" and r["conf
 print(rows[-1]["id"] if rows else "")' "$1"
 }
 
-ships() {  # whether the shipped agent pretrained:$1 is there and passes its checks
-  "$T" shipped | grep -q "^pretrained:$1: .*: ok$"
+ships() {  # whether the shipped agent pretrained:$1 is listed in $agents as passing its checks
+  # A here-string, not a pipe: under pipefail, grep -q quitting early could fail the writer with SIGPIPE.
+  grep -q "^pretrained:$1: .*: ok$" <<<"$agents"
 }
 
 shipped=0
 if [ "${FROM_SCRATCH:-0}" != 1 ]; then
+  agents=$("$T" shipped)
   if ships baseline && ships codebook; then
     shipped=1
   else
