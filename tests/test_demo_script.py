@@ -1,5 +1,6 @@
-"""scripts/demo.sh's choice of agents, with a stand-in `transfer` that logs each command: the
-shipped agents where both ship, else (or with FROM_SCRATCH=1) a pretrain of each model first."""
+"""The experiment scripts with a stand-in `transfer` that logs each command: scripts/demo.sh's
+choice of agents (the shipped agents where both ship, else, or with FROM_SCRATCH=1, a pretrain of
+each model first), and the commands of scripts/experiment.sh."""
 
 from __future__ import annotations
 
@@ -56,3 +57,44 @@ def test_the_demo_pretrains_both_models_otherwise(tmp_path: Path, shipped: str, 
     calls = _demo(tmp_path, shipped, from_scratch)
     assert calls.count("pretrain") == 2
     assert not [c for c in calls if "pretrained:" in c]
+
+
+FAKE_SWEEP = r"""#!/usr/bin/env bash
+echo "$*" >> "$LOG"
+if [ "$1" = sweep ]; then
+  n=$(wc -l < "$LOG")
+  echo "sweep s-0000000$n: 4 trials"
+  echo "  lr 0.0001 seed 0: finished, val SR 0.100 SPL 0.050 (run r-aaaaaa0$n)"
+  echo "  lr 0.0003 seed 0: finished, val SR 0.300 SPL 0.150 (run r-bbbbbb0$n)"
+  echo "  lr 0.0003 seed 1: finished, val SR 0.200 SPL 0.100 (run r-cccccc0$n)"
+  echo "sweep s-0000000$n finished: best lr 0.0003 (on val SR); \`transfer export --sweep s-0000000$n\` prints the table"
+fi
+"""
+
+
+def test_the_experiment_sweeps_both_agents_both_ways_and_curves_the_best_lr(tmp_path: Path) -> None:
+    fake = tmp_path / "transfer"
+    fake.write_text(FAKE_SWEEP)
+    fake.chmod(0o755)
+    python = tmp_path / "python"
+    python.write_text('#!/usr/bin/env bash\necho "python $*" >> "$LOG"\n')
+    python.chmod(0o755)
+    log = tmp_path / "log"
+    out = tmp_path / "out"
+    env = {**os.environ, "TRANSFER": str(fake), "PYTHON": str(python), "LOG": str(log), "EXP_OUT": str(out), "EXP_ADAPT_STEPS": "50000"}
+    done = subprocess.run(["bash", "scripts/experiment.sh"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    calls = log.read_text().splitlines()
+    sweeps = [c.split() for c in calls if c.startswith("sweep")]
+    pairs = [(c[c.index("--from") + 1], c[c.index("--freeze") + 1]) for c in sweeps]
+    assert pairs == [(a, f) for a in ("pretrained:baseline", "pretrained:codebook") for f in ("policy,codebook", "none")]
+    for c in sweeps:  # the same budget, grid and scoring for both agents
+        assert c[c.index("--lrs") + 1] == "1e-4,2e-4,3e-4,4e-4" and c[c.index("--seeds") + 1] == "0,1,2"
+        assert "ppo.total_steps=50000" in c and "run.checkpoint_every=10000" in c and c[c.index("--test-episodes") + 1] == "200"
+    exports = [c for c in calls if c.startswith("export")]
+    assert len(exports) == 3 and all(c.count("--sweep") == 4 for c in exports)
+    (curve,) = [c for c in calls if c.startswith("python")]
+    assert "benchmarks/val_curve.py" in curve
+    runs = curve.split("--runs ")[1].split()[0].split(",")
+    assert len(runs) == 8 and all(r.startswith(f"{out}/runs.db#r-") for r in runs)  # the best lr's two seeds, in four sweeps
+    assert not [r for r in runs if "#r-aaaaaa" in r]  # not the other lr's trial

@@ -1,0 +1,49 @@
+#!/usr/bin/env bash
+# The paper's transfer experiment, pybullet-houses -> sapien-scenes, as one command:
+#   bash scripts/experiment.sh            (EXP_OUT=outputs/experiment by default)
+# For EmbCLIP and EmbCLIP-Codebook (the shipped agents, or EXP_BASELINE / EXP_CODEBOOK: any run
+# reference `sweep --from` takes): two adaptation sweeps each, the adaptation module alone
+# (--freeze policy,codebook) and the entire model but the backbone (--freeze none), over the
+# paper's four learning rates chosen on val, three seeds, the same budget for both agents; the
+# best lr and zero-shot scored on the test manifest. Then the table (md, LaTeX, JSON: 95%
+# bootstrap intervals and the paired difference codebook minus baseline), the plots, and the
+# adaptation curves: val SR and SPL against adaptation steps of each best-lr trial, from
+# checkpoints every fifth of the budget (benchmarks/val_curve.py -> adapt-val-curve.png/.json).
+# Re-running resumes: finished trials are kept, a killed one is run again.
+set -euo pipefail
+T=${TRANSFER:-.venv/bin/transfer}
+PY=${PYTHON:-.venv/bin/python}
+OUT=${EXP_OUT:-outputs/experiment}
+DB="$OUT/runs.db"
+BASELINE=${EXP_BASELINE:-pretrained:baseline}
+CODEBOOK=${EXP_CODEBOOK:-pretrained:codebook}
+LRS=${EXP_LRS:-1e-4,2e-4,3e-4,4e-4}
+SEEDS=${EXP_SEEDS:-0,1,2}
+STEPS=${EXP_ADAPT_STEPS:-100000}
+VAL=${EXP_VAL_EPISODES:-50}
+TEST=${EXP_TEST_EPISODES:-200}
+JOBS=${EXP_JOBS:-1}
+mkdir -p "$OUT"
+
+sweeps=()
+curves=()
+for source in "$BASELINE" "$CODEBOOK"; do
+  for freeze in policy,codebook none; do
+    log="$OUT/sweep-$(echo "$source" | tr ':/' '__')-$(echo "$freeze" | tr ',' '_').log"
+    echo "== sweep: adapt $source to sapien-scenes, --freeze $freeze, lrs $LRS, seeds $SEEDS, $STEPS steps a trial"
+    "$T" sweep --from "$source" --domain sapien-scenes --freeze "$freeze" --lrs "$LRS" --seeds "$SEEDS" \
+      --set ppo.total_steps="$STEPS" --set run.checkpoint_every=$((STEPS / 5)) --val-episodes "$VAL" --test-episodes "$TEST" --jobs "$JOBS" --db "$DB" | tee "$log"
+    sweeps+=(--sweep "$(grep -o 's-[0-9a-f]\{8\}' "$log" | tail -1)")
+    best=$(grep -o 'best lr [^ ]*' "$log" | tail -1 | cut -d' ' -f3)
+    for run in $(grep "^  lr $best seed " "$log" | grep -o 'r-[0-9a-f]\{8\}'); do curves+=("$DB#$run"); done
+  done
+done
+
+echo "== the comparison table (sapien-scenes test episodes)"
+"$T" export "${sweeps[@]}" --format md --db "$DB" | tee "$OUT/table.md"
+"$T" export "${sweeps[@]}" --format latex --out "$OUT/table.tex" --db "$DB"
+"$T" export "${sweeps[@]}" --format json --out "$OUT/table.json" --db "$DB"
+"$T" plot "${sweeps[@]}" --out "$OUT/plots" --db "$DB"
+echo "== adaptation curves: val SR and SPL of the best-lr trials at each checkpoint"
+"$PY" benchmarks/val_curve.py --runs "$(IFS=,; echo "${curves[*]}")" --episodes "$VAL" --out "$OUT/adapt-val-curve"
+echo "experiment outputs in $OUT/: table.md, table.tex, table.json, plots/*.png, adapt-val-curve.png, runs.db (transfer runs --db $DB)"
