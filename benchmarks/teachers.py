@@ -2,7 +2,7 @@
 val episodes; and, with --map, what the frontier teacher saw and walked in one episode.
 
 Per teacher (`ppo.teacher`): `success_rate`, `mean_length` (steps, Done included), `ms_per_action`
-(the teacher's own time, the env's step excluded), `lengths`. The expert's length is the
+(the teacher's own time, the env's step excluded), `action_shares`, `lengths`. The expert's length is the
 shortest there is; a searching teacher's excess over it is the search. Prints one JSON object.
 
     python benchmarks/teachers.py --episodes 20 --map docs/frontier-episode.png --map-seed 16
@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +26,7 @@ from transfer.teacher import TEACHERS, FrontierTeacher, make_teacher
 def act(name: str, episodes: int, resolution: int) -> dict:
     env = make_env("pybullet-houses", "val", resolution=resolution)
     lengths, successes, spent, actions = [], 0, 0.0, 0
+    counts: Counter[str] = Counter()
     for seed in range(episodes):
         env.reset(seed=seed)
         teacher, done = make_teacher(name), False
@@ -33,12 +35,19 @@ def act(name: str, episodes: int, resolution: int) -> dict:
             a = teacher.action(env)
             spent += time.perf_counter() - t0
             actions += 1
+            counts[env.actions[a]] += 1
             _, _, term, trunc, _ = env.step(a)
             done = term or trunc
         successes += int(env.episode.success)
         lengths.append(env.episode.steps)
     env.close()
-    return {"success_rate": successes / episodes, "mean_length": float(np.mean(lengths)), "ms_per_action": 1000 * spent / actions, "lengths": lengths}
+    return {
+        "success_rate": successes / episodes,
+        "mean_length": float(np.mean(lengths)),
+        "ms_per_action": 1000 * spent / actions,
+        "action_shares": {k: round(v / actions, 4) for k, v in counts.most_common()},
+        "lengths": lengths,
+    }
 
 
 def draw_map(seed: int, out: Path, resolution: int, at: tuple[int, ...] = (12, 40, 80)) -> Path:
@@ -72,7 +81,7 @@ def draw_map(seed: int, out: Path, resolution: int, at: tuple[int, ...] = (12, 4
         img[grid.free] = (0.35, 0.35, 0.35)  # free, not seen yet
         img[seen & grid.free] = (0.80, 0.90, 0.80)  # free and seen
         img[opaque] = (0.0, 0.0, 0.6)  # stops a ray
-        img[frontiers(seen, grid.free, opaque) > 0] = (1.0, 0.5, 0.0)
+        img[frontiers(seen, grid.free & ~teacher.given_up) > 0] = (1.0, 0.5, 0.0)
         ax.imshow(img, origin="lower", extent=extent)
         xs, ys = zip(*walked)
         ax.plot(xs, ys, "r-", lw=1)
@@ -100,7 +109,7 @@ def main() -> None:
     p.add_argument("--resolution", type=int, default=32, help="frame size: the teachers do not look at frames, the env still renders")
     p.add_argument("--map", type=Path, default=None, help="also draw the frontier teacher's seen map of one episode to this PNG")
     p.add_argument("--map-seed", type=int, default=16)
-    p.add_argument("--smoke", action="store_true", help="2 episodes and a map of episode 0 (teachers-smoke.png here): checks the script runs")
+    p.add_argument("--smoke", action="store_true", help="2 episodes and a map of episode 0 (teachers-smoke.png in the working folder): checks the script runs")
     args = p.parse_args()
     if args.smoke:
         args.episodes, args.map, args.map_seed = 2, Path("teachers-smoke.png"), 0

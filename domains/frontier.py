@@ -32,8 +32,10 @@ def opaque_mask(grid: OccupancyGrid, rects: Rects, tops: np.ndarray, eye_height:
     for (x0, y0, x1, y1), top in zip(np.asarray(rects, float).reshape(-1, 4), np.asarray(tops, float)):
         if top < eye_height:
             continue
-        c0, c1 = max(math.floor((x0 - ox) / cell), 0), min(math.floor((x1 - ox) / cell), w - 1)
-        r0, r1 = max(math.floor((y0 - oy) / cell), 0), min(math.floor((y1 - oy) / cell), h - 1)
+        # The last cell a box reaches: one whose edge it only touches is not covered.
+        c0, r0 = math.floor((x0 - ox) / cell), math.floor((y0 - oy) / cell)
+        c1, r1 = max(math.ceil((x1 - ox) / cell) - 1, c0), max(math.ceil((y1 - oy) / cell) - 1, r0)
+        c0, c1, r0, r1 = max(c0, 0), min(c1, w - 1), max(r0, 0), min(r1, h - 1)
         if c0 <= c1 and r0 <= r1:
             out[r0 : r1 + 1, c0 : c1 + 1] = True
     return out
@@ -61,7 +63,8 @@ def visible_cells(
     h, w = grid.shape
     inside = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < w)
     rows, cols = np.clip(rows, 0, h - 1), np.clip(cols, 0, w - 1)
-    hit = opaque[rows, cols] | ~inside
+    # The eye's own cell never stops its rays (a tall object the agent may stand in, as a lamp's box).
+    hit = (opaque[rows, cols] & (dist >= grid.cell)) | ~inside
     # A sample is seen when no earlier sample on its ray was opaque: the opaque one itself shows.
     before = np.cumsum(hit, axis=1) - hit
     seen = (before == 0) & inside
@@ -70,10 +73,12 @@ def visible_cells(
     return out
 
 
-def frontiers(seen: np.ndarray, free: np.ndarray, opaque: np.ndarray, min_cells: int = MIN_FRONTIER_CELLS) -> np.ndarray:
-    """Label image of the frontiers: seen free cells with an unseen, not opaque 4-neighbour,
-    grouped 8-connected; pieces under `min_cells` are dropped. 0 is no frontier, 1.. a frontier."""
-    unknown = ~seen & ~opaque
+def frontiers(seen: np.ndarray, free: np.ndarray, min_cells: int = MIN_FRONTIER_CELLS) -> np.ndarray:
+    """Label image of the frontiers: seen cells of `free` with an unseen 4-neighbour, grouped
+    8-connected; pieces under `min_cells` are dropped. 0 is no frontier, 1.. a frontier.
+
+    Unseen means only that: a wall nobody has seen yet is as unknown as open floor."""
+    unknown = ~seen
     near_unknown = np.zeros_like(unknown)
     near_unknown[1:, :] |= unknown[:-1, :]
     near_unknown[:-1, :] |= unknown[1:, :]

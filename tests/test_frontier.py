@@ -51,25 +51,46 @@ def test_the_view_is_a_wedge_of_the_field_of_view_and_the_range() -> None:
 
 def test_frontiers_are_seen_free_cells_next_to_unseen_ones() -> None:
     free = np.ones((6, 8), bool)
-    opaque = np.zeros((6, 8), bool)
     seen = np.zeros((6, 8), bool)
     seen[:, :4] = True  # the left half seen
-    labels = frontiers(seen, free, opaque, min_cells=1)
+    labels = frontiers(seen, free, min_cells=1)
     want = np.zeros((6, 8), bool)
     want[:, 3] = True  # the seen column that borders the unseen half
     assert np.array_equal(labels > 0, want)
     assert labels.max() == 1  # one frontier, 8-connected
 
 
-def test_an_opaque_unseen_cell_is_no_frontier_and_small_pieces_are_dropped() -> None:
+def test_a_frontier_must_be_free_and_small_pieces_are_dropped() -> None:
     free = np.ones((6, 8), bool)
-    opaque = np.zeros((6, 8), bool)
     seen = np.zeros((6, 8), bool)
     seen[:, :4] = True
-    opaque[:, 4] = True  # a wall along the seen half: nothing unknown beyond it can be reached by sight
-    opaque[2, 4] = False  # but a one-cell gap in it
-    labels = frontiers(seen, free, opaque, min_cells=1)
+    free[:, 3] = False  # the border column is not free (a given-up frontier, or furniture)...
+    free[2, 3] = True  # ...but for one cell
+    labels = frontiers(seen, free, min_cells=1)
     assert np.array_equal(np.argwhere(labels > 0), [[2, 3]])
-    assert frontiers(seen, free, opaque, min_cells=2).max() == 0  # a one-cell piece is dropped
-    free[2, 3] = False  # a frontier must be free: the agent has to stand there
-    assert frontiers(seen, free, opaque, min_cells=1).max() == 0
+    assert frontiers(seen, free, min_cells=2).max() == 0  # a one-cell piece is dropped
+
+
+def test_an_unseen_wall_counts_as_unknown() -> None:
+    """The frontier reads nothing of the house it has not seen: an unseen wall next to a seen
+    cell makes that cell a frontier, exactly as open floor would."""
+    free = np.ones((6, 8), bool)
+    seen = np.zeros((6, 8), bool)
+    seen[:, :4] = True
+    wall_free = free.copy()
+    wall_free[:, 4] = False  # a wall just past the seen half, which nothing has seen
+    assert np.array_equal(frontiers(seen, free, min_cells=1), frontiers(seen, wall_free, min_cells=1))
+
+
+def test_the_eye_cell_never_blocks_its_own_rays() -> None:
+    grid = _grid()
+    opaque = np.zeros(grid.shape, bool)
+    opaque[5, 5] = True  # the agent stands in a tall object's box
+    seen = visible_cells(grid, opaque, 0.55, 0.55, yaw_deg=0.0, half_fov_deg=10.0, sight_range=1.0)
+    assert seen[5, 5:15].all()
+
+
+def test_a_box_edge_on_a_cell_boundary_covers_no_cell_past_it() -> None:
+    grid = _grid()
+    got = opaque_mask(grid, np.array([[1.0, 0.0, 1.1, 1.0]]), np.array([2.5]), eye_height=0.87)
+    assert np.array_equal(np.nonzero(got.any(axis=0))[0], [10])  # x 1.0..1.1 is column 10 only, not 11

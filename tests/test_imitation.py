@@ -244,37 +244,70 @@ def test_the_searching_teachers_do_not_know_where_the_goal_is_until_they_see_it(
 
 
 class _Hidden:
-    """A view of an object without some of its attributes: reading one fails the test."""
+    """A view of an object without some of its attributes: reading one while `allowed()` is
+    false fails the test."""
 
-    def __init__(self, inner: object, hidden: tuple[str, ...], scene_hidden: tuple[str, ...] = ()) -> None:
-        self._inner, self._hidden, self._scene_hidden = inner, hidden, scene_hidden
+    def __init__(self, inner: object, hidden: tuple[str, ...], scene_hidden: tuple[str, ...] = (), allowed=lambda: False) -> None:
+        self._inner, self._hidden, self._scene_hidden, self._allowed = inner, hidden, scene_hidden, allowed
 
     def __getattr__(self, name: str) -> object:
-        if name in self._hidden:
+        if name in self._hidden and not self._allowed():
             raise AssertionError(f"the teacher read {name}")
         value = getattr(self._inner, name)
-        return _Hidden(value, self._scene_hidden) if name == "scene" else value
+        return _Hidden(value, self._scene_hidden, allowed=self._allowed) if name == "scene" else value
 
 
-def test_the_frontier_teacher_reads_no_room_layout_and_no_goal_before_the_goal_shows() -> None:
-    """Up to the first view of the goal it reads neither the house (its rooms) nor the goal's
-    instances, fields or plans: only its pose, its motion and what its camera showed. The room
-    explorer, given the same view, fails at its first step."""
+def test_the_frontier_teacher_reads_no_room_layout_and_no_goal_while_it_searches() -> None:
+    """While it searches it reads neither the house (its rooms) nor the goal's instances, fields
+    or plans: only its pose, its motion and what its camera showed. It stops searching when the
+    goal shows, or, rarely, when no frontier is left (then the expert leads: at most 2 of these
+    20 episodes). The room explorer, given the same view, fails at its first step."""
     env = make_env("pybullet-houses", "val", resolution=32)
-    blind = _Hidden(env, ("teacher_plan", "expert_plan", "would_succeed"), ("house", "instances", "goal_field", "distance"))
-    walked = 0
+    current: list = []
+    blind = _Hidden(
+        env, ("teacher_plan", "expert_plan", "would_succeed"), ("house", "instances", "goal_field", "distance"), allowed=lambda: not current[-1].searching
+    )
+    walked, gave_up_searching = 0, 0
     for seed in range(20):
         env.reset(seed=seed)
-        teacher = make_teacher("frontier")
+        current.append(make_teacher("frontier"))
         while not env.goal_in_view() and env.episode.steps < 300:
-            env.step(teacher.action(blind))
+            env.step(current[-1].action(blind))
             walked += 1
-    seed = next(s for s in range(100) if not (env.reset(seed=s) and env.goal_in_view()))
-    env.reset(seed=seed)
+        gave_up_searching += int(not current[-1].searching and not env.goal_in_view())
+    for seed in range(100):
+        env.reset(seed=seed)
+        if not env.goal_in_view():
+            break
+    current.append(make_teacher("explorer"))
+    current[-1].searching = True  # the explorer has no such state: it is always held to the rule
     with pytest.raises(AssertionError, match="the teacher read house"):
-        make_teacher("explorer").action(blind)
+        current[-1].action(blind)
     env.close()
     assert walked > 100  # the searches were long enough to put the property to the test
+    assert gave_up_searching <= 2
+
+
+def test_the_frontier_teacher_never_walks_to_a_frontier_it_gave_up() -> None:
+    """A frontier reached but not seen past, or too long on the way, is given up; no later target
+    may overlap it (in the train episodes below, several are)."""
+    env = make_env("pybullet-houses", "train", resolution=32)
+    gave_up, targets = 0, 0
+    for seed in range(12):
+        env.reset(seed=seed)
+        teacher, done, last = make_teacher("frontier"), False, None
+        while not done:
+            a = teacher.action(env)
+            target = teacher._target  # type: ignore[union-attr]  # the frontier teacher's own state, read to check it
+            if target is not None and target is not last:
+                targets += 1
+                assert not (target & teacher.given_up).any(), seed  # type: ignore[union-attr]
+            last = target
+            _, _, term, trunc, _ = env.step(a)
+            done = term or trunc
+        gave_up += int(teacher.given_up.any())  # type: ignore[union-attr]
+    env.close()
+    assert gave_up >= 2 and targets > 20, (gave_up, targets)
 
 
 def test_an_unknown_teacher_is_refused_with_the_allowed_names() -> None:

@@ -152,6 +152,16 @@ class FrontierTeacher:
         return self._seen
 
     @property
+    def searching(self) -> bool:
+        """Still searching: the goal has not shown and frontiers are left (the expert does not lead yet)."""
+        return not self._approach
+
+    @property
+    def given_up(self) -> np.ndarray:
+        """The frontier cells given up this episode: never walked to again."""
+        return self._given_up
+
+    @property
     def opaque(self) -> np.ndarray:
         """The current house's cells that stop a ray."""
         assert self._opaque is not None, "no episode yet"
@@ -182,13 +192,14 @@ class FrontierTeacher:
             self._spin -= 1
             return env.actions.index("RotateLeft")
         for _ in range(3):  # a given-up frontier makes room for the next one
-            labels = frontiers(self._seen | self._given_up, scene.grid.free, opaque)
+            # Given-up cells can never be frontiers again (they are seen: marking them seen would not drop them).
+            labels = frontiers(self._seen, scene.grid.free & ~self._given_up)
             if self._target is not None:
                 here = field_at(scene.grid, self._field, pose.x, pose.y)
                 cleared = not (self._target & (labels > 0)).any()
                 if not cleared and (here <= FRONTIER_REACHED_M or self._target_steps >= FRONTIER_PATIENCE):
                     self._given_up |= self._target  # at it, or long on the way, and still not seen past it
-                    labels = frontiers(self._seen | self._given_up, scene.grid.free, opaque)
+                    labels = frontiers(self._seen, scene.grid.free & ~self._given_up)
                     cleared = True
                 if cleared:
                     self._target = None
@@ -211,7 +222,9 @@ class FrontierTeacher:
 
     @staticmethod
     def _near(scene, pose: Pose) -> np.ndarray:
-        """The agent's own cell and its neighbours: known free, seen or not (it stands there)."""
+        """The 5 x 5 cells round the agent's own: known free, seen or not (it stands there). Two
+        cells each way, because the agent's disc can fit where its cell's centre is not free
+        (`field_at`'s neighbour rule), and the path search needs a free cell to start from."""
         out = np.zeros(scene.grid.shape, bool)
         r, c = scene.grid.cell_of(pose.x, pose.y)
         out[max(r - 2, 0) : r + 3, max(c - 2, 0) : c + 3] = True
