@@ -12,11 +12,16 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
+# `runs --json` lists a finished pretrain of each model once one was logged, as the registry would.
 FAKE = """#!/usr/bin/env bash
 echo "$*" >> "$LOG"
 case "$1" in
   shipped) printf '%b' "$SHIPPED" ;;
-  runs) echo "[]" ;;
+  runs)
+    rows=()
+    grep -q '^pretrain --model baseline' "$LOG" && rows+=('{"id": "r-base0001", "status": "finished", "config": {"model": {"bottleneck": "none"}}}')
+    grep -q '^pretrain --model codebook' "$LOG" && rows+=('{"id": "r-code0001", "status": "finished", "config": {"model": {"bottleneck": "codebook"}}}')
+    (IFS=,; echo "[${rows[*]}]") ;;
   sweep) echo "sweep s-0000000$(wc -l < "$LOG"): 2 trials" ;;
 esac
 """
@@ -28,6 +33,7 @@ def _demo(tmp_path: Path, shipped: str, from_scratch: str | None = None) -> list
     fake.chmod(0o755)
     log = tmp_path / "log"
     env = {**os.environ, "TRANSFER": str(fake), "LOG": str(log), "SHIPPED": shipped, "DEMO_OUT": str(tmp_path / "out")}
+    env.pop("FROM_SCRATCH", None)  # the caller's shell must not choose for the test
     if from_scratch is not None:
         env["FROM_SCRATCH"] = from_scratch
     done = subprocess.run(["bash", "scripts/demo.sh"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)
@@ -56,7 +62,7 @@ def test_the_demo_adapts_the_shipped_agents_where_both_ship(tmp_path: Path) -> N
 def test_the_demo_pretrains_both_models_otherwise(tmp_path: Path, shipped: str, from_scratch: str | None) -> None:
     calls = _demo(tmp_path, shipped, from_scratch)
     assert calls.count("pretrain") == 2
-    assert not [c for c in calls if "pretrained:" in c]
+    assert [c for c in calls if c.startswith("sweep")] == ["sweep r-base0001", "sweep r-code0001"]  # each from its new pretrain
 
 
 FAKE_SWEEP = r"""#!/usr/bin/env bash

@@ -21,6 +21,7 @@ from transfer.runs.checkpoints import load_checkpoint
 from transfer.runs.folders import MODEL, OPTIMIZER
 from transfer.runs.shipped import ROOT_ENV
 from transfer.runs.store import RunStore
+from transfer.shipping import thin
 
 runner = CliRunner()
 
@@ -264,10 +265,10 @@ def test_a_run_without_a_val_evaluation_or_on_the_oracle_is_not_shipped(tmp_path
 
 
 def test_a_long_curve_ships_thinned_with_its_ends() -> None:
-    from transfer.shipping import thin
-
     points = [(i * 10, i / 1000) for i in range(1001)]
     got = thin(points, 200)
     assert len(got) == 200 and got[0] == points[0] and got[-1] == points[-1]
     assert [s for s, _ in got] == sorted({s for s, _ in got})  # in order, no point twice
     assert thin(points[:5], 200) == points[:5]
+    with pytest.raises(ValueError, match="at least 2"):
+        thin(points, 1)

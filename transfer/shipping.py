@@ -50,7 +50,9 @@ def val_eval(store: RunStore, run: str, step: int, domain: str) -> dict[str, Any
 
 
 def thin(points: list[tuple[int, float]], n: int) -> list[tuple[int, float]]:
-    """At most `n` of `points`, evenly spaced by index, the first and the last always kept."""
+    """At most `n` (>= 2) of `points`, evenly spaced by index, the first and the last always kept."""
+    if n < 2:
+        raise ValueError(f"thin keeps the first and the last point: n must be at least 2, got {n}")
     if len(points) <= n:
         return list(points)
     keep = sorted({round(i * (len(points) - 1) / (n - 1)) for i in range(n)})

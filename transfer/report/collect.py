@@ -176,13 +176,13 @@ def source_usage(store: RunStore, source: dict) -> np.ndarray | None:
     """A pretrain run's code usage in its own domain: from its val evaluation, or, for a shipped
     agent, the usage its provenance brought into the imported run's summary."""
     found = usage(store, source["summary"].get("val_eval"))
-    if found is None and source["summary"].get("codebook/usage") is not None:
-        found = np.asarray(source["summary"]["codebook/usage"], float)
-    return found
+    return _usage_in(source["summary"]) if found is None else found
 
 
 def usage(store: RunStore, eval_run: str | None) -> np.ndarray | None:
-    if eval_run is None:
-        return None
-    u = store.get(eval_run)["summary"].get("codebook/usage")
+    return None if eval_run is None else _usage_in(store.get(eval_run)["summary"])
+
+
+def _usage_in(summary: dict) -> np.ndarray | None:
+    u = summary.get("codebook/usage")
     return None if u is None else np.asarray(u, float)
