@@ -39,16 +39,18 @@ fi
 sweeps=()
 for model in baseline codebook; do
   bottleneck=$([ "$model" = baseline ] && echo none || echo codebook)
-  run=$(finished_pretrain "$bottleneck")
   if [ "$shipped" = 1 ]; then
     run=pretrained:$model
     echo "== $model: the shipped agent $run"
-  elif [ -z "$run" ]; then
-    echo "== pretrain $model (pybullet-houses, demo preset)"
-    "$T" pretrain --model "$model" --preset demo --db "$DB"
-    run=$(finished_pretrain "$bottleneck")
   else
-    echo "== pretrain $model: reusing finished run $run"
+    run=$(finished_pretrain "$bottleneck")
+    if [ -z "$run" ]; then
+      echo "== pretrain $model (pybullet-houses, demo preset)"
+      "$T" pretrain --model "$model" --preset demo --db "$DB"
+      run=$(finished_pretrain "$bottleneck")
+    else
+      echo "== pretrain $model: reusing finished run $run"
+    fi
   fi
   echo "== sweep: adapt $run to sapien-scenes, --freeze policy,codebook, lrs $LRS"
   "$T" sweep --from "$run" --domain sapien-scenes --freeze policy,codebook --lrs "$LRS" --seeds 0 --preset demo \

@@ -16,6 +16,7 @@ from typing import get_args
 
 import numpy as np
 from scipy import ndimage
+from scipy.sparse import csr_matrix
 
 from domains.expert import NoPlan
 from domains.frontier import frontiers, opaque_mask, visible_cells
@@ -204,9 +205,10 @@ class FrontierTeacher:
                 if cleared:
                     self._target = None
             if self._target is None:
-                known = OccupancyGrid(scene.grid.origin, scene.grid.cell, scene.grid.free & (self._seen | self._near(scene, pose)))
+                near = self._near(scene, pose)
+                known = OccupancyGrid(scene.grid.origin, scene.grid.cell, scene.grid.free & (self._seen | near))
                 graph = grid_graph(known)
-                self._target = self._nearest(known, graph, self._near(scene, pose), labels)
+                self._target = self._nearest(known, graph, near, labels)
                 if self._target is None:
                     break  # nothing left to search
                 self._field = geodesic_field(known, graph, self._target)
@@ -231,7 +233,7 @@ class FrontierTeacher:
         return out
 
     @staticmethod
-    def _nearest(known: OccupancyGrid, graph, here: np.ndarray, labels: np.ndarray) -> np.ndarray | None:
+    def _nearest(known: OccupancyGrid, graph: csr_matrix, here: np.ndarray, labels: np.ndarray) -> np.ndarray | None:
         """Mask of the frontier nearest to the cells `here` by a path through `known` (the seen
         free cells); None when none is reachable."""
         if labels.max() == 0:

@@ -290,6 +290,11 @@ def _fmt(x: float, decimals: int) -> str:
     return s[1:] if s.startswith("-") and float(s) == 0 else s  # no "-0.0" in a paper
 
 
+def _cell(stat: Stat, col: Column, best: bool = False) -> Cell:
+    """A statistic as the strings every format prints, at the column's decimals."""
+    return Cell(stat, _fmt(stat.mean, col.decimals), _fmt(stat.lo, col.decimals), _fmt(stat.hi, col.decimals), best)
+
+
 def format_lr(lr: float | None) -> str:
     """3e-4 style (mantissa without trailing zeros, exponent without padding); NO_LR if None."""
     if lr is None:
@@ -326,8 +331,8 @@ def build_table(rows: Sequence[TableRow], resamples: int = 2000, seed: int = 0) 
     means = [{c.key: _fmt(s[c.key].mean, c.decimals) for c in COLUMNS} for s in stats]
     flags = _best_flags(rows, means)
     summaries = []
-    for row, stat, mean, best in zip(rows, stats, means, flags):
-        cells = {c.key: Cell(stat[c.key], mean[c.key], _fmt(stat[c.key].lo, c.decimals), _fmt(stat[c.key].hi, c.decimals), best[c.key]) for c in COLUMNS}
+    for row, stat, best in zip(rows, stats, flags):
+        cells = {c.key: _cell(stat[c.key], c, best[c.key]) for c in COLUMNS}
         summaries.append(
             RowSummary(
                 benchmark=row.benchmark,
@@ -364,7 +369,7 @@ def _differences(rows: Sequence[TableRow], resamples: int, seed: int) -> tuple[D
     out = []
     for a, b in _pairs(rows):
         d = paired_difference(a, b, resamples, seed)
-        cells = {c.key: Cell(d[c.key], _fmt(d[c.key].mean, c.decimals), _fmt(d[c.key].lo, c.decimals), _fmt(d[c.key].hi, c.decimals), False) for c in COLUMNS}
+        cells = {c.key: _cell(d[c.key], c) for c in COLUMNS}
         out.append(Difference(a.benchmark, a.finetuned, b.model, a.model, sum(len(v) for v in a.scores.values()), cells))
     return tuple(out)
 
