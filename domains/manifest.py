@@ -24,6 +24,7 @@ class ManifestEpisode:
     x: float
     y: float
     heading: int  # heading index on the motion lattice
+    horizon: int  # degrees, positive looks down (the domain's start horizon)
 
 
 def episode_manifest(env: ObjectNavEnv, episodes: int) -> list[ManifestEpisode]:
@@ -31,7 +32,9 @@ def episode_manifest(env: ObjectNavEnv, episodes: int) -> list[ManifestEpisode]:
     out = []
     for i in range(episodes):
         ep = env.preview(i)
-        out.append(ManifestEpisode(i, i, env.house_seed(ep.house_index), ep.goal, round(ep.start.x, 4), round(ep.start.y, 4), ep.start.heading))
+        out.append(
+            ManifestEpisode(i, i, env.house_seed(ep.house_index), ep.goal, round(ep.start.x, 4), round(ep.start.y, 4), ep.start.heading, ep.start.horizon)
+        )
     return out
 
 

@@ -74,9 +74,20 @@ class DomainSpec:
     motion: Motion = Motion()
     goal_categories: tuple[str, ...] = GOAL_CATEGORIES
     max_steps: int = 500
+    # Episodes start looking 30 degrees down, as the paper's code starts them (procthor-rl's
+    # ProcTHORObjectNavTaskSampler.next_task teleports to horizon=30): from the 0.87 m camera the
+    # floor then shows from 0.47 m ahead, where a level camera sees none nearer than 1.41 m.
+    start_horizon: int = 30
     reward: Reward = Reward()
     min_visible_pixels: int = 1
     houses_cached: int = 8
+
+    def __post_init__(self) -> None:
+        m = self.motion
+        if not m.min_horizon <= self.start_horizon <= m.max_horizon or self.start_horizon % m.look_deg:
+            raise ValueError(
+                f"start_horizon {self.start_horizon} is not on the look lattice; allowed: multiples of {m.look_deg} from {m.min_horizon} to {m.max_horizon}"
+            )
 
     def house_seed(self, split: str, index: int) -> int:
         """The generator seed of the `index`-th house of a split (splits are disjoint seed ranges)."""
@@ -228,7 +239,7 @@ class ObjectNavEnv(gym.Env):
                 continue
             r, c = np.unravel_index(int(starts[int(rng.integers(len(starts)))]), scene.grid.shape)
             cx, cy = scene.grid.centers()
-            pose = Pose(float(cx[r, c]), float(cy[r, c]), int(rng.integers(self.domain.motion.n_headings)), 0)
+            pose = Pose(float(cx[r, c]), float(cy[r, c]), int(rng.integers(self.domain.motion.n_headings)), self.domain.start_horizon)
             distance = scene.distance(goal, pose.x, pose.y)
             measure = scene.straight_distance(goal, pose.x, pose.y) if self.domain.reward.straight_line else distance
             return EpisodeState(index, goal, pose, pose, distance=distance, measure=measure, positions=[(pose.x, pose.y)])

@@ -57,6 +57,34 @@ def test_every_sampled_episode_goal_is_reachable() -> None:
         assert term and info["success"]
 
 
+def test_episodes_start_looking_down_as_the_papers_code_starts_them() -> None:
+    """procthor-rl teleports every episode's agent to horizon 30; so do both domains. From there the
+    frame's bottom row shows the floor under a metre ahead; from a level camera, 1.41 m."""
+    from domains.semantic import FLOOR, decode
+
+    for name in ("pybullet-houses", "sapien-scenes"):
+        assert domain_spec(name).start_horizon == 30
+    nearest = {}
+    for horizon in (30, 0):
+        env = ObjectNavEnv(replace(domain_spec("pybullet-houses", 32), start_horizon=horizon), "val", observation="semantic")
+        depths = []
+        for seed in range(6):
+            obs, _ = env.reset(seed=seed)
+            assert env.episode.start.horizon == env.episode.pose.horizon == horizon
+            classes, depth = decode(obs["rgb"])
+            depths.extend(depth[-1][classes[-1] == FLOOR])
+        env.close()
+        nearest[horizon] = float(np.median(depths))
+    assert nearest[30] < 1.0 < 1.3 < nearest[0] < 1.5, nearest
+
+
+def test_a_start_horizon_off_the_look_lattice_is_refused() -> None:
+    spec = domain_spec("pybullet-houses")
+    for bad in (15, 90, -60):
+        with pytest.raises(ValueError, match="start_horizon .* allowed: multiples of 30 from -30 to 60"):
+            replace(spec, start_horizon=bad)
+
+
 def test_reward_success_and_invalid_accounting() -> None:
     env = make_env("pybullet-houses", "val", resolution=32, reward=Reward(shaping="delta"))
     env.reset(seed=3)

@@ -15,7 +15,7 @@ from transfer.config import load_config
 from transfer.errors import UserError
 from transfer.policy import EmbCLIPPolicy
 from transfer.ppo.sampler import Sampler
-from transfer.ppo.trainer import Trainer
+from transfer.ppo.trainer import Trainer, phase_lr
 from transfer.teacher import make_teacher
 
 FACTORY = functools.partial(make_env, "pybullet-houses", "train", resolution=32, episodes_per_house=4)
@@ -85,6 +85,22 @@ def test_the_trainer_clones_the_expert_then_switches_to_ppo() -> None:
     assert stats[0].metrics["train/expert_beta"] == 0.5
     assert all(0.0 <= s.metrics["losses/expert_agreement"] <= 1.0 for s in stats if "losses/expert_agreement" in s.metrics)
     sampler.close()
+
+
+def test_ppo_gets_its_own_lr_once_the_warm_up_is_over() -> None:
+    cfg = load_config(
+        "smoke",
+        overrides=["ppo.workers=0", "ppo.num_envs=2", "ppo.rollout_stages=[[16,0]]", "ppo.imitation_steps=32", "ppo.lr=1e-3", "ppo.rl_lr=2e-4"],
+    )
+    torch.manual_seed(0)
+    policy = EmbCLIPPolicy(cfg.model, GOAL_CATEGORIES, image_size=32)
+    sampler = Sampler(FACTORY, 2, 0, seed=0)
+    trainer = Trainer(cfg, policy, sampler)
+    stats: list = []
+    trainer.run(64, on_update=stats.append)
+    sampler.close()
+    assert [(s.metrics["train/imitation"], s.metrics["train/lr"]) for s in stats] == [(1.0, 1e-3), (0.0, 2e-4)]
+    assert phase_lr(cfg.ppo.model_copy(update={"rl_lr": None}), imitation=False) == 1e-3  # unset: one lr throughout
 
 
 def test_a_critic_warm_up_after_imitation_moves_only_the_critic() -> None:

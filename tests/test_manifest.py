@@ -23,7 +23,7 @@ def test_episode_i_is_the_seeded_reset_of_seed_i(env) -> None:
     for m in manifest[:2]:
         env.reset(seed=m.seed)
         ep = env.episode
-        assert (m.goal, m.house, m.heading) == (ep.goal, env.house_seed(ep.house_index), ep.start.heading)
+        assert (m.goal, m.house, m.heading, m.horizon) == (ep.goal, env.house_seed(ep.house_index), ep.start.heading, ep.start.horizon)
         assert (m.x, m.y) == (round(ep.start.x, 4), round(ep.start.y, 4))
 
 
@@ -33,3 +33,5 @@ def test_the_digest_is_stable_and_changes_with_any_episode(env) -> None:
     assert manifest_digest(a[:4]) != manifest_digest(a)
     moved = [*a[:2], dataclasses.replace(a[2], heading=(a[2].heading + 1) % 8), *a[3:]]
     assert manifest_digest(moved) != manifest_digest(a)
+    level = [*a[:2], dataclasses.replace(a[2], horizon=0), *a[3:]]  # a level start is another episode
+    assert manifest_digest(level) != manifest_digest(a)

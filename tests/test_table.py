@@ -436,6 +436,9 @@ def test_agents_pretrained_another_way_get_their_own_label() -> None:
     # The exploring teacher is named only where there is an imitation warm-up for it to teach.
     assert label("ppo.imitation_steps=100", "ppo.teacher=explorer") == "EmbCLIP-Codebook + DAgger {teacher=explorer}"
     assert label("ppo.teacher=explorer") == "EmbCLIP-Codebook"
+    # PPO's own lr after the warm-up, likewise only with a warm-up.
+    assert label("ppo.imitation_steps=100", "ppo.rl_lr=2e-4") == "EmbCLIP-Codebook + DAgger {rl_lr=0.0002}"
+    assert label("ppo.rl_lr=2e-4") == "EmbCLIP-Codebook"
 
 
 # --- the paired difference (codebook minus baseline) --------------------------------------------

@@ -183,6 +183,13 @@ class PPOConfig(_Config):
         "until the goal has been in view, then the expert's path) or frontier (walks to the frontiers of what it has seen, never the room "
         "layout, then the expert's path; transfer/teacher.py). Only read with imitation_steps > 0.",
     )
+    rl_lr: float | None = Field(
+        None,
+        gt=0,
+        lt=1,
+        description="Adam learning rate once the imitation warm-up is over (PPO's own); None: ppo.lr throughout (the paper has no "
+        "warm-up). Only read with imitation_steps > 0.",
+    )
     critic_warmup_steps: int = Field(
         0,
         ge=0,

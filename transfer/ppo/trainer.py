@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from transfer.config import Config
+from transfer.config import Config, PPOConfig
 from transfer.errors import UserError
 from transfer.ppo import distributed
 from transfer.ppo.gae import compute_gae
@@ -53,6 +53,11 @@ def rollout_length(stages: tuple[tuple[int, int], ...], step: int) -> int:
             return length
         done += steps
     return stages[-1][0]
+
+
+def phase_lr(ppo: PPOConfig, imitation: bool) -> float:
+    """The Adam lr of an update: ppo.lr on an imitation rollout, ppo.rl_lr (when set) on a PPO one."""
+    return ppo.lr if imitation or ppo.rl_lr is None else ppo.rl_lr
 
 
 def curriculum_stage(stages: tuple[tuple[float, float, int], ...], step: int) -> tuple[float, float] | None:
@@ -270,6 +275,8 @@ class Trainer:
         p = self.cfg.ppo
         critic_only = not ro.imitation and self._critic_only(self.step - self.last_collected)
         adv, ret, valid = self._advantages(ro)
+        for group in self.opt.param_groups:  # set every update, so a resumed run gets it from its config
+            group["lr"] = phase_lr(p, ro.imitation)
         n, world = ro.goal.shape[1], distributed.world_size()
         reduce = distributed.allreduce_sum if world > 1 else None
         sums: dict[str, float] = {}
@@ -399,6 +406,7 @@ class Trainer:
             metrics.update(self.episode_metrics())
             metrics["train/fps"] = fps
             metrics["train/imitation"] = float(ro.imitation)
+            metrics["train/lr"] = self.opt.param_groups[0]["lr"]
             if ro.imitation:
                 metrics["train/expert_beta"] = beta  # the probability the expert acted in this rollout
             if self._stage is not None:

@@ -52,6 +52,8 @@ def lever_switches(cfg: dict) -> list[str]:
     ppo = cfg.get("ppo", {})
     if ppo.get("lr", PPOConfig.model_fields["lr"].default) != PPOConfig.model_fields["lr"].default:
         out.append(f"lr={ppo['lr']:g}")  # the pretraining lr (an adaptation's own lr is its row's LR column)
+    if ppo.get("imitation_steps", 0) and ppo.get("rl_lr") is not None:
+        out.append(f"rl_lr={ppo['rl_lr']:g}")
     # The update-to-data ratio's lever (presets leave it alone; epochs they do set, for speed, so not named).
     if ppo.get("minibatches", PPOConfig.model_fields["minibatches"].default) != PPOConfig.model_fields["minibatches"].default:
         out.append(f"minibatches={ppo['minibatches']}")
