@@ -149,6 +149,7 @@ class ObjectNavEnv(gym.Env):
         self.label_stops = False  # a training sampler sets it to label each state with would_succeed() (ppo.stop_aux_coef)
         self.label_views = False  # ... and this to label each with goal_in_view() (ppo.goal_aux_coef)
         self._visible_at: tuple[object, Pose, dict[int, int]] | None = None  # (scene, pose, visible pixels): `_any_visible`'s last render
+        self._frame_ids: tuple[object, Pose, np.ndarray] | None = None  # (scene, pose, object id per pixel) of the current frame
         self.split = split
         # A given spec (e.g. a user's house JSON) replaces the generator: it is house 0.
         self.house_spec = house_spec
@@ -263,7 +264,7 @@ class ObjectNavEnv(gym.Env):
             self._house_steps = 0
         self._scene = self._navscene(self.episode.house_index)  # here, not in sample_episode: preview() must not move it
         self._load(self.episode.house_index)
-        self._frame = self.observe(self.episode.pose)
+        self._look()
         return self._obs(), self._info(False)
 
     def step(self, action: int) -> tuple[dict, float, bool, bool, dict]:
@@ -292,7 +293,7 @@ class ObjectNavEnv(gym.Env):
         if pose != previous:
             # Done, a blocked move and a look past the pitch limit leave the pose as it was, and so
             # the frame: rendering it again cost a third of a random agent's env time.
-            self._frame = self.observe(pose)
+            self._look()
         terminated = False
         if name == "Done":
             ep.success = self._goal_seen()
@@ -303,10 +304,20 @@ class ObjectNavEnv(gym.Env):
 
     def observe(self, pose: Pose) -> np.ndarray:
         """The frame slot's content at `pose`: the RGB frame, or the semantic frame (privileged)."""
+        return self._observe(pose)[0]
+
+    def _observe(self, pose: Pose) -> tuple[np.ndarray, np.ndarray | None]:
+        """The frame at `pose` and its object ids per pixel (None where the sim gives none)."""
         if self.observation == "rgb":
-            return self.sim.render(pose, self.domain.motion.turn_deg).rgb
+            frame = self.sim.render(pose, self.domain.motion.turn_deg)
+            return frame.rgb, frame.ids
         ids, depth = self.sim.semantic(pose, self.domain.motion.turn_deg)  # type: ignore[attr-defined]  # only PyBullet's sim renders semantic frames, checked in __init__
-        return semantic_frame(ids, depth, self.scene.classes)
+        return semantic_frame(ids, depth, self.scene.classes), ids
+
+    def _look(self) -> None:
+        """Render the current pose's frame, and keep its object ids for `goal_in_view`."""
+        self._frame, ids = self._observe(self.episode.pose)
+        self._frame_ids = None if ids is None else (self.scene, self.episode.pose, ids)
 
     def _goal_seen(self) -> bool:
         """A goal instance within reach has enough pixels in the visibility segmentation."""
@@ -359,9 +370,20 @@ class ObjectNavEnv(gym.Env):
         return self.domain.camera.vfov_deg / 2
 
     def goal_in_view(self) -> bool:
-        """Whether an instance of the goal category has pixels in the visibility segmentation, at
-        any distance (privileged: the exploring teacher's switch from searching to approaching)."""
-        return self._any_visible(self.scene.instances.get(self.episode.goal, []))
+        """Whether an instance of the goal category shows, at any distance, in the agent's own frame
+        (privileged: the goal-in-view label, and the searching teachers' switch to approaching).
+
+        Read from the frame render's own segmentation where the sim gives one (PyBullet's
+        TinyRenderer fills it in the same pass: +0.03 ms on a 2.1 ms 64 px frame), so it asks
+        exactly what the agent could see; a separate `visibility_resolution` render (6.75 ms at
+        128 px) was most of a searching teacher's time, and labelled goals too small for the
+        frame to show. Elsewhere, the visibility segmentation."""
+        instances = self.scene.instances.get(self.episode.goal, [])
+        here = self._frame_ids
+        if here is None or here[0] is not self.scene or here[1] != self.episode.pose:
+            return self._any_visible(instances)
+        ids, least = here[2], self.domain.min_visible_pixels
+        return any(int(np.count_nonzero(ids == inst.object_id)) >= least for inst in instances)
 
     def would_succeed(self) -> bool:
         """Whether Done from the current pose would succeed (privileged: for probes and diagnoses)."""

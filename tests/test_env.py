@@ -340,3 +340,36 @@ def test_references_are_shared_across_envs_by_what_fixes_them(monkeypatch: pytes
     assert len(calls) == 6 and len(task._REFERENCES) == 2
     for e in (first, again, custom):
         e.close()
+
+
+def test_goal_in_view_is_whether_the_goal_shows_in_the_agents_own_frame() -> None:
+    """Read from the frame render's own segmentation, with no render of its own: on the same walk, an
+    RGB env's label is whether the goal's class shows in the semantic (oracle) frame, and never
+    says in view where the 128 px visibility render would not."""
+    from domains.semantic import decode
+
+    rgb = make_env("pybullet-houses", "val", resolution=32)
+    sem = make_env("pybullet-houses", "val", resolution=32, observation="semantic")
+    rng = np.random.default_rng(1)
+    labels, finer = [], []
+    for seed in range(4):
+        rgb.reset(seed=seed)
+        obs, _ = sem.reset(seed=seed)
+        goal_class = task.GOAL_CATEGORIES.index(rgb.episode.goal) + 1
+        for _ in range(60):
+            real = rgb.sim.visible
+            rgb.sim.visible = lambda *a: pytest.fail("goal_in_view rendered a segmentation of its own")
+            label = rgb.goal_in_view()
+            rgb.sim.visible = real
+            assert label == sem.goal_in_view() == bool((decode(obs["rgb"])[0] == goal_class).any())
+            labels.append(label)
+            finer.append(rgb._any_visible(rgb.scene.instances[rgb.episode.goal]))  # the 128 px visibility render
+            a = int(rng.choice([0, 0, 1, 2]))
+            rgb.step(a)
+            obs, _, term, trunc, _ = sem.step(a)
+            if term or trunc:
+                break
+    rgb.close(), sem.close()
+    labels_, finer_ = np.array(labels), np.array(finer)
+    assert 0.1 < labels_.mean() < 0.9  # both kinds of state were met
+    assert not (labels_ & ~finer_).any()  # what 32 px shows, 128 px shows too

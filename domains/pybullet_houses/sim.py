@@ -129,9 +129,11 @@ class PyBulletHouseSim:
         return p.computeViewMatrix(eye.tolist(), (eye + fwd).tolist(), up.tolist(), physicsClientId=self._client)
 
     def render(self, pose: Pose, turn_deg: int) -> Frame:
+        """The RGB frame and, from the same pass (+2% of its time), its object ids per pixel."""
         res = self.camera.resolution
-        rgba = self._image(pose, turn_deg, res, segmentation=False)[0]
-        return Frame(rgb=np.ascontiguousarray(np.asarray(rgba, dtype=np.uint8).reshape(res, res, 4)[:, :, :3]))
+        rgba, seg = self._image(pose, turn_deg, res, segmentation=True)
+        ids = relabel(np.asarray(seg, dtype=np.int64).reshape(res, res), self._body_to_object)
+        return Frame(rgb=np.ascontiguousarray(np.asarray(rgba, dtype=np.uint8).reshape(res, res, 4)[:, :, :3]), ids=ids)
 
     def raw_render(self, pose: Pose, turn_deg: int) -> None:
         """The renderer's own call of `render`, without the frame conversion: what benchmarks time."""
