@@ -136,17 +136,63 @@ def flop_ceiling(policy, cfg, rows: int, acting_flops: float, update_flops: floa
     }
 
 
+def loop_rate(cfg, updates: int) -> float:
+    """Env steps/s of the real loop (collect + update) over `updates` rollouts after one untimed one."""
+    steps = rollout_length(cfg.ppo.rollout_stages, 10**12)
+    torch.manual_seed(0)
+    sampler = Sampler(env_factory(cfg), cfg.ppo.num_envs, cfg.ppo.workers, cfg.run.seed, teacher=cfg.ppo.teacher)
+    trainer = Trainer(cfg, build_policy(cfg), sampler)
+    trainer.policy.train()
+    try:
+        trainer.update(trainer.collect(steps))  # warm-up: houses built, caches filled
+        t0 = time.perf_counter()
+        for _ in range(updates):
+            trainer.update(trainer.collect(steps))
+        return updates * steps * cfg.ppo.num_envs / (time.perf_counter() - t0)
+    finally:
+        sampler.close()
+
+
+def side_by_side(base, recipe, updates: int, rounds: int) -> dict:
+    """The loop's rate for two configs, alternated round by round so that the machine's drift
+    falls on both alike; the cost ratio is recipe seconds per step over base seconds per step."""
+    rates: dict[str, list[float]] = {"base": [], "recipe": []}
+    for _ in range(rounds):
+        rates["base"].append(loop_rate(base, updates))
+        rates["recipe"].append(loop_rate(recipe, updates))
+    ratios = [b / r for b, r in zip(rates["base"], rates["recipe"])]
+    return {
+        "base_train_steps_per_s": [round(x, 1) for x in rates["base"]],
+        "recipe_train_steps_per_s": [round(x, 1) for x in rates["recipe"]],
+        "recipe_cost_per_step_over_base": [round(x, 3) for x in ratios],
+        "recipe_cost_per_step_over_base_median": round(float(np.median(ratios)), 3),
+    }
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--preset", default="demo")
     ap.add_argument("--model", default="codebook", choices=list(MODELS))
     ap.add_argument("--updates", type=int, default=3)
     ap.add_argument("--set", dest="sets", action="append", default=[])
+    ap.add_argument(
+        "--recipe",
+        action="append",
+        default=None,
+        help="KEY=VALUE on top of the config (repeatable): instead of the breakdown, time the loop with and without them, alternated, and print the cost ratio",
+    )
+    ap.add_argument("--rounds", type=int, default=2, help="with --recipe: alternations of base and recipe")
     ap.add_argument("--smoke", action="store_true", help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)")
     args = ap.parse_args()
     if args.smoke:
         args.preset, args.updates = "smoke", 1
     cfg = load_config(args.preset, overrides=[f"model.bottleneck={bottleneck_of(args.model)}", *args.sets])
+    if args.recipe is not None:
+        recipe = load_config(args.preset, overrides=[f"model.bottleneck={bottleneck_of(args.model)}", *args.sets, *args.recipe])
+        rounds = 1 if args.smoke else args.rounds
+        out = {"preset": args.preset, "model": args.model, "recipe": args.recipe, "updates": args.updates, **side_by_side(cfg, recipe, args.updates, rounds)}
+        print(json.dumps({**out, "cores": os.cpu_count(), "jemalloc": "jemalloc" in os.environ.get("LD_PRELOAD", "")}))
+        return
     steps = rollout_length(cfg.ppo.rollout_stages, 10**12)  # the post-warm-up rollout length
     torch.manual_seed(0)
     env_sps = env_rate(cfg, steps)

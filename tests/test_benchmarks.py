@@ -85,3 +85,10 @@ def test_the_registry_benchmarks_smoke_on_a_trained_run(smoke_run: tuple[Path, s
     assert Path(curve["png"]).exists() and curve["curves"]
     lc = _run("learning_curve.py", "--runs", f"{db}#{run}", "--out", str(tmp_path / "lc"), "--db", str(tmp_path / "lc.db"), cwd=tmp_path)
     assert Path(lc["png"]).exists() and lc["runs"][0]["run"] == run
+
+
+def test_the_throughput_benchmark_times_a_recipe_beside_the_base_config(tmp_path: Path) -> None:
+    out = _run("train_throughput.py", "--recipe", "ppo.imitation_steps=100000", "--recipe", "ppo.teacher=explorer", cwd=tmp_path)
+    assert out["recipe"] == ["ppo.imitation_steps=100000", "ppo.teacher=explorer"]
+    (base,), (recipe,), (ratio,) = out["base_train_steps_per_s"], out["recipe_train_steps_per_s"], out["recipe_cost_per_step_over_base"]
+    assert base > 0 and recipe > 0 and ratio == pytest.approx(base / recipe, rel=1e-2)
