@@ -22,8 +22,9 @@ from rich.table import Table
 from transfer import api
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Pretrain an ObjectNav agent in one simulator, adapt it to another, compare agents.")
-err = Console(stderr=True, soft_wrap=True)
-out = Console()
+# No emoji codes: rich would print `RUN:100:` (a run and a step) as a 💯.
+err = Console(stderr=True, soft_wrap=True, emoji=False)
+out = Console(emoji=False)
 
 Domain = Annotated[str, typer.Option(help="Domain name: pybullet-houses or sapien-scenes.")]
 Goals = Annotated[str | None, typer.Option(help="Comma-separated goal set, a subset of the 16 categories; default the domain's.")]
@@ -245,6 +246,13 @@ def pretrain_cmd(
     db: Db = DEFAULT_DB,
     nproc: Nproc = 1,
     device: Device = None,
+    branch: Annotated[
+        str | None,
+        typer.Option(
+            help="RUN[:STEP]: start from that pretrain run's checkpoint (weights, optimiser, counters), under this config; "
+            "the new run's parent is RUN. For switches that act after STEP only, e.g. ppo.rl_lr after the warm-up."
+        ),
+    ] = None,
 ) -> None:
     """Pretrain an agent with PPO; prints the run id, then progress (steps/s, rolling SR, reward)."""
     cfg = api.resolve_config(domain, model, preset, config, [*(sets or []), *([f"run.device={device}"] if device else [])])
@@ -253,7 +261,7 @@ def pretrain_cmd(
         return _spawn(ctx, nproc, db)
     bar, task = _progress(cfg.ppo.total_steps)
     with bar:
-        run = api.pretrain(cfg, db, on_update=_on_update(bar, task), on_start=lambda r: out.print(f"run {r}"))
+        run = api.pretrain(cfg, db, on_update=_on_update(bar, task), on_start=lambda r: out.print(f"run {r}"), branch=branch)
     if not MAIN_RANK:
         return
     s = {r["id"]: r for r in api.list_runs(db)}[run]["summary"]

@@ -145,3 +145,39 @@ def test_resolve_config_rejects_an_unknown_domain() -> None:
 
     with pytest.raises(UserError, match="unknown domain 'habitat'"):
         resolve_config("habitat", "codebook", "smoke", None, [])
+
+
+def test_a_branch_starts_from_another_runs_checkpoint_under_its_own_config(tmp_path: Path) -> None:
+    """`pretrain --branch RUN:STEP`: the new run's parent is RUN, and with an lr too small to move
+    anything its final weights are RUN's checkpoint at STEP: it started from them, not afresh.
+    A branch the weights cannot fit, or one already past its end, is refused before any row."""
+    from safetensors.torch import load_file
+
+    db = tmp_path / "runs.db"
+    base = ["pretrain", "--preset", "smoke", "--db", str(db), "--set", "run.eval_episodes=0", "--set", "run.checkpoint_every=128"]
+    assert runner.invoke(app, base).exit_code == 0
+    store = RunStore.open(db)
+    source = store.list_runs()[0]["id"]
+    assert [c["step"] for c in store.checkpoints(source)] == [128, 256]
+    result = runner.invoke(app, [*base, "--branch", f"{source}:128", "--set", "ppo.lr=1e-12"])
+    assert result.exit_code == 0, result.output
+    branch = next(r for r in RunStore.open(db).list_runs() if r["id"] != source)
+    assert branch["parent"] == source and branch["status"] == "finished" and branch["summary"]["steps"] == 256
+    steps = sorted({m["step"] for m in RunStore.open(db).metrics(branch["id"]) if m["name"] == "train/fps"})
+    assert steps[0] > 128  # no update before the branch point
+    at_128 = load_file(str(Path(store.checkpoints(source)[0]["path"], "model.safetensors")))
+    end = load_file(str(Path(RunStore.open(db).checkpoints(branch["id"])[-1]["path"], "model.safetensors")))
+    assert all(torch.allclose(at_128[k].float(), end[k].float(), atol=1e-6) for k in at_128)
+    later = load_file(str(Path(store.checkpoints(source)[1]["path"], "model.safetensors")))
+    assert not all(torch.allclose(at_128[k].float(), later[k].float(), atol=1e-6) for k in at_128)  # the source itself moved on
+    for args, fragment in (
+        (
+            ["--branch", f"{source}:128", "--model", "baseline"],
+            f"--branch {source}:128: its model config differs in bottleneck; allowed: a run with this model config",
+        ),
+        (["--branch", f"{source}:256"], f"--branch {source}:256: its checkpoint is at step 256, not short of ppo.total_steps=256"),
+        (["--branch", f"{source}:100"], f"--branch {source}:100: no checkpoint at step 100; allowed: latest, 128, 256"),
+    ):
+        result = runner.invoke(app, [*base, *args])
+        assert result.exit_code == 2 and fragment in result.stderr and result.stderr.count("\n") == 1, result.output
+    assert len(RunStore.open(db).list_runs()) == 2

@@ -106,11 +106,11 @@ def check_resume(run: str, db: Path, world: int | None = None) -> None:
     training.check_resume(run, db, world)
 
 
-def pretrain(cfg: Config, db: Path, on_update: OnUpdate | None = None, on_start: Callable[[str], None] | None = None) -> str:
-    """Train a new pretrain run; returns its id."""
+def pretrain(cfg: Config, db: Path, on_update: OnUpdate | None = None, on_start: Callable[[str], None] | None = None, branch: str | None = None) -> str:
+    """Train a new pretrain run (from another's checkpoint with `branch`, RUN[:STEP]); returns its id."""
     from transfer import training
 
-    return training.pretrain(cfg, db, on_update, on_start)
+    return training.pretrain(cfg, db, on_update, on_start, branch)
 
 
 def resume(run: str, db: Path, on_update: OnUpdate | None = None) -> str:

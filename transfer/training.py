@@ -28,6 +28,7 @@ from transfer.ppo.sampler import Sampler
 from transfer.ppo.trainer import RANK_SEED_STRIDE, Trainer, UpdateStats
 from transfer.runs.checkpoints import load_checkpoint, save_checkpoint
 from transfer.runs.folders import checkpoint_dir
+from transfer.runs.refs import branch_checkpoint, run_of
 from transfer.runs.store import RunStore
 
 
@@ -69,19 +70,30 @@ def check_scale_out(cfg: Config, world: int | None = None) -> None:
     distributed.shard(cfg.ppo.num_envs, cfg.ppo.workers, world)
 
 
-def pretrain(cfg: Config, db: Path, on_update: OnUpdate | None = None, on_start: Callable[[str], None] | None = None) -> str:
-    """Train a new run; returns its id. Bad config fails before any row is written."""
+def pretrain(cfg: Config, db: Path, on_update: OnUpdate | None = None, on_start: Callable[[str], None] | None = None, branch: str | None = None) -> str:
+    """Train a new run; returns its id. Bad config fails before any row is written.
+
+    `branch` (`RUN[:STEP]`) starts it from that pretrain run's checkpoint: weights, optimiser,
+    step counters, sampling generator and goal-in-view head, as a resume would, under this
+    config. Two branches of one checkpoint share everything before it, so a switch that acts
+    only later (ppo.rl_lr, or anything after an imitation warm-up's end) is compared on the
+    very same warm-up."""
     try:
         distributed.setup(cfg.run.dist_timeout_s, cfg.run.device)  # a no-op outside torchrun / --nproc
         check_scale_out(cfg)
         policy = build_policy(cfg)  # a missing backbone file fails here, before the run exists
         store = run = None
+        start: Path | None = None
         if distributed.is_main():
             store = RunStore.open(db)
-            run = store.create_run("pretrain", cfg.model_dump(mode="json"), cfg.run.seed)
+            config = cfg.model_dump(mode="json")
+            if branch is not None:
+                start = Path(branch_checkpoint(store, branch, config["model"], cfg.ppo.total_steps)["path"])
+            run = store.create_run("pretrain", config, cfg.run.seed, parent=run_of(branch) if branch else None)
             if on_start:
                 on_start(run)
-        return train_run(store, run, cfg, policy, db, None, on_update)
+        start = distributed.broadcast_object(start)
+        return train_run(store, run, cfg, policy, db, start, on_update)
     finally:
         distributed.shutdown()
 

@@ -62,6 +62,24 @@ def source_checkpoint(store: RunStore, ref: str, flag: str = "--from") -> tuple[
     return row, choose_checkpoint(store, run, step, f"{flag} {ref}")
 
 
+def branch_checkpoint(store: RunStore, ref: str, model: dict[str, Any], total_steps: int, flag: str = "--branch") -> dict[str, Any]:
+    """The checkpoint a new pretrain run starts from (`pretrain --branch RUN:STEP`): a pretrain run
+    of any status, with the new run's model config (the weights must fit), and a step short of
+    the new run's end. UserError naming `flag` and the reference otherwise."""
+    run, step = split_ref(ref)
+    row = store.get(run)
+    if row["kind"] != "pretrain":
+        raise UserError(f"{flag} {ref}: a {row['kind']} run; allowed: a pretrain run (see `transfer runs --kind pretrain`)")
+    theirs = row["config"]["model"]
+    differ = sorted(k for k in set(theirs) | set(model) if theirs.get(k) != model.get(k))
+    if differ:
+        raise UserError(f"{flag} {ref}: its model config differs in {', '.join(differ)}; allowed: a run with this model config")
+    chosen = choose_checkpoint(store, run, step, f"{flag} {ref}")
+    if chosen["step"] >= total_steps:
+        raise UserError(f"{flag} {ref}: its checkpoint is at step {chosen['step']}, not short of ppo.total_steps={total_steps}")
+    return chosen
+
+
 def refuse_oracle(row: dict[str, Any], allow: bool, flag: str = "--allow-oracle") -> None:
     """A source that learnt on privileged perception is a diagnostic, not an agent to transfer: refused unless asked."""
     if is_oracle(row["config"]) and not allow:
