@@ -103,6 +103,37 @@ def test_ppo_gets_its_own_lr_once_the_warm_up_is_over() -> None:
     assert phase_lr(cfg.ppo.model_copy(update={"rl_lr": None}), imitation=False) == 1e-3  # unset: one lr throughout
 
 
+def test_kickstarting_labels_ppos_rollouts_with_the_teacher_that_no_longer_acts() -> None:
+    cfg = load_config(
+        "smoke",
+        overrides=["ppo.workers=0", "ppo.num_envs=2", "ppo.rollout_stages=[[16,0]]", "ppo.imitation_steps=32", "ppo.kickstart_coef=0.5"],
+    )
+    torch.manual_seed(0)
+    policy = EmbCLIPPolicy(cfg.model, GOAL_CATEGORIES, image_size=32)
+    sampler = Sampler(FACTORY, 2, 0, seed=0)
+    trainer = Trainer(cfg, policy, sampler)
+    rollouts = []
+    for _ in range(2):  # the warm-up's one (2 envs x 16 steps), then PPO's first
+        rollouts.append(trainer.collect(16))
+        metrics = trainer.update(rollouts[-1])
+    sampler.close()
+    assert [ro.imitation for ro in rollouts] == [True, False]
+    assert "losses/kickstart" in metrics and "losses/imitation" not in metrics and 0 <= metrics["losses/expert_agreement"] <= 1
+    # PPO's labels are the teacher's at the states the policy's own actions led to (a twin sampler
+    # stepping the same actions is asked the same), and the policy acted, not the teacher.
+    twin = Sampler(FACTORY, 2, 0, seed=0)
+    twin.reset()
+    for ro in rollouts:
+        for t in range(16):
+            labels = twin.expert_actions()
+            if not ro.imitation:
+                assert np.array_equal(labels, ro.expert[t].numpy())
+            twin.step(ro.actions[t].numpy())
+    twin.close()
+    assert (rollouts[1].actions != rollouts[1].expert).any()
+    assert load_config("smoke", overrides=["ppo.imitation_steps=32"]).ppo.kickstart_coef == 0.0  # off unless asked: the paper
+
+
 def test_a_critic_warm_up_after_imitation_moves_only_the_critic() -> None:
     cfg = load_config(
         "smoke",

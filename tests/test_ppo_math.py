@@ -99,3 +99,17 @@ def test_the_goal_in_view_loss_is_class_balanced_bce_on_the_heads_logit() -> Non
     assert balanced_accuracy(logits, labels) == pytest.approx(0.5)
     assert balanced_accuracy(torch.tensor([1.0, 2.0, -1.0, -3.0]), labels) == 1.0
     assert balanced_accuracy(torch.tensor([1.0, -2.0]), torch.tensor([1.0, 1.0])) == pytest.approx((0.5 + 1.0) / 2)  # no negatives: counts 1
+
+
+def test_the_clone_loss_is_the_teachers_actions_negative_log_probability() -> None:
+    import math
+
+    from transfer.ppo.loss import clone_loss
+
+    probs = torch.tensor([[0.5, 0.25, 0.25], [0.1, 0.8, 0.1], [0.6, 0.3, 0.1]])
+    labels = torch.tensor([0, 2, 1])  # the teacher's: the student's favourite only in the first state
+    loss, agree = clone_loss(probs.log(), labels)
+    assert float(loss) == pytest.approx(-(math.log(0.5) + math.log(0.1) + math.log(0.3)) / 3, rel=1e-6)
+    assert agree == pytest.approx(1 / 3)
+    loss, agree = clone_loss(probs.log(), labels, torch.tensor([1.0, 1.0, 0.0]))  # the last row is padding
+    assert float(loss) == pytest.approx(-(math.log(0.5) + math.log(0.1)) / 2, rel=1e-6) and agree == pytest.approx(0.5)

@@ -190,6 +190,14 @@ class PPOConfig(_Config):
         description="Adam learning rate once the imitation warm-up is over (PPO's own); None: ppo.lr throughout (the paper has no "
         "warm-up). Only read with imitation_steps > 0.",
     )
+    kickstart_coef: float = Field(
+        0.0,
+        ge=0,
+        le=100,
+        description="Weight of a cross-entropy to the teacher's action on every state of the PPO rollouts after the warm-up "
+        "(Kickstarting, Schmitt et al. 2018): the teacher goes on labelling but never acts; 0: none (the paper). Only read with "
+        "imitation_steps > 0.",
+    )
     critic_warmup_steps: int = Field(
         0,
         ge=0,

@@ -74,6 +74,17 @@ def ppo_loss(
 DONE = 3  # the Done action's index (domains.task.ACTIONS, ProcTHOR's order)
 
 
+def clone_loss(logp_all: torch.Tensor, labels: torch.Tensor, weights: torch.Tensor | None = None) -> tuple[torch.Tensor, float]:
+    """Behaviour cloning: the mean negative log-probability of the teacher's actions `labels`, and
+    the share of states whose most likely action is the teacher's (0/1 `weights` leave padding out)."""
+    nll = -logp_all.gather(-1, labels[..., None]).squeeze(-1)
+    agree = (logp_all.argmax(-1) == labels).float()
+    if weights is None:
+        return nll.mean(), float(agree.mean())
+    n = weights.sum().clamp(min=1.0)
+    return (nll * weights).sum() / n, float((agree * weights).sum() / n)
+
+
 def balanced_bce(log_pos: torch.Tensor, log_neg: torch.Tensor, labels: torch.Tensor, weights: torch.Tensor | None = None) -> torch.Tensor:
     """Class-balanced binary cross-entropy: log_pos and log_neg (...) are the log-probabilities of
     label 1 and 0, labels and weights (...). The mean over positives and the mean over negatives

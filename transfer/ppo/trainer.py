@@ -27,7 +27,7 @@ from transfer.config import Config, PPOConfig
 from transfer.errors import UserError
 from transfer.ppo import distributed
 from transfer.ppo.gae import compute_gae
-from transfer.ppo.loss import balanced_accuracy, normalize_advantages, ppo_loss, stop_loss, view_loss
+from transfer.ppo.loss import balanced_accuracy, clone_loss, normalize_advantages, ppo_loss, stop_loss, view_loss
 from transfer.ppo.rollout import Rollout
 from transfer.ppo.sampler import STOP_BIT, VIEW_BIT, Sampler
 from transfer.report.codebook import perplexity
@@ -130,6 +130,7 @@ class Trainer:
         self._return = torch.zeros(n)
         self.recent: deque[tuple[float, float, float]] = deque(maxlen=100)  # success, return, length
         self._imitated = False  # the last rollout was the expert's
+        self._kickstart = cfg.ppo.kickstart_coef > 0 and cfg.ppo.imitation_steps > 0  # the teacher labels PPO's rollouts too
 
     # -- acting -------------------------------------------------------------------------
 
@@ -203,11 +204,13 @@ class Trainer:
         out = self.policy.act(feats, self._goal[rows], self._prev[rows], self._hidden[rows], self._mask[rows])
         logits = out.logits.reshape(hi - lo, -1)
         action = torch.multinomial(torch.softmax(logits, -1), 1, generator=self.gen).squeeze(1)
-        if ro.imitation:
+        if ro.imitation or self._kickstart:
             # DAgger: the expert labels every visited state; it also acts with probability beta,
             # which falls from 1 to 0 over the warm-up, so the policy learns to recover from
-            # the states its own mistakes lead to, not only the expert's.
+            # the states its own mistakes lead to, not only the expert's. After it, with
+            # kickstarting, it labels and never acts.
             ro.expert[t, rows] = self._tensor(self.sampler.expert_actions(group))
+        if ro.imitation:
             forced = torch.rand(hi - lo, generator=self.gen, device=self.device) < self._beta()
             action = torch.where(forced, ro.expert[t, rows], action)
         ro.actions[t, rows], ro.values[t, rows] = action, out.value.reshape(hi - lo)
@@ -316,17 +319,17 @@ class Trainer:
                     sums["train/stop_label_rate"] = sums.get("train/stop_label_rate", 0.0) + float(mb["labels"].mean())
                 if critic_only:  # the critic learns the policy's returns; the actor is left as the warm-up made it
                     total = p.value_coef * terms.value
-                if ro.imitation:
-                    # Behaviour cloning on the expert's labels, plus the value loss on the returns of
-                    # what was done (the mixed policy's), so PPO does not start from an untrained critic.
-                    label_logp = logp_all.gather(-1, mb["expert"][..., None]).squeeze(-1)
-                    nll = -label_logp if weights is None else -label_logp * weights
-                    bc = nll.mean() if weights is None else nll.sum() / weights.sum().clamp(min=1.0)
-                    total = bc + p.value_coef * terms.value
-                    sums["losses/imitation"] = sums.get("losses/imitation", 0.0) + float(bc.detach())
-                    agree = (logits.argmax(-1) == mb["expert"]).float()
-                    agree = agree.mean() if weights is None else (agree * weights).sum() / weights.sum().clamp(min=1.0)
-                    sums["losses/expert_agreement"] = sums.get("losses/expert_agreement", 0.0) + float(agree)
+                if ro.imitation or (self._kickstart and not critic_only):
+                    bc, agree = clone_loss(logp_all, mb["expert"], weights)
+                    if ro.imitation:
+                        # Behaviour cloning on the expert's labels, plus the value loss on the returns of
+                        # what was done (the mixed policy's), so PPO does not start from an untrained critic.
+                        total = bc + p.value_coef * terms.value
+                        sums["losses/imitation"] = sums.get("losses/imitation", 0.0) + float(bc.detach())
+                    else:  # kickstarting: PPO's loss, held towards the teacher
+                        total = total + p.kickstart_coef * bc
+                        sums["losses/kickstart"] = sums.get("losses/kickstart", 0.0) + float(bc.detach())
+                    sums["losses/expert_agreement"] = sums.get("losses/expert_agreement", 0.0) + agree
                 if self.goal_head is not None and not critic_only:
                     assert out.conditioned is not None  # forward always returns it
                     z = self.goal_head(out.conditioned.float()).squeeze(-1)  # the forward pass's own embedding: no second encoder pass

@@ -54,6 +54,8 @@ def lever_switches(cfg: dict) -> list[str]:
         out.append(f"lr={ppo['lr']:g}")  # the pretraining lr (an adaptation's own lr is its row's LR column)
     if ppo.get("imitation_steps", 0) and ppo.get("rl_lr") is not None:
         out.append(f"rl_lr={ppo['rl_lr']:g}")
+    if ppo.get("imitation_steps", 0) and ppo.get("kickstart_coef", 0):
+        out.append(f"kickstart={ppo['kickstart_coef']:g}")
     # The update-to-data ratio's lever (presets leave it alone; epochs they do set, for speed, so not named).
     if ppo.get("minibatches", PPOConfig.model_fields["minibatches"].default) != PPOConfig.model_fields["minibatches"].default:
         out.append(f"minibatches={ppo['minibatches']}")
