@@ -137,7 +137,7 @@ class PyBulletHouseSim:
 
     def raw_render(self, pose: Pose, turn_deg: int) -> None:
         """The renderer's own call of `render`, without the frame conversion: what benchmarks time."""
-        self._image(pose, turn_deg, self.camera.resolution, segmentation=False)
+        self._image(pose, turn_deg, self.camera.resolution, segmentation=True)
 
     def visible(self, pose: Pose, turn_deg: int) -> dict[int, int]:
         return count_pixels(self.segment(pose, turn_deg))
