@@ -87,15 +87,17 @@ def test_the_trainer_clones_the_expert_then_switches_to_ppo() -> None:
     sampler.close()
 
 
-def test_ppo_gets_its_own_lr_once_the_warm_up_is_over() -> None:
-    cfg = load_config(
-        "smoke",
-        overrides=["ppo.workers=0", "ppo.num_envs=2", "ppo.rollout_stages=[[16,0]]", "ppo.imitation_steps=32", "ppo.lr=1e-3", "ppo.rl_lr=2e-4"],
-    )
+def _small_trainer(*overrides: str) -> tuple[Trainer, Sampler]:
+    """A trainer on 2 in-process envs, 16-step rollouts and a 32-step warm-up (one rollout), plus `overrides`."""
+    cfg = load_config("smoke", overrides=["ppo.workers=0", "ppo.num_envs=2", "ppo.rollout_stages=[[16,0]]", "ppo.imitation_steps=32", *overrides])
     torch.manual_seed(0)
-    policy = EmbCLIPPolicy(cfg.model, GOAL_CATEGORIES, image_size=32)
     sampler = Sampler(FACTORY, 2, 0, seed=0)
-    trainer = Trainer(cfg, policy, sampler)
+    return Trainer(cfg, EmbCLIPPolicy(cfg.model, GOAL_CATEGORIES, image_size=32), sampler), sampler
+
+
+def test_ppo_gets_its_own_lr_once_the_warm_up_is_over() -> None:
+    trainer, sampler = _small_trainer("ppo.lr=1e-3", "ppo.rl_lr=2e-4")
+    cfg = trainer.cfg
     stats: list = []
     trainer.run(64, on_update=stats.append)
     sampler.close()
@@ -104,14 +106,7 @@ def test_ppo_gets_its_own_lr_once_the_warm_up_is_over() -> None:
 
 
 def test_kickstarting_labels_ppos_rollouts_with_the_teacher_that_no_longer_acts() -> None:
-    cfg = load_config(
-        "smoke",
-        overrides=["ppo.workers=0", "ppo.num_envs=2", "ppo.rollout_stages=[[16,0]]", "ppo.imitation_steps=32", "ppo.kickstart_coef=0.5"],
-    )
-    torch.manual_seed(0)
-    policy = EmbCLIPPolicy(cfg.model, GOAL_CATEGORIES, image_size=32)
-    sampler = Sampler(FACTORY, 2, 0, seed=0)
-    trainer = Trainer(cfg, policy, sampler)
+    trainer, sampler = _small_trainer("ppo.kickstart_coef=0.5")
     rollouts = []
     for _ in range(2):  # the warm-up's one (2 envs x 16 steps), then PPO's first
         rollouts.append(trainer.collect(16))
@@ -135,14 +130,8 @@ def test_kickstarting_labels_ppos_rollouts_with_the_teacher_that_no_longer_acts(
 
 
 def test_a_critic_warm_up_after_imitation_moves_only_the_critic() -> None:
-    cfg = load_config(
-        "smoke",
-        overrides=["ppo.workers=0", "ppo.num_envs=2", "ppo.rollout_stages=[[16,0]]", "ppo.imitation_steps=32", "ppo.critic_warmup_steps=64", "ppo.lr=1e-3"],
-    )
-    torch.manual_seed(0)
-    policy = EmbCLIPPolicy(cfg.model, GOAL_CATEGORIES, image_size=32)
-    sampler = Sampler(FACTORY, 2, 0, seed=0)
-    trainer = Trainer(cfg, policy, sampler)
+    trainer, sampler = _small_trainer("ppo.critic_warmup_steps=64", "ppo.lr=1e-3")
+    policy = trainer.policy
     stats: list = []
     snapshots: dict[int, dict[str, torch.Tensor]] = {}
 
