@@ -136,13 +136,19 @@ def flop_ceiling(policy, cfg, rows: int, acting_flops: float, update_flops: floa
     }
 
 
-def loop_rate(cfg, updates: int) -> float:
-    """Env steps/s of the real loop (collect + update) over `updates` rollouts after one untimed one."""
-    steps = rollout_length(cfg.ppo.rollout_stages, 10**12)
+def training_loop(cfg) -> tuple[Trainer, Sampler]:
+    """The trainer and sampler of the training loop for `cfg`, as pretraining builds them (its teacher included), in train mode."""
     torch.manual_seed(0)
     sampler = Sampler(env_factory(cfg), cfg.ppo.num_envs, cfg.ppo.workers, cfg.run.seed, teacher=cfg.ppo.teacher)
     trainer = Trainer(cfg, build_policy(cfg), sampler)
     trainer.policy.train()
+    return trainer, sampler
+
+
+def loop_rate(cfg, updates: int) -> float:
+    """Env steps/s of the real loop (collect + update) over `updates` rollouts after one untimed one."""
+    steps = rollout_length(cfg.ppo.rollout_stages, 10**12)
+    trainer, sampler = training_loop(cfg)
     try:
         trainer.update(trainer.collect(steps))  # warm-up: houses built, caches filled
         t0 = time.perf_counter()
@@ -194,11 +200,8 @@ def main() -> None:
         print(json.dumps({**out, "cores": os.cpu_count(), "jemalloc": "jemalloc" in os.environ.get("LD_PRELOAD", "")}))
         return
     steps = rollout_length(cfg.ppo.rollout_stages, 10**12)  # the post-warm-up rollout length
-    torch.manual_seed(0)
     env_sps = env_rate(cfg, steps)
-    sampler = Sampler(env_factory(cfg), cfg.ppo.num_envs, cfg.ppo.workers, cfg.run.seed)
-    trainer = Trainer(cfg, build_policy(cfg), sampler)
-    trainer.policy.train()
+    trainer, sampler = training_loop(cfg)
     with FlopCounterMode(display=False) as acting:
         ro = trainer.collect(steps)  # warms up too
     actions = [ro.actions.cpu().numpy()]

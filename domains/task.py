@@ -149,7 +149,7 @@ class ObjectNavEnv(gym.Env):
         self.label_stops = False  # a training sampler sets it to label each state with would_succeed() (ppo.stop_aux_coef)
         self.label_views = False  # ... and this to label each with goal_in_view() (ppo.goal_aux_coef)
         self._visible_at: tuple[object, Pose, dict[int, int]] | None = None  # (scene, pose, visible pixels): `_any_visible`'s last render
-        self._frame_ids: tuple[object, Pose, np.ndarray] | None = None  # (scene, pose, object id per pixel) of the current frame
+        self._frame_ids: np.ndarray | None = None  # the current frame's object id per pixel (None where the sim gives none)
         self.split = split
         # A given spec (e.g. a user's house JSON) replaces the generator: it is house 0.
         self.house_spec = house_spec
@@ -316,8 +316,7 @@ class ObjectNavEnv(gym.Env):
 
     def _look(self) -> None:
         """Render the current pose's frame, and keep its object ids for `goal_in_view`."""
-        self._frame, ids = self._observe(self.episode.pose)
-        self._frame_ids = None if ids is None else (self.scene, self.episode.pose, ids)
+        self._frame, self._frame_ids = self._observe(self.episode.pose)
 
     def _goal_seen(self) -> bool:
         """A goal instance within reach has enough pixels in the visibility segmentation."""
@@ -379,10 +378,9 @@ class ObjectNavEnv(gym.Env):
         128 px) was most of a searching teacher's time, and labelled goals too small for the
         frame to show. Elsewhere, the visibility segmentation."""
         instances = self.scene.instances.get(self.episode.goal, [])
-        here = self._frame_ids
-        if here is None or here[0] is not self.scene or here[1] != self.episode.pose:
+        ids, least = self._frame_ids, self.domain.min_visible_pixels
+        if ids is None:
             return self._any_visible(instances)
-        ids, least = here[2], self.domain.min_visible_pixels
         return any(int(np.count_nonzero(ids == inst.object_id)) >= least for inst in instances)
 
     def would_succeed(self) -> bool:
