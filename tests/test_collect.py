@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -77,6 +79,16 @@ def test_rows_of_one_benchmark_on_different_manifests_are_refused() -> None:
     evals = [_eval(store, run, "pybullet-houses", "test", 0, [1, 0]), _eval(store, run, "pybullet-houses", "test", 1, [1, 0, 1])]
     with pytest.raises(UserError, match="different episode manifests"):
         collect.table_rows(store, [], evals)
+
+
+def test_the_shipped_recipe_file_is_the_run_of_docs_section_13_and_labels_every_switch() -> None:
+    """configs/recipe.toml holds the learning.md section 13 recipe; its agents are never labelled as the paper's."""
+    recipe = Path(__file__).resolve().parents[1] / "configs" / "recipe.toml"
+    by_hand = ["model.backbone=sem_cnn", "ppo.teacher=explorer", "ppo.imitation_steps=150000", "ppo.kickstart_coef=1.0"]
+    by_hand += ["ppo.goal_aux_coef=1.0", "ppo.minibatches=4", "ppo.lr=1e-3", "run.checkpoint_every=50000"]
+    assert load_config("bench", recipe) == load_config("bench", overrides=by_hand)
+    label = collect.agent_label(load_config("bench", recipe).model_dump(mode="json"))
+    assert label == "EmbCLIP-Codebook [sem_cnn] + DAgger {lr=0.001, kickstart=1, minibatches=4, teacher=explorer, goal_aux=1.0}"
 
 
 def test_only_finished_eval_runs_make_rows() -> None:
