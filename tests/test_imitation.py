@@ -95,6 +95,21 @@ def _small_trainer(*overrides: str) -> tuple[Trainer, Sampler]:
     return Trainer(cfg, EmbCLIPPolicy(cfg.model, GOAL_CATEGORIES, image_size=32), sampler), sampler
 
 
+def test_kickstarting_asks_the_teacher_nothing_during_the_critic_warm_up() -> None:
+    """The critic warm-up's rollouts update no policy, so its teacher labels would be wasted time."""
+    trainer, sampler = _small_trainer("ppo.kickstart_coef=0.5", "ppo.critic_warmup_steps=32")
+    asked: list[int] = []
+    real = sampler.expert_actions
+    sampler.expert_actions = lambda group=None: asked.append(trainer.step) or real(group)  # type: ignore[method-assign]
+    counts = []
+    for _ in range(3):  # warm-up (DAgger), critic warm-up, PPO: 32 steps each (2 envs x 16)
+        before = len(asked)
+        trainer.update(trainer.collect(16))
+        counts.append(len(asked) - before)
+    sampler.close()
+    assert counts == [16, 0, 16]  # once per step for the one group
+
+
 def test_ppo_gets_its_own_lr_once_the_warm_up_is_over() -> None:
     trainer, sampler = _small_trainer("ppo.lr=1e-3", "ppo.rl_lr=2e-4")
     cfg = trainer.cfg
