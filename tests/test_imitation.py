@@ -95,19 +95,18 @@ def _small_trainer(*overrides: str) -> tuple[Trainer, Sampler]:
     return Trainer(cfg, EmbCLIPPolicy(cfg.model, GOAL_CATEGORIES, image_size=32), sampler), sampler
 
 
-def test_kickstarting_asks_the_teacher_nothing_during_the_critic_warm_up() -> None:
-    """The critic warm-up's rollouts update no policy, so its teacher labels would be wasted time."""
+def test_kickstarting_asks_the_teacher_at_every_step_even_in_the_critic_warm_up() -> None:
+    """The searching teachers' per-episode state (rooms visited, goal seen) moves only when they are
+    asked, so skipping the critic warm-up's unread labels would leave it stale for the episodes
+    that run on into PPO."""
     trainer, sampler = _small_trainer("ppo.kickstart_coef=0.5", "ppo.critic_warmup_steps=32")
     asked: list[int] = []
     real = sampler.expert_actions
     sampler.expert_actions = lambda group=None: asked.append(trainer.step) or real(group)  # type: ignore[method-assign]
-    counts = []
     for _ in range(3):  # warm-up (DAgger), critic warm-up, PPO: 32 steps each (2 envs x 16)
-        before = len(asked)
         trainer.update(trainer.collect(16))
-        counts.append(len(asked) - before)
     sampler.close()
-    assert counts == [16, 0, 16]  # once per step for the one group
+    assert asked == [0] * 16 + [32] * 16 + [64] * 16  # each rollout's 16 steps, one group, at its start step
 
 
 def test_ppo_gets_its_own_lr_once_the_warm_up_is_over() -> None:

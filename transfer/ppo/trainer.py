@@ -131,7 +131,6 @@ class Trainer:
         self.recent: deque[tuple[float, float, float]] = deque(maxlen=100)  # success, return, length
         self._imitated = False  # the last rollout was the expert's
         self._kickstart = cfg.ppo.kickstart_coef > 0 and cfg.ppo.imitation_steps > 0  # the teacher labels PPO's rollouts too
-        self._labelling = False  # whether the rollout being collected asks the teacher (set per rollout)
 
     # -- acting -------------------------------------------------------------------------
 
@@ -174,8 +173,6 @@ class Trainer:
         ro = Rollout.empty(steps, n, obs_shape, torch.float32 if self.cache_features else torch.uint8, self.cfg.model.hidden, self.device)
         ro.hidden0.copy_(self._hidden)
         ro.imitation = self.step < self.cfg.ppo.imitation_steps
-        # Kickstarting's labels are only read by a policy update; a critic warm-up rollout has none.
-        self._labelling = ro.imitation or (self._kickstart and not self._critic_only(self.step))
         stop = self._stop_early(steps)
         pending = [False] * len(groups)  # group g's last step was sent and not yet received
         with _torch_threads(1 if len(groups) > 1 else None):
@@ -207,11 +204,13 @@ class Trainer:
         out = self.policy.act(feats, self._goal[rows], self._prev[rows], self._hidden[rows], self._mask[rows])
         logits = out.logits.reshape(hi - lo, -1)
         action = torch.multinomial(torch.softmax(logits, -1), 1, generator=self.gen).squeeze(1)
-        if self._labelling:
+        if ro.imitation or self._kickstart:
             # DAgger: the expert labels every visited state; it also acts with probability beta,
             # which falls from 1 to 0 over the warm-up, so the policy learns to recover from
             # the states its own mistakes lead to, not only the expert's. After it, with
-            # kickstarting, it labels and never acts.
+            # kickstarting, it labels and never acts. It is asked in a critic warm-up too, whose
+            # labels no loss reads: the searching teachers keep per-episode state (rooms visited,
+            # the goal seen) that only moves when they are asked.
             ro.expert[t, rows] = self._tensor(self.sampler.expert_actions(group))
         if ro.imitation:
             forced = torch.rand(hi - lo, generator=self.gen, device=self.device) < self._beta()
