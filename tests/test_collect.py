@@ -12,6 +12,8 @@ from transfer.errors import UserError
 from transfer.report import collect
 from transfer.runs.store import RunStore
 
+ROOT = Path(__file__).resolve().parents[1]
+
 
 def _pretrain(store: RunStore, bottleneck: str = "codebook", seed: int = 0, **sets: str) -> str:
     cfg = load_config("smoke", overrides=[f"model.bottleneck={bottleneck}", *(f"{k}={v}" for k, v in sets.items())]).model_dump(mode="json")
@@ -83,11 +85,11 @@ def test_rows_of_one_benchmark_on_different_manifests_are_refused() -> None:
 
 def test_the_shipped_recipe_file_is_the_run_of_docs_section_13_and_labels_every_switch() -> None:
     """configs/recipe.toml holds the learning.md section 13 recipe; its agents are never labelled as the paper's."""
-    recipe = Path(__file__).resolve().parents[1] / "configs" / "recipe.toml"
+    recipe = load_config("bench", ROOT / "configs" / "recipe.toml")
     by_hand = ["model.backbone=sem_cnn", "ppo.teacher=explorer", "ppo.imitation_steps=150000", "ppo.kickstart_coef=1.0"]
     by_hand += ["ppo.goal_aux_coef=1.0", "ppo.minibatches=4", "ppo.lr=1e-3", "run.checkpoint_every=50000"]
-    assert load_config("bench", recipe) == load_config("bench", overrides=by_hand)
-    label = collect.agent_label(load_config("bench", recipe).model_dump(mode="json"))
+    assert recipe == load_config("bench", overrides=by_hand)
+    label = collect.agent_label(recipe.model_dump(mode="json"))
     assert label == "EmbCLIP-Codebook [sem_cnn] + DAgger {lr=0.001, kickstart=1, minibatches=4, teacher=explorer, goal_aux=1.0}"
 
 
