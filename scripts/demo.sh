@@ -4,6 +4,10 @@
 #   where both ship (`transfer shipped`), else pretrained here in pybullet-houses (demo preset);
 #   FROM_SCRATCH=1 always pretrains -> sweep --freeze policy,codebook adaptation over a small lr
 #   grid in sapien-scenes -> export the table (md, tex, csv, json) -> plots.
+# The adaptation is kickstarted by default (DEMO_ADAPT=kickstart: PPO plus a cross-entropy to the
+# explorer teacher's action, which labels SAPIEN's states and never acts; tables name it
+# {kickstart=1, teacher=explorer}). DEMO_ADAPT=rl is the paper's RL alone: at this budget the
+# codebook agent does not navigate under it (docs/learning.md section 15).
 # Everything lands in outputs/demo/ (registry: outputs/demo/runs.db). A finished pretrain of the
 # same model is reused and a finished sweep is only re-read, so a second run takes seconds.
 set -euo pipefail
@@ -11,7 +15,12 @@ T=${TRANSFER:-.venv/bin/transfer}
 OUT=${DEMO_OUT:-outputs/demo}
 DB="$OUT/runs.db"
 LRS=${DEMO_LRS:-1e-4,4e-4}
-ADAPT_STEPS=${DEMO_ADAPT_STEPS:-12000}
+ADAPT_STEPS=${DEMO_ADAPT_STEPS:-24000}
+case "${DEMO_ADAPT:-kickstart}" in
+  kickstart) ADAPT_SET=(--set ppo.kickstart_coef=1.0 --set ppo.teacher=explorer) ;;
+  rl) ADAPT_SET=() ;;
+  *) echo "DEMO_ADAPT=${DEMO_ADAPT}: unknown; allowed: kickstart, rl" >&2; exit 2 ;;
+esac
 # 50 test episodes, not 20: at a test SR of 0.1, 20 episodes show no success one time in eight.
 VAL_EPISODES=${DEMO_VAL_EPISODES:-10}
 TEST_EPISODES=${DEMO_TEST_EPISODES:-50}
@@ -55,9 +64,9 @@ for model in baseline codebook; do
       echo "== pretrain $model: reusing finished run $run"
     fi
   fi
-  echo "== sweep: adapt $run to sapien-scenes, --freeze policy,codebook, lrs $LRS"
+  echo "== sweep: adapt $run to sapien-scenes, --freeze policy,codebook, lrs $LRS, ${DEMO_ADAPT:-kickstart}"
   "$T" sweep --from "$run" --domain sapien-scenes --freeze policy,codebook --lrs "$LRS" --seeds 0 --preset demo \
-    --set ppo.total_steps="$ADAPT_STEPS" --val-episodes "$VAL_EPISODES" --test-episodes "$TEST_EPISODES" --db "$DB" | tee "$OUT/sweep-$model.log"
+    --set ppo.total_steps="$ADAPT_STEPS" "${ADAPT_SET[@]}" --val-episodes "$VAL_EPISODES" --test-episodes "$TEST_EPISODES" --db "$DB" | tee "$OUT/sweep-$model.log"
   sweeps+=(--sweep "$(grep -o 's-[0-9a-f]\{8\}' "$OUT/sweep-$model.log" | tail -1)")
 done
 

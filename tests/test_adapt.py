@@ -292,6 +292,11 @@ def test_a_sources_imitation_warm_up_is_not_repeated_in_the_target() -> None:
     assert _target_config(source, "sapien-scenes", None, None, ["ppo.imitation_steps=100"]).ppo.imitation_steps == 100
     # Nor its goal-in-view loss: a pretraining lever, whose head stays with the source's trainer.
     assert _target_config(load_config("smoke", overrides=["ppo.goal_aux_coef=0.5"]), "sapien-scenes", None, None, []).ppo.goal_aux_coef == 0.0
+    # Nor its kickstarting, which now acts without a warm-up: asked for, it is the adaptation's own.
+    kicked = load_config("smoke", overrides=["ppo.imitation_steps=16000", "ppo.kickstart_coef=1.0", "ppo.teacher=explorer"])
+    assert _target_config(kicked, "sapien-scenes", None, "demo", []).ppo.kickstart_coef == 0.0
+    asked = _target_config(kicked, "sapien-scenes", None, "demo", ["ppo.kickstart_coef=0.5"]).ppo
+    assert (asked.kickstart_coef, asked.teacher, asked.imitation_steps) == (0.5, "explorer", 0)
 
 
 def test_the_plan_shows_the_reward_the_adapted_run_trains_with(source: tuple[Path, str]) -> None:

@@ -27,15 +27,18 @@ esac
 """
 
 
-def _demo(tmp_path: Path, shipped: str, from_scratch: str | None = None) -> list[str]:
+def _demo(tmp_path: Path, shipped: str, from_scratch: str | None = None, adapt: str | None = None) -> list[str]:
     fake = tmp_path / "transfer"
     fake.write_text(FAKE)
     fake.chmod(0o755)
     log = tmp_path / "log"
     env = {**os.environ, "TRANSFER": str(fake), "LOG": str(log), "SHIPPED": shipped, "DEMO_OUT": str(tmp_path / "out")}
     env.pop("FROM_SCRATCH", None)  # the caller's shell must not choose for the test
+    env.pop("DEMO_ADAPT", None)
     if from_scratch is not None:
         env["FROM_SCRATCH"] = from_scratch
+    if adapt is not None:
+        env["DEMO_ADAPT"] = adapt
     done = subprocess.run(["bash", "scripts/demo.sh"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stderr
     return [line.split()[0] + (" " + line.split()[line.split().index("--from") + 1] if "--from" in line else "") for line in log.read_text().splitlines()]
@@ -49,6 +52,23 @@ def test_the_demo_adapts_the_shipped_agents_where_both_ship(tmp_path: Path) -> N
     assert "pretrain" not in calls
     assert [c for c in calls if c.startswith("sweep")] == ["sweep pretrained:baseline", "sweep pretrained:codebook"]
     assert calls.count("export") == 4 and calls[-1] == "plot"
+
+
+def test_the_demo_kickstarts_its_adaptation_unless_asked_for_the_papers_rl_alone(tmp_path: Path) -> None:
+    def sweeps(adapt: str | None) -> list[str]:
+        _demo(tmp_path, BOTH, adapt=adapt)
+        lines = (tmp_path / "log").read_text().splitlines()
+        (tmp_path / "log").unlink()
+        return [line for line in lines if line.startswith("sweep")]
+
+    kicked = sweeps(None)
+    assert len(kicked) == 2 and all("--set ppo.kickstart_coef=1.0 --set ppo.teacher=explorer" in line for line in kicked)
+    plain = sweeps("rl")
+    assert len(plain) == 2 and not any("ppo.kickstart" in line or "ppo.teacher" in line for line in plain)
+    assert [line.replace(" --set ppo.kickstart_coef=1.0 --set ppo.teacher=explorer", "") for line in kicked] == plain
+    env = {**os.environ, "DEMO_ADAPT": "dagger", "DEMO_OUT": str(tmp_path / "out")}
+    bad = subprocess.run(["bash", "scripts/demo.sh"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and bad.stderr.strip() == "DEMO_ADAPT=dagger: unknown; allowed: kickstart, rl"
 
 
 @pytest.mark.parametrize(

@@ -109,6 +109,24 @@ def test_kickstarting_asks_the_teacher_at_every_step_even_in_the_critic_warm_up(
     assert asked == [0] * 16 + [32] * 16 + [64] * 16  # each rollout's 16 steps, one group, at its start step
 
 
+def test_kickstarting_without_a_warm_up_labels_every_rollout_from_the_first_step() -> None:
+    """A kickstarted adaptation: no imitation warm-up, the teacher labels PPO's first rollout and
+    never acts, and the cross-entropy to it joins PPO's loss."""
+    trainer, sampler = _small_trainer("ppo.imitation_steps=0", "ppo.kickstart_coef=0.5")
+    asked: list[int] = []
+    real = sampler.expert_actions
+    sampler.expert_actions = lambda group=None: asked.append(trainer.step) or real(group)  # type: ignore[method-assign]
+    ro = trainer.collect(16)
+    metrics = trainer.update(ro)
+    sampler.close()
+    assert not ro.imitation and asked == [0] * 16
+    assert "losses/kickstart" in metrics and "losses/imitation" not in metrics
+    plain, sampler = _small_trainer("ppo.imitation_steps=0")  # the paper: no teacher is asked, no such loss
+    plain.sampler.expert_actions = lambda group=None: pytest.fail("the teacher was asked")  # type: ignore[method-assign]
+    assert "losses/kickstart" not in plain.update(plain.collect(16))
+    sampler.close()
+
+
 def test_ppo_gets_its_own_lr_once_the_warm_up_is_over() -> None:
     trainer, sampler = _small_trainer("ppo.lr=1e-3", "ppo.rl_lr=2e-4")
     cfg = trainer.cfg

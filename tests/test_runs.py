@@ -106,8 +106,8 @@ def test_schema_is_created_once_and_enforced(tmp_path: Path, store: RunStore) ->
     tables = {"runs", "metrics", "checkpoints", "episodes", "sweeps", "trials"}
     assert tables <= {r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type='table'")}
     assert (
-        con.execute("SELECT count(*) FROM _sqlite_migrations").fetchone()[0] == 3
-    )  # one row per migration (tables, episodes and sweeps, parent_step), each applied once
+        con.execute("SELECT count(*) FROM _sqlite_migrations").fetchone()[0] == 4
+    )  # one row per migration (tables, episodes and sweeps, parent_step, inert kickstart), each applied once
     assert "parent_step" in {r[1] for r in con.execute("PRAGMA table_info(runs)")}
     run = store.create_run("adapt", {}, seed=0)
     con.execute("INSERT INTO metrics VALUES (?, 1, 'a', 1.0)", [run])
@@ -209,7 +209,7 @@ def test_concurrent_writers_lose_and_corrupt_nothing(tmp_path: Path) -> None:
     con = _raw(db)
     assert con.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
     assert con.execute("SELECT count(*) FROM metrics").fetchone()[0] == 400
-    assert con.execute("SELECT count(*) FROM _sqlite_migrations").fetchone()[0] == 3  # each migration applied once
+    assert con.execute("SELECT count(*) FROM _sqlite_migrations").fetchone()[0] == 4  # each migration applied once
     store = RunStore.open(db)
     for worker, run in enumerate(outs):
         assert [(m["step"], m["value"]) for m in store.metrics(run)] == [(s, s * 10 + worker) for s in range(200)]
@@ -374,3 +374,24 @@ def test_latest_checkpoint_skips_deleted_corrupt_and_temporary(tmp_path: Path, s
     store.add_checkpoint(run, 50, _save(ckpts, 50, value=50.0), {})  # the leftover does not block saving
     latest = store.latest_checkpoint(run)
     assert latest["step"] == 50 and torch.equal(load_checkpoint(latest["path"]).model_state["w"], torch.full((3,), 50.0))
+
+
+def test_a_kickstart_that_never_acted_is_dropped_from_old_configs(tmp_path: Path) -> None:
+    """Before kickstarting acted without a warm-up, an adaptation kept its source's kickstart_coef
+    with imitation_steps 0 and trained by PPO alone; the migration makes its stored config say so."""
+    from sqlite_utils import Database
+
+    from transfer.runs.store import migrations
+
+    path = tmp_path / "old.db"
+    db = Database(sqlite3.connect(path))
+    migrations.apply(db, stop_before="drop_inert_kickstart")
+    store = RunStore(db, "old.db", path)
+    inert = store.create_run("adapt", {"ppo": {"imitation_steps": 0, "kickstart_coef": 1.0}}, seed=0)
+    warm = store.create_run("pretrain", {"ppo": {"imitation_steps": 100, "kickstart_coef": 1.0}}, seed=0)
+    plain = store.create_run("pretrain", {"model": {"hidden": 64}}, seed=0)
+    db.close()
+    store = RunStore.open(path)
+    assert store.get(inert)["config"]["ppo"] == {"imitation_steps": 0, "kickstart_coef": 0.0}
+    assert store.get(warm)["config"]["ppo"] == {"imitation_steps": 100, "kickstart_coef": 1.0}  # it did act, after the warm-up
+    assert store.get(plain)["config"] == {"model": {"hidden": 64}}

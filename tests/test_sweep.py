@@ -284,12 +284,14 @@ def test_concurrent_sweeps_leave_a_consistent_registry(source: tuple[Path, str],
 
     evals = [x for x in runs.values() if x["kind"] == "eval"]
     zero_shot = [e for e in evals if e["parent"] == src and e["config"]["split"] == "test"]
-    assert len(zero_shot) == 2  # one per seed of each sweep
+    # One per seed, shared by both sweeps (the same source, checkpoint, episodes and seed), unless
+    # both finalisers scored it at once before either had stored it.
+    assert len(zero_shot) in (1, 2)
     with _raw(db) as con:
         sweeps = {s["id"]: dict(s) for s in con.execute("SELECT * FROM sweeps")}
         assert con.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
         assert con.execute("PRAGMA foreign_key_check").fetchall() == []
-    assert sorted(json.loads(sweeps[s]["summary"])["zero_shot"]["0"] for s in (ids[0], ids[2])) == sorted(e["id"] for e in zero_shot)
+    assert {json.loads(sweeps[s]["summary"])["zero_shot"]["0"] for s in (ids[0], ids[2])} == {e["id"] for e in zero_shot}
     for t in rows:
         val = [e for e in evals if e["parent"] == t["run"] and e["config"]["split"] == "val"]
         test = [e for e in evals if e["parent"] == t["run"] and e["config"]["split"] == "test"]
@@ -606,3 +608,30 @@ def test_parallel_trials_split_the_cores_instead_of_oversubscribing_them(monkeyp
     finally:
         torch.set_num_threads(before)
     assert seen == [1]
+
+
+def test_a_stored_evaluation_is_found_only_for_exactly_its_settings() -> None:
+    """What lets a second sweep of one source re-read the zero-shot score: a finished evaluation of
+    the same run, checkpoint, domain, split, episode count and seed, by this code version."""
+    from transfer.evaluation import stored_eval
+
+    store = RunStore.open(":memory:")
+    src = store.create_run("pretrain", {}, seed=0)
+    config = {"run": src, "checkpoint": 64, "domain": "sapien-scenes", "split": "test", "episodes": 4, "seed": 0}
+    assert stored_eval(store, src, 64, "sapien-scenes", "test", 4, 0) is None
+    failed = store.create_run("eval", config, 0, parent=src)
+    store.fail(failed, "killed")
+    assert stored_eval(store, src, 64, "sapien-scenes", "test", 4, 0) is None  # only a finished one counts
+    done = store.create_run("eval", config, 0, parent=src)
+    store.finish(done, {"success_rate": 0.25})
+    assert stored_eval(store, src, 64, "sapien-scenes", "test", 4, 0) == done
+    for other in [
+        (32, "sapien-scenes", "test", 4, 0),
+        (64, "pybullet-houses", "test", 4, 0),
+        (64, "sapien-scenes", "val", 4, 0),
+        (64, "sapien-scenes", "test", 8, 0),
+        (64, "sapien-scenes", "test", 4, 1),
+    ]:
+        assert stored_eval(store, src, *other) is None, other
+    store.db.execute("UPDATE runs SET code_version = 'v0-older' WHERE id = ?", [done])
+    assert stored_eval(store, src, 64, "sapien-scenes", "test", 4, 0) is None  # another code version may play them otherwise

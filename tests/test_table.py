@@ -442,6 +442,22 @@ def test_agents_pretrained_another_way_get_their_own_label() -> None:
     assert label("ppo.imitation_steps=100", "ppo.rl_lr=2e-4") == "EmbCLIP-Codebook + DAgger {rl_lr=0.0002}"
     assert label("ppo.rl_lr=2e-4") == "EmbCLIP-Codebook"
     assert label("ppo.imitation_steps=100", "ppo.kickstart_coef=0.5") == "EmbCLIP-Codebook + DAgger {kickstart=0.5}"
+    # Kickstarting acts without a warm-up too, and names its teacher then.
+    assert label("ppo.kickstart_coef=0.5", "ppo.teacher=explorer") == "EmbCLIP-Codebook {kickstart=0.5, teacher=explorer}"
+
+
+def test_an_adapted_rows_name_carries_the_adaptations_own_switches() -> None:
+    from transfer.config import load_config
+    from transfer.report.collect import adapted_label
+
+    def label(trainable: list[str], *overrides: str) -> str:
+        return adapted_label({**load_config("smoke", overrides=list(overrides)).model_dump(mode="json"), "adapt": {"trainable": trainable}})
+
+    assert label(["adaptation"]) == "Adaptation Module"  # the paper's: RL alone
+    assert label(["adaptation"], "ppo.kickstart_coef=1.0", "ppo.teacher=explorer") == "Adaptation Module {kickstart=1, teacher=explorer}"
+    assert label(["adaptation", "codebook", "policy"], "ppo.kickstart_coef=1.0") == "Entire Model {kickstart=1, teacher=expert}"
+    assert label(["adaptation"], "ppo.imitation_steps=500") == "Adaptation Module {imitation_steps=500, teacher=expert}"
+    assert label(["adaptation"], "ppo.teacher=explorer", "ppo.lr=1e-3") == "Adaptation Module"  # an unread teacher; lr is its own column
 
 
 # --- the paired difference (codebook minus baseline) --------------------------------------------

@@ -63,10 +63,11 @@ def _target_config(source_cfg: Config, domain: str, lr: float | None, preset: st
     tree = source_cfg.model_dump(mode="json")
     tree["domain"] = {**tree["domain"], "name": domain, "split": "train", "curriculum": []}
     # The paper adapts by RL alone: a source's imitation warm-up (and the critic warm-up after it)
-    # is not repeated in the target (its expert would label the target domain); `--set
-    # ppo.imitation_steps=N` asks for one. Nor is the goal-in-view loss: a pretraining lever, whose
-    # head stayed with the source's trainer (`--set ppo.goal_aux_coef=W` trains a new one).
-    tree["ppo"] = {**tree["ppo"], "imitation_steps": 0, "critic_warmup_steps": 0, "goal_aux_coef": 0.0}
+    # and its kickstarting are not repeated in the target (its teacher would label the target
+    # domain); `--set ppo.imitation_steps=N` or `--set ppo.kickstart_coef=W` asks for them, and the
+    # table names them. Nor is the goal-in-view loss: a pretraining lever, whose head stayed with
+    # the source's trainer (`--set ppo.goal_aux_coef=W` trains a new one).
+    tree["ppo"] = {**tree["ppo"], "imitation_steps": 0, "critic_warmup_steps": 0, "goal_aux_coef": 0.0, "kickstart_coef": 0.0}
     if preset is not None:
         if preset not in PRESETS:
             raise UserError(f"unknown preset {preset!r}; allowed: {', '.join(PRESETS)}")

@@ -181,7 +181,7 @@ class PPOConfig(_Config):
         "expert",
         description="The imitation warm-up's teacher: expert (the map-knowing shortest path) or explorer (visits rooms and looks round "
         "until the goal has been in view, then the expert's path) or frontier (walks to the frontiers of what it has seen, never the room "
-        "layout, then the expert's path; transfer/teacher.py). Only read with imitation_steps > 0.",
+        "layout, then the expert's path; transfer/teacher.py). Read with imitation_steps > 0 or kickstart_coef > 0.",
     )
     rl_lr: float | None = Field(
         None,
@@ -194,9 +194,9 @@ class PPOConfig(_Config):
         0.0,
         ge=0,
         le=100,
-        description="Weight of a cross-entropy to the teacher's action on every state of the PPO rollouts after the warm-up "
-        "(Kickstarting, Schmitt et al. 2018): the teacher goes on labelling but never acts; 0: none (the paper). Only read with "
-        "imitation_steps > 0.",
+        description="Weight of a cross-entropy to the teacher's action (ppo.teacher) on every state of the PPO rollouts, after the "
+        "warm-up if there is one, else from the first step (Kickstarting, Schmitt et al. 2018): the teacher labels but never acts; "
+        "0: none (the paper). An adaptation starts from 0 whatever its source used; --set ppo.kickstart_coef=W asks for it there.",
     )
     critic_warmup_steps: int = Field(
         0,

@@ -28,7 +28,7 @@ from transfer.report.table import score_from_record
 from transfer.runs.checkpoints import load_checkpoint
 from transfer.runs.refs import choose_checkpoint, split_ref
 from transfer.runs.shipped import resolve_shipped
-from transfer.runs.store import RunStore
+from transfer.runs.store import RunStore, code_version
 
 
 class PolicyAgent:
@@ -163,6 +163,18 @@ def record_eval(
         raise
     store.finish(eval_id, summary)
     return eval_id, summary
+
+
+def stored_eval(store: RunStore, run: str, step: int, domain: str, split: str, episodes: int, seed: int) -> str | None:
+    """A finished evaluation of exactly this (run, checkpoint, domain, split, episodes, seed) made
+    by this code version, if the registry holds one (the oldest). With the manifest fixed and the
+    seed seeding only the action sampling, playing it again gives the same episodes: a second
+    sweep of one source (another --freeze) re-reads the zero-shot score instead."""
+    config = {"run": run, "checkpoint": step, "domain": domain, "split": split, "episodes": episodes, "seed": seed}
+    for row in store.list_runs("eval"):
+        if row["status"] == "finished" and row["parent"] == run and row["config"] == config and row["code_version"] == code_version():
+            return row["id"]
+    return None
 
 
 def eval_run(run: str, db: Path, domain: str | None, split: str, episodes: int, checkpoint: str = "latest", seed: int = 0) -> tuple[str, dict]:

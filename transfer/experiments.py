@@ -15,7 +15,7 @@ from transfer.errors import UserError
 from transfer.io import atomic_write_bytes
 from transfer.report import plots
 from transfer.report.codebook import dead_codes, perplexity, usage_drift
-from transfer.report.collect import agent_label, best_trials, curves, pretrain_id, source_usage, sweep_config, table_rows, usage
+from transfer.report.collect import adaptation_switches, agent_label, best_trials, curves, pretrain_id, source_usage, sweep_config, table_rows, usage
 from transfer.report.pictures import draw_topdown
 from transfer.report.table import FORMATS, build_table
 from transfer.runs.refs import refuse_oracle, run_of
@@ -65,7 +65,8 @@ def plot(db: Path, sweeps: list[str], out_dir: Path) -> dict[str, Path]:
         name = agent_label(src["config"])
         pre.setdefault(name, []).append(source)
         best = best_trials(store, s, c["best_lr"])
-        ada.setdefault(f"{name} (lr {c['best_lr']:g})", []).extend(t["run"] for t in best)
+        how = ", ".join([f"lr {c['best_lr']:g}", *adaptation_switches(store.get(best[0]["run"])["config"])])
+        ada.setdefault(f"{name} ({how})", []).extend(t["run"] for t in best)
         u_src = source_usage(store, src)
         u_zero = usage(store, next(iter(c["summary"]["zero_shot"].values())))
         u_ada = usage(store, best[0]["test_eval"])

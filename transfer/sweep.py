@@ -24,7 +24,7 @@ import torch
 
 from transfer.adaptation import adapt, build_adapted, plan_adaptation
 from transfer.errors import UserError
-from transfer.evaluation import load_run_policy, record_eval
+from transfer.evaluation import load_run_policy, record_eval, stored_eval
 from transfer.runs import sweeps
 from transfer.runs.refs import split_ref
 from transfer.runs.shipped import resolve_shipped
@@ -166,7 +166,10 @@ def finalise(db: Path, spec: SweepSpec, sweep: str) -> None:
     for seed in spec.seeds:
         if str(seed) not in zero:
             policy, cfg, step = load_run_policy(store, source, step_text or "latest")
-            zero[str(seed)], _ = record_eval(store, source, step, policy, spec.domain, "test", spec.test_episodes, cfg.domain.resolution, seed)
+            found = stored_eval(store, source, step, spec.domain, "test", spec.test_episodes, seed)
+            if found is None:
+                found, _ = record_eval(store, source, step, policy, spec.domain, "test", spec.test_episodes, cfg.domain.resolution, seed)
+            zero[str(seed)] = found
             sweeps.set_summary(store, sweep, {**summary, "zero_shot": zero})  # after each: a kill here loses no finished evaluation
     summary = {**summary, "zero_shot": zero, "val": {str(k): v for k, v in _val_means(rows).items()}}
     sweeps.finish_sweep(store, sweep, lr, summary)

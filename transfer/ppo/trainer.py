@@ -131,7 +131,9 @@ class Trainer:
         self._return = torch.zeros(n)
         self.recent: deque[tuple[float, float, float]] = deque(maxlen=100)  # success, return, length
         self._imitated = False  # the last rollout was the expert's
-        self._kickstart = cfg.ppo.kickstart_coef > 0 and cfg.ppo.imitation_steps > 0  # the teacher labels PPO's rollouts too
+        # The teacher labels PPO's rollouts too: after an imitation warm-up, or from the first step
+        # without one (a kickstarted adaptation: transfer.adaptation).
+        self._kickstart = cfg.ppo.kickstart_coef > 0
 
     # -- acting -------------------------------------------------------------------------
 

@@ -24,6 +24,28 @@ def finetuned_label(trainable: list[str] | tuple[str, ...]) -> str:
     return " + ".join(sorted(t)) or "nothing"
 
 
+def adaptation_switches(cfg: dict) -> list[str]:
+    """`key=value` for each way an adaptation run (its own config) trained that is not the paper's
+    RL alone: an imitation warm-up, kickstarting, their teacher, a goal-in-view loss. Its lr is the
+    row's LR column, and what its source did is the model's label."""
+    ppo = cfg.get("ppo", {})
+    out = [f"imitation_steps={ppo['imitation_steps']}"] if ppo.get("imitation_steps", 0) else []
+    if ppo.get("kickstart_coef", 0):
+        out.append(f"kickstart={ppo['kickstart_coef']:g}")
+    if out:
+        out.append(f"teacher={ppo.get('teacher', PPOConfig.model_fields['teacher'].default)}")
+    if ppo.get("goal_aux_coef", 0):
+        out.append(f"goal_aux={ppo['goal_aux_coef']}")
+    return out
+
+
+def adapted_label(cfg: dict) -> str:
+    """An adaptation run's row name: its fine-tuned parts, plus its switches that are not the paper's,
+    so that a kickstarted adaptation never shares a row (or pools as seeds) with an RL-alone one."""
+    switches = adaptation_switches(cfg)
+    return finetuned_label(cfg["adapt"]["trainable"]) + (f" {{{', '.join(switches)}}}" if switches else "")
+
+
 def agent_label(cfg: dict) -> str:
     """The paper's model name, plus how it was pretrained where that is not the paper's way, so
     that runs with another backbone or an imitation warm-up never share a row (or pool as seeds)
@@ -54,13 +76,13 @@ def lever_switches(cfg: dict) -> list[str]:
         out.append(f"lr={ppo['lr']:g}")  # the pretraining lr (an adaptation's own lr is its row's LR column)
     if ppo.get("imitation_steps", 0) and ppo.get("rl_lr") is not None:
         out.append(f"rl_lr={ppo['rl_lr']:g}")
-    if ppo.get("imitation_steps", 0) and ppo.get("kickstart_coef", 0):
+    if ppo.get("kickstart_coef", 0):
         out.append(f"kickstart={ppo['kickstart_coef']:g}")
     # The update-to-data ratio's lever (presets leave it alone; epochs they do set, for speed, so not named).
     if ppo.get("minibatches", PPOConfig.model_fields["minibatches"].default) != PPOConfig.model_fields["minibatches"].default:
         out.append(f"minibatches={ppo['minibatches']}")
     paper_teacher = PPOConfig.model_fields["teacher"].default
-    if ppo.get("imitation_steps", 0) and ppo.get("teacher", paper_teacher) != paper_teacher:
+    if (ppo.get("imitation_steps", 0) or ppo.get("kickstart_coef", 0)) and ppo.get("teacher", paper_teacher) != paper_teacher:
         out.append(f"teacher={ppo['teacher']}")
     if ppo.get("stop_aux_coef", 0):
         out.append(f"stop_aux={ppo['stop_aux_coef']}")
@@ -121,11 +143,11 @@ def sweep_rows(store: RunStore, sweep: str) -> list[tuple[TableRow, set[str]]]:
     source = run_of(cfg["source"])
     model = model_name(store, source)
     trials = best_trials(store, sweep, cfg["best_lr"])
-    adapted = store.get(trials[0]["run"])["config"]["adapt"]
+    adapted = store.get(trials[0]["run"])["config"]
     zero = {int(s): e for s, e in cfg["summary"]["zero_shot"].items()}
     return [
         _row(store, cfg["domain"], "Zero-shot", model, None, zero),
-        _row(store, cfg["domain"], finetuned_label(adapted["trainable"]), model, cfg["best_lr"], {t["seed"]: t["test_eval"] for t in trials}),
+        _row(store, cfg["domain"], adapted_label(adapted), model, cfg["best_lr"], {t["seed"]: t["test_eval"] for t in trials}),
     ]
 
 
@@ -139,7 +161,7 @@ def eval_rows(store: RunStore, runs: list[str]) -> list[tuple[TableRow, set[str]
         c = row["config"]
         parent = store.get(c["run"])
         adapt = parent["config"].get("adapt")
-        trained = finetuned_label(adapt["trainable"]) if adapt else ("Pretrained" if c["domain"] == parent["config"]["domain"]["name"] else "Zero-shot")
+        trained = adapted_label(parent["config"]) if adapt else ("Pretrained" if c["domain"] == parent["config"]["domain"]["name"] else "Zero-shot")
         lr = parent["config"]["ppo"]["lr"] if adapt else None
         bench = c["domain"] if c["split"] == "test" else f"{c['domain']} ({c['split']})"
         seeds = groups.setdefault((bench, trained, model_name(store, c["run"]), lr), {})

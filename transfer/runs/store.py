@@ -80,6 +80,20 @@ def add_parent_step(db: Database) -> None:
     db.execute("ALTER TABLE runs ADD COLUMN parent_step INTEGER")
 
 
+@migrations()
+def drop_inert_kickstart(db: Database) -> None:
+    # Until 2026-12-18 kickstarting acted only after an imitation warm-up, and an adaptation kept
+    # its source's ppo.kickstart_coef with the warm-up set to 0. Such runs trained by PPO alone;
+    # now that ppo.kickstart_coef acts without a warm-up, their stored config says so, so that a
+    # resume trains as they did and tables do not name a kickstart they never had.
+    for run, text in db.execute("SELECT id, config FROM runs").fetchall():
+        cfg = json.loads(text)
+        ppo = cfg.get("ppo", {})
+        if ppo.get("kickstart_coef", 0) and not ppo.get("imitation_steps", 0):
+            ppo["kickstart_coef"] = 0.0
+            db.execute("UPDATE runs SET config = ? WHERE id = ?", [_json(cfg), run])
+
+
 def unreadable_registry(path: Path | str, reason: object) -> UserError:
     """The one-line error for a --db that is not a readable registry (RunStore.open, and the CLI for damage found later)."""
     return UserError(f"--db {path} is not a readable run registry ({reason}); allowed: a registry file made by transfer, or a new file path")
