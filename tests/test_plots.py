@@ -159,6 +159,22 @@ def test_plot_topdown_grid_scales_to_one_height(tmp_path: Path) -> None:
     _only(tmp_path, {"a.png", "b.png", "grid.png", "grid2.png"})
 
 
+def test_a_long_caption_wraps_into_a_taller_band_and_loses_no_word(tmp_path: Path) -> None:
+    from PIL import ImageDraw
+
+    from transfer.report.plots import _font, _wrap
+
+    a, b = _png(tmp_path / "a.png", 300, 200, 0), _png(tmp_path / "b.png", 300, 200, 1)
+    label = "EmbCLIP-Codebook [sem_cnn] + DAgger {lr=0.001, kickstart=1, minibatches=4, teacher=explorer, goal_aux=1.0}, adapted"
+    short = _pixels(plot_topdown_grid([("a", a), ("b", b)], tmp_path / "short.png"))
+    long = _pixels(plot_topdown_grid([("a", a), (label, b)], tmp_path / "long.png"))
+    assert long.shape[1] == short.shape[1] and long.shape[0] > short.shape[0]  # more lines, same width
+    draw, font = ImageDraw.Draw(Image.new("RGB", (1, 1))), _font(14)
+    lines = _wrap(draw, label, font, 300)
+    assert len(lines) > 1 and " ".join(lines) == label
+    assert all(draw.textlength(line, font=font) <= 300 for line in lines)
+
+
 def test_plot_topdown_grid_of_draw_topdown_maps(tmp_path: Path) -> None:
     from domains.pybullet_houses.generator import generate_house
     from transfer.report.pictures import draw_topdown

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import io
 import math
+import textwrap
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -145,7 +146,8 @@ def plot_usage_heatmap(usages: Mapping[str, np.ndarray], out: Path, *, title: st
         im = ax.imshow(usage_grid(a), cmap=cmap, norm=norm, interpolation="nearest")
         ax.set_xticks([])
         ax.set_yticks([])
-        ax.set_title(f"{name}\nperplexity {perplexity(a):.1f} / {k}, {dead_codes(a)} dead", fontsize=9)
+        # Wrapped: an agent's label names every switch it was trained with, longer than a panel is wide.
+        ax.set_title(f"{textwrap.fill(name, 40, break_on_hyphens=False)}\nperplexity {perplexity(a):.1f} / {k}, {dead_codes(a)} dead", fontsize=9)
     assert im is not None  # dists is not empty (checked above)
     fig.colorbar(im, ax=list(axes), fraction=0.046 if n == 1 else 0.03, pad=0.02, label="mean code probability (sqrt scale)")
     if title is not None:
@@ -167,13 +169,15 @@ def _font(size: int) -> ImageFont.ImageFont | ImageFont.FreeTypeFont:
             return ImageFont.load_default()
 
 
-def _fit(draw: ImageDraw.ImageDraw, text: str, font: ImageFont.ImageFont | ImageFont.FreeTypeFont, width: float) -> str:
-    """`text`, cut with an ellipsis until it fits `width` pixels."""
-    if draw.textlength(text, font=font) <= width:
-        return text
-    while text and draw.textlength(text + "...", font=font) > width:
-        text = text[:-1]
-    return text + "..."
+def _wrap(draw: ImageDraw.ImageDraw, text: str, font: ImageFont.ImageFont | ImageFont.FreeTypeFont, width: float) -> list[str]:
+    """`text` in lines of whole words that fit `width` pixels (a word wider than that is a line of its own)."""
+    lines: list[str] = []
+    for word in text.split():
+        if lines and draw.textlength(f"{lines[-1]} {word}", font=font) <= width:
+            lines[-1] = f"{lines[-1]} {word}"
+        else:
+            lines.append(word)
+    return lines or [""]
 
 
 def plot_topdown_grid(images: Sequence[tuple[str, Path]], out: Path, *, height: int | None = None) -> Path:
@@ -193,14 +197,19 @@ def plot_topdown_grid(images: Sequence[tuple[str, Path]], out: Path, *, height: 
     h = height or max(img.height for _, img in tiles)
     scaled = [(c, img.resize((max(1, round(img.width * h / img.height)), h), Image.Resampling.LANCZOS)) for c, img in tiles]
     font = _font(max(14, h // 40))
-    band = math.ceil(font.size * 1.8) if hasattr(font, "size") else 24  # caption band above each tile
+    line = math.ceil(font.size * 1.3) if hasattr(font, "size") else 18
+    # Captions wrap rather than being cut: an agent's label names every switch it was trained with.
+    measure = ImageDraw.Draw(Image.new("RGB", (1, 1)))
+    captions = [_wrap(measure, caption, font, img.width) for caption, img in scaled]
+    band = line * max(len(c) for c in captions) + line // 2  # caption band above each tile
     width = sum(img.width for _, img in scaled) + GRID_PAD * (len(scaled) + 1)
     sheet = Image.new("RGB", (width, h + band + 2 * GRID_PAD), CAPTION_BG)
     draw = ImageDraw.Draw(sheet)
     x = GRID_PAD
-    for caption, img in scaled:
+    for lines, (_, img) in zip(captions, scaled):
         sheet.paste(img, (x, GRID_PAD + band))
-        draw.text((x + img.width / 2, GRID_PAD + band / 2), _fit(draw, caption, font, img.width), fill=(0, 0, 0), font=font, anchor="mm")
+        for i, text in enumerate(lines):
+            draw.text((x + img.width / 2, GRID_PAD + line // 4 + i * line + line / 2), text, fill=(0, 0, 0), font=font, anchor="mm")
         x += img.width + GRID_PAD
     buf = io.BytesIO()
     sheet.save(buf, format="PNG")
