@@ -424,6 +424,12 @@ def sweep_cmd(
     unfreeze: Unfreeze = None,
     lrs: Annotated[str, typer.Option(help="Comma list of learning rates.")] = "1e-4,2e-4,3e-4,4e-4",
     seeds: Annotated[str, typer.Option(help="Comma list of seeds.")] = "0,1,2",
+    lr_seeds: Annotated[
+        str | None,
+        typer.Option(
+            help="Comma list: choose the lr on these seeds only, then run the other --seeds at the chosen lr alone (default: every lr at every seed)."
+        ),
+    ] = None,
     jobs: Annotated[int, typer.Option(help="Trials run at once, each in its own process.")] = 1,
     preset: Preset = None,
     sets: Sets = None,
@@ -448,6 +454,7 @@ def sweep_cmd(
         allow_oracle,
         jobs,
         on_sweep=lambda s, n: out.print(f"sweep {s}: {n} trials"),
+        lr_seeds=lr_seeds,
     )
     for t in result.trials:
         out.print(f"  lr {t['lr']:g} seed {t['seed']}: {t['status']}, val SR {t['val_sr']:.3f} SPL {t['val_spl']:.3f} (run {t['run']})")

@@ -5,7 +5,10 @@
 # reference `sweep --from` takes): two adaptation sweeps each, the adaptation module alone
 # (--freeze policy,codebook) and the entire model but the backbone (--freeze none), over the
 # paper's four learning rates chosen on val, three seeds, the same budget for both agents; the
-# best lr and zero-shot scored on the test manifest. Then the table (md, LaTeX, JSON: 95%
+# best lr and zero-shot scored on the test manifest. The lr is chosen on seed 0's trials
+# (EXP_LR_SEEDS); seeds 1 and 2 then run at the chosen lr only: 6 trials a sweep, not 12.
+# EXP_ADAPT=rl (the default) adapts by RL alone, as the paper does; EXP_ADAPT=kickstart adds
+# the explorer teacher's cross-entropy (what `make demo` uses; tables name it). Then the table (md, LaTeX, JSON: 95%
 # bootstrap intervals and the paired difference codebook minus baseline), the plots, and the
 # adaptation curves: val SR and SPL against adaptation steps of each best-lr trial, from
 # checkpoints every fifth of the budget (benchmarks/val_curve.py -> adapt-val-curve.png/.json).
@@ -19,6 +22,12 @@ BASELINE=${EXP_BASELINE:-pretrained:baseline}
 CODEBOOK=${EXP_CODEBOOK:-pretrained:codebook}
 LRS=${EXP_LRS:-1e-4,2e-4,3e-4,4e-4}
 SEEDS=${EXP_SEEDS:-0,1,2}
+LR_SEEDS=${EXP_LR_SEEDS:-0}
+case "${EXP_ADAPT:-rl}" in
+  rl) ADAPT_SET=() ;;
+  kickstart) ADAPT_SET=(--set ppo.kickstart_coef=1.0 --set ppo.teacher=explorer) ;;
+  *) echo "EXP_ADAPT=${EXP_ADAPT}: unknown; allowed: rl, kickstart" >&2; exit 2 ;;
+esac
 STEPS=${EXP_ADAPT_STEPS:-100000}
 VAL=${EXP_VAL_EPISODES:-50}
 TEST=${EXP_TEST_EPISODES:-200}
@@ -30,9 +39,9 @@ curves=()
 for source in "$BASELINE" "$CODEBOOK"; do
   for freeze in policy,codebook none; do
     log="$OUT/sweep-$(echo "$source" | tr ':/' '__')-$(echo "$freeze" | tr ',' '_').log"
-    echo "== sweep: adapt $source to sapien-scenes, --freeze $freeze, lrs $LRS, seeds $SEEDS, $STEPS steps a trial"
-    "$T" sweep --from "$source" --domain sapien-scenes --freeze "$freeze" --lrs "$LRS" --seeds "$SEEDS" \
-      --set ppo.total_steps="$STEPS" --set run.checkpoint_every=$((STEPS / 5)) --val-episodes "$VAL" --test-episodes "$TEST" --jobs "$JOBS" --db "$DB" | tee "$log"
+    echo "== sweep: adapt $source to sapien-scenes, --freeze $freeze, lrs $LRS (chosen on seeds $LR_SEEDS), seeds $SEEDS, $STEPS steps a trial, ${EXP_ADAPT:-rl}"
+    "$T" sweep --from "$source" --domain sapien-scenes --freeze "$freeze" --lrs "$LRS" --seeds "$SEEDS" --lr-seeds "$LR_SEEDS" \
+      --set ppo.total_steps="$STEPS" --set run.checkpoint_every=$((STEPS / 5)) "${ADAPT_SET[@]}" --val-episodes "$VAL" --test-episodes "$TEST" --jobs "$JOBS" --db "$DB" | tee "$log"
     sweeps+=(--sweep "$(grep -o 's-[0-9a-f]\{8\}' "$log" | tail -1)")
     best=$(grep -o 'best lr [^ ]*' "$log" | tail -1 | cut -d' ' -f3)
     for run in $(grep "^  lr $best seed " "$log" | grep -o 'r-[0-9a-f]\{8\}'); do curves+=("$DB#$run"); done

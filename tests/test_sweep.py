@@ -30,6 +30,7 @@ from PIL import Image
 from typer.testing import CliRunner
 
 from cli import app
+from transfer.errors import UserError
 from transfer.report.codebook import dead_codes, perplexity
 from transfer.runs.checkpoints import load_checkpoint, save_checkpoint
 from transfer.runs.folders import checkpoint_dir
@@ -498,6 +499,8 @@ def test_plot_removes_the_optional_pictures_it_did_not_write(resumed: dict, tmp_
         (["--lrs", "1e-4,abc"], "--lrs '1e-4,abc' is not a comma list of numbers"),
         (["--lrs", "0,1e-4"], "each learning rate must be in (0, 1)"),
         (["--seeds", "0,0"], "seeds must be distinct integers >= 0"),
+        (["--seeds", "0,1", "--lr-seeds", "2"], "--lr-seeds 2 not in --seeds 0,1; allowed: a subset of --seeds"),
+        (["--lr-seeds", "x"], "--lr-seeds 'x' is not a comma list of integers"),
         (["--jobs", "0"], "--jobs must be at least 1"),
         (["--val-episodes", "0"], "--val-episodes and --test-episodes must be at least 1"),
         (["--freeze", "decoder"], "unknown group 'decoder'; allowed: backbone, adaptation, codebook, policy or none"),
@@ -635,3 +638,57 @@ def test_a_stored_evaluation_is_found_only_for_exactly_its_settings() -> None:
         assert stored_eval(store, src, *other) is None, other
     store.db.execute("UPDATE runs SET code_version = 'v0-older' WHERE id = ?", [done])
     assert stored_eval(store, src, 64, "sapien-scenes", "test", 4, 0) is None  # another code version may play them otherwise
+
+
+# --- choosing the lr on some seeds, then the others at it alone ----------------------------------
+
+
+def test_lr_seeds_leave_old_sweep_keys_alone_and_must_be_a_subset_of_the_seeds() -> None:
+    plain = SweepSpec("r-1", "sapien-scenes", "policy,codebook", (1e-4, 3e-4), (0, 1), preset="smoke", overrides=("ppo.total_steps=64",))
+    # The key this spec had before lr_seeds existed (computed with that commit's transfer/sweep.py): its sweep still resumes.
+    assert plain.key() == "44bcfd1d49e4f6785df86d5ec5f9c4d010f45941ff288e493e2b22f13c1eddc5"
+    staged = SweepSpec("r-1", "sapien-scenes", "policy,codebook", (1e-4, 3e-4), (0, 1), preset="smoke", overrides=("ppo.total_steps=64",), lr_seeds=(0,))
+    assert staged.key() != plain.key()
+    assert (staged.choice_seeds(), staged.later_seeds(), staged.trial_count()) == ((0,), (1,), 3)
+    assert (plain.choice_seeds(), plain.later_seeds(), plain.trial_count()) == ((0, 1), (), 4)
+    with pytest.raises(UserError, match=r"^--lr-seeds 5 not in --seeds 0,1; allowed: a subset of --seeds$"):
+        SweepSpec("r-1", "sapien-scenes", "none", (1e-4,), (0, 1), lr_seeds=(0, 5))
+
+
+def test_the_chosen_lr_counts_only_the_seeds_it_is_chosen_on() -> None:
+    from transfer.sweep import chosen_lr
+
+    spec = SweepSpec("r-1", "sapien-scenes", "none", (1e-4, 3e-4), (0, 1, 2), lr_seeds=(0,))
+    rows = [
+        {"lr": 1e-4, "seed": 0, "val_sr": 0.3, "val_spl": 0.1},
+        {"lr": 3e-4, "seed": 0, "val_sr": 0.2, "val_spl": 0.1},
+        {"lr": 1e-4, "seed": 1, "val_sr": 0.0, "val_spl": 0.0},  # the later seeds, run at the chosen lr
+        {"lr": 1e-4, "seed": 2, "val_sr": 0.0, "val_spl": 0.0},
+    ]
+    assert best_lr(rows) == 3e-4  # all rows: 1e-4's mean is 0.1, below 3e-4's one seed
+    assert chosen_lr(rows, spec) == 1e-4
+
+
+def test_a_sweep_with_lr_seeds_runs_the_later_seeds_at_the_chosen_lr_only(source: tuple[Path, str], tmp_path: Path) -> None:
+    src_db, src = source
+    db = _copy(src_db, tmp_path)
+    cmd = [*_sweep_cmd(db, src), "--seeds", "0,1", "--lr-seeds", "0"]  # the later --seeds wins over SMALL's
+    done = _run(cmd)
+    assert done.returncode == 0, done.stderr[-3000:]
+    sweep = _sweep_id(done.stdout)
+    assert f"sweep {sweep}: 3 trials" in done.stdout
+    rows = [t for t in _trial_rows(db) if t["sweep"] == sweep]
+    with _raw(db) as con:
+        row = dict(con.execute("SELECT * FROM sweeps WHERE id = ?", [sweep]).fetchone())
+    best = row["best_lr"]
+    seed0 = {t["lr"]: t for t in rows if t["seed"] == 0}
+    assert best == best_lr(list(seed0.values()))  # chosen on seed 0 alone
+    assert sorted((t["lr"], t["seed"]) for t in rows) == sorted([(1e-4, 0), (3e-4, 0), (best, 1)])
+    assert all(t["status"] == "finished" and t["attempts"] == 1 for t in rows)
+    assert sorted(t["seed"] for t in rows if t["test_eval"]) == [0, 1] and all(t["lr"] == best for t in rows if t["test_eval"])
+    summary = json.loads(row["summary"])
+    assert sorted(summary["zero_shot"]) == ["0", "1"] and row["status"] == "finished"
+    runs_before = set(_run_rows(db))
+    again = _run(cmd)  # a finished sweep is only re-read: no new trial, run or evaluation
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert [t for t in _trial_rows(db) if t["sweep"] == sweep] == rows and set(_run_rows(db)) == runs_before

@@ -172,9 +172,10 @@ def sweep(
     allow_oracle: bool = False,
     jobs: int = 1,
     on_sweep: Callable[[str, int], None] | None = None,
+    lr_seeds: str | None = None,
 ) -> SweepResult:
     """`transfer sweep`: create or resume the sweep of these settings, run its trials, finalise it.
-    `lrs` and `seeds` are the CLI's comma lists; `on_sweep(id, trials)` is told the sweep first."""
+    `lrs`, `seeds` and `lr_seeds` are the CLI's comma lists; `on_sweep(id, trials)` is told the sweep first."""
     from transfer import sweep as sw
 
     if val_episodes < 1 or test_episodes < 1:
@@ -191,8 +192,9 @@ def sweep(
         val_episodes,
         test_episodes,
         allow_oracle,
+        sw.parse_ints(lr_seeds, "--lr-seeds") if lr_seeds is not None else (),
     )
-    return sw.run_sweep(db, spec, jobs, on_sweep=(lambda s: on_sweep(s, len(spec.lrs) * len(spec.seeds))) if on_sweep else None)
+    return sw.run_sweep(db, spec, jobs, on_sweep=(lambda s: on_sweep(s, spec.trial_count())) if on_sweep else None)
 
 
 # -- shipped agents -----------------------------------------------------------------------------

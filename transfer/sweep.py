@@ -44,11 +44,34 @@ class SweepSpec:
     val_episodes: int = 20
     test_episodes: int = 50
     allow_oracle: bool = False  # a source trained on privileged perception (a diagnostic) is refused unless set
+    # The seeds the lr is chosen on; the other seeds run at the chosen lr only. Empty: every
+    # (lr, seed) of the grid runs and the lr is chosen on all of them.
+    lr_seeds: tuple[int, ...] = ()
+
+    def __post_init__(self) -> None:
+        stray = sorted(set(self.lr_seeds) - set(self.seeds))
+        if stray:
+            raise UserError(f"--lr-seeds {','.join(map(str, stray))} not in --seeds {','.join(map(str, self.seeds))}; allowed: a subset of --seeds")
+
+    def choice_seeds(self) -> tuple[int, ...]:
+        return self.lr_seeds or self.seeds
+
+    def later_seeds(self) -> tuple[int, ...]:
+        """The seeds run only at the chosen lr."""
+        return tuple(s for s in self.seeds if s not in self.choice_seeds())
+
+    def trial_count(self) -> int:
+        return len(self.lrs) * len(self.choice_seeds()) + len(self.later_seeds())
 
     def key(self) -> str:
         fields = asdict(self)
+        # Left out at their defaults, so sweeps opened before these fields existed keep their keys (and resume).
         if not self.allow_oracle:
-            del fields["allow_oracle"]  # so sweeps opened before the field existed keep their keys (and resume)
+            del fields["allow_oracle"]
+        if not self.lr_seeds:
+            del fields["lr_seeds"]
+        else:
+            fields["lr_seeds"] = sorted(self.lr_seeds)
         blob = json.dumps({**fields, "lrs": sorted(self.lrs), "seeds": sorted(self.seeds)}, sort_keys=True)
         return hashlib.sha256(blob.encode()).hexdigest()
 
@@ -86,8 +109,9 @@ def parse_ints(text: str, what: str) -> tuple[int, ...]:
 
 
 def open_sweep(store: RunStore, spec: SweepSpec) -> str:
-    """The sweep of this spec (created with its pending trials if new); crashed trials go back to pending."""
-    return sweeps.open_sweep(store, spec.key(), asdict(spec), spec.lrs, spec.seeds)
+    """The sweep of this spec (created with its pending trials if new); crashed trials go back to pending.
+    With `lr_seeds`, only the trials the lr is chosen on: the others wait for the choice."""
+    return sweeps.open_sweep(store, spec.key(), asdict(spec), spec.lrs, spec.choice_seeds())
 
 
 # -- trials ----------------------------------------------------------------------------------
@@ -134,7 +158,7 @@ def trial_threads(jobs: int, cpus: int | None = None) -> int:
 
 def _worker(db: str, spec: dict, sweep: str, threads: int) -> None:
     torch.set_num_threads(threads)
-    work(Path(db), SweepSpec(**{**spec, "lrs": tuple(spec["lrs"]), "seeds": tuple(spec["seeds"])}), sweep)
+    work(Path(db), SweepSpec(**{**spec, **{k: tuple(spec[k]) for k in ("lrs", "seeds", "lr_seeds", "unfreeze", "overrides")}}), sweep)
 
 
 # -- the sweep -------------------------------------------------------------------------------
@@ -151,11 +175,17 @@ def best_lr(rows: list[dict]) -> float:
     return max(score, key=score.__getitem__)
 
 
+def chosen_lr(rows: list[dict], spec: SweepSpec) -> float:
+    """The best lr on the seeds it is chosen on: the later seeds ran at that lr alone, so counting
+    them would let an lr with one good seed beat the chosen one's three."""
+    return best_lr([r for r in rows if r["seed"] in spec.choice_seeds()])
+
+
 def finalise(db: Path, spec: SweepSpec, sweep: str) -> None:
     """Best lr on val; its trials and the zero-shot source on test (only what is not scored yet)."""
     store = RunStore.open(db)
     rows = sweeps.trials(store, sweep)
-    lr = best_lr(rows)
+    lr = chosen_lr(rows, spec)
     for t in (t for t in rows if t["lr"] == lr and t["test_eval"] is None):
         policy, cfg, step = load_run_policy(store, t["run"])
         eval_id, _ = record_eval(store, t["run"], step, policy, spec.domain, "test", spec.test_episodes, cfg.domain.resolution, t["seed"])
@@ -199,19 +229,30 @@ def run_sweep(db: Path, spec: SweepSpec, jobs: int = 1, on_sweep=None, wait_s: f
     sweep = open_sweep(store, spec)
     if on_sweep:
         on_sweep(sweep)
-    if jobs == 1:
-        work(db, spec, sweep)
-    else:
-        ctx = mp.get_context("spawn")
-        procs = [ctx.Process(target=_worker, args=(str(db), asdict(spec), sweep, trial_threads(jobs))) for _ in range(jobs)]
-        for p in procs:
-            p.start()
-        for p in procs:
-            p.join()
+    _run_trials(db, spec, sweep, jobs)
+    if spec.later_seeds():
+        # The lr is chosen once every trial it is chosen on is done; then the later seeds run at it.
+        # Two processes on one sweep add the same rows (the insert ignores the second).
+        sweeps.add_trials(store, sweep, (chosen_lr(_settled(db, sweep, wait_s), spec),), spec.later_seeds())
+        _run_trials(db, spec, sweep, jobs)
     return _finish(db, spec, sweep, wait_s)
 
 
-def _finish(db: Path, spec: SweepSpec, sweep: str, wait_s: float) -> SweepResult:
+def _run_trials(db: Path, spec: SweepSpec, sweep: str, jobs: int) -> None:
+    """Run the pending trials, `jobs` processes at a time (1: in this process)."""
+    if jobs == 1:
+        work(db, spec, sweep)
+        return
+    ctx = mp.get_context("spawn")
+    procs = [ctx.Process(target=_worker, args=(str(db), asdict(spec), sweep, trial_threads(jobs))) for _ in range(jobs)]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join()
+
+
+def _settled(db: Path, sweep: str, wait_s: float) -> list[dict]:
+    """The sweep's trials once none is pending or running; a crashed one fails the sweep."""
     store = RunStore.open(db)
     deadline = time.time() + wait_s
     while True:
@@ -227,13 +268,24 @@ def _finish(db: Path, spec: SweepSpec, sweep: str, wait_s: float) -> SweepResult
                 "run the same command again to rerun them"
             )
         if not open_:
-            if sweeps.sweep_row(store, sweep)["status"] == "finished":
-                break
-            if sweeps.claim_finaliser(store, sweep):
-                finalise(db, spec, sweep)
-                break
+            return rows
         if time.time() > deadline:
             raise UserError(f"sweep {sweep}: other processes still hold trials after {wait_s:.0f} s")
+        time.sleep(0.5)
+
+
+def _finish(db: Path, spec: SweepSpec, sweep: str, wait_s: float) -> SweepResult:
+    store = RunStore.open(db)
+    deadline = time.time() + wait_s
+    while True:
+        _settled(db, sweep, max(0.0, deadline - time.time()))
+        if sweeps.sweep_row(store, sweep)["status"] == "finished":
+            break
+        if sweeps.claim_finaliser(store, sweep):
+            finalise(db, spec, sweep)
+            break
+        if time.time() > deadline:
+            raise UserError(f"sweep {sweep}: another process is still finalising it after {wait_s:.0f} s")
         time.sleep(0.5)
     row = sweeps.sweep_row(store, sweep)
     return SweepResult(sweep, row["best_lr"], sweeps.trials(store, sweep), list(row["summary"].get("zero_shot", {}).values()), row["status"])

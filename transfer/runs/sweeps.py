@@ -34,6 +34,12 @@ def open_sweep(store: RunStore, key: str, config: dict[str, Any], lrs: tuple[flo
     return sweep
 
 
+def add_trials(store: RunStore, sweep: str, lrs: tuple[float, ...], seeds: tuple[int, ...]) -> None:
+    """Pending trials for (lr, seed) pairs the sweep does not have yet (existing ones are left as they are)."""
+    with store.write() as db:
+        db["trials"].insert_all([{"sweep": sweep, "lr": lr, "seed": s, "status": "pending"} for lr in lrs for s in seeds], ignore=True)
+
+
 def mark_dead(store: RunStore, sweep: str) -> None:
     """Trials `running` in a process of this host that is gone: crashed (and their runs, by the store's rule)."""
     store.reap_dead("trials", ("lr", "seed"), {"status": "crashed", "error": "worker died"}, "AND sweep = ?", (sweep,))
