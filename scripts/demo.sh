@@ -66,7 +66,7 @@ for model in baseline codebook; do
   fi
   echo "== sweep: adapt $run to sapien-scenes, --freeze policy,codebook, lrs $LRS, ${DEMO_ADAPT:-kickstart}"
   "$T" sweep --from "$run" --domain sapien-scenes --freeze policy,codebook --lrs "$LRS" --seeds 0 --preset demo \
-    --set ppo.total_steps="$ADAPT_STEPS" "${ADAPT_SET[@]}" --val-episodes "$VAL_EPISODES" --test-episodes "$TEST_EPISODES" --db "$DB" | tee "$OUT/sweep-$model.log"
+    --set ppo.total_steps="$ADAPT_STEPS" ${ADAPT_SET[@]+"${ADAPT_SET[@]}"} --val-episodes "$VAL_EPISODES" --test-episodes "$TEST_EPISODES" --db "$DB" | tee "$OUT/sweep-$model.log"
   sweeps+=(--sweep "$(grep -o 's-[0-9a-f]\{8\}' "$OUT/sweep-$model.log" | tail -1)")
 done
 

@@ -41,7 +41,7 @@ for source in "$BASELINE" "$CODEBOOK"; do
     log="$OUT/sweep-$(echo "$source" | tr ':/' '__')-$(echo "$freeze" | tr ',' '_').log"
     echo "== sweep: adapt $source to sapien-scenes, --freeze $freeze, lrs $LRS (chosen on seeds $LR_SEEDS), seeds $SEEDS, $STEPS steps a trial, ${EXP_ADAPT:-rl}"
     "$T" sweep --from "$source" --domain sapien-scenes --freeze "$freeze" --lrs "$LRS" --seeds "$SEEDS" --lr-seeds "$LR_SEEDS" \
-      --set ppo.total_steps="$STEPS" --set run.checkpoint_every=$((STEPS / 5)) "${ADAPT_SET[@]}" --val-episodes "$VAL" --test-episodes "$TEST" --jobs "$JOBS" --db "$DB" | tee "$log"
+      --set ppo.total_steps="$STEPS" --set run.checkpoint_every=$((STEPS / 5)) ${ADAPT_SET[@]+"${ADAPT_SET[@]}"} --val-episodes "$VAL" --test-episodes "$TEST" --jobs "$JOBS" --db "$DB" | tee "$log"
     sweeps+=(--sweep "$(grep -o 's-[0-9a-f]\{8\}' "$log" | tail -1)")
     best=$(grep -o 'best lr [^ ]*' "$log" | tail -1 | cut -d' ' -f3)
     for run in $(grep "^  lr $best seed " "$log" | grep -o 'r-[0-9a-f]\{8\}'); do curves+=("$DB#$run"); done

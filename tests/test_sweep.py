@@ -253,7 +253,7 @@ def test_a_sweep_from_a_shipped_agent_imports_it_once_then_exports_and_plots(sou
     src_db, src = source
     trained = RunStore.open(src_db)
     u = np.asarray(trained.get(trained.get(src)["summary"]["val_eval"])["summary"]["codebook/usage"])
-    stats = json.loads((out / "codebook.json").read_text())["EmbCLIP-Codebook"]
+    stats = json.loads((out / "codebook.json").read_text())["EmbCLIP-Codebook, Adaptation Module"]
     assert stats["pretrain_perplexity"] == pytest.approx(perplexity(u)) and stats["pretrain_dead_codes"] == dead_codes(u)
     curve = [(m["step"], m["value"]) for m in RunStore.open(r["db"]).metrics(imported["id"], "train/success_rate")]
     assert curve and curve == [(m["step"], m["value"]) for m in trained.metrics(src, "train/success_rate")]  # the smoke run logs < 200 points: all ship
@@ -453,8 +453,8 @@ def test_plot_writes_pngs_and_codebook_stats(resumed: dict, tmp_path: Path) -> N
             pixels = np.asarray(im.convert("RGB")).reshape(-1, 3)
         assert len(np.unique(pixels, axis=0)) > 20, f"{name} is nearly blank"
     stats = json.loads((out / "codebook.json").read_text())
-    assert list(stats) == ["EmbCLIP-Codebook"]
-    s = stats["EmbCLIP-Codebook"]
+    assert list(stats) == ["EmbCLIP-Codebook, Adaptation Module"]  # the agent, and what of it was adapted how
+    s = stats["EmbCLIP-Codebook, Adaptation Module"]
     assert set(s) == {"pretrain_perplexity", "pretrain_dead_codes", "adapted_perplexity", "adapted_dead_codes", "drift_zero_shot_bits", "drift_adapted_bits"}
     k = 32  # the smoke preset's codebook_size
     assert 1 <= s["pretrain_perplexity"] <= k and 1 <= s["adapted_perplexity"] <= k
@@ -487,7 +487,7 @@ def test_plot_removes_the_optional_pictures_it_did_not_write(resumed: dict, tmp_
         (out / stale).write_text("from an earlier plot")
     result = runner.invoke(app, ["plot", "--sweep", resumed["sweep"], "--out", str(out), "--db", str(db)])
     assert result.exit_code == 0, result.output
-    assert sorted(p.name for p in out.iterdir()) == ["adapt-curves.png", "pretrain-curves.png", f"topdown-{resumed['src']}.png", "topdown.png"]
+    assert sorted(p.name for p in out.iterdir()) == ["adapt-curves.png", "pretrain-curves.png", f"topdown-{resumed['sweep']}.png", "topdown.png"]
 
 
 # --- bad input ----------------------------------------------------------------------------------
@@ -613,11 +613,14 @@ def test_parallel_trials_split_the_cores_instead_of_oversubscribing_them(monkeyp
     assert seen == [1]
 
 
-def test_a_stored_evaluation_is_found_only_for_exactly_its_settings() -> None:
+def test_a_stored_evaluation_is_found_only_for_exactly_its_settings(monkeypatch: pytest.MonkeyPatch) -> None:
     """What lets a second sweep of one source re-read the zero-shot score: a finished evaluation of
     the same run, checkpoint, domain, split, episode count and seed, by this code version."""
+    from transfer import evaluation
     from transfer.evaluation import stored_eval
 
+    monkeypatch.setattr(evaluation, "code_version", lambda: "v1-3-gabc1234")
+    monkeypatch.setattr("transfer.runs.store.code_version", lambda: "v1-3-gabc1234")  # what create_run records
     store = RunStore.open(":memory:")
     src = store.create_run("pretrain", {}, seed=0)
     config = {"run": src, "checkpoint": 64, "domain": "sapien-scenes", "split": "test", "episodes": 4, "seed": 0}
@@ -636,6 +639,11 @@ def test_a_stored_evaluation_is_found_only_for_exactly_its_settings() -> None:
         (64, "sapien-scenes", "test", 4, 1),
     ]:
         assert stored_eval(store, src, *other) is None, other
+    for version in ("v1-3-gabc1234-dirty", "unknown"):  # any uncommitted edit reads "-dirty": two different trees would match
+        monkeypatch.setattr(evaluation, "code_version", lambda v=version: v)
+        store.db.execute("UPDATE runs SET code_version = ? WHERE id = ?", [version, done])
+        assert stored_eval(store, src, 64, "sapien-scenes", "test", 4, 0) is None, version
+    monkeypatch.setattr(evaluation, "code_version", lambda: "v1-3-gabc1234")
     store.db.execute("UPDATE runs SET code_version = 'v0-older' WHERE id = ?", [done])
     assert stored_eval(store, src, 64, "sapien-scenes", "test", 4, 0) is None  # another code version may play them otherwise
 
@@ -651,6 +659,8 @@ def test_lr_seeds_leave_old_sweep_keys_alone_and_must_be_a_subset_of_the_seeds()
     assert staged.key() != plain.key()
     assert (staged.choice_seeds(), staged.later_seeds(), staged.trial_count()) == ((0,), (1,), 3)
     assert (plain.choice_seeds(), plain.later_seeds(), plain.trial_count()) == ((0, 1), (), 4)
+    every = SweepSpec("r-1", "sapien-scenes", "policy,codebook", (1e-4, 3e-4), (0, 1), preset="smoke", overrides=("ppo.total_steps=64",), lr_seeds=(1, 0))
+    assert every.lr_seeds == () and every.key() == plain.key()  # every seed chooses: the plain grid, which resumes
     with pytest.raises(UserError, match=r"^--lr-seeds 5 not in --seeds 0,1; allowed: a subset of --seeds$"):
         SweepSpec("r-1", "sapien-scenes", "none", (1e-4,), (0, 1), lr_seeds=(0, 5))
 
@@ -692,3 +702,29 @@ def test_a_sweep_with_lr_seeds_runs_the_later_seeds_at_the_chosen_lr_only(source
     again = _run(cmd)  # a finished sweep is only re-read: no new trial, run or evaluation
     assert again.returncode == 0, again.stderr[-3000:]
     assert [t for t in _trial_rows(db) if t["sweep"] == sweep] == rows and set(_run_rows(db)) == runs_before
+
+
+def test_two_sweeps_of_one_source_share_its_zero_shot_and_stay_apart_in_the_plots(
+    source: tuple[Path, str], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """experiment.sh's shape: one agent adapted two ways (--freeze policy,codebook, then none)."""
+    for module in ("transfer.runs.store", "transfer.evaluation"):  # a committed tree's version, as CI's clone has
+        monkeypatch.setattr(f"{module}.code_version", lambda: "v1-3-gabc1234")
+    src_db, src = source
+    db = _copy(src_db, tmp_path)
+    ids = []
+    for freeze in ("policy,codebook", "none"):
+        result = runner.invoke(app, ["sweep", "--from", src, "--lrs", "1e-4", *SMALL, "--freeze", freeze, "--db", str(db)])
+        assert result.exit_code == 0, result.output
+        ids.append(_sweep_id(result.output))
+    runs = _run_rows(db)
+    zero_shot = [r for r in runs.values() if r["kind"] == "eval" and r["parent"] == src and r["config"]["split"] == "test"]
+    assert len(zero_shot) == 1  # the second sweep re-read the first one's
+    with _raw(db) as con:
+        summaries = [json.loads(con.execute("SELECT summary FROM sweeps WHERE id = ?", [s]).fetchone()[0]) for s in ids]
+    assert [x["zero_shot"] for x in summaries] == [{"0": zero_shot[0]["id"]}] * 2
+    out = tmp_path / "plots"
+    result = runner.invoke(app, ["plot", "--sweep", ids[0], "--sweep", ids[1], "--out", str(out), "--db", str(db)])
+    assert result.exit_code == 0, result.output
+    assert sorted(json.loads((out / "codebook.json").read_text())) == ["EmbCLIP-Codebook, Adaptation Module", "EmbCLIP-Codebook, Entire Model"]
+    assert {p.name for p in out.glob("topdown-*.png")} == {f"topdown-{s}.png" for s in ids}

@@ -169,10 +169,14 @@ def stored_eval(store: RunStore, run: str, step: int, domain: str, split: str, e
     """A finished evaluation of exactly this (run, checkpoint, domain, split, episodes, seed) made
     by this code version, if the registry holds one (the oldest). With the manifest fixed and the
     seed seeding only the action sampling, playing it again gives the same episodes: a second
-    sweep of one source (another --freeze) re-reads the zero-shot score instead."""
+    sweep of one source (another --freeze) re-reads the zero-shot score instead. Never from an
+    uncommitted tree (`-dirty` names any edit, so two different ones would match) or an unknown version."""
+    version = code_version()
+    if version == "unknown" or version.endswith("-dirty"):
+        return None
     config = {"run": run, "checkpoint": step, "domain": domain, "split": split, "episodes": episodes, "seed": seed}
     for row in store.list_runs("eval"):
-        if row["status"] == "finished" and row["parent"] == run and row["config"] == config and row["code_version"] == code_version():
+        if row["status"] == "finished" and row["parent"] == run and row["config"] == config and row["code_version"] == version:
             return row["id"]
     return None
 

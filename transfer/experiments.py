@@ -15,7 +15,7 @@ from transfer.errors import UserError
 from transfer.io import atomic_write_bytes
 from transfer.report import plots
 from transfer.report.codebook import dead_codes, perplexity, usage_drift
-from transfer.report.collect import adaptation_switches, agent_label, best_trials, curves, pretrain_id, source_usage, sweep_config, table_rows, usage
+from transfer.report.collect import adapted_label, agent_label, best_trials, curves, pretrain_id, source_usage, sweep_config, table_rows, usage
 from transfer.report.pictures import draw_topdown
 from transfer.report.table import FORMATS, build_table
 from transfer.runs.refs import refuse_oracle, run_of
@@ -63,10 +63,13 @@ def plot(db: Path, sweeps: list[str], out_dir: Path) -> dict[str, Path]:
         source = run_of(c["source"])
         src = store.get(source)
         name = agent_label(src["config"])
-        pre.setdefault(name, []).append(source)
+        if source not in pre.setdefault(name, []):  # two sweeps of one source (two --freeze) share its curve
+            pre[name].append(source)
         best = best_trials(store, s, c["best_lr"])
-        how = ", ".join([f"lr {c['best_lr']:g}", *adaptation_switches(store.get(best[0]["run"])["config"])])
-        ada.setdefault(f"{name} ({how})", []).extend(t["run"] for t in best)
+        # What was adapted and how, so that two sweeps of one source (another --freeze, or a
+        # kickstarted one) never share a curve, a heatmap or a codebook.json entry.
+        adapted = f"{name}, {adapted_label(store.get(best[0]['run'])['config'])}"
+        ada.setdefault(f"{adapted} (lr {c['best_lr']:g})", []).extend(t["run"] for t in best)
         u_src = source_usage(store, src)
         u_zero = usage(store, next(iter(c["summary"]["zero_shot"].values())))
         u_ada = usage(store, best[0]["test_eval"])
@@ -75,10 +78,10 @@ def plot(db: Path, sweeps: list[str], out_dir: Path) -> dict[str, Path]:
                 {
                     f"{name}: pretrain ({src['config']['domain']['name']})": u_src,
                     f"{name}: zero-shot ({c['domain']})": u_zero,
-                    f"{name}: adapted ({c['domain']})": u_ada,
+                    f"{adapted} ({c['domain']})": u_ada,
                 }
             )
-            diag[name] = {
+            diag[adapted] = {
                 "pretrain_perplexity": perplexity(u_src),
                 "pretrain_dead_codes": dead_codes(u_src),
                 "adapted_perplexity": perplexity(u_ada),
@@ -86,7 +89,7 @@ def plot(db: Path, sweeps: list[str], out_dir: Path) -> dict[str, Path]:
                 "drift_zero_shot_bits": usage_drift(u_src, u_zero),
                 "drift_adapted_bits": usage_drift(u_src, u_ada),
             }
-        maps.append((f"{name}, adapted", _topdown(store, best[0]["test_eval"], out_dir / f"topdown-{source}.png")))
+        maps.append((adapted, _topdown(store, best[0]["test_eval"], out_dir / f"topdown-{s}.png")))
     paths: dict[str, Path] = {}
     if pre_curves := curves(store, pre):  # none when every source is a shipped agent that came without its curve
         paths["pretrain_curves"] = plots.plot_curves(pre_curves, out_dir / OPTIONAL_PLOTS["pretrain_curves"], title="pretraining (train SR, last 100 episodes)")

@@ -52,6 +52,8 @@ class SweepSpec:
         stray = sorted(set(self.lr_seeds) - set(self.seeds))
         if stray:
             raise UserError(f"--lr-seeds {','.join(map(str, stray))} not in --seeds {','.join(map(str, self.seeds))}; allowed: a subset of --seeds")
+        if set(self.lr_seeds) == set(self.seeds):  # every seed chooses: the plain grid, and its key, so its sweep resumes
+            object.__setattr__(self, "lr_seeds", ())
 
     def choice_seeds(self) -> tuple[int, ...]:
         return self.lr_seeds or self.seeds
@@ -158,7 +160,9 @@ def trial_threads(jobs: int, cpus: int | None = None) -> int:
 
 def _worker(db: str, spec: dict, sweep: str, threads: int) -> None:
     torch.set_num_threads(threads)
-    work(Path(db), SweepSpec(**{**spec, **{k: tuple(spec[k]) for k in ("lrs", "seeds", "lr_seeds", "unfreeze", "overrides")}}), sweep)
+    work(
+        Path(db), SweepSpec(**{k: tuple(v) if isinstance(v, list) else v for k, v in spec.items()}), sweep
+    )  # tuples, as the frozen spec holds them, whatever sequence the dict carried
 
 
 # -- the sweep -------------------------------------------------------------------------------
@@ -193,22 +197,24 @@ def finalise(db: Path, spec: SweepSpec, sweep: str) -> None:
     summary = sweeps.sweep_row(store, sweep)["summary"]
     zero = dict(summary.get("zero_shot", {}))
     source, step_text = split_ref(spec.source)
-    for seed in spec.seeds:
-        if str(seed) not in zero:
-            policy, cfg, step = load_run_policy(store, source, step_text or "latest")
+    missing = [seed for seed in spec.seeds if str(seed) not in zero]
+    if missing:
+        policy, cfg, step = load_run_policy(store, source, step_text or "latest")  # once: every seed plays the same checkpoint
+        for seed in missing:
             found = stored_eval(store, source, step, spec.domain, "test", spec.test_episodes, seed)
             if found is None:
                 found, _ = record_eval(store, source, step, policy, spec.domain, "test", spec.test_episodes, cfg.domain.resolution, seed)
             zero[str(seed)] = found
             sweeps.set_summary(store, sweep, {**summary, "zero_shot": zero})  # after each: a kill here loses no finished evaluation
-    summary = {**summary, "zero_shot": zero, "val": {str(k): v for k, v in _val_means(rows).items()}}
+    summary = {**summary, "zero_shot": zero, "val": {str(k): v for k, v in _val_means(rows, spec).items()}}
     sweeps.finish_sweep(store, sweep, lr, summary)
 
 
-def _val_means(rows: list[dict]) -> dict[float, dict[str, float]]:
+def _val_means(rows: list[dict], spec: SweepSpec) -> dict[float, dict[str, float]]:
+    """Mean val SR and SPL per lr over the seeds the lr was chosen on (the numbers the choice saw)."""
     out: dict[float, dict[str, float]] = {}
     for lr in sorted({r["lr"] for r in rows}):
-        ts = [r for r in rows if r["lr"] == lr]
+        ts = [r for r in rows if r["lr"] == lr and r["seed"] in spec.choice_seeds()]
         out[lr] = {"sr": sum(t["val_sr"] for t in ts) / len(ts), "spl": sum(t["val_spl"] for t in ts) / len(ts), "seeds": len(ts)}
     return out
 

@@ -1,5 +1,6 @@
-"""The DAgger teachers: the next action for one env, as the sampler's workers ask for it during
-an imitation warm-up (`ppo.imitation_steps`). `ppo.teacher` picks one:
+"""The teachers: the next action for one env, as the sampler's workers ask for it during an
+imitation warm-up (`ppo.imitation_steps`) and, with kickstarting (`ppo.kickstart_coef`), on every
+state of PPO's rollouts. `ppo.teacher` picks one:
 
 - expert: the privileged shortest path to the goal, from the first step (it knows the map);
 - explorer: searches as an agent that cannot see through walls would, then takes the expert's

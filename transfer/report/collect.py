@@ -25,9 +25,10 @@ def finetuned_label(trainable: list[str] | tuple[str, ...]) -> str:
 
 
 def adaptation_switches(cfg: dict) -> list[str]:
-    """`key=value` for each way an adaptation run (its own config) trained that is not the paper's
-    RL alone: an imitation warm-up, kickstarting, their teacher, a goal-in-view loss. Its lr is the
-    row's LR column, and what its source did is the model's label."""
+    """`key=value` for the teacher-borne switches an adaptation run (its own config) trained with
+    beyond the paper's RL alone: an imitation warm-up, kickstarting, their teacher, a goal-in-view
+    loss. Its lr is the row's LR column and what its source did is the model's label; other PPO
+    settings given to adapt with --set (minibatches, entropy, ...) are not named here."""
     ppo = cfg.get("ppo", {})
     out = [f"imitation_steps={ppo['imitation_steps']}"] if ppo.get("imitation_steps", 0) else []
     if ppo.get("kickstart_coef", 0):
