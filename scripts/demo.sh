@@ -16,11 +16,8 @@ OUT=${DEMO_OUT:-outputs/demo}
 DB="$OUT/runs.db"
 LRS=${DEMO_LRS:-1e-4,4e-4}
 ADAPT_STEPS=${DEMO_ADAPT_STEPS:-24000}
-case "${DEMO_ADAPT:-kickstart}" in
-  kickstart) ADAPT_SET=(--set ppo.kickstart_coef=1.0 --set ppo.teacher=explorer) ;;
-  rl) ADAPT_SET=() ;;
-  *) echo "DEMO_ADAPT=${DEMO_ADAPT}: unknown; allowed: kickstart, rl" >&2; exit 2 ;;
-esac
+source "$(dirname "$0")/adapt-modes.sh"
+adapt_set "${DEMO_ADAPT:-kickstart}" DEMO_ADAPT
 # 50 test episodes, not 20: at a test SR of 0.1, 20 episodes show no success one time in eight.
 VAL_EPISODES=${DEMO_VAL_EPISODES:-10}
 TEST_EPISODES=${DEMO_TEST_EPISODES:-50}

@@ -23,11 +23,8 @@ CODEBOOK=${EXP_CODEBOOK:-pretrained:codebook}
 LRS=${EXP_LRS:-1e-4,2e-4,3e-4,4e-4}
 SEEDS=${EXP_SEEDS:-0,1,2}
 LR_SEEDS=${EXP_LR_SEEDS:-0}
-case "${EXP_ADAPT:-rl}" in
-  rl) ADAPT_SET=() ;;
-  kickstart) ADAPT_SET=(--set ppo.kickstart_coef=1.0 --set ppo.teacher=explorer) ;;
-  *) echo "EXP_ADAPT=${EXP_ADAPT}: unknown; allowed: rl, kickstart" >&2; exit 2 ;;
-esac
+source "$(dirname "$0")/adapt-modes.sh"
+adapt_set "${EXP_ADAPT:-rl}" EXP_ADAPT
 STEPS=${EXP_ADAPT_STEPS:-100000}
 VAL=${EXP_VAL_EPISODES:-50}
 TEST=${EXP_TEST_EPISODES:-200}

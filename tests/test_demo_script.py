@@ -125,3 +125,5 @@ def test_the_experiment_sweeps_both_agents_both_ways_and_curves_the_best_lr(tmp_
     runs = curve.split("--runs ")[1].split()[0].split(",")
     assert len(runs) == 8 and all(r.startswith(f"{out}/runs.db#r-") for r in runs)  # the best lr's two seeds, in four sweeps
     assert not [r for r in runs if "#r-aaaaaa" in r]  # not the other lr's trial
+    bad = subprocess.run(["bash", "scripts/experiment.sh"], cwd=ROOT, env={**env, "EXP_ADAPT": "dagger"}, capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and bad.stderr.strip() == "EXP_ADAPT=dagger: unknown; allowed: kickstart, rl"
