@@ -19,6 +19,7 @@ import os
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
+from typing import Any
 
 import torch
 
@@ -160,9 +161,8 @@ def trial_threads(jobs: int, cpus: int | None = None) -> int:
 
 def _worker(db: str, spec: dict, sweep: str, threads: int) -> None:
     torch.set_num_threads(threads)
-    work(
-        Path(db), SweepSpec(**{k: tuple(v) if isinstance(v, list) else v for k, v in spec.items()}), sweep
-    )  # tuples, as the frozen spec holds them, whatever sequence the dict carried
+    fields: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in spec.items()}  # tuples, as the frozen spec holds them
+    work(Path(db), SweepSpec(**fields), sweep)
 
 
 # -- the sweep -------------------------------------------------------------------------------
