@@ -21,6 +21,7 @@ import sqlite3
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -123,9 +124,13 @@ def _sweep_id(stdout: str) -> str:
 # --- kill and resume ----------------------------------------------------------------------------
 
 
-def _kill_mid_sweep(cmd: list[str], db: Path, env: dict[str, str]) -> list[dict]:
-    """Start the sweep and SIGKILL its whole process group once one trial has finished and
-    another is running; the trial rows it saw then."""
+def _one_done_one_running(rows: list[dict]) -> bool:
+    return any(t["status"] == "finished" for t in rows) and any(t["status"] == "running" and t["run"] for t in rows)
+
+
+def _kill_mid_sweep(cmd: list[str], db: Path, env: dict[str, str], when: Callable[[list[dict]], bool] = _one_done_one_running) -> list[dict]:
+    """Start the sweep and SIGKILL its whole process group once its trial rows satisfy `when`
+    (by default: one trial finished and another running); the trial rows it saw then."""
     proc = _spawn(cmd, env)
     seen = None
     try:
@@ -136,14 +141,14 @@ def _kill_mid_sweep(cmd: list[str], db: Path, env: dict[str, str]) -> list[dict]
             except sqlite3.OperationalError as e:  # the sweep is still creating the registry's tables
                 assert "no such table" in str(e), e
                 rows = []
-            if any(t["status"] == "finished" for t in rows) and any(t["status"] == "running" and t["run"] for t in rows):
+            if when(rows):
                 seen = rows
                 break
             time.sleep(0.05)
     finally:
         os.killpg(proc.pid, signal.SIGKILL)
         _, stderr = proc.communicate()
-    assert seen is not None, f"never saw a finished and a running trial (rc {proc.returncode}): {stderr[-3000:]}"
+    assert seen is not None, f"never saw the trials it waited for (rc {proc.returncode}): {stderr[-3000:]}"
     return seen
 
 
@@ -680,14 +685,22 @@ def test_the_chosen_lr_counts_only_the_seeds_it_is_chosen_on() -> None:
 
 
 def test_a_sweep_with_lr_seeds_runs_the_later_seeds_at_the_chosen_lr_only(source: tuple[Path, str], tmp_path: Path) -> None:
+    """Killed while its later seed runs at the chosen lr, then the same command again: that trial
+    alone is rerun, and nothing of the lr choice is run twice."""
     src_db, src = source
     db = _copy(src_db, tmp_path)
     cmd = [*_sweep_cmd(db, src), "--seeds", "0,1", "--lr-seeds", "0"]  # the later --seeds wins over SMALL's
+    seen = _kill_mid_sweep(cmd, db, ENV, when=lambda rows: any(t["seed"] == 1 and t["status"] == "running" and t["run"] for t in rows))
+    assert sorted((t["seed"], t["status"]) for t in seen) == [(0, "finished"), (0, "finished"), (1, "running")]  # the choice was done first
+    killed = next(t for t in seen if t["seed"] == 1)
     done = _run(cmd)
     assert done.returncode == 0, done.stderr[-3000:]
     sweep = _sweep_id(done.stdout)
     assert f"sweep {sweep}: 3 trials" in done.stdout
     rows = [t for t in _trial_rows(db) if t["sweep"] == sweep]
+    assert [(t["attempts"], t["run"] != killed["run"]) for t in rows if t["seed"] == 1] == [(2, True)]
+    assert _run_rows(db)[killed["run"]]["status"] == "crashed"
+    final, rows = rows, [{**t, "attempts": 1} if t["seed"] == 1 else t for t in rows]  # the rest is checked as for an unkilled sweep
     with _raw(db) as con:
         row = dict(con.execute("SELECT * FROM sweeps WHERE id = ?", [sweep]).fetchone())
     best = row["best_lr"]
@@ -701,7 +714,7 @@ def test_a_sweep_with_lr_seeds_runs_the_later_seeds_at_the_chosen_lr_only(source
     runs_before = set(_run_rows(db))
     again = _run(cmd)  # a finished sweep is only re-read: no new trial, run or evaluation
     assert again.returncode == 0, again.stderr[-3000:]
-    assert [t for t in _trial_rows(db) if t["sweep"] == sweep] == rows and set(_run_rows(db)) == runs_before
+    assert [t for t in _trial_rows(db) if t["sweep"] == sweep] == final and set(_run_rows(db)) == runs_before
 
 
 def test_two_sweeps_of_one_source_share_its_zero_shot_and_stay_apart_in_the_plots(
