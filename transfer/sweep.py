@@ -239,7 +239,7 @@ def run_sweep(db: Path, spec: SweepSpec, jobs: int = 1, on_sweep=None, wait_s: f
     if spec.later_seeds():
         # The lr is chosen once every trial it is chosen on is done; then the later seeds run at it.
         # Two processes on one sweep add the same rows (the insert ignores the second).
-        sweeps.add_trials(store, sweep, (chosen_lr(_settled(db, sweep, wait_s), spec),), spec.later_seeds())
+        sweeps.add_trials(store, sweep, (chosen_lr(_settled(store, sweep, wait_s), spec),), spec.later_seeds())
         _run_trials(db, spec, sweep, jobs)
     return _finish(db, spec, sweep, wait_s)
 
@@ -257,9 +257,8 @@ def _run_trials(db: Path, spec: SweepSpec, sweep: str, jobs: int) -> None:
         p.join()
 
 
-def _settled(db: Path, sweep: str, wait_s: float) -> list[dict]:
+def _settled(store: RunStore, sweep: str, wait_s: float) -> list[dict]:
     """The sweep's trials once none is pending or running; a crashed one fails the sweep."""
-    store = RunStore.open(db)
     deadline = time.time() + wait_s
     while True:
         sweeps.mark_dead(store, sweep)
@@ -284,7 +283,7 @@ def _finish(db: Path, spec: SweepSpec, sweep: str, wait_s: float) -> SweepResult
     store = RunStore.open(db)
     deadline = time.time() + wait_s
     while True:
-        _settled(db, sweep, max(0.0, deadline - time.time()))
+        _settled(store, sweep, max(0.0, deadline - time.time()))
         if sweeps.sweep_row(store, sweep)["status"] == "finished":
             break
         if sweeps.claim_finaliser(store, sweep):

@@ -15,6 +15,8 @@ import socket
 import time
 from typing import Any
 
+from sqlite_utils import Database
+
 from transfer.errors import UserError
 from transfer.runs.store import RunStore, pid_alive
 
@@ -26,7 +28,7 @@ def open_sweep(store: RunStore, key: str, config: dict[str, Any], lrs: tuple[flo
         sweep = row[0] if row else f"s-{key[:8]}"
         if not row:
             db["sweeps"].insert({"id": sweep, "key": key, "config": json.dumps(config), "status": "running", "created": time.time()})
-        db["trials"].insert_all([{"sweep": sweep, "lr": lr, "seed": s, "status": "pending"} for lr in lrs for s in seeds], ignore=True)
+        _insert_trials(db, sweep, lrs, seeds)
     mark_dead(store, sweep)
     with store.write() as db:
         db.execute("UPDATE trials SET status = 'pending', pid = NULL WHERE sweep = ? AND status = 'crashed'", [sweep])
@@ -37,7 +39,12 @@ def open_sweep(store: RunStore, key: str, config: dict[str, Any], lrs: tuple[flo
 def add_trials(store: RunStore, sweep: str, lrs: tuple[float, ...], seeds: tuple[int, ...]) -> None:
     """Pending trials for (lr, seed) pairs the sweep does not have yet (existing ones are left as they are)."""
     with store.write() as db:
-        db["trials"].insert_all([{"sweep": sweep, "lr": lr, "seed": s, "status": "pending"} for lr in lrs for s in seeds], ignore=True)
+        _insert_trials(db, sweep, lrs, seeds)
+
+
+def _insert_trials(db: Database, sweep: str, lrs: tuple[float, ...], seeds: tuple[int, ...]) -> None:
+    """Pending rows for each (lr, seed) pair; a pair the sweep has already is left as it is."""
+    db["trials"].insert_all([{"sweep": sweep, "lr": lr, "seed": s, "status": "pending"} for lr in lrs for s in seeds], ignore=True)
 
 
 def mark_dead(store: RunStore, sweep: str) -> None:
