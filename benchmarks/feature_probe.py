@@ -8,6 +8,7 @@ It isolates the features from RL: a backbone that scores near chance here cannot
 to call Done. Prints JSON.
 
     python benchmarks/feature_probe.py --backbones random_cnn,seg_cnn,sem_cnn,semantic_oracle --frames 6000 --epochs 9
+    python benchmarks/feature_probe.py --backbones sem_cnn,sem_cnn=other.safetensors   # a second weights file of one kind
 """
 
 from __future__ import annotations
@@ -58,9 +59,15 @@ def balanced_accuracy(pred: torch.Tensor, y: torch.Tensor) -> float:
     return float(((pred & y).sum() / y.sum().clamp(min=1) + (~pred & ~y).sum() / (~y).sum().clamp(min=1)) / 2)
 
 
+def backbone_config(spec: str) -> ModelConfig:
+    """`NAME` or `NAME=WEIGHTS` (a weights file other than the shipped one, e.g. a new distillation) -> the probe's model config."""
+    name, _, weights = spec.partition("=")
+    return ModelConfig(bottleneck="none", backbone=name, backbone_weights=Path(weights) if weights else None)  # type: ignore[arg-type]
+
+
 def probe(backbone: str, train: tuple, val: tuple, resolution: int, epochs: int, lr: float, seed: int) -> dict:
     torch.manual_seed(seed)
-    policy = EmbCLIPPolicy(ModelConfig(bottleneck="none", backbone=backbone), GOAL_CATEGORIES, image_size=resolution)
+    policy = EmbCLIPPolicy(backbone_config(backbone), GOAL_CATEGORIES, image_size=resolution)
     frames = 3 if observation_of(policy.cfg) == "semantic" else 0  # which frames of the set this backbone reads
     head = torch.nn.Linear(policy.embed_dim, 1)
     params = [p for p in [*policy.parameters(), *head.parameters()] if p.requires_grad]
@@ -94,7 +101,7 @@ def probe(backbone: str, train: tuple, val: tuple, resolution: int, epochs: int,
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--backbones", default="random_cnn,seg_cnn")
+    ap.add_argument("--backbones", default="random_cnn,seg_cnn", help="comma-separated NAME or NAME=WEIGHTS_FILE")
     ap.add_argument("--frames", type=int, default=6000)
     ap.add_argument("--val-frames", type=int, default=1500)
     ap.add_argument("--epochs", type=int, default=9)

@@ -127,3 +127,15 @@ def test_val_curve_follows_a_branch_back_to_where_it_began(tmp_path: Path) -> No
     evaluation = store.create_run("eval", {}, 0, parent=last)
     store.add_checkpoint(evaluation, 100, tmp_path / "e", {})
     assert lineage(store, evaluation) == [(evaluation, 100)]
+
+
+def test_the_feature_probe_reads_a_weights_file_named_after_its_backbone(tmp_path: Path) -> None:
+    """`--backbones sem_cnn=FILE` probes FILE, not the shipped weights: a missing FILE is refused by name."""
+    from transfer.backbones import BackboneError, make_backbone
+
+    probe = runpy.run_path(str(ROOT / "benchmarks" / "feature_probe.py"))
+    cfg = probe["backbone_config"]("sem_cnn=" + str(tmp_path / "other.safetensors"))
+    assert (cfg.backbone, cfg.backbone_weights) == ("sem_cnn", tmp_path / "other.safetensors")
+    assert probe["backbone_config"]("random_cnn").backbone_weights is None
+    with pytest.raises(BackboneError, match="other.safetensors"):
+        make_backbone(cfg, 64)

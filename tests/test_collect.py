@@ -109,6 +109,10 @@ def test_labels_name_the_paper_model_and_every_switch_that_is_not_the_papers() -
     assert collect.agent_label(odd.model_dump(mode="json")) == "EmbCLIP-Codebook [sem_cnn] {success=5.0, failed_done_ends=False, minibatches=4}"
     warm = load_config("smoke", overrides=["model.codebook_temperature=0.03"]).model_dump(mode="json")
     assert collect.agent_label(warm) == "EmbCLIP-Codebook {codebook_temperature=0.03}"
+    # Another weights file of one backbone is named; the default file, named by hand, is not.
+    for weights, tag in (("transfer/weights/sem_cnn_60k.safetensors", "[sem_cnn: sem_cnn_60k]"), ("transfer/weights/sem_cnn.safetensors", "[sem_cnn]")):
+        other = load_config("smoke", overrides=["model.backbone=sem_cnn", f"model.backbone_weights={weights}"]).model_dump(mode="json")
+        assert collect.agent_label(other) == f"EmbCLIP-Codebook {tag}"
     assert collect.finetuned_label(["adaptation"]) == "Adaptation Module"
     assert collect.finetuned_label(["adaptation", "codebook", "policy"]) == "Entire Model"
     assert collect.finetuned_label(["adaptation", "codebook", "policy", "backbone"]) == "Entire Model + backbone"

@@ -334,3 +334,22 @@ def test_the_agents_in_the_package_pass_their_checks(monkeypatch: pytest.MonkeyP
         prov, _, step, config = read_shipped(f"pretrained:{name}")
         assert prov.name == name and step == prov.env_steps and config["model"]["bottleneck"] == bottleneck
         assert prov.val.episodes >= 200 and prov.branched_from  # scored on 200 val episodes; trained as a chain of branches
+
+
+def test_an_agent_ships_with_a_packaged_weights_file_but_not_with_one_from_elsewhere(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A run on `transfer/weights/X` (named relative to the package, from any directory) may ship; one on a file outside the package may not."""
+    from transfer.config import SEG_CNN_WEIGHTS
+
+    monkeypatch.chdir(tmp_path)  # not the repository: the relative name must still find the packaged file
+    elsewhere = shutil.copy(SEG_CNN_WEIGHTS, tmp_path / "mine.safetensors")
+    db, out = tmp_path / "runs.db", tmp_path / "pretrained"
+    for weights in ("transfer/weights/seg_cnn.safetensors", str(elsewhere)):
+        args = ["--set", "model.backbone=seg_cnn", "--set", f"model.backbone_weights={weights}", "--set", "run.eval_episodes=0"]
+        result = runner.invoke(app, ["pretrain", "--preset", "smoke", "--set", "ppo.total_steps=64", *args, "--db", str(db)])
+        assert result.exit_code == 0, result.output
+    packaged, other = (r["id"] for r in RunStore.open(db).list_runs("pretrain"))
+    ship = ["ship", "--out", str(out), "--db", str(db)]
+    # The packaged file passes the weights check (this run is refused only for having no val evaluation).
+    _one_line_refusal(runner.invoke(app, [*ship, "--run", packaged, "--name", "a"]), "no val evaluation")
+    _one_line_refusal(runner.invoke(app, [*ship, "--run", other, "--name", "b"]), "mine.safetensors, a file that does not ship", "allowed: the default")
+    assert not out.exists() or not any(out.iterdir())

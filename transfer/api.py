@@ -23,7 +23,7 @@ from adapters.diff import format_diff
 from domains.metrics import EpisodeRecord
 from domains.registry import DomainError, check_split, domain_spec
 from domains.spec import GOAL_CATEGORIES, House, SpecError
-from transfer.config import MODELS, SEG_CNN_WEIGHTS, SEM_CNN_WEIGHTS, Config
+from transfer.config import DEFAULT_WEIGHTS, MODELS, Config
 from transfer.episodes import EvalResult, evaluate, make_agent, open_env, run_episode
 from transfer.errors import RanksFailed, UserError
 from transfer.experiments import export, plot
@@ -220,15 +220,14 @@ def shipped_agents() -> list[tuple[str, Provenance | None, str]]:
 
 # -- backbones ----------------------------------------------------------------------------------
 
-BACKBONE_KINDS = ("sem_cnn", "seg_cnn")
+BACKBONE_KINDS = tuple(DEFAULT_WEIGHTS)
 
 
 def backbone_weights(kind: str) -> Path:
     """The shipped weights file a pretrained backbone kind loads (and `transfer backbone` writes by default)."""
-    weights = {"sem_cnn": SEM_CNN_WEIGHTS, "seg_cnn": SEG_CNN_WEIGHTS}
-    if kind not in weights:
+    if kind not in DEFAULT_WEIGHTS:
         raise UserError(f"unknown --kind {kind!r}; allowed: {', '.join(BACKBONE_KINDS)}")
-    return weights[kind]
+    return DEFAULT_WEIGHTS[kind]
 
 
 def pretrain_backbone(out: Path, **kw: Any) -> dict:

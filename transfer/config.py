@@ -48,10 +48,41 @@ def bottleneck_of(model: str) -> str:
     return MODELS[model][0]
 
 
+# Weights that ship in the package; each file's provenance (command, commit, frames) is in its metadata.
+WEIGHTS_DIR = Path(__file__).parent / "weights"
 # The shipped seg_cnn weights (`transfer backbone` remakes them; see transfer/visual_pretraining.py).
-SEG_CNN_WEIGHTS = Path(__file__).parent / "weights" / "seg_cnn.safetensors"
+SEG_CNN_WEIGHTS = WEIGHTS_DIR / "seg_cnn.safetensors"
 # The shipped sem_cnn weights, the distilled oracle (`transfer backbone --kind sem_cnn` remakes them; transfer/distill.py).
-SEM_CNN_WEIGHTS = Path(__file__).parent / "weights" / "sem_cnn.safetensors"
+SEM_CNN_WEIGHTS = WEIGHTS_DIR / "sem_cnn.safetensors"
+# The file each pretrained-here backbone loads when a config names none.
+DEFAULT_WEIGHTS: dict[str, Path] = {"sem_cnn": SEM_CNN_WEIGHTS, "seg_cnn": SEG_CNN_WEIGHTS}
+
+
+def resolve_weights(path: Path) -> Path:
+    """A weights path as a config names it: as given when it exists, else a relative one read from the
+    package's parent, so that `transfer/weights/X.safetensors` in a shipped config or recipe file
+    names the shipped file from any working directory."""
+    path = Path(path)
+    if path.is_absolute() or path.exists():
+        return path
+    packaged = WEIGHTS_DIR.parent.parent / path
+    return packaged if packaged.exists() else path
+
+
+def other_weights(model: dict) -> str | None:
+    """The stem of a (JSON) model config's weights file when it is not its backbone's default, for labels; else None."""
+    weights = model.get("backbone_weights")
+    default = DEFAULT_WEIGHTS.get(model.get("backbone", ""))
+    if weights is None or (default is not None and resolve_weights(Path(weights)).resolve() == default.resolve()):
+        return None
+    return Path(weights).stem
+
+
+def shipped_weights(path: Path | None) -> bool:
+    """Does a config's backbone_weights name a file that ships in the package (None: the default, which does)?"""
+    return path is None or resolve_weights(path).resolve().parent == WEIGHTS_DIR.resolve()
+
+
 BackboneName = Literal["sem_cnn", "seg_cnn", "random_cnn", "trained_cnn", "resnet18", "clip_rn50", "dinov2_vits14", "semantic_oracle"]
 # Backbones that read privileged frames rather than RGB ones (domains.semantic): diagnostics, never defaults.
 ORACLE_BACKBONES: dict[str, str] = {"semantic_oracle": "semantic"}
@@ -129,7 +160,11 @@ class ModelConfig(_Config):
         description="Visual encoder giving a C x 7 x 7 map (random_cnn: frozen, its features cached in the rollout; see docs/agents-and-pretraining.md).",
     )
     backbone_weights: Path | None = Field(
-        None, description="Local weights file for resnet18, clip_rn50, dinov2_vits14; for seg_cnn, instead of the shipped one."
+        None,
+        description=(
+            "Local weights file for resnet18, clip_rn50, dinov2_vits14; for seg_cnn and sem_cnn, instead of the default shipped one "
+            "(transfer/weights/NAME.safetensors names a shipped file from any directory; tables label the file)."
+        ),
     )
     codebook_size: int = Field(256, ge=2, le=65536, description="K, number of latent codes.")
     code_dim: int = Field(10, ge=1, le=4096, description="D_c, dimension of each code.")

@@ -20,7 +20,7 @@ import shutil
 from pathlib import Path
 from typing import Any
 
-from transfer.config import is_oracle, overrides_from_defaults
+from transfer.config import is_oracle, overrides_from_defaults, shipped_weights
 from transfer.errors import UserError
 from transfer.io import atomic_write_bytes
 from transfer.report.collect import agent_label
@@ -114,9 +114,10 @@ def ship_run(db: Path, ref: str, name: str, root: Path | None = None, replace: b
     config: dict[str, Any] = row["config"]
     if is_oracle(config):
         raise UserError(f"run {row['id']} was trained on privileged perception (backbone {config['model']['backbone']}); only agents that see frames ship")
-    if config["model"].get("backbone_weights") is not None:
+    if not shipped_weights(config["model"].get("backbone_weights")):
         raise UserError(
-            f"run {row['id']} loads its backbone from {config['model']['backbone_weights']}, a file that does not ship; allowed: the default weights"
+            f"run {row['id']} loads its backbone from {config['model']['backbone_weights']}, a file that does not ship; "
+            f"allowed: the default weights or a file in transfer/weights"
         )
     ck = load_checkpoint(ck_row["path"])
     scored = val_eval(store, row["id"], ck.step, config["domain"]["name"])

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from transfer.config import ModelConfig, PPOConfig, RewardConfig, is_oracle, paper_name
+from transfer.config import ModelConfig, PPOConfig, RewardConfig, is_oracle, other_weights, paper_name
 from transfer.errors import UserError
 from transfer.report.table import EpisodeScore, TableRow
 from transfer.runs.refs import run_of
@@ -53,7 +53,9 @@ def agent_label(cfg: dict) -> str:
     with the default ones. `cfg` is a pretrain run's config."""
     name = paper_name(cfg["model"]["bottleneck"])
     if cfg["model"].get("backbone", "random_cnn") != "random_cnn":
-        name += f" [{cfg['model']['backbone']}{', privileged' if is_oracle(cfg) else ''}]"
+        # A weights file other than the backbone's default is another backbone as far as results go.
+        weights = other_weights(cfg["model"])
+        name += f" [{cfg['model']['backbone']}{f': {weights}' if weights else ''}{', privileged' if is_oracle(cfg) else ''}]"
     if cfg["ppo"].get("imitation_steps", 0) > 0:
         name += " + DAgger"
     switches = lever_switches(cfg)
