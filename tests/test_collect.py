@@ -83,14 +83,15 @@ def test_rows_of_one_benchmark_on_different_manifests_are_refused() -> None:
         collect.table_rows(store, [], evals)
 
 
-def test_the_shipped_recipe_file_is_the_run_of_docs_section_13_and_labels_every_switch() -> None:
-    """configs/recipe.toml holds the learning.md section 13 recipe; its agents are never labelled as the paper's."""
+def test_the_shipped_recipe_file_is_the_run_of_docs_section_17_and_labels_every_switch() -> None:
+    """configs/recipe.toml holds the learning.md section 17 recipe (section 13's on the 60k-frame
+    sem_cnn); its agents are never labelled as the paper's, nor as ones on the default sem_cnn file."""
     recipe = load_config("bench", ROOT / "configs" / "recipe.toml")
-    by_hand = ["model.backbone=sem_cnn", "ppo.teacher=explorer", "ppo.imitation_steps=150000", "ppo.kickstart_coef=1.0"]
-    by_hand += ["ppo.goal_aux_coef=1.0", "ppo.minibatches=4", "ppo.lr=1e-3", "run.checkpoint_every=50000"]
-    assert recipe == load_config("bench", overrides=by_hand)
+    by_hand = ["model.backbone=sem_cnn", "model.backbone_weights=transfer/weights/sem_cnn_60k.safetensors", "ppo.teacher=explorer"]
+    by_hand += ["ppo.imitation_steps=150000", "ppo.kickstart_coef=1.0", "ppo.goal_aux_coef=1.0", "ppo.minibatches=4", "ppo.lr=1e-3"]
+    assert recipe == load_config("bench", overrides=[*by_hand, "run.checkpoint_every=50000"])
     label = collect.agent_label(recipe.model_dump(mode="json"))
-    assert label == "EmbCLIP-Codebook [sem_cnn] + DAgger {lr=0.001, kickstart=1, minibatches=4, teacher=explorer, goal_aux=1.0}"
+    assert label == "EmbCLIP-Codebook [sem_cnn: sem_cnn_60k] + DAgger {lr=0.001, kickstart=1, minibatches=4, teacher=explorer, goal_aux=1.0}"
 
 
 def test_only_finished_eval_runs_make_rows() -> None:
