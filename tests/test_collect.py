@@ -114,6 +114,10 @@ def test_labels_name_the_paper_model_and_every_switch_that_is_not_the_papers() -
     for weights, tag in (("transfer/weights/sem_cnn_60k.safetensors", "[sem_cnn: sem_cnn_60k]"), ("transfer/weights/sem_cnn.safetensors", "[sem_cnn]")):
         other = load_config("smoke", overrides=["model.backbone=sem_cnn", f"model.backbone_weights={weights}"]).model_dump(mode="json")
         assert collect.agent_label(other) == f"EmbCLIP-Codebook {tag}"
+    mine = load_config("smoke", overrides=["model.backbone=sem_cnn", "model.backbone_weights=/data/mine.safetensors"]).model_dump(mode="json")
+    assert collect.agent_label(mine) == "EmbCLIP-Codebook [sem_cnn: /data/mine.safetensors]"  # not pooled with a packaged file of that stem
+    ext = load_config("smoke", overrides=["model.backbone=resnet18", "model.backbone_weights=/data/resnet18.pth"]).model_dump(mode="json")
+    assert collect.agent_label(ext) == "EmbCLIP-Codebook [resnet18]"  # always named by a file: labelled by the backbone, as before
     assert collect.finetuned_label(["adaptation"]) == "Adaptation Module"
     assert collect.finetuned_label(["adaptation", "codebook", "policy"]) == "Entire Model"
     assert collect.finetuned_label(["adaptation", "codebook", "policy", "backbone"]) == "Entire Model + backbone"

@@ -337,19 +337,25 @@ def test_the_agents_in_the_package_pass_their_checks(monkeypatch: pytest.MonkeyP
 
 
 def test_an_agent_ships_with_a_packaged_weights_file_but_not_with_one_from_elsewhere(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    """A run on `transfer/weights/X` (named relative to the package, from any directory) may ship; one on a file outside the package may not."""
+    """A run on `transfer/weights/X` ships, and its shipped agent loads from any directory; the same
+    file spelled absolute, or a file outside the package, does not ship (it would not be found elsewhere)."""
     from transfer.config import SEG_CNN_WEIGHTS
 
-    monkeypatch.chdir(tmp_path)  # not the repository: the relative name must still find the packaged file
+    monkeypatch.chdir(tmp_path)  # not the repository: the packaged name must still find the package's file
     elsewhere = shutil.copy(SEG_CNN_WEIGHTS, tmp_path / "mine.safetensors")
     db, out = tmp_path / "runs.db", tmp_path / "pretrained"
-    for weights in ("transfer/weights/seg_cnn.safetensors", str(elsewhere)):
-        args = ["--set", "model.backbone=seg_cnn", "--set", f"model.backbone_weights={weights}", "--set", "run.eval_episodes=0"]
+    for weights in ("transfer/weights/seg_cnn.safetensors", str(SEG_CNN_WEIGHTS), str(elsewhere)):
+        args = ["--set", "model.backbone=seg_cnn", "--set", f"model.backbone_weights={weights}", "--set", "run.eval_episodes=1"]
         result = runner.invoke(app, ["pretrain", "--preset", "smoke", "--set", "ppo.total_steps=64", *args, "--db", str(db)])
         assert result.exit_code == 0, result.output
-    packaged, other = (r["id"] for r in RunStore.open(db).list_runs("pretrain"))
+    packaged, absolute, other = (r["id"] for r in sorted(RunStore.open(db).list_runs("pretrain"), key=lambda r: r["started"]))
     ship = ["ship", "--out", str(out), "--db", str(db)]
-    # The packaged file passes the weights check (this run is refused only for having no val evaluation).
-    _one_line_refusal(runner.invoke(app, [*ship, "--run", packaged, "--name", "a"]), "no val evaluation")
-    _one_line_refusal(runner.invoke(app, [*ship, "--run", other, "--name", "b"]), "mine.safetensors, a file that does not ship", "allowed: the default")
+    for run, name in ((absolute, "b"), (other, "c")):
+        _one_line_refusal(runner.invoke(app, [*ship, "--run", run, "--name", name]), "a file that does not ship", "transfer/weights/NAME.safetensors")
     assert not out.exists() or not any(out.iterdir())
+    assert runner.invoke(app, [*ship, "--run", packaged, "--name", "a"]).exit_code == 0
+    elsewhere_dir = tmp_path / "elsewhere"
+    elsewhere_dir.mkdir()
+    monkeypatch.chdir(elsewhere_dir)
+    result = _invoke(["eval", "--run", "pretrained:a", "--episodes", "1", "--db", str(tmp_path / "fresh.db")], out, monkeypatch)
+    assert result.exit_code == 0, result.output

@@ -13,8 +13,8 @@ from cli import app
 from domains.registry import make_env
 from domains.sim import count_pixels
 from transfer import visual_pretraining as vp
-from transfer.backbones import SEG_CNN_WEIGHTS, BackboneError, SmallCNN, make_backbone, provenance
-from transfer.config import ModelConfig
+from transfer.backbones import BackboneError, SmallCNN, make_backbone, provenance
+from transfer.config import SEG_CNN_WEIGHTS, ModelConfig
 
 runner = CliRunner()
 

@@ -58,29 +58,43 @@ SEM_CNN_WEIGHTS = WEIGHTS_DIR / "sem_cnn.safetensors"
 DEFAULT_WEIGHTS: dict[str, Path] = {"sem_cnn": SEM_CNN_WEIGHTS, "seg_cnn": SEG_CNN_WEIGHTS}
 
 
-def resolve_weights(path: Path) -> Path:
-    """A weights path as a config names it: as given when it exists, else a relative one read from the
-    package's parent, so that `transfer/weights/X.safetensors` in a shipped config or recipe file
-    names the shipped file from any working directory."""
-    path = Path(path)
-    if path.is_absolute() or path.exists():
-        return path
-    packaged = WEIGHTS_DIR.parent.parent / path
-    return packaged if packaged.exists() else path
+# How a config names a shipped weights file, whatever the working directory or install.
+PACKAGED_PREFIX = "transfer/weights/"
+
+
+def packaged_name(path: Path | str) -> str | None:
+    """The file name when a config's weights path is spelled `transfer/weights/NAME` (a file of the package); else None."""
+    text = Path(path).as_posix()
+    name = text.removeprefix(PACKAGED_PREFIX)
+    return name if text.startswith(PACKAGED_PREFIX) and name and "/" not in name else None
+
+
+def resolve_weights(path: Path | str) -> Path:
+    """A weights path as a config names it: `transfer/weights/NAME` is always the package's own file
+    (so a recipe file or a shipped config finds it from any directory, editable install or not, and
+    never another checkout's copy); any other path is read as given."""
+    name = packaged_name(path)
+    return WEIGHTS_DIR / name if name is not None else Path(path)
 
 
 def other_weights(model: dict) -> str | None:
-    """The stem of a (JSON) model config's weights file when it is not its backbone's default, for labels; else None."""
-    weights = model.get("backbone_weights")
-    default = DEFAULT_WEIGHTS.get(model.get("backbone", ""))
-    if weights is None or (default is not None and resolve_weights(Path(weights)).resolve() == default.resolve()):
+    """For labels: how a (JSON) model config names a weights file that is not its backbone's default
+    (the file name's stem for a packaged file, else the path as given); None for the default, and for
+    backbones that have no default (their weights are always named, and labelled by the backbone)."""
+    weights, default = model.get("backbone_weights"), DEFAULT_WEIGHTS.get(model.get("backbone", ""))
+    if weights is None or default is None or resolve_weights(weights).resolve() == default.resolve():
         return None
-    return Path(weights).stem
+    return Path(weights).stem if packaged_name(weights) is not None else str(weights)
 
 
-def shipped_weights(path: Path | None) -> bool:
-    """Does a config's backbone_weights name a file that ships in the package (None: the default, which does)?"""
-    return path is None or resolve_weights(path).resolve().parent == WEIGHTS_DIR.resolve()
+def shipped_weights(model: dict) -> bool:
+    """May an agent on this (JSON) model config ship? Its backbone's default weights, or a packaged
+    `transfer/weights/NAME.safetensors` file of a backbone made here, spelled so that it is found anywhere."""
+    weights = model.get("backbone_weights")
+    if weights is None:
+        return True
+    name = packaged_name(weights)
+    return model.get("backbone") in DEFAULT_WEIGHTS and name is not None and name.endswith(".safetensors") and resolve_weights(weights).is_file()
 
 
 BackboneName = Literal["sem_cnn", "seg_cnn", "random_cnn", "trained_cnn", "resnet18", "clip_rn50", "dinov2_vits14", "semantic_oracle"]

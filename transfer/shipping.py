@@ -114,10 +114,10 @@ def ship_run(db: Path, ref: str, name: str, root: Path | None = None, replace: b
     config: dict[str, Any] = row["config"]
     if is_oracle(config):
         raise UserError(f"run {row['id']} was trained on privileged perception (backbone {config['model']['backbone']}); only agents that see frames ship")
-    if not shipped_weights(config["model"].get("backbone_weights")):
+    if not shipped_weights(config["model"]):
         raise UserError(
             f"run {row['id']} loads its backbone from {config['model']['backbone_weights']}, a file that does not ship; "
-            f"allowed: the default weights or a file in transfer/weights"
+            f"allowed: the default weights, or a sem_cnn or seg_cnn file named transfer/weights/NAME.safetensors"
         )
     ck = load_checkpoint(ck_row["path"])
     scored = val_eval(store, row["id"], ck.step, config["domain"]["name"])
