@@ -21,7 +21,7 @@ from torch.nn import functional as F
 from domains.navscene import SUCCESS_DISTANCE
 from domains.semantic import DEPTH_UNIT, N_CLASSES, SEMANTIC_MARK
 from domains.spec import GOAL_CATEGORIES
-from transfer.config import DEFAULT_WEIGHTS, ModelConfig, resolve_weights
+from transfer.config import ModelConfig, resolve_weights, weights_file
 from transfer.errors import UserError
 
 RANDOM_CNN_SEED = 20240507  # any constant: the random baseline must be the same network in every run
@@ -331,7 +331,7 @@ def _missing_package(cfg: ModelConfig, package: str, extra: str) -> BackboneErro
 def make_backbone(cfg: ModelConfig, image_size: int) -> Backbone:
     """The encoder named by cfg.backbone; pretrained ones are frozen and in eval mode."""
     if cfg.backbone == "seg_cnn":
-        path = resolve_weights(cfg.backbone_weights) if cfg.backbone_weights is not None else DEFAULT_WEIGHTS["seg_cnn"]
+        path = weights_file("seg_cnn", cfg.backbone_weights)
         if not path.is_file():
             raise BackboneError(
                 f"backbone seg_cnn: weights file {path} not found; make it with `transfer backbone --kind seg_cnn --out {path}` (minutes, no download)"
@@ -344,7 +344,7 @@ def make_backbone(cfg: ModelConfig, image_size: int) -> Backbone:
             warnings.warn(f"backbone seg_cnn: {path} was trained on {trained_at} px frames, this run's are {image_size} px", stacklevel=2)
         return net.freeze()
     if cfg.backbone == "sem_cnn":
-        path = resolve_weights(cfg.backbone_weights) if cfg.backbone_weights is not None else DEFAULT_WEIGHTS["sem_cnn"]
+        path = weights_file("sem_cnn", cfg.backbone_weights)
         if not path.is_file():
             raise BackboneError(f"backbone sem_cnn: weights file {path} not found; make it with `transfer backbone --kind sem_cnn --out {path}` (no download)")
         sd = read_state_dict(path)

@@ -77,12 +77,17 @@ def resolve_weights(path: Path | str) -> Path:
     return WEIGHTS_DIR / name if name is not None else Path(path)
 
 
+def weights_file(backbone: str, weights: Path | str | None) -> Path:
+    """The file a pretrained-here backbone (sem_cnn, seg_cnn) loads: the one a config names, else its default."""
+    return resolve_weights(weights) if weights is not None else DEFAULT_WEIGHTS[backbone]
+
+
 def other_weights(model: dict) -> str | None:
     """For labels: how a (JSON) model config names a weights file that is not its backbone's default
     (the file name's stem for a packaged file, else the path as given); None for the default, and for
     backbones that have no default (their weights are always named, and labelled by the backbone)."""
     weights, default = model.get("backbone_weights"), DEFAULT_WEIGHTS.get(model.get("backbone", ""))
-    if weights is None or default is None or resolve_weights(weights).resolve() == default.resolve():
+    if weights is None or default is None or weights_file(model["backbone"], weights).resolve() == default.resolve():
         return None
     return Path(weights).stem if packaged_name(weights) is not None else str(weights)
 
