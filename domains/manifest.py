@@ -27,10 +27,11 @@ class ManifestEpisode:
     horizon: int  # degrees, positive looks down (the domain's start horizon)
 
 
-def episode_manifest(env: ObjectNavEnv, episodes: int) -> list[ManifestEpisode]:
-    """The first `episodes` episodes of the env's split: episode i is `reset(seed=i)`'s."""
+def episode_manifest(env: ObjectNavEnv, episodes: int, first: int = 0) -> list[ManifestEpisode]:
+    """Episodes `first`..`episodes`-1 of the env's split (all of the first `episodes` by default):
+    episode i is `reset(seed=i)`'s, whoever draws it, so parts drawn apart join into the whole."""
     out = []
-    for i in range(episodes):
+    for i in range(first, episodes):
         ep = env.preview(i)
         out.append(
             ManifestEpisode(i, i, env.house_seed(ep.house_index), ep.goal, round(ep.start.x, 4), round(ep.start.y, 4), ep.start.heading, ep.start.horizon)

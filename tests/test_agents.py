@@ -64,6 +64,37 @@ def test_evaluate_policy_plays_the_manifest_and_reports_code_usage() -> None:
     assert 1.0 <= result.summary["codebook/perplexity"] <= cfg.model.codebook_size
 
 
+def test_an_evaluation_split_over_processes_scores_as_one_process_does() -> None:
+    cfg = load_config("smoke")
+    policy = build_policy(cfg)
+    one = evaluation.evaluate_policy(policy, "pybullet-houses", "val", 3, cfg.domain.resolution, seed=4, workers=1)
+    two = evaluation.evaluate_policy(policy, "pybullet-houses", "val", 3, cfg.domain.resolution, seed=4, workers=2)
+    assert [r.actions for r in one.records] == [r.actions for r in two.records]
+    assert [r.positions for r in one.records] == [r.positions for r in two.records]
+    assert one.digest == two.digest
+    plain = {k: v for k, v in one.summary.items() if not k.startswith("codebook/")}
+    assert plain == {k: v for k, v in two.summary.items() if not k.startswith("codebook/")} and "success_rate" in plain
+    assert np.allclose(one.usage, two.usage)
+    # Each episode samples from its own stream: episode 2 alone plays as it did third.
+    agent = evaluation.PolicyAgent(policy, seed=4)
+    env = episodes.open_env("pybullet-houses", "val", cfg.domain.resolution)
+    try:
+        agent.seed_episode(2)
+        assert episodes.run_episode(env, agent, 2).actions == one.records[2].actions
+    finally:
+        env.close()
+    other = evaluation.evaluate_policy(policy, "pybullet-houses", "val", 3, cfg.domain.resolution, seed=5)
+    assert [r.actions for r in other.records] != [r.actions for r in one.records]  # the seed still matters
+
+
+def test_eval_workers_share_the_cores_and_keep_a_few_episodes_each() -> None:
+    assert evaluation.eval_workers(200, cpus=2) == 2
+    assert evaluation.eval_workers(200, cpus=1) == 1  # a sweep's parallel trial: one core
+    assert evaluation.eval_workers(200, cpus=16) == evaluation.EVAL_WORKERS
+    assert evaluation.eval_workers(evaluation.MIN_EPISODES_PER_WORKER * 2 - 1, cpus=2) == 1
+    assert evaluation.eval_workers(1, cpus=2) == 1
+
+
 def test_load_run_policy_returns_the_checkpointed_weights(tmp_path) -> None:
     cfg = load_config("smoke", overrides=["run.seed=3"])
     trained = build_policy(cfg)

@@ -4,10 +4,16 @@ each episode, so later tables pair runs episode by episode.
 `eval_run` is `transfer eval --run`: it loads a run's checkpoint, plays manifest episodes
 0..N-1 (the agent's sampling seed is separate from the episodes), and stores an `eval` run with
 the manifest's digest, its summary, per-episode rows and, for codebook agents, code usage.
+
+Episode i's action sampling is seeded by (seed, i) alone, so the episodes can be played in
+parallel processes (`evaluate_policy(workers=...)`) and score exactly as played in one.
 """
 
 from __future__ import annotations
 
+import multiprocessing as mp
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -15,12 +21,12 @@ import numpy as np
 import torch
 
 from domains.manifest import episode_manifest, manifest_digest
-from domains.metrics import EpisodeRecord
+from domains.metrics import EpisodeRecord, summarize
 from domains.registry import DomainError, domain_spec
 from domains.sim import SimUnavailable
 from domains.task import ObjectNavEnv
 from transfer.config import Config, observation_of
-from transfer.episodes import evaluate_agent, open_env
+from transfer.episodes import open_env, run_episode
 from transfer.errors import UserError
 from transfer.policy import EmbCLIPPolicy, build_policy
 from transfer.report.codebook import summarize_usage
@@ -42,10 +48,15 @@ class PolicyAgent:
 
     def __init__(self, policy, seed: int = 0) -> None:
         self.policy = policy.eval()
+        self.seed = seed
         self._gen = torch.Generator().manual_seed(seed)
         self._rows: list[int] = []
         self._usage_sum: torch.Tensor | None = None  # summed code probabilities over every step
         self._usage_steps = 0
+
+    def seed_episode(self, episode: int) -> None:
+        """Sample episode `episode`'s actions from their own stream, whatever was played before."""
+        self._gen.manual_seed(episode_sampling_seed(self.seed, episode))
 
     def reset(self, env: ObjectNavEnv) -> None:
         names = self.policy.goal_names
@@ -67,9 +78,10 @@ class PolicyAgent:
             self._usage_steps += 1
         return int(action)
 
-    def usage(self):
-        """Mean code probabilities over every step acted so far (None without a codebook)."""
-        return None if self._usage_sum is None else (self._usage_sum / self._usage_steps).numpy()
+    def usage_total(self) -> tuple[np.ndarray | None, int]:
+        """Code probabilities summed over every step acted so far (None without a codebook), and
+        the steps: sums, so that parts played apart add up to the whole's mean."""
+        return (None if self._usage_sum is None else self._usage_sum.numpy()), self._usage_steps
 
 
 def load_run_policy(store: RunStore, run: str, checkpoint: str = "latest") -> tuple[EmbCLIPPolicy, Config, int]:
@@ -81,6 +93,29 @@ def load_run_policy(store: RunStore, run: str, checkpoint: str = "latest") -> tu
     return policy, cfg, ck.step
 
 
+def episode_sampling_seed(seed: int, episode: int) -> int:
+    """The seed of episode `episode`'s action sampling under an evaluation seed: one stream per
+    (seed, episode), so a split of the manifest over processes samples as one process does."""
+    return int(np.random.SeedSequence([seed, episode]).generate_state(1, np.uint64)[0] >> 1)
+
+
+# Processes one evaluation may use, at most one a core. Alone on this 2-core machine, two
+# played a warm val evaluation 1.68x as fast as one process in pybullet-houses (40 episodes) and
+# 1.30-1.35x in sapien-scenes (20), where one process already spreads rendering over both cores
+# (benchmarks/eval_throughput.py; docs/benchmarks.md).
+EVAL_WORKERS = 2
+# A worker costs a few seconds to start (torch, a renderer, its first frame): 1-2 episodes' worth.
+MIN_EPISODES_PER_WORKER = 8
+
+
+def eval_workers(episodes: int, cpus: int | None = None) -> int:
+    """Processes for an evaluation of `episodes`: up to EVAL_WORKERS and `cpus`, each with at
+    least MIN_EPISODES_PER_WORKER episodes. `cpus` defaults to this process's torch threads,
+    which a sweep sets to its share of the cores, so parallel trials do not oversubscribe them."""
+    cores = cpus if cpus is not None else torch.get_num_threads()
+    return max(1, min(EVAL_WORKERS, cores, episodes // MIN_EPISODES_PER_WORKER))
+
+
 @dataclass(frozen=True)
 class PolicyEval:
     summary: dict
@@ -89,21 +124,74 @@ class PolicyEval:
     usage: np.ndarray | None  # mean code probabilities (K,), None without a codebook
 
 
-def evaluate_policy(policy: EmbCLIPPolicy, domain: str, split: str, episodes: int, resolution: int, seed: int = 0) -> PolicyEval:
-    """Manifest episodes 0..episodes-1 of a split; `seed` seeds only the agent's action sampling."""
+@dataclass(frozen=True)
+class _Played:
+    """Manifest episodes first..last-1, as one process played them."""
+
+    manifest: list  # ManifestEpisode, for the digest
+    records: list[EpisodeRecord]
+    usage_sum: np.ndarray | None  # code probabilities summed over every step acted
+    usage_steps: int
+    actions: tuple[str, ...]
+
+
+def _play(policy: EmbCLIPPolicy, domain: str, split: str, resolution: int, seed: int, first: int, last: int) -> _Played:
     env = open_env(domain, split, resolution, observation=observation_of(policy.cfg))  # an oracle's privileged frames
-    try:
-        digest = manifest_digest(episode_manifest(env, episodes))
-    except BaseException:
-        env.close()
-        raise
     agent = PolicyAgent(policy, seed=seed)
-    result = evaluate_agent(domain, agent, split, episodes, resolution, 0, env=env)  # one env for the manifest and the play
-    summary = dict(result.summary)
-    usage = agent.usage()
-    if usage is not None:
+    try:
+        manifest = episode_manifest(env, last, first)
+        records = []
+        for i in range(first, last):
+            agent.seed_episode(i)
+            records.append(run_episode(env, agent, i))
+    finally:
+        env.close()
+    return _Played(manifest, records, *agent.usage_total(), tuple(env.actions))
+
+
+_POOLS: dict[int, ProcessPoolExecutor] = {}
+
+
+def _pool(workers: int) -> ProcessPoolExecutor:
+    """Evaluation processes kept for this process's life: each keeps its SPL reference cache
+    (domains.task: two A* searches an episode, 0.8 s in pybullet-houses and 2.6 s in sapien-scenes
+    when cold, docs/benchmarks.md) and its renderer, so a sweep's next trial or a curve's next
+    checkpoint finds them warm, as one process would. Spawned, not forked: the parent may hold a
+    renderer and torch's thread pool."""
+    if workers not in _POOLS:
+        _POOLS[workers] = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_one_core)
+    return _POOLS[workers]
+
+
+def _one_core() -> None:
+    """An evaluation worker's set-up: one torch thread, as a sweep's parallel trials have; each
+    process has a core, and threads beyond it only wait on each other."""
+    torch.set_num_threads(1)
+
+
+def evaluate_policy(policy: EmbCLIPPolicy, domain: str, split: str, episodes: int, resolution: int, seed: int = 0, workers: int = 1) -> PolicyEval:
+    """Manifest episodes 0..episodes-1 of a split; `seed` seeds only the agent's action sampling.
+    With `workers` > 1 the manifest is cut into that many runs of episodes, each played in its own
+    process; the scores are the same as with one."""
+    workers = max(1, min(workers, episodes))
+    if workers == 1:
+        parts = [_play(policy, domain, split, resolution, seed, 0, episodes)]
+    else:
+        bounds = [episodes * w // workers for w in range(workers + 1)]
+        pool = _pool(workers)
+        futures = [pool.submit(_play, policy, domain, split, resolution, seed, a, b) for a, b in zip(bounds, bounds[1:])]
+        try:
+            parts = [f.result() for f in futures]
+        except BrokenProcessPool:
+            _POOLS.pop(workers, None)  # a worker died (killed, out of memory): the next evaluation starts afresh
+            raise
+    records = [r for p in parts for r in p.records]
+    summary = dict(summarize(records, parts[0].actions))
+    usage = None
+    if parts[0].usage_sum is not None:
+        usage = sum(p.usage_sum for p in parts) / sum(p.usage_steps for p in parts)
         summary.update(summarize_usage(usage))
-    return PolicyEval(summary, result.records, digest, usage)
+    return PolicyEval(summary, records, manifest_digest([m for p in parts for m in p.manifest]), usage)
 
 
 def episode_rows(records: list[EpisodeRecord]) -> list[dict]:
@@ -144,16 +232,27 @@ def check_goals_known(policy: EmbCLIPPolicy, run: str, domain: str) -> None:
 
 
 def record_eval(
-    store: RunStore, run: str, step: int, policy: EmbCLIPPolicy, domain: str, split: str, episodes: int, resolution: int, seed: int = 0
+    store: RunStore,
+    run: str,
+    step: int,
+    policy: EmbCLIPPolicy,
+    domain: str,
+    split: str,
+    episodes: int,
+    resolution: int,
+    seed: int = 0,
+    workers: int | None = None,
 ) -> tuple[str, dict]:
-    """Evaluate `policy` (run `run` at checkpoint `step`) and store it as an eval run; returns (id, summary)."""
+    """Evaluate `policy` (run `run` at checkpoint `step`) and store it as an eval run; returns
+    (id, summary). `workers` processes play it (None: `eval_workers(episodes)`); the number is
+    not part of the eval's config, since it does not change a score."""
     if episodes < 1:
         raise UserError(f"episodes must be at least 1, got {episodes}")
     check_goals_known(policy, run, domain)
     config = {"run": run, "checkpoint": step, "domain": domain, "split": split, "episodes": episodes, "seed": seed}
     eval_id = store.create_run("eval", config, seed, parent=run)
     try:
-        result = evaluate_policy(policy, domain, split, episodes, resolution, seed)
+        result = evaluate_policy(policy, domain, split, episodes, resolution, seed, eval_workers(episodes) if workers is None else workers)
         store.add_episodes(eval_id, episode_rows(result.records))
         summary = {**result.summary, "manifest": result.digest}
         if result.usage is not None:
