@@ -187,9 +187,9 @@ def evaluate_policy(policy: EmbCLIPPolicy, domain: str, split: str, episodes: in
             raise
     records = [r for p in parts for r in p.records]
     summary = dict(summarize(records, parts[0].actions))
-    usage = None
-    if parts[0].usage_sum is not None:
-        usage = sum(p.usage_sum for p in parts) / sum(p.usage_steps for p in parts)
+    sums = [p.usage_sum for p in parts if p.usage_sum is not None]
+    usage = np.sum(sums, axis=0) / sum(p.usage_steps for p in parts) if sums else None
+    if usage is not None:
         summary.update(summarize_usage(usage))
     return PolicyEval(summary, records, manifest_digest([m for p in parts for m in p.manifest]), usage)
 
