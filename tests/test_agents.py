@@ -3,7 +3,12 @@ agent and loading (transfer.evaluation), each tested directly."""
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+import time
 import types
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -109,3 +114,63 @@ def test_load_run_policy_returns_the_checkpointed_weights(tmp_path) -> None:
         assert torch.equal(a, b)
     with pytest.raises(UserError, match="no checkpoint at step 7; allowed: latest, 64"):
         evaluation.load_run_policy(store, run, "7")
+
+
+KILLED_EVAL = """
+from transfer import evaluation
+from transfer.config import load_config
+from transfer.policy import build_policy
+if __name__ == "__main__":
+    cfg = load_config("smoke")
+    evaluation.evaluate_policy(build_policy(cfg), "pybullet-houses", "val", 200, cfg.domain.resolution, workers=2)
+"""
+
+
+def _children(pid: int) -> set[int]:
+    """Live processes whose parent is `pid`, from /proc."""
+    kids = set()
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue  # gone while listed
+        if int(fields[1]) == pid and fields[0] != "Z":
+            kids.add(int(stat.parent.name))
+    return kids
+
+
+def _cpu_s(pid: int) -> float:
+    """CPU seconds a process has used (utime + stime), 0 if it is gone."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _alive(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def test_a_killed_evaluation_leaves_no_worker_playing(tmp_path: Path) -> None:
+    script = tmp_path / "killed_eval.py"
+    script.write_text(KILLED_EVAL)
+    proc = subprocess.Popen([sys.executable, str(script)], cwd=Path(__file__).resolve().parents[1])
+    try:
+        deadline = time.monotonic() + 60
+        while len(workers := _children(proc.pid)) < 3 and time.monotonic() < deadline:  # 2 workers and the resource tracker
+            time.sleep(0.2)
+        assert len(workers) >= 3, "the evaluation never started its workers"
+        # Playing, not still importing: starting torch and a sim costs a worker about 2 CPU s.
+        while sorted(_cpu_s(w) for w in workers)[-2] < 5.0 and time.monotonic() < deadline:
+            time.sleep(0.2)
+    finally:
+        proc.kill()
+        proc.wait()
+    deadline = time.monotonic() + 10
+    while any(_alive(w) for w in workers) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not [w for w in workers if _alive(w)]

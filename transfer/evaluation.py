@@ -12,6 +12,9 @@ parallel processes (`evaluate_policy(workers=...)`) and score exactly as played 
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
+import threading
+import time
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
@@ -164,9 +167,18 @@ def _pool(workers: int) -> ProcessPoolExecutor:
 
 
 def _one_core() -> None:
-    """An evaluation worker's set-up: one torch thread, as a sweep's parallel trials have; each
-    process has a core, and threads beyond it only wait on each other."""
+    """An evaluation worker's set-up: one torch thread, as a sweep's parallel trials have (each
+    process has a core; threads beyond it only wait on each other), and a watch on its parent."""
     torch.set_num_threads(1)
+    threading.Thread(target=_exit_with, args=(os.getppid(),), daemon=True).start()
+
+
+def _exit_with(parent: int) -> None:
+    """End this worker once its parent is gone: a killed `transfer eval` or sweep trial would
+    otherwise leave it playing the rest of its episodes on a core nobody waits for."""
+    while os.getppid() == parent:
+        time.sleep(1.0)
+    os._exit(1)
 
 
 def evaluate_policy(policy: EmbCLIPPolicy, domain: str, split: str, episodes: int, resolution: int, seed: int = 0, workers: int = 1) -> PolicyEval:
