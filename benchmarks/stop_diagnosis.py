@@ -64,6 +64,8 @@ class Watched:
         self.inner, self.name, self.episodes = inner, inner.name, []
 
     def reset(self, env: ObjectNavEnv) -> None:
+        if hasattr(self.inner, "seed_episode"):  # a trained policy: manifest episode i on its own stream, as `transfer eval` plays it
+            self.inner.seed_episode(len(self.episodes))
         self.inner.reset(env)
         self.episodes.append(Episode(start_distance=env.episode.distance))
 

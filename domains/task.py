@@ -432,21 +432,3 @@ class ObjectNavEnv(gym.Env):
                 ep._reference = (moves.moves * d.motion.step, fewest.length)
                 _remember(key, ep._reference)
         return ep._reference
-        # The frame size does not enter (the expert plans on geometry); a user's house
-        # (house_spec) has no seed that fixes its geometry, so it is never shared.
-        key = None
-        if self.house_spec is None:
-            key = (d.name, self.split, self.house_seed(ep.house_index), d.motion, d.camera.height, d.camera.vfov_deg, d.goal_categories, ep.goal, ep.start)
-        if key in _REFERENCES:
-            _REFERENCES.move_to_end(key)
-        else:
-            moves = plan(self.scene, ep.start, ep.goal, self.half_fov_deg(), "moves")
-            fewest = plan(self.scene, ep.start, ep.goal, self.half_fov_deg(), "actions")
-            if key is None:
-                ep._reference = (moves.moves * d.motion.step, fewest.length)
-                return ep._reference
-            _REFERENCES[key] = (moves.moves * d.motion.step, fewest.length)
-            while len(_REFERENCES) > REFERENCES_CACHED:
-                _REFERENCES.popitem(last=False)
-        ep._reference = _REFERENCES[key]
-        return ep._reference

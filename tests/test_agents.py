@@ -164,6 +164,7 @@ def test_a_killed_evaluation_leaves_no_worker_playing(tmp_path: Path) -> None:
         while len(workers := _children(proc.pid)) < 3 and time.monotonic() < deadline:  # 2 workers and the resource tracker
             time.sleep(0.2)
         assert len(workers) >= 3, "the evaluation never started its workers"
+        deadline = time.monotonic() + 60
         # Playing, not still importing: starting torch and a sim costs a worker about 2 CPU s.
         while sorted(_cpu_s(w) for w in workers)[-2] < 5.0 and time.monotonic() < deadline:
             time.sleep(0.2)
@@ -173,4 +174,20 @@ def test_a_killed_evaluation_leaves_no_worker_playing(tmp_path: Path) -> None:
     deadline = time.monotonic() + 10
     while any(_alive(w) for w in workers) and time.monotonic() < deadline:
         time.sleep(0.2)
-    assert not [w for w in workers if _alive(w)]
+    left = [w for w in workers if _alive(w)]
+    for w in left:  # a failure must not leave them playing on the suite's cores
+        os.kill(w, 9)
+    assert not left
+
+
+def test_an_error_in_the_workers_reaches_the_caller_in_one_line() -> None:
+    cfg = load_config("smoke")
+    with pytest.raises(UserError, match="split"):
+        evaluation.evaluate_policy(build_policy(cfg), "pybullet-houses", "nosuch", 16, cfg.domain.resolution, workers=2)
+    assert 2 not in evaluation._POOLS  # retired: nothing of it plays on
+
+
+def test_a_negative_evaluation_seed_is_refused(tmp_path) -> None:
+    cfg = load_config("smoke")
+    with pytest.raises(UserError, match="seed must be at least 0, got -1"):
+        evaluation.record_eval(RunStore.open(tmp_path / "runs.db"), "r-1", 0, build_policy(cfg), "pybullet-houses", "val", 2, 16, seed=-1)

@@ -6,7 +6,9 @@ each episode, so later tables pair runs episode by episode.
 the manifest's digest, its summary, per-episode rows and, for codebook agents, code usage.
 
 Episode i's action sampling is seeded by (seed, i) alone, so the episodes can be played in
-parallel processes (`evaluate_policy(workers=...)`) and score exactly as played in one.
+parallel processes (`evaluate_policy(workers=...)`) and play the same actions as in one, as long
+as torch's kernels give the same logits on one thread as on several (they did here: a test and
+benchmarks/eval_throughput.py check it).
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from domains.manifest import episode_manifest, manifest_digest
+from domains.manifest import ManifestEpisode, episode_manifest, manifest_digest
 from domains.metrics import EpisodeRecord, summarize
 from domains.registry import DomainError, domain_spec
 from domains.sim import SimUnavailable
@@ -114,7 +116,10 @@ MIN_EPISODES_PER_WORKER = 8
 def eval_workers(episodes: int, cpus: int | None = None) -> int:
     """Processes for an evaluation of `episodes`: up to EVAL_WORKERS and `cpus`, each with at
     least MIN_EPISODES_PER_WORKER episodes. `cpus` defaults to this process's torch threads,
-    which a sweep sets to its share of the cores, so parallel trials do not oversubscribe them."""
+    which a sweep sets to its share of the cores, so parallel trials do not oversubscribe them.
+    A daemonic process may not start any (multiprocessing forbids it): one."""
+    if mp.current_process().daemon:
+        return 1
     cores = cpus if cpus is not None else torch.get_num_threads()
     return max(1, min(EVAL_WORKERS, cores, episodes // MIN_EPISODES_PER_WORKER))
 
@@ -131,7 +136,7 @@ class PolicyEval:
 class _Played:
     """Manifest episodes first..last-1, as one process played them."""
 
-    manifest: list  # ManifestEpisode, for the digest
+    manifest: list[ManifestEpisode]  # for the digest
     records: list[EpisodeRecord]
     usage_sum: np.ndarray | None  # code probabilities summed over every step acted
     usage_steps: int
@@ -158,24 +163,36 @@ _POOLS: dict[int, ProcessPoolExecutor] = {}
 def _pool(workers: int) -> ProcessPoolExecutor:
     """Evaluation processes kept for this process's life: each keeps its SPL reference cache
     (domains.task: two A* searches an episode, 0.8 s in pybullet-houses and 2.6 s in sapien-scenes
-    when cold, docs/benchmarks.md) and its renderer, so a sweep's next trial or a curve's next
-    checkpoint finds them warm, as one process would. Spawned, not forked: the parent may hold a
-    renderer and torch's thread pool."""
+    when cold, docs/benchmarks.md) and SAPIEN's render system, so a sweep's next trial or a
+    curve's next checkpoint finds them warm, as one process would. Spawned, not forked: the
+    parent may hold a renderer and torch's thread pool."""
     if workers not in _POOLS:
-        _POOLS[workers] = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_one_core)
+        _POOLS[workers] = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_worker_init, initargs=(os.getpid(),))
     return _POOLS[workers]
 
 
-def _one_core() -> None:
+def _retire(workers: int) -> None:
+    """Drop a pool and end its processes now. After an error or an interrupt the other worker may
+    still be playing its episodes, and the interpreter would wait for it at exit; 3.11's
+    ProcessPoolExecutor has no public call that ends a busy worker, hence its `_processes`."""
+    pool = _POOLS.pop(workers, None)
+    if pool is None:
+        return
+    for proc in list(getattr(pool, "_processes", {}).values()):
+        proc.terminate()
+    pool.shutdown(wait=False, cancel_futures=True)
+
+
+def _worker_init(parent: int) -> None:
     """An evaluation worker's set-up: one torch thread, as a sweep's parallel trials have (each
     process has a core; threads beyond it only wait on each other), and a watch on its parent."""
     torch.set_num_threads(1)
-    threading.Thread(target=_exit_with, args=(os.getppid(),), daemon=True).start()
+    threading.Thread(target=_exit_with, args=(parent,), daemon=True).start()
 
 
 def _exit_with(parent: int) -> None:
-    """End this worker once its parent is gone: a killed `transfer eval` or sweep trial would
-    otherwise leave it playing the rest of its episodes on a core nobody waits for."""
+    """End this worker once `parent` (the pid that started it) is gone: a killed `transfer eval`
+    or sweep trial would otherwise leave it playing the rest of its episodes on a core."""
     while os.getppid() == parent:
         time.sleep(1.0)
     os._exit(1)
@@ -184,19 +201,25 @@ def _exit_with(parent: int) -> None:
 def evaluate_policy(policy: EmbCLIPPolicy, domain: str, split: str, episodes: int, resolution: int, seed: int = 0, workers: int = 1) -> PolicyEval:
     """Manifest episodes 0..episodes-1 of a split; `seed` seeds only the agent's action sampling.
     With `workers` > 1 the manifest is cut into that many runs of episodes, each played in its own
-    process; the scores are the same as with one."""
-    workers = max(1, min(workers, episodes))
+    process, with the same seeds as in one."""
+    # Workers get the policy pickled to CPU processes: a policy on an accelerator plays here.
+    workers = max(1, min(workers, episodes)) if next(policy.parameters()).device.type == "cpu" else 1
     if workers == 1:
         parts = [_play(policy, domain, split, resolution, seed, 0, episodes)]
     else:
         bounds = [episodes * w // workers for w in range(workers + 1)]
-        pool = _pool(workers)
-        futures = [pool.submit(_play, policy, domain, split, resolution, seed, a, b) for a, b in zip(bounds, bounds[1:])]
-        try:
-            parts = [f.result() for f in futures]
-        except BrokenProcessPool:
-            _POOLS.pop(workers, None)  # a worker died (killed, out of memory): the next evaluation starts afresh
-            raise
+        for attempt in (1, 2):
+            try:
+                futures = [_pool(workers).submit(_play, policy, domain, split, resolution, seed, a, b) for a, b in zip(bounds, bounds[1:])]
+                parts = [f.result() for f in futures]
+                break
+            except BrokenProcessPool:
+                _retire(workers)  # a worker died (killed, out of memory), maybe while idle: once more on a fresh pool
+                if attempt == 2:
+                    raise
+            except BaseException:
+                _retire(workers)  # an episode's error or an interrupt: the other part must not play on
+                raise
     records = [r for p in parts for r in p.records]
     summary = dict(summarize(records, parts[0].actions))
     sums = [p.usage_sum for p in parts if p.usage_sum is not None]
@@ -257,9 +280,11 @@ def record_eval(
 ) -> tuple[str, dict]:
     """Evaluate `policy` (run `run` at checkpoint `step`) and store it as an eval run; returns
     (id, summary). `workers` processes play it (None: `eval_workers(episodes)`); the number is
-    not part of the eval's config, since it does not change a score."""
+    not part of the eval's config, since it plays the same episodes the same way."""
     if episodes < 1:
         raise UserError(f"episodes must be at least 1, got {episodes}")
+    if seed < 0:
+        raise UserError(f"seed must be at least 0, got {seed}")
     check_goals_known(policy, run, domain)
     config = {"run": run, "checkpoint": step, "domain": domain, "split": split, "episodes": episodes, "seed": seed}
     eval_id = store.create_run("eval", config, seed, parent=run)
