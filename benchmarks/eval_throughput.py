@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import tempfile
 import time
 from pathlib import Path
 
@@ -23,23 +24,17 @@ import torch
 
 from domains.task import forget_references
 from transfer import evaluation
-from transfer.config import Config
-from transfer.policy import EmbCLIPPolicy, build_policy
-from transfer.runs.checkpoints import load_checkpoint
-from transfer.runs.shipped import read_shipped
+from transfer.policy import EmbCLIPPolicy
+from transfer.runs.shipped import resolve_shipped
 from transfer.runs.store import RunStore
 
 
-def load_agent(ref: str) -> tuple[EmbCLIPPolicy, int]:
-    """A shipped agent's policy (`pretrained:NAME`, its hashes checked) or a run's latest (`DB#RUN`), and its frame size."""
-    if "#" in ref:
-        db, _, run = ref.rpartition("#")
-        policy, cfg, _ = evaluation.load_run_policy(RunStore.open(Path(db)), run)
-        return policy, cfg.domain.resolution
-    _, checkpoint, _, config = read_shipped(ref)
-    cfg = Config.model_validate(config)
-    policy = build_policy(cfg)
-    policy.load_state_dict(load_checkpoint(checkpoint).model_state)
+def load_agent(ref: str, scratch: Path) -> tuple[EmbCLIPPolicy, int]:
+    """A run's latest policy (`DB#RUN`) or a shipped agent's (`pretrained:NAME`, imported into a
+    scratch registry as `transfer eval --run` imports it, its hashes checked), and its frame size."""
+    db, _, run = ref.rpartition("#") if "#" in ref else (str(scratch / "runs.db"), "", ref)
+    store = RunStore.open(Path(db))
+    policy, cfg, _ = evaluation.load_run_policy(store, resolve_shipped(store, run))
     return policy, cfg.domain.resolution
 
 
@@ -54,7 +49,8 @@ def main() -> None:
     args = ap.parse_args()
     if args.smoke:
         args.episodes, args.workers = 2, 2
-    policy, resolution = load_agent(args.agent)
+    with tempfile.TemporaryDirectory() as scratch:
+        policy, resolution = load_agent(args.agent, Path(scratch))
     timings: dict[str, float] = {}
     played = {}
 
