@@ -482,6 +482,28 @@ def ship_cmd(
         out.print(f"it is outside the shipped agents' folder: set TRANSFER_PRETRAINED={folder.parent} for pretrained:{prov.name} to name it", soft_wrap=True)
 
 
+@command("pack")
+def pack_cmd(
+    run: Annotated[str, typer.Option("--run", help="A pretrain run, RUN or RUN:STEP (default: its newest checkpoint), of any status.")],
+    out_dir: Annotated[Path, typer.Option("--out", help="The pack folder to write (must not exist).")],
+    db: Db = DEFAULT_DB,
+) -> None:
+    """Write a pretrain run's checkpoint with its trainer state and lineage as a folder, to go on training it in another registry."""
+    run_id, step, folder = api.pack(db, run, out_dir)
+    size = sum(f.stat().st_size for f in folder.rglob("*") if f.is_file())
+    out.print(f"run {run_id} at step {step} packed into {folder} ({size / 1e6:.1f} MB); elsewhere: transfer unpack {folder} --db DB", soft_wrap=True)
+
+
+@command("unpack")
+def unpack_cmd(folder: Annotated[Path, typer.Argument(help="A folder written by `transfer pack`.")], db: Db = DEFAULT_DB) -> None:
+    """Import a pack into this registry: its runs keep their ids; then `transfer resume RUN` or `pretrain --branch RUN:STEP`."""
+    run, step = api.unpack(db, folder)
+    out.print(
+        f"run {run} with its checkpoint at step {step} is in {db}; go on with `transfer resume {run}` or `transfer pretrain --branch {run}:{step}`",
+        soft_wrap=True,
+    )
+
+
 @command("shipped")
 def shipped_cmd() -> None:
     """List the shipped agents and their provenance; one that fails its checks says why."""

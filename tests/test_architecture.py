@@ -85,7 +85,7 @@ def test_no_module_forwards_names_or_hides_first_party_imports_in_functions() ->
 
 
 def test_commands_that_never_train_import_no_torch(tmp_path: Path) -> None:
-    """Each command in a fresh interpreter: `runs`, `shipped`, `eval --agent`, `house`, `export` and `plot` (on a
+    """Each command in a fresh interpreter: `runs`, `shipped`, `eval --agent`, `house`, `export`, `plot`, `pack` and `unpack` (on a
     registry without their sweep: the same modules load before the one-line refusal)."""
     script = textwrap.dedent(f"""\
         import sys
@@ -94,7 +94,8 @@ def test_commands_that_never_train_import_no_torch(tmp_path: Path) -> None:
         db = {str(tmp_path / "runs.db")!r}
         for args in (["runs", "--db", db], ["shipped"], ["eval", "--agent", "random", "--episodes", "1", "--resolution", "16", "--json"],
                      ["house", "--out", {str(tmp_path / "h.json")!r}], ["export", "--sweep", "s-none", "--db", db],
-                     ["plot", "--sweep", "s-none", "--db", db, "--out", {str(tmp_path / "plots")!r}]):
+                     ["plot", "--sweep", "s-none", "--db", db, "--out", {str(tmp_path / "plots")!r}],
+                     ["pack", "--run", "r-none", "--out", {str(tmp_path / "pack")!r}, "--db", db], ["unpack", {str(tmp_path / "pack")!r}, "--db", db]):
             result = CliRunner().invoke(app, args)
             assert result.exit_code in (0, 2), (args, result.output, result.exception)
             assert "torch" not in sys.modules, args

@@ -29,6 +29,7 @@ from transfer.errors import RanksFailed, UserError
 from transfer.experiments import export, plot
 from transfer.io import atomic_write_bytes
 from transfer.report.pictures import draw_topdown, frame_strip, save_frames
+from transfer.runs import packs
 from transfer.runs.shipped import PREFIX, Provenance, read_shipped, shipped_names, shipped_root
 from transfer.runs.store import RunStore, unreadable_registry
 
@@ -216,6 +217,16 @@ def shipped_agents() -> list[tuple[str, Provenance | None, str]]:
         except UserError as e:
             found.append((PREFIX + name, None, str(e)))
     return found
+
+
+def pack(db: Path, run: str, out: Path) -> tuple[str, int, Path]:
+    """`transfer pack`: a pretrain run's checkpoint, trainer state and lineage as a folder another registry imports."""
+    return packs.pack_run(db, run, out)
+
+
+def unpack(db: Path, folder: Path) -> tuple[str, int]:
+    """`transfer unpack`: a pack's runs, metrics and checkpoint into this registry, under their own ids."""
+    return packs.unpack(db, folder)
 
 
 # -- backbones ----------------------------------------------------------------------------------
