@@ -39,6 +39,7 @@ def pack_rows(store: RunStore, run: str, step: int) -> tuple[list[dict[str, Any]
     (run, step, name, value), each stage's up to the step the next began from, `run`'s up to `step`.
     A run still `running` is packed as `crashed`: elsewhere it can only be resumed."""
     chain = branch_lineage(store, run)
+    newest = store.latest_checkpoint(run)
     rows: list[dict[str, Any]] = []
     metrics: list[list[Any]] = []
     for i, (row, until) in enumerate(chain):
@@ -48,7 +49,7 @@ def pack_rows(store: RunStore, run: str, step: int) -> tuple[list[dict[str, Any]
         if row["status"] == "running":
             row["status"] = "crashed"
         end = step if until is None else until
-        if until is None and row["status"] == "finished" and store.latest_checkpoint(run)["step"] != step:  # type: ignore[index]
+        if until is None and row["status"] == "finished" and (newest is None or newest["step"] != step):
             row["status"] = "crashed"  # packed short of its end: resumable from the pack's checkpoint
         rows.append(row)
         metrics += [[row["id"], m["step"], m["name"], m["value"]] for m in store.metrics(row["id"]) if m["step"] <= end]
