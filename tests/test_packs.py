@@ -79,13 +79,44 @@ def test_a_pack_carries_the_run_its_lineage_and_its_trainer_state(tmp_path: Path
     assert loaded.extra == {"step": 30, "updates": 3, "generator": [1, 2, 3]}
     assert loaded.optimizer_state["state"][0]["exp_avg_sq"].abs().sum() > 0
     assert (Path(ck["path"]) / "optimizer.pt").read_bytes() == (folder / CHECKPOINT / "optimizer.pt").read_bytes()
-    assert not original.exists()
-    there.reopen(b)  # crashed: `transfer resume` takes it
+    assert original.name == Path(ck["path"]).name
 
-    # Importing it again changes nothing.
-    before = (len(there.list_runs()), len(there.metrics(b)))
+    # Importing it again changes nothing; a pack of the same run at another step is refused.
+    def state() -> tuple:
+        s = RunStore.open(db)
+        return (s.list_runs(), [_rows(s.metrics(r), 10**9) for r in (a, b)], s.checkpoints(b))
+
+    before = state()
     assert unpack(db, folder) == (b, 30)
-    assert (len(RunStore.open(db).list_runs()), len(RunStore.open(db).metrics(b))) == before
+    assert state() == before
+    there.reopen(b)  # crashed: `transfer resume` takes it
+    assert there.get(b)["status"] == "running"
+
+
+def test_a_branch_whose_start_was_inferred_keeps_its_lineage_and_evaluations_stay_behind(tmp_path: Path) -> None:
+    """A branch made before `parent_step` was recorded: its start is inferred from the parent's
+    checkpoints here, which do not travel, so the pack records it. A carried summary names no
+    evaluation the registry elsewhere lacks; a second pack of a run already imported is refused."""
+    here = tmp_path / "here" / "runs.db"
+    store, a, _ = _lineage(here)
+    old = store.create_run("pretrain", {"model": {"x": 1}, "run": {"seed": 0}}, seed=0, parent=a)
+    for s in (15, 20):
+        store.log_metrics(old, s, {"train/success_rate": 0.5})
+    store.add_checkpoint(old, 20, _adam_checkpoint(checkpoint_dir(here, old), 20), {})
+    store.add_checkpoint(old, 25, _adam_checkpoint(checkpoint_dir(here, old), 25), {})
+    store.finish(old, {"steps": 25, "val_eval": "r-elsewhere", "val/success_rate": 0.5, "train/success_rate": 0.5})
+    assert [(r["id"], u) for r, u in branch_lineage(store, old)] == [(a, 10), (old, None)]
+    folder = pack_run(here, f"{old}:20", tmp_path / "pack")[2]
+    db = tmp_path / "there" / "runs.db"
+    unpack(db, folder)
+    there = RunStore.open(db)
+    assert [(r["id"], u) for r, u in branch_lineage(there, old)] == [(a, 10), (old, None)]
+    assert there.get(old)["status"] == "crashed"  # finished at 25, packed at 20
+    assert there.get(old)["summary"] == {"steps": 25, "train/success_rate": 0.5}
+    later = pack_run(here, f"{old}:25", tmp_path / "later")[2]
+    with pytest.raises(UserError, match=f"already holds run {old} at other steps"):
+        unpack(db, later)
+    assert [c["step"] for c in RunStore.open(db).checkpoints(old)] == [20]
 
 
 def test_bad_packs_are_refused_and_leave_the_registry_as_it_was(tmp_path: Path) -> None:

@@ -39,18 +39,24 @@ def pack_rows(store: RunStore, run: str, step: int) -> tuple[list[dict[str, Any]
     (run, step, name, value), each stage's up to the step the next began from, `run`'s up to `step`.
     A run still `running` is packed as `crashed`: elsewhere it can only be resumed."""
     chain = branch_lineage(store, run)
-    newest = store.latest_checkpoint(run)
     rows: list[dict[str, Any]] = []
     metrics: list[list[Any]] = []
     for i, (row, until) in enumerate(chain):
         row = dict(row)
         if i == 0:
             row["parent"], row["parent_step"] = None, None  # a parent the pack does not carry
+        else:
+            # Recorded, not inferred: the registry elsewhere lacks the parent's checkpoints that
+            # branch_lineage would infer an old branch's start from.
+            row["parent_step"] = chain[i - 1][1]
         if row["status"] == "running":
             row["status"] = "crashed"
         end = step if until is None else until
-        if until is None and row["status"] == "finished" and (newest is None or newest["step"] != step):
+        if until is None and row["status"] == "finished" and (row["summary"] or {}).get("steps") != step:
             row["status"] = "crashed"  # packed short of its end: resumable from the pack's checkpoint
+        if row["summary"]:
+            # Evaluations stay behind: no carried summary may name one the registry elsewhere lacks.
+            row["summary"] = {k: v for k, v in row["summary"].items() if k != "val_eval" and not k.startswith("val/")}
         rows.append(row)
         metrics += [[row["id"], m["step"], m["name"], m["value"]] for m in store.metrics(row["id"]) if m["step"] <= end]
     return rows, metrics
@@ -125,12 +131,14 @@ def unpack(db: Path, folder: Path) -> tuple[str, int]:
         mine = present.get(theirs["id"])
         if mine is not None and not _same_run(mine, theirs):
             raise UserError(f"--db {db}: holds another run {theirs['id']} (its config, commit or start differ from the pack's); allowed: a registry without it")
-    have = {c["step"] for c in store.checkpoints(run)} if run in present else set()
-    if step in have:
-        return run, step
+    if run in present:
+        if step in {c["step"] for c in store.checkpoints(run)}:
+            return run, step  # this pack, imported before
+        # The run went on here, or another pack of it came in: two histories must not mix.
+        raise UserError(f"--db {db}: already holds run {run} at other steps; allowed: a registry without it (or the same pack again)")
     final = checkpoint_dir(store.path, run) / f"step-{step:012d}"
     if final.exists():
-        raise UserError(f"{final} exists but the registry does not list it; allowed: a registry whose checkpoint folder holds no stray step-{step:012d}")
+        raise UserError(f"{final} exists but the registry does not list it (an unpack killed midway?); allowed: remove that folder, then unpack again")
     columns = set(store.db["runs"].columns_dict)
     final.parent.mkdir(parents=True, exist_ok=True)
     tmp = final.parent / f".tmp-step-{step:012d}-{secrets.token_hex(4)}"
@@ -147,6 +155,7 @@ def unpack(db: Path, folder: Path) -> tuple[str, int]:
             )
             os.rename(tmp, final)
             moved = True
+            read_verified(final)  # the copy is what was packed, or nothing is committed
             w["checkpoints"].insert({"run": run, "step": step, "path": str(final.resolve()), "metrics": to_json({}), "created": time.time()}, replace=True)
     except BaseException:
         shutil.rmtree(final if moved else tmp, ignore_errors=True)
