@@ -7,6 +7,9 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
+import secrets
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -68,3 +71,18 @@ def is_complete(path: Path | str) -> bool:
     except CheckpointError:
         return False
     return True
+
+
+def copy_checkpoint(checkpoint: Path, folder: Path, step: int) -> Path:
+    """A checkpoint folder copied to `folder/step-<step>/` (written aside, then renamed in), as a
+    registry keeps one it did not train (a shipped agent, a pack)."""
+    final = folder / f"step-{step:012d}"
+    folder.mkdir(parents=True, exist_ok=True)
+    tmp = folder / f".tmp-step-{step:012d}-{secrets.token_hex(4)}"
+    try:
+        shutil.copytree(checkpoint, tmp)
+        os.rename(tmp, final)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return final

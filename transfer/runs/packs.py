@@ -24,7 +24,7 @@ from typing import Any
 
 from transfer.errors import UserError
 from transfer.io import atomic_write_bytes
-from transfer.runs.folders import CheckpointError, checkpoint_dir, read_verified, to_json
+from transfer.runs.folders import CheckpointError, checkpoint_dir, copy_checkpoint, read_verified, to_json
 from transfer.runs.refs import branch_lineage, choose_checkpoint, split_ref
 from transfer.runs.store import RunStore
 
@@ -126,7 +126,8 @@ def unpack(db: Path, folder: Path) -> tuple[str, int]:
     store = RunStore.open(db)
     if store.path is None:
         raise UserError("a pack is unpacked into a registry file; allowed: --db PATH")
-    present = {r["id"]: r for r in store.list_runs() if r["id"] in {p["id"] for p in pack["runs"]}}
+    ids = {p["id"] for p in pack["runs"]}
+    present = {r["id"]: r for r in store.list_runs() if r["id"] in ids}
     for theirs in pack["runs"]:
         mine = present.get(theirs["id"])
         if mine is not None and not _same_run(mine, theirs):
@@ -140,11 +141,8 @@ def unpack(db: Path, folder: Path) -> tuple[str, int]:
     if final.exists():
         raise UserError(f"{final} exists but the registry does not list it (an unpack killed midway?); allowed: remove that folder, then unpack again")
     columns = set(store.db["runs"].columns_dict)
-    final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = final.parent / f".tmp-step-{step:012d}-{secrets.token_hex(4)}"
-    moved = False
+    copied: Path | None = None
     try:
-        shutil.copytree(Path(folder) / CHECKPOINT, tmp)
         # One write transaction: rows, metrics and the checkpoint's row land together or not at all.
         with store.write() as w:
             for theirs in pack["runs"]:
@@ -153,11 +151,11 @@ def unpack(db: Path, folder: Path) -> tuple[str, int]:
             w["metrics"].insert_all(
                 [{"run": r, "step": int(s), "name": n, "value": None if v is None else float(v)} for r, s, n, v in pack["metrics"]], replace=True
             )
-            os.rename(tmp, final)
-            moved = True
-            read_verified(final)  # the copy is what was packed, or nothing is committed
-            w["checkpoints"].insert({"run": run, "step": step, "path": str(final.resolve()), "metrics": to_json({}), "created": time.time()}, replace=True)
+            copied = copy_checkpoint(Path(folder) / CHECKPOINT, final.parent, step)
+            read_verified(copied)  # the copy is what was packed, or nothing is committed
+            w["checkpoints"].insert({"run": run, "step": step, "path": str(copied.resolve()), "metrics": to_json({}), "created": time.time()}, replace=True)
     except BaseException:
-        shutil.rmtree(final if moved else tmp, ignore_errors=True)
+        if copied is not None:
+            shutil.rmtree(copied, ignore_errors=True)
         raise
     return run, step

@@ -20,8 +20,6 @@ from __future__ import annotations
 import json
 import os
 import re
-import secrets
-import shutil
 from pathlib import Path
 from typing import Any
 
@@ -29,7 +27,7 @@ from pydantic import BaseModel, ConfigDict, ValidationError
 
 from transfer.config import Config
 from transfer.errors import UserError
-from transfer.runs.folders import CONFIG, MODEL, CheckpointError, checkpoint_dir, read_verified
+from transfer.runs.folders import CONFIG, MODEL, CheckpointError, checkpoint_dir, copy_checkpoint, read_verified
 from transfer.runs.store import TRAIN_SR, RunStore
 
 PREFIX = "pretrained:"
@@ -142,20 +140,6 @@ def read_shipped(ref: str) -> tuple[Provenance, Path, int, dict[str, Any]]:
     return prov, checkpoint, int(meta["step"]), config
 
 
-def _copy_into(checkpoint: Path, folder: Path, step: int) -> Path:
-    """The shipped checkpoint copied to `folder/step-<step>/` (written aside, then renamed in)."""
-    final = folder / f"step-{step:012d}"
-    folder.mkdir(parents=True, exist_ok=True)
-    tmp = folder / f".tmp-step-{step:012d}-{secrets.token_hex(4)}"
-    try:
-        shutil.copytree(checkpoint, tmp)
-        os.rename(tmp, final)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    return final
-
-
 def imported_provenance(row: dict[str, Any]) -> dict[str, Any] | None:
     """The provenance of the shipped agent a registry row was imported from (resolve_shipped), as
     JSON; None for a run trained in the registry."""
@@ -178,4 +162,4 @@ def resolve_shipped(store: RunStore, ref: str) -> str:
     }
     db = store.path
     curve = [(s, CURVE_METRIC, v) for s, v in prov.curve]
-    return store.import_pretrain(config, summary, step, lambda run: _copy_into(checkpoint, checkpoint_dir(db, run), step), prov.commit, curve)
+    return store.import_pretrain(config, summary, step, lambda run: copy_checkpoint(checkpoint, checkpoint_dir(db, run), step), prov.commit, curve)
