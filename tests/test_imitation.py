@@ -134,7 +134,34 @@ def test_ppo_gets_its_own_lr_once_the_warm_up_is_over() -> None:
     trainer.run(64, on_update=stats.append)
     sampler.close()
     assert [(s.metrics["train/imitation"], s.metrics["train/lr"]) for s in stats] == [(1.0, 1e-3), (0.0, 2e-4)]
-    assert phase_lr(cfg.ppo.model_copy(update={"rl_lr": None}), imitation=False) == 1e-3  # unset: one lr throughout
+    assert phase_lr(cfg.ppo.model_copy(update={"rl_lr": None}), imitation=False, start_step=32) == 1e-3  # unset: one lr throughout
+
+
+def test_an_lr_schedule_drops_the_lr_from_the_first_rollout_that_begins_at_its_step() -> None:
+    trainer, sampler = _small_trainer("ppo.lr=1e-3", "ppo.rl_lr=2e-4", "ppo.lr_schedule=[[64,5e-5]]")
+    stats: list = []
+    trainer.run(128, on_update=stats.append)
+    sampler.close()
+    # rollouts begin at 0 (the warm-up), 32, 64 and 96: the schedule acts from the one at 64 on
+    assert [s.metrics["train/lr"] for s in stats] == [1e-3, 2e-4, 5e-5, 5e-5]
+    ppo = load_config("smoke", overrides=["ppo.lr=1e-3", "ppo.lr_schedule=[[100,4e-4],[200,1e-4]]"]).ppo
+    assert [phase_lr(ppo, imitation=False, start_step=s) for s in (0, 99, 100, 199, 200, 10**9)] == [1e-3, 1e-3, 4e-4, 4e-4, 1e-4, 1e-4]
+    assert phase_lr(ppo, imitation=True, start_step=500) == 1e-3  # imitation keeps ppo.lr whatever the schedule says
+
+
+@pytest.mark.parametrize(
+    ("schedule", "problem"),
+    [
+        ("[[100,1e-4],[100,2e-4]]", "strictly increasing"),
+        ("[[200,1e-4],[100,2e-4]]", "strictly increasing"),
+        ("[[-1,1e-4]]", "at least 0"),
+        ("[[100,1.5]]", "(0, 1)"),
+    ],
+)
+def test_a_bad_lr_schedule_is_refused_naming_the_rule(schedule: str, problem: str) -> None:
+    with pytest.raises(UserError, match="lr_schedule") as err:
+        load_config("smoke", overrides=[f"ppo.lr_schedule={schedule}"])
+    assert problem in str(err.value)
 
 
 def test_kickstarting_labels_ppos_rollouts_with_the_teacher_that_no_longer_acts() -> None:

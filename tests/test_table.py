@@ -441,6 +441,7 @@ def test_agents_pretrained_another_way_get_their_own_label() -> None:
     # PPO's own lr after the warm-up, likewise only with a warm-up.
     assert label("ppo.imitation_steps=100", "ppo.rl_lr=2e-4") == "EmbCLIP-Codebook + DAgger {rl_lr=0.0002}"
     assert label("ppo.rl_lr=2e-4") == "EmbCLIP-Codebook"
+    assert label("ppo.lr_schedule=[[1000000,1e-4]]") == "EmbCLIP-Codebook {lr_schedule=1000000:0.0001}"
     assert label("ppo.imitation_steps=100", "ppo.kickstart_coef=0.5") == "EmbCLIP-Codebook + DAgger {kickstart=0.5}"
     # Kickstarting acts without a warm-up too, and names its teacher then.
     assert label("ppo.kickstart_coef=0.5", "ppo.teacher=explorer") == "EmbCLIP-Codebook {kickstart=0.5, teacher=explorer}"

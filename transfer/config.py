@@ -244,6 +244,12 @@ class PPOConfig(_Config):
         description="Adam learning rate once the imitation warm-up is over (PPO's own); None: ppo.lr throughout (the paper has no "
         "warm-up). Only read with imitation_steps > 0.",
     )
+    lr_schedule: tuple[tuple[int, float], ...] = Field(
+        (),
+        description="(env step, lr) pairs, steps increasing: a PPO rollout that begins at or after a pair's step trains at its lr (the "
+        "last such pair wins), e.g. [[1000000, 1e-4]] drops the lr at 1M (a lever, not the paper's: procthor-rl keeps one Adam lr); "
+        "empty: ppo.rl_lr (or ppo.lr) throughout. Imitation rollouts keep ppo.lr.",
+    )
     kickstart_coef: float = Field(
         0.0,
         ge=0,
@@ -282,6 +288,15 @@ class PPOConfig(_Config):
         description="DD-PPO straggler rule with several ranks: a rank stops collecting (after at least a quarter of its rollout) once this "
         "fraction of ranks has finished theirs; 1.0 turns it off.",
     )
+
+    @model_validator(mode="after")
+    def _lr_schedule_is_ordered(self) -> PPOConfig:
+        steps = [step for step, _ in self.lr_schedule]
+        if any(step < 0 for step in steps) or steps != sorted(set(steps)):
+            raise ValueError(f"lr_schedule's steps must be at least 0 and strictly increasing, got {steps}")
+        if not all(0 < lr < 1 for _, lr in self.lr_schedule):
+            raise ValueError(f"lr_schedule's lrs must lie in (0, 1), got {[lr for _, lr in self.lr_schedule]}")
+        return self
 
 
 class RunConfig(_Config):

@@ -56,9 +56,17 @@ def rollout_length(stages: tuple[tuple[int, int], ...], step: int) -> int:
     return stages[-1][0]
 
 
-def phase_lr(ppo: PPOConfig, imitation: bool) -> float:
-    """The Adam lr of an update: ppo.lr on an imitation rollout, ppo.rl_lr (when set) on a PPO one."""
-    return ppo.lr if imitation or ppo.rl_lr is None else ppo.rl_lr
+def phase_lr(ppo: PPOConfig, imitation: bool, start_step: int) -> float:
+    """The Adam lr of an update whose rollout began at env step `start_step`: ppo.lr on an imitation
+    rollout; on a PPO one, the last ppo.lr_schedule pair at or before `start_step`, else ppo.rl_lr
+    (when set), else ppo.lr. Keyed to the rollout's start, so a branch at a checkpoint and a
+    schedule step at that checkpoint give the same updates the same lr."""
+    if imitation:
+        return ppo.lr
+    scheduled = [lr for step, lr in ppo.lr_schedule if step <= start_step]
+    if scheduled:
+        return scheduled[-1]
+    return ppo.lr if ppo.rl_lr is None else ppo.rl_lr
 
 
 def curriculum_stage(stages: tuple[tuple[float, float, int], ...], step: int) -> tuple[float, float] | None:
@@ -281,10 +289,11 @@ class Trainer:
 
     def update(self, ro: Rollout) -> dict[str, float]:
         p = self.cfg.ppo
-        critic_only = not ro.imitation and self._critic_only(self.step - self.last_collected)
+        began = self.step - self.last_collected  # the env step this rollout started at
+        critic_only = not ro.imitation and self._critic_only(began)
         adv, ret, valid = self._advantages(ro)
         for group in self.opt.param_groups:  # set every update, so a resumed run gets it from its config
-            group["lr"] = phase_lr(p, ro.imitation)
+            group["lr"] = phase_lr(p, ro.imitation, began)
         n, world = ro.goal.shape[1], distributed.world_size()
         reduce = distributed.allreduce_sum if world > 1 else None
         sums: dict[str, float] = {}

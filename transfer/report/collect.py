@@ -64,7 +64,7 @@ def agent_label(cfg: dict) -> str:
 
 def lever_switches(cfg: dict) -> list[str]:
     """`key=value` for each training switch of a pretrain config that is not the paper's (the reward,
-    the task's Done, the curriculum, the lr, PPO minibatches, the stop and goal-in-view losses, the codebook temperature), so such agents never
+    the task's Done, the curriculum, the lr and its schedule, PPO minibatches, the stop and goal-in-view losses, the codebook temperature), so such agents never
     share a row with the paper's."""
     paper = RewardConfig().model_dump(mode="json")
     reward = {**paper, **cfg.get("domain", {}).get("reward", {})}
@@ -79,6 +79,8 @@ def lever_switches(cfg: dict) -> list[str]:
         out.append(f"lr={ppo['lr']:g}")  # the pretraining lr (an adaptation's own lr is its row's LR column)
     if ppo.get("imitation_steps", 0) and ppo.get("rl_lr") is not None:
         out.append(f"rl_lr={ppo['rl_lr']:g}")
+    if ppo.get("lr_schedule"):
+        out.append("lr_schedule=" + ";".join(f"{step}:{lr:g}" for step, lr in ppo["lr_schedule"]))
     if ppo.get("kickstart_coef", 0):
         out.append(f"kickstart={ppo['kickstart_coef']:g}")
     # The update-to-data ratio's lever (presets leave it alone; epochs they do set, for speed, so not named).
