@@ -299,6 +299,25 @@ def test_a_sources_imitation_warm_up_is_not_repeated_in_the_target() -> None:
     assert (asked.kickstart_coef, asked.teacher, asked.imitation_steps) == (0.5, "explorer", 0)
 
 
+def test_an_adaptation_trains_at_its_own_lr_whatever_lr_switches_its_source_had() -> None:
+    """A source pretrained with PPO's own lr after its warm-up (ppo.rl_lr) or an lr schedule once
+    made every adaptation train at that lr, so a sweep's lrs all gave the same trial."""
+    from transfer.adaptation import _target_config
+    from transfer.config import load_config
+    from transfer.ppo.trainer import phase_lr
+    from transfer.report.collect import adaptation_switches
+
+    source = load_config("smoke", overrides=["ppo.imitation_steps=16000", "ppo.rl_lr=3e-4", "ppo.lr_schedule=[[0,2e-4]]"])
+    for lr in (1e-4, 4e-4):
+        target = _target_config(source, "sapien-scenes", lr, "demo", []).ppo
+        assert (target.rl_lr, target.lr_schedule) == (None, ())
+        assert [phase_lr(target, imitation=False, start_step=s) for s in (0, 10**6)] == [lr, lr]
+    # Asked for in adapt, an lr schedule is the adaptation's own, and its row names it.
+    asked = _target_config(source, "sapien-scenes", 1e-4, "demo", ["ppo.lr_schedule=[[50000,5e-5]]"])
+    assert phase_lr(asked.ppo, imitation=False, start_step=50000) == 5e-5
+    assert "lr_schedule=50000:5e-05" in adaptation_switches(asked.model_dump(mode="json"))
+
+
 def test_the_plan_shows_the_reward_the_adapted_run_trains_with(source: tuple[Path, str]) -> None:
     """adapt inherits the source's domain.reward; the diff shows that one, and an override as a change."""
     db, src = source

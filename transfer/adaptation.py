@@ -66,8 +66,18 @@ def _target_config(source_cfg: Config, domain: str, lr: float | None, preset: st
     # and its kickstarting are not repeated in the target (its teacher would label the target
     # domain); `--set ppo.imitation_steps=N` or `--set ppo.kickstart_coef=W` asks for them, and the
     # table names them. Nor is the goal-in-view loss: a pretraining lever, whose head stayed with
-    # the source's trainer (`--set ppo.goal_aux_coef=W` trains a new one).
-    tree["ppo"] = {**tree["ppo"], "imitation_steps": 0, "critic_warmup_steps": 0, "goal_aux_coef": 0.0, "kickstart_coef": 0.0}
+    # the source's trainer (`--set ppo.goal_aux_coef=W` trains a new one). Nor are its lr after the
+    # warm-up and its lr schedule: the adaptation's lr is ppo.lr, the row's LR column, and a source's
+    # rl_lr would otherwise overrule every lr a sweep asks for.
+    tree["ppo"] = {
+        **tree["ppo"],
+        "imitation_steps": 0,
+        "critic_warmup_steps": 0,
+        "goal_aux_coef": 0.0,
+        "kickstart_coef": 0.0,
+        "rl_lr": None,
+        "lr_schedule": [],
+    }
     if preset is not None:
         if preset not in PRESETS:
             raise UserError(f"unknown preset {preset!r}; allowed: {', '.join(PRESETS)}")

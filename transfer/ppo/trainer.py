@@ -59,14 +59,15 @@ def rollout_length(stages: tuple[tuple[int, int], ...], step: int) -> int:
 def phase_lr(ppo: PPOConfig, imitation: bool, start_step: int) -> float:
     """The Adam lr of an update whose rollout began at env step `start_step`: ppo.lr on an imitation
     rollout; on a PPO one, the last ppo.lr_schedule pair at or before `start_step`, else ppo.rl_lr
-    (when set), else ppo.lr. Keyed to the rollout's start, so a branch at a checkpoint and a
-    schedule step at that checkpoint give the same updates the same lr."""
+    when there is a warm-up for it to follow, else ppo.lr. Keyed to the rollout's start, so a
+    branch at a checkpoint and a schedule step at that checkpoint give the same updates the same lr."""
     if imitation:
         return ppo.lr
     scheduled = [lr for step, lr in ppo.lr_schedule if step <= start_step]
     if scheduled:
         return scheduled[-1]
-    return ppo.lr if ppo.rl_lr is None else ppo.rl_lr
+    # rl_lr is PPO's lr after a warm-up; without one (an adaptation keeps its source's keys) ppo.lr rules.
+    return ppo.rl_lr if ppo.rl_lr is not None and ppo.imitation_steps > 0 else ppo.lr
 
 
 def curriculum_stage(stages: tuple[tuple[float, float, int], ...], step: int) -> tuple[float, float] | None:

@@ -27,7 +27,7 @@ def finetuned_label(trainable: list[str] | tuple[str, ...]) -> str:
 def adaptation_switches(cfg: dict) -> list[str]:
     """`key=value` for the teacher-borne switches an adaptation run (its own config) trained with
     beyond the paper's RL alone: an imitation warm-up, kickstarting, their teacher, a goal-in-view
-    loss. Its lr is the row's LR column and what its source did is the model's label; other PPO
+    loss, an lr schedule. Its lr is the row's LR column and what its source did is the model's label; other PPO
     settings given to adapt with --set (minibatches, entropy, ...) are not named here."""
     ppo = cfg.get("ppo", {})
     out = [f"imitation_steps={ppo['imitation_steps']}"] if ppo.get("imitation_steps", 0) else []
@@ -37,7 +37,13 @@ def adaptation_switches(cfg: dict) -> list[str]:
         out.append(f"teacher={ppo.get('teacher', PPOConfig.model_fields['teacher'].default)}")
     if ppo.get("goal_aux_coef", 0):
         out.append(f"goal_aux={ppo['goal_aux_coef']}")
+    if ppo.get("lr_schedule"):  # the LR column is then only where the lr starts
+        out.append(_schedule_label(ppo["lr_schedule"]))
     return out
+
+
+def _schedule_label(schedule: list) -> str:
+    return "lr_schedule=" + ";".join(f"{step}:{lr:g}" for step, lr in schedule)
 
 
 def adapted_label(cfg: dict) -> str:
@@ -80,7 +86,7 @@ def lever_switches(cfg: dict) -> list[str]:
     if ppo.get("imitation_steps", 0) and ppo.get("rl_lr") is not None:
         out.append(f"rl_lr={ppo['rl_lr']:g}")
     if ppo.get("lr_schedule"):
-        out.append("lr_schedule=" + ";".join(f"{step}:{lr:g}" for step, lr in ppo["lr_schedule"]))
+        out.append(_schedule_label(ppo["lr_schedule"]))
     if ppo.get("kickstart_coef", 0):
         out.append(f"kickstart={ppo['kickstart_coef']:g}")
     # The update-to-data ratio's lever (presets leave it alone; epochs they do set, for speed, so not named).
