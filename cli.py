@@ -241,9 +241,13 @@ def pretrain_cmd(
     model: Annotated[
         str, typer.Option(help="; ".join(f"{k}: {name}" for k, (_, name) in api.MODELS.items()) + " (the last four: the paper's ablations).")
     ] = "codebook",
-    preset: Annotated[str | None, typer.Option(help="smoke (seconds), demo (minutes), bench (2M steps), paper (documented only).")] = None,
+    preset: Annotated[
+        str | None,
+        typer.Option(help="smoke (seconds), demo (minutes), bench (2M steps, with the learned recipe transfer/recipes/bench.toml), paper (documented only)."),
+    ] = None,
     config: Annotated[Path | None, typer.Option(help="A TOML, JSON or YAML config file.")] = None,
     sets: Annotated[list[str] | None, typer.Option("--set", help="Override a config key, e.g. --set ppo.lr=1e-4 (repeatable).")] = None,
+    paper: Annotated[bool, typer.Option("--paper", help="The paper's recipe: leave out the preset's learned recipe (bench has one).")] = False,
     db: Db = DEFAULT_DB,
     nproc: Nproc = 1,
     device: Device = None,
@@ -256,7 +260,7 @@ def pretrain_cmd(
     ] = None,
 ) -> None:
     """Pretrain an agent with PPO; prints the run id, then progress (steps/s, rolling SR, reward)."""
-    cfg = api.resolve_config(domain, model, preset, config, [*(sets or []), *([f"run.device={device}"] if device else [])])
+    cfg = api.resolve_config(domain, model, preset, config, [*(sets or []), *([f"run.device={device}"] if device else [])], paper)
     if nproc > 1 and not IN_RANK:
         api.check_scale_out(cfg, nproc)
         return _spawn(ctx, nproc, db)

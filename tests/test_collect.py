@@ -7,10 +7,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from transfer.adaptation import _target_config
 from transfer.config import load_config
 from transfer.errors import UserError
 from transfer.report import collect
 from transfer.runs.store import RunStore
+from transfer.training import resolve_config
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -83,13 +85,22 @@ def test_rows_of_one_benchmark_on_different_manifests_are_refused() -> None:
         collect.table_rows(store, [], evals)
 
 
-def test_the_shipped_recipe_file_is_the_run_of_docs_section_17_and_labels_every_switch() -> None:
-    """configs/recipe.toml holds the learning.md section 17 recipe (section 13's on the 60k-frame
-    sem_cnn); its agents are never labelled as the paper's, nor as ones on the default sem_cnn file."""
-    recipe = load_config("bench", ROOT / "configs" / "recipe.toml")
+def test_the_bench_preset_pretrains_with_the_learned_recipe_unless_paper_and_labels_every_switch() -> None:
+    """`transfer pretrain --preset bench` trains with transfer/recipes/bench.toml (docs/learning.md
+    sections 13, 17 and 20); `--paper` and the other presets keep the paper's recipe. Its agents are
+    never labelled as the paper's, nor as ones on the default sem_cnn file."""
     by_hand = ["model.backbone=sem_cnn", "model.backbone_weights=transfer/weights/sem_cnn_60k.safetensors", "ppo.teacher=explorer"]
     by_hand += ["ppo.imitation_steps=150000", "ppo.kickstart_coef=1.0", "ppo.goal_aux_coef=1.0", "ppo.minibatches=4", "ppo.lr=1e-3"]
-    assert recipe == load_config("bench", overrides=[*by_hand, "run.checkpoint_every=50000"])
+    recipe = resolve_config("pybullet-houses", "codebook", "bench", None, [])
+    assert recipe == load_config("bench", overrides=[*by_hand, "model.bottleneck=codebook"])
+    assert resolve_config("pybullet-houses", "codebook", "bench", None, [], paper=True) == load_config("bench", overrides=["model.bottleneck=codebook"])
+    assert resolve_config("pybullet-houses", "baseline", "demo", None, []) == load_config("demo", overrides=["model.bottleneck=none"])  # none of its own
+    # The file is a plain config too: another preset trains with it through --config.
+    assert load_config("demo", ROOT / "transfer" / "recipes" / "bench.toml") == load_config("demo", overrides=by_hand)
+    # An override still wins over the recipe, and the adaptation side never reads it.
+    assert resolve_config("pybullet-houses", "codebook", "bench", None, ["ppo.imitation_steps=0"]).ppo.imitation_steps == 0
+    adapted = _target_config(load_config("smoke"), "sapien-scenes", 1e-4, "bench", []).ppo
+    assert (adapted.minibatches, adapted.teacher, adapted.lr, adapted.total_steps) == (1, "expert", 1e-4, 2_000_000)
     label = collect.agent_label(recipe.model_dump(mode="json"))
     assert label == "EmbCLIP-Codebook [sem_cnn: sem_cnn_60k] + DAgger {lr=0.001, kickstart=1, minibatches=4, teacher=explorer, goal_aux=1.0}"
 

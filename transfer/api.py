@@ -86,11 +86,12 @@ def list_runs(db: Path, kind: str | None = None, checkpoints: bool = False) -> l
 # -- training (torch) ---------------------------------------------------------------------------
 
 
-def resolve_config(domain: str, model: str, preset: str | None, config_path: Path | None, overrides: list[str]) -> Config:
-    """A pretrain run's config from the CLI's model name, preset, file and `--set` overrides."""
+def resolve_config(domain: str, model: str, preset: str | None, config_path: Path | None, overrides: list[str], paper: bool = False) -> Config:
+    """A pretrain run's config from the CLI's model name, preset (with its learned recipe unless
+    `paper`), file and `--set` overrides."""
     from transfer import training
 
-    return training.resolve_config(domain, model, preset, config_path, overrides)
+    return training.resolve_config(domain, model, preset, config_path, overrides, paper)
 
 
 def check_scale_out(cfg: Config, world: int | None = None) -> None:

@@ -373,6 +373,20 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
+# The learned recipe a preset pretrains with unless `transfer pretrain --paper` asks for the paper's
+# (docs/learning.md section 20). Read by pretraining only: adapt and sweep take a preset's scale,
+# and their model from the source. A preset without an entry pretrains with the paper's recipe.
+RECIPES_DIR = Path(__file__).parent / "recipes"
+PRETRAIN_RECIPES: dict[str, Path] = {"bench": RECIPES_DIR / "bench.toml"}
+
+
+def pretrain_recipe(preset: str | None, paper: bool) -> dict[str, Any]:
+    """The config tree a pretrain run lays under its preset: that preset's learned recipe, or none
+    (the paper's recipe) with `paper` or for a preset that has none."""
+    path = None if paper or preset is None else PRETRAIN_RECIPES.get(preset)
+    return _read(path) if path is not None else {}
+
+
 def overrides_from_defaults(config: dict[str, Any]) -> list[str]:
     """The `key=value` overrides that turn the defaults into `config` (a resolved config's JSON
     dump), one per leaf that differs: `load_config(overrides=...)` rebuilds it exactly."""

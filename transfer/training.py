@@ -19,7 +19,7 @@ from pathlib import Path
 import torch
 
 from domains.registry import DomainError, check_split, domain_spec, make_env
-from transfer.config import Config, bottleneck_of, load_config, observation_of
+from transfer.config import Config, bottleneck_of, load_config, merge_trees, observation_of, pretrain_recipe
 from transfer.errors import UserError
 from transfer.evaluation import record_eval
 from transfer.policy import EmbCLIPPolicy, build_policy
@@ -53,8 +53,9 @@ def env_factory(cfg: Config, split: str | None = None) -> Callable[[], object]:
 OnUpdate = Callable[[UpdateStats], None]
 
 
-def resolve_config(domain: str, model: str, preset: str | None, config_path: Path | None, overrides: list[str]) -> Config:
-    base = {"domain": {"name": domain}, "model": {"bottleneck": bottleneck_of(model)}}
+def resolve_config(domain: str, model: str, preset: str | None, config_path: Path | None, overrides: list[str], paper: bool = False) -> Config:
+    """A pretrain run's config: the preset's learned recipe (none with `paper`), the preset, the file, then overrides."""
+    base = merge_trees(pretrain_recipe(preset, paper), {"domain": {"name": domain}, "model": {"bottleneck": bottleneck_of(model)}})
     cfg = load_config(preset, config_path, overrides, base=base)
     try:
         spec = domain_spec(cfg.domain.name, cfg.domain.resolution)
