@@ -36,7 +36,7 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from domains.registry import make_env
 from domains.task import ACTIONS
-from transfer.config import MODELS, bottleneck_of, load_config
+from transfer.config import MODELS, PRETRAIN_RECIPES, bottleneck_of, load_config, pretrain_recipe
 from transfer.policy import build_policy
 from transfer.ppo.sampler import Sampler
 from transfer.ppo.trainer import Trainer, curriculum_stage, rollout_length
@@ -187,16 +187,33 @@ def main() -> None:
         default=None,
         help="KEY=VALUE on top of the config (repeatable): instead of the breakdown, time the loop with and without them, alternated, and print the cost ratio",
     )
-    ap.add_argument("--rounds", type=int, default=2, help="with --recipe: alternations of base and recipe")
+    ap.add_argument(
+        "--learned",
+        action="store_true",
+        help="time the preset's learned recipe (transfer/recipes/, what `transfer pretrain --preset P` trains with) against the "
+        "paper's (--paper), alternated; --recipe KEY=VALUE then adds to the learned side (e.g. ppo.imitation_steps=1 for its PPO phase)",
+    )
+    ap.add_argument("--rounds", type=int, default=2, help="with --recipe or --learned: alternations of base and recipe")
     ap.add_argument("--smoke", action="store_true", help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)")
     args = ap.parse_args()
     if args.smoke:
         args.preset, args.updates = "smoke", 1
     cfg = load_config(args.preset, overrides=[f"model.bottleneck={bottleneck_of(args.model)}", *args.sets])
-    if args.recipe is not None:
-        recipe = load_config(args.preset, overrides=[f"model.bottleneck={bottleneck_of(args.model)}", *args.sets, *args.recipe])
+    if args.recipe is not None or args.learned:
+        extra = args.recipe or []
+        learned = pretrain_recipe(args.preset, paper=not args.learned)
+        recipe = load_config(args.preset, overrides=[f"model.bottleneck={bottleneck_of(args.model)}", *args.sets, *extra], base=learned)
+        if args.learned and not learned:
+            raise SystemExit(f"preset {args.preset!r} has no learned recipe; allowed: {', '.join(PRETRAIN_RECIPES)}")
         rounds = 1 if args.smoke else args.rounds
-        out = {"preset": args.preset, "model": args.model, "recipe": args.recipe, "updates": args.updates, **side_by_side(cfg, recipe, args.updates, rounds)}
+        out = {
+            "preset": args.preset,
+            "model": args.model,
+            "learned": args.learned,
+            "recipe": extra,
+            "updates": args.updates,
+            **side_by_side(cfg, recipe, args.updates, rounds),
+        }
         print(json.dumps({**out, "cores": os.cpu_count(), "jemalloc": "jemalloc" in os.environ.get("LD_PRELOAD", "")}))
         return
     steps = rollout_length(cfg.ppo.rollout_stages, 10**12)  # the post-warm-up rollout length
