@@ -91,6 +91,7 @@ def test_the_bench_preset_pretrains_with_the_learned_recipe_unless_paper_and_lab
     never labelled as the paper's, nor as ones on the default sem_cnn file."""
     by_hand = ["model.backbone=sem_cnn", "model.backbone_weights=transfer/weights/sem_cnn_60k.safetensors", "ppo.teacher=explorer"]
     by_hand += ["ppo.imitation_steps=150000", "ppo.kickstart_coef=1.0", "ppo.goal_aux_coef=1.0", "ppo.minibatches=4", "ppo.lr=1e-3"]
+    by_hand += ["ppo.rl_lr=3e-4", "ppo.lr_schedule=[[1000000,1e-4]]"]
     recipe = resolve_config("pybullet-houses", "codebook", "bench", None, [])
     assert recipe == load_config("bench", overrides=[*by_hand, "model.bottleneck=codebook"])
     assert resolve_config("pybullet-houses", "codebook", "bench", None, [], paper=True) == load_config("bench", overrides=["model.bottleneck=codebook"])
@@ -102,7 +103,10 @@ def test_the_bench_preset_pretrains_with_the_learned_recipe_unless_paper_and_lab
     adapted = _target_config(load_config("smoke"), "sapien-scenes", 1e-4, "bench", []).ppo
     assert (adapted.minibatches, adapted.teacher, adapted.lr, adapted.total_steps) == (1, "expert", 1e-4, 2_000_000)
     label = collect.agent_label(recipe.model_dump(mode="json"))
-    assert label == "EmbCLIP-Codebook [sem_cnn: sem_cnn_60k] + DAgger {lr=0.001, kickstart=1, minibatches=4, teacher=explorer, goal_aux=1.0}"
+    assert label == (
+        "EmbCLIP-Codebook [sem_cnn: sem_cnn_60k] + DAgger {lr=0.001, rl_lr=0.0003, lr_schedule=1000000:0.0001, kickstart=1, minibatches=4, "
+        "teacher=explorer, goal_aux=1.0}"
+    )
 
 
 def test_only_finished_eval_runs_make_rows() -> None:
