@@ -255,7 +255,7 @@ def pretrain_cmd(
         str | None,
         typer.Option(
             help="RUN[:STEP]: start from that pretrain run's checkpoint (weights, optimiser, counters), under this config; "
-            "the new run's parent is RUN. For switches that act after STEP only, e.g. ppo.rl_lr after the warm-up."
+            "the new run's parent is RUN. For switches that act after STEP only, e.g. ppo.rl_lr after the warm-up, or ppo.lr."
         ),
     ] = None,
 ) -> None:
@@ -377,7 +377,7 @@ def adapt_cmd(
     domain: Domain = "sapien-scenes",
     freeze: Freeze = "policy,codebook",
     unfreeze: Unfreeze = None,
-    lr: Annotated[float | None, typer.Option(help="Adam learning rate (default: the preset's).")] = None,
+    lr: Annotated[float | None, typer.Option(help="Adam learning rate (default: the source run's ppo.lr).")] = None,
     preset: Preset = None,
     sets: Sets = None,
     seed: Annotated[int | None, typer.Option(help="Seed of the adaptation (default: the source run's).")] = None,

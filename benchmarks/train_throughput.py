@@ -201,10 +201,10 @@ def main() -> None:
     cfg = load_config(args.preset, overrides=[f"model.bottleneck={bottleneck_of(args.model)}", *args.sets])
     if args.recipe is not None or args.learned:
         extra = args.recipe or []
+        if args.learned and args.preset not in PRETRAIN_RECIPES:
+            raise SystemExit(f"preset {args.preset!r} has no learned recipe; allowed: {', '.join(PRETRAIN_RECIPES)}")
         learned = pretrain_recipe(args.preset, paper=not args.learned)
         recipe = load_config(args.preset, overrides=[f"model.bottleneck={bottleneck_of(args.model)}", *args.sets, *extra], base=learned)
-        if args.learned and not learned:
-            raise SystemExit(f"preset {args.preset!r} has no learned recipe; allowed: {', '.join(PRETRAIN_RECIPES)}")
         rounds = 1 if args.smoke else args.rounds
         out = {
             "preset": args.preset,

@@ -147,6 +147,8 @@ def test_an_lr_schedule_drops_the_lr_from_the_first_rollout_that_begins_at_its_s
     ppo = load_config("smoke", overrides=["ppo.lr=1e-3", "ppo.lr_schedule=[[100,4e-4],[200,1e-4]]"]).ppo
     assert [phase_lr(ppo, imitation=False, start_step=s) for s in (0, 99, 100, 199, 200, 10**9)] == [1e-3, 1e-3, 4e-4, 4e-4, 1e-4, 1e-4]
     assert phase_lr(ppo, imitation=True, start_step=500) == 1e-3  # imitation keeps ppo.lr whatever the schedule says
+    # rl_lr is PPO's lr after a warm-up: without one (an adaptation keeps its source's keys) ppo.lr rules.
+    assert phase_lr(load_config("smoke", overrides=["ppo.lr=1e-3", "ppo.rl_lr=2e-4"]).ppo, imitation=False, start_step=0) == 1e-3
 
 
 @pytest.mark.parametrize(

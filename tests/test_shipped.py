@@ -325,12 +325,12 @@ def test_a_branched_run_ships_with_the_stages_it_was_branched_from(trained: tupl
 
 @pytest.mark.fast
 def test_the_agents_in_the_package_pass_their_checks(monkeypatch: pytest.MonkeyPatch) -> None:
-    """The two agents `make demo` adapts ship in transfer/pretrained/ and load: hashes, step and
-    config as their provenance says, each the model its name says."""
+    """The two agents `make demo` adapts, and the 2M codebook agent, ship in transfer/pretrained/ and
+    load: hashes, step and config as their provenance says, each the model its name says."""
     monkeypatch.delenv(ROOT_ENV, raising=False)
     from transfer.runs.shipped import read_shipped
 
-    for name, bottleneck in (("baseline", "none"), ("codebook", "codebook")):
+    for name, bottleneck in (("baseline", "none"), ("codebook", "codebook"), ("codebook-2m", "codebook")):
         prov, _, step, config = read_shipped(f"pretrained:{name}")
         assert prov.name == name and step == prov.env_steps and config["model"]["bottleneck"] == bottleneck
         assert prov.val.episodes >= 200 and prov.branched_from  # scored on 200 val episodes; trained as a chain of branches

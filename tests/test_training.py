@@ -16,6 +16,7 @@ from typer.testing import CliRunner
 
 from cli import app
 from transfer.config import load_config
+from transfer.errors import UserError
 from transfer.policy import build_policy
 from transfer.runs.store import RunStore
 from transfer.training import resolve_config
@@ -138,6 +139,12 @@ def test_killed_run_is_crashed_and_resume_completes_it(tmp_path: Path) -> None:
     assert steps[-1] == 1024 and steps == sorted(set(steps))
     again = runner.invoke(app, ["resume", run["id"], "--db", str(db)])
     assert again.exit_code == 2 and "is finished" in again.stderr
+
+
+def test_resolve_config_refuses_an_rl_lr_that_no_warm_up_would_read() -> None:
+    with pytest.raises(UserError, match=r"ppo.rl_lr=0.0001 is PPO's lr after an imitation warm-up.*allowed: ppo.lr, or ppo.lr_schedule"):
+        resolve_config("pybullet-houses", "codebook", "smoke", None, ["ppo.rl_lr=1e-4"])
+    assert resolve_config("pybullet-houses", "codebook", "smoke", None, ["ppo.rl_lr=1e-4", "ppo.imitation_steps=64"]).ppo.rl_lr == 1e-4
 
 
 def test_resolve_config_rejects_an_unknown_domain() -> None:

@@ -57,6 +57,12 @@ def resolve_config(domain: str, model: str, preset: str | None, config_path: Pat
     """A pretrain run's config: the preset's learned recipe (none with `paper`), the preset, the file, then overrides."""
     base = merge_trees(pretrain_recipe(preset, paper), {"domain": {"name": domain}, "model": {"bottleneck": bottleneck_of(model)}})
     cfg = load_config(preset, config_path, overrides, base=base)
+    if cfg.ppo.rl_lr is not None and cfg.ppo.imitation_steps == 0:
+        # Not a Config check: stored adaptation configs carry their source's rl_lr, unread without a warm-up.
+        raise UserError(
+            f"ppo.rl_lr={cfg.ppo.rl_lr:g} is PPO's lr after an imitation warm-up, and this run has none (ppo.imitation_steps=0); "
+            "allowed: ppo.lr, or ppo.lr_schedule=[[STEP, LR]] for a later lr"
+        )
     try:
         spec = domain_spec(cfg.domain.name, cfg.domain.resolution)
         check_split(spec, cfg.domain.split)
