@@ -145,6 +145,8 @@ def test_resolve_config_refuses_an_rl_lr_that_no_warm_up_would_read() -> None:
     with pytest.raises(UserError, match=r"ppo.rl_lr=0.0001 is PPO's lr after an imitation warm-up.*allowed: ppo.lr, or ppo.lr_schedule"):
         resolve_config("pybullet-houses", "codebook", "smoke", None, ["ppo.rl_lr=1e-4"])
     assert resolve_config("pybullet-houses", "codebook", "smoke", None, ["ppo.rl_lr=1e-4", "ppo.imitation_steps=64"]).ppo.rl_lr == 1e-4
+    # The bench recipe's own rl_lr may go unread: turning its warm-up off is no error.
+    assert resolve_config("pybullet-houses", "codebook", "bench", None, ["ppo.imitation_steps=0"]).ppo.imitation_steps == 0
 
 
 def test_resolve_config_rejects_an_unknown_domain() -> None:

@@ -55,10 +55,12 @@ OnUpdate = Callable[[UpdateStats], None]
 
 def resolve_config(domain: str, model: str, preset: str | None, config_path: Path | None, overrides: list[str], paper: bool = False) -> Config:
     """A pretrain run's config: the preset's learned recipe (none with `paper`), the preset, the file, then overrides."""
-    base = merge_trees(pretrain_recipe(preset, paper), {"domain": {"name": domain}, "model": {"bottleneck": bottleneck_of(model)}})
-    cfg = load_config(preset, config_path, overrides, base=base)
-    if cfg.ppo.rl_lr is not None and cfg.ppo.imitation_steps == 0:
-        # Not a Config check: stored adaptation configs carry their source's rl_lr, unread without a warm-up.
+    mine = {"domain": {"name": domain}, "model": {"bottleneck": bottleneck_of(model)}}
+    cfg = load_config(preset, config_path, overrides, base=merge_trees(pretrain_recipe(preset, paper), mine))
+    # An rl_lr the user asked for (file or --set) that no warm-up reads would change nothing, silently.
+    # Not a Config check: stored adaptation configs carry their source's rl_lr, and a recipe's rl_lr
+    # is fine to leave unread when its warm-up is turned off.
+    if cfg.ppo.imitation_steps == 0 and load_config(preset, config_path, overrides, base=mine).ppo.rl_lr is not None:
         raise UserError(
             f"ppo.rl_lr={cfg.ppo.rl_lr:g} is PPO's lr after an imitation warm-up, and this run has none (ppo.imitation_steps=0); "
             "allowed: ppo.lr, or ppo.lr_schedule=[[STEP, LR]] for a later lr"
