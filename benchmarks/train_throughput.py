@@ -36,11 +36,11 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from domains.registry import make_env
 from domains.task import ACTIONS
-from transfer.config import MODELS, PRETRAIN_RECIPES, bottleneck_of, load_config, pretrain_recipe
+from transfer.config import MODELS, PRETRAIN_RECIPES, bottleneck_of, load_config
 from transfer.policy import build_policy
 from transfer.ppo.sampler import Sampler
 from transfer.ppo.trainer import Trainer, curriculum_stage, rollout_length
-from transfer.training import env_factory
+from transfer.training import env_factory, resolve_config
 
 
 def cpu_seconds(pids: list[int]) -> float:
@@ -203,8 +203,8 @@ def main() -> None:
         extra = args.recipe or []
         if args.learned and args.preset not in PRETRAIN_RECIPES:
             raise SystemExit(f"preset {args.preset!r} has no learned recipe; allowed: {', '.join(PRETRAIN_RECIPES)}")
-        learned = pretrain_recipe(args.preset, paper=not args.learned)
-        recipe = load_config(args.preset, overrides=[f"model.bottleneck={bottleneck_of(args.model)}", *args.sets, *extra], base=learned)
+        # The config `transfer pretrain` would train: the recipe laid under the preset as it does.
+        recipe = resolve_config("pybullet-houses", args.model, args.preset, None, [*args.sets, *extra], paper=not args.learned)
         rounds = 1 if args.smoke else args.rounds
         out = {
             "preset": args.preset,
