@@ -488,22 +488,34 @@ def ship_cmd(
 
 @command("pack")
 def pack_cmd(
-    run: Annotated[str, typer.Option("--run", help="A pretrain run, RUN or RUN:STEP (default: its newest checkpoint), of any status.")],
     out_dir: Annotated[Path, typer.Option("--out", help="The pack folder to write (must not exist).")],
+    run: Annotated[str | None, typer.Option("--run", help="A pretrain run, RUN or RUN:STEP (default: its newest checkpoint), of any status.")] = None,
+    sweep: Annotated[str | None, typer.Option("--sweep", help="A sweep (finished or not), with the runs and evaluations behind it.")] = None,
     db: Db = DEFAULT_DB,
 ) -> None:
-    """Write a pretrain run's checkpoint with its trainer state and lineage as a folder, to go on training it in another registry."""
-    run_id, step, folder = api.pack(db, run, out_dir)
+    """Write a pretrain run (with its trainer state and lineage) or a sweep as a folder, to go on with it in another registry."""
+    if (run is None) == (sweep is None):
+        _fail("give one of --run RUN (a pretrain run) or --sweep SWEEP (an adaptation sweep)")
+    if sweep is not None:
+        sweep_id, finished, carried, folder = api.pack_sweep(db, sweep, out_dir)
+        what = f"sweep {sweep_id} ({finished} finished trials, {carried} checkpoints)"
+    else:
+        run_id, step, folder = api.pack(db, run or "", out_dir)
+        what = f"run {run_id} at step {step}"
     size = sum(f.stat().st_size for f in folder.rglob("*") if f.is_file())
-    out.print(f"run {run_id} at step {step} packed into {folder} ({size / 1e6:.1f} MB); elsewhere: transfer unpack {folder} --db DB", soft_wrap=True)
+    out.print(f"{what} packed into {folder} ({size / 1e6:.1f} MB); elsewhere: transfer unpack {folder} --db DB", soft_wrap=True)
 
 
 @command("unpack")
 def unpack_cmd(folder: Annotated[Path, typer.Argument(help="A folder written by `transfer pack`.")], db: Db = DEFAULT_DB) -> None:
-    """Import a pack into this registry: its runs keep their ids; then `transfer resume RUN` or `pretrain --branch RUN:STEP`."""
-    run, step = api.unpack(db, folder)
+    """Import a pack into this registry, its runs under their own ids; then resume the run, or run the sweep's command again."""
+    got = api.unpack(db, folder)
+    if got.sweep is not None:
+        done = "is in" if got.written else "was already in"
+        out.print(f"sweep {got.sweep} ({got.finished} finished trials) {done} {db}; the same `transfer sweep` command there runs what is left", soft_wrap=True)
+        return
     out.print(
-        f"run {run} with its checkpoint at step {step} is in {db}; go on with `transfer resume {run}` or `transfer pretrain --branch {run}:{step}`",
+        f"run {got.run} with its checkpoint at step {got.step} is in {db}; go on with `transfer resume {got.run}` or `transfer pretrain --branch {got.run}:{got.step}`",
         soft_wrap=True,
     )
 

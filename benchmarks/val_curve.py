@@ -60,7 +60,9 @@ def curve(db: Path, run: str, episodes: int, every: int = 1, follow: bool = Fals
             _, summary = record_eval(store, owner, step, policy, cfg.domain.name, "val", episodes, cfg.domain.resolution)
         points.append({"step": step, "run": owner, "success_rate": summary["success_rate"], "spl": summary["spl"]})
     stages = list(dict.fromkeys(owner for owner, _ in checkpoints)) or [run]
-    return {"db": str(db), "run": run, "lineage": stages, "label": agent_label(store.get(run)["config"]), "episodes": episodes, "points": points}
+    row = store.get(run)
+    what = f"{row['config']['domain']['name']} {'adaptation' if row['kind'] == 'adapt' else 'pretraining'}"
+    return {"db": str(db), "run": run, "lineage": stages, "label": agent_label(row["config"]), "what": what, "episodes": episodes, "points": points}
 
 
 def plot(curves: list[dict], out: Path, goal: float | None) -> Path:
@@ -82,7 +84,7 @@ def plot(curves: list[dict], out: Path, goal: float | None) -> Path:
         ax.set_ylim(0, 1)
         ax.grid(alpha=0.3)
     fig.axes[0].legend(fontsize=7, loc="upper center", bbox_to_anchor=(1.1, -0.14))
-    fig.suptitle("pybullet-houses pretraining, val manifest")
+    fig.suptitle(f"{' / '.join(dict.fromkeys(c['what'] for c in curves)) or 'no runs'}, val manifest")
     buf = io.BytesIO()
     fig.savefig(buf, format="png", bbox_inches="tight")
     return atomic_write_bytes(out, buf.getvalue())

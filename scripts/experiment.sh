@@ -13,6 +13,10 @@
 # adaptation curves: val SR and SPL against adaptation steps of each best-lr trial, from
 # checkpoints every fifth of the budget (benchmarks/val_curve.py -> adapt-val-curve.png/.json).
 # Re-running resumes: finished trials are kept, a killed one is run again.
+# Across machines (an experiment longer than one machine's life): with EXP_PACKS=DIR, every sweep
+# pack in DIR is unpacked into the registry first, and each sweep, once finished and its curve
+# scored, is packed into DIR/SWEEP (`transfer pack --sweep`: rows only, a few MB). Carry DIR to the
+# next machine and run the same command there: finished sweeps are re-read, not run again.
 set -euo pipefail
 T=${TRANSFER:-.venv/bin/transfer}
 PY=${PYTHON:-.venv/bin/python}
@@ -29,7 +33,14 @@ STEPS=${EXP_ADAPT_STEPS:-100000}
 VAL=${EXP_VAL_EPISODES:-50}
 TEST=${EXP_TEST_EPISODES:-200}
 JOBS=${EXP_JOBS:-1}
+PACKS=${EXP_PACKS:-}
 mkdir -p "$OUT"
+if [ -n "$PACKS" ]; then
+  mkdir -p "$PACKS"
+  for pack in "$PACKS"/*/; do
+    [ -e "$pack/pack.json" ] && "$T" unpack "$pack" --db "$DB"
+  done
+fi
 
 sweeps=()
 curves=()
@@ -39,9 +50,15 @@ for source in "$BASELINE" "$CODEBOOK"; do
     echo "== sweep: adapt $source to sapien-scenes, --freeze $freeze, lrs $LRS (chosen on seeds $LR_SEEDS), seeds $SEEDS, $STEPS steps a trial, ${EXP_ADAPT:-rl}"
     "$T" sweep --from "$source" --domain sapien-scenes --freeze "$freeze" --lrs "$LRS" --seeds "$SEEDS" --lr-seeds "$LR_SEEDS" \
       --set ppo.total_steps="$STEPS" --set run.checkpoint_every=$((STEPS / 5)) ${ADAPT_SET[@]+"${ADAPT_SET[@]}"} --val-episodes "$VAL" --test-episodes "$TEST" --jobs "$JOBS" --db "$DB" | tee "$log"
-    sweeps+=(--sweep "$(grep -o 's-[0-9a-f]\{8\}' "$log" | tail -1)")
+    sweep=$(grep -o 's-[0-9a-f]\{8\}' "$log" | tail -1)
+    sweeps+=(--sweep "$sweep")
     best=$(grep -o 'best lr [^ ]*' "$log" | tail -1 | cut -d' ' -f3)
-    for run in $(grep "^  lr $best seed " "$log" | grep -o 'r-[0-9a-f]\{8\}'); do curves+=("$DB#$run"); done
+    mine=()
+    for run in $(grep "^  lr $best seed " "$log" | grep -o 'r-[0-9a-f]\{8\}'); do mine+=("$DB#$run"); done
+    curves+=("${mine[@]}")
+    # Scored now, into the registry, so that the sweep's pack carries its curve (the plot below re-reads it).
+    "$PY" benchmarks/val_curve.py --runs "$(IFS=,; echo "${mine[*]}")" --episodes "$VAL" --out "$OUT/curves/$sweep" > /dev/null
+    if [ -n "$PACKS" ] && [ ! -e "$PACKS/$sweep" ]; then "$T" pack --sweep "$sweep" --out "$PACKS/$sweep" --db "$DB"; fi
   done
 done
 

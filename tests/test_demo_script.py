@@ -89,11 +89,12 @@ FAKE_SWEEP = r"""#!/usr/bin/env bash
 echo "$*" >> "$LOG"
 if [ "$1" = sweep ]; then
   n=$(wc -l < "$LOG")
-  echo "sweep s-0000000$n: 4 trials"
+  id=$(printf 's-%08x' "$n")
+  echo "sweep $id: 4 trials"
   echo "  lr 0.0001 seed 0: finished, val SR 0.100 SPL 0.050 (run r-aaaaaa0$n)"
   echo "  lr 0.0003 seed 0: finished, val SR 0.300 SPL 0.150 (run r-bbbbbb0$n)"
   echo "  lr 0.0003 seed 1: finished, val SR 0.200 SPL 0.100 (run r-cccccc0$n)"
-  echo "sweep s-0000000$n finished: best lr 0.0003 (on val SR); \`transfer export --sweep s-0000000$n\` prints the table"
+  echo "sweep $id finished: best lr 0.0003 (on val SR); \`transfer export --sweep $id\` prints the table"
 fi
 """
 
@@ -120,10 +121,38 @@ def test_the_experiment_sweeps_both_agents_both_ways_and_curves_the_best_lr(tmp_
         assert "ppo.total_steps=50000" in c and "run.checkpoint_every=10000" in c and c[c.index("--test-episodes") + 1] == "200"
     exports = [c for c in calls if c.startswith("export")]
     assert len(exports) == 3 and all(c.count("--sweep") == 4 for c in exports)
-    (curve,) = [c for c in calls if c.startswith("python")]
-    assert "benchmarks/val_curve.py" in curve
+    *each, curve = [c for c in calls if c.startswith("python")]
+    assert all("benchmarks/val_curve.py" in c for c in [*each, curve])
     runs = curve.split("--runs ")[1].split()[0].split(",")
     assert len(runs) == 8 and all(r.startswith(f"{out}/runs.db#r-") for r in runs)  # the best lr's two seeds, in four sweeps
     assert not [r for r in runs if "#r-aaaaaa" in r]  # not the other lr's trial
+    # Each sweep's curve is scored right after it (so that its pack carries it), the same runs in all.
+    assert len(each) == 4 and sorted(r for c in each for r in c.split("--runs ")[1].split()[0].split(",")) == sorted(runs)
+    assert not [c for c in calls if c.startswith(("pack", "unpack"))]  # only with EXP_PACKS
     bad = subprocess.run(["bash", "scripts/experiment.sh"], cwd=ROOT, env={**env, "EXP_ADAPT": "dagger"}, capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and bad.stderr.strip() == "EXP_ADAPT=dagger: unknown; allowed: kickstart, rl"
+
+
+def test_the_experiment_carries_its_sweeps_as_packs_with_exp_packs(tmp_path: Path) -> None:
+    """EXP_PACKS=DIR: packs already in DIR are unpacked first; each sweep is packed once, after its curve."""
+    fake = tmp_path / "transfer"
+    fake.write_text(FAKE_SWEEP)
+    fake.chmod(0o755)
+    python = tmp_path / "python"
+    python.write_text('#!/usr/bin/env bash\necho "python $*" >> "$LOG"\n')
+    python.chmod(0o755)
+    log, out, packs = tmp_path / "log", tmp_path / "out", tmp_path / "packs"
+    (packs / "s-old00001").mkdir(parents=True)
+    (packs / "s-old00001" / "pack.json").write_text("{}")
+    (packs / "not-a-pack").mkdir()
+    env = {**os.environ, "TRANSFER": str(fake), "PYTHON": str(python), "LOG": str(log), "EXP_OUT": str(out), "EXP_PACKS": str(packs)}
+    done = subprocess.run(["bash", "scripts/experiment.sh"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    calls = [c.split() for c in log.read_text().splitlines()]
+    assert calls[0] == ["unpack", f"{packs}/s-old00001/", "--db", f"{out}/runs.db"] and sum(c[0] == "unpack" for c in calls) == 1
+    names = [c[0] for c in calls]
+    packed = [c[c.index("--sweep") + 1] for c in calls if c[0] == "pack"]
+    assert len(packed) == 4 and len(set(packed)) == 4
+    for sweep in packed:  # after its sweep and its curve, before the next sweep
+        i = next(i for i, c in enumerate(calls) if c[0] == "pack" and sweep in c)
+        assert names[i - 1] == "python" and calls[i][calls[i].index("--out") + 1] == f"{packs}/{sweep}"

@@ -29,7 +29,7 @@ from transfer.errors import RanksFailed, UserError
 from transfer.experiments import export, plot
 from transfer.io import atomic_write_bytes
 from transfer.report.pictures import draw_topdown, frame_strip, save_frames
-from transfer.runs import packs
+from transfer.runs import packs, sweep_packs
 from transfer.runs.shipped import PREFIX, Provenance, read_shipped, shipped_names, shipped_root
 from transfer.runs.store import RunStore, unreadable_registry
 
@@ -225,9 +225,29 @@ def pack(db: Path, run: str, out: Path) -> tuple[str, int, Path]:
     return packs.pack_run(db, run, out)
 
 
-def unpack(db: Path, folder: Path) -> tuple[str, int]:
-    """`transfer unpack`: a pack's runs, metrics and checkpoint into this registry, under their own ids."""
-    return packs.unpack(db, folder)
+def pack_sweep(db: Path, sweep: str, out: Path) -> tuple[str, int, int, Path]:
+    """`transfer pack --sweep`: a sweep's rows, and the checkpoints its unfinished work needs, as a folder another registry imports."""
+    return sweep_packs.pack_sweep(db, sweep, out)
+
+
+@dataclass(frozen=True)
+class Unpacked:
+    """What `transfer unpack` brought in: a pretrain run at a step, or a sweep with its finished trials."""
+
+    run: str | None = None
+    step: int | None = None
+    sweep: str | None = None
+    finished: int = 0
+    written: bool = True
+
+
+def unpack(db: Path, folder: Path) -> Unpacked:
+    """`transfer unpack`: a pack's rows and checkpoints into this registry, under their own ids."""
+    if sweep_packs.is_sweep_pack(folder):
+        sweep, finished, written = sweep_packs.unpack_sweep(db, folder)
+        return Unpacked(sweep=sweep, finished=finished, written=written)
+    run, step = packs.unpack(db, folder)
+    return Unpacked(run=run, step=step)
 
 
 # -- backbones ----------------------------------------------------------------------------------

@@ -1,0 +1,286 @@
+"""`transfer pack --sweep` / `transfer unpack`: an adaptation sweep carried to another registry, on
+another machine, so that an experiment longer than one machine's life goes on where it stopped.
+
+A sweep pack is a folder with `pack.json`: the sweep's row, its trials, and the registry rows
+behind them -- the source run, each finished trial's adapt run with its metrics and checkpoint
+rows, and the evaluations of both (val, test, zero-shot, and any checkpoint scored since, such as
+an adaptation curve) with their episodes. That is everything `transfer export`, `transfer plot`
+and `benchmarks/val_curve.py --scored-only` read, so a finished sweep travels as rows alone.
+
+Checkpoint files travel only where work is left that needs them:
+- the source's, unless it is an imported shipped agent (`pretrained:NAME`): the registry
+  elsewhere copies that one from its own shipped agents, checked against the same sha256;
+- for a sweep not finished yet, the last checkpoint of each finished trial that has no test score:
+  the finaliser scores the chosen lr's trials from them.
+A trial that was pending, running or crashed travels as pending, and the same `transfer sweep`
+command runs it again there; a finished trial is never run again.
+
+Torch-free, like the registry: a pack is copied and checked, never loaded.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import secrets
+import shutil
+import time
+from pathlib import Path
+from typing import Any
+
+from transfer.errors import UserError
+from transfer.io import atomic_write_bytes
+from transfer.runs import sweeps
+from transfer.runs.folders import CheckpointError, checkpoint_dir, copy_checkpoint, read_verified, to_json
+from transfer.runs.packs import IDENTITY, PACK
+from transfer.runs.refs import split_ref
+from transfer.runs.shipped import PREFIX, read_shipped
+from transfer.runs.store import RunStore
+
+KIND = "sweep"
+FORMAT = 1
+SOURCE, TRIALS = "source", "trials"  # checkpoint folders inside the pack
+# A trial that did not finish travels as a fresh pending one: these columns start again there.
+RESET = {"status": "pending", "run": None, "val_eval": None, "test_eval": None, "pid": None, "host": None, "started": None, "ended": None}
+RESET.update({"val_sr": None, "val_spl": None, "error": None})
+
+
+def _columns(store: RunStore, table: str) -> list[str]:
+    return list(store.db[table].columns_dict)
+
+
+def _select(store: RunStore, table: str, column: str, ids: list[str]) -> list[dict[str, Any]]:
+    cols = _columns(store, table)
+    marks = ", ".join("?" * len(ids))
+    if not ids:
+        return []
+    cur = store.db.execute(f"SELECT {', '.join(cols)} FROM {table} WHERE {column} IN ({marks})", ids)
+    return [dict(zip(cols, r)) for r in cur.fetchall()]
+
+
+def sweep_rows(store: RunStore, sweep: str) -> dict[str, Any]:
+    """The pack document of `sweep` (without checkpoint files): its rows and the rows behind them."""
+    sweeps.sweep_row(store, sweep)  # a one-line error naming the sweeps there are
+    store.mark_crashed()
+    (row,) = _select(store, "sweeps", "id", [sweep])
+    config = json.loads(row["config"])
+    source, _ = split_ref(config["source"])
+    finished = row["status"] == "finished"
+    trials = []
+    for t in sweeps.trials(store, sweep):
+        trials.append(t if t["status"] == "finished" else {**t, **RESET})
+    adapt_runs = [t["run"] for t in trials if t["status"] == "finished"]
+    source_row = store.get(source)
+    summary = json.loads(row["summary"] or "{}")
+    # The source's evaluations this sweep reads: its zero-shot scores, and the val score its
+    # pretraining plot reads code usage from. The trials' evaluations: all of them.
+    source_evals = {*summary.get("zero_shot", {}).values(), (source_row["summary"] or {}).get("val_eval")} - {None}
+    evals = [
+        r["id"]
+        for r in store.list_runs("eval")
+        if r["status"] == "finished" and (r["parent"] in adapt_runs or (r["parent"] == source and r["id"] in source_evals))
+    ]
+    runs = _select(store, "runs", "id", [source, *adapt_runs, *evals])
+    for r in runs:
+        if r["id"] == source:
+            r["parent"], r["parent_step"] = None, None  # the pack carries no run before the source
+    imported = (source_row["summary"] or {}).get("imported")
+    return {
+        "format": FORMAT,
+        "kind": KIND,
+        "sweep": {**row, "finalizer": None, "finalizer_host": None, "status": "finished" if finished else "running"},
+        "trials": trials,
+        "runs": sorted(runs, key=lambda r: (r["id"] != source, r["kind"] == "eval", r["started"], r["id"])),  # parents first
+        "metrics": [[m["run"], m["step"], m["name"], m["value"]] for m in _select(store, "metrics", "run", [source, *adapt_runs])],
+        "episodes": _select(store, "episodes", "run", evals),
+        "checkpoints": [{k: v for k, v in c.items() if k != "path"} for c in _select(store, "checkpoints", "run", adapt_runs)],
+        "source": {"run": source, "imported": imported},
+    }
+
+
+def _source_checkpoint(store: RunStore, ref: str) -> dict[str, Any]:
+    run, step = split_ref(ref)
+    rows = store.checkpoints(run)
+    if step:
+        rows = [c for c in rows if str(c["step"]) == step]
+    if not rows:
+        raise UserError(f"sweep source {ref}: no checkpoint in the registry; allowed: a sweep whose source checkpoint is there")
+    return rows[-1]
+
+
+def pack_sweep(db: Path, sweep: str, out: Path) -> tuple[str, int, int, Path]:
+    """Write `sweep` (finished or not) as the pack folder `out`; returns (sweep, finished trials,
+    checkpoints carried, folder). Nothing is left at `out` if it fails."""
+    out = Path(out)
+    if out.exists():
+        raise UserError(f"--out {out}: exists; allowed: a path that does not exist yet")
+    store = RunStore.open(db)
+    doc = sweep_rows(store, sweep)
+    config = json.loads(doc["sweep"]["config"])
+    carry: dict[str, Path] = {}
+    if doc["source"]["imported"] is None:
+        source = _source_checkpoint(store, config["source"])
+        doc["source"]["step"] = int(source["step"])
+        carry[SOURCE] = Path(source["path"])
+    else:
+        doc["source"]["step"] = int(_source_checkpoint(store, config["source"])["step"])
+    if doc["sweep"]["status"] != "finished":
+        for t in doc["trials"]:
+            if t["status"] == "finished" and t["test_eval"] is None:
+                last = store.latest_checkpoint(t["run"])
+                if last is None:
+                    raise UserError(f"sweep {sweep}: trial lr {t['lr']:g} seed {t['seed']} (run {t['run']}) has no checkpoint left to carry")
+                carry[f"{TRIALS}/{t['run']}"] = Path(last["path"])
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.parent / f".tmp-{out.name}-{secrets.token_hex(4)}"
+    try:
+        for name, path in carry.items():
+            shutil.copytree(path, tmp / name)
+            read_verified(tmp / name)  # what was copied is what training wrote
+        tmp.mkdir(parents=True, exist_ok=True)
+        atomic_write_bytes(tmp / PACK, (to_json(doc, indent=1) + "\n").encode())
+        os.rename(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return sweep, sum(t["status"] == "finished" for t in doc["trials"]), len(carry), out
+
+
+def is_sweep_pack(folder: Path) -> bool:
+    """Whether `folder/pack.json` says it is a sweep pack (a run pack says nothing of its kind)."""
+    try:
+        return json.loads((Path(folder) / PACK).read_text()).get("kind") == KIND
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
+def read_sweep_pack(folder: Path) -> dict[str, Any]:
+    """pack.json of a sweep pack, its carried checkpoints' hashes checked; else a one-line UserError."""
+    folder = Path(folder)
+    try:
+        doc = json.loads((folder / PACK).read_text())
+        sweep, trials, runs, source = doc["sweep"], doc["trials"], doc["runs"], doc["source"]
+        ids = {r["id"] for r in runs}
+        finished = [t for t in trials if t["status"] == "finished"]
+        bad = [t for t in finished if t["run"] not in ids or t["val_eval"] not in ids or (t["test_eval"] is not None and t["test_eval"] not in ids)]
+        if source["run"] not in ids or bad or any(t["sweep"] != sweep["id"] for t in trials):
+            raise ValueError("its trials or source name runs it does not carry")
+    except OSError:
+        raise UserError(f"{folder}: not a pack, {folder / PACK} is missing (write one with `transfer pack`)") from None
+    except (ValueError, KeyError, TypeError) as e:
+        raise UserError(f"{folder / PACK}: malformed ({type(e).__name__}: {e})") from None
+    if doc.get("format") != FORMAT:
+        raise UserError(f"{folder / PACK}: format {doc.get('format')!r}; allowed: {FORMAT}")
+    for sub in [SOURCE, *(f"{TRIALS}/{t['run']}" for t in finished)]:
+        if (folder / sub).exists():
+            try:
+                read_verified(folder / sub)
+            except CheckpointError as e:
+                raise UserError(f"{folder}: refused, {e}") from None
+    return doc
+
+
+def _shipped_source(doc: dict[str, Any]) -> Path:
+    """The shipped agent's checkpoint folder that the pack's imported source came from."""
+    key = doc["source"]["imported"]
+    name, _, sha = key.partition(":")
+    prov, checkpoint, step, _ = read_shipped(PREFIX + name)
+    if prov.sha256 != sha or step != doc["source"]["step"]:
+        raise UserError(
+            f"the pack's source is {PREFIX}{name} with weights sha256 {sha[:12]}, but the shipped {PREFIX}{name} has {prov.sha256[:12]}; "
+            "allowed: TRANSFER_PRETRAINED set to a folder holding the agent the sweep was run from"
+        )
+    return checkpoint
+
+
+def _same(mine: dict[str, Any], theirs: dict[str, Any]) -> bool:
+    # Both as stored: JSON columns compared parsed, so key order cannot tell two equal configs apart.
+    def norm(row: dict[str, Any], k: str) -> Any:
+        v = row.get(k)
+        return json.loads(v) if k == "config" and isinstance(v, str) else v
+
+    return all(norm(mine, k) == norm(theirs, k) for k in IDENTITY)
+
+
+def unpack_sweep(db: Path, folder: Path) -> tuple[str, int, bool]:
+    """Import the sweep pack `folder` into the registry `db`; returns (sweep, finished trials,
+    whether anything was written). The same pack again changes nothing; a registry that holds the
+    sweep with other finished trials, or other runs under the pack's ids, is refused."""
+    folder = Path(folder)
+    doc = read_sweep_pack(folder)
+    store = RunStore.open(db)
+    if store.path is None:
+        raise UserError("a pack is unpacked into a registry file; allowed: --db PATH")
+    sweep = doc["sweep"]["id"]
+    finished = {(t["lr"], t["seed"]): t["run"] for t in doc["trials"] if t["status"] == "finished"}
+    held = _select(store, "sweeps", "id", [sweep])
+    if held:
+        ours = {(t["lr"], t["seed"]): t["run"] for t in sweeps.trials(store, sweep) if t["status"] == "finished"}
+        if held[0]["key"] == doc["sweep"]["key"] and all(ours.get(k) == run for k, run in finished.items()):
+            return sweep, len(ours), False  # this pack (or a later one of the sweep), imported before
+        raise UserError(f"--db {db}: already holds sweep {sweep} with other finished trials; allowed: a registry without it (or the same pack again)")
+    present = {r["id"]: r for r in _select(store, "runs", "id", [r["id"] for r in doc["runs"]])}
+    for theirs in doc["runs"]:
+        mine = present.get(theirs["id"])
+        if mine is not None and not _same(mine, theirs):
+            raise UserError(f"--db {db}: holds another run {theirs['id']} (its config, commit or start differ from the pack's); allowed: a registry without it")
+    source, step, imported = doc["source"]["run"], int(doc["source"]["step"]), doc["source"]["imported"]
+    copies: dict[str, tuple[Path, int]] = {}  # run -> (checkpoint folder to copy in, step)
+    if source not in present:
+        if imported is not None:
+            # Another import of the same agent would be what `pretrained:NAME` resolves to here,
+            # and the sweep (keyed by the source's id) would not be found again.
+            other = store.db.execute(
+                "SELECT id FROM runs WHERE kind = 'pretrain' AND json_valid(summary) AND json_extract(summary, '$.imported') = ?", [imported]
+            ).fetchone()
+            if other:
+                raise UserError(
+                    f"--db {db}: holds {PREFIX}{imported.partition(':')[0]} as run {other[0]}, the pack as run {source}; "
+                    "allowed: a registry that has not imported it yet (unpack sweep packs into a new registry first)"
+                )
+            copies[source] = (_shipped_source(doc), step)
+        elif (folder / SOURCE).exists():
+            copies[source] = (folder / SOURCE, step)
+        else:
+            raise UserError(f"{folder}: refused, its source run {source} carries no checkpoint ({SOURCE}/ is missing)")
+    for t in doc["trials"]:
+        if t["status"] == "finished" and t["run"] not in present and (folder / TRIALS / t["run"]).exists():
+            meta, _ = read_verified(folder / TRIALS / t["run"])
+            copies[t["run"]] = (folder / TRIALS / t["run"], int(meta["step"]))
+    new = {r["id"] for r in doc["runs"] if r["id"] not in present}
+    columns = {t: set(_columns(store, t)) for t in ("runs", "checkpoints", "sweeps", "trials", "episodes")}
+
+    def keep(row: dict[str, Any], table: str) -> dict[str, Any]:
+        return {k: v for k, v in row.items() if k in columns[table]}
+
+    made: list[Path] = []
+    try:
+        # One write transaction: rows and copied checkpoints land together or not at all.
+        with store.write() as w:
+            for r in doc["runs"]:
+                if r["id"] in new:
+                    w["runs"].insert(keep(r, "runs"))
+            w["metrics"].insert_all([{"run": r, "step": int(s), "name": n, "value": v} for r, s, n, v in doc["metrics"] if r in new], replace=True)
+            w["episodes"].insert_all([keep(e, "episodes") for e in doc["episodes"] if e["run"] in new], replace=True)
+            for c in doc["checkpoints"]:
+                if c["run"] in new:
+                    path = checkpoint_dir(store.path, c["run"]) / f"step-{int(c['step']):012d}"
+                    w["checkpoints"].insert({**keep(c, "checkpoints"), "path": str(path)}, replace=True)
+            for run, (src, at) in copies.items():
+                final = checkpoint_dir(store.path, run) / f"step-{at:012d}"
+                if final.exists():
+                    raise UserError(
+                        f"{final} exists but the registry does not list it (an unpack killed midway?); allowed: remove that folder, then unpack again"
+                    )
+                copied = copy_checkpoint(src, final.parent, at)
+                made.append(copied)
+                read_verified(copied)  # the copy is what was packed, or nothing is committed
+                if run == source:  # a trial's row came with the pack, naming this same folder
+                    w["checkpoints"].insert({"run": run, "step": at, "path": str(copied), "metrics": to_json({}), "created": time.time()}, replace=True)
+            w["sweeps"].insert(keep(doc["sweep"], "sweeps"))
+            w["trials"].insert_all([keep(t, "trials") for t in doc["trials"]])
+    except BaseException:
+        for path in made:
+            shutil.rmtree(path, ignore_errors=True)
+        raise
+    return sweep, len(finished), True
