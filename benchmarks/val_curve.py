@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import io
 import json
+import sys
 from pathlib import Path
 
 from registry_refs import run_refs
@@ -23,6 +24,7 @@ from registry_refs import run_refs
 from transfer.evaluation import load_run_policy, record_eval
 from transfer.io import atomic_write_bytes
 from transfer.report.collect import agent_label
+from transfer.runs.folders import is_complete
 from transfer.runs.refs import branch_lineage
 from transfer.runs.store import RunStore
 
@@ -50,10 +52,16 @@ def curve(db: Path, run: str, episodes: int, every: int = 1, follow: bool = Fals
     store = RunStore.open(db)
     checkpoints = lineage(store, run) if follow else [(run, ck["step"]) for ck in store.checkpoints(run)]
     done = scored(store, episodes)
-    points = []
+    paths = {(owner, ck["step"]): ck["path"] for owner in dict.fromkeys(o for o, _ in checkpoints) for ck in store.checkpoints(owner)}
+    points, missing = [], []
     for owner, step in checkpoints[every - 1 :: every]:
         summary = done.get((owner, step))
         if summary is None and scored_only:
+            continue
+        if summary is None and not is_complete(paths[(owner, step)]):
+            # A checkpoint that stayed behind when its run was carried here (`transfer pack --sweep`
+            # of an unfinished sweep carries only each trial's last one): no point, and said so.
+            missing.append({"run": owner, "step": step})
             continue
         if summary is None:
             policy, cfg, step = load_run_policy(store, owner, str(step))
@@ -62,7 +70,8 @@ def curve(db: Path, run: str, episodes: int, every: int = 1, follow: bool = Fals
     stages = list(dict.fromkeys(owner for owner, _ in checkpoints)) or [run]
     row = store.get(run)
     what = f"{row['config']['domain']['name']} {'adaptation' if row['kind'] == 'adapt' else 'pretraining'}"
-    return {"db": str(db), "run": run, "lineage": stages, "label": agent_label(row["config"]), "what": what, "episodes": episodes, "points": points}
+    out = {"db": str(db), "run": run, "lineage": stages, "label": agent_label(row["config"]), "what": what, "episodes": episodes, "points": points}
+    return {**out, "missing": missing} if missing else out
 
 
 def plot(curves: list[dict], out: Path, goal: float | None) -> Path:
@@ -106,6 +115,9 @@ def main() -> None:
         args.episodes = 2
     pairs = run_refs(args.runs, args.db)
     curves = [curve(db, run, args.episodes, args.every, args.lineage, args.scored_only) for db, run in pairs]
+    for c in curves:
+        if c.get("missing"):
+            print(f"{c['run']}: {len(c['missing'])} checkpoint(s) unscored and no longer on disk, left out of the curve", file=sys.stderr)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     result = {"png": str(plot(curves, args.out.with_suffix(".png"), args.goal)), "curves": curves}
     atomic_write_bytes(args.out.with_suffix(".json"), json.dumps(result, indent=1).encode())

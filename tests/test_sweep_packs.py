@@ -33,8 +33,8 @@ SMALL = ["--preset", "smoke", "--set", "ppo.workers=0", "--set", "ppo.total_step
 SMALL += ["--val-episodes", "2", "--test-episodes", "3", "--jobs", "1", "--lrs", "1e-4,3e-4"]
 
 
-def _sweep_cmd(db: Path, src: str) -> list[str]:
-    return [sys.executable, "-c", LAUNCH, "sweep", "--from", src, *SMALL, "--db", str(db)]
+def _sweep_cmd(db: Path, src: str, *extra: str) -> list[str]:
+    return [sys.executable, "-c", LAUNCH, "sweep", "--from", src, *SMALL, *extra, "--db", str(db)]
 
 
 def _run(cmd: list[str], env: dict[str, str]) -> subprocess.CompletedProcess:
@@ -121,7 +121,8 @@ def test_a_sweep_killed_midway_goes_on_in_another_registry(source: tuple[Path, s
     here.parent.mkdir()
     with sqlite3.connect(src_db) as a, sqlite3.connect(here) as b:
         a.backup(b)
-    proc = subprocess.Popen(_sweep_cmd(here, src), cwd=ROOT, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    cmd = lambda db: _sweep_cmd(db, src, "--set", "run.checkpoint_every=64")  # two checkpoints a trial
+    proc = subprocess.Popen(cmd(here), cwd=ROOT, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
         deadline = time.time() + 300
         while time.time() < deadline and proc.poll() is None:
@@ -145,7 +146,7 @@ def test_a_sweep_killed_midway_goes_on_in_another_registry(source: tuple[Path, s
 
     there = tmp_path / "there" / "runs.db"
     _cli(["unpack", str(pack), "--db", str(there)])
-    _run(_sweep_cmd(there, src), ENV)
+    _run(cmd(there), ENV)
     after = _rows(there, "trials")
     assert all(t["status"] == "finished" for t in after)
     kept = next(t for t in after if t["lr"] == done["lr"])
@@ -154,6 +155,12 @@ def test_a_sweep_killed_midway_goes_on_in_another_registry(source: tuple[Path, s
     assert sweep["status"] == "finished" and json.loads(sweep["summary"])["zero_shot"]
     best = [t for t in after if t["lr"] == sweep["best_lr"]]
     assert best and all(t["test_eval"] for t in best)
+
+    # The kept trial's first checkpoint stayed behind: its curve has the scored last point only, and says so.
+    curve = _run([sys.executable, "benchmarks/val_curve.py", "--runs", f"{there}#{done['run']}", "--episodes", "2", "--out", str(tmp_path / "vc")], ENV)
+    (c,) = json.loads(curve.stdout)["curves"]
+    assert [p["step"] for p in c["points"]] == [128] and c["missing"] == [{"run": done["run"], "step": 64}]
+    assert "1 checkpoint(s) unscored and no longer on disk" in curve.stderr
 
 
 def test_bad_sweep_packs_are_refused_and_leave_the_registry_as_it_was(source: tuple[Path, str, Path], finished: dict, tmp_path: Path) -> None:
