@@ -23,20 +23,20 @@ from registry_refs import run_refs
 
 from transfer.evaluation import load_run_policy, record_eval
 from transfer.io import atomic_write_bytes
-from transfer.report.collect import agent_label
+from transfer.report.collect import adapted_label, agent_label, model_name
 from transfer.runs.folders import is_complete
-from transfer.runs.refs import branch_lineage
+from transfer.runs.refs import branch_lineage, run_of
 from transfer.runs.store import RunStore
 
 
-def scored(store: RunStore, episodes: int) -> dict[tuple[str, int], dict]:
-    """(run, step) -> the summary of its first finished val eval on `episodes` episodes: read once
-    a curve, not once a checkpoint (each read parses every eval run of the registry)."""
-    found: dict[tuple[str, int], dict] = {}
+def scored(store: RunStore, episodes: int) -> dict[tuple[str, int, str], dict]:
+    """(run, step, domain) -> the summary of its first finished val eval on `episodes` episodes: read
+    once a curve, not once a checkpoint (each read parses every eval run of the registry)."""
+    found: dict[tuple[str, int, str], dict] = {}
     for row in store.list_runs("eval"):
         c = row["config"]
         if row["status"] == "finished" and c["split"] == "val" and c["episodes"] == episodes:
-            found.setdefault((c["run"], c["checkpoint"]), row["summary"])
+            found.setdefault((c["run"], c["checkpoint"], c["domain"]), row["summary"])
     return found
 
 
@@ -48,29 +48,38 @@ def lineage(store: RunStore, run: str) -> list[tuple[str, int]]:
 
 def curve(db: Path, run: str, episodes: int, every: int = 1, follow: bool = False, scored_only: bool = False) -> dict:
     """Val SR and SPL at every `every`-th checkpoint of `run` (and, with `follow`, of the runs it
-    branched from); `scored_only` plays no episode and keeps only checkpoints already scored."""
+    branched from); `scored_only` plays no episode and keeps only checkpoints already scored. An
+    adaptation's curve starts at step 0 with its source played zero-shot in the target domain."""
     store = RunStore.open(db)
+    row = store.get(run)
+    domain = row["config"]["domain"]["name"]
     checkpoints = lineage(store, run) if follow else [(run, ck["step"]) for ck in store.checkpoints(run)]
+    # (owner, checkpoint step, where it is drawn): the checkpoints of the run's own domain.
+    wanted = [(owner, step, step) for owner, step in checkpoints[every - 1 :: every]]
+    adapt = row["config"].get("adapt")
+    if adapt:
+        wanted.insert(0, (run_of(adapt["source"]), int(adapt["checkpoint"]), 0))
     done = scored(store, episodes)
-    paths = {(owner, ck["step"]): ck["path"] for owner in dict.fromkeys(o for o, _ in checkpoints) for ck in store.checkpoints(owner)}
+    paths = {(owner, ck["step"]): ck["path"] for owner in dict.fromkeys(o for o, _, _ in wanted) for ck in store.checkpoints(owner)}
     points, missing = [], []
-    for owner, step in checkpoints[every - 1 :: every]:
-        summary = done.get((owner, step))
+    for owner, step, x in wanted:
+        summary = done.get((owner, step, domain))
         if summary is None and scored_only:
             continue
-        if summary is None and not is_complete(paths[(owner, step)]):
+        if summary is None and not is_complete(paths.get((owner, step), "")):
             # A checkpoint that stayed behind when its run was carried here (`transfer pack --sweep`
             # of an unfinished sweep carries only each trial's last one): no point, and said so.
             missing.append({"run": owner, "step": step})
             continue
         if summary is None:
             policy, cfg, step = load_run_policy(store, owner, str(step))
-            _, summary = record_eval(store, owner, step, policy, cfg.domain.name, "val", episodes, cfg.domain.resolution)
-        points.append({"step": step, "run": owner, "success_rate": summary["success_rate"], "spl": summary["spl"]})
+            _, summary = record_eval(store, owner, step, policy, domain, "val", episodes, cfg.domain.resolution)
+        points.append({"step": x, "run": owner, "checkpoint": step, "success_rate": summary["success_rate"], "spl": summary["spl"]})
     stages = list(dict.fromkeys(owner for owner, _ in checkpoints)) or [run]
-    row = store.get(run)
-    what = f"{row['config']['domain']['name']} {'adaptation' if row['kind'] == 'adapt' else 'pretraining'}"
-    out = {"db": str(db), "run": run, "lineage": stages, "label": agent_label(row["config"]), "what": what, "episodes": episodes, "points": points}
+    what = f"{domain} {'adaptation' if adapt else 'pretraining'}"
+    # An adaptation is named as tables name it: its source's label, then what it fine-tuned.
+    label = f"{model_name(store, run)}, {adapted_label(row['config'])}" if adapt else agent_label(row["config"])
+    out = {"db": str(db), "run": run, "lineage": stages, "label": label, "what": what, "episodes": episodes, "points": points}
     return {**out, "missing": missing} if missing else out
 
 
@@ -87,7 +96,7 @@ def plot(curves: list[dict], out: Path, goal: float | None) -> Path:
             ax.plot([p["step"] for p in c["points"]], [p[key] for p in c["points"]], marker="o", label=f"{c['label']} ({' > '.join(c['lineage'])})")
         if goal is not None and key == "success_rate":
             ax.axhline(goal, color="grey", ls="--", lw=1, label=f"goal: SR {goal:g}")
-        ax.set_xlabel("env steps")
+        ax.set_xlabel("env steps" + (" of adaptation (0: zero-shot)" if any("adaptation" in c["what"] for c in curves) else ""))
         ax.xaxis.set_major_formatter(EngFormatter(sep=""))  # 50k, 2M: tick labels that do not run together
         ax.set_ylabel(f"{name} ({curves[0]['episodes']} episodes)" if curves else name)
         ax.set_ylim(0, 1)

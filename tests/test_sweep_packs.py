@@ -156,10 +156,12 @@ def test_a_sweep_killed_midway_goes_on_in_another_registry(source: tuple[Path, s
     best = [t for t in after if t["lr"] == sweep["best_lr"]]
     assert best and all(t["test_eval"] for t in best)
 
-    # The kept trial's first checkpoint stayed behind: its curve has the scored last point only, and says so.
+    # The kept trial's first checkpoint stayed behind: its curve has the source played zero-shot
+    # (its checkpoint came with the pack) and the scored last point only, and says so.
     curve = _run([sys.executable, "benchmarks/val_curve.py", "--runs", f"{there}#{done['run']}", "--episodes", "2", "--out", str(tmp_path / "vc")], ENV)
     (c,) = json.loads(curve.stdout)["curves"]
-    assert [p["step"] for p in c["points"]] == [128] and c["missing"] == [{"run": done["run"], "step": 64}]
+    assert [(p["step"], p["run"]) for p in c["points"]] == [(0, src), (128, done["run"])] and c["missing"] == [{"run": done["run"], "step": 64}]
+    assert c["what"] == "sapien-scenes adaptation" and c["label"].endswith(", Adaptation Module")
     assert "1 checkpoint(s) unscored and no longer on disk" in curve.stderr
 
 
