@@ -23,7 +23,7 @@ from registry_refs import run_refs
 
 from transfer.evaluation import load_run_policy, record_eval
 from transfer.io import atomic_write_bytes
-from transfer.report.collect import adapted_label, agent_label, model_name
+from transfer.report.collect import adapted_label, model_name
 from transfer.runs.folders import is_complete
 from transfer.runs.refs import branch_lineage, run_of
 from transfer.runs.store import RunStore
@@ -78,7 +78,7 @@ def curve(db: Path, run: str, episodes: int, every: int = 1, follow: bool = Fals
     stages = list(dict.fromkeys(owner for owner, _ in checkpoints)) or [run]
     what = f"{domain} {'adaptation' if adapt else 'pretraining'}"
     # An adaptation is named as tables name it: its source's label, then what it fine-tuned.
-    label = f"{model_name(store, run)}, {adapted_label(row['config'])}" if adapt else agent_label(row["config"])
+    label = f"{model_name(store, run)}, {adapted_label(row['config'])}" if adapt else model_name(store, run)
     out = {"db": str(db), "run": run, "lineage": stages, "label": label, "what": what, "episodes": episodes, "points": points}
     return {**out, "missing": missing} if missing else out
 

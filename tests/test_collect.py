@@ -152,3 +152,32 @@ def test_usage_and_the_pretrain_behind_an_eval_run() -> None:
     np.testing.assert_array_equal(collect.usage(store, ev), [0.25, 0.75])
     assert collect.usage(store, None) is None
     assert collect.pretrain_id(store, ev) == run
+
+
+def test_a_lineage_reads_as_the_one_run_with_its_lr_schedule() -> None:
+    """Each branch's PPO lr becomes a schedule pair at the step it began; a stage's own schedule
+    counts only while that stage trained; an lr that does not change adds nothing."""
+
+    def cfg(**ppo: object) -> dict:
+        return {"model": {"bottleneck": "codebook"}, "ppo": {"lr": 1e-3, "imitation_steps": 150_000, **ppo}}
+
+    warm = cfg(rl_lr=3e-4)
+    merged = collect.lineage_config([(warm, 0), (cfg(rl_lr=1e-4), 1_001_472)])
+    assert merged["ppo"]["rl_lr"] == 3e-4 and merged["ppo"]["lr"] == 1e-3 and merged["ppo"]["lr_schedule"] == [[1_001_472, 1e-4]]
+    one_run = cfg(rl_lr=3e-4, lr_schedule=[[1_001_472, 1e-4]])
+    assert collect.agent_label(merged) == collect.agent_label(one_run)
+    assert collect.lineage_config([(one_run, 0)])["ppo"]["lr_schedule"] == [[1_001_472, 1e-4]]  # one run: as it is
+
+    # The first stage's pair at 2000 never applied: the branch at 1000 had begun.
+    cut = collect.lineage_config([(cfg(rl_lr=3e-4, lr_schedule=[[500, 2e-4], [2000, 5e-5]]), 0), (cfg(rl_lr=1e-4), 1000)])
+    assert cut["ppo"]["lr_schedule"] == [[500, 2e-4], [1000, 1e-4]]
+    same = collect.lineage_config([(warm, 0), (cfg(rl_lr=3e-4), 700)])
+    assert same["ppo"]["lr_schedule"] == [] and collect.agent_label(same) == collect.agent_label(warm)
+    # Without a warm-up PPO trains at ppo.lr: that is what the schedule follows.
+    plain = collect.lineage_config(
+        [
+            ({"model": {"bottleneck": "none"}, "ppo": {"lr": 3e-4}}, 0),
+            ({"model": {"bottleneck": "none"}, "ppo": {"lr": 1e-4, "lr_schedule": [[900, 5e-5]]}}, 600),
+        ]
+    )
+    assert plain["ppo"]["lr"] == 3e-4 and plain["ppo"]["lr_schedule"] == [[600, 1e-4], [900, 5e-5]]

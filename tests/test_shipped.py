@@ -17,6 +17,7 @@ from typer.testing import CliRunner
 
 from cli import app
 from transfer.config import Config, load_config, overrides_from_defaults
+from transfer.report.collect import model_name
 from transfer.runs.checkpoints import load_checkpoint
 from transfer.runs.folders import MODEL, OPTIMIZER
 from transfer.runs.shipped import ROOT_ENV, resolve_shipped
@@ -285,7 +286,9 @@ def test_a_branched_run_ships_with_the_stages_it_was_branched_from(trained: tupl
     store = RunStore.open(copy)
     began = store.checkpoints(parent)[0]["step"]
     result = runner.invoke(
-        app, ["pretrain", "--preset", "smoke", "--model", "codebook", "--set", "ppo.total_steps=384", "--branch", f"{parent}:{began}", "--db", str(copy)]
+        app,
+        ["pretrain", "--preset", "smoke", "--model", "codebook", "--set", "ppo.total_steps=384", "--set", "ppo.lr=0.0005"]
+        + ["--branch", f"{parent}:{began}", "--db", str(copy)],
     )
     assert result.exit_code == 0, result.output
     (branch,) = [r["id"] for r in store.list_runs("pretrain") if r["parent"] == parent]
@@ -294,6 +297,8 @@ def test_a_branched_run_ships_with_the_stages_it_was_branched_from(trained: tupl
     assert shipped.exit_code == 0, shipped.output
     prov = json.loads((root / "branched" / "provenance.json").read_text())
     (stage,) = prov["branched_from"]
+    # Its name in tables carries the lineage's lr: the parent's until the branch, then its own.
+    assert store.get(parent)["config"]["ppo"]["lr"] != 0.0005 and f"lr_schedule={began}:0.0005" in prov["model"]
     assert store.get(branch)["parent_step"] == began  # recorded when the branch was made
     assert stage["run"] == parent and stage["until_step"] == began and stage["commit"] == store.get(parent)["code_version"]
     assert "--branch" not in stage["command"] and prov["command"].endswith(f"--branch {parent}:{began}")
@@ -321,6 +326,7 @@ def test_a_branched_run_ships_with_the_stages_it_was_branched_from(trained: tupl
     assert again.exit_code == 0, again.output
     reshipped = json.loads((root / "again" / "provenance.json").read_text())
     assert reshipped["branched_from"] == prov["branched_from"] and reshipped["command"] == prov["command"]
+    assert reshipped["model"] == prov["model"] == model_name(RunStore.open(other), imported)  # the import keeps the lineage's name
 
 
 @pytest.mark.fast

@@ -15,7 +15,7 @@ from transfer.errors import UserError
 from transfer.io import atomic_write_bytes
 from transfer.report import plots
 from transfer.report.codebook import dead_codes, perplexity, usage_drift
-from transfer.report.collect import adapted_label, agent_label, best_trials, curves, pretrain_id, source_usage, sweep_config, table_rows, usage
+from transfer.report.collect import adapted_label, best_trials, curves, pretrain_id, pretrain_label, source_usage, sweep_config, table_rows, usage
 from transfer.report.pictures import draw_topdown
 from transfer.report.table import FORMATS, build_table
 from transfer.runs.refs import refuse_oracle, run_of
@@ -62,7 +62,7 @@ def plot(db: Path, sweeps: list[str], out_dir: Path) -> dict[str, Path]:
     for s, c in cfgs.items():
         source = run_of(c["source"])
         src = store.get(source)
-        name = agent_label(src["config"])
+        name = pretrain_label(store, source)
         if source not in pre.setdefault(name, []):  # two sweeps of one source (two --freeze) share its curve
             pre[name].append(source)
         best = best_trials(store, s, c["best_lr"])

@@ -23,7 +23,7 @@ from typing import Any
 from transfer.config import is_oracle, overrides_from_defaults, shipped_weights
 from transfer.errors import UserError
 from transfer.io import atomic_write_bytes
-from transfer.report.collect import agent_label
+from transfer.report.collect import pretrain_label
 from transfer.runs.checkpoints import load_checkpoint, save_checkpoint
 from transfer.runs.folders import META, MODEL, to_json
 from transfer.runs.refs import branch_lineage, source_checkpoint
@@ -140,7 +140,9 @@ def ship_run(db: Path, ref: str, name: str, root: Path | None = None, replace: b
         meta = json.loads((tmp / CHECKPOINT / META).read_text())  # save_checkpoint hashed what it wrote
         prov = Provenance(
             name=name,
-            model=agent_label(config),
+            # The lineage's lr, not only the last stage's: a branch that lowered PPO's lr at 1M
+            # reads as the one run with that lr schedule would.
+            model=pretrain_label(store, row["id"]),
             command=_command(chain, len(chain) - 1),
             commit=row["code_version"],
             env_steps=ck.step,

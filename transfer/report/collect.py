@@ -9,7 +9,7 @@ import numpy as np
 from transfer.config import ModelConfig, PPOConfig, RewardConfig, is_oracle, other_weights, paper_name
 from transfer.errors import UserError
 from transfer.report.table import EpisodeScore, TableRow
-from transfer.runs.refs import run_of
+from transfer.runs.refs import branch_lineage, run_of
 from transfer.runs.store import TRAIN_SR, RunStore
 from transfer.runs.sweeps import sweep_row, trials
 
@@ -68,6 +68,42 @@ def agent_label(cfg: dict) -> str:
     return name + (f" {{{', '.join(switches)}}}" if switches else "")
 
 
+def _ppo_lr_at(ppo: dict, step: int) -> float:
+    """The lr a PPO rollout beginning at `step` trains at under this config (after any warm-up):
+    `rl_lr` after a warm-up where set, else `lr`, then the last schedule pair at or before `step`."""
+    lr = ppo["rl_lr"] if ppo.get("imitation_steps", 0) and ppo.get("rl_lr") is not None else ppo.get("lr", PPOConfig.model_fields["lr"].default)
+    for at, value in ppo.get("lr_schedule") or []:
+        if at <= step:
+            lr = value
+    return float(lr)
+
+
+def lineage_config(stages: list[tuple[dict, int]]) -> dict:
+    """One config that gives every PPO update the lr a chain of branched runs gave it: the last
+    stage's config, with the PPO lr of each earlier stage written into `lr_schedule` (a stage that
+    began at step B with another lr becomes the pair (B, its lr)). `stages` is (config, the step
+    it began at) oldest first, the first at 0. Other switches are the last stage's."""
+    *_, (last, _) = stages
+    first = stages[0][0]["ppo"]
+    start = _ppo_lr_at(first, 0)
+    schedule: list[list[float]] = []
+    current = start
+    for i, (cfg, began) in enumerate(stages):
+        until = stages[i + 1][1] if i + 1 < len(stages) else None
+        points = [began] + [at for at, _ in cfg["ppo"].get("lr_schedule") or [] if at > began and (until is None or at < until)]
+        for at in points:
+            lr = _ppo_lr_at(cfg["ppo"], at)
+            if lr != current:
+                schedule.append([int(at), lr])
+                current = lr
+    ppo = {**last["ppo"], "lr_schedule": schedule}
+    if ppo.get("imitation_steps", 0) and ppo.get("rl_lr") is not None:
+        ppo["rl_lr"], ppo["lr"] = start, first.get("lr", ppo.get("lr"))  # the warm-up was the first stage's
+    else:
+        ppo["lr"] = start
+    return {**last, "ppo": ppo}
+
+
 def lever_switches(cfg: dict) -> list[str]:
     """`key=value` for each training switch of a pretrain config that is not the paper's (the reward,
     the task's Done, the curriculum, the lr and its schedule, PPO minibatches, the stop and goal-in-view losses, the codebook temperature), so such agents never
@@ -122,8 +158,24 @@ def pretrain_id(store: RunStore, run: str) -> str:
     return run_of(adapt["source"]) if adapt else row["id"]
 
 
+def lineage_stages(store: RunStore, run: str) -> list[tuple[dict, int]]:
+    """(config, the step it began at) of a pretrain run and the runs it was branched from, oldest first."""
+    chain = branch_lineage(store, run)
+    return [(row["config"], 0 if i == 0 else int(chain[i - 1][1] or 0)) for i, (row, _) in enumerate(chain)]
+
+
+def pretrain_label(store: RunStore, run: str) -> str:
+    """A pretrain run's row name: a shipped agent's as it shipped (its provenance's `model`, made
+    from its whole lineage); else its own config's, with the lr of any run it was branched from."""
+    row = store.get(run)
+    shipped = (row["summary"] or {}).get("shipped")
+    if shipped is not None:
+        return str(shipped["model"])
+    return agent_label(lineage_config(lineage_stages(store, run)))
+
+
 def model_name(store: RunStore, run: str) -> str:
-    return agent_label(pretrain_config(store, run))
+    return pretrain_label(store, pretrain_id(store, run))
 
 
 def scores(store: RunStore, eval_run: str) -> list[EpisodeScore]:
