@@ -99,16 +99,20 @@ fi
 """
 
 
-def test_the_experiment_sweeps_both_agents_both_ways_and_curves_the_best_lr(tmp_path: Path) -> None:
+def _experiment_env(tmp_path: Path) -> dict[str, str]:
+    """scripts/experiment.sh's environment with stand-ins for `transfer` and python that log each call to $LOG."""
     fake = tmp_path / "transfer"
     fake.write_text(FAKE_SWEEP)
     fake.chmod(0o755)
     python = tmp_path / "python"
     python.write_text('#!/usr/bin/env bash\necho "python $*" >> "$LOG"\n')
     python.chmod(0o755)
-    log = tmp_path / "log"
-    out = tmp_path / "out"
-    env = {**os.environ, "TRANSFER": str(fake), "PYTHON": str(python), "LOG": str(log), "EXP_OUT": str(out), "EXP_ADAPT_STEPS": "50000"}
+    return {**os.environ, "TRANSFER": str(fake), "PYTHON": str(python), "LOG": str(tmp_path / "log"), "EXP_OUT": str(tmp_path / "out")}
+
+
+def test_the_experiment_sweeps_both_agents_both_ways_and_curves_the_best_lr(tmp_path: Path) -> None:
+    log, out = tmp_path / "log", tmp_path / "out"
+    env = {**_experiment_env(tmp_path), "EXP_ADAPT_STEPS": "50000"}
     done = subprocess.run(["bash", "scripts/experiment.sh"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stderr
     calls = log.read_text().splitlines()
@@ -135,17 +139,11 @@ def test_the_experiment_sweeps_both_agents_both_ways_and_curves_the_best_lr(tmp_
 
 def test_the_experiment_carries_its_sweeps_as_packs_with_exp_packs(tmp_path: Path) -> None:
     """EXP_PACKS=DIR: packs already in DIR are unpacked first; each sweep is packed once, after its curve."""
-    fake = tmp_path / "transfer"
-    fake.write_text(FAKE_SWEEP)
-    fake.chmod(0o755)
-    python = tmp_path / "python"
-    python.write_text('#!/usr/bin/env bash\necho "python $*" >> "$LOG"\n')
-    python.chmod(0o755)
     log, out, packs = tmp_path / "log", tmp_path / "out", tmp_path / "packs"
     (packs / "s-old00001").mkdir(parents=True)
     (packs / "s-old00001" / "pack.json").write_text("{}")
     (packs / "not-a-pack").mkdir()
-    env = {**os.environ, "TRANSFER": str(fake), "PYTHON": str(python), "LOG": str(log), "EXP_OUT": str(out), "EXP_PACKS": str(packs)}
+    env = {**_experiment_env(tmp_path), "EXP_PACKS": str(packs)}
     done = subprocess.run(["bash", "scripts/experiment.sh"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stderr
     calls = [c.split() for c in log.read_text().splitlines()]

@@ -19,8 +19,9 @@ import os
 import secrets
 import shutil
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from transfer.errors import UserError
 from transfer.io import atomic_write_bytes
@@ -32,6 +33,7 @@ PACK, CHECKPOINT = "pack.json", "checkpoint"
 FORMAT = 1
 # What identifies a run across registries: a row with the same id and these is the same run.
 IDENTITY = ("kind", "config", "code_version", "started", "seed")
+T = TypeVar("T")
 
 
 def pack_rows(store: RunStore, run: str, step: int) -> tuple[list[dict[str, Any]], list[list[Any]]]:
@@ -90,18 +92,25 @@ def pack_run(db: Path, ref: str, out: Path) -> tuple[str, int, Path]:
     return run, int(chosen["step"]), out
 
 
-def read_pack(folder: Path) -> dict[str, Any]:
-    """pack.json of `folder`, its checkpoint's hashes and step checked; else a one-line UserError."""
-    folder = Path(folder)
+def read_doc(folder: Path, fmt: int, parse: Callable[[dict[str, Any]], T]) -> tuple[dict[str, Any], T]:
+    """`folder`'s pack.json and what `parse` reads of it (a ValueError, KeyError or TypeError there
+    means malformed); a missing, malformed or other-format file is a one-line UserError."""
     try:
         doc = json.loads((folder / PACK).read_text())
-        runs, metrics, run, step = doc["runs"], doc["metrics"], str(doc["run"]), int(doc["step"])
+        parsed = parse(doc)
     except OSError:
         raise UserError(f"{folder}: not a pack, {folder / PACK} is missing (write one with `transfer pack`)") from None
     except (ValueError, KeyError, TypeError) as e:
         raise UserError(f"{folder / PACK}: malformed ({type(e).__name__}: {e})") from None
-    if doc.get("format") != FORMAT:
-        raise UserError(f"{folder / PACK}: format {doc.get('format')!r}; allowed: {FORMAT}")
+    if doc.get("format") != fmt:
+        raise UserError(f"{folder / PACK}: format {doc.get('format')!r}; allowed: {fmt}")
+    return doc, parsed
+
+
+def read_pack(folder: Path) -> dict[str, Any]:
+    """pack.json of `folder`, its checkpoint's hashes and step checked; else a one-line UserError."""
+    folder = Path(folder)
+    doc, (runs, metrics, run, step) = read_doc(folder, FORMAT, lambda d: (d["runs"], d["metrics"], str(d["run"]), int(d["step"])))
     if not runs or runs[-1].get("id") != run or any(r.get("kind") != "pretrain" for r in runs):
         raise UserError(f"{folder / PACK}: its runs must be pretrain runs ending with {run}")
     try:

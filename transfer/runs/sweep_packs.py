@@ -32,7 +32,7 @@ from transfer.errors import UserError
 from transfer.io import atomic_write_bytes
 from transfer.runs import sweeps
 from transfer.runs.folders import CheckpointError, checkpoint_dir, copy_checkpoint, read_verified, to_json
-from transfer.runs.packs import IDENTITY, PACK
+from transfer.runs.packs import IDENTITY, PACK, read_doc
 from transfer.runs.refs import split_ref
 from transfer.runs.shipped import PREFIX, read_shipped
 from transfer.runs.store import RunStore
@@ -157,20 +157,17 @@ def is_sweep_pack(folder: Path) -> bool:
 def read_sweep_pack(folder: Path) -> dict[str, Any]:
     """pack.json of a sweep pack, its carried checkpoints' hashes checked; else a one-line UserError."""
     folder = Path(folder)
-    try:
-        doc = json.loads((folder / PACK).read_text())
+
+    def parse(doc: dict[str, Any]) -> list[dict[str, Any]]:
         sweep, trials, runs, source = doc["sweep"], doc["trials"], doc["runs"], doc["source"]
         ids = {r["id"] for r in runs}
         finished = [t for t in trials if t["status"] == "finished"]
         bad = [t for t in finished if t["run"] not in ids or t["val_eval"] not in ids or (t["test_eval"] is not None and t["test_eval"] not in ids)]
         if source["run"] not in ids or bad or any(t["sweep"] != sweep["id"] for t in trials):
             raise ValueError("its trials or source name runs it does not carry")
-    except OSError:
-        raise UserError(f"{folder}: not a pack, {folder / PACK} is missing (write one with `transfer pack`)") from None
-    except (ValueError, KeyError, TypeError) as e:
-        raise UserError(f"{folder / PACK}: malformed ({type(e).__name__}: {e})") from None
-    if doc.get("format") != FORMAT:
-        raise UserError(f"{folder / PACK}: format {doc.get('format')!r}; allowed: {FORMAT}")
+        return finished
+
+    doc, finished = read_doc(folder, FORMAT, parse)
     for sub in [SOURCE, *(f"{TRIALS}/{t['run']}" for t in finished)]:
         if (folder / sub).exists():
             try:
