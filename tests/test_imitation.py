@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from domains.expert import NoPlan
 from domains.registry import make_env
 from domains.spec import GOAL_CATEGORIES
 from domains.task import ACTIONS
@@ -412,3 +413,28 @@ def test_an_unknown_teacher_is_refused_with_the_allowed_names() -> None:
         Sampler(FACTORY, 1, 0, seed=0, teacher="oracle")
     with pytest.raises(UserError, match="teacher"):
         load_config("smoke", overrides=["ppo.teacher=oracle"])
+
+
+def test_after_a_failed_search_the_teacher_says_done_for_the_rest_of_the_episode(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A search that finds no view of the goal is not repeated in that episode (each one is up to
+    two 300k-expansion A* runs); the next episode is searched again."""
+    env = FACTORY()
+    env.reset(seed=0)
+    real, calls = env.teacher_plan, []
+
+    def failing():
+        calls.append(env.episode)
+        raise NoPlan("no view of the goal")
+
+    monkeypatch.setattr(env, "teacher_plan", failing)
+    teacher = make_teacher("expert")
+    done = ACTIONS.index("Done")
+    assert teacher.action(env) == done and len(calls) == 1
+    for _ in range(3):  # the agent goes on instead of taking the offered Done
+        env.step(ACTIONS.index("RotateLeft"))
+        assert teacher.action(env) == done
+    assert len(calls) == 1
+    monkeypatch.setattr(env, "teacher_plan", real)
+    env.reset(seed=1)
+    assert teacher.action(env) == ACTIONS.index(real().actions[0])  # a new episode: searched again
+    env.close()

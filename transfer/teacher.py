@@ -45,9 +45,18 @@ class Teacher:
     def __init__(self) -> None:
         self._queue: list[str] = []
         self._offered: tuple[int, int, int] | None = None  # (episode id, steps, invalid) when queue[0] was offered
+        # The episode in which a search found no view of the goal. It is not searched again: a
+        # failed search is two A* runs of up to 300k expansions (guided, then not), and an agent
+        # that wanders on in a part of the house from which no plan is found made the teacher
+        # replan on every step, since each step departs from the offered Done. That stalled a
+        # kickstarted bench run's sampler for over 12 min at 710k steps (2026-12-21).
+        # Held, not its id(): a new episode's object could be given a freed one's id.
+        self._hopeless: object | None = None
 
     def action(self, env) -> int:
         ep = env.episode
+        if self._hopeless is ep:
+            return env.actions.index("Done")
         if self._offered is not None and self._queue:
             eid, steps, invalid = self._offered
             if eid == id(ep) and ep.steps == steps + 1 and ep.invalid == invalid and ep.actions[-1] == env.actions.index(self._queue[0]):
@@ -58,7 +67,7 @@ class Teacher:
             try:
                 self._queue = list(env.teacher_plan().actions) or ["Done"]
             except NoPlan:  # no view of the goal is reachable from here: nothing left to find
-                self._queue = ["Done"]
+                self._queue, self._hopeless = ["Done"], ep
         self._offered = (id(ep), ep.steps, ep.invalid)
         return env.actions.index(self._queue[0])
 
