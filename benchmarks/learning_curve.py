@@ -18,7 +18,7 @@ from registry_refs import run_refs
 
 from transfer.config import MODELS, Config
 from transfer.io import atomic_write_bytes
-from transfer.report.collect import agent_label
+from transfer.report.collect import pretrain_label
 from transfer.runs.store import TRAIN_SR, RunStore
 from transfer.training import pretrain, resolve_config
 
@@ -80,7 +80,7 @@ def main() -> None:
         curves.append(
             {
                 "run": run,
-                "label": agent_label(row["config"]),
+                "label": pretrain_label(store, run),
                 "model": model,
                 "backbone": cfg.model.backbone,
                 "shaping": cfg.domain.reward.shaping,

@@ -66,7 +66,7 @@ def curve(db: Path, run: str, episodes: int, every: int = 1, follow: bool = Fals
         summary = done.get((owner, step, domain))
         if summary is None and scored_only:
             continue
-        if summary is None and not is_complete(paths.get((owner, step), "")):
+        if summary is None and not ((path := paths.get((owner, step))) and is_complete(path)):
             # A checkpoint that stayed behind when its run was carried here (`transfer pack --sweep`
             # of an unfinished sweep carries only each trial's last one): no point, and said so.
             missing.append({"run": owner, "step": step})

@@ -15,8 +15,9 @@
 # Re-running resumes: finished trials are kept, a killed one is run again.
 # Across machines (an experiment longer than one machine's life): with EXP_PACKS=DIR, every sweep
 # pack in DIR is unpacked into the registry first, and each sweep, once finished and its curve
-# scored, is packed into DIR/SWEEP (`transfer pack --sweep`: rows only, a few MB). Carry DIR to the
-# next machine and run the same command there: finished sweeps are re-read, not run again.
+# scored, is packed into DIR/SWEEP (`transfer pack --sweep`: rows only where the source is a
+# shipped agent). Carry DIR to the next machine and run the same command there: finished sweeps
+# are re-read, not run again.
 set -euo pipefail
 T=${TRANSFER:-.venv/bin/transfer}
 PY=${PYTHON:-.venv/bin/python}
@@ -58,7 +59,14 @@ for source in "$BASELINE" "$CODEBOOK"; do
     curves+=("${mine[@]}")
     # Scored now, into the registry, so that the sweep's pack carries its curve (the plot below re-reads it).
     "$PY" benchmarks/val_curve.py --runs "$(IFS=,; echo "${mine[*]}")" --episodes "$VAL" --out "$OUT/curves/$sweep" > /dev/null
-    if [ -n "$PACKS" ] && [ ! -e "$PACKS/$sweep" ]; then "$T" pack --sweep "$sweep" --out "$PACKS/$sweep" --db "$DB"; fi
+    if [ -n "$PACKS" ]; then
+      # Always packed again (a pack made by hand before the sweep finished is replaced), written
+      # aside and moved in, so that DIR never holds half a pack.
+      rm -rf "$PACKS/.new-$sweep"
+      "$T" pack --sweep "$sweep" --out "$PACKS/.new-$sweep" --db "$DB"
+      rm -rf "$PACKS/$sweep"
+      mv "$PACKS/.new-$sweep" "$PACKS/$sweep"
+    fi
   done
 done
 

@@ -168,16 +168,26 @@ def test_a_lineage_reads_as_the_one_run_with_its_lr_schedule() -> None:
     assert collect.agent_label(merged) == collect.agent_label(one_run)
     assert collect.lineage_config([(one_run, 0)])["ppo"]["lr_schedule"] == [[1_001_472, 1e-4]]  # one run: as it is
 
-    # The first stage's pair at 2000 never applied: the branch at 1000 had begun.
-    cut = collect.lineage_config([(cfg(rl_lr=3e-4, lr_schedule=[[500, 2e-4], [2000, 5e-5]]), 0), (cfg(rl_lr=1e-4), 1000)])
-    assert cut["ppo"]["lr_schedule"] == [[500, 2e-4], [1000, 1e-4]]
-    same = collect.lineage_config([(warm, 0), (cfg(rl_lr=3e-4), 700)])
+    # Without a warm-up PPO trains at ppo.lr from the start; the first stage's pair at 2000 never
+    # applied: the branch at 1000 had begun.
+    def plain(lr: float, **ppo: object) -> dict:
+        return {"model": {"bottleneck": "none"}, "ppo": {"lr": lr, **ppo}}
+
+    cut = collect.lineage_config([(plain(3e-4, lr_schedule=[[500, 2e-4], [2000, 5e-5]]), 0), (plain(1e-4), 1000)])
+    assert cut["ppo"]["lr"] == 3e-4 and cut["ppo"]["rl_lr"] is None and cut["ppo"]["lr_schedule"] == [[500, 2e-4], [1000, 1e-4]]
+    later = collect.lineage_config([(plain(3e-4), 0), (plain(1e-4, lr_schedule=[[900, 5e-5]]), 600)])
+    assert later["ppo"]["lr"] == 3e-4 and later["ppo"]["lr_schedule"] == [[600, 1e-4], [900, 5e-5]]
+    same = collect.lineage_config([(warm, 0), (cfg(rl_lr=3e-4), 700_000)])
     assert same["ppo"]["lr_schedule"] == [] and collect.agent_label(same) == collect.agent_label(warm)
-    # Without a warm-up PPO trains at ppo.lr: that is what the schedule follows.
-    plain = collect.lineage_config(
-        [
-            ({"model": {"bottleneck": "none"}, "ppo": {"lr": 3e-4}}, 0),
-            ({"model": {"bottleneck": "none"}, "ppo": {"lr": 1e-4, "lr_schedule": [[900, 5e-5]]}}, 600),
-        ]
-    )
-    assert plain["ppo"]["lr"] == 3e-4 and plain["ppo"]["lr_schedule"] == [[600, 1e-4], [900, 5e-5]]
+    # Within the warm-up, pairs and branches only set where PPO starts: the run that starts there.
+    inside = collect.lineage_config([(cfg(rl_lr=3e-4, lr_schedule=[[500, 2e-4]]), 0), (cfg(rl_lr=1e-4), 1000)])
+    assert inside["ppo"]["rl_lr"] == 1e-4 and inside["ppo"]["lr_schedule"] == []
+    assert collect.agent_label(inside) == collect.agent_label(cfg(rl_lr=1e-4))
+    # A first stage with no rl_lr trained PPO at its lr: a later branch's rl_lr is a schedule pair,
+    # not a made-up rl_lr (the shipped 450k agents' lineages are of this kind).
+    no_rl = collect.lineage_config([(cfg(), 0), (cfg(rl_lr=1e-4), 301_056)])
+    assert no_rl["ppo"]["rl_lr"] is None and no_rl["ppo"]["lr_schedule"] == [[301_056, 1e-4]]
+    assert collect.agent_label(collect.lineage_config([(cfg(), 0), (cfg(), 301_056)])) == collect.agent_label(cfg())
+    # The warm-up is the first stage's, even where a later stage's config says none.
+    kept = collect.lineage_config([(warm, 0), ({**cfg(rl_lr=1e-4), "ppo": {"lr": 1e-3, "imitation_steps": 0, "rl_lr": 1e-4}}, 1_001_472)])
+    assert kept["ppo"]["imitation_steps"] == 150_000 and " + DAgger" in collect.agent_label(kept) and kept["ppo"]["lr_schedule"] == [[1_001_472, 1e-4]]

@@ -87,6 +87,7 @@ def test_the_demo_pretrains_both_models_otherwise(tmp_path: Path, shipped: str, 
 
 FAKE_SWEEP = r"""#!/usr/bin/env bash
 echo "$*" >> "$LOG"
+[ "$1" = pack ] && mkdir -p "$5" && echo '{}' > "$5/pack.json"
 if [ "$1" = sweep ]; then
   n=$(wc -l < "$LOG")
   id=$(printf 's-%08x' "$n")
@@ -151,6 +152,7 @@ def test_the_experiment_carries_its_sweeps_as_packs_with_exp_packs(tmp_path: Pat
     names = [c[0] for c in calls]
     packed = [c[c.index("--sweep") + 1] for c in calls if c[0] == "pack"]
     assert len(packed) == 4 and len(set(packed)) == 4
-    for sweep in packed:  # after its sweep and its curve, before the next sweep
+    for sweep in packed:  # after its sweep and its curve, before the next sweep, written aside and moved in
         i = next(i for i, c in enumerate(calls) if c[0] == "pack" and sweep in c)
-        assert names[i - 1] == "python" and calls[i][calls[i].index("--out") + 1] == f"{packs}/{sweep}"
+        assert names[i - 1] == "python" and calls[i][calls[i].index("--out") + 1] == f"{packs}/.new-{sweep}"
+    assert sorted(p.name for p in packs.iterdir()) == sorted(["not-a-pack", "s-old00001", *packed])

@@ -9,6 +9,7 @@ import os
 import re
 import shutil
 import signal
+import socket
 import sqlite3
 import subprocess
 import sys
@@ -55,6 +56,10 @@ def _sweep_id(stdout: str) -> str:
     return found.group(1)
 
 
+def _curve_cmd(db: Path, run: str, out: Path, *extra: str) -> list[str]:
+    return [sys.executable, "benchmarks/val_curve.py", "--runs", f"{db}#{run}", "--episodes", "2", "--out", str(out / "vc"), *extra]
+
+
 def _cli(args: list[str], env: dict[str, str] | None = None) -> str:
     result = runner.invoke(app, args, env=env)
     assert result.exit_code == 0, result.output
@@ -85,10 +90,12 @@ def finished(source: tuple[Path, str, Path], tmp_path_factory: pytest.TempPathFa
     here = tmp_path_factory.mktemp("here") / "runs.db"
     sweep = _sweep_id(_run(_sweep_cmd(here, "pretrained:smoke"), env).stdout)
     table = _cli(["export", "--sweep", sweep, "--format", "md", "--db", str(here)])
+    best = [t["run"] for t in _rows(here, "trials") if t["lr"] == _rows(here, "sweeps")[0]["best_lr"]]
+    curve = _run(_curve_cmd(here, best[0], tmp_path_factory.mktemp("curve")), env)  # scores the source zero-shot on val too
     pack = tmp_path_factory.mktemp("packs") / "sweep"
     said = _cli(["pack", "--sweep", sweep, "--out", str(pack), "--db", str(here)])
     shutil.rmtree(here.parent)  # the pack alone must do
-    return {"sweep": sweep, "table": table, "pack": pack, "said": said, "env": env}
+    return {"sweep": sweep, "table": table, "pack": pack, "said": said, "env": env, "curve": json.loads(curve.stdout)["curves"], "best": best[0]}
 
 
 def test_a_finished_sweep_travels_as_rows_and_is_only_reread_there(finished: dict, tmp_path: Path) -> None:
@@ -105,6 +112,10 @@ def test_a_finished_sweep_travels_as_rows_and_is_only_reread_there(finished: dic
     assert (plots / "adapt-curves.png").exists() and (plots / "pretrain-curves.png").exists()
     with sqlite3.connect(there) as con:
         assert con.execute("PRAGMA foreign_key_check").fetchall() == []
+    # The adaptation curve, its zero-shot start included, is read back there without playing.
+    curve = _run(_curve_cmd(there, finished["best"], tmp_path, "--scored-only"), env)
+    points = json.loads(curve.stdout)["curves"][0]["points"]
+    assert points == finished["curve"][0]["points"] and points[0]["step"] == 0 and len(points) == 2
 
     runs, trials = _rows(there, "runs"), _rows(there, "trials")
     again = _run(_sweep_cmd(there, "pretrained:smoke"), env)
@@ -137,6 +148,15 @@ def test_a_sweep_killed_midway_goes_on_in_another_registry(source: tuple[Path, s
     (done,) = [t for t in at_kill if t["status"] == "finished"]
     assert any(t["status"] == "running" for t in at_kill), "the sweep finished before the kill landed; nothing was tested"
 
+    # A trial whose worker still runs is not packed: elsewhere it would run a second time.
+    held = tmp_path / "held" / "runs.db"
+    held.parent.mkdir()
+    with sqlite3.connect(here) as a, sqlite3.connect(held) as b:
+        a.backup(b)
+        b.execute("UPDATE trials SET status = 'running', pid = ?, host = ? WHERE status != 'finished'", [os.getpid(), socket.gethostname()])
+    refused = runner.invoke(app, ["pack", "--sweep", done["sweep"], "--out", str(tmp_path / "held-pack"), "--db", str(held)])
+    assert refused.exit_code == 2 and "still running" in refused.output and not (tmp_path / "held-pack").exists()
+
     pack = tmp_path / "pack"
     said = _cli(["pack", "--sweep", done["sweep"], "--out", str(pack), "--db", str(here)])
     assert "(1 finished trials, 2 checkpoints)" in said  # the source's, and the finished trial's for its test score
@@ -158,7 +178,7 @@ def test_a_sweep_killed_midway_goes_on_in_another_registry(source: tuple[Path, s
 
     # The kept trial's first checkpoint stayed behind: its curve has the source played zero-shot
     # (its checkpoint came with the pack) and the scored last point only, and says so.
-    curve = _run([sys.executable, "benchmarks/val_curve.py", "--runs", f"{there}#{done['run']}", "--episodes", "2", "--out", str(tmp_path / "vc")], ENV)
+    curve = _run(_curve_cmd(there, done["run"], tmp_path), ENV)
     (c,) = json.loads(curve.stdout)["curves"]
     assert [(p["step"], p["run"]) for p in c["points"]] == [(0, src), (128, done["run"])] and c["missing"] == [{"run": done["run"], "step": 64}]
     assert c["what"] == "sapien-scenes adaptation" and c["label"].endswith(", Adaptation Module")

@@ -68,10 +68,10 @@ def agent_label(cfg: dict) -> str:
     return name + (f" {{{', '.join(switches)}}}" if switches else "")
 
 
-def _ppo_lr_at(ppo: dict, step: int) -> float:
-    """The lr a PPO rollout beginning at `step` trains at under this config (after any warm-up):
-    `rl_lr` after a warm-up where set, else `lr`, then the last schedule pair at or before `step`."""
-    lr = ppo["rl_lr"] if ppo.get("imitation_steps", 0) and ppo.get("rl_lr") is not None else ppo.get("lr", PPOConfig.model_fields["lr"].default)
+def _ppo_lr_at(ppo: dict, step: int, warm: bool) -> float:
+    """The lr a PPO rollout beginning at `step` trains at under this config: `rl_lr` after a
+    warm-up (`warm`) where set, else `lr`, then the last schedule pair at or before `step`."""
+    lr = ppo["rl_lr"] if warm and ppo.get("rl_lr") is not None else ppo.get("lr", PPOConfig.model_fields["lr"].default)
     for at, value in ppo.get("lr_schedule") or []:
         if at <= step:
             lr = value
@@ -79,28 +79,38 @@ def _ppo_lr_at(ppo: dict, step: int) -> float:
 
 
 def lineage_config(stages: list[tuple[dict, int]]) -> dict:
-    """One config that gives every PPO update the lr a chain of branched runs gave it: the last
-    stage's config, with the PPO lr of each earlier stage written into `lr_schedule` (a stage that
-    began at step B with another lr becomes the pair (B, its lr)). `stages` is (config, the step
-    it began at) oldest first, the first at 0. Other switches are the last stage's."""
+    """One config that gives every PPO update the lr a chain of branched runs gave it. `stages` is
+    (config, the step it began at), oldest first, the first at 0.
+
+    The warm-up (`imitation_steps`, and `lr` during it) is the first stage's, where it was trained.
+    From its end on, each PPO rollout trains at the lr of the stage training then: the first
+    such lr becomes `rl_lr` (or `lr` without a warm-up), and each later change a `lr_schedule`
+    pair at the step it took effect (a branch's start, or a pair of the stage training then). A
+    pair within the warm-up only sets where PPO starts. Other switches are the last stage's."""
     *_, (last, _) = stages
     first = stages[0][0]["ppo"]
-    start = _ppo_lr_at(first, 0)
+    warm_steps = int(first.get("imitation_steps", 0) or 0)
+    warm = warm_steps > 0
+
+    def at(step: int) -> float:
+        cfg = next(c for c, began in reversed(stages) if began <= step)
+        return _ppo_lr_at(cfg["ppo"], step, warm)
+
+    points = {warm_steps} | {max(began, warm_steps) for _, began in stages}
+    points |= {max(int(p), warm_steps) for cfg, _ in stages for p, _ in cfg["ppo"].get("lr_schedule") or []}
+    start = at(warm_steps)
     schedule: list[list[float]] = []
     current = start
-    for i, (cfg, began) in enumerate(stages):
-        until = stages[i + 1][1] if i + 1 < len(stages) else None
-        points = [began] + [at for at, _ in cfg["ppo"].get("lr_schedule") or [] if at > began and (until is None or at < until)]
-        for at in points:
-            lr = _ppo_lr_at(cfg["ppo"], at)
-            if lr != current:
-                schedule.append([int(at), lr])
-                current = lr
-    ppo = {**last["ppo"], "lr_schedule": schedule}
-    if ppo.get("imitation_steps", 0) and ppo.get("rl_lr") is not None:
-        ppo["rl_lr"], ppo["lr"] = start, first.get("lr", ppo.get("lr"))  # the warm-up was the first stage's
+    for p in sorted(points):
+        if (lr := at(p)) != current:
+            schedule.append([int(p), lr])
+            current = lr
+    lr0 = float(first.get("lr", PPOConfig.model_fields["lr"].default))
+    ppo = {**last["ppo"], "imitation_steps": warm_steps, "lr_schedule": schedule}
+    if warm:  # rl_lr only where PPO's first lr is not the warm-up's, or the first stage named it
+        ppo["lr"], ppo["rl_lr"] = lr0, (start if first.get("rl_lr") is not None or start != lr0 else None)
     else:
-        ppo["lr"] = start
+        ppo["lr"], ppo["rl_lr"] = start, None
     return {**last, "ppo": ppo}
 
 
@@ -140,13 +150,6 @@ def lever_switches(cfg: dict) -> list[str]:
     if temperature != paper_temperature:
         out.append(f"codebook_temperature={temperature}")
     return out
-
-
-def pretrain_config(store: RunStore, run: str) -> dict:
-    """The config of the pretraining behind a run: its own, or its adaptation source's."""
-    cfg = store.get(run)["config"]
-    adapt = cfg.get("adapt")
-    return store.get(run_of(adapt["source"]))["config"] if adapt else cfg
 
 
 def pretrain_id(store: RunStore, run: str) -> str:

@@ -122,8 +122,14 @@ def read_pack(folder: Path) -> dict[str, Any]:
     return {"run": run, "step": step, "runs": runs, "metrics": metrics}
 
 
-def _same_run(mine: dict[str, Any], theirs: dict[str, Any]) -> bool:
-    return all(mine.get(k) == theirs.get(k) for k in IDENTITY)
+def same_run(mine: dict[str, Any], theirs: dict[str, Any]) -> bool:
+    """Whether two registry rows (config parsed or as stored) are one run: IDENTITY agrees."""
+
+    def value(row: dict[str, Any], k: str) -> Any:
+        v = row.get(k)
+        return json.loads(v) if k == "config" and isinstance(v, str) else v  # parsed: key order cannot tell two equal configs apart
+
+    return all(value(mine, k) == value(theirs, k) for k in IDENTITY)
 
 
 def unpack(db: Path, folder: Path) -> tuple[str, int]:
@@ -139,7 +145,7 @@ def unpack(db: Path, folder: Path) -> tuple[str, int]:
     present = {r["id"]: r for r in store.list_runs() if r["id"] in ids}
     for theirs in pack["runs"]:
         mine = present.get(theirs["id"])
-        if mine is not None and not _same_run(mine, theirs):
+        if mine is not None and not same_run(mine, theirs):
             raise UserError(f"--db {db}: holds another run {theirs['id']} (its config, commit or start differ from the pack's); allowed: a registry without it")
     if run in present:
         if step in {c["step"] for c in store.checkpoints(run)}:

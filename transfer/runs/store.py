@@ -258,14 +258,9 @@ class RunStore:
         happens to where they came from. Look-up, copy and inserts share one write transaction:
         two processes importing at once make one run."""
         key = summary["imported"]
-        # json_valid first: one summary holding a NaN (allowed in summaries) would fail json_extract.
-        lookup = (
-            "SELECT id FROM runs WHERE kind = 'pretrain' AND status = 'finished' "
-            "AND CASE WHEN json_valid(summary) THEN json_extract(summary, '$.imported') END = ? ORDER BY started, id"
-        )
-        found = self.db.execute(lookup, [key]).fetchone()
+        found = self.imported_run(key)
         if found:
-            return str(found[0])
+            return found
         now = time.time()
         row = {
             "kind": "pretrain",
@@ -281,15 +276,26 @@ class RunStore:
             "summary": _json(summary),
         }
         with self.write() as db:
-            found = db.execute(lookup, [key]).fetchone()
+            found = self.imported_run(key, db)
             if found:
-                return str(found[0])
+                return found
             run = _insert_run(db, row)
             path = copy(run)
             db["checkpoints"].insert({"run": run, "step": int(step), "path": str(Path(path).resolve()), "metrics": _json({}), "created": now}, replace=True)
             if metrics:
                 db["metrics"].insert_all([{"run": run, "step": int(k), "name": n, "value": float(v)} for k, n, v in metrics], replace=True)
         return run
+
+    def imported_run(self, key: str, db: Database | None = None) -> str | None:
+        """The run a shipped agent was imported as (summary["imported"] == key), the oldest; `db`:
+        the caller's write transaction."""
+        # json_valid first: one summary holding a NaN (allowed in summaries) would fail json_extract.
+        lookup = (
+            "SELECT id FROM runs WHERE kind = 'pretrain' AND status = 'finished' "
+            "AND CASE WHEN json_valid(summary) THEN json_extract(summary, '$.imported') END = ? ORDER BY started, id"
+        )
+        found = (db or self.db).execute(lookup, [key]).fetchone()
+        return None if found is None else str(found[0])
 
     def _set(self, run: str, values: dict[str, Any], where: str = "") -> bool:
         sets = ", ".join(f"{k} = ?" for k in values)

@@ -31,9 +31,9 @@ from typing import Any
 from transfer.errors import UserError
 from transfer.io import atomic_write_bytes
 from transfer.runs import sweeps
-from transfer.runs.folders import CheckpointError, checkpoint_dir, copy_checkpoint, read_verified, to_json
-from transfer.runs.packs import IDENTITY, PACK, read_doc
-from transfer.runs.refs import split_ref
+from transfer.runs.folders import CheckpointError, checkpoint_dir, copy_checkpoint, is_complete, read_verified, to_json
+from transfer.runs.packs import PACK, read_doc, same_run
+from transfer.runs.refs import branch_lineage, choose_checkpoint, split_ref
 from transfer.runs.shipped import PREFIX, read_shipped
 from transfer.runs.store import RunStore
 
@@ -59,53 +59,72 @@ def _select(store: RunStore, table: str, column: str, ids: list[str]) -> list[di
 
 
 def sweep_rows(store: RunStore, sweep: str) -> dict[str, Any]:
-    """The pack document of `sweep` (without checkpoint files): its rows and the rows behind them."""
+    """The pack document of `sweep` (without checkpoint files): its rows and the rows behind them.
+    A sweep with a trial still running is refused: packed as pending, it would run twice."""
     sweeps.sweep_row(store, sweep)  # a one-line error naming the sweeps there are
-    store.mark_crashed()
+    sweeps.mark_dead(store, sweep)  # a trial whose worker died here is crashed, not running
     (row,) = _select(store, "sweeps", "id", [sweep])
     config = json.loads(row["config"])
-    source, _ = split_ref(config["source"])
-    finished = row["status"] == "finished"
-    trials = []
-    for t in sweeps.trials(store, sweep):
-        trials.append(t if t["status"] == "finished" else {**t, **RESET})
+    source, step_text = split_ref(config["source"])
+    found = sweeps.trials(store, sweep)
+    running = [t for t in found if t["status"] == "running"]
+    if running:
+        t = running[0]
+        raise UserError(
+            f"sweep {sweep}: {len(running)} trial(s) still running (lr {t['lr']:g} seed {t['seed']}: pid {t['pid']} on {t['host']}); "
+            "allowed: a sweep none of whose trials runs (stop its workers, or pack it when they are done)"
+        )
+    trials = [t if t["status"] == "finished" else {**t, **RESET} for t in found]
     adapt_runs = [t["run"] for t in trials if t["status"] == "finished"]
+    # The source checkpoint the trials adapted from (each adapt run records it); with none
+    # finished yet, the one the sweep's reference names now.
+    steps = {int(store.get(r)["config"]["adapt"]["checkpoint"]) for r in adapt_runs}
+    if len(steps) > 1:
+        raise UserError(f"sweep {sweep}: its trials adapted from source steps {sorted(steps)}; allowed: a sweep of one source checkpoint")
+    source_ck = choose_checkpoint(store, source, str(steps.pop()) if steps else step_text, f"sweep {sweep}'s source {config['source']}")
+    # The source and the runs it was branched from, with their metrics up to where the next
+    # began: a branched source keeps its label there (collect.pretrain_label reads the lineage's
+    # lr) and its pretraining curve.
+    chain = branch_lineage(store, source)
+    lineage = [r["id"] for r, _ in chain]
+    lineage_metrics = [
+        [m["run"], m["step"], m["name"], m["value"]]
+        for r, until in chain
+        for m in _select(store, "metrics", "run", [r["id"]])
+        if until is None or m["step"] <= until
+    ]
     source_row = store.get(source)
     summary = json.loads(row["summary"] or "{}")
-    # The source's evaluations this sweep reads: its zero-shot scores, and the val score its
-    # pretraining plot reads code usage from. The trials' evaluations: all of them.
-    source_evals = {*summary.get("zero_shot", {}).values(), (source_row["summary"] or {}).get("val_eval")} - {None}
+    # The source's evaluations this sweep reads: its zero-shot test scores, its scores in the
+    # target domain (an adaptation curve's step 0) and the val score its pretraining plot reads
+    # code usage from. The trials' evaluations: all of them.
+    named = {*summary.get("zero_shot", {}).values(), (source_row["summary"] or {}).get("val_eval")} - {None}
     evals = [
         r["id"]
         for r in store.list_runs("eval")
-        if r["status"] == "finished" and (r["parent"] in adapt_runs or (r["parent"] == source and r["id"] in source_evals))
+        if r["status"] == "finished"
+        and (r["parent"] in adapt_runs or (r["parent"] == source and (r["id"] in named or r["config"].get("domain") == config["domain"])))
     ]
-    runs = _select(store, "runs", "id", [source, *adapt_runs, *evals])
-    for r in runs:
-        if r["id"] == source:
-            r["parent"], r["parent_step"] = None, None  # the pack carries no run before the source
-    imported = (source_row["summary"] or {}).get("imported")
+    runs = {r["id"]: r for r in _select(store, "runs", "id", [*lineage, *adapt_runs, *evals])}
+    root = runs[lineage[0]]
+    root["parent"], root["parent_step"] = None, None  # the pack carries no run before the lineage
+    for (_, began), (r, _) in zip(chain, chain[1:]):
+        # Recorded, not inferred: the registry elsewhere lacks the checkpoints that branch_lineage
+        # would infer an old branch's start from.
+        runs[r["id"]]["parent_step"] = began
+    order = {run: i for i, run in enumerate(lineage)}
     return {
         "format": FORMAT,
         "kind": KIND,
-        "sweep": {**row, "finalizer": None, "finalizer_host": None, "status": "finished" if finished else "running"},
+        "sweep": {**row, "finalizer": None, "finalizer_host": None, "status": "finished" if row["status"] == "finished" else "running"},
         "trials": trials,
-        "runs": sorted(runs, key=lambda r: (r["id"] != source, r["kind"] == "eval", r["started"], r["id"])),  # parents first
-        "metrics": [[m["run"], m["step"], m["name"], m["value"]] for m in _select(store, "metrics", "run", [source, *adapt_runs])],
+        # Parents first: the lineage oldest first, then the adapt runs, then the evaluations.
+        "runs": sorted(runs.values(), key=lambda r: (order.get(r["id"], len(order)), r["kind"] == "eval", r["started"], r["id"])),
+        "metrics": lineage_metrics + [[m["run"], m["step"], m["name"], m["value"]] for m in _select(store, "metrics", "run", adapt_runs)],
         "episodes": _select(store, "episodes", "run", evals),
         "checkpoints": [{k: v for k, v in c.items() if k != "path"} for c in _select(store, "checkpoints", "run", adapt_runs)],
-        "source": {"run": source, "imported": imported},
+        "source": {"run": source, "step": int(source_ck["step"]), "imported": (source_row["summary"] or {}).get("imported"), "path": source_ck["path"]},
     }
-
-
-def _source_checkpoint(store: RunStore, ref: str) -> dict[str, Any]:
-    run, step = split_ref(ref)
-    rows = store.checkpoints(run)
-    if step:
-        rows = [c for c in rows if str(c["step"]) == step]
-    if not rows:
-        raise UserError(f"sweep source {ref}: no checkpoint in the registry; allowed: a sweep whose source checkpoint is there")
-    return rows[-1]
 
 
 def pack_sweep(db: Path, sweep: str, out: Path) -> tuple[str, int, int, Path]:
@@ -116,14 +135,12 @@ def pack_sweep(db: Path, sweep: str, out: Path) -> tuple[str, int, int, Path]:
         raise UserError(f"--out {out}: exists; allowed: a path that does not exist yet")
     store = RunStore.open(db)
     doc = sweep_rows(store, sweep)
-    config = json.loads(doc["sweep"]["config"])
     carry: dict[str, Path] = {}
-    if doc["source"]["imported"] is None:
-        source = _source_checkpoint(store, config["source"])
-        doc["source"]["step"] = int(source["step"])
-        carry[SOURCE] = Path(source["path"])
-    else:
-        doc["source"]["step"] = int(_source_checkpoint(store, config["source"])["step"])
+    source_path = Path(doc["source"].pop("path"))  # where it lies here says nothing elsewhere
+    if doc["source"]["imported"] is None:  # a shipped source ships there too: only others travel
+        if not is_complete(source_path):
+            raise UserError(f"sweep {sweep}: its source checkpoint {source_path} is missing or fails its sha256 check; allowed: a sweep whose source is intact")
+        carry[SOURCE] = source_path
     if doc["sweep"]["status"] != "finished":
         for t in doc["trials"]:
             if t["status"] == "finished" and t["test_eval"] is None:
@@ -165,15 +182,22 @@ def read_sweep_pack(folder: Path) -> dict[str, Any]:
         bad = [t for t in finished if t["run"] not in ids or t["val_eval"] not in ids or (t["test_eval"] is not None and t["test_eval"] not in ids)]
         if source["run"] not in ids or bad or any(t["sweep"] != sweep["id"] for t in trials):
             raise ValueError("its trials or source name runs it does not carry")
+        int(source["step"])
+        if not (source["imported"] is None or isinstance(source["imported"], str)):
+            raise TypeError("source.imported must be null or NAME:SHA256")
+        if not all(isinstance(doc[k], list) for k in ("metrics", "episodes", "checkpoints")):
+            raise TypeError("metrics, episodes and checkpoints must be lists")
         return finished
 
     doc, finished = read_doc(folder, FORMAT, parse)
     for sub in [SOURCE, *(f"{TRIALS}/{t['run']}" for t in finished)]:
         if (folder / sub).exists():
             try:
-                read_verified(folder / sub)
+                meta, _ = read_verified(folder / sub)
             except CheckpointError as e:
                 raise UserError(f"{folder}: refused, {e}") from None
+            if sub == SOURCE and int(meta["step"]) != int(doc["source"]["step"]):
+                raise UserError(f"{folder}: refused, its source checkpoint is at step {meta['step']} but pack.json says {doc['source']['step']}")
     return doc
 
 
@@ -188,15 +212,6 @@ def _shipped_source(doc: dict[str, Any]) -> Path:
             "allowed: TRANSFER_PRETRAINED set to a folder holding the agent the sweep was run from"
         )
     return checkpoint
-
-
-def _same(mine: dict[str, Any], theirs: dict[str, Any]) -> bool:
-    # Both as stored: JSON columns compared parsed, so key order cannot tell two equal configs apart.
-    def norm(row: dict[str, Any], k: str) -> Any:
-        v = row.get(k)
-        return json.loads(v) if k == "config" and isinstance(v, str) else v
-
-    return all(norm(mine, k) == norm(theirs, k) for k in IDENTITY)
 
 
 def unpack_sweep(db: Path, folder: Path) -> tuple[str, int, bool]:
@@ -219,7 +234,7 @@ def unpack_sweep(db: Path, folder: Path) -> tuple[str, int, bool]:
     present = {r["id"]: r for r in _select(store, "runs", "id", [r["id"] for r in doc["runs"]])}
     for theirs in doc["runs"]:
         mine = present.get(theirs["id"])
-        if mine is not None and not _same(mine, theirs):
+        if mine is not None and not same_run(mine, theirs):
             raise UserError(f"--db {db}: holds another run {theirs['id']} (its config, commit or start differ from the pack's); allowed: a registry without it")
     source, step, imported = doc["source"]["run"], int(doc["source"]["step"]), doc["source"]["imported"]
     copies: dict[str, tuple[Path, int]] = {}  # run -> (checkpoint folder to copy in, step)
@@ -227,12 +242,10 @@ def unpack_sweep(db: Path, folder: Path) -> tuple[str, int, bool]:
         if imported is not None:
             # Another import of the same agent would be what `pretrained:NAME` resolves to here,
             # and the sweep (keyed by the source's id) would not be found again.
-            other = store.db.execute(
-                "SELECT id FROM runs WHERE kind = 'pretrain' AND json_valid(summary) AND json_extract(summary, '$.imported') = ?", [imported]
-            ).fetchone()
+            other = store.imported_run(imported)
             if other:
                 raise UserError(
-                    f"--db {db}: holds {PREFIX}{imported.partition(':')[0]} as run {other[0]}, the pack as run {source}; "
+                    f"--db {db}: holds {PREFIX}{imported.partition(':')[0]} as run {other}, the pack as run {source}; "
                     "allowed: a registry that has not imported it yet (unpack sweep packs into a new registry first)"
                 )
             copies[source] = (_shipped_source(doc), step)
