@@ -79,17 +79,27 @@ def pack_run(db: Path, ref: str, out: Path) -> tuple[str, int, Path]:
     chosen = choose_checkpoint(store, run, step, f"--run {ref}")
     rows, metrics = pack_rows(store, run, int(chosen["step"]))
     doc = {"format": FORMAT, "run": run, "step": int(chosen["step"]), "runs": rows, "metrics": metrics}
+    write_pack(out, doc, {CHECKPOINT: Path(chosen["path"])})
+    return run, int(chosen["step"]), out
+
+
+def write_pack(out: Path, doc: dict[str, Any], checkpoints: dict[str, Path]) -> Path:
+    """The pack folder `out`: `doc` as pack.json and each checkpoint folder copied to its name
+    inside, each copy checked against its hashes; written aside and renamed in, so nothing is
+    left at `out` if it fails."""
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.parent / f".tmp-{out.name}-{secrets.token_hex(4)}"
     try:
-        shutil.copytree(chosen["path"], tmp / CHECKPOINT)
-        read_verified(tmp / CHECKPOINT)  # what was copied is what training wrote
+        tmp.mkdir()
+        for name, path in checkpoints.items():
+            shutil.copytree(path, tmp / name)
+            read_verified(tmp / name)  # what was copied is what training wrote
         atomic_write_bytes(tmp / PACK, (to_json(doc, indent=1) + "\n").encode())
         os.rename(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    return run, int(chosen["step"]), out
+    return out
 
 
 def read_doc(folder: Path, fmt: int, parse: Callable[[dict[str, Any]], T]) -> tuple[dict[str, Any], T]:

@@ -21,18 +21,15 @@ Torch-free, like the registry: a pack is copied and checked, never loaded.
 from __future__ import annotations
 
 import json
-import os
-import secrets
 import shutil
 import time
 from pathlib import Path
 from typing import Any
 
 from transfer.errors import UserError
-from transfer.io import atomic_write_bytes
 from transfer.runs import sweeps
 from transfer.runs.folders import CheckpointError, checkpoint_dir, copy_checkpoint, is_complete, read_verified, to_json
-from transfer.runs.packs import PACK, read_doc, same_run
+from transfer.runs.packs import PACK, read_doc, same_run, write_pack
 from transfer.runs.refs import branch_lineage, choose_checkpoint, split_ref
 from transfer.runs.shipped import PREFIX, read_shipped
 from transfer.runs.store import RunStore
@@ -41,8 +38,7 @@ KIND = "sweep"
 FORMAT = 1
 SOURCE, TRIALS = "source", "trials"  # checkpoint folders inside the pack
 # A trial that did not finish travels as a fresh pending one: these columns start again there.
-RESET = {"status": "pending", "run": None, "val_eval": None, "test_eval": None, "pid": None, "host": None, "started": None, "ended": None}
-RESET.update({"val_sr": None, "val_spl": None, "error": None})
+RESET = {"status": "pending", **dict.fromkeys(("run", "val_eval", "test_eval", "pid", "host", "started", "ended", "val_sr", "val_spl", "error"))}
 
 
 def _columns(store: RunStore, table: str) -> list[str]:
@@ -50,10 +46,10 @@ def _columns(store: RunStore, table: str) -> list[str]:
 
 
 def _select(store: RunStore, table: str, column: str, ids: list[str]) -> list[dict[str, Any]]:
-    cols = _columns(store, table)
-    marks = ", ".join("?" * len(ids))
     if not ids:
         return []
+    cols = _columns(store, table)
+    marks = ", ".join("?" * len(ids))
     cur = store.db.execute(f"SELECT {', '.join(cols)} FROM {table} WHERE {column} IN ({marks})", ids)
     return [dict(zip(cols, r)) for r in cur.fetchall()]
 
@@ -148,18 +144,7 @@ def pack_sweep(db: Path, sweep: str, out: Path) -> tuple[str, int, int, Path]:
                 if last is None:
                     raise UserError(f"sweep {sweep}: trial lr {t['lr']:g} seed {t['seed']} (run {t['run']}) has no checkpoint left to carry")
                 carry[f"{TRIALS}/{t['run']}"] = Path(last["path"])
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.parent / f".tmp-{out.name}-{secrets.token_hex(4)}"
-    try:
-        for name, path in carry.items():
-            shutil.copytree(path, tmp / name)
-            read_verified(tmp / name)  # what was copied is what training wrote
-        tmp.mkdir(parents=True, exist_ok=True)
-        atomic_write_bytes(tmp / PACK, (to_json(doc, indent=1) + "\n").encode())
-        os.rename(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+    write_pack(out, doc, carry)
     return sweep, sum(t["status"] == "finished" for t in doc["trials"]), len(carry), out
 
 
