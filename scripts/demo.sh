@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # `make demo`: the paper's experiment on the embedded default, end to end, on this machine.
 #   EmbCLIP and EmbCLIP-Codebook: the shipped agents pretrained:baseline and pretrained:codebook
-#   where both ship (`transfer shipped`), else pretrained here in pybullet-houses (demo preset);
+#   (DEMO_BASELINE / DEMO_CODEBOOK name other shipped agents) where both ship (`transfer shipped`), else
+#   pretrained here in pybullet-houses (demo preset);
 #   FROM_SCRATCH=1 always pretrains -> sweep --freeze policy,codebook adaptation over a small lr
 #   grid in sapien-scenes -> export the table (md, tex, csv, json) -> plots.
 # The adaptation is kickstarted by default (DEMO_ADAPT=kickstart: PPO plus a cross-entropy to the
@@ -15,6 +16,8 @@ T=${TRANSFER:-.venv/bin/transfer}
 OUT=${DEMO_OUT:-outputs/demo}
 DB="$OUT/runs.db"
 LRS=${DEMO_LRS:-1e-4,4e-4}
+# The two shipped agents adapted, one per model, trained on one recipe: by default the 450k pair.
+declare -A AGENT=([baseline]=${DEMO_BASELINE:-baseline} [codebook]=${DEMO_CODEBOOK:-codebook})
 ADAPT_STEPS=${DEMO_ADAPT_STEPS:-24000}
 source "$(dirname "$0")/adapt-modes.sh"
 adapt_set "${DEMO_ADAPT:-kickstart}" DEMO_ADAPT
@@ -38,10 +41,10 @@ ships() {  # whether the shipped agent pretrained:$1 is listed in $agents as pas
 shipped=0
 if [ "${FROM_SCRATCH:-0}" != 1 ]; then
   agents=$("$T" shipped)
-  if ships baseline && ships codebook; then
+  if ships "${AGENT[baseline]}" && ships "${AGENT[codebook]}"; then
     shipped=1
   else
-    echo "== pretrained:baseline and pretrained:codebook do not both ship yet: pretraining here (as FROM_SCRATCH=1)"
+    echo "== pretrained:${AGENT[baseline]} and pretrained:${AGENT[codebook]} do not both ship yet: pretraining here (as FROM_SCRATCH=1)"
   fi
 fi
 
@@ -49,7 +52,7 @@ sweeps=()
 for model in baseline codebook; do
   bottleneck=$([ "$model" = baseline ] && echo none || echo codebook)
   if [ "$shipped" = 1 ]; then
-    run=pretrained:$model
+    run=pretrained:${AGENT[$model]}
     echo "== $model: the shipped agent $run"
   else
     run=$(finished_pretrain "$bottleneck")

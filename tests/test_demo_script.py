@@ -27,14 +27,16 @@ esac
 """
 
 
-def _demo(tmp_path: Path, shipped: str, from_scratch: str | None = None, adapt: str | None = None) -> list[str]:
+def _demo(tmp_path: Path, shipped: str, from_scratch: str | None = None, adapt: str | None = None, **names: str) -> list[str]:
     fake = tmp_path / "transfer"
     fake.write_text(FAKE)
     fake.chmod(0o755)
     log = tmp_path / "log"
     env = {**os.environ, "TRANSFER": str(fake), "LOG": str(log), "SHIPPED": shipped, "DEMO_OUT": str(tmp_path / "out")}
     env.pop("FROM_SCRATCH", None)  # the caller's shell must not choose for the test
-    env.pop("DEMO_ADAPT", None)
+    for key in ("DEMO_ADAPT", "DEMO_BASELINE", "DEMO_CODEBOOK"):
+        env.pop(key, None)
+    env.update(names)
     if from_scratch is not None:
         env["FROM_SCRATCH"] = from_scratch
     if adapt is not None:
@@ -44,14 +46,19 @@ def _demo(tmp_path: Path, shipped: str, from_scratch: str | None = None, adapt: 
     return [line.split()[0] + (" " + line.split()[line.split().index("--from") + 1] if "--from" in line else "") for line in log.read_text().splitlines()]
 
 
-BOTH = "pretrained:baseline: EmbCLIP, 2000000 env steps: ok\\npretrained:codebook: EmbCLIP-Codebook, 2000000 env steps: ok\\n"
+BOTH = "pretrained:baseline: EmbCLIP, 450560 env steps: ok\\npretrained:codebook: EmbCLIP-Codebook, 450560 env steps: ok\\n"
+# Other shipped agents, which the demo adapts only when DEMO_BASELINE / DEMO_CODEBOOK name them.
+OTHERS = "pretrained:baseline-2m: EmbCLIP, 2000000 env steps: ok\\npretrained:codebook-2m: EmbCLIP-Codebook, 2000000 env steps: ok\\n"
 
 
 def test_the_demo_adapts_the_shipped_agents_where_both_ship(tmp_path: Path) -> None:
-    calls = _demo(tmp_path, BOTH)
+    calls = _demo(tmp_path, OTHERS + BOTH)
     assert "pretrain" not in calls
     assert [c for c in calls if c.startswith("sweep")] == ["sweep pretrained:baseline", "sweep pretrained:codebook"]
     assert calls.count("export") == 4 and calls[-1] == "plot"
+    (tmp_path / "log").unlink()
+    named = _demo(tmp_path, OTHERS + BOTH, DEMO_BASELINE="baseline-2m", DEMO_CODEBOOK="codebook-2m")
+    assert [c for c in named if c.startswith("sweep")] == ["sweep pretrained:baseline-2m", "sweep pretrained:codebook-2m"]
 
 
 def test_the_demo_kickstarts_its_adaptation_unless_asked_for_the_papers_rl_alone(tmp_path: Path) -> None:
@@ -75,7 +82,7 @@ def test_the_demo_kickstarts_its_adaptation_unless_asked_for_the_papers_rl_alone
     "shipped, from_scratch",
     [
         (BOTH, "1"),  # asked to pretrain
-        ("pretrained:codebook: EmbCLIP-Codebook, 2000000 env steps: ok\\n", None),  # only one ships
+        (OTHERS + "pretrained:codebook: EmbCLIP-Codebook, 450560 env steps: ok\\n", None),  # only one of the pair ships
         ("pretrained:baseline: refused, its model.safetensors does not match\\npretrained:codebook: EmbCLIP-Codebook: ok\\n", None),
     ],
 )
