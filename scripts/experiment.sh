@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # The paper's transfer experiment, pybullet-houses -> sapien-scenes, as one command:
 #   bash scripts/experiment.sh            (EXP_OUT=outputs/experiment by default)
-# For EmbCLIP and EmbCLIP-Codebook (the shipped agents, or EXP_BASELINE / EXP_CODEBOOK: any run
-# reference `sweep --from` takes): two adaptation sweeps each, the adaptation module alone
+# For EmbCLIP and EmbCLIP-Codebook (the shipped 2M agents pretrained:baseline-2m and
+# pretrained:codebook-2m, or EXP_BASELINE / EXP_CODEBOOK: any run reference `sweep --from` takes): two adaptation sweeps each, the adaptation module alone
 # (--freeze policy,codebook) and the entire model but the backbone (--freeze none), over the
 # paper's four learning rates chosen on val, three seeds, the same budget for both agents; the
 # best lr and zero-shot scored on the test manifest. The lr is chosen on seed 0's trials
@@ -23,8 +23,8 @@ T=${TRANSFER:-.venv/bin/transfer}
 PY=${PYTHON:-.venv/bin/python}
 OUT=${EXP_OUT:-outputs/experiment}
 DB="$OUT/runs.db"
-BASELINE=${EXP_BASELINE:-pretrained:baseline}
-CODEBOOK=${EXP_CODEBOOK:-pretrained:codebook}
+BASELINE=${EXP_BASELINE:-pretrained:baseline-2m}
+CODEBOOK=${EXP_CODEBOOK:-pretrained:codebook-2m}
 LRS=${EXP_LRS:-1e-4,2e-4,3e-4,4e-4}
 SEEDS=${EXP_SEEDS:-0,1,2}
 LR_SEEDS=${EXP_LR_SEEDS:-0}

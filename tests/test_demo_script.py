@@ -126,7 +126,7 @@ def test_the_experiment_sweeps_both_agents_both_ways_and_curves_the_best_lr(tmp_
     calls = log.read_text().splitlines()
     sweeps = [c.split() for c in calls if c.startswith("sweep")]
     pairs = [(c[c.index("--from") + 1], c[c.index("--freeze") + 1]) for c in sweeps]
-    assert pairs == [(a, f) for a in ("pretrained:baseline", "pretrained:codebook") for f in ("policy,codebook", "none")]
+    assert pairs == [(a, f) for a in ("pretrained:baseline-2m", "pretrained:codebook-2m") for f in ("policy,codebook", "none")]
     for c in sweeps:  # the same budget, grid and scoring for both agents
         assert c[c.index("--lrs") + 1] == "1e-4,2e-4,3e-4,4e-4" and c[c.index("--seeds") + 1] == "0,1,2" and c[c.index("--lr-seeds") + 1] == "0"
         assert "ppo.kickstart_coef=1.0" not in c  # the paper's RL alone unless EXP_ADAPT=kickstart

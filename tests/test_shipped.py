@@ -331,15 +331,24 @@ def test_a_branched_run_ships_with_the_stages_it_was_branched_from(trained: tupl
 
 @pytest.mark.fast
 def test_the_agents_in_the_package_pass_their_checks(monkeypatch: pytest.MonkeyPatch) -> None:
-    """The two agents `make demo` adapts, and the 2M codebook agent, ship in transfer/pretrained/ and
-    load: hashes, step and config as their provenance says, each the model its name says."""
+    """The 2M pair `make demo` and the experiment adapt, and the 450k pair, ship in
+    transfer/pretrained/ and load: hashes, step and config as their provenance says, each the model
+    its name says, scored on 200 val episodes."""
     monkeypatch.delenv(ROOT_ENV, raising=False)
     from transfer.runs.shipped import read_shipped
 
-    for name, bottleneck in (("baseline", "none"), ("codebook", "codebook"), ("codebook-2m", "codebook")):
+    agents = {"baseline": "none", "codebook": "codebook", "baseline-2m": "none", "codebook-2m": "codebook"}
+    provs = {}
+    for name, bottleneck in agents.items():
         prov, _, step, config = read_shipped(f"pretrained:{name}")
         assert prov.name == name and step == prov.env_steps and config["model"]["bottleneck"] == bottleneck
-        assert prov.val.episodes >= 200 and prov.branched_from  # scored on 200 val episodes; trained as a chain of branches
+        assert prov.val.episodes >= 200
+        provs[name] = prov
+    # EmbCLIP at 2M is the bench preset's one command; the codebook agent a chain of two branches.
+    assert not provs["baseline-2m"].branched_from and "--preset" not in provs["baseline-2m"].command
+    assert provs["baseline-2m"].command.startswith("transfer pretrain ") and "--set model.bottleneck=none" in provs["baseline-2m"].command
+    assert provs["codebook-2m"].branched_from and provs["baseline"].branched_from and provs["codebook"].branched_from
+    assert abs(provs["baseline-2m"].env_steps - provs["codebook-2m"].env_steps) < 4096  # the same budget, to one rollout
 
 
 def test_an_agent_ships_with_a_packaged_weights_file_but_not_with_one_from_elsewhere(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
