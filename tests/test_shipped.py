@@ -331,7 +331,7 @@ def test_a_branched_run_ships_with_the_stages_it_was_branched_from(trained: tupl
 
 @pytest.mark.fast
 def test_the_agents_in_the_package_pass_their_checks(monkeypatch: pytest.MonkeyPatch) -> None:
-    """The 2M pair `make demo` and the experiment adapt, and the 450k pair, ship in
+    """The 450k pair `make demo` adapts and the 2M pair the experiment adapts ship in
     transfer/pretrained/ and load: hashes, step and config as their provenance says, each the model
     its name says, scored on 200 val episodes."""
     monkeypatch.delenv(ROOT_ENV, raising=False)
