@@ -4,8 +4,9 @@
 # For EmbCLIP and EmbCLIP-Codebook (the shipped 2M agents pretrained:baseline-2m and
 # pretrained:codebook-2m, or EXP_BASELINE / EXP_CODEBOOK: any run reference `sweep --from`
 # takes): two adaptation sweeps each, the adaptation module alone (--freeze policy,codebook)
-# and the entire model but the backbone (--freeze none), over the paper's four learning rates chosen on val, three seeds, the same budget for both agents; the
-# best lr and zero-shot scored on the test manifest. The lr is chosen on seed 0's trials
+# and the entire model but the backbone (--freeze none), over the paper's four learning rates
+# chosen on val, three seeds, the same budget for both agents; the best lr and zero-shot
+# scored on the test manifest. The lr is chosen on seed 0's trials
 # (EXP_LR_SEEDS); seeds 1 and 2 then run at the chosen lr only: 6 trials a sweep, not 12.
 # EXP_ADAPT=rl (the default) adapts by RL alone, as the paper does; EXP_ADAPT=kickstart adds
 # the explorer teacher's cross-entropy (what `make demo` uses; tables name it). Then the table (md, LaTeX, JSON: 95%
