@@ -13,7 +13,7 @@ state of PPO's rollouts. `ppo.teacher` picks one:
 
 from __future__ import annotations
 
-from typing import get_args
+from typing import Any, get_args
 
 import numpy as np
 from scipy import ndimage
@@ -44,13 +44,14 @@ class Teacher:
 
     def __init__(self) -> None:
         self._queue: list[str] = []
-        self._offered: tuple[int, int, int] | None = None  # (episode id, steps, invalid) when queue[0] was offered
+        # (episode, steps, invalid) when queue[0] was offered. Every teacher here holds the episode
+        # object, never its id(): a new episode's object could be given a freed one's id.
+        self._offered: tuple[Any, int, int] | None = None
         # The episode in which a search found no view of the goal. It is not searched again: a
         # failed search is two A* runs of up to 300k expansions (guided, then not), and an agent
         # that wanders on in a part of the house from which no plan is found made the teacher
         # replan on every step, since each step departs from the offered Done. That stalled a
         # kickstarted bench run's sampler for over 12 min at 710k steps (2026-12-21).
-        # Held, not its id(): a new episode's object could be given a freed one's id.
         self._hopeless: object | None = None
 
     def action(self, env) -> int:
@@ -58,8 +59,8 @@ class Teacher:
         if self._hopeless is ep:
             return env.actions.index("Done")
         if self._offered is not None and self._queue:
-            eid, steps, invalid = self._offered
-            if eid == id(ep) and ep.steps == steps + 1 and ep.invalid == invalid and ep.actions[-1] == env.actions.index(self._queue[0]):
+            offered_ep, steps, invalid = self._offered
+            if offered_ep is ep and ep.steps == steps + 1 and ep.invalid == invalid and ep.actions[-1] == env.actions.index(self._queue[0]):
                 self._queue.pop(0)  # the offered action was taken and moved as planned
             else:
                 self._queue = []
@@ -68,7 +69,7 @@ class Teacher:
                 self._queue = list(env.teacher_plan().actions) or ["Done"]
             except NoPlan:  # no view of the goal is reachable from here: nothing left to find
                 self._queue, self._hopeless = ["Done"], ep
-        self._offered = (id(ep), ep.steps, ep.invalid)
+        self._offered = (ep, ep.steps, ep.invalid)
         return env.actions.index(self._queue[0])
 
 
@@ -85,7 +86,7 @@ class ExplorerTeacher:
 
     def __init__(self) -> None:
         self._expert = Teacher()
-        self._episode: int | None = None
+        self._episode: object | None = None
         self._done_rooms: set[int] = set()
         self._spin = 0  # RotateLeft actions left in the current room's full turn
         self._approach = False  # the goal has been seen (or nothing is left to search): the expert leads
@@ -107,8 +108,8 @@ class ExplorerTeacher:
 
     def action(self, env) -> int:
         ep = env.episode
-        if self._episode != id(ep):
-            self._episode, self._done_rooms, self._spin, self._approach = id(ep), set(), 0, False
+        if self._episode is not ep:
+            self._episode, self._done_rooms, self._spin, self._approach = ep, set(), 0, False
         self._approach = self._approach or env.goal_in_view()
         if self._approach:
             return self._expert.action(env)
@@ -147,7 +148,7 @@ class FrontierTeacher:
 
     def __init__(self) -> None:
         self._expert = Teacher()
-        self._episode: int | None = None
+        self._episode: object | None = None
         self._opaque: tuple[int, np.ndarray] | None = None  # (house index, mask), per house
         self._seen = np.zeros((0, 0), bool)
         self._given_up = np.zeros((0, 0), bool)
@@ -182,14 +183,14 @@ class FrontierTeacher:
         scene, ep = env.scene, env.episode
         if self._opaque is None or self._opaque[0] != ep.house_index:
             self._opaque = (ep.house_index, opaque_mask(scene.grid, scene.occluders, scene.occluder_tops, scene.camera_height))
-        self._episode = id(ep)
+        self._episode = ep
         self._seen = np.zeros(scene.grid.shape, bool)
         self._given_up = np.zeros(scene.grid.shape, bool)
         self._target, self._target_steps, self._approach = None, 0, False
         self._spin = env.domain.motion.n_headings - 1
 
     def action(self, env) -> int:
-        if self._episode != id(env.episode):
+        if self._episode is not env.episode:
             self._start(env)
         self._approach = self._approach or env.goal_in_view()
         if self._approach:
