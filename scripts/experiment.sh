@@ -32,7 +32,11 @@ LR_SEEDS=${EXP_LR_SEEDS:-0}
 source "$(dirname "$0")/adapt-modes.sh"
 adapt_set "${EXP_ADAPT:-rl}" EXP_ADAPT
 STEPS=${EXP_ADAPT_STEPS:-100000}
-VAL=${EXP_VAL_EPISODES:-50}
+# The lr is chosen on 100 val episodes: on 50, the screen's best checkpoint (9 of 50) could not be
+# told from zero-shot (5 of 50, p = 0.29; docs/experiment.md). The curves' points are averaged
+# over three seeds, so 50 each.
+VAL=${EXP_VAL_EPISODES:-100}
+CURVE=${EXP_CURVE_EPISODES:-50}
 TEST=${EXP_TEST_EPISODES:-200}
 JOBS=${EXP_JOBS:-1}
 PACKS=${EXP_PACKS:-}
@@ -46,8 +50,10 @@ fi
 
 sweeps=()
 curves=()
-for source in "$BASELINE" "$CODEBOOK"; do
-  for freeze in policy,codebook none; do
+# The adaptation module's two sweeps first: they are the paper's claim, and the experiment spans
+# sessions, so the comparison that matters most is the first one complete.
+for freeze in policy,codebook none; do
+  for source in "$BASELINE" "$CODEBOOK"; do
     log="$OUT/sweep-$(echo "$source" | tr ':/' '__')-$(echo "$freeze" | tr ',' '_').log"
     echo "== sweep: adapt $source to sapien-scenes, --freeze $freeze, lrs $LRS (chosen on seeds $LR_SEEDS), seeds $SEEDS, $STEPS steps a trial, ${EXP_ADAPT:-rl}"
     "$T" sweep --from "$source" --domain sapien-scenes --freeze "$freeze" --lrs "$LRS" --seeds "$SEEDS" --lr-seeds "$LR_SEEDS" \
@@ -59,7 +65,7 @@ for source in "$BASELINE" "$CODEBOOK"; do
     for run in $(grep "^  lr $best seed " "$log" | grep -o 'r-[0-9a-f]\{8\}'); do mine+=("$DB#$run"); done
     curves+=("${mine[@]}")
     # Scored now, into the registry, so that the sweep's pack carries its curve (the plot below re-reads it).
-    "$PY" benchmarks/val_curve.py --runs "$(IFS=,; echo "${mine[*]}")" --episodes "$VAL" --out "$OUT/curves/$sweep" > /dev/null
+    "$PY" benchmarks/val_curve.py --runs "$(IFS=,; echo "${mine[*]}")" --episodes "$CURVE" --out "$OUT/curves/$sweep" > /dev/null
     if [ -n "$PACKS" ]; then
       # Always packed again (a pack made by hand before the sweep finished is replaced), written
       # aside and moved in, so that DIR never holds half a pack.
@@ -77,5 +83,5 @@ echo "== the comparison table (sapien-scenes test episodes)"
 "$T" export "${sweeps[@]}" --format json --out "$OUT/table.json" --db "$DB"
 "$T" plot "${sweeps[@]}" --out "$OUT/plots" --db "$DB"
 echo "== adaptation curves: val SR and SPL of the best-lr trials at each checkpoint"
-"$PY" benchmarks/val_curve.py --runs "$(IFS=,; echo "${curves[*]}")" --episodes "$VAL" --out "$OUT/adapt-val-curve"
+"$PY" benchmarks/val_curve.py --runs "$(IFS=,; echo "${curves[*]}")" --episodes "$CURVE" --out "$OUT/adapt-val-curve"
 echo "experiment outputs in $OUT/: table.md, table.tex, table.json, plots/*.png, adapt-val-curve.png, runs.db (transfer runs --db $DB)"

@@ -126,15 +126,17 @@ def test_the_experiment_sweeps_both_agents_both_ways_and_curves_the_best_lr(tmp_
     calls = log.read_text().splitlines()
     sweeps = [c.split() for c in calls if c.startswith("sweep")]
     pairs = [(c[c.index("--from") + 1], c[c.index("--freeze") + 1]) for c in sweeps]
-    assert pairs == [(a, f) for a in ("pretrained:baseline-2m", "pretrained:codebook-2m") for f in ("policy,codebook", "none")]
+    # The adaptation module's pair first (the paper's claim), then the entire model's.
+    assert pairs == [(a, f) for f in ("policy,codebook", "none") for a in ("pretrained:baseline-2m", "pretrained:codebook-2m")]
     for c in sweeps:  # the same budget, grid and scoring for both agents
         assert c[c.index("--lrs") + 1] == "1e-4,2e-4,3e-4,4e-4" and c[c.index("--seeds") + 1] == "0,1,2" and c[c.index("--lr-seeds") + 1] == "0"
         assert "ppo.kickstart_coef=1.0" not in c  # the paper's RL alone unless EXP_ADAPT=kickstart
         assert "ppo.total_steps=50000" in c and "run.checkpoint_every=10000" in c and c[c.index("--test-episodes") + 1] == "200"
+        assert c[c.index("--val-episodes") + 1] == "100"  # the lr's choice
     exports = [c for c in calls if c.startswith("export")]
     assert len(exports) == 3 and all(c.count("--sweep") == 4 for c in exports)
     *each, curve = [c for c in calls if c.startswith("python")]
-    assert all("benchmarks/val_curve.py" in c for c in [*each, curve])
+    assert all("benchmarks/val_curve.py" in c and "--episodes 50 " in c for c in [*each, curve])
     runs = curve.split("--runs ")[1].split()[0].split(",")
     assert len(runs) == 8 and all(r.startswith(f"{out}/runs.db#r-") for r in runs)  # the best lr's two seeds, in four sweeps
     assert not [r for r in runs if "#r-aaaaaa" in r]  # not the other lr's trial

@@ -235,16 +235,16 @@ def run_sweep(db: Path, spec: SweepSpec, jobs: int = 1, on_sweep=None, wait_s: f
     sweep = open_sweep(store, spec)
     if on_sweep:
         on_sweep(sweep)
-    _run_trials(db, spec, sweep, jobs)
+    run_trials(db, spec, sweep, jobs)
     if spec.later_seeds():
         # The lr is chosen once every trial it is chosen on is done; then the later seeds run at it.
         # Two processes on one sweep add the same rows (the insert ignores the second).
         sweeps.add_trials(store, sweep, (chosen_lr(_settled(store, sweep, wait_s), spec),), spec.later_seeds())
-        _run_trials(db, spec, sweep, jobs)
+        run_trials(db, spec, sweep, jobs)
     return _finish(db, spec, sweep, wait_s)
 
 
-def _run_trials(db: Path, spec: SweepSpec, sweep: str, jobs: int) -> None:
+def run_trials(db: Path, spec: SweepSpec, sweep: str, jobs: int) -> None:
     """Run the pending trials, `jobs` processes at a time (1: in this process)."""
     if jobs == 1:
         work(db, spec, sweep)
