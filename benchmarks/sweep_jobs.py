@@ -51,7 +51,7 @@ def main() -> None:
     args = ap.parse_args()
     preset = None
     if args.smoke:
-        args.agent, args.steps, args.val_episodes, preset = "pretrained:codebook", 64, 2, "smoke"
+        args.agent, args.domain, args.steps, args.val_episodes, preset = "pretrained:codebook", "pybullet-houses", 64, 2, "smoke"
     spec = sweep_mod.SweepSpec(
         source=args.agent,
         domain=args.domain,

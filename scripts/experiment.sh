@@ -38,7 +38,9 @@ STEPS=${EXP_ADAPT_STEPS:-100000}
 VAL=${EXP_VAL_EPISODES:-100}
 CURVE=${EXP_CURVE_EPISODES:-50}
 TEST=${EXP_TEST_EPISODES:-200}
-JOBS=${EXP_JOBS:-1}
+# Two trials at once: 1.35x the trials' rate of one at a time here (benchmarks/sweep_jobs.py,
+# docs/benchmarks.md); sweep.trial_threads gives each a share of the cores.
+JOBS=${EXP_JOBS:-2}
 PACKS=${EXP_PACKS:-}
 mkdir -p "$OUT"
 if [ -n "$PACKS" ]; then

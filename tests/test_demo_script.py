@@ -132,7 +132,7 @@ def test_the_experiment_sweeps_both_agents_both_ways_and_curves_the_best_lr(tmp_
         assert c[c.index("--lrs") + 1] == "1e-4,2e-4,3e-4,4e-4" and c[c.index("--seeds") + 1] == "0,1,2" and c[c.index("--lr-seeds") + 1] == "0"
         assert "ppo.kickstart_coef=1.0" not in c  # the paper's RL alone unless EXP_ADAPT=kickstart
         assert "ppo.total_steps=50000" in c and "run.checkpoint_every=10000" in c and c[c.index("--test-episodes") + 1] == "200"
-        assert c[c.index("--val-episodes") + 1] == "100"  # the lr's choice
+        assert c[c.index("--val-episodes") + 1] == "100" and c[c.index("--jobs") + 1] == "2"  # the lr's choice; two trials at once
     exports = [c for c in calls if c.startswith("export")]
     assert len(exports) == 3 and all(c.count("--sweep") == 4 for c in exports)
     *each, curve = [c for c in calls if c.startswith("python")]
