@@ -26,7 +26,7 @@ from transfer.runs.shipped import resolve_shipped
 from transfer.runs.store import RunStore
 
 
-def timed_trials(db: Path, spec: sweep_mod.SweepSpec, jobs: int) -> dict[str, float]:
+def timed_trials(db: Path, spec: sweep_mod.SweepSpec, jobs: int) -> tuple[float, list[float]]:
     """Wall seconds of the trials phase of a fresh sweep of `spec` in `db`, `jobs` at a time,
     and each trial's own seconds (from its row's start and end)."""
     store = RunStore.open(db)
@@ -38,7 +38,7 @@ def timed_trials(db: Path, spec: sweep_mod.SweepSpec, jobs: int) -> dict[str, fl
     rows = sweeps.trials(store, sweep)
     if any(r["status"] != "finished" for r in rows):
         raise SystemExit(f"jobs {jobs}: a trial did not finish: {[(r['lr'], r['status'], r.get('error')) for r in rows]}")
-    return {"wall_s": round(wall, 1), "trial_s": [round(r["ended"] - r["started"], 1) for r in rows]}  # type: ignore[dict-item]
+    return round(wall, 1), [round(r["ended"] - r["started"], 1) for r in rows]
 
 
 def main() -> None:
@@ -63,11 +63,12 @@ def main() -> None:
         val_episodes=args.val_episodes,
     )
     out: dict[str, object] = {"agent": args.agent, "domain": args.domain, "steps": args.steps, "val_episodes": args.val_episodes, "trials": 2}
+    walls = {}
     for jobs in (1, 2):
         with tempfile.TemporaryDirectory() as scratch:
-            out[f"jobs_{jobs}"] = timed_trials(Path(scratch) / "runs.db", spec, jobs)
-    one, two = out["jobs_1"], out["jobs_2"]
-    out["speedup"] = round(one["wall_s"] / max(two["wall_s"], 1e-9), 2)  # type: ignore[index]
+            walls[jobs], trial_s = timed_trials(Path(scratch) / "runs.db", spec, jobs)
+        out[f"jobs_{jobs}"] = {"wall_s": walls[jobs], "trial_s": trial_s}
+    out["speedup"] = round(walls[1] / max(walls[2], 1e-9), 2)
     print(json.dumps(out))
 
 
