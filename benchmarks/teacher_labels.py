@@ -20,19 +20,12 @@ import time
 from pathlib import Path
 
 import torch
+from registry_refs import load_agent
 
 from transfer.config import observation_of
 from transfer.episodes import open_env
-from transfer.evaluation import PolicyAgent, load_run_policy
-from transfer.runs.shipped import resolve_shipped
-from transfer.runs.store import RunStore
-from transfer.teacher import TEACHERS, ExplorerTeacher, Teacher, make_teacher
-
-
-def hopeless(teacher: object, env) -> bool:
-    """Whether `teacher` has given up on this episode (its expert's search found no plan)."""
-    expert = teacher._expert if isinstance(teacher, ExplorerTeacher) else teacher
-    return isinstance(expert, Teacher) and expert._hopeless is env.episode
+from transfer.evaluation import PolicyAgent
+from transfer.teacher import TEACHERS, make_teacher
 
 
 def main() -> None:
@@ -48,11 +41,9 @@ def main() -> None:
     if args.smoke:
         args.agent, args.domain, args.episodes, args.max_steps = "pretrained:codebook", "pybullet-houses", 1, 20
     with tempfile.TemporaryDirectory() as scratch:
-        db, _, run = args.agent.rpartition("#") if "#" in args.agent else (str(Path(scratch) / "runs.db"), "", args.agent)
-        store = RunStore.open(Path(db))
-        policy, cfg, _ = load_run_policy(store, resolve_shipped(store, run))
+        policy, resolution = load_agent(args.agent, Path(scratch))
     torch.manual_seed(0)
-    env = open_env(args.domain, args.split, cfg.domain.resolution, observation=observation_of(policy.cfg))
+    env = open_env(args.domain, args.split, resolution, observation=observation_of(policy.cfg))
     agent = PolicyAgent(policy, seed=0)
     done_index = env.actions.index("Done")
     counts = {"hopeless_done": 0, "other_done": 0, "move_or_turn": 0}
@@ -69,7 +60,7 @@ def main() -> None:
                 label = teacher.action(env)
                 if label != done_index:
                     counts["move_or_turn"] += 1
-                elif hopeless(teacher, env):
+                elif teacher.gave_up(env):
                     counts["hopeless_done"] += 1
                     gave_up = env.episode.steps if gave_up is None else gave_up
                 else:

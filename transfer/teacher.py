@@ -54,9 +54,13 @@ class Teacher:
         # kickstarted bench run's sampler for over 12 min at 710k steps (2026-12-21).
         self._hopeless: object | None = None
 
+    def gave_up(self, env) -> bool:
+        """Whether a search in this episode found no plan (the teacher labels Done from then on)."""
+        return self._hopeless is env.episode
+
     def action(self, env) -> int:
         ep = env.episode
-        if self._hopeless is ep:
+        if self.gave_up(env):
             return env.actions.index("Done")
         if self._offered is not None and self._queue:
             offered_ep, steps, invalid = self._offered
@@ -105,6 +109,9 @@ class ExplorerTeacher:
                 self._fields.clear()
             self._fields[key] = geodesic_field(scene.grid, scene.graph, core)
         return self._fields[key]
+
+    def gave_up(self, env) -> bool:
+        return self._expert.gave_up(env)
 
     def action(self, env) -> int:
         ep = env.episode
@@ -188,6 +195,9 @@ class FrontierTeacher:
         self._given_up = np.zeros(scene.grid.shape, bool)
         self._target, self._target_steps, self._approach = None, 0, False
         self._spin = env.domain.motion.n_headings - 1
+
+    def gave_up(self, env) -> bool:
+        return self._expert.gave_up(env)
 
     def action(self, env) -> int:
         if self._episode is not env.episode:
