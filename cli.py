@@ -546,11 +546,12 @@ def export_cmd(
     runs: Annotated[list[str] | None, typer.Option("--runs", help="A finished eval run (repeatable).")] = None,
     fmt: Annotated[str, typer.Option("--format", help="md, csv, latex or json.")] = "md",
     out_file: Annotated[Path | None, typer.Option("--out", help="Write to this file (atomically) instead of printing.")] = None,
+    by: Annotated[str | None, typer.Option("--by", help="goal: one row per goal category, each with its own intervals.")] = None,
     db: Db = DEFAULT_DB,
     allow_oracle: AllowOracle = False,
 ) -> None:
     """The comparison table: SR, EL, SPL, SEL, invalid %, curvature, 95% bootstrap intervals, n."""
-    text = api.export(db, list(sweep or []), list(runs or []), fmt, out_file, allow_oracle)
+    text = api.export(db, list(sweep or []), list(runs or []), fmt, out_file, allow_oracle, by)
     if out_file is None:
         sys.stdout.write(text if text.endswith("\n") else text + "\n")
     else:

@@ -5,6 +5,11 @@ solved, and McNemar's exact two-sided p (transfer.report.table.mcnemar_p). Print
 
 Each of --a and --b is an eval run (`transfer eval --run ...` prints its id), as `FILE.db#RUN`
 or `RUN` of --db. Both must have been scored on the same episode manifest.
+
+With comma lists, one eval run per seed in the same seed order on both sides (`--a A0,A1,A2
+--b B0,B1,B2`), it prints each seed's pair and the pooled difference b minus a of every table
+column with its paired 95% bootstrap interval (transfer.report.table.paired_difference, as
+`transfer export` computes it): for two agents whose table labels do not pair them.
 """
 
 from __future__ import annotations
@@ -15,7 +20,8 @@ from pathlib import Path
 
 from registry_refs import run_refs
 
-from transfer.report.table import mcnemar_p
+from transfer.report.collect import scores
+from transfer.report.table import TableRow, mcnemar_p, paired_difference
 from transfer.runs.store import RunStore
 
 
@@ -45,6 +51,26 @@ def paired(a: dict[int, bool], b: dict[int, bool]) -> dict[str, float | int]:
     }
 
 
+def paired_runs(refs_a: list[tuple[Path, str]], refs_b: list[tuple[Path, str]]) -> dict:
+    """One pair: its counts. Several (one eval run per seed, the same seed order on both sides):
+    each seed's counts and the pooled difference b minus a of every table column, paired."""
+    if len(refs_a) != len(refs_b) or not refs_a:
+        raise SystemExit(f"--a names {len(refs_a)} eval runs and --b {len(refs_b)}; allowed: as many on each side, one per seed")
+    pairs = []
+    for (db_a, run_a), (db_b, run_b) in zip(refs_a, refs_b):
+        (man_a, a), (man_b, b) = successes(db_a, run_a), successes(db_b, run_b)
+        if man_a != man_b:
+            raise SystemExit(f"{run_a} and {run_b} were scored on different episode manifests ({man_a}, {man_b}); allowed: the same manifest")
+        pairs.append({"a": f"{db_a}#{run_a}", "b": f"{db_b}#{run_b}", **paired(a, b)})
+    if len(pairs) == 1:
+        return pairs[0]
+    rows = [
+        TableRow("", "", side, None, {i: scores(RunStore.open(db), run) for i, (db, run) in enumerate(refs)}) for side, refs in (("a", refs_a), ("b", refs_b))
+    ]
+    pooled = {k: {"mean": v.mean, "lo": v.lo, "hi": v.hi} for k, v in paired_difference(*rows).items()}
+    return {"seeds": pairs, "b_minus_a": pooled}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--a", help="the first eval run: RUN or FILE.db#RUN")
@@ -57,14 +83,8 @@ def main() -> None:
         return
     if not args.a or not args.b:
         raise SystemExit("give --a and --b: two eval runs")
-    refs = run_refs(args.a, args.db), run_refs(args.b, args.db)
-    if any(len(r) != 1 for r in refs):
-        raise SystemExit("--a and --b each name one eval run: RUN or FILE.db#RUN")
-    ((db_a, run_a),), ((db_b, run_b),) = refs
-    (man_a, a), (man_b, b) = successes(db_a, run_a), successes(db_b, run_b)
-    if man_a != man_b:
-        raise SystemExit(f"{run_a} and {run_b} were scored on different episode manifests ({man_a}, {man_b}); allowed: the same manifest")
-    print(json.dumps({"a": f"{db_a}#{run_a}", "b": f"{db_b}#{run_b}", **paired(a, b)}))
+    result = paired_runs(run_refs(args.a, args.db), run_refs(args.b, args.db))
+    print(json.dumps(result, indent=None if "seeds" not in result else 1))
 
 
 if __name__ == "__main__":

@@ -23,6 +23,7 @@ import pytest
 import torch
 
 from transfer.config import load_config
+from transfer.evaluation import load_run_policy, record_eval
 from transfer.runs.store import RunStore
 from transfer.training import pretrain
 
@@ -139,3 +140,43 @@ def test_the_feature_probe_reads_a_weights_file_named_after_its_backbone(tmp_pat
     assert probe["backbone_config"]("random_cnn").backbone_weights is None
     with pytest.raises(BackboneError, match="other.safetensors"):
         make_backbone(cfg, 64)
+
+
+def test_episode_endings_count_successes_failed_stops_and_the_step_limit(smoke_run: tuple[Path, str], tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    assert _run("episode_endings.py", cwd=tmp_path)["smoke"] == {
+        "episodes": 3,
+        "success": 1,
+        "failed_done": 1,
+        "step_limit": 1,
+        "failed_done_mean_length": 12.0,
+    }
+    db, run = smoke_run
+    store = RunStore.open(db)
+    policy, cfg, step = load_run_policy(store, run)
+    eval_run, _ = record_eval(store, run, step, policy, cfg.domain.name, "val", 4, cfg.domain.resolution, workers=1)
+    monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))  # the script's helper module, as `python SCRIPT` finds it
+    script = runpy.run_path(str(ROOT / "benchmarks" / "episode_endings.py"))
+    got = script["run_endings"](db, eval_run)
+    eps = store.episodes(eval_run)
+    limit = got["max_steps"]
+    assert limit == 500 and got["episodes"] == len(eps) == 4
+    assert got["success"] + got["failed_done"] + got["step_limit"] == 4
+    assert got["failed_done"] == sum(not e["success"] and e["length"] < limit for e in eps)
+
+
+def test_paired_evals_pools_seeds_into_the_tables_paired_difference(smoke_run: tuple[Path, str], monkeypatch: pytest.MonkeyPatch) -> None:
+    """An agent against itself, two seeds: each seed's pair agrees everywhere and every pooled
+    difference is exactly 0; sides of different lengths are refused."""
+    db, run = smoke_run
+    store = RunStore.open(db)
+    policy, cfg, step = load_run_policy(store, run)
+    evals = [record_eval(store, run, step, policy, cfg.domain.name, "val", 3, cfg.domain.resolution, seed, workers=1)[0] for seed in (0, 1)]
+    monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))
+    script = runpy.run_path(str(ROOT / "benchmarks" / "paired_evals.py"))
+    refs = [(db, e) for e in evals]
+    got = script["paired_runs"](refs, refs)
+    assert [(s["episodes"], s["only_a"], s["only_b"]) for s in got["seeds"]] == [(3, 0, 0), (3, 0, 0)]
+    assert all(v == {"mean": 0.0, "lo": 0.0, "hi": 0.0} for v in got["b_minus_a"].values())
+    assert script["paired_runs"](refs[:1], refs[:1])["episodes"] == 3
+    with pytest.raises(SystemExit, match="--a names 2 eval runs and --b 1"):
+        script["paired_runs"](refs, refs[:1])

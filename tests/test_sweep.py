@@ -444,6 +444,29 @@ def test_export_out_writes_the_file_and_bad_format_is_refused(resumed: dict, tmp
     assert missing.exit_code == 2 and f"no sweep 's-00000000'; allowed: {sweep}" in missing.stderr
 
 
+def test_export_by_goal_cuts_each_row_into_its_goals(resumed: dict) -> None:
+    """Each goal's rows hold that goal's episodes of the registry, and together all of them."""
+    db, sweep = str(resumed["db"]), resumed["sweep"]
+    result = runner.invoke(app, ["export", "--sweep", sweep, "--by", "goal", "--format", "json", "--db", db])
+    assert result.exit_code == 0, result.output
+    rows = _parse_json(result.stdout)
+    store = RunStore.open(db)
+    zero = json.loads(store.db.execute("SELECT summary FROM sweeps WHERE id = ?", [sweep]).fetchone()[0])["zero_shot"]["0"]
+    eps = store.episodes(zero)
+    goals = sorted({e["goal"] for e in eps})
+    zero_rows = {r["labels"][0]: r for r in rows if r["labels"][1] == "Zero-shot"}
+    assert sorted(zero_rows) == [f"sapien-scenes: {g}" for g in goals]
+    for g in goals:
+        mine = [e for e in eps if e["goal"] == g]
+        assert zero_rows[f"sapien-scenes: {g}"]["n"] == len(mine)
+        assert zero_rows[f"sapien-scenes: {g}"]["stats"][0][0] == round(100 * np.mean([e["success"] for e in mine]), 1)
+    assert sum(r["n"] for r in rows) == sum(
+        r["n"] for r in _parse_json(runner.invoke(app, ["export", "--sweep", sweep, "--format", "json", "--db", db]).stdout)
+    )
+    bad = runner.invoke(app, ["export", "--sweep", sweep, "--by", "house", "--db", db])
+    assert bad.exit_code == 2 and bad.stderr.strip() == "error: unknown --by 'house'; allowed: goal"
+
+
 # --- plots --------------------------------------------------------------------------------------
 
 

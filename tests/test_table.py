@@ -24,6 +24,7 @@ from transfer.report.table import (
     mcnemar_p,
     paired_difference,
     score_from_record,
+    split_by_goal,
     summarize_row,
     to_csv,
     to_json,
@@ -513,6 +514,37 @@ def test_the_table_pairs_each_codebook_row_with_its_embclip_twin() -> None:
     assert f"EmbCLIP-Codebook $-$ EmbCLIP & {sr.mean} {{\\scriptsize [{sr.lo}, {sr.hi}]}}" in latex
     assert doc["differences"][0]["cells"]["sr"] == {"mean": float(sr.mean), "lo": float(sr.lo), "hi": float(sr.hi)}
     assert build_table([base, other]).differences == ()
+
+
+def _goal(e: EpisodeScore, goal: str) -> EpisodeScore:
+    return EpisodeScore(e.episode, e.success, e.length, e.spl, e.sel, e.invalid, e.curvature, goal)
+
+
+@pytest.mark.fast
+def test_split_by_goal_gives_each_goal_its_own_rows_and_paired_differences() -> None:
+    """Episodes 0-2 seek a Bed and 3-4 a Sofa (seed 0); seed 1 drew only Beds. The Bed rows keep
+    both seeds, the Sofa rows seed 0 alone; each goal's codebook row pairs with its EmbCLIP twin."""
+    goals = {0: "Bed", 1: "Bed", 2: "Bed", 3: "Sofa", 4: "Sofa"}
+    a_ok = {0: [True, False, False, True, False], 1: [False, False, True]}
+    b_ok = {0: [True, True, False, True, True], 1: [True, False, True]}
+    a = row({s: [_goal(ep(i, ok), goals[i]) for i, ok in enumerate(oks)] for s, oks in a_ok.items()})
+    b = row({s: [_goal(ep(i, ok), goals[i]) for i, ok in enumerate(oks)] for s, oks in b_ok.items()}, model="EmbCLIP-Codebook")
+    split = split_by_goal([a, b])
+    assert [(r.benchmark, r.model, sorted(r.scores)) for r in split] == [
+        ("sapien-scenes: Bed", "EmbCLIP", [0, 1]),
+        ("sapien-scenes: Bed", "EmbCLIP-Codebook", [0, 1]),
+        ("sapien-scenes: Sofa", "EmbCLIP", [0]),
+        ("sapien-scenes: Sofa", "EmbCLIP-Codebook", [0]),
+    ]
+    t = build_table(split, resamples=2000)
+    sr = {(r.benchmark, r.model): r.cells["sr"].stat.mean for r in t.rows}
+    assert sr[("sapien-scenes: Bed", "EmbCLIP")] == pytest.approx(100 * 2 / 6)  # episode 0 of seed 0 and episode 2 of seed 1
+    assert sr[("sapien-scenes: Sofa", "EmbCLIP-Codebook")] == pytest.approx(100.0)
+    diffs = {d.benchmark: (d.episodes, d.cells["sr"].stat.mean) for d in t.differences}
+    assert diffs["sapien-scenes: Bed"] == (6, pytest.approx(100 * 2 / 6))  # episodes 1 (seed 0) and 0 (seed 1) won
+    assert diffs["sapien-scenes: Sofa"] == (2, pytest.approx(50.0))  # episode 4 won
+    with pytest.raises(ValueError, match="carry no goal"):
+        split_by_goal([row({0: [ep(0)]})])
 
 
 @pytest.mark.fast

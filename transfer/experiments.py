@@ -17,18 +17,24 @@ from transfer.report import plots
 from transfer.report.codebook import dead_codes, perplexity, usage_drift
 from transfer.report.collect import adapted_label, best_trials, curves, pretrain_id, pretrain_label, source_usage, sweep_config, table_rows, usage
 from transfer.report.pictures import draw_topdown
-from transfer.report.table import FORMATS, build_table
+from transfer.report.table import FORMATS, build_table, split_by_goal
 from transfer.runs.refs import refuse_oracle, run_of
 from transfer.runs.store import RunStore
 
+# What `export --by` can cut each row by: one row per value, each with its own intervals.
+SPLITS = {"goal": split_by_goal}
 
-def export(db: Path, sweeps: list[str], runs: list[str], fmt: str, out: Path | None = None, allow_oracle: bool = False) -> str:
+
+def export(db: Path, sweeps: list[str], runs: list[str], fmt: str, out: Path | None = None, allow_oracle: bool = False, by: str | None = None) -> str:
     """The comparison table in one format (md, csv, latex, json); written atomically to `out` if given.
 
     Rows whose agent was pretrained on privileged perception (an oracle backbone) are refused
-    unless `allow_oracle`; allowed, their model name carries the backbone's name."""
+    unless `allow_oracle`; allowed, their model name carries the backbone's name. `by` ("goal")
+    cuts every row into one row per goal category."""
     if fmt not in FORMATS:
         raise UserError(f"unknown format {fmt!r}; allowed: {', '.join(FORMATS)}")
+    if by is not None and by not in SPLITS:
+        raise UserError(f"unknown --by {by!r}; allowed: {', '.join(SPLITS)}")
     if out is not None and Path(out).is_dir():
         raise UserError(f"--out {out} is a directory; give a file path")
     if not Path(db).exists():
@@ -36,7 +42,8 @@ def export(db: Path, sweeps: list[str], runs: list[str], fmt: str, out: Path | N
     store = RunStore.open(db)
     for source in [run_of(sweep_config(store, s)["source"]) for s in sweeps] + [pretrain_id(store, r) for r in runs]:
         refuse_oracle(store.get(source), allow_oracle)
-    text = FORMATS[fmt](build_table(table_rows(store, sweeps, runs)))
+    rows = table_rows(store, sweeps, runs)
+    text = FORMATS[fmt](build_table(SPLITS[by](rows) if by else rows))
     if out is not None:
         atomic_write_bytes(Path(out), text.encode())
     return text

@@ -182,7 +182,9 @@ def model_name(store: RunStore, run: str) -> str:
 
 
 def scores(store: RunStore, eval_run: str) -> list[EpisodeScore]:
-    return [EpisodeScore(e["episode"], e["success"], e["length"], e["spl"], e["sel"], e["invalid"], e["curvature"]) for e in store.episodes(eval_run)]
+    return [
+        EpisodeScore(e["episode"], e["success"], e["length"], e["spl"], e["sel"], e["invalid"], e["curvature"], e["goal"]) for e in store.episodes(eval_run)
+    ]
 
 
 def _row(store: RunStore, benchmark: str, finetuned: str, model: str, lr: float | None, evals: dict[int, str]) -> tuple[TableRow, set[str]]:

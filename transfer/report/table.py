@@ -38,6 +38,7 @@ class EpisodeScore:
     sel: float  # per-episode S_i * w_i / max(w_i, e_i), in [0, 1]
     invalid: int  # invalid actions in the episode
     curvature: float  # mean |k| of the path
+    goal: str = ""  # the episode's goal category (what `split_by_goal` groups on; "" when unknown)
 
     def __post_init__(self) -> None:
         # A bad score would be averaged silently into a published number: stop it here.
@@ -156,6 +157,25 @@ class Table:
     resamples: int  # bootstrap resamples behind every interval
     seed: int  # the bootstrap's generator seed, so the table can be reproduced
     differences: tuple[Difference, ...] = ()  # codebook minus baseline, where both rows are paired
+
+
+def split_by_goal(rows: Sequence[TableRow]) -> list[TableRow]:
+    """Each row cut into one row per goal category, its benchmark named "BENCHMARK: GOAL".
+
+    Every format, the bold and the paired differences then work per goal unchanged: rows scored
+    on one manifest hold the same episodes of each goal, so they still pair. A seed that drew no
+    episode of a goal has no entry in that goal's row. Goals in alphabetical order, rows of one
+    goal in the input's order."""
+    goals = sorted({e.goal for r in rows for eps in r.scores.values() for e in eps})
+    if "" in goals:
+        raise ValueError("split_by_goal: some episodes carry no goal category")
+    out = []
+    for goal in goals:
+        for r in rows:
+            scores = {seed: kept for seed, eps in r.scores.items() if (kept := [e for e in eps if e.goal == goal])}
+            if scores:
+                out.append(TableRow(f"{r.benchmark}: {goal}", r.finetuned, r.model, r.lr, scores))
+    return out
 
 
 # --- statistics --------------------------------------------------------------------------------
