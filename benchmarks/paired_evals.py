@@ -21,11 +21,12 @@ from pathlib import Path
 from registry_refs import run_refs
 
 from transfer.report.collect import scores
-from transfer.report.table import TableRow, mcnemar_p, paired_difference
+from transfer.report.table import EpisodeScore, TableRow, mcnemar_p, paired_difference
 from transfer.runs.store import RunStore
 
 
-def successes(db: Path, run: str) -> tuple[str, dict[int, bool]]:
+def scored(db: Path, run: str) -> tuple[str, list[EpisodeScore]]:
+    """An eval run's manifest digest and its episodes, read once for both the counts and the pooled difference."""
     store = RunStore.open(db)
     row = store.get(run)
     if row["kind"] != "eval":
@@ -33,7 +34,7 @@ def successes(db: Path, run: str) -> tuple[str, dict[int, bool]]:
     manifest = (row["summary"] or {}).get("manifest")
     if manifest is None:
         raise SystemExit(f"{run}: no episode manifest in its summary (not a finished evaluation?); allowed: a finished eval run")
-    return str(manifest), {int(e["episode"]): bool(e["success"]) for e in store.episodes(run)}
+    return str(manifest), scores(store, run)
 
 
 def paired(a: dict[int, bool], b: dict[int, bool]) -> dict[str, float | int]:
@@ -56,17 +57,16 @@ def paired_runs(refs_a: list[tuple[Path, str]], refs_b: list[tuple[Path, str]]) 
     each seed's counts and the pooled difference b minus a of every table column, paired."""
     if len(refs_a) != len(refs_b) or not refs_a:
         raise SystemExit(f"--a names {len(refs_a)} eval runs and --b {len(refs_b)}; allowed: as many on each side, one per seed")
-    pairs = []
-    for (db_a, run_a), (db_b, run_b) in zip(refs_a, refs_b):
-        (man_a, a), (man_b, b) = successes(db_a, run_a), successes(db_b, run_b)
+    pairs, sides = [], {"a": {}, "b": {}}
+    for seed, ((db_a, run_a), (db_b, run_b)) in enumerate(zip(refs_a, refs_b)):
+        (man_a, a), (man_b, b) = scored(db_a, run_a), scored(db_b, run_b)
         if man_a != man_b:
             raise SystemExit(f"{run_a} and {run_b} were scored on different episode manifests ({man_a}, {man_b}); allowed: the same manifest")
-        pairs.append({"a": f"{db_a}#{run_a}", "b": f"{db_b}#{run_b}", **paired(a, b)})
+        pairs.append({"a": f"{db_a}#{run_a}", "b": f"{db_b}#{run_b}", **paired({e.episode: e.success for e in a}, {e.episode: e.success for e in b})})
+        sides["a"][seed], sides["b"][seed] = a, b
     if len(pairs) == 1:
         return pairs[0]
-    rows = [
-        TableRow("", "", side, None, {i: scores(RunStore.open(db), run) for i, (db, run) in enumerate(refs)}) for side, refs in (("a", refs_a), ("b", refs_b))
-    ]
+    rows = [TableRow("", "", side, None, by_seed) for side, by_seed in sides.items()]
     pooled = {k: {"mean": v.mean, "lo": v.lo, "hi": v.hi} for k, v in paired_difference(*rows).items()}
     return {"seeds": pairs, "b_minus_a": pooled}
 

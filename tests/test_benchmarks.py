@@ -142,6 +142,20 @@ def test_the_feature_probe_reads_a_weights_file_named_after_its_backbone(tmp_pat
         make_backbone(cfg, 64)
 
 
+def _evals(smoke_run: tuple[Path, str], episodes: int, seeds: tuple[int, ...]) -> list[str]:
+    """Eval runs of the smoke run's checkpoint on its val manifest, one per seed."""
+    db, run = smoke_run
+    store = RunStore.open(db)
+    policy, cfg, step = load_run_policy(store, run)
+    return [record_eval(store, run, step, policy, cfg.domain.name, "val", episodes, cfg.domain.resolution, seed, workers=1)[0] for seed in seeds]
+
+
+def _script(name: str, monkeypatch: pytest.MonkeyPatch) -> dict:
+    """A benchmark script's functions, its folder on sys.path for its helper module, as `python SCRIPT` finds it."""
+    monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))
+    return runpy.run_path(str(ROOT / "benchmarks" / name))
+
+
 def test_episode_endings_count_successes_failed_stops_and_the_step_limit(smoke_run: tuple[Path, str], tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     assert _run("episode_endings.py", cwd=tmp_path)["smoke"] == {
         "episodes": 3,
@@ -150,14 +164,10 @@ def test_episode_endings_count_successes_failed_stops_and_the_step_limit(smoke_r
         "step_limit": 1,
         "failed_done_mean_length": 12.0,
     }
-    db, run = smoke_run
-    store = RunStore.open(db)
-    policy, cfg, step = load_run_policy(store, run)
-    eval_run, _ = record_eval(store, run, step, policy, cfg.domain.name, "val", 4, cfg.domain.resolution, workers=1)
-    monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))  # the script's helper module, as `python SCRIPT` finds it
-    script = runpy.run_path(str(ROOT / "benchmarks" / "episode_endings.py"))
-    got = script["run_endings"](db, eval_run)
-    eps = store.episodes(eval_run)
+    db = smoke_run[0]
+    (eval_run,) = _evals(smoke_run, 4, (0,))
+    got = _script("episode_endings.py", monkeypatch)["run_endings"](db, eval_run)
+    eps = RunStore.open(db).episodes(eval_run)
     limit = got["max_steps"]
     assert limit == 500 and got["episodes"] == len(eps) == 4
     assert got["success"] + got["failed_done"] + got["step_limit"] == 4
@@ -167,13 +177,8 @@ def test_episode_endings_count_successes_failed_stops_and_the_step_limit(smoke_r
 def test_paired_evals_pools_seeds_into_the_tables_paired_difference(smoke_run: tuple[Path, str], monkeypatch: pytest.MonkeyPatch) -> None:
     """An agent against itself, two seeds: each seed's pair agrees everywhere and every pooled
     difference is exactly 0; sides of different lengths are refused."""
-    db, run = smoke_run
-    store = RunStore.open(db)
-    policy, cfg, step = load_run_policy(store, run)
-    evals = [record_eval(store, run, step, policy, cfg.domain.name, "val", 3, cfg.domain.resolution, seed, workers=1)[0] for seed in (0, 1)]
-    monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))
-    script = runpy.run_path(str(ROOT / "benchmarks" / "paired_evals.py"))
-    refs = [(db, e) for e in evals]
+    script = _script("paired_evals.py", monkeypatch)
+    refs = [(smoke_run[0], e) for e in _evals(smoke_run, 3, (0, 1))]
     got = script["paired_runs"](refs, refs)
     assert [(s["episodes"], s["only_a"], s["only_b"]) for s in got["seeds"]] == [(3, 0, 0), (3, 0, 0)]
     assert all(v == {"mean": 0.0, "lo": 0.0, "hi": 0.0} for v in got["b_minus_a"].values())
