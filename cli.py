@@ -103,8 +103,14 @@ def _spawn(ctx: typer.Context, nproc: int, db: Path, run: str | None = None) -> 
         if e.user_error:
             raise typer.Exit(2) from None  # rank 0 printed it
         rows = [r for r in api.list_runs(db) if r["id"] == run or (run is None and r["started"] >= started)]  # marks dead runs crashed
-        hint = "; ".join(f"run {r['id']} is {r['status']}: `transfer resume {r['id']} --nproc {nproc} --db {db}` continues it" for r in rows)
+        hint = "; ".join(_rank_hint(r, nproc, db) for r in rows)
         _fail(f"{e}{'; ' + hint if hint else ''}", code=1)
+
+
+def _rank_hint(run: dict, nproc: int, db: Path) -> str:
+    if run["status"] == "finished":  # the ranks failed after rank 0 wrote the end: nothing to resume
+        return f"run {run['id']} is finished (its results are in {db}); the failure came after it"
+    return f"run {run['id']} is {run['status']}: `transfer resume {run['id']} --nproc {nproc} --db {db}` continues it"
 
 
 def _goals(text: str | None) -> tuple[str, ...] | None:
@@ -586,6 +592,16 @@ def main() -> None:
     except usage_error as e:
         err.print(f"error: {e.format_message()}", markup=False, highlight=False)  # type: ignore[attr-defined]  # click's UsageError, reached through typer's BadParameter
         code = 2
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1:
+        # A rank of a launch leaves without the interpreter's finalisation: there, gloo's C++
+        # threads can still hold tensors and abort the process (SIGABRT, "terminate called
+        # without an active exception") after the run was written finished; CI saw it once on a
+        # resumed two-rank run. pytorch/pytorch PR 179291 describes the crash. Everything this
+        # process owns is closed by then (registry rows committed, samplers joined, the process
+        # group destroyed), so only the streams need flushing.
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code or 0)
     raise SystemExit(code or 0)
 
 

@@ -168,3 +168,11 @@ def test_labels_and_run_refs_print_as_written(capsys: pytest.CaptureFixture[str]
     cli.err.print(text)
     captured = capsys.readouterr()
     assert captured.out.strip() == text and captured.err.strip() == text
+
+
+def test_a_rank_failure_after_the_run_finished_does_not_offer_a_resume(tmp_path: Path) -> None:
+    from cli import _rank_hint
+
+    db = tmp_path / "runs.db"
+    assert _rank_hint({"id": "r-1", "status": "finished"}, 2, db) == f"run r-1 is finished (its results are in {db}); the failure came after it"
+    assert _rank_hint({"id": "r-1", "status": "crashed"}, 2, db) == f"run r-1 is crashed: `transfer resume r-1 --nproc 2 --db {db}` continues it"

@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import os
 import socket
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 
@@ -35,3 +38,25 @@ def test_a_free_port_can_be_bound() -> None:
 def test_spawn_refuses_no_ranks() -> None:
     with pytest.raises(ValueError, match="allowed: 1 or more"):
         launch.spawn(["runs"], 0)
+
+
+_RANK_EXIT = (
+    "import atexit, sys\n"
+    "atexit.register(lambda: print('finalised', flush=True))\n"
+    "sys.argv = ['transfer', 'runs', '--db', sys.argv[1]]\n"
+    "from cli import main\n"
+    "main()\n"
+)
+
+
+@pytest.mark.parametrize("world", ["1", "2"])
+def test_a_rank_leaves_without_finalisation_and_keeps_its_output(tmp_path: Path, world: str) -> None:
+    """A rank process skips the interpreter's finalisation (gloo's threads can abort it there) but
+    not its output: stdout is a pipe here, so whatever was buffered must be flushed first."""
+    env = {k: v for k, v in os.environ.items() if k not in ("WORLD_SIZE", "PYTHONUNBUFFERED")}
+    proc = subprocess.run(
+        [sys.executable, "-c", _RANK_EXIT, str(tmp_path / "runs.db")], capture_output=True, text=True, timeout=60, env={**env, "WORLD_SIZE": world}
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "status" in proc.stdout and "steps" in proc.stdout, proc.stdout  # the registry's (empty) table
+    assert ("finalised" in proc.stdout) == (world == "1")
