@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from transfer.adaptation import _target_config
-from transfer.config import load_config
+from transfer.config import load_config, rollout_start_at
 from transfer.errors import UserError
 from transfer.report import collect
 from transfer.runs.store import RunStore
@@ -104,7 +104,8 @@ def test_the_bench_preset_pretrains_with_the_learned_recipe_unless_paper_and_lab
     assert (adapted.minibatches, adapted.teacher, adapted.lr, adapted.total_steps) == (1, "expert", 1e-4, 2_000_000)
     label = collect.agent_label(recipe.model_dump(mode="json"))
     assert label == (
-        "EmbCLIP-Codebook [sem_cnn: sem_cnn_60k] + DAgger {lr=0.001, rl_lr=0.0003, lr_schedule=1000000:0.0001, kickstart=1, minibatches=4, "
+        # The pair at 1M is written where it acts: the first rollout to start at or after it.
+        "EmbCLIP-Codebook [sem_cnn: sem_cnn_60k] + DAgger {lr=0.001, rl_lr=0.0003, lr_schedule=1001472:0.0001, kickstart=1, minibatches=4, "
         "teacher=explorer, goal_aux=1.0}"
     )
 
@@ -191,3 +192,53 @@ def test_a_lineage_reads_as_the_one_run_with_its_lr_schedule() -> None:
     # The warm-up is the first stage's, even where a later stage's config says none.
     kept = collect.lineage_config([(warm, 0), ({**cfg(rl_lr=1e-4), "ppo": {"lr": 1e-3, "imitation_steps": 0, "rl_lr": 1e-4}}, 1_001_472)])
     assert kept["ppo"]["imitation_steps"] == 150_000 and " + DAgger" in collect.agent_label(kept) and kept["ppo"]["lr_schedule"] == [[1_001_472, 1e-4]]
+
+
+def test_a_schedule_pair_reads_as_the_rollout_start_it_acts_at() -> None:
+    """The trainer gives a rollout the lr of its start (phase_lr); 16 envs with rollouts of 32, 64,
+    then 128 steps start at 0, 512, ..., 100352, 101376, ..., 200704, 202752, ..., 1001472."""
+    stages = [[32, 100_000], [64, 100_000], [128, 0]]
+    assert [rollout_start_at(stages, 16, s) for s in (0, 1, 512, 100_000, 100_352, 200_000, 1_000_000, 1_001_472)] == [
+        0,
+        512,
+        512,
+        100_352,
+        100_352,
+        200_704,
+        1_001_472,
+        1_001_472,
+    ]
+    ppo = {"num_envs": 16, "rollout_stages": stages, "lr_schedule": [[1_000_000, 1e-4], [1_001_000, 5e-5], [1_500_000, 2e-5]]}
+    assert collect.effective_schedule(ppo) == [(1_001_472, 5e-5), (1_501_184, 2e-5)]  # two pairs before one start: the later acts
+
+
+def test_a_schedule_pair_and_a_branch_at_the_next_checkpoint_share_a_label() -> None:
+    """The shipped 2M pair: EmbCLIP lowered PPO's lr by a schedule pair at 1M, EmbCLIP-Codebook by a
+    branch at the checkpoint of 1,001,472. The same updates got the same lr, so the labels differ
+    in the model's name alone (what export's paired difference needs)."""
+    store = RunStore.open(":memory:")
+    sets = ["ppo.imitation_steps=1000", "ppo.lr=1e-3", "ppo.rl_lr=3e-4", "ppo.num_envs=16", "ppo.rollout_stages=[[32,100000],[64,100000],[128,0]]"]
+    scheduled = load_config("smoke", overrides=[*sets, "model.bottleneck=none", "ppo.lr_schedule=[[1000000,1e-4]]"]).model_dump(mode="json")
+    first = load_config("smoke", overrides=sets).model_dump(mode="json")
+    branch = load_config("smoke", overrides=[*sets, "ppo.rl_lr=1e-4"]).model_dump(mode="json")
+    a = store.create_run("pretrain", scheduled, 0)
+    root = store.create_run("pretrain", first, 0)
+    b = store.create_run("pretrain", branch, 0, parent=root, parent_step=1_001_472)
+    names = collect.pretrain_label(store, a), collect.pretrain_label(store, b)
+    assert names[0].startswith("EmbCLIP + DAgger") and names[1].startswith("EmbCLIP-Codebook + DAgger")
+    assert names[0].removeprefix("EmbCLIP") == names[1].removeprefix("EmbCLIP-Codebook")
+    assert "lr_schedule=1001472:0.0001" in names[0]
+
+
+def test_an_unbranched_shipped_agent_is_labelled_from_its_config_not_an_older_provenance() -> None:
+    """A registry (or a sweep pack) that imported pretrained:baseline-2m before the rule above holds
+    its old label in the row's summary; the label is made from the config again."""
+    store = RunStore.open(":memory:")
+    cfg = load_config("smoke", overrides=["model.bottleneck=none", "ppo.num_envs=16", "ppo.lr_schedule=[[1000,1e-4]]"]).model_dump(mode="json")
+    old = {"model": "EmbCLIP {lr_schedule=1000:0.0001}", "branched_from": []}
+    run = store.create_run("pretrain", cfg, 0)
+    store.finish(run, {"shipped": old})
+    assert collect.pretrain_label(store, run) == "EmbCLIP {lr_schedule=1024:0.0001}"
+    branched = store.create_run("pretrain", cfg, 0)
+    store.finish(branched, {"shipped": {**old, "branched_from": [{"run": "r-x"}]}})
+    assert collect.pretrain_label(store, branched) == old["model"]  # its earlier stages are not here: as shipped

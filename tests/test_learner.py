@@ -6,11 +6,11 @@ import os
 
 import torch
 
-from transfer.config import load_config
+from transfer.config import load_config, rollout_length
 from transfer.policy import EmbCLIPPolicy
 from transfer.ppo.cue_env import make_cue_env
 from transfer.ppo.sampler import Sampler
-from transfer.ppo.trainer import Trainer, rollout_length
+from transfer.ppo.trainer import Trainer
 
 
 def test_rollout_length_follows_the_warm_up_stages() -> None:

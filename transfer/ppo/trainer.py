@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from transfer.config import Config, PPOConfig
+from transfer.config import Config, PPOConfig, rollout_length
 from transfer.errors import UserError
 from transfer.ppo import distributed
 from transfer.ppo.gae import compute_gae
@@ -44,16 +44,6 @@ class UpdateStats:
     rollout_length: int
     fps: float
     metrics: dict[str, float] = field(default_factory=dict)
-
-
-def rollout_length(stages: tuple[tuple[int, int], ...], step: int) -> int:
-    """The staged rollout length (the paper's 32 -> 64 -> 128 warm-up) at env step `step`."""
-    done = 0
-    for length, steps in stages:
-        if steps == 0 or step < done + steps:
-            return length
-        done += steps
-    return stages[-1][0]
 
 
 def phase_lr(ppo: PPOConfig, imitation: bool, start_step: int) -> float:

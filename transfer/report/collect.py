@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from transfer.config import ModelConfig, PPOConfig, RewardConfig, is_oracle, other_weights, paper_name
+from transfer.config import ModelConfig, PPOConfig, RewardConfig, is_oracle, other_weights, paper_name, rollout_start_at
 from transfer.errors import UserError
 from transfer.report.table import EpisodeScore, TableRow
 from transfer.runs.refs import branch_lineage, run_of
@@ -38,12 +38,25 @@ def adaptation_switches(cfg: dict) -> list[str]:
     if ppo.get("goal_aux_coef", 0):
         out.append(f"goal_aux={ppo['goal_aux_coef']}")
     if ppo.get("lr_schedule"):  # the LR column is then only where the lr starts
-        out.append(_schedule_label(ppo["lr_schedule"]))
+        out.append(_schedule_label(ppo))
     return out
 
 
-def _schedule_label(schedule: list) -> str:
-    return "lr_schedule=" + ";".join(f"{step}:{lr:g}" for step, lr in schedule)
+def effective_schedule(ppo: dict) -> list[tuple[int, float]]:
+    """A config's lr_schedule as the updates see it: each pair at the start of the first rollout
+    at or after its step (where the trainer applies it), a later pair at one start winning. So
+    two runs that changed the same updates' lr, one by a schedule pair and one by a branch at
+    the next checkpoint, read alike and pair in a table."""
+    stages = ppo.get("rollout_stages") or PPOConfig.model_fields["rollout_stages"].default
+    num_envs = int(ppo.get("num_envs", PPOConfig.model_fields["num_envs"].default))
+    starts: dict[int, float] = {}
+    for step, lr in ppo.get("lr_schedule") or []:
+        starts[rollout_start_at(stages, num_envs, int(step))] = float(lr)
+    return sorted(starts.items())
+
+
+def _schedule_label(ppo: dict) -> str:
+    return "lr_schedule=" + ";".join(f"{step}:{lr:g}" for step, lr in effective_schedule(ppo))
 
 
 def adapted_label(cfg: dict) -> str:
@@ -132,7 +145,7 @@ def lever_switches(cfg: dict) -> list[str]:
     if ppo.get("imitation_steps", 0) and ppo.get("rl_lr") is not None:
         out.append(f"rl_lr={ppo['rl_lr']:g}")
     if ppo.get("lr_schedule"):
-        out.append(_schedule_label(ppo["lr_schedule"]))
+        out.append(_schedule_label(ppo))
     if ppo.get("kickstart_coef", 0):
         out.append(f"kickstart={ppo['kickstart_coef']:g}")
     # The update-to-data ratio's lever (presets leave it alone; epochs they do set, for speed, so not named).
@@ -168,12 +181,15 @@ def lineage_stages(store: RunStore, run: str) -> list[tuple[dict, int]]:
 
 
 def pretrain_label(store: RunStore, run: str) -> str:
-    """A pretrain run's row name: a shipped agent's as it shipped (its provenance's `model`, made
-    from its whole lineage); else its own config's, with the lr of any run it was branched from."""
+    """A pretrain run's row name: its own config's, with the lr of any run it was branched from; a
+    shipped agent that was branched, as it shipped (its provenance's `model`, made from its whole
+    lineage)."""
     row = store.get(run)
     shipped = (row["summary"] or {}).get("shipped")
-    if shipped is not None:
-        return str(shipped["model"])
+    if shipped is not None and shipped.get("branched_from"):
+        return str(shipped["model"])  # the stages before it are not in this registry
+    # An unbranched shipped agent is its own lineage: its label is made from its config by today's
+    # rule, as a registry or pack that imported it under an older rule would not say.
     return agent_label(lineage_config(lineage_stages(store, run)))
 
 
