@@ -516,6 +516,18 @@ def test_the_table_pairs_each_codebook_row_with_its_embclip_twin() -> None:
     assert build_table([base, other]).differences == ()
 
 
+def test_a_pair_of_labelled_twins_writes_what_they_share_once() -> None:
+    rng = np.random.default_rng(2)
+    switches = " [sem_cnn] + DAgger {lr=0.001, lr_schedule=1001472:0.0001}"
+    base = random_row(rng, 20, 0.3, seeds=1, model="EmbCLIP" + switches)
+    cb = random_row(rng, 20, 0.5, seeds=1, model="EmbCLIP-Codebook" + switches)
+    t = build_table([base, cb], resamples=100)
+    (d,) = t.differences
+    assert (d.model, d.baseline) == ("EmbCLIP-Codebook" + switches, "EmbCLIP" + switches)  # the JSON keeps both whole
+    assert f"| Adaptation Module | EmbCLIP-Codebook − EmbCLIP{switches} |" in to_markdown(t)
+    assert "EmbCLIP-Codebook $-$ EmbCLIP [sem\\_cnn] + DAgger \\{lr=0.001" in to_latex(t)
+
+
 def _goal(e: EpisodeScore, goal: str) -> EpisodeScore:
     return EpisodeScore(e.episode, e.success, e.length, e.spl, e.sel, e.invalid, e.curvature, goal)
 

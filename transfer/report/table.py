@@ -409,6 +409,15 @@ def _differences(rows: Sequence[TableRow], resamples: int, seed: int) -> tuple[D
 # --- formats: layout only, every number comes from the Table's strings -------------------------
 
 
+def _difference_sides(d: Difference) -> tuple[str, str]:
+    """(`EmbCLIP-Codebook`, `EmbCLIP {switches}`): twins' labels differ in the model's name alone,
+    so what they share is written once (a cell of two full labels ran to 300 characters)."""
+    rest = d.model.removeprefix(CODEBOOK)
+    if d.model.startswith(CODEBOOK) and d.baseline == BASELINE + rest:
+        return CODEBOOK, BASELINE + rest
+    return d.model, d.baseline
+
+
 def _md_escape(text: str) -> str:
     return text.replace("\\", "\\\\").replace("|", "\\|")  # a bare | would split the cell
 
@@ -432,7 +441,7 @@ def to_markdown(t: Table) -> str:
             "|" + "---|" * 3 + "---:|" * (len(t.columns) + 1),
         ]
         for d in t.differences:
-            cells = [_md_escape(x) for x in (d.benchmark, d.finetuned, f"{d.model} − {d.baseline}")]
+            cells = [_md_escape(x) for x in (d.benchmark, d.finetuned, " − ".join(_difference_sides(d)))]
             cells += [f"{d.cells[c.key].mean} [{d.cells[c.key].lo}, {d.cells[c.key].hi}]" for c in t.columns]
             lines.append("| " + " | ".join([*cells, str(d.episodes)]) + " |")
     return "\n".join(lines) + "\n"
@@ -497,7 +506,7 @@ def to_latex(t: Table) -> str:
         out.append(" & ".join(["Benchmark", "Fine-tuned", r"Model $-$ baseline", *(c.latex for c in t.columns), "Pairs"]) + r" \\")
         out.append(r"\midrule")
         for d in t.differences:
-            cells = [latex_escape(d.benchmark), latex_escape(d.finetuned), rf"{latex_escape(d.model)} $-$ {latex_escape(d.baseline)}"]
+            cells = [latex_escape(d.benchmark), latex_escape(d.finetuned), " $-$ ".join(map(latex_escape, _difference_sides(d)))]
             cells += [rf"{d.cells[c.key].mean} {{\scriptsize [{d.cells[c.key].lo}, {d.cells[c.key].hi}]}}" for c in t.columns]
             out.append(" & ".join([*cells, str(d.episodes)]) + r" \\")
         out += [r"\bottomrule", r"\end{tabular}"]
