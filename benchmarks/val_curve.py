@@ -17,6 +17,7 @@ import argparse
 import io
 import json
 import sys
+import textwrap
 from pathlib import Path
 
 from registry_refs import run_refs
@@ -78,31 +79,68 @@ def curve(db: Path, run: str, episodes: int, every: int = 1, follow: bool = Fals
     stages = list(dict.fromkeys(owner for owner, _ in checkpoints)) or [run]
     what = f"{domain} {'adaptation' if adapt else 'pretraining'}"
     # An adaptation is named as tables name it: its source's label, then what it fine-tuned.
-    label = f"{model_name(store, run)}, {adapted_label(row['config'])}" if adapt else model_name(store, run)
-    out = {"db": str(db), "run": run, "lineage": stages, "label": label, "what": what, "episodes": episodes, "points": points}
+    model, part = model_name(store, run), adapted_label(row["config"]) if adapt else "pretraining"
+    label = f"{model}, {part}" if adapt else model
+    out = {"db": str(db), "run": run, "lineage": stages, "label": label, "model": model, "part": part, "what": what, "episodes": episodes, "points": points}
     return {**out, "missing": missing} if missing else out
 
 
-def plot(curves: list[dict], out: Path, goal: float | None) -> Path:
+def legend_names(curves: list[dict]) -> tuple[dict[str, str], str | None]:
+    """label -> its legend name, and what every curve's model shares beyond its paper name (written
+    once, under the figure), when they share all of it: the 2M agents' labels run to 150 characters."""
+    rests = {c["model"].removeprefix(c["model"].split(" ")[0]) for c in curves}
+    if len(rests) != 1 or not (rest := rests.pop().strip()):
+        return {c["label"]: c["label"] for c in curves}, None
+    return {c["label"]: f"{c['model'].split(' ')[0]}, {c['part']}" for c in curves}, rest
+
+
+def plot(curves: list[dict], out: Path, goal: float | None, per_run: bool = False) -> Path:
+    """One line per label: the mean over its runs (seeds) with a min..max band, or (`per_run`) one
+    line per run. Colour names the model, line style the fine-tuned part."""
+    from matplotlib import colormaps
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
     from matplotlib.ticker import EngFormatter
 
+    from transfer.report.plots import mean_band
+
+    groups: dict[str, list[dict]] = {}
+    for c in curves:
+        groups.setdefault(c["run"] if per_run else c["label"], []).append(c)
+    names, shared = legend_names(curves)
+    colours = {m: colormaps["tab10"](i % 10) for i, m in enumerate(dict.fromkeys(c["model"] for c in curves))}
+    styles = {p: ("-", "--", ":", "-.")[i % 4] for i, p in enumerate(dict.fromkeys(c["part"] for c in curves))}
     fig = Figure(figsize=(11, 4.2), dpi=110)
     FigureCanvasAgg(fig)
+    # One of two fixed scales, so that figures of one experiment still compare: 0..0.5 while no
+    # point passes 0.5 (adaptation SRs here are 0.1-0.3), else 0..1.
+    top = 1.0 if any(p[k] > 0.5 for c in curves for p in c["points"] for k in ("success_rate", "spl")) else 0.5
     for i, (key, name) in enumerate((("success_rate", "val SR"), ("spl", "val SPL"))):
         ax = fig.add_subplot(1, 2, i + 1)
-        for c in curves:
-            ax.plot([p["step"] for p in c["points"]], [p[key] for p in c["points"]], marker="o", label=f"{c['label']} ({' > '.join(c['lineage'])})")
+        for members in groups.values():
+            first = members[0]
+            style = {"color": colours[first["model"]], "ls": styles[first["part"]], "marker": "o"}
+            seeds = {j: [(p["step"], p[key]) for p in m["points"]] for j, m in enumerate(members) if m["points"]}
+            if not seeds:
+                continue
+            if len(seeds) == 1:
+                (pts,) = seeds.values()
+                runs = " > ".join(first["lineage"])
+                ax.plot([s for s, _ in pts], [v for _, v in pts], label=f"{names[first['label']]} ({runs})", **style)
+                continue
+            grid, mean, low, high = mean_band(first["label"], seeds)
+            ax.plot(grid, mean, label=f"{names[first['label']]} (mean of {len(seeds)} runs, band min..max)", **style)
+            ax.fill_between(grid, low, high, color=style["color"], alpha=0.12, lw=0)
         if goal is not None and key == "success_rate":
             ax.axhline(goal, color="grey", ls="--", lw=1, label=f"goal: SR {goal:g}")
         ax.set_xlabel("env steps" + (" of adaptation (0: zero-shot)" if any("adaptation" in c["what"] for c in curves) else ""))
         ax.xaxis.set_major_formatter(EngFormatter(sep=""))  # 50k, 2M: tick labels that do not run together
         ax.set_ylabel(f"{name} ({curves[0]['episodes']} episodes)" if curves else name)
-        ax.set_ylim(0, 1)
+        ax.set_ylim(0, top)
         ax.grid(alpha=0.3)
-    fig.axes[0].legend(fontsize=7, loc="upper center", bbox_to_anchor=(1.1, -0.14))
-    fig.suptitle(f"{' / '.join(dict.fromkeys(c['what'] for c in curves)) or 'no runs'}, val manifest")
+    fig.axes[0].legend(fontsize=8, loc="upper center", bbox_to_anchor=(1.1, -0.14))
+    title = f"{' / '.join(dict.fromkeys(c['what'] for c in curves)) or 'no runs'}, val manifest"
+    fig.suptitle(title + (f"\nevery agent: {textwrap.fill(shared, 150)}" if shared else ""), fontsize=10)
     buf = io.BytesIO()
     fig.savefig(buf, format="png", bbox_inches="tight")
     return atomic_write_bytes(out, buf.getvalue())
@@ -117,6 +155,7 @@ def main() -> None:
     ap.add_argument("--lineage", action="store_true", help="follow each run back through the runs it branched from (pretrain --branch): one curve")
     ap.add_argument("--scored-only", action="store_true", help="play no episode: only the checkpoints already scored on --episodes episodes")
     ap.add_argument("--goal", type=float, default=None)
+    ap.add_argument("--per-run", action="store_true", help="one line per run, not the mean of each label's runs")
     ap.add_argument("--out", type=Path, default=Path("benchmarks/out/val_curve"))
     ap.add_argument("--smoke", action="store_true", help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)")
     args = ap.parse_args()
@@ -128,7 +167,7 @@ def main() -> None:
         if c.get("missing"):
             print(f"{c['run']}: {len(c['missing'])} checkpoint(s) unscored and no longer on disk, left out of the curve", file=sys.stderr)
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    result = {"png": str(plot(curves, args.out.with_suffix(".png"), args.goal)), "curves": curves}
+    result = {"png": str(plot(curves, args.out.with_suffix(".png"), args.goal, args.per_run)), "curves": curves}
     atomic_write_bytes(args.out.with_suffix(".json"), json.dumps(result, indent=1).encode())
     print(json.dumps(result))
 

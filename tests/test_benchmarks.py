@@ -104,11 +104,7 @@ def test_val_curve_follows_a_branch_back_to_where_it_began(tmp_path: Path) -> No
     saved a checkpoint: the branch began before it, at 40). Each run's curve is its ancestors'
     checkpoints up to where the next began, then its own; an eval run and a branch that says
     nothing of where it began are followed no further."""
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    try:
-        lineage = runpy.run_path(str(ROOT / "benchmarks" / "val_curve.py"))["lineage"]
-    finally:
-        sys.path.remove(str(ROOT / "benchmarks"))
+    lineage = _val_curve_script()["lineage"]
     store = RunStore.open(tmp_path / "runs.db")
     first = store.create_run("pretrain", {}, 0)
     middle = store.create_run("pretrain", {}, 0, parent=first, parent_step=20)
@@ -185,3 +181,46 @@ def test_paired_evals_pools_seeds_into_the_tables_paired_difference(smoke_run: t
     assert script["paired_runs"](refs[:1], refs[:1])["episodes"] == 3
     with pytest.raises(SystemExit, match="--a names 2 eval runs and --b 1"):
         script["paired_runs"](refs, refs[:1])
+
+
+def _val_curve_script() -> dict:
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    try:
+        return runpy.run_path(str(ROOT / "benchmarks" / "val_curve.py"))
+    finally:
+        sys.path.remove(str(ROOT / "benchmarks"))
+
+
+def test_val_curve_draws_one_mean_line_per_label_and_names_what_all_share_once(tmp_path: Path) -> None:
+    script = _val_curve_script()
+    rest = " [sem_cnn] {lr=0.001}"
+
+    def curve(run: str, model: str, part: str, srs: list[float]) -> dict:
+        points = [{"step": 1000 * i, "success_rate": v, "spl": v / 2} for i, v in enumerate(srs)]
+        return {
+            "run": run,
+            "lineage": [run],
+            "label": f"{model}, {part}",
+            "model": model,
+            "part": part,
+            "what": "sapien-scenes adaptation",
+            "episodes": 50,
+            "points": points,
+        }
+
+    curves = [
+        curve("r-1", "EmbCLIP" + rest, "Adaptation Module", [0.1, 0.2]),
+        curve("r-2", "EmbCLIP" + rest, "Adaptation Module", [0.1, 0.3]),
+        curve("r-3", "EmbCLIP-Codebook" + rest, "Entire Model", [0.2, 0.4]),
+    ]
+    names, shared = script["legend_names"](curves)
+    assert shared == rest.strip()
+    assert names == {
+        f"EmbCLIP{rest}, Adaptation Module": "EmbCLIP, Adaptation Module",
+        f"EmbCLIP-Codebook{rest}, Entire Model": "EmbCLIP-Codebook, Entire Model",
+    }
+    other = curve("r-4", "EmbCLIP [seg_cnn]", "Entire Model", [0.1])
+    names, shared = script["legend_names"]([*curves, other])
+    assert shared is None and names[other["label"]] == other["label"]  # nothing shared by all: every label whole
+    png = script["plot"](curves, tmp_path / "vc.png", None)
+    assert png.stat().st_size > 10_000

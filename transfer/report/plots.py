@@ -53,7 +53,7 @@ def _seed_curve(label: str, seed: int, points: Sequence[tuple[int, float]]) -> t
     return steps, values
 
 
-def _mean_band(label: str, seeds: Mapping[int, Sequence[tuple[int, float]]]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def mean_band(label: str, seeds: Mapping[int, Sequence[tuple[int, float]]]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(grid, mean, low, high) over seeds, on the union of their steps within the range all cover.
 
     Seeds log at different steps (rollout lengths, resumed runs), so each curve is linearly
@@ -84,7 +84,7 @@ def plot_curves(
     """
     if not series:
         raise ValueError("plot_curves needs at least one series")
-    curves = {label: (_mean_band(label, seeds), len(seeds)) for label, seeds in series.items()}  # validate before drawing
+    curves = {label: (mean_band(label, seeds), len(seeds)) for label, seeds in series.items()}  # validate before drawing
     fig = Figure(figsize=(7.0, 4.2), dpi=120, layout="constrained")
     FigureCanvasAgg(fig)
     ax = fig.add_subplot()
