@@ -242,3 +242,34 @@ def test_an_unbranched_shipped_agent_is_labelled_from_its_config_not_an_older_pr
     branched = store.create_run("pretrain", cfg, 0)
     store.finish(branched, {"shipped": {**old, "branched_from": [{"run": "r-x"}]}})
     assert collect.pretrain_label(store, branched) == old["model"]  # its earlier stages are not here: as shipped
+
+
+def test_a_zero_shot_row_two_sweeps_share_is_written_once_and_rows_follow_the_papers_order() -> None:
+    from transfer.report.table import EpisodeScore, TableRow
+
+    def row(part: str, model: str, success: bool) -> TableRow:
+        return TableRow(
+            "sapien-scenes", part, model, None, {0: [EpisodeScore(0, success, 10, 0.5 if success else 0.0, 0.5 if success else 0.0, 0.0, 1.0, "Bed")]}
+        )
+
+    given = [
+        row("Zero-shot", "EmbCLIP", False),
+        row("Adaptation Module", "EmbCLIP", True),
+        row("Zero-shot", "EmbCLIP-Codebook", True),
+        row("Adaptation Module", "EmbCLIP-Codebook", True),
+        row("Zero-shot", "EmbCLIP", False),  # sweep 3 brings sweep 1's zero-shot evaluations again
+        row("Entire Model", "EmbCLIP", True),
+        row("Zero-shot", "EmbCLIP-Codebook", True),
+        row("Entire Model", "EmbCLIP-Codebook", False),
+        row("Zero-shot", "EmbCLIP", True),  # another agent under the same name (scored otherwise): kept
+    ]
+    rows = collect.paper_order(collect.unique(given))
+    assert [(r.finetuned, r.model) for r in rows] == [
+        ("Zero-shot", "EmbCLIP"),
+        ("Zero-shot", "EmbCLIP-Codebook"),
+        ("Zero-shot", "EmbCLIP"),
+        ("Adaptation Module", "EmbCLIP"),
+        ("Adaptation Module", "EmbCLIP-Codebook"),
+        ("Entire Model", "EmbCLIP"),
+        ("Entire Model", "EmbCLIP-Codebook"),
+    ]

@@ -264,7 +264,32 @@ def table_rows(store: RunStore, sweeps: list[str], runs: list[str]) -> list[Tabl
     mixed = [b for b, d in by_bench.items() if len(d) > 1]
     if mixed:
         raise UserError(f"rows of {', '.join(mixed)} were scored on different episode manifests (different episode counts?); export them separately")
-    return [row for row, _ in pairs]
+    return paper_order(unique([row for row, _ in pairs]))
+
+
+def unique(rows: list[TableRow]) -> list[TableRow]:
+    """Each row once: the two sweeps of one source (adaptation module, entire model) each bring
+    the same zero-shot row, the same evaluations of the same agent."""
+    out: list[TableRow] = []
+    for row in rows:
+        if row not in out:
+            out.append(row)
+    return out
+
+
+PART_ORDER = ("Pretrained", "Zero-shot", "Adaptation Module", "Entire Model")  # the paper's Table 3, top to bottom
+
+
+def paper_order(rows: list[TableRow]) -> list[TableRow]:
+    """Rows by benchmark (as first given), then fine-tuned part as the paper orders them (others
+    after, as given), the models of one part together in the order given."""
+    benches = list(dict.fromkeys(r.benchmark for r in rows))
+
+    def rank(r: TableRow) -> tuple[int, int]:
+        part = next((i for i, p in enumerate(PART_ORDER) if r.finetuned == p or r.finetuned.startswith(p + " ")), len(PART_ORDER))
+        return benches.index(r.benchmark), part
+
+    return sorted(rows, key=rank)  # stable: ties keep the order given
 
 
 def curves(store: RunStore, runs_by_label: dict[str, list[str]], metric: str = TRAIN_SR) -> dict[str, dict[int, list[tuple[int, float]]]]:
