@@ -315,7 +315,8 @@ def test_an_adaptation_trains_at_its_own_lr_whatever_lr_switches_its_source_had(
     # Asked for in adapt, an lr schedule is the adaptation's own, and its row names it.
     asked = _target_config(source, "sapien-scenes", 1e-4, "demo", ["ppo.lr_schedule=[[50000,5e-5]]"])
     assert phase_lr(asked.ppo, imitation=False, start_step=50000) == 5e-5
-    assert "lr_schedule=50000:5e-05" in adaptation_switches(asked.model_dump(mode="json"))
+    # Named at the rollout start it acts at: the demo preset's rollouts (16 envs, 2,048 steps each from 20,480) start at 49,152, then 51,200.
+    assert "lr_schedule=51200:5e-05" in adaptation_switches(asked.model_dump(mode="json"))
 
 
 def test_the_plan_shows_the_reward_the_adapted_run_trains_with(source: tuple[Path, str]) -> None:

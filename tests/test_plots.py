@@ -9,7 +9,7 @@ import pytest
 from PIL import Image
 
 from transfer.report.plots import (
-    _mean_band,
+    mean_band,
     plot_curves,
     plot_topdown_grid,
     plot_usage_heatmap,
@@ -62,17 +62,17 @@ def test_plot_curves_handles_mismatched_step_grids(tmp_path: Path) -> None:
     _assert_picture(out)
 
 
-def test_mean_band_interpolates_on_union_within_overlap() -> None:
+def testmean_band_interpolates_on_union_within_overlap() -> None:
     # Seed 0 is y = x/10 at 0, 10, 20; seed 1 is y = 1 at 5, 15, 25. Overlap [5, 20]; union steps there: 5, 10, 15, 20.
-    grid, mean, low, high = _mean_band("m", {0: [(0, 0.0), (10, 1.0), (20, 2.0)], 1: [(5, 1.0), (15, 1.0), (25, 1.0)]})
+    grid, mean, low, high = mean_band("m", {0: [(0, 0.0), (10, 1.0), (20, 2.0)], 1: [(5, 1.0), (15, 1.0), (25, 1.0)]})
     np.testing.assert_array_equal(grid, [5, 10, 15, 20])
     np.testing.assert_allclose(mean, [0.75, 1.0, 1.25, 1.5])  # seed 0 interpolates to 0.5, 1, 1.5, 2
     np.testing.assert_allclose(low, [0.5, 1.0, 1.0, 1.0])
     np.testing.assert_allclose(high, [1.0, 1.0, 1.5, 2.0])
 
 
-def test_mean_band_sorts_and_keeps_the_last_value_of_a_repeated_step() -> None:
-    grid, mean, _, _ = _mean_band("m", {0: [(10, 1.0), (0, 0.0), (10, 3.0)]})
+def testmean_band_sorts_and_keeps_the_last_value_of_a_repeated_step() -> None:
+    grid, mean, _, _ = mean_band("m", {0: [(10, 1.0), (0, 0.0), (10, 3.0)]})
     np.testing.assert_array_equal(grid, [0, 10])
     np.testing.assert_allclose(mean, [0.0, 3.0])
 
