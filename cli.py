@@ -592,7 +592,7 @@ def main() -> None:
     except usage_error as e:
         err.print(f"error: {e.format_message()}", markup=False, highlight=False)  # type: ignore[attr-defined]  # click's UsageError, reached through typer's BadParameter
         code = 2
-    if int(os.environ.get("WORLD_SIZE", "1")) > 1:
+    if IN_RANK:
         # A rank of a launch leaves without the interpreter's finalisation: there, gloo's C++
         # threads can still hold tensors and abort the process (SIGABRT, "terminate called
         # without an active exception") after the run was written finished; CI saw it once on a

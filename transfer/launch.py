@@ -32,11 +32,6 @@ from transfer.errors import RankFailure, RanksFailed, UserError
 from transfer.ppo import distributed
 
 
-def in_rank() -> bool:
-    """Whether this process is a rank of a launch (torchrun's or ours) with more than one rank."""
-    return int(os.environ.get("WORLD_SIZE", "1")) > 1
-
-
 def free_port(host: str = "127.0.0.1") -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind((host, 0))
