@@ -60,9 +60,12 @@ def balanced_accuracy(pred: torch.Tensor, y: torch.Tensor) -> float:
 
 
 def backbone_config(spec: str) -> ModelConfig:
-    """`NAME` or `NAME=WEIGHTS` (a weights file other than the shipped one, e.g. a new distillation) -> the probe's model config."""
-    name, _, weights = spec.partition("=")
-    return ModelConfig(bottleneck="none", backbone=name, backbone_weights=Path(weights) if weights else None)  # type: ignore[arg-type]
+    """`NAME`, `NAME=WEIGHTS` (a weights file other than the shipped one, e.g. a new distillation), each optionally
+    followed by `+FIELD=VALUE` model settings (`efficientnet_lite0+backbone_input=64+backbone_stage=3`) -> the probe's model config."""
+    head, *settings = spec.split("+")
+    name, _, weights = head.partition("=")
+    extra = dict(s.split("=", 1) for s in settings)
+    return ModelConfig(bottleneck="none", backbone=name, backbone_weights=Path(weights) if weights else None, **extra)  # type: ignore[arg-type]
 
 
 def probe(backbone: str, train: tuple, val: tuple, resolution: int, epochs: int, lr: float, seed: int) -> dict:

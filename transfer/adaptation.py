@@ -4,8 +4,10 @@
     target domain -> check every frozen tensor is bit-identical -> an `adapt` run (parent: source)
 
 Everything that can be wrong (run, checkpoint, groups, goals, actions, camera) fails before the
-run row exists. Frozen groups are excluded from the optimiser; the frozen backbone also stays in
-eval mode. Dropout on the code probabilities stays active while training, because it acts on
+run row exists. The freeze plan is the one owner of "frozen": it sets requires_grad, and from that
+alone the optimiser takes its parameters, a frozen backbone stays in eval mode, runs without a
+graph and has its features cached (transfer.backbones.Backbone.trainable). A backbone that
+cannot train (transfer.backbones.NEVER_TRAINED) is refused, never accepted and ignored. Dropout on the code probabilities stays active while training, because it acts on
 the (trainable) scorer's output, not on frozen weights.
 """
 
@@ -23,6 +25,7 @@ from adapters.freeze import FreezePlan, apply_freeze, changed, parse_freeze, sna
 from adapters.goals import goal_pruning, prune_rows
 from domains.registry import DomainError, domain_spec
 from domains.task import ACTIONS
+from transfer.backbones import can_train
 from transfer.config import PRESETS, AdaptConfig, Config, RewardConfig, load_config, merge_trees
 from transfer.errors import UserError
 from transfer.policy import GROUPS, EmbCLIPPolicy
@@ -110,6 +113,9 @@ def plan_adaptation(
     try:
         target = domain_spec(domain)
         fplan = parse_freeze(freeze, GROUPS, unfreeze)
+        why = can_train(source_cfg.model.backbone)
+        if "backbone" in fplan.trainable and why is not None:
+            raise AdaptError(f"--unfreeze backbone: backbone {source_cfg.model.backbone} cannot be finetuned, {why}; allowed: drop --unfreeze backbone")
         cfg = _target_config(source_cfg, domain, lr, preset, list(overrides))  # inherits the source's domain.reward unless overridden
         diff = domain_diff(
             describe_domain(source_cfg.domain.name, source_cfg.domain.resolution, source_cfg.domain.reward),

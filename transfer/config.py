@@ -102,7 +102,11 @@ def shipped_weights(model: dict) -> bool:
     return model.get("backbone") in DEFAULT_WEIGHTS and name is not None and name.endswith(".safetensors") and resolve_weights(weights).is_file()
 
 
-BackboneName = Literal["sem_cnn", "seg_cnn", "random_cnn", "trained_cnn", "resnet18", "clip_rn50", "dinov2_vits14", "semantic_oracle"]
+BackboneName = Literal[
+    "sem_cnn", "seg_cnn", "random_cnn", "trained_cnn", "resnet18", "clip_rn50", "dinov2_vits14", "efficientnet_lite0", "semantic_oracle"
+]  # fmt: skip
+# Backbones that load a weights file named by model.backbone_weights (the others build or ship their own).
+WEIGHTS_READERS = ("sem_cnn", "seg_cnn", "resnet18", "clip_rn50", "dinov2_vits14")
 # Backbones that read privileged frames rather than RGB ones (domains.semantic): diagnostics, never defaults.
 ORACLE_BACKBONES: dict[str, str] = {"semantic_oracle": "semantic"}
 
@@ -185,6 +189,20 @@ class ModelConfig(_Config):
             "(transfer/weights/NAME.safetensors names a shipped file from any directory; tables label the file)."
         ),
     )
+    backbone_input: int = Field(
+        64,
+        ge=32,
+        le=448,
+        description="efficientnet_lite0 only: the side in px that frames are resized to before the encoder (the render stays at "
+        "domain.resolution). 64 px at stage 4 probed best and costs least of the choices measured (docs/general-encoder.md).",
+    )
+    backbone_stage: int = Field(
+        4,
+        ge=2,
+        le=7,
+        description="efficientnet_lite0 only: the last of its 7 stages (0-based) whose map is the feature (4: 112 channels at stride 16; "
+        "6: 320 channels at stride 32); 7: the 1280-channel head after stage 6.",
+    )
     codebook_size: int = Field(256, ge=2, le=65536, description="K, number of latent codes.")
     code_dim: int = Field(10, ge=1, le=4096, description="D_c, dimension of each code.")
     codebook_dropout: float = Field(0.1, ge=0.0, lt=1.0, description="Dropout on the code probabilities.")
@@ -205,6 +223,16 @@ class ModelConfig(_Config):
     def _topk_fits(self) -> ModelConfig:
         if self.topk > self.codebook_size:
             raise ValueError(f"topk ({self.topk}) must not exceed codebook_size ({self.codebook_size})")
+        return self
+
+    @model_validator(mode="after")
+    def _weights_are_read(self) -> ModelConfig:
+        # A weights file the backbone never reads would still be stored with the run and look like provenance.
+        if self.backbone_weights is not None and self.backbone not in WEIGHTS_READERS:
+            raise ValueError(
+                f"backbone {self.backbone} reads no backbone_weights (got {self.backbone_weights}); set model.backbone_weights=null, "
+                f"or use a backbone that reads one: {', '.join(WEIGHTS_READERS)}"
+            )
         return self
 
 

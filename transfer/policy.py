@@ -92,9 +92,7 @@ class EmbCLIPPolicy(nn.Module):
         return groups
 
     def train(self, mode: bool = True) -> EmbCLIPPolicy:
-        super().train(mode)
-        # Explicit as well as in Backbone.train: a frozen encoder never leaves eval mode.
-        self.backbone.train(mode and self.backbone.trainable)
+        super().train(mode)  # Backbone.train keeps a frozen encoder (its requires_grad, set by the freeze plan) in eval mode
         return self
 
     # ----- encoding -----------------------------------------------------------------------
@@ -103,7 +101,7 @@ class EmbCLIPPolicy(nn.Module):
         if rgb.dtype != torch.uint8 or rgb.dim() != 4 or rgb.shape[-1] != 3:
             raise TypeError(f"encode wants (N, H, W, 3) uint8 frames, got {tuple(rgb.shape)} {rgb.dtype}")
         x = rgb.permute(0, 3, 1, 2).float().div_(255.0)
-        # No graph through a frozen encoder; a trainable one follows the caller's grad mode.
+        # No graph through a frozen encoder (the freeze plan's requires_grad); a trainable one follows the caller's grad mode.
         with contextlib.nullcontext() if self.backbone.trainable else torch.no_grad():
             return self.backbone(x).float()
 

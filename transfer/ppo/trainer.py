@@ -109,7 +109,8 @@ class Trainer:
         self.gen = torch.Generator(self.device).manual_seed(cfg.run.seed + RANK_SEED_STRIDE * distributed.rank())
         critic = {id(prm) for prm in policy.critic.parameters()}
         self._not_critic = [prm for prm in self.params if id(prm) not in critic]  # what a critic warm-up leaves alone
-        self.cache_features = not policy.backbone.trainable or not any(p.requires_grad for p in policy.backbone.parameters())
+        # A frozen encoder's features are computed once, while acting; its frozenness is the freeze plan's (Backbone.trainable).
+        self.cache_features = not policy.backbone.trainable
         self.step = 0  # env steps of the whole job (every rank)
         self.updates = 0
         self.last_collected = 0  # env steps of the whole job in the last rollout
