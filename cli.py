@@ -67,6 +67,10 @@ def command(name: str) -> Callable[[F], F]:
                 return fn(*args, **kwargs)
             except api.UserError as e:
                 _fail(str(e))
+            except api.RunInterrupted as e:  # Ctrl-C in a training run: where it stopped and how to go on
+                if MAIN_RANK:
+                    err.print(str(e), markup=False, highlight=False, soft_wrap=True)
+                raise typer.Exit(130) from None
             except sqlite3.DatabaseError as e:  # damage found past RunStore.open's checks (a registry cut short, say)
                 _fail(str(api.unreadable_registry(kwargs.get("db", ""), e)))
 

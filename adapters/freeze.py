@@ -7,7 +7,7 @@ parameters only) plus a snapshot, so the claim "frozen" is checked bit for bit a
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 
 import torch
@@ -71,3 +71,23 @@ def changed(module: nn.Module, before: Mapping[str, torch.Tensor]) -> list[str]:
         if not same:
             out.append(name)
     return out
+
+
+class FrozenMoved(RuntimeError):
+    """A tensor of a frozen group changed during training: the run is failed, never labelled."""
+
+
+def freeze_guard(module: nn.Module, groups: Mapping[str, Sequence[str]], plan: FreezePlan) -> Callable[[], dict]:
+    """Apply `plan` to `module` (which holds the weights training starts from) and return the check to run
+    after training: it raises FrozenMoved if a frozen tensor changed, else returns the summary's
+    `adapt/*` and `params/GROUP/*` entries. Adapting and resuming an adaptation both use it."""
+    counts = apply_freeze(module, groups, plan)
+    before = snapshot(module, [n for g in plan.frozen for n in groups[g]])
+
+    def check() -> dict:
+        moved = changed(module, before)
+        if moved:
+            raise FrozenMoved(f"frozen parameters changed during adaptation: {', '.join(moved[:5])}")
+        return {"adapt/frozen_identical": True, "adapt/frozen_tensors": len(before), **{f"params/{g}/{k}": v for g, c in counts.items() for k, v in c.items()}}
+
+    return check

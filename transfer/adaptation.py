@@ -21,7 +21,7 @@ import torch
 
 from adapters.diff import DiffLine, domain_diff, errors
 from adapters.errors import AdaptError
-from adapters.freeze import FreezePlan, apply_freeze, changed, parse_freeze, snapshot
+from adapters.freeze import FreezePlan, apply_freeze, freeze_guard, parse_freeze
 from adapters.goals import goal_pruning, prune_rows
 from domains.registry import DomainError, domain_spec
 from domains.task import ACTIONS
@@ -154,20 +154,11 @@ def build_adapted(plan: AdaptPlan) -> tuple[EmbCLIPPolicy, dict[str, dict[str, i
 
 def adapt(plan: AdaptPlan, db: Path, on_update: OnUpdate | None = None, on_start: Callable[[str], None] | None = None) -> str:
     """Run the plan: PPO in the target domain; fails the run if a frozen tensor moved."""
-    policy, counts = build_adapted(plan)
-    groups = policy.parameter_groups()
-    frozen_names = [n for g in plan.freeze.frozen for n in groups[g]]
-    before = snapshot(policy, frozen_names)
+    policy, _ = build_adapted(plan)
+    check = freeze_guard(policy, policy.parameter_groups(), plan.freeze)  # the same plan again (idempotent), and the snapshot of what it froze
     store = RunStore.open(db)
     run = store.create_run("adapt", plan.cfg.model_dump(mode="json"), plan.cfg.run.seed, parent=plan.source)
     if on_start:
         on_start(run)
-
-    def check() -> dict:
-        moved = changed(policy, before)
-        if moved:
-            raise RuntimeError(f"frozen parameters changed during adaptation: {', '.join(moved[:5])}")
-        return {"adapt/frozen_identical": True, "adapt/frozen_tensors": len(before), **{f"params/{g}/{k}": v for g, c in counts.items() for k, v in c.items()}}
-
     train_run(store, run, plan.cfg, policy, db, None, on_update, after=check)
     return run

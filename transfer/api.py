@@ -25,7 +25,7 @@ from domains.registry import DomainError, check_split, domain_spec
 from domains.spec import GOAL_CATEGORIES, House, SpecError
 from transfer.config import DEFAULT_WEIGHTS, MODELS, Config
 from transfer.episodes import EvalResult, evaluate, make_agent, open_env, run_episode
-from transfer.errors import RanksFailed, UserError
+from transfer.errors import RanksFailed, RunInterrupted, UserError
 from transfer.experiments import export, plot
 from transfer.io import atomic_write_bytes
 from transfer.report.pictures import draw_topdown, frame_strip, save_frames
@@ -42,6 +42,7 @@ __all__ = [
     "MODELS",
     "EvalResult",
     "RanksFailed",
+    "RunInterrupted",
     "UserError",
     "adapt",
     "backbone_weights",

@@ -1,6 +1,6 @@
-"""The exceptions the CLI turns into exit codes: UserError (one line, exit 2) and RanksFailed
-(a multi-rank launch that lost a rank, exit 1). Both torch-free, so the CLI can catch them
-without importing the launcher."""
+"""The exceptions the CLI turns into exit codes: UserError (one line, exit 2), RunInterrupted
+(Ctrl-C during a training run, one line, exit 130) and RanksFailed (a multi-rank launch that
+lost a rank, exit 1). All torch-free, so the CLI can catch them without importing the launcher."""
 
 from __future__ import annotations
 
@@ -9,6 +9,15 @@ from dataclasses import dataclass
 
 class UserError(ValueError):
     """Bad input from a user: the message names the problem and the allowed values."""
+
+
+class RunInterrupted(KeyboardInterrupt):
+    """Ctrl-C stopped a training run: it is marked failed, and resumes from its newest complete checkpoint."""
+
+    def __init__(self, run: str, step: int, checkpoint: int | None, db: object) -> None:
+        self.run, self.step, self.checkpoint, self.db = run, step, checkpoint, db
+        where = f"from its checkpoint at step {checkpoint}" if checkpoint is not None else "from the start (no checkpoint yet)"
+        super().__init__(f"interrupted: run {run} at step {step}; `transfer resume {run} --db {db}` continues it {where}")
 
 
 @dataclass(frozen=True)

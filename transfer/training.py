@@ -18,9 +18,10 @@ from pathlib import Path
 
 import torch
 
+from adapters.freeze import FreezePlan, freeze_guard
 from domains.registry import DomainError, check_split, domain_spec, make_env
 from transfer.config import Config, bottleneck_of, load_config, merge_trees, observation_of, pretrain_recipe
-from transfer.errors import UserError
+from transfer.errors import RunInterrupted, UserError
 from transfer.evaluation import record_eval
 from transfer.policy import EmbCLIPPolicy, build_policy
 from transfer.ppo import distributed
@@ -145,7 +146,13 @@ def resume(run: str, db: Path, on_update: OnUpdate | None = None) -> str:
             raise UserError(error)
         cfg, start = Config.model_validate(found[0]), found[1]
         distributed.setup(cfg.run.dist_timeout_s, cfg.run.device)
-        return train_run(store, run, cfg, build_policy(cfg), db, start, on_update)
+        policy, after = build_policy(cfg), None
+        if cfg.adapt is not None:
+            # An adaptation resumes under its own freeze plan, checked bit for bit against the checkpoint it resumes from.
+            if start is not None:
+                policy.load_state_dict(load_checkpoint(start).model_state)
+            after = freeze_guard(policy, policy.parameter_groups(), FreezePlan(cfg.adapt.frozen, cfg.adapt.trainable))
+        return train_run(store, run, cfg, policy, db, start, on_update, after=after)
     finally:
         distributed.shutdown()
 
@@ -167,6 +174,7 @@ def train_run(
     """
     run = distributed.broadcast_object(run)
     sampler = None
+    trainer: Trainer | None = None
     try:
         envs, first_env, workers = distributed.shard(cfg.ppo.num_envs, cfg.ppo.workers)
         policy.to(distributed.resolve_device(cfg.run.device))
@@ -218,6 +226,12 @@ def train_run(
                 summary.update({f"val/{k}": v for k, v in scores.items() if isinstance(v, float | int) and k != "episodes"}, val_eval=eval_id)
             store.finish(run, summary)
         return run
+    except KeyboardInterrupt:
+        reached = trainer.step if trainer is not None else 0
+        latest = store.latest_checkpoint(run) if store is not None else None
+        if store is not None:
+            store.fail(run, f"interrupted at step {reached}")
+        raise RunInterrupted(run, reached, latest["step"] if latest else None, db) from None
     except BaseException as e:
         if store is not None:
             store.fail(run, f"{type(e).__name__}: {e}".splitlines()[0])

@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import multiprocessing as mp
 import os
+import signal
 import traceback
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -98,6 +99,9 @@ def _configure(envs: list, attrs: dict) -> None:
 
 
 def _worker(conn, factory: EnvFactory, seeds: list[int], teacher: str) -> None:
+    # Ctrl-C reaches the whole process group: the trainer handles it (one line, the run marked
+    # failed) and closes its samplers; a worker that raised KeyboardInterrupt too would print a traceback.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         envs = [factory() for _ in seeds]
         teachers = [make_teacher(teacher) for _ in envs]

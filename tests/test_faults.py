@@ -1,0 +1,100 @@
+"""The faults a long run meets, each done for real: a Ctrl-C sent to a training process, an
+adaptation interrupted and resumed, a write refused for lack of space or permission, a registry
+that cannot be written. Each gets one line and its exit code, and loses nothing.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from transfer.adaptation import adapt, plan_adaptation
+from transfer.errors import RunInterrupted
+from transfer.runs.checkpoints import load_checkpoint
+from transfer.runs.store import RunStore
+from transfer.training import resume
+
+CLI = [sys.executable, "-c", "import cli; cli.main()"]
+ROOT = Path(__file__).resolve().parents[1]
+ENV = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
+
+
+def _wait_for(pred, proc: subprocess.Popen, timeout: float = 120.0) -> None:
+    t0 = time.monotonic()
+    while not pred():
+        assert proc.poll() is None, f"exited early with {proc.returncode}: {proc.stderr.read() if proc.stderr else ''}"
+        assert time.monotonic() - t0 < timeout, "timed out waiting"
+        time.sleep(0.2)
+
+
+def _checkpoints(db: Path) -> list[dict]:
+    if not db.exists():
+        return []
+    try:
+        store = RunStore.open(db)
+        return [c for r in store.list_runs() for c in store.checkpoints(r["id"])]
+    except Exception:  # the registry is being created by the child
+        return []
+
+
+def test_ctrl_c_prints_the_step_reached_and_the_resume_command(tmp_path: Path) -> None:
+    db = tmp_path / "runs.db"
+    cmd = [*CLI, "pretrain", "--preset", "smoke", "--set", "ppo.total_steps=4096", "--set", "run.checkpoint_every=64", "--db", str(db)]
+    proc = subprocess.Popen(cmd, cwd=tmp_path, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    _wait_for(lambda: len(_checkpoints(db)) >= 1, proc)
+    os.killpg(proc.pid, signal.SIGINT)  # as a terminal's Ctrl-C: the whole process group, sampler workers included
+    _, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 130, stderr
+    lines = stderr.strip().splitlines()
+    assert len(lines) == 1, stderr
+    (run,) = RunStore.open(db).list_runs()
+    assert run["status"] == "failed"
+    newest = RunStore.open(db).checkpoints(run["id"])[-1]["step"]
+    assert lines[0].startswith(f"interrupted: run {run['id']} at step ")
+    assert f"`transfer resume {run['id']} --db {db}` continues it from its checkpoint at step {newest}" in lines[0]
+    # The command it names finishes the run.
+    done = subprocess.run([*CLI, "resume", run["id"], "--db", str(db)], cwd=tmp_path, env=ENV, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert RunStore.open(db).get(run["id"])["status"] == "finished"
+
+
+@pytest.fixture(scope="module")
+def source(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
+    db = tmp_path_factory.mktemp("faults") / "runs.db"
+    done = subprocess.run([*CLI, "pretrain", "--preset", "smoke", "--db", str(db)], env=ENV, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    (run,) = RunStore.open(db).list_runs("pretrain")
+    return db, run["id"]
+
+
+def test_an_interrupted_adaptation_resumes_under_its_own_freeze_plan(source: tuple[Path, str]) -> None:
+    db, src = source
+    sets = ["ppo.workers=0", "ppo.num_envs=2", "ppo.rollout_stages=[[8, 0]]", "ppo.total_steps=64", "run.checkpoint_every=16", "run.eval_episodes=0"]
+    plan = plan_adaptation(db, src, "pybullet-houses", "policy,codebook", [], preset="smoke", overrides=sets)
+    updates = []
+
+    def interrupt(stats) -> None:
+        updates.append(stats.step)
+        if len(updates) == 2:
+            raise KeyboardInterrupt
+
+    with pytest.raises(RunInterrupted) as got:
+        adapt(plan, db, on_update=interrupt)
+    run = got.value.run
+    store = RunStore.open(db)
+    assert store.get(run)["status"] == "failed" and got.value.checkpoint == store.checkpoints(run)[-1]["step"]
+    resume(run, db)
+    row = RunStore.open(db).get(run)
+    assert row["status"] == "finished" and row["summary"]["adapt/frozen_identical"] is True
+    before = load_checkpoint(store.checkpoints(src)[-1]["path"]).model_state
+    after = load_checkpoint(RunStore.open(db).checkpoints(run)[-1]["path"]).model_state
+    frozen = [n for n in after if n.split(".")[0] in ("backbone", "gru", "actor", "critic", "codes", "upsample")]
+    assert frozen and all(torch.equal(before[n], after[n]) for n in frozen), "a frozen tensor moved across the resume"
+    assert not torch.equal(before["compressor.0.weight"], after["compressor.0.weight"])
