@@ -98,3 +98,72 @@ def test_an_interrupted_adaptation_resumes_under_its_own_freeze_plan(source: tup
     frozen = [n for n in after if n.split(".")[0] in ("backbone", "gru", "actor", "critic", "codes", "upsample")]
     assert frozen and all(torch.equal(before[n], after[n]) for n in frozen), "a frozen tensor moved across the resume"
     assert not torch.equal(before["compressor.0.weight"], after["compressor.0.weight"])
+
+
+def test_a_full_disk_while_checkpointing_gives_one_line_and_keeps_the_newest_complete_checkpoint(tmp_path: Path, monkeypatch) -> None:
+    import errno
+
+    from typer.testing import CliRunner
+
+    from cli import app
+    from transfer.runs import checkpoints
+
+    db = tmp_path / "runs.db"
+    real = checkpoints._write
+
+    def full_after_the_first(path: Path, data: bytes) -> None:
+        if ".tmp-step-000000000064" not in str(path.parent):
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
+        real(path, data)
+
+    monkeypatch.setattr(checkpoints, "_write", full_after_the_first)
+    args = ["pretrain", "--preset", "smoke", "--set", "run.checkpoint_every=64", "--set", "ppo.workers=0", "--db", str(db)]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 2, result.output
+    lines = result.output.strip().splitlines()
+    assert "error: cannot write " in lines[-1] and "step-000000000128: no space left on the device" in lines[-1], result.output
+    assert "a checkpoint needs about" in lines[-1] and "Traceback" not in result.output
+    store = RunStore.open(db)
+    (run,) = store.list_runs()
+    assert run["status"] == "failed"
+    assert [c["step"] for c in store.checkpoints(run["id"])] == [64]
+    assert load_checkpoint(store.checkpoints(run["id"])[0]["path"]).step == 64
+    assert not [p for p in (db.parent).rglob(".tmp-step-*")], "a partial checkpoint was left behind"
+    monkeypatch.setattr(checkpoints, "_write", real)
+    resume(run["id"], db)
+    assert RunStore.open(db).get(run["id"])["status"] == "finished"
+
+
+def _read_only(folder: Path):
+    """Make `folder` refuse writes for real: a read-only bind mount as root (root ignores modes), else mode 0555."""
+    import contextlib
+
+    @contextlib.contextmanager
+    def ro():
+        if os.geteuid() == 0:
+            subprocess.run(["mount", "--bind", str(folder), str(folder)], check=True)
+            try:
+                subprocess.run(["mount", "-o", "remount,ro,bind", str(folder)], check=True)
+                yield
+            finally:
+                subprocess.run(["umount", str(folder)], check=True)
+        else:
+            folder.chmod(0o555)
+            try:
+                yield
+            finally:
+                folder.chmod(0o755)
+
+    return ro()
+
+
+def test_a_registry_that_cannot_be_written_says_not_writable_with_its_path(tmp_path: Path) -> None:
+    folder = tmp_path / "reg"
+    folder.mkdir()
+    RunStore.open(folder / "runs.db").close()
+    with _read_only(folder):
+        for db, words in ((folder / "runs.db", "is not writable"), (folder / "new.db", "is not writable"), (folder / "sub" / "runs.db", "cannot write")):
+            done = subprocess.run([*CLI, "pretrain", "--preset", "smoke", "--db", str(db)], env=ENV, capture_output=True, text=True, timeout=120)
+            assert done.returncode == 2, done.stderr
+            lines = done.stderr.strip().splitlines()
+            assert len(lines) == 1 and words in lines[0] and str(db) in lines[0], done.stderr

@@ -11,6 +11,22 @@ class UserError(ValueError):
     """Bad input from a user: the message names the problem and the allowed values."""
 
 
+class WriteRefused(UserError):
+    """The disk refused a write (no space, no permission, a read-only file system): one line naming the path, exit 2."""
+
+
+# The errnos that mean "this place cannot take the write", not a bug: the user frees space or picks another path.
+REFUSED_WRITES = {28: "no space left on the device", 122: "disk quota exceeded", 13: "permission denied", 1: "operation not permitted", 30: "read-only file system"}
+
+
+def write_refused(e: OSError, path: object, needs: str = "") -> WriteRefused | None:
+    """The one-line error for an OSError that is a refused write (None for any other OSError)."""
+    why = REFUSED_WRITES.get(e.errno or 0)
+    if why is None:
+        return None
+    return WriteRefused(f"cannot write {path}: {why}{'; ' + needs if needs else ''}; allowed: a path on a device with room that you can write")
+
+
 class RunInterrupted(KeyboardInterrupt):
     """Ctrl-C stopped a training run: it is marked failed, and resumes from its newest complete checkpoint."""
 

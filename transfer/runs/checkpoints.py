@@ -22,6 +22,7 @@ import safetensors.torch
 import torch
 from torch import Tensor
 
+from transfer.errors import write_refused
 from transfer.runs.folders import CONFIG, FORMAT, META, MODEL, OPTIMIZER, CheckpointError, read_verified, to_json
 
 
@@ -82,16 +83,24 @@ def _optimizer_bytes(optimizer_state: dict[str, Any]) -> bytes:
     return data
 
 
+def _megabytes(blobs: dict[str, bytes]) -> str:
+    return f"{sum(len(b) for b in blobs.values()) / 1e6:.1f}" if blobs else "?"
+
+
 def save_checkpoint(
     dir: Path, step: int, model_state: dict[str, Tensor], optimizer_state: dict[str, Any], config: dict[str, Any], extra: dict[str, Any]
 ) -> Path:
     """Write `dir/step-<step:012d>/` atomically and return it; an existing folder for the step is replaced."""
     dir = Path(dir)
-    dir.mkdir(parents=True, exist_ok=True)
     final = dir / f"step-{step:012d}"
     # Not tempfile.mkdtemp: its 0700 mode would stay on the final folder; mkdir honours the umask.
     tmp, old = dir / f".tmp-step-{step:012d}-{secrets.token_hex(4)}", None
-    tmp.mkdir()
+    try:
+        dir.mkdir(parents=True, exist_ok=True)
+        tmp.mkdir()
+    except OSError as e:
+        raise (write_refused(e, final) or e) from None
+    blobs: dict[str, bytes] = {}
     try:
         blobs = {
             MODEL: safetensors.torch.save(_plain_tensors(model_state)),
@@ -110,10 +119,13 @@ def save_checkpoint(
             os.rename(final, old)
         os.rename(tmp, final)
         _fsync_dir(dir)
-    except BaseException:
+    except BaseException as e:
         shutil.rmtree(tmp, ignore_errors=True)
         if old and old.exists() and not final.exists():
             os.rename(old, final)  # put the previous save of this step back
+        refused = write_refused(e, final, f"a checkpoint needs about {_megabytes(blobs)} MB here") if isinstance(e, OSError) else None
+        if refused is not None:
+            raise refused from None
         raise
     if old:
         shutil.rmtree(old, ignore_errors=True)

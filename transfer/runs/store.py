@@ -25,7 +25,7 @@ from typing import Any, Literal, get_args
 from sqlite_utils import Database
 from sqlite_utils.migrations import Migrations
 
-from transfer.errors import UserError
+from transfer.errors import UserError, write_refused
 from transfer.runs.folders import is_complete
 from transfer.runs.folders import to_json as _json
 
@@ -92,6 +92,21 @@ def drop_inert_kickstart(db: Database) -> None:
         if ppo.get("kickstart_coef", 0) and not ppo.get("imitation_steps", 0):
             ppo["kickstart_coef"] = 0.0
             db.execute("UPDATE runs SET config = ? WHERE id = ?", [_json(cfg), run])
+
+
+def _not_writable(path: Path, e: sqlite3.OperationalError) -> bool:
+    """SQLite's words for a file or folder it may read but not write (WAL needs to write beside the file)."""
+    text = str(e).lower()
+    return "readonly" in text or "read-only" in text or ("unable to open" in text and not os.access(path.parent, os.W_OK)) or (
+        "unable to open" in text and _read_only_fs(path.parent)
+    )
+
+
+def _read_only_fs(folder: Path) -> bool:
+    try:
+        return bool(os.statvfs(folder).f_flag & os.ST_RDONLY)
+    except OSError:
+        return False
 
 
 def unreadable_registry(path: Path | str, reason: object) -> UserError:
@@ -170,6 +185,12 @@ class RunStore:
             raise UserError(f"--db {path} is a folder; allowed: a registry file made by transfer, or a new file path")
         try:
             return cls._open(path, memory)
+        except OSError as e:  # its folder cannot be made (read-only file system, no permission)
+            raise (write_refused(e, path, "the registry's folder cannot be made") or e) from None
+        except sqlite3.OperationalError as e:
+            if not memory and _not_writable(Path(path), e):
+                raise UserError(f"--db {path} is not writable ({e}); allowed: a registry path in a folder you can write") from None
+            raise unreadable_registry(path, e) from None
         except sqlite3.DatabaseError as e:  # "file is not a database", "database disk image is malformed", ...
             raise unreadable_registry(path, e) from None
 
