@@ -167,3 +167,81 @@ def test_a_registry_that_cannot_be_written_says_not_writable_with_its_path(tmp_p
             assert done.returncode == 2, done.stderr
             lines = done.stderr.strip().splitlines()
             assert len(lines) == 1 and words in lines[0] and str(db) in lines[0], done.stderr
+
+
+@pytest.mark.fast
+def test_capped_lists_show_the_ends_and_the_count() -> None:
+    from transfer.errors import capped
+
+    assert capped([1, 2, 3]) == "1, 2, 3"
+    assert capped(range(7)) == "0, 1, 2, 3, 4, 5, 6"
+    assert capped(range(157)) == "0, 1, 2, ..., 154, 155, 156 (157 in all)"
+
+
+def test_a_truncated_newest_checkpoint_is_refused_with_a_short_list(tmp_path: Path) -> None:
+    from transfer.errors import UserError
+    from transfer.runs.checkpoints import save_checkpoint
+    from transfer.runs.folders import MODEL, checkpoint_dir
+    from transfer.runs.refs import choose_checkpoint
+
+    db = tmp_path / "runs.db"
+    store = RunStore.open(db)
+    run = store.create_run("pretrain", {"model": {}}, seed=0)
+    for step in range(128, 128 * 41, 128):  # 40 checkpoints
+        store.add_checkpoint(run, step, save_checkpoint(checkpoint_dir(db, run), step, {"w": torch.zeros(2)}, {}, {}, {}), {})
+    newest = Path(store.checkpoints(run)[-1]["path"]) / MODEL
+    newest.write_bytes(newest.read_bytes()[:10])  # cut short, as a crash mid-copy would
+    with pytest.raises(UserError) as got:
+        choose_checkpoint(store, run, "latest", f"--from {run}")
+    text = str(got.value)
+    assert "the newest complete one is step 4992" in text and "(40 in all)" in text and "1024" not in text
+    assert len(text) < 400, text
+
+
+@pytest.mark.fast
+def test_retention_keeps_the_newest_and_every_named_step() -> None:
+    from transfer.runs.retention import to_drop
+
+    assert to_drop([64, 128, 192, 256, 320], 3, set()) == [64, 128]
+    assert to_drop([64, 128, 192, 256, 320], 3, {64}) == [128]
+    assert to_drop([64, 128], 3, set()) == []
+
+
+def test_retention_never_deletes_a_checkpoint_another_row_names(tmp_path: Path) -> None:
+    from transfer.runs.checkpoints import save_checkpoint
+    from transfer.runs.folders import checkpoint_dir
+    from transfer.runs.retention import prune
+
+    db = tmp_path / "runs.db"
+    store = RunStore.open(db)
+    run = store.create_run("pretrain", {"model": {}}, seed=0)
+    for step in range(100, 1100, 100):
+        store.add_checkpoint(run, step, save_checkpoint(checkpoint_dir(db, run), step, {"w": torch.zeros(2)}, {}, {}, {}), {})
+    store.create_run("eval", {"run": run, "checkpoint": 200, "domain": "pybullet-houses", "split": "val", "episodes": 1, "seed": 0}, seed=0)
+    store.create_run("adapt", {"adapt": {"source": run, "checkpoint": 300}}, seed=0, parent=run)
+    store.create_run("pretrain", {"model": {}}, seed=0, parent=run, parent_step=400)
+    assert prune(store, db, run, 3) == [100, 500, 600, 700]
+    kept = [c["step"] for c in store.checkpoints(run)]
+    assert kept == [200, 300, 400, 800, 900, 1000]
+    assert sorted(int(p.name.split("-")[1]) for p in checkpoint_dir(db, run).iterdir()) == kept
+    # A sweep trial's run keeps every checkpoint: its adaptation curve evaluates each.
+    trial_run = store.create_run("adapt", {"adapt": {"source": run, "checkpoint": 1000}}, seed=0, parent=run)
+    for step in (10, 20, 30, 40, 50):
+        store.add_checkpoint(trial_run, step, save_checkpoint(checkpoint_dir(db, trial_run), step, {"w": torch.zeros(2)}, {}, {}, {}), {})
+    with store.write() as w:
+        w.execute("INSERT INTO sweeps (id, key, config, status, created) VALUES ('s-1', 'k', '{}', 'running', 0)")
+        w.execute("INSERT INTO trials (sweep, lr, seed, status, run) VALUES ('s-1', 0.001, 0, 'running', ?)", [trial_run])
+    assert prune(store, db, trial_run, 1) == []
+
+
+def test_a_long_smoke_run_keeps_its_newest_few_checkpoints(tmp_path: Path) -> None:
+    from transfer.runs.folders import checkpoint_dir
+
+    db = tmp_path / "runs.db"
+    sets = ["--set", "ppo.total_steps=1024", "--set", "run.checkpoint_every=64", "--set", "ppo.workers=0", "--set", "run.eval_episodes=0"]
+    done = subprocess.run([*CLI, "pretrain", "--preset", "smoke", *sets, "--db", str(db)], env=ENV, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    (run,) = RunStore.open(db).list_runs()
+    steps = [c["step"] for c in RunStore.open(db).checkpoints(run["id"])]
+    assert steps == [896, 960, 1024]
+    assert len(list(checkpoint_dir(db, run["id"]).iterdir())) == 3

@@ -331,6 +331,12 @@ class RunConfig(_Config):
     seed: int = Field(0, ge=0, description="Seeds parameters, sampling and episodes.")
     checkpoint_every: int = Field(50_000, ge=1, description="Env steps between checkpoints.")
     eval_episodes: int = Field(20, ge=0, description="Val episodes scored at the end of training.")
+    keep_checkpoints: int | None = Field(
+        None,
+        ge=1,
+        description="Keep only this run's newest N checkpoints (older ones are deleted as new ones are saved), never one that an evaluation, "
+        "an adaptation, a branch or a sweep trial names; None keeps all (the bench and paper presets, whose checkpoints are curve points).",
+    )
     log_every: int = Field(1, ge=1, description="Updates between metric rows.")
     device: Literal["auto", "cpu", "cuda"] = Field("cpu", description="Learner and acting device; auto takes CUDA when there is one.")
     dist_timeout_s: float = Field(120.0, gt=0, le=86_400, description="With several ranks: seconds a collective waits for a peer before the rank fails.")
@@ -401,7 +407,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "domain": {"resolution": 32},
         "model": {"hidden": 64, "codebook_size": 32, "topk": 8},
         "ppo": {"num_envs": 4, "workers": 1, "rollout_stages": [[16, 0]], "total_steps": 256, "epochs": 2},
-        "run": {"checkpoint_every": 128, "eval_episodes": 2},
+        "run": {"checkpoint_every": 128, "eval_episodes": 2, "keep_checkpoints": 3},
     },
     # Minutes on this 2-core machine.
     "demo": {

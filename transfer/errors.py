@@ -4,11 +4,20 @@ lost a rank, exit 1). All torch-free, so the CLI can catch them without importin
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 
 class UserError(ValueError):
     """Bad input from a user: the message names the problem and the allowed values."""
+
+
+def capped(values: Sequence[object], head: int = 3, tail: int = 3) -> str:
+    """An allowed-values list a person can read: all of a short one; else the first and last few and the count."""
+    items = [str(v) for v in values]
+    if len(items) <= head + tail + 1:
+        return ", ".join(items)
+    return f"{', '.join(items[:head])}, ..., {', '.join(items[-tail:])} ({len(items)} in all)"
 
 
 class WriteRefused(UserError):

@@ -30,6 +30,7 @@ from transfer.ppo.trainer import RANK_SEED_STRIDE, Trainer, UpdateStats
 from transfer.runs.checkpoints import load_checkpoint, save_checkpoint
 from transfer.runs.folders import checkpoint_dir
 from transfer.runs.refs import branch_checkpoint, run_of
+from transfer.runs.retention import prune
 from transfer.runs.store import RunStore
 
 
@@ -200,6 +201,7 @@ def train_run(
             if store is not None:
                 path = save_checkpoint(folder, trainer.step, policy.state_dict(), trainer.opt.state_dict(), cfg.model_dump(mode="json"), extra)
                 store.add_checkpoint(run, trainer.step, path, metrics)
+                prune(store, db, run, cfg.run.keep_checkpoints)
             saved_at = trainer.step
 
         def step(stats: UpdateStats) -> None:

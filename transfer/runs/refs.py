@@ -9,7 +9,7 @@ from __future__ import annotations
 from typing import Any
 
 from transfer.config import is_oracle
-from transfer.errors import UserError
+from transfer.errors import UserError, capped
 from transfer.runs.shipped import imported_provenance, resolve_shipped
 from transfer.runs.store import RunStore
 
@@ -29,7 +29,7 @@ def choose_checkpoint(store: RunStore, run: str, step: str, what: str) -> dict[s
     """The checkpoint row of `run` at `step` ("" or "latest": its newest complete one);
     UserError prefixed by `what` (the flag or run that named it) listing the allowed steps."""
     cks = store.checkpoints(run)
-    allowed = f"allowed: latest, {', '.join(str(c['step']) for c in cks)}" if cks else "allowed: latest"
+    allowed = f"allowed: latest, {capped([c['step'] for c in cks])}" if cks else "allowed: latest"
     if step in ("", "latest"):
         chosen = store.latest_checkpoint(run)
         if chosen is None:

@@ -409,6 +409,28 @@ class RunStore:
         rows = self.db["checkpoints"].rows_where("run = ?", [run], order_by="step")
         return [{**r, "metrics": json.loads(r["metrics"])} for r in rows]
 
+    def drop_checkpoint(self, run: str, step: int) -> None:
+        """Forget a checkpoint row (transfer.runs.retention deletes its folder after)."""
+        with self.write() as db:
+            db.execute("DELETE FROM checkpoints WHERE run = ? AND step = ?", [run, int(step)])
+
+    def named_checkpoints(self, run: str) -> set[int] | None:
+        """Steps of `run` that other rows name (an eval run's checkpoint, an adaptation's source, a branch's
+        start); None when a sweep trial trains `run` (its curve evaluates every checkpoint)."""
+        if self.db.execute("SELECT 1 FROM trials WHERE run = ? LIMIT 1", [run]).fetchone():
+            return None
+        steps: set[int] = set()
+        for text, parent, parent_step in self.db.execute("SELECT config, parent, parent_step FROM runs WHERE id != ?", [run]).fetchall():
+            if parent == run and parent_step is not None:
+                steps.add(int(parent_step))
+            cfg = json.loads(text)
+            if cfg.get("run") == run and "checkpoint" in cfg:  # an eval run
+                steps.add(int(cfg["checkpoint"]))
+            adapt = cfg.get("adapt") or {}
+            if adapt.get("source") == run:
+                steps.add(int(adapt["checkpoint"]))
+        return steps
+
     def add_episodes(self, run: str, rows: list[dict[str, Any]]) -> None:
         """Per-episode results of an eval run, in one transaction."""
         self._require(run)
