@@ -153,7 +153,18 @@ def eval_cmd(
         TextColumn("[bold]eval"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), console=err, transient=True, disable=as_json or not err.is_terminal
     ) as bar:
         task = bar.add_task("episodes", total=episodes)
-        result = api.evaluate(domain, agent, split, episodes, resolution, seed, on_episode=lambda i, r: bar.advance(task), goals=_goals(goals))
+        partial: api.EvalIncomplete | None = None
+        try:
+            result = api.evaluate(domain, agent, split, episodes, resolution, seed, on_episode=lambda i, r: bar.advance(task), goals=_goals(goals))
+        except api.EvalIncomplete as e:
+            partial = e
+    if partial is not None:  # the finished episodes first, then the one line naming the episode that failed (exit 2)
+        if partial.summary is not None:
+            if as_json:
+                sys.stdout.write(json.dumps({"incomplete": True, "failed_episode": partial.index, "metrics": partial.summary}) + "\n")
+            else:
+                _metrics_table(partial.summary, f"{agent} on {domain} / {split}: the {partial.index} episodes before the failure")
+        _fail(str(partial))
     if as_json:
         sys.stdout.write(json.dumps(result.to_json()) + "\n")
         return

@@ -245,3 +245,38 @@ def test_a_long_smoke_run_keeps_its_newest_few_checkpoints(tmp_path: Path) -> No
     steps = [c["step"] for c in RunStore.open(db).checkpoints(run["id"])]
     assert steps == [896, 960, 1024]
     assert len(list(checkpoint_dir(db, run["id"]).iterdir())) == 3
+
+
+class _BreaksOnThirdEpisode:
+    """The expert, until its third episode, where its planner raises as a sim fault would."""
+
+    name = "expert"
+
+    def __init__(self) -> None:
+        from transfer.agents import ExpertAgent
+
+        self.inner, self.episodes = ExpertAgent(), 0
+
+    def reset(self, env) -> None:
+        self.episodes += 1
+        self.inner.reset(env)
+
+    def act(self, obs: dict, env) -> int:
+        if self.episodes == 3:
+            raise RuntimeError("the simulator lost its scene")
+        return self.inner.act(obs, env)
+
+
+def test_an_evaluation_that_fails_mid_way_keeps_and_reports_the_episodes_it_finished(monkeypatch) -> None:
+    from typer.testing import CliRunner
+
+    import transfer.episodes
+    from cli import app
+
+    monkeypatch.setattr(transfer.episodes, "make_agent", lambda name, seed=0: _BreaksOnThirdEpisode())
+    result = CliRunner().invoke(app, ["eval", "--domain", "pybullet-houses", "--agent", "expert", "--episodes", "5", "--resolution", "32"])
+    assert result.exit_code == 2, result.output
+    assert "the 2 episodes before" in " ".join(result.output.split())  # the table's title, wrapped by the terminal width
+    last = result.output.strip().splitlines()[-1]
+    assert last.startswith("error: episode 2 (seed 2) failed: the simulator lost its scene; the 2 episodes before it are kept (SR 1.000")
+    assert "Traceback" not in result.output

@@ -25,7 +25,7 @@ from domains.registry import DomainError, check_split, domain_spec
 from domains.spec import GOAL_CATEGORIES, House, SpecError
 from transfer.config import DEFAULT_WEIGHTS, MODELS, Config
 from transfer.episodes import EvalResult, evaluate, make_agent, open_env, run_episode
-from transfer.errors import RanksFailed, RunInterrupted, UserError
+from transfer.errors import EvalIncomplete, RanksFailed, RunInterrupted, UserError
 from transfer.experiments import export, plot
 from transfer.io import atomic_write_bytes
 from transfer.report.pictures import draw_topdown, frame_strip, save_frames
@@ -40,6 +40,7 @@ if TYPE_CHECKING:
 
 __all__ = [
     "MODELS",
+    "EvalIncomplete",
     "EvalResult",
     "RanksFailed",
     "RunInterrupted",

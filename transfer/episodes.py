@@ -16,7 +16,7 @@ from domains.sim import SimUnavailable
 from domains.spec import House
 from domains.task import EpisodeError, ObjectNavEnv
 from transfer.agents import AGENTS, Agent
-from transfer.errors import UserError
+from transfer.errors import EvalIncomplete, UserError
 
 
 @dataclass(frozen=True)
@@ -118,10 +118,14 @@ def evaluate_agent(
     """Score any agent object on seeded episodes: the same episodes for every agent. An `env`
     given (opened by the caller with the same arguments) is used and closed here."""
     env = env if env is not None else open_env(domain, split, resolution, goals=goals)
-    records = []
+    records: list[EpisodeRecord] = []
     try:
         for i in range(episodes):
-            records.append(run_episode(env, actor, seed + i))
+            try:
+                records.append(run_episode(env, actor, seed + i))
+            except Exception as e:  # one episode's failure must not throw away the ones that finished
+                reason = str(e).splitlines()[0] if str(e) else type(e).__name__
+                raise EvalIncomplete(i, seed + i, reason, records, summarize(records, env.actions) if records else None) from None
             if on_episode:
                 on_episode(i, records[-1])
     finally:

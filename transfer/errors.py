@@ -25,7 +25,13 @@ class WriteRefused(UserError):
 
 
 # The errnos that mean "this place cannot take the write", not a bug: the user frees space or picks another path.
-REFUSED_WRITES = {28: "no space left on the device", 122: "disk quota exceeded", 13: "permission denied", 1: "operation not permitted", 30: "read-only file system"}
+REFUSED_WRITES = {
+    28: "no space left on the device",
+    122: "disk quota exceeded",
+    13: "permission denied",
+    1: "operation not permitted",
+    30: "read-only file system",
+}
 
 
 def write_refused(e: OSError, path: object, needs: str = "") -> WriteRefused | None:
@@ -34,6 +40,16 @@ def write_refused(e: OSError, path: object, needs: str = "") -> WriteRefused | N
     if why is None:
         return None
     return WriteRefused(f"cannot write {path}: {why}{'; ' + needs if needs else ''}; allowed: a path on a device with room that you can write")
+
+
+class EvalIncomplete(UserError):
+    """An evaluation stopped by an error in one episode: the episodes before it are kept (`records`,
+    `summary`) and reported, and the message names the episode that failed."""
+
+    def __init__(self, index: int, seed: int, reason: str, records: list, summary: dict | None) -> None:
+        self.index, self.seed, self.records, self.summary = index, seed, records, summary
+        done = f"SR {summary['success_rate']:.3f}, SPL {summary['spl']:.3f}" if summary else "none finished"
+        super().__init__(f"episode {index} (seed {seed}) failed: {reason}; the {index} episodes before it are kept ({done})")
 
 
 class RunInterrupted(KeyboardInterrupt):
