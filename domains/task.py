@@ -17,7 +17,7 @@ from gymnasium.utils import seeding
 
 from domains.cost_to_go import CostToGo
 from domains.expert import NoPlan, Plan, plan
-from domains.geometry import Motion, Pose, apply_action
+from domains.geometry import Motion, Pose, apply_action, field_at
 from domains.navscene import SUCCESS_DISTANCE, Instance, NavScene, build_navscene
 from domains.reward import OBSERVATIONS, SEMANTIC_DOMAINS, SHAPINGS, Observation, Reward, Shaping  # noqa: F401 - re-exported: the env's public names
 from domains.semantic import semantic_frame
@@ -175,6 +175,7 @@ class ObjectNavEnv(gym.Env):
             self.sim.close()
             raise ValueError(f"domain {domain.name} renders no semantic frames; allowed with observation semantic: {', '.join(SEMANTIC_DOMAINS)}")
         self._scenes: OrderedDict[int, NavScene] = OrderedDict()
+        self._reachable: dict[tuple[int, str, float, float], bool] = {}  # (scene, goal, start) -> a view of the goal is reachable
         self._tables: dict[tuple[int, str], CostToGo] = {}  # the teacher's cost-to-go tables, by (house, goal)
         self._loaded: int | None = None
         self._scene: NavScene | None = None
@@ -224,8 +225,15 @@ class ObjectNavEnv(gym.Env):
         """The episode `reset(seed=seed)` would draw, without loading or rendering anything."""
         return self.sample_episode(seeding.np_random(seed)[0])
 
-    def sample_episode(self, rng: np.random.Generator, house: int | None = None) -> EpisodeState:
-        """House, goal and start pose: the goal is present, its view reachable, not yet in reach."""
+    def sample_episode(self, rng: np.random.Generator, house: int | None = None, feasible: bool = True) -> EpisodeState:
+        """House, goal and start pose: the goal is present, not yet in reach, and reachable on the grid.
+
+        With `feasible` (every seeded episode: the manifests that evaluations score), a view of the
+        goal must also be reachable by the agent's own motion, as the expert's planner finds it: the
+        grid's distance field alone let about 1% of episodes through with no such view. A start that
+        fails is drawn again from the same generator, so episode i stays the same for everyone, and
+        unchanged wherever it was feasible. A training sampler's unseeded resets skip the check: it
+        costs about 0.2 s a start here, and an untrained agent ends an episode every few steps."""
         for attempt in range(100):
             index = self.fixed_house if self.fixed_house is not None else house if house is not None and attempt == 0 else int(rng.integers(self.n_houses))
             scene = self._navscene(index)
@@ -241,11 +249,32 @@ class ObjectNavEnv(gym.Env):
             r, c = np.unravel_index(int(starts[int(rng.integers(len(starts)))]), scene.grid.shape)
             cx, cy = scene.grid.centers()
             pose = Pose(float(cx[r, c]), float(cy[r, c]), int(rng.integers(self.domain.motion.n_headings)), self.domain.start_horizon)
+            if feasible and not self._view_reachable(index, scene, goal, pose):
+                continue
             distance = scene.distance(goal, pose.x, pose.y)
             measure = scene.straight_distance(goal, pose.x, pose.y) if self.domain.reward.straight_line else distance
             return EpisodeState(index, goal, pose, pose, distance=distance, measure=measure, positions=[(pose.x, pose.y)])
         where = "the house" if self.house_spec is not None else f"house {self.fixed_house}" if self.fixed_house is not None else f"split {self.split!r}"
         raise EpisodeError(f"{where} has no goal of {', '.join(self.domain.goal_categories)} reachable from a free start")
+
+    def _view_reachable(self, index: int, scene: NavScene, goal: str, pose: Pose) -> bool:
+        """Can the agent's moves reach a pose that sees the goal? The expert's planner with rotations
+        free (positions only: a dozen times fewer states than the expert's own search), cached per start."""
+        key = (index, goal, round(pose.x, 4), round(pose.y, 4))  # a house index always builds the same house
+        if key not in self._reachable:
+            field, step = scene.goal_field(goal), self.domain.motion.step
+            # Any path will do, not the shortest: a heuristic weighted 5x makes the search greedy
+            # (tens of expansions where a reachable view exists); without one it still visits every
+            # reachable position before it gives up, so the answer is exact either way.
+            greedy = lambda p: 5.0 * field_at(scene.grid, field, p.x, p.y) / step
+            try:
+                plan(scene, pose, goal, self.half_fov_deg(), "moves", guide=greedy)
+                self._reachable[key] = True
+            except NoPlan:
+                self._reachable[key] = False
+            while len(self._reachable) > 20_000:
+                self._reachable.pop(next(iter(self._reachable)))
+        return self._reachable[key]
 
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
         """A seeded reset always draws the seed's own episode (evaluation). An unseeded one (a
@@ -256,7 +285,7 @@ class ObjectNavEnv(gym.Env):
         super().reset(seed=seed)
         stay = seed is None and self._episode is not None and (self._house_episodes < self.episodes_per_house or self._house_steps < self.min_steps_per_house)
         previous = self._episode.house_index if self._episode is not None else None
-        self._episode = self.sample_episode(self.np_random, previous if stay else None)
+        self._episode = self.sample_episode(self.np_random, previous if stay else None, feasible=seed is not None)
         # The counters follow the house actually drawn: a stay that found no start moved on.
         stayed = stay and self.episode.house_index == previous
         self._house_episodes = self._house_episodes + 1 if stayed else 1
