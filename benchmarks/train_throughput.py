@@ -193,6 +193,14 @@ def main() -> None:
         help="time the preset's learned recipe (transfer/recipes/, what `transfer pretrain --preset P` trains with) against the "
         "paper's (--paper), alternated; --recipe KEY=VALUE then adds to the learned side (e.g. ppo.imitation_steps=1 for its PPO phase)",
     )
+    ap.add_argument(
+        "--base",
+        choices=["paper", "learned"],
+        default="paper",
+        help="with --learned: what the learned side is timed against; learned: the learned recipe without the --recipe extras "
+        "(e.g. the general encoder against the sem_cnn recipe: --learned --base learned --recipe model.backbone=efficientnet_lite0 "
+        "--recipe model.backbone_weights=null)",
+    )
     ap.add_argument("--rounds", type=int, default=2, help="with --recipe or --learned: alternations of base and recipe")
     ap.add_argument("--smoke", action="store_true", help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)")
     args = ap.parse_args()
@@ -205,11 +213,14 @@ def main() -> None:
             raise SystemExit(f"preset {args.preset!r} has no learned recipe; allowed: {', '.join(PRETRAIN_RECIPES)}")
         # The config `transfer pretrain` would train: the recipe laid under the preset as it does.
         recipe = resolve_config("pybullet-houses", args.model, args.preset, None, [*args.sets, *extra], paper=not args.learned)
+        if args.learned and args.base == "learned":
+            cfg = resolve_config("pybullet-houses", args.model, args.preset, None, list(args.sets), paper=False)
         rounds = 1 if args.smoke else args.rounds
         out = {
             "preset": args.preset,
             "model": args.model,
             "learned": args.learned,
+            "base": args.base if args.learned else "paper",
             "recipe": extra,
             "updates": args.updates,
             **side_by_side(cfg, recipe, args.updates, rounds),

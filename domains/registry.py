@@ -80,6 +80,7 @@ def make_env(
     reward: Reward | None = None,
     observation: str = "rgb",
     failed_done_ends: bool = True,
+    material_randomization: float = 0.0,
 ) -> ObjectNavEnv:
     """An ObjectNav env of a registered domain. Seeding is gymnasium's: `env.reset(seed=...)`.
 
@@ -105,4 +106,5 @@ def make_env(
         min_steps_per_house=min_steps_per_house,
         observation=observation,
         failed_done_ends=failed_done_ends,
+        material_randomization=material_randomization,
     )

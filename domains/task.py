@@ -136,6 +136,7 @@ class ObjectNavEnv(gym.Env):
         min_steps_per_house: int = 0,
         observation: str = "rgb",  # checked below against OBSERVATIONS: it comes from users and configs
         failed_done_ends: bool = True,
+        material_randomization: float = 0.0,
     ) -> None:
         if observation not in OBSERVATIONS:
             raise ValueError(f"unknown observation {observation!r}; allowed: {', '.join(OBSERVATIONS)}")
@@ -146,6 +147,10 @@ class ObjectNavEnv(gym.Env):
         # False: a Done that fails costs domain.reward.failed_stop and the episode goes on (a
         # training-only lever, after rmrl's not-terminate-if-incorrect-done); evaluation keeps True.
         self.failed_done_ends = failed_done_ends
+        # Training split only: an evaluation always sees each house's own look.
+        self.material_randomization = material_randomization if split == "train" else 0.0
+        self._material_rng = np.random.default_rng(0)  # its own stream: drawing materials never moves the episodes' draws
+        self._materials_drawn = False
         self.label_stops = False  # a training sampler sets it to label each state with would_succeed() (ppo.stop_aux_coef)
         self.label_views = False  # ... and this to label each with goal_in_view() (ppo.goal_aux_coef)
         self._visible_at: tuple[object, Pose, dict[int, int]] | None = None  # (scene, pose, visible pixels): `_any_visible`'s last render
@@ -171,6 +176,9 @@ class ObjectNavEnv(gym.Env):
         )
         self.action_space = gym.spaces.Discrete(len(ACTIONS))
         self.sim: NavSim = domain.make_sim(domain.camera)
+        if self.material_randomization and not hasattr(self.sim, "randomize_materials"):
+            self.sim.close()
+            raise ValueError(f"domain {domain.name} cannot re-draw materials; allowed: material_randomization 0 there (pybullet-houses can)")
         if observation == "semantic" and not hasattr(self.sim, "semantic"):
             self.sim.close()
             raise ValueError(f"domain {domain.name} renders no semantic frames; allowed with observation semantic: {', '.join(SEMANTIC_DOMAINS)}")
@@ -213,9 +221,23 @@ class ObjectNavEnv(gym.Env):
         self._scenes.move_to_end(index)
         return self._scenes[index]
 
+    def _draw_materials(self, seed: int | None) -> None:
+        """With probability material_randomization, this episode's objects get new colours and textures; else their own."""
+        if not self.material_randomization:
+            return
+        if seed is not None:
+            self._material_rng = np.random.default_rng([seed, 7919])
+        if self._material_rng.random() < self.material_randomization:
+            self.sim.randomize_materials(self._material_rng)  # type: ignore[attr-defined]  # checked at construction
+            self._materials_drawn = True
+        elif self._materials_drawn:
+            self.sim.randomize_materials(None)  # type: ignore[attr-defined]
+            self._materials_drawn = False
+
     def _load(self, index: int) -> None:
         if self._loaded != index:
             self.sim.load(self._scenes[index].house)
+            self._materials_drawn = False  # a fresh build has the house's own materials
             self._loaded = index
             self._visible_at = None  # a render of the house that was loaded before
 
@@ -293,6 +315,7 @@ class ObjectNavEnv(gym.Env):
             self._house_steps = 0
         self._scene = self._navscene(self.episode.house_index)  # here, not in sample_episode: preview() must not move it
         self._load(self.episode.house_index)
+        self._draw_materials(seed)
         self._look()
         return self._obs(), self._info(False)
 

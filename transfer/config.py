@@ -162,6 +162,14 @@ class DomainConfig(_Config):
         description="False: a failed Done costs reward.failed_stop and the episode goes on (training envs only; evaluation always "
         "ends on Done). True: the paper.",
     )
+    material_randomization: float = Field(
+        0.0,
+        ge=0.0,
+        le=1.0,
+        description="Probability that a training episode re-draws every object's colour and texture (training split of pybullet-houses "
+        "only; evaluation never). procthor-rl, the paper's pretraining, re-draws materials in 80% of episodes (config/main.yaml: "
+        "p_randomize_materials 0.8); 0 keeps each house's own look.",
+    )
     curriculum: tuple[tuple[float, float, int], ...] = Field(
         (),
         description="(min, max start distance to the goal's reach region in m, env steps) stages for training resets; the last stage "

@@ -49,6 +49,7 @@ def env_factory(cfg: Config, split: str | None = None) -> Callable[[], object]:
         reward=reward,
         observation=observation_of(cfg.model),
         failed_done_ends=d.failed_done_ends,
+        material_randomization=d.material_randomization,
     )
 
 

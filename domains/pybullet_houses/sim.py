@@ -59,11 +59,14 @@ class PyBulletHouseSim:
         self.camera = camera
         self._client = p.connect(p.DIRECT)
         self._body_to_object: dict[int, int] = {}
+        self._parts: list[tuple[int, int, list[float]]] = []  # (body, link, its own rgba) of every object part
+        self._textures: list[int] | None = None  # material randomisation's textures, made on first use
         self._proj = p.computeProjectionMatrixFOV(camera.vfov_deg, 1.0, camera.near, camera.far, physicsClientId=self._client)
 
     def load(self, house: House) -> None:
         c = self._client
         p.resetSimulation(physicsClientId=c)
+        self._textures = None  # a reset drops loaded textures with the bodies
         self._body_to_object = {}
         self._floors: list[int] = []  # body ids of the floors (the semantic frame's free-space class)
         for room in house.rooms:
@@ -84,8 +87,11 @@ class PyBulletHouseSim:
         for w in house.walls:
             v = p.createVisualShape(p.GEOM_BOX, halfExtents=[(w.x1 - w.x0) / 2, (w.y1 - w.y0) / 2, w.height / 2], rgbaColor=[*w.color, 1], physicsClientId=c)
             p.createMultiBody(baseVisualShapeIndex=v, basePosition=[(w.x0 + w.x1) / 2, (w.y0 + w.y1) / 2, w.height / 2], physicsClientId=c)
+        self._parts = []
         for obj in house.objects:
-            self._body_to_object[self._build_object(obj)] = obj.id
+            body = self._build_object(obj)
+            self._body_to_object[body] = obj.id
+            self._parts += [(body, link - 1, [*part.color, 1.0]) for link, part in enumerate(obj.parts)]  # link -1 is the base
         # Body id -> object id + 2 (floors FLOOR_ID + 2 = 0), once a house: `semantic` runs every step.
         self._semantic_ids = {b: o + 2 for b, o in {**self._body_to_object, **{f: FLOOR_ID for f in self._floors}}.items()}
 
@@ -120,6 +126,41 @@ class PyBulletHouseSim:
             linkJointAxis=[[0, 0, 1]] * n,
             physicsClientId=c,
         )
+
+    def randomize_materials(self, rng: np.random.Generator | None) -> None:
+        """Give every object one new colour and texture drawn from `rng` (procthor-rl's material
+        randomisation, per object); None puts each part's own colour back, untextured."""
+        c = self._client
+        if rng is None:
+            for body, link, rgba in self._parts:
+                p.changeVisualShape(body, link, rgbaColor=rgba, textureUniqueId=-1, physicsClientId=c)
+            return
+        textures = self._material_textures()
+        drawn: dict[int, tuple[list[float], int]] = {}
+        for body, link, _ in self._parts:
+            if body not in drawn:
+                choice = int(rng.integers(len(textures) + 1))  # one in len+1: plain colour
+                drawn[body] = ([*rng.uniform(0.05, 0.95, 3).tolist(), 1.0], textures[choice - 1] if choice else -1)
+            rgba, texture = drawn[body]
+            p.changeVisualShape(body, link, rgbaColor=rgba, textureUniqueId=texture, physicsClientId=c)
+
+    def _material_textures(self) -> list[int]:
+        """Four grey procedural textures (stripes, checks, noise, dots) the colour tints: written once, as PyBullet loads files."""
+        if self._textures is None:
+            import tempfile
+
+            from PIL import Image
+
+            folder = tempfile.mkdtemp(prefix="transfer-textures-")
+            y, x = np.mgrid[0:32, 0:32]
+            noise = np.random.default_rng(20261225).uniform(0.55, 1.0, (32, 32))
+            patterns = [0.6 + 0.4 * ((x // 4) % 2), 0.6 + 0.4 * (((x // 8) + (y // 8)) % 2), noise, 0.6 + 0.4 * (((x % 8) - 4) ** 2 + ((y % 8) - 4) ** 2 > 6)]
+            self._textures = []
+            for i, pattern in enumerate(patterns):
+                path = os.path.join(folder, f"texture-{i}.png")
+                Image.fromarray((np.repeat(pattern[..., None], 3, axis=2) * 255).astype(np.uint8)).save(path)
+                self._textures.append(p.loadTexture(path, physicsClientId=self._client))
+        return self._textures
 
     def view_matrix(self, pose: Pose, turn_deg: int) -> list[float]:
         yaw, pitch = np.deg2rad(pose.heading * turn_deg), np.deg2rad(pose.horizon)

@@ -139,6 +139,13 @@ def lever_switches(cfg: dict) -> list[str]:
         out.append("failed_done_ends=False")
     if domain.get("curriculum"):
         out.append("curriculum")
+    if domain.get("material_randomization", 0):
+        out.append(f"materials={domain['material_randomization']:g}")
+    model = cfg.get("model", {})
+    if model.get("backbone") == "efficientnet_lite0":  # the encoder's cut and input size, where not the defaults
+        for key in ("backbone_input", "backbone_stage"):
+            if model.get(key, ModelConfig.model_fields[key].default) != ModelConfig.model_fields[key].default:
+                out.append(f"{key}={model[key]}")
     ppo = cfg.get("ppo", {})
     if ppo.get("lr", PPOConfig.model_fields["lr"].default) != PPOConfig.model_fields["lr"].default:
         out.append(f"lr={ppo['lr']:g}")  # the pretraining lr (an adaptation's own lr is its row's LR column)
