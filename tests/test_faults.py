@@ -280,3 +280,13 @@ def test_an_evaluation_that_fails_mid_way_keeps_and_reports_the_episodes_it_fini
     last = result.output.strip().splitlines()[-1]
     assert last.startswith("error: episode 2 (seed 2) failed: the simulator lost its scene; the 2 episodes before it are kept (SR 1.000")
     assert "Traceback" not in result.output
+
+
+@pytest.mark.fast
+def test_a_yaml_config_loads_in_the_default_set_up(tmp_path: Path) -> None:
+    from transfer.config import load_config
+
+    path = tmp_path / "x.yaml"
+    path.write_text("ppo:\n  total_steps: 1234\n  lr: 2.0e-4\nmodel:\n  bottleneck: none\n")
+    cfg = load_config("smoke", path)
+    assert (cfg.ppo.total_steps, cfg.ppo.lr, cfg.model.bottleneck) == (1234, 2e-4, "none")
