@@ -510,8 +510,10 @@ def test_the_table_pairs_each_codebook_row_with_its_embclip_twin() -> None:
     assert all(d.cells[k].stat == want[k] for k in KEYS)
     md, latex, doc = to_markdown(t), to_latex(t), json.loads(to_json(t))
     sr = d.cells["sr"]
-    assert f"| sapien-scenes | Adaptation Module | EmbCLIP-Codebook − EmbCLIP | {sr.mean} [{sr.lo}, {sr.hi}] |" in md
-    assert f"EmbCLIP-Codebook $-$ EmbCLIP & {sr.mean} {{\\scriptsize [{sr.lo}, {sr.hi}]}}" in latex
+    # Two recipes in one table (the paper's, and [seg_cnn]): short names tagged R1, R2, each tag's recipe once below.
+    assert f"| sapien-scenes | Adaptation Module | EmbCLIP-Codebook − EmbCLIP (R1) | {sr.mean} [{sr.lo}, {sr.hi}] |" in md
+    assert "R1: the paper’s recipe" in md and "R2: [seg_cnn]" in md
+    assert f"EmbCLIP-Codebook $-$ EmbCLIP (R1) & {sr.mean} {{\\scriptsize [{sr.lo}, {sr.hi}]}}" in latex
     assert doc["differences"][0]["cells"]["sr"] == {"mean": float(sr.mean), "lo": float(sr.lo), "hi": float(sr.hi)}
     assert build_table([base, other]).differences == ()
 
@@ -524,8 +526,10 @@ def test_a_pair_of_labelled_twins_writes_what_they_share_once() -> None:
     t = build_table([base, cb], resamples=100)
     (d,) = t.differences
     assert (d.model, d.baseline) == ("EmbCLIP-Codebook" + switches, "EmbCLIP" + switches)  # the JSON keeps both whole
-    assert f"| Adaptation Module | EmbCLIP-Codebook − EmbCLIP{switches} |" in to_markdown(t)
-    assert "EmbCLIP-Codebook $-$ EmbCLIP [sem\\_cnn] + DAgger \\{lr=0.001" in to_latex(t)
+    # One recipe in the table: the cells are the paper's names, the recipe is stated once below.
+    assert "| Adaptation Module | EmbCLIP-Codebook − EmbCLIP |" in to_markdown(t)
+    assert f"Recipe of every row: {switches.strip()}" in to_markdown(t)
+    assert "EmbCLIP-Codebook $-$ EmbCLIP &" in to_latex(t) and "Recipe of every row: [sem\\_cnn] + DAgger \\{lr=0.001" in to_latex(t)
 
 
 def _goal(e: EpisodeScore, goal: str) -> EpisodeScore:
@@ -569,3 +573,19 @@ def test_mcnemar_p_on_hand_computed_counts() -> None:
     assert mcnemar_p(0, 0) == 1.0 and mcnemar_p(5, 5) == 1.0
     with pytest.raises(ValueError, match=">= 0"):
         mcnemar_p(-1, 2)
+
+
+@pytest.mark.fast
+def test_printed_model_cells_are_short_and_the_recipe_is_stated_once() -> None:
+    from transfer.report.table import legend, split_label
+
+    long = "EmbCLIP-Codebook [sem_cnn: sem_cnn_60k] + DAgger {lr=0.001, rl_lr=0.0003, lr_schedule=1001472:0.0001, kickstart=1, minibatches=4, teacher=explorer, goal_aux=1.0}"
+    assert split_label(long) == ("EmbCLIP-Codebook", long.removeprefix("EmbCLIP-Codebook "))
+    assert split_label("EmbCLIP-Codebook (top-k)") == ("EmbCLIP-Codebook (top-k)", "")
+    rng = np.random.default_rng(5)
+    rows = [random_row(rng, 10, 0.3, model=m) for m in (long.replace("EmbCLIP-Codebook", "EmbCLIP", 1), long)]
+    md = to_markdown(build_table(rows, resamples=50))
+    cells = [line.split(" | ")[2] for line in md.splitlines() if line.startswith("| ") and " | " in line and "Benchmark" not in line]
+    assert cells and all(len(c) <= 40 for c in cells), cells
+    assert md.count("goal_aux=1.0") == 1
+    assert legend([long]).lines() == [f"Recipe of every row: {split_label(long)[1]}"]

@@ -20,7 +20,7 @@ import numpy as np
 
 from domains import metrics
 from domains.metrics import EpisodeRecord
-from transfer.config import paper_name
+from transfer.config import MODELS, paper_name
 
 NO_LR = "—"  # shown for a row that was not trained (zero-shot), instead of a learning rate
 LABELS = ("Benchmark", "Fine-tuned", "Model", "LR")
@@ -409,13 +409,50 @@ def _differences(rows: Sequence[TableRow], resamples: int, seed: int) -> tuple[D
 # --- formats: layout only, every number comes from the Table's strings -------------------------
 
 
-def _difference_sides(d: Difference) -> tuple[str, str]:
-    """(`EmbCLIP-Codebook`, `EmbCLIP {switches}`): twins' labels differ in the model's name alone,
-    so what they share is written once (a cell of two full labels ran to 300 characters)."""
-    rest = d.model.removeprefix(CODEBOOK)
-    if d.model.startswith(CODEBOOK) and d.baseline == BASELINE + rest:
-        return CODEBOOK, BASELINE + rest
-    return d.model, d.baseline
+PAPER_NAMES = sorted((name for _, name in MODELS.values()), key=len, reverse=True)  # longest first: a name may prefix another
+
+
+def split_label(label: str) -> tuple[str, str]:
+    """A row's model label -> (its paper name, the recipe behind it): `EmbCLIP [sem_cnn] + DAgger {lr=...}`
+    -> (`EmbCLIP`, `[sem_cnn] + DAgger {lr=...}`). The recipe is empty for the paper's own."""
+    for name in PAPER_NAMES:
+        if label == name or label.startswith(name + " "):
+            return name, label[len(name) :].strip()
+    return label, ""
+
+
+@dataclass(frozen=True)
+class Legend:
+    """Short model cells for a printed table: each row's paper name, tagged by its recipe where the table holds several."""
+
+    tags: dict[str, str]  # recipe -> "R1", "R2", ... (empty when every row shares one recipe)
+    recipes: tuple[str, ...]  # the recipes in order of first appearance
+
+    def cell(self, label: str) -> str:
+        name, recipe = split_label(label)
+        return f"{name} ({self.tags[recipe]})" if self.tags else name
+
+    def pair(self, model: str, baseline: str) -> str:
+        """A paired difference's cell: `EmbCLIP-Codebook − EmbCLIP`, the twins' shared recipe tagged once."""
+        (name, recipe), (base, base_recipe) = split_label(model), split_label(baseline)
+        if recipe != base_recipe:
+            return f"{self.cell(model)} − {self.cell(baseline)}"
+        return f"{name} − {base}" + (f" ({self.tags[recipe]})" if self.tags else "")
+
+    def lines(self) -> list[str]:
+        """What the table's footnote says: the one recipe every row shares, or each tag's."""
+        named = [r for r in self.recipes if r]
+        if not named:
+            return []
+        if not self.tags:
+            return [f"Recipe of every row: {named[0]}"]
+        return [f"{self.tags[r]}: {r or 'the paper’s recipe'}" for r in self.recipes]
+
+
+def legend(labels: Sequence[str]) -> Legend:
+    """The recipes of `labels` in order of first appearance, tagged R1, R2, ... only if there are several."""
+    recipes = tuple(dict.fromkeys(split_label(label)[1] for label in labels))
+    return Legend({r: f"R{i}" for i, r in enumerate(recipes, 1)} if len(recipes) > 1 else {}, recipes)
 
 
 def _md_escape(text: str) -> str:
@@ -423,11 +460,13 @@ def _md_escape(text: str) -> str:
 
 
 def to_markdown(t: Table) -> str:
-    """GitHub markdown: `mean [lo, hi]` per cell, the best mean in **bold**."""
+    """GitHub markdown: `mean [lo, hi]` per cell, the best mean in **bold**; model cells are the paper's
+    names, and the recipe behind them is stated once below the table (full labels: CSV and JSON)."""
+    key = legend([r.model for r in t.rows] + [d.baseline for d in t.differences])
     head = [*LABELS, *(c.header for c in t.columns), "n", "seeds"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * 4 + "---:|" * (len(t.columns) + 2)]
     for r in t.rows:
-        cells = [_md_escape(x) for x in (r.benchmark, r.finetuned, r.model, r.lr_text)]
+        cells = [_md_escape(x) for x in (r.benchmark, r.finetuned, key.cell(r.model), r.lr_text)]
         for c in t.columns:
             cell = r.cells[c.key]
             mean = f"**{cell.mean}**" if cell.best else cell.mean
@@ -441,9 +480,11 @@ def to_markdown(t: Table) -> str:
             "|" + "---|" * 3 + "---:|" * (len(t.columns) + 1),
         ]
         for d in t.differences:
-            cells = [_md_escape(x) for x in (d.benchmark, d.finetuned, " − ".join(_difference_sides(d)))]
+            cells = [_md_escape(x) for x in (d.benchmark, d.finetuned, key.pair(d.model, d.baseline))]
             cells += [f"{d.cells[c.key].mean} [{d.cells[c.key].lo}, {d.cells[c.key].hi}]" for c in t.columns]
             lines.append("| " + " | ".join([*cells, str(d.episodes)]) + " |")
+    if key.lines():
+        lines += ["", *(f"{_md_escape(line)}  " for line in key.lines())]
     return "\n".join(lines) + "\n"
 
 
@@ -484,6 +525,7 @@ def latex_escape(text: str) -> str:
 def to_latex(t: Table) -> str:
     """A booktabs tabular (wrap it in your own table float): the benchmark is named on its
     first row, a \\midrule separates benchmarks, the best mean is \\textbf."""
+    key = legend([r.model for r in t.rows] + [d.baseline for d in t.differences])
     head = [*LABELS, *(c.latex for c in t.columns), "$n$", "Seeds"]
     out = [rf"\begin{{tabular}}{{llll{'r' * (len(t.columns) + 2)}}}", r"\toprule", " & ".join(head) + r" \\", r"\midrule"]
     previous: str | None = None
@@ -491,7 +533,7 @@ def to_latex(t: Table) -> str:
         if previous is not None and r.benchmark != previous:
             out.append(r"\midrule")
         cells = [latex_escape(r.benchmark) if r.benchmark != previous else ""]
-        cells += [latex_escape(x) for x in (r.finetuned, r.model, r.lr_text)]
+        cells += [latex_escape(x) for x in (r.finetuned, key.cell(r.model), r.lr_text)]
         for c in t.columns:
             cell = r.cells[c.key]
             mean = rf"\textbf{{{cell.mean}}}" if cell.best else cell.mean
@@ -506,10 +548,12 @@ def to_latex(t: Table) -> str:
         out.append(" & ".join(["Benchmark", "Fine-tuned", r"Model $-$ baseline", *(c.latex for c in t.columns), "Pairs"]) + r" \\")
         out.append(r"\midrule")
         for d in t.differences:
-            cells = [latex_escape(d.benchmark), latex_escape(d.finetuned), " $-$ ".join(map(latex_escape, _difference_sides(d)))]
+            cells = [latex_escape(d.benchmark), latex_escape(d.finetuned), latex_escape(key.pair(d.model, d.baseline)).replace("−", "$-$")]
             cells += [rf"{d.cells[c.key].mean} {{\scriptsize [{d.cells[c.key].lo}, {d.cells[c.key].hi}]}}" for c in t.columns]
             out.append(" & ".join([*cells, str(d.episodes)]) + r" \\")
         out += [r"\bottomrule", r"\end{tabular}"]
+    if key.lines():
+        out += ["", *(f"% {line}" for line in key.lines()), r"\par\footnotesize " + r" \\ ".join(latex_escape(line) for line in key.lines())]
     return "\n".join(out) + "\n"
 
 
