@@ -593,6 +593,19 @@ def plot_cmd(
         out.print(f"{name}: {path}")
 
 
+@command("config-reference")
+def config_reference_cmd(
+    out_file: Annotated[Path | None, typer.Option("--out", help="Write to this file (atomically) instead of printing.")] = None,
+) -> None:
+    """Every config key with its type, default and description (docs/config.md is this, generated)."""
+    text = api.config_reference()
+    if out_file is None:
+        sys.stdout.write(text)
+        return
+    api.write_text(out_file, text)
+    out.print(f"wrote {out_file}")
+
+
 def main() -> None:
     """Console entry: usage errors (a bad option value, an unknown option) become one line, exit 2."""
     # typer vendors click; its public names are Exit, Abort and BadParameter, whose base

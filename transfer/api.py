@@ -49,6 +49,7 @@ __all__ = [
     "backbone_weights",
     "check_resume",
     "check_scale_out",
+    "config_reference",
     "distill_backbone",
     "domain_gap",
     "eval_run",
@@ -70,7 +71,20 @@ __all__ = [
     "spawn",
     "sweep",
     "unreadable_registry",
+    "write_text",
 ]
+
+
+def config_reference() -> str:
+    """docs/config.md's text, from the config's field descriptions."""
+    from transfer.report.config_reference import reference
+
+    return reference()
+
+
+def write_text(path: Path, text: str) -> None:
+    """Write a text output atomically (a reader never sees half of it)."""
+    atomic_write_bytes(Path(path), text.encode())
 
 
 def list_runs(db: Path, kind: str | None = None, checkpoints: bool = False) -> list[dict]:
