@@ -409,17 +409,7 @@ def adapt_cmd(
 ) -> None:
     """Adapt a pretrained agent to another domain, finetuning only the unfrozen groups."""
     sets = [*(sets or []), *([f"run.device={device}"] if device else [])]
-    plan_args = {
-        "source": source,
-        "domain": domain,
-        "freeze": freeze,
-        "unfreeze": list(unfreeze or []),
-        "lr": lr,
-        "preset": preset,
-        "overrides": sets,
-        "seed": seed,
-        "allow_oracle": allow_oracle,
-    }
+    request = api.AdaptRequest(source, domain, freeze, tuple(unfreeze or ()), lr, preset, tuple(sets), seed, allow_oracle)
     bar, task = _progress(1)
 
     def show(plan: Any) -> None:  # an api.AdaptPlan
@@ -429,10 +419,10 @@ def adapt_cmd(
         bar.update(task, total=plan.cfg.ppo.total_steps)
 
     if nproc > 1 and not IN_RANK:
-        api.check_scale_out(api.plan_adaptation(db, **plan_args).cfg, nproc)  # every check before any rank starts
+        api.check_scale_out(api.plan_adaptation(db, request).cfg, nproc)  # every check before any rank starts
         return _spawn(ctx, nproc, db)
     with bar:
-        run = api.adapt(db, plan_args, on_plan=show, on_update=_on_update(bar, task), on_start=lambda r: out.print(f"run {r}"))
+        run = api.adapt(db, request, on_plan=show, on_update=_on_update(bar, task), on_start=lambda r: out.print(f"run {r}"))
     if not MAIN_RANK:
         return
     s = {r["id"]: r for r in api.list_runs(db)}[run]["summary"]

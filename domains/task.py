@@ -15,6 +15,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.utils import seeding
 
+from domains import expert
 from domains.cost_to_go import CostToGo
 from domains.expert import NoPlan, Plan, plan
 from domains.geometry import Motion, Pose, apply_action, field_at
@@ -290,7 +291,9 @@ class ObjectNavEnv(gym.Env):
             # reachable position before it gives up, so the answer is exact either way.
             greedy = lambda p: 5.0 * field_at(scene.grid, field, p.x, p.y) / step
             try:
-                plan(scene, pose, goal, self.half_fov_deg(), "moves", guide=greedy)
+                # The planner by its module, not this module's `plan`: a feasibility search is not a
+                # reference search (tests count those to check that references are shared).
+                expert.plan(scene, pose, goal, self.half_fov_deg(), "moves", guide=greedy)
                 self._reachable[key] = True
             except NoPlan:
                 self._reachable[key] = False

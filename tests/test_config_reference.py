@@ -19,8 +19,7 @@ def test_the_committed_config_reference_is_current() -> None:
 
 @pytest.mark.fast
 def test_every_config_key_is_in_the_reference() -> None:
-    text = reference()
-    for section, field in Config.model_fields.items():
-        tree = Config().model_dump()
-        for key in (tree[section] or {}) if isinstance(tree[section], dict) else []:
+    text, tree = reference(), Config().model_dump()
+    for section in Config.model_fields:
+        for key in tree[section] or {}:
             assert f"`{section}.{key}`" in text, f"{section}.{key}"

@@ -17,6 +17,7 @@ import torch
 
 from transfer.adaptation import adapt, plan_adaptation
 from transfer.errors import RunInterrupted
+from transfer.requests import AdaptRequest
 from transfer.runs.checkpoints import load_checkpoint
 from transfer.runs.store import RunStore
 from transfer.training import resume
@@ -77,7 +78,7 @@ def source(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
 def test_an_interrupted_adaptation_resumes_under_its_own_freeze_plan(source: tuple[Path, str]) -> None:
     db, src = source
     sets = ["ppo.workers=0", "ppo.num_envs=2", "ppo.rollout_stages=[[8, 0]]", "ppo.total_steps=64", "run.checkpoint_every=16", "run.eval_episodes=0"]
-    plan = plan_adaptation(db, src, "pybullet-houses", "policy,codebook", [], preset="smoke", overrides=sets)
+    plan = plan_adaptation(db, AdaptRequest(src, "pybullet-houses", "policy,codebook", preset="smoke", overrides=tuple(sets)))
     updates = []
 
     def interrupt(stats) -> None:

@@ -26,6 +26,7 @@ from transfer.backbones import NEVER_TRAINED, OPTIONAL_EXTRAS, ResNet18
 from transfer.config import BackboneName, load_config
 from transfer.errors import UserError
 from transfer.policy import GROUPS, build_policy
+from transfer.requests import AdaptRequest
 from transfer.runs.checkpoints import load_checkpoint, save_checkpoint
 from transfer.runs.folders import checkpoint_dir
 from transfer.runs.store import RunStore
@@ -95,9 +96,9 @@ def test_what_trains_is_what_the_plan_says(sources: tuple[Path, dict[str, str]],
     src = runs[kind]
     if unfreeze and kind in NEVER_TRAINED:
         with pytest.raises(UserError, match=f"--unfreeze backbone: backbone {kind} cannot be finetuned"):
-            plan_adaptation(db, src, "pybullet-houses", freeze, unfreeze, preset="smoke", overrides=FAST)
+            plan_adaptation(db, AdaptRequest(src, "pybullet-houses", freeze, tuple(unfreeze), preset="smoke", overrides=tuple(FAST)))
         return
-    plan = plan_adaptation(db, src, "pybullet-houses", freeze, unfreeze, preset="smoke", overrides=FAST)
+    plan = plan_adaptation(db, AdaptRequest(src, "pybullet-houses", freeze, tuple(unfreeze), preset="smoke", overrides=tuple(FAST)))
     run = adapt(plan, db)
     stored = RunStore.open(db).get(run)["config"]["adapt"]
     assert stored["trainable"] == list(plan.freeze.trainable)

@@ -132,7 +132,7 @@ def test_a_shipped_agent_evaluates_and_adapts_by_name_in_a_new_registry(shipped:
 
     from transfer import api
 
-    plan = api.plan_adaptation(db, source="pretrained:smoke", domain="sapien-scenes", freeze="policy,codebook", unfreeze=[], preset="smoke")
+    plan = api.plan_adaptation(db, api.AdaptRequest("pretrained:smoke", "sapien-scenes", "policy,codebook", preset="smoke"))
     assert plan.source == imported["id"] and plan.cfg.adapt is not None and plan.cfg.adapt.source == imported["id"]
     assert len(RunStore.open(db).list_runs("pretrain")) == 1
 

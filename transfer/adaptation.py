@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
+from pydantic import ValidationError
 
 from adapters.diff import DiffLine, domain_diff, errors
 from adapters.errors import AdaptError
@@ -26,9 +27,10 @@ from adapters.goals import goal_pruning, prune_rows
 from domains.registry import DomainError, domain_spec
 from domains.task import ACTIONS
 from transfer.backbones import can_train
-from transfer.config import PRESETS, AdaptConfig, Config, RewardConfig, load_config, merge_trees
+from transfer.config import PRESETS, AdaptConfig, Config, PPOConfig, RewardConfig, load_config, merge_trees
 from transfer.errors import UserError
 from transfer.policy import GROUPS, EmbCLIPPolicy
+from transfer.requests import AdaptRequest
 from transfer.runs.checkpoints import load_checkpoint
 from transfer.runs.refs import refuse_oracle, source_checkpoint
 from transfer.runs.store import RunStore
@@ -85,38 +87,31 @@ def _target_config(source_cfg: Config, domain: str, lr: float | None, preset: st
         if preset not in PRESETS:
             raise UserError(f"unknown preset {preset!r}; allowed: {', '.join(PRESETS)}")
         tree = merge_trees(tree, {k: v for k, v in PRESETS[preset].items() if k in ("ppo", "run")})
-    if lr is not None:
-        overrides = [*overrides, f"ppo.lr={lr}"]
     cfg = load_config(None, None, overrides, base=tree)
     if cfg.model != source_cfg.model or cfg.domain.resolution != source_cfg.domain.resolution:
         raise UserError("model.* and domain.resolution come from the pretrained run and cannot be overridden in adapt")
+    if lr is not None:  # the lr travels as a float to the optimiser's config, validated by its field's bounds
+        try:
+            cfg = cfg.model_copy(update={"ppo": PPOConfig.model_validate({**cfg.ppo.model_dump(), "lr": lr})})
+        except ValidationError:
+            raise UserError(f"--lr {lr}: allowed: 0 < lr < 1") from None
     return cfg
 
 
-def plan_adaptation(
-    db: Path,
-    source: str,
-    domain: str,
-    freeze: str,
-    unfreeze: list[str],
-    lr: float | None = None,
-    preset: str | None = None,
-    overrides: tuple[str, ...] | list[str] = (),
-    seed: int | None = None,
-    allow_oracle: bool = False,
-) -> AdaptPlan:
+def plan_adaptation(db: Path, request: AdaptRequest) -> AdaptPlan:
     """Every check of `adapt`, and the pruned weights; raises UserError before anything is written."""
     store = RunStore.open(db)
+    source, domain, seed = request.source, request.domain, request.seed
     row, ck_row = source_checkpoint(store, source)
-    refuse_oracle(row, allow_oracle)
+    refuse_oracle(row, request.allow_oracle)
     source_cfg = Config.model_validate(row["config"])
     try:
         target = domain_spec(domain)
-        fplan = parse_freeze(freeze, GROUPS, unfreeze)
+        fplan = parse_freeze(request.freeze, GROUPS, request.unfreeze)
         why = can_train(source_cfg.model.backbone)
         if "backbone" in fplan.trainable and why is not None:
             raise AdaptError(f"--unfreeze backbone: backbone {source_cfg.model.backbone} cannot be finetuned, {why}; allowed: drop --unfreeze backbone")
-        cfg = _target_config(source_cfg, domain, lr, preset, list(overrides))  # inherits the source's domain.reward unless overridden
+        cfg = _target_config(source_cfg, domain, request.lr, request.preset, list(request.overrides))  # inherits the source's domain.reward unless overridden
         diff = domain_diff(
             describe_domain(source_cfg.domain.name, source_cfg.domain.resolution, source_cfg.domain.reward),
             describe_domain(domain, source_cfg.domain.resolution, cfg.domain.reward),

@@ -29,6 +29,7 @@ from transfer.errors import EvalIncomplete, RanksFailed, RunInterrupted, UserErr
 from transfer.experiments import export, plot
 from transfer.io import atomic_write_bytes
 from transfer.report.pictures import draw_topdown, frame_strip, save_frames
+from transfer.requests import AdaptRequest
 from transfer.runs import packs, sweep_packs
 from transfer.runs.shipped import PREFIX, Provenance, read_shipped, shipped_names, shipped_root
 from transfer.runs.store import RunStore, unreadable_registry
@@ -40,6 +41,7 @@ if TYPE_CHECKING:
 
 __all__ = [
     "MODELS",
+    "AdaptRequest",
     "EvalIncomplete",
     "EvalResult",
     "RanksFailed",
@@ -155,16 +157,16 @@ def spawn(argv: list[str], nproc: int) -> None:
 # -- adaptation and sweeps (torch) --------------------------------------------------------------
 
 
-def plan_adaptation(db: Path, **plan_args: Any) -> AdaptPlan:
+def plan_adaptation(db: Path, request: AdaptRequest) -> AdaptPlan:
     """Every check of `transfer adapt`, before anything is written."""
     from transfer import adaptation
 
-    return adaptation.plan_adaptation(db, **plan_args)
+    return adaptation.plan_adaptation(db, request)
 
 
 def adapt(
     db: Path,
-    plan_args: dict,
+    request: AdaptRequest,
     on_plan: Callable[[AdaptPlan], None] | None = None,
     on_update: OnUpdate | None = None,
     on_start: Callable[[str], None] | None = None,
@@ -172,7 +174,7 @@ def adapt(
     """`transfer adapt` on this process's rank(s): plan, train, check the frozen tensors; returns the run id."""
     from transfer import launch
 
-    return launch.adapt(db, plan_args, on_plan, on_update, on_start)
+    return launch.adapt(db, request, on_plan, on_update, on_start)
 
 
 def sweep(

@@ -30,6 +30,7 @@ from transfer.adaptation import adapt as adapt_run
 from transfer.adaptation import build_adapted, plan_adaptation
 from transfer.errors import RankFailure, RanksFailed, UserError
 from transfer.ppo import distributed
+from transfer.requests import AdaptRequest
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -79,14 +80,16 @@ def spawn(argv: list[str], nproc: int) -> None:
         raise RanksFailed([RankFailure(r, f.pid, f.exitcode, f.signal_name() if f.exitcode < 0 else None) for r, f in sorted(e.failures.items())]) from None
 
 
-def adapt(db: Path, plan_args: dict, on_plan: Callable | None = None, on_update: Callable | None = None, on_start: Callable[[str], None] | None = None) -> str:
+def adapt(
+    db: Path, request: AdaptRequest, on_plan: Callable | None = None, on_update: Callable | None = None, on_start: Callable[[str], None] | None = None
+) -> str:
     """`transfer adapt` on every rank alike: rank 0 plans (reads the registry), all train, rank 0 writes."""
     try:
         distributed.setup()
         plan = error = None
         if distributed.is_main():
             try:
-                plan = plan_adaptation(db, **plan_args)
+                plan = plan_adaptation(db, request)
                 training.check_scale_out(plan.cfg)
             except UserError as e:
                 error = str(e)
@@ -99,6 +102,6 @@ def adapt(db: Path, plan_args: dict, on_plan: Callable | None = None, on_update:
         if distributed.is_main():
             return adapt_run(plan, db, on_update=on_update, on_start=on_start)
         policy, _ = build_adapted(plan)  # the same weights and freezing as rank 0's; the frozen check is rank 0's
-        return training.train_run(None, None, plan.cfg, policy, db, None, None)
+        return training.train_run(store=None, run=None, cfg=plan.cfg, policy=policy, db=db, start=None, on_update=None)  # rank 0 writes
     finally:
         distributed.shutdown()

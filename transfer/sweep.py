@@ -26,6 +26,7 @@ import torch
 from transfer.adaptation import adapt, build_adapted, plan_adaptation
 from transfer.errors import UserError
 from transfer.evaluation import load_run_policy, record_eval, stored_eval
+from transfer.requests import AdaptRequest
 from transfer.runs import sweeps
 from transfer.runs.refs import split_ref
 from transfer.runs.shipped import resolve_shipped
@@ -55,6 +56,12 @@ class SweepSpec:
             raise UserError(f"--lr-seeds {','.join(map(str, stray))} not in --seeds {','.join(map(str, self.seeds))}; allowed: a subset of --seeds")
         if set(self.lr_seeds) == set(self.seeds):  # every seed chooses: the plain grid, and its key, so its sweep resumes
             object.__setattr__(self, "lr_seeds", ())
+
+    def adapt_request(self, lr: float, seed: int | None = None, overrides: tuple[str, ...] | None = None) -> AdaptRequest:
+        """The adaptation one trial runs: this sweep's source, domain and freezing at (lr, seed)."""
+        return AdaptRequest(
+            self.source, self.domain, self.freeze, self.unfreeze, lr, self.preset, self.overrides if overrides is None else overrides, seed, self.allow_oracle
+        )
 
     def choice_seeds(self) -> tuple[int, ...]:
         return self.lr_seeds or self.seeds
@@ -126,7 +133,7 @@ def run_trial(db: Path, spec: SweepSpec, sweep: str, lr: float, seed: int) -> No
     try:
         # The adapt run's own end-of-training evaluation is the trial's val score (its last checkpoint).
         overrides = [*spec.overrides, f"run.eval_episodes={spec.val_episodes}"]
-        plan = plan_adaptation(db, spec.source, spec.domain, spec.freeze, list(spec.unfreeze), lr, spec.preset, overrides, seed, spec.allow_oracle)
+        plan = plan_adaptation(db, spec.adapt_request(lr, seed, tuple(overrides)))
         run = adapt(plan, db, on_start=lambda r: sweeps.set_trial(store, sweep, lr, seed, {"run": r}))
         eval_id = store.get(run)["summary"]["val_eval"]
         summary = store.get(eval_id)["summary"]
@@ -226,11 +233,7 @@ def run_sweep(db: Path, spec: SweepSpec, jobs: int = 1, on_sweep=None, wait_s: f
     # A shipped agent's name becomes its run id here, so the sweep's key, its trials and the
     # table all name the run (and a rerun of the same command finds the same sweep).
     spec = replace(spec, source=resolve_shipped(RunStore.open(db), spec.source))
-    build_adapted(
-        plan_adaptation(
-            db, spec.source, spec.domain, spec.freeze, list(spec.unfreeze), spec.lrs[0], spec.preset, list(spec.overrides), allow_oracle=spec.allow_oracle
-        )
-    )  # bad input (and a checkpoint of another architecture) fails here
+    build_adapted(plan_adaptation(db, spec.adapt_request(spec.lrs[0])))  # bad input (and a checkpoint of another architecture) fails here
     store = RunStore.open(db)
     sweep = open_sweep(store, spec)
     if on_sweep:

@@ -417,7 +417,12 @@ def split_label(label: str) -> tuple[str, str]:
     -> (`EmbCLIP`, `[sem_cnn] + DAgger {lr=...}`). The recipe is empty for the paper's own."""
     for name in PAPER_NAMES:
         if label == name or label.startswith(name + " "):
-            return name, label[len(name) :].strip()
+            rest = label[len(name) :].strip()
+            # An agent on privileged perception (a diagnostic) says so in its own cell, never only in a footnote.
+            if rest.startswith("[") and ", privileged]" in rest.split("]")[0] + "]":
+                bracket = rest[: rest.index("]") + 1]
+                return f"{name} {bracket}", rest[len(bracket) :].strip()
+            return name, rest
     return label, ""
 
 
