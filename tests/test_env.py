@@ -373,3 +373,19 @@ def test_goal_in_view_is_whether_the_goal_shows_in_the_agents_own_frame() -> Non
     labels_, finer_ = np.array(labels), np.array(finer)
     assert 0.1 < labels_.mean() < 0.9  # both kinds of state were met
     assert not (labels_ & ~finer_).any()  # what 32 px shows, 128 px shows too
+
+
+def test_every_seeded_episode_has_an_expert_plan() -> None:
+    """Feasible by construction: the two test episodes whose goal view the agent's motion could not
+    reach (seeds 153, a Vase, and 197, a Toilet, before 2026-12-25) and a sample of every split in
+    both domains each have an expert plan. benchmarks/episode_feasibility.py walks 200 of each."""
+    cases = [("pybullet-houses", "test", (153, 197))] + [(d, s, (0, 77)) for d in ("pybullet-houses", "sapien-scenes") for s in ("train", "val", "test")]
+    for domain, split, seeds in cases:
+        env = make_env(domain, split, resolution=16)
+        for seed in seeds:
+            env.reset(seed=seed)
+            assert env.expert_plan().length > 0, (domain, split, seed)
+        env.close()
+    old = make_env("pybullet-houses", "test", resolution=16)
+    assert (old.preview(153).goal, old.preview(197).goal) == ("Bowl", "Television")  # drawn again, by the seed's own generator
+    old.close()

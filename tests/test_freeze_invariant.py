@@ -5,7 +5,7 @@ cannot be trained is refused with one line, never accepted and ignored.
 
 The kinds and plans are derived from their sources (`BackboneName`, `GROUPS`), so a new backbone
 or group is covered here without a new test. Each case adapts within pybullet-houses at 64 px with
-the sampler in this process and one PPO update: about two seconds a case. Kinds whose model code is an optional extra
+the sampler in this process and one PPO update: under a second a case here. Kinds whose model code is an optional extra
 (`transfer.backbones.OPTIONAL_EXTRAS`) are not installed by the default set-up, so they are not
 built here; the test checks that every other kind is.
 """
@@ -36,9 +36,7 @@ KINDS = [k for k in typing.get_args(BackboneName) if k not in OPTIONAL_EXTRAS an
 # each of them with the backbone unfrozen where that does not clash.
 FREEZES = ["none", *GROUPS, "policy,codebook"]
 PLANS = [(f, []) for f in FREEZES] + [(f, ["backbone"]) for f in FREEZES if "backbone" not in f.split(",")]
-# A backbone kind changes only what the backbone group does, so every plan runs on the shipped kind
-# (sem_cnn) and each other kind runs the two plans that differ on the backbone: about 25 cases, not 70.
-CASES = [("sem_cnn", f, u) for f, u in PLANS] + [(k, "none", u) for k in KINDS if k != "sem_cnn" for u in ([], ["backbone"])]
+CASES = [(k, f, u) for k in KINDS for f, u in PLANS]  # every plan on every kind: about 70 cases, under a second each
 FAST = ["ppo.workers=0", "ppo.num_envs=2", "ppo.rollout_stages=[[8, 0]]", "ppo.total_steps=16", "ppo.epochs=1", "run.eval_episodes=0"]
 
 
@@ -54,7 +52,16 @@ def _weights(kind: str, folder: Path) -> str | None:
 
 
 @pytest.fixture(scope="module")
-def sources(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, str]]:
+def one_thread():
+    """One torch thread, as tests/test_adapt.py: two OpenMP threads spin against each other and the renderer on two cores."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="module")
+def sources(tmp_path_factory: pytest.TempPathFactory, one_thread) -> tuple[Path, dict[str, str]]:
     """A finished pretrain run (codebook model, 64 px, its initial weights) per backbone kind: (db, {kind: run})."""
     folder = tmp_path_factory.mktemp("freeze")
     db = folder / "runs.db"
