@@ -17,6 +17,18 @@ from domains.registry import make_env
 from domains.task import ObjectNavEnv
 
 
+@pytest.fixture(scope="module")
+def one_thread():
+    """One torch thread for a module that trains in-process: OpenMP's spin-waiting threads otherwise
+    starve the renderer's on two cores (an adapt took ~25 s instead of ~2 s)."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 @pytest.fixture
 def env() -> ObjectNavEnv:
     e = make_env("pybullet-houses", "val", resolution=32)

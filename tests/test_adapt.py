@@ -35,14 +35,6 @@ FAST = ["--preset", "smoke", "--set", "ppo.workers=0"]
 
 
 @pytest.fixture(scope="module")
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
-@pytest.fixture(scope="module")
 def warm_renderer():
     env = make_env("sapien-scenes", "val", resolution=32)
     env.reset(seed=0)

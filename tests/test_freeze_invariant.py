@@ -52,15 +52,6 @@ def _weights(kind: str, folder: Path) -> str | None:
 
 
 @pytest.fixture(scope="module")
-def one_thread():
-    """One torch thread, as tests/test_adapt.py: two OpenMP threads spin against each other and the renderer on two cores."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
-@pytest.fixture(scope="module")
 def sources(tmp_path_factory: pytest.TempPathFactory, one_thread) -> tuple[Path, dict[str, str]]:
     """A finished pretrain run (codebook model, 64 px, its initial weights) per backbone kind: (db, {kind: run})."""
     folder = tmp_path_factory.mktemp("freeze")
