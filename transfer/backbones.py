@@ -185,9 +185,10 @@ class ImageNetLite0(Backbone):
     """
 
     def __init__(self, net: EfficientNetLite0, input_px: int, stage: int) -> None:
-        head = stage == len(STAGES)
-        super().__init__(stage_channels(min(stage, len(STAGES) - 1), head))
-        self.net, self.input_px, self.stage, self.head = net, input_px, min(stage, len(STAGES) - 1), head
+        head = stage == len(STAGES)  # one past the last stage: the 1280-channel head after it
+        last = min(stage, len(STAGES) - 1)
+        super().__init__(stage_channels(last, head))
+        self.net, self.input_px, self.stage, self.head = net, input_px, last, head
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
 

@@ -97,12 +97,9 @@ def drop_inert_kickstart(db: Database) -> None:
 def _not_writable(path: Path, e: sqlite3.OperationalError) -> bool:
     """SQLite's words for a file or folder it may read but not write (WAL needs to write beside the file)."""
     text = str(e).lower()
-    return (
-        "readonly" in text
-        or "read-only" in text
-        or ("unable to open" in text and not os.access(path.parent, os.W_OK))
-        or ("unable to open" in text and _read_only_fs(path.parent))
-    )
+    if "readonly" in text or "read-only" in text:
+        return True
+    return "unable to open" in text and (not os.access(path.parent, os.W_OK) or _read_only_fs(path.parent))
 
 
 def _read_only_fs(folder: Path) -> bool:
