@@ -7,8 +7,8 @@ linear unit is fitted with class-balanced BCE; the score is val balanced accurac
 overall and per goal category. It isolates the features from RL: a backbone that scores near
 chance here cannot teach PPO when to call Done. `--settings FIT:SCORE` fits in one domain's train
 houses and scores in another's val houses (pybullet-houses:sapien-scenes: does what an encoder
-learned to read at home carry over to SAPIEN's look?). semantic_oracle reads semantic frames,
-which only pybullet-houses renders: it is scored there only. Prints JSON.
+learned to read at home carry over to SAPIEN's look?). semantic_oracle reads the semantic frames
+of the same poses (both domains render them): its score is the ceiling of perfect perception. Prints JSON.
 
     python benchmarks/feature_probe.py --backbones random_cnn,seg_cnn,sem_cnn,semantic_oracle --frames 6000 --epochs 9
     python benchmarks/feature_probe.py --backbones sem_cnn,sem_cnn=other.safetensors   # a second weights file of one kind

@@ -366,7 +366,7 @@ class ObjectNavEnv(gym.Env):
         if self.observation == "rgb":
             frame = self.sim.render(pose, self.domain.motion.turn_deg)
             return frame.rgb, frame.ids
-        ids, depth = self.sim.semantic(pose, self.domain.motion.turn_deg)  # type: ignore[attr-defined]  # only PyBullet's sim renders semantic frames, checked in __init__
+        ids, depth = self.sim.semantic(pose, self.domain.motion.turn_deg)  # type: ignore[attr-defined]  # not part of NavSim: a sim that renders none is refused in __init__
         return semantic_frame(ids, depth, self.scene.classes), ids
 
     def _look(self) -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import warnings
 
 import numpy as np
@@ -73,10 +74,20 @@ def test_the_oracle_refuses_rgb_frames() -> None:
         SemanticOracle()(x)
 
 
-def test_the_semantic_env_shows_the_goal_where_done_succeeds() -> None:
-    """At the end of the expert's plan (Done succeeds there) the goal's class is in the frame, some of it within reach."""
-    env = make_env("pybullet-houses", "val", resolution=64, observation="semantic")
+@pytest.mark.parametrize("domain", ["pybullet-houses", "sapien-scenes"])
+def test_the_semantic_env_shows_the_goal_where_done_succeeds(domain: str) -> None:
+    """At the end of the expert's plan (Done succeeds there) the goal's class is in the frame, some of it within
+    reach, with floor and structure around it. At the start, the bottom row is floor at the depth the camera's
+    geometry gives: a ray alpha below the axis, pitched theta down, meets the floor h / sin(theta + alpha) away,
+    which is that times cos(alpha) along the view axis."""
+    env = make_env(domain, "val", resolution=64, observation="semantic")
     env.reset(seed=3)
+    cam, pose = env.domain.camera, env.episode.pose
+    alpha = math.atan(math.tan(math.radians(cam.vfov_deg / 2)) * 63 / 64)  # the bottom row's pixel centre
+    theta = math.radians(pose.horizon)
+    bottom = decode(env.observe(pose))
+    assert np.all(bottom[0][-1] == FLOOR)
+    assert bottom[1][-1].mean() == pytest.approx(cam.height * math.cos(alpha) / math.sin(theta + alpha), abs=0.02)
     *moves, last = env.expert_plan().actions
     for a in moves:
         obs, *_ = env.step(env.actions.index(a))
@@ -84,13 +95,11 @@ def test_the_semantic_env_shows_the_goal_where_done_succeeds() -> None:
     cls, depth = decode(obs["rgb"])
     goal = GOAL_CATEGORIES.index(env.episode.goal) + 1
     assert (cls == goal).any() and depth[cls == goal].min() <= 1.0
-    assert (cls == FLOOR).any() or (cls == STRUCTURE).any()
+    assert (cls == FLOOR).any() and (cls == STRUCTURE).any()
     env.close()
 
 
-def test_only_domains_with_semantic_frames_accept_the_observation() -> None:
-    with pytest.raises(DomainError, match="allowed with observation semantic: pybullet-houses"):
-        make_env("sapien-scenes", "val", resolution=32, observation="semantic")
+def test_an_unknown_observation_is_refused() -> None:
     with pytest.raises(DomainError, match="unknown observation 'depth'; allowed: rgb, semantic"):
         make_env("pybullet-houses", "val", resolution=32, observation="depth")
 
@@ -117,7 +126,7 @@ def test_an_oracle_trained_source_is_refused_unless_asked(tmp_path) -> None:
         result = runner.invoke(app, [*args, "--db", str(db)])
         assert result.exit_code == 2 and refused in result.stderr and result.stderr.count("\n") == 1, (args, result.output)
     result = runner.invoke(app, ["adapt", "--from", run["id"], "--preset", "smoke", "--allow-oracle", "--db", str(db)])
-    assert result.exit_code == 2 and "which domain sapien-scenes does not render" in result.stderr, result.output
+    assert result.exit_code == 0, result.output  # SAPIEN renders semantic frames too: the oracle's ceiling in the target domain
     result = runner.invoke(app, ["export", "--runs", run["summary"]["val_eval"], "--allow-oracle", "--db", str(db)])
     assert result.exit_code == 0 and "EmbCLIP-Codebook [semantic_oracle, privileged]" in result.stdout, result.output
-    assert [r["status"] for r in RunStore.open(db).list_runs()] == ["finished", "finished"]  # nothing half-written by the refusals
+    assert {r["status"] for r in RunStore.open(db).list_runs()} == {"finished"}  # nothing half-written by the refusals

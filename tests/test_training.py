@@ -55,10 +55,6 @@ def test_bad_config_leaves_no_run_behind(tmp_path: Path) -> None:
         (["--set", "domain.reward.failed_stop=1"], "config domain.reward.failed_stop: Input should be less than or equal to 0"),
         (["--set", "domain.failed_done_ends=maybe"], "config domain.failed_done_ends: Input should be a valid boolean"),
         (["--set", "domain.reward.coverage=-1"], "config domain.reward.coverage: Input should be greater than or equal to 0"),
-        (
-            ["--domain", "sapien-scenes", "--set", "model.backbone=semantic_oracle"],
-            "backbone semantic_oracle reads semantic frames, which domain sapien-scenes does not render; allowed: pybullet-houses",
-        ),
     ):
         result = runner.invoke(app, ["pretrain", "--preset", "smoke", "--db", str(db), *args])
         assert result.exit_code == 2 and fragment in result.stderr and result.stderr.count("\n") == 1, result.output

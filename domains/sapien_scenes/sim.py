@@ -15,6 +15,7 @@ import numpy as np
 
 from domains.allocator import decay_on
 from domains.geometry import Pose
+from domains.semantic import FLOOR_ID, STRUCTURE_ID
 from domains.sim import Camera, Frame, SimUnavailable, count_pixels, relabel
 from domains.spec import House, ObjectSpec, Part
 
@@ -61,6 +62,7 @@ class SapienSceneSim:
         self._cam: Any = None  # sapien's camera components, made in load()
         self._vis_cam: Any = None
         self._entity_to_object: dict[int, int] = {}
+        self._semantic_ids: dict[int, int] = {}  # entity id -> object id, FLOOR_ID for the floors' entity (`semantic`)
         decay_on()  # before SAPIEN allocates: under never-purge its memory grows without bound (domains.allocator)
         global _RENDER_SYSTEM
         try:
@@ -85,12 +87,13 @@ class SapienSceneSim:
         scene.set_ambient_light([0.32, 0.34, 0.4])
         scene.add_directional_light([0.3, 0.5, -1.0], [0.45, 0.47, 0.55])
         static = scene.create_actor_builder()
+        floors = scene.create_actor_builder()  # an entity of their own, so a semantic frame can tell floor from structure
         for room in house.rooms:
             cx, cy = (room.x0 + room.x1) / 2, (room.y0 + room.y1) / 2
             hx, hy = (room.x1 - room.x0) / 2, (room.y1 - room.y0) / 2
             floor = self._material(room.floor_color, 0.35)
             floor.base_color_texture = sapien.render.RenderTexture2D(_floor_texture(room.floor_color, house.seed + room.id), "R8G8B8A8Unorm")
-            self._box(static, [cx, cy, -0.01], [hx, hy, 0.01], floor)
+            self._box(floors, [cx, cy, -0.01], [hx, hy, 0.01], floor)
             self._box(static, [cx, cy, house.wall_height + 0.01], [hx, hy, 0.01], self._material((0.93, 0.92, 0.9), 0.9))
             scene.add_point_light([cx, cy, house.wall_height - 0.3], [1.6 * hx * hy / 4 + 1.0, 1.4 * hx * hy / 4 + 0.9, 1.0 * hx * hy / 4 + 0.7])
         for w in house.walls:
@@ -101,9 +104,11 @@ class SapienSceneSim:
                 self._material(w.color, 0.85),
             )
         static.build_static(name="structure")
+        floor_entity = floors.build_static(name="floors")
         for obj in house.objects:
             entity = self._build_object(scene, obj)
             self._entity_to_object[entity.per_scene_id] = obj.id
+        self._semantic_ids = {**self._entity_to_object, floor_entity.per_scene_id: FLOOR_ID}
         res, vis, fov = self.camera.resolution, self.camera.visibility_resolution, math.radians(self.camera.vfov_deg)
         self._cam = scene.add_camera("agent", res, res, fov, self.camera.near, self.camera.far)
         self._vis_cam = scene.add_camera("visibility", vis, vis, fov, self.camera.near, self.camera.far)
@@ -158,6 +163,18 @@ class SapienSceneSim:
         self._shoot(self._vis_cam, pose, turn_deg)
         entities = self._vis_cam.get_picture("Segmentation")[:, :, 1].astype(np.int64)
         return relabel(entities, self._entity_to_object)  # walls, floors: -1
+
+    def semantic(self, pose: Pose, turn_deg: int) -> tuple[np.ndarray, np.ndarray]:
+        """(R, R) object ids (FLOOR_ID on floors, STRUCTURE_ID elsewhere) and depth in metres along the view axis, at
+        the frame's resolution, from one picture: what the semantic_oracle backbone reads, as PyBullet's sim gives it."""
+        self._shoot(self._cam, pose, turn_deg)
+        entities = self._cam.get_picture("Segmentation")[:, :, 1].astype(np.int64)
+        ids = np.full(entities.shape, STRUCTURE_ID, dtype=np.int32)
+        for entity, oid in self._semantic_ids.items():
+            ids[entities == entity] = oid
+        # SAPIEN's "Position" picture is camera-space xyz, OpenGL-style (the camera looks down -z).
+        depth = -self._cam.get_picture("Position")[:, :, 2].astype(np.float64)
+        return ids, depth
 
     def close(self) -> None:
         self._cam = self._vis_cam = None
