@@ -17,9 +17,9 @@ import numpy as np
 import torch
 
 from domains.registry import make_env
+from transfer.codebook_stats import perplexity
 from transfer.config import load_config, observation_of
 from transfer.policy import build_policy
-from transfer.report.codebook import perplexity
 
 
 def spread(e: torch.Tensor) -> float:

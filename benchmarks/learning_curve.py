@@ -18,8 +18,9 @@ from registry_refs import run_refs
 
 from transfer.config import MODELS, Config
 from transfer.io import atomic_write_bytes
+from transfer.metric_names import TRAIN_SR
 from transfer.report.collect import pretrain_label
-from transfer.runs.store import TRAIN_SR, RunStore
+from transfer.runs.store import RunStore
 from transfer.training import pretrain, resolve_config
 
 

@@ -84,6 +84,44 @@ def test_no_module_forwards_names_or_hides_first_party_imports_in_functions() ->
     assert not lazy, f"first-party imports inside functions: {lazy}"
 
 
+LEARNER = ("transfer.ppo", "transfer.policy", "transfer.backbones", "transfer.gru", "transfer.teacher", "transfer.efficientnet")
+
+
+def _module_file(module: str) -> Path | None:
+    base = ROOT.joinpath(*module.split("."))
+    return next((f for f in (base.with_suffix(".py"), base / "__init__.py") if f.exists()), None)
+
+
+def _reaches(module: str, seen: set[str]) -> set[str]:
+    """Every first-party module `module` imports, directly or through others (an AST walk, no import)."""
+    path = _module_file(module)
+    if path is None or module in seen:
+        return seen
+    seen.add(module)
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import | ast.ImportFrom):
+            for name in _imported(node):
+                if name.split(".")[0] in FIRST_PARTY:
+                    _reaches(name, seen)
+                    if isinstance(node, ast.ImportFrom):  # `from transfer.ppo import distributed`: a submodule
+                        for alias in node.names:
+                            _reaches(f"{name}.{alias.name}", seen)
+    return seen
+
+
+def test_the_learner_imports_nothing_from_report_or_runs() -> None:
+    """The learner (PPO and its terms, the policy, backbones, teachers) writes metrics by name and
+    never reads the table code or the storage code, directly or through another module."""
+    modules = {
+        m for pkg in LEARNER for m in ([f"{pkg}.{f.stem}" for f in sorted((ROOT / "transfer" / "ppo").glob("*.py"))] if pkg == "transfer.ppo" else [pkg])
+    }
+    assert "transfer.ppo.trainer" in modules and "transfer.ppo.terms" in modules
+    for module in sorted(modules):
+        bad = sorted(m for m in _reaches(module, set()) if m.startswith(("transfer.report", "transfer.runs")))
+        assert not bad, f"{module} reaches {bad}"
+    assert any(m.startswith("transfer.runs") for m in _reaches("transfer.training", set()))  # the walk does find such imports
+
+
 def test_commands_that_never_train_import_no_torch(tmp_path: Path) -> None:
     """Each command in a fresh interpreter: `runs`, `shipped`, `eval --agent`, `house`, `export`, `plot`, `pack` and `unpack` (on a
     registry without their sweep: the same modules load before the one-line refusal)."""

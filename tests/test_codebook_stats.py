@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from transfer.report.codebook import (
+from transfer.codebook_stats import (
     dead_codes,
     perplexity,
     summarize_usage,

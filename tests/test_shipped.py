@@ -17,11 +17,12 @@ from typer.testing import CliRunner
 
 from cli import app
 from transfer.config import Config, load_config, overrides_from_defaults
+from transfer.metric_names import TRAIN_SR
 from transfer.report.collect import model_name
 from transfer.runs.checkpoints import load_checkpoint
 from transfer.runs.folders import MODEL, OPTIMIZER
 from transfer.runs.shipped import ROOT_ENV, resolve_shipped
-from transfer.runs.store import TRAIN_SR, RunStore
+from transfer.runs.store import RunStore
 from transfer.shipping import thin
 
 runner = CliRunner()

@@ -31,8 +31,8 @@ from PIL import Image
 from typer.testing import CliRunner
 
 from cli import app
+from transfer.codebook_stats import dead_codes, perplexity
 from transfer.errors import UserError
-from transfer.report.codebook import dead_codes, perplexity
 from transfer.runs.checkpoints import load_checkpoint, save_checkpoint
 from transfer.runs.folders import checkpoint_dir
 from transfer.runs.shipped import ROOT_ENV

@@ -7,6 +7,10 @@ file) they must match to the last bit; elsewhere a BLAS kernel may round differe
 they must match to 1e-5. Rewrite the file only for a change meant to move the numbers:
 
     UPDATE_GOLDEN=1 python -m pytest tests/test_update_terms.py
+
+One metric change was meant: the old update computed the stop term in a critic warm-up, logged
+it, then replaced the loss by the value loss alone; the composed one does not compute a term it
+does not sum, so those two metrics (`NO_LONGER_LOGGED`) are gone there. Losses and weights are not.
 """
 
 from __future__ import annotations
@@ -29,6 +33,7 @@ from transfer.ppo.sampler import Sampler
 from transfer.ppo.trainer import Trainer
 
 GOLDEN = Path(__file__).parent / "data" / "update_golden.json"
+NO_LONGER_LOGGED = {"critic_warmup": {"losses/stop_aux", "train/stop_label_rate"}}
 T, N = 12, 4
 
 # Each case: config overrides, whether the rollout is an imitation one, the trainer's step when it
@@ -111,7 +116,8 @@ def golden(one_thread: None) -> dict:
 
 @pytest.mark.parametrize("case", sorted(CASES))
 def test_the_update_gives_the_recorded_losses_and_weights(case: str, golden: dict, one_thread: None) -> None:
-    got, want = run_case(*CASES[case]), golden["cases"][case]
+    got, want = run_case(*CASES[case]), dict(golden["cases"][case])
+    want["metrics"] = {k: v for k, v in want["metrics"].items() if k not in NO_LONGER_LOGGED.get(case, set())}
     assert sorted(got["metrics"]) == sorted(want["metrics"]) and got["moved"] == want["moved"], case
     if golden["platform"] == platform():
         assert got["metrics"] == want["metrics"]

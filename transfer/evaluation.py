@@ -30,11 +30,11 @@ from domains.metrics import EpisodeRecord, summarize
 from domains.registry import DomainError, domain_spec
 from domains.sim import SimUnavailable
 from domains.task import ObjectNavEnv
+from transfer.codebook_stats import summarize_usage
 from transfer.config import Config, observation_of
 from transfer.episodes import open_env, run_episode
 from transfer.errors import UserError
 from transfer.policy import EmbCLIPPolicy, build_policy
-from transfer.report.codebook import summarize_usage
 from transfer.report.table import score_from_record
 from transfer.runs.checkpoints import load_checkpoint
 from transfer.runs.refs import choose_checkpoint, split_ref

@@ -11,10 +11,10 @@ from pathlib import Path
 import numpy as np
 
 from domains.registry import domain_spec
+from transfer.codebook_stats import dead_codes, perplexity, usage_drift
 from transfer.errors import UserError
 from transfer.io import atomic_write_bytes
 from transfer.report import plots
-from transfer.report.codebook import dead_codes, perplexity, usage_drift
 from transfer.report.collect import adapted_label, best_trials, curves, pretrain_id, pretrain_label, source_usage, sweep_config, table_rows, usage
 from transfer.report.pictures import draw_topdown
 from transfer.report.table import FORMATS, build_table, split_by_goal

@@ -15,7 +15,7 @@ from __future__ import annotations
 import contextlib
 import math
 import time
-from collections import deque
+from collections import defaultdict, deque
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
@@ -23,15 +23,16 @@ import numpy as np
 import torch
 from torch import nn
 
+from transfer.codebook_stats import perplexity
 from transfer.config import Config, PPOConfig, rollout_length
 from transfer.errors import UserError
+from transfer.metric_names import TRAIN_SR
 from transfer.ppo import distributed
 from transfer.ppo.gae import compute_gae
-from transfer.ppo.loss import balanced_accuracy, clone_loss, normalize_advantages, ppo_loss, stop_loss, view_loss
+from transfer.ppo.loss import normalize_advantages, ppo_loss
 from transfer.ppo.rollout import Rollout
 from transfer.ppo.sampler import STOP_BIT, VIEW_BIT, Sampler
-from transfer.report.codebook import perplexity
-from transfer.runs.store import TRAIN_SR
+from transfer.ppo.terms import Minibatch, Phase, compose, phase_of, phase_terms
 
 RANK_SEED_STRIDE = 1_000_003  # rank r samples actions from seed + r * stride (rank 0: the single-process seed)
 MIN_ROLLOUT_FRACTION = 0.25  # the straggler rule never cuts a rollout below a quarter (DD-PPO's choice)
@@ -282,13 +283,14 @@ class Trainer:
     def update(self, ro: Rollout) -> dict[str, float]:
         p = self.cfg.ppo
         began = self.step - self.last_collected  # the env step this rollout started at
-        critic_only = not ro.imitation and self._critic_only(began)
+        phase = phase_of(ro.imitation, self._critic_only(began))
+        terms = phase_terms(phase, p, self._kickstart, self.goal_head)
         adv, ret, valid = self._advantages(ro)
         for group in self.opt.param_groups:  # set every update, so a resumed run gets it from its config
             group["lr"] = phase_lr(p, ro.imitation, began)
         n, world = ro.goal.shape[1], distributed.world_size()
         reduce = distributed.allreduce_sum if world > 1 else None
-        sums: dict[str, float] = {}
+        sums: defaultdict[str, float] = defaultdict(float)
         count = 0
         for _ in range(p.epochs):
             order = torch.randperm(n, generator=self.gen, device=self.device)
@@ -298,13 +300,12 @@ class Trainer:
                 with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=p.bf16):
                     feats = mb["obs"] if self.cache_features else self._encode_seq(mb["obs"])
                     out = self.policy(feats, mb["goal"], mb["prev_action"], mb["hidden0"], mb["masks"])
-                logits = out.logits.float()
-                logp_all = torch.log_softmax(logits, -1)
+                logp_all = torch.log_softmax(out.logits.float(), -1)
                 new_logp = logp_all.gather(-1, mb["actions"][..., None]).squeeze(-1)
                 entropy = -(logp_all.exp() * logp_all).sum(-1)
                 # Advantages normalised over the whole job's minibatch (every rank's share), as one process would.
                 adv_mb = normalize_advantages(adv[:, idx], weights, reduce)
-                terms = ppo_loss(
+                stats = ppo_loss(
                     new_logp,
                     mb["logp"],
                     adv_mb,
@@ -317,63 +318,31 @@ class Trainer:
                     normalize=False,
                     weights=weights,
                 )
-                total = terms.total
-                if p.stop_aux_coef > 0 and not ro.imitation:
-                    stop = stop_loss(logp_all, mb["labels"], weights)
-                    total = total + p.stop_aux_coef * stop
-                    sums["losses/stop_aux"] = sums.get("losses/stop_aux", 0.0) + float(stop.detach())
-                    sums["train/stop_label_rate"] = sums.get("train/stop_label_rate", 0.0) + float(mb["labels"].mean())
-                if critic_only:  # the critic learns the policy's returns; the actor is left as the warm-up made it
-                    total = p.value_coef * terms.value
-                if ro.imitation or (self._kickstart and not critic_only):
-                    bc, agree = clone_loss(logp_all, mb["expert"], weights)
-                    if ro.imitation:
-                        # Behaviour cloning on the expert's labels, plus the value loss on the returns of
-                        # what was done (the mixed policy's), so PPO does not start from an untrained critic.
-                        total = bc + p.value_coef * terms.value
-                        sums["losses/imitation"] = sums.get("losses/imitation", 0.0) + float(bc.detach())
-                    else:  # kickstarting: PPO's loss, held towards the teacher
-                        total = total + p.kickstart_coef * bc
-                        sums["losses/kickstart"] = sums.get("losses/kickstart", 0.0) + float(bc.detach())
-                    sums["losses/expert_agreement"] = sums.get("losses/expert_agreement", 0.0) + agree
-                if self.goal_head is not None and not critic_only:
-                    assert out.conditioned is not None  # forward always returns it
-                    z = self.goal_head(out.conditioned.float()).squeeze(-1)  # the forward pass's own embedding: no second encoder pass
-                    view = view_loss(z, mb["views"], weights)
-                    total = total + p.goal_aux_coef * view
-                    sums["losses/goal_aux"] = sums.get("losses/goal_aux", 0.0) + float(view.detach())
-                    sums["losses/goal_aux_balanced_acc"] = sums.get("losses/goal_aux_balanced_acc", 0.0) + balanced_accuracy(z.detach(), mb["views"], weights)
-                    sums["train/view_label_rate"] = sums.get("train/view_label_rate", 0.0) + float(mb["views"].mean())
+                batch = Minibatch(logp_all, stats, mb["expert"], mb["labels"], mb["views"], out.conditioned, weights)
+                total, metrics = compose(terms, batch)
                 self.opt.zero_grad(set_to_none=True)
                 share = self._loss_share(weights, adv_mb)
                 (total if share == 1.0 else total * share).backward()
-                if critic_only:
+                if phase is Phase.CRITIC_WARMUP:
                     # Only the critic's head moves: the value loss's gradient through the shared trunk
                     # would change the policy too. Adam skips a parameter whose gradient is None.
                     for prm in self._not_critic:
                         prm.grad = None
                 distributed.allreduce_gradients(self.params)  # the job's mean gradient, before clipping: identical bits on every rank
-                grad_norm = nn.utils.clip_grad_norm_(self.params, p.max_grad_norm)
+                metrics["losses/grad_norm"] = float(nn.utils.clip_grad_norm_(self.params, p.max_grad_norm))
                 self.opt.step()
-                for k, v in (
-                    ("policy", terms.policy),
-                    ("value", terms.value),
-                    ("entropy", terms.entropy),
-                    ("approx_kl", terms.approx_kl),
-                    ("clip_fraction", terms.clip_fraction),
-                    ("grad_norm", grad_norm),
-                ):
-                    sums[f"losses/{k}"] = sums.get(f"losses/{k}", 0.0) + float(v.detach())
                 if out.probs is not None:
-                    # The mean over the batch in torch; only its K numbers go to report.codebook's formula.
+                    # The mean over the batch in torch; only its K numbers go to transfer.codebook_stats' formula.
                     u = out.probs.detach().reshape(-1, out.probs.shape[-1]).double().mean(0)
-                    sums["codebook/perplexity"] = sums.get("codebook/perplexity", 0.0) + perplexity(u.cpu().numpy())
+                    metrics["codebook/perplexity"] = perplexity(u.cpu().numpy())
+                for k, v in metrics.items():
+                    sums[k] += v
                 count += 1
         self.updates += 1
-        out = {k: v / count for k, v in sums.items()}
+        mean = {k: v / count for k, v in sums.items()}
         if p.critic_warmup_steps > 0:
-            out["train/critic_only"] = float(critic_only)
-        return out
+            mean["train/critic_only"] = float(phase is Phase.CRITIC_WARMUP)
+        return mean
 
     def _loss_share(self, weights: torch.Tensor | None, adv_mb: torch.Tensor) -> float:
         """This rank's weight in the job's loss, so the averaged gradient is that of the mean over all elements.

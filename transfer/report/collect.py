@@ -8,9 +8,10 @@ import numpy as np
 
 from transfer.config import ModelConfig, PPOConfig, RewardConfig, is_oracle, other_weights, paper_name, rollout_start_at
 from transfer.errors import UserError
+from transfer.metric_names import TRAIN_SR
 from transfer.report.table import EpisodeScore, TableRow
 from transfer.runs.refs import branch_lineage, run_of
-from transfer.runs.store import TRAIN_SR, RunStore
+from transfer.runs.store import RunStore
 from transfer.runs.sweeps import sweep_row, trials
 
 

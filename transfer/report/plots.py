@@ -21,8 +21,8 @@ from matplotlib.figure import Figure
 from matplotlib.ticker import EngFormatter
 from PIL import Image, ImageDraw, ImageFont
 
+from transfer.codebook_stats import dead_codes, perplexity, usage_grid
 from transfer.io import atomic_write_bytes
-from transfer.report.codebook import dead_codes, perplexity, usage_grid
 
 UNIT_INTERVAL_YLABELS = frozenset({"SR"})  # metrics drawn on a fixed 0..1 axis so figures compare
 GRID_PAD = 24  # pixels around and between the tiles of a top-down grid

@@ -27,8 +27,9 @@ from pydantic import BaseModel, ConfigDict, ValidationError
 
 from transfer.config import Config
 from transfer.errors import UserError
+from transfer.metric_names import TRAIN_SR
 from transfer.runs.folders import CONFIG, MODEL, CheckpointError, checkpoint_dir, copy_checkpoint, read_verified
-from transfer.runs.store import TRAIN_SR, RunStore
+from transfer.runs.store import RunStore
 
 PREFIX = "pretrained:"
 ROOT_ENV = "TRANSFER_PRETRAINED"

@@ -32,8 +32,6 @@ from transfer.runs.folders import to_json as _json
 Kind = Literal["pretrain", "adapt", "eval", "sweep-trial"]
 Status = Literal["running", "finished", "crashed", "failed"]
 BUSY_TIMEOUT_S = 30.0
-# The rolling train SR every trainer logs: curves, shipped agents and benchmarks read it by this name.
-TRAIN_SR = "train/success_rate"
 
 migrations = Migrations("transfer.runs")
 
