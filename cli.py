@@ -454,23 +454,21 @@ def sweep_cmd(
     allow_oracle: AllowOracle = False,
 ) -> None:
     """Sweep adaptation learning rates over seeds; re-running the same command resumes it."""
-    result = api.sweep(
-        db,
+    spec = api.SweepSpec(
         source,
         domain,
         freeze,
-        lrs,
-        seeds,
-        tuple(unfreeze or ()),
-        preset,
-        tuple(sets or ()),
-        val_episodes,
-        test_episodes,
-        allow_oracle,
-        jobs,
-        on_sweep=lambda s, n: out.print(f"sweep {s}: {n} trials"),
-        lr_seeds=lr_seeds,
+        api.parse_floats(lrs, "--lrs"),
+        api.parse_ints(seeds, "--seeds"),
+        unfreeze=tuple(unfreeze or ()),
+        preset=preset,
+        overrides=tuple(sets or ()),
+        val_episodes=val_episodes,
+        test_episodes=test_episodes,
+        allow_oracle=allow_oracle,
+        lr_seeds=api.parse_ints(lr_seeds, "--lr-seeds") if lr_seeds is not None else (),
     )
+    result = api.sweep(db, spec, jobs, on_sweep=lambda s, n: out.print(f"sweep {s}: {n} trials"))
     for t in result.trials:
         out.print(f"  lr {t['lr']:g} seed {t['seed']}: {t['status']}, val SR {t['val_sr']:.3f} SPL {t['val_spl']:.3f} (run {t['run']})")
     out.print(f"sweep {result.sweep} {result.status}: best lr {result.best_lr:g} (on val SR); `transfer export --sweep {result.sweep}` prints the table")

@@ -107,8 +107,8 @@ def test_padding_rows_weigh_nothing_in_normalisation_and_loss() -> None:
     torch.testing.assert_close(normalize_advantages(adv, None, lambda x: x), whole)  # the sums path, one "rank"
     new, old, values = torch.randn(12, 6) * 0.1 - 1.5, torch.randn(12, 6) * 0.1 - 1.5, torch.randn(12, 6)
     ret, ent = torch.randn(12, 6), torch.rand(12, 6)
-    cut = ppo_loss(new, old, normalize_advantages(padded, weights), values, ret, ent, 0.1, 0.5, 0.01, normalize=False, weights=weights)
-    short = ppo_loss(new[:8], old[:8], whole, values[:8], ret[:8], ent[:8], 0.1, 0.5, 0.01, normalize=False)
+    cut = ppo_loss(new, old, normalize_advantages(padded, weights), values, ret, ent, 0.1, 0.5, 0.01, weights=weights)
+    short = ppo_loss(new[:8], old[:8], whole, values[:8], ret[:8], ent[:8], 0.1, 0.5, 0.01)
     for a, b in zip(dataclasses.astuple(cut), dataclasses.astuple(short)):
         torch.testing.assert_close(a, b)
 

@@ -40,7 +40,7 @@ def test_ppo_loss_clips_the_ratio() -> None:
     old = torch.zeros(2)
     new = torch.log(torch.tensor([1.5, 0.5]))  # ratios 1.5 and 0.5
     adv = torch.tensor([1.0, -1.0])
-    terms = ppo_loss(new, old, adv, torch.zeros(2), torch.zeros(2), torch.zeros(2), clip=0.2, value_coef=0.5, entropy_coef=0.0, normalize=False)
+    terms = ppo_loss(new, old, adv, torch.zeros(2), torch.zeros(2), torch.zeros(2), clip=0.2, value_coef=0.5, entropy_coef=0.0)
     # min(1.5*1, 1.2*1) = 1.2 ; min(0.5*-1, 0.8*-1) = -0.8 -> mean 0.2, loss -0.2
     assert terms.policy.item() == pytest.approx(-0.2)
     assert terms.clip_fraction.item() == 1.0
@@ -58,7 +58,6 @@ def test_ppo_loss_value_and_entropy_terms() -> None:
         clip=0.1,
         value_coef=0.5,
         entropy_coef=0.01,
-        normalize=False,
     )
     assert terms.value.item() == pytest.approx(0.5 * (1 + 0 + 1) / 3)
     assert terms.total.item() == pytest.approx(0.5 * terms.value.item() - 0.01 * 2.0)

@@ -601,6 +601,14 @@ def test_sweep_key_ignores_the_order_of_lrs_and_seeds() -> None:
     assert a.key() != SweepSpec("r-1", "sapien-scenes", "none", (1e-4, 3e-4), (0, 1)).key()
 
 
+def test_sweep_keys_stay_what_registries_hold() -> None:
+    """Keys as the spec computed them before it moved to transfer.requests (d1a6f9a): a sweep opened then resumes."""
+    plain = SweepSpec("r-1", "sapien-scenes", "policy,codebook", (1e-4, 3e-4), (0, 1), preset="smoke", overrides=("ppo.total_steps=64",))
+    assert plain.key() == "44bcfd1d49e4f6785df86d5ec5f9c4d010f45941ff288e493e2b22f13c1eddc5"
+    every = SweepSpec("r-1", "sapien-scenes", "policy,codebook", (1e-4, 3e-4), (0, 1, 2), lr_seeds=(0,), allow_oracle=True, unfreeze=("backbone",))
+    assert every.key() == "5e62f38054107c69da24fe2bd141705b3502a51793f8af4163449581a45a8ef1"
+
+
 def test_claims_are_exclusive_and_reopening_requeues_only_dead_trials() -> None:
     store = RunStore.open(":memory:")
     spec = SweepSpec("r-1", "sapien-scenes", "none", (1e-4, 3e-4), (0, 1))

@@ -29,7 +29,7 @@ from transfer.errors import EvalIncomplete, RanksFailed, RunInterrupted, UserErr
 from transfer.experiments import export, plot
 from transfer.io import atomic_write_bytes
 from transfer.report.pictures import draw_topdown, frame_strip, save_frames
-from transfer.requests import AdaptRequest
+from transfer.requests import AdaptRequest, SweepSpec, parse_floats, parse_ints
 from transfer.runs import packs, sweep_packs
 from transfer.runs.shipped import PREFIX, Provenance, read_shipped, shipped_names, shipped_root
 from transfer.runs.store import RunStore, unreadable_registry
@@ -42,6 +42,9 @@ if TYPE_CHECKING:
 __all__ = [
     "MODELS",
     "AdaptRequest",
+    "SweepSpec",
+    "parse_floats",
+    "parse_ints",
     "EvalIncomplete",
     "EvalResult",
     "RanksFailed",
@@ -177,43 +180,10 @@ def adapt(
     return launch.adapt(db, request, on_plan, on_update, on_start)
 
 
-def sweep(
-    db: Path,
-    source: str,
-    domain: str,
-    freeze: str,
-    lrs: str,
-    seeds: str,
-    unfreeze: tuple[str, ...] = (),
-    preset: str | None = None,
-    overrides: tuple[str, ...] = (),
-    val_episodes: int = 20,
-    test_episodes: int = 50,
-    allow_oracle: bool = False,
-    jobs: int = 1,
-    on_sweep: Callable[[str, int], None] | None = None,
-    lr_seeds: str | None = None,
-) -> SweepResult:
-    """`transfer sweep`: create or resume the sweep of these settings, run its trials, finalise it.
-    `lrs`, `seeds` and `lr_seeds` are the CLI's comma lists; `on_sweep(id, trials)` is told the sweep first."""
+def sweep(db: Path, spec: SweepSpec, jobs: int = 1, on_sweep: Callable[[str, int], None] | None = None) -> SweepResult:
+    """`transfer sweep`: create or resume the sweep of these settings, run its trials, finalise it; `on_sweep(id, trials)` is told the sweep first."""
     from transfer import sweep as sw
 
-    if val_episodes < 1 or test_episodes < 1:
-        raise UserError(f"--val-episodes and --test-episodes must be at least 1, got {val_episodes} and {test_episodes}")
-    spec = sw.SweepSpec(
-        source,
-        domain,
-        freeze,
-        sw.parse_floats(lrs, "--lrs"),
-        sw.parse_ints(seeds, "--seeds"),
-        tuple(unfreeze),
-        preset,
-        tuple(overrides),
-        val_episodes,
-        test_episodes,
-        allow_oracle,
-        sw.parse_ints(lr_seeds, "--lr-seeds") if lr_seeds is not None else (),
-    )
     return sw.run_sweep(db, spec, jobs, on_sweep=(lambda s: on_sweep(s, spec.trial_count())) if on_sweep else None)
 
 

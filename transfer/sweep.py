@@ -12,8 +12,6 @@ trial is done, one process (the finaliser, also claimed) picks the best learning
 
 from __future__ import annotations
 
-import hashlib
-import json
 import multiprocessing as mp
 import os
 import time
@@ -26,64 +24,11 @@ import torch
 from transfer.adaptation import adapt, build_adapted, plan_adaptation
 from transfer.errors import UserError
 from transfer.evaluation import load_run_policy, record_eval, stored_eval
-from transfer.requests import AdaptRequest
+from transfer.requests import SweepSpec
 from transfer.runs import sweeps
 from transfer.runs.refs import split_ref
 from transfer.runs.shipped import resolve_shipped
 from transfer.runs.store import RunStore
-
-
-@dataclass(frozen=True)
-class SweepSpec:
-    source: str  # RUN or RUN:STEP (or pretrained:NAME until run_sweep resolves it)
-    domain: str
-    freeze: str
-    lrs: tuple[float, ...]
-    seeds: tuple[int, ...]
-    unfreeze: tuple[str, ...] = ()
-    preset: str | None = None
-    overrides: tuple[str, ...] = ()
-    val_episodes: int = 20
-    test_episodes: int = 50
-    allow_oracle: bool = False  # a source trained on privileged perception (a diagnostic) is refused unless set
-    # The seeds the lr is chosen on; the other seeds run at the chosen lr only. Empty: every
-    # (lr, seed) of the grid runs and the lr is chosen on all of them.
-    lr_seeds: tuple[int, ...] = ()
-
-    def __post_init__(self) -> None:
-        stray = sorted(set(self.lr_seeds) - set(self.seeds))
-        if stray:
-            raise UserError(f"--lr-seeds {','.join(map(str, stray))} not in --seeds {','.join(map(str, self.seeds))}; allowed: a subset of --seeds")
-        if set(self.lr_seeds) == set(self.seeds):  # every seed chooses: the plain grid, and its key, so its sweep resumes
-            object.__setattr__(self, "lr_seeds", ())
-
-    def adapt_request(self, lr: float, seed: int | None = None, overrides: tuple[str, ...] | None = None) -> AdaptRequest:
-        """The adaptation one trial runs: this sweep's source, domain and freezing at (lr, seed)."""
-        return AdaptRequest(
-            self.source, self.domain, self.freeze, self.unfreeze, lr, self.preset, self.overrides if overrides is None else overrides, seed, self.allow_oracle
-        )
-
-    def choice_seeds(self) -> tuple[int, ...]:
-        return self.lr_seeds or self.seeds
-
-    def later_seeds(self) -> tuple[int, ...]:
-        """The seeds run only at the chosen lr."""
-        return tuple(s for s in self.seeds if s not in self.choice_seeds())
-
-    def trial_count(self) -> int:
-        return len(self.lrs) * len(self.choice_seeds()) + len(self.later_seeds())
-
-    def key(self) -> str:
-        fields = asdict(self)
-        # Left out at their defaults, so sweeps opened before these fields existed keep their keys (and resume).
-        if not self.allow_oracle:
-            del fields["allow_oracle"]
-        if not self.lr_seeds:
-            del fields["lr_seeds"]
-        else:
-            fields["lr_seeds"] = sorted(self.lr_seeds)
-        blob = json.dumps({**fields, "lrs": sorted(self.lrs), "seeds": sorted(self.seeds)}, sort_keys=True)
-        return hashlib.sha256(blob.encode()).hexdigest()
 
 
 @dataclass
@@ -93,26 +38,6 @@ class SweepResult:
     trials: list[dict] = field(default_factory=list)
     zero_shot: list[str] = field(default_factory=list)  # eval run ids
     status: str = "running"
-
-
-def parse_floats(text: str, what: str) -> tuple[float, ...]:
-    try:
-        values = tuple(float(v) for v in text.split(",") if v.strip())
-    except ValueError:
-        raise UserError(f"{what} {text!r} is not a comma list of numbers (e.g. 1e-4,3e-4)") from None
-    if not values or any(not 0 < v < 1 for v in values):
-        raise UserError(f"{what} {text!r}: each learning rate must be in (0, 1)")
-    return values
-
-
-def parse_ints(text: str, what: str) -> tuple[int, ...]:
-    try:
-        values = tuple(int(v) for v in text.split(",") if v.strip())
-    except ValueError:
-        raise UserError(f"{what} {text!r} is not a comma list of integers (e.g. 0,1,2)") from None
-    if not values or any(v < 0 for v in values) or len(set(values)) != len(values):
-        raise UserError(f"{what} {text!r}: seeds must be distinct integers >= 0")
-    return values
 
 
 # -- registry rows (the SQL is transfer.runs.sweeps's) ----------------------------------------

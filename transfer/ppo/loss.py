@@ -50,15 +50,14 @@ def ppo_loss(
     clip: float,
     value_coef: float,
     entropy_coef: float,
-    normalize: bool = True,
     weights: torch.Tensor | None = None,
 ) -> LossTerms:
     """Clipped surrogate + value error + entropy bonus, all means over the batch's elements.
 
-    weights (0/1) make every mean a weighted one: rows a cut-short rollout did not collect count 0.
+    `advantages` come normalised (`normalize_advantages`): under DD-PPO over the whole job's
+    batch, which this function cannot see. weights (0/1) make every mean a weighted one: rows a
+    cut-short rollout did not collect count 0.
     """
-    if normalize:
-        advantages = normalize_advantages(advantages, weights)
     mean = torch.mean if weights is None else (lambda x: (x * weights).sum() / weights.sum())
     ratio = torch.exp(new_logp - old_logp)
     surrogate = torch.min(ratio * advantages, torch.clamp(ratio, 1 - clip, 1 + clip) * advantages)

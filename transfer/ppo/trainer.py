@@ -315,7 +315,6 @@ class Trainer:
                     p.clip,
                     p.value_coef,
                     p.entropy_coef,
-                    normalize=False,
                     weights=weights,
                 )
                 batch = Minibatch(logp_all, stats, mb["expert"], mb["labels"], mb["views"], out.conditioned, weights)
