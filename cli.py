@@ -567,6 +567,58 @@ def export_cmd(
         out.print(f"wrote {out_file}")
 
 
+Agents = Annotated[str, typer.Option("--agents", help="Comma list of agents: RUN, RUN:STEP or pretrained:NAME (`transfer shipped` lists them).")]
+AnalysisOut = Annotated[Path, typer.Option("--out", help="Folder for the outputs.")]
+
+
+@command("probe")
+def probe_cmd(
+    agents: Agents = "pretrained:baseline-2m,pretrained:codebook-2m",
+    domain: Domain = "pybullet-houses",
+    split: Split = "val",
+    frames: Annotated[int, typer.Option(help="Frames to collect (at least 64); the paper's 10k by default.")] = 10_000,
+    seed: Annotated[int, typer.Option(help="Seeds the episodes, the walks and the bootstrap.")] = 0,
+    out_dir: AnalysisOut = Path("outputs/probe"),
+    db: Db = DEFAULT_DB,
+) -> None:
+    """Linear probes of E and Ê (the paper's Table 4): object and goal presence, goal visibility, distance to goal."""
+    result, paths = api.probe(db, agents, domain, split, frames, seed, out_dir)
+    sys.stdout.write((out_dir / "probe.md").read_text())
+    for path in paths:
+        out.print(f"wrote {path}")
+
+
+@command("neighbours")
+def neighbours_cmd(
+    agents: Agents = "pretrained:baseline-2m,pretrained:codebook-2m",
+    domain: Domain = "pybullet-houses",
+    split: Split = "val",
+    frames: Annotated[int, typer.Option(help="Frames to retrieve from (at least 64).")] = 4000,
+    queries: Annotated[int, typer.Option(help="Query frames, half with the goal in view.")] = 6,
+    k: Annotated[int, typer.Option("--k", help="Neighbours a query.")] = 5,
+    seed: Annotated[int, typer.Option(help="Seeds the frames and the choice of queries.")] = 0,
+    out_dir: AnalysisOut = Path("outputs/neighbours"),
+    db: Db = DEFAULT_DB,
+) -> None:
+    """Nearest neighbours of query frames in each agent's GRU input, and of the most used codes in the code space."""
+    for path in api.neighbours(db, agents, domain, split, frames, queries, k, seed, out_dir):
+        out.print(f"wrote {path}")
+
+
+@command("gradcam")
+def gradcam_cmd(
+    agents: Agents = "pretrained:baseline-2m,pretrained:codebook-2m",
+    domain: Domain = "pybullet-houses",
+    split: Split = "val",
+    frames: Annotated[int, typer.Option(help="Frames to overlay, half with the goal in view.")] = 8,
+    seed: Annotated[int, typer.Option(help="Seeds the frames' choice.")] = 0,
+    out_dir: AnalysisOut = Path("outputs/gradcam"),
+    db: Db = DEFAULT_DB,
+) -> None:
+    """XGradCAM on the last convolution before E, each agent's chosen action as the target, on the same frames."""
+    out.print(f"wrote {api.gradcam(db, agents, domain, split, frames, seed, out_dir)}")
+
+
 @command("plot")
 def plot_cmd(
     sweep: Annotated[list[str], typer.Option("--sweep", help="A finished sweep (repeatable).")],

@@ -187,6 +187,44 @@ def sweep(db: Path, spec: SweepSpec, jobs: int = 1, on_sweep: Callable[[str, int
     return sw.run_sweep(db, spec, jobs, on_sweep=(lambda s: on_sweep(s, spec.trial_count())) if on_sweep else None)
 
 
+# -- representation analyses (torch) -------------------------------------------------------------
+
+
+def _analysis_target(db: Path, agents: str, domain: str, split: str) -> tuple[RunStore, list[str]]:
+    """The registry and the agent references of an analysis, with the domain and split checked first."""
+    try:
+        check_split(domain_spec(domain), split)
+    except DomainError as e:
+        raise UserError(str(e)) from None
+    refs = [a.strip() for a in agents.split(",") if a.strip()]
+    return RunStore.open(db), refs
+
+
+def probe(db: Path, agents: str, domain: str, split: str, frames: int, seed: int, out: Path) -> tuple[dict, list[Path]]:
+    """`transfer probe`: the paper's four linear probes of each agent's E and Ê; the table as md, LaTeX and JSON under `out`."""
+    from transfer.analysis import jobs
+
+    store, refs = _analysis_target(db, agents, domain, split)
+    result = jobs.probe_agents(store, refs, domain, split, frames, seed)
+    return result, jobs.write_probe_table(result, out)
+
+
+def neighbours(db: Path, agents: str, domain: str, split: str, frames: int, queries: int, k: int, seed: int, out: Path) -> list[Path]:
+    """`transfer neighbours`: nearest-neighbour grids in each agent's GRU input, and codes as queries."""
+    from transfer.analysis import jobs
+
+    store, refs = _analysis_target(db, agents, domain, split)
+    return jobs.neighbour_grids(store, refs, domain, split, frames, queries, k, seed, out)
+
+
+def gradcam(db: Path, agents: str, domain: str, split: str, frames: int, seed: int, out: Path) -> Path:
+    """`transfer gradcam`: XGradCAM overlays of each agent's chosen action on the same frames."""
+    from transfer.analysis import jobs
+
+    store, refs = _analysis_target(db, agents, domain, split)
+    return jobs.gradcam_overlays(store, refs, domain, split, frames, seed, out)
+
+
 # -- shipped agents -----------------------------------------------------------------------------
 
 

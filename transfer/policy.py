@@ -141,6 +141,19 @@ class EmbCLIPPolicy(nn.Module):
         """(N, C, 7, 7), (N,), (N,) -> GRU input (N, E) and code probabilities (N, K) or None."""
         return self._bottleneck(*self.condition(feats, goal, prev_action))
 
+    def representations(self, feats: Tensor, goal: Tensor, prev_action: Tensor) -> dict[str, Tensor]:
+        """(N, C, 7, 7), (N,), (N,) -> what the paper's analyses read, each (N, D): "E", the
+        goal-conditioned embedding; "gru_input", what the GRU is fed (E itself for EmbCLIP, Ê for a
+        codebook model); and for the codebook models "mix", the convex combination of the codes
+        (K x code_dim) before it is upsampled, the compact space the codes themselves live in.
+        Read in eval mode: the codebook's dropout is a training-time regulariser."""
+        e, visual_probs = self.condition(feats, goal, prev_action)
+        gru_input, probs = self._bottleneck(e, visual_probs)
+        found = {"E": e, "gru_input": gru_input}
+        if probs is not None and self.cfg.bottleneck in ("codebook", "codebook_nodropout", "codebook_topk"):
+            found["mix"], found["probs"] = probs @ self.codes, probs
+        return found
+
     # ----- recurrence ---------------------------------------------------------------------
     def forward(self, feats: Tensor, goal: Tensor, prev_action: Tensor, hidden: Tensor, masks: Tensor) -> PolicyOutput:
         """feats (T, B, C, 7, 7), goal/prev_action (T, B) long, hidden (B, H), masks (T, B) float.
