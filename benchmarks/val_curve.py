@@ -22,6 +22,7 @@ from pathlib import Path
 
 from registry_refs import run_refs
 
+from transfer.config import paper_name
 from transfer.evaluation import load_run_policy, record_eval
 from transfer.io import atomic_write_bytes
 from transfer.report.collect import adapted_label, model_name
@@ -81,7 +82,19 @@ def curve(db: Path, run: str, episodes: int, every: int = 1, follow: bool = Fals
     # An adaptation is named as tables name it: its source's label, then what it fine-tuned.
     model, part = model_name(store, run), adapted_label(row["config"]) if adapt else "pretraining"
     label = f"{model}, {part}" if adapt else model
-    out = {"db": str(db), "run": run, "lineage": stages, "label": label, "model": model, "part": part, "what": what, "episodes": episodes, "points": points}
+    paper_model = paper_name(row["config"]["model"]["bottleneck"])
+    out = {
+        "db": str(db),
+        "run": run,
+        "lineage": stages,
+        "label": label,
+        "model": model,
+        "paper_model": paper_model,
+        "part": part,
+        "what": what,
+        "episodes": episodes,
+        "points": points,
+    }
     return {**out, "missing": missing} if missing else out
 
 
@@ -94,22 +107,32 @@ def legend_names(curves: list[dict]) -> tuple[dict[str, str], str | None]:
     return {c["label"]: f"{c['model'].split(' ')[0]}, {c['part']}" for c in curves}, rest
 
 
+def _lighter(colour: tuple[float, float, float, float], step: int) -> tuple[float, float, float, float]:
+    """`colour` mixed towards white by 35% a step: the n-th agent of one paper model."""
+    mix = min(0.35 * step, 0.8)
+    r, g, b, a = colour
+    return (r + (1 - r) * mix, g + (1 - g) * mix, b + (1 - b) * mix, a)
+
+
 def plot(curves: list[dict], out: Path, goal: float | None, per_run: bool = False) -> Path:
     """One line per label: the mean over its runs (seeds) with a min..max band, or (`per_run`) one
     line per run. Colour names the model, line style the fine-tuned part."""
-    from matplotlib import colormaps
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
     from matplotlib.ticker import EngFormatter
 
-    from transfer.report.plots import mean_band
+    from transfer.report.plots import mean_band, model_colour, part_style
 
     groups: dict[str, list[dict]] = {}
     for c in curves:
         groups.setdefault(c["run"] if per_run else c["label"], []).append(c)
     names, shared = legend_names(curves)
-    colours = {m: colormaps["tab10"](i % 10) for i, m in enumerate(dict.fromkeys(c["model"] for c in curves))}
-    styles = {p: ("-", "--", ":", "-.")[i % 4] for i, p in enumerate(dict.fromkeys(c["part"] for c in curves))}
+    # A second agent of one paper model (another recipe) keeps the colour, in a lighter shade.
+    shades: dict[str, list[str]] = {}
+    for c in curves:
+        if c["model"] not in shades.setdefault(c["paper_model"], []):
+            shades[c["paper_model"]].append(c["model"])
+    colours = {m: _lighter(model_colour(pm), i) for pm, ms in shades.items() for i, m in enumerate(ms)}
     fig = Figure(figsize=(11, 4.2), dpi=110)
     FigureCanvasAgg(fig)
     # One of two fixed scales, so that figures of one experiment still compare: 0..0.5 while no
@@ -119,7 +142,7 @@ def plot(curves: list[dict], out: Path, goal: float | None, per_run: bool = Fals
         ax = fig.add_subplot(1, 2, i + 1)
         for members in groups.values():
             first = members[0]
-            style = {"color": colours[first["model"]], "ls": styles[first["part"]], "marker": "o"}
+            style = {"color": colours[first["model"]], "ls": part_style(first["part"]), "marker": "o"}
             seeds = {j: [(p["step"], p[key]) for p in m["points"]] for j, m in enumerate(members) if m["points"]}
             if not seeds:
                 continue

@@ -9,7 +9,10 @@ import pytest
 from PIL import Image
 
 from transfer.report.plots import (
+    MODEL_NAMES,
     mean_band,
+    model_colour,
+    part_style,
     plot_curves,
     plot_topdown_grid,
     plot_usage_heatmap,
@@ -54,6 +57,21 @@ def test_plot_curves_writes_png(tmp_path: Path, n_seeds: int) -> None:
     assert out == tmp_path / "sr.png"
     _assert_picture(out)
     _only(tmp_path, {"sr.png"})
+
+
+@pytest.mark.fast
+def test_a_model_has_one_colour_and_a_part_one_line_style_in_every_figure(tmp_path: Path) -> None:
+    """Given in either order, EmbCLIP-Codebook is drawn in its own colour (tab10 orange), never EmbCLIP's blue."""
+    assert MODEL_NAMES[:2] == ("EmbCLIP", "EmbCLIP-Codebook") and model_colour("EmbCLIP") != model_colour("EmbCLIP-Codebook")
+    with pytest.raises(ValueError, match="unknown model 'CLIP'; allowed: EmbCLIP, EmbCLIP-Codebook"):
+        model_colour("CLIP")
+    assert [part_style(p) for p in ("Adaptation Module", "Entire Model {kickstart_coef=1}", "Entire Model + backbone", "pretraining")] == ["--", "-", "-.", "-"]
+    orange = np.array([round(255 * c) for c in model_colour("EmbCLIP-Codebook")[:3]])
+    blue = np.array([round(255 * c) for c in model_colour("EmbCLIP")[:3]])
+    series = {"only codebook": {0: _curve(range(0, 100_001, 10_000), 3e4)}}
+    arr = _pixels(plot_curves(series, tmp_path / "one.png", styles={"only codebook": ("EmbCLIP-Codebook", "pretraining")}))
+    near = lambda c: int((np.abs(arr.astype(int) - c).sum(-1) < 30).sum())
+    assert near(orange) > 100 and near(blue) == 0  # without styles, the first series would be blue
 
 
 def test_plot_curves_handles_mismatched_step_grids(tmp_path: Path) -> None:

@@ -12,6 +12,7 @@ import numpy as np
 
 from domains.registry import domain_spec
 from transfer.codebook_stats import dead_codes, perplexity, usage_drift
+from transfer.config import paper_name
 from transfer.errors import UserError
 from transfer.io import atomic_write_bytes
 from transfer.report import plots
@@ -63,6 +64,7 @@ def plot(db: Path, sweeps: list[str], out_dir: Path) -> dict[str, Path]:
     cfgs = {s: sweep_config(store, s) for s in sweeps}
     pre: dict[str, list[str]] = {}
     ada: dict[str, list[str]] = {}
+    styles: dict[str, tuple[str, str]] = {}  # label -> (paper model, fine-tuned part): one colour a model in every figure
     usages: dict[str, np.ndarray] = {}
     diag: dict[str, dict] = {}
     maps: list[tuple[str, Path]] = []
@@ -70,13 +72,17 @@ def plot(db: Path, sweeps: list[str], out_dir: Path) -> dict[str, Path]:
         source = run_of(c["source"])
         src = store.get(source)
         name = pretrain_label(store, source)
+        model = paper_name(src["config"]["model"]["bottleneck"])
+        styles[name] = (model, "pretraining")
         if source not in pre.setdefault(name, []):  # two sweeps of one source (two --freeze) share its curve
             pre[name].append(source)
         best = best_trials(store, s, c["best_lr"])
         # What was adapted and how, so that two sweeps of one source (another --freeze, or a
         # kickstarted one) never share a curve, a heatmap or a codebook.json entry.
-        adapted = f"{name}, {adapted_label(store.get(best[0]['run'])['config'])}"
+        part = adapted_label(store.get(best[0]["run"])["config"])
+        adapted = f"{name}, {part}"
         ada.setdefault(f"{adapted} (lr {c['best_lr']:g})", []).extend(t["run"] for t in best)
+        styles[f"{adapted} (lr {c['best_lr']:g})"] = (model, part)
         u_src = source_usage(store, src)
         u_zero = usage(store, next(iter(c["summary"]["zero_shot"].values())))
         u_ada = usage(store, best[0]["test_eval"])
@@ -99,8 +105,10 @@ def plot(db: Path, sweeps: list[str], out_dir: Path) -> dict[str, Path]:
         maps.append((adapted, _topdown(store, best[0]["test_eval"], out_dir / f"topdown-{s}.png")))
     paths: dict[str, Path] = {}
     if pre_curves := curves(store, pre):  # none when every source is a shipped agent that came without its curve
-        paths["pretrain_curves"] = plots.plot_curves(pre_curves, out_dir / OPTIONAL_PLOTS["pretrain_curves"], title="pretraining (train SR, last 100 episodes)")
-    paths["adapt_curves"] = plots.plot_curves(curves(store, ada), out_dir / "adapt-curves.png", title="adaptation (train SR, last 100 episodes)")
+        paths["pretrain_curves"] = plots.plot_curves(
+            pre_curves, out_dir / OPTIONAL_PLOTS["pretrain_curves"], title="pretraining (train SR, last 100 episodes)", styles=styles
+        )
+    paths["adapt_curves"] = plots.plot_curves(curves(store, ada), out_dir / "adapt-curves.png", title="adaptation (train SR, last 100 episodes)", styles=styles)
     paths["topdown"] = plots.plot_topdown_grid(maps, out_dir / "topdown.png")
     if usages:
         paths["codebook_usage"] = plots.plot_usage_heatmap(usages, out_dir / OPTIONAL_PLOTS["codebook_usage"], title="mean code usage (16 x 16)")

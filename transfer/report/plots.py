@@ -22,7 +22,34 @@ from matplotlib.ticker import EngFormatter
 from PIL import Image, ImageDraw, ImageFont
 
 from transfer.codebook_stats import dead_codes, perplexity, usage_grid
+from transfer.config import MODELS
 from transfer.io import atomic_write_bytes
+
+# One colour a model and one line style a fine-tuned part, in every figure this project draws:
+# the model's slot in MODELS picks its tab10 colour (EmbCLIP blue, EmbCLIP-Codebook orange), and
+# the paper's row names pick the style. Figures that do not know a series' model fall back to
+# the order they were given.
+MODEL_NAMES: tuple[str, ...] = tuple(name for _, name in MODELS.values())
+PART_STYLES: tuple[tuple[str, str], ...] = (
+    ("Entire Model + backbone", "-."),
+    ("Entire Model", "-"),
+    ("Adaptation Module", "--"),
+    ("Zero-shot", ":"),
+    ("pretraining", "-"),
+)
+
+
+def model_colour(model: str) -> tuple[float, float, float, float]:
+    """The colour of a paper model name (`transfer.config.MODELS`); ValueError for another name."""
+    if model not in MODEL_NAMES:
+        raise ValueError(f"unknown model {model!r}; allowed: {', '.join(MODEL_NAMES)}")
+    return colormaps["tab10"](MODEL_NAMES.index(model))
+
+
+def part_style(part: str) -> str:
+    """The line style of a fine-tuned part by the paper's row name it starts with ("-" for pretraining and others)."""
+    return next((style for name, style in PART_STYLES if part.startswith(name)), "-")
+
 
 UNIT_INTERVAL_YLABELS = frozenset({"SR"})  # metrics drawn on a fixed 0..1 axis so figures compare
 GRID_PAD = 24  # pixels around and between the tiles of a top-down grid
@@ -77,10 +104,12 @@ def plot_curves(
     *,
     ylabel: str = "SR",
     title: str | None = None,
+    styles: Mapping[str, tuple[str, str]] | None = None,
 ) -> Path:
     """Training curves: per label, the mean over seeds and (2+ seeds) a min..max band; returns `out`.
 
     `series` maps label (model) -> seed -> [(step, value), ...]. Seeds may use different steps.
+    `styles` maps a label to its (paper model, fine-tuned part): its colour and line style.
     """
     if not series:
         raise ValueError("plot_curves needs at least one series")
@@ -90,9 +119,10 @@ def plot_curves(
     ax = fig.add_subplot()
     colors = colormaps["tab10"]
     for i, (label, ((grid, mean, low, high), n)) in enumerate(curves.items()):
-        color = colors(i % 10)
+        model, part = (styles or {}).get(label, (None, ""))
+        color = model_colour(model) if model is not None else colors(i % 10)
         marker = "o" if len(grid) == 1 else None  # a single point would draw nothing as a line
-        ax.plot(grid, mean, color=color, lw=2, marker=marker, label=f"{label} ({n} seed{'s' if n != 1 else ''})")
+        ax.plot(grid, mean, color=color, ls=part_style(part), lw=2, marker=marker, label=f"{label} ({n} seed{'s' if n != 1 else ''})")
         if n >= 2:
             ax.fill_between(grid, low, high, color=color, alpha=0.2, lw=0)
     if ylabel in UNIT_INTERVAL_YLABELS:
