@@ -21,19 +21,28 @@ from rich.table import Table
 
 from transfer import api
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, help="Pretrain an ObjectNav agent in one simulator, adapt it to another, compare agents.")
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    help="Pretrain an ObjectNav agent in one simulator, adapt it to another, compare agents.",
+)
 # No markup or emoji codes: agent labels hold square brackets ("EmbCLIP [sem_cnn]") and run ids
 # colons, which rich would otherwise eat or turn into emoji.
 err = Console(stderr=True, soft_wrap=True, emoji=False, markup=False)
 out = Console(emoji=False, markup=False)
 
 Domain = Annotated[str, typer.Option(help="Domain name: pybullet-houses or sapien-scenes.")]
-Goals = Annotated[str | None, typer.Option(help="Comma-separated goal set, a subset of the 16 categories; default the domain's.")]
+Goals = Annotated[
+    str | None,
+    typer.Option(help="Comma-separated goal set, a subset of the 16 categories; default the domain's."),
+]
 Split = Annotated[str, typer.Option(help="Split: train, val or test.")]
 HouseIndex = Annotated[int, typer.Option(help="House index within the split.")]
 Db = Annotated[Path, typer.Option("--db", help="The run registry (SQLite file).")]
 DEFAULT_DB = Path("runs.db")
-Resolution = Annotated[int | None, typer.Option(help="Square frame size in pixels (16 to 1024); default the domain's 64.")]
+Resolution = Annotated[
+    int | None, typer.Option(help="Square frame size in pixels (16 to 1024); default the domain's 64.")
+]
 
 
 # Under torchrun (or --nproc) every rank runs the command; only rank 0 speaks.
@@ -45,7 +54,10 @@ Nproc = Annotated[
         help="Local ranks (DD-PPO on torch.distributed, started by torch's elastic launcher like torchrun); ignored inside torchrun, which sets the world."
     ),
 ]
-Device = Annotated[str | None, typer.Option(help="Learner and acting device: auto, cpu or cuda (sets run.device; default cpu).")]
+Device = Annotated[
+    str | None,
+    typer.Option(help="Learner and acting device: auto, cpu or cuda (sets run.device; default cpu)."),
+]
 
 
 def _fail(message: str, code: int = 2) -> NoReturn:
@@ -71,7 +83,9 @@ def command(name: str) -> Callable[[F], F]:
                 if MAIN_RANK:
                     err.print(str(e), markup=False, highlight=False, soft_wrap=True)
                 raise typer.Exit(130) from None
-            except sqlite3.DatabaseError as e:  # damage found past RunStore.open's checks (a registry cut short, say)
+            except (
+                sqlite3.DatabaseError
+            ) as e:  # damage found past RunStore.open's checks (a registry cut short, say)
                 _fail(str(api.unreadable_registry(kwargs.get("db", ""), e)))
 
         app.command(name)(run)
@@ -106,7 +120,9 @@ def _spawn(ctx: typer.Context, nproc: int, db: Path, run: str | None = None) -> 
     except api.RanksFailed as e:
         if e.user_error:
             raise typer.Exit(2) from None  # rank 0 printed it
-        rows = [r for r in api.list_runs(db) if r["id"] == run or (run is None and r["started"] >= started)]  # marks dead runs crashed
+        rows = [
+            r for r in api.list_runs(db) if r["id"] == run or (run is None and r["started"] >= started)
+        ]  # marks dead runs crashed
         hint = "; ".join(_rank_hint(r, nproc, db) for r in rows)
         _fail(f"{e}{'; ' + hint if hint else ''}", code=1)
 
@@ -123,7 +139,12 @@ def _goals(text: str | None) -> tuple[str, ...] | None:
 
 @command("eval")
 def eval_cmd(
-    domain: Annotated[str | None, typer.Option(help="Domain name: pybullet-houses or sapien-scenes (default: pybullet-houses, or the run's).")] = None,
+    domain: Annotated[
+        str | None,
+        typer.Option(
+            help="Domain name: pybullet-houses or sapien-scenes (default: pybullet-houses, or the run's)."
+        ),
+    ] = None,
     agent: Annotated[str, typer.Option(help="Agent: expert or random (ignored with --run).")] = "expert",
     run: Annotated[
         str | None,
@@ -138,32 +159,61 @@ def eval_cmd(
     seed: Annotated[int, typer.Option(help="First episode seed; episode i uses seed + i.")] = 0,
     resolution: Resolution = None,
     goals: Goals = None,
-    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object instead of a table.")] = False,
+    as_json: Annotated[
+        bool, typer.Option("--json", help="Print one JSON object instead of a table.")
+    ] = False,
 ) -> None:
     """Evaluate an agent: SR, EL, SPL, SEL, curvature, invalid actions, action histogram."""
     if run is not None:
         eval_id, summary = api.eval_run(run, db, domain, split, episodes, checkpoint, seed)
         if as_json:
-            sys.stdout.write(json.dumps({"run": run, "eval_run": eval_id, "split": split, "metrics": summary}) + "\n")
+            sys.stdout.write(
+                json.dumps({"run": run, "eval_run": eval_id, "split": split, "metrics": summary}) + "\n"
+            )
         else:
             _metrics_table(summary, f"run {run} ({eval_id}) / {split}")
         return
     domain = domain or "pybullet-houses"
     with Progress(
-        TextColumn("[bold]eval"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), console=err, transient=True, disable=as_json or not err.is_terminal
+        TextColumn("[bold]eval"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        console=err,
+        transient=True,
+        disable=as_json or not err.is_terminal,
     ) as bar:
         task = bar.add_task("episodes", total=episodes)
         partial: api.EvalIncomplete | None = None
         try:
-            result = api.evaluate(domain, agent, split, episodes, resolution, seed, on_episode=lambda i, r: bar.advance(task), goals=_goals(goals))
+            result = api.evaluate(
+                domain,
+                agent,
+                split,
+                episodes,
+                resolution,
+                seed,
+                on_episode=lambda i, r: bar.advance(task),
+                goals=_goals(goals),
+            )
         except api.EvalIncomplete as e:
             partial = e
-    if partial is not None:  # the finished episodes first, then the one line naming the episode that failed (exit 2)
+    if (
+        partial is not None
+    ):  # the finished episodes first, then the one line naming the episode that failed (exit 2)
         if partial.summary is not None:
             if as_json:
-                sys.stdout.write(json.dumps({"incomplete": True, "failed_episode": partial.index, "metrics": partial.summary}) + "\n")
+                sys.stdout.write(
+                    json.dumps(
+                        {"incomplete": True, "failed_episode": partial.index, "metrics": partial.summary}
+                    )
+                    + "\n"
+                )
             else:
-                _metrics_table(partial.summary, f"{agent} on {domain} / {split}: the {partial.index} episodes before the failure")
+                _metrics_table(
+                    partial.summary,
+                    f"{agent} on {domain} / {split}: the {partial.index} episodes before the failure",
+                )
         _fail(str(partial))
     if as_json:
         sys.stdout.write(json.dumps(result.to_json()) + "\n")
@@ -192,14 +242,18 @@ def _metrics_table(m: dict, title: str) -> None:
 
 @command("render")
 def render_cmd(
-    out_dir: Annotated[Path, typer.Option("--out", help="Folder for frames/, frames.png, topdown.png, house.json.")],
+    out_dir: Annotated[
+        Path, typer.Option("--out", help="Folder for frames/, frames.png, topdown.png, house.json.")
+    ],
     domain: Domain = "pybullet-houses",
     house: HouseIndex = 0,
     split: Split = "val",
     agent: Annotated[str, typer.Option(help="Agent: expert or random.")] = "expert",
     seed: Annotated[int, typer.Option(help="Episode seed (goal and start).")] = 0,
     resolution: Resolution = None,
-    house_json: Annotated[Path | None, typer.Option(help="Render this house spec (JSON) instead of a generated one.")] = None,
+    house_json: Annotated[
+        Path | None, typer.Option(help="Render this house spec (JSON) instead of a generated one.")
+    ] = None,
     goals: Goals = None,
 ) -> None:
     """Run one episode in a house and write its egocentric frames and a top-down map as PNG."""
@@ -223,8 +277,12 @@ def house_cmd(
 
 @command("gap")
 def gap_cmd(
-    out_file: Annotated[Path, typer.Option("--out", help="Where to write the PNG.")] = Path("docs/domain-gap.png"),
-    category: Annotated[str, typer.Option(help="Goal category shown in both domains (a goal of both).")] = "Sofa",
+    out_file: Annotated[Path, typer.Option("--out", help="Where to write the PNG.")] = Path(
+        "docs/domain-gap.png"
+    ),
+    category: Annotated[
+        str, typer.Option(help="Goal category shown in both domains (a goal of both).")
+    ] = "Sofa",
     resolution: Annotated[int, typer.Option(help="Frame size in pixels.")] = 128,
 ) -> None:
     """Picture the visual gap: the same goal category and a first view in both domains, side by side."""
@@ -260,15 +318,29 @@ def pretrain_cmd(
     ctx: typer.Context,
     domain: Domain = "pybullet-houses",
     model: Annotated[
-        str, typer.Option(help="; ".join(f"{k}: {name}" for k, (_, name) in api.MODELS.items()) + " (the last four: the paper's ablations).")
+        str,
+        typer.Option(
+            help="; ".join(f"{k}: {name}" for k, (_, name) in api.MODELS.items())
+            + " (the last four: the paper's ablations)."
+        ),
     ] = "codebook",
     preset: Annotated[
         str | None,
-        typer.Option(help="smoke (seconds), demo (minutes), bench (2M steps, with the learned recipe transfer/recipes/bench.toml), paper (documented only)."),
+        typer.Option(
+            help="smoke (seconds), demo (minutes), bench (2M steps, with the learned recipe transfer/recipes/bench.toml), paper (documented only)."
+        ),
     ] = None,
     config: Annotated[Path | None, typer.Option(help="A TOML, JSON or YAML config file.")] = None,
-    sets: Annotated[list[str] | None, typer.Option("--set", help="Override a config key, e.g. --set ppo.lr=1e-4 (repeatable).")] = None,
-    paper: Annotated[bool, typer.Option("--paper", help="The paper's recipe: leave out the preset's learned recipe (bench has one).")] = False,
+    sets: Annotated[
+        list[str] | None,
+        typer.Option("--set", help="Override a config key, e.g. --set ppo.lr=1e-4 (repeatable)."),
+    ] = None,
+    paper: Annotated[
+        bool,
+        typer.Option(
+            "--paper", help="The paper's recipe: leave out the preset's learned recipe (bench has one)."
+        ),
+    ] = False,
     db: Db = DEFAULT_DB,
     nproc: Nproc = 1,
     device: Device = None,
@@ -281,13 +353,17 @@ def pretrain_cmd(
     ] = None,
 ) -> None:
     """Pretrain an agent with PPO; prints the run id, then progress (steps/s, rolling SR, reward)."""
-    cfg = api.resolve_config(domain, model, preset, config, [*(sets or []), *([f"run.device={device}"] if device else [])], paper)
+    cfg = api.resolve_config(
+        domain, model, preset, config, [*(sets or []), *([f"run.device={device}"] if device else [])], paper
+    )
     if nproc > 1 and not IN_RANK:
         api.check_scale_out(cfg, nproc)
         return _spawn(ctx, nproc, db)
     bar, task = _progress(cfg.ppo.total_steps)
     with bar:
-        run = api.pretrain(cfg, db, on_update=_on_update(bar, task), on_start=lambda r: out.print(f"run {r}"), branch=branch)
+        run = api.pretrain(
+            cfg, db, on_update=_on_update(bar, task), on_start=lambda r: out.print(f"run {r}"), branch=branch
+        )
     if not MAIN_RANK:
         return
     s = {r["id"]: r for r in api.list_runs(db)}[run]["summary"]
@@ -300,14 +376,30 @@ def pretrain_cmd(
 
 @command("backbone")
 def backbone_cmd(
-    kind: Annotated[str, typer.Option(help="sem_cnn (the oracle map, distilled) or seg_cnn (goal-category cells).")] = "sem_cnn",
+    kind: Annotated[
+        str, typer.Option(help="sem_cnn (the oracle map, distilled) or seg_cnn (goal-category cells).")
+    ] = "sem_cnn",
     out_file: Annotated[
-        Path | None, typer.Option("--out", help="Where to write the weights (.safetensors); default the shipped file the backbone loads.")
+        Path | None,
+        typer.Option(
+            "--out",
+            help="Where to write the weights (.safetensors); default the shipped file the backbone loads.",
+        ),
     ] = None,
-    frames: Annotated[int | None, typer.Option(min=1, help="Training-split frames to fit on (default: sem_cnn 60000, seg_cnn 24000).")] = None,
-    val_frames: Annotated[int, typer.Option(min=0, help="Val-split frames to score each epoch on (0: none).")] = 2_000,
-    epochs: Annotated[int | None, typer.Option(min=1, help="Passes over the frames (default: sem_cnn 10, seg_cnn 8).")] = None,
-    resolution: Annotated[int, typer.Option(min=16, max=1024, help="Frame size the backbone is made for (sem_cnn; seg_cnn: 64).")] = 64,
+    frames: Annotated[
+        int | None,
+        typer.Option(min=1, help="Training-split frames to fit on (default: sem_cnn 60000, seg_cnn 24000)."),
+    ] = None,
+    val_frames: Annotated[
+        int, typer.Option(min=0, help="Val-split frames to score each epoch on (0: none).")
+    ] = 2_000,
+    epochs: Annotated[
+        int | None, typer.Option(min=1, help="Passes over the frames (default: sem_cnn 10, seg_cnn 8).")
+    ] = None,
+    resolution: Annotated[
+        int,
+        typer.Option(min=16, max=1024, help="Frame size the backbone is made for (sem_cnn; seg_cnn: 64)."),
+    ] = 64,
     seed: Annotated[int, typer.Option(min=0, help="Seeds houses, poses and the network.")] = 0,
     workers: Annotated[int, typer.Option(min=1, max=64, help="Processes rendering frames.")] = 2,
 ) -> None:
@@ -315,7 +407,9 @@ def backbone_cmd(
     shipped = api.backbone_weights(kind)  # refuses an unknown kind before anything else
     out_file = out_file or shipped
     if out_file.suffix != ".safetensors":
-        _fail(f"--out {out_file}: the weights are written as safetensors; allowed: a path ending in .safetensors")
+        _fail(
+            f"--out {out_file}: the weights are written as safetensors; allowed: a path ending in .safetensors"
+        )
     log = lambda s: err.print(s, markup=False, highlight=False)
     if kind == "sem_cnn":
         frames, epochs = frames or 60_000, epochs or 10
@@ -325,18 +419,42 @@ def backbone_cmd(
             f"--resolution {resolution} --seed {seed} --workers {workers}"
         )
         meta = api.distill_backbone(
-            out_file, frames=frames, val_frames=val_frames, epochs=epochs, resolution=resolution, seed=seed, workers=workers, command=command, log=log
+            out_file,
+            frames=frames,
+            val_frames=val_frames,
+            epochs=epochs,
+            resolution=resolution,
+            seed=seed,
+            workers=workers,
+            command=command,
+            log=log,
         )
     else:
-        meta = api.pretrain_backbone(out_file, frames=frames or 24_000, val_frames=val_frames, epochs=epochs or 8, seed=seed, workers=workers, log=log)
+        meta = api.pretrain_backbone(
+            out_file,
+            frames=frames or 24_000,
+            val_frames=val_frames,
+            epochs=epochs or 8,
+            seed=seed,
+            workers=workers,
+            log=log,
+        )
     last = meta["history"][-1]
     keys = ("val_goal_precision", "val_goal_recall") if kind == "sem_cnn" else ("val_precision", "val_recall")
     scores = f", val precision {last[keys[0]]:.3f}, recall {last[keys[1]]:.3f}" if keys[0] in last else ""
-    out.print(f"wrote {out_file} ({meta['seconds']:.0f} s{scores}); use it with --set model.backbone={kind}", soft_wrap=True)
+    out.print(
+        f"wrote {out_file} ({meta['seconds']:.0f} s{scores}); use it with --set model.backbone={kind}",
+        soft_wrap=True,
+    )
 
 
 @command("resume")
-def resume_cmd(ctx: typer.Context, run: Annotated[str, typer.Argument(help="The run id.")], db: Db = DEFAULT_DB, nproc: Nproc = 1) -> None:
+def resume_cmd(
+    ctx: typer.Context,
+    run: Annotated[str, typer.Argument(help="The run id.")],
+    db: Db = DEFAULT_DB,
+    nproc: Nproc = 1,
+) -> None:
     """Continue a crashed or failed run from its last complete checkpoint (on any world size that divides its envs)."""
     if nproc > 1 and not IN_RANK:
         api.check_resume(run, db, nproc)
@@ -352,7 +470,9 @@ def resume_cmd(ctx: typer.Context, run: Annotated[str, typer.Argument(help="The 
 @command("runs")
 def runs_cmd(
     db: Db = DEFAULT_DB,
-    kind: Annotated[str | None, typer.Option(help="Only runs of this kind: pretrain, adapt, eval, sweep-trial.")] = None,
+    kind: Annotated[
+        str | None, typer.Option(help="Only runs of this kind: pretrain, adapt, eval, sweep-trial.")
+    ] = None,
     as_json: Annotated[bool, typer.Option("--json", help="One JSON list instead of a table.")] = False,
 ) -> None:
     """List the runs in the registry."""
@@ -379,15 +499,36 @@ def runs_cmd(
     out.print(table)
 
 
-Sets = Annotated[list[str] | None, typer.Option("--set", help="Override a config key, e.g. --set ppo.total_steps=20000 (repeatable).")]
-Preset = Annotated[str | None, typer.Option(help="PPO and run settings of a preset: smoke, demo, bench, paper.")]
-Freeze = Annotated[str, typer.Option(help="Groups kept frozen: comma list of backbone, adaptation, codebook, policy, or none (the paper's Entire Model).")]
-Unfreeze = Annotated[list[str] | None, typer.Option("--unfreeze", help="Finetune a group that is frozen by default (backbone).")]
+Sets = Annotated[
+    list[str] | None,
+    typer.Option("--set", help="Override a config key, e.g. --set ppo.total_steps=20000 (repeatable)."),
+]
+Preset = Annotated[
+    str | None, typer.Option(help="PPO and run settings of a preset: smoke, demo, bench, paper.")
+]
+Freeze = Annotated[
+    str,
+    typer.Option(
+        help="Groups kept frozen: comma list of backbone, adaptation, codebook, policy, or none (the paper's Entire Model)."
+    ),
+]
+Unfreeze = Annotated[
+    list[str] | None,
+    typer.Option("--unfreeze", help="Finetune a group that is frozen by default (backbone)."),
+]
 Source = Annotated[
-    str, typer.Option("--from", help="A finished pretrain run (RUN or RUN:STEP) or a shipped agent (pretrained:NAME; `transfer shipped` lists them).")
+    str,
+    typer.Option(
+        "--from",
+        help="A finished pretrain run (RUN or RUN:STEP) or a shipped agent (pretrained:NAME; `transfer shipped` lists them).",
+    ),
 ]
 AllowOracle = Annotated[
-    bool, typer.Option("--allow-oracle", help="Accept an agent pretrained on privileged perception (backbone semantic_oracle, a diagnostic).")
+    bool,
+    typer.Option(
+        "--allow-oracle",
+        help="Accept an agent pretrained on privileged perception (backbone semantic_oracle, a diagnostic).",
+    ),
 ]
 
 
@@ -398,10 +539,14 @@ def adapt_cmd(
     domain: Domain = "sapien-scenes",
     freeze: Freeze = "policy,codebook",
     unfreeze: Unfreeze = None,
-    lr: Annotated[float | None, typer.Option(help="Adam learning rate (default: the source run's ppo.lr).")] = None,
+    lr: Annotated[
+        float | None, typer.Option(help="Adam learning rate (default: the source run's ppo.lr).")
+    ] = None,
     preset: Preset = None,
     sets: Sets = None,
-    seed: Annotated[int | None, typer.Option(help="Seed of the adaptation (default: the source run's).")] = None,
+    seed: Annotated[
+        int | None, typer.Option(help="Seed of the adaptation (default: the source run's).")
+    ] = None,
     db: Db = DEFAULT_DB,
     nproc: Nproc = 1,
     device: Device = None,
@@ -409,25 +554,36 @@ def adapt_cmd(
 ) -> None:
     """Adapt a pretrained agent to another domain, finetuning only the unfrozen groups."""
     sets = [*(sets or []), *([f"run.device={device}"] if device else [])]
-    request = api.AdaptRequest(source, domain, freeze, tuple(unfreeze or ()), lr, preset, tuple(sets), seed, allow_oracle)
+    request = api.AdaptRequest(
+        source, domain, freeze, tuple(unfreeze or ()), lr, preset, tuple(sets), seed, allow_oracle
+    )
     bar, task = _progress(1)
 
     def show(plan: Any) -> None:  # an api.AdaptPlan
         if MAIN_RANK:
             out.print(api.format_diff(plan.diff), markup=False, highlight=False, soft_wrap=True)
-            out.print(f"frozen: {', '.join(plan.freeze.frozen) or 'none'}; trainable: {', '.join(plan.freeze.trainable)}")
+            out.print(
+                f"frozen: {', '.join(plan.freeze.frozen) or 'none'}; trainable: {', '.join(plan.freeze.trainable)}"
+            )
         bar.update(task, total=plan.cfg.ppo.total_steps)
 
     if nproc > 1 and not IN_RANK:
         api.check_scale_out(api.plan_adaptation(db, request).cfg, nproc)  # every check before any rank starts
         return _spawn(ctx, nproc, db)
     with bar:
-        run = api.adapt(db, request, on_plan=show, on_update=_on_update(bar, task), on_start=lambda r: out.print(f"run {r}"))
+        run = api.adapt(
+            db,
+            request,
+            on_plan=show,
+            on_update=_on_update(bar, task),
+            on_start=lambda r: out.print(f"run {r}"),
+        )
     if not MAIN_RANK:
         return
     s = {r["id"]: r for r in api.list_runs(db)}[run]["summary"]
     out.print(
-        f"run {run} finished: frozen tensors bit-identical: {s['adapt/frozen_identical']}; val SR {s.get('val/success_rate', float('nan')):.3f}", soft_wrap=True
+        f"run {run} finished: frozen tensors bit-identical: {s['adapt/frozen_identical']}; val SR {s.get('val/success_rate', float('nan')):.3f}",
+        soft_wrap=True,
     )
 
 
@@ -449,7 +605,9 @@ def sweep_cmd(
     preset: Preset = None,
     sets: Sets = None,
     val_episodes: Annotated[int, typer.Option(help="Val manifest episodes per trial (chooses the lr).")] = 20,
-    test_episodes: Annotated[int, typer.Option(help="Test manifest episodes for the best lr and zero-shot.")] = 50,
+    test_episodes: Annotated[
+        int, typer.Option(help="Test manifest episodes for the best lr and zero-shot.")
+    ] = 50,
     db: Db = DEFAULT_DB,
     allow_oracle: AllowOracle = False,
 ) -> None:
@@ -470,18 +628,33 @@ def sweep_cmd(
     )
     result = api.sweep(db, spec, jobs, on_sweep=lambda s, n: out.print(f"sweep {s}: {n} trials"))
     for t in result.trials:
-        out.print(f"  lr {t['lr']:g} seed {t['seed']}: {t['status']}, val SR {t['val_sr']:.3f} SPL {t['val_spl']:.3f} (run {t['run']})")
-    out.print(f"sweep {result.sweep} {result.status}: best lr {result.best_lr:g} (on val SR); `transfer export --sweep {result.sweep}` prints the table")
+        out.print(
+            f"  lr {t['lr']:g} seed {t['seed']}: {t['status']}, val SR {t['val_sr']:.3f} SPL {t['val_spl']:.3f} (run {t['run']})"
+        )
+    out.print(
+        f"sweep {result.sweep} {result.status}: best lr {result.best_lr:g} (on val SR); `transfer export --sweep {result.sweep}` prints the table"
+    )
 
 
 @command("ship")
 def ship_cmd(
-    run: Annotated[str, typer.Option("--run", help="A finished pretrain run, RUN or RUN:STEP, with a val evaluation at that step.")],
+    run: Annotated[
+        str,
+        typer.Option(
+            "--run", help="A finished pretrain run, RUN or RUN:STEP, with a val evaluation at that step."
+        ),
+    ],
     name: Annotated[str, typer.Option(help="The agent's name: `pretrained:NAME` then names it.")],
     out_dir: Annotated[
-        Path | None, typer.Option("--out", help="The folder of shipped agents (default: $TRANSFER_PRETRAINED if set, else the package's transfer/pretrained).")
+        Path | None,
+        typer.Option(
+            "--out",
+            help="The folder of shipped agents (default: $TRANSFER_PRETRAINED if set, else the package's transfer/pretrained).",
+        ),
     ] = None,
-    replace: Annotated[bool, typer.Option("--replace", help="Overwrite a shipped agent of the same name.")] = False,
+    replace: Annotated[
+        bool, typer.Option("--replace", help="Overwrite a shipped agent of the same name.")
+    ] = False,
     db: Db = DEFAULT_DB,
 ) -> None:
     """Write a run's checkpoint as a shipped agent, with its provenance (command, commit, env steps, val SR, sha256)."""
@@ -492,14 +665,25 @@ def ship_cmd(
         soft_wrap=True,
     )
     if folder.parent.resolve() != api.shipped_root().resolve():
-        out.print(f"it is outside the shipped agents' folder: set TRANSFER_PRETRAINED={folder.parent} for pretrained:{prov.name} to name it", soft_wrap=True)
+        out.print(
+            f"it is outside the shipped agents' folder: set TRANSFER_PRETRAINED={folder.parent} for pretrained:{prov.name} to name it",
+            soft_wrap=True,
+        )
 
 
 @command("pack")
 def pack_cmd(
     out_dir: Annotated[Path, typer.Option("--out", help="The pack folder to write (must not exist).")],
-    run: Annotated[str | None, typer.Option("--run", help="A pretrain run, RUN or RUN:STEP (default: its newest checkpoint), of any status.")] = None,
-    sweep: Annotated[str | None, typer.Option("--sweep", help="A sweep (finished or not), with the runs and evaluations behind it.")] = None,
+    run: Annotated[
+        str | None,
+        typer.Option(
+            "--run", help="A pretrain run, RUN or RUN:STEP (default: its newest checkpoint), of any status."
+        ),
+    ] = None,
+    sweep: Annotated[
+        str | None,
+        typer.Option("--sweep", help="A sweep (finished or not), with the runs and evaluations behind it."),
+    ] = None,
     db: Db = DEFAULT_DB,
 ) -> None:
     """Write a pretrain run (with its trainer state and lineage) or a sweep as a folder, to go on with it in another registry."""
@@ -512,16 +696,24 @@ def pack_cmd(
         run_id, step, folder = api.pack(db, run or "", out_dir)
         what = f"run {run_id} at step {step}"
     size = sum(f.stat().st_size for f in folder.rglob("*") if f.is_file())
-    out.print(f"{what} packed into {folder} ({size / 1e6:.1f} MB); elsewhere: transfer unpack {folder} --db DB", soft_wrap=True)
+    out.print(
+        f"{what} packed into {folder} ({size / 1e6:.1f} MB); elsewhere: transfer unpack {folder} --db DB",
+        soft_wrap=True,
+    )
 
 
 @command("unpack")
-def unpack_cmd(folder: Annotated[Path, typer.Argument(help="A folder written by `transfer pack`.")], db: Db = DEFAULT_DB) -> None:
+def unpack_cmd(
+    folder: Annotated[Path, typer.Argument(help="A folder written by `transfer pack`.")], db: Db = DEFAULT_DB
+) -> None:
     """Import a pack into this registry, its runs under their own ids; then resume the run, or run the sweep's command again."""
     got = api.unpack(db, folder)
     if got.sweep is not None:
         done = "is in" if got.written else "was already in"
-        out.print(f"sweep {got.sweep} ({got.finished} finished trials) {done} {db}; the same `transfer sweep` command there runs what is left", soft_wrap=True)
+        out.print(
+            f"sweep {got.sweep} ({got.finished} finished trials) {done} {db}; the same `transfer sweep` command there runs what is left",
+            soft_wrap=True,
+        )
         return
     out.print(
         f"run {got.run} with its checkpoint at step {got.step} is in {db}; go on with `transfer resume {got.run}` or `transfer pretrain --branch {got.run}:{got.step}`",
@@ -552,10 +744,16 @@ def shipped_cmd() -> None:
 @command("export")
 def export_cmd(
     sweep: Annotated[list[str] | None, typer.Option("--sweep", help="A finished sweep (repeatable).")] = None,
-    runs: Annotated[list[str] | None, typer.Option("--runs", help="A finished eval run (repeatable).")] = None,
+    runs: Annotated[
+        list[str] | None, typer.Option("--runs", help="A finished eval run (repeatable).")
+    ] = None,
     fmt: Annotated[str, typer.Option("--format", help="md, csv, latex or json.")] = "md",
-    out_file: Annotated[Path | None, typer.Option("--out", help="Write to this file (atomically) instead of printing.")] = None,
-    by: Annotated[str | None, typer.Option("--by", help="goal: one row per goal category, each with its own intervals.")] = None,
+    out_file: Annotated[
+        Path | None, typer.Option("--out", help="Write to this file (atomically) instead of printing.")
+    ] = None,
+    by: Annotated[
+        str | None, typer.Option("--by", help="goal: one row per goal category, each with its own intervals.")
+    ] = None,
     db: Db = DEFAULT_DB,
     allow_oracle: AllowOracle = False,
 ) -> None:
@@ -567,7 +765,13 @@ def export_cmd(
         out.print(f"wrote {out_file}")
 
 
-Agents = Annotated[str, typer.Option("--agents", help="Comma list of agents: RUN, RUN:STEP or pretrained:NAME (`transfer shipped` lists them).")]
+Agents = Annotated[
+    str,
+    typer.Option(
+        "--agents",
+        help="Comma list of agents: RUN, RUN:STEP or pretrained:NAME (`transfer shipped` lists them).",
+    ),
+]
 AnalysisOut = Annotated[Path, typer.Option("--out", help="Folder for the outputs.")]
 
 
@@ -576,7 +780,9 @@ def probe_cmd(
     agents: Agents = "pretrained:baseline-2m,pretrained:codebook-2m",
     domain: Domain = "pybullet-houses",
     split: Split = "val",
-    frames: Annotated[int, typer.Option(help="Frames to collect (at least 64); the paper's 10k by default.")] = 10_000,
+    frames: Annotated[
+        int, typer.Option(help="Frames to collect (at least 64); the paper's 10k by default.")
+    ] = 10_000,
     seed: Annotated[int, typer.Option(help="Seeds the episodes, the walks and the bootstrap.")] = 0,
     out_dir: AnalysisOut = Path("outputs/probe"),
     db: Db = DEFAULT_DB,
@@ -635,7 +841,9 @@ def plot_cmd(
 
 @command("config-reference")
 def config_reference_cmd(
-    out_file: Annotated[Path | None, typer.Option("--out", help="Write to this file (atomically) instead of printing.")] = None,
+    out_file: Annotated[
+        Path | None, typer.Option("--out", help="Write to this file (atomically) instead of printing.")
+    ] = None,
 ) -> None:
     """Every config key with its type, default and description (docs/config.md is this, generated)."""
     text = api.config_reference()

@@ -53,7 +53,11 @@ def domain_diff(source: Mapping[str, Any], target: Mapping[str, Any]) -> list[Di
     ok = sorted(src_a) == sorted(tgt_a)
     lines.append(
         DiffLine(
-            "actions", ", ".join(src_a), ", ".join(tgt_a), ("same" if src_a == tgt_a else "mapped") if ok else "error", "" if ok else "action names differ"
+            "actions",
+            ", ".join(src_a),
+            ", ".join(tgt_a),
+            ("same" if src_a == tgt_a else "mapped") if ok else "error",
+            "" if ok else "action names differ",
         )
     )
     flat_s, flat_t = (
@@ -62,8 +66,18 @@ def domain_diff(source: Mapping[str, Any], target: Mapping[str, Any]) -> list[Di
     )
     for key in sorted(set(flat_s) | set(flat_t)):
         a, b = flat_s.get(key), flat_t.get(key)
-        status: Status = "same" if a == b else "error" if key in _FATAL or a is None or b is None else "changed"
-        lines.append(DiffLine(key, a, b, status, "the network's input size is fixed" if status == "error" and key in _FATAL else ""))
+        status: Status = (
+            "same" if a == b else "error" if key in _FATAL or a is None or b is None else "changed"
+        )
+        lines.append(
+            DiffLine(
+                key,
+                a,
+                b,
+                status,
+                "the network's input size is fixed" if status == "error" and key in _FATAL else "",
+            )
+        )
     return lines
 
 
@@ -75,5 +89,7 @@ def format_diff(lines: list[DiffLine]) -> str:
     width = max(len(line.aspect) for line in lines)
     rows = [f"{'aspect':<{width}}  {'source':>22}  {'target':>22}  status"]
     for line in lines:
-        rows.append(f"{line.aspect:<{width}}  {str(line.source):>22}  {str(line.target):>22}  {line.status}{'  (' + line.note + ')' if line.note else ''}")
+        rows.append(
+            f"{line.aspect:<{width}}  {str(line.source):>22}  {str(line.target):>22}  {line.status}{'  (' + line.note + ')' if line.note else ''}"
+        )
     return "\n".join(rows)

@@ -22,7 +22,12 @@ class FreezePlan:
     trainable: tuple[str, ...]
 
 
-def parse_freeze(text: str, groups: Sequence[str], unfreeze: Iterable[str] = (), always_frozen: Iterable[str] = ("backbone",)) -> FreezePlan:
+def parse_freeze(
+    text: str,
+    groups: Sequence[str],
+    unfreeze: Iterable[str] = (),
+    always_frozen: Iterable[str] = ("backbone",),
+) -> FreezePlan:
     """`"policy,codebook"` or `"none"` -> a plan over `groups`. Groups in `always_frozen` are
     frozen unless named in `unfreeze` (the paper never finetunes its CLIP backbone)."""
     names = [] if text.strip() == "none" else [g.strip() for g in text.split(",") if g.strip()]
@@ -31,7 +36,8 @@ def parse_freeze(text: str, groups: Sequence[str], unfreeze: Iterable[str] = (),
         unknown = [g for g in given if g not in groups]
         if unknown:
             raise AdaptError(
-                f"{what}: unknown group {', '.join(map(repr, unknown))}; allowed: {', '.join(groups)}" + (" or none" if what == "--freeze" else "")
+                f"{what}: unknown group {', '.join(map(repr, unknown))}; allowed: {', '.join(groups)}"
+                + (" or none" if what == "--freeze" else "")
             )
     if not names and text.strip() != "none":
         raise AdaptError(f"--freeze is empty; allowed: none or a comma list of {', '.join(groups)}")
@@ -42,7 +48,9 @@ def parse_freeze(text: str, groups: Sequence[str], unfreeze: Iterable[str] = (),
     return FreezePlan(tuple(g for g in groups if g in frozen), tuple(g for g in groups if g not in frozen))
 
 
-def apply_freeze(module: nn.Module, groups: Mapping[str, Sequence[str]], plan: FreezePlan) -> dict[str, dict[str, int]]:
+def apply_freeze(
+    module: nn.Module, groups: Mapping[str, Sequence[str]], plan: FreezePlan
+) -> dict[str, dict[str, int]]:
     """Set requires_grad by plan; returns {group: {"trainable": n, "frozen": n}} parameter counts."""
     params = dict(module.named_parameters())
     counts: dict[str, dict[str, int]] = {}
@@ -67,7 +75,11 @@ def changed(module: nn.Module, before: Mapping[str, torch.Tensor]) -> list[str]:
     out = []
     for name, old in before.items():
         new = params[name].detach()
-        same = new.shape == old.shape and new.dtype == old.dtype and torch.equal(new.contiguous().view(torch.uint8), old.contiguous().view(torch.uint8))
+        same = (
+            new.shape == old.shape
+            and new.dtype == old.dtype
+            and torch.equal(new.contiguous().view(torch.uint8), old.contiguous().view(torch.uint8))
+        )
         if not same:
             out.append(name)
     return out
@@ -77,7 +89,9 @@ class FrozenMoved(RuntimeError):
     """A tensor of a frozen group changed during training: the run is failed, never labelled."""
 
 
-def freeze_guard(module: nn.Module, groups: Mapping[str, Sequence[str]], plan: FreezePlan) -> Callable[[], dict]:
+def freeze_guard(
+    module: nn.Module, groups: Mapping[str, Sequence[str]], plan: FreezePlan
+) -> Callable[[], dict]:
     """Apply `plan` to `module` (which holds the weights training starts from) and return the check to run
     after training: it raises FrozenMoved if a frozen tensor changed, else returns the summary's
     `adapt/*` and `params/GROUP/*` entries. Adapting and resuming an adaptation both use it."""
@@ -88,6 +102,10 @@ def freeze_guard(module: nn.Module, groups: Mapping[str, Sequence[str]], plan: F
         moved = changed(module, before)
         if moved:
             raise FrozenMoved(f"frozen parameters changed during adaptation: {', '.join(moved[:5])}")
-        return {"adapt/frozen_identical": True, "adapt/frozen_tensors": len(before), **{f"params/{g}/{k}": v for g, c in counts.items() for k, v in c.items()}}
+        return {
+            "adapt/frozen_identical": True,
+            "adapt/frozen_tensors": len(before),
+            **{f"params/{g}/{k}": v for g, c in counts.items() for k, v in c.items()},
+        }
 
     return check

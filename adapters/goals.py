@@ -24,8 +24,12 @@ def goal_pruning(source: Sequence[str], target: Sequence[str]) -> GoalPruning:
     agent never learned has no row to start from, which is an error, not a random row."""
     unknown = [g for g in target if g not in source]
     if unknown:
-        raise AdaptError(f"target goal {', '.join(map(repr, unknown))} unknown to the pretrained agent; it knows: {', '.join(source)}")
-    return GoalPruning(tuple(source.index(g) for g in target), tuple(target), tuple(g for g in source if g not in target))
+        raise AdaptError(
+            f"target goal {', '.join(map(repr, unknown))} unknown to the pretrained agent; it knows: {', '.join(source)}"
+        )
+    return GoalPruning(
+        tuple(source.index(g) for g in target), tuple(target), tuple(g for g in source if g not in target)
+    )
 
 
 def prune_rows(weight: torch.Tensor, pruning: GoalPruning) -> torch.Tensor:

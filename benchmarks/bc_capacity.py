@@ -64,7 +64,13 @@ def agreement(policy, feats: torch.Tensor, data: dict[str, torch.Tensor]) -> flo
     with torch.no_grad():
         for s in range(0, feats.shape[0], WINDOW):
             w = slice(s, s + WINDOW)
-            out = policy(feats[w], data["goal"][w], data["prev"][w], torch.zeros(feats.shape[1], policy.cfg.hidden), data["mask"][w])
+            out = policy(
+                feats[w],
+                data["goal"][w],
+                data["prev"][w],
+                torch.zeros(feats.shape[1], policy.cfg.hidden),
+                data["mask"][w],
+            )
             hits += int((out.logits.argmax(-1) == data["expert"][w]).sum())
             total += data["expert"][w].numel()
     policy.train()
@@ -73,15 +79,29 @@ def agreement(policy, feats: torch.Tensor, data: dict[str, torch.Tensor]) -> flo
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--variants", default="seg_cnn:codebook,seg_cnn:none,random_cnn:codebook", help="backbone:bottleneck, comma-separated")
-    ap.add_argument("--train-steps", type=int, default=2048, help="recorded steps per env on training houses (16 envs)")
+    ap.add_argument(
+        "--variants",
+        default="seg_cnn:codebook,seg_cnn:none,random_cnn:codebook",
+        help="backbone:bottleneck, comma-separated",
+    )
+    ap.add_argument(
+        "--train-steps", type=int, default=2048, help="recorded steps per env on training houses (16 envs)"
+    )
     ap.add_argument("--val-steps", type=int, default=512)
     ap.add_argument("--epochs", type=int, default=12)
     ap.add_argument("--lr", type=float, default=3e-4)
-    ap.add_argument("--max-grad-norm", type=float, default=0.5, help="gradient clipping (the PPO default is 0.5)")
+    ap.add_argument(
+        "--max-grad-norm", type=float, default=0.5, help="gradient clipping (the PPO default is 0.5)"
+    )
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--cache", type=Path, help="an .npz to keep the recorded sequences in and reuse (same sizes and seed)")
-    ap.add_argument("--smoke", action="store_true", help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)")
+    ap.add_argument(
+        "--cache", type=Path, help="an .npz to keep the recorded sequences in and reuse (same sizes and seed)"
+    )
+    ap.add_argument(
+        "--smoke",
+        action="store_true",
+        help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)",
+    )
     args = ap.parse_args()
     if args.smoke:
         global PRESET
@@ -90,14 +110,27 @@ def main() -> None:
     t0 = time.perf_counter()
     if args.cache is not None and args.cache.exists():
         with np.load(args.cache) as z:
-            raw = {split: {k: z[f"{split}/{k}"] for k in ("rgb", "goal", "prev", "mask", "expert")} for split in ("train", "val")}
+            raw = {
+                split: {k: z[f"{split}/{k}"] for k in ("rgb", "goal", "prev", "mask", "expert")}
+                for split in ("train", "val")
+            }
     else:
         envs, workers = (4, 1) if args.smoke else (16, 2)
-        raw = {"train": record("train", args.train_steps, envs, workers, args.seed), "val": record("val", args.val_steps, envs, workers, args.seed + 1)}
+        raw = {
+            "train": record("train", args.train_steps, envs, workers, args.seed),
+            "val": record("val", args.val_steps, envs, workers, args.seed + 1),
+        }
         if args.cache is not None:
             np.savez(args.cache, **{f"{split}/{k}": v for split, d in raw.items() for k, v in d.items()})
     record_s = time.perf_counter() - t0
-    tensors = {split: {k: torch.from_numpy(v).long() if k != "mask" else torch.from_numpy(v) for k, v in d.items() if k != "rgb"} for split, d in raw.items()}
+    tensors = {
+        split: {
+            k: torch.from_numpy(v).long() if k != "mask" else torch.from_numpy(v)
+            for k, v in d.items()
+            if k != "rgb"
+        }
+        for split, d in raw.items()
+    }
     counts = np.bincount(raw["train"]["expert"].ravel(), minlength=len(ACTIONS))
     majority = int(counts.argmax())
     result: dict = {
@@ -124,7 +157,11 @@ def main() -> None:
         t1 = time.perf_counter()
         for epoch in range(args.epochs):
             losses = []
-            order = [(s, e) for s in range(0, feats["train"].shape[0], WINDOW) for e in torch.randperm(n_envs).view(4, -1)]
+            order = [
+                (s, e)
+                for s in range(0, feats["train"].shape[0], WINDOW)
+                for e in torch.randperm(n_envs).view(4, -1)
+            ]
             for k in torch.randperm(len(order)).tolist():
                 s, envs = order[k]
                 w = slice(s, s + WINDOW)
@@ -135,13 +172,17 @@ def main() -> None:
                     torch.zeros(len(envs), cfg.model.hidden),
                     train["mask"][w][:, envs],
                 )
-                loss = F.cross_entropy(out.logits.reshape(-1, out.logits.shape[-1]), train["expert"][w][:, envs].reshape(-1))
+                loss = F.cross_entropy(
+                    out.logits.reshape(-1, out.logits.shape[-1]), train["expert"][w][:, envs].reshape(-1)
+                )
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(params, args.max_grad_norm)
                 opt.step()
                 losses.append(float(loss.detach()))
-            print(json.dumps({"variant": variant, "epoch": epoch + 1}), file=sys.stderr, flush=True)  # progress
+            print(
+                json.dumps({"variant": variant, "epoch": epoch + 1}), file=sys.stderr, flush=True
+            )  # progress
             curve.append(
                 {
                     "epoch": epoch + 1,

@@ -34,12 +34,18 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=48)
     ap.add_argument("--temperatures", default="1.0,0.1,0.03,0.01")
     ap.add_argument("--seeds", default="0,1")
-    ap.add_argument("--smoke", action="store_true", help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)")
+    ap.add_argument(
+        "--smoke",
+        action="store_true",
+        help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)",
+    )
     args = ap.parse_args()
     if args.smoke:
         args.episodes, args.temperatures, args.seeds = 4, "1.0,0.03", "0"
     base = load_config("bench", overrides=[f"model.backbone={args.backbone}"])
-    env = make_env(base.domain.name, "train", resolution=base.domain.resolution, observation=observation_of(base.model))
+    env = make_env(
+        base.domain.name, "train", resolution=base.domain.resolution, observation=observation_of(base.model)
+    )
     frames, goals = [], []
     try:
         for s in range(args.episodes):
@@ -55,15 +61,29 @@ def main() -> None:
         variants = [("none", 1.0)] + [("codebook", float(t)) for t in args.temperatures.split(",")]
         for bottleneck, t in variants:
             cfg = load_config(
-                "bench", overrides=[f"model.backbone={args.backbone}", f"model.bottleneck={bottleneck}", f"model.codebook_temperature={t}", f"run.seed={seed}"]
+                "bench",
+                overrides=[
+                    f"model.backbone={args.backbone}",
+                    f"model.bottleneck={bottleneck}",
+                    f"model.codebook_temperature={t}",
+                    f"run.seed={seed}",
+                ],
             )
             policy = build_policy(cfg).eval()
             with torch.no_grad():
                 e, probs = policy.embed(policy.encode(x), g, start)
-            row = {"bottleneck": bottleneck, "temperature": t, "seed": seed, "gru_input_spread": round(spread(e), 4)}
+            row = {
+                "bottleneck": bottleneck,
+                "temperature": t,
+                "seed": seed,
+                "gru_input_spread": round(spread(e), 4),
+            }
             if probs is not None:
                 u = probs.double().mean(0).numpy()
-                row.update(max_code_prob=round(float(probs.max(1).values.mean()), 4), perplexity=round(perplexity(u), 1))
+                row.update(
+                    max_code_prob=round(float(probs.max(1).values.mean()), 4),
+                    perplexity=round(perplexity(u), 1),
+                )
             rows.append(row)
     print(json.dumps({"backbone": args.backbone, "episodes": args.episodes, "rows": rows}))
 

@@ -37,7 +37,11 @@ def rate(cfg, steps: int, warmup: int = 16) -> float:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--steps", type=int, default=256)
-    ap.add_argument("--smoke", action="store_true", help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)")
+    ap.add_argument(
+        "--smoke",
+        action="store_true",
+        help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)",
+    )
     args = ap.parse_args()
     preset, warmup = "demo", 16
     if args.smoke:

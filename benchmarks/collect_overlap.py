@@ -40,7 +40,9 @@ class LockstepSampler(Sampler):
         return StepBatch(*(np.concatenate([p[k] for p in parts]) for k in range(7)))
 
 
-def collect_seconds(cls: type[Sampler], cfg, threads: int, repeats: int, steps: int, warmup: int = 32) -> float:
+def collect_seconds(
+    cls: type[Sampler], cfg, threads: int, repeats: int, steps: int, warmup: int = 32
+) -> float:
     sampler = cls(env_factory(cfg), cfg.ppo.num_envs, cfg.ppo.workers, cfg.run.seed)
     trainer = Trainer(cfg, build_policy(cfg), sampler)
     trainer.policy.train()
@@ -63,18 +65,37 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--steps", type=int, default=128)
-    ap.add_argument("--smoke", action="store_true", help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)")
+    ap.add_argument(
+        "--smoke",
+        action="store_true",
+        help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)",
+    )
     args = ap.parse_args()
     warmup = 32
     if args.smoke:
         args.repeats, args.steps, warmup = 1, 8, 2
     cfg = load_config("smoke" if args.smoke else "demo", overrides=["model.bottleneck=codebook"])
     n = args.steps * cfg.ppo.num_envs
-    variants = (("lockstep_2_threads", LockstepSampler, 2), ("lockstep_1_thread", LockstepSampler, 1), ("grouped", Sampler, 2))
-    out = {f"{name}_steps_per_s": round(n / collect_seconds(cls, cfg, threads, args.repeats, args.steps, warmup), 1) for name, cls, threads in variants}
-    out["grouped_over_lockstep_2_threads"] = round(out["grouped_steps_per_s"] / out["lockstep_2_threads_steps_per_s"], 3)
-    out["grouped_over_lockstep_1_thread"] = round(out["grouped_steps_per_s"] / out["lockstep_1_thread_steps_per_s"], 3)
-    print(json.dumps({"num_envs": cfg.ppo.num_envs, "workers": cfg.ppo.workers, "rollout": args.steps, **out}))
+    variants = (
+        ("lockstep_2_threads", LockstepSampler, 2),
+        ("lockstep_1_thread", LockstepSampler, 1),
+        ("grouped", Sampler, 2),
+    )
+    out = {
+        f"{name}_steps_per_s": round(
+            n / collect_seconds(cls, cfg, threads, args.repeats, args.steps, warmup), 1
+        )
+        for name, cls, threads in variants
+    }
+    out["grouped_over_lockstep_2_threads"] = round(
+        out["grouped_steps_per_s"] / out["lockstep_2_threads_steps_per_s"], 3
+    )
+    out["grouped_over_lockstep_1_thread"] = round(
+        out["grouped_steps_per_s"] / out["lockstep_1_thread_steps_per_s"], 3
+    )
+    print(
+        json.dumps({"num_envs": cfg.ppo.num_envs, "workers": cfg.ppo.workers, "rollout": args.steps, **out})
+    )
 
 
 if __name__ == "__main__":

@@ -41,13 +41,28 @@ def measure(nproc: int, device: str, bf16: bool, args: argparse.Namespace, folde
         f"ppo.bf16={'true' if bf16 else 'false'}",
         *args.sets,
     ]
-    cmd = [sys.executable, "-m", "cli", "pretrain", "--preset", args.preset, "--model", args.model, "--db", str(db), "--nproc", str(nproc)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "cli",
+        "pretrain",
+        "--preset",
+        args.preset,
+        "--model",
+        args.model,
+        "--db",
+        str(db),
+        "--nproc",
+        str(nproc),
+    ]
     cmd += [a for s in sets for a in ("--set", s)]
     t0 = time.perf_counter()
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
     wall = time.perf_counter() - t0
     if proc.returncode != 0:
-        raise SystemExit(f"{' '.join(cmd)} failed ({proc.returncode}): {proc.stderr.strip().splitlines()[-1:]}")
+        raise SystemExit(
+            f"{' '.join(cmd)} failed ({proc.returncode}): {proc.stderr.strip().splitlines()[-1:]}"
+        )
     with sqlite3.connect(db) as c:
         fps = [v for (v,) in c.execute("SELECT value FROM metrics WHERE name = 'train/fps' ORDER BY step")]
         steps = c.execute("SELECT MAX(step) FROM metrics").fetchone()[0]
@@ -70,15 +85,27 @@ def main() -> None:
     ap.add_argument("--model", default="codebook")
     ap.add_argument("--total-steps", type=int, default=8192)
     ap.add_argument("--configs", default="1:cpu,2:cpu", help="Comma list of NPROC:DEVICE[:bf16].")
-    ap.add_argument("--set", dest="sets", action="append", default=[], help="Extra config override for every configuration.")
-    ap.add_argument("--smoke", action="store_true", help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)")
+    ap.add_argument(
+        "--set",
+        dest="sets",
+        action="append",
+        default=[],
+        help="Extra config override for every configuration.",
+    )
+    ap.add_argument(
+        "--smoke",
+        action="store_true",
+        help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)",
+    )
     args = ap.parse_args()
     if args.smoke:
         args.preset, args.total_steps, args.configs = "smoke", 128, "1:cpu"
     configs = []
     for item in args.configs.split(","):
         parts = item.split(":")
-        configs.append((int(parts[0]), parts[1] if len(parts) > 1 else "cpu", len(parts) > 2 and parts[2] == "bf16"))
+        configs.append(
+            (int(parts[0]), parts[1] if len(parts) > 1 else "cpu", len(parts) > 2 and parts[2] == "bf16")
+        )
     with tempfile.TemporaryDirectory() as tmp:
         results = [measure(n, d, b, args, Path(tmp)) for n, d, b in configs]
     base = results[0]["steps_per_s"]

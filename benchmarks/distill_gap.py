@@ -22,23 +22,54 @@ from transfer.config import ModelConfig
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--weights", default="DEFAULT", help="comma-separated sem_cnn weights files; DEFAULT is the shipped default file")
+    ap.add_argument(
+        "--weights",
+        default="DEFAULT",
+        help="comma-separated sem_cnn weights files; DEFAULT is the shipped default file",
+    )
     ap.add_argument("--frames", type=int, default=2000, help="frames of each split")
-    ap.add_argument("--seed", type=int, default=0, help="the distillation's seed: train frames with it, val frames with seed + 1")
+    ap.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="the distillation's seed: train frames with it, val frames with seed + 1",
+    )
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--smoke", action="store_true", help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)")
+    ap.add_argument(
+        "--smoke",
+        action="store_true",
+        help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)",
+    )
     args = ap.parse_args()
     if args.smoke:
         args.frames, args.workers = 16, 1
     t0 = time.perf_counter()
     splits = {
-        split: distill.collect_parallel("pybullet-houses", split, args.frames, 64, args.seed + k, args.workers) for k, split in enumerate(("train", "val"))
+        split: distill.collect_parallel(
+            "pybullet-houses", split, args.frames, 64, args.seed + k, args.workers
+        )
+        for k, split in enumerate(("train", "val"))
     }
     scores = {}
     for w in args.weights.split(","):
-        net = make_backbone(ModelConfig(backbone="sem_cnn", backbone_weights=None if w == "DEFAULT" else w), 64)
-        scores[w] = {split: {k: round(v, 4) for k, v in distill.evaluate(net, data).items()} for split, data in splits.items()}
-    print(json.dumps({"frames": args.frames, "seed": args.seed, "seconds": round(time.perf_counter() - t0, 1), "scores": scores}, indent=1))
+        net = make_backbone(
+            ModelConfig(backbone="sem_cnn", backbone_weights=None if w == "DEFAULT" else w), 64
+        )
+        scores[w] = {
+            split: {k: round(v, 4) for k, v in distill.evaluate(net, data).items()}
+            for split, data in splits.items()
+        }
+    print(
+        json.dumps(
+            {
+                "frames": args.frames,
+                "seed": args.seed,
+                "seconds": round(time.perf_counter() - t0, 1),
+                "scores": scores,
+            },
+            indent=1,
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -84,7 +84,12 @@ def measure(domain: str, split: str, resolution: int, steps: int, houses: int, s
     env_times, render_times = [], []
     try:
         for r in range(ROUNDS):
-            env_times.append(sum(env_step_time(e, n, seed * 1000 + k, poses[k] if r == 0 else None) for k, (e, n) in enumerate(zip(envs, per_house))))
+            env_times.append(
+                sum(
+                    env_step_time(e, n, seed * 1000 + k, poses[k] if r == 0 else None)
+                    for k, (e, n) in enumerate(zip(envs, per_house))
+                )
+            )
             render_times.append(sum(len(ps) / bare_render_rate(e, ps) for e, ps in zip(envs, poses)))
     finally:
         for e in envs:
@@ -124,7 +129,11 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--split", default="val")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", action="store_true", help="print exactly one JSON object on stdout")
-    ap.add_argument("--smoke", action="store_true", help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)")
+    ap.add_argument(
+        "--smoke",
+        action="store_true",
+        help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)",
+    )
     a = ap.parse_args(argv)
     if a.smoke:
         a.steps, a.houses, a.resolution = 24, 1, 16

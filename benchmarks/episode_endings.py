@@ -40,14 +40,23 @@ def run_endings(db: Path, run: str) -> dict[str, float | int | str]:
         raise SystemExit(f"{run}: a {row['status']} {row['kind']} run; allowed: a finished eval run")
     max_steps = domain_spec(row["config"]["domain"]).max_steps
     eps = [(bool(e["success"]), int(e["length"])) for e in store.episodes(run)]
-    return {"run": f"{db}#{run}", "domain": row["config"]["domain"], "max_steps": max_steps, **endings(eps, max_steps)}
+    return {
+        "run": f"{db}#{run}",
+        "domain": row["config"]["domain"],
+        "max_steps": max_steps,
+        **endings(eps, max_steps),
+    }
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--runs", help="eval runs, comma-separated: RUN or FILE.db#RUN")
     ap.add_argument("--db", type=Path, default=Path("runs.db"))
-    ap.add_argument("--smoke", action="store_true", help="hand-built episodes, no registry: checks that the script still runs (tests/test_benchmarks.py)")
+    ap.add_argument(
+        "--smoke",
+        action="store_true",
+        help="hand-built episodes, no registry: checks that the script still runs (tests/test_benchmarks.py)",
+    )
     args = ap.parse_args()
     if args.smoke:
         print(json.dumps({"smoke": endings([(True, 40), (False, 12), (False, 500)], 500)}))

@@ -24,12 +24,21 @@ def walk(domain: str, split: str, episodes: int) -> dict:
     t0, lengths, impossible = time.perf_counter(), [], []
     for seed in range(episodes):
         ep = env.preview(seed)
-        env._episode, env._scene = ep, env._navscene(ep.house_index)  # plan on the drawn episode without rendering it
+        env._episode, env._scene = (
+            ep,
+            env._navscene(ep.house_index),
+        )  # plan on the drawn episode without rendering it
         try:
             lengths.append(env.expert_plan().length)
         except NoPlan as e:
             impossible.append(
-                {"seed": seed, "house": env.house_seed(ep.house_index), "goal": ep.goal, "start": [round(ep.start.x, 2), round(ep.start.y, 2)], "why": str(e)}
+                {
+                    "seed": seed,
+                    "house": env.house_seed(ep.house_index),
+                    "goal": ep.goal,
+                    "start": [round(ep.start.x, 2), round(ep.start.y, 2)],
+                    "why": str(e),
+                }
             )
     env.close()
     return {
@@ -48,7 +57,11 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=200)
     ap.add_argument("--domains", default="pybullet-houses,sapien-scenes")
     ap.add_argument("--splits", default="train,val,test")
-    ap.add_argument("--smoke", action="store_true", help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)")
+    ap.add_argument(
+        "--smoke",
+        action="store_true",
+        help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)",
+    )
     args = ap.parse_args()
     if args.smoke:
         args.episodes, args.domains, args.splits = 3, "pybullet-houses", "val"

@@ -28,7 +28,11 @@ def main() -> None:
     ap.add_argument("--domain", default="pybullet-houses", choices=["pybullet-houses", "sapien-scenes"])
     ap.add_argument("--episodes", type=int, default=20)
     ap.add_argument("--resolution", type=int, default=32)
-    ap.add_argument("--smoke", action="store_true", help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)")
+    ap.add_argument(
+        "--smoke",
+        action="store_true",
+        help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)",
+    )
     args = ap.parse_args()
     if args.smoke:
         args.episodes, args.resolution = 2, 16

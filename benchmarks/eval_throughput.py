@@ -29,12 +29,20 @@ from transfer import evaluation
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--agent", default="pretrained:codebook", help="a shipped agent, or DB#RUN for a run's latest checkpoint")
+    ap.add_argument(
+        "--agent",
+        default="pretrained:codebook",
+        help="a shipped agent, or DB#RUN for a run's latest checkpoint",
+    )
     ap.add_argument("--domain", default="pybullet-houses", choices=["pybullet-houses", "sapien-scenes"])
     ap.add_argument("--split", default="val")
     ap.add_argument("--episodes", type=int, default=40)
     ap.add_argument("--workers", type=int, default=evaluation.EVAL_WORKERS)
-    ap.add_argument("--smoke", action="store_true", help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)")
+    ap.add_argument(
+        "--smoke",
+        action="store_true",
+        help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)",
+    )
     args = ap.parse_args()
     if args.smoke:
         args.episodes, args.workers = 2, 2
@@ -45,7 +53,9 @@ def main() -> None:
 
     def timed(name: str, workers: int) -> None:
         t0 = time.perf_counter()
-        result = evaluation.evaluate_policy(policy, args.domain, args.split, args.episodes, resolution, seed=0, workers=workers)
+        result = evaluation.evaluate_policy(
+            policy, args.domain, args.split, args.episodes, resolution, seed=0, workers=workers
+        )
         timings[name] = round(time.perf_counter() - t0, 2)
         played[name] = ([r.actions for r in result.records], result.summary["success_rate"])
 

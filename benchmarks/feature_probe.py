@@ -57,7 +57,9 @@ def collect(
         for _ in range(4):
             ep = env.episode
             frames.append(env.sim.render(ep.pose, env.domain.motion.turn_deg).rgb)
-            semantic.append(obs["rgb"])  # with observation semantic, this env's frame slot carries the semantic frame
+            semantic.append(
+                obs["rgb"]
+            )  # with observation semantic, this env's frame slot carries the semantic frame
             goals.append(GOAL_CATEGORIES.index(ep.goal))
             labels.append(env.would_succeed())
             obs = env.step(env.actions.index("RotateLeft"))[0]
@@ -81,20 +83,33 @@ def backbone_config(spec: str) -> ModelConfig:
     head, *settings = spec.split("+")
     name, _, weights = head.partition("=")
     extra = dict(s.split("=", 1) for s in settings)
-    return ModelConfig(bottleneck="none", backbone=name, backbone_weights=Path(weights) if weights else None, **extra)  # type: ignore[arg-type]
+    return ModelConfig(
+        bottleneck="none", backbone=name, backbone_weights=Path(weights) if weights else None, **extra
+    )  # type: ignore[arg-type]
 
 
-def probe(backbone: str, train: tuple, val: tuple, resolution: int, epochs: int, lr: float, seed: int) -> dict:
+def probe(
+    backbone: str, train: tuple, val: tuple, resolution: int, epochs: int, lr: float, seed: int
+) -> dict:
     torch.manual_seed(seed)
     policy = EmbCLIPPolicy(backbone_config(backbone), GOAL_CATEGORIES, image_size=resolution)
-    frames = 3 if observation_of(policy.cfg) == "semantic" else 0  # which frames of the set this backbone reads
+    frames = (
+        3 if observation_of(policy.cfg) == "semantic" else 0
+    )  # which frames of the set this backbone reads
     head = torch.nn.Linear(policy.embed_dim, 1)
     params = [p for p in [*policy.parameters(), *head.parameters()] if p.requires_grad]
     opt = torch.optim.Adam(params, lr)
     if frames == 3 and (train[3] is None or val[3] is None):
-        return {"backbone": backbone, "val_balanced_accuracy": None, "skipped": "semantic frames: pybullet-houses only"}
+        return {
+            "backbone": backbone,
+            "val_balanced_accuracy": None,
+            "skipped": "semantic frames: pybullet-houses only",
+        }
     with torch.no_grad():  # frozen backbones: features once
-        feats = [torch.cat([policy.encode(d[frames][i : i + 500]) for i in range(0, len(d[frames]), 500)]) for d in (train, val)]
+        feats = [
+            torch.cat([policy.encode(d[frames][i : i + 500]) for i in range(0, len(d[frames]), 500)])
+            for d in (train, val)
+        ]
     no_action = torch.full((1,), policy.n_actions, dtype=torch.long)
 
     def logits(f: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
@@ -105,7 +120,9 @@ def probe(backbone: str, train: tuple, val: tuple, resolution: int, epochs: int,
     for epoch in range(epochs):
         policy.train()
         for idx in torch.randperm(len(train[2])).split(128):
-            loss = F.binary_cross_entropy_with_logits(logits(feats[0][idx], train[1][idx]), train[2][idx], pos_weight=(1 - pos) / pos)
+            loss = F.binary_cross_entropy_with_logits(
+                logits(feats[0][idx], train[1][idx]), train[2][idx], pos_weight=(1 - pos) / pos
+            )
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -114,13 +131,19 @@ def probe(backbone: str, train: tuple, val: tuple, resolution: int, epochs: int,
             history.append(
                 {
                     "epoch": epoch + 1,
-                    **{name: round(balanced_accuracy(logits(f, d[1]) > 0, d[2]), 4) for name, f, d in (("train", feats[0], train), ("val", feats[1], val))},
+                    **{
+                        name: round(balanced_accuracy(logits(f, d[1]) > 0, d[2]), 4)
+                        for name, f, d in (("train", feats[0], train), ("val", feats[1], val))
+                    },
                 }
             )
     with torch.no_grad():
         pred = logits(feats[1], val[1]) > 0
     per_goal = {
-        GOAL_CATEGORIES[g]: {"balanced_accuracy": round(balanced_accuracy(pred[val[1] == g], val[2][val[1] == g]), 4), "frames": int((val[1] == g).sum())}
+        GOAL_CATEGORIES[g]: {
+            "balanced_accuracy": round(balanced_accuracy(pred[val[1] == g], val[2][val[1] == g]), 4),
+            "frames": int((val[1] == g).sum()),
+        }
         for g in sorted(set(val[1].tolist()))
     }
     return {
@@ -145,16 +168,32 @@ def frames_of(domain: str, split: str, n: int, resolution: int, seed: int, cache
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--backbones", default="random_cnn,seg_cnn", help="comma-separated NAME or NAME=WEIGHTS_FILE, each with optional +FIELD=VALUE")
-    ap.add_argument("--settings", default="pybullet-houses:pybullet-houses", help="comma-separated FIT_DOMAIN:SCORE_DOMAIN")
+    ap.add_argument(
+        "--backbones",
+        default="random_cnn,seg_cnn",
+        help="comma-separated NAME or NAME=WEIGHTS_FILE, each with optional +FIELD=VALUE",
+    )
+    ap.add_argument(
+        "--settings",
+        default="pybullet-houses:pybullet-houses",
+        help="comma-separated FIT_DOMAIN:SCORE_DOMAIN",
+    )
     ap.add_argument("--frames", type=int, default=6000)
     ap.add_argument("--val-frames", type=int, default=1500)
     ap.add_argument("--epochs", type=int, default=9)
     ap.add_argument("--lr", type=float, default=3e-4)
     ap.add_argument("--resolution", type=int, default=64)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--cache", default=None, help="a file prefix: collected frames are read from PREFIX-DOMAIN-SPLIT-N.pt if it exists, else written to it")
-    ap.add_argument("--smoke", action="store_true", help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)")
+    ap.add_argument(
+        "--cache",
+        default=None,
+        help="a file prefix: collected frames are read from PREFIX-DOMAIN-SPLIT-N.pt if it exists, else written to it",
+    )
+    ap.add_argument(
+        "--smoke",
+        action="store_true",
+        help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)",
+    )
     args = ap.parse_args()
     if args.smoke:
         args.frames, args.val_frames, args.epochs, args.backbones = 64, 32, 1, "random_cnn,semantic_oracle"
@@ -168,9 +207,15 @@ def main() -> None:
             {
                 "fit": fit,
                 "score": score or fit,
-                "positive_fraction": {"train": round(float(train[2].mean()), 4), "val": round(float(val[2].mean()), 4)},
+                "positive_fraction": {
+                    "train": round(float(train[2].mean()), 4),
+                    "val": round(float(val[2].mean()), 4),
+                },
                 "collect_seconds": round(time.perf_counter() - t0, 1),
-                "probes": [probe(b, train, val, args.resolution, args.epochs, args.lr, args.seed) for b in args.backbones.split(",")],
+                "probes": [
+                    probe(b, train, val, args.resolution, args.epochs, args.lr, args.seed)
+                    for b in args.backbones.split(",")
+                ],
             }
         )
     print(json.dumps({"frames": args.frames, "val_frames": args.val_frames, "settings": results}, indent=1))

@@ -38,7 +38,9 @@ def plot(curves: list[dict], out: Path, goal: float | None = None) -> Path:
         steps, sr = [p[0] for p in c["train_sr"]], [p[1] for p in c["train_sr"]]
         (line,) = ax.plot(steps, sr, alpha=0.25, lw=0.8)
         k = max(1, len(sr) // 40)  # a running mean over ~1/40 of the run: the raw rolling SR is noisy
-        smooth = [sum(sr[max(0, i - k + 1) : i + 1]) / len(sr[max(0, i - k + 1) : i + 1]) for i in range(len(sr))]
+        smooth = [
+            sum(sr[max(0, i - k + 1) : i + 1]) / len(sr[max(0, i - k + 1) : i + 1]) for i in range(len(sr))
+        ]
         ax.plot(steps, smooth, color=line.get_color(), label=c["label"])
     if goal is not None:
         ax.axhline(goal, color="grey", ls="--", lw=1, label=f"goal: SR {goal:g}")
@@ -47,7 +49,9 @@ def plot(curves: list[dict], out: Path, goal: float | None = None) -> Path:
     ax.set_ylabel("train SR (last 100 episodes)")
     ax.set_ylim(0, 1)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.14))  # below the axes: long labels name every switch
+    ax.legend(
+        fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.14)
+    )  # below the axes: long labels name every switch
     ax.set_title("pybullet-houses pretraining")
     buf = io.BytesIO()
     fig.savefig(buf, format="png", bbox_inches="tight")
@@ -62,8 +66,14 @@ def main() -> None:
     ap.add_argument("--db", type=Path, default=Path("benchmarks/out/curves.db"))
     ap.add_argument("--out", type=Path, default=Path("benchmarks/out/learning_curve"))
     ap.add_argument("--goal", type=float, default=None, help="draw this SR as a dashed line")
-    ap.add_argument("--runs", default="", help="plot these registry runs (comma-separated ids) instead of training")
-    ap.add_argument("--smoke", action="store_true", help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)")
+    ap.add_argument(
+        "--runs", default="", help="plot these registry runs (comma-separated ids) instead of training"
+    )
+    ap.add_argument(
+        "--smoke",
+        action="store_true",
+        help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)",
+    )
     args = ap.parse_args()
     if args.smoke:
         args.preset, args.models = "smoke", "baseline,codebook"
@@ -71,7 +81,12 @@ def main() -> None:
     args.db.parent.mkdir(parents=True, exist_ok=True)
     if not runs:  # --models, --preset and --set apply only here
         for model in args.models.split(","):
-            runs.append((args.db, pretrain(resolve_config("pybullet-houses", model, args.preset, None, args.sets), args.db)))
+            runs.append(
+                (
+                    args.db,
+                    pretrain(resolve_config("pybullet-houses", model, args.preset, None, args.sets), args.db),
+                )
+            )
     curves = []
     for db, run in runs:
         store = RunStore.open(db)
@@ -94,7 +109,15 @@ def main() -> None:
     result = {"png": str(plot(curves, args.out.with_suffix(".png"), args.goal)), "runs": curves}
     atomic_write_bytes(args.out.with_suffix(".json"), json.dumps(result, indent=1).encode())
     print(
-        json.dumps({"png": result["png"], "runs": [{k: c[k] for k in ("run", "label", "model", "backbone", "shaping", "status", "summary")} for c in curves]})
+        json.dumps(
+            {
+                "png": result["png"],
+                "runs": [
+                    {k: c[k] for k in ("run", "label", "model", "backbone", "shaping", "status", "summary")}
+                    for c in curves
+                ],
+            }
+        )
     )
 
 

@@ -33,13 +33,17 @@ def scored(db: Path, run: str) -> tuple[str, list[EpisodeScore]]:
         raise SystemExit(f"{run}: a {row['kind']} run; allowed: an eval run")
     manifest = (row["summary"] or {}).get("manifest")
     if manifest is None:
-        raise SystemExit(f"{run}: no episode manifest in its summary (not a finished evaluation?); allowed: a finished eval run")
+        raise SystemExit(
+            f"{run}: no episode manifest in its summary (not a finished evaluation?); allowed: a finished eval run"
+        )
     return str(manifest), scores(store, run)
 
 
 def paired(a: dict[int, bool], b: dict[int, bool]) -> dict[str, float | int]:
     if set(a) != set(b):
-        raise SystemExit(f"the two evaluations played different episodes ({len(a)} and {len(b)}); allowed: the same manifest episodes")
+        raise SystemExit(
+            f"the two evaluations played different episodes ({len(a)} and {len(b)}); allowed: the same manifest episodes"
+        )
     only_a = sum(a[k] and not b[k] for k in a)
     only_b = sum(b[k] and not a[k] for k in a)
     return {
@@ -56,13 +60,23 @@ def paired_runs(refs_a: list[tuple[Path, str]], refs_b: list[tuple[Path, str]]) 
     """One pair: its counts. Several (one eval run per seed, the same seed order on both sides):
     each seed's counts and the pooled difference b minus a of every table column, paired."""
     if len(refs_a) != len(refs_b) or not refs_a:
-        raise SystemExit(f"--a names {len(refs_a)} eval runs and --b {len(refs_b)}; allowed: as many on each side, one per seed")
+        raise SystemExit(
+            f"--a names {len(refs_a)} eval runs and --b {len(refs_b)}; allowed: as many on each side, one per seed"
+        )
     pairs, sides = [], {"a": {}, "b": {}}
     for seed, ((db_a, run_a), (db_b, run_b)) in enumerate(zip(refs_a, refs_b)):
         (man_a, a), (man_b, b) = scored(db_a, run_a), scored(db_b, run_b)
         if man_a != man_b:
-            raise SystemExit(f"{run_a} and {run_b} were scored on different episode manifests ({man_a}, {man_b}); allowed: the same manifest")
-        pairs.append({"a": f"{db_a}#{run_a}", "b": f"{db_b}#{run_b}", **paired({e.episode: e.success for e in a}, {e.episode: e.success for e in b})})
+            raise SystemExit(
+                f"{run_a} and {run_b} were scored on different episode manifests ({man_a}, {man_b}); allowed: the same manifest"
+            )
+        pairs.append(
+            {
+                "a": f"{db_a}#{run_a}",
+                "b": f"{db_b}#{run_b}",
+                **paired({e.episode: e.success for e in a}, {e.episode: e.success for e in b}),
+            }
+        )
         sides["a"][seed], sides["b"][seed] = a, b
     if len(pairs) == 1:
         return pairs[0]
@@ -76,10 +90,22 @@ def main() -> None:
     ap.add_argument("--a", help="the first eval run: RUN or FILE.db#RUN")
     ap.add_argument("--b", help="the second eval run")
     ap.add_argument("--db", type=Path, default=Path("runs.db"))
-    ap.add_argument("--smoke", action="store_true", help="a hand-built pair, no registry: checks that the script still runs (tests/test_benchmarks.py)")
+    ap.add_argument(
+        "--smoke",
+        action="store_true",
+        help="a hand-built pair, no registry: checks that the script still runs (tests/test_benchmarks.py)",
+    )
     args = ap.parse_args()
     if args.smoke:
-        print(json.dumps({"a": "smoke", "b": "smoke", **paired({0: True, 1: True, 2: False}, {0: False, 1: True, 2: False})}))
+        print(
+            json.dumps(
+                {
+                    "a": "smoke",
+                    "b": "smoke",
+                    **paired({0: True, 1: True, 2: False}, {0: False, 1: True, 2: False}),
+                }
+            )
+        )
         return
     if not args.a or not args.b:
         raise SystemExit("give --a and --b: two eval runs")

@@ -46,7 +46,10 @@ def measure(domain: str, resolution: int, n: int, seed: int) -> dict:
     env.close()
     out["same_house_reset_in_steps"] = round(out["same_house_reset_ms"] / out["step_ms"], 2)
     done = ACTIONS.index("Done")
-    for label, kwargs in (("registered", {}), ("one_episode_per_house", {"episodes_per_house": 1, "min_steps_per_house": 0})):
+    for label, kwargs in (
+        ("registered", {}),
+        ("one_episode_per_house", {"episodes_per_house": 1, "min_steps_per_house": 0}),
+    ):
         client = gym.make(f"transfer/{domain}-v0", resolution=resolution, **kwargs)
         client.reset(seed=seed)
         t0 = time.perf_counter()
@@ -56,7 +59,9 @@ def measure(domain: str, resolution: int, n: int, seed: int) -> dict:
                 client.reset()
         out[f"client_{label}_steps_per_s"] = round(n / (time.perf_counter() - t0), 1)
         client.close()
-    out["client_registered_over_one_episode_per_house"] = round(out["client_registered_steps_per_s"] / out["client_one_episode_per_house_steps_per_s"], 2)
+    out["client_registered_over_one_episode_per_house"] = round(
+        out["client_registered_steps_per_s"] / out["client_one_episode_per_house_steps_per_s"], 2
+    )
     return out
 
 
@@ -66,11 +71,19 @@ def main() -> None:
     ap.add_argument("--resolution", type=int, default=64)
     ap.add_argument("--resets", type=int, default=60)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--smoke", action="store_true", help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)")
+    ap.add_argument(
+        "--smoke",
+        action="store_true",
+        help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)",
+    )
     args = ap.parse_args()
     if args.smoke:
         args.domains, args.resolution, args.resets = "pybullet-houses", 16, 4
-    print(json.dumps({"rows": [measure(d, args.resolution, args.resets, args.seed) for d in args.domains.split(",")]}))
+    print(
+        json.dumps(
+            {"rows": [measure(d, args.resolution, args.resets, args.seed) for d in args.domains.split(",")]}
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -64,7 +64,9 @@ class Watched:
         self.inner, self.name, self.episodes = inner, inner.name, []
 
     def reset(self, env: ObjectNavEnv) -> None:
-        if hasattr(self.inner, "seed_episode"):  # a trained policy: manifest episode i on its own stream, as `transfer eval` plays it
+        if hasattr(
+            self.inner, "seed_episode"
+        ):  # a trained policy: manifest episode i on its own stream, as `transfer eval` plays it
             self.inner.seed_episode(len(self.episodes))
         self.inner.reset(env)
         self.episodes.append(Episode(start_distance=env.episode.distance))
@@ -87,10 +89,20 @@ class Watched:
         e.min_distance = min(e.min_distance, env.episode.distance)
 
 
-def diagnose(agent: Agent, domain: str, split: str, episodes: int, resolution: int, observation: str = "rgb") -> dict:
+def diagnose(
+    agent: Agent, domain: str, split: str, episodes: int, resolution: int, observation: str = "rgb"
+) -> dict:
     watched = Watched(agent)
     env = open_env(domain, split, resolution, observation=observation)  # an oracle agent's privileged frames
-    result = evaluate_agent(domain, watched, split, episodes, resolution, env=env, on_episode=lambda i, record: watched.finish(env))
+    result = evaluate_agent(
+        domain,
+        watched,
+        split,
+        episodes,
+        resolution,
+        env=env,
+        on_episode=lambda i, record: watched.finish(env),
+    )
     eps = watched.episodes
     success_steps = sum(e.success_steps for e in eps)
     other_steps = sum(e.steps - e.success_steps for e in eps)
@@ -101,8 +113,12 @@ def diagnose(agent: Agent, domain: str, split: str, episodes: int, resolution: i
         "success_rate": result.summary["success_rate"],
         "mean_length": float(np.mean([e.steps for e in eps])),
         "reached_success_state": float(np.mean(reached)),
-        "success_given_reached": float(np.mean([r.success for r, hit in zip(result.records, reached) if hit])) if any(reached) else None,
-        "p_done_in_success_state": sum(e.done_in_success for e in eps) / success_steps if success_steps else None,
+        "success_given_reached": float(np.mean([r.success for r, hit in zip(result.records, reached) if hit]))
+        if any(reached)
+        else None,
+        "p_done_in_success_state": sum(e.done_in_success for e in eps) / success_steps
+        if success_steps
+        else None,
         "p_done_elsewhere": sum(e.done_elsewhere for e in eps) / other_steps if other_steps else None,
         "mean_start_distance_m": float(np.mean([e.start_distance for e in eps])),
         "mean_closest_distance_m": float(np.mean([e.min_distance for e in eps])),
@@ -117,14 +133,20 @@ def main() -> None:
     ap.add_argument("--checkpoint", default="latest")
     ap.add_argument("--split", default="val")
     ap.add_argument("--episodes", type=int, default=50)
-    ap.add_argument("--smoke", action="store_true", help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)")
+    ap.add_argument(
+        "--smoke",
+        action="store_true",
+        help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)",
+    )
     args = ap.parse_args()
     if args.smoke:
         args.episodes = 2
     policy, cfg, step = load_run_policy(RunStore.open(args.db), args.run, args.checkpoint)
     d = cfg.domain
     rows = [
-        diagnose(PolicyAgent(policy), d.name, args.split, args.episodes, d.resolution, observation_of(cfg.model)),
+        diagnose(
+            PolicyAgent(policy), d.name, args.split, args.episodes, d.resolution, observation_of(cfg.model)
+        ),
         diagnose(RandomAgent(), d.name, args.split, args.episodes, d.resolution),
         diagnose(RandomWalk(), d.name, args.split, args.episodes, d.resolution),
     ]

@@ -37,7 +37,9 @@ def timed_trials(db: Path, spec: sweep_mod.SweepSpec, jobs: int) -> tuple[float,
     wall = time.perf_counter() - t0
     rows = sweeps.trials(store, sweep)
     if any(r["status"] != "finished" for r in rows):
-        raise SystemExit(f"jobs {jobs}: a trial did not finish: {[(r['lr'], r['status'], r.get('error')) for r in rows]}")
+        raise SystemExit(
+            f"jobs {jobs}: a trial did not finish: {[(r['lr'], r['status'], r.get('error')) for r in rows]}"
+        )
     return round(wall, 1), [round(r["ended"] - r["started"], 1) for r in rows]
 
 
@@ -47,11 +49,21 @@ def main() -> None:
     ap.add_argument("--domain", default="sapien-scenes", choices=["pybullet-houses", "sapien-scenes"])
     ap.add_argument("--steps", type=int, default=8192, help="PPO steps a trial")
     ap.add_argument("--val-episodes", type=int, default=10)
-    ap.add_argument("--smoke", action="store_true", help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)")
+    ap.add_argument(
+        "--smoke",
+        action="store_true",
+        help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)",
+    )
     args = ap.parse_args()
     preset = None
     if args.smoke:
-        args.agent, args.domain, args.steps, args.val_episodes, preset = "pretrained:codebook", "pybullet-houses", 64, 2, "smoke"
+        args.agent, args.domain, args.steps, args.val_episodes, preset = (
+            "pretrained:codebook",
+            "pybullet-houses",
+            64,
+            2,
+            "smoke",
+        )
     spec = sweep_mod.SweepSpec(
         source=args.agent,
         domain=args.domain,
@@ -62,7 +74,13 @@ def main() -> None:
         overrides=(f"ppo.total_steps={args.steps}",),
         val_episodes=args.val_episodes,
     )
-    out: dict[str, object] = {"agent": args.agent, "domain": args.domain, "steps": args.steps, "val_episodes": args.val_episodes, "trials": 2}
+    out: dict[str, object] = {
+        "agent": args.agent,
+        "domain": args.domain,
+        "steps": args.steps,
+        "val_episodes": args.val_episodes,
+        "trials": 2,
+    }
     walls = {}
     for jobs in (1, 2):
         with tempfile.TemporaryDirectory() as scratch:

@@ -30,16 +30,34 @@ from transfer.teacher import TEACHERS, make_teacher
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--agent", default="pretrained:codebook-2m", help="a shipped agent, or DB#RUN for a run's latest checkpoint")
+    ap.add_argument(
+        "--agent",
+        default="pretrained:codebook-2m",
+        help="a shipped agent, or DB#RUN for a run's latest checkpoint",
+    )
     ap.add_argument("--domain", default="sapien-scenes", choices=["pybullet-houses", "sapien-scenes"])
     ap.add_argument("--split", default="train")
     ap.add_argument("--teacher", default="explorer", choices=list(TEACHERS))
     ap.add_argument("--episodes", type=int, default=20)
-    ap.add_argument("--max-steps", type=int, default=None, help="count at most this many steps of an episode (default: to its end)")
-    ap.add_argument("--smoke", action="store_true", help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)")
+    ap.add_argument(
+        "--max-steps",
+        type=int,
+        default=None,
+        help="count at most this many steps of an episode (default: to its end)",
+    )
+    ap.add_argument(
+        "--smoke",
+        action="store_true",
+        help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)",
+    )
     args = ap.parse_args()
     if args.smoke:
-        args.agent, args.domain, args.episodes, args.max_steps = "pretrained:codebook", "pybullet-houses", 1, 20
+        args.agent, args.domain, args.episodes, args.max_steps = (
+            "pretrained:codebook",
+            "pybullet-houses",
+            1,
+            20,
+        )
     with tempfile.TemporaryDirectory() as scratch:
         policy, resolution = load_agent(args.agent, Path(scratch))
     torch.manual_seed(0)

@@ -74,7 +74,12 @@ def draw_map(seed: int, out: Path, resolution: int, at: tuple[int, ...] = (12, 4
     grid, opaque = env.scene.grid, teacher.opaque
     fig = Figure(figsize=(4.2 * len(snaps), 4.4), dpi=90)
     FigureCanvasAgg(fig)
-    extent = (grid.origin[0], grid.origin[0] + grid.shape[1] * grid.cell, grid.origin[1], grid.origin[1] + grid.shape[0] * grid.cell)
+    extent = (
+        grid.origin[0],
+        grid.origin[0] + grid.shape[1] * grid.cell,
+        grid.origin[1],
+        grid.origin[1] + grid.shape[0] * grid.cell,
+    )
     for i, (step, seen, walked) in enumerate(snaps):
         ax = fig.add_subplot(1, len(snaps), i + 1)
         img = np.zeros((*grid.shape, 3))
@@ -105,11 +110,27 @@ def draw_map(seed: int, out: Path, resolution: int, at: tuple[int, ...] = (12, 4
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--teachers", default=",".join(TEACHERS), help=f"comma list of {', '.join(TEACHERS)}")
-    p.add_argument("--episodes", type=int, default=20, help="val episodes (seeds 0..N-1), the same for every teacher")
-    p.add_argument("--resolution", type=int, default=32, help="frame size: the teachers do not look at frames, the env still renders")
-    p.add_argument("--map", type=Path, default=None, help="also draw the frontier teacher's seen map of one episode to this PNG")
+    p.add_argument(
+        "--episodes", type=int, default=20, help="val episodes (seeds 0..N-1), the same for every teacher"
+    )
+    p.add_argument(
+        "--resolution",
+        type=int,
+        default=32,
+        help="frame size: the teachers do not look at frames, the env still renders",
+    )
+    p.add_argument(
+        "--map",
+        type=Path,
+        default=None,
+        help="also draw the frontier teacher's seen map of one episode to this PNG",
+    )
     p.add_argument("--map-seed", type=int, default=16)
-    p.add_argument("--smoke", action="store_true", help="2 episodes and a map of episode 0 (teachers-smoke.png in the working folder): checks the script runs")
+    p.add_argument(
+        "--smoke",
+        action="store_true",
+        help="2 episodes and a map of episode 0 (teachers-smoke.png in the working folder): checks the script runs",
+    )
     args = p.parse_args()
     if args.smoke:
         args.episodes, args.map, args.map_seed = 2, Path("teachers-smoke.png"), 0
@@ -117,7 +138,10 @@ def main() -> None:
     unknown = [t for t in names if t not in TEACHERS]
     if unknown:
         raise SystemExit(f"error: unknown teacher {unknown[0]!r}; allowed: {', '.join(TEACHERS)}")
-    result: dict = {"episodes": args.episodes, "teachers": {t: act(t, args.episodes, args.resolution) for t in names}}
+    result: dict = {
+        "episodes": args.episodes,
+        "teachers": {t: act(t, args.episodes, args.resolution) for t in names},
+    }
     if args.map is not None:
         result["map"] = str(draw_map(args.map_seed, args.map, args.resolution))
     print(json.dumps(result, indent=1))

@@ -113,13 +113,26 @@ def _time_matmul(m: int, k: int, n: int, repeats: int) -> float:
     return repeats * 2 * m * k * n / (time.perf_counter() - t0) / 1e9
 
 
-def flop_ceiling(policy, cfg, rows: int, acting_flops: float, update_flops: float, env_cpu_s: float, non_env_cpu_s: float, env_sps: float) -> dict:
+def flop_ceiling(
+    policy,
+    cfg,
+    rows: int,
+    acting_flops: float,
+    update_flops: float,
+    env_cpu_s: float,
+    non_env_cpu_s: float,
+    env_sps: float,
+) -> dict:
     """The loop's matmuls and convolutions (what FlopCounterMode counts: elementwise work, Adam and
     Python are left out) done at this machine's matmul peak per core, on top of the env's own CPU
     time (`env_cpu_s` a step), spread over every core: a train/env ceiling no tuning of the rest
     could beat. Figures per env step."""
     threads, cores = torch.get_num_threads(), os.cpu_count() or 1
-    shape = (rows, cfg.model.action_dim + 32 * 49, 3 * cfg.model.hidden)  # the GRU input projection's over one rollout
+    shape = (
+        rows,
+        cfg.model.action_dim + 32 * 49,
+        3 * cfg.model.hidden,
+    )  # the GRU input projection's over one rollout
     peak_all, peak_one = sgemm_gflops(*shape, threads=threads), sgemm_gflops(*shape, threads=1)
     per_core = 1e9 * max(peak_one, peak_all / threads)
     math_s = (acting_flops + update_flops) / per_core
@@ -139,7 +152,9 @@ def flop_ceiling(policy, cfg, rows: int, acting_flops: float, update_flops: floa
 def training_loop(cfg) -> tuple[Trainer, Sampler]:
     """The trainer and sampler of the training loop for `cfg`, as pretraining builds them (its teacher included), in train mode."""
     torch.manual_seed(0)
-    sampler = Sampler(env_factory(cfg), cfg.ppo.num_envs, cfg.ppo.workers, cfg.run.seed, teacher=cfg.ppo.teacher)
+    sampler = Sampler(
+        env_factory(cfg), cfg.ppo.num_envs, cfg.ppo.workers, cfg.run.seed, teacher=cfg.ppo.teacher
+    )
     trainer = Trainer(cfg, build_policy(cfg), sampler)
     trainer.policy.train()
     return trainer, sampler
@@ -201,8 +216,14 @@ def main() -> None:
         "(e.g. the general encoder against the sem_cnn recipe: --learned --base learned --recipe model.backbone=efficientnet_lite0 "
         "--recipe model.backbone_weights=null)",
     )
-    ap.add_argument("--rounds", type=int, default=2, help="with --recipe or --learned: alternations of base and recipe")
-    ap.add_argument("--smoke", action="store_true", help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)")
+    ap.add_argument(
+        "--rounds", type=int, default=2, help="with --recipe or --learned: alternations of base and recipe"
+    )
+    ap.add_argument(
+        "--smoke",
+        action="store_true",
+        help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)",
+    )
     args = ap.parse_args()
     if args.smoke:
         args.preset, args.updates = "smoke", 1
@@ -210,11 +231,17 @@ def main() -> None:
     if args.recipe is not None or args.learned:
         extra = args.recipe or []
         if args.learned and args.preset not in PRETRAIN_RECIPES:
-            raise SystemExit(f"preset {args.preset!r} has no learned recipe; allowed: {', '.join(PRETRAIN_RECIPES)}")
+            raise SystemExit(
+                f"preset {args.preset!r} has no learned recipe; allowed: {', '.join(PRETRAIN_RECIPES)}"
+            )
         # The config `transfer pretrain` would train: the recipe laid under the preset as it does.
-        recipe = resolve_config("pybullet-houses", args.model, args.preset, None, [*args.sets, *extra], paper=not args.learned)
+        recipe = resolve_config(
+            "pybullet-houses", args.model, args.preset, None, [*args.sets, *extra], paper=not args.learned
+        )
         if args.learned and args.base == "learned":
-            cfg = resolve_config("pybullet-houses", args.model, args.preset, None, list(args.sets), paper=False)
+            cfg = resolve_config(
+                "pybullet-houses", args.model, args.preset, None, list(args.sets), paper=False
+            )
         rounds = 1 if args.smoke else args.rounds
         out = {
             "preset": args.preset,
@@ -225,7 +252,11 @@ def main() -> None:
             "updates": args.updates,
             **side_by_side(cfg, recipe, args.updates, rounds),
         }
-        print(json.dumps({**out, "cores": os.cpu_count(), "jemalloc": "jemalloc" in os.environ.get("LD_PRELOAD", "")}))
+        print(
+            json.dumps(
+                {**out, "cores": os.cpu_count(), "jemalloc": "jemalloc" in os.environ.get("LD_PRELOAD", "")}
+            )
+        )
         return
     steps = rollout_length(cfg.ppo.rollout_stages, 10**12)  # the post-warm-up rollout length
     env_sps = env_rate(cfg, steps)
@@ -250,7 +281,10 @@ def main() -> None:
     train_sps = args.updates * steps * cfg.ppo.num_envs / train_wall
     sampler.close()
     replay_sps, replay_rewards, replay_cpu = replay_rate(cfg, actions, timed_from=1)
-    n_steps, n_one = args.updates * steps * cfg.ppo.num_envs, steps * cfg.ppo.num_envs  # the timed steps; one rollout's
+    n_steps, n_one = (
+        args.updates * steps * cfg.ppo.num_envs,
+        steps * cfg.ppo.num_envs,
+    )  # the timed steps; one rollout's
     cores = os.cpu_count() or 1
     # With every core busy the loop could do no better than its CPU time spread over all cores:
     # the best train/env ratio this work allows here, however it were overlapped.

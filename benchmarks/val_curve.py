@@ -45,10 +45,17 @@ def scored(store: RunStore, episodes: int) -> dict[tuple[str, int, str], dict]:
 def lineage(store: RunStore, run: str) -> list[tuple[str, int]]:
     """(run, step) of each checkpoint of `run` and of the pretrain runs it branched from, oldest
     first: an ancestor's up to the one its child began from."""
-    return [(row["id"], ck["step"]) for row, began in branch_lineage(store, run) for ck in store.checkpoints(row["id"]) if began is None or ck["step"] <= began]
+    return [
+        (row["id"], ck["step"])
+        for row, began in branch_lineage(store, run)
+        for ck in store.checkpoints(row["id"])
+        if began is None or ck["step"] <= began
+    ]
 
 
-def curve(db: Path, run: str, episodes: int, every: int = 1, follow: bool = False, scored_only: bool = False) -> dict:
+def curve(
+    db: Path, run: str, episodes: int, every: int = 1, follow: bool = False, scored_only: bool = False
+) -> dict:
     """Val SR and SPL at every `every`-th checkpoint of `run` (and, with `follow`, of the runs it
     branched from); `scored_only` plays no episode and keeps only checkpoints already scored. An
     adaptation's curve starts at step 0 with its source played zero-shot in the target domain."""
@@ -62,7 +69,11 @@ def curve(db: Path, run: str, episodes: int, every: int = 1, follow: bool = Fals
     if adapt:
         wanted.insert(0, (run_of(adapt["source"]), int(adapt["checkpoint"]), 0))
     done = scored(store, episodes)
-    paths = {(owner, ck["step"]): ck["path"] for owner in dict.fromkeys(o for o, _, _ in wanted) for ck in store.checkpoints(owner)}
+    paths = {
+        (owner, ck["step"]): ck["path"]
+        for owner in dict.fromkeys(o for o, _, _ in wanted)
+        for ck in store.checkpoints(owner)
+    }
     points, missing = [], []
     for owner, step, x in wanted:
         summary = done.get((owner, step, domain))
@@ -75,8 +86,18 @@ def curve(db: Path, run: str, episodes: int, every: int = 1, follow: bool = Fals
             continue
         if summary is None:
             policy, cfg, step = load_run_policy(store, owner, str(step))
-            _, summary = record_eval(store, owner, step, policy, domain, "val", episodes, cfg.domain.resolution)
-        points.append({"step": x, "run": owner, "checkpoint": step, "success_rate": summary["success_rate"], "spl": summary["spl"]})
+            _, summary = record_eval(
+                store, owner, step, policy, domain, "val", episodes, cfg.domain.resolution
+            )
+        points.append(
+            {
+                "step": x,
+                "run": owner,
+                "checkpoint": step,
+                "success_rate": summary["success_rate"],
+                "spl": summary["spl"],
+            }
+        )
     stages = list(dict.fromkeys(owner for owner, _ in checkpoints)) or [run]
     what = f"{domain} {'adaptation' if adapt else 'pretraining'}"
     # An adaptation is named as tables name it: its source's label, then what it fine-tuned.
@@ -137,26 +158,43 @@ def plot(curves: list[dict], out: Path, goal: float | None, per_run: bool = Fals
     FigureCanvasAgg(fig)
     # One of two fixed scales, so that figures of one experiment still compare: 0..0.5 while no
     # point passes 0.5 (adaptation SRs here are 0.1-0.3), else 0..1.
-    top = 1.0 if any(p[k] > 0.5 for c in curves for p in c["points"] for k in ("success_rate", "spl")) else 0.5
+    top = (
+        1.0 if any(p[k] > 0.5 for c in curves for p in c["points"] for k in ("success_rate", "spl")) else 0.5
+    )
     for i, (key, name) in enumerate((("success_rate", "val SR"), ("spl", "val SPL"))):
         ax = fig.add_subplot(1, 2, i + 1)
         for members in groups.values():
             first = members[0]
             style = {"color": colours[first["model"]], "ls": part_style(first["part"]), "marker": "o"}
-            seeds = {j: [(p["step"], p[key]) for p in m["points"]] for j, m in enumerate(members) if m["points"]}
+            seeds = {
+                j: [(p["step"], p[key]) for p in m["points"]] for j, m in enumerate(members) if m["points"]
+            }
             if not seeds:
                 continue
             if len(seeds) == 1:
                 (pts,) = seeds.values()
                 runs = " > ".join(first["lineage"])
-                ax.plot([s for s, _ in pts], [v for _, v in pts], label=f"{names[first['label']]} ({runs})", **style)
+                ax.plot(
+                    [s for s, _ in pts],
+                    [v for _, v in pts],
+                    label=f"{names[first['label']]} ({runs})",
+                    **style,
+                )
                 continue
             grid, mean, low, high = mean_band(first["label"], seeds)
-            ax.plot(grid, mean, label=f"{names[first['label']]} (mean of {len(seeds)} runs, band min..max)", **style)
+            ax.plot(
+                grid,
+                mean,
+                label=f"{names[first['label']]} (mean of {len(seeds)} runs, band min..max)",
+                **style,
+            )
             ax.fill_between(grid, low, high, color=style["color"], alpha=0.12, lw=0)
         if goal is not None and key == "success_rate":
             ax.axhline(goal, color="grey", ls="--", lw=1, label=f"goal: SR {goal:g}")
-        ax.set_xlabel("env steps" + (" of adaptation (0: zero-shot)" if any("adaptation" in c["what"] for c in curves) else ""))
+        ax.set_xlabel(
+            "env steps"
+            + (" of adaptation (0: zero-shot)" if any("adaptation" in c["what"] for c in curves) else "")
+        )
         ax.xaxis.set_major_formatter(EngFormatter(sep=""))  # 50k, 2M: tick labels that do not run together
         ax.set_ylabel(f"{name} ({curves[0]['episodes']} episodes)" if curves else name)
         ax.set_ylim(0, top)
@@ -175,12 +213,26 @@ def main() -> None:
     ap.add_argument("--db", type=Path, default=Path("runs.db"))
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--every", type=int, default=1, help="score every k-th checkpoint")
-    ap.add_argument("--lineage", action="store_true", help="follow each run back through the runs it branched from (pretrain --branch): one curve")
-    ap.add_argument("--scored-only", action="store_true", help="play no episode: only the checkpoints already scored on --episodes episodes")
+    ap.add_argument(
+        "--lineage",
+        action="store_true",
+        help="follow each run back through the runs it branched from (pretrain --branch): one curve",
+    )
+    ap.add_argument(
+        "--scored-only",
+        action="store_true",
+        help="play no episode: only the checkpoints already scored on --episodes episodes",
+    )
     ap.add_argument("--goal", type=float, default=None)
-    ap.add_argument("--per-run", action="store_true", help="one line per run, not the mean of each label's runs")
+    ap.add_argument(
+        "--per-run", action="store_true", help="one line per run, not the mean of each label's runs"
+    )
     ap.add_argument("--out", type=Path, default=Path("benchmarks/out/val_curve"))
-    ap.add_argument("--smoke", action="store_true", help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)")
+    ap.add_argument(
+        "--smoke",
+        action="store_true",
+        help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)",
+    )
     args = ap.parse_args()
     if args.smoke:
         args.episodes = 2
@@ -188,9 +240,15 @@ def main() -> None:
     curves = [curve(db, run, args.episodes, args.every, args.lineage, args.scored_only) for db, run in pairs]
     for c in curves:
         if c.get("missing"):
-            print(f"{c['run']}: {len(c['missing'])} checkpoint(s) unscored and no longer on disk, left out of the curve", file=sys.stderr)
+            print(
+                f"{c['run']}: {len(c['missing'])} checkpoint(s) unscored and no longer on disk, left out of the curve",
+                file=sys.stderr,
+            )
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    result = {"png": str(plot(curves, args.out.with_suffix(".png"), args.goal, args.per_run)), "curves": curves}
+    result = {
+        "png": str(plot(curves, args.out.with_suffix(".png"), args.goal, args.per_run)),
+        "curves": curves,
+    }
     atomic_write_bytes(args.out.with_suffix(".json"), json.dumps(result, indent=1).encode())
     print(json.dumps(result))
 

@@ -56,7 +56,9 @@ def main() -> None:
     p.add_argument("--episodes", type=int, default=40)
     p.add_argument("--steps", type=int, default=50, help="random-walk steps per episode at most")
     p.add_argument("--resolution", type=int, default=64)
-    p.add_argument("--smoke", action="store_true", help="2 episodes of 5 steps at 32 px: checks the script runs")
+    p.add_argument(
+        "--smoke", action="store_true", help="2 episodes of 5 steps at 32 px: checks the script runs"
+    )
     args = p.parse_args()
     if args.smoke:
         args.episodes, args.steps, args.resolution = 2, 5, 32

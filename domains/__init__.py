@@ -9,7 +9,10 @@ from __future__ import annotations
 
 import gymnasium as gym
 
-DOMAIN_NAMES: tuple[str, ...] = ("pybullet-houses", "sapien-scenes")  # = domains.registry.DOMAINS's keys (a test checks)
+DOMAIN_NAMES: tuple[str, ...] = (
+    "pybullet-houses",
+    "sapien-scenes",
+)  # = domains.registry.DOMAINS's keys (a test checks)
 # House reuse, the one source for gymnasium clients and the project's own training config: building
 # a house costs about 25 steps' time, so a fresh policy whose episodes end at once would otherwise
 # spend its time building houses. A client can pass its own values to gymnasium.make.
@@ -21,6 +24,10 @@ for _name in DOMAIN_NAMES:
         gym.register(
             id=f"transfer/{_name}-v0",
             entry_point="domains.registry:make_env",
-            kwargs={"name": _name, "episodes_per_house": EPISODES_PER_HOUSE, "min_steps_per_house": MIN_STEPS_PER_HOUSE},
+            kwargs={
+                "name": _name,
+                "episodes_per_house": EPISODES_PER_HOUSE,
+                "min_steps_per_house": MIN_STEPS_PER_HOUSE,
+            },
             disable_env_checker=True,
         )

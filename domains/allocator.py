@@ -22,7 +22,13 @@ DECAY_MS = {"dirty": 10_000, "muzzy": 0}
 def _mallctl() -> ctypes._CFuncPtr | None:  # type: ignore[name-defined]
     fn = getattr(ctypes.CDLL(None), "mallctl", None)  # present only where jemalloc is loaded
     if fn is not None:
-        fn.argtypes = [ctypes.c_char_p, ctypes.c_void_p, ctypes.POINTER(ctypes.c_size_t), ctypes.c_void_p, ctypes.c_size_t]
+        fn.argtypes = [
+            ctypes.c_char_p,
+            ctypes.c_void_p,
+            ctypes.POINTER(ctypes.c_size_t),
+            ctypes.c_void_p,
+            ctypes.c_size_t,
+        ]
         fn.restype = ctypes.c_int
     return fn
 
@@ -57,7 +63,9 @@ def decay_on() -> bool:
                 continue  # this kind decays already
             changed |= _write(fn, f"arenas.{kind}_decay_ms", ms)  # arenas made from now on
             for i in range(_read(fn, "arenas.narenas", ctypes.c_uint)):
-                changed |= _write(fn, f"arena.{i}.{kind}_decay_ms", ms)  # fails for an arena not in use: nothing to do
+                changed |= _write(
+                    fn, f"arena.{i}.{kind}_decay_ms", ms
+                )  # fails for an arena not in use: nothing to do
         return changed
     except OSError:
         return False

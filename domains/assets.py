@@ -58,7 +58,13 @@ def sphere(d: float, offset: tuple[float, float, float], color: RGB) -> Part:
 
 Builder = Callable[[np.random.Generator, Palette], list[Part]]
 WOOD: list[RGB] = [(0.55, 0.37, 0.2), (0.72, 0.55, 0.35), (0.35, 0.22, 0.12), (0.85, 0.75, 0.6)]
-FABRIC: list[RGB] = [(0.3, 0.35, 0.55), (0.55, 0.2, 0.2), (0.4, 0.5, 0.35), (0.6, 0.58, 0.52), (0.25, 0.25, 0.28)]
+FABRIC: list[RGB] = [
+    (0.3, 0.35, 0.55),
+    (0.55, 0.2, 0.2),
+    (0.4, 0.5, 0.35),
+    (0.6, 0.58, 0.52),
+    (0.25, 0.25, 0.28),
+]
 CERAMIC: list[RGB] = [(0.9, 0.9, 0.88), (0.25, 0.4, 0.7), (0.2, 0.55, 0.45), (0.75, 0.3, 0.25)]
 
 
@@ -82,7 +88,10 @@ def apple(rng: np.random.Generator, pal: Palette) -> list[Part]:
 def baseball_bat(rng: np.random.Generator, pal: Palette) -> list[Part]:
     c = pal.color(rng, _pick(rng, [(0.8, 0.65, 0.4), (0.7, 0.7, 0.72), (0.15, 0.15, 0.15)]))
     grip = pal.color(rng, (0.1, 0.1, 0.1))
-    return [cyl(0.07, 0.5, (0.15, 0, 0.035), c, axis="x"), cyl(0.035, 0.36, (-0.28, 0, 0.035), grip, axis="x")]
+    return [
+        cyl(0.07, 0.5, (0.15, 0, 0.035), c, axis="x"),
+        cyl(0.035, 0.36, (-0.28, 0, 0.035), grip, axis="x"),
+    ]
 
 
 def basketball(rng: np.random.Generator, pal: Palette) -> list[Part]:
@@ -92,7 +101,10 @@ def basketball(rng: np.random.Generator, pal: Palette) -> list[Part]:
 
 def bed(rng: np.random.Generator, pal: Palette) -> list[Part]:
     length, width = rng.uniform(1.9, 2.1), rng.uniform(1.2, 1.8)
-    frame, sheet = pal.color(rng, _pick(rng, WOOD)), pal.color(rng, _pick(rng, [(0.92, 0.92, 0.9), (0.6, 0.7, 0.85), (0.85, 0.7, 0.7)]))
+    frame, sheet = (
+        pal.color(rng, _pick(rng, WOOD)),
+        pal.color(rng, _pick(rng, [(0.92, 0.92, 0.9), (0.6, 0.7, 0.85), (0.85, 0.7, 0.7)])),
+    )
     return [
         box((length, width, 0.3), (0, 0, 0.15), frame),
         box((length - 0.08, width - 0.06, 0.2), (0.02, 0, 0.4), sheet),
@@ -109,14 +121,25 @@ def bowl(rng: np.random.Generator, pal: Palette) -> list[Part]:
 
 def chair(rng: np.random.Generator, pal: Palette) -> list[Part]:
     w, c = rng.uniform(0.42, 0.5), pal.color(rng, _pick(rng, WOOD))
-    legs = [cyl(0.04, 0.44, (sx * (w / 2 - 0.03), sy * (w / 2 - 0.03), 0.22), c) for sx in (-1, 1) for sy in (-1, 1)]
-    return [box((w, w, 0.05), (0, 0, 0.465), pal.color(rng, _pick(rng, FABRIC + WOOD))), box((0.05, w, 0.45), (-w / 2 + 0.025, 0, 0.715), c), *legs]
+    legs = [
+        cyl(0.04, 0.44, (sx * (w / 2 - 0.03), sy * (w / 2 - 0.03), 0.22), c)
+        for sx in (-1, 1)
+        for sy in (-1, 1)
+    ]
+    return [
+        box((w, w, 0.05), (0, 0, 0.465), pal.color(rng, _pick(rng, FABRIC + WOOD))),
+        box((0.05, w, 0.45), (-w / 2 + 0.025, 0, 0.715), c),
+        *legs,
+    ]
 
 
 def garbage_can(rng: np.random.Generator, pal: Palette) -> list[Part]:
     d, h = rng.uniform(0.26, 0.34), rng.uniform(0.35, 0.5)
     c = pal.color(rng, _pick(rng, [(0.5, 0.5, 0.52), (0.2, 0.45, 0.25), (0.2, 0.3, 0.6)]))
-    return [cyl(d, h, (0, 0, h / 2), c), cyl(d + 0.03, 0.03, (0, 0, h + 0.015), pal.color(rng, (0.15, 0.15, 0.15)))]
+    return [
+        cyl(d, h, (0, 0, h / 2), c),
+        cyl(d + 0.03, 0.03, (0, 0, h + 0.015), pal.color(rng, (0.15, 0.15, 0.15))),
+    ]
 
 
 def house_plant(rng: np.random.Generator, pal: Palette) -> list[Part]:
@@ -194,7 +217,11 @@ def vase(rng: np.random.Generator, pal: Palette) -> list[Part]:
 def table(rng: np.random.Generator, pal: Palette) -> list[Part]:
     lx, ly, c = rng.uniform(0.8, 1.4), rng.uniform(0.7, 0.9), pal.color(rng, _pick(rng, WOOD))
     top = SUPPORT_HEIGHT["Table"]
-    legs = [cyl(0.05, top - 0.04, (sx * (lx / 2 - 0.05), sy * (ly / 2 - 0.05), (top - 0.04) / 2), c) for sx in (-1, 1) for sy in (-1, 1)]
+    legs = [
+        cyl(0.05, top - 0.04, (sx * (lx / 2 - 0.05), sy * (ly / 2 - 0.05), (top - 0.04) / 2), c)
+        for sx in (-1, 1)
+        for sy in (-1, 1)
+    ]
     return [box((lx, ly, 0.04), (0, 0, top - 0.02), c), *legs]
 
 
@@ -229,12 +256,20 @@ def cardboard_box(rng: np.random.Generator, pal: Palette) -> list[Part]:
 
 
 def book(rng: np.random.Generator, pal: Palette) -> list[Part]:
-    return [box((0.16, 0.23, 0.04), (0, 0, 0.02), pal.color(rng, _pick(rng, [(0.6, 0.1, 0.1), (0.1, 0.3, 0.6), (0.2, 0.5, 0.2)])))]
+    return [
+        box(
+            (0.16, 0.23, 0.04),
+            (0, 0, 0.02),
+            pal.color(rng, _pick(rng, [(0.6, 0.1, 0.1), (0.1, 0.3, 0.6), (0.2, 0.5, 0.2)])),
+        )
+    ]
 
 
 def shelf(rng: np.random.Generator, pal: Palette) -> list[Part]:
     c = pal.color(rng, _pick(rng, WOOD))
-    return [box((0.35, 0.9, 0.03), (0, 0, z), c) for z in (0.02, 0.5, 1.0, 1.5)] + [box((0.35, 0.03, 1.55), (0, y, 0.775), c) for y in (-0.435, 0.435)]
+    return [box((0.35, 0.9, 0.03), (0, 0, z), c) for z in (0.02, 0.5, 1.0, 1.5)] + [
+        box((0.35, 0.03, 1.55), (0, y, 0.775), c) for y in (-0.435, 0.435)
+    ]
 
 
 BUILDERS: dict[str, Builder] = {

@@ -29,7 +29,13 @@ from domains.expert import DISTANCE_MARGIN, VIEW_MARGIN_DEG
 from domains.navscene import SUCCESS_DISTANCE, NavScene
 
 
-def _clear_lines(eyes: np.ndarray, target: tuple[float, float, float], occluders: np.ndarray, tops: np.ndarray, spacing: float = 0.02) -> np.ndarray:
+def _clear_lines(
+    eyes: np.ndarray,
+    target: tuple[float, float, float],
+    occluders: np.ndarray,
+    tops: np.ndarray,
+    spacing: float = 0.02,
+) -> np.ndarray:
     """`geometry.line_of_sight` for many eyes (N, 3) at once: the same samples per segment, grouped by their count."""
     clear = np.ones(len(eyes), bool)
     if len(occluders) == 0 or len(eyes) == 0:
@@ -43,7 +49,13 @@ def _clear_lines(eyes: np.ndarray, target: tuple[float, float, float], occluders
             continue
         pts = eyes[rows, None, :] + s[None, :, None] * (t - eyes[rows, None, :])  # (R, S, 3)
         px, py, pz = (pts[..., i, None] for i in range(3))  # (R, S, 1) against (M,)
-        inside = (px >= occluders[:, 0]) & (px <= occluders[:, 2]) & (py >= occluders[:, 1]) & (py <= occluders[:, 3]) & (pz <= tops)
+        inside = (
+            (px >= occluders[:, 0])
+            & (px <= occluders[:, 2])
+            & (py >= occluders[:, 1])
+            & (py <= occluders[:, 3])
+            & (pz <= tops)
+        )
         clear[rows] = ~inside.any(axis=(1, 2))
     return clear
 
@@ -58,7 +70,9 @@ def goal_states(scene: NavScene, category: str, half_fov_deg: float) -> np.ndarr
     cost = np.full((m.n_headings, *grid.shape), np.inf)
     cx, cy = grid.centers()
     h = scene.camera_height
-    horizons = np.array(sorted(range(m.min_horizon, m.max_horizon + 1, m.look_deg), key=abs))  # nearest level first
+    horizons = np.array(
+        sorted(range(m.min_horizon, m.max_horizon + 1, m.look_deg), key=abs)
+    )  # nearest level first
     yaw = np.radians(np.arange(m.n_headings) * m.turn_deg)[None, :, None]  # (1, K, 1)
     pitch = np.radians(horizons)[None, None, :]  # (1, 1, Z)
     lim = math.tan(math.radians(half_fov_deg - VIEW_MARGIN_DEG))
@@ -68,14 +82,18 @@ def goal_states(scene: NavScene, category: str, half_fov_deg: float) -> np.ndarr
         dz = max(z0 - h, 0.0, h - z1)
         dx = np.maximum(np.maximum(x0 - cx, 0.0), cx - x1)
         dy = np.maximum(np.maximum(y0 - cy, 0.0), cy - y1)
-        rr, cc = np.nonzero(grid.free & (np.sqrt(dx * dx + dy * dy + dz * dz) <= SUCCESS_DISTANCE - DISTANCE_MARGIN))
+        rr, cc = np.nonzero(
+            grid.free & (np.sqrt(dx * dx + dy * dy + dz * dz) <= SUCCESS_DISTANCE - DISTANCE_MARGIN)
+        )
         keep = scene.occluder_ids != inst.object_id
         eyes = np.stack([cx[rr, cc], cy[rr, cc], np.full(len(rr), h)], axis=1)
         seen = _clear_lines(eyes, inst.center, scene.occluders[keep], scene.occluder_tops[keep])
         rr, cc, eyes = rr[seen], cc[seen], eyes[seen]
         tx, ty, tz = inst.center
         vx, vy, vz = (tx - eyes[:, 0])[:, None, None], (ty - eyes[:, 1])[:, None, None], tz - h
-        depth = vx * np.cos(yaw) * np.cos(pitch) + vy * np.sin(yaw) * np.cos(pitch) - vz * np.sin(pitch)  # (N, K, Z)
+        depth = (
+            vx * np.cos(yaw) * np.cos(pitch) + vy * np.sin(yaw) * np.cos(pitch) - vz * np.sin(pitch)
+        )  # (N, K, Z)
         right = vx * np.sin(yaw) - vy * np.cos(yaw)
         up = vx * np.cos(yaw) * np.sin(pitch) + vy * np.sin(yaw) * np.sin(pitch) + vz * np.cos(pitch)
         ok = (depth > 0.05) & (np.abs(right) <= lim * depth) & (np.abs(up) <= lim * depth)
@@ -109,7 +127,10 @@ def lattice_graph(scene: NavScene, move_cost: float) -> csr_matrix:
         mr, mc = r + int(round(dr / 2)), c + int(round(dc / 2))
         inside = (lr >= 0) & (lr < hh) & (lc >= 0) & (lc < ww)
         ok = inside.copy()
-        ok[inside] = grid.free[lr[inside], lc[inside]] & grid.free[np.clip(mr[inside], 0, hh - 1), np.clip(mc[inside], 0, ww - 1)]
+        ok[inside] = (
+            grid.free[lr[inside], lc[inside]]
+            & grid.free[np.clip(mr[inside], 0, hh - 1), np.clip(mc[inside], 0, ww - 1)]
+        )
         src.append(k * n + cells[ok])
         dst.append(k * n + lr[ok] * ww + lc[ok])
         wts.append(np.full(int(ok.sum()), move_cost))
@@ -122,7 +143,12 @@ class CostToGo:
     """The expert's cost from every lattice state to a successful Done, for one goal category of a scene."""
 
     def __init__(self, scene: NavScene, category: str, half_fov_deg: float, move_cost: float) -> None:
-        self.scene, self.category, self.half_fov_deg, self.move_cost = scene, category, half_fov_deg, move_cost
+        self.scene, self.category, self.half_fov_deg, self.move_cost = (
+            scene,
+            category,
+            half_fov_deg,
+            move_cost,
+        )
         m, grid = scene.motion, scene.grid
         finish = goal_states(scene, category, half_fov_deg)
         graph = lattice_graph(scene, move_cost)

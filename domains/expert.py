@@ -44,7 +44,14 @@ class NoPlan(RuntimeError):
     """No goal state is reachable in the motion lattice from this start."""
 
 
-def in_view(pose: Pose, horizon: int, turn_deg: int, eye_z: float, target: tuple[float, float, float], half_fov_deg: float) -> bool:
+def in_view(
+    pose: Pose,
+    horizon: int,
+    turn_deg: int,
+    eye_z: float,
+    target: tuple[float, float, float],
+    half_fov_deg: float,
+) -> bool:
     """Whether `target` projects inside the (square) image, `VIEW_MARGIN_DEG` from its edges."""
     yaw, pitch = math.radians(pose.heading * turn_deg), math.radians(horizon)
     vx, vy, vz = target[0] - pose.x, target[1] - pose.y, target[2] - eye_z
@@ -58,14 +65,18 @@ def in_view(pose: Pose, horizon: int, turn_deg: int, eye_z: float, target: tuple
     return abs(right) <= lim and abs(up) <= lim
 
 
-def view_horizon(scene: NavScene, pose: Pose, inst: Instance, half_fov_deg: float, turn_deg: int) -> int | None:
+def view_horizon(
+    scene: NavScene, pose: Pose, inst: Instance, half_fov_deg: float, turn_deg: int
+) -> int | None:
     """The horizon nearest the current one from which `inst` is seen from `pose`, if any."""
     h = scene.camera_height
     if inst.camera_distance(pose.x, pose.y, h) > SUCCESS_DISTANCE - DISTANCE_MARGIN:
         return None
     eye = (pose.x, pose.y, h)
     m = scene.motion
-    horizons = sorted(range(m.min_horizon, m.max_horizon + 1, m.look_deg), key=lambda z: abs(z - pose.horizon))
+    horizons = sorted(
+        range(m.min_horizon, m.max_horizon + 1, m.look_deg), key=lambda z: abs(z - pose.horizon)
+    )
     for z in horizons:
         if in_view(pose, z, turn_deg, h, inst.center, half_fov_deg):
             keep = scene.occluder_ids != inst.object_id
@@ -119,14 +130,18 @@ def plan(
         if guide is not None and math.isfinite(v := guide(p)):
             return v
         # (where the guide has no value, e.g. an off-centre pose its snapped lattice cannot reach, the field's: never prune)
-        return move_cost * field_at(scene.grid, field, p.x, p.y) / m.step / 1.09  # grid paths overestimate by <= 8%
+        return (
+            move_cost * field_at(scene.grid, field, p.x, p.y) / m.step / 1.09
+        )  # grid paths overestimate by <= 8%
 
     def key(p: Pose) -> tuple[int, int, int]:
         return round(p.x / KEY_RESOLUTION), round(p.y / KEY_RESOLUTION), (0 if moves_only else p.heading)
 
     def successors(p: Pose) -> list[tuple[str, Pose, int]]:
         if moves_only:
-            ahead = [apply_action(Pose(p.x, p.y, h, p.horizon), "MoveAhead", m, scene.obstacles) for h in headings]
+            ahead = [
+                apply_action(Pose(p.x, p.y, h, p.horizon), "MoveAhead", m, scene.obstacles) for h in headings
+            ]
             return [("MoveAhead", q, 1) for q, ok in ahead if ok]
         out: list[tuple[str, Pose, int]] = []
         for action in MOVES:
@@ -144,7 +159,9 @@ def plan(
         return None
 
     k0 = key(start)
-    parents: dict[tuple[int, int, int], tuple[tuple[int, int, int] | None, str | None, Pose]] = {k0: (None, None, start)}
+    parents: dict[tuple[int, int, int], tuple[tuple[int, int, int] | None, str | None, Pose]] = {
+        k0: (None, None, start)
+    }
     best_g = {k0: 0}
     # Ties on f go to the deeper entry (larger g), which keeps A* off the plateaus of equal f.
     heap: list = [(heuristic(start), 0, next(counter), k0, None)]
@@ -169,10 +186,14 @@ def plan(
                     best_g[nk] = ng
                     parents[nk] = (k, action, nxt)
                     heapq.heappush(heap, (ng + h, -ng, next(counter), nk, None))
-    raise NoPlan(f"no view of a {category} reachable from ({start.x:.2f}, {start.y:.2f}) within {max_expansions} expansions")
+    raise NoPlan(
+        f"no view of a {category} reachable from ({start.x:.2f}, {start.y:.2f}) within {max_expansions} expansions"
+    )
 
 
-def _reconstruct(parents: dict, k: tuple[int, int, int], horizon: int, start_horizon: int, look_deg: int) -> Plan:
+def _reconstruct(
+    parents: dict, k: tuple[int, int, int], horizon: int, start_horizon: int, look_deg: int
+) -> Plan:
     actions: list[str] = []
     while parents[k][0] is not None:
         prev, action, _ = parents[k]

@@ -68,13 +68,19 @@ class Obstacles:
         self._bucket = bucket
         self._cells: dict[tuple[int, int], list[tuple[float, float, float, float]]] = {}
         for r in self.rects.tolist():
-            for i in range(int(np.floor((r[0] - radius) / bucket)), int(np.floor((r[2] + radius) / bucket)) + 1):
-                for j in range(int(np.floor((r[1] - radius) / bucket)), int(np.floor((r[3] + radius) / bucket)) + 1):
+            for i in range(
+                int(np.floor((r[0] - radius) / bucket)), int(np.floor((r[2] + radius) / bucket)) + 1
+            ):
+                for j in range(
+                    int(np.floor((r[1] - radius) / bucket)), int(np.floor((r[3] + radius) / bucket)) + 1
+                ):
                     self._cells.setdefault((i, j), []).append(tuple(r))
 
     def collides(self, x: float, y: float) -> bool:
         r2 = self.radius * self.radius
-        for x0, y0, x1, y1 in self._cells.get((math.floor(x / self._bucket), math.floor(y / self._bucket)), ()):
+        for x0, y0, x1, y1 in self._cells.get(
+            (math.floor(x / self._bucket), math.floor(y / self._bucket)), ()
+        ):
             dx = x0 - x if x < x0 else (x - x1 if x > x1 else 0.0)
             dy = y0 - y if y < y0 else (y - y1 if y > y1 else 0.0)
             if dx * dx + dy * dy < r2:
@@ -130,7 +136,9 @@ class OccupancyGrid:
         return min(max(r, 0), self.shape[0] - 1), min(max(c, 0), self.shape[1] - 1)
 
 
-def build_grid(bounds: tuple[float, float, float, float], rects: Rects, radius: float, cell: float = 0.05) -> OccupancyGrid:
+def build_grid(
+    bounds: tuple[float, float, float, float], rects: Rects, radius: float, cell: float = 0.05
+) -> OccupancyGrid:
     x0, y0, x1, y1 = bounds
     w, h = int(np.ceil((x1 - x0) / cell)), int(np.ceil((y1 - y0) / cell))
     grid = OccupancyGrid((x0, y0), cell, np.ones((h, w), bool))

@@ -41,7 +41,12 @@ def shared_edge(a: Room, b: Room, min_overlap: float) -> tuple[str, float, float
     return (axis, line, lo, hi) if hi - lo >= min_overlap else None
 
 
-def connect_rooms(rooms: list[Room], rng: np.random.Generator, extra_door_p: float = 0.3, width: tuple[float, float] = (DOOR_WIDTH, DOOR_WIDTH)) -> list[Door]:
+def connect_rooms(
+    rooms: list[Room],
+    rng: np.random.Generator,
+    extra_door_p: float = 0.3,
+    width: tuple[float, float] = (DOOR_WIDTH, DOOR_WIDTH),
+) -> list[Door]:
     """Doors along a random spanning tree of the rooms' adjacency, plus some extra loops.
 
     `width` is the range door widths are drawn from; an edge too short for the door is skipped.
@@ -96,7 +101,11 @@ def room_walls(room: Room, doors: list[Door], height: float, t: float = WALL_THI
         ("y", room.y1, room.x0, room.x1, -1),
     )
     for axis, line, lo, hi, inward in sides:
-        gaps = [(d.center - d.width / 2, d.center + d.width / 2) for d in doors if d.axis == axis and abs(d.at - line) < 1e-6]
+        gaps = [
+            (d.center - d.width / 2, d.center + d.width / 2)
+            for d in doors
+            if d.axis == axis and abs(d.at - line) < 1e-6
+        ]
         for a, b in _cut(lo, hi, gaps):
             inner = line + inward * t
             w0, w1 = min(line, inner), max(line, inner)
@@ -112,18 +121,24 @@ def door_keepouts(doors: list[Door], depth: float = 0.9) -> list[tuple[float, fl
     out = []
     for d in doors:
         a, b = d.center - d.width / 2 - 0.1, d.center + d.width / 2 + 0.1
-        out.append((d.at - depth, a, d.at + depth, b) if d.axis == "x" else (a, d.at - depth, b, d.at + depth))
+        out.append(
+            (d.at - depth, a, d.at + depth, b) if d.axis == "x" else (a, d.at - depth, b, d.at + depth)
+        )
     return out
 
 
-def _footprint(parts: tuple[Part, ...], yaw: int, x: float, y: float, z: float) -> tuple[float, float, float, float, float]:
+def _footprint(
+    parts: tuple[Part, ...], yaw: int, x: float, y: float, z: float
+) -> tuple[float, float, float, float, float]:
     probe = ObjectSpec(id=0, category="probe", role="furniture", position=(x, y, z), yaw=yaw, parts=parts)
     lo, hi = object_aabb(probe)
     return lo[0], lo[1], hi[0], hi[1], hi[2]
 
 
 def _overlaps(r: tuple[float, ...], others: Sequence[tuple[float, ...]], gap: float) -> bool:
-    return any(r[0] < o[2] + gap and o[0] < r[2] + gap and r[1] < o[3] + gap and o[1] < r[3] + gap for o in others)
+    return any(
+        r[0] < o[2] + gap and o[0] < r[2] + gap and r[1] < o[3] + gap and o[1] < r[3] + gap for o in others
+    )
 
 
 @dataclass
@@ -137,8 +152,24 @@ class Placer:
     objects: list[ObjectSpec] = field(default_factory=list)
     _floor: list[tuple[float, ...]] = field(default_factory=list)
 
-    def _add(self, category: str, role: str, parts: tuple[Part, ...], pos: tuple[float, float, float], yaw: int, blocks: bool) -> ObjectSpec:
-        obj = ObjectSpec(id=len(self.objects), category=category, role=role, position=pos, yaw=yaw, parts=parts, blocks=blocks)
+    def _add(
+        self,
+        category: str,
+        role: str,
+        parts: tuple[Part, ...],
+        pos: tuple[float, float, float],
+        yaw: int,
+        blocks: bool,
+    ) -> ObjectSpec:
+        obj = ObjectSpec(
+            id=len(self.objects),
+            category=category,
+            role=role,
+            position=pos,
+            yaw=yaw,
+            parts=parts,
+            blocks=blocks,
+        )
         self.objects.append(obj)
         return obj
 
@@ -162,16 +193,23 @@ class Placer:
     def free_standing(self, room: Room, category: str, role: str, tries: int = 30) -> ObjectSpec | None:
         parts = build_parts(category, self.rng, self.palette)
         for _ in range(tries):
-            x, y = self.rng.uniform(room.x0 + 0.4, room.x1 - 0.4), self.rng.uniform(room.y0 + 0.4, room.y1 - 0.4)
+            x, y = (
+                self.rng.uniform(room.x0 + 0.4, room.x1 - 0.4),
+                self.rng.uniform(room.y0 + 0.4, room.y1 - 0.4),
+            )
             yaw = int(self.rng.choice([0, 90, 180, 270]))
             if (obj := self._try_floor(room, category, role, parts, x, y, yaw)) is not None:
                 return obj
         return None
 
-    def _try_floor(self, room: Room, category: str, role: str, parts: tuple[Part, ...], x: float, y: float, yaw: int) -> ObjectSpec | None:
+    def _try_floor(
+        self, room: Room, category: str, role: str, parts: tuple[Part, ...], x: float, y: float, yaw: int
+    ) -> ObjectSpec | None:
         fp = _footprint(parts, yaw, x, y, 0.0)
         t = WALL_THICKNESS
-        inside = fp[0] >= room.x0 + t and fp[2] <= room.x1 - t and fp[1] >= room.y0 + t and fp[3] <= room.y1 - t
+        inside = (
+            fp[0] >= room.x0 + t and fp[2] <= room.x1 - t and fp[1] >= room.y0 + t and fp[3] <= room.y1 - t
+        )
         if not inside or _overlaps(fp, self._floor, self.gap) or _overlaps(fp, self.keepouts, 0.0):
             return None
         self._floor.append(fp)
@@ -202,7 +240,9 @@ def jitter_color(rng: np.random.Generator, base: RGB, amount: float = 0.08) -> R
     return tuple(float(v) for v in np.clip(np.asarray(base) + rng.uniform(-amount, amount, 3), 0.02, 0.98))  # type: ignore[return-value]  # three floats: mypy cannot count a generator's items
 
 
-def split_rooms(rng: np.random.Generator, n: int, area_per_room: tuple[float, float] = (10.0, 18.0)) -> list[tuple[float, float, float, float]]:
+def split_rooms(
+    rng: np.random.Generator, n: int, area_per_room: tuple[float, float] = (10.0, 18.0)
+) -> list[tuple[float, float, float, float]]:
     """A footprint sized for `n` rooms, split by binary space partition along long sides."""
     area = n * rng.uniform(*area_per_room)
     aspect = rng.uniform(0.7, 1.5)
@@ -231,11 +271,18 @@ def room_kinds(rng: np.random.Generator, rects: list[tuple[float, float, float, 
         kinds[order[-1]] = "Bathroom"
     for rank, i in enumerate(order):
         if not kinds[i]:
-            kinds[i] = base[rank] if rank < 3 else str(rng.choice(["Bedroom", "LivingRoom", "Kitchen", "Bedroom"]))
+            kinds[i] = (
+                base[rank] if rank < 3 else str(rng.choice(["Bedroom", "LivingRoom", "Kitchen", "Bedroom"]))
+            )
     return kinds
 
 
-def furnish(placer: Placer, room: Room, rng: np.random.Generator, recipes: dict[str, list[tuple[str, str, str, float]]]) -> None:
+def furnish(
+    placer: Placer,
+    room: Room,
+    rng: np.random.Generator,
+    recipes: dict[str, list[tuple[str, str, str, float]]],
+) -> None:
     """Place a room's recipe: each line with its probability, small objects on earlier supports."""
     supports: list[ObjectSpec] = []
     for category, role, how, p in recipes[room.kind]:
@@ -249,7 +296,14 @@ def furnish(placer: Placer, room: Room, rng: np.random.Generator, recipes: dict[
             continue
         place = placer.against_wall if how == "wall" else placer.free_standing
         obj = place(room, category, role)
-        if obj is not None and category in ("Table", "Counter", "Nightstand", "Dresser", "TVStand", "SinkCabinet"):
+        if obj is not None and category in (
+            "Table",
+            "Counter",
+            "Nightstand",
+            "Dresser",
+            "TVStand",
+            "SinkCabinet",
+        ):
             supports.append(obj)
 
 
@@ -269,7 +323,14 @@ class Style:
     gap: float = 0.45
 
 
-def assemble_house(rng: np.random.Generator, seed: int, split: str, rects: list[tuple[float, float, float, float]], kinds: list[str], style: Style) -> House:
+def assemble_house(
+    rng: np.random.Generator,
+    seed: int,
+    split: str,
+    rects: list[tuple[float, float, float, float]],
+    kinds: list[str],
+    style: Style,
+) -> House:
     """Rooms coloured, joined by doors, walled and furnished: the part every generator shares."""
     rooms = [
         Room(
@@ -279,7 +340,9 @@ def assemble_house(rng: np.random.Generator, seed: int, split: str, rects: list[
             y0=r[1],
             x1=r[2],
             y1=r[3],
-            floor_color=jitter_color(rng, style.floors[int(rng.integers(len(style.floors)))], style.floor_jitter),
+            floor_color=jitter_color(
+                rng, style.floors[int(rng.integers(len(style.floors)))], style.floor_jitter
+            ),
             wall_color=jitter_color(rng, style.walls[int(rng.integers(len(style.walls)))], style.wall_jitter),
         )
         for i, (r, k) in enumerate(zip(rects, kinds))
@@ -289,4 +352,11 @@ def assemble_house(rng: np.random.Generator, seed: int, split: str, rects: list[
     placer = Placer(rng, style.palette, door_keepouts(doors), gap=style.gap)
     for room in rooms:
         furnish(placer, room, rng, style.recipes)
-    return House(seed=seed, split=split, rooms=tuple(rooms), walls=tuple(walls), objects=tuple(placer.objects), wall_height=style.wall_height)
+    return House(
+        seed=seed,
+        split=split,
+        rooms=tuple(rooms),
+        walls=tuple(walls),
+        objects=tuple(placer.objects),
+        wall_height=style.wall_height,
+    )

@@ -34,7 +34,16 @@ def episode_manifest(env: ObjectNavEnv, episodes: int, first: int = 0) -> list[M
     for i in range(first, episodes):
         ep = env.preview(i)
         out.append(
-            ManifestEpisode(i, i, env.house_seed(ep.house_index), ep.goal, round(ep.start.x, 4), round(ep.start.y, 4), ep.start.heading, ep.start.horizon)
+            ManifestEpisode(
+                i,
+                i,
+                env.house_seed(ep.house_index),
+                ep.goal,
+                round(ep.start.x, 4),
+                round(ep.start.y, 4),
+                ep.start.heading,
+                ep.start.horizon,
+            )
         )
     return out
 

@@ -36,7 +36,9 @@ class EpisodeRecord:
         if len(self.actions) != self.length:
             raise ValueError(f"EpisodeRecord: length={self.length} but {len(self.actions)} actions")
         if len(self.positions) != self.length + 1:
-            raise ValueError(f"EpisodeRecord: length={self.length} needs {self.length + 1} positions (start + one per action), got {len(self.positions)}")
+            raise ValueError(
+                f"EpisodeRecord: length={self.length} needs {self.length + 1} positions (start + one per action), got {len(self.positions)}"
+            )
         if not 0 <= self.invalid <= self.length:
             raise ValueError(f"EpisodeRecord: invalid={self.invalid} not in [0, {self.length}]")
 

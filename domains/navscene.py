@@ -12,7 +12,16 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.sparse import csr_matrix
 
-from domains.geometry import Motion, Obstacles, OccupancyGrid, build_grid, field_at, geodesic_field, grid_graph, point_rect_distance
+from domains.geometry import (
+    Motion,
+    Obstacles,
+    OccupancyGrid,
+    build_grid,
+    field_at,
+    geodesic_field,
+    grid_graph,
+    point_rect_distance,
+)
 from domains.semantic import class_table
 from domains.spec import House, object_aabb
 
@@ -79,15 +88,26 @@ class NavScene:
     def straight_distance(self, category: str, x: float, y: float) -> float:
         """3D distance from the camera at (x, y) to the nearest centre of an instance's box (procthor-rl's l2 shaping distance)."""
         h = self.camera_height
-        return min((math.dist((x, y, h), inst.center) for inst in self.instances.get(category, [])), default=math.inf)
+        return min(
+            (math.dist((x, y, h), inst.center) for inst in self.instances.get(category, [])), default=math.inf
+        )
 
 
 def build_navscene(house: House, motion: Motion, camera_height: float, cell: float = 0.05) -> NavScene:
     walls = np.array([[w.x0, w.y0, w.x1, w.y1] for w in house.walls], float).reshape(-1, 4)
     boxes = {o.id: object_aabb(o) for o in house.objects}
-    blocking = np.array([[*boxes[o.id][0][:2], *boxes[o.id][1][:2]] for o in house.objects if o.blocks], float).reshape(-1, 4)
+    blocking = np.array(
+        [[*boxes[o.id][0][:2], *boxes[o.id][1][:2]] for o in house.objects if o.blocks], float
+    ).reshape(-1, 4)
     obstacles = np.concatenate([walls, blocking])
-    occluders = np.concatenate([walls, np.array([[*boxes[o.id][0][:2], *boxes[o.id][1][:2]] for o in house.objects], float).reshape(-1, 4)])
+    occluders = np.concatenate(
+        [
+            walls,
+            np.array([[*boxes[o.id][0][:2], *boxes[o.id][1][:2]] for o in house.objects], float).reshape(
+                -1, 4
+            ),
+        ]
+    )
     tops = np.concatenate([[w.height for w in house.walls], [boxes[o.id][1][2] for o in house.objects]])
     ids = np.concatenate([np.full(len(house.walls), -1), [o.id for o in house.objects]]).astype(int)
     x0, y0, x1, y1 = house.bounds
@@ -96,6 +116,20 @@ def build_navscene(house: House, motion: Motion, camera_height: float, cell: flo
     instances: dict[str, list[Instance]] = {}
     for o in house.objects:
         if o.role == "goal":
-            instances.setdefault(o.category, []).append(Instance(o.id, o.category, boxes[o.id][0], boxes[o.id][1]))
+            instances.setdefault(o.category, []).append(
+                Instance(o.id, o.category, boxes[o.id][0], boxes[o.id][1])
+            )
     classes = class_table({o.id: o.category for o in house.objects})
-    return NavScene(house, motion, camera_height, blocked, occluders, np.asarray(tops, float), ids, grid, grid_graph(grid), instances, classes)
+    return NavScene(
+        house,
+        motion,
+        camera_height,
+        blocked,
+        occluders,
+        np.asarray(tops, float),
+        ids,
+        grid,
+        grid_graph(grid),
+        instances,
+        classes,
+    )

@@ -26,10 +26,20 @@ def _pybullet_houses() -> DomainSpec:
 def _sapien_scenes() -> DomainSpec:
     from domains import sapien_scenes as d
 
-    return DomainSpec(name="sapien-scenes", splits=d.SPLITS, generate=d.generate_scene, make_sim=d.make_sim, camera=d.CAMERA, goal_categories=d.GOAL_CATEGORIES)
+    return DomainSpec(
+        name="sapien-scenes",
+        splits=d.SPLITS,
+        generate=d.generate_scene,
+        make_sim=d.make_sim,
+        camera=d.CAMERA,
+        goal_categories=d.GOAL_CATEGORIES,
+    )
 
 
-DOMAINS: dict[str, Callable[[], DomainSpec]] = {"pybullet-houses": _pybullet_houses, "sapien-scenes": _sapien_scenes}
+DOMAINS: dict[str, Callable[[], DomainSpec]] = {
+    "pybullet-houses": _pybullet_houses,
+    "sapien-scenes": _sapien_scenes,
+}
 
 
 def check_goals(goals: tuple[str, ...]) -> tuple[str, ...]:
@@ -38,7 +48,9 @@ def check_goals(goals: tuple[str, ...]) -> tuple[str, ...]:
         raise DomainError(f"the goal set is empty; allowed: a subset of {', '.join(GOAL_CATEGORIES)}")
     unknown = [g for g in goals if g not in GOAL_CATEGORIES]
     if unknown:
-        raise DomainError(f"unknown goal categor{'y' if len(unknown) == 1 else 'ies'} {', '.join(map(repr, unknown))}; allowed: {', '.join(GOAL_CATEGORIES)}")
+        raise DomainError(
+            f"unknown goal categor{'y' if len(unknown) == 1 else 'ies'} {', '.join(map(repr, unknown))}; allowed: {', '.join(GOAL_CATEGORIES)}"
+        )
     if len(set(goals)) != len(goals):
         raise DomainError(f"the goal set {', '.join(goals)} names a category twice")
     return tuple(goals)
@@ -51,8 +63,13 @@ def domain_spec(name: str, resolution: int | None = None, goals: tuple[str, ...]
     if goals is not None:
         spec = replace(spec, goal_categories=check_goals(tuple(goals)))
     if resolution is not None:
-        if not isinstance(resolution, int) or not Camera.MIN_RESOLUTION <= resolution <= Camera.MAX_RESOLUTION:
-            raise DomainError(f"resolution {resolution!r} px is not supported; allowed: integers {Camera.MIN_RESOLUTION} to {Camera.MAX_RESOLUTION}")
+        if (
+            not isinstance(resolution, int)
+            or not Camera.MIN_RESOLUTION <= resolution <= Camera.MAX_RESOLUTION
+        ):
+            raise DomainError(
+                f"resolution {resolution!r} px is not supported; allowed: integers {Camera.MIN_RESOLUTION} to {Camera.MAX_RESOLUTION}"
+            )
         spec = replace(spec, camera=replace(spec.camera, resolution=resolution))
     return spec
 
@@ -94,7 +111,9 @@ def make_env(
     if observation not in OBSERVATIONS:
         raise DomainError(f"unknown observation {observation!r}; allowed: {', '.join(OBSERVATIONS)}")
     if observation == "semantic" and name not in SEMANTIC_DOMAINS:
-        raise DomainError(f"domain {name} renders no semantic frames; allowed with observation semantic: {', '.join(SEMANTIC_DOMAINS)}")
+        raise DomainError(
+            f"domain {name} renders no semantic frames; allowed with observation semantic: {', '.join(SEMANTIC_DOMAINS)}"
+        )
     return ObjectNavEnv(
         spec,
         split,

@@ -23,7 +23,10 @@ FLOOR, OTHER, STRUCTURE = 0, len(GOAL_CATEGORIES) + 1, len(GOAL_CATEGORIES) + 2
 N_CLASSES = STRUCTURE + 1  # 19
 DEPTH_UNIT = 0.02  # metres a depth level: 2 cm resolution up to 5.1 m (the houses' rooms are at most ~6 m)
 SEMANTIC_MARK = 77  # channel 2's constant: an RGB frame has it everywhere with a vanishing probability
-FLOOR_ID, STRUCTURE_ID = -2, -1  # what a simulator's `semantic` ids use for floors and for everything else that is not an object
+FLOOR_ID, STRUCTURE_ID = (
+    -2,
+    -1,
+)  # what a simulator's `semantic` ids use for floors and for everything else that is not an object
 
 
 def class_table(categories: dict[int, str]) -> dict[int, int]:
@@ -39,7 +42,9 @@ def semantic_frame(ids: np.ndarray, depth: np.ndarray, classes: dict[int, int]) 
     table = np.full(max(max(classes, default=0), int(ids.max(initial=0))) + 1, STRUCTURE, dtype=np.uint8)
     for oid, cls in classes.items():
         table[oid] = cls
-    cls_map = np.where(ids >= 0, table[np.clip(ids, 0, None)], np.where(ids == FLOOR_ID, FLOOR, STRUCTURE)).astype(np.uint8)
+    cls_map = np.where(
+        ids >= 0, table[np.clip(ids, 0, None)], np.where(ids == FLOOR_ID, FLOOR, STRUCTURE)
+    ).astype(np.uint8)
     # A NaN depth (a degenerate pixel of the renderer's buffer) becomes level 0, as the unguarded
     # cast gave on x86 in every run so far, now without the cast's warning and on any platform.
     levels = np.clip(np.rint(np.nan_to_num(depth, nan=0.0) / DEPTH_UNIT), 0, 255).astype(np.uint8)

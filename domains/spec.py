@@ -80,7 +80,9 @@ class ObjectSpec(_Frozen):
     @model_validator(mode="after")
     def _goal_is_a_goal_category(self) -> ObjectSpec:
         if self.role == "goal" and self.category not in GOAL_CATEGORIES:
-            raise ValueError(f"unknown goal category {self.category!r}; allowed: {', '.join(GOAL_CATEGORIES)}")
+            raise ValueError(
+                f"unknown goal category {self.category!r}; allowed: {', '.join(GOAL_CATEGORIES)}"
+            )
         return self
 
 

@@ -108,7 +108,9 @@ class EpisodeState:
     # The shaping's own distance (geodesic, or straight-line to a goal's centre) now and its least so far.
     measure: float = 0.0
     closest: float | None = None  # starts at `measure`
-    visits: dict[tuple[int, int], int] = field(default_factory=dict)  # coverage-bonus cell -> steps ended in it
+    visits: dict[tuple[int, int], int] = field(
+        default_factory=dict
+    )  # coverage-bonus cell -> steps ended in it
     positions: list[tuple[float, float]] = field(default_factory=list)
     actions: list[int] = field(default_factory=list)
     success: bool = False
@@ -150,12 +152,20 @@ class ObjectNavEnv(gym.Env):
         self.failed_done_ends = failed_done_ends
         # Training split only: an evaluation always sees each house's own look.
         self.material_randomization = material_randomization if split == "train" else 0.0
-        self._material_rng = np.random.default_rng(0)  # its own stream: drawing materials never moves the episodes' draws
+        self._material_rng = np.random.default_rng(
+            0
+        )  # its own stream: drawing materials never moves the episodes' draws
         self._materials_drawn = False
-        self.label_stops = False  # a training sampler sets it to label each state with would_succeed() (ppo.stop_aux_coef)
+        self.label_stops = (
+            False  # a training sampler sets it to label each state with would_succeed() (ppo.stop_aux_coef)
+        )
         self.label_views = False  # ... and this to label each with goal_in_view() (ppo.goal_aux_coef)
-        self._visible_at: tuple[object, Pose, dict[int, int]] | None = None  # (scene, pose, visible pixels): `_any_visible`'s last render
-        self._frame_ids: np.ndarray | None = None  # the current frame's object id per pixel (None where the sim gives none)
+        self._visible_at: tuple[object, Pose, dict[int, int]] | None = (
+            None  # (scene, pose, visible pixels): `_any_visible`'s last render
+        )
+        self._frame_ids: np.ndarray | None = (
+            None  # the current frame's object id per pixel (None where the sim gives none)
+        )
         self.split = split
         # A given spec (e.g. a user's house JSON) replaces the generator: it is house 0.
         self.house_spec = house_spec
@@ -173,19 +183,30 @@ class ObjectNavEnv(gym.Env):
         self.n_houses = hi - lo
         res = domain.camera.resolution
         self.observation_space = gym.spaces.Dict(
-            {"rgb": gym.spaces.Box(0, 255, (res, res, 3), np.uint8), "goal": gym.spaces.Discrete(len(domain.goal_categories))}
+            {
+                "rgb": gym.spaces.Box(0, 255, (res, res, 3), np.uint8),
+                "goal": gym.spaces.Discrete(len(domain.goal_categories)),
+            }
         )
         self.action_space = gym.spaces.Discrete(len(ACTIONS))
         self.sim: NavSim = domain.make_sim(domain.camera)
         if self.material_randomization and not hasattr(self.sim, "randomize_materials"):
             self.sim.close()
-            raise ValueError(f"domain {domain.name} cannot re-draw materials; allowed: material_randomization 0 there (pybullet-houses can)")
+            raise ValueError(
+                f"domain {domain.name} cannot re-draw materials; allowed: material_randomization 0 there (pybullet-houses can)"
+            )
         if observation == "semantic" and not hasattr(self.sim, "semantic"):
             self.sim.close()
-            raise ValueError(f"domain {domain.name} renders no semantic frames; allowed with observation semantic: {', '.join(SEMANTIC_DOMAINS)}")
+            raise ValueError(
+                f"domain {domain.name} renders no semantic frames; allowed with observation semantic: {', '.join(SEMANTIC_DOMAINS)}"
+            )
         self._scenes: OrderedDict[int, NavScene] = OrderedDict()
-        self._reachable: dict[tuple[int, str, float, float], bool] = {}  # (scene, goal, start) -> a view of the goal is reachable
-        self._tables: dict[tuple[int, str], CostToGo] = {}  # the teacher's cost-to-go tables, by (house, goal)
+        self._reachable: dict[
+            tuple[int, str, float, float], bool
+        ] = {}  # (scene, goal, start) -> a view of the goal is reachable
+        self._tables: dict[
+            tuple[int, str], CostToGo
+        ] = {}  # the teacher's cost-to-go tables, by (house, goal)
         self._loaded: int | None = None
         self._scene: NavScene | None = None
         self._episode: EpisodeState | None = None
@@ -248,7 +269,9 @@ class ObjectNavEnv(gym.Env):
         """The episode `reset(seed=seed)` would draw, without loading or rendering anything."""
         return self.sample_episode(seeding.np_random(seed)[0])
 
-    def sample_episode(self, rng: np.random.Generator, house: int | None = None, feasible: bool = True) -> EpisodeState:
+    def sample_episode(
+        self, rng: np.random.Generator, house: int | None = None, feasible: bool = True
+    ) -> EpisodeState:
         """House, goal and start pose: the goal is present, not yet in reach, and reachable on the grid.
 
         With `feasible` (every seeded episode: the manifests that evaluations score), a view of the
@@ -258,7 +281,13 @@ class ObjectNavEnv(gym.Env):
         unchanged wherever it was feasible. A training sampler's unseeded resets skip the check: it
         costs about 0.2 s a start here, and an untrained agent ends an episode every few steps."""
         for attempt in range(100):
-            index = self.fixed_house if self.fixed_house is not None else house if house is not None and attempt == 0 else int(rng.integers(self.n_houses))
+            index = (
+                self.fixed_house
+                if self.fixed_house is not None
+                else house
+                if house is not None and attempt == 0
+                else int(rng.integers(self.n_houses))
+            )
             scene = self._navscene(index)
             goals = [c for c in self.domain.goal_categories if c in scene.instances]
             if not goals:
@@ -266,19 +295,40 @@ class ObjectNavEnv(gym.Env):
             goal = goals[int(rng.integers(len(goals)))]
             field = scene.goal_field(goal)
             near = field <= self.max_start_distance if self.max_start_distance is not None else True
-            starts = np.flatnonzero(scene.grid.free & np.isfinite(field) & (field > self.min_start_distance) & near)
+            starts = np.flatnonzero(
+                scene.grid.free & np.isfinite(field) & (field > self.min_start_distance) & near
+            )
             if len(starts) == 0:
                 continue
             r, c = np.unravel_index(int(starts[int(rng.integers(len(starts)))]), scene.grid.shape)
             cx, cy = scene.grid.centers()
-            pose = Pose(float(cx[r, c]), float(cy[r, c]), int(rng.integers(self.domain.motion.n_headings)), self.domain.start_horizon)
+            pose = Pose(
+                float(cx[r, c]),
+                float(cy[r, c]),
+                int(rng.integers(self.domain.motion.n_headings)),
+                self.domain.start_horizon,
+            )
             if feasible and not self._view_reachable(index, scene, goal, pose):
                 continue
             distance = scene.distance(goal, pose.x, pose.y)
-            measure = scene.straight_distance(goal, pose.x, pose.y) if self.domain.reward.straight_line else distance
-            return EpisodeState(index, goal, pose, pose, distance=distance, measure=measure, positions=[(pose.x, pose.y)])
-        where = "the house" if self.house_spec is not None else f"house {self.fixed_house}" if self.fixed_house is not None else f"split {self.split!r}"
-        raise EpisodeError(f"{where} has no goal of {', '.join(self.domain.goal_categories)} reachable from a free start")
+            measure = (
+                scene.straight_distance(goal, pose.x, pose.y)
+                if self.domain.reward.straight_line
+                else distance
+            )
+            return EpisodeState(
+                index, goal, pose, pose, distance=distance, measure=measure, positions=[(pose.x, pose.y)]
+            )
+        where = (
+            "the house"
+            if self.house_spec is not None
+            else f"house {self.fixed_house}"
+            if self.fixed_house is not None
+            else f"split {self.split!r}"
+        )
+        raise EpisodeError(
+            f"{where} has no goal of {', '.join(self.domain.goal_categories)} reachable from a free start"
+        )
 
     def _view_reachable(self, index: int, scene: NavScene, goal: str, pose: Pose) -> bool:
         """Can the agent's moves reach a pose that sees the goal? The expert's planner with rotations
@@ -308,15 +358,25 @@ class ObjectNavEnv(gym.Env):
         worth of time, so training amortises it even when its episodes last one step (an agent
         that learned to call Done at once built a house every 8 steps)."""
         super().reset(seed=seed)
-        stay = seed is None and self._episode is not None and (self._house_episodes < self.episodes_per_house or self._house_steps < self.min_steps_per_house)
+        stay = (
+            seed is None
+            and self._episode is not None
+            and (
+                self._house_episodes < self.episodes_per_house or self._house_steps < self.min_steps_per_house
+            )
+        )
         previous = self._episode.house_index if self._episode is not None else None
-        self._episode = self.sample_episode(self.np_random, previous if stay else None, feasible=seed is not None)
+        self._episode = self.sample_episode(
+            self.np_random, previous if stay else None, feasible=seed is not None
+        )
         # The counters follow the house actually drawn: a stay that found no start moved on.
         stayed = stay and self.episode.house_index == previous
         self._house_episodes = self._house_episodes + 1 if stayed else 1
         if not stayed:
             self._house_steps = 0
-        self._scene = self._navscene(self.episode.house_index)  # here, not in sample_episode: preview() must not move it
+        self._scene = self._navscene(
+            self.episode.house_index
+        )  # here, not in sample_episode: preview() must not move it
         self._load(self.episode.house_index)
         self._draw_materials(seed)
         self._look()
@@ -377,7 +437,11 @@ class ObjectNavEnv(gym.Env):
         """A goal instance within reach has enough pixels in the visibility segmentation."""
         ep, scene = self.episode, self.scene
         h = self.domain.camera.height
-        near = [inst for inst in scene.instances[ep.goal] if inst.camera_distance(ep.pose.x, ep.pose.y, h) <= SUCCESS_DISTANCE]
+        near = [
+            inst
+            for inst in scene.instances[ep.goal]
+            if inst.camera_distance(ep.pose.x, ep.pose.y, h) <= SUCCESS_DISTANCE
+        ]
         # The distance test is free; the segmentation render (~6 ms at 128 px) is not.
         return bool(near) and self._any_visible(near)
 
@@ -446,7 +510,14 @@ class ObjectNavEnv(gym.Env):
         """Shortest plan from the current pose (privileged state: for the expert and metrics)."""
         # Moves cost a little more than turns: among near-fewest-action plans the expert walks the
         # shortest way, so it scores close to 1 on SPL and SEL at once.
-        return plan(self.scene, self.episode.pose, self.episode.goal, self.half_fov_deg(), objective, move_cost=EXPERT_MOVE_COST)
+        return plan(
+            self.scene,
+            self.episode.pose,
+            self.episode.goal,
+            self.half_fov_deg(),
+            objective,
+            move_cost=EXPERT_MOVE_COST,
+        )
 
     def teacher_plan(self) -> Plan:
         """The expert's plan from the current pose, found by A* guided by this goal's cost-to-go table
@@ -457,7 +528,9 @@ class ObjectNavEnv(gym.Env):
         if table is None:
             while len(self._tables) >= TABLES_CACHED:
                 self._tables.pop(next(iter(self._tables)))
-            table = self._tables[key] = CostToGo(self._navscene(ep.house_index), ep.goal, self.half_fov_deg(), EXPERT_MOVE_COST)
+            table = self._tables[key] = CostToGo(
+                self._navscene(ep.house_index), ep.goal, self.half_fov_deg(), EXPERT_MOVE_COST
+            )
         try:
             return plan(
                 self.scene,
@@ -479,7 +552,17 @@ class ObjectNavEnv(gym.Env):
             # (house_spec) has no seed that fixes its geometry, so it is never shared.
             key = None
             if self.house_spec is None:
-                key = (d.name, self.split, self.house_seed(ep.house_index), d.motion, d.camera.height, d.camera.vfov_deg, d.goal_categories, ep.goal, ep.start)
+                key = (
+                    d.name,
+                    self.split,
+                    self.house_seed(ep.house_index),
+                    d.motion,
+                    d.camera.height,
+                    d.camera.vfov_deg,
+                    d.goal_categories,
+                    ep.goal,
+                    ep.start,
+                )
             ep._reference = _recall(key)
             if ep._reference is None:
                 moves = plan(self.scene, ep.start, ep.goal, self.half_fov_deg(), "moves")

@@ -11,7 +11,9 @@ import pytest
 # 2-core machine ran test_ppo_with_a_gru_learns_a_memory_task in 417 s side by side, against 73 s
 # with one thread each (the oversubscribed threads wait on each other).
 if "PYTEST_XDIST_WORKER_COUNT" in os.environ:
-    os.environ.setdefault("OMP_NUM_THREADS", str(max(1, (os.cpu_count() or 1) // int(os.environ["PYTEST_XDIST_WORKER_COUNT"]))))
+    os.environ.setdefault(
+        "OMP_NUM_THREADS", str(max(1, (os.cpu_count() or 1) // int(os.environ["PYTEST_XDIST_WORKER_COUNT"])))
+    )
 
 from domains.registry import make_env
 from domains.task import ObjectNavEnv

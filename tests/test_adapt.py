@@ -81,7 +81,11 @@ def test_frozen_groups_are_bit_identical_after_adaptation(source: tuple[Path, st
     run = _adapt(db, src, "--freeze", "policy,codebook")
     store = RunStore.open(db)
     row = store.get(run)
-    assert row["status"] == "finished" and row["parent"] == src and row["config"]["domain"]["name"] == "sapien-scenes"
+    assert (
+        row["status"] == "finished"
+        and row["parent"] == src
+        and row["config"]["domain"]["name"] == "sapien-scenes"
+    )
     adapt = row["config"]["adapt"]
     assert adapt["source"] == src and adapt["checkpoint"] == store.checkpoints(src)[-1]["step"]
     assert adapt["frozen"] == ["backbone", "codebook", "policy"] and adapt["trainable"] == ["adaptation"]
@@ -94,7 +98,9 @@ def test_frozen_groups_are_bit_identical_after_adaptation(source: tuple[Path, st
         for name in groups[group]:
             assert torch.equal(after[name], before[name]), f"frozen {group} tensor {name} changed"
     # goal_embed is pruned (16 -> 6 rows), so it is compared by name in the pruning tests.
-    moved = [n for n in groups["adaptation"] if n != "goal_embed.weight" and not torch.equal(after[n], before[n])]
+    moved = [
+        n for n in groups["adaptation"] if n != "goal_embed.weight" and not torch.equal(after[n], before[n])
+    ]
     assert moved, "no adaptation tensor changed: the comparison above proves nothing"
 
     s = row["summary"]
@@ -104,12 +110,16 @@ def test_frozen_groups_are_bit_identical_after_adaptation(source: tuple[Path, st
     for group, names in groups.items():
         n = sum(params[name].numel() for name in names)
         frozen = group != "adaptation"
-        assert (s[f"params/{group}/trainable"], s[f"params/{group}/frozen"]) == ((0, n) if frozen else (n, 0)), group
+        assert (s[f"params/{group}/trainable"], s[f"params/{group}/frozen"]) == (
+            (0, n) if frozen else (n, 0)
+        ), group
     total = sum(s[f"params/{g}/{k}"] for g in GROUPS for k in ("trainable", "frozen"))
     assert total == sum(p.numel() for p in policy.parameters())
 
 
-def test_freeze_none_finetunes_policy_and_codebook_but_not_the_backbone(source: tuple[Path, str], warm_renderer) -> None:
+def test_freeze_none_finetunes_policy_and_codebook_but_not_the_backbone(
+    source: tuple[Path, str], warm_renderer
+) -> None:
     db, src = source
     run = _adapt(db, src, "--freeze", "none")
     store = RunStore.open(db)
@@ -143,7 +153,9 @@ def test_parse_freeze_names_groups_and_keeps_the_backbone_frozen() -> None:
     assert parse_freeze("policy,codebook", GROUPS).frozen == ("backbone", "codebook", "policy")
     assert parse_freeze("none", GROUPS).trainable == ("adaptation", "codebook", "policy")
     assert parse_freeze("none", GROUPS, unfreeze=["backbone"]).frozen == ()
-    with pytest.raises(AdaptError, match=r"unknown group 'gru'; allowed: backbone, adaptation, codebook, policy or none"):
+    with pytest.raises(
+        AdaptError, match=r"unknown group 'gru'; allowed: backbone, adaptation, codebook, policy or none"
+    ):
         parse_freeze("policy,gru", GROUPS)
     with pytest.raises(AdaptError, match="both frozen and unfrozen"):
         parse_freeze("backbone", GROUPS, unfreeze=["backbone"])
@@ -167,7 +179,9 @@ def test_goal_pruning_maps_rows_by_name_in_the_targets_order() -> None:
 
 
 def test_goal_pruning_refuses_a_category_the_agent_never_learned() -> None:
-    with pytest.raises(AdaptError, match=r"target goal 'Piano' unknown to the pretrained agent; it knows: AlarmClock, Apple"):
+    with pytest.raises(
+        AdaptError, match=r"target goal 'Piano' unknown to the pretrained agent; it knows: AlarmClock, Apple"
+    ):
         goal_pruning(GOAL_CATEGORIES, ("Bed", "Piano"))
 
 
@@ -185,7 +199,9 @@ def test_plan_prunes_the_goal_embedder_to_the_targets_six_by_name(source: tuple[
     assert policy.goal_embed.weight.shape == (6, src_rows.shape[1])
     for i, name in enumerate(TARGET):
         assert torch.equal(policy.goal_embed.weight[i].detach(), src_rows[_row_of(name)]), name
-    assert counts["adaptation"]["trainable"] == sum(p.numel() for n, p in policy.named_parameters() if n in policy.parameter_groups()["adaptation"])
+    assert counts["adaptation"]["trainable"] == sum(
+        p.numel() for n, p in policy.named_parameters() if n in policy.parameter_groups()["adaptation"]
+    )
 
 
 def test_adapted_run_keeps_each_target_goals_row(source: tuple[Path, str], warm_renderer) -> None:
@@ -195,7 +211,10 @@ def test_adapted_run_keeps_each_target_goals_row(source: tuple[Path, str], warm_
     store = RunStore.open(db)
     policy = load_run_policy(store, run)[0]
     assert policy.goal_names == list(TARGET)
-    rows, src_rows = _final_state(store, run)["goal_embed.weight"], _final_state(store, src)["goal_embed.weight"]
+    rows, src_rows = (
+        _final_state(store, run)["goal_embed.weight"],
+        _final_state(store, src)["goal_embed.weight"],
+    )
     assert rows.shape[0] == 6
     for i, name in enumerate(TARGET):
         assert torch.equal(rows[i], src_rows[_row_of(name)]), name
@@ -213,7 +232,9 @@ def _fails_cleanly(db: Path, args: list[str], *fragments: str) -> None:
     result = runner.invoke(app, ["adapt", *FAST, "--db", str(db), *args])
     assert result.exit_code == 2, result.output
     lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: ") and "Traceback" not in result.output, result.stderr
+    assert len(lines) == 1 and lines[0].startswith("error: ") and "Traceback" not in result.output, (
+        result.stderr
+    )
     for fragment in fragments:
         assert fragment in lines[0], lines[0]
     assert _n_runs(db) == before, "a refused adapt left a run row"
@@ -222,9 +243,18 @@ def _fails_cleanly(db: Path, args: list[str], *fragments: str) -> None:
 @pytest.mark.parametrize(
     "args, fragments",
     [
-        (["--freeze", "policy,decoder"], ["unknown group 'decoder'", "allowed: backbone, adaptation, codebook, policy or none"]),
-        (["--freeze", ","], ["--freeze is empty; allowed: none or a comma list of backbone, adaptation, codebook, policy"]),
-        (["--unfreeze", "gru"], ["--unfreeze: unknown group 'gru'; allowed: backbone, adaptation, codebook, policy"]),
+        (
+            ["--freeze", "policy,decoder"],
+            ["unknown group 'decoder'", "allowed: backbone, adaptation, codebook, policy or none"],
+        ),
+        (
+            ["--freeze", ","],
+            ["--freeze is empty; allowed: none or a comma list of backbone, adaptation, codebook, policy"],
+        ),
+        (
+            ["--unfreeze", "gru"],
+            ["--unfreeze: unknown group 'gru'; allowed: backbone, adaptation, codebook, policy"],
+        ),
         (["--set", "model.hidden=32"], ["model.* and domain.resolution come from the pretrained run"]),
         (["--set", "domain.resolution=64"], ["model.* and domain.resolution come from the pretrained run"]),
         (["--set", "ppo.lrr=1e-4"], ["unknown config key 'ppo.lrr'; allowed in ppo:"]),
@@ -232,7 +262,9 @@ def _fails_cleanly(db: Path, args: list[str], *fragments: str) -> None:
         (["--preset", "huge"], ["unknown preset 'huge'; allowed: smoke, demo, bench, paper"]),
     ],
 )
-def test_bad_options_exit_2_before_any_run(source: tuple[Path, str], args: list[str], fragments: list[str]) -> None:
+def test_bad_options_exit_2_before_any_run(
+    source: tuple[Path, str], args: list[str], fragments: list[str]
+) -> None:
     db, src = source
     _fails_cleanly(db, ["--from", src, *args], *fragments)
 
@@ -240,10 +272,20 @@ def test_bad_options_exit_2_before_any_run(source: tuple[Path, str], args: list[
 def test_from_must_be_a_finished_pretrain(source: tuple[Path, str]) -> None:
     db, src = source
     eval_run = RunStore.open(db).get(src)["summary"]["val_eval"]
-    _fails_cleanly(db, ["--from", eval_run], f"--from {eval_run}: a finished eval run", "allowed: a finished pretrain run")
+    _fails_cleanly(
+        db,
+        ["--from", eval_run],
+        f"--from {eval_run}: a finished eval run",
+        "allowed: a finished pretrain run",
+    )
     _fails_cleanly(db, ["--from", "r-00000000"], "no run 'r-00000000'", "transfer runs")
     steps = [c["step"] for c in RunStore.open(db).checkpoints(src)]
-    _fails_cleanly(db, ["--from", f"{src}:999"], "no checkpoint at step 999", f"allowed: latest, {', '.join(map(str, steps))}")
+    _fails_cleanly(
+        db,
+        ["--from", f"{src}:999"],
+        "no checkpoint at step 999",
+        f"allowed: latest, {', '.join(map(str, steps))}",
+    )
 
 
 def _fake_pretrain(db: Path, config: dict, state: dict[str, torch.Tensor]) -> str:
@@ -263,7 +305,9 @@ def test_checkpoint_of_another_architecture_fails_before_training(source: tuple[
     # Goal embedder with a row missing: the checkpoint does not hold the 16 pretraining goals.
     fewer = {**state, "goal_embed.weight": state["goal_embed.weight"][:15].clone()}
     bad = _fake_pretrain(db, config, fewer)
-    _fails_cleanly(db, ["--from", bad], f"--from {bad}", "not of this run's architecture (goal embedder rows differ)")
+    _fails_cleanly(
+        db, ["--from", bad], f"--from {bad}", "not of this run's architecture (goal embedder rows differ)"
+    )
     # The config says EmbCLIP (no codebook) but the weights are EmbCLIP-Codebook's.
     other = _fake_pretrain(db, {**config, "model": {**config["model"], "bottleneck": "none"}}, state)
     _fails_cleanly(db, ["--from", other], f"--from {other}: checkpoint is of another architecture")
@@ -282,11 +326,21 @@ def test_a_sources_imitation_warm_up_is_not_repeated_in_the_target() -> None:
     source = load_config("smoke", overrides=["ppo.imitation_steps=16000"])
     for preset in (None, "demo"):
         assert _target_config(source, "sapien-scenes", None, preset, []).ppo.imitation_steps == 0
-    assert _target_config(source, "sapien-scenes", None, None, ["ppo.imitation_steps=100"]).ppo.imitation_steps == 100
+    assert (
+        _target_config(source, "sapien-scenes", None, None, ["ppo.imitation_steps=100"]).ppo.imitation_steps
+        == 100
+    )
     # Nor its goal-in-view loss: a pretraining lever, whose head stays with the source's trainer.
-    assert _target_config(load_config("smoke", overrides=["ppo.goal_aux_coef=0.5"]), "sapien-scenes", None, None, []).ppo.goal_aux_coef == 0.0
+    assert (
+        _target_config(
+            load_config("smoke", overrides=["ppo.goal_aux_coef=0.5"]), "sapien-scenes", None, None, []
+        ).ppo.goal_aux_coef
+        == 0.0
+    )
     # Nor its kickstarting, which now acts without a warm-up: asked for, it is the adaptation's own.
-    kicked = load_config("smoke", overrides=["ppo.imitation_steps=16000", "ppo.kickstart_coef=1.0", "ppo.teacher=explorer"])
+    kicked = load_config(
+        "smoke", overrides=["ppo.imitation_steps=16000", "ppo.kickstart_coef=1.0", "ppo.teacher=explorer"]
+    )
     assert _target_config(kicked, "sapien-scenes", None, "demo", []).ppo.kickstart_coef == 0.0
     asked = _target_config(kicked, "sapien-scenes", None, "demo", ["ppo.kickstart_coef=0.5"]).ppo
     assert (asked.kickstart_coef, asked.teacher, asked.imitation_steps) == (0.5, "explorer", 0)
@@ -300,7 +354,9 @@ def test_an_adaptation_trains_at_its_own_lr_whatever_lr_switches_its_source_had(
     from transfer.ppo.trainer import phase_lr
     from transfer.report.collect import adaptation_switches
 
-    source = load_config("smoke", overrides=["ppo.imitation_steps=16000", "ppo.rl_lr=3e-4", "ppo.lr_schedule=[[0,2e-4]]"])
+    source = load_config(
+        "smoke", overrides=["ppo.imitation_steps=16000", "ppo.rl_lr=3e-4", "ppo.lr_schedule=[[0,2e-4]]"]
+    )
     for lr in (1e-4, 4e-4):
         target = _target_config(source, "sapien-scenes", lr, "demo", []).ppo
         assert (target.rl_lr, target.lr_schedule) == (None, ())
@@ -317,14 +373,24 @@ def test_the_plan_shows_the_reward_the_adapted_run_trains_with(source: tuple[Pat
     db, src = source
     inherited = plan_adaptation(db, AdaptRequest(src, "sapien-scenes", "policy,codebook", preset="smoke"))
     lines = {d.aspect: d for d in inherited.diff}
-    assert inherited.cfg.domain.reward.shaping == "l2_positive_only" and lines["reward.shaping"].status == "same"
+    assert (
+        inherited.cfg.domain.reward.shaping == "l2_positive_only" and lines["reward.shaping"].status == "same"
+    )
     changed_plan = plan_adaptation(
         db,
         AdaptRequest(
-            src, "sapien-scenes", "policy,codebook", preset="smoke", overrides=("domain.reward.shaping=positive_only", "domain.reward.failed_stop=-0.1")
+            src,
+            "sapien-scenes",
+            "policy,codebook",
+            preset="smoke",
+            overrides=("domain.reward.shaping=positive_only", "domain.reward.failed_stop=-0.1"),
         ),
     )
     lines = {d.aspect: d for d in changed_plan.diff}
     assert changed_plan.cfg.domain.reward.shaping == "positive_only"
-    assert (lines["reward.shaping"].source, lines["reward.shaping"].target, lines["reward.shaping"].status) == ("l2_positive_only", "positive_only", "changed")
+    assert (
+        lines["reward.shaping"].source,
+        lines["reward.shaping"].target,
+        lines["reward.shaping"].status,
+    ) == ("l2_positive_only", "positive_only", "changed")
     assert (lines["reward.failed_stop"].source, lines["reward.failed_stop"].target) == (0.0, -0.1)

@@ -42,7 +42,9 @@ def test_the_expert_succeeds_and_the_same_seed_replays_the_same_episode() -> Non
 def test_the_random_agent_is_seeded() -> None:
     env = episodes.open_env("pybullet-houses", "val", 16)
     try:
-        runs = [episodes.run_episode(env, episodes.make_agent("random", seed=s), 0).actions for s in (1, 1, 2)]
+        runs = [
+            episodes.run_episode(env, episodes.make_agent("random", seed=s), 0).actions for s in (1, 1, 2)
+        ]
     finally:
         env.close()
     assert runs[0] == runs[1] != runs[2]
@@ -72,13 +74,20 @@ def test_evaluate_policy_plays_the_manifest_and_reports_code_usage() -> None:
 def test_an_evaluation_split_over_processes_scores_as_one_process_does() -> None:
     cfg = load_config("smoke")
     policy = build_policy(cfg)
-    one = evaluation.evaluate_policy(policy, "pybullet-houses", "val", 3, cfg.domain.resolution, seed=4, workers=1)
-    two = evaluation.evaluate_policy(policy, "pybullet-houses", "val", 3, cfg.domain.resolution, seed=4, workers=2)
+    one = evaluation.evaluate_policy(
+        policy, "pybullet-houses", "val", 3, cfg.domain.resolution, seed=4, workers=1
+    )
+    two = evaluation.evaluate_policy(
+        policy, "pybullet-houses", "val", 3, cfg.domain.resolution, seed=4, workers=2
+    )
     assert [r.actions for r in one.records] == [r.actions for r in two.records]
     assert [r.positions for r in one.records] == [r.positions for r in two.records]
     assert one.digest == two.digest
     plain = {k: v for k, v in one.summary.items() if not k.startswith("codebook/")}
-    assert plain == {k: v for k, v in two.summary.items() if not k.startswith("codebook/")} and "success_rate" in plain
+    assert (
+        plain == {k: v for k, v in two.summary.items() if not k.startswith("codebook/")}
+        and "success_rate" in plain
+    )
     assert np.allclose(one.usage, two.usage)
     # Each episode samples from its own stream: episode 2 alone plays as it did third.
     agent = evaluation.PolicyAgent(policy, seed=4)
@@ -107,7 +116,12 @@ def test_load_run_policy_returns_the_checkpointed_weights(tmp_path) -> None:
         next(trained.parameters()).add_(1.0)  # differs from a fresh build_policy
     store = RunStore.open(tmp_path / "runs.db")
     run = store.create_run("pretrain", cfg.model_dump(mode="json"), 3)
-    store.add_checkpoint(run, 64, save_checkpoint(tmp_path / "ck", 64, trained.state_dict(), {}, cfg.model_dump(mode="json"), {}), {})
+    store.add_checkpoint(
+        run,
+        64,
+        save_checkpoint(tmp_path / "ck", 64, trained.state_dict(), {}, cfg.model_dump(mode="json"), {}),
+        {},
+    )
     policy, loaded_cfg, step = evaluation.load_run_policy(store, run, "latest")
     assert step == 64 and loaded_cfg == cfg
     for a, b in zip(policy.state_dict().values(), trained.state_dict().values(), strict=True):
@@ -161,7 +175,9 @@ def test_a_killed_evaluation_leaves_no_worker_playing(tmp_path: Path) -> None:
     proc = subprocess.Popen([sys.executable, str(script)], cwd=Path(__file__).resolve().parents[1])
     try:
         deadline = time.monotonic() + 60
-        while len(workers := _children(proc.pid)) < 3 and time.monotonic() < deadline:  # 2 workers and the resource tracker
+        while (
+            len(workers := _children(proc.pid)) < 3 and time.monotonic() < deadline
+        ):  # 2 workers and the resource tracker
             time.sleep(0.2)
         assert len(workers) >= 3, "the evaluation never started its workers"
         deadline = time.monotonic() + 60
@@ -183,11 +199,23 @@ def test_a_killed_evaluation_leaves_no_worker_playing(tmp_path: Path) -> None:
 def test_an_error_in_the_workers_reaches_the_caller_in_one_line() -> None:
     cfg = load_config("smoke")
     with pytest.raises(UserError, match="split"):
-        evaluation.evaluate_policy(build_policy(cfg), "pybullet-houses", "nosuch", 16, cfg.domain.resolution, workers=2)
+        evaluation.evaluate_policy(
+            build_policy(cfg), "pybullet-houses", "nosuch", 16, cfg.domain.resolution, workers=2
+        )
     assert 2 not in evaluation._POOLS  # retired: nothing of it plays on
 
 
 def test_a_negative_evaluation_seed_is_refused(tmp_path) -> None:
     cfg = load_config("smoke")
     with pytest.raises(UserError, match="seed must be at least 0, got -1"):
-        evaluation.record_eval(RunStore.open(tmp_path / "runs.db"), "r-1", 0, build_policy(cfg), "pybullet-houses", "val", 2, 16, seed=-1)
+        evaluation.record_eval(
+            RunStore.open(tmp_path / "runs.db"),
+            "r-1",
+            0,
+            build_policy(cfg),
+            "pybullet-houses",
+            "val",
+            2,
+            16,
+            seed=-1,
+        )

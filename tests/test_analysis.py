@@ -103,7 +103,9 @@ def test_the_labels_match_the_simulator_at_the_goal() -> None:
     showing, visible, distance = labels_at(env, categories)
     ep, h = env.episode, env.domain.camera.height
     boxes = [object_aabb(o) for o in env.scene.house.objects if o.category == ep.goal]
-    own = min(math.dist((ep.pose.x, ep.pose.y, h), np.clip((ep.pose.x, ep.pose.y, h), lo, hi)) for lo, hi in boxes)
+    own = min(
+        math.dist((ep.pose.x, ep.pose.y, h), np.clip((ep.pose.x, ep.pose.y, h), lo, hi)) for lo, hi in boxes
+    )
     env.close()
     assert visible and ep.goal in showing and distance <= 1.0
     assert distance == pytest.approx(own, abs=1e-6)
@@ -116,7 +118,9 @@ def test_a_frame_set_is_labelled_and_split_by_house() -> None:
     fit = frames.fit_mask()
     assert not set(frames.houses[fit].tolist()) & set(frames.houses[~fit].tolist())
     bins = frames.distance_bin()
-    assert set(bins.tolist()) <= {-1, 0, 1, 2, 3, 4} and np.all((bins >= 0) == (frames.distance < DISTANCE_BINS[-1]))
+    assert set(bins.tolist()) <= {-1, 0, 1, 2, 3, 4} and np.all(
+        (bins >= 0) == (frames.distance < DISTANCE_BINS[-1])
+    )
     again = collect_frames("pybullet-houses", "val", 96, seed=0)
     assert np.array_equal(again.frames, frames.frames) and again.goals == frames.goals  # seeded
     assert isinstance(frames, FrameSet)
@@ -124,24 +128,60 @@ def test_a_frame_set_is_labelled_and_split_by_house() -> None:
 
 def test_probe_writes_the_table_for_the_shipped_pair(tmp_path: Path, one_thread: None) -> None:
     out = tmp_path / "probe"
-    result = runner.invoke(app, ["probe", "--agents", PAIR, "--frames", "300", "--out", str(out), "--db", str(tmp_path / "runs.db")])
+    result = runner.invoke(
+        app,
+        ["probe", "--agents", PAIR, "--frames", "300", "--out", str(out), "--db", str(tmp_path / "runs.db")],
+    )
     assert result.exit_code == 0, result.output
     table = json.loads((out / "probe.json").read_text())
-    assert [r["task"] for r in table["rows"]] == ["object presence", "goal presence", "goal visibility", "distance to goal"]
-    assert table["columns"] == ["pretrained:baseline-2m E", "pretrained:codebook-2m Ê", "pretrained:codebook-2m E"]
+    assert [r["task"] for r in table["rows"]] == [
+        "object presence",
+        "goal presence",
+        "goal visibility",
+        "distance to goal",
+    ]
+    assert table["columns"] == [
+        "pretrained:baseline-2m E",
+        "pretrained:codebook-2m Ê",
+        "pretrained:codebook-2m E",
+    ]
     cell = table["rows"][2]["cells"]["pretrained:codebook-2m Ê"]
     assert 0 <= cell["accuracy_ci"][0] <= cell["accuracy"] <= cell["accuracy_ci"][1] <= 1
-    assert "paper: EmbCLIP" in (out / "probe.md").read_text() and r"\begin{tabular}" in (out / "probe.tex").read_text()
+    assert (
+        "paper: EmbCLIP" in (out / "probe.md").read_text()
+        and r"\begin{tabular}" in (out / "probe.tex").read_text()
+    )
 
 
 def test_neighbours_and_gradcam_draw_their_grids(tmp_path: Path, one_thread: None) -> None:
     db = str(tmp_path / "runs.db")
-    result = runner.invoke(app, ["neighbours", "--agents", PAIR, "--frames", "120", "--queries", "2", "--k", "3", "--out", str(tmp_path / "nn"), "--db", db])
+    result = runner.invoke(
+        app,
+        [
+            "neighbours",
+            "--agents",
+            PAIR,
+            "--frames",
+            "120",
+            "--queries",
+            "2",
+            "--k",
+            "3",
+            "--out",
+            str(tmp_path / "nn"),
+            "--db",
+            db,
+        ],
+    )
     assert result.exit_code == 0, result.output
     grid = Image.open(tmp_path / "nn" / "neighbours.png")
     codes = Image.open(tmp_path / "nn" / "codes-pretrained-codebook-2m.png")
-    assert grid.width > 7 * 128 and grid.height > 2 * 128 and codes.width > 3 * 128  # 1 + 2 x 3 columns, 2 rows; 3 columns
-    result = runner.invoke(app, ["gradcam", "--agents", PAIR, "--frames", "2", "--out", str(tmp_path / "cam"), "--db", db])
+    assert (
+        grid.width > 7 * 128 and grid.height > 2 * 128 and codes.width > 3 * 128
+    )  # 1 + 2 x 3 columns, 2 rows; 3 columns
+    result = runner.invoke(
+        app, ["gradcam", "--agents", PAIR, "--frames", "2", "--out", str(tmp_path / "cam"), "--db", db]
+    )
     assert result.exit_code == 0, result.output
     assert Image.open(tmp_path / "cam" / "gradcam.png").width > 3 * 192  # the frame and two overlays
 
@@ -159,5 +199,7 @@ def test_neighbours_and_gradcam_draw_their_grids(tmp_path: Path, one_thread: Non
 )
 def test_bad_analysis_input_is_one_line_and_exit_2(tmp_path: Path, args: list[str], fragment: str) -> None:
     result = runner.invoke(app, [*args, "--out", str(tmp_path / "out"), "--db", str(tmp_path / "runs.db")])
-    assert result.exit_code == 2 and result.stderr.count("\n") == 1 and fragment in result.stderr, result.output
+    assert result.exit_code == 2 and result.stderr.count("\n") == 1 and fragment in result.stderr, (
+        result.output
+    )
     assert not (tmp_path / "out").exists()

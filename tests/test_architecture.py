@@ -18,11 +18,23 @@ LINT_IMPORTS = Path(sys.executable).with_name("lint-imports")
 FIRST_PARTY = ("transfer", "domains", "adapters", "cli")
 # Where a first-party import may sit inside a function, and why: the api imports torch-side
 # modules only in the commands that train; domains load a simulator only when one is made.
-LAZY_FIRST_PARTY = {"transfer/api.py", "domains/registry.py", "domains/pybullet_houses/__init__.py", "domains/sapien_scenes/__init__.py"}
+LAZY_FIRST_PARTY = {
+    "transfer/api.py",
+    "domains/registry.py",
+    "domains/pybullet_houses/__init__.py",
+    "domains/sapien_scenes/__init__.py",
+}
 
 
 def _sources() -> list[Path]:
-    return sorted([*(ROOT / "transfer").rglob("*.py"), *(ROOT / "domains").rglob("*.py"), *(ROOT / "adapters").rglob("*.py"), ROOT / "cli.py"])
+    return sorted(
+        [
+            *(ROOT / "transfer").rglob("*.py"),
+            *(ROOT / "domains").rglob("*.py"),
+            *(ROOT / "adapters").rglob("*.py"),
+            ROOT / "cli.py",
+        ]
+    )
 
 
 def _imported(node: ast.Import | ast.ImportFrom) -> list[str]:
@@ -43,7 +55,9 @@ def test_the_layer_contract_catches_an_upward_import(tmp_path: Path) -> None:
     pkg.mkdir()
     (pkg / "__init__.py").write_text("")
     (pkg / "high.py").write_text("X = 1\n")
-    (pkg / "low.py").write_text("def f():\n    from pkg import high  # inside a function: still an arrow\n    return high.X\n")
+    (pkg / "low.py").write_text(
+        "def f():\n    from pkg import high  # inside a function: still an arrow\n    return high.X\n"
+    )
     (tmp_path / ".importlinter").write_text(
         textwrap.dedent("""\
         [importlinter]
@@ -58,16 +72,34 @@ def test_the_layer_contract_catches_an_upward_import(tmp_path: Path) -> None:
             low
         """)
     )
-    proc = subprocess.run([str(LINT_IMPORTS)], cwd=tmp_path, capture_output=True, text=True, check=False, env={"PYTHONPATH": str(tmp_path)})
+    proc = subprocess.run(
+        [str(LINT_IMPORTS)],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        check=False,
+        env={"PYTHONPATH": str(tmp_path)},
+    )
     assert proc.returncode == 1, proc.stdout
     assert "pkg.low -> pkg.high" in proc.stdout
 
 
 def test_the_cli_imports_one_module_of_ours() -> None:
     tree = ast.parse((ROOT / "cli.py").read_text())
-    ours = {m for n in ast.walk(tree) if isinstance(n, ast.Import | ast.ImportFrom) for m in _imported(n) if m.split(".")[0] in FIRST_PARTY}
+    ours = {
+        m
+        for n in ast.walk(tree)
+        if isinstance(n, ast.Import | ast.ImportFrom)
+        for m in _imported(n)
+        if m.split(".")[0] in FIRST_PARTY
+    }
     assert ours == {"transfer"}  # `from transfer import api`
-    names = {a.name for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module == "transfer" for a in n.names}
+    names = {
+        a.name
+        for n in ast.walk(tree)
+        if isinstance(n, ast.ImportFrom) and n.module == "transfer"
+        for a in n.names
+    }
     assert names == {"api"}
 
 
@@ -76,15 +108,27 @@ def test_no_module_forwards_names_or_hides_first_party_imports_in_functions() ->
     for path in _sources():
         tree = ast.parse(path.read_text())
         rel = path.relative_to(ROOT).as_posix()
-        assert not any(isinstance(n, ast.FunctionDef) and n.name == "__getattr__" for n in tree.body), f"{rel} forwards names with __getattr__"
+        assert not any(isinstance(n, ast.FunctionDef) and n.name == "__getattr__" for n in tree.body), (
+            f"{rel} forwards names with __getattr__"
+        )
         for fn in (n for n in ast.walk(tree) if isinstance(n, ast.FunctionDef | ast.AsyncFunctionDef)):
             for node in (n for n in ast.walk(fn) if isinstance(n, ast.Import | ast.ImportFrom)):
-                if any(m.split(".")[0] in FIRST_PARTY for m in _imported(node)) and rel not in LAZY_FIRST_PARTY:
+                if (
+                    any(m.split(".")[0] in FIRST_PARTY for m in _imported(node))
+                    and rel not in LAZY_FIRST_PARTY
+                ):
                     lazy.append(f"{rel}:{node.lineno} ({fn.name})")
     assert not lazy, f"first-party imports inside functions: {lazy}"
 
 
-LEARNER = ("transfer.ppo", "transfer.policy", "transfer.backbones", "transfer.gru", "transfer.teacher", "transfer.efficientnet")
+LEARNER = (
+    "transfer.ppo",
+    "transfer.policy",
+    "transfer.backbones",
+    "transfer.gru",
+    "transfer.teacher",
+    "transfer.efficientnet",
+)
 
 
 def _module_file(module: str) -> Path | None:
@@ -103,7 +147,9 @@ def _reaches(module: str, seen: set[str]) -> set[str]:
             for name in _imported(node):
                 if name.split(".")[0] in FIRST_PARTY:
                     _reaches(name, seen)
-                    if isinstance(node, ast.ImportFrom):  # `from transfer.ppo import distributed`: a submodule
+                    if isinstance(
+                        node, ast.ImportFrom
+                    ):  # `from transfer.ppo import distributed`: a submodule
                         for alias in node.names:
                             _reaches(f"{name}.{alias.name}", seen)
     return seen
@@ -113,13 +159,21 @@ def test_the_learner_imports_nothing_from_report_or_runs() -> None:
     """The learner (PPO and its terms, the policy, backbones, teachers) writes metrics by name and
     never reads the table code or the storage code, directly or through another module."""
     modules = {
-        m for pkg in LEARNER for m in ([f"{pkg}.{f.stem}" for f in sorted((ROOT / "transfer" / "ppo").glob("*.py"))] if pkg == "transfer.ppo" else [pkg])
+        m
+        for pkg in LEARNER
+        for m in (
+            [f"{pkg}.{f.stem}" for f in sorted((ROOT / "transfer" / "ppo").glob("*.py"))]
+            if pkg == "transfer.ppo"
+            else [pkg]
+        )
     }
     assert "transfer.ppo.trainer" in modules and "transfer.ppo.terms" in modules
     for module in sorted(modules):
         bad = sorted(m for m in _reaches(module, set()) if m.startswith(("transfer.report", "transfer.runs")))
         assert not bad, f"{module} reaches {bad}"
-    assert any(m.startswith("transfer.runs") for m in _reaches("transfer.training", set()))  # the walk does find such imports
+    assert any(
+        m.startswith("transfer.runs") for m in _reaches("transfer.training", set())
+    )  # the walk does find such imports
 
 
 def test_commands_that_never_train_import_no_torch(tmp_path: Path) -> None:
@@ -139,7 +193,9 @@ def test_commands_that_never_train_import_no_torch(tmp_path: Path) -> None:
             assert "torch" not in sys.modules, args
         print("ok")
         """)
-    proc = subprocess.run([sys.executable, "-c", script], cwd=ROOT, capture_output=True, text=True, check=False)
+    proc = subprocess.run(
+        [sys.executable, "-c", script], cwd=ROOT, capture_output=True, text=True, check=False
+    )
     assert proc.stdout.strip() == "ok", proc.stderr[-3000:]
 
 
@@ -152,6 +208,8 @@ def test_the_models_reward_and_semantic_domains_have_one_source() -> None:
     assert config.RewardConfig().to_reward() == task.DomainSpec.__dataclass_fields__["reward"].default
     assert task.SEMANTIC_DOMAINS is reward.SEMANTIC_DOMAINS is config.SEMANTIC_DOMAINS
     assert [config.paper_name(b) for b in config.BOTTLENECKS][:2] == ["EmbCLIP", "EmbCLIP-Codebook"]
-    help_text = CliRunner().invoke(__import__("cli").app, ["pretrain", "--help"], env={"COLUMNS": "400"}).output
+    help_text = (
+        CliRunner().invoke(__import__("cli").app, ["pretrain", "--help"], env={"COLUMNS": "400"}).output
+    )
     for name, (_, paper) in config.MODELS.items():
         assert name in help_text and paper in help_text

@@ -155,8 +155,12 @@ def test_unknown_suffix_rejected(tmp_path: Path) -> None:
     assert "weights.npz" in msg and ".safetensors" in msg
 
 
-@pytest.mark.parametrize(("backbone", "module", "extra"), [("clip_rn50", "open_clip", "clip"), ("dinov2_vits14", "timm", "dino")])
-def test_optional_backbones_without_their_package(monkeypatch: pytest.MonkeyPatch, tmp_path: Path, backbone: str, module: str, extra: str) -> None:
+@pytest.mark.parametrize(
+    ("backbone", "module", "extra"), [("clip_rn50", "open_clip", "clip"), ("dinov2_vits14", "timm", "dino")]
+)
+def test_optional_backbones_without_their_package(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path, backbone: str, module: str, extra: str
+) -> None:
     monkeypatch.setitem(sys.modules, module, None)  # import fails even where the extra is installed
     path = tmp_path / "w.safetensors"
     save_file({"a": torch.zeros(1)}, str(path))

@@ -52,7 +52,9 @@ def _bad(kind: str, tmp_path: Path) -> Path:
 
 @pytest.mark.parametrize("kind", ["folder", "not sqlite", "truncated"])
 @pytest.mark.parametrize("command", list(COMMANDS))
-def test_a_bad_registry_is_one_line_and_exit_2_in_every_command(command: str, kind: str, tmp_path: Path) -> None:
+def test_a_bad_registry_is_one_line_and_exit_2_in_every_command(
+    command: str, kind: str, tmp_path: Path
+) -> None:
     db = _bad(kind, tmp_path)
     before = sorted(p.name for p in tmp_path.rglob("*"))
     result = runner.invoke(app, [*COMMANDS[command], "--db", str(db)])
@@ -70,7 +72,12 @@ def _finished_run_at_64_and_128(tmp_path: Path) -> tuple[RunStore, str]:
     store = RunStore.open(tmp_path / "runs.db")
     run = store.create_run("pretrain", cfg.model_dump(mode="json"), 0)
     for step in (64, 128):
-        store.add_checkpoint(run, step, save_checkpoint(tmp_path / "ck", step, policy.state_dict(), {}, cfg.model_dump(mode="json"), {}), {})
+        store.add_checkpoint(
+            run,
+            step,
+            save_checkpoint(tmp_path / "ck", step, policy.state_dict(), {}, cfg.model_dump(mode="json"), {}),
+            {},
+        )
     store.finish(run, {"steps": 128})
     return store, run
 
@@ -79,12 +86,17 @@ def test_latest_refuses_to_fall_back_past_a_corrupt_newest_checkpoint(tmp_path: 
     store, run = _finished_run_at_64_and_128(tmp_path)
     newest = Path(store.checkpoints(run)[-1]["path"])
     (newest / "model.safetensors").write_bytes(b"garbage")
-    with pytest.raises(UserError, match=r"newest checkpoint \(step 128\) .* fails its sha256 check; the newest complete one is step 64"):
+    with pytest.raises(
+        UserError,
+        match=r"newest checkpoint \(step 128\) .* fails its sha256 check; the newest complete one is step 64",
+    ):
         load_run_policy(store, run, "latest")
     assert load_run_policy(store, run, "64")[2] == 64  # asked for by step, the older one is used
     result = runner.invoke(app, ["eval", "--run", run, "--episodes", "1", "--db", str(tmp_path / "runs.db")])
     assert result.exit_code == 2 and "step 128" in result.stderr and "step 64" in result.stderr
-    result = runner.invoke(app, ["adapt", "--from", run, "--preset", "smoke", "--db", str(tmp_path / "runs.db")])
+    result = runner.invoke(
+        app, ["adapt", "--from", run, "--preset", "smoke", "--db", str(tmp_path / "runs.db")]
+    )
     assert result.exit_code == 2 and "step 128" in result.stderr, result.stderr
     shutil.rmtree(newest)  # a newest folder that is gone entirely: the same refusal
     with pytest.raises(UserError, match="step 128"):
@@ -98,6 +110,11 @@ def test_eval_takes_run_colon_step_as_adapt_does_and_refuses_two_steps(tmp_path:
     assert result.exit_code == 0, result.output
     (ev,) = RunStore.open(db).list_runs("eval")
     assert ev["parent"] == run and ev["config"]["checkpoint"] == 64  # the step named, not the latest
-    both = runner.invoke(app, ["eval", "--run", f"{run}:64", "--checkpoint", "128", "--episodes", "1", "--db", str(db)])
-    assert both.exit_code == 2 and both.stderr.strip() == f"error: --run {run}:64 and --checkpoint 128 name two steps; give one"
+    both = runner.invoke(
+        app, ["eval", "--run", f"{run}:64", "--checkpoint", "128", "--episodes", "1", "--db", str(db)]
+    )
+    assert (
+        both.exit_code == 2
+        and both.stderr.strip() == f"error: --run {run}:64 and --checkpoint 128 name two steps; give one"
+    )
     assert len(RunStore.open(db).list_runs("eval")) == 1  # nothing written

@@ -28,7 +28,9 @@ from transfer.runs.store import RunStore
 from transfer.training import pretrain
 
 ROOT = Path(__file__).resolve().parents[1]
-SCRIPTS = sorted(p.name for p in (ROOT / "benchmarks").glob("*.py") if p.name != "registry_refs.py")  # registry_refs: a helper module
+SCRIPTS = sorted(
+    p.name for p in (ROOT / "benchmarks").glob("*.py") if p.name != "registry_refs.py"
+)  # registry_refs: a helper module
 
 
 @pytest.fixture(scope="module")
@@ -38,17 +40,33 @@ def smoke_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
     return db, run
 
 
-SUBPROCESS = {"env_throughput.py", "ddppo_throughput.py"}  # make bench's entry point; torchrun starts its own processes anyway
+SUBPROCESS = {
+    "env_throughput.py",
+    "ddppo_throughput.py",
+}  # make bench's entry point; torchrun starts its own processes anyway
 
 
 def _run(script: str, *args: str, cwd: Path) -> dict:
     path = ROOT / "benchmarks" / script
     if script in SUBPROCESS:
-        proc = subprocess.run([sys.executable, str(path), "--smoke", *args], cwd=cwd, capture_output=True, text=True, check=False, timeout=600)
+        proc = subprocess.run(
+            [sys.executable, str(path), "--smoke", *args],
+            cwd=cwd,
+            capture_output=True,
+            text=True,
+            check=False,
+            timeout=600,
+        )
         assert proc.returncode == 0, proc.stderr[-3000:]
         text = proc.stdout.strip()
     else:
-        out, argv, path0, threads, here = io.StringIO(), sys.argv, list(sys.path), torch.get_num_threads(), Path.cwd()
+        out, argv, path0, threads, here = (
+            io.StringIO(),
+            sys.argv,
+            list(sys.path),
+            torch.get_num_threads(),
+            Path.cwd(),
+        )
         sys.argv, sys.path[:0] = [str(path), "--smoke", *args], [str(path.parent)]
         try:
             os.chdir(cwd)
@@ -64,7 +82,9 @@ def _run(script: str, *args: str, cwd: Path) -> dict:
     try:
         return json.loads(text)
     except json.JSONDecodeError:
-        return json.loads(text.splitlines()[-1])  # a script that prints progress lines first ends with its JSON
+        return json.loads(
+            text.splitlines()[-1]
+        )  # a script that prints progress lines first ends with its JSON
 
 
 def test_every_benchmark_script_has_a_smoke_mode() -> None:
@@ -72,7 +92,9 @@ def test_every_benchmark_script_has_a_smoke_mode() -> None:
         assert '"--smoke"' in (ROOT / "benchmarks" / name).read_text(), name
 
 
-@pytest.mark.parametrize("script", [s for s in SCRIPTS if s not in ("stop_diagnosis.py", "val_curve.py", "learning_curve.py")])
+@pytest.mark.parametrize(
+    "script", [s for s in SCRIPTS if s not in ("stop_diagnosis.py", "val_curve.py", "learning_curve.py")]
+)
 def test_a_benchmark_smoke_run_prints_json(script: str, tmp_path: Path) -> None:
     extra = ["--json"] if script == "env_throughput.py" else []
     out = _run(script, *extra, cwd=tmp_path)
@@ -85,16 +107,45 @@ def test_the_registry_benchmarks_smoke_on_a_trained_run(smoke_run: tuple[Path, s
     assert diag
     curve = _run("val_curve.py", "--runs", f"{db}#{run}", "--out", str(tmp_path / "vc"), cwd=tmp_path)
     assert Path(curve["png"]).exists() and curve["curves"]
-    again = _run("val_curve.py", "--runs", f"{db}#{run}", "--lineage", "--scored-only", "--out", str(tmp_path / "vc2"), cwd=tmp_path)
+    again = _run(
+        "val_curve.py",
+        "--runs",
+        f"{db}#{run}",
+        "--lineage",
+        "--scored-only",
+        "--out",
+        str(tmp_path / "vc2"),
+        cwd=tmp_path,
+    )
     assert again["curves"][0]["points"] == curve["curves"][0]["points"]  # read back, none played again
-    lc = _run("learning_curve.py", "--runs", f"{db}#{run}", "--out", str(tmp_path / "lc"), "--db", str(tmp_path / "lc.db"), cwd=tmp_path)
+    lc = _run(
+        "learning_curve.py",
+        "--runs",
+        f"{db}#{run}",
+        "--out",
+        str(tmp_path / "lc"),
+        "--db",
+        str(tmp_path / "lc.db"),
+        cwd=tmp_path,
+    )
     assert Path(lc["png"]).exists() and lc["runs"][0]["run"] == run
 
 
 def test_the_throughput_benchmark_times_a_recipe_beside_the_base_config(tmp_path: Path) -> None:
-    out = _run("train_throughput.py", "--recipe", "ppo.imitation_steps=100000", "--recipe", "ppo.teacher=explorer", cwd=tmp_path)
+    out = _run(
+        "train_throughput.py",
+        "--recipe",
+        "ppo.imitation_steps=100000",
+        "--recipe",
+        "ppo.teacher=explorer",
+        cwd=tmp_path,
+    )
     assert out["recipe"] == ["ppo.imitation_steps=100000", "ppo.teacher=explorer"]
-    (base,), (recipe,), (ratio,) = out["base_train_steps_per_s"], out["recipe_train_steps_per_s"], out["recipe_cost_per_step_over_base"]
+    (base,), (recipe,), (ratio,) = (
+        out["base_train_steps_per_s"],
+        out["recipe_train_steps_per_s"],
+        out["recipe_cost_per_step_over_base"],
+    )
     assert base > 0 and recipe > 0 and ratio == pytest.approx(base / recipe, rel=1e-2)
 
 
@@ -112,7 +163,9 @@ def test_val_curve_follows_a_branch_back_to_where_it_began(tmp_path: Path) -> No
     for run, steps in ((first, (10, 20, 30)), (middle, (40, 60)), (last, (80, 100))):
         for step in steps:
             store.add_checkpoint(run, step, tmp_path / f"{run}-{step}", {})
-    store.log_metrics(middle, 50, {"train/episode_length": 5.0})  # not read: the middle run says where it began
+    store.log_metrics(
+        middle, 50, {"train/episode_length": 5.0}
+    )  # not read: the middle run says where it began
     store.log_metrics(last, 60, {"train/episode_length": 5.0})
     store.log_metrics(last, 70, {"train/episode_length": 6.0})
     assert lineage(store, last) == [(first, 10), (first, 20), (middle, 40), (last, 80), (last, 100)]
@@ -143,7 +196,12 @@ def _evals(smoke_run: tuple[Path, str], episodes: int, seeds: tuple[int, ...]) -
     db, run = smoke_run
     store = RunStore.open(db)
     policy, cfg, step = load_run_policy(store, run)
-    return [record_eval(store, run, step, policy, cfg.domain.name, "val", episodes, cfg.domain.resolution, seed, workers=1)[0] for seed in seeds]
+    return [
+        record_eval(
+            store, run, step, policy, cfg.domain.name, "val", episodes, cfg.domain.resolution, seed, workers=1
+        )[0]
+        for seed in seeds
+    ]
 
 
 def _script(name: str, monkeypatch: pytest.MonkeyPatch) -> dict:
@@ -152,7 +210,9 @@ def _script(name: str, monkeypatch: pytest.MonkeyPatch) -> dict:
     return runpy.run_path(str(ROOT / "benchmarks" / name))
 
 
-def test_episode_endings_count_successes_failed_stops_and_the_step_limit(smoke_run: tuple[Path, str], tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_episode_endings_count_successes_failed_stops_and_the_step_limit(
+    smoke_run: tuple[Path, str], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     assert _run("episode_endings.py", cwd=tmp_path)["smoke"] == {
         "episodes": 3,
         "success": 1,
@@ -170,7 +230,9 @@ def test_episode_endings_count_successes_failed_stops_and_the_step_limit(smoke_r
     assert got["failed_done"] == sum(not e["success"] and e["length"] < limit for e in eps)
 
 
-def test_paired_evals_pools_seeds_into_the_tables_paired_difference(smoke_run: tuple[Path, str], monkeypatch: pytest.MonkeyPatch) -> None:
+def test_paired_evals_pools_seeds_into_the_tables_paired_difference(
+    smoke_run: tuple[Path, str], monkeypatch: pytest.MonkeyPatch
+) -> None:
     """An agent against itself, two seeds: each seed's pair agrees everywhere and every pooled
     difference is exactly 0; sides of different lengths are refused."""
     script = _script("paired_evals.py", monkeypatch)
@@ -221,6 +283,8 @@ def test_val_curve_draws_one_mean_line_per_label_and_names_what_all_share_once(t
     }
     other = curve("r-4", "EmbCLIP [seg_cnn]", "Entire Model", [0.1])
     names, shared = script["legend_names"]([*curves, other])
-    assert shared is None and names[other["label"]] == other["label"]  # nothing shared by all: every label whole
+    assert (
+        shared is None and names[other["label"]] == other["label"]
+    )  # nothing shared by all: every label whole
     png = script["plot"](curves, tmp_path / "vc.png", None)
     assert png.stat().st_size > 10_000

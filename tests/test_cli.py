@@ -25,11 +25,21 @@ def test_every_command_has_help(command: str) -> None:
 
 
 def test_eval_json_is_one_object() -> None:
-    result = runner.invoke(app, ["eval", "--agent", "expert", "--episodes", "3", "--resolution", "32", "--json"])
+    result = runner.invoke(
+        app, ["eval", "--agent", "expert", "--episodes", "3", "--resolution", "32", "--json"]
+    )
     assert result.exit_code == 0, result.output
     data = json.loads(result.stdout)
     assert data["metrics"]["episodes"] == 3 and data["metrics"]["success_rate"] == 1.0
-    assert set(data["metrics"]) >= {"success_rate", "episode_length", "spl", "sel", "curvature", "invalid_action_pct", "action_histogram"}
+    assert set(data["metrics"]) >= {
+        "success_rate",
+        "episode_length",
+        "spl",
+        "sel",
+        "curvature",
+        "invalid_action_pct",
+        "action_histogram",
+    }
 
 
 def test_eval_table_names_the_metrics() -> None:
@@ -47,7 +57,10 @@ def test_eval_table_names_the_metrics() -> None:
         (["eval", "--agent", "oracle"], "unknown agent 'oracle'; allowed: expert, random"),
         (["eval", "--resolution", "8"], "allowed: integers 16 to 1024"),
         (["eval", "--episodes", "0"], "episodes must be at least 1"),
-        (["render", "--out", "OUT", "--house", "1000"], "house 1000 is out of range for split 'val'; allowed: 0 to 999"),
+        (
+            ["render", "--out", "OUT", "--house", "1000"],
+            "house 1000 is out of range for split 'val'; allowed: 0 to 999",
+        ),
         (["house", "--out", "OUT/h.json", "--house", "-1"], "out of range"),
     ],
 )
@@ -70,7 +83,9 @@ def test_render_writes_frames_and_topdown(tmp_path: Path) -> None:
     top = Image.open(out / "topdown.png")
     assert top.size[0] > 300 and len(np.unique(np.asarray(top.convert("RGB")).reshape(-1, 3), axis=0)) > 20
     sheet = np.asarray(Image.open(out / "frames.png").convert("RGB"))
-    assert sheet.shape[1] > 2 * 32 and len(np.unique(sheet.reshape(-1, 3), axis=0)) > 20  # a contact sheet of several frames
+    assert (
+        sheet.shape[1] > 2 * 32 and len(np.unique(sheet.reshape(-1, 3), axis=0)) > 20
+    )  # a contact sheet of several frames
     assert json.loads((out / "house.json").read_text())["rooms"]
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # temp folder gone
 
@@ -79,7 +94,9 @@ def test_house_json_round_trip_and_malformed_json(tmp_path: Path) -> None:
     spec = tmp_path / "h.json"
     assert runner.invoke(app, ["house", "--out", str(spec), "--house", "4"]).exit_code == 0
     out = tmp_path / "from-json"
-    result = runner.invoke(app, ["render", "--out", str(out), "--house-json", str(spec), "--resolution", "16"])
+    result = runner.invoke(
+        app, ["render", "--out", str(out), "--house-json", str(spec), "--resolution", "16"]
+    )
     assert result.exit_code == 0, result.output
     assert json.loads((out / "house.json").read_text()) == json.loads(spec.read_text())
     bad = tmp_path / "bad.json"
@@ -95,7 +112,9 @@ def test_usage_errors_are_one_line_exit_2() -> None:
     import sys
 
     for args in (["eval", "--resolution", "abc"], ["evaluate"]):
-        proc = subprocess.run([sys.executable, "-c", "from cli import main; main()", *args], capture_output=True, text=True)
+        proc = subprocess.run(
+            [sys.executable, "-c", "from cli import main; main()", *args], capture_output=True, text=True
+        )
         assert proc.returncode == 2
         assert len(proc.stderr.strip().splitlines()) == 1 and proc.stderr.startswith("error: ")
 
@@ -103,7 +122,11 @@ def test_usage_errors_are_one_line_exit_2() -> None:
 def test_long_errors_stay_on_one_line() -> None:
     result = runner.invoke(app, ["eval", "--goals", "Bed,Unicorn"])
     assert result.exit_code == 2
-    assert result.stderr.count("\n") == 1 and "allowed: AlarmClock, Apple" in result.stderr and "Vase" in result.stderr
+    assert (
+        result.stderr.count("\n") == 1
+        and "allowed: AlarmClock, Apple" in result.stderr
+        and "Vase" in result.stderr
+    )
 
 
 def test_negative_seed_and_bad_out_paths(tmp_path: Path) -> None:
@@ -125,7 +148,9 @@ def test_rerender_into_a_used_folder_leaves_no_stale_frames(tmp_path: Path) -> N
     out = tmp_path / "r"
     counts = []
     for seed in (0, 1):
-        result = runner.invoke(app, ["render", "--out", str(out), "--house", "2", "--seed", str(seed), "--resolution", "16"])
+        result = runner.invoke(
+            app, ["render", "--out", str(out), "--house", "2", "--seed", str(seed), "--resolution", "16"]
+        )
         assert result.exit_code == 0, result.output
         counts.append(len(list((out / "frames").glob("*.png"))))
         assert f"wrote {counts[-1]} frames" in " ".join(result.stdout.split())
@@ -138,8 +163,16 @@ def test_unreachable_goal_is_one_line_error(tmp_path: Path) -> None:
     from domains.layout import room_walls
     from domains.spec import House, ObjectSpec, Room, Wall, object_aabb
 
-    room = Room(id=0, kind="Bedroom", x0=0, y0=0, x1=9, y1=6, floor_color=(0.5, 0.4, 0.3), wall_color=(0.9, 0.9, 0.9))
-    bed = ObjectSpec(id=0, category="Bed", role="goal", position=(5.5, 3.0, 0.0), parts=build_parts("Bed", np.random.default_rng(0), Palette()))
+    room = Room(
+        id=0, kind="Bedroom", x0=0, y0=0, x1=9, y1=6, floor_color=(0.5, 0.4, 0.3), wall_color=(0.9, 0.9, 0.9)
+    )
+    bed = ObjectSpec(
+        id=0,
+        category="Bed",
+        role="goal",
+        position=(5.5, 3.0, 0.0),
+        parts=build_parts("Bed", np.random.default_rng(0), Palette()),
+    )
     (x0, y0, _), (x1, y1, _) = object_aabb(bed)
     g, t, grey = 0.25, 0.1, (0.3, 0.3, 0.3)  # too tight for the agent's 0.18 m radius inside
     closet = [
@@ -148,7 +181,13 @@ def test_unreachable_goal_is_one_line_error(tmp_path: Path) -> None:
         Wall(x0=x0 - g - t, y0=y0 - g, x1=x0 - g, y1=y1 + g, height=2.5, color=grey),
         Wall(x0=x1 + g, y0=y0 - g, x1=x1 + g + t, y1=y1 + g, height=2.5, color=grey),
     ]
-    house = House(seed=7, split="val", rooms=(room,), walls=tuple(room_walls(room, [], 2.5)) + tuple(closet), objects=(bed,))
+    house = House(
+        seed=7,
+        split="val",
+        rooms=(room,),
+        walls=tuple(room_walls(room, [], 2.5)) + tuple(closet),
+        objects=(bed,),
+    )
     spec = tmp_path / "closet.json"
     spec.write_text(house.to_json())
     result = runner.invoke(app, ["render", "--out", str(tmp_path / "never"), "--house-json", str(spec)])
@@ -174,5 +213,11 @@ def test_a_rank_failure_after_the_run_finished_does_not_offer_a_resume(tmp_path:
     from cli import _rank_hint
 
     db = tmp_path / "runs.db"
-    assert _rank_hint({"id": "r-1", "status": "finished"}, 2, db) == f"run r-1 is finished (its results are in {db}); the failure came after it"
-    assert _rank_hint({"id": "r-1", "status": "crashed"}, 2, db) == f"run r-1 is crashed: `transfer resume r-1 --nproc 2 --db {db}` continues it"
+    assert (
+        _rank_hint({"id": "r-1", "status": "finished"}, 2, db)
+        == f"run r-1 is finished (its results are in {db}); the failure came after it"
+    )
+    assert (
+        _rank_hint({"id": "r-1", "status": "crashed"}, 2, db)
+        == f"run r-1 is crashed: `transfer resume r-1 --nproc 2 --db {db}` continues it"
+    )

@@ -42,7 +42,9 @@ def test_usage_sums_to_one_for_float32_probs() -> None:
     assert u.sum() == pytest.approx(1.0, abs=1e-12)
 
 
-@pytest.mark.parametrize("bad", [np.float64(1.0), np.zeros((3, 0)), np.zeros((0, 4)), np.array([[-1.0, 2.0]])])
+@pytest.mark.parametrize(
+    "bad", [np.float64(1.0), np.zeros((3, 0)), np.zeros((0, 4)), np.array([[-1.0, 2.0]])]
+)
 def test_usage_rejects_bad_shapes_and_values(bad: np.ndarray) -> None:
     with pytest.raises(ValueError) as e:
         usage(bad)
@@ -66,7 +68,9 @@ def test_perplexity_two_codes_by_hand() -> None:
     h = -(0.75 * math.log(0.75) + 0.25 * math.log(0.25))
     assert perplexity(np.array([0.75, 0.25])) == pytest.approx(math.exp(h))
     assert perplexity(np.array([0.75, 0.25])) == pytest.approx(1.7547654, abs=1e-6)
-    assert perplexity(np.array([3.0, 1.0, 0.0])) == pytest.approx(1.7547654, abs=1e-6)  # counts are normalised
+    assert perplexity(np.array([3.0, 1.0, 0.0])) == pytest.approx(
+        1.7547654, abs=1e-6
+    )  # counts are normalised
 
 
 # --- dead codes ----------------------------------------------------------------------------
@@ -142,7 +146,9 @@ def test_usage_grid_square_k_is_row_major() -> None:
     assert not np.isnan(g).any()
 
 
-@pytest.mark.parametrize(("k", "shape"), [(1, (1, 1)), (2, (1, 2)), (10, (3, 4)), (17, (4, 5)), (200, (14, 15))])
+@pytest.mark.parametrize(
+    ("k", "shape"), [(1, (1, 1)), (2, (1, 2)), (10, (3, 4)), (17, (4, 5)), (200, (14, 15))]
+)
 def test_usage_grid_pads_non_square_k_with_nan(k: int, shape: tuple[int, int]) -> None:
     g = usage_grid(np.arange(k, dtype=float))
     assert g.shape == shape

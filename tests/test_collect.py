@@ -18,7 +18,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _pretrain(store: RunStore, bottleneck: str = "codebook", seed: int = 0, **sets: str) -> str:
-    cfg = load_config("smoke", overrides=[f"model.bottleneck={bottleneck}", *(f"{k}={v}" for k, v in sets.items())]).model_dump(mode="json")
+    cfg = load_config(
+        "smoke", overrides=[f"model.bottleneck={bottleneck}", *(f"{k}={v}" for k, v in sets.items())]
+    ).model_dump(mode="json")
     run = store.create_run("pretrain", cfg, seed)
     store.log_metrics(run, 100, {"train/success_rate": 0.25})
     store.log_metrics(run, 200, {"train/success_rate": float("nan")})  # dropped: not finite
@@ -27,9 +29,27 @@ def _pretrain(store: RunStore, bottleneck: str = "codebook", seed: int = 0, **se
     return run
 
 
-def _eval(store: RunStore, parent: str, domain: str, split: str, seed: int, successes: list[int], usage: list[float] | None = None) -> str:
+def _eval(
+    store: RunStore,
+    parent: str,
+    domain: str,
+    split: str,
+    seed: int,
+    successes: list[int],
+    usage: list[float] | None = None,
+) -> str:
     run = store.create_run(
-        "eval", {"run": parent, "checkpoint": 300, "domain": domain, "split": split, "episodes": len(successes), "seed": seed}, seed, parent=parent
+        "eval",
+        {
+            "run": parent,
+            "checkpoint": 300,
+            "domain": domain,
+            "split": split,
+            "episodes": len(successes),
+            "seed": seed,
+        },
+        seed,
+        parent=parent,
     )
     store.add_episodes(
         run,
@@ -80,7 +100,10 @@ def test_eval_runs_group_into_rows_by_what_was_trained_and_pool_seeds() -> None:
 def test_rows_of_one_benchmark_on_different_manifests_are_refused() -> None:
     store = RunStore.open(":memory:")
     run = _pretrain(store)
-    evals = [_eval(store, run, "pybullet-houses", "test", 0, [1, 0]), _eval(store, run, "pybullet-houses", "test", 1, [1, 0, 1])]
+    evals = [
+        _eval(store, run, "pybullet-houses", "test", 0, [1, 0]),
+        _eval(store, run, "pybullet-houses", "test", 1, [1, 0, 1]),
+    ]
     with pytest.raises(UserError, match="different episode manifests"):
         collect.table_rows(store, [], evals)
 
@@ -89,19 +112,45 @@ def test_the_bench_preset_pretrains_with_the_learned_recipe_unless_paper_and_lab
     """`transfer pretrain --preset bench` trains with transfer/recipes/bench.toml (docs/learning.md
     sections 13, 17 and 20); `--paper` and the other presets keep the paper's recipe. Its agents are
     never labelled as the paper's, nor as ones on the default sem_cnn file."""
-    by_hand = ["model.backbone=sem_cnn", "model.backbone_weights=transfer/weights/sem_cnn_60k.safetensors", "ppo.teacher=explorer"]
-    by_hand += ["ppo.imitation_steps=150000", "ppo.kickstart_coef=1.0", "ppo.goal_aux_coef=1.0", "ppo.minibatches=4", "ppo.lr=1e-3"]
+    by_hand = [
+        "model.backbone=sem_cnn",
+        "model.backbone_weights=transfer/weights/sem_cnn_60k.safetensors",
+        "ppo.teacher=explorer",
+    ]
+    by_hand += [
+        "ppo.imitation_steps=150000",
+        "ppo.kickstart_coef=1.0",
+        "ppo.goal_aux_coef=1.0",
+        "ppo.minibatches=4",
+        "ppo.lr=1e-3",
+    ]
     by_hand += ["ppo.rl_lr=3e-4", "ppo.lr_schedule=[[1000000,1e-4]]"]
     recipe = resolve_config("pybullet-houses", "codebook", "bench", None, [])
     assert recipe == load_config("bench", overrides=[*by_hand, "model.bottleneck=codebook"])
-    assert resolve_config("pybullet-houses", "codebook", "bench", None, [], paper=True) == load_config("bench", overrides=["model.bottleneck=codebook"])
-    assert resolve_config("pybullet-houses", "baseline", "demo", None, []) == load_config("demo", overrides=["model.bottleneck=none"])  # none of its own
+    assert resolve_config("pybullet-houses", "codebook", "bench", None, [], paper=True) == load_config(
+        "bench", overrides=["model.bottleneck=codebook"]
+    )
+    assert resolve_config("pybullet-houses", "baseline", "demo", None, []) == load_config(
+        "demo", overrides=["model.bottleneck=none"]
+    )  # none of its own
     # The file is a plain config too: another preset trains with it through --config.
-    assert load_config("demo", ROOT / "transfer" / "recipes" / "bench.toml") == load_config("demo", overrides=by_hand)
+    assert load_config("demo", ROOT / "transfer" / "recipes" / "bench.toml") == load_config(
+        "demo", overrides=by_hand
+    )
     # An override still wins over the recipe, and the adaptation side never reads it.
-    assert resolve_config("pybullet-houses", "codebook", "bench", None, ["ppo.imitation_steps=0"]).ppo.imitation_steps == 0
+    assert (
+        resolve_config(
+            "pybullet-houses", "codebook", "bench", None, ["ppo.imitation_steps=0"]
+        ).ppo.imitation_steps
+        == 0
+    )
     adapted = _target_config(load_config("smoke"), "sapien-scenes", 1e-4, "bench", []).ppo
-    assert (adapted.minibatches, adapted.teacher, adapted.lr, adapted.total_steps) == (1, "expert", 1e-4, 2_000_000)
+    assert (adapted.minibatches, adapted.teacher, adapted.lr, adapted.total_steps) == (
+        1,
+        "expert",
+        1e-4,
+        2_000_000,
+    )
     label = collect.agent_label(recipe.model_dump(mode="json"))
     assert label == (
         # The pair at 1M is written where it acts: the first rollout to start at or after it.
@@ -122,21 +171,47 @@ def test_only_finished_eval_runs_make_rows() -> None:
 def test_labels_name_the_paper_model_and_every_switch_that_is_not_the_papers() -> None:
     paper = load_config("smoke").model_dump(mode="json")
     assert collect.agent_label(paper) == "EmbCLIP-Codebook"
-    odd = load_config("smoke", overrides=["model.backbone=sem_cnn", "domain.reward.success=5", "ppo.minibatches=4", "domain.failed_done_ends=false"])
-    assert collect.agent_label(odd.model_dump(mode="json")) == "EmbCLIP-Codebook [sem_cnn] {success=5.0, failed_done_ends=False, minibatches=4}"
+    odd = load_config(
+        "smoke",
+        overrides=[
+            "model.backbone=sem_cnn",
+            "domain.reward.success=5",
+            "ppo.minibatches=4",
+            "domain.failed_done_ends=false",
+        ],
+    )
+    assert (
+        collect.agent_label(odd.model_dump(mode="json"))
+        == "EmbCLIP-Codebook [sem_cnn] {success=5.0, failed_done_ends=False, minibatches=4}"
+    )
     warm = load_config("smoke", overrides=["model.codebook_temperature=0.03"]).model_dump(mode="json")
     assert collect.agent_label(warm) == "EmbCLIP-Codebook {codebook_temperature=0.03}"
     # Another weights file of one backbone is named; the default file, named by hand, is not.
-    for weights, tag in (("transfer/weights/sem_cnn_60k.safetensors", "[sem_cnn: sem_cnn_60k]"), ("transfer/weights/sem_cnn.safetensors", "[sem_cnn]")):
-        other = load_config("smoke", overrides=["model.backbone=sem_cnn", f"model.backbone_weights={weights}"]).model_dump(mode="json")
+    for weights, tag in (
+        ("transfer/weights/sem_cnn_60k.safetensors", "[sem_cnn: sem_cnn_60k]"),
+        ("transfer/weights/sem_cnn.safetensors", "[sem_cnn]"),
+    ):
+        other = load_config(
+            "smoke", overrides=["model.backbone=sem_cnn", f"model.backbone_weights={weights}"]
+        ).model_dump(mode="json")
         assert collect.agent_label(other) == f"EmbCLIP-Codebook {tag}"
-    mine = load_config("smoke", overrides=["model.backbone=sem_cnn", "model.backbone_weights=/data/mine.safetensors"]).model_dump(mode="json")
-    assert collect.agent_label(mine) == "EmbCLIP-Codebook [sem_cnn: /data/mine.safetensors]"  # not pooled with a packaged file of that stem
-    ext = load_config("smoke", overrides=["model.backbone=resnet18", "model.backbone_weights=/data/resnet18.pth"]).model_dump(mode="json")
-    assert collect.agent_label(ext) == "EmbCLIP-Codebook [resnet18]"  # always named by a file: labelled by the backbone, as before
+    mine = load_config(
+        "smoke", overrides=["model.backbone=sem_cnn", "model.backbone_weights=/data/mine.safetensors"]
+    ).model_dump(mode="json")
+    assert (
+        collect.agent_label(mine) == "EmbCLIP-Codebook [sem_cnn: /data/mine.safetensors]"
+    )  # not pooled with a packaged file of that stem
+    ext = load_config(
+        "smoke", overrides=["model.backbone=resnet18", "model.backbone_weights=/data/resnet18.pth"]
+    ).model_dump(mode="json")
+    assert (
+        collect.agent_label(ext) == "EmbCLIP-Codebook [resnet18]"
+    )  # always named by a file: labelled by the backbone, as before
     assert collect.finetuned_label(["adaptation"]) == "Adaptation Module"
     assert collect.finetuned_label(["adaptation", "codebook", "policy"]) == "Entire Model"
-    assert collect.finetuned_label(["adaptation", "codebook", "policy", "backbone"]) == "Entire Model + backbone"
+    assert (
+        collect.finetuned_label(["adaptation", "codebook", "policy", "backbone"]) == "Entire Model + backbone"
+    )
 
 
 def test_curves_drop_non_finite_points_and_keep_two_runs_of_one_seed_apart() -> None:
@@ -164,41 +239,68 @@ def test_a_lineage_reads_as_the_one_run_with_its_lr_schedule() -> None:
 
     warm = cfg(rl_lr=3e-4)
     merged = collect.lineage_config([(warm, 0), (cfg(rl_lr=1e-4), 1_001_472)])
-    assert merged["ppo"]["rl_lr"] == 3e-4 and merged["ppo"]["lr"] == 1e-3 and merged["ppo"]["lr_schedule"] == [[1_001_472, 1e-4]]
+    assert (
+        merged["ppo"]["rl_lr"] == 3e-4
+        and merged["ppo"]["lr"] == 1e-3
+        and merged["ppo"]["lr_schedule"] == [[1_001_472, 1e-4]]
+    )
     one_run = cfg(rl_lr=3e-4, lr_schedule=[[1_001_472, 1e-4]])
     assert collect.agent_label(merged) == collect.agent_label(one_run)
-    assert collect.lineage_config([(one_run, 0)])["ppo"]["lr_schedule"] == [[1_001_472, 1e-4]]  # one run: as it is
+    assert collect.lineage_config([(one_run, 0)])["ppo"]["lr_schedule"] == [
+        [1_001_472, 1e-4]
+    ]  # one run: as it is
 
     # Without a warm-up PPO trains at ppo.lr from the start; the first stage's pair at 2000 never
     # applied: the branch at 1000 had begun.
     def plain(lr: float, **ppo: object) -> dict:
         return {"model": {"bottleneck": "none"}, "ppo": {"lr": lr, **ppo}}
 
-    cut = collect.lineage_config([(plain(3e-4, lr_schedule=[[500, 2e-4], [2000, 5e-5]]), 0), (plain(1e-4), 1000)])
-    assert cut["ppo"]["lr"] == 3e-4 and cut["ppo"]["rl_lr"] is None and cut["ppo"]["lr_schedule"] == [[500, 2e-4], [1000, 1e-4]]
+    cut = collect.lineage_config(
+        [(plain(3e-4, lr_schedule=[[500, 2e-4], [2000, 5e-5]]), 0), (plain(1e-4), 1000)]
+    )
+    assert (
+        cut["ppo"]["lr"] == 3e-4
+        and cut["ppo"]["rl_lr"] is None
+        and cut["ppo"]["lr_schedule"] == [[500, 2e-4], [1000, 1e-4]]
+    )
     later = collect.lineage_config([(plain(3e-4), 0), (plain(1e-4, lr_schedule=[[900, 5e-5]]), 600)])
     assert later["ppo"]["lr"] == 3e-4 and later["ppo"]["lr_schedule"] == [[600, 1e-4], [900, 5e-5]]
     same = collect.lineage_config([(warm, 0), (cfg(rl_lr=3e-4), 700_000)])
     assert same["ppo"]["lr_schedule"] == [] and collect.agent_label(same) == collect.agent_label(warm)
     # Within the warm-up, pairs and branches only set where PPO starts: the run that starts there.
-    inside = collect.lineage_config([(cfg(rl_lr=3e-4, lr_schedule=[[500, 2e-4]]), 0), (cfg(rl_lr=1e-4), 1000)])
+    inside = collect.lineage_config(
+        [(cfg(rl_lr=3e-4, lr_schedule=[[500, 2e-4]]), 0), (cfg(rl_lr=1e-4), 1000)]
+    )
     assert inside["ppo"]["rl_lr"] == 1e-4 and inside["ppo"]["lr_schedule"] == []
     assert collect.agent_label(inside) == collect.agent_label(cfg(rl_lr=1e-4))
     # A first stage with no rl_lr trained PPO at its lr: a later branch's rl_lr is a schedule pair,
     # not a made-up rl_lr (the shipped 450k agents' lineages are of this kind).
     no_rl = collect.lineage_config([(cfg(), 0), (cfg(rl_lr=1e-4), 301_056)])
     assert no_rl["ppo"]["rl_lr"] is None and no_rl["ppo"]["lr_schedule"] == [[301_056, 1e-4]]
-    assert collect.agent_label(collect.lineage_config([(cfg(), 0), (cfg(), 301_056)])) == collect.agent_label(cfg())
+    assert collect.agent_label(collect.lineage_config([(cfg(), 0), (cfg(), 301_056)])) == collect.agent_label(
+        cfg()
+    )
     # The warm-up is the first stage's, even where a later stage's config says none.
-    kept = collect.lineage_config([(warm, 0), ({**cfg(rl_lr=1e-4), "ppo": {"lr": 1e-3, "imitation_steps": 0, "rl_lr": 1e-4}}, 1_001_472)])
-    assert kept["ppo"]["imitation_steps"] == 150_000 and " + DAgger" in collect.agent_label(kept) and kept["ppo"]["lr_schedule"] == [[1_001_472, 1e-4]]
+    kept = collect.lineage_config(
+        [
+            (warm, 0),
+            ({**cfg(rl_lr=1e-4), "ppo": {"lr": 1e-3, "imitation_steps": 0, "rl_lr": 1e-4}}, 1_001_472),
+        ]
+    )
+    assert (
+        kept["ppo"]["imitation_steps"] == 150_000
+        and " + DAgger" in collect.agent_label(kept)
+        and kept["ppo"]["lr_schedule"] == [[1_001_472, 1e-4]]
+    )
 
 
 def test_a_schedule_pair_reads_as_the_rollout_start_it_acts_at() -> None:
     """The trainer gives a rollout the lr of its start (phase_lr); 16 envs with rollouts of 32, 64,
     then 128 steps start at 0, 512, ..., 100352, 101376, ..., 200704, 202752, ..., 1001472."""
     stages = [[32, 100_000], [64, 100_000], [128, 0]]
-    assert [rollout_start_at(stages, 16, s) for s in (0, 1, 512, 100_000, 100_352, 200_000, 1_000_000, 1_001_472)] == [
+    assert [
+        rollout_start_at(stages, 16, s) for s in (0, 1, 512, 100_000, 100_352, 200_000, 1_000_000, 1_001_472)
+    ] == [
         0,
         512,
         512,
@@ -208,8 +310,15 @@ def test_a_schedule_pair_reads_as_the_rollout_start_it_acts_at() -> None:
         1_001_472,
         1_001_472,
     ]
-    ppo = {"num_envs": 16, "rollout_stages": stages, "lr_schedule": [[1_000_000, 1e-4], [1_001_000, 5e-5], [1_500_000, 2e-5]]}
-    assert collect.effective_schedule(ppo) == [(1_001_472, 5e-5), (1_501_184, 2e-5)]  # two pairs before one start: the later acts
+    ppo = {
+        "num_envs": 16,
+        "rollout_stages": stages,
+        "lr_schedule": [[1_000_000, 1e-4], [1_001_000, 5e-5], [1_500_000, 2e-5]],
+    }
+    assert collect.effective_schedule(ppo) == [
+        (1_001_472, 5e-5),
+        (1_501_184, 2e-5),
+    ]  # two pairs before one start: the later acts
 
 
 def test_a_schedule_pair_and_a_branch_at_the_next_checkpoint_share_a_label() -> None:
@@ -217,8 +326,16 @@ def test_a_schedule_pair_and_a_branch_at_the_next_checkpoint_share_a_label() -> 
     branch at the checkpoint of 1,001,472. The same updates got the same lr, so the labels differ
     in the model's name alone (what export's paired difference needs)."""
     store = RunStore.open(":memory:")
-    sets = ["ppo.imitation_steps=1000", "ppo.lr=1e-3", "ppo.rl_lr=3e-4", "ppo.num_envs=16", "ppo.rollout_stages=[[32,100000],[64,100000],[128,0]]"]
-    scheduled = load_config("smoke", overrides=[*sets, "model.bottleneck=none", "ppo.lr_schedule=[[1000000,1e-4]]"]).model_dump(mode="json")
+    sets = [
+        "ppo.imitation_steps=1000",
+        "ppo.lr=1e-3",
+        "ppo.rl_lr=3e-4",
+        "ppo.num_envs=16",
+        "ppo.rollout_stages=[[32,100000],[64,100000],[128,0]]",
+    ]
+    scheduled = load_config(
+        "smoke", overrides=[*sets, "model.bottleneck=none", "ppo.lr_schedule=[[1000000,1e-4]]"]
+    ).model_dump(mode="json")
     first = load_config("smoke", overrides=sets).model_dump(mode="json")
     branch = load_config("smoke", overrides=[*sets, "ppo.rl_lr=1e-4"]).model_dump(mode="json")
     a = store.create_run("pretrain", scheduled, 0)
@@ -234,14 +351,18 @@ def test_an_unbranched_shipped_agent_is_labelled_from_its_config_not_an_older_pr
     """A registry (or a sweep pack) that imported pretrained:baseline-2m before the rule above holds
     its old label in the row's summary; the label is made from the config again."""
     store = RunStore.open(":memory:")
-    cfg = load_config("smoke", overrides=["model.bottleneck=none", "ppo.num_envs=16", "ppo.lr_schedule=[[1000,1e-4]]"]).model_dump(mode="json")
+    cfg = load_config(
+        "smoke", overrides=["model.bottleneck=none", "ppo.num_envs=16", "ppo.lr_schedule=[[1000,1e-4]]"]
+    ).model_dump(mode="json")
     old = {"model": "EmbCLIP {lr_schedule=1000:0.0001}", "branched_from": []}
     run = store.create_run("pretrain", cfg, 0)
     store.finish(run, {"shipped": old})
     assert collect.pretrain_label(store, run) == "EmbCLIP {lr_schedule=1024:0.0001}"
     branched = store.create_run("pretrain", cfg, 0)
     store.finish(branched, {"shipped": {**old, "branched_from": [{"run": "r-x"}]}})
-    assert collect.pretrain_label(store, branched) == old["model"]  # its earlier stages are not here: as shipped
+    assert (
+        collect.pretrain_label(store, branched) == old["model"]
+    )  # its earlier stages are not here: as shipped
 
 
 def test_a_zero_shot_row_two_sweeps_share_is_written_once_and_rows_follow_the_papers_order() -> None:
@@ -249,7 +370,17 @@ def test_a_zero_shot_row_two_sweeps_share_is_written_once_and_rows_follow_the_pa
 
     def row(part: str, model: str, success: bool) -> TableRow:
         return TableRow(
-            "sapien-scenes", part, model, None, {0: [EpisodeScore(0, success, 10, 0.5 if success else 0.0, 0.5 if success else 0.0, 0.0, 1.0, "Bed")]}
+            "sapien-scenes",
+            part,
+            model,
+            None,
+            {
+                0: [
+                    EpisodeScore(
+                        0, success, 10, 0.5 if success else 0.0, 0.5 if success else 0.0, 0.0, 1.0, "Bed"
+                    )
+                ]
+            },
         )
 
     given = [

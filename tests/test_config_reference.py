@@ -14,7 +14,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 @pytest.mark.fast
 def test_the_committed_config_reference_is_current() -> None:
-    assert (ROOT / "docs" / "config.md").read_text() == reference(), "run `transfer config-reference --out docs/config.md`"
+    assert (ROOT / "docs" / "config.md").read_text() == reference(), (
+        "run `transfer config-reference --out docs/config.md`"
+    )
 
 
 @pytest.mark.fast

@@ -52,4 +52,6 @@ def test_unseeded_resets_stay_in_a_house_for_episodes_per_house(domain: str) -> 
     for _ in range(5):
         env.reset()
         houses.append(env.episode.house_index)
-    assert houses[0] == houses[1] == houses[2] and houses[3] == houses[4] == houses[5] and houses[2] != houses[3]
+    assert (
+        houses[0] == houses[1] == houses[2] and houses[3] == houses[4] == houses[5] and houses[2] != houses[3]
+    )

@@ -30,7 +30,23 @@ def weights(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("semcnn") / "sem.safetensors"
     result = runner.invoke(
         app,
-        ["backbone", "--kind", "sem_cnn", "--out", str(out), "--frames", "96", "--val-frames", "32", "--epochs", "1", "--workers", "1", "--resolution", "32"],
+        [
+            "backbone",
+            "--kind",
+            "sem_cnn",
+            "--out",
+            str(out),
+            "--frames",
+            "96",
+            "--val-frames",
+            "32",
+            "--epochs",
+            "1",
+            "--workers",
+            "1",
+            "--resolution",
+            "32",
+        ],
     )
     assert result.exit_code == 0, result.output
     return out
@@ -38,21 +54,37 @@ def weights(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def test_the_command_writes_weights_with_their_provenance(weights: Path) -> None:
     meta = provenance(weights)
-    assert meta["backbone"] == "sem_cnn" and meta["frames"] == 96 and meta["resolution"] == 32 and meta["split"] == "train"
-    assert meta["command"] == f"transfer backbone --kind sem_cnn --out {weights} --frames 96 --val-frames 32 --epochs 1 --resolution 32 --seed 0 --workers 1"
+    assert (
+        meta["backbone"] == "sem_cnn"
+        and meta["frames"] == 96
+        and meta["resolution"] == 32
+        and meta["split"] == "train"
+    )
+    assert (
+        meta["command"]
+        == f"transfer backbone --kind sem_cnn --out {weights} --frames 96 --val-frames 32 --epochs 1 --resolution 32 --seed 0 --workers 1"
+    )
     assert len(meta["commit"]) == 40 or meta["commit"] == "unknown"
     assert "val_goal_recall" in meta["history"][-1]
     net = make_backbone(ModelConfig(backbone="sem_cnn", backbone_weights=weights), 32)
-    assert isinstance(net, SemCNN) and not net.trainable and not any(p.requires_grad for p in net.parameters())
+    assert (
+        isinstance(net, SemCNN) and not net.trainable and not any(p.requires_grad for p in net.parameters())
+    )
     out = net(torch.rand(2, 3, 32, 32))
     assert out.shape == (2, 164, 7, 7)
-    assert torch.allclose(out[:, :19].sum(1), torch.ones(2, 7, 7), atol=1e-5)  # the predicted class fractions are a distribution
+    assert torch.allclose(
+        out[:, :19].sum(1), torch.ones(2, 7, 7), atol=1e-5
+    )  # the predicted class fractions are a distribution
 
 
 def _rewrite(src: Path, dst: Path, tensors: dict | None = None, meta: dict | None = None) -> Path:
     from safetensors.torch import load_file, save_file
 
-    save_file(tensors or load_file(str(src)), str(dst), metadata=None if meta is None else {"transfer": json.dumps(meta)})
+    save_file(
+        tensors or load_file(str(src)),
+        str(dst),
+        metadata=None if meta is None else {"transfer": json.dumps(meta)},
+    )
     return dst
 
 
@@ -65,7 +97,9 @@ def test_a_tampered_or_unproven_file_is_refused_in_one_line(weights: Path, tmp_p
     cases = {
         "no provenance": _rewrite(weights, tmp_path / "bare.safetensors"),
         "do not match the sha256": _rewrite(weights, tmp_path / "tampered.safetensors", sd_changed, meta),
-        "made for backbone 'seg_cnn'": _rewrite(weights, tmp_path / "other.safetensors", sd, {**meta, "backbone": "seg_cnn"}),
+        "made for backbone 'seg_cnn'": _rewrite(
+            weights, tmp_path / "other.safetensors", sd, {**meta, "backbone": "seg_cnn"}
+        ),
     }
     for fragment, path in cases.items():
         with pytest.raises(BackboneError, match=fragment) as e:
@@ -89,7 +123,11 @@ def test_a_tampered_or_unproven_file_is_refused_in_one_line(weights: Path, tmp_p
             str(tmp_path / "runs.db"),
         ],
     )
-    assert result.exit_code == 2 and "do not match the sha256" in result.stderr and result.stderr.count("\n") == 1
+    assert (
+        result.exit_code == 2
+        and "do not match the sha256" in result.stderr
+        and result.stderr.count("\n") == 1
+    )
 
 
 def test_the_hash_covers_names_shapes_and_bytes() -> None:
@@ -102,7 +140,10 @@ def test_the_hash_covers_names_shapes_and_bytes() -> None:
 
 def test_augment_jitters_within_range_and_is_seeded() -> None:
     x = torch.rand(4, 3, 8, 8)
-    a, b = augment(x.clone(), torch.Generator().manual_seed(1)), augment(x.clone(), torch.Generator().manual_seed(1))
+    a, b = (
+        augment(x.clone(), torch.Generator().manual_seed(1)),
+        augment(x.clone(), torch.Generator().manual_seed(1)),
+    )
     assert torch.equal(a, b) and not torch.equal(a, x)
     assert a.min() >= 0 and a.max() <= 1
 

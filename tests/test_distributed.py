@@ -43,8 +43,12 @@ def fixed_rollout(cfg, trainer: Trainer, steps: int = 12) -> Rollout:
     with torch.no_grad():
         out = trainer.policy(ro.obs, ro.goal, ro.prev_action, ro.hidden0, ro.masks)
         logp = torch.log_softmax(out.logits, -1)
-        ro.actions.copy_(torch.multinomial(logp.exp().reshape(-1, logp.shape[-1]), 1, generator=g).reshape(steps, n))
-        ro.logp.copy_(logp.gather(-1, ro.actions[..., None]).squeeze(-1) + 0.05 * torch.randn(steps, n, generator=g))
+        ro.actions.copy_(
+            torch.multinomial(logp.exp().reshape(-1, logp.shape[-1]), 1, generator=g).reshape(steps, n)
+        )
+        ro.logp.copy_(
+            logp.gather(-1, ro.actions[..., None]).squeeze(-1) + 0.05 * torch.randn(steps, n, generator=g)
+        )
     return ro
 
 
@@ -55,12 +59,18 @@ def ranks(tmp_path_factory: pytest.TempPathFactory) -> Path:
     cfg = load_config("smoke", overrides=EQUIV)
     trainer = Trainer(cfg, build_policy(cfg), Sampler(make_cue_env, 4, 0, cfg.run.seed))
     ro = fixed_rollout(cfg, trainer)
-    fields = {f.name: getattr(ro, f.name) for f in dataclasses.fields(ro) if isinstance(getattr(ro, f.name), torch.Tensor)}  # not collected, imitation
+    fields = {
+        f.name: getattr(ro, f.name)
+        for f in dataclasses.fields(ro)
+        if isinstance(getattr(ro, f.name), torch.Tensor)
+    }  # not collected, imitation
     torch.save({"overrides": EQUIV, "rollout": fields}, out / "equiv.pt")
     single = Trainer(cfg, build_policy(cfg), Sampler(make_cue_env, 4, 0, cfg.run.seed))
     single.update(ro)
     torch.save(single.policy.state_dict(), out / "equiv-single.pt")
-    proc = subprocess.run([*TORCHRUN, str(HERE / "ddppo_rank.py"), str(out)], capture_output=True, text=True, timeout=180)
+    proc = subprocess.run(
+        [*TORCHRUN, str(HERE / "ddppo_rank.py"), str(out)], capture_output=True, text=True, timeout=180
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     return out
 
@@ -83,7 +93,9 @@ def test_parameters_stay_identical_on_both_ranks_after_every_update(ranks: Path)
     assert [u["params"] for u in r0] == [u["params"] for u in r1]
     assert len({u["params"] for u in r0}) == 4  # each update moved them
     assert [u["data"] for u in r0] != [u["data"] for u in r1]  # from different episodes and action samples
-    assert [u["step"] for u in r0] == [u["step"] for u in r1] == [64, 128, 192, 256]  # env steps of both ranks
+    assert (
+        [u["step"] for u in r0] == [u["step"] for u in r1] == [64, 128, 192, 256]
+    )  # env steps of both ranks
 
 
 def test_straggler_rule_cuts_the_slow_rank_and_keeps_parameters_identical(ranks: Path) -> None:
@@ -104,10 +116,14 @@ def test_padding_rows_weigh_nothing_in_normalisation_and_loss() -> None:
     padded = torch.cat([adv, torch.full((4, 6), 7.0)])
     weights = torch.cat([torch.ones(8, 6), torch.zeros(4, 6)])
     torch.testing.assert_close(normalize_advantages(padded, weights)[:8], whole)
-    torch.testing.assert_close(normalize_advantages(adv, None, lambda x: x), whole)  # the sums path, one "rank"
+    torch.testing.assert_close(
+        normalize_advantages(adv, None, lambda x: x), whole
+    )  # the sums path, one "rank"
     new, old, values = torch.randn(12, 6) * 0.1 - 1.5, torch.randn(12, 6) * 0.1 - 1.5, torch.randn(12, 6)
     ret, ent = torch.randn(12, 6), torch.rand(12, 6)
-    cut = ppo_loss(new, old, normalize_advantages(padded, weights), values, ret, ent, 0.1, 0.5, 0.01, weights=weights)
+    cut = ppo_loss(
+        new, old, normalize_advantages(padded, weights), values, ret, ent, 0.1, 0.5, 0.01, weights=weights
+    )
     short = ppo_loss(new[:8], old[:8], whole, values[:8], ret[:8], ent[:8], 0.1, 0.5, 0.01)
     for a, b in zip(dataclasses.astuple(cut), dataclasses.astuple(short)):
         torch.testing.assert_close(a, b)
@@ -123,7 +139,20 @@ def _env() -> dict[str, str]:
 
 def test_torchrun_pretrain_writes_one_run_from_rank_zero(tmp_path: Path) -> None:
     db = tmp_path / "runs.db"
-    cmd = [*TORCHRUN, "-m", "cli", "pretrain", "--preset", "smoke", "--db", str(db), "--set", "ppo.workers=0", "--set", "run.eval_episodes=1"]
+    cmd = [
+        *TORCHRUN,
+        "-m",
+        "cli",
+        "pretrain",
+        "--preset",
+        "smoke",
+        "--db",
+        str(db),
+        "--set",
+        "ppo.workers=0",
+        "--set",
+        "run.eval_episodes=1",
+    ]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=180, env=_env())
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert proc.stdout.count("finished: 256 steps") == 1  # rank 0 alone prints
@@ -134,7 +163,12 @@ def test_torchrun_pretrain_writes_one_run_from_rank_zero(tmp_path: Path) -> None
     rows = store.metrics(runs[0]["id"])
     keys = [(r["step"], r["name"]) for r in rows]
     assert len(keys) == len(set(keys))
-    assert sorted({r["step"] for r in rows}) == [64, 128, 192, 256]  # 4 envs over 2 ranks, 16 steps: 64 env steps an update
+    assert sorted({r["step"] for r in rows}) == [
+        64,
+        128,
+        192,
+        256,
+    ]  # 4 envs over 2 ranks, 16 steps: 64 env steps an update
     assert [c["step"] for c in store.checkpoints(runs[0]["id"])] == [128, 256]
 
 
@@ -142,7 +176,10 @@ def test_world_size_that_does_not_divide_the_envs_is_one_line_and_no_run(tmp_pat
     db = tmp_path / "runs.db"
     result = runner.invoke(app, ["pretrain", "--preset", "smoke", "--db", str(db), "--nproc", "3"])
     assert result.exit_code == 2 and result.stderr.count("\n") == 1, result.output
-    assert "ppo.num_envs (4) is not divisible by the world size (3)" in result.stderr and "allowed world sizes: 1, 2, 4" in result.stderr
+    assert (
+        "ppo.num_envs (4) is not divisible by the world size (3)" in result.stderr
+        and "allowed world sizes: 1, 2, 4" in result.stderr
+    )
     assert not db.exists() or RunStore.open(db).list_runs() == []
 
 
@@ -164,9 +201,22 @@ def _rank_pid(launcher: int, rank: int) -> int | None:
 def test_killed_rank_crashes_the_run_and_resume_on_two_ranks_completes_it(tmp_path: Path) -> None:
     db = tmp_path / "runs.db"
     args = ["--db", str(db)]
-    sets = ["--set", "ppo.total_steps=1024", "--set", "run.checkpoint_every=64", "--set", "run.eval_episodes=0", "--set", "ppo.workers=0"]
+    sets = [
+        "--set",
+        "ppo.total_steps=1024",
+        "--set",
+        "run.checkpoint_every=64",
+        "--set",
+        "run.eval_episodes=0",
+        "--set",
+        "ppo.workers=0",
+    ]
     proc = subprocess.Popen(
-        _cli("pretrain", "--preset", "smoke", "--nproc", "2", *args, *sets), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env()
+        _cli("pretrain", "--preset", "smoke", "--nproc", "2", *args, *sets),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=_env(),
     )
     deadline, victim = time.time() + 120, None
     while time.time() < deadline and victim is None:
@@ -185,7 +235,13 @@ def test_killed_rank_crashes_the_run_and_resume_on_two_ranks_completes_it(tmp_pa
     assert run["status"] in ("crashed", "failed")
     killed_at = store.checkpoints(run["id"])[-1]["step"]
     assert killed_at < 1024
-    resumed = subprocess.run(_cli("resume", run["id"], "--nproc", "2", *args), capture_output=True, text=True, timeout=180, env=_env())
+    resumed = subprocess.run(
+        _cli("resume", run["id"], "--nproc", "2", *args),
+        capture_output=True,
+        text=True,
+        timeout=180,
+        env=_env(),
+    )
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     store = RunStore.open(db)
     assert len(store.list_runs()) == 1  # one registry row for the run, before and after the resume

@@ -29,7 +29,8 @@ def test_no_agent_walks_through_a_wall() -> None:
             assert not collides(pose.x, pose.y, env.scene.obstacles.rects, env.domain.motion.radius)
             # Independently of the obstacle list: the agent is inside some room, clear of its walls.
             assert any(
-                r.x0 + 0.06 + 0.18 <= pose.x + 1e-9 <= r.x1 - 0.06 - 0.18 + 2e-9 or r.y0 + 0.06 + 0.18 <= pose.y + 1e-9 <= r.y1 - 0.06 - 0.18 + 2e-9
+                r.x0 + 0.06 + 0.18 <= pose.x + 1e-9 <= r.x1 - 0.06 - 0.18 + 2e-9
+                or r.y0 + 0.06 + 0.18 <= pose.y + 1e-9 <= r.y1 - 0.06 - 0.18 + 2e-9
                 for r in env.scene.house.rooms
                 if r.x0 < pose.x < r.x1 and r.y0 < pose.y < r.y1
             )
@@ -52,7 +53,9 @@ def test_every_sampled_episode_goal_is_reachable() -> None:
     for seed in range(12):  # and the motion lattice really gets there: a plan, replayed, succeeds
         env.reset(seed=seed)
         assert plan(env.scene, env.episode.start, env.episode.goal, env.half_fov_deg(), "moves").moves > 0
-        for a in env.teacher_plan().actions:  # the guided expert's (ms a plan; the exact search's cost is SPL's, tested in test_expert)
+        for a in (
+            env.teacher_plan().actions
+        ):  # the guided expert's (ms a plan; the exact search's cost is SPL's, tested in test_expert)
             _, _, term, _, info = env.step(ACTIONS.index(a))
         assert term and info["success"]
 
@@ -66,7 +69,9 @@ def test_episodes_start_looking_down_as_the_papers_code_starts_them() -> None:
         assert domain_spec(name).start_horizon == 30
     nearest = {}
     for horizon in (30, 0):
-        env = ObjectNavEnv(replace(domain_spec("pybullet-houses", 32), start_horizon=horizon), "val", observation="semantic")
+        env = ObjectNavEnv(
+            replace(domain_spec("pybullet-houses", 32), start_horizon=horizon), "val", observation="semantic"
+        )
         depths = []
         for seed in range(6):
             obs, _ = env.reset(seed=seed)
@@ -110,11 +115,18 @@ def test_reward_success_and_invalid_accounting() -> None:
 def test_shaping_telescopes_to_the_distance_gained(positive_only: bool) -> None:
     """Over an episode the delta shaping sums to d0 - d_end, the positive-only one to d0 - min d:
     walking away and back earns nothing twice. A failed Done adds `failed_stop`."""
-    env = make_env("pybullet-houses", "val", resolution=32, reward=Reward(shaping="positive_only" if positive_only else "delta", failed_stop=-0.5))
+    env = make_env(
+        "pybullet-houses",
+        "val",
+        resolution=32,
+        reward=Reward(shaping="positive_only" if positive_only else "delta", failed_stop=-0.5),
+    )
     env.reset(seed=4)
     rng = np.random.default_rng(0)
     distances, total = [env.episode.distance], 0.0
-    for a in rng.choice([ACTIONS.index(n) for n in ("MoveAhead", "RotateLeft", "RotateRight")], size=60, p=[0.6, 0.2, 0.2]):
+    for a in rng.choice(
+        [ACTIONS.index(n) for n in ("MoveAhead", "RotateLeft", "RotateRight")], size=60, p=[0.6, 0.2, 0.2]
+    ):
         _, r, term, trunc, info = env.step(int(a))
         assert not (term or trunc)
         distances.append(info["distance"])
@@ -125,7 +137,9 @@ def test_shaping_telescopes_to_the_distance_gained(positive_only: bool) -> None:
     gained = distances[0] - (min(distances) if positive_only else distances[-1])
     assert not info["success"]
     assert total == pytest.approx(-0.01 * 61 + gained - 0.5, abs=1e-6)
-    assert distances[-1] > min(distances) + 0.5  # the walk ended away from its closest point, so the two shapings differ here
+    assert (
+        distances[-1] > min(distances) + 0.5
+    )  # the walk ended away from its closest point, so the two shapings differ here
     env.close()
 
 
@@ -180,7 +194,9 @@ def test_min_start_distance_can_admit_starts_inside_the_reach_region() -> None:
     assert max(distances) <= 0.3 + 1e-9 and min(distances) == 0.0
 
 
-def test_a_done_out_of_reach_renders_no_segmentation_and_a_done_in_reach_does(env: ObjectNavEnv, monkeypatch) -> None:
+def test_a_done_out_of_reach_renders_no_segmentation_and_a_done_in_reach_does(
+    env: ObjectNavEnv, monkeypatch
+) -> None:
     calls = []
     real = env.sim.visible
     monkeypatch.setattr(env.sim, "visible", lambda *a: calls.append(a) or real(*a))
@@ -200,7 +216,9 @@ def test_an_unchanged_pose_keeps_a_frame_equal_to_a_fresh_render(env: ObjectNavE
         obs, _, _, _, info = env.step(ACTIONS.index("MoveAhead"))
         if info["invalid"]:
             blocked += 1
-            assert np.array_equal(obs["rgb"], env.sim.render(env.episode.pose, env.domain.motion.turn_deg).rgb)
+            assert np.array_equal(
+                obs["rgb"], env.sim.render(env.episode.pose, env.domain.motion.turn_deg).rgb
+            )
     assert blocked > 0
     before = obs["rgb"].copy()
     obs, *_ = env.step(ACTIONS.index("Done"))
@@ -208,8 +226,12 @@ def test_an_unchanged_pose_keeps_a_frame_equal_to_a_fresh_render(env: ObjectNavE
 
 
 @pytest.mark.parametrize("min_steps, houses_after_12_dones", [(0, 6), (5, 3)])
-def test_a_house_is_kept_for_its_episodes_and_at_least_its_minimum_steps(min_steps: int, houses_after_12_dones: int) -> None:
-    env = make_env("pybullet-houses", "train", resolution=16, episodes_per_house=2, min_steps_per_house=min_steps)
+def test_a_house_is_kept_for_its_episodes_and_at_least_its_minimum_steps(
+    min_steps: int, houses_after_12_dones: int
+) -> None:
+    env = make_env(
+        "pybullet-houses", "train", resolution=16, episodes_per_house=2, min_steps_per_house=min_steps
+    )
     env.reset(seed=0)
     houses = [env.episode.house_index]
     for _ in range(11):  # one-step episodes, as a policy collapsed onto Done plays them
@@ -262,7 +284,13 @@ def test_the_l2_shaping_pays_only_a_new_closest_straight_line_distance_to_a_goal
 
 def test_a_failed_done_can_leave_the_episode_running() -> None:
     """failed_done_ends=False: a failed Done costs failed_stop and the episode goes on; a good Done still ends it."""
-    env = make_env("pybullet-houses", "val", resolution=32, reward=Reward(shaping="delta", failed_stop=-0.05), failed_done_ends=False)
+    env = make_env(
+        "pybullet-houses",
+        "val",
+        resolution=32,
+        reward=Reward(shaping="delta", failed_stop=-0.05),
+        failed_done_ends=False,
+    )
     env.reset(seed=3)
     _, r, term, trunc, info = env.step(ACTIONS.index("Done"))
     assert not term and not trunc and not info["success"] and r == pytest.approx(-0.01 - 0.05)
@@ -275,7 +303,9 @@ def test_a_failed_done_can_leave_the_episode_running() -> None:
 
 def test_the_coverage_bonus_counts_visits_per_cell() -> None:
     """coverage / n * decay^t, n the steps so far ending in the agent's cell (this one included)."""
-    reward = Reward(shaping="delta", shaping_weight=0.0, coverage=0.25, coverage_cell=2.5, coverage_decay=0.995)
+    reward = Reward(
+        shaping="delta", shaping_weight=0.0, coverage=0.25, coverage_cell=2.5, coverage_decay=0.995
+    )
     assert reward.coverage_cell_of(0.1, 0.1) == (0, 0) and reward.coverage_cell_of(-0.1, 2.6) == (-1, 1)
     assert reward.coverage_term(1, 1) == pytest.approx(0.25 * 0.995)
     assert reward.coverage_term(4, 10) == pytest.approx(0.25 / 4 * 0.995**10)
@@ -299,11 +329,17 @@ def test_importing_the_package_registers_envs_that_reuse_houses() -> None:
     from transfer.config import DomainConfig
 
     assert domains.DOMAIN_NAMES == tuple(DOMAINS)
-    assert (DomainConfig().episodes_per_house, DomainConfig().min_steps_per_house) == (domains.EPISODES_PER_HOUSE, domains.MIN_STEPS_PER_HOUSE)
+    assert (DomainConfig().episodes_per_house, DomainConfig().min_steps_per_house) == (
+        domains.EPISODES_PER_HOUSE,
+        domains.MIN_STEPS_PER_HOUSE,
+    )
     env = gym.make("domains:transfer/pybullet-houses-v0", resolution=16)
     try:
         inner = env.unwrapped
-        assert (inner.episodes_per_house, inner.min_steps_per_house) == (domains.EPISODES_PER_HOUSE, domains.MIN_STEPS_PER_HOUSE)
+        assert (inner.episodes_per_house, inner.min_steps_per_house) == (
+            domains.EPISODES_PER_HOUSE,
+            domains.MIN_STEPS_PER_HOUSE,
+        )
         env.reset(seed=0)
         house = inner.episode.house_index
         for _ in range(3):  # Done at once, three times: still the same house
@@ -320,7 +356,11 @@ def test_references_are_shared_across_envs_by_what_fixes_them(monkeypatch: pytes
     monkeypatch.setattr(task, "_REFERENCES", type(task._REFERENCES)())
     calls: list[str] = []
     real = task.plan
-    monkeypatch.setattr(task, "plan", lambda *a, **k: calls.append(a[4] if len(a) > 4 else k.get("objective", "actions")) or real(*a, **k))
+    monkeypatch.setattr(
+        task,
+        "plan",
+        lambda *a, **k: calls.append(a[4] if len(a) > 4 else k.get("objective", "actions")) or real(*a, **k),
+    )
     first = make_env("pybullet-houses", "val", resolution=16)
     first.reset(seed=3)
     ref = first.reference()
@@ -363,7 +403,9 @@ def test_goal_in_view_is_whether_the_goal_shows_in_the_agents_own_frame() -> Non
             rgb.sim.visible = real
             assert label == sem.goal_in_view() == bool((decode(obs["rgb"])[0] == goal_class).any())
             labels.append(label)
-            finer.append(rgb._any_visible(rgb.scene.instances[rgb.episode.goal]))  # the 128 px visibility render
+            finer.append(
+                rgb._any_visible(rgb.scene.instances[rgb.episode.goal])
+            )  # the 128 px visibility render
             a = int(rng.choice([0, 0, 1, 2]))
             rgb.step(a)
             obs, _, term, trunc, _ = sem.step(a)
@@ -379,7 +421,9 @@ def test_every_seeded_episode_has_an_expert_plan() -> None:
     """Feasible by construction: the two test episodes whose goal view the agent's motion could not
     reach (seeds 153, a Vase, and 197, a Toilet, before 2026-12-25) and a sample of every split in
     both domains each have an expert plan. benchmarks/episode_feasibility.py walks 200 of each."""
-    cases = [("pybullet-houses", "test", (153, 197))] + [(d, s, (0, 77)) for d in ("pybullet-houses", "sapien-scenes") for s in ("train", "val", "test")]
+    cases = [("pybullet-houses", "test", (153, 197))] + [
+        (d, s, (0, 77)) for d in ("pybullet-houses", "sapien-scenes") for s in ("train", "val", "test")
+    ]
     for domain, split, seeds in cases:
         env = make_env(domain, split, resolution=16)
         for seed in seeds:
@@ -387,5 +431,8 @@ def test_every_seeded_episode_has_an_expert_plan() -> None:
             assert env.expert_plan().length > 0, (domain, split, seed)
         env.close()
     old = make_env("pybullet-houses", "test", resolution=16)
-    assert (old.preview(153).goal, old.preview(197).goal) == ("Bowl", "Television")  # drawn again, by the seed's own generator
+    assert (old.preview(153).goal, old.preview(197).goal) == (
+        "Bowl",
+        "Television",
+    )  # drawn again, by the seed's own generator
     old.close()

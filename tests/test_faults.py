@@ -30,7 +30,9 @@ ENV = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
 def _wait_for(pred, proc: subprocess.Popen, timeout: float = 120.0) -> None:
     t0 = time.monotonic()
     while not pred():
-        assert proc.poll() is None, f"exited early with {proc.returncode}: {proc.stderr.read() if proc.stderr else ''}"
+        assert proc.poll() is None, (
+            f"exited early with {proc.returncode}: {proc.stderr.read() if proc.stderr else ''}"
+        )
         assert time.monotonic() - t0 < timeout, "timed out waiting"
         time.sleep(0.2)
 
@@ -47,10 +49,31 @@ def _checkpoints(db: Path) -> list[dict]:
 
 def test_ctrl_c_prints_the_step_reached_and_the_resume_command(tmp_path: Path) -> None:
     db = tmp_path / "runs.db"
-    cmd = [*CLI, "pretrain", "--preset", "smoke", "--set", "ppo.total_steps=4096", "--set", "run.checkpoint_every=64", "--db", str(db)]
-    proc = subprocess.Popen(cmd, cwd=tmp_path, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    cmd = [
+        *CLI,
+        "pretrain",
+        "--preset",
+        "smoke",
+        "--set",
+        "ppo.total_steps=4096",
+        "--set",
+        "run.checkpoint_every=64",
+        "--db",
+        str(db),
+    ]
+    proc = subprocess.Popen(
+        cmd,
+        cwd=tmp_path,
+        env=ENV,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
     _wait_for(lambda: len(_checkpoints(db)) >= 1, proc)
-    os.killpg(proc.pid, signal.SIGINT)  # as a terminal's Ctrl-C: the whole process group, sampler workers included
+    os.killpg(
+        proc.pid, signal.SIGINT
+    )  # as a terminal's Ctrl-C: the whole process group, sampler workers included
     _, stderr = proc.communicate(timeout=120)
     assert proc.returncode == 130, stderr
     lines = stderr.strip().splitlines()
@@ -59,9 +82,19 @@ def test_ctrl_c_prints_the_step_reached_and_the_resume_command(tmp_path: Path) -
     assert run["status"] == "failed"
     newest = RunStore.open(db).checkpoints(run["id"])[-1]["step"]
     assert lines[0].startswith(f"interrupted: run {run['id']} at step ")
-    assert f"`transfer resume {run['id']} --db {db}` continues it from its checkpoint at step {newest}" in lines[0]
+    assert (
+        f"`transfer resume {run['id']} --db {db}` continues it from its checkpoint at step {newest}"
+        in lines[0]
+    )
     # The command it names finishes the run.
-    done = subprocess.run([*CLI, "resume", run["id"], "--db", str(db)], cwd=tmp_path, env=ENV, capture_output=True, text=True, timeout=300)
+    done = subprocess.run(
+        [*CLI, "resume", run["id"], "--db", str(db)],
+        cwd=tmp_path,
+        env=ENV,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert done.returncode == 0, done.stderr
     assert RunStore.open(db).get(run["id"])["status"] == "finished"
 
@@ -69,7 +102,13 @@ def test_ctrl_c_prints_the_step_reached_and_the_resume_command(tmp_path: Path) -
 @pytest.fixture(scope="module")
 def source(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
     db = tmp_path_factory.mktemp("faults") / "runs.db"
-    done = subprocess.run([*CLI, "pretrain", "--preset", "smoke", "--db", str(db)], env=ENV, capture_output=True, text=True, timeout=300)
+    done = subprocess.run(
+        [*CLI, "pretrain", "--preset", "smoke", "--db", str(db)],
+        env=ENV,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert done.returncode == 0, done.stderr
     (run,) = RunStore.open(db).list_runs("pretrain")
     return db, run["id"]
@@ -77,8 +116,17 @@ def source(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
 
 def test_an_interrupted_adaptation_resumes_under_its_own_freeze_plan(source: tuple[Path, str]) -> None:
     db, src = source
-    sets = ["ppo.workers=0", "ppo.num_envs=2", "ppo.rollout_stages=[[8, 0]]", "ppo.total_steps=64", "run.checkpoint_every=16", "run.eval_episodes=0"]
-    plan = plan_adaptation(db, AdaptRequest(src, "pybullet-houses", "policy,codebook", preset="smoke", overrides=tuple(sets)))
+    sets = [
+        "ppo.workers=0",
+        "ppo.num_envs=2",
+        "ppo.rollout_stages=[[8, 0]]",
+        "ppo.total_steps=64",
+        "run.checkpoint_every=16",
+        "run.eval_episodes=0",
+    ]
+    plan = plan_adaptation(
+        db, AdaptRequest(src, "pybullet-houses", "policy,codebook", preset="smoke", overrides=tuple(sets))
+    )
     updates = []
 
     def interrupt(stats) -> None:
@@ -96,12 +144,18 @@ def test_an_interrupted_adaptation_resumes_under_its_own_freeze_plan(source: tup
     assert row["status"] == "finished" and row["summary"]["adapt/frozen_identical"] is True
     before = load_checkpoint(store.checkpoints(src)[-1]["path"]).model_state
     after = load_checkpoint(RunStore.open(db).checkpoints(run)[-1]["path"]).model_state
-    frozen = [n for n in after if n.split(".")[0] in ("backbone", "gru", "actor", "critic", "codes", "upsample")]
-    assert frozen and all(torch.equal(before[n], after[n]) for n in frozen), "a frozen tensor moved across the resume"
+    frozen = [
+        n for n in after if n.split(".")[0] in ("backbone", "gru", "actor", "critic", "codes", "upsample")
+    ]
+    assert frozen and all(torch.equal(before[n], after[n]) for n in frozen), (
+        "a frozen tensor moved across the resume"
+    )
     assert not torch.equal(before["compressor.0.weight"], after["compressor.0.weight"])
 
 
-def test_a_full_disk_while_checkpointing_gives_one_line_and_keeps_the_newest_complete_checkpoint(tmp_path: Path, monkeypatch) -> None:
+def test_a_full_disk_while_checkpointing_gives_one_line_and_keeps_the_newest_complete_checkpoint(
+    tmp_path: Path, monkeypatch
+) -> None:
     import errno
 
     from typer.testing import CliRunner
@@ -118,11 +172,23 @@ def test_a_full_disk_while_checkpointing_gives_one_line_and_keeps_the_newest_com
         real(path, data)
 
     monkeypatch.setattr(checkpoints, "_write", full_after_the_first)
-    args = ["pretrain", "--preset", "smoke", "--set", "run.checkpoint_every=64", "--set", "ppo.workers=0", "--db", str(db)]
+    args = [
+        "pretrain",
+        "--preset",
+        "smoke",
+        "--set",
+        "run.checkpoint_every=64",
+        "--set",
+        "ppo.workers=0",
+        "--db",
+        str(db),
+    ]
     result = CliRunner().invoke(app, args)
     assert result.exit_code == 2, result.output
     lines = result.output.strip().splitlines()
-    assert "error: cannot write " in lines[-1] and "step-000000000128: no space left on the device" in lines[-1], result.output
+    assert (
+        "error: cannot write " in lines[-1] and "step-000000000128: no space left on the device" in lines[-1]
+    ), result.output
     assert "a checkpoint needs about" in lines[-1] and "Traceback" not in result.output
     store = RunStore.open(db)
     (run,) = store.list_runs()
@@ -163,8 +229,18 @@ def test_a_registry_that_cannot_be_written_says_not_writable_with_its_path(tmp_p
     folder.mkdir()
     RunStore.open(folder / "runs.db").close()
     with _read_only(folder):
-        for db, words in ((folder / "runs.db", "is not writable"), (folder / "new.db", "is not writable"), (folder / "sub" / "runs.db", "cannot write")):
-            done = subprocess.run([*CLI, "pretrain", "--preset", "smoke", "--db", str(db)], env=ENV, capture_output=True, text=True, timeout=120)
+        for db, words in (
+            (folder / "runs.db", "is not writable"),
+            (folder / "new.db", "is not writable"),
+            (folder / "sub" / "runs.db", "cannot write"),
+        ):
+            done = subprocess.run(
+                [*CLI, "pretrain", "--preset", "smoke", "--db", str(db)],
+                env=ENV,
+                capture_output=True,
+                text=True,
+                timeout=120,
+            )
             assert done.returncode == 2, done.stderr
             lines = done.stderr.strip().splitlines()
             assert len(lines) == 1 and words in lines[0] and str(db) in lines[0], done.stderr
@@ -189,7 +265,9 @@ def test_a_truncated_newest_checkpoint_is_refused_with_a_short_list(tmp_path: Pa
     store = RunStore.open(db)
     run = store.create_run("pretrain", {"model": {}}, seed=0)
     for step in range(128, 128 * 41, 128):  # 40 checkpoints
-        store.add_checkpoint(run, step, save_checkpoint(checkpoint_dir(db, run), step, {"w": torch.zeros(2)}, {}, {}, {}), {})
+        store.add_checkpoint(
+            run, step, save_checkpoint(checkpoint_dir(db, run), step, {"w": torch.zeros(2)}, {}, {}, {}), {}
+        )
     newest = Path(store.checkpoints(run)[-1]["path"]) / MODEL
     newest.write_bytes(newest.read_bytes()[:10])  # cut short, as a crash mid-copy would
     with pytest.raises(UserError) as got:
@@ -217,8 +295,21 @@ def test_retention_never_deletes_a_checkpoint_another_row_names(tmp_path: Path) 
     store = RunStore.open(db)
     run = store.create_run("pretrain", {"model": {}}, seed=0)
     for step in range(100, 1100, 100):
-        store.add_checkpoint(run, step, save_checkpoint(checkpoint_dir(db, run), step, {"w": torch.zeros(2)}, {}, {}, {}), {})
-    store.create_run("eval", {"run": run, "checkpoint": 200, "domain": "pybullet-houses", "split": "val", "episodes": 1, "seed": 0}, seed=0)
+        store.add_checkpoint(
+            run, step, save_checkpoint(checkpoint_dir(db, run), step, {"w": torch.zeros(2)}, {}, {}, {}), {}
+        )
+    store.create_run(
+        "eval",
+        {
+            "run": run,
+            "checkpoint": 200,
+            "domain": "pybullet-houses",
+            "split": "val",
+            "episodes": 1,
+            "seed": 0,
+        },
+        seed=0,
+    )
     store.create_run("adapt", {"adapt": {"source": run, "checkpoint": 300}}, seed=0, parent=run)
     store.create_run("pretrain", {"model": {}}, seed=0, parent=run, parent_step=400)
     assert prune(store, db, run, 3) == [100, 500, 600, 700]
@@ -228,10 +319,20 @@ def test_retention_never_deletes_a_checkpoint_another_row_names(tmp_path: Path) 
     # A sweep trial's run keeps every checkpoint: its adaptation curve evaluates each.
     trial_run = store.create_run("adapt", {"adapt": {"source": run, "checkpoint": 1000}}, seed=0, parent=run)
     for step in (10, 20, 30, 40, 50):
-        store.add_checkpoint(trial_run, step, save_checkpoint(checkpoint_dir(db, trial_run), step, {"w": torch.zeros(2)}, {}, {}, {}), {})
+        store.add_checkpoint(
+            trial_run,
+            step,
+            save_checkpoint(checkpoint_dir(db, trial_run), step, {"w": torch.zeros(2)}, {}, {}, {}),
+            {},
+        )
     with store.write() as w:
-        w.execute("INSERT INTO sweeps (id, key, config, status, created) VALUES ('s-1', 'k', '{}', 'running', 0)")
-        w.execute("INSERT INTO trials (sweep, lr, seed, status, run) VALUES ('s-1', 0.001, 0, 'running', ?)", [trial_run])
+        w.execute(
+            "INSERT INTO sweeps (id, key, config, status, created) VALUES ('s-1', 'k', '{}', 'running', 0)"
+        )
+        w.execute(
+            "INSERT INTO trials (sweep, lr, seed, status, run) VALUES ('s-1', 0.001, 0, 'running', ?)",
+            [trial_run],
+        )
     assert prune(store, db, trial_run, 1) == []
 
 
@@ -239,8 +340,23 @@ def test_a_long_smoke_run_keeps_its_newest_few_checkpoints(tmp_path: Path) -> No
     from transfer.runs.folders import checkpoint_dir
 
     db = tmp_path / "runs.db"
-    sets = ["--set", "ppo.total_steps=1024", "--set", "run.checkpoint_every=64", "--set", "ppo.workers=0", "--set", "run.eval_episodes=0"]
-    done = subprocess.run([*CLI, "pretrain", "--preset", "smoke", *sets, "--db", str(db)], env=ENV, capture_output=True, text=True, timeout=300)
+    sets = [
+        "--set",
+        "ppo.total_steps=1024",
+        "--set",
+        "run.checkpoint_every=64",
+        "--set",
+        "ppo.workers=0",
+        "--set",
+        "run.eval_episodes=0",
+    ]
+    done = subprocess.run(
+        [*CLI, "pretrain", "--preset", "smoke", *sets, "--db", str(db)],
+        env=ENV,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert done.returncode == 0, done.stderr
     (run,) = RunStore.open(db).list_runs()
     steps = [c["step"] for c in RunStore.open(db).checkpoints(run["id"])]
@@ -275,11 +391,18 @@ def test_an_evaluation_that_fails_mid_way_keeps_and_reports_the_episodes_it_fini
     from cli import app
 
     monkeypatch.setattr(transfer.episodes, "make_agent", lambda name, seed=0: _BreaksOnThirdEpisode())
-    result = CliRunner().invoke(app, ["eval", "--domain", "pybullet-houses", "--agent", "expert", "--episodes", "5", "--resolution", "32"])
+    result = CliRunner().invoke(
+        app,
+        ["eval", "--domain", "pybullet-houses", "--agent", "expert", "--episodes", "5", "--resolution", "32"],
+    )
     assert result.exit_code == 2, result.output
-    assert "the 2 episodes before" in " ".join(result.output.split())  # the table's title, wrapped by the terminal width
+    assert "the 2 episodes before" in " ".join(
+        result.output.split()
+    )  # the table's title, wrapped by the terminal width
     last = result.output.strip().splitlines()[-1]
-    assert last.startswith("error: episode 2 (seed 2) failed: the simulator lost its scene; the 2 episodes before it are kept (SR 1.000")
+    assert last.startswith(
+        "error: episode 2 (seed 2) failed: the simulator lost its scene; the 2 episodes before it are kept (SR 1.000"
+    )
     assert "Traceback" not in result.output
 
 

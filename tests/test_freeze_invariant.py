@@ -31,13 +31,24 @@ from transfer.runs.checkpoints import load_checkpoint, save_checkpoint
 from transfer.runs.folders import checkpoint_dir
 from transfer.runs.store import RunStore
 
-KINDS = [k for k in typing.get_args(BackboneName) if k not in OPTIONAL_EXTRAS and k != "semantic_oracle"]  # the oracle has no weights
+KINDS = [
+    k for k in typing.get_args(BackboneName) if k not in OPTIONAL_EXTRAS and k != "semantic_oracle"
+]  # the oracle has no weights
 # Every plan a user can write: none, each single group, the paper's adaptation module (the default), and
 # each of them with the backbone unfrozen where that does not clash.
 FREEZES = ["none", *GROUPS, "policy,codebook"]
 PLANS = [(f, []) for f in FREEZES] + [(f, ["backbone"]) for f in FREEZES if "backbone" not in f.split(",")]
-CASES = [(k, f, u) for k in KINDS for f, u in PLANS]  # every plan on every kind: about 70 cases, under a second each
-FAST = ["ppo.workers=0", "ppo.num_envs=2", "ppo.rollout_stages=[[8, 0]]", "ppo.total_steps=16", "ppo.epochs=1", "run.eval_episodes=0"]
+CASES = [
+    (k, f, u) for k in KINDS for f, u in PLANS
+]  # every plan on every kind: about 70 cases, under a second each
+FAST = [
+    "ppo.workers=0",
+    "ppo.num_envs=2",
+    "ppo.rollout_stages=[[8, 0]]",
+    "ppo.total_steps=16",
+    "ppo.epochs=1",
+    "run.eval_episodes=0",
+]
 
 
 def _weights(kind: str, folder: Path) -> str | None:
@@ -88,15 +99,27 @@ def _moved_groups(db: Path, source: str, run: str, groups: dict[str, list[str]])
     return {g for g, m in moved.items() if all(m)}, {g for g, m in moved.items() if any(m)}
 
 
-@pytest.mark.parametrize(("kind", "freeze", "unfreeze"), CASES, ids=[f"{k}-{f}{'+unfreeze' if u else ''}" for k, f, u in CASES])
-def test_what_trains_is_what_the_plan_says(sources: tuple[Path, dict[str, str]], kind: str, freeze: str, unfreeze: list[str]) -> None:
+@pytest.mark.parametrize(
+    ("kind", "freeze", "unfreeze"), CASES, ids=[f"{k}-{f}{'+unfreeze' if u else ''}" for k, f, u in CASES]
+)
+def test_what_trains_is_what_the_plan_says(
+    sources: tuple[Path, dict[str, str]], kind: str, freeze: str, unfreeze: list[str]
+) -> None:
     db, runs = sources
     src = runs[kind]
     if unfreeze and kind in NEVER_TRAINED:
         with pytest.raises(UserError, match=f"--unfreeze backbone: backbone {kind} cannot be finetuned"):
-            plan_adaptation(db, AdaptRequest(src, "pybullet-houses", freeze, tuple(unfreeze), preset="smoke", overrides=tuple(FAST)))
+            plan_adaptation(
+                db,
+                AdaptRequest(
+                    src, "pybullet-houses", freeze, tuple(unfreeze), preset="smoke", overrides=tuple(FAST)
+                ),
+            )
         return
-    plan = plan_adaptation(db, AdaptRequest(src, "pybullet-houses", freeze, tuple(unfreeze), preset="smoke", overrides=tuple(FAST)))
+    plan = plan_adaptation(
+        db,
+        AdaptRequest(src, "pybullet-houses", freeze, tuple(unfreeze), preset="smoke", overrides=tuple(FAST)),
+    )
     run = adapt(plan, db)
     stored = RunStore.open(db).get(run)["config"]["adapt"]
     assert stored["trainable"] == list(plan.freeze.trainable)
@@ -109,12 +132,30 @@ def test_what_trains_is_what_the_plan_says(sources: tuple[Path, dict[str, str]],
     assert any_moved == named, f"frozen groups with a moved tensor: {sorted(any_moved - named)}"
 
 
-def test_unfreeze_backbone_is_refused_in_one_line_for_the_general_encoder(sources: tuple[Path, dict[str, str]]) -> None:
+def test_unfreeze_backbone_is_refused_in_one_line_for_the_general_encoder(
+    sources: tuple[Path, dict[str, str]],
+) -> None:
     db, runs = sources
     before = len(RunStore.open(db).list_runs())
-    args = ["adapt", "--from", runs["efficientnet_lite0"], "--domain", "pybullet-houses", "--freeze", "none", "--unfreeze", "backbone", "--preset", "smoke"]
+    args = [
+        "adapt",
+        "--from",
+        runs["efficientnet_lite0"],
+        "--domain",
+        "pybullet-houses",
+        "--freeze",
+        "none",
+        "--unfreeze",
+        "backbone",
+        "--preset",
+        "smoke",
+    ]
     result = CliRunner().invoke(app, [*args, "--db", str(db)])
     assert result.exit_code == 2, result.output
     lines = result.output.strip().splitlines()
-    assert len(lines) == 1 and "efficientnet_lite0 cannot be finetuned" in lines[0] and "allowed: drop --unfreeze backbone" in lines[0]
+    assert (
+        len(lines) == 1
+        and "efficientnet_lite0 cannot be finetuned" in lines[0]
+        and "allowed: drop --unfreeze backbone" in lines[0]
+    )
     assert len(RunStore.open(db).list_runs()) == before

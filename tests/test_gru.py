@@ -11,7 +11,9 @@ from transfer.gru import masked_gru
 T, B, I, H = 12, 3, 7, 5  # noqa: E741 - time, batch, input, hidden: the GRU papers' names
 
 
-def _reference(gru: nn.GRU, x: torch.Tensor, h0: torch.Tensor, masks: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def _reference(
+    gru: nn.GRU, x: torch.Tensor, h0: torch.Tensor, masks: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
     """nn.GRU one step at a time, the state multiplied by masks[t] before step t."""
     h, outs = h0.unsqueeze(0), []
     for t in range(x.shape[0]):

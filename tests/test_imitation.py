@@ -48,7 +48,10 @@ def test_the_teacher_replans_when_another_action_was_taken() -> None:
 
 @pytest.mark.parametrize("teacher", ["expert", "explorer", "frontier"])
 def test_worker_teachers_give_the_same_actions_as_local_ones(teacher: str) -> None:
-    local, remote = Sampler(FACTORY, 2, 0, seed=2, teacher=teacher), Sampler(FACTORY, 2, 2, seed=2, teacher=teacher)
+    local, remote = (
+        Sampler(FACTORY, 2, 0, seed=2, teacher=teacher),
+        Sampler(FACTORY, 2, 2, seed=2, teacher=teacher),
+    )
     local.reset(), remote.reset()
     for _ in range(30):
         a, b = local.expert_actions(), remote.expert_actions()
@@ -59,7 +62,15 @@ def test_worker_teachers_give_the_same_actions_as_local_ones(teacher: str) -> No
 
 def test_the_trainer_clones_the_expert_then_switches_to_ppo() -> None:
     cfg = load_config(
-        "smoke", overrides=["ppo.workers=0", "ppo.num_envs=4", "ppo.rollout_stages=[[16,0]]", "ppo.imitation_steps=128", "ppo.epochs=4", "ppo.lr=1e-3"]
+        "smoke",
+        overrides=[
+            "ppo.workers=0",
+            "ppo.num_envs=4",
+            "ppo.rollout_stages=[[16,0]]",
+            "ppo.imitation_steps=128",
+            "ppo.epochs=4",
+            "ppo.lr=1e-3",
+        ],
     )
     torch.manual_seed(0)
     policy = EmbCLIPPolicy(cfg.model, GOAL_CATEGORIES, image_size=32)
@@ -84,13 +95,26 @@ def test_the_trainer_clones_the_expert_then_switches_to_ppo() -> None:
     assert "losses/imitation" in stats[0].metrics
     # The beta logged is the one the rollout used: it started at step 64 of a 128-step warm-up.
     assert stats[0].metrics["train/expert_beta"] == 0.5
-    assert all(0.0 <= s.metrics["losses/expert_agreement"] <= 1.0 for s in stats if "losses/expert_agreement" in s.metrics)
+    assert all(
+        0.0 <= s.metrics["losses/expert_agreement"] <= 1.0
+        for s in stats
+        if "losses/expert_agreement" in s.metrics
+    )
     sampler.close()
 
 
 def _small_trainer(*overrides: str) -> tuple[Trainer, Sampler]:
     """A trainer on 2 in-process envs, 16-step rollouts and a 32-step warm-up (one rollout), plus `overrides`."""
-    cfg = load_config("smoke", overrides=["ppo.workers=0", "ppo.num_envs=2", "ppo.rollout_stages=[[16,0]]", "ppo.imitation_steps=32", *overrides])
+    cfg = load_config(
+        "smoke",
+        overrides=[
+            "ppo.workers=0",
+            "ppo.num_envs=2",
+            "ppo.rollout_stages=[[16,0]]",
+            "ppo.imitation_steps=32",
+            *overrides,
+        ],
+    )
     torch.manual_seed(0)
     sampler = Sampler(FACTORY, 2, 0, seed=0)
     return Trainer(cfg, EmbCLIPPolicy(cfg.model, GOAL_CATEGORIES, image_size=32), sampler), sampler
@@ -134,8 +158,13 @@ def test_ppo_gets_its_own_lr_once_the_warm_up_is_over() -> None:
     stats: list = []
     trainer.run(64, on_update=stats.append)
     sampler.close()
-    assert [(s.metrics["train/imitation"], s.metrics["train/lr"]) for s in stats] == [(1.0, 1e-3), (0.0, 2e-4)]
-    assert phase_lr(cfg.ppo.model_copy(update={"rl_lr": None}), imitation=False, start_step=32) == 1e-3  # unset: one lr throughout
+    assert [(s.metrics["train/imitation"], s.metrics["train/lr"]) for s in stats] == [
+        (1.0, 1e-3),
+        (0.0, 2e-4),
+    ]
+    assert (
+        phase_lr(cfg.ppo.model_copy(update={"rl_lr": None}), imitation=False, start_step=32) == 1e-3
+    )  # unset: one lr throughout
 
 
 def test_an_lr_schedule_drops_the_lr_from_the_first_rollout_that_begins_at_its_step() -> None:
@@ -146,10 +175,26 @@ def test_an_lr_schedule_drops_the_lr_from_the_first_rollout_that_begins_at_its_s
     # rollouts begin at 0 (the warm-up), 32, 64 and 96: the schedule acts from the one at 64 on
     assert [s.metrics["train/lr"] for s in stats] == [1e-3, 2e-4, 5e-5, 5e-5]
     ppo = load_config("smoke", overrides=["ppo.lr=1e-3", "ppo.lr_schedule=[[100,4e-4],[200,1e-4]]"]).ppo
-    assert [phase_lr(ppo, imitation=False, start_step=s) for s in (0, 99, 100, 199, 200, 10**9)] == [1e-3, 1e-3, 4e-4, 4e-4, 1e-4, 1e-4]
-    assert phase_lr(ppo, imitation=True, start_step=500) == 1e-3  # imitation keeps ppo.lr whatever the schedule says
+    assert [phase_lr(ppo, imitation=False, start_step=s) for s in (0, 99, 100, 199, 200, 10**9)] == [
+        1e-3,
+        1e-3,
+        4e-4,
+        4e-4,
+        1e-4,
+        1e-4,
+    ]
+    assert (
+        phase_lr(ppo, imitation=True, start_step=500) == 1e-3
+    )  # imitation keeps ppo.lr whatever the schedule says
     # rl_lr is PPO's lr after a warm-up: without one (an adaptation keeps its source's keys) ppo.lr rules.
-    assert phase_lr(load_config("smoke", overrides=["ppo.lr=1e-3", "ppo.rl_lr=2e-4"]).ppo, imitation=False, start_step=0) == 1e-3
+    assert (
+        phase_lr(
+            load_config("smoke", overrides=["ppo.lr=1e-3", "ppo.rl_lr=2e-4"]).ppo,
+            imitation=False,
+            start_step=0,
+        )
+        == 1e-3
+    )
 
 
 @pytest.mark.parametrize(
@@ -175,7 +220,11 @@ def test_kickstarting_labels_ppos_rollouts_with_the_teacher_that_no_longer_acts(
         metrics = trainer.update(rollouts[-1])
     sampler.close()
     assert [ro.imitation for ro in rollouts] == [True, False]
-    assert "losses/kickstart" in metrics and "losses/imitation" not in metrics and 0 <= metrics["losses/expert_agreement"] <= 1
+    assert (
+        "losses/kickstart" in metrics
+        and "losses/imitation" not in metrics
+        and 0 <= metrics["losses/expert_agreement"] <= 1
+    )
     # PPO's labels are the teacher's at the states the policy's own actions led to (a twin sampler
     # stepping the same actions is asked the same), and the policy acted, not the teacher.
     twin = Sampler(FACTORY, 2, 0, seed=0)
@@ -188,7 +237,9 @@ def test_kickstarting_labels_ppos_rollouts_with_the_teacher_that_no_longer_acts(
             twin.step(ro.actions[t].numpy())
     twin.close()
     assert (rollouts[1].actions != rollouts[1].expert).any()
-    assert load_config("smoke", overrides=["ppo.imitation_steps=32"]).ppo.kickstart_coef == 0.0  # off unless asked: the paper
+    assert (
+        load_config("smoke", overrides=["ppo.imitation_steps=32"]).ppo.kickstart_coef == 0.0
+    )  # off unless asked: the paper
 
 
 def test_a_critic_warm_up_after_imitation_moves_only_the_critic() -> None:
@@ -208,7 +259,9 @@ def test_a_critic_warm_up_after_imitation_moves_only_the_critic() -> None:
     before, after = snapshots[32], snapshots[96]  # across the two critic-only updates
     moved = {k for k in before if not torch.equal(before[k], after[k])}
     assert moved == {"critic.weight", "critic.bias"}
-    assert any(not torch.equal(after[k], snapshots[128][k]) for k in after if k.startswith("actor"))  # PPO moves the actor again
+    assert any(
+        not torch.equal(after[k], snapshots[128][k]) for k in after if k.startswith("actor")
+    )  # PPO moves the actor again
 
 
 def test_stop_labels_are_the_envs_would_succeed_and_reach_the_rollout() -> None:
@@ -232,7 +285,11 @@ def test_stop_labels_are_the_envs_would_succeed_and_reach_the_rollout() -> None:
 
     cfg = load_config("smoke", overrides=["ppo.stop_aux_coef=1.0", "ppo.workers=0"])
     policy = EmbCLIPPolicy(cfg.model, GOAL_CATEGORIES, image_size=cfg.domain.resolution)
-    trainer = Trainer(cfg, policy, Sampler(functools.partial(make_env, "pybullet-houses", "train", resolution=32), 4, 0, seed=0))
+    trainer = Trainer(
+        cfg,
+        policy,
+        Sampler(functools.partial(make_env, "pybullet-houses", "train", resolution=32), 4, 0, seed=0),
+    )
     ro = trainer.collect(16)
     assert ro.labels.shape == (16, 4) and set(ro.labels.unique().tolist()) <= {0.0, 1.0}
     metrics = trainer.update(ro)
@@ -253,7 +310,10 @@ def test_view_labels_are_the_envs_goal_in_view_and_train_a_head_the_agent_does_n
     for _ in range(200):
         actions = sampler.expert_actions()
         batch = sampler.step(actions)
-        want = [(STOP_BIT if env.would_succeed() else 0) | (VIEW_BIT if env.goal_in_view() else 0) for env in sampler._local]
+        want = [
+            (STOP_BIT if env.would_succeed() else 0) | (VIEW_BIT if env.goal_in_view() else 0)
+            for env in sampler._local
+        ]
         assert batch.label.tolist() == want
         bits += want
     sampler.close()
@@ -263,7 +323,11 @@ def test_view_labels_are_the_envs_goal_in_view_and_train_a_head_the_agent_does_n
     cfg = load_config("smoke", overrides=["ppo.goal_aux_coef=1.0", "ppo.workers=0"])
     torch.manual_seed(0)
     policy = EmbCLIPPolicy(cfg.model, GOAL_CATEGORIES, image_size=cfg.domain.resolution)
-    trainer = Trainer(cfg, policy, Sampler(functools.partial(make_env, "pybullet-houses", "train", resolution=32), 4, 0, seed=0))
+    trainer = Trainer(
+        cfg,
+        policy,
+        Sampler(functools.partial(make_env, "pybullet-houses", "train", resolution=32), 4, 0, seed=0),
+    )
     assert trainer.goal_head is not None and not any(k.startswith("goal_head") for k in policy.state_dict())
     ro = trainer.collect(16)
     assert ro.views.shape == (16, 4) and set(ro.views.unique().tolist()) <= {0.0, 1.0}
@@ -283,7 +347,10 @@ def test_view_labels_are_the_envs_goal_in_view_and_train_a_head_the_agent_does_n
     )
     other.load_state(extra, opt_state)
     assert other.goal_head is not None
-    assert all(torch.equal(a, b) for a, b in zip(other.goal_head.state_dict().values(), trainer.goal_head.state_dict().values()))
+    assert all(
+        torch.equal(a, b)
+        for a, b in zip(other.goal_head.state_dict().values(), trainer.goal_head.state_dict().values())
+    )
     other.sampler.close()
 
 
@@ -304,7 +371,9 @@ def test_the_searching_teachers_find_every_goal_after_searching_for_it(searcher:
             lengths[name].append(env.episode.steps)
     env.close()
     assert sum(lengths[searcher]) > 1.3 * sum(lengths["expert"]), lengths
-    assert all(x >= e for x, e in zip(lengths[searcher], lengths["expert"]))  # never shorter than the shortest
+    assert all(
+        x >= e for x, e in zip(lengths[searcher], lengths["expert"])
+    )  # never shorter than the shortest
 
 
 @pytest.mark.parametrize("searcher", ["explorer", "frontier"])
@@ -345,7 +414,13 @@ class _Hidden:
     """A view of an object without some of its attributes: reading one while `allowed()` is
     false fails the test."""
 
-    def __init__(self, inner: object, hidden: tuple[str, ...], scene_hidden: tuple[str, ...] = (), allowed=lambda: False) -> None:
+    def __init__(
+        self,
+        inner: object,
+        hidden: tuple[str, ...],
+        scene_hidden: tuple[str, ...] = (),
+        allowed=lambda: False,
+    ) -> None:
         self._inner, self._hidden, self._scene_hidden, self._allowed = inner, hidden, scene_hidden, allowed
 
     def __getattr__(self, name: str) -> object:
@@ -363,7 +438,10 @@ def test_the_frontier_teacher_reads_no_room_layout_and_no_goal_while_it_searches
     env = make_env("pybullet-houses", "val", resolution=32)
     current: list = []
     blind = _Hidden(
-        env, ("teacher_plan", "expert_plan", "would_succeed"), ("house", "instances", "goal_field", "distance"), allowed=lambda: not current[-1].searching
+        env,
+        ("teacher_plan", "expert_plan", "would_succeed"),
+        ("house", "instances", "goal_field", "distance"),
+        allowed=lambda: not current[-1].searching,
     )
     walked, gave_up_searching = 0, 0
     for seed in range(20):
@@ -415,7 +493,9 @@ def test_an_unknown_teacher_is_refused_with_the_allowed_names() -> None:
         load_config("smoke", overrides=["ppo.teacher=oracle"])
 
 
-def test_after_a_failed_search_the_teacher_says_done_for_the_rest_of_the_episode(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_after_a_failed_search_the_teacher_says_done_for_the_rest_of_the_episode(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
     """A search that finds no view of the goal is not repeated in that episode (each one is up to
     two 300k-expansion A* runs); the next episode is searched again."""
     env = FACTORY()

@@ -18,7 +18,9 @@ def test_a_failure_names_rank_pid_and_exit_code_or_signal() -> None:
     e = RanksFailed([RankFailure(1, 4242, 1, None), RankFailure(0, 4241, -9, "SIGKILL")])
     assert str(e) == "rank 1 (pid 4242) ended with exit code 1, rank 0 (pid 4241) ended with signal SIGKILL"
     assert not e.user_error
-    assert RanksFailed([RankFailure(0, 1, 2, None), RankFailure(1, 2, 2, None)]).user_error  # every rank refused the input
+    assert RanksFailed(
+        [RankFailure(0, 1, 2, None), RankFailure(1, 2, 2, None)]
+    ).user_error  # every rank refused the input
 
 
 def test_the_ranks_environment_keeps_a_users_setting_and_is_restored(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -55,7 +57,11 @@ def test_a_rank_leaves_without_finalisation_and_keeps_its_output(tmp_path: Path,
     not its output: stdout is a pipe here, so whatever was buffered must be flushed first."""
     env = {k: v for k, v in os.environ.items() if k not in ("WORLD_SIZE", "PYTHONUNBUFFERED")}
     proc = subprocess.run(
-        [sys.executable, "-c", _RANK_EXIT, str(tmp_path / "runs.db")], capture_output=True, text=True, timeout=60, env={**env, "WORLD_SIZE": world}
+        [sys.executable, "-c", _RANK_EXIT, str(tmp_path / "runs.db")],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env={**env, "WORLD_SIZE": world},
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "status" in proc.stdout and "steps" in proc.stdout, proc.stdout  # the registry's (empty) table

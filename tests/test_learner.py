@@ -34,7 +34,9 @@ def test_ppo_with_a_gru_learns_a_memory_task() -> None:
         ],
     )
     torch.manual_seed(0)
-    trainer = Trainer(cfg, EmbCLIPPolicy(cfg.model, ["cue"], image_size=16), Sampler(make_cue_env, 16, 0, seed=0))
+    trainer = Trainer(
+        cfg, EmbCLIPPolicy(cfg.model, ["cue"], image_size=16), Sampler(make_cue_env, 16, 0, seed=0)
+    )
     # Within 70 updates, checked every 5: the suite stops as soon as the task is learnt.
     for updates in range(5, 71, 5):
         trainer.run(16 * 16 * updates)
@@ -79,13 +81,20 @@ def test_a_rollout_collected_group_by_group_is_each_envs_own_consistent_sequence
     try:
         for t in range(24):
             batch = local.step(ro.actions[t].numpy())
-            assert np.allclose(batch.reward, ro.rewards[t].numpy()) and np.array_equal(batch.done, ro.dones[t].numpy() > 0), f"step {t}"
+            assert np.allclose(batch.reward, ro.rewards[t].numpy()) and np.array_equal(
+                batch.done, ro.dones[t].numpy() > 0
+            ), f"step {t}"
     finally:
         local.close()
     with torch.no_grad():
         out = trainer.policy(ro.obs, ro.goal, ro.prev_action, ro.hidden0, ro.masks)
     torch.testing.assert_close(out.value, ro.values[:24], rtol=1e-4, atol=1e-4)
-    torch.testing.assert_close(torch.log_softmax(out.logits, -1).gather(-1, ro.actions[..., None]).squeeze(-1), ro.logp, rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(
+        torch.log_softmax(out.logits, -1).gather(-1, ro.actions[..., None]).squeeze(-1),
+        ro.logp,
+        rtol=1e-4,
+        atol=1e-4,
+    )
 
 
 def test_a_sampler_refuses_to_mix_up_a_pending_steps_reply() -> None:

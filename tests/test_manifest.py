@@ -23,7 +23,12 @@ def test_episode_i_is_the_seeded_reset_of_seed_i(env) -> None:
     for m in manifest[:2]:
         env.reset(seed=m.seed)
         ep = env.episode
-        assert (m.goal, m.house, m.heading, m.horizon) == (ep.goal, env.house_seed(ep.house_index), ep.start.heading, ep.start.horizon)
+        assert (m.goal, m.house, m.heading, m.horizon) == (
+            ep.goal,
+            env.house_seed(ep.house_index),
+            ep.start.heading,
+            ep.start.horizon,
+        )
         assert (m.x, m.y) == (round(ep.start.x, 4), round(ep.start.y, 4))
 
 

@@ -25,7 +25,9 @@ def test_training_episodes_get_new_materials_and_keep_their_houses_goals_and_sta
     assert eps_plain == eps_drawn
     assert all(not np.array_equal(a, b) for a, b in zip(plain, drawn))
     again, _ = _first_frames(1.0, "train", range(4))
-    assert all(np.array_equal(a, b) for a, b in zip(drawn, again)), "a seeded episode's materials are its seed's"
+    assert all(np.array_equal(a, b) for a, b in zip(drawn, again)), (
+        "a seeded episode's materials are its seed's"
+    )
 
 
 def test_evaluation_splits_never_change_their_look() -> None:

@@ -27,7 +27,13 @@ def house():
 def _trajectory(house) -> list[tuple[float, float, float]]:
     r = house.rooms[0]
     cx, cy = (r.x0 + r.x1) / 2, (r.y0 + r.y1) / 2
-    return [(cx, cy, 0.0), (cx + 0.25, cy, 0.0), (cx + 0.25, cy, 90.0), (cx + 0.25, cy + 0.25, 90.0), (cx + 0.25, cy + 0.5, 120.0)]
+    return [
+        (cx, cy, 0.0),
+        (cx + 0.25, cy, 0.0),
+        (cx + 0.25, cy, 90.0),
+        (cx + 0.25, cy + 0.25, 90.0),
+        (cx + 0.25, cy + 0.5, 120.0),
+    ]
 
 
 def _assert_only(directory: Path, names: set[str]) -> None:
@@ -39,7 +45,9 @@ def test_draw_topdown_writes_valid_png(tmp_path: Path, house, success: bool | No
     goal = house.goal_categories_present()[0]
     free = np.ones((40, 60), bool)
     free[10:20, 10:30] = False
-    out = draw_topdown(house, _trajectory(house), tmp_path / "map.png", goal_category=goal, success=success, free=free)
+    out = draw_topdown(
+        house, _trajectory(house), tmp_path / "map.png", goal_category=goal, success=success, free=free
+    )
     assert out == tmp_path / "map.png"
     assert out.stat().st_size > 0
     with Image.open(out) as img:
@@ -57,7 +65,9 @@ def test_draw_topdown_minimal_inputs(tmp_path: Path, house) -> None:
     for name in ("one.png", "none.png"):
         with Image.open(tmp_path / name) as img:
             arr = np.asarray(img.convert("RGB"))
-        assert arr.shape[0] > 200 and len(np.unique(arr.reshape(-1, 3), axis=0)) > 10, name  # the house is drawn either way
+        assert arr.shape[0] > 200 and len(np.unique(arr.reshape(-1, 3), axis=0)) > 10, (
+            name
+        )  # the house is drawn either way
     one, none = (np.asarray(Image.open(tmp_path / n).convert("RGB")) for n in ("one.png", "none.png"))
     assert one.shape != none.shape or (one != none).any()  # the single pose (and the title) show
     _assert_only(tmp_path, {"one.png", "none.png"})
@@ -85,7 +95,9 @@ def test_frame_strip_size_without_labels(tmp_path: Path) -> None:
         assert img.size == (4 * 64 + 5 * STRIP_PAD, 2 * 64 + 3 * STRIP_PAD) == (266, 134)
         arr = np.asarray(img.convert("RGB"))
     tile = _frames(5)[0].repeat(2, axis=0).repeat(2, axis=1)
-    assert np.array_equal(arr[STRIP_PAD : STRIP_PAD + 64, STRIP_PAD : STRIP_PAD + 64], tile)  # nearest-neighbour upscale
+    assert np.array_equal(
+        arr[STRIP_PAD : STRIP_PAD + 64, STRIP_PAD : STRIP_PAD + 64], tile
+    )  # nearest-neighbour upscale
     _assert_only(tmp_path, {"strip.png"})
 
 
@@ -94,7 +106,9 @@ def test_frame_strip_size_with_labels(tmp_path: Path) -> None:
     out = frame_strip(_frames(5), tmp_path / "strip.png", columns=4, scale=2, labels=labels)
     with Image.open(out) as img:
         assert img.size == (266, 2 * (64 + STRIP_LABEL_H) + 3 * STRIP_PAD) == (266, 158)
-        band = np.asarray(img.convert("L"))[STRIP_PAD + 64 : STRIP_PAD + 64 + STRIP_LABEL_H, STRIP_PAD : STRIP_PAD + 64]
+        band = np.asarray(img.convert("L"))[
+            STRIP_PAD + 64 : STRIP_PAD + 64 + STRIP_LABEL_H, STRIP_PAD : STRIP_PAD + 64
+        ]
     assert band.min() < 128  # some label ink under the first tile
     # Fewer frames than columns: the sheet is only as wide as the frames.
     with Image.open(frame_strip(_frames(3), tmp_path / "short.png", columns=8, scale=1)) as img:

@@ -51,7 +51,9 @@ def _one_line(e: pytest.ExceptionInfo[ValueError]) -> None:
 def test_plot_curves_writes_png(tmp_path: Path, n_seeds: int) -> None:
     series = {
         "EmbCLIP": {s: _curve(range(0, 100_001, 10_000), 40_000 + 5_000 * s) for s in range(n_seeds)},
-        "EmbCLIP-Codebook": {s: _curve(range(0, 100_001, 10_000), 20_000 + 5_000 * s) for s in range(n_seeds)},
+        "EmbCLIP-Codebook": {
+            s: _curve(range(0, 100_001, 10_000), 20_000 + 5_000 * s) for s in range(n_seeds)
+        },
     }
     out = plot_curves(series, tmp_path / "sr.png", title="train SR")
     assert out == tmp_path / "sr.png"
@@ -62,27 +64,47 @@ def test_plot_curves_writes_png(tmp_path: Path, n_seeds: int) -> None:
 @pytest.mark.fast
 def test_a_model_has_one_colour_and_a_part_one_line_style_in_every_figure(tmp_path: Path) -> None:
     """Given in either order, EmbCLIP-Codebook is drawn in its own colour (tab10 orange), never EmbCLIP's blue."""
-    assert MODEL_NAMES[:2] == ("EmbCLIP", "EmbCLIP-Codebook") and model_colour("EmbCLIP") != model_colour("EmbCLIP-Codebook")
+    assert MODEL_NAMES[:2] == ("EmbCLIP", "EmbCLIP-Codebook") and model_colour("EmbCLIP") != model_colour(
+        "EmbCLIP-Codebook"
+    )
     with pytest.raises(ValueError, match="unknown model 'CLIP'; allowed: EmbCLIP, EmbCLIP-Codebook"):
         model_colour("CLIP")
-    assert [part_style(p) for p in ("Adaptation Module", "Entire Model {kickstart_coef=1}", "Entire Model + backbone", "pretraining")] == ["--", "-", "-.", "-"]
+    assert [
+        part_style(p)
+        for p in (
+            "Adaptation Module",
+            "Entire Model {kickstart_coef=1}",
+            "Entire Model + backbone",
+            "pretraining",
+        )
+    ] == ["--", "-", "-.", "-"]
     orange = np.array([round(255 * c) for c in model_colour("EmbCLIP-Codebook")[:3]])
     blue = np.array([round(255 * c) for c in model_colour("EmbCLIP")[:3]])
     series = {"only codebook": {0: _curve(range(0, 100_001, 10_000), 3e4)}}
-    arr = _pixels(plot_curves(series, tmp_path / "one.png", styles={"only codebook": ("EmbCLIP-Codebook", "pretraining")}))
+    arr = _pixels(
+        plot_curves(
+            series, tmp_path / "one.png", styles={"only codebook": ("EmbCLIP-Codebook", "pretraining")}
+        )
+    )
     near = lambda c: int((np.abs(arr.astype(int) - c).sum(-1) < 30).sum())
     assert near(orange) > 100 and near(blue) == 0  # without styles, the first series would be blue
 
 
 def test_plot_curves_handles_mismatched_step_grids(tmp_path: Path) -> None:
-    seeds = {0: _curve(range(0, 100_001, 10_000), 3e4), 1: _curve(range(5_000, 120_001, 7_000), 3e4), 2: _curve([0, 50_000, 95_000], 3e4)}
+    seeds = {
+        0: _curve(range(0, 100_001, 10_000), 3e4),
+        1: _curve(range(5_000, 120_001, 7_000), 3e4),
+        2: _curve([0, 50_000, 95_000], 3e4),
+    }
     out = plot_curves({"codebook": seeds}, tmp_path / "c.png", ylabel="SPL")
     _assert_picture(out)
 
 
 def testmean_band_interpolates_on_union_within_overlap() -> None:
     # Seed 0 is y = x/10 at 0, 10, 20; seed 1 is y = 1 at 5, 15, 25. Overlap [5, 20]; union steps there: 5, 10, 15, 20.
-    grid, mean, low, high = mean_band("m", {0: [(0, 0.0), (10, 1.0), (20, 2.0)], 1: [(5, 1.0), (15, 1.0), (25, 1.0)]})
+    grid, mean, low, high = mean_band(
+        "m", {0: [(0, 0.0), (10, 1.0), (20, 2.0)], 1: [(5, 1.0), (15, 1.0), (25, 1.0)]}
+    )
     np.testing.assert_array_equal(grid, [5, 10, 15, 20])
     np.testing.assert_allclose(mean, [0.75, 1.0, 1.25, 1.5])  # seed 0 interpolates to 0.5, 1, 1.5, 2
     np.testing.assert_allclose(low, [0.5, 1.0, 1.0, 1.0])
@@ -117,7 +139,10 @@ def test_plot_curves_rejects_bad_input(tmp_path: Path, series: dict, match: str)
 
 def test_plot_usage_heatmap_writes_png(tmp_path: Path) -> None:
     rng = np.random.default_rng(0)
-    usages = {"pretrain (pybullet-houses)": rng.dirichlet(np.ones(256)), "adapted (sapien-scenes)": rng.dirichlet(np.full(256, 0.1))}
+    usages = {
+        "pretrain (pybullet-houses)": rng.dirichlet(np.ones(256)),
+        "adapted (sapien-scenes)": rng.dirichlet(np.full(256, 0.1)),
+    }
     out = plot_usage_heatmap(usages, tmp_path / "usage.png", title="codebook usage")
     assert out == tmp_path / "usage.png"
     _assert_picture(out)
@@ -135,7 +160,9 @@ def test_plot_usage_heatmap_draws_different_usages_differently(tmp_path: Path) -
 
 
 def test_plot_usage_heatmap_non_square_k(tmp_path: Path) -> None:
-    _assert_picture(plot_usage_heatmap({"K=200": np.random.default_rng(1).dirichlet(np.ones(200))}, tmp_path / "k200.png"))
+    _assert_picture(
+        plot_usage_heatmap({"K=200": np.random.default_rng(1).dirichlet(np.ones(200))}, tmp_path / "k200.png")
+    )
 
 
 @pytest.mark.parametrize(
@@ -167,7 +194,10 @@ def _png(path: Path, w: int, h: int, seed: int) -> Path:
 def test_plot_topdown_grid_scales_to_one_height(tmp_path: Path) -> None:
     a = _png(tmp_path / "a.png", 300, 200, 0)
     b = _png(tmp_path / "b.png", 200, 400, 1)  # taller: sets the height; a is scaled to 600 x 400
-    out = plot_topdown_grid([("EmbCLIP", a), ("EmbCLIP-Codebook, a caption far too long for its tile " * 3, b)], tmp_path / "grid.png")
+    out = plot_topdown_grid(
+        [("EmbCLIP", a), ("EmbCLIP-Codebook, a caption far too long for its tile " * 3, b)],
+        tmp_path / "grid.png",
+    )
     arr = _assert_picture(out)
     h, w = arr.shape[:2]
     assert h > 400 and w > 600 + 200
@@ -200,7 +230,10 @@ def test_plot_topdown_grid_of_draw_topdown_maps(tmp_path: Path) -> None:
     house = generate_house(100_003, "val")
     r = house.rooms[0]
     cx, cy = (r.x0 + r.x1) / 2, (r.y0 + r.y1) / 2
-    maps = [(f"model {i}", draw_topdown(house, [(cx, cy, 0.0), (cx + 0.3 * i, cy, 0.0)], tmp_path / f"m{i}.png")) for i in (1, 2)]
+    maps = [
+        (f"model {i}", draw_topdown(house, [(cx, cy, 0.0), (cx + 0.3 * i, cy, 0.0)], tmp_path / f"m{i}.png"))
+        for i in (1, 2)
+    ]
     _assert_picture(plot_topdown_grid(maps, tmp_path / "grid.png"))
 
 

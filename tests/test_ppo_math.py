@@ -40,7 +40,17 @@ def test_ppo_loss_clips_the_ratio() -> None:
     old = torch.zeros(2)
     new = torch.log(torch.tensor([1.5, 0.5]))  # ratios 1.5 and 0.5
     adv = torch.tensor([1.0, -1.0])
-    terms = ppo_loss(new, old, adv, torch.zeros(2), torch.zeros(2), torch.zeros(2), clip=0.2, value_coef=0.5, entropy_coef=0.0)
+    terms = ppo_loss(
+        new,
+        old,
+        adv,
+        torch.zeros(2),
+        torch.zeros(2),
+        torch.zeros(2),
+        clip=0.2,
+        value_coef=0.5,
+        entropy_coef=0.0,
+    )
     # min(1.5*1, 1.2*1) = 1.2 ; min(0.5*-1, 0.8*-1) = -0.8 -> mean 0.2, loss -0.2
     assert terms.policy.item() == pytest.approx(-0.2)
     assert terms.clip_fraction.item() == 1.0
@@ -79,8 +89,12 @@ def test_the_stop_loss_is_class_balanced_bce_on_the_done_probability() -> None:
     by_hand = 0.5 * -math.log(0.5) + 0.5 * -(math.log(0.8) + math.log(0.9) + math.log(0.1)) / 3
     assert float(got) == pytest.approx(by_hand, rel=1e-5)
     weights = torch.tensor([1.0, 1.0, 0.0, 0.0])  # padding rows weigh nothing
-    assert float(stop_loss(probs.log(), labels, weights)) == pytest.approx(0.5 * -math.log(0.5) + 0.5 * -math.log(0.8), rel=1e-5)
-    assert float(stop_loss(probs.log(), torch.zeros(4))) == pytest.approx(-(math.log(0.5) + math.log(0.8) + math.log(0.9) + math.log(0.1)) / 4, rel=1e-5)
+    assert float(stop_loss(probs.log(), labels, weights)) == pytest.approx(
+        0.5 * -math.log(0.5) + 0.5 * -math.log(0.8), rel=1e-5
+    )
+    assert float(stop_loss(probs.log(), torch.zeros(4))) == pytest.approx(
+        -(math.log(0.5) + math.log(0.8) + math.log(0.9) + math.log(0.1)) / 4, rel=1e-5
+    )
 
 
 def test_the_goal_in_view_loss_is_class_balanced_bce_on_the_heads_logit() -> None:
@@ -93,11 +107,15 @@ def test_the_goal_in_view_loss_is_class_balanced_bce_on_the_heads_logit() -> Non
     by_hand = 0.5 * -(math.log(0.5) + math.log(0.8)) / 2 + 0.5 * -(math.log(0.8) + math.log(0.1)) / 2
     assert float(view_loss(logits, labels)) == pytest.approx(by_hand, rel=1e-5)
     weights = torch.tensor([1.0, 0.0, 1.0, 0.0])  # padding rows weigh nothing
-    assert float(view_loss(logits, labels, weights)) == pytest.approx(0.5 * -math.log(0.5) + 0.5 * -math.log(0.8), rel=1e-5)
+    assert float(view_loss(logits, labels, weights)) == pytest.approx(
+        0.5 * -math.log(0.5) + 0.5 * -math.log(0.8), rel=1e-5
+    )
     # logit > 0 predicts "in view": positives 1 of 2 right (0.0 is not > 0), negatives 1 of 2.
     assert balanced_accuracy(logits, labels) == pytest.approx(0.5)
     assert balanced_accuracy(torch.tensor([1.0, 2.0, -1.0, -3.0]), labels) == 1.0
-    assert balanced_accuracy(torch.tensor([1.0, -2.0]), torch.tensor([1.0, 1.0])) == pytest.approx((0.5 + 1.0) / 2)  # no negatives: counts 1
+    assert balanced_accuracy(torch.tensor([1.0, -2.0]), torch.tensor([1.0, 1.0])) == pytest.approx(
+        (0.5 + 1.0) / 2
+    )  # no negatives: counts 1
 
 
 def test_the_clone_loss_is_the_teachers_actions_negative_log_probability() -> None:
@@ -111,4 +129,6 @@ def test_the_clone_loss_is_the_teachers_actions_negative_log_probability() -> No
     assert float(loss) == pytest.approx(-(math.log(0.5) + math.log(0.1) + math.log(0.3)) / 3, rel=1e-6)
     assert agree == pytest.approx(1 / 3)
     loss, agree = clone_loss(probs.log(), labels, torch.tensor([1.0, 1.0, 0.0]))  # the last row is padding
-    assert float(loss) == pytest.approx(-(math.log(0.5) + math.log(0.1)) / 2, rel=1e-6) and agree == pytest.approx(0.5)
+    assert float(loss) == pytest.approx(
+        -(math.log(0.5) + math.log(0.1)) / 2, rel=1e-6
+    ) and agree == pytest.approx(0.5)

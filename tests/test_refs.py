@@ -21,7 +21,15 @@ def _store_with_checkpoints(tmp_path, steps: list[int]) -> tuple[RunStore, str]:
         blobs = {"model.safetensors": b"m", "optimizer.pt": b"o", "config.json": b"{}"}
         for name, data in blobs.items():
             (folder / name).write_bytes(data)
-        (folder / "meta.json").write_text(json.dumps({"format": 1, "step": step, "sha256": {n: hashlib.sha256(d).hexdigest() for n, d in blobs.items()}}))
+        (folder / "meta.json").write_text(
+            json.dumps(
+                {
+                    "format": 1,
+                    "step": step,
+                    "sha256": {n: hashlib.sha256(d).hexdigest() for n, d in blobs.items()},
+                }
+            )
+        )
         store.add_checkpoint(run, step, folder, {})
     return store, run
 
@@ -39,7 +47,9 @@ def test_latest_or_a_step_chooses_a_checkpoint_and_a_bad_one_names_the_allowed(t
     assert refs.choose_checkpoint(store, run, "100", "x")["step"] == 100
     with pytest.raises(UserError, match=r"^--from r: no checkpoint at step 150; allowed: latest, 100, 200$"):
         refs.choose_checkpoint(store, run, "150", "--from r")
-    with pytest.raises(UserError, match=r"checkpoint 'soon' is not 'latest' or a step; allowed: latest, 100, 200"):
+    with pytest.raises(
+        UserError, match=r"checkpoint 'soon' is not 'latest' or a step; allowed: latest, 100, 200"
+    ):
         refs.choose_checkpoint(store, run, "soon", "run x")
 
 

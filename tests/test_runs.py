@@ -58,7 +58,9 @@ def store(tmp_path: Path) -> Iterator[RunStore]:
 
 
 def _spawn(script: str, *args: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-c", script, *args], cwd=ROOT, stdout=subprocess.PIPE, text=True)
+    return subprocess.Popen(
+        [sys.executable, "-c", script, *args], cwd=ROOT, stdout=subprocess.PIPE, text=True
+    )
 
 
 def _raw(path: Path) -> sqlite3.Connection:
@@ -123,7 +125,9 @@ def test_relogged_metric_overwrites_instead_of_duplicating(tmp_path: Path, store
     run = store.create_run("pretrain", {}, seed=0)
     store.log_metrics(run, 5, {"train/loss": 1.0, "train/other": 3.0})
     store.log_metrics(run, 5, {"train/loss": 2.0})  # a resumed run re-logging step 5
-    rows = _raw(tmp_path / "runs.db").execute("SELECT value FROM metrics WHERE run = ? AND step = 5 AND name = 'train/loss'", [run])
+    rows = _raw(tmp_path / "runs.db").execute(
+        "SELECT value FROM metrics WHERE run = ? AND step = 5 AND name = 'train/loss'", [run]
+    )
     assert rows.fetchall() == [(2.0,)]
     assert [m["value"] for m in store.metrics(run)] == [2.0, 3.0]
 
@@ -150,7 +154,9 @@ def test_fail_then_reopen_for_resume(store: RunStore) -> None:
     run = store.create_run("adapt", {}, seed=1, parent=parent)
     store.fail(run, "ValueError: boom")
     row = store.get(run)
-    assert (row["status"], row["error"], row["parent"]) == ("failed", "ValueError: boom", parent) and row["ended"]
+    assert (row["status"], row["error"], row["parent"]) == ("failed", "ValueError: boom", parent) and row[
+        "ended"
+    ]
     store.reopen(run)
     row = store.get(run)
     assert (row["status"], row["error"], row["ended"], row["pid"]) == ("running", None, None, os.getpid())
@@ -209,10 +215,14 @@ def test_concurrent_writers_lose_and_corrupt_nothing(tmp_path: Path) -> None:
     con = _raw(db)
     assert con.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
     assert con.execute("SELECT count(*) FROM metrics").fetchone()[0] == 400
-    assert con.execute("SELECT count(*) FROM _sqlite_migrations").fetchone()[0] == 4  # each migration applied once
+    assert (
+        con.execute("SELECT count(*) FROM _sqlite_migrations").fetchone()[0] == 4
+    )  # each migration applied once
     store = RunStore.open(db)
     for worker, run in enumerate(outs):
-        assert [(m["step"], m["value"]) for m in store.metrics(run)] == [(s, s * 10 + worker) for s in range(200)]
+        assert [(m["step"], m["value"]) for m in store.metrics(run)] == [
+            (s, s * 10 + worker) for s in range(200)
+        ]
         assert store.get(run)["config"] == {"worker": worker}
     store.close()
 
@@ -243,7 +253,9 @@ def _rehash(folder: Path, name: str) -> None:
 
 
 def _save(dir: Path, step: int, value: float = 0.0) -> Path:
-    return save_checkpoint(dir, step, {"w": torch.full((3,), value)}, {"state": {}, "param_groups": []}, {"k": 1}, {})
+    return save_checkpoint(
+        dir, step, {"w": torch.full((3,), value)}, {"state": {}, "param_groups": []}, {"k": 1}, {}
+    )
 
 
 class _Payload:
@@ -258,9 +270,21 @@ class _Payload:
 
 def test_checkpoint_round_trip_restores_adam(tmp_path: Path) -> None:
     model, opt = _model_and_adam()
-    path = save_checkpoint(tmp_path / "ckpt", 42, model.state_dict(), opt.state_dict(), {"ppo": {"lr": 1e-2}, "w": Path("/x")}, {"env_steps": 1234})
+    path = save_checkpoint(
+        tmp_path / "ckpt",
+        42,
+        model.state_dict(),
+        opt.state_dict(),
+        {"ppo": {"lr": 1e-2}, "w": Path("/x")},
+        {"env_steps": 1234},
+    )
     assert path == tmp_path / "ckpt" / "step-000000000042"
-    assert sorted(p.name for p in path.iterdir()) == ["config.json", "meta.json", "model.safetensors", "optimizer.pt"]
+    assert sorted(p.name for p in path.iterdir()) == [
+        "config.json",
+        "meta.json",
+        "model.safetensors",
+        "optimizer.pt",
+    ]
     assert is_complete(path)
     ckpt = load_checkpoint(path)
     assert (ckpt.step, ckpt.config, ckpt.extra) == (42, {"ppo": {"lr": 1e-2}, "w": "/x"}, {"env_steps": 1234})
@@ -269,7 +293,9 @@ def test_checkpoint_round_trip_restores_adam(tmp_path: Path) -> None:
     saved, loaded = opt.state_dict(), ckpt.optimizer_state
     assert loaded["param_groups"] == saved["param_groups"]
     for i, state in saved["state"].items():
-        assert state.keys() == loaded["state"][i].keys() and all(torch.equal(loaded["state"][i][k], v) for k, v in state.items())
+        assert state.keys() == loaded["state"][i].keys() and all(
+            torch.equal(loaded["state"][i][k], v) for k, v in state.items()
+        )
 
     # Behaviour: the restored pair takes the same next step as the original (Adam's moments came back).
     model2, _ = _model_and_adam()
@@ -329,7 +355,9 @@ def test_pickled_object_in_optimizer_is_refused_and_never_run(tmp_path: Path) ->
     with pytest.raises(CheckpointError, match=r"optimizer\.pt does not match its sha256"):
         load_checkpoint(path)
     _rehash(path, "optimizer.pt")  # now only weights_only stands between the file and the payload
-    with pytest.raises(CheckpointError, match=r"optimizer\.pt is not a plain tensor pickle: Unsupported global"):
+    with pytest.raises(
+        CheckpointError, match=r"optimizer\.pt is not a plain tensor pickle: Unsupported global"
+    ):
         load_checkpoint(path)
     assert not marker.exists()
 
@@ -354,7 +382,11 @@ def test_latest_checkpoint_skips_deleted_corrupt_and_temporary(tmp_path: Path, s
     for step in (10, 20, 30):
         store.add_checkpoint(run, step, _save(ckpts, step, value=step), {"train/loss": 1.0 / step})
     store.add_checkpoint(run, 30, ckpts / "step-000000000030", {"train/loss": 0.0})  # re-recorded: replaced
-    assert [(c["step"], c["metrics"]) for c in store.checkpoints(run)] == [(10, {"train/loss": 0.1}), (20, {"train/loss": 0.05}), (30, {"train/loss": 0.0})]
+    assert [(c["step"], c["metrics"]) for c in store.checkpoints(run)] == [
+        (10, {"train/loss": 0.1}),
+        (20, {"train/loss": 0.05}),
+        (30, {"train/loss": 0.0}),
+    ]
     assert store.latest_checkpoint(run)["step"] == 30
 
     shutil.rmtree(ckpts / "step-000000000030")
@@ -373,7 +405,9 @@ def test_latest_checkpoint_skips_deleted_corrupt_and_temporary(tmp_path: Path, s
 
     store.add_checkpoint(run, 50, _save(ckpts, 50, value=50.0), {})  # the leftover does not block saving
     latest = store.latest_checkpoint(run)
-    assert latest["step"] == 50 and torch.equal(load_checkpoint(latest["path"]).model_state["w"], torch.full((3,), 50.0))
+    assert latest["step"] == 50 and torch.equal(
+        load_checkpoint(latest["path"]).model_state["w"], torch.full((3,), 50.0)
+    )
 
 
 def test_a_kickstart_that_never_acted_is_dropped_from_old_configs(tmp_path: Path) -> None:
@@ -393,5 +427,8 @@ def test_a_kickstart_that_never_acted_is_dropped_from_old_configs(tmp_path: Path
     db.close()
     store = RunStore.open(path)
     assert store.get(inert)["config"]["ppo"] == {"imitation_steps": 0, "kickstart_coef": 0.0}
-    assert store.get(warm)["config"]["ppo"] == {"imitation_steps": 100, "kickstart_coef": 1.0}  # it did act, after the warm-up
+    assert store.get(warm)["config"]["ppo"] == {
+        "imitation_steps": 100,
+        "kickstart_coef": 1.0,
+    }  # it did act, after the warm-up
     assert store.get(plain)["config"] == {"model": {"hidden": 64}}

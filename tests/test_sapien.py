@@ -52,7 +52,11 @@ def test_segmentation_names_scene_objects_and_agrees_with_visibility(sapien_env:
         # Counted independently from the camera's raw entity ids (visible() is count_pixels(segment())).
         entities = sapien_env.sim._vis_cam.get_picture("Segmentation")[:, :, 1].reshape(-1)
         lookup = sapien_env.sim._entity_to_object
-        assert count_pixels(ids) == {lookup[int(e)]: int(n) for e, n in zip(*np.unique(entities, return_counts=True)) if int(e) in lookup}
+        assert count_pixels(ids) == {
+            lookup[int(e)]: int(n)
+            for e, n in zip(*np.unique(entities, return_counts=True))
+            if int(e) in lookup
+        }
         assert set(np.unique(ids)) - {-1} <= {o.id for o in sapien_env.scene.house.objects}
         seen |= bool((ids >= 0).any())
     assert seen  # some object is in view in some first frame
@@ -94,7 +98,10 @@ def test_visual_gap_between_domains_dwarfs_the_gap_within_one(category: str) -> 
     """Frames showing the same goal category: the shading statistic differs far more across
     domains than within one. (Colour histograms do not separate them: both domains draw
     per-house palettes from wide ranges, so two houses of one domain differ as much in colour.)"""
-    stat = {d: [_shading_richness(f) for f in _goal_frames(d, category, 6)] for d in ("pybullet-houses", "sapien-scenes")}
+    stat = {
+        d: [_shading_richness(f) for f in _goal_frames(d, category, 6)]
+        for d in ("pybullet-houses", "sapien-scenes")
+    }
     within = max(np.mean([abs(a - b) for a, b in itertools.combinations(v, 2)]) for v in stat.values())
     between = np.mean([abs(a - b) for a in stat["pybullet-houses"] for b in stat["sapien-scenes"]])
     assert between > 1.5 * within, (between, within)
@@ -102,7 +109,11 @@ def test_visual_gap_between_domains_dwarfs_the_gap_within_one(category: str) -> 
 
 @pytest.mark.parametrize(
     "goals, fragment",
-    [((), "the goal set is empty"), (("Bed", "Dragon"), "unknown goal category 'Dragon'"), (("Bed", "Bed"), "names a category twice")],
+    [
+        ((), "the goal set is empty"),
+        (("Bed", "Dragon"), "unknown goal category 'Dragon'"),
+        (("Bed", "Bed"), "names a category twice"),
+    ],
 )
 def test_bad_goal_sets_fail_at_construction(goals: tuple[str, ...], fragment: str) -> None:
     with pytest.raises(DomainError, match=fragment):
@@ -121,9 +132,25 @@ def test_missing_vulkan_driver_is_one_line_exit_2() -> None:
     import subprocess
     import sys
 
-    env = {**os.environ, "VK_ICD_FILENAMES": "/nonexistent/icd.json", "VK_DRIVER_FILES": "/nonexistent/icd.json"}
+    env = {
+        **os.environ,
+        "VK_ICD_FILENAMES": "/nonexistent/icd.json",
+        "VK_DRIVER_FILES": "/nonexistent/icd.json",
+    }
     proc = subprocess.run(
-        [sys.executable, "-c", "from cli import main; main()", "eval", "--domain", "sapien-scenes", "--episodes", "1"], capture_output=True, text=True, env=env
+        [
+            sys.executable,
+            "-c",
+            "from cli import main; main()",
+            "eval",
+            "--domain",
+            "sapien-scenes",
+            "--episodes",
+            "1",
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
     )
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()

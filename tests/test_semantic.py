@@ -53,7 +53,9 @@ def test_the_oracle_pools_a_hand_built_frame_into_the_policy_map() -> None:
     cls[12:, :2] = bed
     depth_m = np.full((14, 14), 3.0)
     depth_m[:7, :2] = 0.8  # the bed's upper half within Done's 1 m reach
-    frame = np.stack([cls, np.rint(depth_m / DEPTH_UNIT).astype(np.uint8), np.full_like(cls, SEMANTIC_MARK)], -1)
+    frame = np.stack(
+        [cls, np.rint(depth_m / DEPTH_UNIT).astype(np.uint8), np.full_like(cls, SEMANTIC_MARK)], -1
+    )
     x = torch.from_numpy(frame[None]).permute(0, 3, 1, 2).float() / 255
     out = SemanticOracle()(x)[0]
     assert out.shape == (19 + 16 + 1, 7, 7)
@@ -61,7 +63,11 @@ def test_the_oracle_pools_a_hand_built_frame_into_the_policy_map() -> None:
     assert torch.all(out[bed, :, 0] == 1) and torch.all(out[bed, :, 1:] == 0)
     assert torch.all(out[FLOOR, 6, 1:] == 1) and torch.all(out[STRUCTURE, :6, 1:] == 1)
     near_bed = out[19 + bed - 1]
-    assert near_bed[:3, 0].tolist() == [1.0, 1.0, 1.0] and near_bed[3, 0] == pytest.approx(0.5) and near_bed[4:, 0].sum() == 0
+    assert (
+        near_bed[:3, 0].tolist() == [1.0, 1.0, 1.0]
+        and near_bed[3, 0] == pytest.approx(0.5)
+        and near_bed[4:, 0].sum() == 0
+    )
     assert out[19 + 16, 0, 1] == pytest.approx(3.0 / 5.1, abs=1e-3)
 
 
@@ -87,7 +93,9 @@ def test_the_semantic_env_shows_the_goal_where_done_succeeds(domain: str) -> Non
     theta = math.radians(pose.horizon)
     bottom = decode(env.observe(pose))
     assert np.all(bottom[0][-1] == FLOOR)
-    assert bottom[1][-1].mean() == pytest.approx(cam.height * math.cos(alpha) / math.sin(theta + alpha), abs=0.02)
+    assert bottom[1][-1].mean() == pytest.approx(
+        cam.height * math.cos(alpha) / math.sin(theta + alpha), abs=0.02
+    )
     *moves, last = env.expert_plan().actions
     for a in moves:
         obs, *_ = env.step(env.actions.index(a))
@@ -114,7 +122,9 @@ def test_an_oracle_trained_source_is_refused_unless_asked(tmp_path) -> None:
 
     runner = CliRunner()
     db = tmp_path / "runs.db"
-    result = runner.invoke(app, ["pretrain", "--preset", "smoke", "--set", "model.backbone=semantic_oracle", "--db", str(db)])
+    result = runner.invoke(
+        app, ["pretrain", "--preset", "smoke", "--set", "model.backbone=semantic_oracle", "--db", str(db)]
+    )
     assert result.exit_code == 0, result.output
     (run,) = RunStore.open(db).list_runs("pretrain")
     refused = f"run {run['id']} was trained on privileged perception (backbone semantic_oracle, a diagnostic); pass --allow-oracle to use it anyway"
@@ -124,9 +134,22 @@ def test_an_oracle_trained_source_is_refused_unless_asked(tmp_path) -> None:
         ["export", "--runs", run["summary"]["val_eval"]],
     ):
         result = runner.invoke(app, [*args, "--db", str(db)])
-        assert result.exit_code == 2 and refused in result.stderr and result.stderr.count("\n") == 1, (args, result.output)
-    result = runner.invoke(app, ["adapt", "--from", run["id"], "--preset", "smoke", "--allow-oracle", "--db", str(db)])
-    assert result.exit_code == 0, result.output  # SAPIEN renders semantic frames too: the oracle's ceiling in the target domain
-    result = runner.invoke(app, ["export", "--runs", run["summary"]["val_eval"], "--allow-oracle", "--db", str(db)])
-    assert result.exit_code == 0 and "EmbCLIP-Codebook [semantic_oracle, privileged]" in result.stdout, result.output
-    assert {r["status"] for r in RunStore.open(db).list_runs()} == {"finished"}  # nothing half-written by the refusals
+        assert result.exit_code == 2 and refused in result.stderr and result.stderr.count("\n") == 1, (
+            args,
+            result.output,
+        )
+    result = runner.invoke(
+        app, ["adapt", "--from", run["id"], "--preset", "smoke", "--allow-oracle", "--db", str(db)]
+    )
+    assert result.exit_code == 0, (
+        result.output
+    )  # SAPIEN renders semantic frames too: the oracle's ceiling in the target domain
+    result = runner.invoke(
+        app, ["export", "--runs", run["summary"]["val_eval"], "--allow-oracle", "--db", str(db)]
+    )
+    assert result.exit_code == 0 and "EmbCLIP-Codebook [semantic_oracle, privileged]" in result.stdout, (
+        result.output
+    )
+    assert {r["status"] for r in RunStore.open(db).list_runs()} == {
+        "finished"
+    }  # nothing half-written by the refusals

@@ -41,7 +41,9 @@ def test_every_room_is_reachable_from_every_other() -> None:
         house = generate_house(seed, "val")
         scene = build_navscene(house, Motion(), 0.87)
         cx, cy = scene.grid.centers()
-        in_room = [(cx > r.x0) & (cx < r.x1) & (cy > r.y0) & (cy < r.y1) & scene.grid.free for r in house.rooms]
+        in_room = [
+            (cx > r.x0) & (cx < r.x1) & (cy > r.y0) & (cy < r.y1) & scene.grid.free for r in house.rooms
+        ]
         field = geodesic_field(scene.grid, scene.graph, in_room[0])
         for mask in in_room[1:]:
             assert np.isfinite(field[mask]).any(), f"house {seed}: a room is cut off"
@@ -77,10 +79,16 @@ _first_goal = next(i for i, o in enumerate(_GOOD["objects"]) if o["role"] == "go
         ("{not json", "malformed house JSON"),
         ('{"seed": 1}', "malformed house JSON at split"),
         (_mutate(_set(["rooms"], [])), "at rooms: Tuple should have at least 1 item"),
-        (_mutate(_set(["objects", _first_goal, "category"], "Unicorn")), f"at objects.{_first_goal}: unknown goal category 'Unicorn'; allowed: AlarmClock"),
+        (
+            _mutate(_set(["objects", _first_goal, "category"], "Unicorn")),
+            f"at objects.{_first_goal}: unknown goal category 'Unicorn'; allowed: AlarmClock",
+        ),
         (_mutate(_set(["objects", 0, "parts"], [])), "at objects.0.parts"),
         (_mutate(_set(["rooms", 0, "x1"], -5.0)), "at rooms.0: needs x0 < x1 and y0 < y1"),
-        (_mutate(_set(["walls", 0, "color"], [5, -1, 0])), "at walls.0.color.0: Input should be less than or equal to 1"),
+        (
+            _mutate(_set(["walls", 0, "color"], [5, -1, 0])),
+            "at walls.0.color.0: Input should be less than or equal to 1",
+        ),
     ],
 )
 def test_malformed_json_is_one_line_error(text: str, fragment: str) -> None:

@@ -100,7 +100,9 @@ def _trial_rows(db: Path) -> list[dict]:
 
 def _run_rows(db: Path) -> dict[str, dict]:
     with _raw(db) as con:
-        return {r["id"]: {**dict(r), "config": json.loads(r["config"])} for r in con.execute("SELECT * FROM runs")}
+        return {
+            r["id"]: {**dict(r), "config": json.loads(r["config"])} for r in con.execute("SELECT * FROM runs")
+        }
 
 
 def _sweep_cmd(db: Path, src: str, lrs: str = LRS) -> list[str]:
@@ -108,7 +110,15 @@ def _sweep_cmd(db: Path, src: str, lrs: str = LRS) -> list[str]:
 
 
 def _spawn(cmd: list[str], env: dict[str, str] = ENV) -> subprocess.Popen:
-    return subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    return subprocess.Popen(
+        cmd,
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
 
 
 def _run(cmd: list[str], env: dict[str, str] = ENV, timeout: float = 300) -> subprocess.CompletedProcess:
@@ -125,10 +135,14 @@ def _sweep_id(stdout: str) -> str:
 
 
 def _one_done_one_running(rows: list[dict]) -> bool:
-    return any(t["status"] == "finished" for t in rows) and any(t["status"] == "running" and t["run"] for t in rows)
+    return any(t["status"] == "finished" for t in rows) and any(
+        t["status"] == "running" and t["run"] for t in rows
+    )
 
 
-def _kill_mid_sweep(cmd: list[str], db: Path, env: dict[str, str], when: Callable[[list[dict]], bool] = _one_done_one_running) -> list[dict]:
+def _kill_mid_sweep(
+    cmd: list[str], db: Path, env: dict[str, str], when: Callable[[list[dict]], bool] = _one_done_one_running
+) -> list[dict]:
     """Start the sweep and SIGKILL its whole process group once its trial rows satisfy `when`
     (by default: one trial finished and another running); the trial rows it saw then."""
     proc = _spawn(cmd, env)
@@ -188,19 +202,28 @@ def resumed_shipped(source: tuple[Path, str], tmp_path_factory: pytest.TempPathF
     a new registry that never trained it, killed mid-way and resumed."""
     src_db, src = source
     root = tmp_path_factory.mktemp("pretrained")
-    shipped = runner.invoke(app, ["ship", "--run", src, "--name", "smoke", "--out", str(root), "--db", str(src_db)])
+    shipped = runner.invoke(
+        app, ["ship", "--run", src, "--name", "smoke", "--out", str(root), "--db", str(src_db)]
+    )
     assert shipped.exit_code == 0, shipped.output
     db = tmp_path_factory.mktemp("kill-shipped") / "runs.db"
-    return {**_kill_and_resume(_sweep_cmd(db, "pretrained:smoke"), db, {**ENV, ROOT_ENV: str(root)}), "root": root}
+    return {
+        **_kill_and_resume(_sweep_cmd(db, "pretrained:smoke"), db, {**ENV, ROOT_ENV: str(root)}),
+        "root": root,
+    }
 
 
 @pytest.mark.parametrize("which", ["resumed", "resumed_shipped"])
-def test_sweep_resumes_after_a_kill_with_no_lost_or_duplicated_trial(which: str, request: pytest.FixtureRequest) -> None:
+def test_sweep_resumes_after_a_kill_with_no_lost_or_duplicated_trial(
+    which: str, request: pytest.FixtureRequest
+) -> None:
     r = request.getfixturevalue(which)
     assert r["second"].returncode == 0, r["second"].stderr[-3000:]
     finished_before = next(t for t in r["at_kill"] if t["status"] == "finished")
     killed = next(t for t in r["at_kill"] if t["status"] != "finished")
-    assert killed["status"] == "running" and killed["run"], "the running trial finished before the kill landed; nothing was tested"
+    assert killed["status"] == "running" and killed["run"], (
+        "the running trial finished before the kill landed; nothing was tested"
+    )
     assert r["runs_at_kill"][killed["run"]]["status"] == "running"  # killed mid-run, not after it ended
 
     rows = r["trials_after"]
@@ -208,7 +231,11 @@ def test_sweep_resumes_after_a_kill_with_no_lost_or_duplicated_trial(which: str,
     assert all(t["status"] == "finished" for t in rows)
     by_lr = {t["lr"]: t for t in rows}
     kept, rerun = by_lr[finished_before["lr"]], by_lr[killed["lr"]]
-    assert kept["run"] == finished_before["run"] and kept["val_eval"] == finished_before["val_eval"] and kept["attempts"] == 1
+    assert (
+        kept["run"] == finished_before["run"]
+        and kept["val_eval"] == finished_before["val_eval"]
+        and kept["attempts"] == 1
+    )
     assert rerun["attempts"] == 2 and rerun["run"] != killed["run"]
 
     runs = r["runs_after"]
@@ -219,7 +246,10 @@ def test_sweep_resumes_after_a_kill_with_no_lost_or_duplicated_trial(which: str,
     with _raw(r["db"]) as con:
         for run in (kept["run"], rerun["run"]):
             assert con.execute("SELECT COUNT(*) FROM metrics WHERE run = ?", [run]).fetchone()[0] > 0
-            dup = con.execute("SELECT step, name, COUNT(*) FROM metrics WHERE run = ? GROUP BY step, name HAVING COUNT(*) > 1", [run]).fetchall()
+            dup = con.execute(
+                "SELECT step, name, COUNT(*) FROM metrics WHERE run = ? GROUP BY step, name HAVING COUNT(*) > 1",
+                [run],
+            ).fetchall()
             assert not dup, dup
         sweep = dict(con.execute("SELECT * FROM sweeps WHERE id = ?", [r["sweep"]]).fetchone())
     assert sweep["status"] == "finished" and sweep["best_lr"] in (1e-4, 3e-4)
@@ -235,7 +265,9 @@ def test_rerunning_a_finished_sweep_does_no_new_work(which: str, request: pytest
     assert _trial_rows(r["db"]) == r["trials_after"]
 
 
-def test_a_sweep_from_a_shipped_agent_imports_it_once_then_exports_and_plots(source: tuple[Path, str], resumed_shipped: dict, tmp_path: Path) -> None:
+def test_a_sweep_from_a_shipped_agent_imports_it_once_then_exports_and_plots(
+    source: tuple[Path, str], resumed_shipped: dict, tmp_path: Path
+) -> None:
     """Three sweep commands, one of them killed, import the shipped agent once; the table and the
     plots, the pretraining's included, are then made from a registry that holds nothing but what
     the sweep made."""
@@ -245,7 +277,10 @@ def test_a_sweep_from_a_shipped_agent_imports_it_once_then_exports_and_plots(sou
     summary = json.loads(imported["summary"])
     assert summary["imported"].startswith("smoke:") and summary["shipped"]["name"] == "smoke"
     with _raw(r["db"]) as con:
-        sources = {json.loads(row["config"])["adapt"]["source"] for row in con.execute("SELECT config FROM runs WHERE kind = 'adapt'")}
+        sources = {
+            json.loads(row["config"])["adapt"]["source"]
+            for row in con.execute("SELECT config FROM runs WHERE kind = 'adapt'")
+        }
     assert sources == {imported["id"]}
     db, sweep = str(r["db"]), r["sweep"]
     table = runner.invoke(app, ["export", "--sweep", sweep, "--format", "md", "--db", db])
@@ -259,9 +294,15 @@ def test_a_sweep_from_a_shipped_agent_imports_it_once_then_exports_and_plots(sou
     trained = RunStore.open(src_db)
     u = np.asarray(trained.get(trained.get(src)["summary"]["val_eval"])["summary"]["codebook/usage"])
     stats = json.loads((out / "codebook.json").read_text())["EmbCLIP-Codebook, Adaptation Module"]
-    assert stats["pretrain_perplexity"] == pytest.approx(perplexity(u)) and stats["pretrain_dead_codes"] == dead_codes(u)
-    curve = [(m["step"], m["value"]) for m in RunStore.open(r["db"]).metrics(imported["id"], "train/success_rate")]
-    assert curve and curve == [(m["step"], m["value"]) for m in trained.metrics(src, "train/success_rate")]  # the smoke run logs < 200 points: all ship
+    assert stats["pretrain_perplexity"] == pytest.approx(perplexity(u)) and stats[
+        "pretrain_dead_codes"
+    ] == dead_codes(u)
+    curve = [
+        (m["step"], m["value"]) for m in RunStore.open(r["db"]).metrics(imported["id"], "train/success_rate")
+    ]
+    assert curve and curve == [
+        (m["step"], m["value"]) for m in trained.metrics(src, "train/success_rate")
+    ]  # the smoke run logs < 200 points: all ship
 
 
 # --- concurrency --------------------------------------------------------------------------------
@@ -279,7 +320,9 @@ def test_concurrent_sweeps_leave_a_consistent_registry(source: tuple[Path, str],
     assert ids[0] == ids[1] != ids[2]
 
     rows, runs = _trial_rows(db), _run_rows(db)
-    assert sorted((t["sweep"], t["lr"], t["seed"]) for t in rows) == sorted([(ids[0], 1e-4, 0), (ids[0], 3e-4, 0), (ids[2], 5e-4, 0)])
+    assert sorted((t["sweep"], t["lr"], t["seed"]) for t in rows) == sorted(
+        [(ids[0], 1e-4, 0), (ids[0], 3e-4, 0), (ids[2], 5e-4, 0)]
+    )
     assert all(t["status"] == "finished" and t["attempts"] == 1 for t in rows), rows
     trial_runs = [t["run"] for t in rows]
     assert len(set(trial_runs)) == len(rows) and None not in trial_runs
@@ -297,7 +340,9 @@ def test_concurrent_sweeps_leave_a_consistent_registry(source: tuple[Path, str],
         sweeps = {s["id"]: dict(s) for s in con.execute("SELECT * FROM sweeps")}
         assert con.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
         assert con.execute("PRAGMA foreign_key_check").fetchall() == []
-    assert {json.loads(sweeps[s]["summary"])["zero_shot"]["0"] for s in (ids[0], ids[2])} == {e["id"] for e in zero_shot}
+    assert {json.loads(sweeps[s]["summary"])["zero_shot"]["0"] for s in (ids[0], ids[2])} == {
+        e["id"] for e in zero_shot
+    }
     for t in rows:
         val = [e for e in evals if e["parent"] == t["run"] and e["config"]["split"] == "val"]
         test = [e for e in evals if e["parent"] == t["run"] and e["config"]["split"] == "test"]
@@ -321,7 +366,9 @@ def _stat(cell: str, pattern: str) -> tuple[str, str, str, bool]:
 
 def _parse_md(text: str) -> list[dict]:
     rows = []
-    for line in text.strip().split("\n\n")[0].splitlines()[2:]:  # the main table (paired differences follow a blank line)
+    for line in (
+        text.strip().split("\n\n")[0].splitlines()[2:]
+    ):  # the main table (paired differences follow a blank line)
         cells = line.strip().strip("|").split(" | ")
         cells = [c.strip() for c in cells]
         stats = [_stat(c, rf"(?:\*\*{STAT}\*\*|{STAT}) \[{STAT}, {STAT}\]") for c in cells[4:10]]
@@ -364,7 +411,10 @@ def _parse_latex(text: str) -> list[dict]:
         assert line.endswith(r" \\"), line
         cells = line[:-3].split(" & ")
         bench = cells[0] or bench
-        stats = [_stat(c, rf"(?:\\textbf\{{{STAT}\}}|{STAT}) \{{\\scriptsize \[{STAT}, {STAT}\]\}}") for c in cells[4:10]]
+        stats = [
+            _stat(c, rf"(?:\\textbf\{{{STAT}\}}|{STAT}) \{{\\scriptsize \[{STAT}, {STAT}\]\}}")
+            for c in cells[4:10]
+        ]
         rows.append(
             {
                 "labels": [bench, *cells[1:3]],
@@ -405,12 +455,23 @@ def test_exported_formats_agree_on_every_number(resumed: dict, tmp_path: Path) -
         result = runner.invoke(app, ["export", "--sweep", sweep, "--format", fmt, "--db", db])
         assert result.exit_code == 0, result.output
         texts[fmt] = result.stdout
-    parsed = {"md": _parse_md(texts["md"]), "csv": _parse_csv(texts["csv"]), "latex": _parse_latex(texts["latex"]), "json": _parse_json(texts["json"])}
+    parsed = {
+        "md": _parse_md(texts["md"]),
+        "csv": _parse_csv(texts["csv"]),
+        "latex": _parse_latex(texts["latex"]),
+        "json": _parse_json(texts["json"]),
+    }
     ref = parsed["json"]
     best = RunStore.open(db).db.execute("SELECT best_lr FROM sweeps WHERE id = ?", [sweep]).fetchone()[0]
     assert [r["labels"][1] for r in ref] == ["Zero-shot", "Adaptation Module"]
     assert [r["lr"] for r in ref] == [None, best]
-    assert all(r["labels"][0] == "sapien-scenes" and r["labels"][2] == "EmbCLIP-Codebook" and r["n"] == 3 and r["seeds"] == 1 for r in ref)
+    assert all(
+        r["labels"][0] == "sapien-scenes"
+        and r["labels"][2] == "EmbCLIP-Codebook"
+        and r["n"] == 3
+        and r["seeds"] == 1
+        for r in ref
+    )
     for fmt, rows in parsed.items():
         assert len(rows) == len(ref), fmt
         for row, want in zip(rows, ref):
@@ -420,10 +481,16 @@ def test_exported_formats_agree_on_every_number(resumed: dict, tmp_path: Path) -
             if row["best"] is not None:
                 assert row["best"] == want["best"], fmt
     # The text formats print the very same strings.
-    assert [r["stats"] for r in parsed["md"]] == [r["stats"] for r in parsed["csv"]] == [r["stats"] for r in parsed["latex"]]
+    assert (
+        [r["stats"] for r in parsed["md"]]
+        == [r["stats"] for r in parsed["csv"]]
+        == [r["stats"] for r in parsed["latex"]]
+    )
     # And they are the episodes' numbers: SR and EL of the zero-shot row from its episode rows.
     store = RunStore.open(db)
-    zero = json.loads(store.db.execute("SELECT summary FROM sweeps WHERE id = ?", [sweep]).fetchone()[0])["zero_shot"]["0"]
+    zero = json.loads(store.db.execute("SELECT summary FROM sweeps WHERE id = ?", [sweep]).fetchone()[0])[
+        "zero_shot"
+    ]["0"]
     eps = store.episodes(zero)
     assert ref[0]["stats"][0][0] == round(100 * np.mean([e["success"] for e in eps]), 1)
     assert ref[0]["stats"][1][0] == float(f"{np.mean([e['length'] for e in eps]):.1f}")
@@ -433,7 +500,9 @@ def test_export_out_writes_the_file_and_bad_format_is_refused(resumed: dict, tmp
     db, sweep = str(resumed["db"]), resumed["sweep"]
     printed = runner.invoke(app, ["export", "--sweep", sweep, "--format", "csv", "--db", db]).stdout
     out = tmp_path / "table.csv"
-    result = runner.invoke(app, ["export", "--sweep", sweep, "--format", "csv", "--out", str(out), "--db", db])
+    result = runner.invoke(
+        app, ["export", "--sweep", sweep, "--format", "csv", "--out", str(out), "--db", db]
+    )
     assert result.exit_code == 0, result.output
     assert out.read_text() == printed
     bad = runner.invoke(app, ["export", "--sweep", sweep, "--format", "bogus", "--db", db])
@@ -451,7 +520,9 @@ def test_export_by_goal_cuts_each_row_into_its_goals(resumed: dict) -> None:
     assert result.exit_code == 0, result.output
     rows = _parse_json(result.stdout)
     store = RunStore.open(db)
-    zero = json.loads(store.db.execute("SELECT summary FROM sweeps WHERE id = ?", [sweep]).fetchone()[0])["zero_shot"]["0"]
+    zero = json.loads(store.db.execute("SELECT summary FROM sweeps WHERE id = ?", [sweep]).fetchone()[0])[
+        "zero_shot"
+    ]["0"]
     eps = store.episodes(zero)
     goals = sorted({e["goal"] for e in eps})
     zero_rows = {r["labels"][0]: r for r in rows if r["labels"][1] == "Zero-shot"}
@@ -459,9 +530,14 @@ def test_export_by_goal_cuts_each_row_into_its_goals(resumed: dict) -> None:
     for g in goals:
         mine = [e for e in eps if e["goal"] == g]
         assert zero_rows[f"sapien-scenes: {g}"]["n"] == len(mine)
-        assert zero_rows[f"sapien-scenes: {g}"]["stats"][0][0] == round(100 * np.mean([e["success"] for e in mine]), 1)
+        assert zero_rows[f"sapien-scenes: {g}"]["stats"][0][0] == round(
+            100 * np.mean([e["success"] for e in mine]), 1
+        )
     assert sum(r["n"] for r in rows) == sum(
-        r["n"] for r in _parse_json(runner.invoke(app, ["export", "--sweep", sweep, "--format", "json", "--db", db]).stdout)
+        r["n"]
+        for r in _parse_json(
+            runner.invoke(app, ["export", "--sweep", sweep, "--format", "json", "--db", db]).stdout
+        )
     )
     bad = runner.invoke(app, ["export", "--sweep", sweep, "--by", "house", "--db", db])
     assert bad.exit_code == 2 and bad.stderr.strip() == "error: unknown --by 'house'; allowed: goal"
@@ -483,14 +559,23 @@ def test_plot_writes_pngs_and_codebook_stats(resumed: dict, tmp_path: Path) -> N
     stats = json.loads((out / "codebook.json").read_text())
     assert list(stats) == ["EmbCLIP-Codebook, Adaptation Module"]  # the agent, and what of it was adapted how
     s = stats["EmbCLIP-Codebook, Adaptation Module"]
-    assert set(s) == {"pretrain_perplexity", "pretrain_dead_codes", "adapted_perplexity", "adapted_dead_codes", "drift_zero_shot_bits", "drift_adapted_bits"}
+    assert set(s) == {
+        "pretrain_perplexity",
+        "pretrain_dead_codes",
+        "adapted_perplexity",
+        "adapted_dead_codes",
+        "drift_zero_shot_bits",
+        "drift_adapted_bits",
+    }
     k = 32  # the smoke preset's codebook_size
     assert 1 <= s["pretrain_perplexity"] <= k and 1 <= s["adapted_perplexity"] <= k
     assert 0 <= s["pretrain_dead_codes"] <= k and isinstance(s["adapted_dead_codes"], int)
     assert all(math.isfinite(s[x]) and s[x] >= 0 for x in ("drift_zero_shot_bits", "drift_adapted_bits"))
     store = RunStore.open(db)
     u = np.asarray(store.get(store.get(resumed["src"])["summary"]["val_eval"])["summary"]["codebook/usage"])
-    assert s["pretrain_perplexity"] == pytest.approx(perplexity(u)) and s["pretrain_dead_codes"] == dead_codes(u)
+    assert s["pretrain_perplexity"] == pytest.approx(perplexity(u)) and s[
+        "pretrain_dead_codes"
+    ] == dead_codes(u)
     as_file = tmp_path / "a-file"
     as_file.write_text("x")
     refused = runner.invoke(app, ["plot", "--sweep", sweep, "--out", str(as_file), "--db", db])
@@ -515,7 +600,12 @@ def test_plot_removes_the_optional_pictures_it_did_not_write(resumed: dict, tmp_
         (out / stale).write_text("from an earlier plot")
     result = runner.invoke(app, ["plot", "--sweep", resumed["sweep"], "--out", str(out), "--db", str(db)])
     assert result.exit_code == 0, result.output
-    assert sorted(p.name for p in out.iterdir()) == ["adapt-curves.png", "pretrain-curves.png", f"topdown-{resumed['sweep']}.png", "topdown.png"]
+    assert sorted(p.name for p in out.iterdir()) == [
+        "adapt-curves.png",
+        "pretrain-curves.png",
+        f"topdown-{resumed['sweep']}.png",
+        "topdown.png",
+    ]
 
 
 # --- bad input ----------------------------------------------------------------------------------
@@ -527,26 +617,39 @@ def test_plot_removes_the_optional_pictures_it_did_not_write(resumed: dict, tmp_
         (["--lrs", "1e-4,abc"], "--lrs '1e-4,abc' is not a comma list of numbers"),
         (["--lrs", "0,1e-4"], "each learning rate must be in (0, 1)"),
         (["--seeds", "0,0"], "seeds must be distinct integers >= 0"),
-        (["--seeds", "0,1", "--lr-seeds", "2"], "--lr-seeds 2 not in --seeds 0,1; allowed: a subset of --seeds"),
+        (
+            ["--seeds", "0,1", "--lr-seeds", "2"],
+            "--lr-seeds 2 not in --seeds 0,1; allowed: a subset of --seeds",
+        ),
         (["--lr-seeds", "x"], "--lr-seeds 'x' is not a comma list of integers"),
         (["--jobs", "0"], "--jobs must be at least 1"),
         (["--val-episodes", "0"], "--val-episodes and --test-episodes must be at least 1"),
-        (["--freeze", "decoder"], "unknown group 'decoder'; allowed: backbone, adaptation, codebook, policy or none"),
+        (
+            ["--freeze", "decoder"],
+            "unknown group 'decoder'; allowed: backbone, adaptation, codebook, policy or none",
+        ),
         (["--set", "model.hidden=32"], "model.* and domain.resolution come from the pretrained run"),
     ],
 )
-def test_bad_sweep_input_exits_2_and_writes_nothing(source: tuple[Path, str], tmp_path: Path, args: list[str], fragment: str) -> None:
+def test_bad_sweep_input_exits_2_and_writes_nothing(
+    source: tuple[Path, str], tmp_path: Path, args: list[str], fragment: str
+) -> None:
     src_db, src = source
     db = _copy(src_db, tmp_path)
     runs_before = _run_rows(db).keys()
-    result = runner.invoke(app, ["sweep", "--from", src, "--lrs", LRS, "--seeds", "0", "--preset", "smoke", "--db", str(db), *args])
+    result = runner.invoke(
+        app,
+        ["sweep", "--from", src, "--lrs", LRS, "--seeds", "0", "--preset", "smoke", "--db", str(db), *args],
+    )
     assert result.exit_code == 2, result.output
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and fragment in lines[0], result.stderr
     assert _run_rows(db).keys() == runs_before and _trial_rows(db) == []
 
 
-def test_sweep_from_a_checkpoint_of_another_architecture_fails_before_the_sweep_exists(source: tuple[Path, str], tmp_path: Path) -> None:
+def test_sweep_from_a_checkpoint_of_another_architecture_fails_before_the_sweep_exists(
+    source: tuple[Path, str], tmp_path: Path
+) -> None:
     """The config says EmbCLIP but the weights are EmbCLIP-Codebook's: refused like bad input, not as crashed trials to rerun."""
     src_db, src = source
     db = _copy(src_db, tmp_path)
@@ -557,7 +660,9 @@ def test_sweep_from_a_checkpoint_of_another_architecture_fails_before_the_sweep_
     run = store.create_run("pretrain", config, seed=0)
     store.add_checkpoint(run, 256, save_checkpoint(checkpoint_dir(db, run), 256, state, {}, config, {}), {})
     store.finish(run, {"steps": 256})
-    result = runner.invoke(app, ["sweep", "--from", run, "--lrs", LRS, "--seeds", "0", "--preset", "smoke", "--db", str(db)])
+    result = runner.invoke(
+        app, ["sweep", "--from", run, "--lrs", LRS, "--seeds", "0", "--preset", "smoke", "--db", str(db)]
+    )
     assert result.exit_code == 2, result.output
     assert f"--from {run}: checkpoint is of another architecture" in result.stderr
     with _raw(db) as con:
@@ -603,9 +708,26 @@ def test_sweep_key_ignores_the_order_of_lrs_and_seeds() -> None:
 
 def test_sweep_keys_stay_what_registries_hold() -> None:
     """Keys as the spec computed them before it moved to transfer.requests (d1a6f9a): a sweep opened then resumes."""
-    plain = SweepSpec("r-1", "sapien-scenes", "policy,codebook", (1e-4, 3e-4), (0, 1), preset="smoke", overrides=("ppo.total_steps=64",))
+    plain = SweepSpec(
+        "r-1",
+        "sapien-scenes",
+        "policy,codebook",
+        (1e-4, 3e-4),
+        (0, 1),
+        preset="smoke",
+        overrides=("ppo.total_steps=64",),
+    )
     assert plain.key() == "44bcfd1d49e4f6785df86d5ec5f9c4d010f45941ff288e493e2b22f13c1eddc5"
-    every = SweepSpec("r-1", "sapien-scenes", "policy,codebook", (1e-4, 3e-4), (0, 1, 2), lr_seeds=(0,), allow_oracle=True, unfreeze=("backbone",))
+    every = SweepSpec(
+        "r-1",
+        "sapien-scenes",
+        "policy,codebook",
+        (1e-4, 3e-4),
+        (0, 1, 2),
+        lr_seeds=(0,),
+        allow_oracle=True,
+        unfreeze=("backbone",),
+    )
     assert every.key() == "5e62f38054107c69da24fe2bd141705b3502a51793f8af4163449581a45a8ef1"
 
 
@@ -632,7 +754,9 @@ def test_claims_are_exclusive_and_reopening_requeues_only_dead_trials() -> None:
 
 
 @pytest.mark.fast
-def test_parallel_trials_split_the_cores_instead_of_oversubscribing_them(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_parallel_trials_split_the_cores_instead_of_oversubscribing_them(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
     """A new user's `transfer sweep --jobs 2` ran each trial with every core's threads (5.7x slower here)."""
     from transfer import sweep as sw
 
@@ -656,10 +780,19 @@ def test_a_stored_evaluation_is_found_only_for_exactly_its_settings(monkeypatch:
     from transfer.evaluation import stored_eval
 
     monkeypatch.setattr(evaluation, "code_version", lambda: "v1-3-gabc1234")
-    monkeypatch.setattr("transfer.runs.store.code_version", lambda: "v1-3-gabc1234")  # what create_run records
+    monkeypatch.setattr(
+        "transfer.runs.store.code_version", lambda: "v1-3-gabc1234"
+    )  # what create_run records
     store = RunStore.open(":memory:")
     src = store.create_run("pretrain", {}, seed=0)
-    config = {"run": src, "checkpoint": 64, "domain": "sapien-scenes", "split": "test", "episodes": 4, "seed": 0}
+    config = {
+        "run": src,
+        "checkpoint": 64,
+        "domain": "sapien-scenes",
+        "split": "test",
+        "episodes": 4,
+        "seed": 0,
+    }
     assert stored_eval(store, src, 64, "sapien-scenes", "test", 4, 0) is None
     failed = store.create_run("eval", config, 0, parent=src)
     store.fail(failed, "killed")
@@ -675,28 +808,61 @@ def test_a_stored_evaluation_is_found_only_for_exactly_its_settings(monkeypatch:
         (64, "sapien-scenes", "test", 4, 1),
     ]:
         assert stored_eval(store, src, *other) is None, other
-    for version in ("v1-3-gabc1234-dirty", "unknown"):  # any uncommitted edit reads "-dirty": two different trees would match
+    for version in (
+        "v1-3-gabc1234-dirty",
+        "unknown",
+    ):  # any uncommitted edit reads "-dirty": two different trees would match
         monkeypatch.setattr(evaluation, "code_version", lambda v=version: v)
         store.db.execute("UPDATE runs SET code_version = ? WHERE id = ?", [version, done])
         assert stored_eval(store, src, 64, "sapien-scenes", "test", 4, 0) is None, version
     monkeypatch.setattr(evaluation, "code_version", lambda: "v1-3-gabc1234")
     store.db.execute("UPDATE runs SET code_version = 'v0-older' WHERE id = ?", [done])
-    assert stored_eval(store, src, 64, "sapien-scenes", "test", 4, 0) is None  # another code version may play them otherwise
+    assert (
+        stored_eval(store, src, 64, "sapien-scenes", "test", 4, 0) is None
+    )  # another code version may play them otherwise
 
 
 # --- choosing the lr on some seeds, then the others at it alone ----------------------------------
 
 
 def test_lr_seeds_leave_old_sweep_keys_alone_and_must_be_a_subset_of_the_seeds() -> None:
-    plain = SweepSpec("r-1", "sapien-scenes", "policy,codebook", (1e-4, 3e-4), (0, 1), preset="smoke", overrides=("ppo.total_steps=64",))
+    plain = SweepSpec(
+        "r-1",
+        "sapien-scenes",
+        "policy,codebook",
+        (1e-4, 3e-4),
+        (0, 1),
+        preset="smoke",
+        overrides=("ppo.total_steps=64",),
+    )
     # The key this spec had before lr_seeds existed (computed with that commit's transfer/sweep.py): its sweep still resumes.
     assert plain.key() == "44bcfd1d49e4f6785df86d5ec5f9c4d010f45941ff288e493e2b22f13c1eddc5"
-    staged = SweepSpec("r-1", "sapien-scenes", "policy,codebook", (1e-4, 3e-4), (0, 1), preset="smoke", overrides=("ppo.total_steps=64",), lr_seeds=(0,))
+    staged = SweepSpec(
+        "r-1",
+        "sapien-scenes",
+        "policy,codebook",
+        (1e-4, 3e-4),
+        (0, 1),
+        preset="smoke",
+        overrides=("ppo.total_steps=64",),
+        lr_seeds=(0,),
+    )
     assert staged.key() != plain.key()
     assert (staged.choice_seeds(), staged.later_seeds(), staged.trial_count()) == ((0,), (1,), 3)
     assert (plain.choice_seeds(), plain.later_seeds(), plain.trial_count()) == ((0, 1), (), 4)
-    every = SweepSpec("r-1", "sapien-scenes", "policy,codebook", (1e-4, 3e-4), (0, 1), preset="smoke", overrides=("ppo.total_steps=64",), lr_seeds=(1, 0))
-    assert every.lr_seeds == () and every.key() == plain.key()  # every seed chooses: the plain grid, which resumes
+    every = SweepSpec(
+        "r-1",
+        "sapien-scenes",
+        "policy,codebook",
+        (1e-4, 3e-4),
+        (0, 1),
+        preset="smoke",
+        overrides=("ppo.total_steps=64",),
+        lr_seeds=(1, 0),
+    )
+    assert (
+        every.lr_seeds == () and every.key() == plain.key()
+    )  # every seed chooses: the plain grid, which resumes
     with pytest.raises(UserError, match=r"^--lr-seeds 5 not in --seeds 0,1; allowed: a subset of --seeds$"):
         SweepSpec("r-1", "sapien-scenes", "none", (1e-4,), (0, 1), lr_seeds=(0, 5))
 
@@ -715,14 +881,25 @@ def test_the_chosen_lr_counts_only_the_seeds_it_is_chosen_on() -> None:
     assert chosen_lr(rows, spec) == 1e-4
 
 
-def test_a_sweep_with_lr_seeds_runs_the_later_seeds_at_the_chosen_lr_only(source: tuple[Path, str], tmp_path: Path) -> None:
+def test_a_sweep_with_lr_seeds_runs_the_later_seeds_at_the_chosen_lr_only(
+    source: tuple[Path, str], tmp_path: Path
+) -> None:
     """Killed while its later seed runs at the chosen lr, then the same command again: that trial
     alone is rerun, and nothing of the lr choice is run twice."""
     src_db, src = source
     db = _copy(src_db, tmp_path)
     cmd = [*_sweep_cmd(db, src), "--seeds", "0,1", "--lr-seeds", "0"]  # the later --seeds wins over SMALL's
-    seen = _kill_mid_sweep(cmd, db, ENV, when=lambda rows: any(t["seed"] == 1 and t["status"] == "running" and t["run"] for t in rows))
-    assert sorted((t["seed"], t["status"]) for t in seen) == [(0, "finished"), (0, "finished"), (1, "running")]  # the choice was done first
+    seen = _kill_mid_sweep(
+        cmd,
+        db,
+        ENV,
+        when=lambda rows: any(t["seed"] == 1 and t["status"] == "running" and t["run"] for t in rows),
+    )
+    assert sorted((t["seed"], t["status"]) for t in seen) == [
+        (0, "finished"),
+        (0, "finished"),
+        (1, "running"),
+    ]  # the choice was done first
     killed = next(t for t in seen if t["seed"] == 1)
     done = _run(cmd)
     assert done.returncode == 0, done.stderr[-3000:]
@@ -731,7 +908,10 @@ def test_a_sweep_with_lr_seeds_runs_the_later_seeds_at_the_chosen_lr_only(source
     rows = [t for t in _trial_rows(db) if t["sweep"] == sweep]
     assert [(t["attempts"], t["run"] != killed["run"]) for t in rows if t["seed"] == 1] == [(2, True)]
     assert _run_rows(db)[killed["run"]]["status"] == "crashed"
-    final, rows = rows, [{**t, "attempts": 1} if t["seed"] == 1 else t for t in rows]  # the rest is checked as for an unkilled sweep
+    final, rows = (
+        rows,
+        [{**t, "attempts": 1} if t["seed"] == 1 else t for t in rows],
+    )  # the rest is checked as for an unkilled sweep
     with _raw(db) as con:
         row = dict(con.execute("SELECT * FROM sweeps WHERE id = ?", [sweep]).fetchone())
     best = row["best_lr"]
@@ -739,7 +919,9 @@ def test_a_sweep_with_lr_seeds_runs_the_later_seeds_at_the_chosen_lr_only(source
     assert best == best_lr(list(seed0.values()))  # chosen on seed 0 alone
     assert sorted((t["lr"], t["seed"]) for t in rows) == sorted([(1e-4, 0), (3e-4, 0), (best, 1)])
     assert all(t["status"] == "finished" and t["attempts"] == 1 for t in rows)
-    assert sorted(t["seed"] for t in rows if t["test_eval"]) == [0, 1] and all(t["lr"] == best for t in rows if t["test_eval"])
+    assert sorted(t["seed"] for t in rows if t["test_eval"]) == [0, 1] and all(
+        t["lr"] == best for t in rows if t["test_eval"]
+    )
     summary = json.loads(row["summary"])
     assert sorted(summary["zero_shot"]) == ["0", "1"] and row["status"] == "finished"
     runs_before = set(_run_rows(db))
@@ -752,23 +934,39 @@ def test_two_sweeps_of_one_source_share_its_zero_shot_and_stay_apart_in_the_plot
     source: tuple[Path, str], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """experiment.sh's shape: one agent adapted two ways (--freeze policy,codebook, then none)."""
-    for module in ("transfer.runs.store", "transfer.evaluation"):  # a committed tree's version, as CI's clone has
+    for module in (
+        "transfer.runs.store",
+        "transfer.evaluation",
+    ):  # a committed tree's version, as CI's clone has
         monkeypatch.setattr(f"{module}.code_version", lambda: "v1-3-gabc1234")
     src_db, src = source
     db = _copy(src_db, tmp_path)
     ids = []
     for freeze in ("policy,codebook", "none"):
-        result = runner.invoke(app, ["sweep", "--from", src, "--lrs", "1e-4", *SMALL, "--freeze", freeze, "--db", str(db)])
+        result = runner.invoke(
+            app, ["sweep", "--from", src, "--lrs", "1e-4", *SMALL, "--freeze", freeze, "--db", str(db)]
+        )
         assert result.exit_code == 0, result.output
         ids.append(_sweep_id(result.output))
     runs = _run_rows(db)
-    zero_shot = [r for r in runs.values() if r["kind"] == "eval" and r["parent"] == src and r["config"]["split"] == "test"]
+    zero_shot = [
+        r
+        for r in runs.values()
+        if r["kind"] == "eval" and r["parent"] == src and r["config"]["split"] == "test"
+    ]
     assert len(zero_shot) == 1  # the second sweep re-read the first one's
     with _raw(db) as con:
-        summaries = [json.loads(con.execute("SELECT summary FROM sweeps WHERE id = ?", [s]).fetchone()[0]) for s in ids]
+        summaries = [
+            json.loads(con.execute("SELECT summary FROM sweeps WHERE id = ?", [s]).fetchone()[0]) for s in ids
+        ]
     assert [x["zero_shot"] for x in summaries] == [{"0": zero_shot[0]["id"]}] * 2
     out = tmp_path / "plots"
-    result = runner.invoke(app, ["plot", "--sweep", ids[0], "--sweep", ids[1], "--out", str(out), "--db", str(db)])
+    result = runner.invoke(
+        app, ["plot", "--sweep", ids[0], "--sweep", ids[1], "--out", str(out), "--db", str(db)]
+    )
     assert result.exit_code == 0, result.output
-    assert sorted(json.loads((out / "codebook.json").read_text())) == ["EmbCLIP-Codebook, Adaptation Module", "EmbCLIP-Codebook, Entire Model"]
+    assert sorted(json.loads((out / "codebook.json").read_text())) == [
+        "EmbCLIP-Codebook, Adaptation Module",
+        "EmbCLIP-Codebook, Entire Model",
+    ]
     assert {p.name for p in out.glob("topdown-*.png")} == {f"topdown-{s}.png" for s in ids}

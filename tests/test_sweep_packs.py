@@ -57,7 +57,17 @@ def _sweep_id(stdout: str) -> str:
 
 
 def _curve_cmd(db: Path, run: str, out: Path, *extra: str) -> list[str]:
-    return [sys.executable, "benchmarks/val_curve.py", "--runs", f"{db}#{run}", "--episodes", "2", "--out", str(out / "vc"), *extra]
+    return [
+        sys.executable,
+        "benchmarks/val_curve.py",
+        "--runs",
+        f"{db}#{run}",
+        "--episodes",
+        "2",
+        "--out",
+        str(out / "vc"),
+        *extra,
+    ]
 
 
 def _cli(args: list[str], env: dict[str, str] | None = None) -> str:
@@ -91,11 +101,21 @@ def finished(source: tuple[Path, str, Path], tmp_path_factory: pytest.TempPathFa
     sweep = _sweep_id(_run(_sweep_cmd(here, "pretrained:smoke"), env).stdout)
     table = _cli(["export", "--sweep", sweep, "--format", "md", "--db", str(here)])
     best = [t["run"] for t in _rows(here, "trials") if t["lr"] == _rows(here, "sweeps")[0]["best_lr"]]
-    curve = _run(_curve_cmd(here, best[0], tmp_path_factory.mktemp("curve")), env)  # scores the source zero-shot on val too
+    curve = _run(
+        _curve_cmd(here, best[0], tmp_path_factory.mktemp("curve")), env
+    )  # scores the source zero-shot on val too
     pack = tmp_path_factory.mktemp("packs") / "sweep"
     said = _cli(["pack", "--sweep", sweep, "--out", str(pack), "--db", str(here)])
     shutil.rmtree(here.parent)  # the pack alone must do
-    return {"sweep": sweep, "table": table, "pack": pack, "said": said, "env": env, "curve": json.loads(curve.stdout)["curves"], "best": best[0]}
+    return {
+        "sweep": sweep,
+        "table": table,
+        "pack": pack,
+        "said": said,
+        "env": env,
+        "curve": json.loads(curve.stdout)["curves"],
+        "best": best[0],
+    }
 
 
 def test_a_finished_sweep_travels_as_rows_and_is_only_reread_there(finished: dict, tmp_path: Path) -> None:
@@ -120,20 +140,32 @@ def test_a_finished_sweep_travels_as_rows_and_is_only_reread_there(finished: dic
     runs, trials = _rows(there, "runs"), _rows(there, "trials")
     again = _run(_sweep_cmd(there, "pretrained:smoke"), env)
     assert _sweep_id(again.stdout) == sweep  # the imported source keeps its id, so the sweep's key matches
-    assert _rows(there, "runs") == runs and _rows(there, "trials") == trials  # nothing trained or scored again
+    assert (
+        _rows(there, "runs") == runs and _rows(there, "trials") == trials
+    )  # nothing trained or scored again
 
     said = _cli(["unpack", str(pack), "--db", str(there)], env={ROOT_ENV: env[ROOT_ENV]})
     assert "was already in" in said and _rows(there, "runs") == runs
 
 
-def test_a_sweep_killed_midway_goes_on_in_another_registry(source: tuple[Path, str, Path], tmp_path: Path) -> None:
+def test_a_sweep_killed_midway_goes_on_in_another_registry(
+    source: tuple[Path, str, Path], tmp_path: Path
+) -> None:
     src_db, src, _ = source
     here = tmp_path / "here" / "runs.db"
     here.parent.mkdir()
     with sqlite3.connect(src_db) as a, sqlite3.connect(here) as b:
         a.backup(b)
     cmd = lambda db: _sweep_cmd(db, src, "--set", "run.checkpoint_every=64")  # two checkpoints a trial
-    proc = subprocess.Popen(cmd(here), cwd=ROOT, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    proc = subprocess.Popen(
+        cmd(here),
+        cwd=ROOT,
+        env=ENV,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
     try:
         deadline = time.time() + 300
         while time.time() < deadline and proc.poll() is None:
@@ -146,20 +178,31 @@ def test_a_sweep_killed_midway_goes_on_in_another_registry(source: tuple[Path, s
         proc.communicate()
     at_kill = _rows(here, "trials")
     (done,) = [t for t in at_kill if t["status"] == "finished"]
-    assert any(t["status"] == "running" for t in at_kill), "the sweep finished before the kill landed; nothing was tested"
+    assert any(t["status"] == "running" for t in at_kill), (
+        "the sweep finished before the kill landed; nothing was tested"
+    )
 
     # A trial whose worker still runs is not packed: elsewhere it would run a second time.
     held = tmp_path / "held" / "runs.db"
     held.parent.mkdir()
     with sqlite3.connect(here) as a, sqlite3.connect(held) as b:
         a.backup(b)
-        b.execute("UPDATE trials SET status = 'running', pid = ?, host = ? WHERE status != 'finished'", [os.getpid(), socket.gethostname()])
-    refused = runner.invoke(app, ["pack", "--sweep", done["sweep"], "--out", str(tmp_path / "held-pack"), "--db", str(held)])
-    assert refused.exit_code == 2 and "still running" in refused.output and not (tmp_path / "held-pack").exists()
+        b.execute(
+            "UPDATE trials SET status = 'running', pid = ?, host = ? WHERE status != 'finished'",
+            [os.getpid(), socket.gethostname()],
+        )
+    refused = runner.invoke(
+        app, ["pack", "--sweep", done["sweep"], "--out", str(tmp_path / "held-pack"), "--db", str(held)]
+    )
+    assert (
+        refused.exit_code == 2 and "still running" in refused.output and not (tmp_path / "held-pack").exists()
+    )
 
     pack = tmp_path / "pack"
     said = _cli(["pack", "--sweep", done["sweep"], "--out", str(pack), "--db", str(here)])
-    assert "(1 finished trials, 2 checkpoints)" in said  # the source's, and the finished trial's for its test score
+    assert (
+        "(1 finished trials, 2 checkpoints)" in said
+    )  # the source's, and the finished trial's for its test score
     assert (pack / SOURCE).is_dir() and (pack / TRIALS / done["run"]).is_dir()
     doc = json.loads((pack / PACK).read_text())
     assert sorted(t["status"] for t in doc["trials"]) == ["finished", "pending"]
@@ -180,12 +223,16 @@ def test_a_sweep_killed_midway_goes_on_in_another_registry(source: tuple[Path, s
     # (its checkpoint came with the pack) and the scored last point only, and says so.
     curve = _run(_curve_cmd(there, done["run"], tmp_path), ENV)
     (c,) = json.loads(curve.stdout)["curves"]
-    assert [(p["step"], p["run"]) for p in c["points"]] == [(0, src), (128, done["run"])] and c["missing"] == [{"run": done["run"], "step": 64}]
+    assert [(p["step"], p["run"]) for p in c["points"]] == [(0, src), (128, done["run"])] and c[
+        "missing"
+    ] == [{"run": done["run"], "step": 64}]
     assert c["what"] == "sapien-scenes adaptation" and c["label"].endswith(", Adaptation Module")
     assert "1 checkpoint(s) unscored and no longer on disk" in curve.stderr
 
 
-def test_bad_sweep_packs_are_refused_and_leave_the_registry_as_it_was(source: tuple[Path, str, Path], finished: dict, tmp_path: Path) -> None:
+def test_bad_sweep_packs_are_refused_and_leave_the_registry_as_it_was(
+    source: tuple[Path, str, Path], finished: dict, tmp_path: Path
+) -> None:
     _, _, root = source
     pack = finished["pack"]
     env = {ROOT_ENV: str(root)}
@@ -195,7 +242,11 @@ def test_bad_sweep_packs_are_refused_and_leave_the_registry_as_it_was(source: tu
     _cli(["eval", "--run", "pretrained:smoke", "--episodes", "1", "--db", str(other)], env=env)
     before = _rows(other, "runs")
     result = runner.invoke(app, ["unpack", str(pack), "--db", str(other)], env=env)
-    assert result.exit_code == 2 and "has not imported it yet" in result.output and len(result.output.strip().splitlines()) == 1
+    assert (
+        result.exit_code == 2
+        and "has not imported it yet" in result.output
+        and len(result.output.strip().splitlines()) == 1
+    )
     assert _rows(other, "runs") == before and _rows(other, "sweeps") == []
 
     # A pack whose source is another agent than the one shipped here.
@@ -213,7 +264,10 @@ def test_bad_sweep_packs_are_refused_and_leave_the_registry_as_it_was(source: tu
     for args, fragment in [
         (["pack", "--out", str(tmp_path / "p")], "give one of --run"),
         (["pack", "--run", "r-1", "--sweep", "s-1", "--out", str(tmp_path / "p")], "give one of --run"),
-        (["pack", "--sweep", "s-nope", "--out", str(tmp_path / "p"), "--db", str(other)], "no sweep 's-nope'"),
+        (
+            ["pack", "--sweep", "s-nope", "--out", str(tmp_path / "p"), "--db", str(other)],
+            "no sweep 's-nope'",
+        ),
         (["pack", "--sweep", "s-nope", "--out", str(pack), "--db", str(other)], "exists"),
     ]:
         result = runner.invoke(app, args)

@@ -36,11 +36,25 @@ KEYS = [c.key for c in COLUMNS]
 
 
 def ep(
-    i: int, success: bool = True, length: int = 10, spl: float | None = None, sel: float | None = None, invalid: int = 0, curvature: float = 0.1
+    i: int,
+    success: bool = True,
+    length: int = 10,
+    spl: float | None = None,
+    sel: float | None = None,
+    invalid: int = 0,
+    curvature: float = 0.1,
 ) -> EpisodeScore:
     """An episode score; spl/sel default to 0.5 on success, 0 on failure."""
     default = 0.5 if success else 0.0
-    return EpisodeScore(i, success, length, default if spl is None else spl, default if sel is None else sel, invalid, curvature)
+    return EpisodeScore(
+        i,
+        success,
+        length,
+        default if spl is None else spl,
+        default if sel is None else sel,
+        invalid,
+        curvature,
+    )
 
 
 def row(
@@ -53,7 +67,9 @@ def row(
     return TableRow(benchmark, finetuned, model, lr, scores)
 
 
-def random_row(rng: np.random.Generator, n: int, p: float, seeds: int = 1, model: str = "EmbCLIP") -> TableRow:
+def random_row(
+    rng: np.random.Generator, n: int, p: float, seeds: int = 1, model: str = "EmbCLIP"
+) -> TableRow:
     """Seeds of n episodes each, success with probability p, the rest drawn plausibly."""
     scores = {}
     for s in range(seeds):
@@ -62,7 +78,11 @@ def random_row(rng: np.random.Generator, n: int, p: float, seeds: int = 1, model
             ok = bool(rng.random() < p)
             length = int(rng.integers(5, 100))
             eff = float(rng.uniform(0.2, 1.0)) if ok else 0.0
-            eps.append(EpisodeScore(i, ok, length, eff, eff * 0.9, int(rng.integers(0, length + 1)), float(rng.uniform(0, 1))))
+            eps.append(
+                EpisodeScore(
+                    i, ok, length, eff, eff * 0.9, int(rng.integers(0, length + 1)), float(rng.uniform(0, 1))
+                )
+            )
         scores[s] = eps
     return row(scores, model=model)
 
@@ -113,7 +133,14 @@ def test_two_seeds_with_equal_values_give_a_degenerate_interval() -> None:
     same = [ep(i, True, 12, 0.75, 0.5, 3, 0.25) for i in range(5)]
     t = build_table([row({0: same, 1: same})], resamples=300)
     cells = t.rows[0].cells
-    expected = {"sr": "100.0", "el": "12.0", "spl": "75.0", "sel": "50.0", "invalid_pct": "25.0", "curvature": "0.250"}
+    expected = {
+        "sr": "100.0",
+        "el": "12.0",
+        "spl": "75.0",
+        "sel": "50.0",
+        "invalid_pct": "25.0",
+        "curvature": "0.250",
+    }
     for key, text in expected.items():
         assert (cells[key].mean, cells[key].lo, cells[key].hi) == (text, text, text), key
         assert cells[key].stat.hi - cells[key].stat.lo == pytest.approx(0.0, abs=1e-9)
@@ -155,7 +182,11 @@ def test_more_episodes_from_the_same_distribution_narrow_the_interval() -> None:
     pattern = [ep(0, True, 10), ep(1, False, 40, invalid=5), ep(2, True, 20, invalid=1), ep(3, True, 15)]
 
     def repeated(times: int) -> TableRow:
-        eps = [ep(4 * k + i, e.success, e.length, e.spl, e.sel, e.invalid, e.curvature) for k in range(times) for i, e in enumerate(pattern)]
+        eps = [
+            ep(4 * k + i, e.success, e.length, e.spl, e.sel, e.invalid, e.curvature)
+            for k in range(times)
+            for i, e in enumerate(pattern)
+        ]
         return row({0: eps})
 
     small, large = summarize_row(repeated(10)), summarize_row(repeated(100))
@@ -270,7 +301,12 @@ def parse_latex(text: str) -> list[dict]:
 def parse_csv(text: str) -> list[dict]:
     rows = list(csv.DictReader(io.StringIO(text)))
     return [
-        {"lr": r["LR"], "n": int(r["n"]), "seeds": int(r["seeds"]), "stats": [(r[c.header], r[f"{c.header}_lo"], r[f"{c.header}_hi"]) for c in COLUMNS]}
+        {
+            "lr": r["LR"],
+            "n": int(r["n"]),
+            "seeds": int(r["seeds"]),
+            "stats": [(r[c.header], r[f"{c.header}_lo"], r[f"{c.header}_hi"]) for c in COLUMNS],
+        }
         for r in rows
     ]
 
@@ -289,7 +325,9 @@ def test_all_formats_print_the_same_numbers() -> None:
     for i, summary in enumerate(t.rows):
         expected = [(summary.cells[k].mean, summary.cells[k].lo, summary.cells[k].hi) for k in KEYS]
         assert md[i]["stats"] == tex[i]["stats"] == table_csv[i]["stats"] == expected
-        assert [tuple(js[i]["cells"][k][f] for f in ("mean", "lo", "hi")) for k in KEYS] == [tuple(float(x) for x in triple) for triple in expected]
+        assert [tuple(js[i]["cells"][k][f] for f in ("mean", "lo", "hi")) for k in KEYS] == [
+            tuple(float(x) for x in triple) for triple in expected
+        ]
         flags = [summary.cells[k].best for k in KEYS]
         assert md[i]["best"] == tex[i]["best"] == [js[i]["cells"][k]["best"] for k in KEYS] == flags
         assert md[i]["n"] == tex[i]["n"] == table_csv[i]["n"] == js[i]["n"] == summary.episodes
@@ -379,7 +417,13 @@ def test_episode_score_rejects_impossible_values(kwargs: dict, message: str) -> 
 # --- from domains.metrics records --------------------------------------------------------------
 
 
-def make_record(success: bool, moves: list[tuple[float, float]], shortest_path: float, shortest_length: int, invalid: int = 0) -> EpisodeRecord:
+def make_record(
+    success: bool,
+    moves: list[tuple[float, float]],
+    shortest_path: float,
+    shortest_length: int,
+    invalid: int = 0,
+) -> EpisodeRecord:
     positions = tuple(moves)
     length = len(positions) - 1
     path = float(sum(np.hypot(*np.subtract(b, a)) for a, b in zip(positions, positions[1:])))
@@ -426,26 +470,43 @@ def test_agents_pretrained_another_way_get_their_own_label() -> None:
     assert label() == "EmbCLIP-Codebook" and label("model.bottleneck=none") == "EmbCLIP"
     assert label("model.backbone=seg_cnn") == "EmbCLIP-Codebook [seg_cnn]"
     assert label("ppo.imitation_steps=100", "model.bottleneck=none") == "EmbCLIP + DAgger"
-    assert len({label(), label("model.backbone=seg_cnn"), label("ppo.imitation_steps=100")}) == 3  # never one row
+    assert (
+        len({label(), label("model.backbone=seg_cnn"), label("ppo.imitation_steps=100")}) == 3
+    )  # never one row
     assert label("model.backbone=semantic_oracle") == "EmbCLIP-Codebook [semantic_oracle, privileged]"
     # Lever switches that are not the paper's are named; coverage's cell and decay only when the bonus is on.
     assert label("domain.reward.shaping=delta") == "EmbCLIP-Codebook {shaping=delta}"
-    assert label("domain.failed_done_ends=false", "domain.reward.failed_stop=-0.05") == "EmbCLIP-Codebook {failed_stop=-0.05, failed_done_ends=False}"
+    assert (
+        label("domain.failed_done_ends=false", "domain.reward.failed_stop=-0.05")
+        == "EmbCLIP-Codebook {failed_stop=-0.05, failed_done_ends=False}"
+    )
     assert label("domain.reward.coverage_cell=1.0") == "EmbCLIP-Codebook"
     assert label("domain.reward.coverage=0.25") == "EmbCLIP-Codebook {coverage=0.25}"
-    assert label("ppo.minibatches=4", "ppo.stop_aux_coef=1.0") == "EmbCLIP-Codebook {minibatches=4, stop_aux=1.0}"
+    assert (
+        label("ppo.minibatches=4", "ppo.stop_aux_coef=1.0")
+        == "EmbCLIP-Codebook {minibatches=4, stop_aux=1.0}"
+    )
     assert label("ppo.goal_aux_coef=0.5") == "EmbCLIP-Codebook {goal_aux=0.5}"
     assert label("ppo.lr=1e-3", "ppo.goal_aux_coef=1.0") == "EmbCLIP-Codebook {lr=0.001, goal_aux=1.0}"
     # The exploring teacher is named only where there is an imitation warm-up for it to teach.
-    assert label("ppo.imitation_steps=100", "ppo.teacher=explorer") == "EmbCLIP-Codebook + DAgger {teacher=explorer}"
+    assert (
+        label("ppo.imitation_steps=100", "ppo.teacher=explorer")
+        == "EmbCLIP-Codebook + DAgger {teacher=explorer}"
+    )
     assert label("ppo.teacher=explorer") == "EmbCLIP-Codebook"
     # PPO's own lr after the warm-up, likewise only with a warm-up.
     assert label("ppo.imitation_steps=100", "ppo.rl_lr=2e-4") == "EmbCLIP-Codebook + DAgger {rl_lr=0.0002}"
     assert label("ppo.rl_lr=2e-4") == "EmbCLIP-Codebook"
     assert label("ppo.lr_schedule=[[1000000,1e-4]]") == "EmbCLIP-Codebook {lr_schedule=1000000:0.0001}"
-    assert label("ppo.imitation_steps=100", "ppo.kickstart_coef=0.5") == "EmbCLIP-Codebook + DAgger {kickstart=0.5}"
+    assert (
+        label("ppo.imitation_steps=100", "ppo.kickstart_coef=0.5")
+        == "EmbCLIP-Codebook + DAgger {kickstart=0.5}"
+    )
     # Kickstarting acts without a warm-up too, and names its teacher then.
-    assert label("ppo.kickstart_coef=0.5", "ppo.teacher=explorer") == "EmbCLIP-Codebook {kickstart=0.5, teacher=explorer}"
+    assert (
+        label("ppo.kickstart_coef=0.5", "ppo.teacher=explorer")
+        == "EmbCLIP-Codebook {kickstart=0.5, teacher=explorer}"
+    )
 
 
 def test_an_adapted_rows_name_carries_the_adaptations_own_switches() -> None:
@@ -453,13 +514,29 @@ def test_an_adapted_rows_name_carries_the_adaptations_own_switches() -> None:
     from transfer.report.collect import adapted_label
 
     def label(trainable: list[str], *overrides: str) -> str:
-        return adapted_label({**load_config("smoke", overrides=list(overrides)).model_dump(mode="json"), "adapt": {"trainable": trainable}})
+        return adapted_label(
+            {
+                **load_config("smoke", overrides=list(overrides)).model_dump(mode="json"),
+                "adapt": {"trainable": trainable},
+            }
+        )
 
     assert label(["adaptation"]) == "Adaptation Module"  # the paper's: RL alone
-    assert label(["adaptation"], "ppo.kickstart_coef=1.0", "ppo.teacher=explorer") == "Adaptation Module {kickstart=1, teacher=explorer}"
-    assert label(["adaptation", "codebook", "policy"], "ppo.kickstart_coef=1.0") == "Entire Model {kickstart=1, teacher=expert}"
-    assert label(["adaptation"], "ppo.imitation_steps=500") == "Adaptation Module {imitation_steps=500, teacher=expert}"
-    assert label(["adaptation"], "ppo.teacher=explorer", "ppo.lr=1e-3") == "Adaptation Module"  # an unread teacher; lr is its own column
+    assert (
+        label(["adaptation"], "ppo.kickstart_coef=1.0", "ppo.teacher=explorer")
+        == "Adaptation Module {kickstart=1, teacher=explorer}"
+    )
+    assert (
+        label(["adaptation", "codebook", "policy"], "ppo.kickstart_coef=1.0")
+        == "Entire Model {kickstart=1, teacher=expert}"
+    )
+    assert (
+        label(["adaptation"], "ppo.imitation_steps=500")
+        == "Adaptation Module {imitation_steps=500, teacher=expert}"
+    )
+    assert (
+        label(["adaptation"], "ppo.teacher=explorer", "ppo.lr=1e-3") == "Adaptation Module"
+    )  # an unread teacher; lr is its own column
 
 
 # --- the paired difference (codebook minus baseline) --------------------------------------------
@@ -473,7 +550,11 @@ def test_paired_difference_on_hand_built_episodes() -> None:
     a = row({0: [ep(0, True), ep(1, False), ep(2, False), ep(3, True)]})
     b = row({0: [ep(0, True), ep(1, True), ep(2, False), ep(3, True)]}, model="EmbCLIP-Codebook")
     d = paired_difference(a, b, resamples=20000, seed=0)
-    assert d["sr"].mean == pytest.approx(25.0) and d["sr"].lo == pytest.approx(0.0) and d["sr"].hi == pytest.approx(75.0)
+    assert (
+        d["sr"].mean == pytest.approx(25.0)
+        and d["sr"].lo == pytest.approx(0.0)
+        and d["sr"].hi == pytest.approx(75.0)
+    )
     assert d["spl"].mean == pytest.approx(12.5)  # 0.5 per success: (1.5 - 1.0) / 4
     assert d["el"].mean == d["el"].lo == d["el"].hi == 0.0  # equal lengths episode by episode
 
@@ -502,7 +583,9 @@ def test_the_table_pairs_each_codebook_row_with_its_embclip_twin() -> None:
     rng = np.random.default_rng(1)
     base = random_row(rng, 30, 0.3, seeds=2)
     cb = random_row(rng, 30, 0.6, seeds=2, model="EmbCLIP-Codebook")
-    other = random_row(rng, 30, 0.6, seeds=2, model="EmbCLIP-Codebook [seg_cnn]")  # no EmbCLIP [seg_cnn] row: no pair
+    other = random_row(
+        rng, 30, 0.6, seeds=2, model="EmbCLIP-Codebook [seg_cnn]"
+    )  # no EmbCLIP [seg_cnn] row: no pair
     t = build_table([base, cb, other], resamples=300)
     (d,) = t.differences
     assert (d.model, d.baseline, d.episodes) == ("EmbCLIP-Codebook", "EmbCLIP", 60)
@@ -511,10 +594,17 @@ def test_the_table_pairs_each_codebook_row_with_its_embclip_twin() -> None:
     md, latex, doc = to_markdown(t), to_latex(t), json.loads(to_json(t))
     sr = d.cells["sr"]
     # Two recipes in one table (the paper's, and [seg_cnn]): short names tagged R1, R2, each tag's recipe once below.
-    assert f"| sapien-scenes | Adaptation Module | EmbCLIP-Codebook − EmbCLIP (R1) | {sr.mean} [{sr.lo}, {sr.hi}] |" in md
+    assert (
+        f"| sapien-scenes | Adaptation Module | EmbCLIP-Codebook − EmbCLIP (R1) | {sr.mean} [{sr.lo}, {sr.hi}] |"
+        in md
+    )
     assert "R1: the paper’s recipe" in md and "R2: [seg_cnn]" in md
     assert f"EmbCLIP-Codebook $-$ EmbCLIP (R1) & {sr.mean} {{\\scriptsize [{sr.lo}, {sr.hi}]}}" in latex
-    assert doc["differences"][0]["cells"]["sr"] == {"mean": float(sr.mean), "lo": float(sr.lo), "hi": float(sr.hi)}
+    assert doc["differences"][0]["cells"]["sr"] == {
+        "mean": float(sr.mean),
+        "lo": float(sr.lo),
+        "hi": float(sr.hi),
+    }
     assert build_table([base, other]).differences == ()
 
 
@@ -525,11 +615,16 @@ def test_a_pair_of_labelled_twins_writes_what_they_share_once() -> None:
     cb = random_row(rng, 20, 0.5, seeds=1, model="EmbCLIP-Codebook" + switches)
     t = build_table([base, cb], resamples=100)
     (d,) = t.differences
-    assert (d.model, d.baseline) == ("EmbCLIP-Codebook" + switches, "EmbCLIP" + switches)  # the JSON keeps both whole
+    assert (d.model, d.baseline) == (
+        "EmbCLIP-Codebook" + switches,
+        "EmbCLIP" + switches,
+    )  # the JSON keeps both whole
     # One recipe in the table: the cells are the paper's names, the recipe is stated once below.
     assert "| Adaptation Module | EmbCLIP-Codebook − EmbCLIP |" in to_markdown(t)
     assert f"Recipe of every row: {switches.strip()}" in to_markdown(t)
-    assert "EmbCLIP-Codebook $-$ EmbCLIP &" in to_latex(t) and "Recipe of every row: [sem\\_cnn] + DAgger \\{lr=0.001" in to_latex(t)
+    assert "EmbCLIP-Codebook $-$ EmbCLIP &" in to_latex(
+        t
+    ) and "Recipe of every row: [sem\\_cnn] + DAgger \\{lr=0.001" in to_latex(t)
 
 
 def _goal(e: EpisodeScore, goal: str) -> EpisodeScore:
@@ -544,7 +639,10 @@ def test_split_by_goal_gives_each_goal_its_own_rows_and_paired_differences() -> 
     a_ok = {0: [True, False, False, True, False], 1: [False, False, True]}
     b_ok = {0: [True, True, False, True, True], 1: [True, False, True]}
     a = row({s: [_goal(ep(i, ok), goals[i]) for i, ok in enumerate(oks)] for s, oks in a_ok.items()})
-    b = row({s: [_goal(ep(i, ok), goals[i]) for i, ok in enumerate(oks)] for s, oks in b_ok.items()}, model="EmbCLIP-Codebook")
+    b = row(
+        {s: [_goal(ep(i, ok), goals[i]) for i, ok in enumerate(oks)] for s, oks in b_ok.items()},
+        model="EmbCLIP-Codebook",
+    )
     split = split_by_goal([a, b])
     assert [(r.benchmark, r.model, sorted(r.scores)) for r in split] == [
         ("sapien-scenes: Bed", "EmbCLIP", [0, 1]),
@@ -554,10 +652,15 @@ def test_split_by_goal_gives_each_goal_its_own_rows_and_paired_differences() -> 
     ]
     t = build_table(split, resamples=2000)
     sr = {(r.benchmark, r.model): r.cells["sr"].stat.mean for r in t.rows}
-    assert sr[("sapien-scenes: Bed", "EmbCLIP")] == pytest.approx(100 * 2 / 6)  # episode 0 of seed 0 and episode 2 of seed 1
+    assert sr[("sapien-scenes: Bed", "EmbCLIP")] == pytest.approx(
+        100 * 2 / 6
+    )  # episode 0 of seed 0 and episode 2 of seed 1
     assert sr[("sapien-scenes: Sofa", "EmbCLIP-Codebook")] == pytest.approx(100.0)
     diffs = {d.benchmark: (d.episodes, d.cells["sr"].stat.mean) for d in t.differences}
-    assert diffs["sapien-scenes: Bed"] == (6, pytest.approx(100 * 2 / 6))  # episodes 1 (seed 0) and 0 (seed 1) won
+    assert diffs["sapien-scenes: Bed"] == (
+        6,
+        pytest.approx(100 * 2 / 6),
+    )  # episodes 1 (seed 0) and 0 (seed 1) won
     assert diffs["sapien-scenes: Sofa"] == (2, pytest.approx(50.0))  # episode 4 won
     with pytest.raises(ValueError, match="carry no goal"):
         split_by_goal([row({0: [ep(0)]})])
@@ -585,7 +688,11 @@ def test_printed_model_cells_are_short_and_the_recipe_is_stated_once() -> None:
     rng = np.random.default_rng(5)
     rows = [random_row(rng, 10, 0.3, model=m) for m in (long.replace("EmbCLIP-Codebook", "EmbCLIP", 1), long)]
     md = to_markdown(build_table(rows, resamples=50))
-    cells = [line.split(" | ")[2] for line in md.splitlines() if line.startswith("| ") and " | " in line and "Benchmark" not in line]
+    cells = [
+        line.split(" | ")[2]
+        for line in md.splitlines()
+        if line.startswith("| ") and " | " in line and "Benchmark" not in line
+    ]
     assert cells and all(len(c) <= 40 for c in cells), cells
     assert md.count("goal_aux=1.0") == 1
     assert legend([long]).lines() == [f"Recipe of every row: {split_label(long)[1]}"]

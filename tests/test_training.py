@@ -51,23 +51,50 @@ def test_bad_config_leaves_no_run_behind(tmp_path: Path) -> None:
         (["--set", "ppo.lr=-1"], "config ppo.lr: Input should be greater than 0"),
         (["--model", "transformer"], "unknown model 'transformer'; allowed: baseline, codebook"),
         (["--preset", "huge"], "unknown preset 'huge'; allowed: smoke, demo, bench, paper"),
-        (["--set", "domain.reward.shaping=closest"], "config domain.reward.shaping: Input should be 'l2_positive_only', 'delta' or 'positive_only'"),
-        (["--set", "domain.reward.failed_stop=1"], "config domain.reward.failed_stop: Input should be less than or equal to 0"),
-        (["--set", "domain.failed_done_ends=maybe"], "config domain.failed_done_ends: Input should be a valid boolean"),
-        (["--set", "domain.reward.coverage=-1"], "config domain.reward.coverage: Input should be greater than or equal to 0"),
+        (
+            ["--set", "domain.reward.shaping=closest"],
+            "config domain.reward.shaping: Input should be 'l2_positive_only', 'delta' or 'positive_only'",
+        ),
+        (
+            ["--set", "domain.reward.failed_stop=1"],
+            "config domain.reward.failed_stop: Input should be less than or equal to 0",
+        ),
+        (
+            ["--set", "domain.failed_done_ends=maybe"],
+            "config domain.failed_done_ends: Input should be a valid boolean",
+        ),
+        (
+            ["--set", "domain.reward.coverage=-1"],
+            "config domain.reward.coverage: Input should be greater than or equal to 0",
+        ),
     ):
         result = runner.invoke(app, ["pretrain", "--preset", "smoke", "--db", str(db), *args])
-        assert result.exit_code == 2 and fragment in result.stderr and result.stderr.count("\n") == 1, result.output
+        assert result.exit_code == 2 and fragment in result.stderr and result.stderr.count("\n") == 1, (
+            result.output
+        )
     assert RunStore.open(db).list_runs() == [] if db.exists() else True
 
 
 def test_the_configured_reward_reaches_the_training_envs() -> None:
     from transfer.training import env_factory
 
-    cfg = load_config("smoke", overrides=["domain.reward.shaping=positive_only", "domain.reward.failed_stop=-0.2", "domain.reward.success=5"])
+    cfg = load_config(
+        "smoke",
+        overrides=[
+            "domain.reward.shaping=positive_only",
+            "domain.reward.failed_stop=-0.2",
+            "domain.reward.success=5",
+        ],
+    )
     env = env_factory(cfg)()
     r = env.domain.reward
-    assert (r.shaping, r.failed_stop, r.success, r.step_penalty, r.shaping_weight) == ("positive_only", -0.2, 5.0, -0.01, 1.0)
+    assert (r.shaping, r.failed_stop, r.success, r.step_penalty, r.shaping_weight) == (
+        "positive_only",
+        -0.2,
+        5.0,
+        -0.01,
+        1.0,
+    )
     env.close()
     default = env_factory(load_config("smoke"))()
     assert default.domain.reward == type(r)()  # the paper's reward unless configured
@@ -87,7 +114,9 @@ def test_seeded_runs_reproduce_the_same_first_update() -> None:
         params.append(torch.cat([p.detach().flatten() for p in trainer.policy.parameters()]))
     assert torch.equal(params[0], params[1])
     other = load_config("smoke", overrides=["ppo.workers=0", "run.seed=1"])
-    assert not torch.equal(torch.cat([p.detach().flatten() for p in build_policy(other).parameters()]), params[0])
+    assert not torch.equal(
+        torch.cat([p.detach().flatten() for p in build_policy(other).parameters()]), params[0]
+    )
 
 
 def test_killed_run_is_crashed_and_resume_completes_it(tmp_path: Path) -> None:
@@ -106,7 +135,11 @@ def test_killed_run_is_crashed_and_resume_completes_it(tmp_path: Path) -> None:
         "run.eval_episodes=0",
     ]
     proc = subprocess.Popen(
-        [sys.executable, "-c", "from cli import main; main()", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True
+        [sys.executable, "-c", "from cli import main; main()", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
     )
     deadline = time.time() + 90
     store = None
@@ -138,11 +171,24 @@ def test_killed_run_is_crashed_and_resume_completes_it(tmp_path: Path) -> None:
 
 
 def test_resolve_config_refuses_an_rl_lr_that_no_warm_up_would_read() -> None:
-    with pytest.raises(UserError, match=r"ppo.rl_lr=0.0001 is PPO's lr after an imitation warm-up.*allowed: ppo.lr, or ppo.lr_schedule"):
+    with pytest.raises(
+        UserError,
+        match=r"ppo.rl_lr=0.0001 is PPO's lr after an imitation warm-up.*allowed: ppo.lr, or ppo.lr_schedule",
+    ):
         resolve_config("pybullet-houses", "codebook", "smoke", None, ["ppo.rl_lr=1e-4"])
-    assert resolve_config("pybullet-houses", "codebook", "smoke", None, ["ppo.rl_lr=1e-4", "ppo.imitation_steps=64"]).ppo.rl_lr == 1e-4
+    assert (
+        resolve_config(
+            "pybullet-houses", "codebook", "smoke", None, ["ppo.rl_lr=1e-4", "ppo.imitation_steps=64"]
+        ).ppo.rl_lr
+        == 1e-4
+    )
     # The bench recipe's own rl_lr may go unread: turning its warm-up off is no error.
-    assert resolve_config("pybullet-houses", "codebook", "bench", None, ["ppo.imitation_steps=0"]).ppo.imitation_steps == 0
+    assert (
+        resolve_config(
+            "pybullet-houses", "codebook", "bench", None, ["ppo.imitation_steps=0"]
+        ).ppo.imitation_steps
+        == 0
+    )
 
 
 def test_resolve_config_rejects_an_unknown_domain() -> None:
@@ -159,7 +205,17 @@ def test_a_branch_starts_from_another_runs_checkpoint_under_its_own_config(tmp_p
     from safetensors.torch import load_file
 
     db = tmp_path / "runs.db"
-    base = ["pretrain", "--preset", "smoke", "--db", str(db), "--set", "run.eval_episodes=0", "--set", "run.checkpoint_every=128"]
+    base = [
+        "pretrain",
+        "--preset",
+        "smoke",
+        "--db",
+        str(db),
+        "--set",
+        "run.eval_episodes=0",
+        "--set",
+        "run.checkpoint_every=128",
+    ]
     assert runner.invoke(app, base).exit_code == 0
     store = RunStore.open(db)
     source = store.list_runs()[0]["id"]
@@ -174,15 +230,25 @@ def test_a_branch_starts_from_another_runs_checkpoint_under_its_own_config(tmp_p
     end = load_file(str(Path(RunStore.open(db).checkpoints(branch["id"])[-1]["path"], "model.safetensors")))
     assert all(torch.allclose(at_128[k].float(), end[k].float(), atol=1e-6) for k in at_128)
     later = load_file(str(Path(store.checkpoints(source)[1]["path"], "model.safetensors")))
-    assert not all(torch.allclose(at_128[k].float(), later[k].float(), atol=1e-6) for k in at_128)  # the source itself moved on
+    assert not all(
+        torch.allclose(at_128[k].float(), later[k].float(), atol=1e-6) for k in at_128
+    )  # the source itself moved on
     for args, fragment in (
         (
             ["--branch", f"{source}:128", "--model", "baseline"],
             f"--branch {source}:128: its model config differs in bottleneck; allowed: a run with this model config",
         ),
-        (["--branch", f"{source}:256"], f"--branch {source}:256: its checkpoint is at step 256, not short of ppo.total_steps=256"),
-        (["--branch", f"{source}:100"], f"--branch {source}:100: no checkpoint at step 100; allowed: latest, 128, 256"),
+        (
+            ["--branch", f"{source}:256"],
+            f"--branch {source}:256: its checkpoint is at step 256, not short of ppo.total_steps=256",
+        ),
+        (
+            ["--branch", f"{source}:100"],
+            f"--branch {source}:100: no checkpoint at step 100; allowed: latest, 128, 256",
+        ),
     ):
         result = runner.invoke(app, [*base, *args])
-        assert result.exit_code == 2 and fragment in result.stderr and result.stderr.count("\n") == 1, result.output
+        assert result.exit_code == 2 and fragment in result.stderr and result.stderr.count("\n") == 1, (
+            result.output
+        )
     assert len(RunStore.open(db).list_runs()) == 2

@@ -41,12 +41,28 @@ T, N = 12, 4
 CASES: dict[str, tuple[tuple[str, ...], bool, int, int]] = {
     "imitation": (("ppo.imitation_steps=1000", "ppo.goal_aux_coef=1.0", "ppo.stop_aux_coef=0.5"), True, 0, T),
     "critic_warmup": (
-        ("ppo.imitation_steps=1000", "ppo.critic_warmup_steps=1000", "ppo.kickstart_coef=1.0", "ppo.goal_aux_coef=1.0", "ppo.stop_aux_coef=0.5"),
+        (
+            "ppo.imitation_steps=1000",
+            "ppo.critic_warmup_steps=1000",
+            "ppo.kickstart_coef=1.0",
+            "ppo.goal_aux_coef=1.0",
+            "ppo.stop_aux_coef=0.5",
+        ),
         False,
         1500,
         T,
     ),
-    "rl_all_terms": (("ppo.imitation_steps=1000", "ppo.kickstart_coef=1.0", "ppo.goal_aux_coef=1.0", "ppo.stop_aux_coef=0.5"), False, 5000, T),
+    "rl_all_terms": (
+        (
+            "ppo.imitation_steps=1000",
+            "ppo.kickstart_coef=1.0",
+            "ppo.goal_aux_coef=1.0",
+            "ppo.stop_aux_coef=0.5",
+        ),
+        False,
+        5000,
+        T,
+    ),
     "rl_paper": ((), False, 5000, T),
     "rl_padded": (("ppo.stop_aux_coef=0.5",), False, 5000, 7),
 }
@@ -72,7 +88,19 @@ def fixed_rollout(trainer: Trainer, imitation: bool, collected: int) -> Rollout:
     ro.views.copy_((torch.rand(T, N, generator=g) < 0.4).float())
     ro.imitation, ro.collected = imitation, collected
     if collected < T:  # what the straggler rule leaves: zero rows past the cut
-        for name in ("obs", "goal", "prev_action", "masks", "actions", "logp", "rewards", "dones", "expert", "labels", "views"):
+        for name in (
+            "obs",
+            "goal",
+            "prev_action",
+            "masks",
+            "actions",
+            "logp",
+            "rewards",
+            "dones",
+            "expert",
+            "labels",
+            "views",
+        ):
             getattr(ro, name)[collected:] = 0
         ro.values[collected + 1 :] = 0
     return ro
@@ -81,7 +109,14 @@ def fixed_rollout(trainer: Trainer, imitation: bool, collected: int) -> Rollout:
 def run_case(overrides: tuple[str, ...], imitation: bool, began: int, collected: int) -> dict:
     cfg = load_config(
         "smoke",
-        overrides=["ppo.workers=0", f"ppo.num_envs={N}", "ppo.epochs=2", "ppo.minibatches=2", "model.bottleneck=codebook", *overrides],
+        overrides=[
+            "ppo.workers=0",
+            f"ppo.num_envs={N}",
+            "ppo.epochs=2",
+            "ppo.minibatches=2",
+            "model.bottleneck=codebook",
+            *overrides,
+        ],
     )
     torch.manual_seed(0)
     sampler = Sampler(functools.partial(make_env, "pybullet-houses", "train", resolution=32), N, 0, seed=0)
@@ -98,19 +133,32 @@ def run_case(overrides: tuple[str, ...], imitation: bool, began: int, collected:
     for prm in trainer.params:
         weights.update(prm.detach().contiguous().numpy().tobytes())
     sums = {name: float(prm.detach().double().sum()) for name, prm in trainer.policy.named_parameters()}
-    moved = sorted(name for name, prm in trainer.policy.named_parameters() if not torch.equal(prm.detach(), start[name]))
+    moved = sorted(
+        name for name, prm in trainer.policy.named_parameters() if not torch.equal(prm.detach(), start[name])
+    )
     return {"metrics": metrics, "weights_sha256": weights.hexdigest(), "parameter_sums": sums, "moved": moved}
 
 
 def platform() -> dict[str, str]:
-    return {"torch": torch.__version__, "cpu": torch.backends.cpu.get_cpu_capability(), "threads": str(torch.get_num_threads())}
+    return {
+        "torch": torch.__version__,
+        "cpu": torch.backends.cpu.get_cpu_capability(),
+        "threads": str(torch.get_num_threads()),
+    }
 
 
 @pytest.fixture(scope="module")
 def golden(one_thread: None) -> dict:
     if os.environ.get("UPDATE_GOLDEN") == "1":
         GOLDEN.parent.mkdir(exist_ok=True)
-        GOLDEN.write_text(json.dumps({"platform": platform(), "cases": {k: run_case(*v) for k, v in CASES.items()}}, indent=1, sort_keys=True) + "\n")
+        GOLDEN.write_text(
+            json.dumps(
+                {"platform": platform(), "cases": {k: run_case(*v) for k, v in CASES.items()}},
+                indent=1,
+                sort_keys=True,
+            )
+            + "\n"
+        )
     return json.loads(GOLDEN.read_text())
 
 
@@ -130,10 +178,15 @@ def test_the_update_gives_the_recorded_losses_and_weights(case: str, golden: dic
 def test_the_cases_reach_every_phase_and_term(golden: dict) -> None:
     """The cases are not vacuous: each phase shows in its metrics, and the critic warm-up moves only the critic."""
     cases = golden["cases"]
-    assert "losses/imitation" in cases["imitation"]["metrics"] and "losses/kickstart" not in cases["imitation"]["metrics"]
+    assert (
+        "losses/imitation" in cases["imitation"]["metrics"]
+        and "losses/kickstart" not in cases["imitation"]["metrics"]
+    )
     assert cases["critic_warmup"]["metrics"]["train/critic_only"] == 1.0
     assert {"losses/kickstart", "losses/goal_aux", "losses/stop_aux"} <= set(cases["rl_all_terms"]["metrics"])
-    assert not {"losses/kickstart", "losses/goal_aux", "losses/stop_aux", "losses/imitation"} & set(cases["rl_paper"]["metrics"])
+    assert not {"losses/kickstart", "losses/goal_aux", "losses/stop_aux", "losses/imitation"} & set(
+        cases["rl_paper"]["metrics"]
+    )
     moved = cases["critic_warmup"]["moved"]
     assert moved and all(k.startswith("critic.") for k in moved), moved
     assert any(k.startswith("actor.") for k in cases["rl_paper"]["moved"])

@@ -46,7 +46,11 @@ def test_segmentation_agrees_with_visibility_in_the_houses() -> None:
     assert ids.shape == (res, res) and ids.dtype == np.int32
     # Counted independently from the renderer's raw body ids (visible() is count_pixels(segment())).
     bodies = np.asarray(env.sim._image(ep.pose, turn, res, segmentation=True)[1]).reshape(-1)
-    raw = {env.sim._body_to_object[int(b)]: int(n) for b, n in zip(*np.unique(bodies, return_counts=True)) if int(b) in env.sim._body_to_object}
+    raw = {
+        env.sim._body_to_object[int(b)]: int(n)
+        for b, n in zip(*np.unique(bodies, return_counts=True))
+        if int(b) in env.sim._body_to_object
+    }
     assert raw and count_pixels(ids) == raw
     objects = {o.id for o in env.scene.house.objects}
     assert set(np.unique(ids)) - {-1} <= objects
@@ -56,7 +60,9 @@ def test_segmentation_agrees_with_visibility_in_the_houses() -> None:
 def test_collected_targets_match_the_frames_goal_views() -> None:
     data = vp.collect("pybullet-houses", "train", frames=24, resolution=32, seed=0, per_house=12)
     assert data.frames.shape == (24, 32, 32, 3) and data.targets.shape == (24, 16, 7, 7)
-    assert (data.targets >= 0).all() and (data.targets.sum(1) <= 1.0 + 1e-6).all()  # fractions of disjoint pixels
+    assert (data.targets >= 0).all() and (
+        data.targets.sum(1) <= 1.0 + 1e-6
+    ).all()  # fractions of disjoint pixels
     assert data.targets.sum() > 0  # some goal category is in view somewhere
     assert len({f.tobytes() for f in data.frames}) > 12  # distinct views, not one pose repeated
 
@@ -88,7 +94,24 @@ def test_a_missing_seg_cnn_file_says_how_to_make_it(tmp_path: Path) -> None:
 
 def test_backbone_command_writes_loadable_weights(tmp_path: Path) -> None:
     out = tmp_path / "w.safetensors"
-    r = runner.invoke(app, ["backbone", "--kind", "seg_cnn", "--out", str(out), "--frames", "32", "--val-frames", "8", "--epochs", "1", "--workers", "1"])
+    r = runner.invoke(
+        app,
+        [
+            "backbone",
+            "--kind",
+            "seg_cnn",
+            "--out",
+            str(out),
+            "--frames",
+            "32",
+            "--val-frames",
+            "8",
+            "--epochs",
+            "1",
+            "--workers",
+            "1",
+        ],
+    )
     assert r.exit_code == 0, r.output
     assert "val precision" in r.output
     make_backbone(ModelConfig(backbone="seg_cnn", backbone_weights=out), 64)
@@ -109,7 +132,9 @@ def test_the_cli_default_is_the_shipped_file_each_backbone_loads() -> None:
     shipped = Path(vp.__file__).parent / "weights"
     assert api.backbone_weights("seg_cnn") == shipped / "seg_cnn.safetensors" == SEG_CNN_WEIGHTS
     assert api.backbone_weights("sem_cnn") == shipped / "sem_cnn.safetensors"
-    assert provenance(api.backbone_weights("seg_cnn"))["frames"] > 0  # the file is there and carries its provenance
+    assert (
+        provenance(api.backbone_weights("seg_cnn"))["frames"] > 0
+    )  # the file is there and carries its provenance
 
 
 def test_seg_cnn_warns_when_frames_differ_from_the_ones_it_learnt() -> None:

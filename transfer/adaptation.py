@@ -56,14 +56,24 @@ def describe_domain(name: str, resolution: int, reward: RewardConfig) -> dict:
     return {
         "goals": list(spec.goal_categories),
         "actions": list(ACTIONS),
-        "camera": {"resolution": spec.camera.resolution, "vfov_deg": spec.camera.vfov_deg, "height": spec.camera.height},
-        "motion": {"step": spec.motion.step, "turn_deg": spec.motion.turn_deg, "look_deg": spec.motion.look_deg},
+        "camera": {
+            "resolution": spec.camera.resolution,
+            "vfov_deg": spec.camera.vfov_deg,
+            "height": spec.camera.height,
+        },
+        "motion": {
+            "step": spec.motion.step,
+            "turn_deg": spec.motion.turn_deg,
+            "look_deg": spec.motion.look_deg,
+        },
         "reward": reward.model_dump(mode="json"),
         "max_steps": spec.max_steps,
     }
 
 
-def _target_config(source_cfg: Config, domain: str, lr: float | None, preset: str | None, overrides: list[str]) -> Config:
+def _target_config(
+    source_cfg: Config, domain: str, lr: float | None, preset: str | None, overrides: list[str]
+) -> Config:
     """The source's model and resolution; the preset's PPO and run settings; then overrides."""
     tree = source_cfg.model_dump(mode="json")
     tree["domain"] = {**tree["domain"], "name": domain, "split": "train", "curriculum": []}
@@ -89,7 +99,9 @@ def _target_config(source_cfg: Config, domain: str, lr: float | None, preset: st
         tree = merge_trees(tree, {k: v for k, v in PRESETS[preset].items() if k in ("ppo", "run")})
     cfg = load_config(None, None, overrides, base=tree)
     if cfg.model != source_cfg.model or cfg.domain.resolution != source_cfg.domain.resolution:
-        raise UserError("model.* and domain.resolution come from the pretrained run and cannot be overridden in adapt")
+        raise UserError(
+            "model.* and domain.resolution come from the pretrained run and cannot be overridden in adapt"
+        )
     if lr is not None:  # the lr travels as a float to the optimiser's config, validated by its field's bounds
         try:
             cfg = cfg.model_copy(update={"ppo": PPOConfig.model_validate({**cfg.ppo.model_dump(), "lr": lr})})
@@ -110,15 +122,21 @@ def plan_adaptation(db: Path, request: AdaptRequest) -> AdaptPlan:
         fplan = parse_freeze(request.freeze, GROUPS, request.unfreeze)
         why = can_train(source_cfg.model.backbone)
         if "backbone" in fplan.trainable and why is not None:
-            raise AdaptError(f"--unfreeze backbone: backbone {source_cfg.model.backbone} cannot be finetuned, {why}; allowed: drop --unfreeze backbone")
-        cfg = _target_config(source_cfg, domain, request.lr, request.preset, list(request.overrides))  # inherits the source's domain.reward unless overridden
+            raise AdaptError(
+                f"--unfreeze backbone: backbone {source_cfg.model.backbone} cannot be finetuned, {why}; allowed: drop --unfreeze backbone"
+            )
+        cfg = _target_config(
+            source_cfg, domain, request.lr, request.preset, list(request.overrides)
+        )  # inherits the source's domain.reward unless overridden
         diff = domain_diff(
             describe_domain(source_cfg.domain.name, source_cfg.domain.resolution, source_cfg.domain.reward),
             describe_domain(domain, source_cfg.domain.resolution, cfg.domain.reward),
         )
         bad = errors(diff)
         if bad:
-            raise AdaptError(f"cannot adapt across {', '.join(f'{d.aspect} ({d.source} -> {d.target})' for d in bad)}")
+            raise AdaptError(
+                f"cannot adapt across {', '.join(f'{d.aspect} ({d.source} -> {d.target})' for d in bad)}"
+            )
         source_goals = domain_spec(source_cfg.domain.name).goal_categories
         pruning = goal_pruning(source_goals, target.goal_categories)
     except (AdaptError, DomainError) as e:
@@ -128,16 +146,28 @@ def plan_adaptation(db: Path, request: AdaptRequest) -> AdaptPlan:
     ck = load_checkpoint(ck_row["path"])
     state = dict(ck.model_state)
     if "goal_embed.weight" not in state or state["goal_embed.weight"].shape[0] != len(source_goals):
-        raise UserError(f"--from {source}: checkpoint {ck_row['path']} is not of this run's architecture (goal embedder rows differ)")
+        raise UserError(
+            f"--from {source}: checkpoint {ck_row['path']} is not of this run's architecture (goal embedder rows differ)"
+        )
     state["goal_embed.weight"] = prune_rows(state["goal_embed.weight"], pruning)
-    adapt = AdaptConfig(source=row["id"], checkpoint=ck.step, frozen=fplan.frozen, trainable=fplan.trainable, goals_dropped=pruning.dropped)
+    adapt = AdaptConfig(
+        source=row["id"],
+        checkpoint=ck.step,
+        frozen=fplan.frozen,
+        trainable=fplan.trainable,
+        goals_dropped=pruning.dropped,
+    )
     return AdaptPlan(row["id"], ck.step, cfg.model_copy(update={"adapt": adapt}), fplan, diff, state)
 
 
 def build_adapted(plan: AdaptPlan) -> tuple[EmbCLIPPolicy, dict[str, dict[str, int]]]:
     """The target-domain policy with the source's weights, frozen by plan; parameter counts per group."""
     torch.manual_seed(plan.cfg.run.seed)
-    policy = EmbCLIPPolicy(plan.cfg.model, domain_spec(plan.cfg.domain.name).goal_categories, image_size=plan.cfg.domain.resolution)
+    policy = EmbCLIPPolicy(
+        plan.cfg.model,
+        domain_spec(plan.cfg.domain.name).goal_categories,
+        image_size=plan.cfg.domain.resolution,
+    )
     try:
         policy.load_state_dict(plan.state, strict=True)
     except RuntimeError as e:
@@ -147,10 +177,17 @@ def build_adapted(plan: AdaptPlan) -> tuple[EmbCLIPPolicy, dict[str, dict[str, i
     return policy, apply_freeze(policy, policy.parameter_groups(), plan.freeze)
 
 
-def adapt(plan: AdaptPlan, db: Path, on_update: OnUpdate | None = None, on_start: Callable[[str], None] | None = None) -> str:
+def adapt(
+    plan: AdaptPlan,
+    db: Path,
+    on_update: OnUpdate | None = None,
+    on_start: Callable[[str], None] | None = None,
+) -> str:
     """Run the plan: PPO in the target domain; fails the run if a frozen tensor moved."""
     policy, _ = build_adapted(plan)
-    check = freeze_guard(policy, policy.parameter_groups(), plan.freeze)  # the same plan again (idempotent), and the snapshot of what it froze
+    check = freeze_guard(
+        policy, policy.parameter_groups(), plan.freeze
+    )  # the same plan again (idempotent), and the snapshot of what it froze
     store = RunStore.open(db)
     run = store.create_run("adapt", plan.cfg.model_dump(mode="json"), plan.cfg.run.seed, parent=plan.source)
     if on_start:

@@ -107,7 +107,14 @@ def list_runs(db: Path, kind: str | None = None, checkpoints: bool = False) -> l
 # -- training (torch) ---------------------------------------------------------------------------
 
 
-def resolve_config(domain: str, model: str, preset: str | None, config_path: Path | None, overrides: list[str], paper: bool = False) -> Config:
+def resolve_config(
+    domain: str,
+    model: str,
+    preset: str | None,
+    config_path: Path | None,
+    overrides: list[str],
+    paper: bool = False,
+) -> Config:
     """A pretrain run's config from the CLI's model name, preset (with its learned recipe unless
     `paper`), file and `--set` overrides."""
     from transfer import training
@@ -129,7 +136,13 @@ def check_resume(run: str, db: Path, world: int | None = None) -> None:
     training.check_resume(run, db, world)
 
 
-def pretrain(cfg: Config, db: Path, on_update: OnUpdate | None = None, on_start: Callable[[str], None] | None = None, branch: str | None = None) -> str:
+def pretrain(
+    cfg: Config,
+    db: Path,
+    on_update: OnUpdate | None = None,
+    on_start: Callable[[str], None] | None = None,
+    branch: str | None = None,
+) -> str:
     """Train a new pretrain run (from another's checkpoint with `branch`, RUN[:STEP]); returns its id."""
     from transfer import training
 
@@ -143,7 +156,15 @@ def resume(run: str, db: Path, on_update: OnUpdate | None = None) -> str:
     return training.resume(run, db, on_update)
 
 
-def eval_run(run: str, db: Path, domain: str | None, split: str, episodes: int, checkpoint: str = "latest", seed: int = 0) -> tuple[str, dict]:
+def eval_run(
+    run: str,
+    db: Path,
+    domain: str | None,
+    split: str,
+    episodes: int,
+    checkpoint: str = "latest",
+    seed: int = 0,
+) -> tuple[str, dict]:
     """`transfer eval --run`: a run's checkpoint on manifest episodes, recorded as an eval run."""
     from transfer import evaluation
 
@@ -180,11 +201,15 @@ def adapt(
     return launch.adapt(db, request, on_plan, on_update, on_start)
 
 
-def sweep(db: Path, spec: SweepSpec, jobs: int = 1, on_sweep: Callable[[str, int], None] | None = None) -> SweepResult:
+def sweep(
+    db: Path, spec: SweepSpec, jobs: int = 1, on_sweep: Callable[[str, int], None] | None = None
+) -> SweepResult:
     """`transfer sweep`: create or resume the sweep of these settings, run its trials, finalise it; `on_sweep(id, trials)` is told the sweep first."""
     from transfer import sweep as sw
 
-    return sw.run_sweep(db, spec, jobs, on_sweep=(lambda s: on_sweep(s, spec.trial_count())) if on_sweep else None)
+    return sw.run_sweep(
+        db, spec, jobs, on_sweep=(lambda s: on_sweep(s, spec.trial_count())) if on_sweep else None
+    )
 
 
 # -- representation analyses (torch) -------------------------------------------------------------
@@ -200,7 +225,9 @@ def _analysis_target(db: Path, agents: str, domain: str, split: str) -> tuple[Ru
     return RunStore.open(db), refs
 
 
-def probe(db: Path, agents: str, domain: str, split: str, frames: int, seed: int, out: Path) -> tuple[dict, list[Path]]:
+def probe(
+    db: Path, agents: str, domain: str, split: str, frames: int, seed: int, out: Path
+) -> tuple[dict, list[Path]]:
     """`transfer probe`: the paper's four linear probes of each agent's E and Ê; the table as md, LaTeX and JSON under `out`."""
     from transfer.analysis import jobs
 
@@ -209,7 +236,9 @@ def probe(db: Path, agents: str, domain: str, split: str, frames: int, seed: int
     return result, jobs.write_probe_table(result, out)
 
 
-def neighbours(db: Path, agents: str, domain: str, split: str, frames: int, queries: int, k: int, seed: int, out: Path) -> list[Path]:
+def neighbours(
+    db: Path, agents: str, domain: str, split: str, frames: int, queries: int, k: int, seed: int, out: Path
+) -> list[Path]:
     """`transfer neighbours`: nearest-neighbour grids in each agent's GRU input, and codes as queries."""
     from transfer.analysis import jobs
 
@@ -228,7 +257,9 @@ def gradcam(db: Path, agents: str, domain: str, split: str, frames: int, seed: i
 # -- shipped agents -----------------------------------------------------------------------------
 
 
-def ship(db: Path, run: str, name: str, out: Path | None = None, replace: bool = False) -> tuple[Provenance, Path]:
+def ship(
+    db: Path, run: str, name: str, out: Path | None = None, replace: bool = False
+) -> tuple[Provenance, Path]:
     """`transfer ship`: a finished pretrain run's checkpoint as the shipped agent `pretrained:NAME`."""
     from transfer import shipping
 
@@ -399,10 +430,18 @@ def render(
             shutil.rmtree(tmp, ignore_errors=True)
     finally:
         env.close()
-    return RenderResult(out, [out / "frames" / p.name for p in written], out / "frames.png", out / "topdown.png", record)
+    return RenderResult(
+        out, [out / "frames" / p.name for p in written], out / "frames.png", out / "topdown.png", record
+    )
 
 
-def domain_gap(category: str, out: Path, domains: tuple[str, ...] = ("pybullet-houses", "sapien-scenes"), resolution: int = 128, split: str = "val") -> Path:
+def domain_gap(
+    category: str,
+    out: Path,
+    domains: tuple[str, ...] = ("pybullet-houses", "sapien-scenes"),
+    resolution: int = 128,
+    split: str = "val",
+) -> Path:
     """One picture of the visual gap: per domain, a view halfway along the expert's last view
     of `category`, side by side, as PNG."""
     if category not in GOAL_CATEGORIES:
@@ -412,7 +451,9 @@ def domain_gap(category: str, out: Path, domains: tuple[str, ...] = ("pybullet-h
         env = open_env(name, split, resolution)
         try:
             if category not in env.domain.goal_categories:
-                raise UserError(f"{category} is not a goal of {name}; allowed: {', '.join(env.domain.goal_categories)}")
+                raise UserError(
+                    f"{category} is not a goal of {name}; allowed: {', '.join(env.domain.goal_categories)}"
+                )
             seed = next((s for s in range(500) if env.preview(s).goal == category), None)
             if seed is None:
                 raise UserError(f"no {category} episode in the first 500 seeds of {name}/{split}")
@@ -434,4 +475,6 @@ def export_house(domain: str, split: str, house: int, out: Path) -> Path:
         check_split(spec, split, house)
     except DomainError as e:
         raise UserError(str(e)) from None
-    return atomic_write_bytes(Path(out), spec.generate(spec.house_seed(split, house), split).to_json().encode())
+    return atomic_write_bytes(
+        Path(out), spec.generate(spec.house_seed(split, house), split).to_json().encode()
+    )

@@ -22,7 +22,15 @@ from domains.navscene import SUCCESS_DISTANCE
 from domains.semantic import DEPTH_UNIT, N_CLASSES, SEMANTIC_MARK
 from domains.spec import GOAL_CATEGORIES
 from transfer.config import ModelConfig, resolve_weights, weights_file
-from transfer.efficientnet import STAGES, WHEEL_PACKAGE, WHEEL_SHA256, EfficientNetLite0, file_sha256, stage_channels, wheel_weights
+from transfer.efficientnet import (
+    STAGES,
+    WHEEL_PACKAGE,
+    WHEEL_SHA256,
+    EfficientNetLite0,
+    file_sha256,
+    stage_channels,
+    wheel_weights,
+)
 from transfer.errors import UserError
 
 RANDOM_CNN_SEED = 20240507  # any constant: the random baseline must be the same network in every run
@@ -134,7 +142,9 @@ class ResNet18(Backbone):
         self.maxpool = nn.MaxPool2d(3, 2, 1)
         widths = [(64, 64, 1), (64, 128, 2), (128, 256, 2), (256, 512, 2)]
         for i, (cin, cout, stride) in enumerate(widths, 1):
-            setattr(self, f"layer{i}", nn.Sequential(BasicBlock(cin, cout, stride), BasicBlock(cout, cout, 1)))
+            setattr(
+                self, f"layer{i}", nn.Sequential(BasicBlock(cin, cout, stride), BasicBlock(cout, cout, 1))
+            )
         # Not persistent: the state dict stays exactly torchvision's (fc.* aside).
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
@@ -194,7 +204,13 @@ class ImageNetLite0(Backbone):
 
     def forward(self, x: Tensor) -> Tensor:
         if x.shape[-1] != self.input_px or x.shape[-2] != self.input_px:
-            x = F.interpolate(x, size=(self.input_px, self.input_px), mode="bilinear", align_corners=False, antialias=x.shape[-1] > self.input_px)
+            x = F.interpolate(
+                x,
+                size=(self.input_px, self.input_px),
+                mode="bilinear",
+                align_corners=False,
+                antialias=x.shape[-1] > self.input_px,
+            )
         return self.pool(self.net.features((x - self.mean) / self.std, self.stage, self.head))
 
 
@@ -235,7 +251,9 @@ class SemanticOracle(Backbone):
 
     def forward(self, x: Tensor) -> Tensor:
         if not torch.all(torch.round(x[:, 2] * 255) == SEMANTIC_MARK):
-            raise BackboneError("backbone semantic_oracle got frames that are not semantic frames (RGB?); it needs an env with observation semantic")
+            raise BackboneError(
+                "backbone semantic_oracle got frames that are not semantic frames (RGB?); it needs an env with observation semantic"
+            )
         classes = torch.round(x[:, 0] * 255).long().clamp_(0, N_CLASSES - 1)
         depth = torch.round(x[:, 1] * 255) * DEPTH_UNIT
         onehot = F.one_hot(classes, N_CLASSES).permute(0, 3, 1, 2).float()
@@ -264,7 +282,9 @@ class SemCNN(Backbone):
             nn.Conv2d(64, 128, 3, stride=2, padding=1), nn.ReLU(),
             nn.Conv2d(128, self.HIDDEN, 3, padding=1), nn.ReLU(),
         )  # fmt: skip
-        self.head = nn.Sequential(nn.Conv2d(self.HIDDEN, self.HIDDEN, 1), nn.ReLU(), nn.Conv2d(self.HIDDEN, self.MAP, 1))
+        self.head = nn.Sequential(
+            nn.Conv2d(self.HIDDEN, self.HIDDEN, 1), nn.ReLU(), nn.Conv2d(self.HIDDEN, self.MAP, 1)
+        )
         for conv in [*self.net, *self.head]:
             if isinstance(conv, nn.Conv2d):
                 nn.init.kaiming_normal_(conv.weight, nonlinearity="relu")
@@ -303,11 +323,17 @@ def check_provenance(path: Path, sd: dict[str, Tensor], backbone: str) -> dict:
     meta = provenance(path)
     how = f"remake it with `transfer backbone --kind {backbone} --out {path}`"
     if not meta or "tensors_sha256" not in meta:
-        raise BackboneError(f"weights file {path}: no provenance (command, commit, frames, tensors_sha256) in its metadata; {how}")
+        raise BackboneError(
+            f"weights file {path}: no provenance (command, commit, frames, tensors_sha256) in its metadata; {how}"
+        )
     if meta.get("backbone") != backbone:
-        raise BackboneError(f"weights file {path}: made for backbone {meta.get('backbone')!r}, not {backbone}; {how}")
+        raise BackboneError(
+            f"weights file {path}: made for backbone {meta.get('backbone')!r}, not {backbone}; {how}"
+        )
     if tensors_sha256(sd) != meta["tensors_sha256"]:
-        raise BackboneError(f"weights file {path}: its tensors do not match the sha256 in its provenance (changed after it was made?); {how}")
+        raise BackboneError(
+            f"weights file {path}: its tensors do not match the sha256 in its provenance (changed after it was made?); {how}"
+        )
     return meta
 
 
@@ -339,13 +365,23 @@ def read_state_dict(path: Path) -> dict[str, Tensor]:
             except pickle.UnpicklingError as e:
                 # weights_only=True refuses any global outside torch's allow-list instead of calling it.
                 found = re.search(r"Unsupported global: GLOBAL (\S+)", str(e))
-                what = f"holds a non-tensor object ({found.group(1)})" if found else "is not a plain tensor checkpoint"
-                raise BackboneError(f"weights file {path}: refused, it {what}; save it as .safetensors on a machine you trust") from None
+                what = (
+                    f"holds a non-tensor object ({found.group(1)})"
+                    if found
+                    else "is not a plain tensor checkpoint"
+                )
+                raise BackboneError(
+                    f"weights file {path}: refused, it {what}; save it as .safetensors on a machine you trust"
+                ) from None
         if isinstance(sd, dict) and isinstance(sd.get("state_dict"), dict):
             sd = sd["state_dict"]  # common training-checkpoint wrapper
     else:
-        raise BackboneError(f"weights file {path}: unknown format {path.suffix!r}; allowed: .safetensors, .pt, .pth, .bin")
-    if not isinstance(sd, dict) or not all(isinstance(k, str) and isinstance(v, Tensor) for k, v in sd.items()):
+        raise BackboneError(
+            f"weights file {path}: unknown format {path.suffix!r}; allowed: .safetensors, .pt, .pth, .bin"
+        )
+    if not isinstance(sd, dict) or not all(
+        isinstance(k, str) and isinstance(v, Tensor) for k, v in sd.items()
+    ):
         raise BackboneError(f"weights file {path}: not a state dict of named tensors")
     return sd
 
@@ -363,7 +399,9 @@ def load_into(module: nn.Module, sd: dict[str, Tensor], path: Path, ignore: tupl
         )
     for k, v in sd.items():
         if v.shape != expected[k].shape:
-            raise BackboneError(f"weights file {path}: {k} has shape {tuple(v.shape)}, expected {tuple(expected[k].shape)}")
+            raise BackboneError(
+                f"weights file {path}: {k} has shape {tuple(v.shape)}, expected {tuple(expected[k].shape)}"
+            )
     module.load_state_dict(sd, strict=False)
 
 
@@ -375,7 +413,10 @@ def provenance(path: Path) -> dict:
         return {}
     from safetensors import safe_open
 
-    with _as_backbone_error(Path(path), "not a readable safetensors file"), safe_open(str(path), framework="pt") as f:
+    with (
+        _as_backbone_error(Path(path), "not a readable safetensors file"),
+        safe_open(str(path), framework="pt") as f,
+    ):
         meta = (f.metadata() or {}).get("transfer")
     try:
         found = json.loads(meta) if meta else {}
@@ -395,7 +436,9 @@ def _weights_path(cfg: ModelConfig) -> Path:
 
 
 def _missing_package(cfg: ModelConfig, package: str, extra: str) -> BackboneError:
-    return BackboneError(f"backbone {cfg.backbone} needs the {package} package: pip install -e .[{extra}]; weights: {HOW_TO_GET[cfg.backbone]}")
+    return BackboneError(
+        f"backbone {cfg.backbone} needs the {package} package: pip install -e .[{extra}]; weights: {HOW_TO_GET[cfg.backbone]}"
+    )
 
 
 def make_backbone(cfg: ModelConfig, image_size: int) -> Backbone:
@@ -411,12 +454,17 @@ def make_backbone(cfg: ModelConfig, image_size: int) -> Backbone:
         trained_at = provenance(path).get("resolution")
         if trained_at is not None and trained_at != image_size:
             # Not an error (the map is 7 x 7 at any size), but objects appear at another scale than it learnt.
-            warnings.warn(f"backbone seg_cnn: {path} was trained on {trained_at} px frames, this run's are {image_size} px", stacklevel=2)
+            warnings.warn(
+                f"backbone seg_cnn: {path} was trained on {trained_at} px frames, this run's are {image_size} px",
+                stacklevel=2,
+            )
         return net.freeze()
     if cfg.backbone == "sem_cnn":
         path = weights_file("sem_cnn", cfg.backbone_weights)
         if not path.is_file():
-            raise BackboneError(f"backbone sem_cnn: weights file {path} not found; make it with `transfer backbone --kind sem_cnn --out {path}` (no download)")
+            raise BackboneError(
+                f"backbone sem_cnn: weights file {path} not found; make it with `transfer backbone --kind sem_cnn --out {path}` (no download)"
+            )
         sd = read_state_dict(path)
         meta = check_provenance(path, sd, "sem_cnn")
         if meta.get("resolution") != image_size:
@@ -460,7 +508,9 @@ def make_backbone(cfg: ModelConfig, image_size: int) -> Backbone:
             raise _missing_package(cfg, "timm", "dino") from None
         path = _weights_path(cfg)
         # dynamic_img_size: the 518-px position embeddings in the file are resampled per input size.
-        vit = timm.create_model("vit_small_patch14_dinov2", pretrained=False, num_classes=0, dynamic_img_size=True)
+        vit = timm.create_model(
+            "vit_small_patch14_dinov2", pretrained=False, num_classes=0, dynamic_img_size=True
+        )
         load_into(vit, read_state_dict(path), path, ignore=("mask_token",))
         return DinoV2S14(vit, image_size).freeze()
     raise BackboneError(f"unknown backbone {cfg.backbone!r}")  # unreachable: config validates the name

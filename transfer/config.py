@@ -87,7 +87,11 @@ def other_weights(model: dict) -> str | None:
     (the file name's stem for a packaged file, else the path as given); None for the default, and for
     backbones that have no default (their weights are always named, and labelled by the backbone)."""
     weights, default = model.get("backbone_weights"), DEFAULT_WEIGHTS.get(model.get("backbone", ""))
-    if weights is None or default is None or weights_file(model["backbone"], weights).resolve() == default.resolve():
+    if (
+        weights is None
+        or default is None
+        or weights_file(model["backbone"], weights).resolve() == default.resolve()
+    ):
         return None
     return Path(weights).stem if packaged_name(weights) is not None else str(weights)
 
@@ -99,7 +103,12 @@ def shipped_weights(model: dict) -> bool:
     if weights is None:
         return True
     name = packaged_name(weights)
-    return model.get("backbone") in DEFAULT_WEIGHTS and name is not None and name.endswith(".safetensors") and resolve_weights(weights).is_file()
+    return (
+        model.get("backbone") in DEFAULT_WEIGHTS
+        and name is not None
+        and name.endswith(".safetensors")
+        and resolve_weights(weights).is_file()
+    )
 
 
 BackboneName = Literal[
@@ -115,7 +124,9 @@ class _Config(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
 
-_PAPER_REWARD = Reward()  # the reward's one source of fields and defaults (domains.reward): the config adds bounds and help
+_PAPER_REWARD = (
+    Reward()
+)  # the reward's one source of fields and defaults (domains.reward): the config adds bounds and help
 
 
 class RewardConfig(_Config):
@@ -123,8 +134,14 @@ class RewardConfig(_Config):
 
     step_penalty: float = Field(_PAPER_REWARD.step_penalty, le=0, description="Added every step.")
     success: float = Field(_PAPER_REWARD.success, ge=0, description="Added when Done succeeds.")
-    failed_stop: float = Field(_PAPER_REWARD.failed_stop, le=0, description="Added when Done fails (procthor-rl's failed_stop_reward; 0 in the paper).")
-    shaping_weight: float = Field(_PAPER_REWARD.shaping_weight, ge=0, description="Weight of the distance shaping.")
+    failed_stop: float = Field(
+        _PAPER_REWARD.failed_stop,
+        le=0,
+        description="Added when Done fails (procthor-rl's failed_stop_reward; 0 in the paper).",
+    )
+    shaping_weight: float = Field(
+        _PAPER_REWARD.shaping_weight, ge=0, description="Weight of the distance shaping."
+    )
     shaping: Shaping = Field(
         _PAPER_REWARD.shaping,
         description="l2_positive_only: only a new closest straight-line distance to a goal's centre (the paper: procthor-rl trains "
@@ -135,8 +152,12 @@ class RewardConfig(_Config):
         ge=0,
         description="Exploration bonus weight (Ye et al. 2021 use 0.25): weight / visits to the agent's cell, times coverage_decay^t; 0: none (the paper).",
     )
-    coverage_cell: float = Field(_PAPER_REWARD.coverage_cell, gt=0, le=100, description="Side of the coverage bonus's square cells, m.")
-    coverage_decay: float = Field(_PAPER_REWARD.coverage_decay, gt=0, le=1, description="Per-step decay of the coverage bonus.")
+    coverage_cell: float = Field(
+        _PAPER_REWARD.coverage_cell, gt=0, le=100, description="Side of the coverage bonus's square cells, m."
+    )
+    coverage_decay: float = Field(
+        _PAPER_REWARD.coverage_decay, gt=0, le=1, description="Per-step decay of the coverage bonus."
+    )
 
     def to_reward(self) -> Reward:
         """The domain's reward object this config stands for (the same field names)."""
@@ -148,7 +169,10 @@ class DomainConfig(_Config):
     resolution: int = Field(64, ge=16, le=1024, description="Square frame size in pixels.")
     split: Literal["train", "val", "test"] = Field("train", description="Split episodes are drawn from.")
     episodes_per_house: int = Field(
-        EPISODES_PER_HOUSE, ge=1, le=10_000, description="Training episodes in a house before a sampler moves on (building one costs ~25 steps)."
+        EPISODES_PER_HOUSE,
+        ge=1,
+        le=10_000,
+        description="Training episodes in a house before a sampler moves on (building one costs ~25 steps).",
     )
     min_steps_per_house: int = Field(
         MIN_STEPS_PER_HOUSE,
@@ -185,7 +209,10 @@ class DomainConfig(_Config):
 
 
 class ModelConfig(_Config):
-    bottleneck: Bottleneck = Field("codebook", description="none is EmbCLIP; codebook is EmbCLIP-Codebook; the rest are the paper's ablations.")
+    bottleneck: Bottleneck = Field(
+        "codebook",
+        description="none is EmbCLIP; codebook is EmbCLIP-Codebook; the rest are the paper's ablations.",
+    )
     backbone: BackboneName = Field(
         "random_cnn",
         description="Visual encoder giving a C x 7 x 7 map (random_cnn: frozen, its features cached in the rollout; see docs/agents-and-pretraining.md).",
@@ -247,14 +274,18 @@ class ModelConfig(_Config):
 class PPOConfig(_Config):
     lr: float = Field(3e-4, gt=0, lt=1, description="Adam learning rate.")
     num_envs: int = Field(16, ge=1, le=256, description="Parallel environments.")
-    workers: int = Field(2, ge=0, le=64, description="Sampler processes the environments are spread over (0: in this process).")
+    workers: int = Field(
+        2, ge=0, le=64, description="Sampler processes the environments are spread over (0: in this process)."
+    )
     rollout_stages: tuple[tuple[int, int], ...] = Field(
         ((32, 1_000_000), (64, 1_000_000), (128, 0)),
         description="(rollout length, env steps) warm-up stages; the last stage (0 steps) runs to the end.",
     )
     total_steps: int = Field(2_000_000, ge=1, description="Env steps to train for.")
     epochs: int = Field(4, ge=1, le=64, description="PPO epochs per rollout.")
-    minibatches: int = Field(1, ge=1, description="Minibatches per epoch (split over environments, whole sequences).")
+    minibatches: int = Field(
+        1, ge=1, description="Minibatches per epoch (split over environments, whole sequences)."
+    )
     gamma: float = Field(0.99, gt=0, le=1)
     gae_lambda: float = Field(0.95, ge=0, le=1)
     clip: float = Field(0.1, gt=0, lt=1, description="PPO ratio clip.")
@@ -331,7 +362,9 @@ class PPOConfig(_Config):
         if any(step < 0 for step in steps) or steps != sorted(set(steps)):
             raise ValueError(f"lr_schedule's steps must be at least 0 and strictly increasing, got {steps}")
         if not all(0 < lr < 1 for _, lr in self.lr_schedule):
-            raise ValueError(f"lr_schedule's lrs must lie in (0, 1), got {[lr for _, lr in self.lr_schedule]}")
+            raise ValueError(
+                f"lr_schedule's lrs must lie in (0, 1), got {[lr for _, lr in self.lr_schedule]}"
+            )
         return self
 
 
@@ -346,8 +379,15 @@ class RunConfig(_Config):
         "an adaptation, a branch or a sweep trial names; None keeps all (the bench and paper presets, whose checkpoints are curve points).",
     )
     log_every: int = Field(1, ge=1, description="Updates between metric rows.")
-    device: Literal["auto", "cpu", "cuda"] = Field("cpu", description="Learner and acting device; auto takes CUDA when there is one.")
-    dist_timeout_s: float = Field(120.0, gt=0, le=86_400, description="With several ranks: seconds a collective waits for a peer before the rank fails.")
+    device: Literal["auto", "cpu", "cuda"] = Field(
+        "cpu", description="Learner and acting device; auto takes CUDA when there is one."
+    )
+    dist_timeout_s: float = Field(
+        120.0,
+        gt=0,
+        le=86_400,
+        description="With several ranks: seconds a collective waits for a peer before the rank fails.",
+    )
 
 
 class AdaptConfig(_Config):
@@ -357,7 +397,9 @@ class AdaptConfig(_Config):
     checkpoint: int = Field(ge=0, description="Its checkpoint's step.")
     frozen: tuple[str, ...] = Field(description="Parameter groups kept bit-identical.")
     trainable: tuple[str, ...] = Field(description="Parameter groups finetuned.")
-    goals_dropped: tuple[str, ...] = Field((), description="Pretraining goal categories whose embedding rows were pruned.")
+    goals_dropped: tuple[str, ...] = Field(
+        (), description="Pretraining goal categories whose embedding rows were pruned."
+    )
 
 
 class Config(_Config):
@@ -420,17 +462,32 @@ PRESETS: dict[str, dict[str, Any]] = {
     # Minutes on this 2-core machine.
     "demo": {
         # Sized so that `make demo` (two pretrains, two adaptation sweeps, evaluations) fits in 30 min here.
-        "ppo": {"num_envs": 16, "workers": 2, "rollout_stages": [[32, 10_000], [64, 10_000], [128, 0]], "total_steps": 32_000},
+        "ppo": {
+            "num_envs": 16,
+            "workers": 2,
+            "rollout_stages": [[32, 10_000], [64, 10_000], [128, 0]],
+            "total_steps": 32_000,
+        },
         "run": {"checkpoint_every": 16_000, "eval_episodes": 20},
     },
     # A longer run for the learning-curve benchmark.
     "bench": {
-        "ppo": {"num_envs": 16, "workers": 2, "rollout_stages": [[32, 100_000], [64, 100_000], [128, 0]], "total_steps": 2_000_000},
+        "ppo": {
+            "num_envs": 16,
+            "workers": 2,
+            "rollout_stages": [[32, 100_000], [64, 100_000], [128, 0]],
+            "total_steps": 2_000_000,
+        },
         "run": {"checkpoint_every": 100_000, "eval_episodes": 50},
     },
     # The paper's settings (96 samplers, 435M steps, warm-up 1M + 1M): documented, not run here.
     "paper": {
-        "ppo": {"num_envs": 96, "workers": 16, "rollout_stages": [[32, 1_000_000], [64, 1_000_000], [128, 0]], "total_steps": 435_000_000},
+        "ppo": {
+            "num_envs": 96,
+            "workers": 16,
+            "rollout_stages": [[32, 1_000_000], [64, 1_000_000], [128, 0]],
+            "total_steps": 435_000_000,
+        },
         "run": {"checkpoint_every": 5_000_000, "eval_episodes": 200},
     },
 }
@@ -497,7 +554,9 @@ def _read(path: Path) -> dict[str, Any]:
     except (tomllib.TOMLDecodeError, json.JSONDecodeError) as e:
         raise UserError(f"config {path} is malformed: {e}") from None
     except ImportError:
-        raise UserError(f"config {path}: YAML needs PyYAML (pip install pyyaml); allowed without it: .toml, .json") from None
+        raise UserError(
+            f"config {path}: YAML needs PyYAML (pip install pyyaml); allowed without it: .toml, .json"
+        ) from None
     raise UserError(f"config {path}: unknown format {path.suffix!r}; allowed: .toml, .json, .yaml")
 
 
@@ -525,7 +584,12 @@ def _set(tree: dict[str, Any], dotted: str, value: Any) -> None:
             node = node.setdefault(key, {})
 
 
-def load_config(preset: str | None = None, path: Path | None = None, overrides: list[str] | tuple[str, ...] = (), base: dict | None = None) -> Config:
+def load_config(
+    preset: str | None = None,
+    path: Path | None = None,
+    overrides: list[str] | tuple[str, ...] = (),
+    base: dict | None = None,
+) -> Config:
     """Preset, then file, then `key=value` overrides, validated once at the end."""
     if preset is not None and preset not in PRESETS:
         raise UserError(f"unknown preset {preset!r}; allowed: {', '.join(PRESETS)}")
@@ -543,5 +607,9 @@ def load_config(preset: str | None = None, path: Path | None = None, overrides: 
     except ValidationError as e:
         first = e.errors()[0]
         where = ".".join(str(p) for p in first["loc"])
-        got = f" (got {first.get('input')!r})" if where else ""  # a whole-config check's input is the whole tree
-        raise UserError(f"config{' ' + where if where else ''}: {first['msg'].removeprefix('Value error, ')}{got}") from None
+        got = (
+            f" (got {first.get('input')!r})" if where else ""
+        )  # a whole-config check's input is the whole tree
+        raise UserError(
+            f"config{' ' + where if where else ''}: {first['msg'].removeprefix('Value error, ')}{got}"
+        ) from None

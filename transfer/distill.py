@@ -45,9 +45,23 @@ class PairSet:
     semantic: np.ndarray  # (N, R, R, 3) uint8 semantic frames of the same poses
 
 
-def collect(domain: str = "pybullet-houses", split: str = "train", frames: int = 20_000, resolution: int = 64, seed: int = 0, per_house: int = 100) -> PairSet:
+def collect(
+    domain: str = "pybullet-houses",
+    split: str = "train",
+    frames: int = 20_000,
+    resolution: int = 64,
+    seed: int = 0,
+    per_house: int = 100,
+) -> PairSet:
     """RGB and semantic frames at random free poses (and horizons) of random houses of a split."""
-    env = make_env(domain, split, resolution=resolution, episodes_per_house=per_house, min_start_distance=-1.0, observation="semantic")
+    env = make_env(
+        domain,
+        split,
+        resolution=resolution,
+        episodes_per_house=per_house,
+        min_start_distance=-1.0,
+        observation="semantic",
+    )
     rng = np.random.default_rng(seed)
     rgb = np.zeros((frames, resolution, resolution, 3), np.uint8)
     sem = np.zeros_like(rgb)
@@ -69,7 +83,9 @@ def _merge(parts: list[PairSet]) -> PairSet:
     return PairSet(np.concatenate([p.rgb for p in parts]), np.concatenate([p.semantic for p in parts]))
 
 
-def collect_parallel(domain: str, split: str, frames: int, resolution: int, seed: int, workers: int) -> PairSet:
+def collect_parallel(
+    domain: str, split: str, frames: int, resolution: int, seed: int, workers: int
+) -> PairSet:
     """`collect` split over `workers` processes, as seg_cnn's frames are."""
     return collect_sharded(collect, _merge, domain, split, frames, resolution, seed, workers)
 
@@ -97,11 +113,21 @@ def oracle_targets(semantic: torch.Tensor) -> torch.Tensor:
 def distill_loss(pred_logits: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
     """Soft-label cross-entropy over the 19 class fractions, BCE on the 16 near-goal fractions and the depth channel."""
     cls_t, near_t, depth_t = target[:, :N_CLASSES], target[:, N_CLASSES : N_CLASSES + N_NEAR], target[:, -1:]
-    cls_l, near_l, depth_l = pred_logits[:, :N_CLASSES], pred_logits[:, N_CLASSES : N_CLASSES + N_NEAR], pred_logits[:, -1:]
+    cls_l, near_l, depth_l = (
+        pred_logits[:, :N_CLASSES],
+        pred_logits[:, N_CLASSES : N_CLASSES + N_NEAR],
+        pred_logits[:, -1:],
+    )
     ce = -(cls_t * F.log_softmax(cls_l, dim=1)).sum(1).mean()
-    near = F.binary_cross_entropy_with_logits(near_l, near_t) * N_NEAR  # summed over the channels, like the CE
+    near = (
+        F.binary_cross_entropy_with_logits(near_l, near_t) * N_NEAR
+    )  # summed over the channels, like the CE
     depth = F.binary_cross_entropy_with_logits(depth_l, depth_t)
-    return ce + near + depth, {"ce": float(ce.detach()), "near": float(near.detach()), "depth": float(depth.detach())}
+    return ce + near + depth, {
+        "ce": float(ce.detach()),
+        "near": float(near.detach()),
+        "depth": float(depth.detach()),
+    }
 
 
 def evaluate(net: SemCNN, data: PairSet, batch: int = 512) -> dict[str, float]:
@@ -117,11 +143,17 @@ def evaluate(net: SemCNN, data: PairSet, batch: int = 512) -> dict[str, float]:
             _, parts = distill_loss(logits, t)
             for k in sums:
                 sums[k] += parts[k] * len(x)
-            pred = torch.softmax(logits[:, :N_CLASSES], 1)[:, 1 : 1 + N_NEAR]  # the goal categories' predicted fractions
+            pred = torch.softmax(logits[:, :N_CLASSES], 1)[
+                :, 1 : 1 + N_NEAR
+            ]  # the goal categories' predicted fractions
             p, y = pred >= 0.5, t[:, 1 : 1 + N_NEAR] >= 0.5
             tp, fp, fn = tp + float((p & y).sum()), fp + float((p & ~y).sum()), fn + float((~p & y).sum())
     n = len(data.rgb)
-    return {**{k: v / n for k, v in sums.items()}, "goal_precision": tp / max(tp + fp, 1.0), "goal_recall": tp / max(tp + fn, 1.0)}
+    return {
+        **{k: v / n for k, v in sums.items()},
+        "goal_precision": tp / max(tp + fp, 1.0),
+        "goal_recall": tp / max(tp + fn, 1.0),
+    }
 
 
 def train(
@@ -164,7 +196,16 @@ def train(
 
 def _commit() -> str:
     try:
-        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, cwd=Path(__file__).parent, timeout=10).stdout.strip() or "unknown"
+        return (
+            subprocess.run(
+                ["git", "rev-parse", "HEAD"],
+                capture_output=True,
+                text=True,
+                cwd=Path(__file__).parent,
+                timeout=10,
+            ).stdout.strip()
+            or "unknown"
+        )
     except (OSError, subprocess.SubprocessError):
         return "unknown"
 
@@ -175,7 +216,9 @@ def save(net: SemCNN, path: Path, meta: dict) -> Path:
 
     tensors = {k: v.contiguous() for k, v in net.state_dict().items()}
     meta = {**meta, "tensors_sha256": tensors_sha256(tensors)}
-    return atomic_write_bytes(Path(path), to_bytes(tensors, metadata={"transfer": json.dumps(meta, sort_keys=True)}))
+    return atomic_write_bytes(
+        Path(path), to_bytes(tensors, metadata={"transfer": json.dumps(meta, sort_keys=True)})
+    )
 
 
 def distill_backbone(
@@ -200,7 +243,9 @@ def distill_backbone(
         epochs=epochs,
         seed=seed,
         val=val,
-        on_epoch=lambda e, r: log(f"epoch {e}/{epochs}: " + ", ".join(f"{k} {v:.4f}" for k, v in r.items() if k != "epoch")),
+        on_epoch=lambda e, r: log(
+            f"epoch {e}/{epochs}: " + ", ".join(f"{k} {v:.4f}" for k, v in r.items() if k != "epoch")
+        ),
     )
     meta = {
         "backbone": "sem_cnn",

@@ -113,7 +113,9 @@ class EfficientNetLite0(nn.Module):
         blocks = []
         for s in STAGES:
             for r in range(s.repeats):
-                blocks.append(MBConv(s.kernel, s.stride if r == 0 else 1, s.expand, s.cin if r == 0 else s.cout, s.cout))
+                blocks.append(
+                    MBConv(s.kernel, s.stride if r == 0 else 1, s.expand, s.cin if r == 0 else s.cout, s.cout)
+                )
         self._blocks = nn.ModuleList(blocks)
         self._conv_head = SameConv(STAGES[-1].cout, HEAD, 1)
         self._bn1 = _bn(HEAD)

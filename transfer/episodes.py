@@ -54,7 +54,9 @@ def open_env(
         raise UserError(str(e)) from None
 
 
-def run_episode(env: ObjectNavEnv, agent: Agent, seed: int, on_step: Callable[[dict, int], None] | None = None) -> EpisodeRecord:
+def run_episode(
+    env: ObjectNavEnv, agent: Agent, seed: int, on_step: Callable[[dict, int], None] | None = None
+) -> EpisodeRecord:
     """One seeded episode; the seed fixes house, goal and start, so agents meet the same episodes."""
     try:
         obs, _ = env.reset(seed=seed)
@@ -101,7 +103,9 @@ def evaluate(
         raise UserError(f"episodes must be at least 1, got {episodes}")
     if seed < 0:
         raise UserError(f"seed must be at least 0, got {seed}")
-    return evaluate_agent(domain, make_agent(agent, seed), split, episodes, resolution, seed, on_episode, goals)
+    return evaluate_agent(
+        domain, make_agent(agent, seed), split, episodes, resolution, seed, on_episode, goals
+    )
 
 
 def evaluate_agent(
@@ -125,7 +129,9 @@ def evaluate_agent(
                 records.append(run_episode(env, actor, seed + i))
             except Exception as e:  # one episode's failure must not throw away the ones that finished
                 reason = str(e).splitlines()[0] if str(e) else type(e).__name__
-                raise EvalIncomplete(i, seed + i, reason, records, summarize(records, env.actions) if records else None) from None
+                raise EvalIncomplete(
+                    i, seed + i, reason, records, summarize(records, env.actions) if records else None
+                ) from None
             if on_episode:
                 on_episode(i, records[-1])
     finally:

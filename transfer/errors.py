@@ -39,7 +39,9 @@ def write_refused(e: OSError, path: object, needs: str = "") -> WriteRefused | N
     why = REFUSED_WRITES.get(e.errno or 0)
     if why is None:
         return None
-    return WriteRefused(f"cannot write {path}: {why}{'; ' + needs if needs else ''}; allowed: a path on a device with room that you can write")
+    return WriteRefused(
+        f"cannot write {path}: {why}{'; ' + needs if needs else ''}; allowed: a path on a device with room that you can write"
+    )
 
 
 class EvalIncomplete(UserError):
@@ -49,7 +51,9 @@ class EvalIncomplete(UserError):
     def __init__(self, index: int, seed: int, reason: str, records: list, summary: dict | None) -> None:
         self.index, self.seed, self.records, self.summary = index, seed, records, summary
         done = f"SR {summary['success_rate']:.3f}, SPL {summary['spl']:.3f}" if summary else "none finished"
-        super().__init__(f"episode {index} (seed {seed}) failed: {reason}; the {index} episodes before it are kept ({done})")
+        super().__init__(
+            f"episode {index} (seed {seed}) failed: {reason}; the {index} episodes before it are kept ({done})"
+        )
 
 
 class RunInterrupted(KeyboardInterrupt):
@@ -57,8 +61,14 @@ class RunInterrupted(KeyboardInterrupt):
 
     def __init__(self, run: str, step: int, checkpoint: int | None, db: object) -> None:
         self.run, self.step, self.checkpoint, self.db = run, step, checkpoint, db
-        where = f"from its checkpoint at step {checkpoint}" if checkpoint is not None else "from the start (no checkpoint yet)"
-        super().__init__(f"interrupted: run {run} at step {step}; `transfer resume {run} --db {db}` continues it {where}")
+        where = (
+            f"from its checkpoint at step {checkpoint}"
+            if checkpoint is not None
+            else "from the start (no checkpoint yet)"
+        )
+        super().__init__(
+            f"interrupted: run {run} at step {step}; `transfer resume {run} --db {db}` continues it {where}"
+        )
 
 
 @dataclass(frozen=True)

@@ -75,7 +75,9 @@ class PolicyAgent:
         feats = self.policy.encode(torch.from_numpy(obs["rgb"])[None])
         goal = torch.tensor([self._rows[int(obs["goal"])]])
         out = self.policy.act(feats, goal, self._prev, self._hidden, self._mask)
-        action = torch.multinomial(torch.softmax(out.logits.reshape(1, -1), -1), 1, generator=self._gen).reshape(1)
+        action = torch.multinomial(
+            torch.softmax(out.logits.reshape(1, -1), -1), 1, generator=self._gen
+        ).reshape(1)
         self._hidden, self._prev, self._mask = out.hidden, action, torch.ones(1)
         if out.probs is not None:
             p = out.probs.reshape(-1).double()
@@ -89,7 +91,9 @@ class PolicyAgent:
         return (None if self._usage_sum is None else self._usage_sum.numpy()), self._usage_steps
 
 
-def load_run_policy(store: RunStore, run: str, checkpoint: str = "latest") -> tuple[EmbCLIPPolicy, Config, int]:
+def load_run_policy(
+    store: RunStore, run: str, checkpoint: str = "latest"
+) -> tuple[EmbCLIPPolicy, Config, int]:
     """A run's policy at a checkpoint ('latest' or a step)."""
     cfg = Config.model_validate(store.get(run)["config"])
     ck = load_checkpoint(choose_checkpoint(store, run, checkpoint, f"run {run}")["path"])
@@ -143,8 +147,12 @@ class _Played:
     actions: tuple[str, ...]
 
 
-def _play(policy: EmbCLIPPolicy, domain: str, split: str, resolution: int, seed: int, first: int, last: int) -> _Played:
-    env = open_env(domain, split, resolution, observation=observation_of(policy.cfg))  # an oracle's privileged frames
+def _play(
+    policy: EmbCLIPPolicy, domain: str, split: str, resolution: int, seed: int, first: int, last: int
+) -> _Played:
+    env = open_env(
+        domain, split, resolution, observation=observation_of(policy.cfg)
+    )  # an oracle's privileged frames
     agent = PolicyAgent(policy, seed=seed)
     try:
         manifest = episode_manifest(env, last, first)
@@ -167,7 +175,9 @@ def _pool(workers: int) -> ProcessPoolExecutor:
     curve's next checkpoint finds them warm, as one process would. Spawned, not forked: the
     parent may hold a renderer and torch's thread pool."""
     if workers not in _POOLS:
-        _POOLS[workers] = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_worker_init, initargs=(os.getpid(),))
+        _POOLS[workers] = ProcessPoolExecutor(
+            workers, mp_context=mp.get_context("spawn"), initializer=_worker_init, initargs=(os.getpid(),)
+        )
     return _POOLS[workers]
 
 
@@ -198,7 +208,15 @@ def _exit_with(parent: int) -> None:
     os._exit(1)
 
 
-def evaluate_policy(policy: EmbCLIPPolicy, domain: str, split: str, episodes: int, resolution: int, seed: int = 0, workers: int = 1) -> PolicyEval:
+def evaluate_policy(
+    policy: EmbCLIPPolicy,
+    domain: str,
+    split: str,
+    episodes: int,
+    resolution: int,
+    seed: int = 0,
+    workers: int = 1,
+) -> PolicyEval:
     """Manifest episodes 0..episodes-1 of a split; `seed` seeds only the agent's action sampling.
     With `workers` > 1 the manifest is cut into that many runs of episodes, each played in its own
     process, with the same seeds as in one."""
@@ -210,11 +228,16 @@ def evaluate_policy(policy: EmbCLIPPolicy, domain: str, split: str, episodes: in
         bounds = [episodes * w // workers for w in range(workers + 1)]
         for attempt in (1, 2):
             try:
-                futures = [_pool(workers).submit(_play, policy, domain, split, resolution, seed, a, b) for a, b in zip(bounds, bounds[1:])]
+                futures = [
+                    _pool(workers).submit(_play, policy, domain, split, resolution, seed, a, b)
+                    for a, b in zip(bounds, bounds[1:])
+                ]
                 parts = [f.result() for f in futures]
                 break
             except BrokenProcessPool:
-                _retire(workers)  # a worker died (killed, out of memory), maybe while idle: once more on a fresh pool
+                _retire(
+                    workers
+                )  # a worker died (killed, out of memory), maybe while idle: once more on a fresh pool
                 if attempt == 2:
                     raise
             except BaseException:
@@ -263,7 +286,9 @@ def check_goals_known(policy: EmbCLIPPolicy, run: str, domain: str) -> None:
     except (DomainError, SimUnavailable) as e:
         raise UserError(str(e)) from None
     if missing:
-        raise UserError(f"run {run} knows no goal {', '.join(missing)} of {domain}; adapt it first (its goals: {', '.join(policy.goal_names)})")
+        raise UserError(
+            f"run {run} knows no goal {', '.join(missing)} of {domain}; adapt it first (its goals: {', '.join(policy.goal_names)})"
+        )
 
 
 def record_eval(
@@ -286,10 +311,25 @@ def record_eval(
     if seed < 0:
         raise UserError(f"seed must be at least 0, got {seed}")
     check_goals_known(policy, run, domain)
-    config = {"run": run, "checkpoint": step, "domain": domain, "split": split, "episodes": episodes, "seed": seed}
+    config = {
+        "run": run,
+        "checkpoint": step,
+        "domain": domain,
+        "split": split,
+        "episodes": episodes,
+        "seed": seed,
+    }
     eval_id = store.create_run("eval", config, seed, parent=run)
     try:
-        result = evaluate_policy(policy, domain, split, episodes, resolution, seed, eval_workers(episodes) if workers is None else workers)
+        result = evaluate_policy(
+            policy,
+            domain,
+            split,
+            episodes,
+            resolution,
+            seed,
+            eval_workers(episodes) if workers is None else workers,
+        )
         store.add_episodes(eval_id, episode_rows(result.records))
         summary = {**result.summary, "manifest": result.digest}
         if result.usage is not None:
@@ -301,7 +341,9 @@ def record_eval(
     return eval_id, summary
 
 
-def stored_eval(store: RunStore, run: str, step: int, domain: str, split: str, episodes: int, seed: int) -> str | None:
+def stored_eval(
+    store: RunStore, run: str, step: int, domain: str, split: str, episodes: int, seed: int
+) -> str | None:
     """A finished evaluation of exactly this (run, checkpoint, domain, split, episodes, seed) made
     by this code version, if the registry holds one (the oldest). With the manifest fixed and the
     seed seeding only the action sampling, playing it again gives the same episodes: a second
@@ -310,14 +352,34 @@ def stored_eval(store: RunStore, run: str, step: int, domain: str, split: str, e
     version = code_version()
     if version == "unknown" or version.endswith("-dirty"):
         return None
-    config = {"run": run, "checkpoint": step, "domain": domain, "split": split, "episodes": episodes, "seed": seed}
+    config = {
+        "run": run,
+        "checkpoint": step,
+        "domain": domain,
+        "split": split,
+        "episodes": episodes,
+        "seed": seed,
+    }
     for row in store.list_runs("eval"):
-        if row["status"] == "finished" and row["parent"] == run and row["config"] == config and row["code_version"] == version:
+        if (
+            row["status"] == "finished"
+            and row["parent"] == run
+            and row["config"] == config
+            and row["code_version"] == version
+        ):
             return row["id"]
     return None
 
 
-def eval_run(run: str, db: Path, domain: str | None, split: str, episodes: int, checkpoint: str = "latest", seed: int = 0) -> tuple[str, dict]:
+def eval_run(
+    run: str,
+    db: Path,
+    domain: str | None,
+    split: str,
+    episodes: int,
+    checkpoint: str = "latest",
+    seed: int = 0,
+) -> tuple[str, dict]:
     """`transfer eval --run`: a run's checkpoint on manifest episodes, recorded as an eval run.
     `--run RUN:STEP` names the step as `adapt --from` and `sweep --from` do; with `--checkpoint`
     as well, the two must agree."""
@@ -328,4 +390,6 @@ def eval_run(run: str, db: Path, domain: str | None, split: str, episodes: int, 
             raise UserError(f"--run {run}:{step_ref} and --checkpoint {checkpoint} name two steps; give one")
         checkpoint = step_ref
     policy, cfg, step = load_run_policy(store, run, checkpoint)
-    return record_eval(store, run, step, policy, domain or cfg.domain.name, split, episodes, cfg.domain.resolution, seed)
+    return record_eval(
+        store, run, step, policy, domain or cfg.domain.name, split, episodes, cfg.domain.resolution, seed
+    )

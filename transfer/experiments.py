@@ -16,7 +16,17 @@ from transfer.config import paper_name
 from transfer.errors import UserError
 from transfer.io import atomic_write_bytes
 from transfer.report import plots
-from transfer.report.collect import adapted_label, best_trials, curves, pretrain_id, pretrain_label, source_usage, sweep_config, table_rows, usage
+from transfer.report.collect import (
+    adapted_label,
+    best_trials,
+    curves,
+    pretrain_id,
+    pretrain_label,
+    source_usage,
+    sweep_config,
+    table_rows,
+    usage,
+)
 from transfer.report.pictures import draw_topdown
 from transfer.report.table import FORMATS, build_table, split_by_goal
 from transfer.runs.refs import refuse_oracle, run_of
@@ -26,7 +36,15 @@ from transfer.runs.store import RunStore
 SPLITS = {"goal": split_by_goal}
 
 
-def export(db: Path, sweeps: list[str], runs: list[str], fmt: str, out: Path | None = None, allow_oracle: bool = False, by: str | None = None) -> str:
+def export(
+    db: Path,
+    sweeps: list[str],
+    runs: list[str],
+    fmt: str,
+    out: Path | None = None,
+    allow_oracle: bool = False,
+    by: str | None = None,
+) -> str:
     """The comparison table in one format (md, csv, latex, json); written atomically to `out` if given.
 
     Rows whose agent was pretrained on privileged perception (an oracle backbone) are refused
@@ -41,7 +59,9 @@ def export(db: Path, sweeps: list[str], runs: list[str], fmt: str, out: Path | N
     if not Path(db).exists():
         raise UserError(f"no registry at {db}; run `transfer pretrain` first or pass --db")
     store = RunStore.open(db)
-    for source in [run_of(sweep_config(store, s)["source"]) for s in sweeps] + [pretrain_id(store, r) for r in runs]:
+    for source in [run_of(sweep_config(store, s)["source"]) for s in sweeps] + [
+        pretrain_id(store, r) for r in runs
+    ]:
         refuse_oracle(store.get(source), allow_oracle)
     rows = table_rows(store, sweeps, runs)
     text = FORMATS[fmt](build_table(SPLITS[by](rows) if by else rows))
@@ -52,7 +72,11 @@ def export(db: Path, sweeps: list[str], runs: list[str], fmt: str, out: Path | N
 
 # What `plot` writes only when its sweeps have it: a pretraining curve (not for shipped agents
 # that came without one) and the codebook's usage (not for EmbCLIP alone).
-OPTIONAL_PLOTS = {"pretrain_curves": "pretrain-curves.png", "codebook_usage": "codebook-usage.png", "codebook": "codebook.json"}
+OPTIONAL_PLOTS = {
+    "pretrain_curves": "pretrain-curves.png",
+    "codebook_usage": "codebook-usage.png",
+    "codebook": "codebook.json",
+}
 
 
 def plot(db: Path, sweeps: list[str], out_dir: Path) -> dict[str, Path]:
@@ -64,7 +88,9 @@ def plot(db: Path, sweeps: list[str], out_dir: Path) -> dict[str, Path]:
     cfgs = {s: sweep_config(store, s) for s in sweeps}
     pre: dict[str, list[str]] = {}
     ada: dict[str, list[str]] = {}
-    styles: dict[str, tuple[str, str]] = {}  # label -> (paper model, fine-tuned part): one colour a model in every figure
+    styles: dict[
+        str, tuple[str, str]
+    ] = {}  # label -> (paper model, fine-tuned part): one colour a model in every figure
     usages: dict[str, np.ndarray] = {}
     diag: dict[str, dict] = {}
     maps: list[tuple[str, Path]] = []
@@ -86,7 +112,9 @@ def plot(db: Path, sweeps: list[str], out_dir: Path) -> dict[str, Path]:
         u_src = source_usage(store, src)
         u_zero = usage(store, next(iter(c["summary"]["zero_shot"].values())))
         u_ada = usage(store, best[0]["test_eval"])
-        if u_src is not None and u_zero is not None and u_ada is not None:  # a codebook agent's evaluations all carry usage
+        if (
+            u_src is not None and u_zero is not None and u_ada is not None
+        ):  # a codebook agent's evaluations all carry usage
             usages.update(
                 {
                     f"{name}: pretrain ({src['config']['domain']['name']})": u_src,
@@ -104,15 +132,29 @@ def plot(db: Path, sweeps: list[str], out_dir: Path) -> dict[str, Path]:
             }
         maps.append((adapted, _topdown(store, best[0]["test_eval"], out_dir / f"topdown-{s}.png")))
     paths: dict[str, Path] = {}
-    if pre_curves := curves(store, pre):  # none when every source is a shipped agent that came without its curve
+    if pre_curves := curves(
+        store, pre
+    ):  # none when every source is a shipped agent that came without its curve
         paths["pretrain_curves"] = plots.plot_curves(
-            pre_curves, out_dir / OPTIONAL_PLOTS["pretrain_curves"], title="pretraining (train SR, last 100 episodes)", styles=styles
+            pre_curves,
+            out_dir / OPTIONAL_PLOTS["pretrain_curves"],
+            title="pretraining (train SR, last 100 episodes)",
+            styles=styles,
         )
-    paths["adapt_curves"] = plots.plot_curves(curves(store, ada), out_dir / "adapt-curves.png", title="adaptation (train SR, last 100 episodes)", styles=styles)
+    paths["adapt_curves"] = plots.plot_curves(
+        curves(store, ada),
+        out_dir / "adapt-curves.png",
+        title="adaptation (train SR, last 100 episodes)",
+        styles=styles,
+    )
     paths["topdown"] = plots.plot_topdown_grid(maps, out_dir / "topdown.png")
     if usages:
-        paths["codebook_usage"] = plots.plot_usage_heatmap(usages, out_dir / OPTIONAL_PLOTS["codebook_usage"], title="mean code usage (16 x 16)")
-        paths["codebook"] = atomic_write_bytes(out_dir / OPTIONAL_PLOTS["codebook"], json.dumps(diag, indent=1).encode())
+        paths["codebook_usage"] = plots.plot_usage_heatmap(
+            usages, out_dir / OPTIONAL_PLOTS["codebook_usage"], title="mean code usage (16 x 16)"
+        )
+        paths["codebook"] = atomic_write_bytes(
+            out_dir / OPTIONAL_PLOTS["codebook"], json.dumps(diag, indent=1).encode()
+        )
     # The optional pictures a plot of other sweeps wrote into the same folder would otherwise stay
     # beside this one's, looking like its own.
     for key, file in OPTIONAL_PLOTS.items():

@@ -21,10 +21,14 @@ from torch import Tensor, nn
 
 class _MaskedGRU(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, x: Tensor, h0: Tensor, masks: Tensor, w_ih: Tensor, w_hh: Tensor, b_ih: Tensor, b_hh: Tensor) -> tuple[Tensor, Tensor]:
+    def forward(
+        ctx, x: Tensor, h0: Tensor, masks: Tensor, w_ih: Tensor, w_hh: Tensor, b_ih: Tensor, b_hh: Tensor
+    ) -> tuple[Tensor, Tensor]:
         t_len, b, _ = x.shape
         hid = h0.shape[1]
-        gi = torch.addmm(b_ih, x.reshape(t_len * b, -1), w_ih.t()).view(t_len, b, 3 * hid)  # all input projections: one product
+        gi = torch.addmm(b_ih, x.reshape(t_len * b, -1), w_ih.t()).view(
+            t_len, b, 3 * hid
+        )  # all input projections: one product
         out = x.new_empty(t_len, b, hid)
         prev = x.new_empty(t_len, b, hid)  # the (masked) state each step started from
         gates = x.new_empty(t_len, b, 3 * hid)  # r, z, n after their nonlinearities
@@ -63,7 +67,9 @@ class _MaskedGRU(torch.autograd.Function):
             d_az = dh * (hp - n) * z * (1 - z)
             d_gi[t, :, :hid], d_gi[t, :, hid : 2 * hid], d_gi[t, :, 2 * hid :] = d_ar, d_az, d_an
             d_gh[t, :, :hid], d_gh[t, :, hid : 2 * hid], d_gh[t, :, 2 * hid :] = d_ar, d_az, d_an * r
-            dh = (dh * z + d_gh[t] @ w_hh) * masks[t].unsqueeze(1)  # through h = ... + z * hp, and hp = h_{t-1} * mask
+            dh = (dh * z + d_gh[t] @ w_hh) * masks[t].unsqueeze(
+                1
+            )  # through h = ... + z * hp, and hp = h_{t-1} * mask
         need = ctx.needs_input_grad
         rows_gi, rows_gh = d_gi.view(t_len * b, -1), d_gh.view(t_len * b, -1)
         dx = (rows_gi @ w_ih).view_as(x) if need[0] else None
@@ -82,7 +88,9 @@ def masked_gru(gru: nn.GRU, x: Tensor, h0: Tensor, masks: Tensor) -> tuple[Tenso
     if gru.num_layers != 1 or gru.bidirectional or gru.batch_first or not gru.bias:
         raise ValueError("masked_gru supports a one-layer, unidirectional, sequence-first GRU with biases")
     dtype = x.dtype
-    if torch.is_autocast_enabled(x.device.type):  # under autocast, run in its dtype: inputs and weights cast alike
+    if torch.is_autocast_enabled(
+        x.device.type
+    ):  # under autocast, run in its dtype: inputs and weights cast alike
         dtype = torch.get_autocast_dtype(x.device.type)
     w = [p.to(dtype) for p in (gru.weight_ih_l0, gru.weight_hh_l0, gru.bias_ih_l0, gru.bias_hh_l0)]
     return _MaskedGRU.apply(x.to(dtype), h0.to(dtype), masks.to(dtype), *w)

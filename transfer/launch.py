@@ -59,7 +59,9 @@ def spawn(argv: list[str], nproc: int) -> None:
     """Run `python -m cli ARGV` as `nproc` local ranks; returns when all exit 0, else raises RanksFailed."""
     if nproc < 1:
         raise UserError(f"--nproc {nproc}: allowed: 1 or more")
-    logging.getLogger("torch.distributed.elastic").setLevel(logging.CRITICAL)  # its notes; a failure comes back as RanksFailed
+    logging.getLogger("torch.distributed.elastic").setLevel(
+        logging.CRITICAL
+    )  # its notes; a failure comes back as RanksFailed
     config = LaunchConfig(
         min_nodes=1,
         max_nodes=1,
@@ -77,11 +79,20 @@ def spawn(argv: list[str], nproc: int) -> None:
         with _env(OMP_NUM_THREADS=threads):
             elastic_launch(config, sys.executable)("-m", "cli", *argv)
     except ChildFailedError as e:
-        raise RanksFailed([RankFailure(r, f.pid, f.exitcode, f.signal_name() if f.exitcode < 0 else None) for r, f in sorted(e.failures.items())]) from None
+        raise RanksFailed(
+            [
+                RankFailure(r, f.pid, f.exitcode, f.signal_name() if f.exitcode < 0 else None)
+                for r, f in sorted(e.failures.items())
+            ]
+        ) from None
 
 
 def adapt(
-    db: Path, request: AdaptRequest, on_plan: Callable | None = None, on_update: Callable | None = None, on_start: Callable[[str], None] | None = None
+    db: Path,
+    request: AdaptRequest,
+    on_plan: Callable | None = None,
+    on_update: Callable | None = None,
+    on_start: Callable[[str], None] | None = None,
 ) -> str:
     """`transfer adapt` on every rank alike: rank 0 plans (reads the registry), all train, rank 0 writes."""
     try:
@@ -101,7 +112,11 @@ def adapt(
             on_plan(plan)
         if distributed.is_main():
             return adapt_run(plan, db, on_update=on_update, on_start=on_start)
-        policy, _ = build_adapted(plan)  # the same weights and freezing as rank 0's; the frozen check is rank 0's
-        return training.train_run(store=None, run=None, cfg=plan.cfg, policy=policy, db=db, start=None, on_update=None)  # rank 0 writes
+        policy, _ = build_adapted(
+            plan
+        )  # the same weights and freezing as rank 0's; the frozen check is rank 0's
+        return training.train_run(
+            store=None, run=None, cfg=plan.cfg, policy=policy, db=db, start=None, on_update=None
+        )  # rank 0 writes
     finally:
         distributed.shutdown()

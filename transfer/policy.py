@@ -40,11 +40,15 @@ class PolicyOutput:
     value: Tensor  # (T, B); (B,) from act()
     hidden: Tensor  # (B, hidden), the GRU state after the last step
     probs: Tensor | None  # (T, B, K) code probabilities before dropout; None without a codebook
-    conditioned: Tensor | None = None  # (T, B, E) the goal-conditioned embedding before the bottleneck (forward only)
+    conditioned: Tensor | None = (
+        None  # (T, B, E) the goal-conditioned embedding before the bottleneck (forward only)
+    )
 
 
 class EmbCLIPPolicy(nn.Module):
-    def __init__(self, cfg: ModelConfig, goal_names: Sequence[str], n_actions: int = 6, image_size: int = 64) -> None:
+    def __init__(
+        self, cfg: ModelConfig, goal_names: Sequence[str], n_actions: int = 6, image_size: int = 64
+    ) -> None:
         super().__init__()
         if not goal_names or len(set(goal_names)) != len(goal_names):
             raise ValueError(f"goal_names must be non-empty and unique, got {list(goal_names)}")
@@ -92,7 +96,9 @@ class EmbCLIPPolicy(nn.Module):
         return groups
 
     def train(self, mode: bool = True) -> EmbCLIPPolicy:
-        super().train(mode)  # Backbone.train keeps a frozen encoder (its requires_grad, set by the freeze plan) in eval mode
+        super().train(
+            mode
+        )  # Backbone.train keeps a frozen encoder (its requires_grad, set by the freeze plan) in eval mode
         return self
 
     # ----- encoding -----------------------------------------------------------------------
@@ -122,11 +128,15 @@ class EmbCLIPPolicy(nn.Module):
         n = feats.shape[0]
         v = self.compressor(feats)  # (N, 32, 7, 7)
         probs = None
-        if self.cfg.bottleneck == "codebook_visual":  # ablation: bottleneck the visual map alone, before the goal
+        if (
+            self.cfg.bottleneck == "codebook_visual"
+        ):  # ablation: bottleneck the visual map alone, before the goal
             flat, probs = self._codebook(v.flatten(1))
             v = flat.view(n, 32, 7, 7)
         g = self.goal_embed(goal)[:, :, None, None].expand(-1, -1, *v.shape[-2:])  # tiled over 7 x 7
-        return torch.cat([self.combiner(torch.cat([v, g], dim=1)).flatten(1), self.action_embed(prev_action)], dim=1), probs
+        return torch.cat(
+            [self.combiner(torch.cat([v, g], dim=1)).flatten(1), self.action_embed(prev_action)], dim=1
+        ), probs
 
     def _bottleneck(self, e: Tensor, probs: Tensor | None) -> tuple[Tensor, Tensor | None]:
         """condition()'s output -> GRU input (N, E) and code probabilities (N, K) or None."""
@@ -155,7 +165,9 @@ class EmbCLIPPolicy(nn.Module):
         return found
 
     # ----- recurrence ---------------------------------------------------------------------
-    def forward(self, feats: Tensor, goal: Tensor, prev_action: Tensor, hidden: Tensor, masks: Tensor) -> PolicyOutput:
+    def forward(
+        self, feats: Tensor, goal: Tensor, prev_action: Tensor, hidden: Tensor, masks: Tensor
+    ) -> PolicyOutput:
         """feats (T, B, C, 7, 7), goal/prev_action (T, B) long, hidden (B, H), masks (T, B) float.
 
         masks[t, b] == 0 starts a new episode at step t: the state is multiplied by masks[t]
@@ -175,10 +187,14 @@ class EmbCLIPPolicy(nn.Module):
             conditioned=conditioned.view(t_len, b, -1),
         )
 
-    def act(self, feats: Tensor, goal: Tensor, prev_action: Tensor, hidden: Tensor, masks: Tensor) -> PolicyOutput:
+    def act(
+        self, feats: Tensor, goal: Tensor, prev_action: Tensor, hidden: Tensor, masks: Tensor
+    ) -> PolicyOutput:
         """One rollout step: feats (B, C, 7, 7), goal/prev_action/masks (B,); outputs lose the T axis."""
         out = self.forward(feats[None], goal[None], prev_action[None], hidden, masks[None])
-        return PolicyOutput(out.logits[0], out.value[0], out.hidden, None if out.probs is None else out.probs[0])
+        return PolicyOutput(
+            out.logits[0], out.value[0], out.hidden, None if out.probs is None else out.probs[0]
+        )
 
     def initial_hidden(self, batch: int) -> Tensor:
         """(B, hidden) zeros, on the policy's device."""
@@ -188,4 +204,6 @@ class EmbCLIPPolicy(nn.Module):
 def build_policy(cfg: Config) -> EmbCLIPPolicy:
     """A run's initial policy: the same seed gives the same initial parameters."""
     torch.manual_seed(cfg.run.seed)
-    return EmbCLIPPolicy(cfg.model, domain_spec(cfg.domain.name).goal_categories, image_size=cfg.domain.resolution)
+    return EmbCLIPPolicy(
+        cfg.model, domain_spec(cfg.domain.name).goal_categories, image_size=cfg.domain.resolution
+    )

@@ -38,24 +38,42 @@ class SweepSpec:
     overrides: tuple[str, ...] = ()
     val_episodes: int = 20
     test_episodes: int = 50
-    allow_oracle: bool = False  # a source trained on privileged perception (a diagnostic) is refused unless set
+    allow_oracle: bool = (
+        False  # a source trained on privileged perception (a diagnostic) is refused unless set
+    )
     # The seeds the lr is chosen on; the other seeds run at the chosen lr only. Empty: every
     # (lr, seed) of the grid runs and the lr is chosen on all of them.
     lr_seeds: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
         if self.val_episodes < 1 or self.test_episodes < 1:
-            raise UserError(f"--val-episodes and --test-episodes must be at least 1, got {self.val_episodes} and {self.test_episodes}")
+            raise UserError(
+                f"--val-episodes and --test-episodes must be at least 1, got {self.val_episodes} and {self.test_episodes}"
+            )
         stray = sorted(set(self.lr_seeds) - set(self.seeds))
         if stray:
-            raise UserError(f"--lr-seeds {','.join(map(str, stray))} not in --seeds {','.join(map(str, self.seeds))}; allowed: a subset of --seeds")
-        if set(self.lr_seeds) == set(self.seeds):  # every seed chooses: the plain grid, and its key, so its sweep resumes
+            raise UserError(
+                f"--lr-seeds {','.join(map(str, stray))} not in --seeds {','.join(map(str, self.seeds))}; allowed: a subset of --seeds"
+            )
+        if set(self.lr_seeds) == set(
+            self.seeds
+        ):  # every seed chooses: the plain grid, and its key, so its sweep resumes
             object.__setattr__(self, "lr_seeds", ())
 
-    def adapt_request(self, lr: float, seed: int | None = None, overrides: tuple[str, ...] | None = None) -> AdaptRequest:
+    def adapt_request(
+        self, lr: float, seed: int | None = None, overrides: tuple[str, ...] | None = None
+    ) -> AdaptRequest:
         """The adaptation one trial runs: this sweep's source, domain and freezing at (lr, seed)."""
         return AdaptRequest(
-            self.source, self.domain, self.freeze, self.unfreeze, lr, self.preset, self.overrides if overrides is None else overrides, seed, self.allow_oracle
+            self.source,
+            self.domain,
+            self.freeze,
+            self.unfreeze,
+            lr,
+            self.preset,
+            self.overrides if overrides is None else overrides,
+            seed,
+            self.allow_oracle,
         )
 
     def choice_seeds(self) -> tuple[int, ...]:

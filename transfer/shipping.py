@@ -27,7 +27,18 @@ from transfer.report.collect import pretrain_label
 from transfer.runs.checkpoints import load_checkpoint, save_checkpoint
 from transfer.runs.folders import META, MODEL, to_json
 from transfer.runs.refs import branch_lineage, source_checkpoint
-from transfer.runs.shipped import CHECKPOINT, CURVE_METRIC, CURVE_POINTS, NAME, PROVENANCE, Provenance, Stage, ValScores, imported_provenance, shipped_root
+from transfer.runs.shipped import (
+    CHECKPOINT,
+    CURVE_METRIC,
+    CURVE_POINTS,
+    NAME,
+    PROVENANCE,
+    Provenance,
+    Stage,
+    ValScores,
+    imported_provenance,
+    shipped_root,
+)
 from transfer.runs.store import RunStore
 
 
@@ -77,7 +88,12 @@ def _stages(chain: list[tuple[dict[str, Any], int | None]]) -> tuple[Stage, ...]
     root = imported_provenance(chain[0][0])
     earlier = tuple(Stage.model_validate(s) for s in root.get("branched_from", ())) if root else ()
     return earlier + tuple(
-        Stage(run=f"pretrained:{root['name']}" if i == 0 and root else r["id"], command=_command(chain, i), commit=r["code_version"], until_step=until)
+        Stage(
+            run=f"pretrained:{root['name']}" if i == 0 and root else r["id"],
+            command=_command(chain, i),
+            commit=r["code_version"],
+            until_step=until,
+        )
         for i, (r, until) in enumerate(chain)
         if until is not None
     )
@@ -96,15 +112,21 @@ def _swap_in(tmp: Path, final: Path, replace: bool, name: str) -> None:
     except OSError:
         if old is not None and not final.exists():
             os.rename(old, final)
-        raise UserError(f"--name {name}: {final} appeared while this agent was written; pass --replace to overwrite it") from None
+        raise UserError(
+            f"--name {name}: {final} appeared while this agent was written; pass --replace to overwrite it"
+        ) from None
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)
 
 
-def ship_run(db: Path, ref: str, name: str, root: Path | None = None, replace: bool = False) -> tuple[Provenance, Path]:
+def ship_run(
+    db: Path, ref: str, name: str, root: Path | None = None, replace: bool = False
+) -> tuple[Provenance, Path]:
     """Write `ref`'s checkpoint as the shipped agent `name` under `root`; returns its provenance and folder."""
     if not NAME.fullmatch(name):
-        raise UserError(f"--name {name!r}: allowed: lower-case letters, digits, '-' and '_', starting with a letter or digit (at most 40)")
+        raise UserError(
+            f"--name {name!r}: allowed: lower-case letters, digits, '-' and '_', starting with a letter or digit (at most 40)"
+        )
     root = shipped_root() if root is None else Path(root)
     final = root / name
     if final.exists() and not replace:
@@ -113,7 +135,9 @@ def ship_run(db: Path, ref: str, name: str, root: Path | None = None, replace: b
     row, ck_row = source_checkpoint(store, ref, "--run")
     config: dict[str, Any] = row["config"]
     if is_oracle(config):
-        raise UserError(f"run {row['id']} was trained on privileged perception (backbone {config['model']['backbone']}); only agents that see frames ship")
+        raise UserError(
+            f"run {row['id']} was trained on privileged perception (backbone {config['model']['backbone']}); only agents that see frames ship"
+        )
     if not shipped_weights(config["model"]):
         raise UserError(
             f"run {row['id']} loads its backbone from {config['model']['backbone_weights']}, a file that does not ship; "
@@ -121,7 +145,11 @@ def ship_run(db: Path, ref: str, name: str, root: Path | None = None, replace: b
         )
     ck = load_checkpoint(ck_row["path"])
     scored = val_eval(store, row["id"], ck.step, config["domain"]["name"])
-    val = ValScores(success_rate=scored["summary"]["success_rate"], spl=scored["summary"]["spl"], episodes=scored["config"]["episodes"])
+    val = ValScores(
+        success_rate=scored["summary"]["success_rate"],
+        spl=scored["summary"]["spl"],
+        episodes=scored["config"]["episodes"],
+    )
     chain = branch_lineage(store, row["id"])
     # The whole curve of a branched run: each earlier stage's up to where the next began.
     curve = [
@@ -135,7 +163,9 @@ def ship_run(db: Path, ref: str, name: str, root: Path | None = None, replace: b
     tmp = root / f".tmp-{name}-{secrets.token_hex(4)}"
     tmp.mkdir()
     try:
-        written = save_checkpoint(tmp, ck.step, ck.model_state, {}, ck.config, {"shipped": name, "source_run": row["id"]})
+        written = save_checkpoint(
+            tmp, ck.step, ck.model_state, {}, ck.config, {"shipped": name, "source_run": row["id"]}
+        )
         os.rename(written, tmp / CHECKPOINT)
         meta = json.loads((tmp / CHECKPOINT / META).read_text())  # save_checkpoint hashed what it wrote
         prov = Provenance(

@@ -63,11 +63,27 @@ def run_trial(db: Path, spec: SweepSpec, sweep: str, lr: float, seed: int) -> No
         eval_id = store.get(run)["summary"]["val_eval"]
         summary = store.get(eval_id)["summary"]
     except Exception as e:
-        sweeps.set_trial(store, sweep, lr, seed, {"status": "crashed", "ended": time.time(), "error": f"{type(e).__name__}: {e}".splitlines()[0]})
+        sweeps.set_trial(
+            store,
+            sweep,
+            lr,
+            seed,
+            {"status": "crashed", "ended": time.time(), "error": f"{type(e).__name__}: {e}".splitlines()[0]},
+        )
         raise
     # One transaction: a trial is finished with its val score, or not finished at all.
     sweeps.set_trial(
-        store, sweep, lr, seed, {"status": "finished", "ended": time.time(), "val_eval": eval_id, "val_sr": summary["success_rate"], "val_spl": summary["spl"]}
+        store,
+        sweep,
+        lr,
+        seed,
+        {
+            "status": "finished",
+            "ended": time.time(),
+            "val_eval": eval_id,
+            "val_sr": summary["success_rate"],
+            "val_spl": summary["spl"],
+        },
     )
 
 
@@ -93,7 +109,9 @@ def trial_threads(jobs: int, cpus: int | None = None) -> int:
 
 def _worker(db: str, spec: dict, sweep: str, threads: int) -> None:
     torch.set_num_threads(threads)
-    fields: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in spec.items()}  # tuples, as the frozen spec holds them
+    fields: dict[str, Any] = {
+        k: tuple(v) if isinstance(v, list) else v for k, v in spec.items()
+    }  # tuples, as the frozen spec holds them
     work(Path(db), SweepSpec(**fields), sweep)
 
 
@@ -106,7 +124,12 @@ def best_lr(rows: list[dict]) -> float:
     for r in rows:
         by_lr.setdefault(r["lr"], []).append(r)
     score = {
-        lr: (round(sum(t["val_sr"] for t in ts) / len(ts), 9), round(sum(t["val_spl"] for t in ts) / len(ts), 9), -lr) for lr, ts in by_lr.items()
+        lr: (
+            round(sum(t["val_sr"] for t in ts) / len(ts), 9),
+            round(sum(t["val_spl"] for t in ts) / len(ts), 9),
+            -lr,
+        )
+        for lr, ts in by_lr.items()
     }  # rounded: 0.1 + 0.2 ties 0.15 + 0.15
     return max(score, key=score.__getitem__)
 
@@ -124,20 +147,44 @@ def finalise(db: Path, spec: SweepSpec, sweep: str) -> None:
     lr = chosen_lr(rows, spec)
     for t in (t for t in rows if t["lr"] == lr and t["test_eval"] is None):
         policy, cfg, step = load_run_policy(store, t["run"])
-        eval_id, _ = record_eval(store, t["run"], step, policy, spec.domain, "test", spec.test_episodes, cfg.domain.resolution, t["seed"])
+        eval_id, _ = record_eval(
+            store,
+            t["run"],
+            step,
+            policy,
+            spec.domain,
+            "test",
+            spec.test_episodes,
+            cfg.domain.resolution,
+            t["seed"],
+        )
         sweeps.set_test_eval(store, sweep, lr, t["seed"], eval_id)
     summary = sweeps.sweep_row(store, sweep)["summary"]
     zero = dict(summary.get("zero_shot", {}))
     source, step_text = split_ref(spec.source)
     missing = [seed for seed in spec.seeds if str(seed) not in zero]
     if missing:
-        policy, cfg, step = load_run_policy(store, source, step_text or "latest")  # once: every seed plays the same checkpoint
+        policy, cfg, step = load_run_policy(
+            store, source, step_text or "latest"
+        )  # once: every seed plays the same checkpoint
         for seed in missing:
             found = stored_eval(store, source, step, spec.domain, "test", spec.test_episodes, seed)
             if found is None:
-                found, _ = record_eval(store, source, step, policy, spec.domain, "test", spec.test_episodes, cfg.domain.resolution, seed)
+                found, _ = record_eval(
+                    store,
+                    source,
+                    step,
+                    policy,
+                    spec.domain,
+                    "test",
+                    spec.test_episodes,
+                    cfg.domain.resolution,
+                    seed,
+                )
             zero[str(seed)] = found
-            sweeps.set_summary(store, sweep, {**summary, "zero_shot": zero})  # after each: a kill here loses no finished evaluation
+            sweeps.set_summary(
+                store, sweep, {**summary, "zero_shot": zero}
+            )  # after each: a kill here loses no finished evaluation
     summary = {**summary, "zero_shot": zero, "val": {str(k): v for k, v in _val_means(rows, spec).items()}}
     sweeps.finish_sweep(store, sweep, lr, summary)
 
@@ -147,7 +194,11 @@ def _val_means(rows: list[dict], spec: SweepSpec) -> dict[float, dict[str, float
     out: dict[float, dict[str, float]] = {}
     for lr in sorted({r["lr"] for r in rows}):
         ts = [r for r in rows if r["lr"] == lr and r["seed"] in spec.choice_seeds()]
-        out[lr] = {"sr": sum(t["val_sr"] for t in ts) / len(ts), "spl": sum(t["val_spl"] for t in ts) / len(ts), "seeds": len(ts)}
+        out[lr] = {
+            "sr": sum(t["val_sr"] for t in ts) / len(ts),
+            "spl": sum(t["val_spl"] for t in ts) / len(ts),
+            "seeds": len(ts),
+        }
     return out
 
 
@@ -158,7 +209,9 @@ def run_sweep(db: Path, spec: SweepSpec, jobs: int = 1, on_sweep=None, wait_s: f
     # A shipped agent's name becomes its run id here, so the sweep's key, its trials and the
     # table all name the run (and a rerun of the same command finds the same sweep).
     spec = replace(spec, source=resolve_shipped(RunStore.open(db), spec.source))
-    build_adapted(plan_adaptation(db, spec.adapt_request(spec.lrs[0])))  # bad input (and a checkpoint of another architecture) fails here
+    build_adapted(
+        plan_adaptation(db, spec.adapt_request(spec.lrs[0]))
+    )  # bad input (and a checkpoint of another architecture) fails here
     store = RunStore.open(db)
     sweep = open_sweep(store, spec)
     if on_sweep:
@@ -167,7 +220,9 @@ def run_sweep(db: Path, spec: SweepSpec, jobs: int = 1, on_sweep=None, wait_s: f
     if spec.later_seeds():
         # The lr is chosen once every trial it is chosen on is done; then the later seeds run at it.
         # Two processes on one sweep add the same rows (the insert ignores the second).
-        sweeps.add_trials(store, sweep, (chosen_lr(_settled(store, sweep, wait_s), spec),), spec.later_seeds())
+        sweeps.add_trials(
+            store, sweep, (chosen_lr(_settled(store, sweep, wait_s), spec),), spec.later_seeds()
+        )
         run_trials(db, spec, sweep, jobs)
     return _finish(db, spec, sweep, wait_s)
 
@@ -178,7 +233,10 @@ def run_trials(db: Path, spec: SweepSpec, sweep: str, jobs: int) -> None:
         work(db, spec, sweep)
         return
     ctx = mp.get_context("spawn")
-    procs = [ctx.Process(target=_worker, args=(str(db), asdict(spec), sweep, trial_threads(jobs))) for _ in range(jobs)]
+    procs = [
+        ctx.Process(target=_worker, args=(str(db), asdict(spec), sweep, trial_threads(jobs)))
+        for _ in range(jobs)
+    ]
     for p in procs:
         p.start()
     for p in procs:
@@ -221,4 +279,10 @@ def _finish(db: Path, spec: SweepSpec, sweep: str, wait_s: float) -> SweepResult
             raise UserError(f"sweep {sweep}: another process is still finalising it after {wait_s:.0f} s")
         time.sleep(0.5)
     row = sweeps.sweep_row(store, sweep)
-    return SweepResult(sweep, row["best_lr"], sweeps.trials(store, sweep), list(row["summary"].get("zero_shot", {}).values()), row["status"])
+    return SweepResult(
+        sweep,
+        row["best_lr"],
+        sweeps.trials(store, sweep),
+        list(row["summary"].get("zero_shot", {}).values()),
+        row["status"],
+    )

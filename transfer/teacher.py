@@ -64,7 +64,12 @@ class Teacher:
             return env.actions.index("Done")
         if self._offered is not None and self._queue:
             offered_ep, steps, invalid = self._offered
-            if offered_ep is ep and ep.steps == steps + 1 and ep.invalid == invalid and ep.actions[-1] == env.actions.index(self._queue[0]):
+            if (
+                offered_ep is ep
+                and ep.steps == steps + 1
+                and ep.invalid == invalid
+                and ep.actions[-1] == env.actions.index(self._queue[0])
+            ):
                 self._queue.pop(0)  # the offered action was taken and moved as planned
             else:
                 self._queue = []
@@ -121,7 +126,10 @@ class ExplorerTeacher:
         if self._approach:
             return self._expert.action(env)
         grid, pose = env.scene.grid, ep.pose
-        rooms = {room.id: (room, field_at(grid, self._field(env, room), pose.x, pose.y)) for room in env.scene.house.rooms}
+        rooms = {
+            room.id: (room, field_at(grid, self._field(env, room), pose.x, pose.y))
+            for room in env.scene.house.rooms
+        }
         for rid, (_, d) in rooms.items():
             if d == 0.0 and rid not in self._done_rooms:  # at a new room's centre: look all round it
                 self._done_rooms.add(rid)
@@ -189,7 +197,10 @@ class FrontierTeacher:
     def _start(self, env) -> None:
         scene, ep = env.scene, env.episode
         if self._opaque is None or self._opaque[0] != ep.house_index:
-            self._opaque = (ep.house_index, opaque_mask(scene.grid, scene.occluders, scene.occluder_tops, scene.camera_height))
+            self._opaque = (
+                ep.house_index,
+                opaque_mask(scene.grid, scene.occluders, scene.occluder_tops, scene.camera_height),
+            )
         self._episode = ep
         self._seen = np.zeros(scene.grid.shape, bool)
         self._given_up = np.zeros(scene.grid.shape, bool)
@@ -209,7 +220,9 @@ class FrontierTeacher:
         assert self._opaque is not None
         opaque = self._opaque[1]
         # Frames are square: the horizontal field of view is the vertical one.
-        self._seen |= visible_cells(scene.grid, opaque, pose.x, pose.y, pose.heading * env.domain.motion.turn_deg, env.half_fov_deg())
+        self._seen |= visible_cells(
+            scene.grid, opaque, pose.x, pose.y, pose.heading * env.domain.motion.turn_deg, env.half_fov_deg()
+        )
         if self._spin > 0:
             self._spin -= 1
             return env.actions.index("RotateLeft")
@@ -227,7 +240,9 @@ class FrontierTeacher:
                     self._target = None
             if self._target is None:
                 near = self._near(scene, pose)
-                known = OccupancyGrid(scene.grid.origin, scene.grid.cell, scene.grid.free & (self._seen | near))
+                known = OccupancyGrid(
+                    scene.grid.origin, scene.grid.cell, scene.grid.free & (self._seen | near)
+                )
                 graph = grid_graph(known)
                 self._target = self._nearest(known, graph, near, labels)
                 if self._target is None:
@@ -254,7 +269,9 @@ class FrontierTeacher:
         return out
 
     @staticmethod
-    def _nearest(known: OccupancyGrid, graph: csr_matrix, here: np.ndarray, labels: np.ndarray) -> np.ndarray | None:
+    def _nearest(
+        known: OccupancyGrid, graph: csr_matrix, here: np.ndarray, labels: np.ndarray
+    ) -> np.ndarray | None:
         """Mask of the frontier nearest to the cells `here` by a path through `known` (the seen
         free cells); None when none is reachable."""
         if labels.max() == 0:
@@ -290,7 +307,11 @@ def _descend(env, field: np.ndarray, here: float) -> int | None:
 
 
 AnyTeacher = Teacher | ExplorerTeacher | FrontierTeacher
-_CLASSES: dict[str, type[AnyTeacher]] = {"expert": Teacher, "explorer": ExplorerTeacher, "frontier": FrontierTeacher}
+_CLASSES: dict[str, type[AnyTeacher]] = {
+    "expert": Teacher,
+    "explorer": ExplorerTeacher,
+    "frontier": FrontierTeacher,
+}
 
 
 def make_teacher(name: str) -> AnyTeacher:

@@ -56,14 +56,24 @@ def env_factory(cfg: Config, split: str | None = None) -> Callable[[], object]:
 OnUpdate = Callable[[UpdateStats], None]
 
 
-def resolve_config(domain: str, model: str, preset: str | None, config_path: Path | None, overrides: list[str], paper: bool = False) -> Config:
+def resolve_config(
+    domain: str,
+    model: str,
+    preset: str | None,
+    config_path: Path | None,
+    overrides: list[str],
+    paper: bool = False,
+) -> Config:
     """A pretrain run's config: the preset's learned recipe (none with `paper`), the preset, the file, then overrides."""
     mine = {"domain": {"name": domain}, "model": {"bottleneck": bottleneck_of(model)}}
     cfg = load_config(preset, config_path, overrides, base=merge_trees(pretrain_recipe(preset, paper), mine))
     # An rl_lr the user asked for (file or --set) that no warm-up reads would change nothing, silently.
     # Not a Config check: stored adaptation configs carry their source's rl_lr, and a recipe's rl_lr
     # is fine to leave unread when its warm-up is turned off.
-    if cfg.ppo.imitation_steps == 0 and load_config(preset, config_path, overrides, base=mine).ppo.rl_lr is not None:
+    if (
+        cfg.ppo.imitation_steps == 0
+        and load_config(preset, config_path, overrides, base=mine).ppo.rl_lr is not None
+    ):
         raise UserError(
             f"ppo.rl_lr={cfg.ppo.rl_lr:g} is PPO's lr after an imitation warm-up, and this run has none (ppo.imitation_steps=0); "
             "allowed: ppo.lr, or ppo.lr_schedule=[[STEP, LR]] for a later lr"
@@ -82,7 +92,13 @@ def check_scale_out(cfg: Config, world: int | None = None) -> None:
     distributed.shard(cfg.ppo.num_envs, cfg.ppo.workers, world)
 
 
-def pretrain(cfg: Config, db: Path, on_update: OnUpdate | None = None, on_start: Callable[[str], None] | None = None, branch: str | None = None) -> str:
+def pretrain(
+    cfg: Config,
+    db: Path,
+    on_update: OnUpdate | None = None,
+    on_start: Callable[[str], None] | None = None,
+    branch: str | None = None,
+) -> str:
     """Train a new run; returns its id. Bad config fails before any row is written.
 
     `branch` (`RUN[:STEP]`) starts it from that pretrain run's checkpoint: weights, optimiser,
@@ -104,7 +120,11 @@ def pretrain(cfg: Config, db: Path, on_update: OnUpdate | None = None, on_start:
                 began = branch_checkpoint(store, branch, config["model"], cfg.ppo.total_steps)
                 start = Path(began["path"])
             run = store.create_run(
-                "pretrain", config, cfg.run.seed, parent=run_of(branch) if branch else None, parent_step=None if began is None else began["step"]
+                "pretrain",
+                config,
+                cfg.run.seed,
+                parent=run_of(branch) if branch else None,
+                parent_step=None if began is None else began["step"],
             )
             if on_start:
                 on_start(run)
@@ -143,7 +163,9 @@ def resume(run: str, db: Path, on_update: OnUpdate | None = None) -> str:
                 store, *found = _reopen(run, db)
             except UserError as e:
                 error = str(e)
-        found, error = distributed.broadcast_object((found, error))  # the others read the config and checkpoint rank 0 found
+        found, error = distributed.broadcast_object(
+            (found, error)
+        )  # the others read the config and checkpoint rank 0 found
         if error:
             raise UserError(error)
         cfg, start = Config.model_validate(found[0]), found[1]
@@ -153,7 +175,9 @@ def resume(run: str, db: Path, on_update: OnUpdate | None = None) -> str:
             # An adaptation resumes under its own freeze plan, checked bit for bit against the checkpoint it resumes from.
             if start is not None:
                 policy.load_state_dict(load_checkpoint(start).model_state)
-            after = freeze_guard(policy, policy.parameter_groups(), FreezePlan(cfg.adapt.frozen, cfg.adapt.trainable))
+            after = freeze_guard(
+                policy, policy.parameter_groups(), FreezePlan(cfg.adapt.frozen, cfg.adapt.trainable)
+            )
         return train_run(store, run, cfg, policy, db, start, on_update, after=after)
     finally:
         distributed.shutdown()
@@ -181,12 +205,23 @@ def train_run(
         envs, first_env, workers = distributed.shard(cfg.ppo.num_envs, cfg.ppo.workers)
         policy.to(distributed.resolve_device(cfg.run.device))
         if distributed.world_size() > 1:
-            torch.manual_seed(cfg.run.seed + RANK_SEED_STRIDE * distributed.rank())  # dropout masks differ across ranks
+            torch.manual_seed(
+                cfg.run.seed + RANK_SEED_STRIDE * distributed.rank()
+            )  # dropout masks differ across ranks
         # A resumed run's envs start on fresh episodes, not on replays of those before the kill.
-        sampler = Sampler(env_factory(cfg), envs, workers, cfg.run.seed + (0 if start is None else 7919), first_env=first_env, teacher=cfg.ppo.teacher)
+        sampler = Sampler(
+            env_factory(cfg),
+            envs,
+            workers,
+            cfg.run.seed + (0 if start is None else 7919),
+            first_env=first_env,
+            teacher=cfg.ppo.teacher,
+        )
         trainer = Trainer(cfg, policy, sampler)
         if start is not None:
-            ck = load_checkpoint(start)  # every rank reads the same folder (a shared filesystem across machines)
+            ck = load_checkpoint(
+                start
+            )  # every rank reads the same folder (a shared filesystem across machines)
             policy.load_state_dict(ck.model_state)
             trainer.load_state(ck.extra, ck.optimizer_state)
         distributed.broadcast_parameters(policy)  # rank 0's weights everywhere, checksums compared
@@ -200,7 +235,14 @@ def train_run(
             extra = trainer.state()  # gathers every rank's sampling RNG
             distributed.verify_identical(policy)  # a checkpoint stands for every rank
             if store is not None:
-                path = save_checkpoint(folder, trainer.step, policy.state_dict(), trainer.opt.state_dict(), cfg.model_dump(mode="json"), extra)
+                path = save_checkpoint(
+                    folder,
+                    trainer.step,
+                    policy.state_dict(),
+                    trainer.opt.state_dict(),
+                    cfg.model_dump(mode="json"),
+                    extra,
+                )
                 store.add_checkpoint(run, trainer.step, path, metrics)
                 prune(store, db, run, cfg.run.keep_checkpoints)
             saved_at = trainer.step
@@ -221,12 +263,30 @@ def train_run(
         sampler.close()
         sampler = None
         policy.to("cpu")  # evaluation and the caller's checks read CPU tensors
-        episodes = distributed.allreduce_metrics(trainer.episode_metrics())  # on every rank: the summary covers all
+        episodes = distributed.allreduce_metrics(
+            trainer.episode_metrics()
+        )  # on every rank: the summary covers all
         if store is not None:
             summary = {"steps": trainer.step, **episodes, **(after() if after else {})}
             if cfg.run.eval_episodes:
-                eval_id, scores = record_eval(store, run, trainer.step, policy, cfg.domain.name, "val", cfg.run.eval_episodes, cfg.domain.resolution)
-                summary.update({f"val/{k}": v for k, v in scores.items() if isinstance(v, float | int) and k != "episodes"}, val_eval=eval_id)
+                eval_id, scores = record_eval(
+                    store,
+                    run,
+                    trainer.step,
+                    policy,
+                    cfg.domain.name,
+                    "val",
+                    cfg.run.eval_episodes,
+                    cfg.domain.resolution,
+                )
+                summary.update(
+                    {
+                        f"val/{k}": v
+                        for k, v in scores.items()
+                        if isinstance(v, float | int) and k != "episodes"
+                    },
+                    val_eval=eval_id,
+                )
             store.finish(run, summary)
         return run
     except KeyboardInterrupt:

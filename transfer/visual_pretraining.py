@@ -45,7 +45,9 @@ class FrameSet:
     goals: np.ndarray  # (N,) the episode goal drawn with each frame (for probes)
 
 
-def cell_targets(ids: np.ndarray, category_of: dict[int, int], n_categories: int, grid: int = GRID) -> np.ndarray:
+def cell_targets(
+    ids: np.ndarray, category_of: dict[int, int], n_categories: int, grid: int = GRID
+) -> np.ndarray:
     """(R, R) object ids (-1: none) -> (K, grid, grid) fraction of each cell's pixels of category k.
 
     Cells are adaptive-average-pool bins of the segmentation. They approximate, not equal, the
@@ -68,7 +70,9 @@ def collect(
     progress: Callable[[int], None] | None = None,
 ) -> FrameSet:
     """Frames at random free poses of random houses of a split, each with its category targets."""
-    env = make_env(domain, split, resolution=resolution, episodes_per_house=per_house, min_start_distance=-1.0)
+    env = make_env(
+        domain, split, resolution=resolution, episodes_per_house=per_house, min_start_distance=-1.0
+    )
     categories = {name: k for k, name in enumerate(GOAL_CATEGORIES)}
     rng = np.random.default_rng(seed)
     rgb = np.zeros((frames, resolution, resolution, 3), np.uint8)
@@ -81,7 +85,12 @@ def collect(
             env.reset()  # a new start in the same house until `per_house` frames, then a new house
             ep, scene = env.episode, env.scene
             pose = Pose(ep.pose.x, ep.pose.y, ep.pose.heading, int(rng.choice(HORIZONS)))
-            category_of = {inst.object_id: categories[c] for c, insts in scene.instances.items() if c in categories for inst in insts}
+            category_of = {
+                inst.object_id: categories[c]
+                for c, insts in scene.instances.items()
+                if c in categories
+                for inst in insts
+            }
             rgb[i] = env.sim.render(pose, turn).rgb
             targets[i] = cell_targets(env.sim.segment(pose, turn), category_of, len(GOAL_CATEGORIES))
             goals[i] = GOAL_CATEGORIES.index(ep.goal)
@@ -122,7 +131,11 @@ def evaluate(net: SmallCNN, head: SegHead, data: FrameSet, batch: int = 512) -> 
             tp += float((pred & true).sum())
             fp += float((pred & ~true).sum())
             fn += float((~pred & true).sum())
-    return {"bce": loss / data.targets.size, "precision": tp / max(tp + fp, 1.0), "recall": tp / max(tp + fn, 1.0)}
+    return {
+        "bce": loss / data.targets.size,
+        "precision": tp / max(tp + fp, 1.0),
+        "recall": tp / max(tp + fn, 1.0),
+    }
 
 
 def train(
@@ -165,7 +178,10 @@ def save(net: SmallCNN, path: Path, meta: dict) -> Path:
     """The backbone's weights as safetensors (keys as `SmallCNN.state_dict()`), its provenance as metadata."""
     from safetensors.torch import save
 
-    blob = save({k: v.contiguous() for k, v in net.state_dict().items()}, metadata={"transfer": json.dumps(meta, sort_keys=True)})
+    blob = save(
+        {k: v.contiguous() for k, v in net.state_dict().items()},
+        metadata={"transfer": json.dumps(meta, sort_keys=True)},
+    )
     return atomic_write_bytes(Path(path), blob)
 
 
@@ -174,7 +190,14 @@ def _merge(parts: list[FrameSet]) -> FrameSet:
 
 
 def collect_sharded(
-    collect_fn: Callable[..., T], merge: Callable[[list[T]], T], domain: str, split: str, frames: int, resolution: int, seed: int, workers: int
+    collect_fn: Callable[..., T],
+    merge: Callable[[list[T]], T],
+    domain: str,
+    split: str,
+    frames: int,
+    resolution: int,
+    seed: int,
+    workers: int,
 ) -> T:
     """`collect_fn(domain, split, n, resolution, seed)` split over `workers` processes (seeds seed*1000 + w,
     so each draws its own houses and poses), the parts joined by `merge`; seg_cnn's and sem_cnn's frames alike."""
@@ -186,11 +209,17 @@ def collect_sharded(
     shares = [frames // workers + (w < frames % workers) for w in range(workers)]
     # spawn, not fork: the parent may already hold a renderer and torch's thread pool.
     with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as ex:
-        parts = [ex.submit(collect_fn, domain, split, n, resolution, seed * 1000 + w) for w, n in enumerate(shares) if n]
+        parts = [
+            ex.submit(collect_fn, domain, split, n, resolution, seed * 1000 + w)
+            for w, n in enumerate(shares)
+            if n
+        ]
         return merge([p.result() for p in parts])
 
 
-def collect_parallel(domain: str, split: str, frames: int, resolution: int, seed: int, workers: int) -> FrameSet:
+def collect_parallel(
+    domain: str, split: str, frames: int, resolution: int, seed: int, workers: int
+) -> FrameSet:
     """`collect` split over `workers` processes."""
     return collect_sharded(collect, _merge, domain, split, frames, resolution, seed, workers)
 
@@ -216,7 +245,9 @@ def pretrain_backbone(
         epochs=epochs,
         seed=seed,
         val=val,
-        on_epoch=lambda e, r: log(f"epoch {e}/{epochs}: " + ", ".join(f"{k} {v:.4f}" for k, v in r.items() if k != "epoch")),
+        on_epoch=lambda e, r: log(
+            f"epoch {e}/{epochs}: " + ", ".join(f"{k} {v:.4f}" for k, v in r.items() if k != "epoch")
+        ),
     )
     meta = {
         "domain": domain,

@@ -13,12 +13,30 @@ from domains.assets import Palette
 from domains.layout import Style, assemble_house, room_kinds, split_rooms
 from domains.spec import House
 
-SPLITS: dict[str, tuple[int, int]] = {"train": (0, 100_000), "val": (100_000, 101_000), "test": (101_000, 102_000)}
+SPLITS: dict[str, tuple[int, int]] = {
+    "train": (0, 100_000),
+    "val": (100_000, 101_000),
+    "test": (101_000, 102_000),
+}
 WALL_HEIGHT = 2.5
 PALETTE = Palette()
 
-FLOORS = [(0.62, 0.47, 0.32), (0.75, 0.72, 0.66), (0.45, 0.45, 0.48), (0.82, 0.78, 0.7), (0.5, 0.35, 0.25), (0.7, 0.7, 0.75)]
-WALLS = [(0.92, 0.9, 0.85), (0.8, 0.85, 0.9), (0.88, 0.82, 0.7), (0.75, 0.8, 0.72), (0.95, 0.95, 0.95), (0.85, 0.75, 0.75)]
+FLOORS = [
+    (0.62, 0.47, 0.32),
+    (0.75, 0.72, 0.66),
+    (0.45, 0.45, 0.48),
+    (0.82, 0.78, 0.7),
+    (0.5, 0.35, 0.25),
+    (0.7, 0.7, 0.75),
+]
+WALLS = [
+    (0.92, 0.9, 0.85),
+    (0.8, 0.85, 0.9),
+    (0.88, 0.82, 0.7),
+    (0.75, 0.8, 0.72),
+    (0.95, 0.95, 0.95),
+    (0.85, 0.75, 0.75),
+]
 
 # (category, role, how, probability): how is "wall", "free" or "on" (a random support placed earlier).
 RECIPES: dict[str, list[tuple[str, str, str, float]]] = {

@@ -44,12 +44,18 @@ _YAW_AXIS_ROT = {"x": (0.0, np.pi / 2, 0.0), "y": (np.pi / 2, 0.0, 0.0), "z": (0
 def _visual(client: int, part: Part) -> int:
     rgba = [*part.color, 1.0]
     if part.shape == "box":
-        return p.createVisualShape(p.GEOM_BOX, halfExtents=[s / 2 for s in part.size], rgbaColor=rgba, physicsClientId=client)
+        return p.createVisualShape(
+            p.GEOM_BOX, halfExtents=[s / 2 for s in part.size], rgbaColor=rgba, physicsClientId=client
+        )
     if part.shape == "sphere":
-        return p.createVisualShape(p.GEOM_SPHERE, radius=part.size[0] / 2, rgbaColor=rgba, physicsClientId=client)
+        return p.createVisualShape(
+            p.GEOM_SPHERE, radius=part.size[0] / 2, rgbaColor=rgba, physicsClientId=client
+        )
     length = {"x": part.size[0], "y": part.size[1], "z": part.size[2]}[part.axis]
     radius = {"x": part.size[1], "y": part.size[0], "z": part.size[0]}[part.axis] / 2
-    return p.createVisualShape(p.GEOM_CYLINDER, radius=radius, length=length, rgbaColor=rgba, physicsClientId=client)
+    return p.createVisualShape(
+        p.GEOM_CYLINDER, radius=radius, length=length, rgbaColor=rgba, physicsClientId=client
+    )
 
 
 class PyBulletHouseSim:
@@ -59,9 +65,13 @@ class PyBulletHouseSim:
         self.camera = camera
         self._client = p.connect(p.DIRECT)
         self._body_to_object: dict[int, int] = {}
-        self._parts: list[tuple[int, int, list[float]]] = []  # (body, link, its own rgba) of every object part
+        self._parts: list[
+            tuple[int, int, list[float]]
+        ] = []  # (body, link, its own rgba) of every object part
         self._textures: list[int] | None = None  # material randomisation's textures, made on first use
-        self._proj = p.computeProjectionMatrixFOV(camera.vfov_deg, 1.0, camera.near, camera.far, physicsClientId=self._client)
+        self._proj = p.computeProjectionMatrixFOV(
+            camera.vfov_deg, 1.0, camera.near, camera.far, physicsClientId=self._client
+        )
 
     def load(self, house: House) -> None:
         c = self._client
@@ -71,29 +81,54 @@ class PyBulletHouseSim:
         self._floors: list[int] = []  # body ids of the floors (the semantic frame's free-space class)
         for room in house.rooms:
             v = p.createVisualShape(
-                p.GEOM_BOX, halfExtents=[(room.x1 - room.x0) / 2, (room.y1 - room.y0) / 2, 0.01], rgbaColor=[*room.floor_color, 1], physicsClientId=c
+                p.GEOM_BOX,
+                halfExtents=[(room.x1 - room.x0) / 2, (room.y1 - room.y0) / 2, 0.01],
+                rgbaColor=[*room.floor_color, 1],
+                physicsClientId=c,
             )
             self._floors.append(
-                p.createMultiBody(baseVisualShapeIndex=v, basePosition=[(room.x0 + room.x1) / 2, (room.y0 + room.y1) / 2, -0.01], physicsClientId=c)
+                p.createMultiBody(
+                    baseVisualShapeIndex=v,
+                    basePosition=[(room.x0 + room.x1) / 2, (room.y0 + room.y1) / 2, -0.01],
+                    physicsClientId=c,
+                )
             )
             # A ceiling, so looking up sees a room and not the renderer's empty background.
             ceiling = [min(1.0, 0.15 + 0.9 * ch) for ch in room.wall_color]
             v = p.createVisualShape(
-                p.GEOM_BOX, halfExtents=[(room.x1 - room.x0) / 2, (room.y1 - room.y0) / 2, 0.01], rgbaColor=[*ceiling, 1], physicsClientId=c
+                p.GEOM_BOX,
+                halfExtents=[(room.x1 - room.x0) / 2, (room.y1 - room.y0) / 2, 0.01],
+                rgbaColor=[*ceiling, 1],
+                physicsClientId=c,
             )
             p.createMultiBody(
-                baseVisualShapeIndex=v, basePosition=[(room.x0 + room.x1) / 2, (room.y0 + room.y1) / 2, house.wall_height + 0.01], physicsClientId=c
+                baseVisualShapeIndex=v,
+                basePosition=[(room.x0 + room.x1) / 2, (room.y0 + room.y1) / 2, house.wall_height + 0.01],
+                physicsClientId=c,
             )
         for w in house.walls:
-            v = p.createVisualShape(p.GEOM_BOX, halfExtents=[(w.x1 - w.x0) / 2, (w.y1 - w.y0) / 2, w.height / 2], rgbaColor=[*w.color, 1], physicsClientId=c)
-            p.createMultiBody(baseVisualShapeIndex=v, basePosition=[(w.x0 + w.x1) / 2, (w.y0 + w.y1) / 2, w.height / 2], physicsClientId=c)
+            v = p.createVisualShape(
+                p.GEOM_BOX,
+                halfExtents=[(w.x1 - w.x0) / 2, (w.y1 - w.y0) / 2, w.height / 2],
+                rgbaColor=[*w.color, 1],
+                physicsClientId=c,
+            )
+            p.createMultiBody(
+                baseVisualShapeIndex=v,
+                basePosition=[(w.x0 + w.x1) / 2, (w.y0 + w.y1) / 2, w.height / 2],
+                physicsClientId=c,
+            )
         self._parts = []
         for obj in house.objects:
             body = self._build_object(obj)
             self._body_to_object[body] = obj.id
-            self._parts += [(body, link - 1, [*part.color, 1.0]) for link, part in enumerate(obj.parts)]  # link -1 is the base
+            self._parts += [
+                (body, link - 1, [*part.color, 1.0]) for link, part in enumerate(obj.parts)
+            ]  # link -1 is the base
         # Body id -> object id + 2 (floors FLOOR_ID + 2 = 0), once a house: `semantic` runs every step.
-        self._semantic_ids = {b: o + 2 for b, o in {**self._body_to_object, **{f: FLOOR_ID for f in self._floors}}.items()}
+        self._semantic_ids = {
+            b: o + 2 for b, o in {**self._body_to_object, **{f: FLOOR_ID for f in self._floors}}.items()
+        }
 
     def _build_object(self, obj: ObjectSpec) -> int:
         """One multibody per object, a fixed link per part, so segmentation names the object."""
@@ -117,8 +152,14 @@ class PyBulletHouseSim:
             linkCollisionShapeIndices=[-1] * n,
             linkVisualShapeIndices=shapes[1:],
             # Link frames are given relative to the base frame: undo the base rotation.
-            linkPositions=[p.multiplyTransforms(*p.invertTransform(base, orientations[0]), q, o)[0] for q, o in zip(positions[1:], orientations[1:])],
-            linkOrientations=[p.multiplyTransforms(*p.invertTransform(base, orientations[0]), q, o)[1] for q, o in zip(positions[1:], orientations[1:])],
+            linkPositions=[
+                p.multiplyTransforms(*p.invertTransform(base, orientations[0]), q, o)[0]
+                for q, o in zip(positions[1:], orientations[1:])
+            ],
+            linkOrientations=[
+                p.multiplyTransforms(*p.invertTransform(base, orientations[0]), q, o)[1]
+                for q, o in zip(positions[1:], orientations[1:])
+            ],
             linkInertialFramePositions=[[0, 0, 0]] * n,
             linkInertialFrameOrientations=[[0, 0, 0, 1]] * n,
             linkParentIndices=[0] * n,
@@ -140,7 +181,10 @@ class PyBulletHouseSim:
         for body, link, _ in self._parts:
             if body not in drawn:
                 choice = int(rng.integers(len(textures) + 1))  # one in len+1: plain colour
-                drawn[body] = ([*rng.uniform(0.05, 0.95, 3).tolist(), 1.0], textures[choice - 1] if choice else -1)
+                drawn[body] = (
+                    [*rng.uniform(0.05, 0.95, 3).tolist(), 1.0],
+                    textures[choice - 1] if choice else -1,
+                )
             rgba, texture = drawn[body]
             p.changeVisualShape(body, link, rgbaColor=rgba, textureUniqueId=texture, physicsClientId=c)
 
@@ -154,7 +198,12 @@ class PyBulletHouseSim:
             folder = tempfile.mkdtemp(prefix="transfer-textures-")
             y, x = np.mgrid[0:32, 0:32]
             noise = np.random.default_rng(20261225).uniform(0.55, 1.0, (32, 32))
-            patterns = [0.6 + 0.4 * ((x // 4) % 2), 0.6 + 0.4 * (((x // 8) + (y // 8)) % 2), noise, 0.6 + 0.4 * (((x % 8) - 4) ** 2 + ((y % 8) - 4) ** 2 > 6)]
+            patterns = [
+                0.6 + 0.4 * ((x // 4) % 2),
+                0.6 + 0.4 * (((x // 8) + (y // 8)) % 2),
+                noise,
+                0.6 + 0.4 * (((x % 8) - 4) ** 2 + ((y % 8) - 4) ** 2 > 6),
+            ]
             self._textures = []
             for i, pattern in enumerate(patterns):
                 path = os.path.join(folder, f"texture-{i}.png")
@@ -167,14 +216,18 @@ class PyBulletHouseSim:
         eye = np.array([pose.x, pose.y, self.camera.height])
         fwd = np.array([np.cos(yaw) * np.cos(pitch), np.sin(yaw) * np.cos(pitch), -np.sin(pitch)])
         up = np.array([np.cos(yaw) * np.sin(pitch), np.sin(yaw) * np.sin(pitch), np.cos(pitch)])
-        return p.computeViewMatrix(eye.tolist(), (eye + fwd).tolist(), up.tolist(), physicsClientId=self._client)
+        return p.computeViewMatrix(
+            eye.tolist(), (eye + fwd).tolist(), up.tolist(), physicsClientId=self._client
+        )
 
     def render(self, pose: Pose, turn_deg: int) -> Frame:
         """The RGB frame and, from the same pass (+2% of its time), its object ids per pixel."""
         res = self.camera.resolution
         rgba, seg = self._image(pose, turn_deg, res, segmentation=True)
         ids = relabel(np.asarray(seg, dtype=np.int64).reshape(res, res), self._body_to_object)
-        return Frame(rgb=np.ascontiguousarray(np.asarray(rgba, dtype=np.uint8).reshape(res, res, 4)[:, :, :3]), ids=ids)
+        return Frame(
+            rgb=np.ascontiguousarray(np.asarray(rgba, dtype=np.uint8).reshape(res, res, 4)[:, :, :3]), ids=ids
+        )
 
     def raw_render(self, pose: Pose, turn_deg: int) -> None:
         """The renderer's own call of `render`, without the frame conversion: what benchmarks time."""
@@ -185,7 +238,9 @@ class PyBulletHouseSim:
 
     def segment(self, pose: Pose, turn_deg: int) -> np.ndarray:
         res = self.camera.visibility_resolution
-        bodies = np.asarray(self._image(pose, turn_deg, res, segmentation=True)[1], dtype=np.int64).reshape(res, res)
+        bodies = np.asarray(self._image(pose, turn_deg, res, segmentation=True)[1], dtype=np.int64).reshape(
+            res, res
+        )
         return relabel(bodies, self._body_to_object)  # walls, floors, ceilings, background: -1
 
     def semantic(self, pose: Pose, turn_deg: int) -> tuple[np.ndarray, np.ndarray]:
@@ -197,10 +252,14 @@ class PyBulletHouseSim:
         ids = relabel(bodies, self._semantic_ids) - 2  # relabel's -1 (unknown) -> -3, then structure
         ids = np.where(ids < FLOOR_ID, STRUCTURE_ID, ids)
         z = np.asarray(zbuf, dtype=np.float64).reshape(res, res)
-        depth = cam.far * cam.near / (cam.far - (cam.far - cam.near) * z)  # OpenGL's depth buffer -> metres along the view axis
+        depth = (
+            cam.far * cam.near / (cam.far - (cam.far - cam.near) * z)
+        )  # OpenGL's depth buffer -> metres along the view axis
         return ids.astype(np.int32), depth
 
-    def _image(self, pose: Pose, turn_deg: int, res: int, segmentation: bool, everything: bool = False) -> tuple:
+    def _image(
+        self, pose: Pose, turn_deg: int, res: int, segmentation: bool, everything: bool = False
+    ) -> tuple:
         out = p.getCameraImage(
             res,
             res,

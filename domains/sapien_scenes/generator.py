@@ -14,7 +14,11 @@ from domains.assets import Palette
 from domains.layout import Style, assemble_house, room_kinds, split_rooms
 from domains.spec import House
 
-SPLITS: dict[str, tuple[int, int]] = {"train": (1_000_000, 1_050_000), "val": (1_050_000, 1_050_500), "test": (1_050_500, 1_051_000)}
+SPLITS: dict[str, tuple[int, int]] = {
+    "train": (1_000_000, 1_050_000),
+    "val": (1_050_000, 1_050_500),
+    "test": (1_050_500, 1_051_000),
+}
 WALL_HEIGHT = 2.7
 # A warm colour grade over every object, on top of its own floors and walls.
 PALETTE = Palette(gain=0.7, bias=(0.14, 0.06, -0.03), jitter=0.1)

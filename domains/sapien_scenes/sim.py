@@ -32,7 +32,12 @@ def _quat(yaw: float, pitch: float = 0.0, roll: float = 0.0) -> list[float]:
     cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
     cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
     cr, sr = math.cos(roll / 2), math.sin(roll / 2)
-    return [cy * cp * cr + sy * sp * sr, cy * cp * sr - sy * sp * cr, cy * sp * cr + sy * cp * sr, sy * cp * cr - cy * sp * sr]
+    return [
+        cy * cp * cr + sy * sp * sr,
+        cy * cp * sr - sy * sp * cr,
+        cy * sp * cr + sy * cp * sr,
+        sy * cp * cr - cy * sp * sr,
+    ]
 
 
 def _floor_texture(color: tuple[float, float, float], seed: int) -> np.ndarray:
@@ -62,12 +67,16 @@ class SapienSceneSim:
         self._cam: Any = None  # sapien's camera components, made in load()
         self._vis_cam: Any = None
         self._entity_to_object: dict[int, int] = {}
-        self._semantic_ids: dict[int, int] = {}  # entity id -> object id, FLOOR_ID for the floors' entity (`semantic`)
+        self._semantic_ids: dict[
+            int, int
+        ] = {}  # entity id -> object id, FLOOR_ID for the floors' entity (`semantic`)
         decay_on()  # before SAPIEN allocates: under never-purge its memory grows without bound (domains.allocator)
         global _RENDER_SYSTEM
         try:
             if _RENDER_SYSTEM is None:
-                _RENDER_SYSTEM = sapien.render.RenderSystem()  # fails here, not mid-episode, when no device can render
+                _RENDER_SYSTEM = (
+                    sapien.render.RenderSystem()
+                )  # fails here, not mid-episode, when no device can render
         except RuntimeError as e:
             raise SimUnavailable(
                 "SAPIEN found no Vulkan device that can render "
@@ -75,10 +84,18 @@ class SapienSceneSim:
                 "(bash scripts/vulkan-deps.sh: mesa-vulkan-drivers and libvulkan1 from the backports suite), on a GPU its Vulkan driver"
             ) from None
 
-    def _material(self, color: tuple[float, float, float], roughness: float, metallic: float = 0.0) -> sapien.render.RenderMaterial:
+    def _material(
+        self, color: tuple[float, float, float], roughness: float, metallic: float = 0.0
+    ) -> sapien.render.RenderMaterial:
         return sapien.render.RenderMaterial(base_color=[*color, 1.0], roughness=roughness, metallic=metallic)
 
-    def _box(self, builder: sapien.ActorBuilder, center: list[float], half: list[float], mat: sapien.render.RenderMaterial) -> None:
+    def _box(
+        self,
+        builder: sapien.ActorBuilder,
+        center: list[float],
+        half: list[float],
+        mat: sapien.render.RenderMaterial,
+    ) -> None:
         builder.add_box_visual(sapien.Pose(center), half_size=half, material=mat)
 
     def load(self, house: House) -> None:
@@ -87,15 +104,27 @@ class SapienSceneSim:
         scene.set_ambient_light([0.32, 0.34, 0.4])
         scene.add_directional_light([0.3, 0.5, -1.0], [0.45, 0.47, 0.55])
         static = scene.create_actor_builder()
-        floors = scene.create_actor_builder()  # an entity of their own, so a semantic frame can tell floor from structure
+        floors = (
+            scene.create_actor_builder()
+        )  # an entity of their own, so a semantic frame can tell floor from structure
         for room in house.rooms:
             cx, cy = (room.x0 + room.x1) / 2, (room.y0 + room.y1) / 2
             hx, hy = (room.x1 - room.x0) / 2, (room.y1 - room.y0) / 2
             floor = self._material(room.floor_color, 0.35)
-            floor.base_color_texture = sapien.render.RenderTexture2D(_floor_texture(room.floor_color, house.seed + room.id), "R8G8B8A8Unorm")
+            floor.base_color_texture = sapien.render.RenderTexture2D(
+                _floor_texture(room.floor_color, house.seed + room.id), "R8G8B8A8Unorm"
+            )
             self._box(floors, [cx, cy, -0.01], [hx, hy, 0.01], floor)
-            self._box(static, [cx, cy, house.wall_height + 0.01], [hx, hy, 0.01], self._material((0.93, 0.92, 0.9), 0.9))
-            scene.add_point_light([cx, cy, house.wall_height - 0.3], [1.6 * hx * hy / 4 + 1.0, 1.4 * hx * hy / 4 + 0.9, 1.0 * hx * hy / 4 + 0.7])
+            self._box(
+                static,
+                [cx, cy, house.wall_height + 0.01],
+                [hx, hy, 0.01],
+                self._material((0.93, 0.92, 0.9), 0.9),
+            )
+            scene.add_point_light(
+                [cx, cy, house.wall_height - 0.3],
+                [1.6 * hx * hy / 4 + 1.0, 1.4 * hx * hy / 4 + 0.9, 1.0 * hx * hy / 4 + 0.7],
+            )
         for w in house.walls:
             self._box(
                 static,
@@ -109,7 +138,11 @@ class SapienSceneSim:
             entity = self._build_object(scene, obj)
             self._entity_to_object[entity.per_scene_id] = obj.id
         self._semantic_ids = {**self._entity_to_object, floor_entity.per_scene_id: FLOOR_ID}
-        res, vis, fov = self.camera.resolution, self.camera.visibility_resolution, math.radians(self.camera.vfov_deg)
+        res, vis, fov = (
+            self.camera.resolution,
+            self.camera.visibility_resolution,
+            math.radians(self.camera.vfov_deg),
+        )
         self._cam = scene.add_camera("agent", res, res, fov, self.camera.near, self.camera.far)
         self._vis_cam = scene.add_camera("visibility", vis, vis, fov, self.camera.near, self.camera.far)
         self._scene = scene
@@ -127,17 +160,27 @@ class SapienSceneSim:
         return builder.build_static(name=f"{obj.category}-{obj.id}")
 
     @staticmethod
-    def _add_part(builder: sapien.ActorBuilder, part: Part, pos: list[float], yaw: float, mat: sapien.render.RenderMaterial) -> None:
+    def _add_part(
+        builder: sapien.ActorBuilder,
+        part: Part,
+        pos: list[float],
+        yaw: float,
+        mat: sapien.render.RenderMaterial,
+    ) -> None:
         sx, sy, sz = part.size
         if part.shape == "box":
-            builder.add_box_visual(sapien.Pose(pos, _quat(yaw)), half_size=[sx / 2, sy / 2, sz / 2], material=mat)
+            builder.add_box_visual(
+                sapien.Pose(pos, _quat(yaw)), half_size=[sx / 2, sy / 2, sz / 2], material=mat
+            )
         elif part.shape == "sphere":
             builder.add_sphere_visual(sapien.Pose(pos), radius=sx / 2, material=mat)
         else:  # SAPIEN's cylinders run along their local x axis
             length = {"x": sx, "y": sy, "z": sz}[part.axis]
             radius = {"x": sy, "y": sx, "z": sx}[part.axis] / 2
             q = {"x": _quat(yaw), "y": _quat(yaw + math.pi / 2), "z": _quat(yaw, -math.pi / 2)}[part.axis]
-            builder.add_cylinder_visual(sapien.Pose(pos, q), radius=radius, half_length=length / 2, material=mat)
+            builder.add_cylinder_visual(
+                sapien.Pose(pos, q), radius=radius, half_length=length / 2, material=mat
+            )
 
     def _shoot(self, cam: sapien.render.RenderCameraComponent, pose: Pose, turn_deg: int) -> None:
         assert self._scene is not None, "load() a scene first"
@@ -149,7 +192,9 @@ class SapienSceneSim:
 
     def render(self, pose: Pose, turn_deg: int) -> Frame:
         self._shoot(self._cam, pose, turn_deg)
-        return Frame(rgb=(np.clip(self._cam.get_picture("Color")[:, :, :3], 0, 1) * 255 + 0.5).astype(np.uint8))
+        return Frame(
+            rgb=(np.clip(self._cam.get_picture("Color")[:, :, :3], 0, 1) * 255 + 0.5).astype(np.uint8)
+        )
 
     def raw_render(self, pose: Pose, turn_deg: int) -> None:
         """The renderer's own work of `render` (pose, render, read back), without the uint8 conversion: what benchmarks time."""

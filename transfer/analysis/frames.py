@@ -27,7 +27,13 @@ from transfer.errors import UserError
 TURN_PROB = 0.3  # a random turn instead of the plan's action: views the plan alone would never show
 KEEP_EVERY = 2  # every other step of a walk
 EPISODES_PER_HOUSE = 8
-DISTANCE_BINS = (1.0, 2.0, 3.0, 4.0, 5.0)  # the paper's 5-way distance task: [0, 1), ..., [4, 5) m; farther is left out
+DISTANCE_BINS = (
+    1.0,
+    2.0,
+    3.0,
+    4.0,
+    5.0,
+)  # the paper's 5-way distance task: [0, 1), ..., [4, 5) m; farther is left out
 MIN_FRAMES = 64  # fewer cannot be split into fit and score houses with both classes of a task present
 
 
@@ -63,9 +69,16 @@ def labels_at(env: ObjectNavEnv, categories: dict[int, str]) -> tuple[set[str], 
     """The categories showing from the current pose, whether Done would succeed, the goal's distance."""
     ep, scene = env.episode, env.scene
     visible = env.sim.visible(ep.pose, env.domain.motion.turn_deg)
-    showing = {categories[oid] for oid, px in visible.items() if px >= env.domain.min_visible_pixels and oid in categories}
+    showing = {
+        categories[oid]
+        for oid, px in visible.items()
+        if px >= env.domain.min_visible_pixels and oid in categories
+    }
     h = env.domain.camera.height
-    distance = min((inst.camera_distance(ep.pose.x, ep.pose.y, h) for inst in scene.instances.get(ep.goal, [])), default=np.inf)
+    distance = min(
+        (inst.camera_distance(ep.pose.x, ep.pose.y, h) for inst in scene.instances.get(ep.goal, [])),
+        default=np.inf,
+    )
     return showing, env.would_succeed(), float(distance)
 
 

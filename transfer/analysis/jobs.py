@@ -41,7 +41,11 @@ PAPER_TABLE_4: dict[str, dict[str, str]] = {
     "distance to goal": {"EmbCLIP": "0.29", "EmbCLIP-Codebook": "0.31"},
 }
 # What each task's F1 is (probes.py says why).
-F1_OF: dict[Kind, str] = {"multilabel": "micro F1", "binary": "F1 of the positive class", "multiclass": "macro F1"}
+F1_OF: dict[Kind, str] = {
+    "multilabel": "micro F1",
+    "binary": "F1 of the positive class",
+    "multiclass": "macro F1",
+}
 
 
 @dataclass(frozen=True)
@@ -57,7 +61,9 @@ class LoadedAgent:
 def load_agents(store: RunStore, refs: list[str], domain: str) -> list[LoadedAgent]:
     """Each reference's policy at its checkpoint, in eval mode; one line if one is unknown or lacks the domain's goals."""
     if not refs:
-        raise UserError("no agents given; allowed: one or more of RUN, RUN:STEP or pretrained:NAME (comma list)")
+        raise UserError(
+            "no agents given; allowed: one or more of RUN, RUN:STEP or pretrained:NAME (comma list)"
+        )
     agents = []
     for ref in refs:
         run, step_ref = split_ref(resolve_shipped(store, ref))
@@ -106,13 +112,17 @@ def tasks(frames: FrameSet) -> list[tuple[str, Kind, np.ndarray, np.ndarray, int
     ]
 
 
-def probe_agents(store: RunStore, refs: list[str], domain: str, split: str, n_frames: int, seed: int = 0) -> dict:
+def probe_agents(
+    store: RunStore, refs: list[str], domain: str, split: str, n_frames: int, seed: int = 0
+) -> dict:
     """`transfer probe`: the four linear probes of every column, fitted on half the frame set's houses and scored on the rest."""
     agents = load_agents(store, refs, domain)
     frames = collect_frames(domain, split, n_frames, seed, agents[0].cfg.domain.resolution)
     fit = frames.fit_mask()
     if fit.all() or not fit.any():
-        raise UserError(f"--frames {n_frames} came from one house only; allowed: more frames, so that fit and score houses differ")
+        raise UserError(
+            f"--frames {n_frames} came from one house only; allowed: more frames, so that fit and score houses differ"
+        )
     embedded = {a.ref: embed(a, frames) for a in agents}
     rows = []
     for name, kind, labels, applies, classes in tasks(frames):
@@ -121,22 +131,43 @@ def probe_agents(store: RunStore, refs: list[str], domain: str, split: str, n_fr
         for label, agent, rep in columns_of(agents):
             x = torch.from_numpy(embedded[agent.ref][rep])
             y = torch.from_numpy(np.asarray(labels))
-            if fit_rows.sum() < 2 or score_rows.sum() < 2 or (kind != "multiclass" and not np.asarray(labels)[fit_rows].any()):
+            if (
+                fit_rows.sum() < 2
+                or score_rows.sum() < 2
+                or (kind != "multiclass" and not np.asarray(labels)[fit_rows].any())
+            ):
                 cells[label] = None  # nothing to fit: the cell says so instead of a number
                 continue
             probe = fit_probe(x[fit_rows], y[fit_rows], kind, classes, seed)
-            score = score_probe(predict(probe, x[score_rows], kind), np.asarray(labels)[score_rows], kind, classes, seed)
+            score = score_probe(
+                predict(probe, x[score_rows], kind), np.asarray(labels)[score_rows], kind, classes, seed
+            )
             cells[label] = asdict(score)
-        rows.append({"task": name, "kind": kind, "f1": F1_OF[kind], "fit_frames": int(fit_rows.sum()), "scored_frames": int(score_rows.sum()), "cells": cells})
+        rows.append(
+            {
+                "task": name,
+                "kind": kind,
+                "f1": F1_OF[kind],
+                "fit_frames": int(fit_rows.sum()),
+                "scored_frames": int(score_rows.sum()),
+                "cells": cells,
+            }
+        )
     return {
         "domain": domain,
         "split": split,
         "frames": len(frames),
-        "houses": {"fit": len(set(frames.houses[fit].tolist())), "scored": len(set(frames.houses[~fit].tolist()))},
+        "houses": {
+            "fit": len(set(frames.houses[fit].tolist())),
+            "scored": len(set(frames.houses[~fit].tolist())),
+        },
         "seed": seed,
         "categories": list(frames.categories),
         "goal_set": list(frames.goal_set),
-        "label_rates": {"goal visibility": float(frames.visible.mean()), "goal within 5 m": float((frames.distance_bin() >= 0).mean())},
+        "label_rates": {
+            "goal visibility": float(frames.visible.mean()),
+            "goal within 5 m": float((frames.distance_bin() >= 0).mean()),
+        },
         "agents": [{"ref": a.ref, "run": a.run, "step": a.step, "model": a.model} for a in agents],
         "columns": [label for label, _, _ in columns_of(agents)],
         "rows": rows,
@@ -161,9 +192,13 @@ def probe_markdown(result: dict) -> str:
         paper = result["paper"][row["task"]]
         cells = [_cell(row["cells"][c], row["kind"]) for c in cols]
         lines.append(
-            f"| {row['task']} ({row['f1']}; {row['scored_frames']} frames) | " + " | ".join([*cells, paper["EmbCLIP"], paper["EmbCLIP-Codebook"]]) + " |"
+            f"| {row['task']} ({row['f1']}; {row['scored_frames']} frames) | "
+            + " | ".join([*cells, paper["EmbCLIP"], paper["EmbCLIP-Codebook"]])
+            + " |"
         )
-    agents = "; ".join(f"{a['ref']} = {a['model']}, run {a['run']} at step {a['step']}" for a in result["agents"])
+    agents = "; ".join(
+        f"{a['ref']} = {a['model']}, run {a['run']} at step {a['step']}" for a in result["agents"]
+    )
     lines += [
         "",
         f"{result['domain']} {result['split']}, {result['frames']} frames from {result['houses']['fit']} fitting and "
@@ -185,7 +220,15 @@ def probe_latex(result: dict) -> str:
     for row in result["rows"]:
         paper = result["paper"][row["task"]]
         lines.append(
-            " & ".join([row["task"], *(_cell(row["cells"][c], row["kind"], latex=True) for c in cols), paper["EmbCLIP"], paper["EmbCLIP-Codebook"]]) + r" \\"
+            " & ".join(
+                [
+                    row["task"],
+                    *(_cell(row["cells"][c], row["kind"], latex=True) for c in cols),
+                    paper["EmbCLIP"],
+                    paper["EmbCLIP-Codebook"],
+                ]
+            )
+            + r" \\"
         )
     return "\n".join([*lines, r"\bottomrule", r"\end{tabular}"]) + "\n"
 
@@ -225,7 +268,17 @@ def _caption(frames: FrameSet, i: int, tag: str) -> str:
     return f"{tag} {frames.goals[i]} {seen} {frames.distance[i]:.1f}m"
 
 
-def neighbour_grids(store: RunStore, refs: list[str], domain: str, split: str, n_frames: int, queries: int, k: int, seed: int, out: Path) -> list[Path]:
+def neighbour_grids(
+    store: RunStore,
+    refs: list[str],
+    domain: str,
+    split: str,
+    n_frames: int,
+    queries: int,
+    k: int,
+    seed: int,
+    out: Path,
+) -> list[Path]:
     """`transfer neighbours`: neighbours.png (each query, then its k neighbours in each agent's GRU input)
     and, for each codebook agent, codes-REF.png (the most used codes' nearest frames in the compact space)."""
     if k < 1 or queries < 1:
@@ -245,7 +298,9 @@ def neighbour_grids(store: RunStore, refs: list[str], domain: str, split: str, n
             for rank, j in enumerate([j for j in found if j != q][:k]):
                 tiles.append(frames.frames[j])
                 labels.append(_caption(frames, j, f"{_tag(a)}{rank + 1}"))
-    written = [frame_strip(tiles, out / "neighbours.png", columns=1 + k * len(agents), scale=2, labels=labels)]
+    written = [
+        frame_strip(tiles, out / "neighbours.png", columns=1 + k * len(agents), scale=2, labels=labels)
+    ]
     for a in agents:
         if "mix" not in embedded[a.ref]:
             continue
@@ -255,7 +310,9 @@ def neighbour_grids(store: RunStore, refs: list[str], domain: str, split: str, n
         code_tiles = [frames.frames[j] for row in near for j in row]
         code_labels = [_caption(frames, j, f"code {c}") for c, row in zip(top, near) for j in row]
         name = a.ref.replace(":", "-").replace("/", "-")
-        written.append(frame_strip(code_tiles, out / f"codes-{name}.png", columns=k, scale=2, labels=code_labels))
+        written.append(
+            frame_strip(code_tiles, out / f"codes-{name}.png", columns=k, scale=2, labels=code_labels)
+        )
     return written
 
 
@@ -283,7 +340,9 @@ def action_maps(agent: LoadedAgent, frames: np.ndarray, goals: list[str]) -> tup
     return cams.numpy(), [ACTIONS[int(a)] for a in chosen]
 
 
-def gradcam_overlays(store: RunStore, refs: list[str], domain: str, split: str, count: int, seed: int, out: Path) -> Path:
+def gradcam_overlays(
+    store: RunStore, refs: list[str], domain: str, split: str, count: int, seed: int, out: Path
+) -> Path:
     """`transfer gradcam`: gradcam.png, a row a frame: the frame, then each agent's overlay, on the same
     frames (half with the goal in view, chosen by `seed`)."""
     if count < 1:

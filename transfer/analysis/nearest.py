@@ -32,5 +32,9 @@ def choose_queries(in_view: np.ndarray, count: int, seed: int) -> np.ndarray:
     seen, unseen = np.flatnonzero(in_view), np.flatnonzero(~in_view)
     half = count // 2
     a = rng.choice(seen, min(half + count % 2, len(seen)), replace=False) if len(seen) else np.array([], int)
-    b = rng.choice(unseen, min(count - len(a), len(unseen)), replace=False) if len(unseen) else np.array([], int)
+    b = (
+        rng.choice(unseen, min(count - len(a), len(unseen)), replace=False)
+        if len(unseen)
+        else np.array([], int)
+    )
     return np.concatenate([a, b]).astype(int)

@@ -44,10 +44,14 @@ class ProbeScore:
     accuracy_ci: tuple[float, float]
     f1_ci: tuple[float, float]
     scored: int  # frames scored
-    positives: float  # the fraction of positive labels among the scored (multiclass: of the most common class)
+    positives: (
+        float  # the fraction of positive labels among the scored (multiclass: of the most common class)
+    )
 
 
-def fit_probe(x: torch.Tensor, y: torch.Tensor, kind: Kind, classes: int = 0, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+def fit_probe(
+    x: torch.Tensor, y: torch.Tensor, kind: Kind, classes: int = 0, seed: int = 0
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Logistic regression of `y` on `x` (N, D): (weight, bias, mean, std) of the standardised probe."""
     mean, std = x.mean(0), x.std(0).clamp(min=1e-6)
     z = ((x - mean) / std).double()
@@ -61,7 +65,11 @@ def fit_probe(x: torch.Tensor, y: torch.Tensor, kind: Kind, classes: int = 0, se
     def closure() -> torch.Tensor:
         opt.zero_grad()
         logits = z @ w + b
-        loss = F.cross_entropy(logits, target) if kind == "multiclass" else F.binary_cross_entropy_with_logits(logits, target)
+        loss = (
+            F.cross_entropy(logits, target)
+            if kind == "multiclass"
+            else F.binary_cross_entropy_with_logits(logits, target)
+        )
         loss = loss + L2 * w.pow(2).sum()
         loss.backward()
         return loss
@@ -70,7 +78,9 @@ def fit_probe(x: torch.Tensor, y: torch.Tensor, kind: Kind, classes: int = 0, se
     return w.detach(), b.detach(), mean, std
 
 
-def predict(probe: tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor], x: torch.Tensor, kind: Kind) -> np.ndarray:
+def predict(
+    probe: tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor], x: torch.Tensor, kind: Kind
+) -> np.ndarray:
     """The probe's decisions on `x`: (N, L) bool, (N,) bool, or (N,) class indices."""
     w, b, mean, std = probe
     logits = ((x - mean) / std).double() @ w + b
@@ -88,12 +98,19 @@ def scores(pred: np.ndarray, y: np.ndarray, kind: Kind, classes: int = 0) -> tup
     """(accuracy, F1) as the module's docstring defines them for `kind`."""
     if kind == "multilabel":
         p, t = pred.astype(bool), y.astype(bool)
-        return float(np.all(p == t, axis=1).mean()), _f1(float((p & t).sum()), float((p & ~t).sum()), float((~p & t).sum()))
+        return float(np.all(p == t, axis=1).mean()), _f1(
+            float((p & t).sum()), float((p & ~t).sum()), float((~p & t).sum())
+        )
     if kind == "binary":
         p, t = pred.astype(bool), y.astype(bool)
         return float((p == t).mean()), _f1(float((p & t).sum()), float((p & ~t).sum()), float((~p & t).sum()))
     per_class = [
-        _f1(float(((pred == c) & (y == c)).sum()), float(((pred == c) & (y != c)).sum()), float(((pred != c) & (y == c)).sum())) for c in range(classes)
+        _f1(
+            float(((pred == c) & (y == c)).sum()),
+            float(((pred == c) & (y != c)).sum()),
+            float(((pred != c) & (y == c)).sum()),
+        )
+        for c in range(classes)
     ]
     return float((pred == y).mean()), float(np.mean(per_class))
 
@@ -102,7 +119,12 @@ def score_probe(pred: np.ndarray, y: np.ndarray, kind: Kind, classes: int = 0, s
     """The scores with 95% bootstrap intervals over the scored frames."""
     acc, f1 = scores(pred, y, kind, classes)
     rng = np.random.default_rng(seed)
-    draws = np.array([scores(pred[i], y[i], kind, classes) for i in (rng.integers(0, len(y), len(y)) for _ in range(BOOTSTRAP))])
+    draws = np.array(
+        [
+            scores(pred[i], y[i], kind, classes)
+            for i in (rng.integers(0, len(y), len(y)) for _ in range(BOOTSTRAP))
+        ]
+    )
     lo, hi = np.percentile(draws, [2.5, 97.5], axis=0)
     if kind == "multiclass":
         positives = float(np.bincount(y.astype(int), minlength=classes).max() / len(y))

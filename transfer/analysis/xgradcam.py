@@ -22,7 +22,12 @@ from torch.nn import functional as F
 EPS = 1e-7
 
 
-def xgradcam(score: Callable[[torch.Tensor], torch.Tensor], layer: nn.Module, x: torch.Tensor, size: tuple[int, int] | None = None) -> torch.Tensor:
+def xgradcam(
+    score: Callable[[torch.Tensor], torch.Tensor],
+    layer: nn.Module,
+    x: torch.Tensor,
+    size: tuple[int, int] | None = None,
+) -> torch.Tensor:
     """(N, h, w) maps in [0, 1] (or upsampled to `size`) of `layer`'s activations for `score(x)` (N,),
     each frame's own target (e.g. the logit of the action it chose)."""
     captured: dict[str, torch.Tensor] = {}
@@ -34,7 +39,9 @@ def xgradcam(score: Callable[[torch.Tensor], torch.Tensor], layer: nn.Module, x:
     handle = layer.register_forward_hook(keep)
     try:
         with torch.enable_grad():
-            target = score(x.detach().requires_grad_(True))  # a graph to the layer even where every weight before it is frozen
+            target = score(
+                x.detach().requires_grad_(True)
+            )  # a graph to the layer even where every weight before it is frozen
             if "a" not in captured:
                 raise ValueError("the target layer was not run by the score function")
             target.sum().backward()  # frames are independent, so each frame's gradient is its own score's

@@ -16,7 +16,9 @@ class CueMemoryEnv(gym.Env):
 
     def __init__(self, length: int = 4, size: int = 16) -> None:
         self.length, self.size = length, size
-        self.observation_space = gym.spaces.Dict({"rgb": gym.spaces.Box(0, 255, (size, size, 3), np.uint8), "goal": gym.spaces.Discrete(1)})
+        self.observation_space = gym.spaces.Dict(
+            {"rgb": gym.spaces.Box(0, 255, (size, size, 3), np.uint8), "goal": gym.spaces.Discrete(1)}
+        )
         self.action_space = gym.spaces.Discrete(6)
         self._cue = 0
         self._t = 0
@@ -39,7 +41,13 @@ class CueMemoryEnv(gym.Env):
         done = self._t >= self.length
         right = int(action) == (1 if self._cue == 0 else 2)
         reward = float(right) if done else 0.0
-        return {"rgb": self._frame(), "goal": 0}, reward, done, False, {"success": done and right, "steps": self._t}
+        return (
+            {"rgb": self._frame(), "goal": 0},
+            reward,
+            done,
+            False,
+            {"success": done and right, "steps": self._t},
+        )
 
 
 def make_cue_env() -> CueMemoryEnv:

@@ -75,7 +75,9 @@ def resolve_device(name: str) -> torch.device:
         raise UserError(f"unknown device {name!r}; allowed: auto, cpu, cuda")
     cuda = torch.cuda.is_available()
     if name == "cuda" and not cuda:
-        raise UserError(f"--device cuda: no CUDA device visible (torch {torch.__version__}); allowed here: auto, cpu")
+        raise UserError(
+            f"--device cuda: no CUDA device visible (torch {torch.__version__}); allowed here: auto, cpu"
+        )
     if name == "cpu" or not cuda:
         return torch.device("cpu")
     return torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")) % torch.cuda.device_count())
@@ -96,7 +98,9 @@ def setup(timeout_s: float | None = None, device: str = "cpu") -> None:
         timeout = timedelta(seconds=seconds)
         try:
             store, r, w = next(dist.rendezvous("env://", timeout=timeout))
-            dist.init_process_group("gloo", store=dist.PrefixStore("pg", store), rank=r, world_size=w, timeout=timeout)
+            dist.init_process_group(
+                "gloo", store=dist.PrefixStore("pg", store), rank=r, world_size=w, timeout=timeout
+            )
         except (RuntimeError, ValueError) as e:  # DistStoreError and friends are RuntimeErrors
             raise UserError(
                 f"cannot join the rendezvous at {addr}:{port} within {seconds:g} s "
@@ -110,14 +114,21 @@ def setup(timeout_s: float | None = None, device: str = "cpu") -> None:
         torch.cuda.set_device(dev)
     if dev != _group.device or timeout_s != _group.timeout_s:
         backend = "nccl" if dev.type == "cuda" else "gloo"
-        _group.tensors = dist.new_group(list(range(world_size())), timeout=timedelta(seconds=timeout_s), backend=backend)
+        _group.tensors = dist.new_group(
+            list(range(world_size())), timeout=timedelta(seconds=timeout_s), backend=backend
+        )
         _group.timeout_s, _group.device = timeout_s, dev
 
 
 def shutdown() -> None:
     if is_distributed():
         dist.destroy_process_group()
-    _group.tensors, _group.store, _group.timeout_s, _group.device = None, None, DEFAULT_TIMEOUT_S, torch.device("cpu")
+    _group.tensors, _group.store, _group.timeout_s, _group.device = (
+        None,
+        None,
+        DEFAULT_TIMEOUT_S,
+        torch.device("cpu"),
+    )
 
 
 def shard(num_envs: int, workers: int, world: int | None = None) -> tuple[int, int, int]:
@@ -172,7 +183,9 @@ def broadcast_parameters(module: nn.Module) -> None:
     if not is_distributed():
         return
     tensors = list(module.state_dict().values())
-    flat = torch.cat([t.detach().reshape(-1).to(torch.float64 if t.is_floating_point() else torch.int64) for t in tensors])
+    flat = torch.cat(
+        [t.detach().reshape(-1).to(torch.float64 if t.is_floating_point() else torch.int64) for t in tensors]
+    )
     dist.broadcast(flat, src=0, group=_group.tensors)
     offset = 0
     with torch.no_grad():
@@ -198,7 +211,9 @@ def verify_identical(module: nn.Module) -> None:
     mine = parameter_digest(module)
     digests = gather_objects(mine[:16])
     if len(set(digests)) > 1:
-        raise DistributedError(f"parameters differ across ranks (checksums {', '.join(digests)}); a rank diverged")
+        raise DistributedError(
+            f"parameters differ across ranks (checksums {', '.join(digests)}); a rank diverged"
+        )
 
 
 def broadcast_object(obj: Any) -> Any:

@@ -5,7 +5,9 @@ from __future__ import annotations
 import torch
 
 
-def compute_gae(rewards: torch.Tensor, values: torch.Tensor, dones: torch.Tensor, gamma: float, lam: float) -> tuple[torch.Tensor, torch.Tensor]:
+def compute_gae(
+    rewards: torch.Tensor, values: torch.Tensor, dones: torch.Tensor, gamma: float, lam: float
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Advantages and returns for a (T, N) rollout.
 
     rewards, dones: (T, N); dones[t] = 1 when the episode ended at step t (no bootstrap past it;
@@ -14,7 +16,9 @@ def compute_gae(rewards: torch.Tensor, values: torch.Tensor, dones: torch.Tensor
     """
     steps = rewards.shape[0]
     if values.shape[0] != steps + 1 or dones.shape != rewards.shape:
-        raise ValueError(f"shapes: rewards {tuple(rewards.shape)}, dones {tuple(dones.shape)}, values {tuple(values.shape)} (needs T + 1 rows)")
+        raise ValueError(
+            f"shapes: rewards {tuple(rewards.shape)}, dones {tuple(dones.shape)}, values {tuple(values.shape)} (needs T + 1 rows)"
+        )
     adv = torch.zeros_like(rewards)
     last = torch.zeros_like(rewards[0])
     for t in reversed(range(steps)):

@@ -22,14 +22,20 @@ class LossTerms:
 Reduce = Callable[[torch.Tensor], torch.Tensor]  # a sum over every rank's batch (identity in one process)
 
 
-def normalize_advantages(advantages: torch.Tensor, weights: torch.Tensor | None = None, reduce: Reduce | None = None) -> torch.Tensor:
+def normalize_advantages(
+    advantages: torch.Tensor, weights: torch.Tensor | None = None, reduce: Reduce | None = None
+) -> torch.Tensor:
     """(A - mean) / (std + 1e-8) over the batch's elements (unbiased std, as torch.std).
 
     weights (0/1, A's shape) leave padding out; `reduce` sums the statistics over every rank's
     share, so a batch split across ranks is normalised as the whole batch would be.
     """
     if weights is None and reduce is None:  # one process: exactly torch's mean and std
-        return (advantages - advantages.mean()) / (advantages.std() + 1e-8) if advantages.numel() > 1 else advantages
+        return (
+            (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+            if advantages.numel() > 1
+            else advantages
+        )
     w = torch.ones_like(advantages) if weights is None else weights
     reduce = reduce or (lambda x: x)
     count_sum = reduce(torch.stack([w.sum(), (advantages * w).sum()]))
@@ -67,13 +73,17 @@ def ppo_loss(
     with torch.no_grad():
         approx_kl = mean((ratio - 1) - (new_logp - old_logp))
         clip_fraction = mean(((ratio - 1).abs() > clip).float())
-    return LossTerms(policy + value_coef * value - entropy_coef * ent, policy, value, ent, approx_kl, clip_fraction)
+    return LossTerms(
+        policy + value_coef * value - entropy_coef * ent, policy, value, ent, approx_kl, clip_fraction
+    )
 
 
 DONE = 3  # the Done action's index (domains.task.ACTIONS, ProcTHOR's order)
 
 
-def clone_loss(logp_all: torch.Tensor, labels: torch.Tensor, weights: torch.Tensor | None = None) -> tuple[torch.Tensor, float]:
+def clone_loss(
+    logp_all: torch.Tensor, labels: torch.Tensor, weights: torch.Tensor | None = None
+) -> tuple[torch.Tensor, float]:
     """Behaviour cloning: the mean negative log-probability of the teacher's actions `labels`, and
     the share of states whose most likely action is the teacher's (0/1 `weights` leave padding out)."""
     nll = -logp_all.gather(-1, labels[..., None]).squeeze(-1)
@@ -84,7 +94,9 @@ def clone_loss(logp_all: torch.Tensor, labels: torch.Tensor, weights: torch.Tens
     return (nll * weights).sum() / n, float((agree * weights).sum() / n)
 
 
-def balanced_bce(log_pos: torch.Tensor, log_neg: torch.Tensor, labels: torch.Tensor, weights: torch.Tensor | None = None) -> torch.Tensor:
+def balanced_bce(
+    log_pos: torch.Tensor, log_neg: torch.Tensor, labels: torch.Tensor, weights: torch.Tensor | None = None
+) -> torch.Tensor:
     """Class-balanced binary cross-entropy: log_pos and log_neg (...) are the log-probabilities of
     label 1 and 0, labels and weights (...). The mean over positives and the mean over negatives
     weigh half each, so a rare class counts as much as a common one; a class absent from the batch
@@ -98,7 +110,9 @@ def balanced_bce(log_pos: torch.Tensor, log_neg: torch.Tensor, labels: torch.Ten
     return torch.stack(terms).mean() if terms else log_pos.sum() * 0.0
 
 
-def stop_loss(logp_all: torch.Tensor, labels: torch.Tensor, weights: torch.Tensor | None = None, done: int = DONE) -> torch.Tensor:
+def stop_loss(
+    logp_all: torch.Tensor, labels: torch.Tensor, weights: torch.Tensor | None = None, done: int = DONE
+) -> torch.Tensor:
     """Class-balanced BCE of the policy's Done probability against 0/1 labels (1: Done would succeed
     there): the rare states where Done pays count as much as the many where it does not.
     logp_all (..., A) log-probabilities; labels and weights (...)."""
@@ -107,14 +121,21 @@ def stop_loss(logp_all: torch.Tensor, labels: torch.Tensor, weights: torch.Tenso
     return balanced_bce(log_done, log_not, labels, weights)
 
 
-def view_loss(logits: torch.Tensor, labels: torch.Tensor, weights: torch.Tensor | None = None) -> torch.Tensor:
+def view_loss(
+    logits: torch.Tensor, labels: torch.Tensor, weights: torch.Tensor | None = None
+) -> torch.Tensor:
     """Class-balanced BCE of a goal-in-view head's logits (...) against 0/1 labels (1: an instance of the goal shows)."""
     return balanced_bce(F.logsigmoid(logits), F.logsigmoid(-logits), labels, weights)
 
 
-def balanced_accuracy(logits: torch.Tensor, labels: torch.Tensor, weights: torch.Tensor | None = None) -> float:
+def balanced_accuracy(
+    logits: torch.Tensor, labels: torch.Tensor, weights: torch.Tensor | None = None
+) -> float:
     """The mean of the true-positive and true-negative rates of `logits > 0` (0.5 is chance; a class absent counts as 1)."""
     w = torch.ones_like(labels) if weights is None else weights
     hit = ((logits > 0).float() == labels).float() * w
-    rates = [float((hit * m).sum() / m.sum()) if float(m.sum()) > 0 else 1.0 for m in (labels * w, (1 - labels) * w)]
+    rates = [
+        float((hit * m).sum() / m.sum()) if float(m.sum()) > 0 else 1.0
+        for m in (labels * w, (1 - labels) * w)
+    ]
     return sum(rates) / 2

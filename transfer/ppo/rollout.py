@@ -23,14 +23,26 @@ class Rollout:
     rewards: torch.Tensor  # (T, N)
     dones: torch.Tensor  # (T, N) float; the episode ended at step t
     hidden0: torch.Tensor  # (N, H) GRU state before step 0
-    expert: torch.Tensor  # (T, N) long: the expert's action at each visited state (imitation rollouts; else zeros)
-    labels: torch.Tensor  # (T, N) float: 1 where Done would succeed at step t's observation (ppo.stop_aux_coef > 0; else zeros)
+    expert: (
+        torch.Tensor
+    )  # (T, N) long: the expert's action at each visited state (imitation rollouts; else zeros)
+    labels: (
+        torch.Tensor
+    )  # (T, N) float: 1 where Done would succeed at step t's observation (ppo.stop_aux_coef > 0; else zeros)
     views: torch.Tensor  # (T, N) float: 1 where an instance of the goal shows in step t's observation (ppo.goal_aux_coef > 0; else zeros)
     collected: int = -1  # steps actually collected (< T when the straggler rule cut it short); -1: all T
     imitation: bool = False  # an imitation rollout: the loss is behaviour cloning on `expert`
 
     @classmethod
-    def empty(cls, steps: int, envs: int, obs_shape: tuple[int, ...], obs_dtype: torch.dtype, hidden: int, device: torch.device | str = "cpu") -> Rollout:
+    def empty(
+        cls,
+        steps: int,
+        envs: int,
+        obs_shape: tuple[int, ...],
+        obs_dtype: torch.dtype,
+        hidden: int,
+        device: torch.device | str = "cpu",
+    ) -> Rollout:
         z = lambda *s, dtype=torch.float32: torch.zeros(*s, dtype=dtype, device=device)
         return cls(
             obs=z(steps, envs, *obs_shape, dtype=obs_dtype),

@@ -32,7 +32,9 @@ class StepBatch:
     done: np.ndarray  # bool (N,): the episode ended at this step (terminated or truncated)
     success: np.ndarray  # bool (N,): for ended episodes, whether they succeeded
     length: np.ndarray  # int64 (N,): for ended episodes, their length
-    label: np.ndarray  # uint8 (N,): `_label`'s bits for the observation to act on next (0 for envs asked for none)
+    label: (
+        np.ndarray
+    )  # uint8 (N,): `_label`'s bits for the observation to act on next (0 for envs asked for none)
 
 
 class SamplerError(RuntimeError):
@@ -112,7 +114,16 @@ def _worker(conn, factory: EnvFactory, seeds: list[int], teacher: str) -> None:
                 return
             if cmd == "reset":
                 pairs = [_reset(env, s) for env, s in zip(envs, seeds)]
-                conn.send(("ok", (np.stack([p[0] for p in pairs]), np.array([p[1] for p in pairs], np.int64), np.array([p[2] for p in pairs], np.uint8))))
+                conn.send(
+                    (
+                        "ok",
+                        (
+                            np.stack([p[0] for p in pairs]),
+                            np.array([p[1] for p in pairs], np.int64),
+                            np.array([p[2] for p in pairs], np.uint8),
+                        ),
+                    )
+                )
             elif cmd == "step":
                 conn.send(("ok", _step_all(envs, arg)))
             elif cmd == "expert":
@@ -127,7 +138,9 @@ def _worker(conn, factory: EnvFactory, seeds: list[int], teacher: str) -> None:
                 return
     except Exception as e:
         with contextlib.suppress(OSError):  # unless the parent is gone
-            conn.send(("error", f"{type(e).__name__}: {e} | {traceback.format_exc().splitlines()[-2].strip()}"))
+            conn.send(
+                ("error", f"{type(e).__name__}: {e} | {traceback.format_exc().splitlines()[-2].strip()}")
+            )
 
 
 @contextlib.contextmanager
@@ -156,7 +169,15 @@ class Sampler:
     `teacher` names the imitation teacher of every env (`transfer.teacher.TEACHERS`).
     """
 
-    def __init__(self, factory: EnvFactory, num_envs: int, workers: int, seed: int, first_env: int = 0, teacher: str = "expert") -> None:
+    def __init__(
+        self,
+        factory: EnvFactory,
+        num_envs: int,
+        workers: int,
+        seed: int,
+        first_env: int = 0,
+        teacher: str = "expert",
+    ) -> None:
         make_teacher(teacher)  # an unknown name fails here, not in a worker
         if workers > num_envs:
             workers = num_envs
@@ -165,7 +186,9 @@ class Sampler:
         self._local = None
         self._pending: np.ndarray | None = None  # a local group's actions between step_async and step_wait
         self._in_flight: set[int] = set()  # groups whose step was sent and not yet received
-        self.reset_labels = np.zeros(num_envs, np.uint8)  # the label bits (`_label`) of the last reset's observations
+        self.reset_labels = np.zeros(
+            num_envs, np.uint8
+        )  # the label bits (`_label`) of the last reset's observations
         self._conns = []
         self._procs = []
         if workers == 0:
@@ -179,7 +202,9 @@ class Sampler:
         with _allocator_decay_on():
             for chunk in chunks:
                 parent, child = ctx.Pipe()
-                proc = ctx.Process(target=_worker, args=(child, factory, [seeds[i] for i in chunk], teacher), daemon=True)
+                proc = ctx.Process(
+                    target=_worker, args=(child, factory, [seeds[i] for i in chunk], teacher), daemon=True
+                )
                 proc.start()
                 self._conns.append(parent)
                 self._procs.append(proc)
@@ -219,7 +244,9 @@ class Sampler:
         forward pass and the renderers then share the CPU instead of taking turns.
         """
         if group in self._in_flight:
-            raise RuntimeError(f"sampler group {group} already has a step in flight: step_wait({group}) first")
+            raise RuntimeError(
+                f"sampler group {group} already has a step in flight: step_wait({group}) first"
+            )
         if self._local is not None:
             self._pending = actions  # stepped in step_wait: one process, nothing to overlap
         else:
@@ -259,7 +286,13 @@ class Sampler:
         for g, (lo, hi) in zip(groups, self.groups):
             self.step_async(g, actions[lo:hi])
         parts = [self.step_wait(g) for g in groups]
-        return parts[0] if len(parts) == 1 else StepBatch(*(np.concatenate([getattr(p, f) for p in parts]) for f in StepBatch.__dataclass_fields__))
+        return (
+            parts[0]
+            if len(parts) == 1
+            else StepBatch(
+                *(np.concatenate([getattr(p, f) for p in parts]) for f in StepBatch.__dataclass_fields__)
+            )
+        )
 
     def expert_actions(self, group: int | None = None) -> np.ndarray:
         """The expert's next action in each env, or in one group's (privileged: for the imitation warm-up only)."""

@@ -46,7 +46,9 @@ class Minibatch:
     expert: torch.Tensor  # the teacher's action at each state
     labels: torch.Tensor  # 1 where Done would succeed
     views: torch.Tensor  # 1 where an instance of the goal shows
-    conditioned: torch.Tensor | None  # (T, B, D) the goal-conditioned embedding, the goal-in-view head's input
+    conditioned: (
+        torch.Tensor | None
+    )  # (T, B, D) the goal-conditioned embedding, the goal-in-view head's input
     weights: torch.Tensor | None  # 0/1, padding rows 0; None: every row counts
 
 
@@ -54,7 +56,10 @@ Term = Callable[[Minibatch], tuple[torch.Tensor, dict[str, float]]]
 
 
 def _ppo_metrics(t: LossTerms) -> dict[str, float]:
-    return {f"losses/{k}": float(getattr(t, k).detach()) for k in ("policy", "value", "entropy", "approx_kl", "clip_fraction")}
+    return {
+        f"losses/{k}": float(getattr(t, k).detach())
+        for k in ("policy", "value", "entropy", "approx_kl", "clip_fraction")
+    }
 
 
 def ppo_objective(b: Minibatch) -> tuple[torch.Tensor, dict[str, float]]:
@@ -86,7 +91,10 @@ def stop(coef: float) -> Term:
 
     def term(b: Minibatch) -> tuple[torch.Tensor, dict[str, float]]:
         loss = stop_loss(b.logp_all, b.labels, b.weights)
-        return coef * loss, {"losses/stop_aux": float(loss.detach()), "train/stop_label_rate": float(b.labels.mean())}
+        return coef * loss, {
+            "losses/stop_aux": float(loss.detach()),
+            "train/stop_label_rate": float(b.labels.mean()),
+        }
 
     return term
 
@@ -96,7 +104,9 @@ def goal_in_view(head: nn.Module, coef: float) -> Term:
 
     def term(b: Minibatch) -> tuple[torch.Tensor, dict[str, float]]:
         assert b.conditioned is not None  # the policy's forward always returns it
-        z = head(b.conditioned.float()).squeeze(-1)  # the forward pass's own embedding: no second encoder pass
+        z = head(b.conditioned.float()).squeeze(
+            -1
+        )  # the forward pass's own embedding: no second encoder pass
         loss = view_loss(z, b.views, b.weights)
         return coef * loss, {
             "losses/goal_aux": float(loss.detach()),
@@ -119,7 +129,9 @@ def phase_terms(phase: Phase, ppo: PPOConfig, kickstart: bool, goal_head: nn.Mod
     return [
         ppo_objective,
         *([stop(ppo.stop_aux_coef)] if ppo.stop_aux_coef > 0 else []),
-        *([clone("kickstart", ppo.kickstart_coef)] if kickstart else []),  # PPO's loss, held towards the teacher
+        *(
+            [clone("kickstart", ppo.kickstart_coef)] if kickstart else []
+        ),  # PPO's loss, held towards the teacher
         *view,
     ]
 

@@ -34,7 +34,9 @@ from transfer.ppo.rollout import Rollout
 from transfer.ppo.sampler import STOP_BIT, VIEW_BIT, Sampler
 from transfer.ppo.terms import Minibatch, Phase, compose, phase_of, phase_terms
 
-RANK_SEED_STRIDE = 1_000_003  # rank r samples actions from seed + r * stride (rank 0: the single-process seed)
+RANK_SEED_STRIDE = (
+    1_000_003  # rank r samples actions from seed + r * stride (rank 0: the single-process seed)
+)
 MIN_ROLLOUT_FRACTION = 0.25  # the straggler rule never cuts a rollout below a quarter (DD-PPO's choice)
 
 
@@ -92,7 +94,9 @@ def _torch_threads(n: int | None) -> Iterator[None]:
 class Trainer:
     def __init__(self, cfg: Config, policy: nn.Module, sampler: Sampler, n_actions: int = 6) -> None:
         self.cfg, self.policy, self.sampler, self.n_actions = cfg, policy, sampler, n_actions
-        self.device = next(policy.parameters()).device  # the learner's and acting device (the policy is moved first)
+        self.device = next(
+            policy.parameters()
+        ).device  # the learner's and acting device (the policy is moved first)
         self.params = [p for p in policy.parameters() if p.requires_grad]
         # The goal-in-view head (ppo.goal_aux_coef) is the trainer's, not the agent's: it shapes the
         # goal-conditioned embedding during pretraining and is left behind (checkpoints keep it in
@@ -107,9 +111,13 @@ class Trainer:
             self.goal_head = head.to(self.device)
             self.params += list(self.goal_head.parameters())
         self.opt = torch.optim.Adam(self.params, lr=cfg.ppo.lr, eps=1e-5)
-        self.gen = torch.Generator(self.device).manual_seed(cfg.run.seed + RANK_SEED_STRIDE * distributed.rank())
+        self.gen = torch.Generator(self.device).manual_seed(
+            cfg.run.seed + RANK_SEED_STRIDE * distributed.rank()
+        )
         critic = {id(prm) for prm in policy.critic.parameters()}
-        self._not_critic = [prm for prm in self.params if id(prm) not in critic]  # what a critic warm-up leaves alone
+        self._not_critic = [
+            prm for prm in self.params if id(prm) not in critic
+        ]  # what a critic warm-up leaves alone
         # A frozen encoder's features are computed once, while acting; its frozenness is the freeze plan's (Backbone.trainable).
         self.cache_features = not policy.backbone.trainable
         self.step = 0  # env steps of the whole job (every rank)
@@ -120,7 +128,9 @@ class Trainer:
         self._stage: tuple[float, float] | None = None
         self._apply_curriculum()  # before the first reset, so the first episodes follow it too
         if cfg.ppo.stop_aux_coef > 0:
-            sampler.configure(label_stops=True)  # the envs then label each state with whether Done would succeed there
+            sampler.configure(
+                label_stops=True
+            )  # the envs then label each state with whether Done would succeed there
         if cfg.ppo.goal_aux_coef > 0:
             sampler.configure(label_views=True)  # ... and with whether an instance of the goal shows
         rgb, goal = sampler.reset()
@@ -173,8 +183,17 @@ class Trainer:
         """
         n = self.sampler.num_envs
         groups = self.sampler.groups
-        obs_shape = (self.policy.backbone.out_channels, 7, 7) if self.cache_features else tuple(self._rgb.shape[1:])
-        ro = Rollout.empty(steps, n, obs_shape, torch.float32 if self.cache_features else torch.uint8, self.cfg.model.hidden, self.device)
+        obs_shape = (
+            (self.policy.backbone.out_channels, 7, 7) if self.cache_features else tuple(self._rgb.shape[1:])
+        )
+        ro = Rollout.empty(
+            steps,
+            n,
+            obs_shape,
+            torch.float32 if self.cache_features else torch.uint8,
+            self.cfg.model.hidden,
+            self.device,
+        )
         ro.hidden0.copy_(self._hidden)
         ro.imitation = self.step < self.cfg.ppo.imitation_steps
         stop = self._stop_early(steps)
@@ -193,7 +212,9 @@ class Trainer:
             else:
                 self._drain(ro, steps, groups, pending)
         feats = self.policy.encode(self._rgb)
-        ro.values[ro.steps] = self.policy.act(feats, self._goal, self._prev, self._hidden, self._mask).value.reshape(n)
+        ro.values[ro.steps] = self.policy.act(
+            feats, self._goal, self._prev, self._hidden, self._mask
+        ).value.reshape(n)
         self._count_steps(ro, steps)
         return ro
 
@@ -202,7 +223,11 @@ class Trainer:
         rows = slice(lo, hi)
         feats = self.policy.encode(self._rgb[rows])
         ro.obs[t, rows] = feats if self.cache_features else self._rgb[rows]
-        ro.goal[t, rows], ro.prev_action[t, rows], ro.masks[t, rows] = self._goal[rows], self._prev[rows], self._mask[rows]
+        ro.goal[t, rows], ro.prev_action[t, rows], ro.masks[t, rows] = (
+            self._goal[rows],
+            self._prev[rows],
+            self._mask[rows],
+        )
         ro.labels[t, rows] = ((self._label[rows] & STOP_BIT) != 0).float()
         ro.views[t, rows] = ((self._label[rows] & VIEW_BIT) != 0).float()
         out = self.policy.act(feats, self._goal[rows], self._prev[rows], self._hidden[rows], self._mask[rows])
@@ -248,9 +273,15 @@ class Trainer:
         """Add the job's env steps of this rollout to `step` (one all-reduce: the same count on every rank)."""
         if distributed.ranks_needed(self.cfg.ppo.sync_fraction) is not None:
             distributed.finish_rollout(f"rollout-{self.updates}")
-        total = int(distributed.allreduce_sum(torch.tensor([ro.steps * ro.goal.shape[1]], dtype=torch.float64, device=self.device)).item())
+        total = int(
+            distributed.allreduce_sum(
+                torch.tensor([ro.steps * ro.goal.shape[1]], dtype=torch.float64, device=self.device)
+            ).item()
+        )
         if distributed.ranks_needed(self.cfg.ppo.sync_fraction) is not None:
-            distributed.forget_rollout(f"rollout-{self.updates}")  # every rank is past it: the all-reduce above waited for all
+            distributed.forget_rollout(
+                f"rollout-{self.updates}"
+            )  # every rank is past it: the all-reduce above waited for all
         self.step += total
         self.last_collected, self.collected_fraction = total, ro.steps / steps
 
@@ -270,7 +301,9 @@ class Trainer:
         if t == ro.goal.shape[0]:
             return *compute_gae(ro.rewards, ro.values, ro.dones, p.gamma, p.gae_lambda), None
         adv, ret = torch.zeros_like(ro.rewards), torch.zeros_like(ro.rewards)
-        adv[:t], ret[:t] = compute_gae(ro.rewards[:t], ro.values[: t + 1], ro.dones[:t], p.gamma, p.gae_lambda)
+        adv[:t], ret[:t] = compute_gae(
+            ro.rewards[:t], ro.values[: t + 1], ro.dones[:t], p.gamma, p.gae_lambda
+        )
         valid = torch.zeros_like(ro.rewards)
         valid[:t] = 1.0
         return adv, ret, valid
@@ -278,7 +311,10 @@ class Trainer:
     def _critic_only(self, start_step: int) -> bool:
         """Whether a rollout that began at `start_step` falls in the critic warm-up after imitation."""
         p = self.cfg.ppo
-        return p.critic_warmup_steps > 0 and p.imitation_steps <= start_step < p.imitation_steps + p.critic_warmup_steps
+        return (
+            p.critic_warmup_steps > 0
+            and p.imitation_steps <= start_step < p.imitation_steps + p.critic_warmup_steps
+        )
 
     def update(self, ro: Rollout) -> dict[str, float]:
         p = self.cfg.ppo
@@ -317,7 +353,9 @@ class Trainer:
                     p.entropy_coef,
                     weights=weights,
                 )
-                batch = Minibatch(logp_all, stats, mb["expert"], mb["labels"], mb["views"], out.conditioned, weights)
+                batch = Minibatch(
+                    logp_all, stats, mb["expert"], mb["labels"], mb["views"], out.conditioned, weights
+                )
                 total, metrics = compose(terms, batch)
                 self.opt.zero_grad(set_to_none=True)
                 share = self._loss_share(weights, adv_mb)
@@ -327,7 +365,9 @@ class Trainer:
                     # would change the policy too. Adam skips a parameter whose gradient is None.
                     for prm in self._not_critic:
                         prm.grad = None
-                distributed.allreduce_gradients(self.params)  # the job's mean gradient, before clipping: identical bits on every rank
+                distributed.allreduce_gradients(
+                    self.params
+                )  # the job's mean gradient, before clipping: identical bits on every rank
                 metrics["losses/grad_norm"] = float(nn.utils.clip_grad_norm_(self.params, p.max_grad_norm))
                 self.opt.step()
                 if out.probs is not None:
@@ -351,7 +391,11 @@ class Trainer:
         """
         if distributed.ranks_needed(self.cfg.ppo.sync_fraction) is None:
             return 1.0
-        mine = torch.tensor([float(adv_mb.numel()) if weights is None else float(weights.sum())], dtype=torch.float64, device=self.device)
+        mine = torch.tensor(
+            [float(adv_mb.numel()) if weights is None else float(weights.sum())],
+            dtype=torch.float64,
+            device=self.device,
+        )
         total = float(distributed.allreduce_sum(mine).item())
         return float(mine.item()) * distributed.world_size() / total
 
@@ -365,7 +409,12 @@ class Trainer:
         if not self.recent:
             return {}
         s, r, length = (float(np.mean(v)) for v in zip(*self.recent))
-        return {TRAIN_SR: s, "train/episode_return": r, "train/episode_length": length, "train/episodes": float(len(self.recent))}
+        return {
+            TRAIN_SR: s,
+            "train/episode_return": r,
+            "train/episode_length": length,
+            "train/episodes": float(len(self.recent)),
+        }
 
     def run(self, total_steps: int, on_update: Callable[[UpdateStats], None] | None = None) -> None:
         self.policy.train()
@@ -405,7 +454,9 @@ class Trainer:
         mine = self.gen.get_state().tolist()
         extra: dict = {"step": self.step, "updates": self.updates, "generator": mine}
         if self.goal_head is not None:
-            extra["goal_head"] = {k: v.detach().cpu().tolist() for k, v in self.goal_head.state_dict().items()}
+            extra["goal_head"] = {
+                k: v.detach().cpu().tolist() for k, v in self.goal_head.state_dict().items()
+            }
         if distributed.world_size() > 1:
             extra.update(world_size=distributed.world_size(), generators=distributed.gather_objects(mine))
         return extra
@@ -419,7 +470,9 @@ class Trainer:
             self.gen.set_state(torch.tensor(extra["generator"], dtype=torch.uint8))
         # else: a world size the checkpoint did not have: this rank keeps its own seed's stream
         if (self.goal_head is not None) != ("goal_head" in extra):
-            raise UserError(f"checkpoint at step {extra['step']}: its goal-in-view head does not match ppo.goal_aux_coef={self.cfg.ppo.goal_aux_coef}")
+            raise UserError(
+                f"checkpoint at step {extra['step']}: its goal-in-view head does not match ppo.goal_aux_coef={self.cfg.ppo.goal_aux_coef}"
+            )
         if self.goal_head is not None:
             self.goal_head.load_state_dict({k: torch.tensor(v) for k, v in extra["goal_head"].items()})
         self.opt.load_state_dict(optimizer_state)

@@ -6,7 +6,15 @@ from __future__ import annotations
 
 import numpy as np
 
-from transfer.config import ModelConfig, PPOConfig, RewardConfig, is_oracle, other_weights, paper_name, rollout_start_at
+from transfer.config import (
+    ModelConfig,
+    PPOConfig,
+    RewardConfig,
+    is_oracle,
+    other_weights,
+    paper_name,
+    rollout_start_at,
+)
 from transfer.errors import UserError
 from transfer.metric_names import TRAIN_SR
 from transfer.report.table import EpisodeScore, TableRow
@@ -85,7 +93,11 @@ def agent_label(cfg: dict) -> str:
 def _ppo_lr_at(ppo: dict, step: int, warm: bool) -> float:
     """The lr a PPO rollout beginning at `step` trains at under this config: `rl_lr` after a
     warm-up (`warm`) where set, else `lr`, then the last schedule pair at or before `step`."""
-    lr = ppo["rl_lr"] if warm and ppo.get("rl_lr") is not None else ppo.get("lr", PPOConfig.model_fields["lr"].default)
+    lr = (
+        ppo["rl_lr"]
+        if warm and ppo.get("rl_lr") is not None
+        else ppo.get("lr", PPOConfig.model_fields["lr"].default)
+    )
     for at, value in ppo.get("lr_schedule") or []:
         if at <= step:
             lr = value
@@ -134,7 +146,11 @@ def lever_switches(cfg: dict) -> list[str]:
     share a row with the paper's."""
     paper = RewardConfig().model_dump(mode="json")
     reward = {**paper, **cfg.get("domain", {}).get("reward", {})}
-    out = [f"{k}={reward[k]}" for k in paper if reward[k] != paper[k] and not (k.startswith("coverage_") and not reward["coverage"])]
+    out = [
+        f"{k}={reward[k]}"
+        for k in paper
+        if reward[k] != paper[k] and not (k.startswith("coverage_") and not reward["coverage"])
+    ]
     domain = cfg.get("domain", {})
     if domain.get("failed_done_ends", True) is False:
         out.append("failed_done_ends=False")
@@ -143,7 +159,9 @@ def lever_switches(cfg: dict) -> list[str]:
     if domain.get("material_randomization", 0):
         out.append(f"materials={domain['material_randomization']:g}")
     model = cfg.get("model", {})
-    if model.get("backbone") == "efficientnet_lite0":  # the encoder's cut and input size, where not the defaults
+    if (
+        model.get("backbone") == "efficientnet_lite0"
+    ):  # the encoder's cut and input size, where not the defaults
         for key in ("backbone_input", "backbone_stage"):
             if model.get(key, ModelConfig.model_fields[key].default) != ModelConfig.model_fields[key].default:
                 out.append(f"{key}={model[key]}")
@@ -157,10 +175,15 @@ def lever_switches(cfg: dict) -> list[str]:
     if ppo.get("kickstart_coef", 0):
         out.append(f"kickstart={ppo['kickstart_coef']:g}")
     # The update-to-data ratio's lever (presets leave it alone; epochs they do set, for speed, so not named).
-    if ppo.get("minibatches", PPOConfig.model_fields["minibatches"].default) != PPOConfig.model_fields["minibatches"].default:
+    if (
+        ppo.get("minibatches", PPOConfig.model_fields["minibatches"].default)
+        != PPOConfig.model_fields["minibatches"].default
+    ):
         out.append(f"minibatches={ppo['minibatches']}")
     paper_teacher = PPOConfig.model_fields["teacher"].default
-    if (ppo.get("imitation_steps", 0) or ppo.get("kickstart_coef", 0)) and ppo.get("teacher", paper_teacher) != paper_teacher:
+    if (ppo.get("imitation_steps", 0) or ppo.get("kickstart_coef", 0)) and ppo.get(
+        "teacher", paper_teacher
+    ) != paper_teacher:
         out.append(f"teacher={ppo['teacher']}")
     if ppo.get("stop_aux_coef", 0):
         out.append(f"stop_aux={ppo['stop_aux_coef']}")
@@ -207,20 +230,36 @@ def model_name(store: RunStore, run: str) -> str:
 
 def scores(store: RunStore, eval_run: str) -> list[EpisodeScore]:
     return [
-        EpisodeScore(e["episode"], e["success"], e["length"], e["spl"], e["sel"], e["invalid"], e["curvature"], e["goal"]) for e in store.episodes(eval_run)
+        EpisodeScore(
+            e["episode"],
+            e["success"],
+            e["length"],
+            e["spl"],
+            e["sel"],
+            e["invalid"],
+            e["curvature"],
+            e["goal"],
+        )
+        for e in store.episodes(eval_run)
     ]
 
 
-def _row(store: RunStore, benchmark: str, finetuned: str, model: str, lr: float | None, evals: dict[int, str]) -> tuple[TableRow, set[str]]:
+def _row(
+    store: RunStore, benchmark: str, finetuned: str, model: str, lr: float | None, evals: dict[int, str]
+) -> tuple[TableRow, set[str]]:
     digests = {store.get(e)["summary"].get("manifest", "?") for e in evals.values()}
-    return TableRow(benchmark, finetuned, model, lr, {seed: scores(store, e) for seed, e in sorted(evals.items())}), digests
+    return TableRow(
+        benchmark, finetuned, model, lr, {seed: scores(store, e) for seed, e in sorted(evals.items())}
+    ), digests
 
 
 def sweep_config(store: RunStore, sweep: str) -> dict:
     """A finished sweep's spec, best lr and summary."""
     row = sweep_row(store, sweep)
     if row["status"] != "finished":
-        raise UserError(f"sweep {sweep} is {row['status']}; run its `transfer sweep` command again to finish it")
+        raise UserError(
+            f"sweep {sweep} is {row['status']}; run its `transfer sweep` command again to finish it"
+        )
     return {**row["config"], "best_lr": row["best_lr"], "summary": row["summary"]}
 
 
@@ -239,7 +278,14 @@ def sweep_rows(store: RunStore, sweep: str) -> list[tuple[TableRow, set[str]]]:
     zero = {int(s): e for s, e in cfg["summary"]["zero_shot"].items()}
     return [
         _row(store, cfg["domain"], "Zero-shot", model, None, zero),
-        _row(store, cfg["domain"], adapted_label(adapted), model, cfg["best_lr"], {t["seed"]: t["test_eval"] for t in trials}),
+        _row(
+            store,
+            cfg["domain"],
+            adapted_label(adapted),
+            model,
+            cfg["best_lr"],
+            {t["seed"]: t["test_eval"] for t in trials},
+        ),
     ]
 
 
@@ -249,11 +295,17 @@ def eval_rows(store: RunStore, runs: list[str]) -> list[tuple[TableRow, set[str]
     for run in runs:
         row = store.get(run)
         if row["kind"] != "eval" or row["status"] != "finished":
-            raise UserError(f"--runs {run}: a {row['status']} {row['kind']} run; allowed: finished eval runs (see `transfer runs --kind eval`)")
+            raise UserError(
+                f"--runs {run}: a {row['status']} {row['kind']} run; allowed: finished eval runs (see `transfer runs --kind eval`)"
+            )
         c = row["config"]
         parent = store.get(c["run"])
         adapt = parent["config"].get("adapt")
-        trained = adapted_label(parent["config"]) if adapt else ("Pretrained" if c["domain"] == parent["config"]["domain"]["name"] else "Zero-shot")
+        trained = (
+            adapted_label(parent["config"])
+            if adapt
+            else ("Pretrained" if c["domain"] == parent["config"]["domain"]["name"] else "Zero-shot")
+        )
         lr = parent["config"]["ppo"]["lr"] if adapt else None
         bench = c["domain"] if c["split"] == "test" else f"{c['domain']} ({c['split']})"
         seeds = groups.setdefault((bench, trained, model_name(store, c["run"]), lr), {})
@@ -271,7 +323,9 @@ def table_rows(store: RunStore, sweeps: list[str], runs: list[str]) -> list[Tabl
         by_bench.setdefault(row.benchmark, set()).update(digests)
     mixed = [b for b, d in by_bench.items() if len(d) > 1]
     if mixed:
-        raise UserError(f"rows of {', '.join(mixed)} were scored on different episode manifests (different episode counts?); export them separately")
+        raise UserError(
+            f"rows of {', '.join(mixed)} were scored on different episode manifests (different episode counts?); export them separately"
+        )
     return paper_order(unique([row for row, _ in pairs]))
 
 
@@ -285,7 +339,12 @@ def unique(rows: list[TableRow]) -> list[TableRow]:
     return out
 
 
-PART_ORDER = ("Pretrained", "Zero-shot", "Adaptation Module", "Entire Model")  # the paper's Table 3, top to bottom
+PART_ORDER = (
+    "Pretrained",
+    "Zero-shot",
+    "Adaptation Module",
+    "Entire Model",
+)  # the paper's Table 3, top to bottom
 
 
 def paper_order(rows: list[TableRow]) -> list[TableRow]:
@@ -294,13 +353,18 @@ def paper_order(rows: list[TableRow]) -> list[TableRow]:
     benches = list(dict.fromkeys(r.benchmark for r in rows))
 
     def rank(r: TableRow) -> tuple[int, int]:
-        part = next((i for i, p in enumerate(PART_ORDER) if r.finetuned == p or r.finetuned.startswith(p + " ")), len(PART_ORDER))
+        part = next(
+            (i for i, p in enumerate(PART_ORDER) if r.finetuned == p or r.finetuned.startswith(p + " ")),
+            len(PART_ORDER),
+        )
         return benches.index(r.benchmark), part
 
     return sorted(rows, key=rank)  # stable: ties keep the order given
 
 
-def curves(store: RunStore, runs_by_label: dict[str, list[str]], metric: str = TRAIN_SR) -> dict[str, dict[int, list[tuple[int, float]]]]:
+def curves(
+    store: RunStore, runs_by_label: dict[str, list[str]], metric: str = TRAIN_SR
+) -> dict[str, dict[int, list[tuple[int, float]]]]:
     """label -> seed -> [(step, value)] from the runs' metric history."""
     out: dict[str, dict[int, list[tuple[int, float]]]] = {}
     for label, runs in runs_by_label.items():

@@ -63,7 +63,9 @@ def _section(prefix: str, model: type[BaseModel]) -> list[str]:
             out.append(f"| `{prefix}.{name}` | section | | the `{prefix}.{name}` table below |")
             continue
         default = "required" if f.is_required() else _default(f.default)
-        out.append(f"| `{prefix}.{name}` | {_escape(_type(f.annotation))} | `{_escape(default)}` | {_escape(f.description or '')} |")
+        out.append(
+            f"| `{prefix}.{name}` | {_escape(_type(f.annotation))} | `{_escape(default)}` | {_escape(f.description or '')} |"
+        )
     out.append("")
     for sub_prefix, sub in nested:
         out += _section(sub_prefix, sub)
@@ -79,7 +81,12 @@ def reference() -> str:
             out += _section(section, model)
     out += ["## Presets", "", "What each `--preset` sets on top of the defaults:", ""]
     for name, tree in PRESETS.items():
-        flat = [f"`{section}.{k}={json.dumps(v)}`" for section, values in tree.items() for k, v in values.items()]
+        flat = [
+            f"`{section}.{k}={json.dumps(v)}`" for section, values in tree.items() for k, v in values.items()
+        ]
         out.append(f"- **{name}**: {', '.join(flat)}")
-    out += ["", "`transfer pretrain --preset bench` also lays the learned recipe `transfer/recipes/bench.toml` under the preset (`--paper`: not)."]
+    out += [
+        "",
+        "`transfer pretrain --preset bench` also lays the learned recipe `transfer/recipes/bench.toml` under the preset (`--paper`: not).",
+    ]
     return "\n".join(out) + "\n"

@@ -36,7 +36,9 @@ def _category_color(category: str) -> tuple[float, float, float]:
     return (r, g, b)
 
 
-def _label_y(placed: list[tuple[float, float, float, float]], cx: float, cy: float, hw: float, hh: float) -> float:
+def _label_y(
+    placed: list[tuple[float, float, float, float]], cx: float, cy: float, hw: float, hh: float
+) -> float:
     """The y nearest `cy` where a label box (half-sizes hw, hh) clears every placed label; records it."""
     y = cy
     for k in (0, 1, -1, 2, -2, 3, -3):
@@ -72,7 +74,16 @@ def draw_topdown(
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     for room in house.rooms:
-        ax.add_patch(Rectangle((room.x0, room.y0), room.x1 - room.x0, room.y1 - room.y0, facecolor=room.floor_color, edgecolor="none", zorder=0))
+        ax.add_patch(
+            Rectangle(
+                (room.x0, room.y0),
+                room.x1 - room.x0,
+                room.y1 - room.y0,
+                facecolor=room.floor_color,
+                edgecolor="none",
+                zorder=0,
+            )
+        )
         ax.text(
             room.x0 + 0.15,
             room.y1 - 0.15,
@@ -90,10 +101,27 @@ def draw_topdown(
         blocked[~free.astype(bool)] = (0.0, 0.0, 0.0, 0.14)
         fh, fw = free.shape
         ox, oy = free_origin
-        im = ax.imshow(blocked, origin="lower", extent=(ox, ox + fw * free_cell, oy, oy + fh * free_cell), interpolation="nearest", zorder=1)
-        im.set_clip_path(Rectangle((bx0, by0), w, h, transform=ax.transData))  # the grid may overhang the house
+        im = ax.imshow(
+            blocked,
+            origin="lower",
+            extent=(ox, ox + fw * free_cell, oy, oy + fh * free_cell),
+            interpolation="nearest",
+            zorder=1,
+        )
+        im.set_clip_path(
+            Rectangle((bx0, by0), w, h, transform=ax.transData)
+        )  # the grid may overhang the house
     for wall in house.walls:
-        ax.add_patch(Rectangle((wall.x0, wall.y0), wall.x1 - wall.x0, wall.y1 - wall.y0, facecolor=WALL_COLOR, edgecolor="none", zorder=2))
+        ax.add_patch(
+            Rectangle(
+                (wall.x0, wall.y0),
+                wall.x1 - wall.x0,
+                wall.y1 - wall.y0,
+                facecolor=WALL_COLOR,
+                edgecolor="none",
+                zorder=2,
+            )
+        )
     m_per_pt = 1.2 / (72 * scale)  # metres per typographic point, roughly (the axes get ~1/1.2 of the width)
     placed: list[tuple[float, float, float, float]] = []
     # Furniture first, goals on top of it (goal objects often stand on a table).
@@ -101,12 +129,40 @@ def draw_topdown(
         (x0, y0, _), (x1, y1, _) = object_aabb(obj)
         cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
         if obj.role != "goal":
-            ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, facecolor=OTHER_COLOR, alpha=0.75, edgecolor=(0.35, 0.35, 0.35), lw=0.6, zorder=3))
+            ax.add_patch(
+                Rectangle(
+                    (x0, y0),
+                    x1 - x0,
+                    y1 - y0,
+                    facecolor=OTHER_COLOR,
+                    alpha=0.75,
+                    edgecolor=(0.35, 0.35, 0.35),
+                    lw=0.6,
+                    zorder=3,
+                )
+            )
         elif obj.category == goal_category:
-            ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, facecolor=_category_color(obj.category), alpha=0.9, edgecolor=GOLD, lw=3, zorder=5))
+            ax.add_patch(
+                Rectangle(
+                    (x0, y0),
+                    x1 - x0,
+                    y1 - y0,
+                    facecolor=_category_color(obj.category),
+                    alpha=0.9,
+                    edgecolor=GOLD,
+                    lw=3,
+                    zorder=5,
+                )
+            )
             if max(x1 - x0, y1 - y0) < 0.4:  # a ring keeps a small target findable
                 ax.plot(cx, cy, "o", ms=16, mfc="none", mec=GOLD, mew=2.5, zorder=5)
-            ly = _label_y(placed, cx, max(y1, cy + 0.2) + 0.05 + 6 * m_per_pt, 0.3 * 8 * len(obj.category) * m_per_pt, 6 * m_per_pt)
+            ly = _label_y(
+                placed,
+                cx,
+                max(y1, cy + 0.2) + 0.05 + 6 * m_per_pt,
+                0.3 * 8 * len(obj.category) * m_per_pt,
+                6 * m_per_pt,
+            )
             ax.text(
                 cx,
                 ly,
@@ -120,7 +176,16 @@ def draw_topdown(
             )
         else:
             ax.add_patch(
-                Rectangle((x0, y0), x1 - x0, y1 - y0, facecolor=_category_color(obj.category), alpha=0.55, edgecolor=(0.2, 0.2, 0.2), lw=0.5, zorder=4)
+                Rectangle(
+                    (x0, y0),
+                    x1 - x0,
+                    y1 - y0,
+                    facecolor=_category_color(obj.category),
+                    alpha=0.55,
+                    edgecolor=(0.2, 0.2, 0.2),
+                    lw=0.5,
+                    zorder=4,
+                )
             )
             ly = _label_y(placed, cx, cy, 0.3 * 6 * len(obj.category) * m_per_pt, 4.5 * m_per_pt)
             ax.text(
@@ -147,9 +212,24 @@ def draw_topdown(
         ex, ey, eyaw = traj[-1]
         ax.plot(sx, sy, "o", ms=9, color="limegreen", mec="black", zorder=10)
         handles.append(Line2D([], [], marker="o", ls="", color="limegreen", mec="black", label="start"))
-        end_style = {True: ("*", 15, "limegreen", "end (success)"), False: ("X", 11, "red", "end (failure)"), None: ("D", 8, "royalblue", "end")}[success]
+        end_style = {
+            True: ("*", 15, "limegreen", "end (success)"),
+            False: ("X", 11, "red", "end (failure)"),
+            None: ("D", 8, "royalblue", "end"),
+        }[success]
         ax.plot(ex, ey, end_style[0], ms=end_style[1], color=end_style[2], mec="black", zorder=11)
-        handles.append(Line2D([], [], marker=end_style[0], ls="", ms=10 if success else 7, color=end_style[2], mec="black", label=end_style[3]))
+        handles.append(
+            Line2D(
+                [],
+                [],
+                marker=end_style[0],
+                ls="",
+                ms=10 if success else 7,
+                color=end_style[2],
+                mec="black",
+                label=end_style[3],
+            )
+        )
         yaw = math.radians(eyaw)
         if math.isfinite(yaw):  # NaN: the caller knows positions only, so no heading is drawn
             ax.annotate(
@@ -160,7 +240,14 @@ def draw_topdown(
                 arrowprops=dict(arrowstyle="-|>", color="black", lw=1.5, mutation_scale=12),
             )
     if goal_category is not None:
-        handles.append(Patch(facecolor=_category_color(goal_category), edgecolor=GOLD, lw=2.5, label=f"goal: {goal_category}"))
+        handles.append(
+            Patch(
+                facecolor=_category_color(goal_category),
+                edgecolor=GOLD,
+                lw=2.5,
+                label=f"goal: {goal_category}",
+            )
+        )
     handles.append(Patch(facecolor=OTHER_COLOR, label="furniture / distractor"))
     fig.legend(handles=handles, loc="lower center", ncol=len(handles), fontsize=7, frameon=False)
     if title is None:
@@ -193,10 +280,20 @@ def save_frames(frames: Sequence[np.ndarray], out_dir: Path, prefix: str = "fram
     """Each frame (uint8 HxWx3) as `{prefix}_{index:04d}.png` in `out_dir`; returns the paths."""
     out_dir = Path(out_dir)
     digits = max(4, len(str(max(len(frames) - 1, 0))))
-    return [atomic_write_bytes(out_dir / f"{prefix}_{i:0{digits}d}.png", _png_bytes(Image.fromarray(_to_rgb(f)))) for i, f in enumerate(frames)]
+    return [
+        atomic_write_bytes(out_dir / f"{prefix}_{i:0{digits}d}.png", _png_bytes(Image.fromarray(_to_rgb(f))))
+        for i, f in enumerate(frames)
+    ]
 
 
-def frame_strip(frames: Sequence[np.ndarray], out: Path, *, columns: int = 8, scale: int = 2, labels: Sequence[str] | None = None) -> Path:
+def frame_strip(
+    frames: Sequence[np.ndarray],
+    out: Path,
+    *,
+    columns: int = 8,
+    scale: int = 2,
+    labels: Sequence[str] | None = None,
+) -> Path:
     """A contact sheet: frames upscaled (nearest) by `scale`, `columns` a row, optional label under each.
 
     Size: width = cols*W*scale + (cols+1)*STRIP_PAD, height = rows*(H*scale + label band) + (rows+1)*STRIP_PAD,
@@ -211,7 +308,11 @@ def frame_strip(frames: Sequence[np.ndarray], out: Path, *, columns: int = 8, sc
     cols = max(1, min(columns, len(tiles)))
     rows = math.ceil(len(tiles) / cols)
     band = STRIP_LABEL_H if labels is not None else 0
-    sheet = Image.new("RGB", (cols * tw + (cols + 1) * STRIP_PAD, rows * (th + band) + (rows + 1) * STRIP_PAD), (255, 255, 255))
+    sheet = Image.new(
+        "RGB",
+        (cols * tw + (cols + 1) * STRIP_PAD, rows * (th + band) + (rows + 1) * STRIP_PAD),
+        (255, 255, 255),
+    )
     draw = ImageDraw.Draw(sheet)
     try:
         font: ImageFont.ImageFont | ImageFont.FreeTypeFont = ImageFont.load_default(size=10)

@@ -80,7 +80,9 @@ def _seed_curve(label: str, seed: int, points: Sequence[tuple[int, float]]) -> t
     return steps, values
 
 
-def mean_band(label: str, seeds: Mapping[int, Sequence[tuple[int, float]]]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def mean_band(
+    label: str, seeds: Mapping[int, Sequence[tuple[int, float]]]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(grid, mean, low, high) over seeds, on the union of their steps within the range all cover.
 
     Seeds log at different steps (rollout lengths, resumed runs), so each curve is linearly
@@ -91,7 +93,9 @@ def mean_band(label: str, seeds: Mapping[int, Sequence[tuple[int, float]]]) -> t
     curves = [_seed_curve(label, seed, pts) for seed, pts in seeds.items()]
     lo, hi = max(s[0] for s, _ in curves), min(s[-1] for s, _ in curves)
     if lo > hi:
-        raise ValueError(f"series {label!r}: the seeds' step ranges do not overlap (latest start {lo:g} > earliest end {hi:g})")
+        raise ValueError(
+            f"series {label!r}: the seeds' step ranges do not overlap (latest start {lo:g} > earliest end {hi:g})"
+        )
     union = np.unique(np.concatenate([s for s, _ in curves]))
     grid = union[(union >= lo) & (union <= hi)]
     ys = np.stack([np.interp(grid, s, v) for s, v in curves])  # (n_seeds, len(grid))
@@ -113,7 +117,9 @@ def plot_curves(
     """
     if not series:
         raise ValueError("plot_curves needs at least one series")
-    curves = {label: (mean_band(label, seeds), len(seeds)) for label, seeds in series.items()}  # validate before drawing
+    curves = {
+        label: (mean_band(label, seeds), len(seeds)) for label, seeds in series.items()
+    }  # validate before drawing
     fig = Figure(figsize=(7.0, 4.2), dpi=120, layout="constrained")
     FigureCanvasAgg(fig)
     ax = fig.add_subplot()
@@ -122,7 +128,15 @@ def plot_curves(
         model, part = (styles or {}).get(label, (None, ""))
         color = model_colour(model) if model is not None else colors(i % 10)
         marker = "o" if len(grid) == 1 else None  # a single point would draw nothing as a line
-        ax.plot(grid, mean, color=color, ls=part_style(part), lw=2, marker=marker, label=f"{label} ({n} seed{'s' if n != 1 else ''})")
+        ax.plot(
+            grid,
+            mean,
+            color=color,
+            ls=part_style(part),
+            lw=2,
+            marker=marker,
+            label=f"{label} ({n} seed{'s' if n != 1 else ''})",
+        )
         if n >= 2:
             ax.fill_between(grid, low, high, color=color, alpha=0.2, lw=0)
     if ylabel in UNIT_INTERVAL_YLABELS:
@@ -162,7 +176,9 @@ def plot_usage_heatmap(usages: Mapping[str, np.ndarray], out: Path, *, title: st
         dists[name] = a / a.sum()
     ks = {name: a.size for name, a in dists.items()}
     if len(set(ks.values())) > 1:
-        raise ValueError(f"usages must share one codebook size K, got {', '.join(f'{n}: {k}' for n, k in ks.items())}")
+        raise ValueError(
+            f"usages must share one codebook size K, got {', '.join(f'{n}: {k}' for n, k in ks.items())}"
+        )
     k = next(iter(ks.values()))
     vmax = max(float(a.max()) for a in dists.values())
     n = len(dists)
@@ -177,9 +193,18 @@ def plot_usage_heatmap(usages: Mapping[str, np.ndarray], out: Path, *, title: st
         ax.set_xticks([])
         ax.set_yticks([])
         # Wrapped: an agent's label names every switch it was trained with, longer than a panel is wide.
-        ax.set_title(f"{textwrap.fill(name, 40, break_on_hyphens=False)}\nperplexity {perplexity(a):.1f} / {k}, {dead_codes(a)} dead", fontsize=9)
+        ax.set_title(
+            f"{textwrap.fill(name, 40, break_on_hyphens=False)}\nperplexity {perplexity(a):.1f} / {k}, {dead_codes(a)} dead",
+            fontsize=9,
+        )
     assert im is not None  # dists is not empty (checked above)
-    fig.colorbar(im, ax=list(axes), fraction=0.046 if n == 1 else 0.03, pad=0.02, label="mean code probability (sqrt scale)")
+    fig.colorbar(
+        im,
+        ax=list(axes),
+        fraction=0.046 if n == 1 else 0.03,
+        pad=0.02,
+        label="mean code probability (sqrt scale)",
+    )
     if title is not None:
         fig.suptitle(title, fontsize=11)
     return atomic_write_bytes(Path(out), _figure_png(fig))
@@ -199,7 +224,9 @@ def _font(size: int) -> ImageFont.ImageFont | ImageFont.FreeTypeFont:
             return ImageFont.load_default()
 
 
-def _wrap(draw: ImageDraw.ImageDraw, text: str, font: ImageFont.ImageFont | ImageFont.FreeTypeFont, width: float) -> list[str]:
+def _wrap(
+    draw: ImageDraw.ImageDraw, text: str, font: ImageFont.ImageFont | ImageFont.FreeTypeFont, width: float
+) -> list[str]:
     """`text` in lines of whole words that fit `width` pixels (a word wider than that is a line of its own)."""
     lines: list[str] = []
     for word in text.split():
@@ -225,7 +252,10 @@ def plot_topdown_grid(images: Sequence[tuple[str, Path]], out: Path, *, height: 
         with Image.open(Path(path)) as opened:
             tiles.append((str(caption), opened.convert("RGB")))
     h = height or max(img.height for _, img in tiles)
-    scaled = [(c, img.resize((max(1, round(img.width * h / img.height)), h), Image.Resampling.LANCZOS)) for c, img in tiles]
+    scaled = [
+        (c, img.resize((max(1, round(img.width * h / img.height)), h), Image.Resampling.LANCZOS))
+        for c, img in tiles
+    ]
     font = _font(max(14, h // 40))
     line = math.ceil(font.size * 1.3) if hasattr(font, "size") else 18
     # Captions wrap rather than being cut: an agent's label names every switch it was trained with.
@@ -239,7 +269,13 @@ def plot_topdown_grid(images: Sequence[tuple[str, Path]], out: Path, *, height: 
     for lines, (_, img) in zip(captions, scaled):
         sheet.paste(img, (x, GRID_PAD + band))
         for i, text in enumerate(lines):
-            draw.text((x + img.width / 2, GRID_PAD + line // 4 + i * line + line / 2), text, fill=(0, 0, 0), font=font, anchor="mm")
+            draw.text(
+                (x + img.width / 2, GRID_PAD + line // 4 + i * line + line / 2),
+                text,
+                fill=(0, 0, 0),
+                font=font,
+                anchor="mm",
+            )
         x += img.width + GRID_PAD
     buf = io.BytesIO()
     sheet.save(buf, format="PNG")

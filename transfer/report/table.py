@@ -172,7 +172,9 @@ def split_by_goal(rows: Sequence[TableRow]) -> list[TableRow]:
     out = []
     for goal in goals:
         for r in rows:
-            scores = {seed: kept for seed, eps in r.scores.items() if (kept := [e for e in eps if e.goal == goal])}
+            scores = {
+                seed: kept for seed, eps in r.scores.items() if (kept := [e for e in eps if e.goal == goal])
+            }
             if scores:
                 out.append(TableRow(f"{r.benchmark}: {goal}", r.finetuned, r.model, r.lr, scores))
     return out
@@ -271,11 +273,15 @@ def _episode_ids(row: TableRow) -> dict[int, list[int]]:
 def _paired_features(a: TableRow, b: TableRow) -> list[np.ndarray]:
     """Each seed's (n_s, 2F) features of a then b, side by side on the same manifest episodes."""
     if sorted(a.scores) != sorted(b.scores):
-        raise ValueError(f"paired difference: {_label(a)} has seeds {sorted(a.scores)}, {_label(b)} has {sorted(b.scores)}; pair rows with the same seeds")
+        raise ValueError(
+            f"paired difference: {_label(a)} has seeds {sorted(a.scores)}, {_label(b)} has {sorted(b.scores)}; pair rows with the same seeds"
+        )
     ids_a, ids_b = _episode_ids(a), _episode_ids(b)
     for seed in sorted(a.scores):
         if ids_a[seed] != ids_b[seed]:
-            raise ValueError(f"paired difference: seed {seed} was scored on other episodes in {_label(a)} and {_label(b)}; pair rows on the same manifest")
+            raise ValueError(
+                f"paired difference: seed {seed} was scored on other episodes in {_label(a)} and {_label(b)}; pair rows on the same manifest"
+            )
     # _per_seed_features sorts each seed's episodes by manifest index: rows line up episode by episode.
     return [np.concatenate([x, y], axis=1) for x, y in zip(_per_seed_features(a), _per_seed_features(b))]
 
@@ -324,7 +330,9 @@ def _fmt(x: float, decimals: int) -> str:
 
 def _cell(stat: Stat, col: Column, best: bool = False) -> Cell:
     """A statistic as the strings every format prints, at the column's decimals."""
-    return Cell(stat, _fmt(stat.mean, col.decimals), _fmt(stat.lo, col.decimals), _fmt(stat.hi, col.decimals), best)
+    return Cell(
+        stat, _fmt(stat.mean, col.decimals), _fmt(stat.lo, col.decimals), _fmt(stat.hi, col.decimals), best
+    )
 
 
 def format_lr(lr: float | None) -> str:
@@ -377,7 +385,13 @@ def build_table(rows: Sequence[TableRow], resamples: int = 2000, seed: int = 0) 
                 cells=cells,
             )
         )
-    return Table(columns=COLUMNS, rows=tuple(summaries), resamples=resamples, seed=seed, differences=_differences(rows, resamples, seed))
+    return Table(
+        columns=COLUMNS,
+        rows=tuple(summaries),
+        resamples=resamples,
+        seed=seed,
+        differences=_differences(rows, resamples, seed),
+    )
 
 
 BASELINE, CODEBOOK = paper_name("none"), paper_name("codebook")  # "EmbCLIP", "EmbCLIP-Codebook"
@@ -392,7 +406,9 @@ def _pairs(rows: Sequence[TableRow]) -> list[tuple[TableRow, TableRow]]:
             continue
         twin = BASELINE + b.model[len(CODEBOOK) :]
         for a in rows:
-            if (a.benchmark, a.finetuned, a.model) == (b.benchmark, b.finetuned, twin) and _episode_ids(a) == _episode_ids(b):
+            if (a.benchmark, a.finetuned, a.model) == (b.benchmark, b.finetuned, twin) and _episode_ids(
+                a
+            ) == _episode_ids(b):
                 out.append((a, b))
     return out
 
@@ -402,14 +418,20 @@ def _differences(rows: Sequence[TableRow], resamples: int, seed: int) -> tuple[D
     for a, b in _pairs(rows):
         d = paired_difference(a, b, resamples, seed)
         cells = {c.key: _cell(d[c.key], c) for c in COLUMNS}
-        out.append(Difference(a.benchmark, a.finetuned, b.model, a.model, sum(len(v) for v in a.scores.values()), cells))
+        out.append(
+            Difference(
+                a.benchmark, a.finetuned, b.model, a.model, sum(len(v) for v in a.scores.values()), cells
+            )
+        )
     return tuple(out)
 
 
 # --- formats: layout only, every number comes from the Table's strings -------------------------
 
 
-PAPER_NAMES = sorted((name for _, name in MODELS.values()), key=len, reverse=True)  # longest first: a name may prefix another
+PAPER_NAMES = sorted(
+    (name for _, name in MODELS.values()), key=len, reverse=True
+)  # longest first: a name may prefix another
 
 
 def split_label(label: str) -> tuple[str, str]:
@@ -479,7 +501,11 @@ def to_markdown(t: Table) -> str:
         cells += [str(r.episodes), str(r.seeds)]
         lines.append("| " + " | ".join(cells) + " |")
     if t.differences:
-        lines += ["", "Paired difference, each codebook agent minus its EmbCLIP twin (same seeds and episodes), 95% interval:", ""]
+        lines += [
+            "",
+            "Paired difference, each codebook agent minus its EmbCLIP twin (same seeds and episodes), 95% interval:",
+            "",
+        ]
         lines += [
             "| Benchmark | Fine-tuned | Model | " + " | ".join(c.header for c in t.columns) + " | pairs |",
             "|" + "---|" * 3 + "---:|" * (len(t.columns) + 1),
@@ -532,7 +558,12 @@ def to_latex(t: Table) -> str:
     first row, a \\midrule separates benchmarks, the best mean is \\textbf."""
     key = legend([r.model for r in t.rows] + [d.baseline for d in t.differences])
     head = [*LABELS, *(c.latex for c in t.columns), "$n$", "Seeds"]
-    out = [rf"\begin{{tabular}}{{llll{'r' * (len(t.columns) + 2)}}}", r"\toprule", " & ".join(head) + r" \\", r"\midrule"]
+    out = [
+        rf"\begin{{tabular}}{{llll{'r' * (len(t.columns) + 2)}}}",
+        r"\toprule",
+        " & ".join(head) + r" \\",
+        r"\midrule",
+    ]
     previous: str | None = None
     for r in t.rows:
         if previous is not None and r.benchmark != previous:
@@ -550,15 +581,31 @@ def to_latex(t: Table) -> str:
     if t.differences:
         # A second tabular: the paired differences (codebook minus its EmbCLIP twin).
         out += ["", rf"\begin{{tabular}}{{lll{'r' * (len(t.columns) + 1)}}}", r"\toprule"]
-        out.append(" & ".join(["Benchmark", "Fine-tuned", r"Model $-$ baseline", *(c.latex for c in t.columns), "Pairs"]) + r" \\")
+        out.append(
+            " & ".join(
+                ["Benchmark", "Fine-tuned", r"Model $-$ baseline", *(c.latex for c in t.columns), "Pairs"]
+            )
+            + r" \\"
+        )
         out.append(r"\midrule")
         for d in t.differences:
-            cells = [latex_escape(d.benchmark), latex_escape(d.finetuned), latex_escape(key.pair(d.model, d.baseline)).replace("−", "$-$")]
-            cells += [rf"{d.cells[c.key].mean} {{\scriptsize [{d.cells[c.key].lo}, {d.cells[c.key].hi}]}}" for c in t.columns]
+            cells = [
+                latex_escape(d.benchmark),
+                latex_escape(d.finetuned),
+                latex_escape(key.pair(d.model, d.baseline)).replace("−", "$-$"),
+            ]
+            cells += [
+                rf"{d.cells[c.key].mean} {{\scriptsize [{d.cells[c.key].lo}, {d.cells[c.key].hi}]}}"
+                for c in t.columns
+            ]
             out.append(" & ".join([*cells, str(d.episodes)]) + r" \\")
         out += [r"\bottomrule", r"\end{tabular}"]
     if key.lines():
-        out += ["", *(f"% {line}" for line in key.lines()), r"\par\footnotesize " + r" \\ ".join(latex_escape(line) for line in key.lines())]
+        out += [
+            "",
+            *(f"% {line}" for line in key.lines()),
+            r"\par\footnotesize " + r" \\ ".join(latex_escape(line) for line in key.lines()),
+        ]
     return "\n".join(out) + "\n"
 
 
@@ -569,7 +616,16 @@ def to_json(t: Table) -> str:
         "interval": "95% percentile, hierarchical bootstrap (seeds, then episodes within seeds)",
         "resamples": t.resamples,
         "seed": t.seed,
-        "columns": [{"key": c.key, "header": c.header, "higher_is_better": c.higher_is_better, "scale": c.scale, "decimals": c.decimals} for c in t.columns],
+        "columns": [
+            {
+                "key": c.key,
+                "header": c.header,
+                "higher_is_better": c.higher_is_better,
+                "scale": c.scale,
+                "decimals": c.decimals,
+            }
+            for c in t.columns
+        ],
         "rows": [
             {
                 "benchmark": r.benchmark,
@@ -579,7 +635,12 @@ def to_json(t: Table) -> str:
                 "n": r.episodes,
                 "seeds": r.seeds,
                 "cells": {
-                    c.key: {"mean": float(r.cells[c.key].mean), "lo": float(r.cells[c.key].lo), "hi": float(r.cells[c.key].hi), "best": r.cells[c.key].best}
+                    c.key: {
+                        "mean": float(r.cells[c.key].mean),
+                        "lo": float(r.cells[c.key].lo),
+                        "hi": float(r.cells[c.key].hi),
+                        "best": r.cells[c.key].best,
+                    }
                     for c in t.columns
                 },
             }
@@ -592,7 +653,14 @@ def to_json(t: Table) -> str:
                 "model": d.model,
                 "baseline": d.baseline,
                 "pairs": d.episodes,
-                "cells": {c.key: {"mean": float(d.cells[c.key].mean), "lo": float(d.cells[c.key].lo), "hi": float(d.cells[c.key].hi)} for c in t.columns},
+                "cells": {
+                    c.key: {
+                        "mean": float(d.cells[c.key].mean),
+                        "lo": float(d.cells[c.key].lo),
+                        "hi": float(d.cells[c.key].hi),
+                    }
+                    for c in t.columns
+                },
             }
             for d in t.differences
         ],

@@ -23,7 +23,16 @@ import torch
 from torch import Tensor
 
 from transfer.errors import write_refused
-from transfer.runs.folders import CONFIG, FORMAT, META, MODEL, OPTIMIZER, CheckpointError, read_verified, to_json
+from transfer.runs.folders import (
+    CONFIG,
+    FORMAT,
+    META,
+    MODEL,
+    OPTIMIZER,
+    CheckpointError,
+    read_verified,
+    to_json,
+)
 
 
 @dataclass
@@ -79,7 +88,9 @@ def _optimizer_bytes(optimizer_state: dict[str, Any]) -> bytes:
     try:
         torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
     except Exception as e:
-        raise CheckpointError(f"optimizer state holds more than tensors and plain Python: {_reason(e)}") from None
+        raise CheckpointError(
+            f"optimizer state holds more than tensors and plain Python: {_reason(e)}"
+        ) from None
     return data
 
 
@@ -88,7 +99,12 @@ def _megabytes(blobs: dict[str, bytes]) -> str:
 
 
 def save_checkpoint(
-    dir: Path, step: int, model_state: dict[str, Tensor], optimizer_state: dict[str, Any], config: dict[str, Any], extra: dict[str, Any]
+    dir: Path,
+    step: int,
+    model_state: dict[str, Tensor],
+    optimizer_state: dict[str, Any],
+    config: dict[str, Any],
+    extra: dict[str, Any],
 ) -> Path:
     """Write `dir/step-<step:012d>/` atomically and return it; an existing folder for the step is replaced."""
     dir = Path(dir)
@@ -109,7 +125,12 @@ def save_checkpoint(
         }
         for name, data in blobs.items():
             _write(tmp / name, data)
-        meta = {"format": FORMAT, "step": int(step), "extra": extra, "sha256": {n: hashlib.sha256(d).hexdigest() for n, d in blobs.items()}}
+        meta = {
+            "format": FORMAT,
+            "step": int(step),
+            "extra": extra,
+            "sha256": {n: hashlib.sha256(d).hexdigest() for n, d in blobs.items()},
+        }
         _write(tmp / META, to_json(meta, indent=1).encode())
         _fsync_dir(tmp)
         # A directory cannot be renamed over a non-empty one: move the old one aside first. A crash
@@ -123,7 +144,11 @@ def save_checkpoint(
         shutil.rmtree(tmp, ignore_errors=True)
         if old and old.exists() and not final.exists():
             os.rename(old, final)  # put the previous save of this step back
-        refused = write_refused(e, final, f"a checkpoint needs about {_megabytes(blobs)} MB here") if isinstance(e, OSError) else None
+        refused = (
+            write_refused(e, final, f"a checkpoint needs about {_megabytes(blobs)} MB here")
+            if isinstance(e, OSError)
+            else None
+        )
         if refused is not None:
             raise refused from None
         raise
@@ -139,12 +164,16 @@ def load_checkpoint(path: Path | str) -> Checkpoint:
     try:
         model_state = safetensors.torch.load(blobs[MODEL])
     except Exception as e:  # safetensors raises its own (Rust) error type for any bad header
-        raise CheckpointError(f"checkpoint file {path / MODEL} is not a safetensors file: {_reason(e)}") from None
+        raise CheckpointError(
+            f"checkpoint file {path / MODEL} is not a safetensors file: {_reason(e)}"
+        ) from None
     try:
         # weights_only: a pickle naming any other global (a class, os.system) is refused, not run.
         optimizer_state = torch.load(io.BytesIO(blobs[OPTIMIZER]), map_location="cpu", weights_only=True)
     except Exception as e:  # torch raises UnpicklingError, RuntimeError or EOFError depending on the damage
-        raise CheckpointError(f"checkpoint file {path / OPTIMIZER} is not a plain tensor pickle: {_reason(e)}") from None
+        raise CheckpointError(
+            f"checkpoint file {path / OPTIMIZER} is not a plain tensor pickle: {_reason(e)}"
+        ) from None
     try:
         config = json.loads(blobs[CONFIG])
     except ValueError:

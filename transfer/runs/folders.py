@@ -49,7 +49,9 @@ def read_verified(path: Path) -> tuple[dict[str, Any], dict[str, bytes]]:
         digests: dict[str, str] = meta["sha256"]
         int(meta["step"])
     except (OSError, ValueError, KeyError, TypeError) as e:
-        raise CheckpointError(f"checkpoint {path / META} is missing or malformed ({type(e).__name__})") from None
+        raise CheckpointError(
+            f"checkpoint {path / META} is missing or malformed ({type(e).__name__})"
+        ) from None
     if missing := {MODEL, OPTIMIZER, CONFIG} - set(digests):
         raise CheckpointError(f"checkpoint {path / META} lists no hash for {', '.join(sorted(missing))}")
     blobs: dict[str, bytes] = {}
@@ -60,7 +62,9 @@ def read_verified(path: Path) -> tuple[dict[str, Any], dict[str, bytes]]:
         except OSError:
             raise CheckpointError(f"checkpoint file {path / name} is missing") from None
         if hashlib.sha256(blobs[name]).hexdigest() != digest:
-            raise CheckpointError(f"checkpoint file {path / name} does not match its sha256 in meta.json (corrupt or modified)")
+            raise CheckpointError(
+                f"checkpoint file {path / name} does not match its sha256 in meta.json (corrupt or modified)"
+            )
     return meta, blobs
 
 

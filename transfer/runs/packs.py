@@ -58,9 +58,15 @@ def pack_rows(store: RunStore, run: str, step: int) -> tuple[list[dict[str, Any]
             row["status"] = "crashed"  # packed short of its end: resumable from the pack's checkpoint
         if row["summary"]:
             # Evaluations stay behind: no carried summary may name one the registry elsewhere lacks.
-            row["summary"] = {k: v for k, v in row["summary"].items() if k != "val_eval" and not k.startswith("val/")}
+            row["summary"] = {
+                k: v for k, v in row["summary"].items() if k != "val_eval" and not k.startswith("val/")
+            }
         rows.append(row)
-        metrics += [[row["id"], m["step"], m["name"], m["value"]] for m in store.metrics(row["id"]) if m["step"] <= end]
+        metrics += [
+            [row["id"], m["step"], m["name"], m["value"]]
+            for m in store.metrics(row["id"])
+            if m["step"] <= end
+        ]
     return rows, metrics
 
 
@@ -75,7 +81,9 @@ def pack_run(db: Path, ref: str, out: Path) -> tuple[str, int, Path]:
     row = store.get(run)
     if row["kind"] != "pretrain":
         article = "an" if row["kind"][0] in "aeiou" else "a"
-        raise UserError(f"--run {ref}: {article} {row['kind']} run; allowed: a pretrain run (see `transfer runs --kind pretrain`)")
+        raise UserError(
+            f"--run {ref}: {article} {row['kind']} run; allowed: a pretrain run (see `transfer runs --kind pretrain`)"
+        )
     chosen = choose_checkpoint(store, run, step, f"--run {ref}")
     rows, metrics = pack_rows(store, run, int(chosen["step"]))
     doc = {"format": FORMAT, "run": run, "step": int(chosen["step"]), "runs": rows, "metrics": metrics}
@@ -109,7 +117,9 @@ def read_doc(folder: Path, fmt: int, parse: Callable[[dict[str, Any]], T]) -> tu
         doc = json.loads((folder / PACK).read_text())
         parsed = parse(doc)
     except OSError:
-        raise UserError(f"{folder}: not a pack, {folder / PACK} is missing (write one with `transfer pack`)") from None
+        raise UserError(
+            f"{folder}: not a pack, {folder / PACK} is missing (write one with `transfer pack`)"
+        ) from None
     except (ValueError, KeyError, TypeError) as e:
         raise UserError(f"{folder / PACK}: malformed ({type(e).__name__}: {e})") from None
     if doc.get("format") != fmt:
@@ -120,7 +130,9 @@ def read_doc(folder: Path, fmt: int, parse: Callable[[dict[str, Any]], T]) -> tu
 def read_pack(folder: Path) -> dict[str, Any]:
     """pack.json of `folder`, its checkpoint's hashes and step checked; else a one-line UserError."""
     folder = Path(folder)
-    doc, (runs, metrics, run, step) = read_doc(folder, FORMAT, lambda d: (d["runs"], d["metrics"], str(d["run"]), int(d["step"])))
+    doc, (runs, metrics, run, step) = read_doc(
+        folder, FORMAT, lambda d: (d["runs"], d["metrics"], str(d["run"]), int(d["step"]))
+    )
     if not runs or runs[-1].get("id") != run or any(r.get("kind") != "pretrain" for r in runs):
         raise UserError(f"{folder / PACK}: its runs must be pretrain runs ending with {run}")
     try:
@@ -128,7 +140,9 @@ def read_pack(folder: Path) -> dict[str, Any]:
     except CheckpointError as e:
         raise UserError(f"{folder}: refused, {e}") from None
     if int(meta["step"]) != step:
-        raise UserError(f"{folder}: refused, its checkpoint is at step {meta['step']} but pack.json says {step}")
+        raise UserError(
+            f"{folder}: refused, its checkpoint is at step {meta['step']} but pack.json says {step}"
+        )
     return {"run": run, "step": step, "runs": runs, "metrics": metrics}
 
 
@@ -137,7 +151,9 @@ def same_run(mine: dict[str, Any], theirs: dict[str, Any]) -> bool:
 
     def value(row: dict[str, Any], k: str) -> Any:
         v = row.get(k)
-        return json.loads(v) if k == "config" and isinstance(v, str) else v  # parsed: key order cannot tell two equal configs apart
+        return (
+            json.loads(v) if k == "config" and isinstance(v, str) else v
+        )  # parsed: key order cannot tell two equal configs apart
 
     return all(value(mine, k) == value(theirs, k) for k in IDENTITY)
 
@@ -156,15 +172,21 @@ def unpack(db: Path, folder: Path) -> tuple[str, int]:
     for theirs in pack["runs"]:
         mine = present.get(theirs["id"])
         if mine is not None and not same_run(mine, theirs):
-            raise UserError(f"--db {db}: holds another run {theirs['id']} (its config, commit or start differ from the pack's); allowed: a registry without it")
+            raise UserError(
+                f"--db {db}: holds another run {theirs['id']} (its config, commit or start differ from the pack's); allowed: a registry without it"
+            )
     if run in present:
         if step in {c["step"] for c in store.checkpoints(run)}:
             return run, step  # this pack, imported before
         # The run went on here, or another pack of it came in: two histories must not mix.
-        raise UserError(f"--db {db}: already holds run {run} at other steps; allowed: a registry without it (or the same pack again)")
+        raise UserError(
+            f"--db {db}: already holds run {run} at other steps; allowed: a registry without it (or the same pack again)"
+        )
     final = checkpoint_dir(store.path, run) / f"step-{step:012d}"
     if final.exists():
-        raise UserError(f"{final} exists but the registry does not list it (an unpack killed midway?); allowed: remove that folder, then unpack again")
+        raise UserError(
+            f"{final} exists but the registry does not list it (an unpack killed midway?); allowed: remove that folder, then unpack again"
+        )
     columns = set(store.db["runs"].columns_dict)
     copied: Path | None = None
     try:
@@ -172,13 +194,32 @@ def unpack(db: Path, folder: Path) -> tuple[str, int]:
         with store.write() as w:
             for theirs in pack["runs"]:
                 if theirs["id"] not in present:
-                    w["runs"].insert({k: (to_json(v) if k in ("config", "summary") and v is not None else v) for k, v in theirs.items() if k in columns})
+                    w["runs"].insert(
+                        {
+                            k: (to_json(v) if k in ("config", "summary") and v is not None else v)
+                            for k, v in theirs.items()
+                            if k in columns
+                        }
+                    )
             w["metrics"].insert_all(
-                [{"run": r, "step": int(s), "name": n, "value": None if v is None else float(v)} for r, s, n, v in pack["metrics"]], replace=True
+                [
+                    {"run": r, "step": int(s), "name": n, "value": None if v is None else float(v)}
+                    for r, s, n, v in pack["metrics"]
+                ],
+                replace=True,
             )
             copied = copy_checkpoint(Path(folder) / CHECKPOINT, final.parent, step)
             read_verified(copied)  # the copy is what was packed, or nothing is committed
-            w["checkpoints"].insert({"run": run, "step": step, "path": str(copied.resolve()), "metrics": to_json({}), "created": time.time()}, replace=True)
+            w["checkpoints"].insert(
+                {
+                    "run": run,
+                    "step": step,
+                    "path": str(copied.resolve()),
+                    "metrics": to_json({}),
+                    "created": time.time(),
+                },
+                replace=True,
+            )
     except BaseException:
         if copied is not None:
             shutil.rmtree(copied, ignore_errors=True)

@@ -52,24 +52,32 @@ def choose_checkpoint(store: RunStore, run: str, step: str, what: str) -> dict[s
     return chosen
 
 
-def source_checkpoint(store: RunStore, ref: str, flag: str = "--from") -> tuple[dict[str, Any], dict[str, Any]]:
+def source_checkpoint(
+    store: RunStore, ref: str, flag: str = "--from"
+) -> tuple[dict[str, Any], dict[str, Any]]:
     """`RUN`, `RUN:STEP` or `pretrained:NAME` -> (the run's row, its checkpoint row); a finished
     pretrain only. Errors name `flag` and the reference as the user gave it."""
     run, step = split_ref(resolve_shipped(store, ref))
     row = store.get(run)
     if row["kind"] != "pretrain" or row["status"] != "finished":
-        raise UserError(f"{flag} {ref}: a {row['status']} {row['kind']} run; allowed: a finished pretrain run (see `transfer runs --kind pretrain`)")
+        raise UserError(
+            f"{flag} {ref}: a {row['status']} {row['kind']} run; allowed: a finished pretrain run (see `transfer runs --kind pretrain`)"
+        )
     return row, choose_checkpoint(store, run, step, f"{flag} {ref}")
 
 
-def branch_checkpoint(store: RunStore, ref: str, model: dict[str, Any], total_steps: int, flag: str = "--branch") -> dict[str, Any]:
+def branch_checkpoint(
+    store: RunStore, ref: str, model: dict[str, Any], total_steps: int, flag: str = "--branch"
+) -> dict[str, Any]:
     """The checkpoint a new pretrain run starts from (`pretrain --branch RUN:STEP`): a pretrain run
     of any status, with the new run's model config (the weights must fit), and a step short of
     the new run's end. UserError naming `flag` and the reference otherwise."""
     run, step = split_ref(ref)
     row = store.get(run)
     if row["kind"] != "pretrain":
-        raise UserError(f"{flag} {ref}: a {row['kind']} run; allowed: a pretrain run (see `transfer runs --kind pretrain`)")
+        raise UserError(
+            f"{flag} {ref}: a {row['kind']} run; allowed: a pretrain run (see `transfer runs --kind pretrain`)"
+        )
     if shipped := imported_provenance(row):
         # A shipped agent keeps its weights only: no optimiser, step counters or sampling state to go on with.
         raise UserError(
@@ -78,10 +86,14 @@ def branch_checkpoint(store: RunStore, ref: str, model: dict[str, Any], total_st
     theirs = row["config"]["model"]
     differ = sorted(k for k in set(theirs) | set(model) if theirs.get(k) != model.get(k))
     if differ:
-        raise UserError(f"{flag} {ref}: its model config differs in {', '.join(differ)}; allowed: a run with this model config")
+        raise UserError(
+            f"{flag} {ref}: its model config differs in {', '.join(differ)}; allowed: a run with this model config"
+        )
     chosen = choose_checkpoint(store, run, step, f"{flag} {ref}")
     if chosen["step"] >= total_steps:
-        raise UserError(f"{flag} {ref}: its checkpoint is at step {chosen['step']}, not short of ppo.total_steps={total_steps}")
+        raise UserError(
+            f"{flag} {ref}: its checkpoint is at step {chosen['step']}, not short of ppo.total_steps={total_steps}"
+        )
     return chosen
 
 
@@ -102,7 +114,9 @@ def branch_lineage(store: RunStore, run: str) -> list[tuple[dict[str, Any], int 
         began = row.get("parent_step")
         if began is None:
             first = store.first_logged_step(row["id"])
-            before = [c["step"] for c in store.checkpoints(parent["id"]) if first is not None and c["step"] < first]
+            before = [
+                c["step"] for c in store.checkpoints(parent["id"]) if first is not None and c["step"] < first
+            ]
             if not before:
                 break
             began = max(before)

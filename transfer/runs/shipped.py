@@ -28,7 +28,14 @@ from pydantic import BaseModel, ConfigDict, ValidationError
 from transfer.config import Config
 from transfer.errors import UserError
 from transfer.metric_names import TRAIN_SR
-from transfer.runs.folders import CONFIG, MODEL, CheckpointError, checkpoint_dir, copy_checkpoint, read_verified
+from transfer.runs.folders import (
+    CONFIG,
+    MODEL,
+    CheckpointError,
+    checkpoint_dir,
+    copy_checkpoint,
+    read_verified,
+)
 from transfer.runs.store import RunStore
 
 PREFIX = "pretrained:"
@@ -92,7 +99,11 @@ def shipped_root() -> Path:
 
 def shipped_names(root: Path | None = None) -> list[str]:
     root = shipped_root() if root is None else root
-    return sorted(p.name for p in root.iterdir() if p.is_dir() and NAME.fullmatch(p.name)) if root.is_dir() else []
+    return (
+        sorted(p.name for p in root.iterdir() if p.is_dir() and NAME.fullmatch(p.name))
+        if root.is_dir()
+        else []
+    )
 
 
 def is_shipped(ref: str) -> bool:
@@ -114,14 +125,18 @@ def read_shipped(ref: str) -> tuple[Provenance, Path, int, dict[str, Any]]:
     try:
         raw = json.loads((folder / PROVENANCE).read_text())
     except OSError:
-        raise UserError(f"{ref}: refused, {folder / PROVENANCE} is missing (a shipped agent needs its command, commit, env steps, val SR and sha256)") from None
+        raise UserError(
+            f"{ref}: refused, {folder / PROVENANCE} is missing (a shipped agent needs its command, commit, env steps, val SR and sha256)"
+        ) from None
     except ValueError:
         raise UserError(f"{ref}: refused, {folder / PROVENANCE} is not JSON") from None
     try:
         prov = Provenance.model_validate(raw)
     except ValidationError as e:
         first = e.errors()[0]
-        raise UserError(f"{ref}: refused, {folder / PROVENANCE}: {'.'.join(str(p) for p in first['loc'])}: {first['msg']}") from None
+        raise UserError(
+            f"{ref}: refused, {folder / PROVENANCE}: {'.'.join(str(p) for p in first['loc'])}: {first['msg']}"
+        ) from None
     if prov.name != name:
         raise UserError(f"{ref}: refused, its provenance names another agent ({prov.name!r})")
     checkpoint = folder / CHECKPOINT
@@ -130,14 +145,20 @@ def read_shipped(ref: str) -> tuple[Provenance, Path, int, dict[str, Any]]:
     except CheckpointError as e:
         raise UserError(f"{ref}: refused, {e}") from None
     if meta["sha256"][MODEL] != prov.sha256:
-        raise UserError(f"{ref}: refused, {checkpoint / MODEL} does not match the sha256 in its provenance (changed after it was shipped?)")
+        raise UserError(
+            f"{ref}: refused, {checkpoint / MODEL} does not match the sha256 in its provenance (changed after it was shipped?)"
+        )
     if int(meta["step"]) != prov.env_steps:
-        raise UserError(f"{ref}: refused, its checkpoint is at step {meta['step']} but its provenance says {prov.env_steps} env steps")
+        raise UserError(
+            f"{ref}: refused, its checkpoint is at step {meta['step']} but its provenance says {prov.env_steps} env steps"
+        )
     try:
         config = Config.model_validate(json.loads(blobs[CONFIG])).model_dump(mode="json")
     except (ValueError, ValidationError) as e:
         why = (str(e).splitlines() or [type(e).__name__])[0]
-        raise UserError(f"{ref}: refused, {checkpoint / CONFIG} is not a config this version reads ({why})") from None
+        raise UserError(
+            f"{ref}: refused, {checkpoint / CONFIG} is not a config this version reads ({why})"
+        ) from None
     return prov, checkpoint, int(meta["step"]), config
 
 
@@ -163,4 +184,11 @@ def resolve_shipped(store: RunStore, ref: str) -> str:
     }
     db = store.path
     curve = [(s, CURVE_METRIC, v) for s, v in prov.curve]
-    return store.import_pretrain(config, summary, step, lambda run: copy_checkpoint(checkpoint, checkpoint_dir(db, run), step), prov.commit, curve)
+    return store.import_pretrain(
+        config,
+        summary,
+        step,
+        lambda run: copy_checkpoint(checkpoint, checkpoint_dir(db, run), step),
+        prov.commit,
+        curve,
+    )

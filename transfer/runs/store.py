@@ -109,7 +109,9 @@ def _read_only_fs(folder: Path) -> bool:
 
 def unreadable_registry(path: Path | str, reason: object) -> UserError:
     """The one-line error for a --db that is not a readable registry (RunStore.open, and the CLI for damage found later)."""
-    return UserError(f"--db {path} is not a readable run registry ({reason}); allowed: a registry file made by transfer, or a new file path")
+    return UserError(
+        f"--db {path} is not a readable run registry ({reason}); allowed: a registry file made by transfer, or a new file path"
+    )
 
 
 class RunNotFound(UserError):
@@ -125,7 +127,9 @@ def code_version() -> str:
     if (root / ".git").exists():
         with contextlib.suppress(OSError, subprocess.SubprocessError):
             cmd = ["git", "describe", "--always", "--dirty"]
-            return subprocess.run(cmd, cwd=root, capture_output=True, text=True, timeout=10, check=True).stdout.strip()
+            return subprocess.run(
+                cmd, cwd=root, capture_output=True, text=True, timeout=10, check=True
+            ).stdout.strip()
     with contextlib.suppress(importlib.metadata.PackageNotFoundError):
         return importlib.metadata.version("transfer")
     return "unknown"
@@ -162,7 +166,10 @@ def _insert_run(db: Database, row: dict[str, Any]) -> str:
     while True:
         run = f"r-{secrets.token_hex(4)}"
         # OR IGNORE: an id already taken (one in 4 billion) inserts nothing, and we draw again.
-        if db.execute(f"INSERT OR IGNORE INTO runs (id, {', '.join(row)}) VALUES (?{', ?' * len(row)})", [run, *row.values()]).rowcount:
+        if db.execute(
+            f"INSERT OR IGNORE INTO runs (id, {', '.join(row)}) VALUES (?{', ?' * len(row)})",
+            [run, *row.values()],
+        ).rowcount:
             return run
 
 
@@ -180,16 +187,22 @@ class RunStore:
         A path that is a folder, not SQLite, or a damaged registry is a UserError naming it."""
         memory = str(path) == ":memory:"
         if not memory and Path(path).is_dir():
-            raise UserError(f"--db {path} is a folder; allowed: a registry file made by transfer, or a new file path")
+            raise UserError(
+                f"--db {path} is a folder; allowed: a registry file made by transfer, or a new file path"
+            )
         try:
             return cls._open(path, memory)
         except OSError as e:  # its folder cannot be made (read-only file system, no permission)
             raise (write_refused(e, path, "the registry's folder cannot be made") or e) from None
         except sqlite3.OperationalError as e:
             if not memory and _not_writable(Path(path), e):
-                raise UserError(f"--db {path} is not writable ({e}); allowed: a registry path in a folder you can write") from None
+                raise UserError(
+                    f"--db {path} is not writable ({e}); allowed: a registry path in a folder you can write"
+                ) from None
             raise unreadable_registry(path, e) from None
-        except sqlite3.DatabaseError as e:  # "file is not a database", "database disk image is malformed", ...
+        except (
+            sqlite3.DatabaseError
+        ) as e:  # "file is not a database", "database disk image is malformed", ...
             raise unreadable_registry(path, e) from None
 
     @classmethod
@@ -238,7 +251,14 @@ class RunStore:
         if not self.db.execute("SELECT 1 FROM runs WHERE id = ?", [run]).fetchone():
             raise self._missing(run)
 
-    def create_run(self, kind: Kind, config: dict[str, Any], seed: int, parent: str | None = None, parent_step: int | None = None) -> str:
+    def create_run(
+        self,
+        kind: Kind,
+        config: dict[str, Any],
+        seed: int,
+        parent: str | None = None,
+        parent_step: int | None = None,
+    ) -> str:
         """Register a `running` run owned by this process; returns its id (`r-<8 hex>`).
         `parent_step`: the parent's checkpoint it starts from (`pretrain --branch`)."""
         _check_kind(kind)
@@ -300,9 +320,21 @@ class RunStore:
                 return found
             run = _insert_run(db, row)
             path = copy(run)
-            db["checkpoints"].insert({"run": run, "step": int(step), "path": str(Path(path).resolve()), "metrics": _json({}), "created": now}, replace=True)
+            db["checkpoints"].insert(
+                {
+                    "run": run,
+                    "step": int(step),
+                    "path": str(Path(path).resolve()),
+                    "metrics": _json({}),
+                    "created": now,
+                },
+                replace=True,
+            )
             if metrics:
-                db["metrics"].insert_all([{"run": run, "step": int(k), "name": n, "value": float(v)} for k, n, v in metrics], replace=True)
+                db["metrics"].insert_all(
+                    [{"run": run, "step": int(k), "name": n, "value": float(v)} for k, n, v in metrics],
+                    replace=True,
+                )
         return run
 
     def imported_run(self, key: str, db: Database | None = None) -> str | None:
@@ -319,7 +351,9 @@ class RunStore:
     def _set(self, run: str, values: dict[str, Any], where: str = "") -> bool:
         sets = ", ".join(f"{k} = ?" for k in values)
         with self.write() as db:
-            changed = db.execute(f"UPDATE runs SET {sets} WHERE id = ? {where}", [*values.values(), run]).rowcount
+            changed = db.execute(
+                f"UPDATE runs SET {sets} WHERE id = ? {where}", [*values.values(), run]
+            ).rowcount
         if not changed:
             self._require(run)
         return bool(changed)
@@ -335,15 +369,33 @@ class RunStore:
     def reopen(self, run: str) -> None:
         """Hand a crashed or failed run to this process again, to resume it."""
         self.mark_crashed()
-        values = {"status": "running", "ended": None, "error": None, "pid": os.getpid(), "host": socket.gethostname()}
+        values = {
+            "status": "running",
+            "ended": None,
+            "error": None,
+            "pid": os.getpid(),
+            "host": socket.gethostname(),
+        }
         if not self._set(run, values, where="AND status IN ('crashed', 'failed')"):
-            raise UserError(f"run {run!r} is {self.get(run)['status']}; only a crashed or failed run can be reopened")
+            raise UserError(
+                f"run {run!r} is {self.get(run)['status']}; only a crashed or failed run can be reopened"
+            )
 
-    def reap_dead(self, table: str, keys: tuple[str, ...], updates: dict[str, Any], where: str = "", params: tuple[Any, ...] = ()) -> list[tuple]:
+    def reap_dead(
+        self,
+        table: str,
+        keys: tuple[str, ...],
+        updates: dict[str, Any],
+        where: str = "",
+        params: tuple[Any, ...] = (),
+    ) -> list[tuple]:
         """Rows of `table` (runs or trials) `running` in a process of this host that is gone get
         `updates`; returns their `keys`. The one dead-owner rule of the registry."""
         host = socket.gethostname()
-        rows = self.db.execute(f"SELECT {', '.join(keys)}, pid FROM {table} WHERE status = 'running' AND host = ? {where}", [host, *params]).fetchall()
+        rows = self.db.execute(
+            f"SELECT {', '.join(keys)}, pid FROM {table} WHERE status = 'running' AND host = ? {where}",
+            [host, *params],
+        ).fetchall()
         dead = [tuple(r) for r in rows if not pid_alive(r[-1])]
         if dead:
             sets = ", ".join(f"{k} = ?" for k in updates)
@@ -351,12 +403,17 @@ class RunStore:
             with self.write() as db:
                 for *key, pid in dead:
                     # pid in the WHERE: a row another process took over meanwhile is left alone.
-                    db.execute(f"UPDATE {table} SET {sets} WHERE {match} AND status = 'running' AND pid = ?", [*updates.values(), *key, pid])
+                    db.execute(
+                        f"UPDATE {table} SET {sets} WHERE {match} AND status = 'running' AND pid = ?",
+                        [*updates.values(), *key, pid],
+                    )
         return [r[:-1] for r in dead]
 
     def mark_crashed(self) -> list[str]:
         """Mark `crashed` every running run of this host whose process is gone; returns their ids."""
-        return [run for (run,) in self.reap_dead("runs", ("id",), {"status": "crashed", "ended": time.time()})]
+        return [
+            run for (run,) in self.reap_dead("runs", ("id",), {"status": "crashed", "ended": time.time()})
+        ]
 
     def get(self, run: str) -> dict[str, Any]:
         """One run, with config and summary parsed."""
@@ -377,7 +434,9 @@ class RunStore:
     def log_metrics(self, run: str, step: int, values: dict[str, float]) -> None:
         """Write one step's metrics in one transaction; a re-logged (run, step, name) overwrites."""
         self._require(run)  # a clear error; the foreign key would only say "constraint failed"
-        rows = [{"run": run, "step": int(step), "name": name, "value": float(v)} for name, v in values.items()]
+        rows = [
+            {"run": run, "step": int(step), "name": name, "value": float(v)} for name, v in values.items()
+        ]
         with self.write() as db:
             db["metrics"].insert_all(rows, replace=True)
 
@@ -397,7 +456,13 @@ class RunStore:
     def add_checkpoint(self, run: str, step: int, path: Path | str, metrics: dict[str, float]) -> None:
         """Record a saved checkpoint folder; saving the same step again replaces the row."""
         self._require(run)
-        row = {"run": run, "step": int(step), "path": str(Path(path).resolve()), "metrics": _json(metrics), "created": time.time()}
+        row = {
+            "run": run,
+            "step": int(step),
+            "path": str(Path(path).resolve()),
+            "metrics": _json(metrics),
+            "created": time.time(),
+        }
         with self.write() as db:
             db["checkpoints"].insert(row, replace=True)
 
@@ -418,7 +483,9 @@ class RunStore:
         if self.db.execute("SELECT 1 FROM trials WHERE run = ? LIMIT 1", [run]).fetchone():
             return None
         steps: set[int] = set()
-        for text, parent, parent_step in self.db.execute("SELECT config, parent, parent_step FROM runs WHERE id != ?", [run]).fetchall():
+        for text, parent, parent_step in self.db.execute(
+            "SELECT config, parent, parent_step FROM runs WHERE id != ?", [run]
+        ).fetchall():
             if parent == run and parent_step is not None:
                 steps.add(int(parent_step))
             cfg = json.loads(text)
@@ -439,7 +506,15 @@ class RunStore:
         """An eval run's episodes, by manifest index, positions and actions parsed."""
         self._require(run)
         rows = self.db["episodes"].rows_where("run = ?", [run], order_by="episode")
-        return [{**r, "success": bool(r["success"]), "positions": json.loads(r["positions"]), "actions": json.loads(r["actions"])} for r in rows]
+        return [
+            {
+                **r,
+                "success": bool(r["success"]),
+                "positions": json.loads(r["positions"]),
+                "actions": json.loads(r["actions"]),
+            }
+            for r in rows
+        ]
 
     def latest_checkpoint(self, run: str) -> dict[str, Any] | None:
         """The newest checkpoint whose folder exists and whose hashes verify, else None."""

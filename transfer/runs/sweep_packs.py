@@ -28,7 +28,14 @@ from typing import Any
 
 from transfer.errors import UserError
 from transfer.runs import sweeps
-from transfer.runs.folders import CheckpointError, checkpoint_dir, copy_checkpoint, is_complete, read_verified, to_json
+from transfer.runs.folders import (
+    CheckpointError,
+    checkpoint_dir,
+    copy_checkpoint,
+    is_complete,
+    read_verified,
+    to_json,
+)
 from transfer.runs.packs import PACK, read_doc, same_run, write_pack
 from transfer.runs.refs import branch_lineage, choose_checkpoint, split_ref
 from transfer.runs.shipped import PREFIX, read_shipped
@@ -38,7 +45,12 @@ KIND = "sweep"
 FORMAT = 1
 SOURCE, TRIALS = "source", "trials"  # checkpoint folders inside the pack
 # A trial that did not finish travels as a fresh pending one: these columns start again there.
-RESET = {"status": "pending", **dict.fromkeys(("run", "val_eval", "test_eval", "pid", "host", "started", "ended", "val_sr", "val_spl", "error"))}
+RESET = {
+    "status": "pending",
+    **dict.fromkeys(
+        ("run", "val_eval", "test_eval", "pid", "host", "started", "ended", "val_sr", "val_spl", "error")
+    ),
+}
 
 
 def _columns(store: RunStore, table: str) -> list[str]:
@@ -76,8 +88,12 @@ def sweep_rows(store: RunStore, sweep: str) -> dict[str, Any]:
     # finished yet, the one the sweep's reference names now.
     steps = {int(store.get(r)["config"]["adapt"]["checkpoint"]) for r in adapt_runs}
     if len(steps) > 1:
-        raise UserError(f"sweep {sweep}: its trials adapted from source steps {sorted(steps)}; allowed: a sweep of one source checkpoint")
-    source_ck = choose_checkpoint(store, source, str(steps.pop()) if steps else step_text, f"sweep {sweep}'s source {config['source']}")
+        raise UserError(
+            f"sweep {sweep}: its trials adapted from source steps {sorted(steps)}; allowed: a sweep of one source checkpoint"
+        )
+    source_ck = choose_checkpoint(
+        store, source, str(steps.pop()) if steps else step_text, f"sweep {sweep}'s source {config['source']}"
+    )
     # The source and the runs it was branched from, with their metrics up to where the next
     # began: a branched source keeps its label there (collect.pretrain_label reads the lineage's
     # lr) and its pretraining curve.
@@ -99,7 +115,10 @@ def sweep_rows(store: RunStore, sweep: str) -> dict[str, Any]:
         r["id"]
         for r in store.list_runs("eval")
         if r["status"] == "finished"
-        and (r["parent"] in adapt_runs or (r["parent"] == source and (r["id"] in named or r["config"].get("domain") == config["domain"])))
+        and (
+            r["parent"] in adapt_runs
+            or (r["parent"] == source and (r["id"] in named or r["config"].get("domain") == config["domain"]))
+        )
     ]
     runs = {r["id"]: r for r in _select(store, "runs", "id", [*lineage, *adapt_runs, *evals])}
     root = runs[lineage[0]]
@@ -112,14 +131,33 @@ def sweep_rows(store: RunStore, sweep: str) -> dict[str, Any]:
     return {
         "format": FORMAT,
         "kind": KIND,
-        "sweep": {**row, "finalizer": None, "finalizer_host": None, "status": "finished" if row["status"] == "finished" else "running"},
+        "sweep": {
+            **row,
+            "finalizer": None,
+            "finalizer_host": None,
+            "status": "finished" if row["status"] == "finished" else "running",
+        },
         "trials": trials,
         # Parents first: the lineage oldest first, then the adapt runs, then the evaluations.
-        "runs": sorted(runs.values(), key=lambda r: (order.get(r["id"], len(order)), r["kind"] == "eval", r["started"], r["id"])),
-        "metrics": lineage_metrics + [[m["run"], m["step"], m["name"], m["value"]] for m in _select(store, "metrics", "run", adapt_runs)],
+        "runs": sorted(
+            runs.values(),
+            key=lambda r: (order.get(r["id"], len(order)), r["kind"] == "eval", r["started"], r["id"]),
+        ),
+        "metrics": lineage_metrics
+        + [
+            [m["run"], m["step"], m["name"], m["value"]] for m in _select(store, "metrics", "run", adapt_runs)
+        ],
         "episodes": _select(store, "episodes", "run", evals),
-        "checkpoints": [{k: v for k, v in c.items() if k != "path"} for c in _select(store, "checkpoints", "run", adapt_runs)],
-        "source": {"run": source, "step": int(source_ck["step"]), "imported": (source_row["summary"] or {}).get("imported"), "path": source_ck["path"]},
+        "checkpoints": [
+            {k: v for k, v in c.items() if k != "path"}
+            for c in _select(store, "checkpoints", "run", adapt_runs)
+        ],
+        "source": {
+            "run": source,
+            "step": int(source_ck["step"]),
+            "imported": (source_row["summary"] or {}).get("imported"),
+            "path": source_ck["path"],
+        },
     }
 
 
@@ -135,14 +173,18 @@ def pack_sweep(db: Path, sweep: str, out: Path) -> tuple[str, int, int, Path]:
     source_path = Path(doc["source"].pop("path"))  # where it lies here says nothing elsewhere
     if doc["source"]["imported"] is None:  # a shipped source ships there too: only others travel
         if not is_complete(source_path):
-            raise UserError(f"sweep {sweep}: its source checkpoint {source_path} is missing or fails its sha256 check; allowed: a sweep whose source is intact")
+            raise UserError(
+                f"sweep {sweep}: its source checkpoint {source_path} is missing or fails its sha256 check; allowed: a sweep whose source is intact"
+            )
         carry[SOURCE] = source_path
     if doc["sweep"]["status"] != "finished":
         for t in doc["trials"]:
             if t["status"] == "finished" and t["test_eval"] is None:
                 last = store.latest_checkpoint(t["run"])
                 if last is None:
-                    raise UserError(f"sweep {sweep}: trial lr {t['lr']:g} seed {t['seed']} (run {t['run']}) has no checkpoint left to carry")
+                    raise UserError(
+                        f"sweep {sweep}: trial lr {t['lr']:g} seed {t['seed']} (run {t['run']}) has no checkpoint left to carry"
+                    )
                 carry[f"{TRIALS}/{t['run']}"] = Path(last["path"])
     write_pack(out, doc, carry)
     return sweep, sum(t["status"] == "finished" for t in doc["trials"]), len(carry), out
@@ -164,7 +206,13 @@ def read_sweep_pack(folder: Path) -> dict[str, Any]:
         sweep, trials, runs, source = doc["sweep"], doc["trials"], doc["runs"], doc["source"]
         ids = {r["id"] for r in runs}
         finished = [t for t in trials if t["status"] == "finished"]
-        bad = [t for t in finished if t["run"] not in ids or t["val_eval"] not in ids or (t["test_eval"] is not None and t["test_eval"] not in ids)]
+        bad = [
+            t
+            for t in finished
+            if t["run"] not in ids
+            or t["val_eval"] not in ids
+            or (t["test_eval"] is not None and t["test_eval"] not in ids)
+        ]
         if source["run"] not in ids or bad or any(t["sweep"] != sweep["id"] for t in trials):
             raise ValueError("its trials or source name runs it does not carry")
         int(source["step"])
@@ -182,7 +230,9 @@ def read_sweep_pack(folder: Path) -> dict[str, Any]:
             except CheckpointError as e:
                 raise UserError(f"{folder}: refused, {e}") from None
             if sub == SOURCE and int(meta["step"]) != int(doc["source"]["step"]):
-                raise UserError(f"{folder}: refused, its source checkpoint is at step {meta['step']} but pack.json says {doc['source']['step']}")
+                raise UserError(
+                    f"{folder}: refused, its source checkpoint is at step {meta['step']} but pack.json says {doc['source']['step']}"
+                )
     return doc
 
 
@@ -212,15 +262,21 @@ def unpack_sweep(db: Path, folder: Path) -> tuple[str, int, bool]:
     finished = {(t["lr"], t["seed"]): t["run"] for t in doc["trials"] if t["status"] == "finished"}
     held = _select(store, "sweeps", "id", [sweep])
     if held:
-        ours = {(t["lr"], t["seed"]): t["run"] for t in sweeps.trials(store, sweep) if t["status"] == "finished"}
+        ours = {
+            (t["lr"], t["seed"]): t["run"] for t in sweeps.trials(store, sweep) if t["status"] == "finished"
+        }
         if held[0]["key"] == doc["sweep"]["key"] and all(ours.get(k) == run for k, run in finished.items()):
             return sweep, len(ours), False  # this pack (or a later one of the sweep), imported before
-        raise UserError(f"--db {db}: already holds sweep {sweep} with other finished trials; allowed: a registry without it (or the same pack again)")
+        raise UserError(
+            f"--db {db}: already holds sweep {sweep} with other finished trials; allowed: a registry without it (or the same pack again)"
+        )
     present = {r["id"]: r for r in _select(store, "runs", "id", [r["id"] for r in doc["runs"]])}
     for theirs in doc["runs"]:
         mine = present.get(theirs["id"])
         if mine is not None and not same_run(mine, theirs):
-            raise UserError(f"--db {db}: holds another run {theirs['id']} (its config, commit or start differ from the pack's); allowed: a registry without it")
+            raise UserError(
+                f"--db {db}: holds another run {theirs['id']} (its config, commit or start differ from the pack's); allowed: a registry without it"
+            )
     source, step, imported = doc["source"]["run"], int(doc["source"]["step"]), doc["source"]["imported"]
     copies: dict[str, tuple[Path, int]] = {}  # run -> (checkpoint folder to copy in, step)
     if source not in present:
@@ -237,7 +293,9 @@ def unpack_sweep(db: Path, folder: Path) -> tuple[str, int, bool]:
         elif (folder / SOURCE).exists():
             copies[source] = (folder / SOURCE, step)
         else:
-            raise UserError(f"{folder}: refused, its source run {source} carries no checkpoint ({SOURCE}/ is missing)")
+            raise UserError(
+                f"{folder}: refused, its source run {source} carries no checkpoint ({SOURCE}/ is missing)"
+            )
     for t in doc["trials"]:
         if t["status"] == "finished" and t["run"] not in present and (folder / TRIALS / t["run"]).exists():
             meta, _ = read_verified(folder / TRIALS / t["run"])
@@ -255,8 +313,17 @@ def unpack_sweep(db: Path, folder: Path) -> tuple[str, int, bool]:
             for r in doc["runs"]:
                 if r["id"] in new:
                     w["runs"].insert(keep(r, "runs"))
-            w["metrics"].insert_all([{"run": r, "step": int(s), "name": n, "value": v} for r, s, n, v in doc["metrics"] if r in new], replace=True)
-            w["episodes"].insert_all([keep(e, "episodes") for e in doc["episodes"] if e["run"] in new], replace=True)
+            w["metrics"].insert_all(
+                [
+                    {"run": r, "step": int(s), "name": n, "value": v}
+                    for r, s, n, v in doc["metrics"]
+                    if r in new
+                ],
+                replace=True,
+            )
+            w["episodes"].insert_all(
+                [keep(e, "episodes") for e in doc["episodes"] if e["run"] in new], replace=True
+            )
             for c in doc["checkpoints"]:
                 if c["run"] in new:
                     path = checkpoint_dir(store.path, c["run"]) / f"step-{int(c['step']):012d}"
@@ -271,7 +338,16 @@ def unpack_sweep(db: Path, folder: Path) -> tuple[str, int, bool]:
                 made.append(copied)
                 read_verified(copied)  # the copy is what was packed, or nothing is committed
                 if run == source:  # a trial's row came with the pack, naming this same folder
-                    w["checkpoints"].insert({"run": run, "step": at, "path": str(copied), "metrics": to_json({}), "created": time.time()}, replace=True)
+                    w["checkpoints"].insert(
+                        {
+                            "run": run,
+                            "step": at,
+                            "path": str(copied),
+                            "metrics": to_json({}),
+                            "created": time.time(),
+                        },
+                        replace=True,
+                    )
             w["sweeps"].insert(keep(doc["sweep"], "sweeps"))
             w["trials"].insert_all([keep(t, "trials") for t in doc["trials"]])
     except BaseException:

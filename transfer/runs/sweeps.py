@@ -21,17 +21,29 @@ from transfer.errors import UserError
 from transfer.runs.store import RunStore, pid_alive
 
 
-def open_sweep(store: RunStore, key: str, config: dict[str, Any], lrs: tuple[float, ...], seeds: tuple[int, ...]) -> str:
+def open_sweep(
+    store: RunStore, key: str, config: dict[str, Any], lrs: tuple[float, ...], seeds: tuple[int, ...]
+) -> str:
     """The sweep of this key (created with its pending trials if new); crashed trials go back to pending."""
     with store.write() as db:
         row = db.execute("SELECT id FROM sweeps WHERE key = ?", [key]).fetchone()
         sweep = row[0] if row else f"s-{key[:8]}"
         if not row:
-            db["sweeps"].insert({"id": sweep, "key": key, "config": json.dumps(config), "status": "running", "created": time.time()})
+            db["sweeps"].insert(
+                {
+                    "id": sweep,
+                    "key": key,
+                    "config": json.dumps(config),
+                    "status": "running",
+                    "created": time.time(),
+                }
+            )
         _insert_trials(db, sweep, lrs, seeds)
     mark_dead(store, sweep)
     with store.write() as db:
-        db.execute("UPDATE trials SET status = 'pending', pid = NULL WHERE sweep = ? AND status = 'crashed'", [sweep])
+        db.execute(
+            "UPDATE trials SET status = 'pending', pid = NULL WHERE sweep = ? AND status = 'crashed'", [sweep]
+        )
         db.execute("UPDATE sweeps SET status = 'running' WHERE id = ? AND status = 'failed'", [sweep])
     return sweep
 
@@ -44,19 +56,26 @@ def add_trials(store: RunStore, sweep: str, lrs: tuple[float, ...], seeds: tuple
 
 def _insert_trials(db: Database, sweep: str, lrs: tuple[float, ...], seeds: tuple[int, ...]) -> None:
     """Pending rows for each (lr, seed) pair; a pair the sweep has already is left as it is."""
-    db["trials"].insert_all([{"sweep": sweep, "lr": lr, "seed": s, "status": "pending"} for lr in lrs for s in seeds], ignore=True)
+    db["trials"].insert_all(
+        [{"sweep": sweep, "lr": lr, "seed": s, "status": "pending"} for lr in lrs for s in seeds], ignore=True
+    )
 
 
 def mark_dead(store: RunStore, sweep: str) -> None:
     """Trials `running` in a process of this host that is gone: crashed (and their runs, by the store's rule)."""
-    store.reap_dead("trials", ("lr", "seed"), {"status": "crashed", "error": "worker died"}, "AND sweep = ?", (sweep,))
+    store.reap_dead(
+        "trials", ("lr", "seed"), {"status": "crashed", "error": "worker died"}, "AND sweep = ?", (sweep,)
+    )
     store.mark_crashed()
 
 
 def claim_trial(store: RunStore, sweep: str) -> tuple[float, int] | None:
     """Atomically take one pending trial for this process; None when none is left."""
     with store.write() as db:
-        row = db.execute("SELECT lr, seed FROM trials WHERE sweep = ? AND status = 'pending' ORDER BY lr, seed LIMIT 1", [sweep]).fetchone()
+        row = db.execute(
+            "SELECT lr, seed FROM trials WHERE sweep = ? AND status = 'pending' ORDER BY lr, seed LIMIT 1",
+            [sweep],
+        ).fetchone()
         if row is None:
             return None
         db.execute(
@@ -71,12 +90,18 @@ def set_trial(store: RunStore, sweep: str, lr: float, seed: int, values: dict[st
     """Update this process's trial (the pid guard: a trial another worker took over is left alone)."""
     sets = ", ".join(f"{k} = ?" for k in values)
     with store.write() as db:
-        db.execute(f"UPDATE trials SET {sets} WHERE sweep = ? AND lr = ? AND seed = ? AND pid = ?", [*values.values(), sweep, lr, seed, os.getpid()])
+        db.execute(
+            f"UPDATE trials SET {sets} WHERE sweep = ? AND lr = ? AND seed = ? AND pid = ?",
+            [*values.values(), sweep, lr, seed, os.getpid()],
+        )
 
 
 def set_test_eval(store: RunStore, sweep: str, lr: float, seed: int, eval_run: str) -> None:
     with store.write() as db:
-        db.execute("UPDATE trials SET test_eval = ? WHERE sweep = ? AND lr = ? AND seed = ?", [eval_run, sweep, lr, seed])
+        db.execute(
+            "UPDATE trials SET test_eval = ? WHERE sweep = ? AND lr = ? AND seed = ?",
+            [eval_run, sweep, lr, seed],
+        )
 
 
 def trials(store: RunStore, sweep: str) -> list[dict[str, Any]]:
@@ -86,11 +111,19 @@ def trials(store: RunStore, sweep: str) -> list[dict[str, Any]]:
 
 def sweep_row(store: RunStore, sweep: str) -> dict[str, Any]:
     """A sweep's row, config and summary parsed; UserError naming the sweeps there are."""
-    row = store.db.execute("SELECT config, status, best_lr, summary FROM sweeps WHERE id = ?", [sweep]).fetchone()
+    row = store.db.execute(
+        "SELECT config, status, best_lr, summary FROM sweeps WHERE id = ?", [sweep]
+    ).fetchone()
     if row is None:
         ids = [r[0] for r in store.db.execute("SELECT id FROM sweeps ORDER BY created")]
         raise UserError(f"no sweep {sweep!r}; allowed: {', '.join(ids) or 'none yet (run transfer sweep)'}")
-    return {"id": sweep, "config": json.loads(row[0]), "status": row[1], "best_lr": row[2], "summary": json.loads(row[3] or "{}")}
+    return {
+        "id": sweep,
+        "config": json.loads(row[0]),
+        "status": row[1],
+        "best_lr": row[2],
+        "summary": json.loads(row[3] or "{}"),
+    }
 
 
 def set_summary(store: RunStore, sweep: str, summary: dict[str, Any]) -> None:
@@ -101,7 +134,8 @@ def set_summary(store: RunStore, sweep: str, summary: dict[str, Any]) -> None:
 def finish_sweep(store: RunStore, sweep: str, best_lr: float, summary: dict[str, Any]) -> None:
     with store.write() as db:
         db.execute(
-            "UPDATE sweeps SET status = 'finished', best_lr = ?, ended = ?, summary = ? WHERE id = ?", [best_lr, time.time(), json.dumps(summary), sweep]
+            "UPDATE sweeps SET status = 'finished', best_lr = ?, ended = ?, summary = ? WHERE id = ?",
+            [best_lr, time.time(), json.dumps(summary), sweep],
         )
 
 
@@ -113,10 +147,15 @@ def fail_sweep(store: RunStore, sweep: str) -> None:
 def claim_finaliser(store: RunStore, sweep: str) -> bool:
     """Whether this process is (or now becomes) the one that finalises the sweep."""
     with store.write() as db:
-        pid, host = db.execute("SELECT finalizer, finalizer_host FROM sweeps WHERE id = ?", [sweep]).fetchone()
+        pid, host = db.execute(
+            "SELECT finalizer, finalizer_host FROM sweeps WHERE id = ?", [sweep]
+        ).fetchone()
         # Held while its process lives (a process on another host cannot be checked: assume it does).
         held = pid is not None and (host != socket.gethostname() or pid_alive(pid))
         if held:
             return bool(pid == os.getpid())
-        db.execute("UPDATE sweeps SET finalizer = ?, finalizer_host = ? WHERE id = ?", [os.getpid(), socket.gethostname(), sweep])
+        db.execute(
+            "UPDATE sweeps SET finalizer = ?, finalizer_host = ? WHERE id = ?",
+            [os.getpid(), socket.gethostname(), sweep],
+        )
     return True
