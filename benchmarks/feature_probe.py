@@ -166,6 +166,42 @@ def frames_of(domain: str, split: str, n: int, resolution: int, seed: int, cache
     return found
 
 
+def markdown(result: dict) -> str:
+    """The probe's JSON as two markdown tables: val balanced accuracy by setting and encoder, then by goal."""
+    settings = [f"{r['fit']} -> {r['score']}" for r in result["settings"]]
+    encoders = list(dict.fromkeys(p["backbone"] for r in result["settings"] for p in r["probes"]))
+    short = lambda b: b.split("=")[0] + (" (" + Path(b.split("=")[1]).stem + ")" if "=" in b else "")
+    cell = lambda p: (
+        "n/a" if p is None or p["val_balanced_accuracy"] is None else f"{p['val_balanced_accuracy']:.3f}"
+    )
+    find = lambda r, b: next((p for p in r["probes"] if p["backbone"] == b), None)
+    lines = ["| encoder | " + " | ".join(settings) + " |", "|---|" + "---:|" * len(settings)]
+    lines += [
+        f"| {short(b)} | " + " | ".join(cell(find(r, b)) for r in result["settings"]) + " |" for b in encoders
+    ]
+    for r, name in zip(result["settings"], settings):
+        goals = sorted({g for p in r["probes"] for g in p.get("per_goal", {})})
+        lines += ["", f"Per goal, {name} (val balanced accuracy; frames scored):", ""]
+        lines += [
+            "| goal | frames | " + " | ".join(short(b) for b in encoders) + " |",
+            "|---|---:|" + "---:|" * len(encoders),
+        ]
+        for g in goals:
+            frames = next(p["per_goal"][g]["frames"] for p in r["probes"] if g in p.get("per_goal", {}))
+            vals = [find(r, b) for b in encoders]
+            lines.append(
+                f"| {g} | {frames} | "
+                + " | ".join(
+                    f"{v['per_goal'][g]['balanced_accuracy']:.3f}"
+                    if v and g in v.get("per_goal", {})
+                    else "n/a"
+                    for v in vals
+                )
+                + " |"
+            )
+    return "\n".join(lines) + "\n"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument(
@@ -190,11 +226,19 @@ def main() -> None:
         help="a file prefix: collected frames are read from PREFIX-DOMAIN-SPLIT-N.pt if it exists, else written to it",
     )
     ap.add_argument(
+        "--table",
+        default=None,
+        help="a JSON this script printed: print it as markdown tables instead of probing",
+    )
+    ap.add_argument(
         "--smoke",
         action="store_true",
         help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)",
     )
     args = ap.parse_args()
+    if args.table is not None:
+        print(markdown(json.loads(Path(args.table).read_text())), end="")
+        return
     if args.smoke:
         args.frames, args.val_frames, args.epochs, args.backbones = 64, 32, 1, "random_cnn,semantic_oracle"
     results = []

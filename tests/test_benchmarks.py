@@ -191,6 +191,32 @@ def test_the_feature_probe_reads_a_weights_file_named_after_its_backbone(tmp_pat
         make_backbone(cfg, 64)
 
 
+def test_the_feature_probe_prints_its_json_as_tables() -> None:
+    """`--table FILE` lays a printed result out as markdown: a row an encoder, a column a setting, then per goal."""
+    probe = runpy.run_path(str(ROOT / "benchmarks" / "feature_probe.py"))
+    one = lambda b, acc, goals: {"backbone": b, "val_balanced_accuracy": acc, "per_goal": goals}
+    result = {
+        "settings": [
+            {
+                "fit": "a",
+                "score": "a",
+                "probes": [
+                    one("random_cnn", 0.6, {"Bed": {"balanced_accuracy": 0.7, "frames": 9}}),
+                    one("sem_cnn=w/x.safetensors", 0.8, {}),
+                ],
+            },
+            {
+                "fit": "a",
+                "score": "b",
+                "probes": [one("random_cnn", 0.55, {"Bed": {"balanced_accuracy": 0.5, "frames": 4}})],
+            },
+        ]
+    }
+    text = probe["markdown"](result)
+    assert "| random_cnn | 0.600 | 0.550 |" in text and "| sem_cnn (x) | 0.800 | n/a |" in text
+    assert "| Bed | 9 | 0.700 | n/a |" in text and "| Bed | 4 | 0.500 | n/a |" in text
+
+
 def _evals(smoke_run: tuple[Path, str], episodes: int, seeds: tuple[int, ...]) -> list[str]:
     """Eval runs of the smoke run's checkpoint on its val manifest, one per seed."""
     db, run = smoke_run
