@@ -31,7 +31,13 @@ app = typer.Typer(
 err = Console(stderr=True, soft_wrap=True, emoji=False, markup=False)
 out = Console(emoji=False, markup=False)
 
-Domain = Annotated[str, typer.Option(help="Domain name: pybullet-houses or sapien-scenes.")]
+
+def _or(names: tuple[str, ...]) -> str:
+    """A help text's list: "a, b or c"."""
+    return f"{', '.join(names[:-1])} or {names[-1]}" if len(names) > 1 else names[0]
+
+
+Domain = Annotated[str, typer.Option(help=f"Domain name: {_or(api.DOMAIN_NAMES)}.")]
 Goals = Annotated[
     str | None,
     typer.Option(help="Comma-separated goal set, a subset of the 16 categories; default the domain's."),
@@ -141,11 +147,11 @@ def _goals(text: str | None) -> tuple[str, ...] | None:
 def eval_cmd(
     domain: Annotated[
         str | None,
-        typer.Option(
-            help="Domain name: pybullet-houses or sapien-scenes (default: pybullet-houses, or the run's)."
-        ),
+        typer.Option(help=f"Domain name: {_or(api.DOMAIN_NAMES)} (default: pybullet-houses, or the run's)."),
     ] = None,
-    agent: Annotated[str, typer.Option(help="Agent: expert or random (ignored with --run).")] = "expert",
+    agent: Annotated[
+        str, typer.Option(help=f"Agent: {_or(api.AGENT_NAMES)} (ignored with --run).")
+    ] = "expert",
     run: Annotated[
         str | None,
         typer.Option(
@@ -248,7 +254,7 @@ def render_cmd(
     domain: Domain = "pybullet-houses",
     house: HouseIndex = 0,
     split: Split = "val",
-    agent: Annotated[str, typer.Option(help="Agent: expert or random.")] = "expert",
+    agent: Annotated[str, typer.Option(help=f"Agent: {_or(api.AGENT_NAMES)}.")] = "expert",
     seed: Annotated[int, typer.Option(help="Episode seed (goal and start).")] = 0,
     resolution: Resolution = None,
     house_json: Annotated[
@@ -504,12 +510,12 @@ Sets = Annotated[
     typer.Option("--set", help="Override a config key, e.g. --set ppo.total_steps=20000 (repeatable)."),
 ]
 Preset = Annotated[
-    str | None, typer.Option(help="PPO and run settings of a preset: smoke, demo, bench, paper.")
+    str | None, typer.Option(help=f"PPO and run settings of a preset: {', '.join(api.PRESET_NAMES)}.")
 ]
 Freeze = Annotated[
     str,
     typer.Option(
-        help="Groups kept frozen: comma list of backbone, adaptation, codebook, policy, or none (the paper's Entire Model)."
+        help=f"Groups kept frozen: comma list of {', '.join(api.GROUPS)}, or none (the paper's Entire Model)."
     ),
 ]
 Unfreeze = Annotated[
@@ -747,7 +753,7 @@ def export_cmd(
     runs: Annotated[
         list[str] | None, typer.Option("--runs", help="A finished eval run (repeatable).")
     ] = None,
-    fmt: Annotated[str, typer.Option("--format", help="md, csv, latex or json.")] = "md",
+    fmt: Annotated[str, typer.Option("--format", help=f"{_or(api.EXPORT_FORMATS)}.")] = "md",
     out_file: Annotated[
         Path | None, typer.Option("--out", help="Write to this file (atomically) instead of printing.")
     ] = None,

@@ -21,15 +21,17 @@ import numpy as np
 
 from adapters.diff import format_diff
 from domains.metrics import EpisodeRecord
-from domains.registry import DomainError, check_split, domain_spec
+from domains.registry import DOMAINS, DomainError, check_split, domain_spec
 from domains.spec import GOAL_CATEGORIES, House, SpecError
-from transfer.config import DEFAULT_WEIGHTS, MODELS, Config
+from transfer.agents import AGENTS
+from transfer.config import DEFAULT_WEIGHTS, MODELS, PRESETS, Config
 from transfer.episodes import EvalResult, evaluate, make_agent, open_env, run_episode
 from transfer.errors import EvalIncomplete, RanksFailed, RunInterrupted, UserError
 from transfer.experiments import export, plot
 from transfer.io import atomic_write_bytes
 from transfer.report.pictures import draw_topdown, frame_strip, save_frames
-from transfer.requests import AdaptRequest, SweepSpec, parse_floats, parse_ints
+from transfer.report.table import FORMATS
+from transfer.requests import GROUPS, AdaptRequest, SweepSpec, parse_floats, parse_ints
 from transfer.runs import packs, sweep_packs
 from transfer.runs.shipped import PREFIX, Provenance, read_shipped, shipped_names, shipped_root
 from transfer.runs.store import RunStore, unreadable_registry
@@ -39,8 +41,19 @@ if TYPE_CHECKING:
     from transfer.sweep import SweepResult
     from transfer.training import OnUpdate
 
+# The CLI's help lists, from their sources (the CLI imports this module alone).
+DOMAIN_NAMES: tuple[str, ...] = tuple(DOMAINS)
+PRESET_NAMES: tuple[str, ...] = tuple(PRESETS)
+AGENT_NAMES: tuple[str, ...] = tuple(AGENTS)
+EXPORT_FORMATS: tuple[str, ...] = tuple(FORMATS)
+
 __all__ = [
+    "AGENT_NAMES",
+    "DOMAIN_NAMES",
+    "EXPORT_FORMATS",
+    "GROUPS",
     "MODELS",
+    "PRESET_NAMES",
     "AdaptRequest",
     "SweepSpec",
     "parse_floats",

@@ -21,8 +21,8 @@ from domains.registry import domain_spec
 from transfer.backbones import make_backbone
 from transfer.config import Config, ModelConfig
 from transfer.gru import masked_gru
+from transfer.requests import GROUPS
 
-GROUPS = ("backbone", "adaptation", "codebook", "policy")
 MAP = 32 * 7 * 7  # flattened compressed / combined map, 1568 as in EmbCLIP
 # Which group each top-level submodule belongs to; a parameter's group is its module's.
 _GROUP_OF = {

@@ -10,6 +10,9 @@ from dataclasses import asdict, dataclass
 
 from transfer.errors import UserError
 
+# The policy's parameter groups, which a freeze plan names (transfer.policy partitions its parameters into them).
+GROUPS: tuple[str, ...] = ("backbone", "adaptation", "codebook", "policy")
+
 
 @dataclass(frozen=True)
 class AdaptRequest:
