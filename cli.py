@@ -126,9 +126,8 @@ def _spawn(ctx: typer.Context, nproc: int, db: Path, run: str | None = None) -> 
     except api.RanksFailed as e:
         if e.user_error:
             raise typer.Exit(2) from None  # rank 0 printed it
-        rows = [
-            r for r in api.list_runs(db) if r["id"] == run or (run is None and r["started"] >= started)
-        ]  # marks dead runs crashed
+        # marks dead runs crashed
+        rows = [r for r in api.list_runs(db) if r["id"] == run or (run is None and r["started"] >= started)]
         hint = "; ".join(_rank_hint(r, nproc, db) for r in rows)
         _fail(f"{e}{'; ' + hint if hint else ''}", code=1)
 

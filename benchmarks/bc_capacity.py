@@ -180,9 +180,8 @@ def main() -> None:
                 torch.nn.utils.clip_grad_norm_(params, args.max_grad_norm)
                 opt.step()
                 losses.append(float(loss.detach()))
-            print(
-                json.dumps({"variant": variant, "epoch": epoch + 1}), file=sys.stderr, flush=True
-            )  # progress
+            # progress
+            print(json.dumps({"variant": variant, "epoch": epoch + 1}), file=sys.stderr, flush=True)
             curve.append(
                 {
                     "epoch": epoch + 1,

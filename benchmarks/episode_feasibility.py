@@ -24,10 +24,11 @@ def walk(domain: str, split: str, episodes: int) -> dict:
     t0, lengths, impossible = time.perf_counter(), [], []
     for seed in range(episodes):
         ep = env.preview(seed)
+        # plan on the drawn episode without rendering it
         env._episode, env._scene = (
             ep,
             env._navscene(ep.house_index),
-        )  # plan on the drawn episode without rendering it
+        )
         try:
             lengths.append(env.expert_plan().length)
         except NoPlan as e:

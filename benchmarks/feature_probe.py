@@ -57,9 +57,8 @@ def collect(
         for _ in range(4):
             ep = env.episode
             frames.append(env.sim.render(ep.pose, env.domain.motion.turn_deg).rgb)
-            semantic.append(
-                obs["rgb"]
-            )  # with observation semantic, this env's frame slot carries the semantic frame
+            # with observation semantic, this env's frame slot carries the semantic frame
+            semantic.append(obs["rgb"])
             goals.append(GOAL_CATEGORIES.index(ep.goal))
             labels.append(env.would_succeed())
             obs = env.step(env.actions.index("RotateLeft"))[0]
@@ -93,9 +92,8 @@ def probe(
 ) -> dict:
     torch.manual_seed(seed)
     policy = EmbCLIPPolicy(backbone_config(backbone), GOAL_CATEGORIES, image_size=resolution)
-    frames = (
-        3 if observation_of(policy.cfg) == "semantic" else 0
-    )  # which frames of the set this backbone reads
+    # which frames of the set this backbone reads
+    frames = 3 if observation_of(policy.cfg) == "semantic" else 0
     head = torch.nn.Linear(policy.embed_dim, 1)
     params = [p for p in [*policy.parameters(), *head.parameters()] if p.requires_grad]
     opt = torch.optim.Adam(params, lr)

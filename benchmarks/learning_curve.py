@@ -49,9 +49,8 @@ def plot(curves: list[dict], out: Path, goal: float | None = None) -> Path:
     ax.set_ylabel("train SR (last 100 episodes)")
     ax.set_ylim(0, 1)
     ax.grid(alpha=0.3)
-    ax.legend(
-        fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.14)
-    )  # below the axes: long labels name every switch
+    # below the axes: long labels name every switch
+    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.14))
     ax.set_title("pybullet-houses pretraining")
     buf = io.BytesIO()
     fig.savefig(buf, format="png", bbox_inches="tight")

@@ -128,11 +128,12 @@ def flop_ceiling(
     time (`env_cpu_s` a step), spread over every core: a train/env ceiling no tuning of the rest
     could beat. Figures per env step."""
     threads, cores = torch.get_num_threads(), os.cpu_count() or 1
+    # the GRU input projection's over one rollout
     shape = (
         rows,
         cfg.model.action_dim + 32 * 49,
         3 * cfg.model.hidden,
-    )  # the GRU input projection's over one rollout
+    )
     peak_all, peak_one = sgemm_gflops(*shape, threads=threads), sgemm_gflops(*shape, threads=1)
     per_core = 1e9 * max(peak_one, peak_all / threads)
     math_s = (acting_flops + update_flops) / per_core
@@ -281,10 +282,11 @@ def main() -> None:
     train_sps = args.updates * steps * cfg.ppo.num_envs / train_wall
     sampler.close()
     replay_sps, replay_rewards, replay_cpu = replay_rate(cfg, actions, timed_from=1)
+    # the timed steps; one rollout's
     n_steps, n_one = (
         args.updates * steps * cfg.ppo.num_envs,
         steps * cfg.ppo.num_envs,
-    )  # the timed steps; one rollout's
+    )
     cores = os.cpu_count() or 1
     # With every core busy the loop could do no better than its CPU time spread over all cores:
     # the best train/env ratio this work allows here, however it were overlapped.

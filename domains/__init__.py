@@ -9,10 +9,11 @@ from __future__ import annotations
 
 import gymnasium as gym
 
+# = domains.registry.DOMAINS's keys (a test checks)
 DOMAIN_NAMES: tuple[str, ...] = (
     "pybullet-houses",
     "sapien-scenes",
-)  # = domains.registry.DOMAINS's keys (a test checks)
+)
 # House reuse, the one source for gymnasium clients and the project's own training config: building
 # a house costs about 25 steps' time, so a fresh policy whose episodes end at once would otherwise
 # spend its time building houses. A client can pass its own values to gymnasium.make.

@@ -63,9 +63,8 @@ def decay_on() -> bool:
                 continue  # this kind decays already
             changed |= _write(fn, f"arenas.{kind}_decay_ms", ms)  # arenas made from now on
             for i in range(_read(fn, "arenas.narenas", ctypes.c_uint)):
-                changed |= _write(
-                    fn, f"arena.{i}.{kind}_decay_ms", ms
-                )  # fails for an arena not in use: nothing to do
+                # fails for an arena not in use: nothing to do
+                changed |= _write(fn, f"arena.{i}.{kind}_decay_ms", ms)
         return changed
     except OSError:
         return False

@@ -70,9 +70,8 @@ def goal_states(scene: NavScene, category: str, half_fov_deg: float) -> np.ndarr
     cost = np.full((m.n_headings, *grid.shape), np.inf)
     cx, cy = grid.centers()
     h = scene.camera_height
-    horizons = np.array(
-        sorted(range(m.min_horizon, m.max_horizon + 1, m.look_deg), key=abs)
-    )  # nearest level first
+    # nearest level first
+    horizons = np.array(sorted(range(m.min_horizon, m.max_horizon + 1, m.look_deg), key=abs))
     yaw = np.radians(np.arange(m.n_headings) * m.turn_deg)[None, :, None]  # (1, K, 1)
     pitch = np.radians(horizons)[None, None, :]  # (1, 1, Z)
     lim = math.tan(math.radians(half_fov_deg - VIEW_MARGIN_DEG))
@@ -91,9 +90,8 @@ def goal_states(scene: NavScene, category: str, half_fov_deg: float) -> np.ndarr
         rr, cc, eyes = rr[seen], cc[seen], eyes[seen]
         tx, ty, tz = inst.center
         vx, vy, vz = (tx - eyes[:, 0])[:, None, None], (ty - eyes[:, 1])[:, None, None], tz - h
-        depth = (
-            vx * np.cos(yaw) * np.cos(pitch) + vy * np.sin(yaw) * np.cos(pitch) - vz * np.sin(pitch)
-        )  # (N, K, Z)
+        # (N, K, Z)
+        depth = vx * np.cos(yaw) * np.cos(pitch) + vy * np.sin(yaw) * np.cos(pitch) - vz * np.sin(pitch)
         right = vx * np.sin(yaw) - vy * np.cos(yaw)
         up = vx * np.cos(yaw) * np.sin(pitch) + vy * np.sin(yaw) * np.sin(pitch) + vz * np.cos(pitch)
         ok = (depth > 0.05) & (np.abs(right) <= lim * depth) & (np.abs(up) <= lim * depth)

@@ -130,9 +130,8 @@ def plan(
         if guide is not None and math.isfinite(v := guide(p)):
             return v
         # (where the guide has no value, e.g. an off-centre pose its snapped lattice cannot reach, the field's: never prune)
-        return (
-            move_cost * field_at(scene.grid, field, p.x, p.y) / m.step / 1.09
-        )  # grid paths overestimate by <= 8%
+        # grid paths overestimate by <= 8%
+        return move_cost * field_at(scene.grid, field, p.x, p.y) / m.step / 1.09
 
     def key(p: Pose) -> tuple[int, int, int]:
         return round(p.x / KEY_RESOLUTION), round(p.y / KEY_RESOLUTION), (0 if moves_only else p.heading)

@@ -11,10 +11,11 @@ from typing import Literal
 
 OBSERVATIONS: tuple[str, ...] = ("rgb", "semantic")
 Observation = Literal["rgb", "semantic"]
+# whose simulators render semantic frames
 SEMANTIC_DOMAINS: tuple[str, ...] = (
     "pybullet-houses",
     "sapien-scenes",
-)  # whose simulators render semantic frames
+)
 
 Shaping = Literal["l2_positive_only", "delta", "positive_only"]
 SHAPINGS: tuple[str, ...] = ("l2_positive_only", "delta", "positive_only")

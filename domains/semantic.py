@@ -23,10 +23,11 @@ FLOOR, OTHER, STRUCTURE = 0, len(GOAL_CATEGORIES) + 1, len(GOAL_CATEGORIES) + 2
 N_CLASSES = STRUCTURE + 1  # 19
 DEPTH_UNIT = 0.02  # metres a depth level: 2 cm resolution up to 5.1 m (the houses' rooms are at most ~6 m)
 SEMANTIC_MARK = 77  # channel 2's constant: an RGB frame has it everywhere with a vanishing probability
+# what a simulator's `semantic` ids use for floors and for everything else that is not an object
 FLOOR_ID, STRUCTURE_ID = (
     -2,
     -1,
-)  # what a simulator's `semantic` ids use for floors and for everything else that is not an object
+)
 
 
 def class_table(categories: dict[int, str]) -> dict[int, int]:

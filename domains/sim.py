@@ -31,9 +31,8 @@ class Camera:
 @dataclass(frozen=True)
 class Frame:
     rgb: np.ndarray  # uint8 (H, W, 3)
-    ids: np.ndarray | None = (
-        None  # int32 (H, W) object id of each pixel, -1 where no object is; None where the sim gives none
-    )
+    # int32 (H, W) object id of each pixel, -1 where no object is; None where the sim gives none
+    ids: np.ndarray | None = None
 
 
 class NavSim(Protocol):

@@ -108,9 +108,8 @@ class EpisodeState:
     # The shaping's own distance (geodesic, or straight-line to a goal's centre) now and its least so far.
     measure: float = 0.0
     closest: float | None = None  # starts at `measure`
-    visits: dict[tuple[int, int], int] = field(
-        default_factory=dict
-    )  # coverage-bonus cell -> steps ended in it
+    # coverage-bonus cell -> steps ended in it
+    visits: dict[tuple[int, int], int] = field(default_factory=dict)
     positions: list[tuple[float, float]] = field(default_factory=list)
     actions: list[int] = field(default_factory=list)
     success: bool = False
@@ -152,20 +151,16 @@ class ObjectNavEnv(gym.Env):
         self.failed_done_ends = failed_done_ends
         # Training split only: an evaluation always sees each house's own look.
         self.material_randomization = material_randomization if split == "train" else 0.0
-        self._material_rng = np.random.default_rng(
-            0
-        )  # its own stream: drawing materials never moves the episodes' draws
+        # its own stream: drawing materials never moves the episodes' draws
+        self._material_rng = np.random.default_rng(0)
         self._materials_drawn = False
-        self.label_stops = (
-            False  # a training sampler sets it to label each state with would_succeed() (ppo.stop_aux_coef)
-        )
+        # a training sampler sets it to label each state with would_succeed() (ppo.stop_aux_coef)
+        self.label_stops = False
         self.label_views = False  # ... and this to label each with goal_in_view() (ppo.goal_aux_coef)
-        self._visible_at: tuple[object, Pose, dict[int, int]] | None = (
-            None  # (scene, pose, visible pixels): `_any_visible`'s last render
-        )
-        self._frame_ids: np.ndarray | None = (
-            None  # the current frame's object id per pixel (None where the sim gives none)
-        )
+        # (scene, pose, visible pixels): `_any_visible`'s last render
+        self._visible_at: tuple[object, Pose, dict[int, int]] | None = None
+        # the current frame's object id per pixel (None where the sim gives none)
+        self._frame_ids: np.ndarray | None = None
         self.split = split
         # A given spec (e.g. a user's house JSON) replaces the generator: it is house 0.
         self.house_spec = house_spec
@@ -374,9 +369,8 @@ class ObjectNavEnv(gym.Env):
         self._house_episodes = self._house_episodes + 1 if stayed else 1
         if not stayed:
             self._house_steps = 0
-        self._scene = self._navscene(
-            self.episode.house_index
-        )  # here, not in sample_episode: preview() must not move it
+        # here, not in sample_episode: preview() must not move it
+        self._scene = self._navscene(self.episode.house_index)
         self._load(self.episode.house_index)
         self._draw_materials(seed)
         self._look()

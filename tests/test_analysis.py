@@ -176,9 +176,8 @@ def test_neighbours_and_gradcam_draw_their_grids(tmp_path: Path, one_thread: Non
     assert result.exit_code == 0, result.output
     grid = Image.open(tmp_path / "nn" / "neighbours.png")
     codes = Image.open(tmp_path / "nn" / "codes-pretrained-codebook-2m.png")
-    assert (
-        grid.width > 7 * 128 and grid.height > 2 * 128 and codes.width > 3 * 128
-    )  # 1 + 2 x 3 columns, 2 rows; 3 columns
+    # 1 + 2 x 3 columns, 2 rows; 3 columns
+    assert grid.width > 7 * 128 and grid.height > 2 * 128 and codes.width > 3 * 128
     result = runner.invoke(
         app, ["gradcam", "--agents", PAIR, "--frames", "2", "--out", str(tmp_path / "cam"), "--db", db]
     )

@@ -171,9 +171,8 @@ def test_the_learner_imports_nothing_from_report_or_runs() -> None:
     for module in sorted(modules):
         bad = sorted(m for m in _reaches(module, set()) if m.startswith(("transfer.report", "transfer.runs")))
         assert not bad, f"{module} reaches {bad}"
-    assert any(
-        m.startswith("transfer.runs") for m in _reaches("transfer.training", set())
-    )  # the walk does find such imports
+    # the walk does find such imports
+    assert any(m.startswith("transfer.runs") for m in _reaches("transfer.training", set()))
 
 
 def test_commands_that_never_train_import_no_torch(tmp_path: Path) -> None:

@@ -28,9 +28,8 @@ from transfer.runs.store import RunStore
 from transfer.training import pretrain
 
 ROOT = Path(__file__).resolve().parents[1]
-SCRIPTS = sorted(
-    p.name for p in (ROOT / "benchmarks").glob("*.py") if p.name != "registry_refs.py"
-)  # registry_refs: a helper module
+# registry_refs: a helper module
+SCRIPTS = sorted(p.name for p in (ROOT / "benchmarks").glob("*.py") if p.name != "registry_refs.py")
 
 
 @pytest.fixture(scope="module")
@@ -40,10 +39,11 @@ def smoke_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
     return db, run
 
 
+# make bench's entry point; torchrun starts its own processes anyway
 SUBPROCESS = {
     "env_throughput.py",
     "ddppo_throughput.py",
-}  # make bench's entry point; torchrun starts its own processes anyway
+}
 
 
 def _run(script: str, *args: str, cwd: Path) -> dict:
@@ -82,9 +82,8 @@ def _run(script: str, *args: str, cwd: Path) -> dict:
     try:
         return json.loads(text)
     except json.JSONDecodeError:
-        return json.loads(
-            text.splitlines()[-1]
-        )  # a script that prints progress lines first ends with its JSON
+        # a script that prints progress lines first ends with its JSON
+        return json.loads(text.splitlines()[-1])
 
 
 def test_every_benchmark_script_has_a_smoke_mode() -> None:
@@ -163,9 +162,8 @@ def test_val_curve_follows_a_branch_back_to_where_it_began(tmp_path: Path) -> No
     for run, steps in ((first, (10, 20, 30)), (middle, (40, 60)), (last, (80, 100))):
         for step in steps:
             store.add_checkpoint(run, step, tmp_path / f"{run}-{step}", {})
-    store.log_metrics(
-        middle, 50, {"train/episode_length": 5.0}
-    )  # not read: the middle run says where it began
+    # not read: the middle run says where it began
+    store.log_metrics(middle, 50, {"train/episode_length": 5.0})
     store.log_metrics(last, 60, {"train/episode_length": 5.0})
     store.log_metrics(last, 70, {"train/episode_length": 6.0})
     assert lineage(store, last) == [(first, 10), (first, 20), (middle, 40), (last, 80), (last, 100)]
@@ -309,8 +307,7 @@ def test_val_curve_draws_one_mean_line_per_label_and_names_what_all_share_once(t
     }
     other = curve("r-4", "EmbCLIP [seg_cnn]", "Entire Model", [0.1])
     names, shared = script["legend_names"]([*curves, other])
-    assert (
-        shared is None and names[other["label"]] == other["label"]
-    )  # nothing shared by all: every label whole
+    # nothing shared by all: every label whole
+    assert shared is None and names[other["label"]] == other["label"]
     png = script["plot"](curves, tmp_path / "vc.png", None)
     assert png.stat().st_size > 10_000

@@ -83,9 +83,8 @@ def test_render_writes_frames_and_topdown(tmp_path: Path) -> None:
     top = Image.open(out / "topdown.png")
     assert top.size[0] > 300 and len(np.unique(np.asarray(top.convert("RGB")).reshape(-1, 3), axis=0)) > 20
     sheet = np.asarray(Image.open(out / "frames.png").convert("RGB"))
-    assert (
-        sheet.shape[1] > 2 * 32 and len(np.unique(sheet.reshape(-1, 3), axis=0)) > 20
-    )  # a contact sheet of several frames
+    # a contact sheet of several frames
+    assert sheet.shape[1] > 2 * 32 and len(np.unique(sheet.reshape(-1, 3), axis=0)) > 20
     assert json.loads((out / "house.json").read_text())["rooms"]
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # temp folder gone
 

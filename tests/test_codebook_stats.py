@@ -68,9 +68,8 @@ def test_perplexity_two_codes_by_hand() -> None:
     h = -(0.75 * math.log(0.75) + 0.25 * math.log(0.25))
     assert perplexity(np.array([0.75, 0.25])) == pytest.approx(math.exp(h))
     assert perplexity(np.array([0.75, 0.25])) == pytest.approx(1.7547654, abs=1e-6)
-    assert perplexity(np.array([3.0, 1.0, 0.0])) == pytest.approx(
-        1.7547654, abs=1e-6
-    )  # counts are normalised
+    # counts are normalised
+    assert perplexity(np.array([3.0, 1.0, 0.0])) == pytest.approx(1.7547654, abs=1e-6)
 
 
 # --- dead codes ----------------------------------------------------------------------------

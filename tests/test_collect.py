@@ -130,9 +130,10 @@ def test_the_bench_preset_pretrains_with_the_learned_recipe_unless_paper_and_lab
     assert resolve_config("pybullet-houses", "codebook", "bench", None, [], paper=True) == load_config(
         "bench", overrides=["model.bottleneck=codebook"]
     )
+    # none of its own
     assert resolve_config("pybullet-houses", "baseline", "demo", None, []) == load_config(
         "demo", overrides=["model.bottleneck=none"]
-    )  # none of its own
+    )
     # The file is a plain config too: another preset trains with it through --config.
     assert load_config("demo", ROOT / "transfer" / "recipes" / "bench.toml") == load_config(
         "demo", overrides=by_hand
@@ -198,15 +199,13 @@ def test_labels_name_the_paper_model_and_every_switch_that_is_not_the_papers() -
     mine = load_config(
         "smoke", overrides=["model.backbone=sem_cnn", "model.backbone_weights=/data/mine.safetensors"]
     ).model_dump(mode="json")
-    assert (
-        collect.agent_label(mine) == "EmbCLIP-Codebook [sem_cnn: /data/mine.safetensors]"
-    )  # not pooled with a packaged file of that stem
+    # not pooled with a packaged file of that stem
+    assert collect.agent_label(mine) == "EmbCLIP-Codebook [sem_cnn: /data/mine.safetensors]"
     ext = load_config(
         "smoke", overrides=["model.backbone=resnet18", "model.backbone_weights=/data/resnet18.pth"]
     ).model_dump(mode="json")
-    assert (
-        collect.agent_label(ext) == "EmbCLIP-Codebook [resnet18]"
-    )  # always named by a file: labelled by the backbone, as before
+    # always named by a file: labelled by the backbone, as before
+    assert collect.agent_label(ext) == "EmbCLIP-Codebook [resnet18]"
     assert collect.finetuned_label(["adaptation"]) == "Adaptation Module"
     assert collect.finetuned_label(["adaptation", "codebook", "policy"]) == "Entire Model"
     assert (
@@ -246,9 +245,8 @@ def test_a_lineage_reads_as_the_one_run_with_its_lr_schedule() -> None:
     )
     one_run = cfg(rl_lr=3e-4, lr_schedule=[[1_001_472, 1e-4]])
     assert collect.agent_label(merged) == collect.agent_label(one_run)
-    assert collect.lineage_config([(one_run, 0)])["ppo"]["lr_schedule"] == [
-        [1_001_472, 1e-4]
-    ]  # one run: as it is
+    # one run: as it is
+    assert collect.lineage_config([(one_run, 0)])["ppo"]["lr_schedule"] == [[1_001_472, 1e-4]]
 
     # Without a warm-up PPO trains at ppo.lr from the start; the first stage's pair at 2000 never
     # applied: the branch at 1000 had begun.
@@ -315,10 +313,11 @@ def test_a_schedule_pair_reads_as_the_rollout_start_it_acts_at() -> None:
         "rollout_stages": stages,
         "lr_schedule": [[1_000_000, 1e-4], [1_001_000, 5e-5], [1_500_000, 2e-5]],
     }
+    # two pairs before one start: the later acts
     assert collect.effective_schedule(ppo) == [
         (1_001_472, 5e-5),
         (1_501_184, 2e-5),
-    ]  # two pairs before one start: the later acts
+    ]
 
 
 def test_a_schedule_pair_and_a_branch_at_the_next_checkpoint_share_a_label() -> None:
@@ -360,9 +359,8 @@ def test_an_unbranched_shipped_agent_is_labelled_from_its_config_not_an_older_pr
     assert collect.pretrain_label(store, run) == "EmbCLIP {lr_schedule=1024:0.0001}"
     branched = store.create_run("pretrain", cfg, 0)
     store.finish(branched, {"shipped": {**old, "branched_from": [{"run": "r-x"}]}})
-    assert (
-        collect.pretrain_label(store, branched) == old["model"]
-    )  # its earlier stages are not here: as shipped
+    # its earlier stages are not here: as shipped
+    assert collect.pretrain_label(store, branched) == old["model"]
 
 
 def test_a_zero_shot_row_two_sweeps_share_is_written_once_and_rows_follow_the_papers_order() -> None:

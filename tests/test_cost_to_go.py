@@ -48,9 +48,8 @@ def test_the_table_is_the_finishing_cost_at_goal_states_and_grows_with_distance(
     scene, goal = env.scene, env.episode.goal
     table = CostToGo(scene, goal, env.half_fov_deg(), EXPERT_MOVE_COST)
     cx, cy = scene.grid.centers()
-    level = np.argwhere(
-        np.isfinite(table.values) & (table.values <= 1.0)
-    )  # Done at once: goal in view, level horizon
+    # Done at once: goal in view, level horizon
+    level = np.argwhere(np.isfinite(table.values) & (table.values <= 1.0))
     assert len(level) > 0
     for k, r, c in level[:: max(1, len(level) // 20)]:
         assert (
@@ -59,9 +58,8 @@ def test_the_table_is_the_finishing_cost_at_goal_states_and_grows_with_distance(
         )
     start = env.episode.pose
     v0 = table.value(start.x, start.y, start.heading)
-    assert (
-        np.isfinite(v0) and v0 >= env.expert_plan().length * 0.8
-    )  # far from the goal, about the expert's own cost
+    # far from the goal, about the expert's own cost
+    assert np.isfinite(v0) and v0 >= env.expert_plan().length * 0.8
     env.close()
 
 
@@ -73,9 +71,8 @@ def test_goal_states_are_the_experts_own_goal_test_at_every_cell_centre() -> Non
     scene, goal, fov = env.scene, env.episode.goal, env.half_fov_deg()
     cost = goal_states(scene, goal, fov)
     cx, cy = scene.grid.centers()
-    near = np.argwhere(
-        scene.grid.free & (scene.goal_field(goal) <= 0.3)
-    )  # the reach region and a margin around it
+    # the reach region and a margin around it
+    near = np.argwhere(scene.grid.free & (scene.goal_field(goal) <= 0.3))
     assert len(near) > 20
     look = scene.motion.look_deg
     for r, c in near:

@@ -103,6 +103,7 @@ def test_the_demo_kickstarts_its_adaptation_unless_asked_for_the_papers_rl_alone
     assert bad.returncode == 2 and bad.stderr.strip() == "DEMO_ADAPT=dagger: unknown; allowed: kickstart, rl"
 
 
+# only one of the pair ships
 @pytest.mark.parametrize(
     "shipped, from_scratch",
     [
@@ -110,7 +111,7 @@ def test_the_demo_kickstarts_its_adaptation_unless_asked_for_the_papers_rl_alone
         (
             OTHERS + "pretrained:codebook: EmbCLIP-Codebook, 450560 env steps: ok\\n",
             None,
-        ),  # only one of the pair ships
+        ),
         (
             "pretrained:baseline: refused, its model.safetensors does not match\\npretrained:codebook: EmbCLIP-Codebook: ok\\n",
             None,
@@ -122,10 +123,11 @@ def test_the_demo_pretrains_both_models_otherwise(
 ) -> None:
     calls = _demo(tmp_path, shipped, from_scratch)
     assert calls.count("pretrain") == 2
+    # each from its new pretrain
     assert [c for c in calls if c.startswith("sweep")] == [
         "sweep r-base0001",
         "sweep r-code0001",
-    ]  # each from its new pretrain
+    ]
 
 
 FAKE_SWEEP = r"""#!/usr/bin/env bash
@@ -188,17 +190,15 @@ def test_the_experiment_sweeps_both_agents_both_ways_and_curves_the_best_lr(tmp_
             and "run.checkpoint_every=10000" in c
             and c[c.index("--test-episodes") + 1] == "200"
         )
-        assert (
-            c[c.index("--val-episodes") + 1] == "100" and c[c.index("--jobs") + 1] == "2"
-        )  # the lr's choice; two trials at once
+        # the lr's choice; two trials at once
+        assert c[c.index("--val-episodes") + 1] == "100" and c[c.index("--jobs") + 1] == "2"
     exports = [c for c in calls if c.startswith("export")]
     assert len(exports) == 3 and all(c.count("--sweep") == 4 for c in exports)
     *each, curve = [c for c in calls if c.startswith("python")]
     assert all("benchmarks/val_curve.py" in c and "--episodes 50 " in c for c in [*each, curve])
     runs = curve.split("--runs ")[1].split()[0].split(",")
-    assert len(runs) == 8 and all(
-        r.startswith(f"{out}/runs.db#r-") for r in runs
-    )  # the best lr's two seeds, in four sweeps
+    # the best lr's two seeds, in four sweeps
+    assert len(runs) == 8 and all(r.startswith(f"{out}/runs.db#r-") for r in runs)
     assert not [r for r in runs if "#r-aaaaaa" in r]  # not the other lr's trial
     # Each sweep's curve is scored right after it (so that its pack carries it), the same runs in all.
     assert len(each) == 4 and sorted(

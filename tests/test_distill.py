@@ -72,9 +72,8 @@ def test_the_command_writes_weights_with_their_provenance(weights: Path) -> None
     )
     out = net(torch.rand(2, 3, 32, 32))
     assert out.shape == (2, 164, 7, 7)
-    assert torch.allclose(
-        out[:, :19].sum(1), torch.ones(2, 7, 7), atol=1e-5
-    )  # the predicted class fractions are a distribution
+    # the predicted class fractions are a distribution
+    assert torch.allclose(out[:, :19].sum(1), torch.ones(2, 7, 7), atol=1e-5)
 
 
 def _rewrite(src: Path, dst: Path, tensors: dict | None = None, meta: dict | None = None) -> Path:

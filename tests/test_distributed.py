@@ -59,11 +59,12 @@ def ranks(tmp_path_factory: pytest.TempPathFactory) -> Path:
     cfg = load_config("smoke", overrides=EQUIV)
     trainer = Trainer(cfg, build_policy(cfg), Sampler(make_cue_env, 4, 0, cfg.run.seed))
     ro = fixed_rollout(cfg, trainer)
+    # not collected, imitation
     fields = {
         f.name: getattr(ro, f.name)
         for f in dataclasses.fields(ro)
         if isinstance(getattr(ro, f.name), torch.Tensor)
-    }  # not collected, imitation
+    }
     torch.save({"overrides": EQUIV, "rollout": fields}, out / "equiv.pt")
     single = Trainer(cfg, build_policy(cfg), Sampler(make_cue_env, 4, 0, cfg.run.seed))
     single.update(ro)
@@ -93,9 +94,8 @@ def test_parameters_stay_identical_on_both_ranks_after_every_update(ranks: Path)
     assert [u["params"] for u in r0] == [u["params"] for u in r1]
     assert len({u["params"] for u in r0}) == 4  # each update moved them
     assert [u["data"] for u in r0] != [u["data"] for u in r1]  # from different episodes and action samples
-    assert (
-        [u["step"] for u in r0] == [u["step"] for u in r1] == [64, 128, 192, 256]
-    )  # env steps of both ranks
+    # env steps of both ranks
+    assert [u["step"] for u in r0] == [u["step"] for u in r1] == [64, 128, 192, 256]
 
 
 def test_straggler_rule_cuts_the_slow_rank_and_keeps_parameters_identical(ranks: Path) -> None:
@@ -116,9 +116,8 @@ def test_padding_rows_weigh_nothing_in_normalisation_and_loss() -> None:
     padded = torch.cat([adv, torch.full((4, 6), 7.0)])
     weights = torch.cat([torch.ones(8, 6), torch.zeros(4, 6)])
     torch.testing.assert_close(normalize_advantages(padded, weights)[:8], whole)
-    torch.testing.assert_close(
-        normalize_advantages(adv, None, lambda x: x), whole
-    )  # the sums path, one "rank"
+    # the sums path, one "rank"
+    torch.testing.assert_close(normalize_advantages(adv, None, lambda x: x), whole)
     new, old, values = torch.randn(12, 6) * 0.1 - 1.5, torch.randn(12, 6) * 0.1 - 1.5, torch.randn(12, 6)
     ret, ent = torch.randn(12, 6), torch.rand(12, 6)
     cut = ppo_loss(
@@ -163,12 +162,13 @@ def test_torchrun_pretrain_writes_one_run_from_rank_zero(tmp_path: Path) -> None
     rows = store.metrics(runs[0]["id"])
     keys = [(r["step"], r["name"]) for r in rows]
     assert len(keys) == len(set(keys))
+    # 4 envs over 2 ranks, 16 steps: 64 env steps an update
     assert sorted({r["step"] for r in rows}) == [
         64,
         128,
         192,
         256,
-    ]  # 4 envs over 2 ranks, 16 steps: 64 env steps an update
+    ]
     assert [c["step"] for c in store.checkpoints(runs[0]["id"])] == [128, 256]
 
 

@@ -137,9 +137,8 @@ def test_shaping_telescopes_to_the_distance_gained(positive_only: bool) -> None:
     gained = distances[0] - (min(distances) if positive_only else distances[-1])
     assert not info["success"]
     assert total == pytest.approx(-0.01 * 61 + gained - 0.5, abs=1e-6)
-    assert (
-        distances[-1] > min(distances) + 0.5
-    )  # the walk ended away from its closest point, so the two shapings differ here
+    # the walk ended away from its closest point, so the two shapings differ here
+    assert distances[-1] > min(distances) + 0.5
     env.close()
 
 
@@ -403,9 +402,8 @@ def test_goal_in_view_is_whether_the_goal_shows_in_the_agents_own_frame() -> Non
             rgb.sim.visible = real
             assert label == sem.goal_in_view() == bool((decode(obs["rgb"])[0] == goal_class).any())
             labels.append(label)
-            finer.append(
-                rgb._any_visible(rgb.scene.instances[rgb.episode.goal])
-            )  # the 128 px visibility render
+            # the 128 px visibility render
+            finer.append(rgb._any_visible(rgb.scene.instances[rgb.episode.goal]))
             a = int(rng.choice([0, 0, 1, 2]))
             rgb.step(a)
             obs, _, term, trunc, _ = sem.step(a)
@@ -431,8 +429,9 @@ def test_every_seeded_episode_has_an_expert_plan() -> None:
             assert env.expert_plan().length > 0, (domain, split, seed)
         env.close()
     old = make_env("pybullet-houses", "test", resolution=16)
+    # drawn again, by the seed's own generator
     assert (old.preview(153).goal, old.preview(197).goal) == (
         "Bowl",
         "Television",
-    )  # drawn again, by the seed's own generator
+    )
     old.close()

@@ -71,9 +71,8 @@ def test_ctrl_c_prints_the_step_reached_and_the_resume_command(tmp_path: Path) -
         start_new_session=True,
     )
     _wait_for(lambda: len(_checkpoints(db)) >= 1, proc)
-    os.killpg(
-        proc.pid, signal.SIGINT
-    )  # as a terminal's Ctrl-C: the whole process group, sampler workers included
+    # as a terminal's Ctrl-C: the whole process group, sampler workers included
+    os.killpg(proc.pid, signal.SIGINT)
     _, stderr = proc.communicate(timeout=120)
     assert proc.returncode == 130, stderr
     lines = stderr.strip().splitlines()
@@ -396,9 +395,8 @@ def test_an_evaluation_that_fails_mid_way_keeps_and_reports_the_episodes_it_fini
         ["eval", "--domain", "pybullet-houses", "--agent", "expert", "--episodes", "5", "--resolution", "32"],
     )
     assert result.exit_code == 2, result.output
-    assert "the 2 episodes before" in " ".join(
-        result.output.split()
-    )  # the table's title, wrapped by the terminal width
+    # the table's title, wrapped by the terminal width
+    assert "the 2 episodes before" in " ".join(result.output.split())
     last = result.output.strip().splitlines()[-1]
     assert last.startswith(
         "error: episode 2 (seed 2) failed: the simulator lost its scene; the 2 episodes before it are kept (SR 1.000"

@@ -31,16 +31,14 @@ from transfer.runs.checkpoints import load_checkpoint, save_checkpoint
 from transfer.runs.folders import checkpoint_dir
 from transfer.runs.store import RunStore
 
-KINDS = [
-    k for k in typing.get_args(BackboneName) if k not in OPTIONAL_EXTRAS and k != "semantic_oracle"
-]  # the oracle has no weights
+# the oracle has no weights
+KINDS = [k for k in typing.get_args(BackboneName) if k not in OPTIONAL_EXTRAS and k != "semantic_oracle"]
 # Every plan a user can write: none, each single group, the paper's adaptation module (the default), and
 # each of them with the backbone unfrozen where that does not clash.
 FREEZES = ["none", *GROUPS, "policy,codebook"]
 PLANS = [(f, []) for f in FREEZES] + [(f, ["backbone"]) for f in FREEZES if "backbone" not in f.split(",")]
-CASES = [
-    (k, f, u) for k in KINDS for f, u in PLANS
-]  # every plan on every kind: about 70 cases, under a second each
+# every plan on every kind: about 70 cases, under a second each
+CASES = [(k, f, u) for k in KINDS for f, u in PLANS]
 FAST = [
     "ppo.workers=0",
     "ppo.num_envs=2",

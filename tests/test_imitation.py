@@ -162,9 +162,8 @@ def test_ppo_gets_its_own_lr_once_the_warm_up_is_over() -> None:
         (1.0, 1e-3),
         (0.0, 2e-4),
     ]
-    assert (
-        phase_lr(cfg.ppo.model_copy(update={"rl_lr": None}), imitation=False, start_step=32) == 1e-3
-    )  # unset: one lr throughout
+    # unset: one lr throughout
+    assert phase_lr(cfg.ppo.model_copy(update={"rl_lr": None}), imitation=False, start_step=32) == 1e-3
 
 
 def test_an_lr_schedule_drops_the_lr_from_the_first_rollout_that_begins_at_its_step() -> None:
@@ -183,9 +182,8 @@ def test_an_lr_schedule_drops_the_lr_from_the_first_rollout_that_begins_at_its_s
         1e-4,
         1e-4,
     ]
-    assert (
-        phase_lr(ppo, imitation=True, start_step=500) == 1e-3
-    )  # imitation keeps ppo.lr whatever the schedule says
+    # imitation keeps ppo.lr whatever the schedule says
+    assert phase_lr(ppo, imitation=True, start_step=500) == 1e-3
     # rl_lr is PPO's lr after a warm-up: without one (an adaptation keeps its source's keys) ppo.lr rules.
     assert (
         phase_lr(
@@ -237,9 +235,8 @@ def test_kickstarting_labels_ppos_rollouts_with_the_teacher_that_no_longer_acts(
             twin.step(ro.actions[t].numpy())
     twin.close()
     assert (rollouts[1].actions != rollouts[1].expert).any()
-    assert (
-        load_config("smoke", overrides=["ppo.imitation_steps=32"]).ppo.kickstart_coef == 0.0
-    )  # off unless asked: the paper
+    # off unless asked: the paper
+    assert load_config("smoke", overrides=["ppo.imitation_steps=32"]).ppo.kickstart_coef == 0.0
 
 
 def test_a_critic_warm_up_after_imitation_moves_only_the_critic() -> None:
@@ -259,9 +256,8 @@ def test_a_critic_warm_up_after_imitation_moves_only_the_critic() -> None:
     before, after = snapshots[32], snapshots[96]  # across the two critic-only updates
     moved = {k for k in before if not torch.equal(before[k], after[k])}
     assert moved == {"critic.weight", "critic.bias"}
-    assert any(
-        not torch.equal(after[k], snapshots[128][k]) for k in after if k.startswith("actor")
-    )  # PPO moves the actor again
+    # PPO moves the actor again
+    assert any(not torch.equal(after[k], snapshots[128][k]) for k in after if k.startswith("actor"))
 
 
 def test_stop_labels_are_the_envs_would_succeed_and_reach_the_rollout() -> None:
@@ -371,9 +367,8 @@ def test_the_searching_teachers_find_every_goal_after_searching_for_it(searcher:
             lengths[name].append(env.episode.steps)
     env.close()
     assert sum(lengths[searcher]) > 1.3 * sum(lengths["expert"]), lengths
-    assert all(
-        x >= e for x, e in zip(lengths[searcher], lengths["expert"])
-    )  # never shorter than the shortest
+    # never shorter than the shortest
+    assert all(x >= e for x, e in zip(lengths[searcher], lengths["expert"]))
 
 
 @pytest.mark.parametrize("searcher", ["explorer", "frontier"])

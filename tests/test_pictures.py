@@ -65,9 +65,8 @@ def test_draw_topdown_minimal_inputs(tmp_path: Path, house) -> None:
     for name in ("one.png", "none.png"):
         with Image.open(tmp_path / name) as img:
             arr = np.asarray(img.convert("RGB"))
-        assert arr.shape[0] > 200 and len(np.unique(arr.reshape(-1, 3), axis=0)) > 10, (
-            name
-        )  # the house is drawn either way
+        # the house is drawn either way
+        assert arr.shape[0] > 200 and len(np.unique(arr.reshape(-1, 3), axis=0)) > 10, name
     one, none = (np.asarray(Image.open(tmp_path / n).convert("RGB")) for n in ("one.png", "none.png"))
     assert one.shape != none.shape or (one != none).any()  # the single pose (and the title) show
     _assert_only(tmp_path, {"one.png", "none.png"})
@@ -95,9 +94,8 @@ def test_frame_strip_size_without_labels(tmp_path: Path) -> None:
         assert img.size == (4 * 64 + 5 * STRIP_PAD, 2 * 64 + 3 * STRIP_PAD) == (266, 134)
         arr = np.asarray(img.convert("RGB"))
     tile = _frames(5)[0].repeat(2, axis=0).repeat(2, axis=1)
-    assert np.array_equal(
-        arr[STRIP_PAD : STRIP_PAD + 64, STRIP_PAD : STRIP_PAD + 64], tile
-    )  # nearest-neighbour upscale
+    # nearest-neighbour upscale
+    assert np.array_equal(arr[STRIP_PAD : STRIP_PAD + 64, STRIP_PAD : STRIP_PAD + 64], tile)
     _assert_only(tmp_path, {"strip.png"})
 
 

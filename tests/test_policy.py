@@ -105,9 +105,8 @@ def test_gru_state_resets_at_episode_boundary(bottleneck: str) -> None:
     assert torch.allclose(full.logits[2:, 0], fresh.logits[:, 0], atol=1e-6)
     assert torch.allclose(full.value[2:, 0], fresh.value[:, 0], atol=1e-6)
     no_reset = p(**{**inp, "masks": torch.ones(5, B)})
-    assert not torch.allclose(
-        no_reset.logits[2:, 0], fresh.logits[:, 0], atol=1e-6
-    )  # the hidden state matters
+    # the hidden state matters
+    assert not torch.allclose(no_reset.logits[2:, 0], fresh.logits[:, 0], atol=1e-6)
     assert torch.allclose(no_reset.logits[:, 1], full.logits[:, 1], atol=1e-6)  # env 1 unaffected
 
 

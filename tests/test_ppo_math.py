@@ -113,9 +113,10 @@ def test_the_goal_in_view_loss_is_class_balanced_bce_on_the_heads_logit() -> Non
     # logit > 0 predicts "in view": positives 1 of 2 right (0.0 is not > 0), negatives 1 of 2.
     assert balanced_accuracy(logits, labels) == pytest.approx(0.5)
     assert balanced_accuracy(torch.tensor([1.0, 2.0, -1.0, -3.0]), labels) == 1.0
+    # no negatives: counts 1
     assert balanced_accuracy(torch.tensor([1.0, -2.0]), torch.tensor([1.0, 1.0])) == pytest.approx(
         (0.5 + 1.0) / 2
-    )  # no negatives: counts 1
+    )
 
 
 def test_the_clone_loss_is_the_teachers_actions_negative_log_probability() -> None:

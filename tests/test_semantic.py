@@ -141,15 +141,13 @@ def test_an_oracle_trained_source_is_refused_unless_asked(tmp_path) -> None:
     result = runner.invoke(
         app, ["adapt", "--from", run["id"], "--preset", "smoke", "--allow-oracle", "--db", str(db)]
     )
-    assert result.exit_code == 0, (
-        result.output
-    )  # SAPIEN renders semantic frames too: the oracle's ceiling in the target domain
+    # SAPIEN renders semantic frames too: the oracle's ceiling in the target domain
+    assert result.exit_code == 0, result.output
     result = runner.invoke(
         app, ["export", "--runs", run["summary"]["val_eval"], "--allow-oracle", "--db", str(db)]
     )
     assert result.exit_code == 0 and "EmbCLIP-Codebook [semantic_oracle, privileged]" in result.stdout, (
         result.output
     )
-    assert {r["status"] for r in RunStore.open(db).list_runs()} == {
-        "finished"
-    }  # nothing half-written by the refusals
+    # nothing half-written by the refusals
+    assert {r["status"] for r in RunStore.open(db).list_runs()} == {"finished"}

@@ -475,9 +475,8 @@ def test_a_branched_run_ships_with_the_stages_it_was_branched_from(
     assert again.exit_code == 0, again.output
     reshipped = json.loads((root / "again" / "provenance.json").read_text())
     assert reshipped["branched_from"] == prov["branched_from"] and reshipped["command"] == prov["command"]
-    assert (
-        reshipped["model"] == prov["model"] == model_name(RunStore.open(other), imported)
-    )  # the import keeps the lineage's name
+    # the import keeps the lineage's name
+    assert reshipped["model"] == prov["model"] == model_name(RunStore.open(other), imported)
 
 
 @pytest.mark.fast
@@ -506,9 +505,8 @@ def test_the_agents_in_the_package_pass_their_checks(monkeypatch: pytest.MonkeyP
         and provs["baseline"].branched_from
         and provs["codebook"].branched_from
     )
-    assert (
-        abs(provs["baseline-2m"].env_steps - provs["codebook-2m"].env_steps) < 4096
-    )  # the same budget, to one rollout
+    # the same budget, to one rollout
+    assert abs(provs["baseline-2m"].env_steps - provs["codebook-2m"].env_steps) < 4096
 
 
 def test_an_agent_ships_with_a_packaged_weights_file_but_not_with_one_from_elsewhere(

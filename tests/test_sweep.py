@@ -300,9 +300,8 @@ def test_a_sweep_from_a_shipped_agent_imports_it_once_then_exports_and_plots(
     curve = [
         (m["step"], m["value"]) for m in RunStore.open(r["db"]).metrics(imported["id"], "train/success_rate")
     ]
-    assert curve and curve == [
-        (m["step"], m["value"]) for m in trained.metrics(src, "train/success_rate")
-    ]  # the smoke run logs < 200 points: all ship
+    # the smoke run logs < 200 points: all ship
+    assert curve and curve == [(m["step"], m["value"]) for m in trained.metrics(src, "train/success_rate")]
 
 
 # --- concurrency --------------------------------------------------------------------------------
@@ -780,9 +779,8 @@ def test_a_stored_evaluation_is_found_only_for_exactly_its_settings(monkeypatch:
     from transfer.evaluation import stored_eval
 
     monkeypatch.setattr(evaluation, "code_version", lambda: "v1-3-gabc1234")
-    monkeypatch.setattr(
-        "transfer.runs.store.code_version", lambda: "v1-3-gabc1234"
-    )  # what create_run records
+    # what create_run records
+    monkeypatch.setattr("transfer.runs.store.code_version", lambda: "v1-3-gabc1234")
     store = RunStore.open(":memory:")
     src = store.create_run("pretrain", {}, seed=0)
     config = {
@@ -817,9 +815,8 @@ def test_a_stored_evaluation_is_found_only_for_exactly_its_settings(monkeypatch:
         assert stored_eval(store, src, 64, "sapien-scenes", "test", 4, 0) is None, version
     monkeypatch.setattr(evaluation, "code_version", lambda: "v1-3-gabc1234")
     store.db.execute("UPDATE runs SET code_version = 'v0-older' WHERE id = ?", [done])
-    assert (
-        stored_eval(store, src, 64, "sapien-scenes", "test", 4, 0) is None
-    )  # another code version may play them otherwise
+    # another code version may play them otherwise
+    assert stored_eval(store, src, 64, "sapien-scenes", "test", 4, 0) is None
 
 
 # --- choosing the lr on some seeds, then the others at it alone ----------------------------------
@@ -860,9 +857,8 @@ def test_lr_seeds_leave_old_sweep_keys_alone_and_must_be_a_subset_of_the_seeds()
         overrides=("ppo.total_steps=64",),
         lr_seeds=(1, 0),
     )
-    assert (
-        every.lr_seeds == () and every.key() == plain.key()
-    )  # every seed chooses: the plain grid, which resumes
+    # every seed chooses: the plain grid, which resumes
+    assert every.lr_seeds == () and every.key() == plain.key()
     with pytest.raises(UserError, match=r"^--lr-seeds 5 not in --seeds 0,1; allowed: a subset of --seeds$"):
         SweepSpec("r-1", "sapien-scenes", "none", (1e-4,), (0, 1), lr_seeds=(0, 5))
 
@@ -895,11 +891,12 @@ def test_a_sweep_with_lr_seeds_runs_the_later_seeds_at_the_chosen_lr_only(
         ENV,
         when=lambda rows: any(t["seed"] == 1 and t["status"] == "running" and t["run"] for t in rows),
     )
+    # the choice was done first
     assert sorted((t["seed"], t["status"]) for t in seen) == [
         (0, "finished"),
         (0, "finished"),
         (1, "running"),
-    ]  # the choice was done first
+    ]
     killed = next(t for t in seen if t["seed"] == 1)
     done = _run(cmd)
     assert done.returncode == 0, done.stderr[-3000:]
@@ -908,10 +905,11 @@ def test_a_sweep_with_lr_seeds_runs_the_later_seeds_at_the_chosen_lr_only(
     rows = [t for t in _trial_rows(db) if t["sweep"] == sweep]
     assert [(t["attempts"], t["run"] != killed["run"]) for t in rows if t["seed"] == 1] == [(2, True)]
     assert _run_rows(db)[killed["run"]]["status"] == "crashed"
+    # the rest is checked as for an unkilled sweep
     final, rows = (
         rows,
         [{**t, "attempts": 1} if t["seed"] == 1 else t for t in rows],
-    )  # the rest is checked as for an unkilled sweep
+    )
     with _raw(db) as con:
         row = dict(con.execute("SELECT * FROM sweeps WHERE id = ?", [sweep]).fetchone())
     best = row["best_lr"]

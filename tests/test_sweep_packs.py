@@ -101,9 +101,8 @@ def finished(source: tuple[Path, str, Path], tmp_path_factory: pytest.TempPathFa
     sweep = _sweep_id(_run(_sweep_cmd(here, "pretrained:smoke"), env).stdout)
     table = _cli(["export", "--sweep", sweep, "--format", "md", "--db", str(here)])
     best = [t["run"] for t in _rows(here, "trials") if t["lr"] == _rows(here, "sweeps")[0]["best_lr"]]
-    curve = _run(
-        _curve_cmd(here, best[0], tmp_path_factory.mktemp("curve")), env
-    )  # scores the source zero-shot on val too
+    # scores the source zero-shot on val too
+    curve = _run(_curve_cmd(here, best[0], tmp_path_factory.mktemp("curve")), env)
     pack = tmp_path_factory.mktemp("packs") / "sweep"
     said = _cli(["pack", "--sweep", sweep, "--out", str(pack), "--db", str(here)])
     shutil.rmtree(here.parent)  # the pack alone must do
@@ -140,9 +139,8 @@ def test_a_finished_sweep_travels_as_rows_and_is_only_reread_there(finished: dic
     runs, trials = _rows(there, "runs"), _rows(there, "trials")
     again = _run(_sweep_cmd(there, "pretrained:smoke"), env)
     assert _sweep_id(again.stdout) == sweep  # the imported source keeps its id, so the sweep's key matches
-    assert (
-        _rows(there, "runs") == runs and _rows(there, "trials") == trials
-    )  # nothing trained or scored again
+    # nothing trained or scored again
+    assert _rows(there, "runs") == runs and _rows(there, "trials") == trials
 
     said = _cli(["unpack", str(pack), "--db", str(there)], env={ROOT_ENV: env[ROOT_ENV]})
     assert "was already in" in said and _rows(there, "runs") == runs
@@ -200,9 +198,8 @@ def test_a_sweep_killed_midway_goes_on_in_another_registry(
 
     pack = tmp_path / "pack"
     said = _cli(["pack", "--sweep", done["sweep"], "--out", str(pack), "--db", str(here)])
-    assert (
-        "(1 finished trials, 2 checkpoints)" in said
-    )  # the source's, and the finished trial's for its test score
+    # the source's, and the finished trial's for its test score
+    assert "(1 finished trials, 2 checkpoints)" in said
     assert (pack / SOURCE).is_dir() and (pack / TRIALS / done["run"]).is_dir()
     doc = json.loads((pack / PACK).read_text())
     assert sorted(t["status"] for t in doc["trials"]) == ["finished", "pending"]

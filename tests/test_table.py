@@ -470,9 +470,8 @@ def test_agents_pretrained_another_way_get_their_own_label() -> None:
     assert label() == "EmbCLIP-Codebook" and label("model.bottleneck=none") == "EmbCLIP"
     assert label("model.backbone=seg_cnn") == "EmbCLIP-Codebook [seg_cnn]"
     assert label("ppo.imitation_steps=100", "model.bottleneck=none") == "EmbCLIP + DAgger"
-    assert (
-        len({label(), label("model.backbone=seg_cnn"), label("ppo.imitation_steps=100")}) == 3
-    )  # never one row
+    # never one row
+    assert len({label(), label("model.backbone=seg_cnn"), label("ppo.imitation_steps=100")}) == 3
     assert label("model.backbone=semantic_oracle") == "EmbCLIP-Codebook [semantic_oracle, privileged]"
     # Lever switches that are not the paper's are named; coverage's cell and decay only when the bonus is on.
     assert label("domain.reward.shaping=delta") == "EmbCLIP-Codebook {shaping=delta}"
@@ -534,9 +533,8 @@ def test_an_adapted_rows_name_carries_the_adaptations_own_switches() -> None:
         label(["adaptation"], "ppo.imitation_steps=500")
         == "Adaptation Module {imitation_steps=500, teacher=expert}"
     )
-    assert (
-        label(["adaptation"], "ppo.teacher=explorer", "ppo.lr=1e-3") == "Adaptation Module"
-    )  # an unread teacher; lr is its own column
+    # an unread teacher; lr is its own column
+    assert label(["adaptation"], "ppo.teacher=explorer", "ppo.lr=1e-3") == "Adaptation Module"
 
 
 # --- the paired difference (codebook minus baseline) --------------------------------------------
@@ -583,9 +581,8 @@ def test_the_table_pairs_each_codebook_row_with_its_embclip_twin() -> None:
     rng = np.random.default_rng(1)
     base = random_row(rng, 30, 0.3, seeds=2)
     cb = random_row(rng, 30, 0.6, seeds=2, model="EmbCLIP-Codebook")
-    other = random_row(
-        rng, 30, 0.6, seeds=2, model="EmbCLIP-Codebook [seg_cnn]"
-    )  # no EmbCLIP [seg_cnn] row: no pair
+    # no EmbCLIP [seg_cnn] row: no pair
+    other = random_row(rng, 30, 0.6, seeds=2, model="EmbCLIP-Codebook [seg_cnn]")
     t = build_table([base, cb, other], resamples=300)
     (d,) = t.differences
     assert (d.model, d.baseline, d.episodes) == ("EmbCLIP-Codebook", "EmbCLIP", 60)
@@ -615,10 +612,11 @@ def test_a_pair_of_labelled_twins_writes_what_they_share_once() -> None:
     cb = random_row(rng, 20, 0.5, seeds=1, model="EmbCLIP-Codebook" + switches)
     t = build_table([base, cb], resamples=100)
     (d,) = t.differences
+    # the JSON keeps both whole
     assert (d.model, d.baseline) == (
         "EmbCLIP-Codebook" + switches,
         "EmbCLIP" + switches,
-    )  # the JSON keeps both whole
+    )
     # One recipe in the table: the cells are the paper's names, the recipe is stated once below.
     assert "| Adaptation Module | EmbCLIP-Codebook − EmbCLIP |" in to_markdown(t)
     assert f"Recipe of every row: {switches.strip()}" in to_markdown(t)
@@ -652,15 +650,15 @@ def test_split_by_goal_gives_each_goal_its_own_rows_and_paired_differences() -> 
     ]
     t = build_table(split, resamples=2000)
     sr = {(r.benchmark, r.model): r.cells["sr"].stat.mean for r in t.rows}
-    assert sr[("sapien-scenes: Bed", "EmbCLIP")] == pytest.approx(
-        100 * 2 / 6
-    )  # episode 0 of seed 0 and episode 2 of seed 1
+    # episode 0 of seed 0 and episode 2 of seed 1
+    assert sr[("sapien-scenes: Bed", "EmbCLIP")] == pytest.approx(100 * 2 / 6)
     assert sr[("sapien-scenes: Sofa", "EmbCLIP-Codebook")] == pytest.approx(100.0)
     diffs = {d.benchmark: (d.episodes, d.cells["sr"].stat.mean) for d in t.differences}
+    # episodes 1 (seed 0) and 0 (seed 1) won
     assert diffs["sapien-scenes: Bed"] == (
         6,
         pytest.approx(100 * 2 / 6),
-    )  # episodes 1 (seed 0) and 0 (seed 1) won
+    )
     assert diffs["sapien-scenes: Sofa"] == (2, pytest.approx(50.0))  # episode 4 won
     with pytest.raises(ValueError, match="carry no goal"):
         split_by_goal([row({0: [ep(0)]})])

@@ -230,9 +230,8 @@ def test_a_branch_starts_from_another_runs_checkpoint_under_its_own_config(tmp_p
     end = load_file(str(Path(RunStore.open(db).checkpoints(branch["id"])[-1]["path"], "model.safetensors")))
     assert all(torch.allclose(at_128[k].float(), end[k].float(), atol=1e-6) for k in at_128)
     later = load_file(str(Path(store.checkpoints(source)[1]["path"], "model.safetensors")))
-    assert not all(
-        torch.allclose(at_128[k].float(), later[k].float(), atol=1e-6) for k in at_128
-    )  # the source itself moved on
+    # the source itself moved on
+    assert not all(torch.allclose(at_128[k].float(), later[k].float(), atol=1e-6) for k in at_128)
     for args, fragment in (
         (
             ["--branch", f"{source}:128", "--model", "baseline"],

@@ -132,9 +132,8 @@ def test_the_cli_default_is_the_shipped_file_each_backbone_loads() -> None:
     shipped = Path(vp.__file__).parent / "weights"
     assert api.backbone_weights("seg_cnn") == shipped / "seg_cnn.safetensors" == SEG_CNN_WEIGHTS
     assert api.backbone_weights("sem_cnn") == shipped / "sem_cnn.safetensors"
-    assert (
-        provenance(api.backbone_weights("seg_cnn"))["frames"] > 0
-    )  # the file is there and carries its provenance
+    # the file is there and carries its provenance
+    assert provenance(api.backbone_weights("seg_cnn"))["frames"] > 0
 
 
 def test_seg_cnn_warns_when_frames_differ_from_the_ones_it_learnt() -> None:

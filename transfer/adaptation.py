@@ -125,9 +125,8 @@ def plan_adaptation(db: Path, request: AdaptRequest) -> AdaptPlan:
             raise AdaptError(
                 f"--unfreeze backbone: backbone {source_cfg.model.backbone} cannot be finetuned, {why}; allowed: drop --unfreeze backbone"
             )
-        cfg = _target_config(
-            source_cfg, domain, request.lr, request.preset, list(request.overrides)
-        )  # inherits the source's domain.reward unless overridden
+        # inherits the source's domain.reward unless overridden
+        cfg = _target_config(source_cfg, domain, request.lr, request.preset, list(request.overrides))
         diff = domain_diff(
             describe_domain(source_cfg.domain.name, source_cfg.domain.resolution, source_cfg.domain.reward),
             describe_domain(domain, source_cfg.domain.resolution, cfg.domain.reward),
@@ -185,9 +184,8 @@ def adapt(
 ) -> str:
     """Run the plan: PPO in the target domain; fails the run if a frozen tensor moved."""
     policy, _ = build_adapted(plan)
-    check = freeze_guard(
-        policy, policy.parameter_groups(), plan.freeze
-    )  # the same plan again (idempotent), and the snapshot of what it froze
+    # the same plan again (idempotent), and the snapshot of what it froze
+    check = freeze_guard(policy, policy.parameter_groups(), plan.freeze)
     store = RunStore.open(db)
     run = store.create_run("adapt", plan.cfg.model_dump(mode="json"), plan.cfg.run.seed, parent=plan.source)
     if on_start:

@@ -31,9 +31,8 @@ MODELS: dict[str, tuple[str, str]] = {
     "ae": ("ae", "EmbCLIP-AE"),
 }
 BOTTLENECKS: tuple[str, ...] = tuple(b for b, _ in MODELS.values())
-Bottleneck = Literal[
-    "none", "codebook", "codebook_topk", "codebook_nodropout", "codebook_visual", "ae"
-]  # = BOTTLENECKS (a test checks): a Literal for the type checker
+# = BOTTLENECKS (a test checks): a Literal for the type checker
+Bottleneck = Literal["none", "codebook", "codebook_topk", "codebook_nodropout", "codebook_visual", "ae"]
 
 
 def paper_name(bottleneck: str) -> str:
@@ -124,9 +123,8 @@ class _Config(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
 
-_PAPER_REWARD = (
-    Reward()
-)  # the reward's one source of fields and defaults (domains.reward): the config adds bounds and help
+# the reward's one source of fields and defaults (domains.reward): the config adds bounds and help
+_PAPER_REWARD = Reward()
 
 
 class RewardConfig(_Config):
@@ -607,9 +605,8 @@ def load_config(
     except ValidationError as e:
         first = e.errors()[0]
         where = ".".join(str(p) for p in first["loc"])
-        got = (
-            f" (got {first.get('input')!r})" if where else ""
-        )  # a whole-config check's input is the whole tree
+        # a whole-config check's input is the whole tree
+        got = f" (got {first.get('input')!r})" if where else ""
         raise UserError(
             f"config{' ' + where if where else ''}: {first['msg'].removeprefix('Value error, ')}{got}"
         ) from None

@@ -119,9 +119,8 @@ def distill_loss(pred_logits: torch.Tensor, target: torch.Tensor) -> tuple[torch
         pred_logits[:, -1:],
     )
     ce = -(cls_t * F.log_softmax(cls_l, dim=1)).sum(1).mean()
-    near = (
-        F.binary_cross_entropy_with_logits(near_l, near_t) * N_NEAR
-    )  # summed over the channels, like the CE
+    # summed over the channels, like the CE
+    near = F.binary_cross_entropy_with_logits(near_l, near_t) * N_NEAR
     depth = F.binary_cross_entropy_with_logits(depth_l, depth_t)
     return ce + near + depth, {
         "ce": float(ce.detach()),
@@ -143,9 +142,8 @@ def evaluate(net: SemCNN, data: PairSet, batch: int = 512) -> dict[str, float]:
             _, parts = distill_loss(logits, t)
             for k in sums:
                 sums[k] += parts[k] * len(x)
-            pred = torch.softmax(logits[:, :N_CLASSES], 1)[
-                :, 1 : 1 + N_NEAR
-            ]  # the goal categories' predicted fractions
+            # the goal categories' predicted fractions
+            pred = torch.softmax(logits[:, :N_CLASSES], 1)[:, 1 : 1 + N_NEAR]
             p, y = pred >= 0.5, t[:, 1 : 1 + N_NEAR] >= 0.5
             tp, fp, fn = tp + float((p & y).sum()), fp + float((p & ~y).sum()), fn + float((~p & y).sum())
     n = len(data.rgb)

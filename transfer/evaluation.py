@@ -150,9 +150,8 @@ class _Played:
 def _play(
     policy: EmbCLIPPolicy, domain: str, split: str, resolution: int, seed: int, first: int, last: int
 ) -> _Played:
-    env = open_env(
-        domain, split, resolution, observation=observation_of(policy.cfg)
-    )  # an oracle's privileged frames
+    # an oracle's privileged frames
+    env = open_env(domain, split, resolution, observation=observation_of(policy.cfg))
     agent = PolicyAgent(policy, seed=seed)
     try:
         manifest = episode_manifest(env, last, first)
@@ -235,9 +234,8 @@ def evaluate_policy(
                 parts = [f.result() for f in futures]
                 break
             except BrokenProcessPool:
-                _retire(
-                    workers
-                )  # a worker died (killed, out of memory), maybe while idle: once more on a fresh pool
+                # a worker died (killed, out of memory), maybe while idle: once more on a fresh pool
+                _retire(workers)
                 if attempt == 2:
                     raise
             except BaseException:

@@ -26,9 +26,8 @@ class _MaskedGRU(torch.autograd.Function):
     ) -> tuple[Tensor, Tensor]:
         t_len, b, _ = x.shape
         hid = h0.shape[1]
-        gi = torch.addmm(b_ih, x.reshape(t_len * b, -1), w_ih.t()).view(
-            t_len, b, 3 * hid
-        )  # all input projections: one product
+        # all input projections: one product
+        gi = torch.addmm(b_ih, x.reshape(t_len * b, -1), w_ih.t()).view(t_len, b, 3 * hid)
         out = x.new_empty(t_len, b, hid)
         prev = x.new_empty(t_len, b, hid)  # the (masked) state each step started from
         gates = x.new_empty(t_len, b, 3 * hid)  # r, z, n after their nonlinearities
@@ -67,9 +66,8 @@ class _MaskedGRU(torch.autograd.Function):
             d_az = dh * (hp - n) * z * (1 - z)
             d_gi[t, :, :hid], d_gi[t, :, hid : 2 * hid], d_gi[t, :, 2 * hid :] = d_ar, d_az, d_an
             d_gh[t, :, :hid], d_gh[t, :, hid : 2 * hid], d_gh[t, :, 2 * hid :] = d_ar, d_az, d_an * r
-            dh = (dh * z + d_gh[t] @ w_hh) * masks[t].unsqueeze(
-                1
-            )  # through h = ... + z * hp, and hp = h_{t-1} * mask
+            # through h = ... + z * hp, and hp = h_{t-1} * mask
+            dh = (dh * z + d_gh[t] @ w_hh) * masks[t].unsqueeze(1)
         need = ctx.needs_input_grad
         rows_gi, rows_gh = d_gi.view(t_len * b, -1), d_gh.view(t_len * b, -1)
         dx = (rows_gi @ w_ih).view_as(x) if need[0] else None

@@ -59,9 +59,8 @@ def spawn(argv: list[str], nproc: int) -> None:
     """Run `python -m cli ARGV` as `nproc` local ranks; returns when all exit 0, else raises RanksFailed."""
     if nproc < 1:
         raise UserError(f"--nproc {nproc}: allowed: 1 or more")
-    logging.getLogger("torch.distributed.elastic").setLevel(
-        logging.CRITICAL
-    )  # its notes; a failure comes back as RanksFailed
+    # its notes; a failure comes back as RanksFailed
+    logging.getLogger("torch.distributed.elastic").setLevel(logging.CRITICAL)
     config = LaunchConfig(
         min_nodes=1,
         max_nodes=1,
@@ -112,11 +111,11 @@ def adapt(
             on_plan(plan)
         if distributed.is_main():
             return adapt_run(plan, db, on_update=on_update, on_start=on_start)
-        policy, _ = build_adapted(
-            plan
-        )  # the same weights and freezing as rank 0's; the frozen check is rank 0's
+        # the same weights and freezing as rank 0's; the frozen check is rank 0's
+        policy, _ = build_adapted(plan)
+        # rank 0 writes
         return training.train_run(
             store=None, run=None, cfg=plan.cfg, policy=policy, db=db, start=None, on_update=None
-        )  # rank 0 writes
+        )
     finally:
         distributed.shutdown()

@@ -40,9 +40,8 @@ class PolicyOutput:
     value: Tensor  # (T, B); (B,) from act()
     hidden: Tensor  # (B, hidden), the GRU state after the last step
     probs: Tensor | None  # (T, B, K) code probabilities before dropout; None without a codebook
-    conditioned: Tensor | None = (
-        None  # (T, B, E) the goal-conditioned embedding before the bottleneck (forward only)
-    )
+    # (T, B, E) the goal-conditioned embedding before the bottleneck (forward only)
+    conditioned: Tensor | None = None
 
 
 class EmbCLIPPolicy(nn.Module):
@@ -96,9 +95,8 @@ class EmbCLIPPolicy(nn.Module):
         return groups
 
     def train(self, mode: bool = True) -> EmbCLIPPolicy:
-        super().train(
-            mode
-        )  # Backbone.train keeps a frozen encoder (its requires_grad, set by the freeze plan) in eval mode
+        # Backbone.train keeps a frozen encoder (its requires_grad, set by the freeze plan) in eval mode
+        super().train(mode)
         return self
 
     # ----- encoding -----------------------------------------------------------------------

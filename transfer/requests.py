@@ -41,9 +41,8 @@ class SweepSpec:
     overrides: tuple[str, ...] = ()
     val_episodes: int = 20
     test_episodes: int = 50
-    allow_oracle: bool = (
-        False  # a source trained on privileged perception (a diagnostic) is refused unless set
-    )
+    # a source trained on privileged perception (a diagnostic) is refused unless set
+    allow_oracle: bool = False
     # The seeds the lr is chosen on; the other seeds run at the chosen lr only. Empty: every
     # (lr, seed) of the grid runs and the lr is chosen on all of them.
     lr_seeds: tuple[int, ...] = ()

@@ -109,9 +109,8 @@ def trial_threads(jobs: int, cpus: int | None = None) -> int:
 
 def _worker(db: str, spec: dict, sweep: str, threads: int) -> None:
     torch.set_num_threads(threads)
-    fields: dict[str, Any] = {
-        k: tuple(v) if isinstance(v, list) else v for k, v in spec.items()
-    }  # tuples, as the frozen spec holds them
+    # tuples, as the frozen spec holds them
+    fields: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in spec.items()}
     work(Path(db), SweepSpec(**fields), sweep)
 
 
@@ -123,6 +122,7 @@ def best_lr(rows: list[dict]) -> float:
     by_lr: dict[float, list[dict]] = {}
     for r in rows:
         by_lr.setdefault(r["lr"], []).append(r)
+    # rounded: 0.1 + 0.2 ties 0.15 + 0.15
     score = {
         lr: (
             round(sum(t["val_sr"] for t in ts) / len(ts), 9),
@@ -130,7 +130,7 @@ def best_lr(rows: list[dict]) -> float:
             -lr,
         )
         for lr, ts in by_lr.items()
-    }  # rounded: 0.1 + 0.2 ties 0.15 + 0.15
+    }
     return max(score, key=score.__getitem__)
 
 
@@ -164,9 +164,8 @@ def finalise(db: Path, spec: SweepSpec, sweep: str) -> None:
     source, step_text = split_ref(spec.source)
     missing = [seed for seed in spec.seeds if str(seed) not in zero]
     if missing:
-        policy, cfg, step = load_run_policy(
-            store, source, step_text or "latest"
-        )  # once: every seed plays the same checkpoint
+        # once: every seed plays the same checkpoint
+        policy, cfg, step = load_run_policy(store, source, step_text or "latest")
         for seed in missing:
             found = stored_eval(store, source, step, spec.domain, "test", spec.test_episodes, seed)
             if found is None:
@@ -182,9 +181,8 @@ def finalise(db: Path, spec: SweepSpec, sweep: str) -> None:
                     seed,
                 )
             zero[str(seed)] = found
-            sweeps.set_summary(
-                store, sweep, {**summary, "zero_shot": zero}
-            )  # after each: a kill here loses no finished evaluation
+            # after each: a kill here loses no finished evaluation
+            sweeps.set_summary(store, sweep, {**summary, "zero_shot": zero})
     summary = {**summary, "zero_shot": zero, "val": {str(k): v for k, v in _val_means(rows, spec).items()}}
     sweeps.finish_sweep(store, sweep, lr, summary)
 
@@ -209,9 +207,8 @@ def run_sweep(db: Path, spec: SweepSpec, jobs: int = 1, on_sweep=None, wait_s: f
     # A shipped agent's name becomes its run id here, so the sweep's key, its trials and the
     # table all name the run (and a rerun of the same command finds the same sweep).
     spec = replace(spec, source=resolve_shipped(RunStore.open(db), spec.source))
-    build_adapted(
-        plan_adaptation(db, spec.adapt_request(spec.lrs[0]))
-    )  # bad input (and a checkpoint of another architecture) fails here
+    # bad input (and a checkpoint of another architecture) fails here
+    build_adapted(plan_adaptation(db, spec.adapt_request(spec.lrs[0])))
     store = RunStore.open(db)
     sweep = open_sweep(store, spec)
     if on_sweep:

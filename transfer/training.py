@@ -163,9 +163,8 @@ def resume(run: str, db: Path, on_update: OnUpdate | None = None) -> str:
                 store, *found = _reopen(run, db)
             except UserError as e:
                 error = str(e)
-        found, error = distributed.broadcast_object(
-            (found, error)
-        )  # the others read the config and checkpoint rank 0 found
+        # the others read the config and checkpoint rank 0 found
+        found, error = distributed.broadcast_object((found, error))
         if error:
             raise UserError(error)
         cfg, start = Config.model_validate(found[0]), found[1]
@@ -205,9 +204,8 @@ def train_run(
         envs, first_env, workers = distributed.shard(cfg.ppo.num_envs, cfg.ppo.workers)
         policy.to(distributed.resolve_device(cfg.run.device))
         if distributed.world_size() > 1:
-            torch.manual_seed(
-                cfg.run.seed + RANK_SEED_STRIDE * distributed.rank()
-            )  # dropout masks differ across ranks
+            # dropout masks differ across ranks
+            torch.manual_seed(cfg.run.seed + RANK_SEED_STRIDE * distributed.rank())
         # A resumed run's envs start on fresh episodes, not on replays of those before the kill.
         sampler = Sampler(
             env_factory(cfg),
@@ -219,9 +217,8 @@ def train_run(
         )
         trainer = Trainer(cfg, policy, sampler)
         if start is not None:
-            ck = load_checkpoint(
-                start
-            )  # every rank reads the same folder (a shared filesystem across machines)
+            # every rank reads the same folder (a shared filesystem across machines)
+            ck = load_checkpoint(start)
             policy.load_state_dict(ck.model_state)
             trainer.load_state(ck.extra, ck.optimizer_state)
         distributed.broadcast_parameters(policy)  # rank 0's weights everywhere, checksums compared
@@ -263,9 +260,8 @@ def train_run(
         sampler.close()
         sampler = None
         policy.to("cpu")  # evaluation and the caller's checks read CPU tensors
-        episodes = distributed.allreduce_metrics(
-            trainer.episode_metrics()
-        )  # on every rank: the summary covers all
+        # on every rank: the summary covers all
+        episodes = distributed.allreduce_metrics(trainer.episode_metrics())
         if store is not None:
             summary = {"steps": trainer.step, **episodes, **(after() if after else {})}
             if cfg.run.eval_episodes:

@@ -122,9 +122,8 @@ class PyBulletHouseSim:
         for obj in house.objects:
             body = self._build_object(obj)
             self._body_to_object[body] = obj.id
-            self._parts += [
-                (body, link - 1, [*part.color, 1.0]) for link, part in enumerate(obj.parts)
-            ]  # link -1 is the base
+            # link -1 is the base
+            self._parts += [(body, link - 1, [*part.color, 1.0]) for link, part in enumerate(obj.parts)]
         # Body id -> object id + 2 (floors FLOOR_ID + 2 = 0), once a house: `semantic` runs every step.
         self._semantic_ids = {
             b: o + 2 for b, o in {**self._body_to_object, **{f: FLOOR_ID for f in self._floors}}.items()
@@ -252,9 +251,8 @@ class PyBulletHouseSim:
         ids = relabel(bodies, self._semantic_ids) - 2  # relabel's -1 (unknown) -> -3, then structure
         ids = np.where(ids < FLOOR_ID, STRUCTURE_ID, ids)
         z = np.asarray(zbuf, dtype=np.float64).reshape(res, res)
-        depth = (
-            cam.far * cam.near / (cam.far - (cam.far - cam.near) * z)
-        )  # OpenGL's depth buffer -> metres along the view axis
+        # OpenGL's depth buffer -> metres along the view axis
+        depth = cam.far * cam.near / (cam.far - (cam.far - cam.near) * z)
         return ids.astype(np.int32), depth
 
     def _image(

@@ -74,9 +74,8 @@ class SapienSceneSim:
         global _RENDER_SYSTEM
         try:
             if _RENDER_SYSTEM is None:
-                _RENDER_SYSTEM = (
-                    sapien.render.RenderSystem()
-                )  # fails here, not mid-episode, when no device can render
+                # fails here, not mid-episode, when no device can render
+                _RENDER_SYSTEM = sapien.render.RenderSystem()
         except RuntimeError as e:
             raise SimUnavailable(
                 "SAPIEN found no Vulkan device that can render "
@@ -104,9 +103,8 @@ class SapienSceneSim:
         scene.set_ambient_light([0.32, 0.34, 0.4])
         scene.add_directional_light([0.3, 0.5, -1.0], [0.45, 0.47, 0.55])
         static = scene.create_actor_builder()
-        floors = (
-            scene.create_actor_builder()
-        )  # an entity of their own, so a semantic frame can tell floor from structure
+        # an entity of their own, so a semantic frame can tell floor from structure
+        floors = scene.create_actor_builder()
         for room in house.rooms:
             cx, cy = (room.x0 + room.x1) / 2, (room.y0 + room.y1) / 2
             hx, hy = (room.x1 - room.x0) / 2, (room.y1 - room.y0) / 2

@@ -27,13 +27,14 @@ from transfer.errors import UserError
 TURN_PROB = 0.3  # a random turn instead of the plan's action: views the plan alone would never show
 KEEP_EVERY = 2  # every other step of a walk
 EPISODES_PER_HOUSE = 8
+# the paper's 5-way distance task: [0, 1), ..., [4, 5) m; farther is left out
 DISTANCE_BINS = (
     1.0,
     2.0,
     3.0,
     4.0,
     5.0,
-)  # the paper's 5-way distance task: [0, 1), ..., [4, 5) m; farther is left out
+)
 MIN_FRAMES = 64  # fewer cannot be split into fit and score houses with both classes of a task present
 
 

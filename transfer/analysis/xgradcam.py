@@ -39,9 +39,8 @@ def xgradcam(
     handle = layer.register_forward_hook(keep)
     try:
         with torch.enable_grad():
-            target = score(
-                x.detach().requires_grad_(True)
-            )  # a graph to the layer even where every weight before it is frozen
+            # a graph to the layer even where every weight before it is frozen
+            target = score(x.detach().requires_grad_(True))
             if "a" not in captured:
                 raise ValueError("the target layer was not run by the score function")
             target.sum().backward()  # frames are independent, so each frame's gradient is its own score's

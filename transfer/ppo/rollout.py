@@ -23,12 +23,10 @@ class Rollout:
     rewards: torch.Tensor  # (T, N)
     dones: torch.Tensor  # (T, N) float; the episode ended at step t
     hidden0: torch.Tensor  # (N, H) GRU state before step 0
-    expert: (
-        torch.Tensor
-    )  # (T, N) long: the expert's action at each visited state (imitation rollouts; else zeros)
-    labels: (
-        torch.Tensor
-    )  # (T, N) float: 1 where Done would succeed at step t's observation (ppo.stop_aux_coef > 0; else zeros)
+    # (T, N) long: the expert's action at each visited state (imitation rollouts; else zeros)
+    expert: torch.Tensor
+    # (T, N) float: 1 where Done would succeed at step t's observation (ppo.stop_aux_coef > 0; else zeros)
+    labels: torch.Tensor
     views: torch.Tensor  # (T, N) float: 1 where an instance of the goal shows in step t's observation (ppo.goal_aux_coef > 0; else zeros)
     collected: int = -1  # steps actually collected (< T when the straggler rule cut it short); -1: all T
     imitation: bool = False  # an imitation rollout: the loss is behaviour cloning on `expert`

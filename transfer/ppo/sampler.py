@@ -32,9 +32,8 @@ class StepBatch:
     done: np.ndarray  # bool (N,): the episode ended at this step (terminated or truncated)
     success: np.ndarray  # bool (N,): for ended episodes, whether they succeeded
     length: np.ndarray  # int64 (N,): for ended episodes, their length
-    label: (
-        np.ndarray
-    )  # uint8 (N,): `_label`'s bits for the observation to act on next (0 for envs asked for none)
+    # uint8 (N,): `_label`'s bits for the observation to act on next (0 for envs asked for none)
+    label: np.ndarray
 
 
 class SamplerError(RuntimeError):
@@ -186,9 +185,8 @@ class Sampler:
         self._local = None
         self._pending: np.ndarray | None = None  # a local group's actions between step_async and step_wait
         self._in_flight: set[int] = set()  # groups whose step was sent and not yet received
-        self.reset_labels = np.zeros(
-            num_envs, np.uint8
-        )  # the label bits (`_label`) of the last reset's observations
+        # the label bits (`_label`) of the last reset's observations
+        self.reset_labels = np.zeros(num_envs, np.uint8)
         self._conns = []
         self._procs = []
         if workers == 0:

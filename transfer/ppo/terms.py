@@ -46,9 +46,8 @@ class Minibatch:
     expert: torch.Tensor  # the teacher's action at each state
     labels: torch.Tensor  # 1 where Done would succeed
     views: torch.Tensor  # 1 where an instance of the goal shows
-    conditioned: (
-        torch.Tensor | None
-    )  # (T, B, D) the goal-conditioned embedding, the goal-in-view head's input
+    # (T, B, D) the goal-conditioned embedding, the goal-in-view head's input
+    conditioned: torch.Tensor | None
     weights: torch.Tensor | None  # 0/1, padding rows 0; None: every row counts
 
 
@@ -104,9 +103,8 @@ def goal_in_view(head: nn.Module, coef: float) -> Term:
 
     def term(b: Minibatch) -> tuple[torch.Tensor, dict[str, float]]:
         assert b.conditioned is not None  # the policy's forward always returns it
-        z = head(b.conditioned.float()).squeeze(
-            -1
-        )  # the forward pass's own embedding: no second encoder pass
+        # the forward pass's own embedding: no second encoder pass
+        z = head(b.conditioned.float()).squeeze(-1)
         loss = view_loss(z, b.views, b.weights)
         return coef * loss, {
             "losses/goal_aux": float(loss.detach()),
@@ -126,12 +124,11 @@ def phase_terms(phase: Phase, ppo: PPOConfig, kickstart: bool, goal_head: nn.Mod
         return [clone("imitation", 1.0), value_objective(ppo.value_coef), *view]
     if phase is Phase.CRITIC_WARMUP:
         return [value_objective(ppo.value_coef)]
+    # PPO's loss, held towards the teacher
     return [
         ppo_objective,
         *([stop(ppo.stop_aux_coef)] if ppo.stop_aux_coef > 0 else []),
-        *(
-            [clone("kickstart", ppo.kickstart_coef)] if kickstart else []
-        ),  # PPO's loss, held towards the teacher
+        *([clone("kickstart", ppo.kickstart_coef)] if kickstart else []),
         *view,
     ]
 

@@ -34,9 +34,8 @@ from transfer.ppo.rollout import Rollout
 from transfer.ppo.sampler import STOP_BIT, VIEW_BIT, Sampler
 from transfer.ppo.terms import Minibatch, Phase, compose, phase_of, phase_terms
 
-RANK_SEED_STRIDE = (
-    1_000_003  # rank r samples actions from seed + r * stride (rank 0: the single-process seed)
-)
+# rank r samples actions from seed + r * stride (rank 0: the single-process seed)
+RANK_SEED_STRIDE = 1_000_003
 MIN_ROLLOUT_FRACTION = 0.25  # the straggler rule never cuts a rollout below a quarter (DD-PPO's choice)
 
 
@@ -115,9 +114,8 @@ class Trainer:
             cfg.run.seed + RANK_SEED_STRIDE * distributed.rank()
         )
         critic = {id(prm) for prm in policy.critic.parameters()}
-        self._not_critic = [
-            prm for prm in self.params if id(prm) not in critic
-        ]  # what a critic warm-up leaves alone
+        # what a critic warm-up leaves alone
+        self._not_critic = [prm for prm in self.params if id(prm) not in critic]
         # A frozen encoder's features are computed once, while acting; its frozenness is the freeze plan's (Backbone.trainable).
         self.cache_features = not policy.backbone.trainable
         self.step = 0  # env steps of the whole job (every rank)
@@ -128,9 +126,8 @@ class Trainer:
         self._stage: tuple[float, float] | None = None
         self._apply_curriculum()  # before the first reset, so the first episodes follow it too
         if cfg.ppo.stop_aux_coef > 0:
-            sampler.configure(
-                label_stops=True
-            )  # the envs then label each state with whether Done would succeed there
+            # the envs then label each state with whether Done would succeed there
+            sampler.configure(label_stops=True)
         if cfg.ppo.goal_aux_coef > 0:
             sampler.configure(label_views=True)  # ... and with whether an instance of the goal shows
         rgb, goal = sampler.reset()
@@ -279,9 +276,8 @@ class Trainer:
             ).item()
         )
         if distributed.ranks_needed(self.cfg.ppo.sync_fraction) is not None:
-            distributed.forget_rollout(
-                f"rollout-{self.updates}"
-            )  # every rank is past it: the all-reduce above waited for all
+            # every rank is past it: the all-reduce above waited for all
+            distributed.forget_rollout(f"rollout-{self.updates}")
         self.step += total
         self.last_collected, self.collected_fraction = total, ro.steps / steps
 
@@ -365,9 +361,8 @@ class Trainer:
                     # would change the policy too. Adam skips a parameter whose gradient is None.
                     for prm in self._not_critic:
                         prm.grad = None
-                distributed.allreduce_gradients(
-                    self.params
-                )  # the job's mean gradient, before clipping: identical bits on every rank
+                # the job's mean gradient, before clipping: identical bits on every rank
+                distributed.allreduce_gradients(self.params)
                 metrics["losses/grad_norm"] = float(nn.utils.clip_grad_norm_(self.params, p.max_grad_norm))
                 self.opt.step()
                 if out.probs is not None:

@@ -339,12 +339,13 @@ def unique(rows: list[TableRow]) -> list[TableRow]:
     return out
 
 
+# the paper's Table 3, top to bottom
 PART_ORDER = (
     "Pretrained",
     "Zero-shot",
     "Adaptation Module",
     "Entire Model",
-)  # the paper's Table 3, top to bottom
+)
 
 
 def paper_order(rows: list[TableRow]) -> list[TableRow]:

@@ -108,9 +108,8 @@ def draw_topdown(
             interpolation="nearest",
             zorder=1,
         )
-        im.set_clip_path(
-            Rectangle((bx0, by0), w, h, transform=ax.transData)
-        )  # the grid may overhang the house
+        # the grid may overhang the house
+        im.set_clip_path(Rectangle((bx0, by0), w, h, transform=ax.transData))
     for wall in house.walls:
         ax.add_patch(
             Rectangle(

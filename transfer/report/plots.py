@@ -117,9 +117,8 @@ def plot_curves(
     """
     if not series:
         raise ValueError("plot_curves needs at least one series")
-    curves = {
-        label: (mean_band(label, seeds), len(seeds)) for label, seeds in series.items()
-    }  # validate before drawing
+    # validate before drawing
+    curves = {label: (mean_band(label, seeds), len(seeds)) for label, seeds in series.items()}
     fig = Figure(figsize=(7.0, 4.2), dpi=120, layout="constrained")
     FigureCanvasAgg(fig)
     ax = fig.add_subplot()

@@ -429,9 +429,8 @@ def _differences(rows: Sequence[TableRow], resamples: int, seed: int) -> tuple[D
 # --- formats: layout only, every number comes from the Table's strings -------------------------
 
 
-PAPER_NAMES = sorted(
-    (name for _, name in MODELS.values()), key=len, reverse=True
-)  # longest first: a name may prefix another
+# longest first: a name may prefix another
+PAPER_NAMES = sorted((name for _, name in MODELS.values()), key=len, reverse=True)
 
 
 def split_label(label: str) -> tuple[str, str]:

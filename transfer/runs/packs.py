@@ -151,9 +151,8 @@ def same_run(mine: dict[str, Any], theirs: dict[str, Any]) -> bool:
 
     def value(row: dict[str, Any], k: str) -> Any:
         v = row.get(k)
-        return (
-            json.loads(v) if k == "config" and isinstance(v, str) else v
-        )  # parsed: key order cannot tell two equal configs apart
+        # parsed: key order cannot tell two equal configs apart
+        return json.loads(v) if k == "config" and isinstance(v, str) else v
 
     return all(value(mine, k) == value(theirs, k) for k in IDENTITY)
 

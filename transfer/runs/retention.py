@@ -33,9 +33,8 @@ def prune(store: RunStore, db: Path, run: str, keep: int | None) -> list[int]:
     for step in to_drop(list(rows), keep, named):
         if own not in rows[step].resolve().parents:
             continue
-        store.drop_checkpoint(
-            run, step
-        )  # the row first: a reader never finds a row whose folder is half gone
+        # the row first: a reader never finds a row whose folder is half gone
+        store.drop_checkpoint(run, step)
         shutil.rmtree(rows[step], ignore_errors=True)
         dropped.append(step)
     return dropped
