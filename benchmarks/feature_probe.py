@@ -30,6 +30,7 @@ from torch.nn import functional as F
 from domains.registry import make_env
 from domains.reward import SEMANTIC_DOMAINS
 from domains.spec import GOAL_CATEGORIES
+from domains.task import EpisodeOptions
 from transfer.config import ModelConfig, observation_of
 from transfer.policy import EmbCLIPPolicy
 
@@ -45,10 +46,8 @@ def collect(
         domain,
         split,
         resolution=resolution,
-        episodes_per_house=40,
-        max_start_distance=1.0,
-        min_start_distance=-1,
         observation="semantic" if semantic_ok else "rgb",
+        episodes=EpisodeOptions(episodes_per_house=40, max_start_distance=1.0, min_start_distance=-1),
     )
     frames, semantic, goals, labels = [], [], [], []
     env.reset(seed=seed)

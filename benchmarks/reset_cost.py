@@ -21,7 +21,7 @@ import numpy as np
 
 import domains  # registers the envs
 from domains.registry import make_env
-from domains.task import ACTIONS
+from domains.task import ACTIONS, EpisodeOptions
 
 
 def _ms(fn, n: int) -> float:
@@ -35,11 +35,11 @@ def measure(domain: str, resolution: int, n: int, seed: int) -> dict:
     rng = np.random.default_rng(seed)
     moves = [i for i, a in enumerate(ACTIONS) if a != "Done"]
     out: dict = {"domain": domain, "resolution": resolution}
-    env = make_env(domain, "train", resolution=resolution, episodes_per_house=1)
+    env = make_env(domain, "train", resolution=resolution, episodes=EpisodeOptions(episodes_per_house=1))
     env.reset(seed=seed)
     out["new_house_reset_ms"] = round(_ms(lambda i: env.reset(), n), 2)
     env.close()
-    env = make_env(domain, "train", resolution=resolution, episodes_per_house=10**6)
+    env = make_env(domain, "train", resolution=resolution, episodes=EpisodeOptions(episodes_per_house=10**6))
     env.reset(seed=seed)
     out["same_house_reset_ms"] = round(_ms(lambda i: env.reset(), n), 2)
     out["step_ms"] = round(_ms(lambda i: env.step(int(rng.choice(moves))), n), 2)

@@ -24,7 +24,7 @@ for _name in DOMAIN_NAMES:
     if f"transfer/{_name}-v0" not in gym.registry:
         gym.register(
             id=f"transfer/{_name}-v0",
-            entry_point="domains.registry:make_env",
+            entry_point="domains.registry:gym_env",
             kwargs={
                 "name": _name,
                 "episodes_per_house": EPISODES_PER_HOUSE,

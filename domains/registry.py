@@ -6,11 +6,12 @@ Unknown names, splits and resolutions fail here, at construction, with the allow
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import replace
+from dataclasses import fields, replace
+from typing import Any
 
 from domains.sim import Camera
 from domains.spec import GOAL_CATEGORIES
-from domains.task import OBSERVATIONS, SEMANTIC_DOMAINS, DomainSpec, ObjectNavEnv, Reward
+from domains.task import OBSERVATIONS, SEMANTIC_DOMAINS, DomainSpec, EpisodeOptions, ObjectNavEnv, Reward
 
 
 class DomainError(ValueError):
@@ -90,19 +91,15 @@ def make_env(
     house: int | None = None,
     render_mode: str | None = None,
     goals: tuple[str, ...] | None = None,
-    episodes_per_house: int = 1,
-    max_start_distance: float | None = None,
-    min_start_distance: float = 0.5,
-    min_steps_per_house: int = 0,
     reward: Reward | None = None,
     observation: str = "rgb",
-    failed_done_ends: bool = True,
-    material_randomization: float = 0.0,
+    episodes: EpisodeOptions = EpisodeOptions(),
 ) -> ObjectNavEnv:
     """An ObjectNav env of a registered domain. Seeding is gymnasium's: `env.reset(seed=...)`.
 
     `goals` narrows the domain's goal set (a subset of the 16 pretraining categories); `reward`
-    replaces the domain's (the paper's) training reward.
+    replaces the domain's (the paper's) training reward; `episodes` sets how episodes are drawn
+    and end (the defaults are an evaluation's).
     """
     spec = domain_spec(name, resolution, goals)
     if reward is not None:
@@ -119,11 +116,14 @@ def make_env(
         split,
         house=house,
         render_mode=render_mode,
-        episodes_per_house=episodes_per_house,
-        max_start_distance=max_start_distance,
-        min_start_distance=min_start_distance,
-        min_steps_per_house=min_steps_per_house,
         observation=observation,
-        failed_done_ends=failed_done_ends,
-        material_randomization=material_randomization,
+        episodes=episodes,
     )
+
+
+def gym_env(name: str, split: str = "train", **options: Any) -> ObjectNavEnv:
+    """gymnasium's entry point (`gymnasium.make("transfer/NAME-v0", ...)`): `make_env`'s keywords and
+    `EpisodeOptions`' fields side by side, flat, as gymnasium clients pass options."""
+    known = {f.name for f in fields(EpisodeOptions)}
+    episodes = EpisodeOptions(**{k: options.pop(k) for k in list(options) if k in known})
+    return make_env(name, split, episodes=episodes, **options)

@@ -120,6 +120,24 @@ class EpisodeState:
             self.closest = self.measure
 
 
+@dataclass(frozen=True)
+class EpisodeOptions:
+    """How an env draws and ends its episodes. The defaults are an evaluation's; training may reuse
+    houses, follow a curriculum of start distances, re-draw materials and let a failed Done go on."""
+
+    episodes_per_house: int = 1
+    # A training curriculum's cap on the start's geodesic distance to the goal (None: any).
+    max_start_distance: float | None = None
+    min_start_distance: float = 0.5  # a start closer than this would be no task
+    min_steps_per_house: int = 0  # a training sampler's auto-resets stay in a house at least this long
+    # False: a Done that fails costs domain.reward.failed_stop and the episode goes on (a
+    # training-only lever, after rmrl's not-terminate-if-incorrect-done); evaluation keeps True.
+    failed_done_ends: bool = True
+    material_randomization: float = (
+        0.0  # the share of episodes that re-draw every object's look (training split only)
+    )
+
+
 class ObjectNavEnv(gym.Env):
     """Find an instance of the goal category and call Done within 1.0 m of it, while it is seen."""
 
@@ -132,13 +150,8 @@ class ObjectNavEnv(gym.Env):
         house: int | None = None,
         render_mode: str | None = None,
         house_spec: House | None = None,
-        episodes_per_house: int = 1,
-        max_start_distance: float | None = None,
-        min_start_distance: float = 0.5,
-        min_steps_per_house: int = 0,
         observation: str = "rgb",  # checked below against OBSERVATIONS: it comes from users and configs
-        failed_done_ends: bool = True,
-        material_randomization: float = 0.0,
+        episodes: EpisodeOptions = EpisodeOptions(),
     ) -> None:
         if observation not in OBSERVATIONS:
             raise ValueError(f"unknown observation {observation!r}; allowed: {', '.join(OBSERVATIONS)}")
@@ -146,11 +159,9 @@ class ObjectNavEnv(gym.Env):
         # "semantic": the frame slot carries the simulator's category segmentation and depth
         # (domains.semantic), a privileged diagnostic for the semantic_oracle backbone.
         self.observation = observation
-        # False: a Done that fails costs domain.reward.failed_stop and the episode goes on (a
-        # training-only lever, after rmrl's not-terminate-if-incorrect-done); evaluation keeps True.
-        self.failed_done_ends = failed_done_ends
+        self.failed_done_ends = episodes.failed_done_ends
         # Training split only: an evaluation always sees each house's own look.
-        self.material_randomization = material_randomization if split == "train" else 0.0
+        self.material_randomization = episodes.material_randomization if split == "train" else 0.0
         # its own stream: drawing materials never moves the episodes' draws
         self._material_rng = np.random.default_rng(0)
         self._materials_drawn = False
@@ -165,11 +176,11 @@ class ObjectNavEnv(gym.Env):
         # A given spec (e.g. a user's house JSON) replaces the generator: it is house 0.
         self.house_spec = house_spec
         self.fixed_house = 0 if house_spec is not None else house
-        self.episodes_per_house = episodes_per_house
-        self.min_steps_per_house = min_steps_per_house
-        # A training curriculum's cap on the start's geodesic distance to the goal (None: any).
-        self.max_start_distance = max_start_distance
-        self.min_start_distance = min_start_distance  # a start closer than this would be no task
+        # Attributes, not the frozen options: a sampler's `configure` moves a curriculum's distances.
+        self.episodes_per_house = episodes.episodes_per_house
+        self.min_steps_per_house = episodes.min_steps_per_house
+        self.max_start_distance = episodes.max_start_distance
+        self.min_start_distance = episodes.min_start_distance
         self._house_episodes = 0
         self._house_steps = 0  # steps taken in the current house (a training sampler's auto-resets)
         self.render_mode = render_mode

@@ -9,7 +9,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 from domains.registry import DOMAINS, make_env
-from domains.task import ACTIONS
+from domains.task import ACTIONS, EpisodeOptions
 
 
 @pytest.fixture(params=sorted(DOMAINS))
@@ -46,7 +46,7 @@ def test_actions_and_spaces_are_shared(domain: str) -> None:
 
 
 def test_unseeded_resets_stay_in_a_house_for_episodes_per_house(domain: str) -> None:
-    env = make_env(domain, "train", resolution=16, episodes_per_house=3)
+    env = make_env(domain, "train", resolution=16, episodes=EpisodeOptions(episodes_per_house=3))
     env.reset(seed=0)
     houses = [env.episode.house_index]
     for _ in range(5):

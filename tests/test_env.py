@@ -11,7 +11,7 @@ import domains.task as task
 from domains.expert import plan
 from domains.geometry import collides
 from domains.registry import DomainError, domain_spec, make_env
-from domains.task import ACTIONS, ObjectNavEnv, Reward
+from domains.task import ACTIONS, EpisodeOptions, ObjectNavEnv, Reward
 
 
 def test_no_agent_walks_through_a_wall() -> None:
@@ -178,14 +178,19 @@ def test_bad_arguments_fail_at_construction(kwargs: dict, fragment: str) -> None
 
 
 def test_max_start_distance_caps_the_starts() -> None:
-    env = make_env("pybullet-houses", "train", resolution=16, max_start_distance=1.5)
+    env = make_env("pybullet-houses", "train", resolution=16, episodes=EpisodeOptions(max_start_distance=1.5))
     for seed in range(30):
         env.reset(seed=seed)
         assert 0.5 < env.episode.distance <= 1.5 + 1e-9
 
 
 def test_min_start_distance_can_admit_starts_inside_the_reach_region() -> None:
-    env = make_env("pybullet-houses", "train", resolution=16, max_start_distance=0.3, min_start_distance=-1.0)
+    env = make_env(
+        "pybullet-houses",
+        "train",
+        resolution=16,
+        episodes=EpisodeOptions(max_start_distance=0.3, min_start_distance=-1.0),
+    )
     distances = []
     for seed in range(30):
         env.reset(seed=seed)
@@ -229,7 +234,10 @@ def test_a_house_is_kept_for_its_episodes_and_at_least_its_minimum_steps(
     min_steps: int, houses_after_12_dones: int
 ) -> None:
     env = make_env(
-        "pybullet-houses", "train", resolution=16, episodes_per_house=2, min_steps_per_house=min_steps
+        "pybullet-houses",
+        "train",
+        resolution=16,
+        episodes=EpisodeOptions(episodes_per_house=2, min_steps_per_house=min_steps),
     )
     env.reset(seed=0)
     houses = [env.episode.house_index]
@@ -288,7 +296,7 @@ def test_a_failed_done_can_leave_the_episode_running() -> None:
         "val",
         resolution=32,
         reward=Reward(shaping="delta", failed_stop=-0.05),
-        failed_done_ends=False,
+        episodes=EpisodeOptions(failed_done_ends=False),
     )
     env.reset(seed=3)
     _, r, term, trunc, info = env.step(ACTIONS.index("Done"))

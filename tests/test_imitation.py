@@ -11,7 +11,7 @@ import torch
 from domains.expert import NoPlan
 from domains.registry import make_env
 from domains.spec import GOAL_CATEGORIES
-from domains.task import ACTIONS
+from domains.task import ACTIONS, EpisodeOptions
 from transfer.config import load_config
 from transfer.errors import UserError
 from transfer.policy import EmbCLIPPolicy
@@ -19,7 +19,9 @@ from transfer.ppo.sampler import Sampler
 from transfer.ppo.trainer import Trainer, phase_lr
 from transfer.teacher import make_teacher
 
-FACTORY = functools.partial(make_env, "pybullet-houses", "train", resolution=32, episodes_per_house=4)
+FACTORY = functools.partial(
+    make_env, "pybullet-houses", "train", resolution=32, episodes=EpisodeOptions(episodes_per_house=4)
+)
 
 
 def test_acting_on_the_teachers_actions_finds_every_goal() -> None:

@@ -63,10 +63,13 @@ def test_a_rollout_collected_group_by_group_is_each_envs_own_consistent_sequence
     import numpy as np
 
     from domains.registry import make_env
+    from domains.task import EpisodeOptions
     from transfer.policy import build_policy
 
     cfg = load_config("smoke", overrides=["ppo.workers=2", "ppo.num_envs=4", "model.bottleneck=codebook"])
-    factory = functools.partial(make_env, "pybullet-houses", "train", resolution=32, episodes_per_house=2)
+    factory = functools.partial(
+        make_env, "pybullet-houses", "train", resolution=32, episodes=EpisodeOptions(episodes_per_house=2)
+    )
     sampler = Sampler(factory, 4, 2, seed=3)
     assert sampler.groups == [(0, 2), (2, 4)]
     trainer = Trainer(cfg, build_policy(cfg), sampler)

@@ -7,10 +7,11 @@ import numpy as np
 import pytest
 
 from domains.registry import make_env
+from domains.task import EpisodeOptions
 
 
 def _first_frames(p: float, split: str, seeds: range) -> tuple[list[np.ndarray], list]:
-    env = make_env("pybullet-houses", split, resolution=48, material_randomization=p)
+    env = make_env("pybullet-houses", split, resolution=48, episodes=EpisodeOptions(material_randomization=p))
     frames, episodes = [], []
     for s in seeds:
         frames.append(env.reset(seed=s)[0]["rgb"])
@@ -37,7 +38,13 @@ def test_evaluation_splits_never_change_their_look() -> None:
 
 
 def test_an_episode_without_a_draw_gets_the_houses_own_materials_back() -> None:
-    env = make_env("pybullet-houses", "train", resolution=48, house=3, material_randomization=1.0)
+    env = make_env(
+        "pybullet-houses",
+        "train",
+        resolution=48,
+        house=3,
+        episodes=EpisodeOptions(material_randomization=1.0),
+    )
     plain = make_env("pybullet-houses", "train", resolution=48, house=3)
     env.reset(seed=0)
     assert env._materials_drawn  # one house throughout: the next reset restores, it does not rebuild
@@ -50,4 +57,4 @@ def test_an_episode_without_a_draw_gets_the_houses_own_materials_back() -> None:
 
 def test_a_domain_that_cannot_redraw_materials_refuses() -> None:
     with pytest.raises(ValueError, match="cannot re-draw materials"):
-        make_env("sapien-scenes", "train", resolution=32, material_randomization=0.8)
+        make_env("sapien-scenes", "train", resolution=32, episodes=EpisodeOptions(material_randomization=0.8))

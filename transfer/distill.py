@@ -31,6 +31,7 @@ from domains.geometry import Pose
 from domains.registry import make_env
 from domains.semantic import N_CLASSES
 from domains.spec import GOAL_CATEGORIES
+from domains.task import EpisodeOptions
 from transfer.backbones import SemanticOracle, SemCNN, tensors_sha256
 from transfer.io import atomic_write_bytes
 from transfer.visual_pretraining import collect_sharded
@@ -58,9 +59,8 @@ def collect(
         domain,
         split,
         resolution=resolution,
-        episodes_per_house=per_house,
-        min_start_distance=-1.0,
         observation="semantic",
+        episodes=EpisodeOptions(episodes_per_house=per_house, min_start_distance=-1.0),
     )
     rng = np.random.default_rng(seed)
     rgb = np.zeros((frames, resolution, resolution, 3), np.uint8)

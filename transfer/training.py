@@ -20,6 +20,7 @@ import torch
 
 from adapters.freeze import FreezePlan, freeze_guard
 from domains.registry import DomainError, check_split, domain_spec, make_env
+from domains.task import EpisodeOptions
 from transfer.config import Config, bottleneck_of, load_config, merge_trees, observation_of, pretrain_recipe
 from transfer.errors import RunInterrupted, UserError
 from transfer.evaluation import record_eval
@@ -44,12 +45,14 @@ def env_factory(cfg: Config, split: str | None = None) -> Callable[[], object]:
         d.name,
         split or d.split,
         resolution=d.resolution,
-        episodes_per_house=d.episodes_per_house,
-        min_steps_per_house=d.min_steps_per_house,
         reward=reward,
         observation=observation_of(cfg.model),
-        failed_done_ends=d.failed_done_ends,
-        material_randomization=d.material_randomization,
+        episodes=EpisodeOptions(
+            episodes_per_house=d.episodes_per_house,
+            min_steps_per_house=d.min_steps_per_house,
+            failed_done_ends=d.failed_done_ends,
+            material_randomization=d.material_randomization,
+        ),
     )
 
 

@@ -30,6 +30,7 @@ from domains.geometry import Pose
 from domains.registry import make_env
 from domains.sim import relabel
 from domains.spec import GOAL_CATEGORIES
+from domains.task import EpisodeOptions
 from transfer.backbones import RANDOM_CNN_SEED, SmallCNN
 from transfer.io import atomic_write_bytes
 
@@ -71,7 +72,10 @@ def collect(
 ) -> FrameSet:
     """Frames at random free poses of random houses of a split, each with its category targets."""
     env = make_env(
-        domain, split, resolution=resolution, episodes_per_house=per_house, min_start_distance=-1.0
+        domain,
+        split,
+        resolution=resolution,
+        episodes=EpisodeOptions(episodes_per_house=per_house, min_start_distance=-1.0),
     )
     categories = {name: k for k, name in enumerate(GOAL_CATEGORIES)}
     rng = np.random.default_rng(seed)

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from domains.registry import make_env
-from domains.task import ObjectNavEnv
+from domains.task import EpisodeOptions, ObjectNavEnv
 from transfer.errors import UserError
 
 TURN_PROB = 0.3  # a random turn instead of the plan's action: views the plan alone would never show
@@ -87,7 +87,9 @@ def collect_frames(domain: str, split: str, n: int, seed: int = 0, resolution: i
     """`n` labelled frames from `split`'s houses of `domain`, reproducible from `seed`."""
     if n < MIN_FRAMES:
         raise UserError(f"--frames {n} is too few to fit a probe; allowed: at least {MIN_FRAMES}")
-    env = make_env(domain, split, resolution=resolution, episodes_per_house=EPISODES_PER_HOUSE)
+    env = make_env(
+        domain, split, resolution=resolution, episodes=EpisodeOptions(episodes_per_house=EPISODES_PER_HOUSE)
+    )
     rng = np.random.default_rng(seed)
     frames: list[np.ndarray] = []
     goals: list[str] = []
