@@ -18,7 +18,7 @@ from cli import app
 from domains.registry import make_env
 from domains.spec import object_aabb
 from transfer.analysis.frames import DISTANCE_BINS, FrameSet, collect_frames, labels_at
-from transfer.analysis.nearest import choose_queries, nearest, nearest_euclidean
+from transfer.analysis.nearest import agreement, choose_queries, nearest, nearest_euclidean
 from transfer.analysis.probes import fit_probe, predict, score_probe, scores
 from transfer.analysis.xgradcam import xgradcam
 
@@ -71,6 +71,10 @@ def test_a_frames_neighbours_start_with_itself() -> None:
     assert nearest(e * 100.0, e[[10]], 1)[0, 0] == 10  # cosine: scale does not matter
     codes = e[[5, 9]] + 1e-3
     assert nearest_euclidean(e, codes, 1)[:, 0].tolist() == [5, 9]
+    labels = np.array([0, 0, 1, 1])
+    assert (
+        agreement(np.array([[1, 2], [0, 1]]), np.array([0, 3]), labels) == 0.25
+    )  # query 0: 1 of 2; query 3: 0 of 2
     q = choose_queries(np.arange(50) % 5 == 0, 6, seed=1)
     assert len(set(q.tolist())) == 6 and (q % 5 == 0).sum() == 3
 
@@ -178,6 +182,19 @@ def test_neighbours_and_gradcam_draw_their_grids(tmp_path: Path, one_thread: Non
     codes = Image.open(tmp_path / "nn" / "codes-pretrained-codebook-2m.png")
     # 1 + 2 x 3 columns, 2 rows; 3 columns
     assert grid.width > 7 * 128 and grid.height > 2 * 128 and codes.width > 3 * 128
+    stats = json.loads((tmp_path / "nn" / "neighbours.json").read_text())
+    assert set(stats["agreement"]) == {
+        "pretrained:baseline-2m (EmbCLIP)",
+        "pretrained:codebook-2m (EmbCLIP-Codebook)",
+    }
+    assert all(0 <= v <= 1 for a in stats["agreement"].values() for v in a.values()) and set(
+        stats["chance"]
+    ) == {
+        "same goal",
+        "same goal-in-view",
+        "same distance bin",
+        "same house",
+    }
     result = runner.invoke(
         app, ["gradcam", "--agents", PAIR, "--frames", "2", "--out", str(tmp_path / "cam"), "--db", db]
     )

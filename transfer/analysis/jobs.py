@@ -19,7 +19,7 @@ from matplotlib import colormaps
 
 from domains.task import ACTIONS
 from transfer.analysis.frames import DISTANCE_BINS, FrameSet, collect_frames
-from transfer.analysis.nearest import choose_queries, nearest, nearest_euclidean
+from transfer.analysis.nearest import agreement, choose_queries, nearest, nearest_euclidean
 from transfer.analysis.probes import Kind, fit_probe, predict, score_probe
 from transfer.analysis.xgradcam import xgradcam
 from transfer.config import Config, paper_name
@@ -268,6 +268,34 @@ def _caption(frames: FrameSet, i: int, tag: str) -> str:
     return f"{tag} {frames.goals[i]} {seen} {frames.distance[i]:.1f}m"
 
 
+AGREEMENT_QUERIES = 1000  # queries the agreement statistics average over (all distinct frames if fewer)
+
+
+def neighbour_agreement(
+    frames: FrameSet, embedded: dict[str, np.ndarray], k: int, seed: int
+) -> dict[str, float]:
+    """How often a frame's k nearest neighbours (other distinct frames) share its goal category, whether that
+    goal shows, its distance bin (-1: 5 m or more) and its house: task cues against scene identity."""
+    distinct = np.flatnonzero(_distinct(frames))
+    rng = np.random.default_rng(seed)
+    queries = np.sort(rng.choice(distinct, min(AGREEMENT_QUERIES, len(distinct)), replace=False))
+    pool = embedded["gru_input"][distinct]
+    found = distinct[nearest(pool, embedded["gru_input"][queries], k + 1)]
+    # Drop each query itself (its own row is first among exact matches), keeping k others.
+    others = np.array([[j for j in row if j != q][:k] for q, row in zip(queries, found)])
+    return {name: agreement(others, queries, y) for name, y in _shared_labels(frames).items()}
+
+
+def _shared_labels(frames: FrameSet) -> dict[str, np.ndarray]:
+    """What neighbours may share: task cues (the goal, whether it shows, how far) and scene identity (the house)."""
+    return {
+        "same goal": np.array(frames.goals),
+        "same goal-in-view": _in_view(frames),
+        "same distance bin": frames.distance_bin(),
+        "same house": frames.houses,
+    }
+
+
 def neighbour_grids(
     store: RunStore,
     refs: list[str],
@@ -279,8 +307,10 @@ def neighbour_grids(
     seed: int,
     out: Path,
 ) -> list[Path]:
-    """`transfer neighbours`: neighbours.png (each query, then its k neighbours in each agent's GRU input)
-    and, for each codebook agent, codes-REF.png (the most used codes' nearest frames in the compact space)."""
+    """`transfer neighbours`: neighbours.png (each query, then its k neighbours in each agent's GRU input),
+    neighbours.json (how often neighbours share the query's goal, goal-in-view, distance bin and house,
+    over up to 1000 queries) and, for each codebook agent, codes-REF.png (the most used codes' nearest
+    frames in the compact space)."""
     if k < 1 or queries < 1:
         raise UserError(f"--k {k} and --queries {queries} must be at least 1")
     agents = load_agents(store, refs, domain)
@@ -301,6 +331,22 @@ def neighbour_grids(
     written = [
         frame_strip(tiles, out / "neighbours.png", columns=1 + k * len(agents), scale=2, labels=labels)
     ]
+    stats = {
+        "domain": domain,
+        "split": split,
+        "frames": len(frames),
+        "k": k,
+        "seed": seed,
+        "agreement": {
+            f"{a.ref} ({a.model})": neighbour_agreement(frames, embedded[a.ref], k, seed) for a in agents
+        },
+        # What a neighbour drawn at random would share: each label's chance agreement.
+        "chance": {
+            name: float(sum((y == v).mean() ** 2 for v in np.unique(y)))
+            for name, y in _shared_labels(frames).items()
+        },
+    }
+    written.append(atomic_write_bytes(out / "neighbours.json", (json.dumps(stats, indent=1) + "\n").encode()))
     for a in agents:
         if "mix" not in embedded[a.ref]:
             continue

@@ -38,3 +38,8 @@ def choose_queries(in_view: np.ndarray, count: int, seed: int) -> np.ndarray:
         else np.array([], int)
     )
     return np.concatenate([a, b]).astype(int)
+
+
+def agreement(found: np.ndarray, queries: np.ndarray, labels: np.ndarray) -> float:
+    """The share of the neighbours `found` (Q, k) that carry their query's label (`labels` (N,), `queries` (Q,) indices)."""
+    return float((labels[found] == labels[queries][:, None]).mean())
