@@ -72,9 +72,8 @@ def test_a_frames_neighbours_start_with_itself() -> None:
     codes = e[[5, 9]] + 1e-3
     assert nearest_euclidean(e, codes, 1)[:, 0].tolist() == [5, 9]
     labels = np.array([0, 0, 1, 1])
-    assert (
-        agreement(np.array([[1, 2], [0, 1]]), np.array([0, 3]), labels) == 0.25
-    )  # query 0: 1 of 2; query 3: 0 of 2
+    # query 0: 1 of 2; query 3: 0 of 2
+    assert agreement(np.array([[1, 2], [0, 1]]), np.array([0, 3]), labels) == 0.25
     q = choose_queries(np.arange(50) % 5 == 0, 6, seed=1)
     assert len(set(q.tolist())) == 6 and (q % 5 == 0).sum() == 3
 
