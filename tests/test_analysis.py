@@ -15,8 +15,9 @@ from torch import nn
 from typer.testing import CliRunner
 
 from cli import app
-from domains.registry import make_env
+from domains.registry import domain_spec, make_env
 from domains.spec import object_aabb
+from domains.task import ObjectNavEnv
 from transfer.analysis.frames import DISTANCE_BINS, FrameSet, collect_frames, labels_at
 from transfer.analysis.nearest import agreement, choose_queries, nearest, nearest_euclidean
 from transfer.analysis.probes import fit_probe, predict, score_probe, scores
@@ -95,23 +96,34 @@ def test_xgradcam_peaks_where_the_output_reads() -> None:
     assert xgradcam(lambda inp: layer(inp).sum(dim=(1, 2, 3)), layer, x, size=(28, 28)).shape == (1, 28, 28)
 
 
-def test_the_labels_match_the_simulator_at_the_goal() -> None:
-    """At the end of the expert's plan Done succeeds: the frame's labels say the goal shows and is
-    visible, and the distance is the camera's to the nearest goal box, computed here from the spec."""
-    env = make_env("pybullet-houses", "val", resolution=64)
-    env.reset(seed=4)
-    for a in env.expert_plan().actions[:-1]:
-        env.step(env.actions.index(a))
-    categories = {o.id: o.category for o in env.scene.house.objects}
-    showing, visible, distance = labels_at(env, categories)
-    ep, h = env.episode, env.domain.camera.height
-    boxes = [object_aabb(o) for o in env.scene.house.objects if o.category == ep.goal]
-    own = min(
-        math.dist((ep.pose.x, ep.pose.y, h), np.clip((ep.pose.x, ep.pose.y, h), lo, hi)) for lo, hi in boxes
-    )
-    env.close()
-    assert visible and ep.goal in showing and distance <= 1.0
-    assert distance == pytest.approx(own, abs=1e-6)
+def test_the_labels_match_a_hand_built_house() -> None:
+    """A generated house stripped to one object, the goal: walked to it by the expert, the frame's labels
+    say that object alone shows, that Done would succeed, and the camera's distance to its box (computed
+    here from the spec); turned away from it, nothing shows and Done would fail."""
+    base = make_env("pybullet-houses", "val", resolution=64)
+    base.reset(seed=4)
+    goal, house = base.episode.goal, base.scene.house
+    base.close()
+    only = house.model_copy(update={"objects": tuple(o for o in house.objects if o.category == goal)[:1]})
+    env = ObjectNavEnv(domain_spec("pybullet-houses", 64), "val", house_spec=only)
+    try:
+        env.reset(seed=0)
+        assert env.episode.goal == goal  # the one category the house holds
+        for a in env.expert_plan().actions[:-1]:
+            env.step(env.actions.index(a))
+        categories = {o.id: o.category for o in only.objects}
+        showing, visible, distance = labels_at(env, categories)
+        ep, h = env.episode, env.domain.camera.height
+        lo, hi = object_aabb(only.objects[0])
+        own = math.dist((ep.pose.x, ep.pose.y, h), np.clip((ep.pose.x, ep.pose.y, h), lo, hi))
+        assert showing == {goal} and visible and distance <= 1.0
+        assert distance == pytest.approx(own, abs=1e-6)
+        for _ in range(180 // env.domain.motion.turn_deg):
+            env.step(env.actions.index("RotateLeft"))
+        showing, visible, _ = labels_at(env, categories)
+        assert showing == set() and not visible
+    finally:
+        env.close()
 
 
 def test_a_frame_set_is_labelled_and_split_by_house() -> None:
