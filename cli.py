@@ -310,7 +310,7 @@ def _progress(total: int) -> tuple[Progress, TaskID]:
 
 
 def _on_update(bar: Progress, task: TaskID) -> Callable[[Any], None]:
-    def update(stats: Any) -> None:  # a transfer.ppo.trainer.UpdateStats
+    def update(stats: Any) -> None:  # a transfer.learn.ppo.trainer.UpdateStats
         m = stats.metrics
         info = f"{stats.fps:.0f} steps/s  SR {m.get('train/success_rate', 0):.2f}  return {m.get('train/episode_return', 0):.2f}"
         bar.update(task, completed=stats.step, info=info)

@@ -24,9 +24,9 @@ from torch.nn import functional as F
 
 from domains.task import ACTIONS
 from transfer.config import load_config
-from transfer.policy import build_policy
-from transfer.ppo.sampler import Sampler
-from transfer.training import env_factory
+from transfer.jobs.training import env_factory
+from transfer.learn.policy import build_policy
+from transfer.learn.ppo.sampler import Sampler
 
 PRESET = "demo"  # the envs recorded and the models fitted; --smoke: "smoke"
 WINDOW = 128

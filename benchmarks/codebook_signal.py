@@ -19,7 +19,7 @@ import torch
 from domains.registry import make_env
 from transfer.codebook_stats import perplexity
 from transfer.config import load_config, observation_of
-from transfer.policy import build_policy
+from transfer.learn.policy import build_policy
 
 
 def spread(e: torch.Tensor) -> float:

@@ -16,8 +16,8 @@ import numpy as np
 
 from domains.task import ACTIONS
 from transfer.config import load_config
-from transfer.ppo.sampler import Sampler
-from transfer.training import env_factory
+from transfer.jobs.training import env_factory
+from transfer.learn.ppo.sampler import Sampler
 
 
 def rate(cfg, steps: int, warmup: int = 16) -> float:

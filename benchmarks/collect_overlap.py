@@ -18,10 +18,10 @@ import numpy as np
 import torch
 
 from transfer.config import load_config
-from transfer.policy import build_policy
-from transfer.ppo.sampler import Sampler, StepBatch
-from transfer.ppo.trainer import Trainer
-from transfer.training import env_factory
+from transfer.jobs.training import env_factory
+from transfer.learn.policy import build_policy
+from transfer.learn.ppo.sampler import Sampler, StepBatch
+from transfer.learn.ppo.trainer import Trainer
 
 
 class LockstepSampler(Sampler):

@@ -15,9 +15,9 @@ import argparse
 import json
 import time
 
-from transfer import distill
-from transfer.backbones import make_backbone
 from transfer.config import ModelConfig
+from transfer.jobs import distill
+from transfer.learn.backbones import make_backbone
 
 
 def main() -> None:

@@ -3,7 +3,7 @@ not in reach), or the domain's step limit. Prints JSON, one entry per eval run.
 
     python benchmarks/episode_endings.py --runs exp/runs.db#r-9255083e,exp/runs.db#r-d6a7a439
 
-An evaluation ends an episode at the first Done (transfer.episodes plays with failed Dones
+An evaluation ends an episode at the first Done (transfer.jobs.episodes plays with failed Dones
 ending it), so a failed episode shorter than the step limit is one the agent stopped. The step
 penalty pays an agent to stop early where it seldom succeeds, which this tells apart from
 wandering until the limit.

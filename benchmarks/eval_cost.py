@@ -14,7 +14,7 @@ import json
 import time
 
 from domains.task import forget_references
-from transfer.episodes import evaluate
+from transfer.jobs.episodes import evaluate
 
 
 def timed(domain: str, episodes: int, resolution: int) -> tuple[float, dict]:

@@ -24,7 +24,7 @@ import torch
 from registry_refs import load_agent
 
 from domains.task import forget_references
-from transfer import evaluation
+from transfer.jobs import evaluation
 
 
 def main() -> None:

@@ -32,7 +32,7 @@ from domains.reward import SEMANTIC_DOMAINS
 from domains.spec import GOAL_CATEGORIES
 from domains.task import EpisodeOptions
 from transfer.config import ModelConfig, observation_of
-from transfer.policy import EmbCLIPPolicy
+from transfer.learn.policy import EmbCLIPPolicy
 
 
 def collect(

@@ -18,10 +18,10 @@ from registry_refs import run_refs
 
 from transfer.config import MODELS, Config
 from transfer.io import atomic_write_bytes
+from transfer.jobs.training import pretrain, resolve_config
 from transfer.metric_names import TRAIN_SR
 from transfer.report.collect import pretrain_label
 from transfer.runs.store import RunStore
-from transfer.training import pretrain, resolve_config
 
 
 def plot(curves: list[dict], out: Path, goal: float | None = None) -> Path:

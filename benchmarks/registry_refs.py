@@ -5,8 +5,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from transfer import evaluation
-from transfer.policy import EmbCLIPPolicy
+from transfer.jobs import evaluation
+from transfer.learn.policy import EmbCLIPPolicy
 from transfer.runs.shipped import resolve_shipped
 from transfer.runs.store import RunStore
 

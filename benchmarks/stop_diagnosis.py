@@ -21,10 +21,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from domains.task import ACTIONS, ObjectNavEnv
-from transfer.agents import Agent, RandomAgent
 from transfer.config import observation_of
-from transfer.episodes import evaluate_agent, open_env
-from transfer.evaluation import PolicyAgent, load_run_policy
+from transfer.jobs.agents import Agent, RandomAgent
+from transfer.jobs.episodes import evaluate_agent, open_env
+from transfer.jobs.evaluation import PolicyAgent, load_run_policy
 from transfer.runs.store import RunStore
 
 DONE = ACTIONS.index("Done")

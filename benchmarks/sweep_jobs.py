@@ -20,7 +20,7 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from transfer import sweep as sweep_mod
+from transfer.jobs import sweep as sweep_mod
 from transfer.runs import sweeps
 from transfer.runs.shipped import resolve_shipped
 from transfer.runs.store import RunStore

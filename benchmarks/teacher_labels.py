@@ -23,9 +23,9 @@ import torch
 from registry_refs import load_agent
 
 from transfer.config import observation_of
-from transfer.episodes import open_env
-from transfer.evaluation import PolicyAgent
-from transfer.teacher import TEACHERS, make_teacher
+from transfer.jobs.episodes import open_env
+from transfer.jobs.evaluation import PolicyAgent
+from transfer.learn.teacher import TEACHERS, make_teacher
 
 
 def main() -> None:

@@ -20,7 +20,7 @@ import numpy as np
 
 from domains.frontier import frontiers
 from domains.registry import make_env
-from transfer.teacher import TEACHERS, FrontierTeacher, make_teacher
+from transfer.learn.teacher import TEACHERS, FrontierTeacher, make_teacher
 
 
 def act(name: str, episodes: int, resolution: int) -> dict:

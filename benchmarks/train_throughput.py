@@ -37,10 +37,10 @@ from torch.utils.flop_counter import FlopCounterMode
 from domains.registry import make_env
 from domains.task import ACTIONS
 from transfer.config import MODELS, PRETRAIN_RECIPES, bottleneck_of, load_config, rollout_length
-from transfer.policy import build_policy
-from transfer.ppo.sampler import Sampler
-from transfer.ppo.trainer import Trainer, curriculum_stage
-from transfer.training import env_factory, resolve_config
+from transfer.jobs.training import env_factory, resolve_config
+from transfer.learn.policy import build_policy
+from transfer.learn.ppo.sampler import Sampler
+from transfer.learn.ppo.trainer import Trainer, curriculum_stage
 
 
 def cpu_seconds(pids: list[int]) -> float:

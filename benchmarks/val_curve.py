@@ -23,8 +23,8 @@ from pathlib import Path
 from registry_refs import run_refs
 
 from transfer.config import paper_name
-from transfer.evaluation import load_run_policy, record_eval
 from transfer.io import atomic_write_bytes
+from transfer.jobs.evaluation import load_run_policy, record_eval
 from transfer.report.collect import adapted_label, model_name
 from transfer.runs.folders import is_complete
 from transfer.runs.refs import branch_lineage, run_of

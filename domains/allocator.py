@@ -5,7 +5,7 @@ speeds up the learner's large-tensor updates. In a process that renders with SAP
 allocations) the same setting makes memory grow without bound: a 20-episode SAPIEN evaluation
 went from 0.5 to 7.3 GB (about 350 MB an episode), and the demo's 50-episode test evaluation
 filled the machine's 24 GB; with jemalloc's default decay it stays at 0.57 GB. Sampler workers
-are spawned without the setting (transfer.ppo.sampler); a SAPIEN env opened in the process
+are spawned without the setting (transfer.learn.ppo.sampler); a SAPIEN env opened in the process
 itself (evaluation, render) turns decay back on here, at run time, through jemalloc's mallctl.
 """
 

@@ -1,6 +1,6 @@
 """What an agent has seen of a house, as a grid, and the frontiers of it (pure).
 
-A frontier-exploring teacher (transfer/teacher.py) keeps a `seen` mask on the house's occupancy
+A frontier-exploring teacher (transfer/learn/teacher.py) keeps a `seen` mask on the house's occupancy
 grid: the cells its camera's rays have reached, stopped by anything opaque at camera height.
 Frontiers are the free cells it has seen that border cells it has not: the places to walk to
 next (Yamauchi 1997). Every function here reads arrays and numbers, never a simulator.

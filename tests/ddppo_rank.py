@@ -15,12 +15,12 @@ from pathlib import Path
 import torch
 
 from transfer.config import load_config
-from transfer.policy import build_policy
-from transfer.ppo import distributed
-from transfer.ppo.cue_env import CueMemoryEnv, make_cue_env
-from transfer.ppo.rollout import Rollout
-from transfer.ppo.sampler import Sampler
-from transfer.ppo.trainer import Trainer
+from transfer.learn.policy import build_policy
+from transfer.learn.ppo import distributed
+from transfer.learn.ppo.cue_env import CueMemoryEnv, make_cue_env
+from transfer.learn.ppo.rollout import Rollout
+from transfer.learn.ppo.sampler import Sampler
+from transfer.learn.ppo.trainer import Trainer
 
 
 class SlowCueEnv(CueMemoryEnv):

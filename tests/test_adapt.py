@@ -21,9 +21,9 @@ from adapters.goals import goal_pruning, prune_rows
 from cli import app
 from domains.registry import domain_spec, make_env
 from domains.spec import GOAL_CATEGORIES
-from transfer.adaptation import build_adapted, plan_adaptation
-from transfer.evaluation import load_run_policy
-from transfer.policy import GROUPS
+from transfer.jobs.adaptation import build_adapted, plan_adaptation
+from transfer.jobs.evaluation import load_run_policy
+from transfer.learn.policy import GROUPS
 from transfer.requests import AdaptRequest
 from transfer.runs.checkpoints import load_checkpoint, save_checkpoint
 from transfer.runs.folders import checkpoint_dir
@@ -320,8 +320,8 @@ def test_new_commands_have_help() -> None:
 
 
 def test_a_sources_imitation_warm_up_is_not_repeated_in_the_target() -> None:
-    from transfer.adaptation import _target_config
     from transfer.config import load_config
+    from transfer.jobs.adaptation import _target_config
 
     source = load_config("smoke", overrides=["ppo.imitation_steps=16000"])
     for preset in (None, "demo"):
@@ -349,9 +349,9 @@ def test_a_sources_imitation_warm_up_is_not_repeated_in_the_target() -> None:
 def test_an_adaptation_trains_at_its_own_lr_whatever_lr_switches_its_source_had() -> None:
     """A source pretrained with PPO's own lr after its warm-up (ppo.rl_lr) or an lr schedule once
     made every adaptation train at that lr, so a sweep's lrs all gave the same trial."""
-    from transfer.adaptation import _target_config
     from transfer.config import load_config
-    from transfer.ppo.trainer import phase_lr
+    from transfer.jobs.adaptation import _target_config
+    from transfer.learn.ppo.trainer import phase_lr
     from transfer.report.collect import adaptation_switches
 
     source = load_config(

@@ -1,5 +1,5 @@
-"""Reference agents and episode play (transfer.agents, transfer.episodes), and a trained policy's
-agent and loading (transfer.evaluation), each tested directly."""
+"""Reference agents and episode play (transfer.jobs.agents, transfer.jobs.episodes), and a trained policy's
+agent and loading (transfer.jobs.evaluation), each tested directly."""
 
 from __future__ import annotations
 
@@ -16,10 +16,10 @@ import torch
 
 from domains.manifest import episode_manifest, manifest_digest
 from domains.spec import GOAL_CATEGORIES
-from transfer import episodes, evaluation
 from transfer.config import load_config
 from transfer.errors import UserError
-from transfer.policy import build_policy
+from transfer.jobs import episodes, evaluation
+from transfer.learn.policy import build_policy
 from transfer.runs.checkpoints import save_checkpoint
 from transfer.runs.store import RunStore
 
@@ -131,9 +131,9 @@ def test_load_run_policy_returns_the_checkpointed_weights(tmp_path) -> None:
 
 
 KILLED_EVAL = """
-from transfer import evaluation
+from transfer.jobs import evaluation
 from transfer.config import load_config
-from transfer.policy import build_policy
+from transfer.learn.policy import build_policy
 if __name__ == "__main__":
     cfg = load_config("smoke")
     evaluation.evaluate_policy(build_policy(cfg), "pybullet-houses", "val", 200, cfg.domain.resolution, workers=2)

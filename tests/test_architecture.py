@@ -121,13 +121,11 @@ def test_no_module_forwards_names_or_hides_first_party_imports_in_functions() ->
     assert not lazy, f"first-party imports inside functions: {lazy}"
 
 
-LEARNER = (
-    "transfer.ppo",
-    "transfer.policy",
-    "transfer.backbones",
-    "transfer.gru",
-    "transfer.teacher",
-    "transfer.efficientnet",
+# The learner: every module of transfer/learn/ (the policy, its encoders, PPO and its terms, the teachers).
+LEARNER = tuple(
+    ".".join(f.relative_to(ROOT).with_suffix("").parts)
+    for f in sorted((ROOT / "transfer" / "learn").rglob("*.py"))
+    if f.stem != "__init__"
 )
 
 
@@ -147,9 +145,8 @@ def _reaches(module: str, seen: set[str]) -> set[str]:
             for name in _imported(node):
                 if name.split(".")[0] in FIRST_PARTY:
                     _reaches(name, seen)
-                    if isinstance(
-                        node, ast.ImportFrom
-                    ):  # `from transfer.ppo import distributed`: a submodule
+                    # `from transfer.learn.ppo import distributed`: a submodule
+                    if isinstance(node, ast.ImportFrom):
                         for alias in node.names:
                             _reaches(f"{name}.{alias.name}", seen)
     return seen
@@ -157,22 +154,21 @@ def _reaches(module: str, seen: set[str]) -> set[str]:
 
 def test_the_learner_imports_nothing_from_report_or_runs() -> None:
     """The learner (PPO and its terms, the policy, backbones, teachers) writes metrics by name and
-    never reads the table code or the storage code, directly or through another module."""
-    modules = {
-        m
-        for pkg in LEARNER
-        for m in (
-            [f"{pkg}.{f.stem}" for f in sorted((ROOT / "transfer" / "ppo").glob("*.py"))]
-            if pkg == "transfer.ppo"
-            else [pkg]
+    never reads the table code, the storage code or a job, directly or through another module."""
+    assert (
+        "transfer.learn.ppo.trainer" in LEARNER
+        and "transfer.learn.ppo.terms" in LEARNER
+        and "transfer.learn.policy" in LEARNER
+    )
+    for module in LEARNER:
+        bad = sorted(
+            m
+            for m in _reaches(module, set())
+            if m.startswith(("transfer.report", "transfer.runs", "transfer.jobs"))
         )
-    }
-    assert "transfer.ppo.trainer" in modules and "transfer.ppo.terms" in modules
-    for module in sorted(modules):
-        bad = sorted(m for m in _reaches(module, set()) if m.startswith(("transfer.report", "transfer.runs")))
         assert not bad, f"{module} reaches {bad}"
     # the walk does find such imports
-    assert any(m.startswith("transfer.runs") for m in _reaches("transfer.training", set()))
+    assert any(m.startswith("transfer.runs") for m in _reaches("transfer.jobs.training", set()))
 
 
 def test_commands_that_never_train_import_no_torch(tmp_path: Path) -> None:

@@ -10,8 +10,8 @@ import pytest
 import torch
 from safetensors.torch import save_file
 
-from transfer.backbones import BackboneError, ResNet18, make_backbone
 from transfer.config import ModelConfig
+from transfer.learn.backbones import BackboneError, ResNet18, make_backbone
 
 
 def _frames(n: int = 2, size: int = 32, seed: int = 0) -> torch.Tensor:

@@ -13,8 +13,8 @@ from typer.testing import CliRunner
 from cli import app
 from transfer.config import load_config
 from transfer.errors import UserError
-from transfer.evaluation import load_run_policy
-from transfer.policy import build_policy
+from transfer.jobs.evaluation import load_run_policy
+from transfer.learn.policy import build_policy
 from transfer.runs.checkpoints import save_checkpoint
 from transfer.runs.store import RunStore
 

@@ -23,9 +23,9 @@ import pytest
 import torch
 
 from transfer.config import load_config
-from transfer.evaluation import load_run_policy, record_eval
+from transfer.jobs.evaluation import load_run_policy, record_eval
+from transfer.jobs.training import pretrain
 from transfer.runs.store import RunStore
-from transfer.training import pretrain
 
 ROOT = Path(__file__).resolve().parents[1]
 # registry_refs: a helper module
@@ -179,7 +179,7 @@ def test_val_curve_follows_a_branch_back_to_where_it_began(tmp_path: Path) -> No
 
 def test_the_feature_probe_reads_a_weights_file_named_after_its_backbone(tmp_path: Path) -> None:
     """`--backbones sem_cnn=FILE` probes FILE, not the shipped weights: a missing FILE is refused by name."""
-    from transfer.backbones import BackboneError, make_backbone
+    from transfer.learn.backbones import BackboneError, make_backbone
 
     probe = runpy.run_path(str(ROOT / "benchmarks" / "feature_probe.py"))
     cfg = probe["backbone_config"]("sem_cnn=" + str(tmp_path / "other.safetensors"))

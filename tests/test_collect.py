@@ -7,12 +7,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from transfer.adaptation import _target_config
 from transfer.config import load_config, rollout_start_at
 from transfer.errors import UserError
+from transfer.jobs.adaptation import _target_config
+from transfer.jobs.training import resolve_config
 from transfer.report import collect
 from transfer.runs.store import RunStore
-from transfer.training import resolve_config
 
 ROOT = Path(__file__).resolve().parents[1]
 

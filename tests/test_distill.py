@@ -10,7 +10,9 @@ import torch
 from typer.testing import CliRunner
 
 from cli import app
-from transfer.backbones import (
+from transfer.config import ModelConfig
+from transfer.jobs.distill import augment, distill_loss, oracle_targets
+from transfer.learn.backbones import (
     BackboneError,
     SemanticOracle,
     SemCNN,
@@ -18,8 +20,6 @@ from transfer.backbones import (
     provenance,
     tensors_sha256,
 )
-from transfer.config import ModelConfig
-from transfer.distill import augment, distill_loss, oracle_targets
 
 runner = CliRunner()
 

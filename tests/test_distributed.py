@@ -17,12 +17,12 @@ from typer.testing import CliRunner
 
 from cli import app
 from transfer.config import load_config
-from transfer.policy import build_policy
-from transfer.ppo.cue_env import make_cue_env
-from transfer.ppo.loss import normalize_advantages, ppo_loss
-from transfer.ppo.rollout import Rollout
-from transfer.ppo.sampler import Sampler
-from transfer.ppo.trainer import Trainer
+from transfer.learn.policy import build_policy
+from transfer.learn.ppo.cue_env import make_cue_env
+from transfer.learn.ppo.loss import normalize_advantages, ppo_loss
+from transfer.learn.ppo.rollout import Rollout
+from transfer.learn.ppo.sampler import Sampler
+from transfer.learn.ppo.trainer import Trainer
 from transfer.runs.store import RunStore
 
 HERE = Path(__file__).resolve().parent

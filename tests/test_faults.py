@@ -15,12 +15,12 @@ from pathlib import Path
 import pytest
 import torch
 
-from transfer.adaptation import adapt, plan_adaptation
 from transfer.errors import RunInterrupted
+from transfer.jobs.adaptation import adapt, plan_adaptation
+from transfer.jobs.training import resume
 from transfer.requests import AdaptRequest
 from transfer.runs.checkpoints import load_checkpoint
 from transfer.runs.store import RunStore
-from transfer.training import resume
 
 CLI = [sys.executable, "-c", "import cli; cli.main()"]
 ROOT = Path(__file__).resolve().parents[1]
@@ -369,7 +369,7 @@ class _BreaksOnThirdEpisode:
     name = "expert"
 
     def __init__(self) -> None:
-        from transfer.agents import ExpertAgent
+        from transfer.jobs.agents import ExpertAgent
 
         self.inner, self.episodes = ExpertAgent(), 0
 
@@ -386,10 +386,10 @@ class _BreaksOnThirdEpisode:
 def test_an_evaluation_that_fails_mid_way_keeps_and_reports_the_episodes_it_finished(monkeypatch) -> None:
     from typer.testing import CliRunner
 
-    import transfer.episodes
+    import transfer.jobs.episodes
     from cli import app
 
-    monkeypatch.setattr(transfer.episodes, "make_agent", lambda name, seed=0: _BreaksOnThirdEpisode())
+    monkeypatch.setattr(transfer.jobs.episodes, "make_agent", lambda name, seed=0: _BreaksOnThirdEpisode())
     result = CliRunner().invoke(
         app,
         ["eval", "--domain", "pybullet-houses", "--agent", "expert", "--episodes", "5", "--resolution", "32"],

@@ -6,7 +6,7 @@ cannot be trained is refused with one line, never accepted and ignored.
 The kinds and plans are derived from their sources (`BackboneName`, `GROUPS`), so a new backbone
 or group is covered here without a new test. Each case adapts within pybullet-houses at 64 px with
 the sampler in this process and one PPO update: under a second a case here. Kinds whose model code is an optional extra
-(`transfer.backbones.OPTIONAL_EXTRAS`) are not installed by the default set-up, so they are not
+(`transfer.learn.backbones.OPTIONAL_EXTRAS`) are not installed by the default set-up, so they are not
 built here; the test checks that every other kind is.
 """
 
@@ -21,11 +21,11 @@ from safetensors.torch import save_file
 from typer.testing import CliRunner
 
 from cli import app
-from transfer.adaptation import adapt, plan_adaptation
-from transfer.backbones import NEVER_TRAINED, OPTIONAL_EXTRAS, ResNet18
 from transfer.config import BackboneName, load_config
 from transfer.errors import UserError
-from transfer.policy import GROUPS, build_policy
+from transfer.jobs.adaptation import adapt, plan_adaptation
+from transfer.learn.backbones import NEVER_TRAINED, OPTIONAL_EXTRAS, ResNet18
+from transfer.learn.policy import GROUPS, build_policy
 from transfer.requests import AdaptRequest
 from transfer.runs.checkpoints import load_checkpoint, save_checkpoint
 from transfer.runs.folders import checkpoint_dir
@@ -121,7 +121,7 @@ def test_what_trains_is_what_the_plan_says(
     run = adapt(plan, db)
     stored = RunStore.open(db).get(run)["config"]["adapt"]
     assert stored["trainable"] == list(plan.freeze.trainable)
-    from transfer.evaluation import load_run_policy
+    from transfer.jobs.evaluation import load_run_policy
 
     groups = load_run_policy(RunStore.open(db), run)[0].parameter_groups()
     all_moved, any_moved = _moved_groups(db, src, run, groups)

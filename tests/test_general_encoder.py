@@ -16,9 +16,9 @@ import torch
 from torch.nn import functional as F
 
 from domains.spec import GOAL_CATEGORIES
-from transfer.backbones import IMAGENET_MEAN, IMAGENET_STD, BackboneError, load_lite0, make_backbone
 from transfer.config import ModelConfig
-from transfer.efficientnet import (
+from transfer.learn.backbones import IMAGENET_MEAN, IMAGENET_STD, BackboneError, load_lite0, make_backbone
+from transfer.learn.efficientnet import (
     STAGES,
     WHEEL_SHA256,
     EfficientNetLite0,
@@ -26,7 +26,7 @@ from transfer.efficientnet import (
     same_padding,
     wheel_weights,
 )
-from transfer.policy import EmbCLIPPolicy
+from transfer.learn.policy import EmbCLIPPolicy
 
 # ImageNet-1k class indices (the standard ILSVRC-2012 order).
 CATS = {281: "tabby", 282: "tiger cat", 283: "Persian cat", 284: "Siamese cat", 285: "Egyptian cat"}
@@ -88,10 +88,10 @@ def test_a_tampered_weights_file_is_refused_in_one_line(tmp_path: Path) -> None:
 def test_a_missing_wheel_is_refused_in_one_line_with_exit_2(monkeypatch) -> None:
     from typer.testing import CliRunner
 
-    import transfer.backbones
+    import transfer.learn.backbones
     from cli import app
 
-    monkeypatch.setattr(transfer.backbones, "wheel_weights", lambda: None)
+    monkeypatch.setattr(transfer.learn.backbones, "wheel_weights", lambda: None)
     result = CliRunner().invoke(
         app,
         ["pretrain", "--preset", "smoke", "--set", "model.backbone=efficientnet_lite0", "--db", ":memory:"],

@@ -1,4 +1,4 @@
-"""The masked GRU (transfer/gru.py) computes what nn.GRU computes, gradients included."""
+"""The masked GRU (transfer/learn/gru.py) computes what nn.GRU computes, gradients included."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import pytest
 import torch
 from torch import nn
 
-from transfer.gru import masked_gru
+from transfer.learn.gru import masked_gru
 
 T, B, I, H = 12, 3, 7, 5  # noqa: E741 - time, batch, input, hidden: the GRU papers' names
 

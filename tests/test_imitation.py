@@ -14,10 +14,10 @@ from domains.spec import GOAL_CATEGORIES
 from domains.task import ACTIONS, EpisodeOptions
 from transfer.config import load_config
 from transfer.errors import UserError
-from transfer.policy import EmbCLIPPolicy
-from transfer.ppo.sampler import Sampler
-from transfer.ppo.trainer import Trainer, phase_lr
-from transfer.teacher import make_teacher
+from transfer.learn.policy import EmbCLIPPolicy
+from transfer.learn.ppo.sampler import Sampler
+from transfer.learn.ppo.trainer import Trainer, phase_lr
+from transfer.learn.teacher import make_teacher
 
 FACTORY = functools.partial(
     make_env, "pybullet-houses", "train", resolution=32, episodes=EpisodeOptions(episodes_per_house=4)
@@ -299,7 +299,7 @@ def test_view_labels_are_the_envs_goal_in_view_and_train_a_head_the_agent_does_n
     """ppo.goal_aux_coef: each state's VIEW_BIT is env.goal_in_view() (beside the stop bit); the
     trainer's head learns from them through the goal-conditioned embedding, round-trips through a
     checkpoint's extra state, and is not in the policy's weights."""
-    from transfer.ppo.sampler import STOP_BIT, VIEW_BIT
+    from transfer.learn.ppo.sampler import STOP_BIT, VIEW_BIT
 
     sampler = Sampler(functools.partial(make_env, "pybullet-houses", "train", resolution=32), 2, 0, seed=0)
     sampler.configure(label_stops=True, label_views=True)

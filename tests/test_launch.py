@@ -1,4 +1,4 @@
-"""transfer.launch's pure parts: how a failed rank is described, and the environment the ranks inherit."""
+"""transfer.jobs.launch's pure parts: how a failed rank is described, and the environment the ranks inherit."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from transfer import launch
 from transfer.errors import RankFailure, RanksFailed
+from transfer.jobs import launch
 
 
 def test_a_failure_names_rank_pid_and_exit_code_or_signal() -> None:

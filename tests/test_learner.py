@@ -7,10 +7,10 @@ import os
 import torch
 
 from transfer.config import load_config, rollout_length
-from transfer.policy import EmbCLIPPolicy
-from transfer.ppo.cue_env import make_cue_env
-from transfer.ppo.sampler import Sampler
-from transfer.ppo.trainer import Trainer
+from transfer.learn.policy import EmbCLIPPolicy
+from transfer.learn.ppo.cue_env import make_cue_env
+from transfer.learn.ppo.sampler import Sampler
+from transfer.learn.ppo.trainer import Trainer
 
 
 def test_rollout_length_follows_the_warm_up_stages() -> None:
@@ -47,7 +47,7 @@ def test_ppo_with_a_gru_learns_a_memory_task() -> None:
 
 def test_sampler_workers_start_without_the_learners_never_purge_allocator_setting(monkeypatch) -> None:
     # dirty_decay_ms:-1 made SAPIEN workers grow to 12 GB (OOM) in a demo adaptation; workers must not inherit it.
-    from transfer.ppo.sampler import _allocator_decay_on
+    from transfer.learn.ppo.sampler import _allocator_decay_on
 
     monkeypatch.setenv("MALLOC_CONF", "dirty_decay_ms:-1,muzzy_decay_ms:-1")
     with _allocator_decay_on():
@@ -64,7 +64,7 @@ def test_a_rollout_collected_group_by_group_is_each_envs_own_consistent_sequence
 
     from domains.registry import make_env
     from domains.task import EpisodeOptions
-    from transfer.policy import build_policy
+    from transfer.learn.policy import build_policy
 
     cfg = load_config("smoke", overrides=["ppo.workers=2", "ppo.num_envs=4", "model.bottleneck=codebook"])
     factory = functools.partial(

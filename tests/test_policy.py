@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from transfer.config import Bottleneck, ModelConfig
-from transfer.policy import GROUPS, EmbCLIPPolicy
+from transfer.learn.policy import GROUPS, EmbCLIPPolicy
 
 BOTTLENECKS: tuple[str, ...] = typing.get_args(Bottleneck)
 GOALS = ["Apple", "Bed", "Chair", "Sofa"]

@@ -5,8 +5,8 @@ from __future__ import annotations
 import pytest
 import torch
 
-from transfer.ppo.gae import compute_gae
-from transfer.ppo.loss import ppo_loss
+from transfer.learn.ppo.gae import compute_gae
+from transfer.learn.ppo.loss import ppo_loss
 
 
 def test_gae_matches_hand_computation() -> None:
@@ -77,7 +77,7 @@ def test_the_stop_loss_is_class_balanced_bce_on_the_done_probability() -> None:
     import math
 
     from domains.task import ACTIONS
-    from transfer.ppo.loss import DONE, stop_loss
+    from transfer.learn.ppo.loss import DONE, stop_loss
 
     assert DONE == ACTIONS.index("Done")
     p_done = torch.tensor([0.5, 0.2, 0.1, 0.9])
@@ -100,7 +100,7 @@ def test_the_stop_loss_is_class_balanced_bce_on_the_done_probability() -> None:
 def test_the_goal_in_view_loss_is_class_balanced_bce_on_the_heads_logit() -> None:
     import math
 
-    from transfer.ppo.loss import balanced_accuracy, view_loss
+    from transfer.learn.ppo.loss import balanced_accuracy, view_loss
 
     logits = torch.tensor([0.0, math.log(4.0), -math.log(4.0), math.log(9.0)])  # sigmoid: 0.5, 0.8, 0.2, 0.9
     labels = torch.tensor([1.0, 1.0, 0.0, 0.0])
@@ -122,7 +122,7 @@ def test_the_goal_in_view_loss_is_class_balanced_bce_on_the_heads_logit() -> Non
 def test_the_clone_loss_is_the_teachers_actions_negative_log_probability() -> None:
     import math
 
-    from transfer.ppo.loss import clone_loss
+    from transfer.learn.ppo.loss import clone_loss
 
     probs = torch.tensor([[0.5, 0.25, 0.25], [0.1, 0.8, 0.1], [0.6, 0.3, 0.1]])
     labels = torch.tensor([0, 2, 1])  # the teacher's: the student's favourite only in the first state

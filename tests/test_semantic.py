@@ -23,7 +23,7 @@ from domains.semantic import (
     semantic_frame,
 )
 from domains.spec import GOAL_CATEGORIES
-from transfer.backbones import BackboneError, SemanticOracle
+from transfer.learn.backbones import BackboneError, SemanticOracle
 
 
 def test_a_semantic_frame_packs_classes_and_depth() -> None:

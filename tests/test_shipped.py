@@ -17,13 +17,13 @@ from typer.testing import CliRunner
 
 from cli import app
 from transfer.config import Config, load_config, overrides_from_defaults
+from transfer.jobs.shipping import thin
 from transfer.metric_names import TRAIN_SR
 from transfer.report.collect import model_name
 from transfer.runs.checkpoints import load_checkpoint
 from transfer.runs.folders import MODEL, OPTIMIZER
 from transfer.runs.shipped import ROOT_ENV, resolve_shipped
 from transfer.runs.store import RunStore
-from transfer.shipping import thin
 
 runner = CliRunner()
 
@@ -181,7 +181,7 @@ def test_the_sweep_names_the_imported_run_not_the_alias(
     shipped: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """run_sweep resolves `pretrained:NAME` before the sweep exists: its row, key and trials name the run."""
-    from transfer import sweep as sw
+    from transfer.jobs import sweep as sw
     from transfer.runs.sweeps import sweep_row
 
     monkeypatch.setenv(ROOT_ENV, str(shipped))

@@ -33,12 +33,12 @@ from typer.testing import CliRunner
 from cli import app
 from transfer.codebook_stats import dead_codes, perplexity
 from transfer.errors import UserError
+from transfer.jobs.sweep import SweepSpec, best_lr, open_sweep
 from transfer.runs.checkpoints import load_checkpoint, save_checkpoint
 from transfer.runs.folders import checkpoint_dir
 from transfer.runs.shipped import ROOT_ENV
 from transfer.runs.store import RunStore
 from transfer.runs.sweeps import claim_trial, trials
-from transfer.sweep import SweepSpec, best_lr, open_sweep
 
 ROOT = Path(__file__).resolve().parents[1]
 runner = CliRunner()
@@ -757,7 +757,7 @@ def test_parallel_trials_split_the_cores_instead_of_oversubscribing_them(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     """A new user's `transfer sweep --jobs 2` ran each trial with every core's threads (5.7x slower here)."""
-    from transfer import sweep as sw
+    from transfer.jobs import sweep as sw
 
     assert [sw.trial_threads(j, 2) for j in (1, 2, 3)] == [2, 1, 1]
     assert sw.trial_threads(4, 16) == 4
@@ -775,8 +775,8 @@ def test_parallel_trials_split_the_cores_instead_of_oversubscribing_them(
 def test_a_stored_evaluation_is_found_only_for_exactly_its_settings(monkeypatch: pytest.MonkeyPatch) -> None:
     """What lets a second sweep of one source re-read the zero-shot score: a finished evaluation of
     the same run, checkpoint, domain, split, episode count and seed, by this code version."""
-    from transfer import evaluation
-    from transfer.evaluation import stored_eval
+    from transfer.jobs import evaluation
+    from transfer.jobs.evaluation import stored_eval
 
     monkeypatch.setattr(evaluation, "code_version", lambda: "v1-3-gabc1234")
     # what create_run records
@@ -832,7 +832,7 @@ def test_lr_seeds_leave_old_sweep_keys_alone_and_must_be_a_subset_of_the_seeds()
         preset="smoke",
         overrides=("ppo.total_steps=64",),
     )
-    # The key this spec had before lr_seeds existed (computed with that commit's transfer/sweep.py): its sweep still resumes.
+    # The key this spec had before lr_seeds existed (computed with that commit's transfer/jobs/sweep.py): its sweep still resumes.
     assert plain.key() == "44bcfd1d49e4f6785df86d5ec5f9c4d010f45941ff288e493e2b22f13c1eddc5"
     staged = SweepSpec(
         "r-1",
@@ -864,7 +864,7 @@ def test_lr_seeds_leave_old_sweep_keys_alone_and_must_be_a_subset_of_the_seeds()
 
 
 def test_the_chosen_lr_counts_only_the_seeds_it_is_chosen_on() -> None:
-    from transfer.sweep import chosen_lr
+    from transfer.jobs.sweep import chosen_lr
 
     spec = SweepSpec("r-1", "sapien-scenes", "none", (1e-4, 3e-4), (0, 1, 2), lr_seeds=(0,))
     rows = [
@@ -934,7 +934,7 @@ def test_two_sweeps_of_one_source_share_its_zero_shot_and_stay_apart_in_the_plot
     """experiment.sh's shape: one agent adapted two ways (--freeze policy,codebook, then none)."""
     for module in (
         "transfer.runs.store",
-        "transfer.evaluation",
+        "transfer.jobs.evaluation",
     ):  # a committed tree's version, as CI's clone has
         monkeypatch.setattr(f"{module}.code_version", lambda: "v1-3-gabc1234")
     src_db, src = source

@@ -17,9 +17,9 @@ from typer.testing import CliRunner
 from cli import app
 from transfer.config import load_config
 from transfer.errors import UserError
-from transfer.policy import build_policy
+from transfer.jobs.training import resolve_config
+from transfer.learn.policy import build_policy
 from transfer.runs.store import RunStore
-from transfer.training import resolve_config
 
 runner = CliRunner()
 
@@ -76,7 +76,7 @@ def test_bad_config_leaves_no_run_behind(tmp_path: Path) -> None:
 
 
 def test_the_configured_reward_reaches_the_training_envs() -> None:
-    from transfer.training import env_factory
+    from transfer.jobs.training import env_factory
 
     cfg = load_config(
         "smoke",
@@ -102,9 +102,9 @@ def test_the_configured_reward_reaches_the_training_envs() -> None:
 
 
 def test_seeded_runs_reproduce_the_same_first_update() -> None:
-    from transfer.ppo.cue_env import make_cue_env
-    from transfer.ppo.sampler import Sampler
-    from transfer.ppo.trainer import Trainer
+    from transfer.learn.ppo.cue_env import make_cue_env
+    from transfer.learn.ppo.sampler import Sampler
+    from transfer.learn.ppo.trainer import Trainer
 
     cfg = load_config("smoke", overrides=["ppo.workers=0"])
     params = []

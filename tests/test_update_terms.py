@@ -27,10 +27,10 @@ import torch
 from domains.registry import make_env
 from domains.spec import GOAL_CATEGORIES
 from transfer.config import load_config
-from transfer.policy import build_policy
-from transfer.ppo.rollout import Rollout
-from transfer.ppo.sampler import Sampler
-from transfer.ppo.trainer import Trainer
+from transfer.learn.policy import build_policy
+from transfer.learn.ppo.rollout import Rollout
+from transfer.learn.ppo.sampler import Sampler
+from transfer.learn.ppo.trainer import Trainer
 
 GOLDEN = Path(__file__).parent / "data" / "update_golden.json"
 NO_LONGER_LOGGED = {"critic_warmup": {"losses/stop_aux", "train/stop_label_rate"}}

@@ -12,9 +12,9 @@ from typer.testing import CliRunner
 from cli import app
 from domains.registry import make_env
 from domains.sim import count_pixels
-from transfer import visual_pretraining as vp
-from transfer.backbones import BackboneError, SmallCNN, make_backbone, provenance
 from transfer.config import SEG_CNN_WEIGHTS, ModelConfig
+from transfer.jobs import visual_pretraining as vp
+from transfer.learn.backbones import BackboneError, SmallCNN, make_backbone, provenance
 
 runner = CliRunner()
 

@@ -23,12 +23,12 @@ from adapters.diff import format_diff
 from domains.metrics import EpisodeRecord
 from domains.registry import DOMAINS, DomainError, check_split, domain_spec
 from domains.spec import GOAL_CATEGORIES, House, SpecError
-from transfer.agents import AGENTS
 from transfer.config import DEFAULT_WEIGHTS, MODELS, PRESETS, Config
-from transfer.episodes import EvalResult, evaluate, make_agent, open_env, run_episode
 from transfer.errors import EvalIncomplete, RanksFailed, RunInterrupted, UserError
-from transfer.experiments import export, plot
 from transfer.io import atomic_write_bytes
+from transfer.jobs.agents import AGENTS
+from transfer.jobs.episodes import EvalResult, evaluate, make_agent, open_env, run_episode
+from transfer.jobs.experiments import export, plot
 from transfer.report.pictures import draw_topdown, frame_strip, save_frames
 from transfer.report.table import FORMATS
 from transfer.requests import GROUPS, AdaptRequest, SweepSpec, parse_floats, parse_ints
@@ -37,9 +37,9 @@ from transfer.runs.shipped import PREFIX, Provenance, read_shipped, shipped_name
 from transfer.runs.store import RunStore, unreadable_registry
 
 if TYPE_CHECKING:
-    from transfer.adaptation import AdaptPlan
-    from transfer.sweep import SweepResult
-    from transfer.training import OnUpdate
+    from transfer.jobs.adaptation import AdaptPlan
+    from transfer.jobs.sweep import SweepResult
+    from transfer.jobs.training import OnUpdate
 
 # The CLI's help lists, from their sources (the CLI imports this module alone).
 DOMAIN_NAMES: tuple[str, ...] = tuple(DOMAINS)
@@ -130,21 +130,21 @@ def resolve_config(
 ) -> Config:
     """A pretrain run's config from the CLI's model name, preset (with its learned recipe unless
     `paper`), file and `--set` overrides."""
-    from transfer import training
+    from transfer.jobs import training
 
     return training.resolve_config(domain, model, preset, config_path, overrides, paper)
 
 
 def check_scale_out(cfg: Config, world: int | None = None) -> None:
     """Fail before any rank starts if `world` ranks cannot run this config."""
-    from transfer import training
+    from transfer.jobs import training
 
     training.check_scale_out(cfg, world)
 
 
 def check_resume(run: str, db: Path, world: int | None = None) -> None:
     """Fail before any rank starts if `run` cannot be resumed on `world` ranks."""
-    from transfer import training
+    from transfer.jobs import training
 
     training.check_resume(run, db, world)
 
@@ -157,14 +157,14 @@ def pretrain(
     branch: str | None = None,
 ) -> str:
     """Train a new pretrain run (from another's checkpoint with `branch`, RUN[:STEP]); returns its id."""
-    from transfer import training
+    from transfer.jobs import training
 
     return training.pretrain(cfg, db, on_update, on_start, branch)
 
 
 def resume(run: str, db: Path, on_update: OnUpdate | None = None) -> str:
     """Continue a crashed or failed run from its newest complete checkpoint."""
-    from transfer import training
+    from transfer.jobs import training
 
     return training.resume(run, db, on_update)
 
@@ -179,14 +179,14 @@ def eval_run(
     seed: int = 0,
 ) -> tuple[str, dict]:
     """`transfer eval --run`: a run's checkpoint on manifest episodes, recorded as an eval run."""
-    from transfer import evaluation
+    from transfer.jobs import evaluation
 
     return evaluation.eval_run(run, db, domain, split, episodes, checkpoint, seed)
 
 
 def spawn(argv: list[str], nproc: int) -> None:
     """Run this CLI command as `nproc` local ranks (torch's elastic launcher); RanksFailed if one fails."""
-    from transfer import launch
+    from transfer.jobs import launch
 
     launch.spawn(argv, nproc)
 
@@ -196,7 +196,7 @@ def spawn(argv: list[str], nproc: int) -> None:
 
 def plan_adaptation(db: Path, request: AdaptRequest) -> AdaptPlan:
     """Every check of `transfer adapt`, before anything is written."""
-    from transfer import adaptation
+    from transfer.jobs import adaptation
 
     return adaptation.plan_adaptation(db, request)
 
@@ -209,7 +209,7 @@ def adapt(
     on_start: Callable[[str], None] | None = None,
 ) -> str:
     """`transfer adapt` on this process's rank(s): plan, train, check the frozen tensors; returns the run id."""
-    from transfer import launch
+    from transfer.jobs import launch
 
     return launch.adapt(db, request, on_plan, on_update, on_start)
 
@@ -218,7 +218,7 @@ def sweep(
     db: Path, spec: SweepSpec, jobs: int = 1, on_sweep: Callable[[str, int], None] | None = None
 ) -> SweepResult:
     """`transfer sweep`: create or resume the sweep of these settings, run its trials, finalise it; `on_sweep(id, trials)` is told the sweep first."""
-    from transfer import sweep as sw
+    from transfer.jobs import sweep as sw
 
     return sw.run_sweep(
         db, spec, jobs, on_sweep=(lambda s: on_sweep(s, spec.trial_count())) if on_sweep else None
@@ -274,7 +274,7 @@ def ship(
     db: Path, run: str, name: str, out: Path | None = None, replace: bool = False
 ) -> tuple[Provenance, Path]:
     """`transfer ship`: a finished pretrain run's checkpoint as the shipped agent `pretrained:NAME`."""
-    from transfer import shipping
+    from transfer.jobs import shipping
 
     return shipping.ship_run(db, run, name, out, replace)
 
@@ -334,7 +334,7 @@ def backbone_weights(kind: str) -> Path:
 
 def pretrain_backbone(out: Path, **kw: Any) -> dict:
     """seg_cnn from the simulator's segmentation; fails on a bad `out` before minutes of rendering."""
-    from transfer import visual_pretraining
+    from transfer.jobs import visual_pretraining
 
     _check_out(Path(out), folder=False)
     return visual_pretraining.pretrain_backbone(Path(out), **kw)
@@ -342,7 +342,7 @@ def pretrain_backbone(out: Path, **kw: Any) -> dict:
 
 def distill_backbone(out: Path, **kw: Any) -> dict:
     """sem_cnn, the oracle distilled; fails on a bad `out` before minutes of rendering."""
-    from transfer import distill
+    from transfer.jobs import distill
 
     _check_out(Path(out), folder=False)
     return distill.distill_backbone(Path(out), **kw)

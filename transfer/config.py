@@ -19,7 +19,9 @@ from domains import EPISODES_PER_HOUSE, MIN_STEPS_PER_HOUSE
 from domains.reward import SEMANTIC_DOMAINS, Reward, Shaping
 from transfer.errors import UserError
 
-TeacherName = Literal["expert", "explorer", "frontier"]  # transfer/teacher.py's make_teacher builds each
+TeacherName = Literal[
+    "expert", "explorer", "frontier"
+]  # transfer/learn/teacher.py's make_teacher builds each
 
 # The models, their one source: CLI name -> (bottleneck, the paper's name). "none" is EmbCLIP.
 MODELS: dict[str, tuple[str, str]] = {
@@ -49,9 +51,9 @@ def bottleneck_of(model: str) -> str:
 
 # Weights that ship in the package; each file's provenance (command, commit, frames) is in its metadata.
 WEIGHTS_DIR = Path(__file__).parent / "weights"
-# The shipped seg_cnn weights (`transfer backbone` remakes them; see transfer/visual_pretraining.py).
+# The shipped seg_cnn weights (`transfer backbone` remakes them; see transfer/jobs/visual_pretraining.py).
 SEG_CNN_WEIGHTS = WEIGHTS_DIR / "seg_cnn.safetensors"
-# The shipped sem_cnn weights, the distilled oracle (`transfer backbone --kind sem_cnn` remakes them; transfer/distill.py).
+# The shipped sem_cnn weights, the distilled oracle (`transfer backbone --kind sem_cnn` remakes them; transfer/jobs/distill.py).
 SEM_CNN_WEIGHTS = WEIGHTS_DIR / "sem_cnn.safetensors"
 # The file each pretrained-here backbone loads when a config names none.
 DEFAULT_WEIGHTS: dict[str, Path] = {"sem_cnn": SEM_CNN_WEIGHTS, "seg_cnn": SEG_CNN_WEIGHTS}
@@ -300,7 +302,7 @@ class PPOConfig(_Config):
         "expert",
         description="The imitation warm-up's teacher: expert (the map-knowing shortest path) or explorer (visits rooms and looks round "
         "until the goal has been in view, then the expert's path) or frontier (walks to the frontiers of what it has seen, never the room "
-        "layout, then the expert's path; transfer/teacher.py). Read with imitation_steps > 0 or kickstart_coef > 0.",
+        "layout, then the expert's path; transfer/learn/teacher.py). Read with imitation_steps > 0 or kickstart_coef > 0.",
     )
     rl_lr: float | None = Field(
         None,

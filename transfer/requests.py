@@ -1,5 +1,5 @@
 """Typed requests: what a command asks for, built once by the CLI and passed whole through
-`transfer.api` and `transfer.launch` to the job that runs it. Torch-free, so the CLI builds them
+`transfer.api` and `transfer.jobs.launch` to the job that runs it. Torch-free, so the CLI builds them
 without importing a learner."""
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ from dataclasses import asdict, dataclass
 
 from transfer.errors import UserError
 
-# The policy's parameter groups, which a freeze plan names (transfer.policy partitions its parameters into them).
+# The policy's parameter groups, which a freeze plan names (transfer.learn.policy partitions its parameters into them).
 GROUPS: tuple[str, ...] = ("backbone", "adaptation", "codebook", "policy")
 
 

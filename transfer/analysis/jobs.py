@@ -24,9 +24,9 @@ from transfer.analysis.probes import Kind, fit_probe, predict, score_probe
 from transfer.analysis.xgradcam import xgradcam
 from transfer.config import Config, paper_name
 from transfer.errors import UserError
-from transfer.evaluation import check_goals_known, load_run_policy
 from transfer.io import atomic_write_bytes
-from transfer.policy import EmbCLIPPolicy
+from transfer.jobs.evaluation import check_goals_known, load_run_policy
+from transfer.learn.policy import EmbCLIPPolicy
 from transfer.report.pictures import frame_strip
 from transfer.runs.refs import split_ref
 from transfer.runs.shipped import resolve_shipped

@@ -3,7 +3,7 @@
     sweeps(id, key, config, status, best_lr, summary, finalizer) -- one per distinct sweep command
     trials(sweep, lr, seed, status, run, val_eval, test_eval, pid) -- one per (lr, seed)
 
-transfer.sweep decides what to run; everything it reads or writes goes through here, each write
+transfer.jobs.sweep decides what to run; everything it reads or writes goes through here, each write
 one transaction.
 """
 

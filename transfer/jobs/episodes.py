@@ -1,7 +1,7 @@
 """Playing seeded episodes: open a domain's env, run an agent through episodes, summarise them.
 
 Torch-free and registry-free: reference agents (`transfer eval --agent`), renders and trained
-policies (transfer.evaluation) all play through here, so every agent meets the same episodes.
+policies (transfer.jobs.evaluation) all play through here, so every agent meets the same episodes.
 """
 
 from __future__ import annotations
@@ -15,8 +15,8 @@ from domains.registry import DomainError, check_split, domain_spec
 from domains.sim import SimUnavailable
 from domains.spec import House
 from domains.task import EpisodeError, ObjectNavEnv
-from transfer.agents import AGENTS, Agent
 from transfer.errors import EvalIncomplete, UserError
+from transfer.jobs.agents import AGENTS, Agent
 
 
 @dataclass(frozen=True)

@@ -1,6 +1,6 @@
 """Reference agents: the privileged expert (upper bound, SEL's w_i) and uniform random (floor).
 
-Torch-free; the trained policy's agent is transfer.evaluation.PolicyAgent.
+Torch-free; the trained policy's agent is transfer.jobs.evaluation.PolicyAgent.
 """
 
 from __future__ import annotations

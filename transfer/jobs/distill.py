@@ -7,10 +7,10 @@ SAPIEN frame), to predict from one RGB frame the `semantic_oracle` map of the sa
 fractions of the 19 classes, of each goal category within Done's reach, and the mean depth.
 Photometric augmentation (brightness, contrast, per-channel gain, noise) keeps it from keying on
 one renderer's exact colours. Frozen afterwards like any backbone; it hands the policy its
-predicted oracle map and the hidden features behind it (see `transfer.backbones.SemCNN`).
+predicted oracle map and the hidden features behind it (see `transfer.learn.backbones.SemCNN`).
 
 The weights ship with their provenance (the command, the commit, frames, scores) and a sha256 of
-their tensors in the safetensors metadata; `transfer.backbones` refuses a file whose tensors do not
+their tensors in the safetensors metadata; `transfer.learn.backbones` refuses a file whose tensors do not
 hash to it. Pure parts (`augment`, `oracle_targets`, `distill_loss`) are apart from rendering.
 """
 
@@ -32,9 +32,9 @@ from domains.registry import make_env
 from domains.semantic import N_CLASSES
 from domains.spec import GOAL_CATEGORIES
 from domains.task import EpisodeOptions
-from transfer.backbones import SemanticOracle, SemCNN, tensors_sha256
 from transfer.io import atomic_write_bytes
-from transfer.visual_pretraining import collect_sharded
+from transfer.jobs.visual_pretraining import collect_sharded
+from transfer.learn.backbones import SemanticOracle, SemCNN, tensors_sha256
 
 HORIZONS = (0, 0, 0, 30, -30)  # mostly level, as agents mostly look; some up and down views
 N_NEAR = len(GOAL_CATEGORIES)
@@ -199,7 +199,7 @@ def _commit() -> str:
                 ["git", "rev-parse", "HEAD"],
                 capture_output=True,
                 text=True,
-                cwd=Path(__file__).parent,
+                cwd=Path(__file__).parents[2],  # the checkout: transfer/jobs/ -> the repository root
                 timeout=10,
             ).stdout.strip()
             or "unknown"

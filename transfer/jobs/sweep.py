@@ -21,9 +21,9 @@ from typing import Any
 
 import torch
 
-from transfer.adaptation import adapt, build_adapted, plan_adaptation
 from transfer.errors import UserError
-from transfer.evaluation import load_run_policy, record_eval, stored_eval
+from transfer.jobs.adaptation import adapt, build_adapted, plan_adaptation
+from transfer.jobs.evaluation import load_run_policy, record_eval, stored_eval
 from transfer.requests import SweepSpec
 from transfer.runs import sweeps
 from transfer.runs.refs import split_ref

@@ -31,8 +31,8 @@ from domains.registry import make_env
 from domains.sim import relabel
 from domains.spec import GOAL_CATEGORIES
 from domains.task import EpisodeOptions
-from transfer.backbones import RANDOM_CNN_SEED, SmallCNN
 from transfer.io import atomic_write_bytes
+from transfer.learn.backbones import RANDOM_CNN_SEED, SmallCNN
 
 T = TypeVar("T")
 GRID = 7  # the policy's map is 7 x 7 whatever the frame size

@@ -22,7 +22,8 @@ from domains.navscene import SUCCESS_DISTANCE
 from domains.semantic import DEPTH_UNIT, N_CLASSES, SEMANTIC_MARK
 from domains.spec import GOAL_CATEGORIES
 from transfer.config import ModelConfig, resolve_weights, weights_file
-from transfer.efficientnet import (
+from transfer.errors import UserError
+from transfer.learn.efficientnet import (
     STAGES,
     WHEEL_PACKAGE,
     WHEEL_SHA256,
@@ -31,7 +32,6 @@ from transfer.efficientnet import (
     stage_channels,
     wheel_weights,
 )
-from transfer.errors import UserError
 
 RANDOM_CNN_SEED = 20240507  # any constant: the random baseline must be the same network in every run
 IMAGENET_MEAN, IMAGENET_STD = (0.485, 0.456, 0.406), (0.229, 0.224, 0.225)
@@ -262,7 +262,7 @@ class SemanticOracle(Backbone):
 
 
 class SemCNN(Backbone):
-    """The distilled oracle (transfer/distill.py): RGB -> the semantic_oracle map it predicts, and the features behind it.
+    """The distilled oracle (transfer/jobs/distill.py): RGB -> the semantic_oracle map it predicts, and the features behind it.
 
     64 px: 5x5/2 conv to 32 x 32, then 3x3 convs to 16 x 16 and 8 x 8 (128 channels), pooled to
     7 x 7; a 1 x 1 head predicts the oracle's 36 channels. Output: the predicted map (class

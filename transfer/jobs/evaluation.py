@@ -32,9 +32,9 @@ from domains.sim import SimUnavailable
 from domains.task import ObjectNavEnv
 from transfer.codebook_stats import summarize_usage
 from transfer.config import Config, observation_of
-from transfer.episodes import open_env, run_episode
 from transfer.errors import UserError
-from transfer.policy import EmbCLIPPolicy, build_policy
+from transfer.jobs.episodes import open_env, run_episode
+from transfer.learn.policy import EmbCLIPPolicy, build_policy
 from transfer.report.table import score_from_record
 from transfer.runs.checkpoints import load_checkpoint
 from transfer.runs.refs import choose_checkpoint, split_ref

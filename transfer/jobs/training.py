@@ -5,7 +5,7 @@ a row in the registry from its first step; a failure marks it failed, a kill lea
 the registry marks crashed on its next read, and `resume` continues from the newest complete
 checkpoint.
 
-With several ranks (torchrun, or `--nproc`; see transfer.ppo.distributed) every rank runs these
+With several ranks (torchrun, or `--nproc`; see transfer.learn.ppo.distributed) every rank runs these
 functions alike; rank 0 alone opens the registry, writes rows, metrics and checkpoints, and
 tells the others what they need (the run id, the checkpoint to resume from) by broadcast.
 """
@@ -23,11 +23,11 @@ from domains.registry import DomainError, check_split, domain_spec, make_env
 from domains.task import EpisodeOptions
 from transfer.config import Config, bottleneck_of, load_config, merge_trees, observation_of, pretrain_recipe
 from transfer.errors import RunInterrupted, UserError
-from transfer.evaluation import record_eval
-from transfer.policy import EmbCLIPPolicy, build_policy
-from transfer.ppo import distributed
-from transfer.ppo.sampler import Sampler
-from transfer.ppo.trainer import RANK_SEED_STRIDE, Trainer, UpdateStats
+from transfer.jobs.evaluation import record_eval
+from transfer.learn.policy import EmbCLIPPolicy, build_policy
+from transfer.learn.ppo import distributed
+from transfer.learn.ppo.sampler import Sampler
+from transfer.learn.ppo.trainer import RANK_SEED_STRIDE, Trainer, UpdateStats
 from transfer.runs.checkpoints import load_checkpoint, save_checkpoint
 from transfer.runs.folders import checkpoint_dir
 from transfer.runs.refs import branch_checkpoint, run_of

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from transfer.teacher import AnyTeacher, make_teacher
+from transfer.learn.teacher import AnyTeacher, make_teacher
 
 EnvFactory = Callable[[], Any]  # returns a gymnasium env with obs {"rgb", "goal"}
 
@@ -165,7 +165,7 @@ class Sampler:
 
     A DD-PPO rank passes the index of its first env in the job (`first_env`), so ranks step
     different episodes and N ranks together reset the envs one process with all of them would.
-    `teacher` names the imitation teacher of every env (`transfer.teacher.TEACHERS`).
+    `teacher` names the imitation teacher of every env (`transfer.learn.teacher.TEACHERS`).
     """
 
     def __init__(

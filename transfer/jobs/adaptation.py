@@ -6,8 +6,8 @@
 Everything that can be wrong (run, checkpoint, groups, goals, actions, camera) fails before the
 run row exists. The freeze plan is the one owner of "frozen": it sets requires_grad, and from that
 alone the optimiser takes its parameters, a frozen backbone stays in eval mode, runs without a
-graph and has its features cached (transfer.backbones.Backbone.trainable). A backbone that
-cannot train (transfer.backbones.NEVER_TRAINED) is refused, never accepted and ignored. Dropout on the code probabilities stays active while training, because it acts on
+graph and has its features cached (transfer.learn.backbones.Backbone.trainable). A backbone that
+cannot train (transfer.learn.backbones.NEVER_TRAINED) is refused, never accepted and ignored. Dropout on the code probabilities stays active while training, because it acts on
 the (trainable) scorer's output, not on frozen weights.
 """
 
@@ -26,15 +26,15 @@ from adapters.freeze import FreezePlan, apply_freeze, freeze_guard, parse_freeze
 from adapters.goals import goal_pruning, prune_rows
 from domains.registry import DomainError, domain_spec
 from domains.task import ACTIONS
-from transfer.backbones import can_train
 from transfer.config import PRESETS, AdaptConfig, Config, PPOConfig, RewardConfig, load_config, merge_trees
 from transfer.errors import UserError
-from transfer.policy import GROUPS, EmbCLIPPolicy
+from transfer.jobs.training import OnUpdate, train_run
+from transfer.learn.backbones import can_train
+from transfer.learn.policy import GROUPS, EmbCLIPPolicy
 from transfer.requests import AdaptRequest
 from transfer.runs.checkpoints import load_checkpoint
 from transfer.runs.refs import refuse_oracle, source_checkpoint
 from transfer.runs.store import RunStore
-from transfer.training import OnUpdate, train_run
 
 
 @dataclass(frozen=True)

@@ -18,9 +18,9 @@ from torch import Tensor, nn
 from torch.nn import functional as F
 
 from domains.registry import domain_spec
-from transfer.backbones import make_backbone
 from transfer.config import Config, ModelConfig
-from transfer.gru import masked_gru
+from transfer.learn.backbones import make_backbone
+from transfer.learn.gru import masked_gru
 from transfer.requests import GROUPS
 
 MAP = 32 * 7 * 7  # flattened compressed / combined map, 1568 as in EmbCLIP
@@ -175,7 +175,7 @@ class EmbCLIPPolicy(nn.Module):
         conditioned, visual_probs = self.condition(feats.flatten(0, 1), goal.flatten(), prev_action.flatten())
         e, probs = self._bottleneck(conditioned, visual_probs)
         e = e.view(t_len, b, -1)
-        # nn.GRU's parameters, our loop: masks applied inside, weight gradients in one product (transfer/gru.py).
+        # nn.GRU's parameters, our loop: masks applied inside, weight gradients in one product (transfer/learn/gru.py).
         x, h = masked_gru(self.gru, e, hidden, masks)  # (T, B, H), (B, H)
         return PolicyOutput(
             logits=self.actor(x),

@@ -4,7 +4,7 @@ Reads top to bottom like CleanRL's: one object holds the optimiser, the sampler 
 running state (GRU state, previous action, episode-start masks); `run` alternates `collect` and
 `update` and reports each update through a callback, so files and terminals stay outside.
 
-DD-PPO (several ranks, `transfer.ppo.distributed`): each rank collects its own rollout with its
+DD-PPO (several ranks, `transfer.learn.ppo.distributed`): each rank collects its own rollout with its
 own samplers and sampling seed; `update` averages gradients over ranks before clipping, so Adam
 keeps every rank's parameters bit-identical; advantages are normalised over the whole job's
 batch; `step` counts env steps of all ranks; metrics are averaged over ranks.
@@ -26,13 +26,13 @@ from torch import nn
 from transfer.codebook_stats import perplexity
 from transfer.config import Config, PPOConfig, rollout_length
 from transfer.errors import UserError
+from transfer.learn.ppo import distributed
+from transfer.learn.ppo.gae import compute_gae
+from transfer.learn.ppo.loss import normalize_advantages, ppo_loss
+from transfer.learn.ppo.rollout import Rollout
+from transfer.learn.ppo.sampler import STOP_BIT, VIEW_BIT, Sampler
+from transfer.learn.ppo.terms import Minibatch, Phase, compose, phase_of, phase_terms
 from transfer.metric_names import TRAIN_SR
-from transfer.ppo import distributed
-from transfer.ppo.gae import compute_gae
-from transfer.ppo.loss import normalize_advantages, ppo_loss
-from transfer.ppo.rollout import Rollout
-from transfer.ppo.sampler import STOP_BIT, VIEW_BIT, Sampler
-from transfer.ppo.terms import Minibatch, Phase, compose, phase_of, phase_terms
 
 # rank r samples actions from seed + r * stride (rank 0: the single-process seed)
 RANK_SEED_STRIDE = 1_000_003
@@ -140,7 +140,7 @@ class Trainer:
         self.recent: deque[tuple[float, float, float]] = deque(maxlen=100)  # success, return, length
         self._imitated = False  # the last rollout was the expert's
         # The teacher labels PPO's rollouts too: after an imitation warm-up, or from the first step
-        # without one (a kickstarted adaptation: transfer.adaptation).
+        # without one (a kickstarted adaptation: transfer.jobs.adaptation).
         self._kickstart = cfg.ppo.kickstart_coef > 0
 
     # -- acting -------------------------------------------------------------------------

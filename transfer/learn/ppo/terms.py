@@ -23,7 +23,7 @@ import torch
 from torch import nn
 
 from transfer.config import PPOConfig
-from transfer.ppo.loss import LossTerms, balanced_accuracy, clone_loss, stop_loss, view_loss
+from transfer.learn.ppo.loss import LossTerms, balanced_accuracy, clone_loss, stop_loss, view_loss
 
 
 class Phase(enum.Enum):

@@ -7,7 +7,7 @@ MASTER_ADDR, MASTER_PORT) and runs as a rank; under an external `torchrun` the c
 torchrun's and nothing here is involved. A rank that dies makes the agent stop the others;
 `spawn` then raises `RanksFailed`.
 
-`adapt` is the rank-aware wrapper of transfer.adaptation: rank 0 alone plans (it reads the
+`adapt` is the rank-aware wrapper of transfer.jobs.adaptation: rank 0 alone plans (it reads the
 registry) and hands the plan to the others.
 """
 
@@ -25,11 +25,11 @@ from pathlib import Path
 from torch.distributed.elastic.multiprocessing.errors import ChildFailedError
 from torch.distributed.launcher.api import LaunchConfig, elastic_launch
 
-from transfer import training
-from transfer.adaptation import adapt as adapt_run
-from transfer.adaptation import build_adapted, plan_adaptation
 from transfer.errors import RankFailure, RanksFailed, UserError
-from transfer.ppo import distributed
+from transfer.jobs import training
+from transfer.jobs.adaptation import adapt as adapt_run
+from transfer.jobs.adaptation import build_adapted, plan_adaptation
+from transfer.learn.ppo import distributed
 from transfer.requests import AdaptRequest
 
 
