@@ -133,9 +133,8 @@ class EpisodeOptions:
     # False: a Done that fails costs domain.reward.failed_stop and the episode goes on (a
     # training-only lever, after rmrl's not-terminate-if-incorrect-done); evaluation keeps True.
     failed_done_ends: bool = True
-    material_randomization: float = (
-        0.0  # the share of episodes that re-draw every object's look (training split only)
-    )
+    # the share of episodes that re-draw every object's look (training split only)
+    material_randomization: float = 0.0
 
 
 class ObjectNavEnv(gym.Env):

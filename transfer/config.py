@@ -19,9 +19,8 @@ from domains import EPISODES_PER_HOUSE, MIN_STEPS_PER_HOUSE
 from domains.reward import SEMANTIC_DOMAINS, Reward, Shaping
 from transfer.errors import UserError
 
-TeacherName = Literal[
-    "expert", "explorer", "frontier"
-]  # transfer/learn/teacher.py's make_teacher builds each
+# transfer/learn/teacher.py's make_teacher builds each
+TeacherName = Literal["expert", "explorer", "frontier"]
 
 # The models, their one source: CLI name -> (bottleneck, the paper's name). "none" is EmbCLIP.
 MODELS: dict[str, tuple[str, str]] = {
