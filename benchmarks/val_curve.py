@@ -128,6 +128,13 @@ def legend_names(curves: list[dict]) -> tuple[dict[str, str], str | None]:
     return {c["label"]: f"{c['model'].split(' ')[0]}, {c['part']}" for c in curves}, rest
 
 
+def _paper_model(curve: dict) -> str:
+    """A curve's paper model: recorded since 2026-12-25; for a curve JSON written before, its label's paper name."""
+    from transfer.report.table import split_label
+
+    return curve.get("paper_model") or split_label(curve["model"])[0].split(" [")[0]
+
+
 def _lighter(colour: tuple[float, float, float, float], step: int) -> tuple[float, float, float, float]:
     """`colour` mixed towards white by 35% a step: the n-th agent of one paper model."""
     mix = min(0.35 * step, 0.8)
@@ -151,8 +158,8 @@ def plot(curves: list[dict], out: Path, goal: float | None, per_run: bool = Fals
     # A second agent of one paper model (another recipe) keeps the colour, in a lighter shade.
     shades: dict[str, list[str]] = {}
     for c in curves:
-        if c["model"] not in shades.setdefault(c["paper_model"], []):
-            shades[c["paper_model"]].append(c["model"])
+        if c["model"] not in shades.setdefault(_paper_model(c), []):
+            shades[_paper_model(c)].append(c["model"])
     colours = {m: _lighter(model_colour(pm), i) for pm, ms in shades.items() for i, m in enumerate(ms)}
     fig = Figure(figsize=(11, 4.2), dpi=110)
     FigureCanvasAgg(fig)

@@ -129,7 +129,7 @@ def test_backbone_command_refuses_another_format_and_an_unknown_kind(tmp_path: P
 def test_the_cli_default_is_the_shipped_file_each_backbone_loads() -> None:
     from transfer import api
 
-    shipped = Path(vp.__file__).parent / "weights"
+    shipped = Path(vp.__file__).parents[1] / "weights"  # transfer/weights/, beside transfer/jobs/
     assert api.backbone_weights("seg_cnn") == shipped / "seg_cnn.safetensors" == SEG_CNN_WEIGHTS
     assert api.backbone_weights("sem_cnn") == shipped / "sem_cnn.safetensors"
     # the file is there and carries its provenance
