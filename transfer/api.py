@@ -22,7 +22,7 @@ from transfer.io import atomic_write_bytes
 from transfer.jobs.agents import AGENTS
 from transfer.jobs.episodes import EvalResult, evaluate
 from transfer.jobs.experiments import export, plot
-from transfer.jobs.render import check_out, domain_gap, export_house, render
+from transfer.jobs.render import RenderResult, check_out, domain_gap, export_house, load_house, render
 from transfer.report.table import FORMATS
 from transfer.requests import GROUPS, AdaptRequest, SweepSpec, parse_floats, parse_ints
 from transfer.runs import packs, sweep_packs
