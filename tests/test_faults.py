@@ -37,6 +37,10 @@ def _wait_for(pred, proc: subprocess.Popen, timeout: float = 120.0) -> None:
         time.sleep(0.2)
 
 
+def _default_sigint() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _checkpoints(db: Path) -> list[dict]:
     if not db.exists():
         return []
@@ -69,6 +73,9 @@ def test_ctrl_c_prints_the_step_reached_and_the_resume_command(tmp_path: Path) -
         stderr=subprocess.PIPE,
         text=True,
         start_new_session=True,
+        # A terminal's default: a suite started in the background (`make test &`) runs with SIGINT
+        # ignored, which its children inherit, and Python then installs no KeyboardInterrupt.
+        preexec_fn=_default_sigint,
     )
     _wait_for(lambda: len(_checkpoints(db)) >= 1, proc)
     # as a terminal's Ctrl-C: the whole process group, sampler workers included
