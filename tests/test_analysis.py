@@ -222,11 +222,32 @@ def test_neighbours_and_gradcam_draw_their_grids(tmp_path: Path, one_thread: Non
         (["neighbours", "--split", "dev"], "unknown split 'dev'; allowed: train, val, test"),
         (["probe", "--frames", "10"], "--frames 10 is too few to fit a probe; allowed: at least 64"),
         (["gradcam", "--agents", ""], "no agents given"),
+        (["probe", "--out", "{file}"], "exists and is not a folder"),
     ],
 )
 def test_bad_analysis_input_is_one_line_and_exit_2(tmp_path: Path, args: list[str], fragment: str) -> None:
-    result = runner.invoke(app, [*args, "--out", str(tmp_path / "out"), "--db", str(tmp_path / "runs.db")])
+    (tmp_path / "file").write_text("")
+    args = [a.replace("{file}", str(tmp_path / "file")) for a in args]
+    out = [] if "--out" in args else ["--out", str(tmp_path / "out")]
+    result = runner.invoke(app, [*args, *out, "--db", str(tmp_path / "runs.db")])
     assert result.exit_code == 2 and result.stderr.count("\n") == 1 and fragment in result.stderr, (
         result.output
     )
     assert not (tmp_path / "out").exists()
+
+
+def test_an_agent_on_privileged_frames_is_refused(tmp_path: Path) -> None:
+    """The frame set is RGB: an oracle agent would read the wrong frames, so it is refused in one line."""
+    db = str(tmp_path / "runs.db")
+    result = runner.invoke(
+        app, ["pretrain", "--preset", "smoke", "--set", "model.backbone=semantic_oracle", "--db", db]
+    )
+    assert result.exit_code == 0, result.output
+    from transfer.runs.store import RunStore
+
+    (run,) = RunStore.open(Path(db)).list_runs("pretrain")
+    result = runner.invoke(
+        app, ["probe", "--agents", run["id"], "--frames", "64", "--out", str(tmp_path / "p"), "--db", db]
+    )
+    assert result.exit_code == 2 and result.stderr.count("\n") == 1, result.output
+    assert "reads privileged semantic frames (backbone semantic_oracle)" in result.stderr

@@ -224,8 +224,9 @@ def sweep(
 # -- representation analyses (torch) -------------------------------------------------------------
 
 
-def _analysis_target(db: Path, agents: str, domain: str, split: str) -> tuple[RunStore, list[str]]:
-    """The registry and the agent references of an analysis, with the domain and split checked first."""
+def _analysis_target(db: Path, agents: str, domain: str, split: str, out: Path) -> tuple[RunStore, list[str]]:
+    """The registry and the agent references of an analysis, with the domain, split and `--out` checked first."""
+    check_out(Path(out), folder=True)
     try:
         check_split(domain_spec(domain), split)
     except DomainError as e:
@@ -240,7 +241,7 @@ def probe(
     """`transfer probe`: the paper's four linear probes of each agent's E and Ê; the table as md, LaTeX and JSON under `out`."""
     from transfer.analysis import jobs
 
-    store, refs = _analysis_target(db, agents, domain, split)
+    store, refs = _analysis_target(db, agents, domain, split, out)
     result = jobs.probe_agents(store, refs, domain, split, frames, seed)
     return result, jobs.write_probe_table(result, out)
 
@@ -251,7 +252,7 @@ def neighbours(
     """`transfer neighbours`: nearest-neighbour grids in each agent's GRU input, and codes as queries."""
     from transfer.analysis import jobs
 
-    store, refs = _analysis_target(db, agents, domain, split)
+    store, refs = _analysis_target(db, agents, domain, split, out)
     return jobs.neighbour_grids(store, refs, domain, split, frames, queries, k, seed, out)
 
 
@@ -259,7 +260,7 @@ def gradcam(db: Path, agents: str, domain: str, split: str, frames: int, seed: i
     """`transfer gradcam`: XGradCAM overlays of each agent's chosen action on the same frames."""
     from transfer.analysis import jobs
 
-    store, refs = _analysis_target(db, agents, domain, split)
+    store, refs = _analysis_target(db, agents, domain, split, out)
     return jobs.gradcam_overlays(store, refs, domain, split, frames, seed, out)
 
 

@@ -22,7 +22,7 @@ from transfer.analysis.frames import DISTANCE_BINS, FrameSet, collect_frames
 from transfer.analysis.nearest import agreement, choose_queries, nearest, nearest_euclidean
 from transfer.analysis.probes import Kind, fit_probe, predict, score_probe
 from transfer.analysis.xgradcam import xgradcam
-from transfer.config import Config, paper_name
+from transfer.config import Config, is_oracle, paper_name
 from transfer.errors import UserError
 from transfer.io import atomic_write_bytes
 from transfer.jobs.evaluation import check_goals_known, load_run_policy
@@ -69,7 +69,16 @@ def load_agents(store: RunStore, refs: list[str], domain: str) -> list[LoadedAge
         run, step_ref = split_ref(resolve_shipped(store, ref))
         policy, cfg, step = load_run_policy(store, run, step_ref or "latest")
         check_goals_known(policy, run, domain)
+        if is_oracle(cfg):
+            raise UserError(
+                f"{ref} reads privileged semantic frames (backbone {cfg.model.backbone}); allowed: agents that read RGB frames"
+            )
         agents.append(LoadedAgent(ref, run, step, paper_name(cfg.model.bottleneck), policy.eval(), cfg))
+    sizes = sorted({a.cfg.domain.resolution for a in agents})
+    if len(sizes) > 1:
+        raise UserError(
+            f"the agents read frames of {' and '.join(f'{r} px' for r in sizes)}; allowed: agents of one frame size, which read the same frames"
+        )
     return agents
 
 
