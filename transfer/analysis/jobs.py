@@ -136,21 +136,20 @@ def probe_agents(
     rows = []
     for name, kind, labels, applies, classes in tasks(frames):
         fit_rows, score_rows = applies & fit, applies & ~fit
+        y_all = np.asarray(labels)
+        y = torch.from_numpy(y_all)
         cells: dict[str, dict | None] = {}
         for label, agent, rep in columns_of(agents):
             x = torch.from_numpy(embedded[agent.ref][rep])
-            y = torch.from_numpy(np.asarray(labels))
             if (
                 fit_rows.sum() < 2
                 or score_rows.sum() < 2
-                or (kind != "multiclass" and not np.asarray(labels)[fit_rows].any())
+                or (kind != "multiclass" and not y_all[fit_rows].any())
             ):
                 cells[label] = None  # nothing to fit: the cell says so instead of a number
                 continue
             probe = fit_probe(x[fit_rows], y[fit_rows], kind, classes, seed)
-            score = score_probe(
-                predict(probe, x[score_rows], kind), np.asarray(labels)[score_rows], kind, classes, seed
-            )
+            score = score_probe(predict(probe, x[score_rows], kind), y_all[score_rows], kind, classes, seed)
             cells[label] = asdict(score)
         rows.append(
             {
@@ -281,11 +280,11 @@ AGREEMENT_QUERIES = 1000  # queries the agreement statistics average over (all d
 
 
 def neighbour_agreement(
-    frames: FrameSet, embedded: dict[str, np.ndarray], k: int, seed: int
+    frames: FrameSet, distinct: np.ndarray, embedded: dict[str, np.ndarray], k: int, seed: int
 ) -> dict[str, float]:
     """How often a frame's k nearest neighbours (other distinct frames) share its goal category, whether that
-    goal shows, its distance bin (-1: 5 m or more) and its house: task cues against scene identity."""
-    distinct = np.flatnonzero(_distinct(frames))
+    goal shows, its distance bin (-1: 5 m or more) and its house: task cues against scene identity.
+    `distinct`: the indices of the first of each set of identical frames."""
     rng = np.random.default_rng(seed)
     queries = np.sort(rng.choice(distinct, min(AGREEMENT_QUERIES, len(distinct)), replace=False))
     pool = embedded["gru_input"][distinct]
@@ -347,7 +346,8 @@ def neighbour_grids(
         "k": k,
         "seed": seed,
         "agreement": {
-            f"{a.ref} ({a.model})": neighbour_agreement(frames, embedded[a.ref], k, seed) for a in agents
+            f"{a.ref} ({a.model})": neighbour_agreement(frames, distinct, embedded[a.ref], k, seed)
+            for a in agents
         },
         # What a neighbour drawn at random would share: each label's chance agreement.
         "chance": {
