@@ -1,4 +1,4 @@
-"""docs/config.md, generated from the config's own field descriptions (transfer/config.py), so the
+"""docs/config.md, generated from the config's own field descriptions (transfer/config/schema.py), so the
 reference cannot drift from the code: `transfer config-reference --out docs/config.md` writes it,
 and a test checks the committed file is current."""
 
@@ -14,7 +14,7 @@ from transfer.config import PRESETS, Config
 
 HEADER = """# Configuration reference
 
-Generated from the field descriptions in `transfer/config.py` by `transfer config-reference --out
+Generated from the field descriptions in `transfer/config/` by `transfer config-reference --out
 docs/config.md`; a test fails when this file is not current. Set any key with `--set key=value`
 (JSON values: `--set ppo.rollout_stages=[[32,0]]`, `--set model.backbone_weights=null`), or in a
 `--config` file (TOML, JSON or YAML) whose tables are the sections below. Defaults are the
