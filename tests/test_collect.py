@@ -364,13 +364,13 @@ def test_an_unbranched_shipped_agent_is_labelled_from_its_config_not_an_older_pr
 
 
 def test_a_zero_shot_row_two_sweeps_share_is_written_once_and_rows_follow_the_papers_order() -> None:
-    from transfer.report.table import EpisodeScore, TableRow
+    from transfer.report.table import AgentKey, EpisodeScore, TableRow
 
     def row(part: str, model: str, success: bool) -> TableRow:
         return TableRow(
             "sapien-scenes",
             part,
-            model,
+            AgentKey.parse(model),
             None,
             {
                 0: [

@@ -17,6 +17,7 @@ from domains.metrics import EpisodeRecord
 from transfer.report.table import (
     COLUMNS,
     FORMATS,
+    AgentKey,
     EpisodeScore,
     TableRow,
     build_table,
@@ -64,7 +65,7 @@ def row(
     finetuned: str = "Adaptation Module",
     lr: float | None = 3e-4,
 ) -> TableRow:
-    return TableRow(benchmark, finetuned, model, lr, scores)
+    return TableRow(benchmark, finetuned, AgentKey.parse(model), lr, scores)
 
 
 def random_row(
@@ -562,7 +563,7 @@ def test_pairing_cancels_what_both_agents_share() -> None:
     spread of each alone; an unpaired reading of their two intervals would overlap widely."""
     rng = np.random.default_rng(0)
     a = random_row(rng, 40, 0.5, seeds=3)
-    b = TableRow(a.benchmark, a.finetuned, "EmbCLIP-Codebook", a.lr, a.scores)
+    b = TableRow(a.benchmark, a.finetuned, AgentKey("EmbCLIP-Codebook"), a.lr, a.scores)
     d = paired_difference(a, b, resamples=500)
     assert all(d[k].mean == d[k].lo == d[k].hi == 0.0 for k in KEYS)
     alone = summarize_row(a, resamples=500)["sr"]
@@ -678,11 +679,14 @@ def test_mcnemar_p_on_hand_computed_counts() -> None:
 
 @pytest.mark.fast
 def test_printed_model_cells_are_short_and_the_recipe_is_stated_once() -> None:
-    from transfer.report.table import legend, split_label
+    from transfer.report.table import legend
 
     long = "EmbCLIP-Codebook [sem_cnn: sem_cnn_60k] + DAgger {lr=0.001, rl_lr=0.0003, lr_schedule=1001472:0.0001, kickstart=1, minibatches=4, teacher=explorer, goal_aux=1.0}"
-    assert split_label(long) == ("EmbCLIP-Codebook", long.removeprefix("EmbCLIP-Codebook "))
-    assert split_label("EmbCLIP-Codebook (top-k)") == ("EmbCLIP-Codebook (top-k)", "")
+    key = AgentKey.parse(long)
+    assert (key.name, key.recipe) == ("EmbCLIP-Codebook", long.removeprefix("EmbCLIP-Codebook "))
+    assert key.label == long
+    short = AgentKey.parse("EmbCLIP-Codebook (top-k)")
+    assert (short.name, short.recipe) == ("EmbCLIP-Codebook (top-k)", "")
     rng = np.random.default_rng(5)
     rows = [random_row(rng, 10, 0.3, model=m) for m in (long.replace("EmbCLIP-Codebook", "EmbCLIP", 1), long)]
     md = to_markdown(build_table(rows, resamples=50))
@@ -693,4 +697,30 @@ def test_printed_model_cells_are_short_and_the_recipe_is_stated_once() -> None:
     ]
     assert cells and all(len(c) <= 40 for c in cells), cells
     assert md.count("goal_aux=1.0") == 1
-    assert legend([long]).lines() == [f"Recipe of every row: {split_label(long)[1]}"]
+    assert legend([key]).lines() == [f"Recipe of every row: {key.recipe}"]
+
+
+@pytest.mark.fast
+def test_rows_pair_by_their_agent_keys_fields_and_labels_read_back_into_the_same_key() -> None:
+    """A codebook row pairs with the EmbCLIP row of the same recipe (and privileged bracket), never with
+    one whose recipe differs; a label written as text (a shipped agent's provenance) parses back into
+    the key that wrote it, the oracle's bracket kept in the printed name."""
+    oracle = AgentKey("EmbCLIP-Codebook", "+ DAgger {lr=0.001}", "[semantic_oracle, privileged]")
+    assert oracle.label == "EmbCLIP-Codebook [semantic_oracle, privileged] + DAgger {lr=0.001}"
+    assert (
+        AgentKey.parse(oracle.label) == oracle
+        and oracle.name == "EmbCLIP-Codebook [semantic_oracle, privileged]"
+    )
+    for key in (
+        AgentKey("EmbCLIP"),
+        AgentKey("EmbCLIP", "[sem_cnn] + DAgger"),
+        AgentKey("EmbCLIP-AE", "{lr=1e-4}"),
+    ):
+        assert AgentKey.parse(key.label) == key
+    rng = np.random.default_rng(3)
+    base = random_row(rng, 20, 0.4)
+    twin = TableRow(base.benchmark, base.finetuned, oracle.twin("EmbCLIP"), base.lr, base.scores)
+    other = TableRow(base.benchmark, base.finetuned, AgentKey("EmbCLIP", "{lr=0.01}"), base.lr, base.scores)
+    code = TableRow(base.benchmark, base.finetuned, oracle, base.lr, base.scores)
+    t = build_table([twin, other, code], resamples=50)
+    assert [(d.model_key, d.baseline_key) for d in t.differences] == [(oracle, oracle.twin("EmbCLIP"))]

@@ -17,7 +17,7 @@ from transfer.config import (
 )
 from transfer.errors import UserError
 from transfer.metric_names import TRAIN_SR
-from transfer.report.table import EpisodeScore, TableRow
+from transfer.report.table import AgentKey, EpisodeScore, TableRow
 from transfer.runs.refs import branch_lineage, run_of
 from transfer.runs.store import RunStore
 from transfer.runs.sweeps import sweep_row, trials
@@ -75,19 +75,29 @@ def adapted_label(cfg: dict) -> str:
     return finetuned_label(cfg["adapt"]["trainable"]) + (f" {{{', '.join(switches)}}}" if switches else "")
 
 
-def agent_label(cfg: dict) -> str:
+def agent_key(cfg: dict) -> AgentKey:
     """The paper's model name, plus how it was pretrained where that is not the paper's way, so
     that runs with another backbone or an imitation warm-up never share a row (or pool as seeds)
     with the default ones. `cfg` is a pretrain run's config."""
-    name = paper_name(cfg["model"]["bottleneck"])
+    parts, privileged = [], ""
     if cfg["model"].get("backbone", "random_cnn") != "random_cnn":
         # A weights file other than the backbone's default is another backbone as far as results go.
         weights = other_weights(cfg["model"])
-        name += f" [{cfg['model']['backbone']}{f': {weights}' if weights else ''}{', privileged' if is_oracle(cfg) else ''}]"
+        bracket = f"[{cfg['model']['backbone']}{f': {weights}' if weights else ''}{', privileged' if is_oracle(cfg) else ''}]"
+        if is_oracle(cfg):
+            privileged = bracket
+        else:
+            parts.append(bracket)
     if cfg["ppo"].get("imitation_steps", 0) > 0:
-        name += " + DAgger"
-    switches = lever_switches(cfg)
-    return name + (f" {{{', '.join(switches)}}}" if switches else "")
+        parts.append("+ DAgger")
+    if switches := lever_switches(cfg):
+        parts.append(f"{{{', '.join(switches)}}}")
+    return AgentKey(paper_name(cfg["model"]["bottleneck"]), " ".join(parts), privileged)
+
+
+def agent_label(cfg: dict) -> str:
+    """`agent_key`'s full label, as a shipped agent's provenance and the curves' legends print it."""
+    return agent_key(cfg).label
 
 
 def _ppo_lr_at(ppo: dict, step: int, warm: bool) -> float:
@@ -211,21 +221,31 @@ def lineage_stages(store: RunStore, run: str) -> list[tuple[dict, int]]:
     return [(row["config"], 0 if i == 0 else int(chain[i - 1][1] or 0)) for i, (row, _) in enumerate(chain)]
 
 
-def pretrain_label(store: RunStore, run: str) -> str:
-    """A pretrain run's row name: its own config's, with the lr of any run it was branched from; a
+def pretrain_key(store: RunStore, run: str) -> AgentKey:
+    """A pretrain run's row key: its own config's, with the lr of any run it was branched from; a
     shipped agent that was branched, as it shipped (its provenance's `model`, made from its whole
     lineage)."""
     row = store.get(run)
     shipped = (row["summary"] or {}).get("shipped")
     if shipped is not None and shipped.get("branched_from"):
-        return str(shipped["model"])  # the stages before it are not in this registry
-    # An unbranched shipped agent is its own lineage: its label is made from its config by today's
+        return AgentKey.parse(str(shipped["model"]))  # the stages before it are not in this registry
+    # An unbranched shipped agent is its own lineage: its key is made from its config by today's
     # rule, as a registry or pack that imported it under an older rule would not say.
-    return agent_label(lineage_config(lineage_stages(store, run)))
+    return agent_key(lineage_config(lineage_stages(store, run)))
+
+
+def pretrain_label(store: RunStore, run: str) -> str:
+    return pretrain_key(store, run).label
+
+
+def model_key(store: RunStore, run: str) -> AgentKey:
+    """The key of the pretrain run behind any run (itself, an eval's, an adaptation's source)."""
+    return pretrain_key(store, pretrain_id(store, run))
 
 
 def model_name(store: RunStore, run: str) -> str:
-    return pretrain_label(store, pretrain_id(store, run))
+    """`model_key`'s full label."""
+    return model_key(store, run).label
 
 
 def scores(store: RunStore, eval_run: str) -> list[EpisodeScore]:
@@ -245,7 +265,7 @@ def scores(store: RunStore, eval_run: str) -> list[EpisodeScore]:
 
 
 def _row(
-    store: RunStore, benchmark: str, finetuned: str, model: str, lr: float | None, evals: dict[int, str]
+    store: RunStore, benchmark: str, finetuned: str, model: AgentKey, lr: float | None, evals: dict[int, str]
 ) -> tuple[TableRow, set[str]]:
     digests = {store.get(e)["summary"].get("manifest", "?") for e in evals.values()}
     return TableRow(
@@ -272,7 +292,7 @@ def sweep_rows(store: RunStore, sweep: str) -> list[tuple[TableRow, set[str]]]:
     """Zero-shot and adapted (best lr) rows of a finished sweep, test episodes, one entry per seed."""
     cfg = sweep_config(store, sweep)
     source = run_of(cfg["source"])
-    model = model_name(store, source)
+    model = model_key(store, source)
     trials = best_trials(store, sweep, cfg["best_lr"])
     adapted = store.get(trials[0]["run"])["config"]
     zero = {int(s): e for s, e in cfg["summary"]["zero_shot"].items()}
@@ -291,7 +311,7 @@ def sweep_rows(store: RunStore, sweep: str) -> list[tuple[TableRow, set[str]]]:
 
 def eval_rows(store: RunStore, runs: list[str]) -> list[tuple[TableRow, set[str]]]:
     """Eval runs grouped into rows by (domain, split, what was trained, model, lr); seeds become the row's seeds."""
-    groups: dict[tuple[str, str, str, float | None], dict[int, str]] = {}
+    groups: dict[tuple[str, str, AgentKey, float | None], dict[int, str]] = {}
     for run in runs:
         row = store.get(run)
         if row["kind"] != "eval" or row["status"] != "finished":
@@ -308,7 +328,7 @@ def eval_rows(store: RunStore, runs: list[str]) -> list[tuple[TableRow, set[str]
         )
         lr = parent["config"]["ppo"]["lr"] if adapt else None
         bench = c["domain"] if c["split"] == "test" else f"{c['domain']} ({c['split']})"
-        seeds = groups.setdefault((bench, trained, model_name(store, c["run"]), lr), {})
+        seeds = groups.setdefault((bench, trained, model_key(store, c["run"]), lr), {})
         seeds[row["seed"] if row["seed"] not in seeds else max(seeds) + 1] = run
     return [_row(store, *key, evals) for key, evals in groups.items()]
 

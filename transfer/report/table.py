@@ -63,14 +63,63 @@ def _score_problem(s: EpisodeScore) -> str | None:
 
 
 @dataclass(frozen=True)
+class AgentKey:
+    """What a row's model is, as fields: the paper's name, and how it was pretrained where not the paper's way.
+
+    Rows are grouped, paired (EmbCLIP-Codebook with its EmbCLIP twin) and printed by these fields; the
+    full `label` is what CSV and JSON print, and it is what rows of different recipes never share."""
+
+    model: str  # the paper's name, e.g. "EmbCLIP-Codebook"
+    recipe: str = ""  # e.g. "[sem_cnn] + DAgger {lr=0.001, ...}"; empty: the paper's own
+    # An agent on privileged perception (a diagnostic) says so in its printed cell, never only in a
+    # footnote: its backbone's bracket, e.g. "[semantic_oracle, privileged]".
+    privileged: str = ""
+
+    @property
+    def name(self) -> str:
+        """What a printed table's model cell says: the paper's name, and a privileged agent's bracket."""
+        return f"{self.model} {self.privileged}" if self.privileged else self.model
+
+    @property
+    def label(self) -> str:
+        return " ".join(part for part in (self.model, self.privileged, self.recipe) if part)
+
+    def twin(self, model: str) -> AgentKey:
+        """The same recipe on another model (EmbCLIP-Codebook's EmbCLIP twin)."""
+        return AgentKey(model, self.recipe, self.privileged)
+
+    @classmethod
+    def parse(cls, label: str) -> AgentKey:
+        """A label written as text back into its fields: for the one place labels are stored as text,
+        a shipped agent's provenance (`model`). Paper names are tried longest first, as one may prefix
+        another ("EmbCLIP" and "EmbCLIP-Codebook")."""
+        for name in _PAPER_NAMES:
+            if label == name or label.startswith(name + " "):
+                rest = label[len(name) :].strip()
+                if rest.startswith("[") and rest[: rest.index("]") + 1].endswith(", privileged]"):
+                    bracket = rest[: rest.index("]") + 1]
+                    return cls(name, rest[len(bracket) :].strip(), bracket)
+                return cls(name, rest)
+        return cls(label)  # a name of no model here: all of it is the name, as it was written
+
+
+# longest first: a name may prefix another
+_PAPER_NAMES = sorted((name for _, name in MODELS.values()), key=len, reverse=True)
+
+
+@dataclass(frozen=True)
 class TableRow:
     """One line of the table: an agent evaluated on a benchmark over one or more seeds."""
 
     benchmark: str  # e.g. "sapien-scenes"
     finetuned: str  # e.g. "Adaptation Module"
-    model: str  # e.g. "EmbCLIP-Codebook"
+    agent: AgentKey
     lr: float | None  # best learning rate chosen for this row (None for zero-shot)
     scores: dict[int, list[EpisodeScore]]  # seed -> that seed's episodes (non-empty)
+
+    @property
+    def model(self) -> str:
+        return self.agent.label
 
 
 @dataclass(frozen=True)
@@ -128,12 +177,16 @@ class RowSummary:
 
     benchmark: str
     finetuned: str
-    model: str
+    agent: AgentKey
     lr: float | None
     lr_text: str  # e.g. "3e-4", or NO_LR
     episodes: int  # n: all episodes over all seeds
     seeds: int
     cells: dict[str, Cell]  # Column.key -> Cell
+
+    @property
+    def model(self) -> str:
+        return self.agent.label
 
 
 @dataclass(frozen=True)
@@ -142,10 +195,18 @@ class Difference:
 
     benchmark: str
     finetuned: str
-    model: str
-    baseline: str
+    model_key: AgentKey
+    baseline_key: AgentKey
     episodes: int  # pairs of episodes
     cells: dict[str, Cell]  # Column.key -> Cell (best is always False)
+
+    @property
+    def model(self) -> str:
+        return self.model_key.label
+
+    @property
+    def baseline(self) -> str:
+        return self.baseline_key.label
 
 
 @dataclass(frozen=True)
@@ -176,7 +237,7 @@ def split_by_goal(rows: Sequence[TableRow]) -> list[TableRow]:
                 seed: kept for seed, eps in r.scores.items() if (kept := [e for e in eps if e.goal == goal])
             }
             if scores:
-                out.append(TableRow(f"{r.benchmark}: {goal}", r.finetuned, r.model, r.lr, scores))
+                out.append(TableRow(f"{r.benchmark}: {goal}", r.finetuned, r.agent, r.lr, scores))
     return out
 
 
@@ -377,7 +438,7 @@ def build_table(rows: Sequence[TableRow], resamples: int = 2000, seed: int = 0) 
             RowSummary(
                 benchmark=row.benchmark,
                 finetuned=row.finetuned,
-                model=row.model,
+                agent=row.agent,
                 lr=row.lr,
                 lr_text=format_lr(row.lr),
                 episodes=sum(len(v) for v in row.scores.values()),
@@ -399,14 +460,14 @@ BASELINE, CODEBOOK = paper_name("none"), paper_name("codebook")  # "EmbCLIP", "E
 
 def _pairs(rows: Sequence[TableRow]) -> list[tuple[TableRow, TableRow]]:
     """(EmbCLIP row, EmbCLIP-Codebook row) of one benchmark and fine-tuned part, trained alike
-    (their labels differ only in the model's name) and scored on the same seeds and episodes."""
+    (one recipe, the model the only field that differs) and scored on the same seeds and episodes."""
     out = []
     for b in rows:
-        if not b.model.startswith(CODEBOOK):
+        if b.agent.model != CODEBOOK:
             continue
-        twin = BASELINE + b.model[len(CODEBOOK) :]
+        twin = b.agent.twin(BASELINE)
         for a in rows:
-            if (a.benchmark, a.finetuned, a.model) == (b.benchmark, b.finetuned, twin) and _episode_ids(
+            if (a.benchmark, a.finetuned, a.agent) == (b.benchmark, b.finetuned, twin) and _episode_ids(
                 a
             ) == _episode_ids(b):
                 out.append((a, b))
@@ -420,31 +481,13 @@ def _differences(rows: Sequence[TableRow], resamples: int, seed: int) -> tuple[D
         cells = {c.key: _cell(d[c.key], c) for c in COLUMNS}
         out.append(
             Difference(
-                a.benchmark, a.finetuned, b.model, a.model, sum(len(v) for v in a.scores.values()), cells
+                a.benchmark, a.finetuned, b.agent, a.agent, sum(len(v) for v in a.scores.values()), cells
             )
         )
     return tuple(out)
 
 
 # --- formats: layout only, every number comes from the Table's strings -------------------------
-
-
-# longest first: a name may prefix another
-PAPER_NAMES = sorted((name for _, name in MODELS.values()), key=len, reverse=True)
-
-
-def split_label(label: str) -> tuple[str, str]:
-    """A row's model label -> (its paper name, the recipe behind it): `EmbCLIP [sem_cnn] + DAgger {lr=...}`
-    -> (`EmbCLIP`, `[sem_cnn] + DAgger {lr=...}`). The recipe is empty for the paper's own."""
-    for name in PAPER_NAMES:
-        if label == name or label.startswith(name + " "):
-            rest = label[len(name) :].strip()
-            # An agent on privileged perception (a diagnostic) says so in its own cell, never only in a footnote.
-            if rest.startswith("[") and ", privileged]" in rest.split("]")[0] + "]":
-                bracket = rest[: rest.index("]") + 1]
-                return f"{name} {bracket}", rest[len(bracket) :].strip()
-            return name, rest
-    return label, ""
 
 
 @dataclass(frozen=True)
@@ -454,16 +497,14 @@ class Legend:
     tags: dict[str, str]  # recipe -> "R1", "R2", ... (empty when every row shares one recipe)
     recipes: tuple[str, ...]  # the recipes in order of first appearance
 
-    def cell(self, label: str) -> str:
-        name, recipe = split_label(label)
-        return f"{name} ({self.tags[recipe]})" if self.tags else name
+    def cell(self, agent: AgentKey) -> str:
+        return f"{agent.name} ({self.tags[agent.recipe]})" if self.tags else agent.name
 
-    def pair(self, model: str, baseline: str) -> str:
+    def pair(self, model: AgentKey, baseline: AgentKey) -> str:
         """A paired difference's cell: `EmbCLIP-Codebook − EmbCLIP`, the twins' shared recipe tagged once."""
-        (name, recipe), (base, base_recipe) = split_label(model), split_label(baseline)
-        if recipe != base_recipe:
+        if model.recipe != baseline.recipe:
             return f"{self.cell(model)} − {self.cell(baseline)}"
-        return f"{name} − {base}" + (f" ({self.tags[recipe]})" if self.tags else "")
+        return f"{model.name} − {baseline.name}" + (f" ({self.tags[model.recipe]})" if self.tags else "")
 
     def lines(self) -> list[str]:
         """What the table's footnote says: the one recipe every row shares, or each tag's."""
@@ -475,9 +516,9 @@ class Legend:
         return [f"{self.tags[r]}: {r or 'the paper’s recipe'}" for r in self.recipes]
 
 
-def legend(labels: Sequence[str]) -> Legend:
-    """The recipes of `labels` in order of first appearance, tagged R1, R2, ... only if there are several."""
-    recipes = tuple(dict.fromkeys(split_label(label)[1] for label in labels))
+def legend(agents: Sequence[AgentKey]) -> Legend:
+    """The recipes of `agents` in order of first appearance, tagged R1, R2, ... only if there are several."""
+    recipes = tuple(dict.fromkeys(agent.recipe for agent in agents))
     return Legend({r: f"R{i}" for i, r in enumerate(recipes, 1)} if len(recipes) > 1 else {}, recipes)
 
 
@@ -488,11 +529,11 @@ def _md_escape(text: str) -> str:
 def to_markdown(t: Table) -> str:
     """GitHub markdown: `mean [lo, hi]` per cell, the best mean in **bold**; model cells are the paper's
     names, and the recipe behind them is stated once below the table (full labels: CSV and JSON)."""
-    key = legend([r.model for r in t.rows] + [d.baseline for d in t.differences])
+    key = legend([r.agent for r in t.rows] + [d.baseline_key for d in t.differences])
     head = [*LABELS, *(c.header for c in t.columns), "n", "seeds"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * 4 + "---:|" * (len(t.columns) + 2)]
     for r in t.rows:
-        cells = [_md_escape(x) for x in (r.benchmark, r.finetuned, key.cell(r.model), r.lr_text)]
+        cells = [_md_escape(x) for x in (r.benchmark, r.finetuned, key.cell(r.agent), r.lr_text)]
         for c in t.columns:
             cell = r.cells[c.key]
             mean = f"**{cell.mean}**" if cell.best else cell.mean
@@ -510,7 +551,7 @@ def to_markdown(t: Table) -> str:
             "|" + "---|" * 3 + "---:|" * (len(t.columns) + 1),
         ]
         for d in t.differences:
-            cells = [_md_escape(x) for x in (d.benchmark, d.finetuned, key.pair(d.model, d.baseline))]
+            cells = [_md_escape(x) for x in (d.benchmark, d.finetuned, key.pair(d.model_key, d.baseline_key))]
             cells += [f"{d.cells[c.key].mean} [{d.cells[c.key].lo}, {d.cells[c.key].hi}]" for c in t.columns]
             lines.append("| " + " | ".join([*cells, str(d.episodes)]) + " |")
     if key.lines():
@@ -555,7 +596,7 @@ def latex_escape(text: str) -> str:
 def to_latex(t: Table) -> str:
     """A booktabs tabular (wrap it in your own table float): the benchmark is named on its
     first row, a \\midrule separates benchmarks, the best mean is \\textbf."""
-    key = legend([r.model for r in t.rows] + [d.baseline for d in t.differences])
+    key = legend([r.agent for r in t.rows] + [d.baseline_key for d in t.differences])
     head = [*LABELS, *(c.latex for c in t.columns), "$n$", "Seeds"]
     out = [
         rf"\begin{{tabular}}{{llll{'r' * (len(t.columns) + 2)}}}",
@@ -568,7 +609,7 @@ def to_latex(t: Table) -> str:
         if previous is not None and r.benchmark != previous:
             out.append(r"\midrule")
         cells = [latex_escape(r.benchmark) if r.benchmark != previous else ""]
-        cells += [latex_escape(x) for x in (r.finetuned, key.cell(r.model), r.lr_text)]
+        cells += [latex_escape(x) for x in (r.finetuned, key.cell(r.agent), r.lr_text)]
         for c in t.columns:
             cell = r.cells[c.key]
             mean = rf"\textbf{{{cell.mean}}}" if cell.best else cell.mean
@@ -591,7 +632,7 @@ def to_latex(t: Table) -> str:
             cells = [
                 latex_escape(d.benchmark),
                 latex_escape(d.finetuned),
-                latex_escape(key.pair(d.model, d.baseline)).replace("−", "$-$"),
+                latex_escape(key.pair(d.model_key, d.baseline_key)).replace("−", "$-$"),
             ]
             cells += [
                 rf"{d.cells[c.key].mean} {{\scriptsize [{d.cells[c.key].lo}, {d.cells[c.key].hi}]}}"
