@@ -201,7 +201,7 @@ def test_the_models_reward_and_semantic_domains_have_one_source() -> None:
     assert typing.get_args(config.Bottleneck) == config.BOTTLENECKS
     assert config.RewardConfig().model_dump() == dataclasses.asdict(reward.Reward())
     assert config.RewardConfig().to_reward() == task.DomainSpec.__dataclass_fields__["reward"].default
-    assert task.SEMANTIC_DOMAINS is reward.SEMANTIC_DOMAINS is config.SEMANTIC_DOMAINS
+    assert task.SEMANTIC_DOMAINS is reward.SEMANTIC_DOMAINS is config.schema.SEMANTIC_DOMAINS
     assert [config.paper_name(b) for b in config.BOTTLENECKS][:2] == ["EmbCLIP", "EmbCLIP-Codebook"]
     help_text = (
         CliRunner().invoke(__import__("cli").app, ["pretrain", "--help"], env={"COLUMNS": "400"}).output
