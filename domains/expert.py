@@ -41,7 +41,20 @@ class Plan:
 
 
 class NoPlan(RuntimeError):
-    """No goal state is reachable in the motion lattice from this start."""
+    """No goal state is reachable in the motion lattice from this start.
+
+    `explored`: when the search ran out of states (not out of budget), the keys of every state it
+    reached (`state_key`); none of them reaches a goal state either, since each move can be undone (a
+    turn round and a move back), so the states reachable from any of them are these same states."""
+
+    def __init__(self, message: str, explored: frozenset[tuple[int, int, int]] | None = None) -> None:
+        super().__init__(message)
+        self.explored = explored
+
+
+def state_key(p: Pose, moves_only: bool) -> tuple[int, int, int]:
+    """A search state's key: poses closer than KEY_RESOLUTION are one state (and, for "moves", any heading)."""
+    return round(p.x / KEY_RESOLUTION), round(p.y / KEY_RESOLUTION), (0 if moves_only else p.heading)
 
 
 def in_view(
@@ -134,7 +147,7 @@ def plan(
         return move_cost * field_at(scene.grid, field, p.x, p.y) / m.step / 1.09
 
     def key(p: Pose) -> tuple[int, int, int]:
-        return round(p.x / KEY_RESOLUTION), round(p.y / KEY_RESOLUTION), (0 if moves_only else p.heading)
+        return state_key(p, moves_only)
 
     def successors(p: Pose) -> list[tuple[str, Pose, int]]:
         if moves_only:
@@ -186,7 +199,8 @@ def plan(
                     parents[nk] = (k, action, nxt)
                     heapq.heappush(heap, (ng + h, -ng, next(counter), nk, None))
     raise NoPlan(
-        f"no view of a {category} reachable from ({start.x:.2f}, {start.y:.2f}) within {max_expansions} expansions"
+        f"no view of a {category} reachable from ({start.x:.2f}, {start.y:.2f}) within {max_expansions} expansions",
+        frozenset(best_g) if not heap else None,
     )
 
 

@@ -209,6 +209,10 @@ class ObjectNavEnv(gym.Env):
         self._reachable: dict[
             tuple[int, str, float, float], bool
         ] = {}  # (scene, goal, start) -> a view of the goal is reachable
+        # (scene, goal) -> the search states a failed search ran through: no view is reachable from any
+        # of them (expert.NoPlan.explored), so a later start among them fails without a search of its own.
+        # A house whose goal no start can see then fails in one search, not one a redraw.
+        self._no_view: OrderedDict[tuple[int, str], set[tuple[int, int, int]]] = OrderedDict()
         self._tables: dict[
             tuple[int, str], CostToGo
         ] = {}  # the teacher's cost-to-go tables, by (house, goal)
@@ -339,6 +343,9 @@ class ObjectNavEnv(gym.Env):
         """Can the agent's moves reach a pose that sees the goal? The expert's planner with rotations
         free (positions only: a dozen times fewer states than the expert's own search), cached per start."""
         key = (index, goal, round(pose.x, 4), round(pose.y, 4))  # a house index always builds the same house
+        dead = self._no_view.get((index, goal))
+        if key not in self._reachable and dead is not None and expert.state_key(pose, True) in dead:
+            self._reachable[key] = False
         if key not in self._reachable:
             field, step = scene.goal_field(goal), self.domain.motion.step
             # Any path will do, not the shortest: a heuristic weighted 5x makes the search greedy
@@ -350,8 +357,13 @@ class ObjectNavEnv(gym.Env):
                 # reference search (tests count those to check that references are shared).
                 expert.plan(scene, pose, goal, self.half_fov_deg(), "moves", guide=greedy)
                 self._reachable[key] = True
-            except NoPlan:
+            except NoPlan as e:
                 self._reachable[key] = False
+                if e.explored is not None:
+                    self._no_view.setdefault((index, goal), set()).update(e.explored)
+                    self._no_view.move_to_end((index, goal))
+                    while len(self._no_view) > 64:
+                        self._no_view.popitem(last=False)
             while len(self._reachable) > 20_000:
                 self._reachable.pop(next(iter(self._reachable)))
         return self._reachable[key]

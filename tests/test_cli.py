@@ -158,35 +158,9 @@ def test_rerender_into_a_used_folder_leaves_no_stale_frames(tmp_path: Path) -> N
 
 def test_unreachable_goal_is_one_line_error(tmp_path: Path) -> None:
     """A bed shut in a closet with no door: no episode can be drawn."""
-    from domains.assets import Palette, build_parts
-    from domains.layout import room_walls
-    from domains.spec import House, ObjectSpec, Room, Wall, object_aabb
+    from houses import closet_house
 
-    room = Room(
-        id=0, kind="Bedroom", x0=0, y0=0, x1=9, y1=6, floor_color=(0.5, 0.4, 0.3), wall_color=(0.9, 0.9, 0.9)
-    )
-    bed = ObjectSpec(
-        id=0,
-        category="Bed",
-        role="goal",
-        position=(5.5, 3.0, 0.0),
-        parts=build_parts("Bed", np.random.default_rng(0), Palette()),
-    )
-    (x0, y0, _), (x1, y1, _) = object_aabb(bed)
-    g, t, grey = 0.25, 0.1, (0.3, 0.3, 0.3)  # too tight for the agent's 0.18 m radius inside
-    closet = [
-        Wall(x0=x0 - g - t, y0=y0 - g - t, x1=x1 + g + t, y1=y0 - g, height=2.5, color=grey),
-        Wall(x0=x0 - g - t, y0=y1 + g, x1=x1 + g + t, y1=y1 + g + t, height=2.5, color=grey),
-        Wall(x0=x0 - g - t, y0=y0 - g, x1=x0 - g, y1=y1 + g, height=2.5, color=grey),
-        Wall(x0=x1 + g, y0=y0 - g, x1=x1 + g + t, y1=y1 + g, height=2.5, color=grey),
-    ]
-    house = House(
-        seed=7,
-        split="val",
-        rooms=(room,),
-        walls=tuple(room_walls(room, [], 2.5)) + tuple(closet),
-        objects=(bed,),
-    )
+    house = closet_house()
     spec = tmp_path / "closet.json"
     spec.write_text(house.to_json())
     result = runner.invoke(app, ["render", "--out", str(tmp_path / "never"), "--house-json", str(spec)])

@@ -443,3 +443,24 @@ def test_every_seeded_episode_has_an_expert_plan() -> None:
         "Television",
     )
     old.close()
+
+
+def test_a_goal_no_start_can_see_fails_after_one_search_not_one_a_redraw(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A failed feasibility search hands back the states it ran through; a later start among them is
+    refused without a search of its own, so a hopeless house fails in one search (it took one per
+    redrawn start, up to 100 of them, before)."""
+    from houses import closet_house
+
+    import domains.expert as expert
+
+    calls: list[int] = []
+    real = expert.plan
+    monkeypatch.setattr(expert, "plan", lambda *a, **k: (calls.append(1), real(*a, **k))[1])
+    env = ObjectNavEnv(domain_spec("pybullet-houses", 16), "val", house_spec=closet_house())
+    with pytest.raises(task.EpisodeError, match="reachable from a free start"):
+        env.preview(0)
+    assert len(calls) == 1
+    (explored,) = env._no_view.values()
+    assert len(explored) > 1000  # the whole bedroom outside the closet, at the search's 4 cm
