@@ -127,9 +127,19 @@ def _spawn(ctx: typer.Context, nproc: int, db: Path, run: str | None = None) -> 
         if e.user_error:
             raise typer.Exit(2) from None  # rank 0 printed it
         # marks dead runs crashed
-        rows = [r for r in api.list_runs(db) if r["id"] == run or (run is None and r["started"] >= started)]
+        rows = [
+            r
+            for r in api.list_runs(api.open_registry(db))
+            if r["id"] == run or (run is None and r["started"] >= started)
+        ]
         hint = "; ".join(_rank_hint(r, nproc, db) for r in rows)
         _fail(f"{e}{'; ' + hint if hint else ''}", code=1)
+
+
+def _main_registry(db: Path) -> api.RunStore | None:
+    """The command's registry on rank 0, opened once; None on the other ranks (the registry is rank 0's,
+    and on another machine its file may not exist)."""
+    return api.open_registry(db) if MAIN_RANK else None
 
 
 def _rank_hint(run: dict, nproc: int, db: Path) -> str:
@@ -170,7 +180,7 @@ def eval_cmd(
 ) -> None:
     """Evaluate an agent: SR, EL, SPL, SEL, curvature, invalid actions, action histogram."""
     if run is not None:
-        eval_id, summary = api.eval_run(run, db, domain, split, episodes, checkpoint, seed)
+        eval_id, summary = api.eval_run(run, api.open_registry(db), domain, split, episodes, checkpoint, seed)
         if as_json:
             sys.stdout.write(
                 json.dumps({"run": run, "eval_run": eval_id, "split": split, "metrics": summary}) + "\n"
@@ -364,14 +374,19 @@ def pretrain_cmd(
     if nproc > 1 and not IN_RANK:
         api.check_scale_out(cfg, nproc)
         return _spawn(ctx, nproc, db)
+    store = _main_registry(db)
     bar, task = _progress(cfg.ppo.total_steps)
     with bar:
         run = api.pretrain(
-            cfg, db, on_update=_on_update(bar, task), on_start=lambda r: out.print(f"run {r}"), branch=branch
+            cfg,
+            store,
+            on_update=_on_update(bar, task),
+            on_start=lambda r: out.print(f"run {r}"),
+            branch=branch,
         )
-    if not MAIN_RANK:
+    if store is None:
         return
-    s = {r["id"]: r for r in api.list_runs(db)}[run]["summary"]
+    s = {r["id"]: r for r in api.list_runs(store)}[run]["summary"]
     out.print(
         f"run {run} finished: {s['steps']} steps, train SR {s.get('train/success_rate', 0):.3f}, val SR {s.get('val/success_rate', float('nan')):.3f} "
         f"(`transfer runs --json --db {db}` has every metric)",
@@ -462,13 +477,15 @@ def resume_cmd(
 ) -> None:
     """Continue a crashed or failed run from its last complete checkpoint (on any world size that divides its envs)."""
     if nproc > 1 and not IN_RANK:
-        api.check_resume(run, db, nproc)
+        with api.open_registry(db) as checked:  # closed before the ranks open their own
+            api.check_resume(run, checked, nproc)
         return _spawn(ctx, nproc, db, run)
-    row = {r["id"]: r for r in api.list_runs(db)}.get(run) if MAIN_RANK else None  # the registry is rank 0's
+    store = _main_registry(db)
+    row = {r["id"]: r for r in api.list_runs(store)}.get(run) if store is not None else None
     bar, task = _progress(row["config"]["ppo"]["total_steps"] if row else 1)
     with bar:
-        api.resume(run, db, on_update=_on_update(bar, task))
-    if MAIN_RANK:
+        api.resume(run, store, on_update=_on_update(bar, task))
+    if store is not None:
         out.print(f"run {run} finished")
 
 
@@ -481,7 +498,8 @@ def runs_cmd(
     as_json: Annotated[bool, typer.Option("--json", help="One JSON list instead of a table.")] = False,
 ) -> None:
     """List the runs in the registry."""
-    rows = api.list_runs(db, kind, checkpoints=as_json)
+    # `transfer runs` on a path with no registry lists nothing, and leaves no empty file behind
+    rows = api.list_runs(api.open_registry(db), kind, checkpoints=as_json) if db.exists() else []
     if as_json:
         sys.stdout.write(json.dumps(rows, default=str) + "\n")
         return
@@ -573,19 +591,21 @@ def adapt_cmd(
         bar.update(task, total=plan.cfg.ppo.total_steps)
 
     if nproc > 1 and not IN_RANK:
-        api.check_scale_out(api.plan_adaptation(db, request).cfg, nproc)  # every check before any rank starts
+        with api.open_registry(db) as checked:  # every check before any rank starts
+            api.check_scale_out(api.plan_adaptation(checked, request).cfg, nproc)
         return _spawn(ctx, nproc, db)
+    store = _main_registry(db)
     with bar:
         run = api.adapt(
-            db,
+            store,
             request,
             on_plan=show,
             on_update=_on_update(bar, task),
             on_start=lambda r: out.print(f"run {r}"),
         )
-    if not MAIN_RANK:
+    if store is None:
         return
-    s = {r["id"]: r for r in api.list_runs(db)}[run]["summary"]
+    s = {r["id"]: r for r in api.list_runs(store)}[run]["summary"]
     out.print(
         f"run {run} finished: frozen tensors bit-identical: {s['adapt/frozen_identical']}; val SR {s.get('val/success_rate', float('nan')):.3f}",
         soft_wrap=True,
@@ -631,7 +651,9 @@ def sweep_cmd(
         allow_oracle=allow_oracle,
         lr_seeds=api.parse_ints(lr_seeds, "--lr-seeds") if lr_seeds is not None else (),
     )
-    result = api.sweep(db, spec, jobs, on_sweep=lambda s, n: out.print(f"sweep {s}: {n} trials"))
+    result = api.sweep(
+        api.open_registry(db), spec, jobs, on_sweep=lambda s, n: out.print(f"sweep {s}: {n} trials")
+    )
     for t in result.trials:
         out.print(
             f"  lr {t['lr']:g} seed {t['seed']}: {t['status']}, val SR {t['val_sr']:.3f} SPL {t['val_spl']:.3f} (run {t['run']})"
@@ -663,7 +685,7 @@ def ship_cmd(
     db: Db = DEFAULT_DB,
 ) -> None:
     """Write a run's checkpoint as a shipped agent, with its provenance (command, commit, env steps, val SR, sha256)."""
-    prov, folder = api.ship(db, run, name, out_dir, replace)
+    prov, folder = api.ship(api.open_registry(db), run, name, out_dir, replace)
     out.print(
         f"pretrained:{prov.name} ({prov.model}, {prov.env_steps} env steps, val SR {prov.val.success_rate:.3f} on {prov.val.episodes} episodes) "
         f"written to {folder}; sha256 {prov.sha256}",
@@ -694,11 +716,12 @@ def pack_cmd(
     """Write a pretrain run (with its trainer state and lineage) or a sweep as a folder, to go on with it in another registry."""
     if (run is None) == (sweep is None):
         _fail("give one of --run RUN (a pretrain run) or --sweep SWEEP (an adaptation sweep)")
+    store = api.open_registry(db)
     if sweep is not None:
-        sweep_id, finished, carried, folder = api.pack_sweep(db, sweep, out_dir)
+        sweep_id, finished, carried, folder = api.pack_sweep(store, sweep, out_dir)
         what = f"sweep {sweep_id} ({finished} finished trials, {carried} checkpoints)"
     else:
-        run_id, step, folder = api.pack(db, run or "", out_dir)
+        run_id, step, folder = api.pack(store, run or "", out_dir)
         what = f"run {run_id} at step {step}"
     size = sum(f.stat().st_size for f in folder.rglob("*") if f.is_file())
     out.print(
@@ -712,7 +735,7 @@ def unpack_cmd(
     folder: Annotated[Path, typer.Argument(help="A folder written by `transfer pack`.")], db: Db = DEFAULT_DB
 ) -> None:
     """Import a pack into this registry, its runs under their own ids; then resume the run, or run the sweep's command again."""
-    got = api.unpack(db, folder)
+    got = api.unpack(api.open_registry(db), folder)
     if got.sweep is not None:
         done = "is in" if got.written else "was already in"
         out.print(
@@ -763,7 +786,15 @@ def export_cmd(
     allow_oracle: AllowOracle = False,
 ) -> None:
     """The comparison table: SR, EL, SPL, SEL, invalid %, curvature, 95% bootstrap intervals, n."""
-    text = api.export(db, list(sweep or []), list(runs or []), fmt, out_file, allow_oracle, by)
+    text = api.export(
+        api.open_registry(db, must_exist=True),
+        list(sweep or []),
+        list(runs or []),
+        fmt,
+        out_file,
+        allow_oracle,
+        by,
+    )
     if out_file is None:
         sys.stdout.write(text if text.endswith("\n") else text + "\n")
     else:
@@ -793,7 +824,7 @@ def probe_cmd(
     db: Db = DEFAULT_DB,
 ) -> None:
     """Linear probes of E and Ê (the paper's Table 4): object and goal presence, goal visibility, distance to goal."""
-    result, paths = api.probe(db, agents, domain, split, frames, seed, out_dir)
+    result, paths = api.probe(api.open_registry(db), agents, domain, split, frames, seed, out_dir)
     sys.stdout.write((out_dir / "probe.md").read_text())
     for path in paths:
         out.print(f"wrote {path}")
@@ -812,7 +843,9 @@ def neighbours_cmd(
     db: Db = DEFAULT_DB,
 ) -> None:
     """Nearest neighbours of query frames in each agent's GRU input, and of the most used codes in the code space."""
-    for path in api.neighbours(db, agents, domain, split, frames, queries, k, seed, out_dir):
+    for path in api.neighbours(
+        api.open_registry(db), agents, domain, split, frames, queries, k, seed, out_dir
+    ):
         out.print(f"wrote {path}")
 
 
@@ -827,7 +860,7 @@ def gradcam_cmd(
     db: Db = DEFAULT_DB,
 ) -> None:
     """XGradCAM on the last convolution before E, each agent's chosen action as the target, on the same frames."""
-    out.print(f"wrote {api.gradcam(db, agents, domain, split, frames, seed, out_dir)}")
+    out.print(f"wrote {api.gradcam(api.open_registry(db), agents, domain, split, frames, seed, out_dir)}")
 
 
 @command("plot")
@@ -839,7 +872,7 @@ def plot_cmd(
     """PNGs: SR curves (pretraining, adaptation), code-usage heatmaps, top-down maps of each model."""
     if out_dir.exists() and not out_dir.is_dir():
         _fail(f"--out {out_dir} is a file; give a folder")
-    paths = api.plot(db, list(sweep), out_dir)
+    paths = api.plot(api.open_registry(db, must_exist=True), list(sweep), out_dir)
     for name, path in paths.items():
         out.print(f"{name}: {path}")
 

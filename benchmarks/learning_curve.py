@@ -83,7 +83,10 @@ def main() -> None:
             runs.append(
                 (
                     args.db,
-                    pretrain(resolve_config("pybullet-houses", model, args.preset, None, args.sets), args.db),
+                    pretrain(
+                        resolve_config("pybullet-houses", model, args.preset, None, args.sets),
+                        RunStore.open(args.db),
+                    ),
                 )
             )
     curves = []

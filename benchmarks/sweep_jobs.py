@@ -33,7 +33,7 @@ def timed_trials(db: Path, spec: sweep_mod.SweepSpec, jobs: int) -> tuple[float,
     spec = replace(spec, source=resolve_shipped(store, spec.source))
     sweep = sweep_mod.open_sweep(store, spec)
     t0 = time.perf_counter()
-    sweep_mod.run_trials(db, spec, sweep, jobs)
+    sweep_mod.run_trials(store, spec, sweep, jobs)
     wall = time.perf_counter() - t0
     rows = sweeps.trials(store, sweep)
     if any(r["status"] != "finished" for r in rows):

@@ -191,7 +191,7 @@ def test_plan_prunes_the_goal_embedder_to_the_targets_six_by_name(source: tuple[
     source_policy = load_run_policy(store, src)[0]
     assert source_policy.goal_names == list(GOAL_CATEGORIES)
     src_rows = _final_state(store, src)["goal_embed.weight"]
-    plan = plan_adaptation(db, AdaptRequest(src, "sapien-scenes", "policy,codebook", preset="smoke"))
+    plan = plan_adaptation(store, AdaptRequest(src, "sapien-scenes", "policy,codebook", preset="smoke"))
     assert plan.cfg.adapt.goals_dropped == tuple(g for g in GOAL_CATEGORIES if g not in TARGET)
     policy, counts = build_adapted(plan)
     assert domain_spec("sapien-scenes").goal_categories == TARGET
@@ -371,13 +371,15 @@ def test_an_adaptation_trains_at_its_own_lr_whatever_lr_switches_its_source_had(
 def test_the_plan_shows_the_reward_the_adapted_run_trains_with(source: tuple[Path, str]) -> None:
     """adapt inherits the source's domain.reward; the diff shows that one, and an override as a change."""
     db, src = source
-    inherited = plan_adaptation(db, AdaptRequest(src, "sapien-scenes", "policy,codebook", preset="smoke"))
+    inherited = plan_adaptation(
+        RunStore.open(db), AdaptRequest(src, "sapien-scenes", "policy,codebook", preset="smoke")
+    )
     lines = {d.aspect: d for d in inherited.diff}
     assert (
         inherited.cfg.domain.reward.shaping == "l2_positive_only" and lines["reward.shaping"].status == "same"
     )
     changed_plan = plan_adaptation(
-        db,
+        RunStore.open(db),
         AdaptRequest(
             src,
             "sapien-scenes",

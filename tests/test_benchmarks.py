@@ -35,7 +35,7 @@ SCRIPTS = sorted(p.name for p in (ROOT / "benchmarks").glob("*.py") if p.name !=
 @pytest.fixture(scope="module")
 def smoke_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
     db = tmp_path_factory.mktemp("bench") / "runs.db"
-    run = pretrain(load_config("smoke", overrides=["run.eval_episodes=0"]), db)
+    run = pretrain(load_config("smoke", overrides=["run.eval_episodes=0"]), RunStore.open(db))
     return db, run
 
 

@@ -131,7 +131,8 @@ def test_an_interrupted_adaptation_resumes_under_its_own_freeze_plan(source: tup
         "run.eval_episodes=0",
     ]
     plan = plan_adaptation(
-        db, AdaptRequest(src, "pybullet-houses", "policy,codebook", preset="smoke", overrides=tuple(sets))
+        RunStore.open(db),
+        AdaptRequest(src, "pybullet-houses", "policy,codebook", preset="smoke", overrides=tuple(sets)),
     )
     updates = []
 
@@ -141,11 +142,11 @@ def test_an_interrupted_adaptation_resumes_under_its_own_freeze_plan(source: tup
             raise KeyboardInterrupt
 
     with pytest.raises(RunInterrupted) as got:
-        adapt(plan, db, on_update=interrupt)
+        adapt(plan, RunStore.open(db), on_update=interrupt)
     run = got.value.run
     store = RunStore.open(db)
     assert store.get(run)["status"] == "failed" and got.value.checkpoint == store.checkpoints(run)[-1]["step"]
-    resume(run, db)
+    resume(run, RunStore.open(db))
     row = RunStore.open(db).get(run)
     assert row["status"] == "finished" and row["summary"]["adapt/frozen_identical"] is True
     before = load_checkpoint(store.checkpoints(src)[-1]["path"]).model_state
@@ -203,7 +204,7 @@ def test_a_full_disk_while_checkpointing_gives_one_line_and_keeps_the_newest_com
     assert load_checkpoint(store.checkpoints(run["id"])[0]["path"]).step == 64
     assert not [p for p in (db.parent).rglob(".tmp-step-*")], "a partial checkpoint was left behind"
     monkeypatch.setattr(checkpoints, "_write", real)
-    resume(run["id"], db)
+    resume(run["id"], RunStore.open(db))
     assert RunStore.open(db).get(run["id"])["status"] == "finished"
 
 
@@ -318,7 +319,7 @@ def test_retention_never_deletes_a_checkpoint_another_row_names(tmp_path: Path) 
     )
     store.create_run("adapt", {"adapt": {"source": run, "checkpoint": 300}}, seed=0, parent=run)
     store.create_run("pretrain", {"model": {}}, seed=0, parent=run, parent_step=400)
-    assert prune(store, db, run, 3) == [100, 500, 600, 700]
+    assert prune(store, run, 3) == [100, 500, 600, 700]
     kept = [c["step"] for c in store.checkpoints(run)]
     assert kept == [200, 300, 400, 800, 900, 1000]
     assert sorted(int(p.name.split("-")[1]) for p in checkpoint_dir(db, run).iterdir()) == kept
@@ -339,7 +340,7 @@ def test_retention_never_deletes_a_checkpoint_another_row_names(tmp_path: Path) 
             "INSERT INTO trials (sweep, lr, seed, status, run) VALUES ('s-1', 0.001, 0, 'running', ?)",
             [trial_run],
         )
-    assert prune(store, db, trial_run, 1) == []
+    assert prune(store, trial_run, 1) == []
 
 
 def test_a_long_smoke_run_keeps_its_newest_few_checkpoints(tmp_path: Path) -> None:

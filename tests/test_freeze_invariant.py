@@ -108,17 +108,17 @@ def test_what_trains_is_what_the_plan_says(
     if unfreeze and kind in NEVER_TRAINED:
         with pytest.raises(UserError, match=f"--unfreeze backbone: backbone {kind} cannot be finetuned"):
             plan_adaptation(
-                db,
+                RunStore.open(db),
                 AdaptRequest(
                     src, "pybullet-houses", freeze, tuple(unfreeze), preset="smoke", overrides=tuple(FAST)
                 ),
             )
         return
     plan = plan_adaptation(
-        db,
+        RunStore.open(db),
         AdaptRequest(src, "pybullet-houses", freeze, tuple(unfreeze), preset="smoke", overrides=tuple(FAST)),
     )
-    run = adapt(plan, db)
+    run = adapt(plan, RunStore.open(db))
     stored = RunStore.open(db).get(run)["config"]["adapt"]
     assert stored["trainable"] == list(plan.freeze.trainable)
     from transfer.jobs.evaluation import load_run_policy

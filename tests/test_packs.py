@@ -61,7 +61,7 @@ def _lineage(db: Path) -> tuple[RunStore, str, str]:
 
 def test_a_pack_carries_the_run_its_lineage_and_its_trainer_state(tmp_path: Path) -> None:
     store, a, b = _lineage(tmp_path / "here" / "runs.db")
-    run, step, folder = pack_run(tmp_path / "here" / "runs.db", f"{b}:30", tmp_path / "pack")
+    run, step, folder = pack_run(RunStore.open(tmp_path / "here" / "runs.db"), f"{b}:30", tmp_path / "pack")
     assert (run, step) == (b, 30) and sorted(p.name for p in folder.iterdir()) == [CHECKPOINT, PACK]
     doc = json.loads((folder / PACK).read_text())
     assert [r["id"] for r in doc["runs"]] == [a, b]
@@ -74,7 +74,7 @@ def test_a_pack_carries_the_run_its_lineage_and_its_trainer_state(tmp_path: Path
 
     shutil.rmtree(tmp_path / "here")  # the pack alone must do
     db = tmp_path / "there" / "runs.db"
-    assert unpack(db, folder) == (b, 30)
+    assert unpack(RunStore.open(db), folder) == (b, 30)
     there = RunStore.open(db)
     assert [r["id"] for r in there.list_runs()] == [a, b]
     assert (
@@ -102,7 +102,7 @@ def test_a_pack_carries_the_run_its_lineage_and_its_trainer_state(tmp_path: Path
         return (s.list_runs(), [_rows(s.metrics(r), 10**9) for r in (a, b)], s.checkpoints(b))
 
     before = state()
-    assert unpack(db, folder) == (b, 30)
+    assert unpack(RunStore.open(db), folder) == (b, 30)
     assert state() == before
     there.reopen(b)  # crashed: `transfer resume` takes it
     assert there.get(b)["status"] == "running"
@@ -125,29 +125,29 @@ def test_a_branch_whose_start_was_inferred_keeps_its_lineage_and_evaluations_sta
         old, {"steps": 25, "val_eval": "r-elsewhere", "val/success_rate": 0.5, "train/success_rate": 0.5}
     )
     assert [(r["id"], u) for r, u in branch_lineage(store, old)] == [(a, 10), (old, None)]
-    folder = pack_run(here, f"{old}:20", tmp_path / "pack")[2]
+    folder = pack_run(RunStore.open(here), f"{old}:20", tmp_path / "pack")[2]
     db = tmp_path / "there" / "runs.db"
-    unpack(db, folder)
+    unpack(RunStore.open(db), folder)
     there = RunStore.open(db)
     assert [(r["id"], u) for r, u in branch_lineage(there, old)] == [(a, 10), (old, None)]
     assert there.get(old)["status"] == "crashed"  # finished at 25, packed at 20
     assert there.get(old)["summary"] == {"steps": 25, "train/success_rate": 0.5}
-    later = pack_run(here, f"{old}:25", tmp_path / "later")[2]
+    later = pack_run(RunStore.open(here), f"{old}:25", tmp_path / "later")[2]
     with pytest.raises(UserError, match=f"already holds run {old} at other steps"):
-        unpack(db, later)
+        unpack(RunStore.open(db), later)
     assert [c["step"] for c in RunStore.open(db).checkpoints(old)] == [20]
 
 
 def test_bad_packs_are_refused_and_leave_the_registry_as_it_was(tmp_path: Path) -> None:
     here = tmp_path / "here" / "runs.db"
     store, a, b = _lineage(here)
-    folder = pack_run(here, b, tmp_path / "pack")[2]
+    folder = pack_run(RunStore.open(here), b, tmp_path / "pack")[2]
     assert json.loads((folder / PACK).read_text())["step"] == 40
     with pytest.raises(UserError, match="exists; allowed: a path that does not exist yet"):
-        pack_run(here, b, folder)
+        pack_run(RunStore.open(here), b, folder)
     ev = store.create_run("eval", {}, seed=0, parent=b)
     with pytest.raises(UserError, match=f"--run {ev}: an eval run; allowed: a pretrain run"):
-        pack_run(here, ev, tmp_path / "p2")
+        pack_run(RunStore.open(here), ev, tmp_path / "p2")
     assert not (tmp_path / "p2").exists()
 
     # A registry that holds another run under the pack's id.
@@ -161,7 +161,7 @@ def test_bad_packs_are_refused_and_leave_the_registry_as_it_was(tmp_path: Path) 
         }
     )
     with pytest.raises(UserError, match=f"holds another run {b}"):
-        unpack(tmp_path / "other" / "runs.db", folder)
+        unpack(RunStore.open(tmp_path / "other" / "runs.db"), folder)
     assert not checkpoint_dir(tmp_path / "other" / "runs.db", b).exists()
 
     tampered = tmp_path / "tampered"
@@ -171,10 +171,10 @@ def test_bad_packs_are_refused_and_leave_the_registry_as_it_was(tmp_path: Path) 
     (tampered / CHECKPOINT / "optimizer.pt").write_bytes(bytes(blob))
     db = tmp_path / "there" / "runs.db"
     with pytest.raises(UserError, match="refused, checkpoint file .*optimizer.pt does not match its sha256"):
-        unpack(db, tampered)
+        unpack(RunStore.open(db), tampered)
     (tampered / PACK).unlink()
     with pytest.raises(UserError, match="not a pack, .*pack.json is missing"):
-        unpack(db, tampered)
+        unpack(RunStore.open(db), tampered)
     assert not db.exists() or RunStore.open(db).list_runs() == []
 
 

@@ -167,7 +167,8 @@ def test_a_shipped_agent_evaluates_and_adapts_by_name_in_a_new_registry(
     from transfer import api
 
     plan = api.plan_adaptation(
-        db, api.AdaptRequest("pretrained:smoke", "sapien-scenes", "policy,codebook", preset="smoke")
+        RunStore.open(db),
+        api.AdaptRequest("pretrained:smoke", "sapien-scenes", "policy,codebook", preset="smoke"),
     )
     assert (
         plan.source == imported["id"]
@@ -185,8 +186,8 @@ def test_the_sweep_names_the_imported_run_not_the_alias(
     from transfer.runs.sweeps import sweep_row
 
     monkeypatch.setenv(ROOT_ENV, str(shipped))
-    monkeypatch.setattr(sw, "work", lambda db, spec, sweep: 0)  # the trials themselves are test_sweep.py's
-    monkeypatch.setattr(sw, "_finish", lambda db, spec, sweep, wait_s: sw.SweepResult(sweep, None))
+    monkeypatch.setattr(sw, "work", lambda store, spec, sweep: 0)  # the trials themselves are test_sweep.py's
+    monkeypatch.setattr(sw, "_finish", lambda store, spec, sweep, wait_s: sw.SweepResult(sweep, None))
     db = tmp_path / "runs.db"
     spec = sw.SweepSpec(
         source="pretrained:smoke",
@@ -196,12 +197,14 @@ def test_the_sweep_names_the_imported_run_not_the_alias(
         seeds=(0,),
         preset="smoke",
     )
-    result = sw.run_sweep(db, spec)
+    result = sw.run_sweep(RunStore.open(db), spec)
     store = RunStore.open(db)
     (imported,) = store.list_runs("pretrain")
     row = sweep_row(store, result.sweep)
     assert row["config"]["source"] == imported["id"]
-    again = sw.run_sweep(db, spec)  # the same command finds the same sweep and the same imported run
+    again = sw.run_sweep(
+        RunStore.open(db), spec
+    )  # the same command finds the same sweep and the same imported run
     assert again.sweep == result.sweep and len(RunStore.open(db).list_runs("pretrain")) == 1
 
 

@@ -63,6 +63,7 @@ __all__ = [
     "config_reference",
     "distill_backbone",
     "RenderResult",
+    "RunStore",
     "check_out",
     "domain_gap",
     "eval_run",
@@ -72,6 +73,7 @@ __all__ = [
     "load_house",
     "format_diff",
     "list_runs",
+    "open_registry",
     "plan_adaptation",
     "plot",
     "pretrain",
@@ -101,11 +103,16 @@ def write_text(path: Path, text: str) -> None:
     atomic_write_bytes(Path(path), text.encode())
 
 
-def list_runs(db: Path, kind: str | None = None, checkpoints: bool = False) -> list[dict]:
+def open_registry(db: Path, must_exist: bool = False) -> RunStore:
+    """The registry a command works on, opened once and passed to every job it runs (created if new,
+    unless `must_exist`: the commands that only read it say so instead of making an empty one)."""
+    if must_exist and not Path(db).exists():
+        raise UserError(f"no registry at {db}; run `transfer pretrain` first or pass --db")
+    return RunStore.open(db)
+
+
+def list_runs(store: RunStore, kind: str | None = None, checkpoints: bool = False) -> list[dict]:
     """Every run in the registry, crashed ones marked as such; with each run's checkpoints if asked."""
-    if not Path(db).exists():
-        return []
-    store = RunStore.open(db)
     rows = store.list_runs(kind)
     if checkpoints:
         for r in rows:
@@ -138,36 +145,37 @@ def check_scale_out(cfg: Config, world: int | None = None) -> None:
     training.check_scale_out(cfg, world)
 
 
-def check_resume(run: str, db: Path, world: int | None = None) -> None:
+def check_resume(run: str, store: RunStore, world: int | None = None) -> None:
     """Fail before any rank starts if `run` cannot be resumed on `world` ranks."""
     from transfer.jobs import training
 
-    training.check_resume(run, db, world)
+    training.check_resume(run, store, world)
 
 
 def pretrain(
     cfg: Config,
-    db: Path,
+    store: RunStore | None,
     on_update: OnUpdate | None = None,
     on_start: Callable[[str], None] | None = None,
     branch: str | None = None,
 ) -> str:
-    """Train a new pretrain run (from another's checkpoint with `branch`, RUN[:STEP]); returns its id."""
+    """Train a new pretrain run (from another's checkpoint with `branch`, RUN[:STEP]); returns its id.
+    `store`: None on ranks other than 0 (the registry is rank 0's)."""
     from transfer.jobs import training
 
-    return training.pretrain(cfg, db, on_update, on_start, branch)
+    return training.pretrain(cfg, store, on_update, on_start, branch)
 
 
-def resume(run: str, db: Path, on_update: OnUpdate | None = None) -> str:
-    """Continue a crashed or failed run from its newest complete checkpoint."""
+def resume(run: str, store: RunStore | None, on_update: OnUpdate | None = None) -> str:
+    """Continue a crashed or failed run from its newest complete checkpoint (`store`: None off rank 0)."""
     from transfer.jobs import training
 
-    return training.resume(run, db, on_update)
+    return training.resume(run, store, on_update)
 
 
 def eval_run(
     run: str,
-    db: Path,
+    store: RunStore,
     domain: str | None,
     split: str,
     episodes: int,
@@ -177,7 +185,7 @@ def eval_run(
     """`transfer eval --run`: a run's checkpoint on manifest episodes, recorded as an eval run."""
     from transfer.jobs import evaluation
 
-    return evaluation.eval_run(run, db, domain, split, episodes, checkpoint, seed)
+    return evaluation.eval_run(run, store, domain, split, episodes, checkpoint, seed)
 
 
 def spawn(argv: list[str], nproc: int) -> None:
@@ -190,15 +198,15 @@ def spawn(argv: list[str], nproc: int) -> None:
 # -- adaptation and sweeps (torch) --------------------------------------------------------------
 
 
-def plan_adaptation(db: Path, request: AdaptRequest) -> AdaptPlan:
+def plan_adaptation(store: RunStore, request: AdaptRequest) -> AdaptPlan:
     """Every check of `transfer adapt`, before anything is written."""
     from transfer.jobs import adaptation
 
-    return adaptation.plan_adaptation(db, request)
+    return adaptation.plan_adaptation(store, request)
 
 
 def adapt(
-    db: Path,
+    store: RunStore | None,
     request: AdaptRequest,
     on_plan: Callable[[AdaptPlan], None] | None = None,
     on_update: OnUpdate | None = None,
@@ -207,60 +215,68 @@ def adapt(
     """`transfer adapt` on this process's rank(s): plan, train, check the frozen tensors; returns the run id."""
     from transfer.jobs import launch
 
-    return launch.adapt(db, request, on_plan, on_update, on_start)
+    return launch.adapt(store, request, on_plan, on_update, on_start)
 
 
 def sweep(
-    db: Path, spec: SweepSpec, jobs: int = 1, on_sweep: Callable[[str, int], None] | None = None
+    store: RunStore, spec: SweepSpec, jobs: int = 1, on_sweep: Callable[[str, int], None] | None = None
 ) -> SweepResult:
     """`transfer sweep`: create or resume the sweep of these settings, run its trials, finalise it; `on_sweep(id, trials)` is told the sweep first."""
     from transfer.jobs import sweep as sw
 
     return sw.run_sweep(
-        db, spec, jobs, on_sweep=(lambda s: on_sweep(s, spec.trial_count())) if on_sweep else None
+        store, spec, jobs, on_sweep=(lambda s: on_sweep(s, spec.trial_count())) if on_sweep else None
     )
 
 
 # -- representation analyses (torch) -------------------------------------------------------------
 
 
-def _analysis_target(db: Path, agents: str, domain: str, split: str, out: Path) -> tuple[RunStore, list[str]]:
-    """The registry and the agent references of an analysis, with the domain, split and `--out` checked first."""
+def _analysis_target(domain: str, split: str, out: Path, agents: str) -> list[str]:
+    """The agent references of an analysis, with the domain, split and `--out` checked first."""
     check_out(Path(out), folder=True)
     try:
         check_split(domain_spec(domain), split)
     except DomainError as e:
         raise UserError(str(e)) from None
     refs = [a.strip() for a in agents.split(",") if a.strip()]
-    return RunStore.open(db), refs
+    return refs
 
 
 def probe(
-    db: Path, agents: str, domain: str, split: str, frames: int, seed: int, out: Path
+    store: RunStore, agents: str, domain: str, split: str, frames: int, seed: int, out: Path
 ) -> tuple[dict, list[Path]]:
     """`transfer probe`: the paper's four linear probes of each agent's E and Ê; the table as md, LaTeX and JSON under `out`."""
     from transfer.analysis import jobs
 
-    store, refs = _analysis_target(db, agents, domain, split, out)
+    refs = _analysis_target(domain, split, out, agents)
     result = jobs.probe_agents(store, refs, domain, split, frames, seed)
     return result, jobs.write_probe_table(result, out)
 
 
 def neighbours(
-    db: Path, agents: str, domain: str, split: str, frames: int, queries: int, k: int, seed: int, out: Path
+    store: RunStore,
+    agents: str,
+    domain: str,
+    split: str,
+    frames: int,
+    queries: int,
+    k: int,
+    seed: int,
+    out: Path,
 ) -> list[Path]:
     """`transfer neighbours`: nearest-neighbour grids in each agent's GRU input, and codes as queries."""
     from transfer.analysis import jobs
 
-    store, refs = _analysis_target(db, agents, domain, split, out)
+    refs = _analysis_target(domain, split, out, agents)
     return jobs.neighbour_grids(store, refs, domain, split, frames, queries, k, seed, out)
 
 
-def gradcam(db: Path, agents: str, domain: str, split: str, frames: int, seed: int, out: Path) -> Path:
+def gradcam(store: RunStore, agents: str, domain: str, split: str, frames: int, seed: int, out: Path) -> Path:
     """`transfer gradcam`: XGradCAM overlays of each agent's chosen action on the same frames."""
     from transfer.analysis import jobs
 
-    store, refs = _analysis_target(db, agents, domain, split, out)
+    refs = _analysis_target(domain, split, out, agents)
     return jobs.gradcam_overlays(store, refs, domain, split, frames, seed, out)
 
 
@@ -268,12 +284,12 @@ def gradcam(db: Path, agents: str, domain: str, split: str, frames: int, seed: i
 
 
 def ship(
-    db: Path, run: str, name: str, out: Path | None = None, replace: bool = False
+    store: RunStore, run: str, name: str, out: Path | None = None, replace: bool = False
 ) -> tuple[Provenance, Path]:
     """`transfer ship`: a finished pretrain run's checkpoint as the shipped agent `pretrained:NAME`."""
     from transfer.jobs import shipping
 
-    return shipping.ship_run(db, run, name, out, replace)
+    return shipping.ship_run(store, run, name, out, replace)
 
 
 def shipped_agents() -> list[tuple[str, Provenance | None, str]]:
@@ -287,14 +303,14 @@ def shipped_agents() -> list[tuple[str, Provenance | None, str]]:
     return found
 
 
-def pack(db: Path, run: str, out: Path) -> tuple[str, int, Path]:
+def pack(store: RunStore, run: str, out: Path) -> tuple[str, int, Path]:
     """`transfer pack`: a pretrain run's checkpoint, trainer state and lineage as a folder another registry imports."""
-    return packs.pack_run(db, run, out)
+    return packs.pack_run(store, run, out)
 
 
-def pack_sweep(db: Path, sweep: str, out: Path) -> tuple[str, int, int, Path]:
+def pack_sweep(store: RunStore, sweep: str, out: Path) -> tuple[str, int, int, Path]:
     """`transfer pack --sweep`: a sweep's rows, and the checkpoints its unfinished work needs, as a folder another registry imports."""
-    return sweep_packs.pack_sweep(db, sweep, out)
+    return sweep_packs.pack_sweep(store, sweep, out)
 
 
 @dataclass(frozen=True)
@@ -308,12 +324,12 @@ class Unpacked:
     written: bool = True
 
 
-def unpack(db: Path, folder: Path) -> Unpacked:
+def unpack(store: RunStore, folder: Path) -> Unpacked:
     """`transfer unpack`: a pack's rows and checkpoints into this registry, under their own ids."""
     if sweep_packs.is_sweep_pack(folder):
-        sweep, finished, written = sweep_packs.unpack_sweep(db, folder)
+        sweep, finished, written = sweep_packs.unpack_sweep(store, folder)
         return Unpacked(sweep=sweep, finished=finished, written=written)
-    run, step = packs.unpack(db, folder)
+    run, step = packs.unpack(store, folder)
     return Unpacked(run=run, step=step)
 
 

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
 
 import torch
 from pydantic import ValidationError
@@ -110,9 +109,8 @@ def _target_config(
     return cfg
 
 
-def plan_adaptation(db: Path, request: AdaptRequest) -> AdaptPlan:
+def plan_adaptation(store: RunStore, request: AdaptRequest) -> AdaptPlan:
     """Every check of `adapt`, and the pruned weights; raises UserError before anything is written."""
-    store = RunStore.open(db)
     source, domain, seed = request.source, request.domain, request.seed
     row, ck_row = source_checkpoint(store, source)
     refuse_oracle(row, request.allow_oracle)
@@ -178,7 +176,7 @@ def build_adapted(plan: AdaptPlan) -> tuple[EmbCLIPPolicy, dict[str, dict[str, i
 
 def adapt(
     plan: AdaptPlan,
-    db: Path,
+    store: RunStore,
     on_update: OnUpdate | None = None,
     on_start: Callable[[str], None] | None = None,
 ) -> str:
@@ -186,9 +184,8 @@ def adapt(
     policy, _ = build_adapted(plan)
     # the same plan again (idempotent), and the snapshot of what it froze
     check = freeze_guard(policy, policy.parameter_groups(), plan.freeze)
-    store = RunStore.open(db)
     run = store.create_run("adapt", plan.cfg.model_dump(mode="json"), plan.cfg.run.seed, parent=plan.source)
     if on_start:
         on_start(run)
-    train_run(store, run, plan.cfg, policy, db, None, on_update, after=check)
+    train_run(store, run, plan.cfg, policy, None, on_update, after=check)
     return run

@@ -20,7 +20,6 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -371,7 +370,7 @@ def stored_eval(
 
 def eval_run(
     run: str,
-    db: Path,
+    store: RunStore,
     domain: str | None,
     split: str,
     episodes: int,
@@ -381,7 +380,6 @@ def eval_run(
     """`transfer eval --run`: a run's checkpoint on manifest episodes, recorded as an eval run.
     `--run RUN:STEP` names the step as `adapt --from` and `sweep --from` do; with `--checkpoint`
     as well, the two must agree."""
-    store = RunStore.open(db)
     run, step_ref = split_ref(resolve_shipped(store, run))
     if step_ref:
         if checkpoint not in ("latest", step_ref):

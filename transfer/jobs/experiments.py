@@ -37,7 +37,7 @@ SPLITS = {"goal": split_by_goal}
 
 
 def export(
-    db: Path,
+    store: RunStore,
     sweeps: list[str],
     runs: list[str],
     fmt: str,
@@ -56,9 +56,6 @@ def export(
         raise UserError(f"unknown --by {by!r}; allowed: {', '.join(SPLITS)}")
     if out is not None and Path(out).is_dir():
         raise UserError(f"--out {out} is a directory; give a file path")
-    if not Path(db).exists():
-        raise UserError(f"no registry at {db}; run `transfer pretrain` first or pass --db")
-    store = RunStore.open(db)
     for source in [run_of(sweep_config(store, s)["source"]) for s in sweeps] + [
         pretrain_id(store, r) for r in runs
     ]:
@@ -79,11 +76,10 @@ OPTIONAL_PLOTS = {
 }
 
 
-def plot(db: Path, sweeps: list[str], out_dir: Path) -> dict[str, Path]:
+def plot(store: RunStore, sweeps: list[str], out_dir: Path) -> dict[str, Path]:
     """Curves (pretraining and adaptation SR), code usage heatmaps, top-down maps, codebook.json."""
     if not sweeps:
         raise UserError("give at least one --sweep ID (see `transfer sweep`)")
-    store = RunStore.open(db)
     out_dir = Path(out_dir)
     cfgs = {s: sweep_config(store, s) for s in sweeps}
     pre: dict[str, list[str]] = {}

@@ -20,7 +20,6 @@ import socket
 import sys
 import uuid
 from collections.abc import Callable, Iterator
-from pathlib import Path
 
 from torch.distributed.elastic.multiprocessing.errors import ChildFailedError
 from torch.distributed.launcher.api import LaunchConfig, elastic_launch
@@ -31,6 +30,7 @@ from transfer.jobs.adaptation import adapt as adapt_run
 from transfer.jobs.adaptation import build_adapted, plan_adaptation
 from transfer.learn.ppo import distributed
 from transfer.requests import AdaptRequest
+from transfer.runs.store import RunStore
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -87,19 +87,22 @@ def spawn(argv: list[str], nproc: int) -> None:
 
 
 def adapt(
-    db: Path,
+    store: RunStore | None,
     request: AdaptRequest,
     on_plan: Callable | None = None,
     on_update: Callable | None = None,
     on_start: Callable[[str], None] | None = None,
 ) -> str:
-    """`transfer adapt` on every rank alike: rank 0 plans (reads the registry), all train, rank 0 writes."""
+    """`transfer adapt` on every rank alike: rank 0 plans (reads the registry), all train, rank 0 writes.
+    `store`: the registry, on rank 0 (the others pass None)."""
     try:
         distributed.setup()
         plan = error = None
         if distributed.is_main():
             try:
-                plan = plan_adaptation(db, request)
+                if store is None:
+                    raise UserError("rank 0 needs the registry; allowed: a --db registry on rank 0")
+                plan = plan_adaptation(store, request)
                 training.check_scale_out(plan.cfg)
             except UserError as e:
                 error = str(e)
@@ -109,13 +112,13 @@ def adapt(
         distributed.setup(plan.cfg.run.dist_timeout_s, plan.cfg.run.device)
         if on_plan:
             on_plan(plan)
-        if distributed.is_main():
-            return adapt_run(plan, db, on_update=on_update, on_start=on_start)
+        if distributed.is_main() and store is not None:
+            return adapt_run(plan, store, on_update=on_update, on_start=on_start)
         # the same weights and freezing as rank 0's; the frozen check is rank 0's
         policy, _ = build_adapted(plan)
         # rank 0 writes
         return training.train_run(
-            store=None, run=None, cfg=plan.cfg, policy=policy, db=db, start=None, on_update=None
+            store=None, run=None, cfg=plan.cfg, policy=policy, start=None, on_update=None
         )
     finally:
         distributed.shutdown()

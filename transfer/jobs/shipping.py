@@ -120,7 +120,7 @@ def _swap_in(tmp: Path, final: Path, replace: bool, name: str) -> None:
 
 
 def ship_run(
-    db: Path, ref: str, name: str, root: Path | None = None, replace: bool = False
+    store: RunStore, ref: str, name: str, root: Path | None = None, replace: bool = False
 ) -> tuple[Provenance, Path]:
     """Write `ref`'s checkpoint as the shipped agent `name` under `root`; returns its provenance and folder."""
     if not NAME.fullmatch(name):
@@ -131,7 +131,6 @@ def ship_run(
     final = root / name
     if final.exists() and not replace:
         raise UserError(f"--name {name}: {final} exists; pass --replace to overwrite it")
-    store = RunStore.open(db)
     row, ck_row = source_checkpoint(store, ref, "--run")
     config: dict[str, Any] = row["config"]
     if is_oracle(config):

@@ -16,7 +16,6 @@ import multiprocessing as mp
 import os
 import time
 from dataclasses import asdict, dataclass, field, replace
-from pathlib import Path
 from typing import Any
 
 import torch
@@ -52,14 +51,13 @@ def open_sweep(store: RunStore, spec: SweepSpec) -> str:
 # -- trials ----------------------------------------------------------------------------------
 
 
-def run_trial(db: Path, spec: SweepSpec, sweep: str, lr: float, seed: int) -> None:
+def run_trial(store: RunStore, spec: SweepSpec, sweep: str, lr: float, seed: int) -> None:
     """Adapt with (lr, seed), score the result on val, record both on the trial row."""
-    store = RunStore.open(db)
     try:
         # The adapt run's own end-of-training evaluation is the trial's val score (its last checkpoint).
         overrides = [*spec.overrides, f"run.eval_episodes={spec.val_episodes}"]
-        plan = plan_adaptation(db, spec.adapt_request(lr, seed, tuple(overrides)))
-        run = adapt(plan, db, on_start=lambda r: sweeps.set_trial(store, sweep, lr, seed, {"run": r}))
+        plan = plan_adaptation(store, spec.adapt_request(lr, seed, tuple(overrides)))
+        run = adapt(plan, store, on_start=lambda r: sweeps.set_trial(store, sweep, lr, seed, {"run": r}))
         eval_id = store.get(run)["summary"]["val_eval"]
         summary = store.get(eval_id)["summary"]
     except Exception as e:
@@ -87,13 +85,12 @@ def run_trial(db: Path, spec: SweepSpec, sweep: str, lr: float, seed: int) -> No
     )
 
 
-def work(db: Path, spec: SweepSpec, sweep: str) -> int:
+def work(store: RunStore, spec: SweepSpec, sweep: str) -> int:
     """Claim and run trials until none is pending; returns how many this process ran."""
-    store = RunStore.open(db)
     done = 0
     while (trial := sweeps.claim_trial(store, sweep)) is not None:
         try:
-            run_trial(db, spec, sweep, *trial)
+            run_trial(store, spec, sweep, *trial)
         except Exception:
             pass
         done += 1
@@ -108,10 +105,11 @@ def trial_threads(jobs: int, cpus: int | None = None) -> int:
 
 
 def _worker(db: str, spec: dict, sweep: str, threads: int) -> None:
+    """A trial process: its own connection to the registry file, opened once."""
     torch.set_num_threads(threads)
     # tuples, as the frozen spec holds them
     fields: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in spec.items()}
-    work(Path(db), SweepSpec(**fields), sweep)
+    work(RunStore.open(db), SweepSpec(**fields), sweep)
 
 
 # -- the sweep -------------------------------------------------------------------------------
@@ -140,9 +138,8 @@ def chosen_lr(rows: list[dict], spec: SweepSpec) -> float:
     return best_lr([r for r in rows if r["seed"] in spec.choice_seeds()])
 
 
-def finalise(db: Path, spec: SweepSpec, sweep: str) -> None:
+def finalise(store: RunStore, spec: SweepSpec, sweep: str) -> None:
     """Best lr on val; its trials and the zero-shot source on test (only what is not scored yet)."""
-    store = RunStore.open(db)
     rows = sweeps.trials(store, sweep)
     lr = chosen_lr(rows, spec)
     for t in (t for t in rows if t["lr"] == lr and t["test_eval"] is None):
@@ -200,38 +197,44 @@ def _val_means(rows: list[dict], spec: SweepSpec) -> dict[float, dict[str, float
     return out
 
 
-def run_sweep(db: Path, spec: SweepSpec, jobs: int = 1, on_sweep=None, wait_s: float = 3600.0) -> SweepResult:
+def run_sweep(
+    store: RunStore, spec: SweepSpec, jobs: int = 1, on_sweep=None, wait_s: float = 3600.0
+) -> SweepResult:
     """Create or resume the sweep, run its trials `jobs` at a time, then finalise it."""
     if jobs < 1:
         raise UserError(f"--jobs must be at least 1, got {jobs}")
     # A shipped agent's name becomes its run id here, so the sweep's key, its trials and the
     # table all name the run (and a rerun of the same command finds the same sweep).
-    spec = replace(spec, source=resolve_shipped(RunStore.open(db), spec.source))
+    spec = replace(spec, source=resolve_shipped(store, spec.source))
     # bad input (and a checkpoint of another architecture) fails here
-    build_adapted(plan_adaptation(db, spec.adapt_request(spec.lrs[0])))
-    store = RunStore.open(db)
+    build_adapted(plan_adaptation(store, spec.adapt_request(spec.lrs[0])))
     sweep = open_sweep(store, spec)
     if on_sweep:
         on_sweep(sweep)
-    run_trials(db, spec, sweep, jobs)
+    run_trials(store, spec, sweep, jobs)
     if spec.later_seeds():
         # The lr is chosen once every trial it is chosen on is done; then the later seeds run at it.
         # Two processes on one sweep add the same rows (the insert ignores the second).
         sweeps.add_trials(
             store, sweep, (chosen_lr(_settled(store, sweep, wait_s), spec),), spec.later_seeds()
         )
-        run_trials(db, spec, sweep, jobs)
-    return _finish(db, spec, sweep, wait_s)
+        run_trials(store, spec, sweep, jobs)
+    return _finish(store, spec, sweep, wait_s)
 
 
-def run_trials(db: Path, spec: SweepSpec, sweep: str, jobs: int) -> None:
-    """Run the pending trials, `jobs` processes at a time (1: in this process)."""
+def run_trials(store: RunStore, spec: SweepSpec, sweep: str, jobs: int) -> None:
+    """Run the pending trials, `jobs` processes at a time (1: in this process); each process opens the
+    registry file for itself (a connection is not shared across processes)."""
     if jobs == 1:
-        work(db, spec, sweep)
+        work(store, spec, sweep)
         return
+    if store.path is None:
+        raise UserError(
+            "--jobs above 1 shares the registry between processes; allowed: a registry file, not :memory:"
+        )
     ctx = mp.get_context("spawn")
     procs = [
-        ctx.Process(target=_worker, args=(str(db), asdict(spec), sweep, trial_threads(jobs)))
+        ctx.Process(target=_worker, args=(str(store.path), asdict(spec), sweep, trial_threads(jobs)))
         for _ in range(jobs)
     ]
     for p in procs:
@@ -262,15 +265,14 @@ def _settled(store: RunStore, sweep: str, wait_s: float) -> list[dict]:
         time.sleep(0.5)
 
 
-def _finish(db: Path, spec: SweepSpec, sweep: str, wait_s: float) -> SweepResult:
-    store = RunStore.open(db)
+def _finish(store: RunStore, spec: SweepSpec, sweep: str, wait_s: float) -> SweepResult:
     deadline = time.time() + wait_s
     while True:
         _settled(store, sweep, max(0.0, deadline - time.time()))
         if sweeps.sweep_row(store, sweep)["status"] == "finished":
             break
         if sweeps.claim_finaliser(store, sweep):
-            finalise(db, spec, sweep)
+            finalise(store, spec, sweep)
             break
         if time.time() > deadline:
             raise UserError(f"sweep {sweep}: another process is still finalising it after {wait_s:.0f} s")

@@ -97,7 +97,7 @@ def check_scale_out(cfg: Config, world: int | None = None) -> None:
 
 def pretrain(
     cfg: Config,
-    db: Path,
+    store: RunStore | None,
     on_update: OnUpdate | None = None,
     on_start: Callable[[str], None] | None = None,
     branch: str | None = None,
@@ -108,15 +108,18 @@ def pretrain(
     step counters, sampling generator and goal-in-view head, as a resume would, under this
     config. Two branches of one checkpoint share everything before it, so a switch that acts
     only later (ppo.rl_lr, or anything after an imitation warm-up's end) is compared on the
-    very same warm-up."""
+    very same warm-up.
+
+    `store`: the registry, on rank 0 (the others pass None: the registry is rank 0's)."""
     try:
         distributed.setup(cfg.run.dist_timeout_s, cfg.run.device)  # a no-op outside torchrun / --nproc
         check_scale_out(cfg)
         policy = build_policy(cfg)  # a missing backbone file fails here, before the run exists
-        store = run = None
+        run = None
         start: Path | None = None
         if distributed.is_main():
-            store = RunStore.open(db)
+            if store is None:
+                raise UserError("rank 0 needs the registry; allowed: a --db registry on rank 0")
             config = cfg.model_dump(mode="json")
             began = None
             if branch is not None:
@@ -132,38 +135,40 @@ def pretrain(
             if on_start:
                 on_start(run)
         start = distributed.broadcast_object(start)
-        return train_run(store, run, cfg, policy, db, start, on_update)
+        return train_run(store if distributed.is_main() else None, run, cfg, policy, start, on_update)
     finally:
         distributed.shutdown()
 
 
-def check_resume(run: str, db: Path, world: int | None = None) -> tuple[RunStore, dict]:
-    """The store and row of a run that can be resumed (on `world` ranks); UserError otherwise."""
-    store = RunStore.open(db)
+def check_resume(run: str, store: RunStore, world: int | None = None) -> dict:
+    """The row of a run that can be resumed (on `world` ranks); UserError otherwise."""
     row = store.get(run)
     if row["status"] == "finished":
         raise UserError(f"run {run} is finished; nothing to resume")
     if row["status"] == "running":
         raise UserError(f"run {run} is still running (pid {row['pid']}); resume it after it stops")
     check_scale_out(Config.model_validate(row["config"]), world)
-    return store, row
+    return row
 
 
-def _reopen(run: str, db: Path) -> tuple[RunStore, dict, Path | None]:
-    store, row = check_resume(run, db)
+def _reopen(run: str, store: RunStore) -> tuple[dict, Path | None]:
+    row = check_resume(run, store)
     latest = store.latest_checkpoint(run)
     store.reopen(run)
-    return store, row["config"], Path(latest["path"]) if latest else None
+    return row["config"], Path(latest["path"]) if latest else None
 
 
-def resume(run: str, db: Path, on_update: OnUpdate | None = None) -> str:
-    """Continue a crashed or failed run from its newest complete checkpoint (on every rank of this launch)."""
+def resume(run: str, store: RunStore | None, on_update: OnUpdate | None = None) -> str:
+    """Continue a crashed or failed run from its newest complete checkpoint (on every rank of this launch).
+    `store`: the registry, on rank 0 (the others pass None)."""
     try:
         distributed.setup()
-        store, found, error = None, None, None
+        found, error = None, None
         if distributed.is_main():
             try:
-                store, *found = _reopen(run, db)
+                if store is None:
+                    raise UserError("rank 0 needs the registry; allowed: a --db registry on rank 0")
+                found = _reopen(run, store)
             except UserError as e:
                 error = str(e)
         # the others read the config and checkpoint rank 0 found
@@ -180,7 +185,9 @@ def resume(run: str, db: Path, on_update: OnUpdate | None = None) -> str:
             after = freeze_guard(
                 policy, policy.parameter_groups(), FreezePlan(cfg.adapt.frozen, cfg.adapt.trainable)
             )
-        return train_run(store, run, cfg, policy, db, start, on_update, after=after)
+        return train_run(
+            store if distributed.is_main() else None, run, cfg, policy, start, on_update, after=after
+        )
     finally:
         distributed.shutdown()
 
@@ -190,7 +197,6 @@ def train_run(
     run: str | None,
     cfg: Config,
     policy: EmbCLIPPolicy,
-    db: Path,
     start: Path | None,
     on_update: OnUpdate | None,
     after: Callable[[], dict] | None = None,
@@ -228,13 +234,17 @@ def train_run(
         every = cfg.run.checkpoint_every
         next_save = (trainer.step // every + 1) * every
         saved_at = trainer.step if start is not None else -1
-        folder = checkpoint_dir(db, run)
+        folder = checkpoint_dir(store.path, run) if store is not None and store.path is not None else None
+        if store is not None and folder is None:
+            raise UserError(
+                "a run's checkpoints live beside its registry; allowed: a registry file, not :memory:"
+            )
 
         def save(metrics: dict[str, float]) -> None:
             nonlocal saved_at
             extra = trainer.state()  # gathers every rank's sampling RNG
             distributed.verify_identical(policy)  # a checkpoint stands for every rank
-            if store is not None:
+            if store is not None and folder is not None:  # rank 0 writes
                 path = save_checkpoint(
                     folder,
                     trainer.step,
@@ -244,7 +254,7 @@ def train_run(
                     extra,
                 )
                 store.add_checkpoint(run, trainer.step, path, metrics)
-                prune(store, db, run, cfg.run.keep_checkpoints)
+                prune(store, run, cfg.run.keep_checkpoints)
             saved_at = trainer.step
 
         def step(stats: UpdateStats) -> None:
@@ -293,7 +303,8 @@ def train_run(
         latest = store.latest_checkpoint(run) if store is not None else None
         if store is not None:
             store.fail(run, f"interrupted at step {reached}")
-        raise RunInterrupted(run, reached, latest["step"] if latest else None, db) from None
+        where = store.path if store is not None else None
+        raise RunInterrupted(run, reached, latest["step"] if latest else None, where) from None
     except BaseException as e:
         if store is not None:
             store.fail(run, f"{type(e).__name__}: {e}".splitlines()[0])

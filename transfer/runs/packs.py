@@ -70,13 +70,12 @@ def pack_rows(store: RunStore, run: str, step: int) -> tuple[list[dict[str, Any]
     return rows, metrics
 
 
-def pack_run(db: Path, ref: str, out: Path) -> tuple[str, int, Path]:
+def pack_run(store: RunStore, ref: str, out: Path) -> tuple[str, int, Path]:
     """Write run `ref` (RUN or RUN:STEP, a pretrain run of any status) as the pack folder `out`;
     returns (run, step, folder). Nothing is left at `out` if it fails."""
     out = Path(out)
     if out.exists():
         raise UserError(f"--out {out}: exists; allowed: a path that does not exist yet")
-    store = RunStore.open(db)
     run, step = split_ref(ref)
     row = store.get(run)
     if row["kind"] != "pretrain":
@@ -157,13 +156,12 @@ def same_run(mine: dict[str, Any], theirs: dict[str, Any]) -> bool:
     return all(value(mine, k) == value(theirs, k) for k in IDENTITY)
 
 
-def unpack(db: Path, folder: Path) -> tuple[str, int]:
-    """Import the pack `folder` into the registry `db`: its runs under their own ids, their metrics,
+def unpack(store: RunStore, folder: Path) -> tuple[str, int]:
+    """Import the pack `folder` into the registry `store`: its runs under their own ids, their metrics,
     and its checkpoint copied into the registry's folder. Returns (run, step). Importing the same
     pack again changes nothing; a registry holding another run under one of its ids is refused."""
     pack = read_pack(folder)
     run, step = pack["run"], pack["step"]
-    store = RunStore.open(db)
     if store.path is None:
         raise UserError("a pack is unpacked into a registry file; allowed: --db PATH")
     ids = {p["id"] for p in pack["runs"]}
@@ -172,14 +170,14 @@ def unpack(db: Path, folder: Path) -> tuple[str, int]:
         mine = present.get(theirs["id"])
         if mine is not None and not same_run(mine, theirs):
             raise UserError(
-                f"--db {db}: holds another run {theirs['id']} (its config, commit or start differ from the pack's); allowed: a registry without it"
+                f"--db {store.path}: holds another run {theirs['id']} (its config, commit or start differ from the pack's); allowed: a registry without it"
             )
     if run in present:
         if step in {c["step"] for c in store.checkpoints(run)}:
             return run, step  # this pack, imported before
         # The run went on here, or another pack of it came in: two histories must not mix.
         raise UserError(
-            f"--db {db}: already holds run {run} at other steps; allowed: a registry without it (or the same pack again)"
+            f"--db {store.path}: already holds run {run} at other steps; allowed: a registry without it (or the same pack again)"
         )
     final = checkpoint_dir(store.path, run) / f"step-{step:012d}"
     if final.exists():

@@ -20,14 +20,16 @@ def to_drop(steps: list[int], keep: int, named: set[int]) -> list[int]:
     return [s for s in sorted(steps) if s not in newest and s not in named]
 
 
-def prune(store: RunStore, db: Path, run: str, keep: int | None) -> list[int]:
+def prune(store: RunStore, run: str, keep: int | None) -> list[int]:
     """Delete `run`'s checkpoints beyond its newest `keep` (None: keep all); returns the steps deleted."""
     if keep is None:
         return []
     named = store.named_checkpoints(run)
     if named is None:
         return []
-    own = checkpoint_dir(db, run).resolve()
+    if store.path is None:  # an in-memory registry has no checkpoint folder of its own
+        return []
+    own = checkpoint_dir(store.path, run).resolve()
     rows = {c["step"]: Path(c["path"]) for c in store.checkpoints(run)}
     dropped = []
     for step in to_drop(list(rows), keep, named):

@@ -231,6 +231,12 @@ class RunStore:
     def close(self) -> None:
         self.db.close()
 
+    def __enter__(self) -> RunStore:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
     @contextlib.contextmanager
     def write(self) -> Iterator[Database]:
         # Not db.atomic(): its deferred BEGIN reads the schema before writing, and in WAL mode a

@@ -161,13 +161,12 @@ def sweep_rows(store: RunStore, sweep: str) -> dict[str, Any]:
     }
 
 
-def pack_sweep(db: Path, sweep: str, out: Path) -> tuple[str, int, int, Path]:
+def pack_sweep(store: RunStore, sweep: str, out: Path) -> tuple[str, int, int, Path]:
     """Write `sweep` (finished or not) as the pack folder `out`; returns (sweep, finished trials,
     checkpoints carried, folder). Nothing is left at `out` if it fails."""
     out = Path(out)
     if out.exists():
         raise UserError(f"--out {out}: exists; allowed: a path that does not exist yet")
-    store = RunStore.open(db)
     doc = sweep_rows(store, sweep)
     carry: dict[str, Path] = {}
     source_path = Path(doc["source"].pop("path"))  # where it lies here says nothing elsewhere
@@ -249,13 +248,12 @@ def _shipped_source(doc: dict[str, Any]) -> Path:
     return checkpoint
 
 
-def unpack_sweep(db: Path, folder: Path) -> tuple[str, int, bool]:
-    """Import the sweep pack `folder` into the registry `db`; returns (sweep, finished trials,
+def unpack_sweep(store: RunStore, folder: Path) -> tuple[str, int, bool]:
+    """Import the sweep pack `folder` into the registry `store`; returns (sweep, finished trials,
     whether anything was written). The same pack again changes nothing; a registry that holds the
     sweep with other finished trials, or other runs under the pack's ids, is refused."""
     folder = Path(folder)
     doc = read_sweep_pack(folder)
-    store = RunStore.open(db)
     if store.path is None:
         raise UserError("a pack is unpacked into a registry file; allowed: --db PATH")
     sweep = doc["sweep"]["id"]
@@ -268,14 +266,14 @@ def unpack_sweep(db: Path, folder: Path) -> tuple[str, int, bool]:
         if held[0]["key"] == doc["sweep"]["key"] and all(ours.get(k) == run for k, run in finished.items()):
             return sweep, len(ours), False  # this pack (or a later one of the sweep), imported before
         raise UserError(
-            f"--db {db}: already holds sweep {sweep} with other finished trials; allowed: a registry without it (or the same pack again)"
+            f"--db {store.path}: already holds sweep {sweep} with other finished trials; allowed: a registry without it (or the same pack again)"
         )
     present = {r["id"]: r for r in _select(store, "runs", "id", [r["id"] for r in doc["runs"]])}
     for theirs in doc["runs"]:
         mine = present.get(theirs["id"])
         if mine is not None and not same_run(mine, theirs):
             raise UserError(
-                f"--db {db}: holds another run {theirs['id']} (its config, commit or start differ from the pack's); allowed: a registry without it"
+                f"--db {store.path}: holds another run {theirs['id']} (its config, commit or start differ from the pack's); allowed: a registry without it"
             )
     source, step, imported = doc["source"]["run"], int(doc["source"]["step"]), doc["source"]["imported"]
     copies: dict[str, tuple[Path, int]] = {}  # run -> (checkpoint folder to copy in, step)
@@ -286,7 +284,7 @@ def unpack_sweep(db: Path, folder: Path) -> tuple[str, int, bool]:
             other = store.imported_run(imported)
             if other:
                 raise UserError(
-                    f"--db {db}: holds {PREFIX}{imported.partition(':')[0]} as run {other}, the pack as run {source}; "
+                    f"--db {store.path}: holds {PREFIX}{imported.partition(':')[0]} as run {other}, the pack as run {source}; "
                     "allowed: a registry that has not imported it yet (unpack sweep packs into a new registry first)"
                 )
             copies[source] = (_shipped_source(doc), step)
