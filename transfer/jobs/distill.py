@@ -11,12 +11,12 @@ predicted oracle map and the hidden features behind it (see `transfer.learn.back
 
 The weights ship with their provenance (the command, the commit, frames, scores) and a sha256 of
 their tensors in the safetensors metadata; `transfer.learn.backbones` refuses a file whose tensors do not
-hash to it. Pure parts (`augment`, `oracle_targets`, `distill_loss`) are apart from rendering.
+hash to it. Pure parts (`augment`, `oracle_targets`, `distill_loss`) are apart from rendering; the
+fitting loop, the frame sharding and the safetensors writing are `transfer.jobs.fitting`'s, shared with seg_cnn.
 """
 
 from __future__ import annotations
 
-import json
 import subprocess
 import time
 from collections.abc import Callable
@@ -27,16 +27,13 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
-from domains.geometry import Pose
 from domains.registry import make_env
 from domains.semantic import N_CLASSES
 from domains.spec import GOAL_CATEGORIES
 from domains.task import EpisodeOptions
-from transfer.io import atomic_write_bytes
-from transfer.jobs.visual_pretraining import collect_sharded
-from transfer.learn.backbones import SemanticOracle, SemCNN, tensors_sha256
+from transfer.jobs import fitting
+from transfer.learn.backbones import SemanticOracle, SemCNN
 
-HORIZONS = (0, 0, 0, 30, -30)  # mostly level, as agents mostly look; some up and down views
 N_NEAR = len(GOAL_CATEGORIES)
 
 
@@ -62,16 +59,10 @@ def collect(
         observation="semantic",
         episodes=EpisodeOptions(episodes_per_house=per_house, min_start_distance=-1.0),
     )
-    rng = np.random.default_rng(seed)
     rgb = np.zeros((frames, resolution, resolution, 3), np.uint8)
     sem = np.zeros_like(rgb)
-    env.reset(seed=seed)
     try:
-        for i in range(frames):
-            env.reset()  # a new start in the same house until `per_house` frames, then a new house
-            ep = env.episode
-            assert ep is not None
-            pose = Pose(ep.pose.x, ep.pose.y, ep.pose.heading, int(rng.choice(HORIZONS)))
+        for i, _, pose in fitting.views(env, frames, seed):
             rgb[i] = env.sim.render(pose, env.domain.motion.turn_deg).rgb
             sem[i] = env.observe(pose)  # the semantic frame of the same pose
     finally:
@@ -87,7 +78,7 @@ def collect_parallel(
     domain: str, split: str, frames: int, resolution: int, seed: int, workers: int
 ) -> PairSet:
     """`collect` split over `workers` processes, as seg_cnn's frames are."""
-    return collect_sharded(collect, _merge, domain, split, frames, resolution, seed, workers)
+    return fitting.collect_sharded(collect, _merge, domain, split, frames, resolution, seed, workers)
 
 
 def augment(x: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
@@ -131,26 +122,26 @@ def distill_loss(pred_logits: torch.Tensor, target: torch.Tensor) -> tuple[torch
 
 def evaluate(net: SemCNN, data: PairSet, batch: int = 512) -> dict[str, float]:
     """Scores against the oracle on a frame set: the loss terms, and per-cell goal-presence precision / recall at 0.5."""
-    net.eval()
-    sums = {"ce": 0.0, "near": 0.0, "depth": 0.0}
-    tp = fp = fn = 0.0
-    with torch.no_grad():
-        for i in range(0, len(data.rgb), batch):
-            x = torch.from_numpy(data.rgb[i : i + batch]).permute(0, 3, 1, 2).float().div_(255.0)
-            t = oracle_targets(torch.from_numpy(data.semantic[i : i + batch]))
-            logits = net.logits(x)
-            _, parts = distill_loss(logits, t)
-            for k in sums:
-                sums[k] += parts[k] * len(x)
-            # the goal categories' predicted fractions
-            pred = torch.softmax(logits[:, :N_CLASSES], 1)[:, 1 : 1 + N_NEAR]
-            p, y = pred >= 0.5, t[:, 1 : 1 + N_NEAR] >= 0.5
-            tp, fp, fn = tp + float((p & y).sum()), fp + float((p & ~y).sum()), fn + float((~p & y).sum())
+
+    def sums(rows: slice) -> dict[str, float]:
+        x = fitting.as_input(torch.from_numpy(data.rgb[rows]))
+        t = oracle_targets(torch.from_numpy(data.semantic[rows]))
+        logits = net.logits(x)
+        _, parts = distill_loss(logits, t)
+        # the goal categories' predicted fractions
+        pred = torch.softmax(logits[:, :N_CLASSES], 1)[:, 1 : 1 + N_NEAR]
+        return {
+            **{k: v * len(x) for k, v in parts.items()},
+            **fitting.confusion(pred >= 0.5, t[:, 1 : 1 + N_NEAR] >= 0.5),
+        }
+
+    totals = fitting.held_out_sums(net, len(data.rgb), batch, sums)
     n = len(data.rgb)
+    precision, recall = fitting.precision_recall(totals)
     return {
-        **{k: v / n for k, v in sums.items()},
-        "goal_precision": tp / max(tp + fp, 1.0),
-        "goal_recall": tp / max(tp + fn, 1.0),
+        **{k: totals[k] / n for k in ("ce", "near", "depth")},
+        "goal_precision": precision,
+        "goal_recall": recall,
     }
 
 
@@ -164,31 +155,30 @@ def train(
     on_epoch: Callable[[int, dict[str, float]], None] | None = None,
 ) -> tuple[SemCNN, list[dict[str, float]]]:
     """Fit SemCNN to the oracle maps of `data` (augmented RGB in, exact oracle map out); returns the frozen net and per-epoch scores."""
-    gen = torch.Generator().manual_seed(seed)
-    torch.manual_seed(seed)
+    gen = fitting.seeded(seed)  # before the net, which initialises from torch's global generator
     net = SemCNN(trainable=True)
-    opt = torch.optim.Adam(net.parameters(), lr=lr)
-    steps = epochs * ((len(data.rgb) + batch - 1) // batch)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=0.1)
     rgb, sem = torch.from_numpy(data.rgb), torch.from_numpy(data.semantic)
-    history: list[dict[str, float]] = []
-    for epoch in range(epochs):
-        net.train()
-        t0, total, seen = time.perf_counter(), 0.0, 0
-        for idx in torch.randperm(len(rgb), generator=gen).split(batch):
-            x = augment(rgb[idx].permute(0, 3, 1, 2).float().div_(255.0), gen)
-            loss, _ = distill_loss(net.logits(x), oracle_targets(sem[idx]))
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            sched.step()
-            total, seen = total + float(loss.detach()) * len(idx), seen + len(idx)
-        row = {"epoch": float(epoch + 1), "train_loss": total / seen, "seconds": time.perf_counter() - t0}
-        if val is not None:
-            row.update({f"val_{k}": v for k, v in evaluate(net, val).items()})
-        history.append(row)
-        if on_epoch:
-            on_epoch(epoch + 1, row)
+
+    def loss(idx: torch.Tensor) -> torch.Tensor:
+        x = augment(fitting.as_input(rgb[idx]), gen)  # its draws follow the epoch's permutation
+        return distill_loss(net.logits(x), oracle_targets(sem[idx]))[0]
+
+    history = fitting.fit(
+        net,
+        net.parameters(),
+        len(rgb),
+        loss,
+        gen,
+        epochs=epochs,
+        lr=lr,
+        batch=batch,
+        loss_name="train_loss",
+        schedule=lambda opt, steps: torch.optim.lr_scheduler.OneCycleLR(
+            opt, max_lr=lr, total_steps=steps, pct_start=0.1
+        ),
+        score=None if val is None else lambda: evaluate(net, val),
+        on_epoch=on_epoch,
+    )
     return net.freeze(), history
 
 
@@ -210,13 +200,7 @@ def _commit() -> str:
 
 def save(net: SemCNN, path: Path, meta: dict) -> Path:
     """The weights as safetensors, the provenance and the tensors' sha256 in its metadata (what loading checks)."""
-    from safetensors.torch import save as to_bytes
-
-    tensors = {k: v.contiguous() for k, v in net.state_dict().items()}
-    meta = {**meta, "tensors_sha256": tensors_sha256(tensors)}
-    return atomic_write_bytes(
-        Path(path), to_bytes(tensors, metadata={"transfer": json.dumps(meta, sort_keys=True)})
-    )
+    return fitting.save_weights(net, path, meta, hashed=True)
 
 
 def distill_backbone(
@@ -233,18 +217,9 @@ def distill_backbone(
 ) -> dict:
     """Collect train-split pairs (val-split ones to score on), fit, save `out`; returns the provenance written."""
     t0 = time.perf_counter()
-    data = collect_parallel(domain, "train", frames, resolution, seed, workers)
-    val = collect_parallel(domain, "val", val_frames, resolution, seed + 1, workers) if val_frames else None
+    data, val = fitting.collect_splits(collect, _merge, domain, frames, val_frames, resolution, seed, workers)
     log(f"collected {frames} train and {val_frames} val frame pairs in {time.perf_counter() - t0:.0f} s")
-    net, history = train(
-        data,
-        epochs=epochs,
-        seed=seed,
-        val=val,
-        on_epoch=lambda e, r: log(
-            f"epoch {e}/{epochs}: " + ", ".join(f"{k} {v:.4f}" for k, v in r.items() if k != "epoch")
-        ),
-    )
+    net, history = train(data, epochs=epochs, seed=seed, val=val, on_epoch=fitting.epoch_logger(epochs, log))
     meta = {
         "backbone": "sem_cnn",
         "domain": domain,

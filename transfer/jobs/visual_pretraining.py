@@ -9,34 +9,30 @@ With no hub download allowed, the stand-in for CLIP is a CNN taught, from the si
 segmentation, which of the 16 goal categories covers each cell of the 7 x 7 map the policy
 reads. It is trained once on training-split houses only, then frozen like any backbone.
 
-Pure parts (`cell_targets`) are separate from the ones that render or train.
+Pure parts (`cell_targets`) are separate from the ones that render or train; the fitting loop,
+the frame sharding and the safetensors writing are `transfer.jobs.fitting`'s, shared with sem_cnn.
 """
 
 from __future__ import annotations
 
-import json
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TypeVar
 
 import numpy as np
 import torch
 from torch import nn
 from torch.nn import functional as F
 
-from domains.geometry import Pose
 from domains.registry import make_env
 from domains.sim import relabel
 from domains.spec import GOAL_CATEGORIES
 from domains.task import EpisodeOptions
-from transfer.io import atomic_write_bytes
+from transfer.jobs import fitting
 from transfer.learn.backbones import RANDOM_CNN_SEED, SmallCNN
 
-T = TypeVar("T")
 GRID = 7  # the policy's map is 7 x 7 whatever the frame size
-HORIZONS = (0, 0, 0, 30, -30)  # mostly level, as agents mostly look; some up and down views
 
 
 @dataclass
@@ -78,20 +74,15 @@ def collect(
         episodes=EpisodeOptions(episodes_per_house=per_house, min_start_distance=-1.0),
     )
     categories = {name: k for k, name in enumerate(GOAL_CATEGORIES)}
-    rng = np.random.default_rng(seed)
     rgb = np.zeros((frames, resolution, resolution, 3), np.uint8)
     targets = np.zeros((frames, len(GOAL_CATEGORIES), GRID, GRID), np.float32)
     goals = np.zeros(frames, np.int64)
-    env.reset(seed=seed)
     turn = env.domain.motion.turn_deg
     try:
-        for i in range(frames):
-            env.reset()  # a new start in the same house until `per_house` frames, then a new house
-            ep, scene = env.episode, env.scene
-            pose = Pose(ep.pose.x, ep.pose.y, ep.pose.heading, int(rng.choice(HORIZONS)))
+        for i, ep, pose in fitting.views(env, frames, seed):
             category_of = {
                 inst.object_id: categories[c]
-                for c, insts in scene.instances.items()
+                for c, insts in env.scene.instances.items()
                 if c in categories
                 for inst in insts
             }
@@ -116,30 +107,18 @@ class SegHead(nn.Module):
         return self.conv(feats)
 
 
-def _batches(n: int, size: int, gen: torch.Generator) -> list[torch.Tensor]:
-    return list(torch.randperm(n, generator=gen).split(size))
-
-
 def evaluate(net: SmallCNN, head: SegHead, data: FrameSet, batch: int = 512) -> dict[str, float]:
     """Cell-level scores on a frame set: BCE, and per-cell presence precision / recall at 0.5."""
-    net.eval()
-    tp = fp = fn = 0.0
-    loss = 0.0
-    with torch.no_grad():
-        for i in range(0, len(data.frames), batch):
-            x = torch.from_numpy(data.frames[i : i + batch]).permute(0, 3, 1, 2).float().div_(255.0)
-            y = torch.from_numpy(data.targets[i : i + batch])
-            logits = head(net(x))
-            loss += float(F.binary_cross_entropy_with_logits(logits, y, reduction="sum"))
-            pred, true = logits > 0, y >= 0.5
-            tp += float((pred & true).sum())
-            fp += float((pred & ~true).sum())
-            fn += float((~pred & true).sum())
-    return {
-        "bce": loss / data.targets.size,
-        "precision": tp / max(tp + fp, 1.0),
-        "recall": tp / max(tp + fn, 1.0),
-    }
+
+    def sums(rows: slice) -> dict[str, float]:
+        y = torch.from_numpy(data.targets[rows])
+        logits = head(net(fitting.as_input(torch.from_numpy(data.frames[rows]))))
+        bce = float(F.binary_cross_entropy_with_logits(logits, y, reduction="sum"))
+        return {"bce": bce, **fitting.confusion(logits > 0, y >= 0.5)}
+
+    totals = fitting.held_out_sums(net, len(data.frames), batch, sums)
+    precision, recall = fitting.precision_recall(totals)
+    return {"bce": totals["bce"] / data.targets.size, "precision": precision, "recall": recall}
 
 
 def train(
@@ -152,80 +131,38 @@ def train(
     on_epoch: Callable[[int, dict[str, float]], None] | None = None,
 ) -> tuple[SmallCNN, list[dict[str, float]]]:
     """Fit SmallCNN + SegHead to the cell targets (soft-label BCE); returns the backbone and per-epoch scores."""
-    gen = torch.Generator().manual_seed(seed)
-    torch.manual_seed(seed)
+    gen = fitting.seeded(seed)  # before the head, which initialises from torch's global generator
     net = SmallCNN(trainable=True, generator=torch.Generator().manual_seed(RANDOM_CNN_SEED + seed))
     head = SegHead(net.out_channels, data.targets.shape[1])
-    opt = torch.optim.Adam([*net.parameters(), *head.parameters()], lr=lr)
     frames, targets = torch.from_numpy(data.frames), torch.from_numpy(data.targets)
-    history: list[dict[str, float]] = []
-    for epoch in range(epochs):
-        net.train()
-        t0, total, seen = time.perf_counter(), 0.0, 0
-        for idx in _batches(len(frames), batch, gen):
-            x = frames[idx].permute(0, 3, 1, 2).float().div_(255.0)
-            loss = F.binary_cross_entropy_with_logits(head(net(x)), targets[idx])
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            total, seen = total + float(loss.detach()) * len(idx), seen + len(idx)
-        row = {"epoch": float(epoch + 1), "train_bce": total / seen, "seconds": time.perf_counter() - t0}
-        if val is not None:
-            row.update({f"val_{k}": v for k, v in evaluate(net, head, val).items()})
-        history.append(row)
-        if on_epoch:
-            on_epoch(epoch + 1, row)
+
+    def loss(idx: torch.Tensor) -> torch.Tensor:
+        return F.binary_cross_entropy_with_logits(head(net(fitting.as_input(frames[idx]))), targets[idx])
+
+    history = fitting.fit(
+        net,
+        [*net.parameters(), *head.parameters()],
+        len(frames),
+        loss,
+        gen,
+        epochs=epochs,
+        lr=lr,
+        batch=batch,
+        loss_name="train_bce",
+        score=None if val is None else lambda: evaluate(net, head, val),
+        on_epoch=on_epoch,
+    )
     return net.freeze(), history
 
 
 def save(net: SmallCNN, path: Path, meta: dict) -> Path:
-    """The backbone's weights as safetensors (keys as `SmallCNN.state_dict()`), its provenance as metadata."""
-    from safetensors.torch import save
-
-    blob = save(
-        {k: v.contiguous() for k, v in net.state_dict().items()},
-        metadata={"transfer": json.dumps(meta, sort_keys=True)},
-    )
-    return atomic_write_bytes(Path(path), blob)
+    """The backbone's weights as safetensors (keys as `SmallCNN.state_dict()`), its provenance as metadata
+    (no tensors' sha256: seg_cnn's loading does not check one)."""
+    return fitting.save_weights(net, path, meta)
 
 
 def _merge(parts: list[FrameSet]) -> FrameSet:
     return FrameSet(*(np.concatenate([getattr(p, k) for p in parts]) for k in ("frames", "targets", "goals")))
-
-
-def collect_sharded(
-    collect_fn: Callable[..., T],
-    merge: Callable[[list[T]], T],
-    domain: str,
-    split: str,
-    frames: int,
-    resolution: int,
-    seed: int,
-    workers: int,
-) -> T:
-    """`collect_fn(domain, split, n, resolution, seed)` split over `workers` processes (seeds seed*1000 + w,
-    so each draws its own houses and poses), the parts joined by `merge`; seg_cnn's and sem_cnn's frames alike."""
-    if workers <= 1:
-        return collect_fn(domain, split, frames, resolution, seed * 1000)
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor
-
-    shares = [frames // workers + (w < frames % workers) for w in range(workers)]
-    # spawn, not fork: the parent may already hold a renderer and torch's thread pool.
-    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as ex:
-        parts = [
-            ex.submit(collect_fn, domain, split, n, resolution, seed * 1000 + w)
-            for w, n in enumerate(shares)
-            if n
-        ]
-        return merge([p.result() for p in parts])
-
-
-def collect_parallel(
-    domain: str, split: str, frames: int, resolution: int, seed: int, workers: int
-) -> FrameSet:
-    """`collect` split over `workers` processes."""
-    return collect_sharded(collect, _merge, domain, split, frames, resolution, seed, workers)
 
 
 def pretrain_backbone(
@@ -241,18 +178,9 @@ def pretrain_backbone(
 ) -> dict:
     """Collect train-split frames (and val-split ones to score on), fit, save `out`; returns the provenance written."""
     t0 = time.perf_counter()
-    data = collect_parallel(domain, "train", frames, resolution, seed, workers)
-    val = collect_parallel(domain, "val", val_frames, resolution, seed + 1, workers) if val_frames else None
+    data, val = fitting.collect_splits(collect, _merge, domain, frames, val_frames, resolution, seed, workers)
     log(f"collected {frames} train and {val_frames} val frames in {time.perf_counter() - t0:.0f} s")
-    net, history = train(
-        data,
-        epochs=epochs,
-        seed=seed,
-        val=val,
-        on_epoch=lambda e, r: log(
-            f"epoch {e}/{epochs}: " + ", ".join(f"{k} {v:.4f}" for k, v in r.items() if k != "epoch")
-        ),
-    )
+    net, history = train(data, epochs=epochs, seed=seed, val=val, on_epoch=fitting.epoch_logger(epochs, log))
     meta = {
         "domain": domain,
         "split": "train",
