@@ -21,10 +21,22 @@ import time
 from pathlib import Path
 
 import torch
-from registry_refs import load_agent
 
 from domains.task import forget_references
 from transfer.jobs import evaluation
+from transfer.learn.policy import EmbCLIPPolicy
+from transfer.runs.shipped import resolve_shipped
+from transfer.runs.store import RunStore
+
+
+def load_agent(ref: str, scratch: Path) -> tuple[EmbCLIPPolicy, int]:
+    """A run's latest policy (`DB#RUN`) or a shipped agent's (`pretrained:NAME`, imported into a
+    scratch registry as `transfer eval --run` imports it, its hashes checked), and its frame size.
+    The same as probes/registry_refs.py's: repeated so that benchmarks/ reads nothing of probes/."""
+    db, _, run = ref.rpartition("#") if "#" in ref else (str(scratch / "runs.db"), "", ref)
+    store = RunStore.open(Path(db))
+    policy, cfg, _ = evaluation.load_run_policy(store, resolve_shipped(store, run))
+    return policy, cfg.domain.resolution
 
 
 def main() -> None:

@@ -12,7 +12,7 @@
 # the explorer teacher's cross-entropy (what `make demo` uses; tables name it). Then the table (md, LaTeX, JSON: 95%
 # bootstrap intervals and the paired difference codebook minus baseline), the plots, and the
 # adaptation curves: val SR and SPL against adaptation steps of each best-lr trial, from
-# checkpoints every fifth of the budget (benchmarks/val_curve.py -> adapt-val-curve.png/.json).
+# checkpoints every fifth of the budget (probes/val_curve.py -> adapt-val-curve.png/.json).
 # Re-running resumes: finished trials are kept, a killed one is run again.
 # Across machines (an experiment longer than one machine's life): with EXP_PACKS=DIR, every sweep
 # pack in DIR is unpacked into the registry first, and each sweep, once finished and its curve
@@ -67,7 +67,7 @@ for freeze in policy,codebook none; do
     for run in $(grep "^  lr $best seed " "$log" | grep -o 'r-[0-9a-f]\{8\}'); do mine+=("$DB#$run"); done
     curves+=("${mine[@]}")
     # Scored now, into the registry, so that the sweep's pack carries its curve (the plot below re-reads it).
-    "$PY" benchmarks/val_curve.py --runs "$(IFS=,; echo "${mine[*]}")" --episodes "$CURVE" --out "$OUT/curves/$sweep" > /dev/null
+    "$PY" probes/val_curve.py --runs "$(IFS=,; echo "${mine[*]}")" --episodes "$CURVE" --out "$OUT/curves/$sweep" > /dev/null
     if [ -n "$PACKS" ]; then
       # Always packed again (a pack made by hand before the sweep finished is replaced), written
       # aside and moved in, so that DIR never holds half a pack.
@@ -85,5 +85,5 @@ echo "== the comparison table (sapien-scenes test episodes)"
 "$T" export "${sweeps[@]}" --format json --out "$OUT/table.json" --db "$DB"
 "$T" plot "${sweeps[@]}" --out "$OUT/plots" --db "$DB"
 echo "== adaptation curves: val SR and SPL of the best-lr trials at each checkpoint"
-"$PY" benchmarks/val_curve.py --runs "$(IFS=,; echo "${curves[*]}")" --episodes "$CURVE" --out "$OUT/adapt-val-curve"
+"$PY" probes/val_curve.py --runs "$(IFS=,; echo "${curves[*]}")" --episodes "$CURVE" --out "$OUT/adapt-val-curve"
 echo "experiment outputs in $OUT/: table.md, table.tex, table.json, plots/*.png, adapt-val-curve.png, runs.db (transfer runs --db $DB)"

@@ -1,42 +1,18 @@
 """Every benchmark's --smoke mode runs and prints its JSON, so that benchmarks cannot rot.
 
-Timings are not asserted (the machine is noisy); each script's own output keys are.
-
-The scripts run inside the test process, as `python SCRIPT` would run them (`runpy`, run_name
-`__main__`, the script's folder first on sys.path): a subprocess each cost its own torch import,
-and every sampler worker it spawned imported the script's torch again as `__mp_main__` (about
-4.5 s a process, measured). `make bench`'s env_throughput.py and the torchrun one still run as
-subprocesses, so a script's own entry point stays checked too."""
+Timings are not asserted (the machine is noisy); each script's own output keys are. The scripts
+run in this process, as tests/script_runner.py says why; the research probes that once sat beside
+them are tested in tests/test_probes.py."""
 
 from __future__ import annotations
 
-import contextlib
-import io
-import json
-import os
-import runpy
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
-import torch
-
-from transfer.config import load_config
-from transfer.jobs.evaluation import load_run_policy, record_eval
-from transfer.jobs.training import pretrain
-from transfer.runs.store import RunStore
+from script_runner import run_script
 
 ROOT = Path(__file__).resolve().parents[1]
-# registry_refs: a helper module
-SCRIPTS = sorted(p.name for p in (ROOT / "benchmarks").glob("*.py") if p.name != "registry_refs.py")
-
-
-@pytest.fixture(scope="module")
-def smoke_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
-    db = tmp_path_factory.mktemp("bench") / "runs.db"
-    run = pretrain(load_config("smoke", overrides=["run.eval_episodes=0"]), db)
-    return db, run
+SCRIPTS = sorted(p.name for p in (ROOT / "benchmarks").glob("*.py"))
 
 
 # make bench's entry point; torchrun starts its own processes anyway
@@ -47,43 +23,7 @@ SUBPROCESS = {
 
 
 def _run(script: str, *args: str, cwd: Path) -> dict:
-    path = ROOT / "benchmarks" / script
-    if script in SUBPROCESS:
-        proc = subprocess.run(
-            [sys.executable, str(path), "--smoke", *args],
-            cwd=cwd,
-            capture_output=True,
-            text=True,
-            check=False,
-            timeout=600,
-        )
-        assert proc.returncode == 0, proc.stderr[-3000:]
-        text = proc.stdout.strip()
-    else:
-        out, argv, path0, threads, here = (
-            io.StringIO(),
-            sys.argv,
-            list(sys.path),
-            torch.get_num_threads(),
-            Path.cwd(),
-        )
-        sys.argv, sys.path[:0] = [str(path), "--smoke", *args], [str(path.parent)]
-        try:
-            os.chdir(cwd)
-            with contextlib.redirect_stdout(out):
-                runpy.run_path(str(path), run_name="__main__")
-        except SystemExit as e:
-            assert e.code in (None, 0), f"{script} exited {e.code}: {out.getvalue()[-3000:]}"
-        finally:
-            sys.argv, sys.path[:] = argv, path0
-            os.chdir(here)
-            torch.set_num_threads(threads)
-        text = out.getvalue().strip()
-    try:
-        return json.loads(text)
-    except json.JSONDecodeError:
-        # a script that prints progress lines first ends with its JSON
-        return json.loads(text.splitlines()[-1])
+    return run_script(ROOT / "benchmarks" / script, *args, cwd=cwd, in_subprocess=script in SUBPROCESS)
 
 
 def test_every_benchmark_script_has_a_smoke_mode() -> None:
@@ -91,43 +31,11 @@ def test_every_benchmark_script_has_a_smoke_mode() -> None:
         assert '"--smoke"' in (ROOT / "benchmarks" / name).read_text(), name
 
 
-@pytest.mark.parametrize(
-    "script", [s for s in SCRIPTS if s not in ("stop_diagnosis.py", "val_curve.py", "learning_curve.py")]
-)
+@pytest.mark.parametrize("script", SCRIPTS)
 def test_a_benchmark_smoke_run_prints_json(script: str, tmp_path: Path) -> None:
     extra = ["--json"] if script == "env_throughput.py" else []
     out = _run(script, *extra, cwd=tmp_path)
     assert isinstance(out, dict) and out
-
-
-def test_the_registry_benchmarks_smoke_on_a_trained_run(smoke_run: tuple[Path, str], tmp_path: Path) -> None:
-    db, run = smoke_run
-    diag = _run("stop_diagnosis.py", "--db", str(db), "--run", run, cwd=tmp_path)
-    assert diag
-    curve = _run("val_curve.py", "--runs", f"{db}#{run}", "--out", str(tmp_path / "vc"), cwd=tmp_path)
-    assert Path(curve["png"]).exists() and curve["curves"]
-    again = _run(
-        "val_curve.py",
-        "--runs",
-        f"{db}#{run}",
-        "--lineage",
-        "--scored-only",
-        "--out",
-        str(tmp_path / "vc2"),
-        cwd=tmp_path,
-    )
-    assert again["curves"][0]["points"] == curve["curves"][0]["points"]  # read back, none played again
-    lc = _run(
-        "learning_curve.py",
-        "--runs",
-        f"{db}#{run}",
-        "--out",
-        str(tmp_path / "lc"),
-        "--db",
-        str(tmp_path / "lc.db"),
-        cwd=tmp_path,
-    )
-    assert Path(lc["png"]).exists() and lc["runs"][0]["run"] == run
 
 
 def test_the_throughput_benchmark_times_a_recipe_beside_the_base_config(tmp_path: Path) -> None:
@@ -146,168 +54,3 @@ def test_the_throughput_benchmark_times_a_recipe_beside_the_base_config(tmp_path
         out["recipe_cost_per_step_over_base"],
     )
     assert base > 0 and recipe > 0 and ratio == pytest.approx(base / recipe, rel=1e-2)
-
-
-def test_val_curve_follows_a_branch_back_to_where_it_began(tmp_path: Path) -> None:
-    """A chain of three pretrain runs: the middle one records where it began (20), the last one
-    predates that record and is placed by its first logged step (60, where the middle one also
-    saved a checkpoint: the branch began before it, at 40). Each run's curve is its ancestors'
-    checkpoints up to where the next began, then its own; an eval run and a branch that says
-    nothing of where it began are followed no further."""
-    lineage = _val_curve_script()["lineage"]
-    store = RunStore.open(tmp_path / "runs.db")
-    first = store.create_run("pretrain", {}, 0)
-    middle = store.create_run("pretrain", {}, 0, parent=first, parent_step=20)
-    last = store.create_run("pretrain", {}, 0, parent=middle)
-    for run, steps in ((first, (10, 20, 30)), (middle, (40, 60)), (last, (80, 100))):
-        for step in steps:
-            store.add_checkpoint(run, step, tmp_path / f"{run}-{step}", {})
-    # not read: the middle run says where it began
-    store.log_metrics(middle, 50, {"train/episode_length": 5.0})
-    store.log_metrics(last, 60, {"train/episode_length": 5.0})
-    store.log_metrics(last, 70, {"train/episode_length": 6.0})
-    assert lineage(store, last) == [(first, 10), (first, 20), (middle, 40), (last, 80), (last, 100)]
-    assert lineage(store, middle) == [(first, 10), (first, 20), (middle, 40), (middle, 60)]
-    assert lineage(store, first) == [(first, 10), (first, 20), (first, 30)]
-    silent = store.create_run("pretrain", {}, 0, parent=first)  # neither a recorded step nor a metric
-    store.add_checkpoint(silent, 40, tmp_path / "s", {})
-    assert lineage(store, silent) == [(silent, 40)]
-    evaluation = store.create_run("eval", {}, 0, parent=last)
-    store.add_checkpoint(evaluation, 100, tmp_path / "e", {})
-    assert lineage(store, evaluation) == [(evaluation, 100)]
-
-
-def test_the_feature_probe_reads_a_weights_file_named_after_its_backbone(tmp_path: Path) -> None:
-    """`--backbones sem_cnn=FILE` probes FILE, not the shipped weights: a missing FILE is refused by name."""
-    from transfer.learn.backbones import BackboneError, make_backbone
-
-    probe = runpy.run_path(str(ROOT / "benchmarks" / "feature_probe.py"))
-    cfg = probe["backbone_config"]("sem_cnn=" + str(tmp_path / "other.safetensors"))
-    assert (cfg.backbone, cfg.backbone_weights) == ("sem_cnn", tmp_path / "other.safetensors")
-    assert probe["backbone_config"]("random_cnn").backbone_weights is None
-    with pytest.raises(BackboneError, match="other.safetensors"):
-        make_backbone(cfg, 64)
-
-
-def test_the_feature_probe_prints_its_json_as_tables() -> None:
-    """`--table FILE` lays a printed result out as markdown: a row an encoder, a column a setting, then per goal."""
-    probe = runpy.run_path(str(ROOT / "benchmarks" / "feature_probe.py"))
-    one = lambda b, acc, goals: {"backbone": b, "val_balanced_accuracy": acc, "per_goal": goals}
-    result = {
-        "settings": [
-            {
-                "fit": "a",
-                "score": "a",
-                "probes": [
-                    one("random_cnn", 0.6, {"Bed": {"balanced_accuracy": 0.7, "frames": 9}}),
-                    one("sem_cnn=w/x.safetensors", 0.8, {}),
-                ],
-            },
-            {
-                "fit": "a",
-                "score": "b",
-                "probes": [one("random_cnn", 0.55, {"Bed": {"balanced_accuracy": 0.5, "frames": 4}})],
-            },
-        ]
-    }
-    text = probe["markdown"](result)
-    assert "| random_cnn | 0.600 | 0.550 |" in text and "| sem_cnn (x) | 0.800 | n/a |" in text
-    assert "| Bed | 9 | 0.700 | n/a |" in text and "| Bed | 4 | 0.500 | n/a |" in text
-
-
-def _evals(smoke_run: tuple[Path, str], episodes: int, seeds: tuple[int, ...]) -> list[str]:
-    """Eval runs of the smoke run's checkpoint on its val manifest, one per seed."""
-    db, run = smoke_run
-    store = RunStore.open(db)
-    policy, cfg, step = load_run_policy(store, run)
-    return [
-        record_eval(
-            store, run, step, policy, cfg.domain.name, "val", episodes, cfg.domain.resolution, seed, workers=1
-        )[0]
-        for seed in seeds
-    ]
-
-
-def _script(name: str, monkeypatch: pytest.MonkeyPatch) -> dict:
-    """A benchmark script's functions, its folder on sys.path for its helper module, as `python SCRIPT` finds it."""
-    monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))
-    return runpy.run_path(str(ROOT / "benchmarks" / name))
-
-
-def test_episode_endings_count_successes_failed_stops_and_the_step_limit(
-    smoke_run: tuple[Path, str], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    assert _run("episode_endings.py", cwd=tmp_path)["smoke"] == {
-        "episodes": 3,
-        "success": 1,
-        "failed_done": 1,
-        "step_limit": 1,
-        "failed_done_mean_length": 12.0,
-    }
-    db = smoke_run[0]
-    (eval_run,) = _evals(smoke_run, 4, (0,))
-    got = _script("episode_endings.py", monkeypatch)["run_endings"](db, eval_run)
-    eps = RunStore.open(db).episodes(eval_run)
-    limit = got["max_steps"]
-    assert limit == 500 and got["episodes"] == len(eps) == 4
-    assert got["success"] + got["failed_done"] + got["step_limit"] == 4
-    assert got["failed_done"] == sum(not e["success"] and e["length"] < limit for e in eps)
-
-
-def test_paired_evals_pools_seeds_into_the_tables_paired_difference(
-    smoke_run: tuple[Path, str], monkeypatch: pytest.MonkeyPatch
-) -> None:
-    """An agent against itself, two seeds: each seed's pair agrees everywhere and every pooled
-    difference is exactly 0; sides of different lengths are refused."""
-    script = _script("paired_evals.py", monkeypatch)
-    refs = [(smoke_run[0], e) for e in _evals(smoke_run, 3, (0, 1))]
-    got = script["paired_runs"](refs, refs)
-    assert [(s["episodes"], s["only_a"], s["only_b"]) for s in got["seeds"]] == [(3, 0, 0), (3, 0, 0)]
-    assert all(v == {"mean": 0.0, "lo": 0.0, "hi": 0.0} for v in got["b_minus_a"].values())
-    assert script["paired_runs"](refs[:1], refs[:1])["episodes"] == 3
-    with pytest.raises(SystemExit, match="--a names 2 eval runs and --b 1"):
-        script["paired_runs"](refs, refs[:1])
-
-
-def _val_curve_script() -> dict:
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    try:
-        return runpy.run_path(str(ROOT / "benchmarks" / "val_curve.py"))
-    finally:
-        sys.path.remove(str(ROOT / "benchmarks"))
-
-
-def test_val_curve_draws_one_mean_line_per_label_and_names_what_all_share_once(tmp_path: Path) -> None:
-    script = _val_curve_script()
-    rest = " [sem_cnn] {lr=0.001}"
-
-    def curve(run: str, model: str, part: str, srs: list[float]) -> dict:
-        points = [{"step": 1000 * i, "success_rate": v, "spl": v / 2} for i, v in enumerate(srs)]
-        return {
-            "run": run,
-            "lineage": [run],
-            "label": f"{model}, {part}",
-            "model": model,
-            "part": part,
-            "what": "sapien-scenes adaptation",
-            "episodes": 50,
-            "points": points,
-        }
-
-    curves = [
-        curve("r-1", "EmbCLIP" + rest, "Adaptation Module", [0.1, 0.2]),
-        curve("r-2", "EmbCLIP" + rest, "Adaptation Module", [0.1, 0.3]),
-        curve("r-3", "EmbCLIP-Codebook" + rest, "Entire Model", [0.2, 0.4]),
-    ]
-    names, shared = script["legend_names"](curves)
-    assert shared == rest.strip()
-    assert names == {
-        f"EmbCLIP{rest}, Adaptation Module": "EmbCLIP, Adaptation Module",
-        f"EmbCLIP-Codebook{rest}, Entire Model": "EmbCLIP-Codebook, Entire Model",
-    }
-    other = curve("r-4", "EmbCLIP [seg_cnn]", "Entire Model", [0.1])
-    names, shared = script["legend_names"]([*curves, other])
-    # nothing shared by all: every label whole
-    assert shared is None and names[other["label"]] == other["label"]
-    png = script["plot"](curves, tmp_path / "vc.png", None)
-    assert png.stat().st_size > 10_000

@@ -195,7 +195,7 @@ def test_the_experiment_sweeps_both_agents_both_ways_and_curves_the_best_lr(tmp_
     exports = [c for c in calls if c.startswith("export")]
     assert len(exports) == 3 and all(c.count("--sweep") == 4 for c in exports)
     *each, curve = [c for c in calls if c.startswith("python")]
-    assert all("benchmarks/val_curve.py" in c and "--episodes 50 " in c for c in [*each, curve])
+    assert all("probes/val_curve.py" in c and "--episodes 50 " in c for c in [*each, curve])
     runs = curve.split("--runs ")[1].split()[0].split(",")
     # the best lr's two seeds, in four sweeps
     assert len(runs) == 8 and all(r.startswith(f"{out}/runs.db#r-") for r in runs)

@@ -426,7 +426,7 @@ def test_goal_in_view_is_whether_the_goal_shows_in_the_agents_own_frame() -> Non
 def test_every_seeded_episode_has_an_expert_plan() -> None:
     """Feasible by construction: the two test episodes whose goal view the agent's motion could not
     reach (seeds 153, a Vase, and 197, a Toilet, before 2026-12-25) and a sample of every split in
-    both domains each have an expert plan. benchmarks/episode_feasibility.py walks 200 of each."""
+    both domains each have an expert plan. probes/episode_feasibility.py walks 200 of each."""
     cases = [("pybullet-houses", "test", (153, 197))] + [
         (d, s, (0, 77)) for d in ("pybullet-houses", "sapien-scenes") for s in ("train", "val", "test")
     ]

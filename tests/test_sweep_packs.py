@@ -59,7 +59,7 @@ def _sweep_id(stdout: str) -> str:
 def _curve_cmd(db: Path, run: str, out: Path, *extra: str) -> list[str]:
     return [
         sys.executable,
-        "benchmarks/val_curve.py",
+        "probes/val_curve.py",
         "--runs",
         f"{db}#{run}",
         "--episodes",

@@ -1,7 +1,7 @@
 """Pretrain a small CNN backbone on the pretraining domain's own segmentation: `seg_cnn`.
 
 Why: the paper's agents see through a frozen CLIP, which already tells a television from a
-bed. A frozen *random* CNN does not: a supervised probe (benchmarks/feature_probe.py: is the
+bed. A frozen *random* CNN does not: a supervised probe (probes/feature_probe.py: is the
 goal seen and in reach, from one frame, through the policy's own encoder path) scores 0.65
 balanced accuracy on val houses, where this backbone scores 0.755; and PPO on the random CNN
 never got past calling Done at once (README, "Learning, measured").

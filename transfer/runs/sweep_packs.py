@@ -5,7 +5,7 @@ A sweep pack is a folder with `pack.json`: the sweep's row, its trials, and the 
 behind them -- the source run, each finished trial's adapt run with its metrics and checkpoint
 rows, and the evaluations of both (val, test, zero-shot, and any checkpoint scored since, such as
 an adaptation curve) with their episodes. That is everything `transfer export`, `transfer plot`
-and `benchmarks/val_curve.py --scored-only` read, so a finished sweep travels as rows alone.
+and `probes/val_curve.py --scored-only` read, so a finished sweep travels as rows alone.
 
 Checkpoint files travel only where work is left that needs them:
 - the source's, unless it is an imported shipped agent (`pretrained:NAME`): the registry

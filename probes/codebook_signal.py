@@ -5,7 +5,7 @@ EmbCLIP-Codebook at several code-score temperatures (`model.codebook_temperature
 Frames are the first observations of seeded training episodes; the backbone is the one asked for
 (semantic_oracle reads semantic frames). Prints one JSON object.
 
-    python benchmarks/codebook_signal.py --backbone semantic_oracle --episodes 48
+    python probes/codebook_signal.py --backbone semantic_oracle --episodes 48
 """
 
 from __future__ import annotations
@@ -37,7 +37,7 @@ def main() -> None:
     ap.add_argument(
         "--smoke",
         action="store_true",
-        help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)",
+        help="tiny sizes, seconds: checks that the script still runs (tests/test_probes.py)",
     )
     args = ap.parse_args()
     if args.smoke:

@@ -1,6 +1,6 @@
 """Learning curves: pretrain each model with a preset in the houses, then plot SR against steps.
 
-Every run is a real `pretrain` into one registry (default benchmarks/out/curves.db), so the
+Every run is a real `pretrain` into one registry (default probes/out/curves.db), so the
 curves are read back from the same SQLite rows `transfer runs` shows. Writes a PNG and a JSON
 (per run: model, backbone, steps, train SR by step, final val metrics) and prints the JSON.
 `--runs ID,ID` plots runs already in the registry (finished or stopped) instead of training; an
@@ -62,8 +62,8 @@ def main() -> None:
     ap.add_argument("--preset", default="demo")
     ap.add_argument("--models", default="baseline,codebook")
     ap.add_argument("--set", dest="sets", action="append", default=[])
-    ap.add_argument("--db", type=Path, default=Path("benchmarks/out/curves.db"))
-    ap.add_argument("--out", type=Path, default=Path("benchmarks/out/learning_curve"))
+    ap.add_argument("--db", type=Path, default=Path("probes/out/curves.db"))
+    ap.add_argument("--out", type=Path, default=Path("probes/out/learning_curve"))
     ap.add_argument("--goal", type=float, default=None, help="draw this SR as a dashed line")
     ap.add_argument(
         "--runs", default="", help="plot these registry runs (comma-separated ids) instead of training"
@@ -71,7 +71,7 @@ def main() -> None:
     ap.add_argument(
         "--smoke",
         action="store_true",
-        help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)",
+        help="tiny sizes, seconds: checks that the script still runs (tests/test_probes.py)",
     )
     args = ap.parse_args()
     if args.smoke:

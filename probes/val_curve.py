@@ -5,7 +5,7 @@ own code (`record_eval`: manifest episodes 0..N-1, recorded as an eval run in th
 and a checkpoint already scored on as many episodes is read back, not played again. Runs may come
 from several registries (`FILE.db#RUN`). Writes a PNG and a JSON, prints the JSON.
 
-    python benchmarks/val_curve.py --runs exp/a.db#r-1,exp/b.db#r-2 --episodes 50 --out docs/val-curve
+    python probes/val_curve.py --runs exp/a.db#r-1,exp/b.db#r-2 --episodes 50 --out docs/val-curve
 
 `--lineage` draws a run and the runs it branched from as one curve; `--scored-only` plots only
 what is already scored (for example the 200-episode evaluations of a long chain).
@@ -234,11 +234,11 @@ def main() -> None:
     ap.add_argument(
         "--per-run", action="store_true", help="one line per run, not the mean of each label's runs"
     )
-    ap.add_argument("--out", type=Path, default=Path("benchmarks/out/val_curve"))
+    ap.add_argument("--out", type=Path, default=Path("probes/out/val_curve"))
     ap.add_argument(
         "--smoke",
         action="store_true",
-        help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)",
+        help="tiny sizes, seconds: checks that the script still runs (tests/test_probes.py)",
     )
     args = ap.parse_args()
     if args.smoke:

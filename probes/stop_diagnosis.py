@@ -9,7 +9,7 @@ out of one, and how much closer to the goal it got than where it started. An age
 success states often but seldom stops in them has a recognition problem (features, Done timing);
 one that seldom reaches them has a navigation one. Prints JSON.
 
-    python benchmarks/stop_diagnosis.py --db runs.db --run RUN --episodes 50
+    python probes/stop_diagnosis.py --db runs.db --run RUN --episodes 50
 """
 
 from __future__ import annotations
@@ -136,7 +136,7 @@ def main() -> None:
     ap.add_argument(
         "--smoke",
         action="store_true",
-        help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)",
+        help="tiny sizes, seconds: checks that the script still runs (tests/test_probes.py)",
     )
     args = ap.parse_args()
     if args.smoke:

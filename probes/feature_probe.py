@@ -10,9 +10,9 @@ houses and scores in another's val houses (pybullet-houses:sapien-scenes: does w
 learned to read at home carry over to SAPIEN's look?). semantic_oracle reads the semantic frames
 of the same poses (both domains render them): its score is the ceiling of perfect perception. Prints JSON.
 
-    python benchmarks/feature_probe.py --backbones random_cnn,seg_cnn,sem_cnn,semantic_oracle --frames 6000 --epochs 9
-    python benchmarks/feature_probe.py --backbones sem_cnn,sem_cnn=other.safetensors   # a second weights file of one kind
-    python benchmarks/feature_probe.py --backbones sem_cnn=transfer/weights/sem_cnn_60k.safetensors,efficientnet_lite0 \
+    python probes/feature_probe.py --backbones random_cnn,seg_cnn,sem_cnn,semantic_oracle --frames 6000 --epochs 9
+    python probes/feature_probe.py --backbones sem_cnn,sem_cnn=other.safetensors   # a second weights file of one kind
+    python probes/feature_probe.py --backbones sem_cnn=transfer/weights/sem_cnn_60k.safetensors,efficientnet_lite0 \
         --settings pybullet-houses:pybullet-houses,sapien-scenes:sapien-scenes,pybullet-houses:sapien-scenes
 """
 
@@ -230,7 +230,7 @@ def main() -> None:
     ap.add_argument(
         "--smoke",
         action="store_true",
-        help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)",
+        help="tiny sizes, seconds: checks that the script still runs (tests/test_probes.py)",
     )
     args = ap.parse_args()
     if args.table is not None:

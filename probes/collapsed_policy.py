@@ -40,7 +40,7 @@ def main() -> None:
     ap.add_argument(
         "--smoke",
         action="store_true",
-        help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)",
+        help="tiny sizes, seconds: checks that the script still runs (tests/test_probes.py)",
     )
     args = ap.parse_args()
     preset, warmup = "demo", 16

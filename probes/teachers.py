@@ -5,7 +5,7 @@ Per teacher (`ppo.teacher`): `success_rate`, `mean_length` (steps, Done included
 (the teacher's own time, the env's step excluded), `action_shares`, `lengths`. The expert's length is the
 shortest there is; a searching teacher's excess over it is the search. Prints one JSON object.
 
-    python benchmarks/teachers.py --episodes 20 --map docs/frontier-episode.png --map-seed 16
+    python probes/teachers.py --episodes 20 --map docs/frontier-episode.png --map-seed 16
 """
 
 from __future__ import annotations

@@ -1,5 +1,5 @@
-"""`RUN` or `FILE.db#RUN` items of a benchmark's --runs: which registry each run is read from;
-and the agent a benchmark's --agent names."""
+"""`RUN` or `FILE.db#RUN` items of a probe's --runs: which registry each run is read from;
+and the agent a probe's --agent names."""
 
 from __future__ import annotations
 

@@ -1,7 +1,7 @@
 """How scored episodes end: a success, a Done that failed (the agent stopped where the goal was
 not in reach), or the domain's step limit. Prints JSON, one entry per eval run.
 
-    python benchmarks/episode_endings.py --runs exp/runs.db#r-9255083e,exp/runs.db#r-d6a7a439
+    python probes/episode_endings.py --runs exp/runs.db#r-9255083e,exp/runs.db#r-d6a7a439
 
 An evaluation ends an episode at the first Done (transfer.jobs.episodes plays with failed Dones
 ending it), so a failed episode shorter than the step limit is one the agent stopped. The step
@@ -55,7 +55,7 @@ def main() -> None:
     ap.add_argument(
         "--smoke",
         action="store_true",
-        help="hand-built episodes, no registry: checks that the script still runs (tests/test_benchmarks.py)",
+        help="hand-built episodes, no registry: checks that the script still runs (tests/test_probes.py)",
     )
     args = ap.parse_args()
     if args.smoke:

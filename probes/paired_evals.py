@@ -1,7 +1,7 @@
 """Two evaluations of the same manifest episodes, paired: successes of each, the episodes only one
 solved, and McNemar's exact two-sided p (transfer.report.table.mcnemar_p). Prints JSON.
 
-    python benchmarks/paired_evals.py --a exp/sem.db#r-411e1d69 --b exp/sem.db#r-81e7ded1
+    python probes/paired_evals.py --a exp/sem.db#r-411e1d69 --b exp/sem.db#r-81e7ded1
 
 Each of --a and --b is an eval run (`transfer eval --run ...` prints its id), as `FILE.db#RUN`
 or `RUN` of --db. Both must have been scored on the same episode manifest.
@@ -93,7 +93,7 @@ def main() -> None:
     ap.add_argument(
         "--smoke",
         action="store_true",
-        help="a hand-built pair, no registry: checks that the script still runs (tests/test_benchmarks.py)",
+        help="a hand-built pair, no registry: checks that the script still runs (tests/test_probes.py)",
     )
     args = ap.parse_args()
     if args.smoke:

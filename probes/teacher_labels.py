@@ -8,7 +8,7 @@ checkpoint) on `--episodes` episodes of a domain's split, sampling its own actio
 training, asks the teacher for its label at each step, and counts the labels: hopeless Done,
 any other Done, and the rest; the agent's own Done share beside them. Prints one JSON object.
 
-    python benchmarks/teacher_labels.py --agent pretrained:codebook-2m --domain sapien-scenes --episodes 20
+    python probes/teacher_labels.py --agent pretrained:codebook-2m --domain sapien-scenes --episodes 20
 """
 
 from __future__ import annotations
@@ -48,7 +48,7 @@ def main() -> None:
     ap.add_argument(
         "--smoke",
         action="store_true",
-        help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)",
+        help="tiny sizes, seconds: checks that the script still runs (tests/test_probes.py)",
     )
     args = ap.parse_args()
     if args.smoke:

@@ -6,7 +6,7 @@ evaluation scores. A plan is searched with the expert's own planner and budget (
 the "actions" objective the expert acts by); an episode without one is listed with its seed, house,
 goal and start. Minutes: outside `make test`; its result is in docs/domains-and-task.md.
 
-    python benchmarks/episode_feasibility.py --episodes 200 [--domains pybullet-houses,sapien-scenes] [--splits train,val,test]
+    python probes/episode_feasibility.py --episodes 200 [--domains pybullet-houses,sapien-scenes] [--splits train,val,test]
 """
 
 from __future__ import annotations
@@ -61,7 +61,7 @@ def main() -> None:
     ap.add_argument(
         "--smoke",
         action="store_true",
-        help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)",
+        help="tiny sizes, seconds: checks that the script still runs (tests/test_probes.py)",
     )
     args = ap.parse_args()
     if args.smoke:

@@ -5,7 +5,7 @@
 seeded random walks (MoveAhead twice as often as each turn), both labels side by side: how often
 each says in view, how often they agree, and each one's ms per label. Prints one JSON object.
 
-    python benchmarks/view_label.py --episodes 40 --steps 50
+    python probes/view_label.py --episodes 40 --steps 50
 """
 
 from __future__ import annotations

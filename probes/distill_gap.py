@@ -6,7 +6,7 @@ student can still do better in the training houses than in val ones (docs/learni
 splits, the train ones drawn with the distillation's own seed (so largely frames it was fitted
 on), the val ones as `transfer backbone` draws them. Prints JSON.
 
-    python benchmarks/distill_gap.py --weights DEFAULT,transfer/weights/sem_cnn_60k.safetensors --frames 2000
+    python probes/distill_gap.py --weights DEFAULT,transfer/weights/sem_cnn_60k.safetensors --frames 2000
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ def main() -> None:
     ap.add_argument(
         "--smoke",
         action="store_true",
-        help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)",
+        help="tiny sizes, seconds: checks that the script still runs (tests/test_probes.py)",
     )
     args = ap.parse_args()
     if args.smoke:
