@@ -1,8 +1,8 @@
 """Does a distilled backbone generalise to unseen houses? `distill.evaluate` on train-split and val-split frames.
 
 `transfer backbone` scores its student on val-split frames only; an agent trained on the
-student can still do better in the training houses than in val ones (docs/learning.md section
-17: train SR 0.31 against val SR 0.23 at 1M). This scores each weights file on frames of both
+student can still do better in the training houses than in val ones
+(docs/notebook/2026-12-18-17-sem-cnn-60k.md: train SR 0.31 against val SR 0.23 at 1M). This scores each weights file on frames of both
 splits, the train ones drawn with the distillation's own seed (so largely frames it was fitted
 on), the val ones as `transfer backbone` draws them. Prints JSON.
 

@@ -8,7 +8,8 @@
 # The adaptation is kickstarted by default (DEMO_ADAPT=kickstart: PPO plus a cross-entropy to the
 # explorer teacher's action, which labels SAPIEN's states and never acts; tables name it
 # {kickstart=1, teacher=explorer}). DEMO_ADAPT=rl is the paper's RL alone: at this budget the
-# codebook agent does not navigate under it (docs/learning.md section 15).
+# codebook agent does not navigate under it
+# (docs/notebook/2026-12-18-15-kickstarted-adaptation.md).
 # Everything lands in outputs/demo/ (registry: outputs/demo/runs.db). A finished pretrain of the
 # same model is reused and a finished sweep is only re-read, so a second run takes seconds.
 set -euo pipefail

@@ -109,7 +109,7 @@ def test_rows_of_one_benchmark_on_different_manifests_are_refused() -> None:
 
 
 def test_the_bench_preset_pretrains_with_the_learned_recipe_unless_paper_and_labels_every_switch() -> None:
-    """`transfer pretrain --preset bench` trains with transfer/recipes/bench.toml (docs/learning.md
+    """`transfer pretrain --preset bench` trains with transfer/recipes/bench.toml (docs/notebook/,
     sections 13, 17 and 20); `--paper` and the other presets keep the paper's recipe. Its agents are
     never labelled as the paper's, nor as ones on the default sem_cnn file."""
     by_hand = [

@@ -50,8 +50,9 @@ PRESETS: dict[str, dict[str, Any]] = {
 
 
 # The learned recipe a preset pretrains with unless `transfer pretrain --paper` asks for the paper's
-# (docs/learning.md section 20). Read by pretraining only: adapt and sweep take a preset's scale,
-# and their model from the source. A preset without an entry pretrains with the paper's recipe.
+# (docs/notebook/2026-12-21-20-codebook-2m.md). Read by pretraining only: adapt and sweep take a
+# preset's scale, and their model from the source. A preset without an entry pretrains with the
+# paper's recipe.
 RECIPES_DIR = Path(__file__).parent.parent / "recipes"
 PRETRAIN_RECIPES: dict[str, Path] = {"bench": RECIPES_DIR / "bench.toml"}
 

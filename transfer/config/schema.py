@@ -142,7 +142,7 @@ class ModelConfig(_Config):
         gt=0.0,
         le=1.0,
         description="Softmax temperature of the code scores (a lever, not the paper's: 1.0). At initialisation the paper's scorer gives "
-        "near-uniform code probabilities, so the GRU input varies across observations by under 1% of its size (docs/learning.md); "
+        "near-uniform code probabilities, so the GRU input varies across observations by under 1% of its size (docs/notebook/2026-12-16-05b-codebook-starts-blind.md); "
         "0.03 restores it to about half while about 58 codes stay in use.",
     )
     topk: int = Field(32, ge=1, description="Codes kept by the top-k gating ablation.")
