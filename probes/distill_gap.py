@@ -1,12 +1,12 @@
 """Does a distilled backbone generalise to unseen houses? `distill.evaluate` on train-split and val-split frames.
 
 `transfer backbone` scores its student on val-split frames only; an agent trained on the
-student can still do better in the training houses than in val ones (docs/learning.md section
-17: train SR 0.31 against val SR 0.23 at 1M). This scores each weights file on frames of both
+student can still do better in the training houses than in val ones
+(docs/notebook/2026-12-18-17-sem-cnn-60k.md: train SR 0.31 against val SR 0.23 at 1M). This scores each weights file on frames of both
 splits, the train ones drawn with the distillation's own seed (so largely frames it was fitted
 on), the val ones as `transfer backbone` draws them. Prints JSON.
 
-    python benchmarks/distill_gap.py --weights DEFAULT,transfer/weights/sem_cnn_60k.safetensors --frames 2000
+    python probes/distill_gap.py --weights DEFAULT,transfer/weights/sem_cnn_60k.safetensors --frames 2000
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ def main() -> None:
     ap.add_argument(
         "--smoke",
         action="store_true",
-        help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)",
+        help="tiny sizes, seconds: checks that the script still runs (tests/test_probes.py)",
     )
     args = ap.parse_args()
     if args.smoke:
