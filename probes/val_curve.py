@@ -130,9 +130,9 @@ def legend_names(curves: list[dict]) -> tuple[dict[str, str], str | None]:
 
 def _paper_model(curve: dict) -> str:
     """A curve's paper model: recorded since 2026-12-25; for a curve JSON written before, its label's paper name."""
-    from transfer.report.table import split_label
+    from transfer.report.table import AgentKey
 
-    return curve.get("paper_model") or split_label(curve["model"])[0].split(" [")[0]
+    return curve.get("paper_model") or AgentKey.parse(curve["model"]).model
 
 
 def _lighter(colour: tuple[float, float, float, float], step: int) -> tuple[float, float, float, float]:

@@ -293,7 +293,9 @@ def test_a_sweep_from_a_shipped_agent_imports_it_once_then_exports_and_plots(
     src_db, src = source
     trained = RunStore.open(src_db)
     u = np.asarray(trained.get(trained.get(src)["summary"]["val_eval"])["summary"]["codebook/usage"])
-    stats = json.loads((out / "codebook.json").read_text())["EmbCLIP-Codebook, Adaptation Module"]
+    stats = json.loads((out / "codebook.json").read_text())[
+        "EmbCLIP-Codebook, Adaptation Module {rollout=16}"
+    ]
     assert stats["pretrain_perplexity"] == pytest.approx(perplexity(u)) and stats[
         "pretrain_dead_codes"
     ] == dead_codes(u)
@@ -462,7 +464,7 @@ def test_exported_formats_agree_on_every_number(resumed: dict, tmp_path: Path) -
     }
     ref = parsed["json"]
     best = RunStore.open(db).db.execute("SELECT best_lr FROM sweeps WHERE id = ?", [sweep]).fetchone()[0]
-    assert [r["labels"][1] for r in ref] == ["Zero-shot", "Adaptation Module"]
+    assert [r["labels"][1] for r in ref] == ["Zero-shot", "Adaptation Module {rollout=16}"]
     assert [r["lr"] for r in ref] == [None, best]
     assert all(
         r["labels"][0] == "sapien-scenes"
@@ -556,8 +558,10 @@ def test_plot_writes_pngs_and_codebook_stats(resumed: dict, tmp_path: Path) -> N
             pixels = np.asarray(im.convert("RGB")).reshape(-1, 3)
         assert len(np.unique(pixels, axis=0)) > 20, f"{name} is nearly blank"
     stats = json.loads((out / "codebook.json").read_text())
-    assert list(stats) == ["EmbCLIP-Codebook, Adaptation Module"]  # the agent, and what of it was adapted how
-    s = stats["EmbCLIP-Codebook, Adaptation Module"]
+    assert list(stats) == [
+        "EmbCLIP-Codebook, Adaptation Module {rollout=16}"
+    ]  # the agent, and what of it was adapted how
+    s = stats["EmbCLIP-Codebook, Adaptation Module {rollout=16}"]
     assert set(s) == {
         "pretrain_perplexity",
         "pretrain_dead_codes",
@@ -706,7 +710,9 @@ def test_sweep_key_ignores_the_order_of_lrs_and_seeds() -> None:
 
 
 def test_sweep_keys_stay_what_registries_hold() -> None:
-    """Keys as the spec computed them before it moved to transfer.requests (d1a6f9a): a sweep opened then resumes."""
+    """Keys as registries hold them, so that a sweep opened there resumes: pinned when the spec moved to
+    transfer.requests (d1a6f9a), and again when an adaptation's PPO schedule became its own (a sweep
+    opened before that trained its trials at the source's stages, and is not resumed with others)."""
     plain = SweepSpec(
         "r-1",
         "sapien-scenes",
@@ -716,7 +722,7 @@ def test_sweep_keys_stay_what_registries_hold() -> None:
         preset="smoke",
         overrides=("ppo.total_steps=64",),
     )
-    assert plain.key() == "44bcfd1d49e4f6785df86d5ec5f9c4d010f45941ff288e493e2b22f13c1eddc5"
+    assert plain.key() == "900986bb44cb5fea0c76b0fa89a943f07a1c80479114eb4516726b5120d992e0"
     every = SweepSpec(
         "r-1",
         "sapien-scenes",
@@ -727,7 +733,7 @@ def test_sweep_keys_stay_what_registries_hold() -> None:
         allow_oracle=True,
         unfreeze=("backbone",),
     )
-    assert every.key() == "5e62f38054107c69da24fe2bd141705b3502a51793f8af4163449581a45a8ef1"
+    assert every.key() == "2b5ea92ef73abecd3a59016786e7d7ffc8e6d93fb06c666f5a6a719eb9b9a6e8"
 
 
 def test_claims_are_exclusive_and_reopening_requeues_only_dead_trials() -> None:
@@ -833,7 +839,7 @@ def test_lr_seeds_leave_old_sweep_keys_alone_and_must_be_a_subset_of_the_seeds()
         overrides=("ppo.total_steps=64",),
     )
     # The key this spec had before lr_seeds existed (computed with that commit's transfer/jobs/sweep.py): its sweep still resumes.
-    assert plain.key() == "44bcfd1d49e4f6785df86d5ec5f9c4d010f45941ff288e493e2b22f13c1eddc5"
+    assert plain.key() == "900986bb44cb5fea0c76b0fa89a943f07a1c80479114eb4516726b5120d992e0"
     staged = SweepSpec(
         "r-1",
         "sapien-scenes",
@@ -964,7 +970,7 @@ def test_two_sweeps_of_one_source_share_its_zero_shot_and_stay_apart_in_the_plot
     )
     assert result.exit_code == 0, result.output
     assert sorted(json.loads((out / "codebook.json").read_text())) == [
-        "EmbCLIP-Codebook, Adaptation Module",
-        "EmbCLIP-Codebook, Entire Model",
+        "EmbCLIP-Codebook, Adaptation Module {rollout=16}",
+        "EmbCLIP-Codebook, Entire Model {rollout=16}",
     ]
     assert {p.name for p in out.glob("topdown-*.png")} == {f"topdown-{s}.png" for s in ids}

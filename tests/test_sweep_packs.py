@@ -223,7 +223,7 @@ def test_a_sweep_killed_midway_goes_on_in_another_registry(
     assert [(p["step"], p["run"]) for p in c["points"]] == [(0, src), (128, done["run"])] and c[
         "missing"
     ] == [{"run": done["run"], "step": 64}]
-    assert c["what"] == "sapien-scenes adaptation" and c["label"].endswith(", Adaptation Module")
+    assert c["what"] == "sapien-scenes adaptation" and c["label"].endswith(", Adaptation Module {rollout=16}")
     assert "1 checkpoint(s) unscored and no longer on disk" in curve.stderr
 
 

@@ -514,9 +514,11 @@ def test_an_adapted_rows_name_carries_the_adaptations_own_switches() -> None:
     from transfer.report.collect import adapted_label
 
     def label(trainable: list[str], *overrides: str) -> str:
+        # at the paper's adaptation schedule unless an override names another
+        paper = ["ppo.rollout_stages=[[128, 0]]", "ppo.minibatches=1"]
         return adapted_label(
             {
-                **load_config("smoke", overrides=list(overrides)).model_dump(mode="json"),
+                **load_config("smoke", overrides=[*paper, *overrides]).model_dump(mode="json"),
                 "adapt": {"trainable": trainable},
             }
         )
@@ -536,6 +538,14 @@ def test_an_adapted_rows_name_carries_the_adaptations_own_switches() -> None:
     )
     # an unread teacher; lr is its own column
     assert label(["adaptation"], "ppo.teacher=explorer", "ppo.lr=1e-3") == "Adaptation Module"
+    # a PPO schedule other than the paper's adaptation schedule (rollouts of 128, one minibatch) is named
+    assert label(["adaptation"], "ppo.rollout_stages=[[16, 0]]") == "Adaptation Module {rollout=16}"
+    assert (
+        label(
+            ["adaptation"], "ppo.rollout_stages=[[32, 100000], [64, 100000], [128, 0]]", "ppo.minibatches=4"
+        )
+        == "Adaptation Module {rollout=32:100000,64:100000,128, minibatches=4}"
+    )
 
 
 # --- the paired difference (codebook minus baseline) --------------------------------------------

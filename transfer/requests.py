@@ -97,6 +97,11 @@ class SweepSpec:
             del fields["lr_seeds"]
         else:
             fields["lr_seeds"] = sorted(self.lr_seeds)
+        # Since an adaptation trains at its own PPO schedule (transfer.config.presets.ADAPT_SCHEDULES), not
+        # its source's pretraining stages, the same settings train otherwise than a sweep opened before:
+        # the key says so, so that such a sweep is never resumed with trials of both schedules (the same
+        # command opens a new sweep instead).
+        fields["schedule"] = "adaptation's own"
         blob = json.dumps({**fields, "lrs": sorted(self.lrs), "seeds": sorted(self.seeds)}, sort_keys=True)
         return hashlib.sha256(blob.encode()).hexdigest()
 

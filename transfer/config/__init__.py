@@ -13,7 +13,15 @@ import `transfer.config` whatever module a name lives in:
 from transfer.config.files import read_tree
 from transfer.config.loading import load_config, merge_trees, overrides_from_defaults
 from transfer.config.models import BOTTLENECKS, MODELS, Bottleneck, bottleneck_of, paper_name
-from transfer.config.presets import PRESETS, PRETRAIN_RECIPES, RECIPES_DIR, pretrain_recipe
+from transfer.config.presets import (
+    ADAPT_SCHEDULES,
+    PAPER_ADAPT_SCHEDULE,
+    PRESETS,
+    PRETRAIN_RECIPES,
+    RECIPES_DIR,
+    adapt_schedule,
+    pretrain_recipe,
+)
 from transfer.config.schedule import rollout_length, rollout_start_at
 from transfer.config.schema import (
     AdaptConfig,
@@ -44,6 +52,7 @@ from transfer.config.weights import (
 )
 
 __all__ = [
+    "ADAPT_SCHEDULES", "PAPER_ADAPT_SCHEDULE", "adapt_schedule",
     "AdaptConfig", "BOTTLENECKS", "BackboneName", "Bottleneck", "Config", "DEFAULT_WEIGHTS", "DomainConfig", "MODELS",
     "ModelConfig", "ORACLE_BACKBONES", "PACKAGED_PREFIX", "PPOConfig", "PRESETS", "PRETRAIN_RECIPES", "RECIPES_DIR",
     "RewardConfig", "RunConfig", "SEG_CNN_WEIGHTS", "SEM_CNN_WEIGHTS", "TeacherName", "WEIGHTS_DIR", "WEIGHTS_READERS",

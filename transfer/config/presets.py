@@ -49,6 +49,25 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
+# The PPO schedule an adaptation trains at: set by `transfer adapt` and `transfer sweep` from the
+# preset they are given, never inherited from the source's pretraining. The paper's (the default,
+# and the bench and paper presets'): rollouts of 128 steps from the first update (the paper's
+# supplement, "Habitat Finetuning") and one minibatch, as procthor-rl's PPO (config/main.yaml:
+# num_mini_batch 1, num_steps 128, update_repeats 4 = ppo.epochs). A preset that trains at another
+# schedule says so here, and every table labels its agents (report.collect.adaptation_switches):
+# smoke's is sized for tests; demo's keeps its minutes-scale adaptation updating often enough.
+PAPER_ADAPT_SCHEDULE: dict[str, Any] = {"rollout_stages": [[128, 0]], "minibatches": 1}
+ADAPT_SCHEDULES: dict[str, dict[str, Any]] = {
+    "smoke": {"rollout_stages": [[16, 0]], "minibatches": 1},
+    "demo": {"rollout_stages": [[32, 10_000], [64, 10_000], [128, 0]], "minibatches": 4},
+}
+
+
+def adapt_schedule(preset: str | None) -> dict[str, Any]:
+    """The `ppo` keys of an adaptation's schedule under `preset` (None: the paper's)."""
+    return dict(ADAPT_SCHEDULES.get(preset or "", PAPER_ADAPT_SCHEDULE))
+
+
 # The learned recipe a preset pretrains with unless `transfer pretrain --paper` asks for the paper's
 # (docs/notebook/2026-12-21-20-codebook-2m.md). Read by pretraining only: adapt and sweep take a
 # preset's scale, and their model from the source. A preset without an entry pretrains with the

@@ -25,7 +25,16 @@ from adapters.freeze import FreezePlan, apply_freeze, freeze_guard, parse_freeze
 from adapters.goals import goal_pruning, prune_rows
 from domains.registry import DomainError, domain_spec
 from domains.task import ACTIONS
-from transfer.config import PRESETS, AdaptConfig, Config, PPOConfig, RewardConfig, load_config, merge_trees
+from transfer.config import (
+    PRESETS,
+    AdaptConfig,
+    Config,
+    PPOConfig,
+    RewardConfig,
+    adapt_schedule,
+    load_config,
+    merge_trees,
+)
 from transfer.errors import UserError
 from transfer.jobs.training import OnUpdate, train_run
 from transfer.learn.backbones import can_train
@@ -73,7 +82,8 @@ def describe_domain(name: str, resolution: int, reward: RewardConfig) -> dict:
 def _target_config(
     source_cfg: Config, domain: str, lr: float | None, preset: str | None, overrides: list[str]
 ) -> Config:
-    """The source's model and resolution; the preset's PPO and run settings; then overrides."""
+    """The source's model and resolution; the preset's PPO and run settings with its adaptation
+    schedule (transfer.config.presets.ADAPT_SCHEDULES; the paper's by default); then overrides."""
     tree = source_cfg.model_dump(mode="json")
     tree["domain"] = {**tree["domain"], "name": domain, "split": "train", "curriculum": []}
     # The paper adapts by RL alone: a source's imitation warm-up (and the critic warm-up after it)
@@ -96,6 +106,9 @@ def _target_config(
         if preset not in PRESETS:
             raise UserError(f"unknown preset {preset!r}; allowed: {', '.join(PRESETS)}")
         tree = merge_trees(tree, {k: v for k, v in PRESETS[preset].items() if k in ("ppo", "run")})
+    # The adaptation's own PPO schedule, not the source's pretraining stages (nor the preset's
+    # pretraining stages): the paper's unless the preset names another; `--set` still overrides it.
+    tree["ppo"] = {**tree["ppo"], **adapt_schedule(preset)}
     cfg = load_config(None, None, overrides, base=tree)
     if cfg.model != source_cfg.model or cfg.domain.resolution != source_cfg.domain.resolution:
         raise UserError(

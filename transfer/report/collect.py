@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 
 from transfer.config import (
+    PAPER_ADAPT_SCHEDULE,
     ModelConfig,
     PPOConfig,
     RewardConfig,
@@ -34,10 +35,11 @@ def finetuned_label(trainable: list[str] | tuple[str, ...]) -> str:
 
 
 def adaptation_switches(cfg: dict) -> list[str]:
-    """`key=value` for the teacher-borne switches an adaptation run (its own config) trained with
-    beyond the paper's RL alone: an imitation warm-up, kickstarting, their teacher, a goal-in-view
-    loss, an lr schedule. Its lr is the row's LR column and what its source did is the model's label; other PPO
-    settings given to adapt with --set (minibatches, entropy, ...) are not named here."""
+    """`key=value` for the switches an adaptation run (its own config) trained with beyond the paper's
+    RL alone: an imitation warm-up, kickstarting, their teacher, a goal-in-view loss, an lr schedule,
+    and a PPO schedule (rollout length, minibatches) other than the paper's adaptation schedule. Its lr
+    is the row's LR column and what its source did is the model's label; other PPO settings given to
+    adapt with --set (entropy, ...) are not named here."""
     ppo = cfg.get("ppo", {})
     out = [f"imitation_steps={ppo['imitation_steps']}"] if ppo.get("imitation_steps", 0) else []
     if ppo.get("kickstart_coef", 0):
@@ -48,6 +50,15 @@ def adaptation_switches(cfg: dict) -> list[str]:
         out.append(f"goal_aux={ppo['goal_aux_coef']}")
     if ppo.get("lr_schedule"):  # the LR column is then only where the lr starts
         out.append(_schedule_label(ppo))
+    # The PPO schedule, where it is not the paper's adaptation schedule (rollouts of 128, one
+    # minibatch). An adaptation made before the schedule was its own inherited its source's
+    # stages: its stored config says which, and it is named here like any other.
+    stages = [list(s) for s in ppo.get("rollout_stages") or PPOConfig.model_fields["rollout_stages"].default]
+    if stages != PAPER_ADAPT_SCHEDULE["rollout_stages"]:
+        out.append("rollout=" + ",".join(f"{n}:{steps}" if steps else str(n) for n, steps in stages))
+    minibatches = ppo.get("minibatches", PPOConfig.model_fields["minibatches"].default)
+    if minibatches != PAPER_ADAPT_SCHEDULE["minibatches"]:
+        out.append(f"minibatches={minibatches}")
     return out
 
 
