@@ -208,3 +208,19 @@ def test_the_models_reward_and_semantic_domains_have_one_source() -> None:
     )
     for name, (_, paper) in config.MODELS.items():
         assert name in help_text and paper in help_text
+
+
+def test_no_function_of_the_library_takes_more_than_ten_parameters() -> None:
+    """A function past ten parameters wants a typed request or settings object (issue 38's rule);
+    `self` and `cls` do not count, and cli.py's typer commands are exempt (each option is one)."""
+    over = []
+    for package in ("transfer", "domains", "adapters"):
+        for path in sorted((ROOT / package).rglob("*.py")):
+            for node in ast.walk(ast.parse(path.read_text())):
+                if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+                    a = node.args
+                    names = [x.arg for x in (*a.posonlyargs, *a.args, *a.kwonlyargs)]
+                    count = len(names) + bool(a.vararg) + bool(a.kwarg) - (names[:1] in (["self"], ["cls"]))
+                    if count > 10:
+                        over.append(f"{path.relative_to(ROOT)}:{node.lineno} {node.name} ({count})")
+    assert not over, over

@@ -60,10 +60,7 @@ def test_fit_draws_and_steps_as_the_loop_it_replaced(one_thread: None) -> None:
         len(x),
         loss,
         gen,
-        epochs=3,
-        lr=1e-2,
-        batch=8,
-        loss_name="train_loss",
+        fitting.FitSettings(3, 1e-2, 8, "train_loss"),
         schedule=lambda opt, steps: torch.optim.lr_scheduler.OneCycleLR(
             opt, max_lr=1e-2, total_steps=steps, pct_start=0.1
         ),

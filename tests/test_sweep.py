@@ -418,7 +418,8 @@ def _parse_latex(text: str) -> list[dict]:
         ]
         rows.append(
             {
-                "labels": [bench, *cells[1:3]],
+                # a label as written, LaTeX's escapes undone (a fine-tuned part's {switches} are \{...\})
+                "labels": [re.sub(r"\\([{}_&%$#])", r"\1", c) for c in (bench, *cells[1:3])],
                 "lr": None if cells[3] == "---" else cells[3],
                 "stats": [s[:3] for s in stats],
                 "best": [s[3] for s in stats],

@@ -169,10 +169,7 @@ def train(
         len(rgb),
         loss,
         gen,
-        epochs=epochs,
-        lr=lr,
-        batch=batch,
-        loss_name="train_loss",
+        fitting.FitSettings(epochs, lr, batch, "train_loss"),
         schedule=lambda opt, steps: torch.optim.lr_scheduler.OneCycleLR(
             opt, max_lr=lr, total_steps=steps, pct_start=0.1
         ),

@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TypeVar
 
@@ -106,17 +107,24 @@ def seeded(seed: int) -> torch.Generator:
     return gen
 
 
+@dataclass(frozen=True)
+class FitSettings:
+    """How long and how hard `fit` trains: Adam's lr, the minibatch size, and the name its loss row takes."""
+
+    epochs: int
+    lr: float
+    batch: int
+    loss_name: str
+
+
 def fit(
     net: nn.Module,
     params: Iterable[nn.Parameter],
     n: int,
     batch_loss: Callable[[torch.Tensor], torch.Tensor],
     gen: torch.Generator,
+    settings: FitSettings,
     *,
-    epochs: int,
-    lr: float,
-    batch: int,
-    loss_name: str,
     schedule: Schedule | None = None,
     score: Callable[[], dict[str, float]] | None = None,
     on_epoch: Callable[[int, dict[str, float]], None] | None = None,
@@ -128,6 +136,7 @@ def fit(
     scores, as `val_*`) puts it in eval mode. A row: epoch, `loss_name` (the sample-weighted
     mean loss), seconds, then the scores.
     """
+    epochs, lr, batch, loss_name = settings.epochs, settings.lr, settings.batch, settings.loss_name
     opt = torch.optim.Adam(params, lr=lr)
     sched = schedule(opt, epochs * ((n + batch - 1) // batch)) if schedule else None
     history: list[dict[str, float]] = []

@@ -145,10 +145,7 @@ def train(
         len(frames),
         loss,
         gen,
-        epochs=epochs,
-        lr=lr,
-        batch=batch,
-        loss_name="train_bce",
+        fitting.FitSettings(epochs, lr, batch, "train_bce"),
         score=None if val is None else lambda: evaluate(net, head, val),
         on_epoch=on_epoch,
     )
