@@ -29,9 +29,9 @@ lint: setup
 	$(VENV)/bin/mypy
 
 # loadscope: a module's tests share one worker, so its module-scoped fixtures (a smoke pretrain,
-# a killed sweep) run once, not once per worker.
+# a killed sweep) run once, not once per worker. --durations: the slowest tests, where the time goes.
 test: lint
-	$(RUN_ENV) $(PY) -m pytest -q -n 2 --dist loadscope
+	$(RUN_ENV) $(PY) -m pytest -q -n 2 --dist loadscope --durations=20
 
 # The pure units (no simulator, no training run): under a minute.
 test-fast: setup
