@@ -88,7 +88,10 @@ def test_frozen_groups_are_bit_identical_after_adaptation(source: tuple[Path, st
     )
     adapt = row["config"]["adapt"]
     assert adapt["source"] == src and adapt["checkpoint"] == store.checkpoints(src)[-1]["step"]
-    assert adapt["frozen"] == ["backbone", "codebook", "policy"] and adapt["trainable"] == ["adaptation"]
+    assert adapt["frozen"] == ["backbone", "codebook", "policy"] and adapt["trainable"] == [
+        "adaptation",
+        "scorer",
+    ]
 
     before, after = _final_state(store, src), _final_state(store, run)
     policy, _, _ = load_run_policy(store, run)
@@ -109,7 +112,7 @@ def test_frozen_groups_are_bit_identical_after_adaptation(source: tuple[Path, st
     params = dict(policy.named_parameters())
     for group, names in groups.items():
         n = sum(params[name].numel() for name in names)
-        frozen = group != "adaptation"
+        frozen = group not in ("adaptation", "scorer")  # --freeze policy,codebook: the caption's reading
         assert (s[f"params/{group}/trainable"], s[f"params/{group}/frozen"]) == (
             (0, n) if frozen else (n, 0)
         ), group
@@ -125,7 +128,7 @@ def test_freeze_none_finetunes_policy_and_codebook_but_not_the_backbone(
     store = RunStore.open(db)
     row = store.get(run)
     assert row["config"]["adapt"]["frozen"] == ["backbone"]
-    assert row["config"]["adapt"]["trainable"] == ["adaptation", "codebook", "policy"]
+    assert row["config"]["adapt"]["trainable"] == ["adaptation", "scorer", "codebook", "policy"]
     before, after = _final_state(store, src), _final_state(store, run)
     groups = load_run_policy(store, run)[0].parameter_groups()
     for name in groups["backbone"]:
@@ -151,10 +154,14 @@ def test_changed_compares_bits() -> None:
 
 def test_parse_freeze_names_groups_and_keeps_the_backbone_frozen() -> None:
     assert parse_freeze("policy,codebook", GROUPS).frozen == ("backbone", "codebook", "policy")
-    assert parse_freeze("none", GROUPS).trainable == ("adaptation", "codebook", "policy")
+    assert parse_freeze("none", GROUPS).trainable == ("adaptation", "scorer", "codebook", "policy")
+    # the codebook's scorer trains with the adaptation module unless frozen by name (the text's reading)
+    assert parse_freeze("policy,codebook", GROUPS).trainable == ("adaptation", "scorer")
+    assert parse_freeze("policy,codebook,scorer", GROUPS).trainable == ("adaptation",)
     assert parse_freeze("none", GROUPS, unfreeze=["backbone"]).frozen == ()
     with pytest.raises(
-        AdaptError, match=r"unknown group 'gru'; allowed: backbone, adaptation, codebook, policy or none"
+        AdaptError,
+        match=r"unknown group 'gru'; allowed: backbone, adaptation, scorer, codebook, policy or none",
     ):
         parse_freeze("policy,gru", GROUPS)
     with pytest.raises(AdaptError, match="both frozen and unfrozen"):
@@ -245,15 +252,17 @@ def _fails_cleanly(db: Path, args: list[str], *fragments: str) -> None:
     [
         (
             ["--freeze", "policy,decoder"],
-            ["unknown group 'decoder'", "allowed: backbone, adaptation, codebook, policy or none"],
+            ["unknown group 'decoder'", "allowed: backbone, adaptation, scorer, codebook, policy or none"],
         ),
         (
             ["--freeze", ","],
-            ["--freeze is empty; allowed: none or a comma list of backbone, adaptation, codebook, policy"],
+            [
+                "--freeze is empty; allowed: none or a comma list of backbone, adaptation, scorer, codebook, policy"
+            ],
         ),
         (
             ["--unfreeze", "gru"],
-            ["--unfreeze: unknown group 'gru'; allowed: backbone, adaptation, codebook, policy"],
+            ["--unfreeze: unknown group 'gru'; allowed: backbone, adaptation, scorer, codebook, policy"],
         ),
         (["--set", "model.hidden=32"], ["model.* and domain.resolution come from the pretrained run"]),
         (["--set", "domain.resolution=64"], ["model.* and domain.resolution come from the pretrained run"]),

@@ -12,6 +12,7 @@ from transfer.errors import UserError
 from transfer.jobs.adaptation import _target_config
 from transfer.jobs.training import resolve_config
 from transfer.report import collect
+from transfer.requests import stored_groups
 from transfer.runs.store import RunStore
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -206,7 +207,24 @@ def test_labels_name_the_paper_model_and_every_switch_that_is_not_the_papers() -
     ).model_dump(mode="json")
     # always named by a file: labelled by the backbone, as before
     assert collect.agent_label(ext) == "EmbCLIP-Codebook [resnet18]"
-    assert collect.finetuned_label(["adaptation"]) == "Adaptation Module"
+    assert collect.finetuned_label(["adaptation"]) == "Adaptation Module"  # stored before the scorer's group
+    assert (
+        collect.finetuned_label(["adaptation", "scorer"], ["backbone", "codebook", "policy"])
+        == "Adaptation Module"
+    )
+    assert (
+        collect.finetuned_label(["adaptation"], ["backbone", "scorer", "codebook", "policy"])
+        == "Adaptation Module (scorer frozen)"
+    )
+    assert stored_groups(["backbone", "codebook", "policy"], ["adaptation"]) == (
+        ("backbone", "codebook", "policy"),
+        ("adaptation", "scorer"),
+    )
+    assert stored_groups(["backbone", "adaptation"], ["codebook", "policy"])[0] == (
+        "backbone",
+        "adaptation",
+        "scorer",
+    )
     assert collect.finetuned_label(["adaptation", "codebook", "policy"]) == "Entire Model"
     assert (
         collect.finetuned_label(["adaptation", "codebook", "policy", "backbone"]) == "Entire Model + backbone"

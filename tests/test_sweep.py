@@ -630,7 +630,7 @@ def test_plot_removes_the_optional_pictures_it_did_not_write(resumed: dict, tmp_
         (["--val-episodes", "0"], "--val-episodes and --test-episodes must be at least 1"),
         (
             ["--freeze", "decoder"],
-            "unknown group 'decoder'; allowed: backbone, adaptation, codebook, policy or none",
+            "unknown group 'decoder'; allowed: backbone, adaptation, scorer, codebook, policy or none",
         ),
         (["--set", "model.hidden=32"], "model.* and domain.resolution come from the pretrained run"),
     ],

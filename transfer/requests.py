@@ -11,7 +11,28 @@ from dataclasses import asdict, dataclass
 from transfer.errors import UserError
 
 # The policy's parameter groups, which a freeze plan names (transfer.learn.policy partitions its parameters into them).
-GROUPS: tuple[str, ...] = ("backbone", "adaptation", "codebook", "policy")
+# "scorer" is the codebook's scoring layer: the paper's text keeps the codebook frozen while adapting,
+# its figure caption lists "the codebook scoring function" among the finetuned parts; a group of its
+# own lets a freeze plan follow either (`--freeze policy,codebook` trains it: the caption's reading;
+# `--freeze policy,codebook,scorer` keeps it: the text's). EmbCLIP has no scorer (an empty group).
+GROUPS: tuple[str, ...] = ("backbone", "adaptation", "scorer", "codebook", "policy")
+
+
+def stored_groups(
+    frozen: tuple[str, ...] | list[str], trainable: tuple[str, ...] | list[str]
+) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """An adaptation's stored (frozen, trainable) groups in today's GROUPS. A run adapted before the
+    scorer had a group of its own lists it in neither; its scorer was part of the adaptation group
+    then, so it goes with that group here, and the run reads (and resumes) as it trained."""
+    frozen, trainable = tuple(frozen), tuple(trainable)
+    if "scorer" in frozen or "scorer" in trainable:
+        return frozen, trainable
+    if "adaptation" in frozen:
+        frozen = (*frozen, "scorer")
+    else:
+        trainable = (*trainable, "scorer")
+    order = {g: i for i, g in enumerate(GROUPS)}
+    return tuple(sorted(frozen, key=order.get)), tuple(sorted(trainable, key=order.get))  # type: ignore[arg-type]
 
 
 @dataclass(frozen=True)

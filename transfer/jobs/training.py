@@ -28,6 +28,7 @@ from transfer.learn.policy import EmbCLIPPolicy, build_policy
 from transfer.learn.ppo import distributed
 from transfer.learn.ppo.sampler import Sampler
 from transfer.learn.ppo.trainer import RANK_SEED_STRIDE, Trainer, UpdateStats
+from transfer.requests import stored_groups
 from transfer.runs.checkpoints import load_checkpoint, save_checkpoint
 from transfer.runs.folders import checkpoint_dir
 from transfer.runs.refs import branch_checkpoint, run_of
@@ -183,7 +184,9 @@ def resume(run: str, store: RunStore | None, on_update: OnUpdate | None = None) 
             if start is not None:
                 policy.load_state_dict(load_checkpoint(start).model_state)
             after = freeze_guard(
-                policy, policy.parameter_groups(), FreezePlan(cfg.adapt.frozen, cfg.adapt.trainable)
+                policy,
+                policy.parameter_groups(),
+                FreezePlan(*stored_groups(cfg.adapt.frozen, cfg.adapt.trainable)),
             )
         return train_run(
             store if distributed.is_main() else None, run, cfg, policy, start, on_update, after=after

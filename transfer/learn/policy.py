@@ -28,7 +28,7 @@ MAP = 32 * 7 * 7  # flattened compressed / combined map, 1568 as in EmbCLIP
 _GROUP_OF = {
     "backbone": "backbone",
     "compressor": "adaptation", "goal_embed": "adaptation", "action_embed": "adaptation",
-    "combiner": "adaptation", "scorer": "adaptation", "ae_encoder": "adaptation",
+    "combiner": "adaptation", "scorer": "scorer", "ae_encoder": "adaptation",
     "codes": "codebook", "upsample": "codebook", "ae_bottleneck": "codebook",
     "gru": "policy", "actor": "policy", "critic": "policy",
 }  # fmt: skip

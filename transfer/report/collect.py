@@ -19,17 +19,22 @@ from transfer.config import (
 from transfer.errors import UserError
 from transfer.metric_names import TRAIN_SR
 from transfer.report.table import AgentKey, EpisodeScore, TableRow
+from transfer.requests import stored_groups
 from transfer.runs.refs import branch_lineage, run_of
 from transfer.runs.store import RunStore
 from transfer.runs.sweeps import sweep_row, trials
 
 
-def finetuned_label(trainable: list[str] | tuple[str, ...]) -> str:
-    """The paper's row names: only the adaptation module, or everything but the backbone."""
-    t = set(trainable)
-    if t == {"adaptation"}:
+def finetuned_label(trainable: list[str] | tuple[str, ...], frozen: list[str] | tuple[str, ...] = ()) -> str:
+    """The paper's row names: only the adaptation module (with the codebook's scorer, the caption's
+    reading; "scorer frozen" names the text's), or everything but the backbone. A run adapted before
+    the scorer had a group of its own trained it with the adaptation module (requests.stored_groups)."""
+    t = set(stored_groups(frozen, trainable)[1])
+    if t == {"adaptation", "scorer"}:
         return "Adaptation Module"
-    if t >= {"adaptation", "codebook", "policy"}:
+    if t == {"adaptation"}:
+        return "Adaptation Module (scorer frozen)"
+    if t >= {"adaptation", "scorer", "codebook", "policy"}:
         return "Entire Model" + (" + backbone" if "backbone" in t else "")
     return " + ".join(sorted(t)) or "nothing"
 
@@ -83,7 +88,9 @@ def adapted_label(cfg: dict) -> str:
     """An adaptation run's row name: its fine-tuned parts, plus its switches that are not the paper's,
     so that a kickstarted adaptation never shares a row (or pools as seeds) with an RL-alone one."""
     switches = adaptation_switches(cfg)
-    return finetuned_label(cfg["adapt"]["trainable"]) + (f" {{{', '.join(switches)}}}" if switches else "")
+    return finetuned_label(cfg["adapt"]["trainable"], cfg["adapt"].get("frozen", ())) + (
+        f" {{{', '.join(switches)}}}" if switches else ""
+    )
 
 
 def agent_key(cfg: dict) -> AgentKey:
