@@ -786,6 +786,7 @@ def export_cmd(
     allow_oracle: AllowOracle = False,
 ) -> None:
     """The comparison table: SR, EL, SPL, SEL, invalid %, curvature, 95% bootstrap intervals, n."""
+    api.check_export(fmt, by, out_file)  # the options first, then the registry
     text = api.export(
         api.open_registry(db, must_exist=True),
         list(sweep or []),

@@ -194,3 +194,14 @@ def test_a_rank_failure_after_the_run_finished_does_not_offer_a_resume(tmp_path:
         _rank_hint({"id": "r-1", "status": "crashed"}, 2, db)
         == f"run r-1 is crashed: `transfer resume r-1 --nproc 2 --db {db}` continues it"
     )
+
+
+def test_a_bad_export_option_is_named_before_the_registry_is_looked_for(tmp_path: Path) -> None:
+    """The registry is opened once, by the command; its own options are checked first, so a bad
+    --format is named as such even where no registry exists, and a missing one is then said."""
+    missing = str(tmp_path / "none.db")
+    bad = runner.invoke(app, ["export", "--format", "xml", "--db", missing])
+    assert bad.exit_code == 2 and "unknown format 'xml'; allowed: md" in bad.stderr, bad.output
+    gone = runner.invoke(app, ["export", "--format", "md", "--db", missing])
+    assert gone.exit_code == 2 and f"no registry at {missing}" in gone.stderr, gone.output
+    assert not (tmp_path / "none.db").exists()

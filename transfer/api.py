@@ -21,7 +21,7 @@ from transfer.errors import EvalIncomplete, RanksFailed, RunInterrupted, UserErr
 from transfer.io import atomic_write_bytes
 from transfer.jobs.agents import AGENTS
 from transfer.jobs.episodes import EvalResult, evaluate
-from transfer.jobs.experiments import export, plot
+from transfer.jobs.experiments import check_export, export, plot
 from transfer.jobs.render import RenderResult, check_out, domain_gap, export_house, load_house, render
 from transfer.report.table import FORMATS
 from transfer.requests import GROUPS, AdaptRequest, SweepSpec, parse_floats, parse_ints
@@ -65,6 +65,7 @@ __all__ = [
     "RenderResult",
     "RunStore",
     "check_out",
+    "check_export",
     "domain_gap",
     "eval_run",
     "evaluate",

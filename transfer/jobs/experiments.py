@@ -36,6 +36,22 @@ from transfer.runs.store import RunStore
 SPLITS = {"goal": split_by_goal}
 
 
+def check_export(fmt: str, by: str | None, out: Path | None) -> None:
+    """`export`'s own options, checked before the registry is read (or found missing)."""
+    if fmt not in FORMATS:
+        raise UserError(f"unknown format {fmt!r}; allowed: {', '.join(FORMATS)}")
+    if by is not None and by not in SPLITS:
+        raise UserError(f"unknown --by {by!r}; allowed: {', '.join(SPLITS)}")
+    if out is not None and Path(out).is_dir():
+        raise UserError(f"--out {out} is a directory; give a file path")
+
+
+def check_plot(sweeps: list[str]) -> None:
+    """`plot`'s own options, checked before the registry is read (or found missing)."""
+    if not sweeps:
+        raise UserError("give at least one --sweep ID (see `transfer sweep`)")
+
+
 def export(
     store: RunStore,
     sweeps: list[str],
@@ -50,12 +66,7 @@ def export(
     Rows whose agent was pretrained on privileged perception (an oracle backbone) are refused
     unless `allow_oracle`; allowed, their model name carries the backbone's name. `by` ("goal")
     cuts every row into one row per goal category."""
-    if fmt not in FORMATS:
-        raise UserError(f"unknown format {fmt!r}; allowed: {', '.join(FORMATS)}")
-    if by is not None and by not in SPLITS:
-        raise UserError(f"unknown --by {by!r}; allowed: {', '.join(SPLITS)}")
-    if out is not None and Path(out).is_dir():
-        raise UserError(f"--out {out} is a directory; give a file path")
+    check_export(fmt, by, out)
     for source in [run_of(sweep_config(store, s)["source"]) for s in sweeps] + [
         pretrain_id(store, r) for r in runs
     ]:
@@ -78,8 +89,7 @@ OPTIONAL_PLOTS = {
 
 def plot(store: RunStore, sweeps: list[str], out_dir: Path) -> dict[str, Path]:
     """Curves (pretraining and adaptation SR), code usage heatmaps, top-down maps, codebook.json."""
-    if not sweeps:
-        raise UserError("give at least one --sweep ID (see `transfer sweep`)")
+    check_plot(sweeps)
     out_dir = Path(out_dir)
     cfgs = {s: sweep_config(store, s) for s in sweeps}
     pre: dict[str, list[str]] = {}
