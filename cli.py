@@ -864,6 +864,42 @@ def gradcam_cmd(
     out.print(f"wrote {api.gradcam(api.open_registry(db), agents, domain, split, frames, seed, out_dir)}")
 
 
+@command("curve")
+def curve_cmd(
+    runs: Annotated[str, typer.Option("--runs", help="Comma list of run ids: pretrain or adapt runs.")],
+    episodes: Annotated[int, typer.Option(help="Val episodes each checkpoint is scored on.")] = 50,
+    every: Annotated[int, typer.Option(help="Score every k-th checkpoint.")] = 1,
+    lineage: Annotated[
+        bool,
+        typer.Option("--lineage", help="Follow each run back through the runs it branched from: one curve."),
+    ] = False,
+    scored_only: Annotated[
+        bool,
+        typer.Option("--scored-only", help="Play no episode: only checkpoints already scored on --episodes."),
+    ] = False,
+    goal: Annotated[float | None, typer.Option(help="Draw this SR as a dashed line.")] = None,
+    per_run: Annotated[
+        bool, typer.Option("--per-run", help="One line per run, not the mean of an agent's seeds.")
+    ] = False,
+    out_path: Annotated[Path, typer.Option("--out", help="Writes OUT.png and OUT.json.")] = Path(
+        "outputs/val-curve"
+    ),
+    db: Db = DEFAULT_DB,
+) -> None:
+    """Val SR and SPL against env steps: every checkpoint of each run scored on the val manifest
+    (read back where already scored), one figure; the paper's convergence curve."""
+    png, doc, drawn = api.curve(
+        api.open_registry(db), runs, episodes, every, lineage, scored_only, goal, per_run, out_path
+    )
+    for c in drawn:
+        if c.get("missing"):
+            err.print(
+                f"{c['run']}: {len(c['missing'])} checkpoint(s) unscored and no longer on disk, left out of the curve",
+                markup=False,
+            )
+    out.print(f"wrote {png} and {doc}", markup=False)
+
+
 @command("plot")
 def plot_cmd(
     sweep: Annotated[list[str], typer.Option("--sweep", help="A finished sweep (repeatable).")],

@@ -29,6 +29,7 @@ COMMANDS = {
     "sweep": ["sweep", "--from", "r-00000000"],
     "export": ["export", "--runs", "r-00000000"],
     "plot": ["plot", "--sweep", "s-00000000"],
+    "curve": ["curve", "--runs", "r-00000000"],
 }
 
 

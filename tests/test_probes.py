@@ -5,8 +5,8 @@ say. The scripts run in this process, as tests/script_runner.py says why."""
 
 from __future__ import annotations
 
+import json
 import runpy
-import sys
 from pathlib import Path
 
 import pytest
@@ -76,13 +76,47 @@ def test_the_registry_probes_smoke_on_a_trained_run(smoke_run: tuple[Path, str],
     assert Path(lc["png"]).exists() and lc["runs"][0]["run"] == run
 
 
+def test_transfer_curve_scores_each_checkpoint_once_and_refuses_bad_input(
+    smoke_run: tuple[Path, str], tmp_path: Path
+) -> None:
+    """The command is the probe's curve on one registry: every checkpoint a point, on the val manifest,
+    read back (not played again) the second time; bad input is one line and exit 2, nothing written."""
+    from typer.testing import CliRunner
+
+    from cli import app
+
+    db, run = smoke_run
+    runner = CliRunner()
+    base = ["curve", "--runs", run, "--episodes", "2", "--db", str(db)]
+    first = runner.invoke(app, [*base, "--out", str(tmp_path / "c1")])
+    assert first.exit_code == 0, first.output
+    doc = json.loads((tmp_path / "c1.json").read_text())
+    (c,) = doc["curves"]
+    steps = [ck["step"] for ck in RunStore.open(db).checkpoints(run)]
+    assert [p["checkpoint"] for p in c["points"]] == steps and Path(doc["png"]).stat().st_size > 10_000
+    evals = len(RunStore.open(db).list_runs("eval"))
+    again = runner.invoke(app, [*base, "--scored-only", "--out", str(tmp_path / "c2")])
+    assert again.exit_code == 0, again.output
+    assert json.loads((tmp_path / "c2.json").read_text())["curves"][0]["points"] == c["points"]
+    assert len(RunStore.open(db).list_runs("eval")) == evals  # read back, none played again
+    for args, says in (
+        (["--runs", " , "], "--runs is empty"),
+        (["--runs", run, "--every", "0"], "--every must be at least 1"),
+        (["--runs", "r-nope"], "no run 'r-nope'"),
+    ):
+        bad = runner.invoke(app, ["curve", *args, "--db", str(db), "--out", str(tmp_path / "bad")])
+        assert bad.exit_code == 2 and says in bad.stderr and "Traceback" not in bad.output, bad.output
+    assert not list(tmp_path.glob("bad*"))
+
+
 def test_val_curve_follows_a_branch_back_to_where_it_began(tmp_path: Path) -> None:
     """A chain of three pretrain runs: the middle one records where it began (20), the last one
     predates that record and is placed by its first logged step (60, where the middle one also
     saved a checkpoint: the branch began before it, at 40). Each run's curve is its ancestors'
     checkpoints up to where the next began, then its own; an eval run and a branch that says
     nothing of where it began are followed no further."""
-    lineage = _val_curve_script()["lineage"]
+    from transfer.jobs.curves import lineage
+
     store = RunStore.open(tmp_path / "runs.db")
     first = store.create_run("pretrain", {}, 0)
     middle = store.create_run("pretrain", {}, 0, parent=first, parent_step=20)
@@ -197,16 +231,9 @@ def test_paired_evals_pools_seeds_into_the_tables_paired_difference(
         script["paired_runs"](refs, refs[:1])
 
 
-def _val_curve_script() -> dict:
-    sys.path.insert(0, str(ROOT / "probes"))
-    try:
-        return runpy.run_path(str(ROOT / "probes" / "val_curve.py"))
-    finally:
-        sys.path.remove(str(ROOT / "probes"))
-
-
 def test_val_curve_draws_one_mean_line_per_label_and_names_what_all_share_once(tmp_path: Path) -> None:
-    script = _val_curve_script()
+    from transfer.report.curves import legend_names, plot_curves
+
     rest = " [sem_cnn] {lr=0.001}"
 
     def curve(run: str, model: str, part: str, srs: list[float]) -> dict:
@@ -227,15 +254,15 @@ def test_val_curve_draws_one_mean_line_per_label_and_names_what_all_share_once(t
         curve("r-2", "EmbCLIP" + rest, "Adaptation Module", [0.1, 0.3]),
         curve("r-3", "EmbCLIP-Codebook" + rest, "Entire Model", [0.2, 0.4]),
     ]
-    names, shared = script["legend_names"](curves)
+    names, shared = legend_names(curves)
     assert shared == rest.strip()
     assert names == {
         f"EmbCLIP{rest}, Adaptation Module": "EmbCLIP, Adaptation Module",
         f"EmbCLIP-Codebook{rest}, Entire Model": "EmbCLIP-Codebook, Entire Model",
     }
     other = curve("r-4", "EmbCLIP [seg_cnn]", "Entire Model", [0.1])
-    names, shared = script["legend_names"]([*curves, other])
+    names, shared = legend_names([*curves, other])
     # nothing shared by all: every label whole
     assert shared is None and names[other["label"]] == other["label"]
-    png = script["plot"](curves, tmp_path / "vc.png", None)
+    png = plot_curves(curves, tmp_path / "vc.png", None)
     assert png.stat().st_size > 10_000

@@ -9,6 +9,7 @@ These in-function imports point down the layers like the others: none dodges a c
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -61,6 +62,7 @@ __all__ = [
     "check_resume",
     "check_scale_out",
     "config_reference",
+    "curve",
     "distill_backbone",
     "RenderResult",
     "RunStore",
@@ -228,6 +230,39 @@ def sweep(
     return sw.run_sweep(
         store, spec, jobs, on_sweep=(lambda s: on_sweep(s, spec.trial_count())) if on_sweep else None
     )
+
+
+# -- val curves (torch) ---------------------------------------------------------------------------
+
+
+def curve(
+    store: RunStore,
+    runs: str,
+    episodes: int,
+    every: int,
+    follow: bool,
+    scored_only: bool,
+    goal: float | None,
+    per_run: bool,
+    out: Path,
+) -> tuple[Path, Path, list[dict]]:
+    """`transfer curve`: each run's checkpoints scored on `episodes` val episodes (read back where
+    already scored), drawn as one figure; writes OUT.png and OUT.json, returns them and the curves."""
+    from transfer.jobs import curves as jobs_curves
+    from transfer.report.curves import plot_curves
+
+    refs = [r.strip() for r in runs.split(",") if r.strip()]
+    if not refs:
+        raise UserError("--runs is empty; allowed: a comma list of run ids (see `transfer runs`)")
+    if episodes < 1 or every < 1:
+        raise UserError(f"--episodes and --every must be at least 1, got {episodes} and {every}")
+    check_out(Path(out).with_suffix(".png"), folder=False)
+    drawn = [jobs_curves.curve(store, ref, episodes, every, follow, scored_only) for ref in refs]
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
+    png = plot_curves(drawn, Path(out).with_suffix(".png"), goal, per_run)
+    doc = Path(out).with_suffix(".json")
+    atomic_write_bytes(doc, json.dumps({"png": str(png), "curves": drawn}, indent=1).encode())
+    return png, doc, drawn
 
 
 # -- representation analyses (torch) -------------------------------------------------------------
