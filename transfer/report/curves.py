@@ -62,7 +62,11 @@ def plot_curves(curves: list[dict], out: Path, goal: float | None, per_run: bool
         ax = fig.add_subplot(1, 2, i + 1)
         for members in groups.values():
             first = members[0]
-            style: dict[str, Any] = {"color": colours[first["model"]], "ls": part_style(first["part"]), "marker": "o"}
+            style: dict[str, Any] = {
+                "color": colours[first["model"]],
+                "ls": part_style(first["part"]),
+                "marker": "o",
+            }
             seeds = {
                 j: [(p["step"], p[key]) for p in m["points"]] for j, m in enumerate(members) if m["points"]
             }
