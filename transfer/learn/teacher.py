@@ -50,8 +50,8 @@ class Teacher:
         # The episode in which a search found no view of the goal. It is not searched again: a
         # failed search is two A* runs of up to 300k expansions (guided, then not), and an agent
         # that wanders on in a part of the house from which no plan is found made the teacher
-        # replan on every step, since each step departs from the offered Done. That stalled a
-        # kickstarted bench run's sampler for over 12 min at 710k steps (2026-12-21).
+        # replan on every step, since each step departs from the offered Done: minutes of a
+        # sampler's time in one such episode.
         self._hopeless: object | None = None
 
     def gave_up(self, env) -> bool:
