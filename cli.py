@@ -129,7 +129,7 @@ def _spawn(ctx: typer.Context, nproc: int, db: Path, run: str | None = None) -> 
         # marks dead runs crashed
         rows = [
             r
-            for r in api.list_runs(api.open_registry(db))
+            for r in (api.list_runs(api.open_registry(db)) if db.exists() else [])
             if r["id"] == run or (run is None and r["started"] >= started)
         ]
         hint = "; ".join(_rank_hint(r, nproc, db) for r in rows)

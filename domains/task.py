@@ -209,10 +209,13 @@ class ObjectNavEnv(gym.Env):
         self._reachable: dict[
             tuple[int, str, float, float], bool
         ] = {}  # (scene, goal, start) -> a view of the goal is reachable
-        # (scene, goal) -> the search states a failed search ran through: no view is reachable from any
-        # of them (expert.NoPlan.explored), so a later start among them fails without a search of its own.
-        # A house whose goal no start can see then fails in one search, not one a redraw.
-        self._no_view: OrderedDict[tuple[int, str], set[tuple[int, int, int]]] = OrderedDict()
+        # (scene, goal) -> the search states a failed search ran through, within one draw of an episode:
+        # no view is reachable from any of them (expert.NoPlan.explored), so a later start of the same
+        # draw among them fails without a search of its own. A house whose goal no start can see then
+        # fails in one search, not one a redraw. Cleared at each draw: a state stands for every pose
+        # within KEY_RESOLUTION of it, so a start's verdict could depend on what an earlier draw
+        # searched; within one draw the attempts follow the seed, so episode i stays everyone's.
+        self._no_view: dict[tuple[int, str], set[tuple[int, int, int]]] = {}
         self._tables: dict[
             tuple[int, str], CostToGo
         ] = {}  # the teacher's cost-to-go tables, by (house, goal)
@@ -289,6 +292,7 @@ class ObjectNavEnv(gym.Env):
         fails is drawn again from the same generator, so episode i stays the same for everyone, and
         unchanged wherever it was feasible. A training sampler's unseeded resets skip the check: it
         costs about 0.2 s a start here, and an untrained agent ends an episode every few steps."""
+        self._no_view.clear()
         for attempt in range(100):
             index = (
                 self.fixed_house
@@ -345,7 +349,7 @@ class ObjectNavEnv(gym.Env):
         key = (index, goal, round(pose.x, 4), round(pose.y, 4))  # a house index always builds the same house
         dead = self._no_view.get((index, goal))
         if key not in self._reachable and dead is not None and expert.state_key(pose, True) in dead:
-            self._reachable[key] = False
+            return False  # not cached per start: this draw's verdict, not the start's own search
         if key not in self._reachable:
             field, step = scene.goal_field(goal), self.domain.motion.step
             # Any path will do, not the shortest: a heuristic weighted 5x makes the search greedy
@@ -361,9 +365,6 @@ class ObjectNavEnv(gym.Env):
                 self._reachable[key] = False
                 if e.explored is not None:
                     self._no_view.setdefault((index, goal), set()).update(e.explored)
-                    self._no_view.move_to_end((index, goal))
-                    while len(self._no_view) > 64:
-                        self._no_view.popitem(last=False)
             while len(self._reachable) > 20_000:
                 self._reachable.pop(next(iter(self._reachable)))
         return self._reachable[key]

@@ -245,3 +245,12 @@ def test_plot_topdown_grid_rejects_bad_input(tmp_path: Path) -> None:
         plot_topdown_grid([("a", _png(tmp_path / "a.png", 10, 10, 0))], tmp_path / "grid.png", height=0)
     with pytest.raises(FileNotFoundError):
         plot_topdown_grid([("missing", tmp_path / "missing.png")], tmp_path / "grid.png")
+
+
+@pytest.mark.fast
+def test_the_two_readings_of_the_adaptation_module_are_drawn_apart() -> None:
+    """The scorer frozen (the paper's text) and trained (its caption) share a colour a model, never a line style."""
+    from transfer.report.plots import part_style
+
+    assert part_style("Adaptation Module (scorer frozen)") != part_style("Adaptation Module")
+    assert part_style("Adaptation Module {rollout=16}") == part_style("Adaptation Module")

@@ -103,6 +103,7 @@ def test_transfer_curve_scores_each_checkpoint_once_and_refuses_bad_input(
         (["--runs", " , "], "--runs is empty"),
         (["--runs", run, "--every", "0"], "--every must be at least 1"),
         (["--runs", "r-nope"], "no run 'r-nope'"),
+        (["--runs", RunStore.open(db).list_runs("eval")[0]["id"]], "allowed: pretrain or adapt runs"),
     ):
         bad = runner.invoke(app, ["curve", *args, "--db", str(db), "--out", str(tmp_path / "bad")])
         assert bad.exit_code == 2 and says in bad.stderr and "Traceback" not in bad.output, bad.output

@@ -17,7 +17,7 @@ from typer.testing import CliRunner
 from cli import app
 from transfer.config import load_config
 from transfer.errors import UserError
-from transfer.jobs.training import resolve_config
+from transfer.jobs.training import pretrain, resolve_config
 from transfer.learn.policy import build_policy
 from transfer.runs.store import RunStore
 
@@ -251,3 +251,13 @@ def test_a_branch_starts_from_another_runs_checkpoint_under_its_own_config(tmp_p
             result.output
         )
     assert len(RunStore.open(db).list_runs()) == 2
+
+
+def test_a_run_on_an_in_memory_registry_is_refused_before_its_row_exists() -> None:
+    """Checkpoints live beside the registry's file, and a `:memory:` one has none: one line, no run row."""
+    from transfer.errors import UserError
+
+    store = RunStore.open(":memory:")
+    with pytest.raises(UserError, match="not :memory:"):
+        pretrain(load_config("smoke"), store)
+    assert store.list_runs() == []

@@ -10,6 +10,7 @@ runs it branched from as one curve. The figure is `transfer.report.curves`'.
 from __future__ import annotations
 
 from transfer.config import paper_name
+from transfer.errors import UserError
 from transfer.jobs.evaluation import load_run_policy, record_eval
 from transfer.report.collect import adapted_label, model_name
 from transfer.runs.folders import is_complete
@@ -46,6 +47,10 @@ def curve(
     branched from); `scored_only` plays no episode and keeps only checkpoints already scored. An
     adaptation's curve starts at step 0 with its source played zero-shot in the target domain."""
     row = store.get(run)
+    if row["kind"] not in ("pretrain", "adapt"):
+        raise UserError(
+            f"run {run} is a {row['kind']} run; allowed: pretrain or adapt runs (see `transfer runs`)"
+        )
     domain = row["config"]["domain"]["name"]
     checkpoints = lineage(store, run) if follow else [(run, ck["step"]) for ck in store.checkpoints(run)]
     # (owner, checkpoint step, where it is drawn): the checkpoints of the run's own domain.

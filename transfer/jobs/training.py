@@ -121,6 +121,10 @@ def pretrain(
         if distributed.is_main():
             if store is None:
                 raise UserError("rank 0 needs the registry; allowed: a --db registry on rank 0")
+            if store.path is None:  # before the run's row, not after its envs are built
+                raise UserError(
+                    "a run's checkpoints live beside its registry; allowed: a registry file, not :memory:"
+                )
             config = cfg.model_dump(mode="json")
             began = None
             if branch is not None:

@@ -30,9 +30,12 @@ from transfer.io import atomic_write_bytes
 # the paper's row names pick the style. Figures that do not know a series' model fall back to
 # the order they were given.
 MODEL_NAMES: tuple[str, ...] = tuple(name for _, name in MODELS.values())
-PART_STYLES: tuple[tuple[str, str], ...] = (
+# matplotlib's line styles: a name, or (offset, (on, off, ...)) dashes
+LineStyle = str | tuple[int, tuple[int, ...]]
+PART_STYLES: tuple[tuple[str, LineStyle], ...] = (
     ("Entire Model + backbone", "-."),
     ("Entire Model", "-"),
+    ("Adaptation Module (scorer frozen)", (0, (5, 2, 1, 2))),  # the text's reading, beside the caption's
     ("Adaptation Module", "--"),
     ("Zero-shot", ":"),
     ("pretraining", "-"),
@@ -46,7 +49,7 @@ def model_colour(model: str) -> tuple[float, float, float, float]:
     return colormaps["tab10"](MODEL_NAMES.index(model))
 
 
-def part_style(part: str) -> str:
+def part_style(part: str) -> LineStyle:
     """The line style of a fine-tuned part by the paper's row name it starts with ("-" for pretraining and others)."""
     return next((style for name, style in PART_STYLES if part.startswith(name)), "-")
 
