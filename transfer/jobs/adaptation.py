@@ -197,10 +197,7 @@ def adapt(
     policy, _ = build_adapted(plan)
     # the same plan again (idempotent), and the snapshot of what it froze
     check = freeze_guard(policy, policy.parameter_groups(), plan.freeze)
-    if store.path is None:  # before the run's row, not after its envs are built
-        raise UserError(
-            "a run's checkpoints live beside its registry; allowed: a registry file, not :memory:"
-        )
+    store.file()  # refused for :memory: before the run's row, not after its envs are built
     run = store.create_run("adapt", plan.cfg.model_dump(mode="json"), plan.cfg.run.seed, parent=plan.source)
     if on_start:
         on_start(run)

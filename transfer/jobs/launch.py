@@ -100,9 +100,7 @@ def adapt(
         plan = error = None
         if distributed.is_main():
             try:
-                if store is None:
-                    raise UserError("rank 0 needs the registry; allowed: a --db registry on rank 0")
-                plan = plan_adaptation(store, request)
+                plan = plan_adaptation(training.main_store(store), request)
                 training.check_scale_out(plan.cfg)
             except UserError as e:
                 error = str(e)

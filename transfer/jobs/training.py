@@ -119,12 +119,8 @@ def pretrain(
         run = None
         start: Path | None = None
         if distributed.is_main():
-            if store is None:
-                raise UserError("rank 0 needs the registry; allowed: a --db registry on rank 0")
-            if store.path is None:  # before the run's row, not after its envs are built
-                raise UserError(
-                    "a run's checkpoints live beside its registry; allowed: a registry file, not :memory:"
-                )
+            store = main_store(store)
+            store.file()  # refused for :memory: before the run's row, not after its envs are built
             config = cfg.model_dump(mode="json")
             began = None
             if branch is not None:
@@ -143,6 +139,13 @@ def pretrain(
         return train_run(store if distributed.is_main() else None, run, cfg, policy, start, on_update)
     finally:
         distributed.shutdown()
+
+
+def main_store(store: RunStore | None) -> RunStore:
+    """Rank 0's registry: every job that writes runs is handed one there (the others get None)."""
+    if store is None:
+        raise UserError("rank 0 needs the registry; allowed: a --db registry on rank 0")
+    return store
 
 
 def check_resume(run: str, store: RunStore, world: int | None = None) -> dict:
@@ -171,9 +174,7 @@ def resume(run: str, store: RunStore | None, on_update: OnUpdate | None = None) 
         found, error = None, None
         if distributed.is_main():
             try:
-                if store is None:
-                    raise UserError("rank 0 needs the registry; allowed: a --db registry on rank 0")
-                found = _reopen(run, store)
+                found = _reopen(run, main_store(store))
             except UserError as e:
                 error = str(e)
         # the others read the config and checkpoint rank 0 found
@@ -241,17 +242,13 @@ def train_run(
         every = cfg.run.checkpoint_every
         next_save = (trainer.step // every + 1) * every
         saved_at = trainer.step if start is not None else -1
-        folder = checkpoint_dir(store.path, run) if store is not None and store.path is not None else None
-        if store is not None and folder is None:
-            raise UserError(
-                "a run's checkpoints live beside its registry; allowed: a registry file, not :memory:"
-            )
+        folder = checkpoint_dir(store.file(), run) if store is not None else None
 
         def save(metrics: dict[str, float]) -> None:
             nonlocal saved_at
             extra = trainer.state()  # gathers every rank's sampling RNG
             distributed.verify_identical(policy)  # a checkpoint stands for every rank
-            if store is not None and folder is not None:  # rank 0 writes
+            if store is not None and folder is not None:  # rank 0 writes (folder: set with store)
                 path = save_checkpoint(
                     folder,
                     trainer.step,

@@ -228,6 +228,14 @@ class RunStore:
             raise
         return store
 
+    def file(self) -> Path:
+        """The registry's file, beside which its runs' checkpoints live; UserError for `:memory:`."""
+        if self.path is None:
+            raise UserError(
+                "a run's checkpoints live beside its registry; allowed: a registry file, not :memory:"
+            )
+        return self.path
+
     def close(self) -> None:
         self.db.close()
 
