@@ -71,7 +71,8 @@ def main() -> None:
         lrs=(1e-4, 4e-4),
         seeds=(0,),
         preset=preset,
-        overrides=(f"ppo.total_steps={args.steps}",),
+        # the smoke trains in the trial process itself: a sampler process would cost seconds to start
+        overrides=(f"ppo.total_steps={args.steps}", *(("ppo.workers=0",) if args.smoke else ())),
         val_episodes=args.val_episodes,
     )
     out: dict[str, object] = {

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import sqlite3
 from pathlib import Path
 
 import numpy as np
 import pytest
+from sqlite_utils import Database
 
 from transfer.config import load_config, rollout_start_at
 from transfer.errors import UserError
@@ -13,7 +15,7 @@ from transfer.jobs.adaptation import _target_config
 from transfer.jobs.training import resolve_config
 from transfer.report import collect
 from transfer.requests import stored_groups
-from transfer.runs.store import RunStore
+from transfer.runs.store import RunStore, migrations
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -125,7 +127,7 @@ def test_the_bench_preset_pretrains_with_the_learned_recipe_unless_paper_and_lab
         "ppo.minibatches=4",
         "ppo.lr=1e-3",
     ]
-    by_hand += ["ppo.rl_lr=3e-4", "ppo.lr_schedule=[[1000000,1e-4]]"]
+    by_hand += ["ppo.rl_lr=3e-4", "ppo.lr_schedule=[[1000000,1e-4]]", "ppo.value_clip=false"]
     recipe = resolve_config("pybullet-houses", "codebook", "bench", None, [])
     assert recipe == load_config("bench", overrides=[*by_hand, "model.bottleneck=codebook"])
     assert resolve_config("pybullet-houses", "codebook", "bench", None, [], paper=True) == load_config(
@@ -147,17 +149,18 @@ def test_the_bench_preset_pretrains_with_the_learned_recipe_unless_paper_and_lab
         == 0
     )
     adapted = _target_config(load_config("smoke"), "sapien-scenes", 1e-4, "bench", []).ppo
-    assert (adapted.minibatches, adapted.teacher, adapted.lr, adapted.total_steps) == (
+    assert (adapted.minibatches, adapted.teacher, adapted.lr, adapted.total_steps, adapted.value_clip) == (
         1,
         "expert",
         1e-4,
         2_000_000,
+        True,
     )
     label = collect.agent_label(recipe.model_dump(mode="json"))
     assert label == (
         # The pair at 1M is written where it acts: the first rollout to start at or after it.
         "EmbCLIP-Codebook [sem_cnn: sem_cnn_60k] + DAgger {lr=0.001, rl_lr=0.0003, lr_schedule=1001472:0.0001, kickstart=1, minibatches=4, "
-        "teacher=explorer, goal_aux=1.0}"
+        "teacher=explorer, goal_aux=1.0, value_clip=False}"
     )
 
 
@@ -379,6 +382,51 @@ def test_an_unbranched_shipped_agent_is_labelled_from_its_config_not_an_older_pr
     store.finish(branched, {"shipped": {**old, "branched_from": [{"run": "r-x"}]}})
     # its earlier stages are not here: as shipped
     assert collect.pretrain_label(store, branched) == old["model"]
+
+
+def test_the_value_loss_is_clipped_as_the_papers_and_runs_stored_before_the_switch_read_unclipped(
+    tmp_path: Path,
+) -> None:
+    """ppo.value_clip defaults to the paper's clipped value loss; a registry made before the switch
+    existed (every run then trained with the plain error) says so once opened, labels name it, and an
+    adaptation trains with the clipped loss whatever its source did, unless asked otherwise."""
+    paper = load_config("smoke").model_dump(mode="json")
+    assert paper["ppo"]["value_clip"] is True and collect.agent_label(paper) == "EmbCLIP-Codebook"
+    db = tmp_path / "runs.db"
+    raw = Database(sqlite3.connect(db))
+    migrations.apply(raw, stop_before="name_the_plain_value_loss")  # a registry made before the switch
+    store = RunStore(raw, "runs.db", db)
+    old = {**paper, "ppo": {k: v for k, v in paper["ppo"].items() if k != "value_clip"}}
+    legacy, new = store.create_run("pretrain", old, 0), store.create_run("pretrain", paper, 0)
+    evaluation = store.create_run("eval", {"run": legacy, "checkpoint": 0}, 0)
+    for run in (legacy, new, evaluation):
+        store.finish(run, {})
+    raw.close()
+    store = RunStore.open(db)
+    assert store.get(legacy)["config"]["ppo"]["value_clip"] is False
+    assert store.get(new)["config"] == paper and store.get(evaluation)["config"] == {
+        "run": legacy,
+        "checkpoint": 0,
+    }
+    assert collect.pretrain_label(store, legacy) == "EmbCLIP-Codebook {value_clip=False}"
+    assert collect.pretrain_label(store, new) == "EmbCLIP-Codebook"
+    # A branched shipped agent keeps the label it shipped with, plus the switch named since.
+    shipped = store.create_run("pretrain", store.get(legacy)["config"], 0)
+    store.finish(
+        shipped, {"shipped": {"model": "EmbCLIP-Codebook {lr=0.001}", "branched_from": [{"run": "r-x"}]}}
+    )
+    assert collect.pretrain_label(store, shipped) == "EmbCLIP-Codebook {lr=0.001, value_clip=False}"
+    bare = collect.named_since(collect.AgentKey("EmbCLIP"), store.get(legacy)["config"])
+    assert bare.label == "EmbCLIP {value_clip=False}"
+    # The adaptation's value loss is the paper's whatever its source's was; asked otherwise, its row says so.
+    from transfer.config import Config
+
+    source = Config.model_validate(store.get(legacy)["config"])
+    assert _target_config(source, "sapien-scenes", 1e-4, None, []).ppo.value_clip is True
+    plain = _target_config(source, "sapien-scenes", 1e-4, None, ["ppo.value_clip=false"]).model_dump(
+        mode="json"
+    )
+    assert collect.adaptation_switches(plain) == ["value_clip=False"]
 
 
 def test_a_zero_shot_row_two_sweeps_share_is_written_once_and_rows_follow_the_papers_order() -> None:

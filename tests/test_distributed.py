@@ -19,7 +19,7 @@ from cli import app
 from transfer.config import load_config
 from transfer.learn.policy import build_policy
 from transfer.learn.ppo.cue_env import make_cue_env
-from transfer.learn.ppo.loss import normalize_advantages, ppo_loss
+from transfer.learn.ppo.loss import LossCoefs, normalize_advantages, ppo_loss
 from transfer.learn.ppo.rollout import Rollout
 from transfer.learn.ppo.sampler import Sampler
 from transfer.learn.ppo.trainer import Trainer
@@ -120,12 +120,15 @@ def test_padding_rows_weigh_nothing_in_normalisation_and_loss() -> None:
     torch.testing.assert_close(normalize_advantages(adv, None, lambda x: x), whole)
     new, old, values = torch.randn(12, 6) * 0.1 - 1.5, torch.randn(12, 6) * 0.1 - 1.5, torch.randn(12, 6)
     ret, ent = torch.randn(12, 6), torch.rand(12, 6)
-    cut = ppo_loss(
-        new, old, normalize_advantages(padded, weights), values, ret, ent, 0.1, 0.5, 0.01, weights=weights
-    )
-    short = ppo_loss(new[:8], old[:8], whole, values[:8], ret[:8], ent[:8], 0.1, 0.5, 0.01)
-    for a, b in zip(dataclasses.astuple(cut), dataclasses.astuple(short)):
-        torch.testing.assert_close(a, b)
+    before = values + torch.randn(12, 6) * 0.2  # the rollout's values, for the clipped value loss
+    for clipped in (False, True):
+        coefs = LossCoefs(0.1, 0.5, 0.01, value_clip=clipped)
+        cut = ppo_loss(
+            new, old, normalize_advantages(padded, weights), values, ret, ent, coefs, weights, before
+        )
+        short = ppo_loss(new[:8], old[:8], whole, values[:8], ret[:8], ent[:8], coefs, old_values=before[:8])
+        for a, b in zip(dataclasses.astuple(cut), dataclasses.astuple(short)):
+            torch.testing.assert_close(a, b)
 
 
 def _cli(*args: str) -> list[str]:

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from transfer.learn.ppo.gae import compute_gae
-from transfer.learn.ppo.loss import ppo_loss
+from transfer.learn.ppo.loss import LossCoefs, ppo_loss
 
 
 def test_gae_matches_hand_computation() -> None:
@@ -47,9 +47,7 @@ def test_ppo_loss_clips_the_ratio() -> None:
         torch.zeros(2),
         torch.zeros(2),
         torch.zeros(2),
-        clip=0.2,
-        value_coef=0.5,
-        entropy_coef=0.0,
+        LossCoefs(clip=0.2, value_coef=0.5, entropy_coef=0.0),
     )
     # min(1.5*1, 1.2*1) = 1.2 ; min(0.5*-1, 0.8*-1) = -0.8 -> mean 0.2, loss -0.2
     assert terms.policy.item() == pytest.approx(-0.2)
@@ -65,12 +63,34 @@ def test_ppo_loss_value_and_entropy_terms() -> None:
         torch.tensor([0.0, 1.0, 2.0]),
         torch.tensor([1.0, 1.0, 1.0]),
         torch.full((3,), 2.0),
-        clip=0.1,
-        value_coef=0.5,
-        entropy_coef=0.01,
+        LossCoefs(clip=0.1, value_coef=0.5, entropy_coef=0.01),
     )
     assert terms.value.item() == pytest.approx(0.5 * (1 + 0 + 1) / 3)
     assert terms.total.item() == pytest.approx(0.5 * terms.value.item() - 0.01 * 2.0)
+
+
+def test_the_clipped_value_loss_matches_a_hand_computation() -> None:
+    """allenact's clipped value loss (the paper's PPO): the new value may move at most `clip` from the
+    rollout's; per element the larger of the clipped and unclipped squared errors counts."""
+    z = torch.zeros(4)
+    old = torch.tensor([0.0, 0.0, 1.0, 1.0])
+    new = torch.tensor([0.5, 0.05, 0.5, 1.2])
+    ret = torch.tensor([1.0, 1.0, 0.0, 1.0])
+    coefs = LossCoefs(clip=0.1, value_coef=0.5, entropy_coef=0.0, value_clip=True)
+    terms = ppo_loss(z, z, z, new, ret, z, coefs, old_values=old)
+    # element 0: moved 0.5 -> clipped to 0.1; errors (1-0.5)^2 = 0.25 and (1-0.1)^2 = 0.81: 0.81
+    # element 1: moved 0.05, inside the clip; both errors (1-0.05)^2 = 0.9025
+    # element 2: moved -0.5 -> 0.9; errors (0-0.5)^2 = 0.25 and (0-0.9)^2 = 0.81: 0.81
+    # element 3: moved +0.2 -> 1.1; errors (1-1.2)^2 = 0.04 and (1-1.1)^2 = 0.01: 0.04
+    assert terms.value.item() == pytest.approx(0.5 * (0.81 + 0.9025 + 0.81 + 0.04) / 4)
+    # the gradient flows only where the unclipped error is the larger (elements 1 and 3)
+    new = new.clone().requires_grad_(True)
+    ppo_loss(z, z, z, new, ret, z, coefs, old_values=old).value.backward()
+    assert torch.allclose(new.grad, torch.tensor([0.0, -(1 - 0.05), 0.0, 1.2 - 1.0]) / 4)
+    unclipped = ppo_loss(z, z, z, new.detach(), ret, z, LossCoefs(0.1, 0.5, 0.0), old_values=old)
+    assert unclipped.value.item() == pytest.approx(0.5 * (0.25 + 0.9025 + 0.25 + 0.04) / 4)
+    with pytest.raises(ValueError, match="old_values"):
+        ppo_loss(z, z, z, new.detach(), ret, z, coefs)
 
 
 def test_the_stop_loss_is_class_balanced_bce_on_the_done_probability() -> None:

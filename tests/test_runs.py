@@ -108,7 +108,7 @@ def test_schema_is_created_once_and_enforced(tmp_path: Path, store: RunStore) ->
     tables = {"runs", "metrics", "checkpoints", "episodes", "sweeps", "trials"}
     assert tables <= {r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type='table'")}
     # one row per migration (tables, episodes and sweeps, parent_step, inert kickstart), each applied once
-    assert con.execute("SELECT count(*) FROM _sqlite_migrations").fetchone()[0] == 4
+    assert con.execute("SELECT count(*) FROM _sqlite_migrations").fetchone()[0] == 5
     assert "parent_step" in {r[1] for r in con.execute("PRAGMA table_info(runs)")}
     run = store.create_run("adapt", {}, seed=0)
     con.execute("INSERT INTO metrics VALUES (?, 1, 'a', 1.0)", [run])
@@ -215,7 +215,7 @@ def test_concurrent_writers_lose_and_corrupt_nothing(tmp_path: Path) -> None:
     assert con.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
     assert con.execute("SELECT count(*) FROM metrics").fetchone()[0] == 400
     # each migration applied once
-    assert con.execute("SELECT count(*) FROM _sqlite_migrations").fetchone()[0] == 4
+    assert con.execute("SELECT count(*) FROM _sqlite_migrations").fetchone()[0] == 5
     store = RunStore.open(db)
     for worker, run in enumerate(outs):
         assert [(m["step"], m["value"]) for m in store.metrics(run)] == [
@@ -424,10 +424,16 @@ def test_a_kickstart_that_never_acted_is_dropped_from_old_configs(tmp_path: Path
     plain = store.create_run("pretrain", {"model": {"hidden": 64}}, seed=0)
     db.close()
     store = RunStore.open(path)
-    assert store.get(inert)["config"]["ppo"] == {"imitation_steps": 0, "kickstart_coef": 0.0}
+    # (and, as every run stored then, it trained with the plain value error: the next migration)
+    assert store.get(inert)["config"]["ppo"] == {
+        "imitation_steps": 0,
+        "kickstart_coef": 0.0,
+        "value_clip": False,
+    }
     # it did act, after the warm-up
     assert store.get(warm)["config"]["ppo"] == {
         "imitation_steps": 100,
         "kickstart_coef": 1.0,
+        "value_clip": False,
     }
     assert store.get(plain)["config"] == {"model": {"hidden": 64}}

@@ -713,7 +713,8 @@ def test_sweep_key_ignores_the_order_of_lrs_and_seeds() -> None:
 def test_sweep_keys_stay_what_registries_hold() -> None:
     """Keys as registries hold them, so that a sweep opened there resumes: pinned when the spec moved to
     transfer.requests (d1a6f9a), and again when an adaptation's PPO schedule became its own (a sweep
-    opened before that trained its trials at the source's stages, and is not resumed with others)."""
+    opened before that trained its trials at the source's stages, and is not resumed with others), and
+    again when the adaptation's value loss became the paper's clipped one."""
     plain = SweepSpec(
         "r-1",
         "sapien-scenes",
@@ -723,7 +724,7 @@ def test_sweep_keys_stay_what_registries_hold() -> None:
         preset="smoke",
         overrides=("ppo.total_steps=64",),
     )
-    assert plain.key() == "900986bb44cb5fea0c76b0fa89a943f07a1c80479114eb4516726b5120d992e0"
+    assert plain.key() == "e0b37d4f1a1b002008984bd64afed98c5621181a59e3a123f69094ad7dc3c1bd"
     every = SweepSpec(
         "r-1",
         "sapien-scenes",
@@ -734,7 +735,7 @@ def test_sweep_keys_stay_what_registries_hold() -> None:
         allow_oracle=True,
         unfreeze=("backbone",),
     )
-    assert every.key() == "2b5ea92ef73abecd3a59016786e7d7ffc8e6d93fb06c666f5a6a719eb9b9a6e8"
+    assert every.key() == "bcf12e3f6dfec2d59c33e2d0490465691ba032765faa266ea7f05d7e2672ca85"
 
 
 def test_claims_are_exclusive_and_reopening_requeues_only_dead_trials() -> None:
@@ -839,8 +840,9 @@ def test_lr_seeds_leave_old_sweep_keys_alone_and_must_be_a_subset_of_the_seeds()
         preset="smoke",
         overrides=("ppo.total_steps=64",),
     )
-    # The key this spec had before lr_seeds existed (computed with that commit's transfer/jobs/sweep.py): its sweep still resumes.
-    assert plain.key() == "900986bb44cb5fea0c76b0fa89a943f07a1c80479114eb4516726b5120d992e0"
+    # lr_seeds at its default leaves the key as it was before lr_seeds existed (re-pinned since for the
+    # adaptation's own schedule and its clipped value loss, test_sweep_keys_stay_what_registries_hold).
+    assert plain.key() == "e0b37d4f1a1b002008984bd64afed98c5621181a59e3a123f69094ad7dc3c1bd"
     staged = SweepSpec(
         "r-1",
         "sapien-scenes",

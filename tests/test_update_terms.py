@@ -11,6 +11,10 @@ they must match to 1e-5. Rewrite the file only for a change meant to move the nu
 One metric change was meant: the old update computed the stop term in a critic warm-up, logged
 it, then replaced the loss by the value loss alone; the composed one does not compute a term it
 does not sum, so those two metrics (`NO_LONGER_LOGGED`) are gone there. Losses and weights are not.
+
+The two `rl_value_clip` cases were added when the clipped value loss came (ppo.value_clip): the
+cases before them train with the plain value error they were recorded with, and the file's other
+entries were left as they were (a rewrite would drop the two metrics above).
 """
 
 from __future__ import annotations
@@ -65,6 +69,10 @@ CASES: dict[str, tuple[tuple[str, ...], bool, int, int]] = {
     ),
     "rl_paper": ((), False, 5000, T),
     "rl_padded": (("ppo.stop_aux_coef=0.5",), False, 5000, 7),
+    # Recorded when the clipped value loss came (ppo.value_clip, now the default); the cases above
+    # keep the plain value error they were recorded with (run_case's base overrides).
+    "rl_value_clip": (("ppo.value_clip=true",), False, 5000, T),
+    "rl_value_clip_padded": (("ppo.value_clip=true", "ppo.stop_aux_coef=0.5"), False, 5000, 7),
 }
 
 
@@ -115,6 +123,7 @@ def run_case(overrides: tuple[str, ...], imitation: bool, began: int, collected:
             "ppo.epochs=2",
             "ppo.minibatches=2",
             "model.bottleneck=codebook",
+            "ppo.value_clip=false",
             *overrides,
         ],
     )

@@ -121,8 +121,8 @@ class SweepSpec:
         # Since an adaptation trains at its own PPO schedule (transfer.config.presets.ADAPT_SCHEDULES), not
         # its source's pretraining stages, the same settings train otherwise than a sweep opened before:
         # the key says so, so that such a sweep is never resumed with trials of both schedules (the same
-        # command opens a new sweep instead).
-        fields["schedule"] = "adaptation's own"
+        # command opens a new sweep instead). Likewise since its value loss is clipped (ppo.value_clip).
+        fields["schedule"] = "adaptation's own, clipped value loss"
         blob = json.dumps({**fields, "lrs": sorted(self.lrs), "seeds": sorted(self.seeds)}, sort_keys=True)
         return hashlib.sha256(blob.encode()).hexdigest()
 

@@ -7,10 +7,12 @@ import `transfer.config` whatever module a name lives in:
 - `schema`: the pydantic tree, whose field descriptions are the config reference (docs/config.md);
 - `schedule`: the staged rollout math;
 - `presets`: each preset's scale and the learned pretraining recipes;
+- `legacy`: what a config stored before a key existed trained with;
 - `files`, `loading`: reading a file, and `load_config(preset, path, overrides)` with its way back.
 """
 
 from transfer.config.files import read_tree
+from transfer.config.legacy import stored_config
 from transfer.config.loading import load_config, merge_trees, overrides_from_defaults
 from transfer.config.models import BOTTLENECKS, MODELS, Bottleneck, bottleneck_of, paper_name
 from transfer.config.presets import (
@@ -58,5 +60,5 @@ __all__ = [
     "RewardConfig", "RunConfig", "SEG_CNN_WEIGHTS", "SEM_CNN_WEIGHTS", "TeacherName", "WEIGHTS_DIR", "WEIGHTS_READERS",
     "bottleneck_of", "is_oracle", "load_config", "merge_trees", "observation_of", "other_weights", "overrides_from_defaults",
     "packaged_name", "paper_name", "pretrain_recipe", "read_tree", "resolve_weights", "rollout_length", "rollout_start_at",
-    "shipped_weights", "weights_file",
+    "shipped_weights", "stored_config", "weights_file",
 ]  # fmt: skip

@@ -186,6 +186,12 @@ class PPOConfig(_Config):
     gae_lambda: float = Field(0.95, ge=0, le=1)
     clip: float = Field(0.1, gt=0, lt=1, description="PPO ratio clip.")
     value_coef: float = Field(0.5, ge=0)
+    value_clip: bool = Field(
+        True,
+        description="Clip the value loss as PPO clips the ratio (the new value kept within ppo.clip of the rollout's, the larger "
+        "error taken): the paper's, whose procthor-rl trains with allenact's PPO loss (use_clipped_value_loss=True). False: the "
+        "plain squared error, as every run made before this switch existed trained (their stored configs read False).",
+    )
     entropy_coef: float = Field(0.01, ge=0)
     max_grad_norm: float = Field(0.5, gt=0)
     imitation_steps: int = Field(

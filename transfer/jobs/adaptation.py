@@ -92,9 +92,11 @@ def _target_config(
     # table names them. Nor is the goal-in-view loss: a pretraining lever, whose head stayed with
     # the source's trainer (`--set ppo.goal_aux_coef=W` trains a new one). Nor are its lr after the
     # warm-up and its lr schedule: the adaptation's lr is ppo.lr, the row's LR column, and a source's
-    # rl_lr would otherwise overrule every lr a sweep asks for.
+    # rl_lr would otherwise overrule every lr a sweep asks for. Its value loss is the paper's clipped
+    # one whatever its source trained with (`--set ppo.value_clip=false` asks for the plain error).
     tree["ppo"] = {
         **tree["ppo"],
+        "value_clip": True,
         "imitation_steps": 0,
         "critic_warmup_steps": 0,
         "goal_aux_coef": 0.0,

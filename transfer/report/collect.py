@@ -4,6 +4,8 @@ code usage. Reads only; every number comes from the SQLite file.
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from transfer.config import (
@@ -24,6 +26,9 @@ from transfer.runs.refs import branch_lineage, run_of
 from transfer.runs.store import RunStore
 from transfer.runs.sweeps import sweep_row, trials
 
+# The label of a run trained with the plain value error (ppo.value_clip false), not the paper's clipped one.
+UNCLIPPED = "value_clip=False"
+
 
 def finetuned_label(trainable: list[str] | tuple[str, ...], frozen: list[str] | tuple[str, ...] = ()) -> str:
     """The paper's row names: only the adaptation module (with the codebook's scorer, the caption's
@@ -42,7 +47,8 @@ def finetuned_label(trainable: list[str] | tuple[str, ...], frozen: list[str] | 
 def adaptation_switches(cfg: dict) -> list[str]:
     """`key=value` for the switches an adaptation run (its own config) trained with beyond the paper's
     RL alone: an imitation warm-up, kickstarting, their teacher, a goal-in-view loss, an lr schedule,
-    and a PPO schedule (rollout length, minibatches) other than the paper's adaptation schedule. Its lr
+    a PPO schedule (rollout length, minibatches) other than the paper's adaptation schedule, and the
+    plain value loss where the paper's is clipped. Its lr
     is the row's LR column and what its source did is the model's label; other PPO settings given to
     adapt with --set (entropy, ...) are not named here."""
     ppo = cfg.get("ppo", {})
@@ -55,6 +61,8 @@ def adaptation_switches(cfg: dict) -> list[str]:
         out.append(f"goal_aux={ppo['goal_aux_coef']}")
     if ppo.get("lr_schedule"):  # the LR column is then only where the lr starts
         out.append(_schedule_label(ppo))
+    if not ppo.get("value_clip", PPOConfig.model_fields["value_clip"].default):
+        out.append(UNCLIPPED)
     # The PPO schedule, where it is not the paper's adaptation schedule (rollouts of 128, one
     # minibatch). An adaptation made before the schedule was its own inherited its source's
     # stages: its stored config says which, and it is named here like any other.
@@ -221,7 +229,24 @@ def lever_switches(cfg: dict) -> list[str]:
     temperature = cfg.get("model", {}).get("codebook_temperature", paper_temperature)
     if temperature != paper_temperature:
         out.append(f"codebook_temperature={temperature}")
+    # Last, so that a label written before this switch was named reads alike once it is added (named_since).
+    if not ppo.get("value_clip", PPOConfig.model_fields["value_clip"].default):
+        out.append(UNCLIPPED)  # the plain squared value error, not the paper's clipped one
     return out
+
+
+def named_since(key: AgentKey, cfg: dict) -> AgentKey:
+    """`key`, parsed from a label written before the value loss's clip was a named switch, with the
+    switch added where `cfg` (the same agent's config, read as stored) trained without it, at the
+    end of its switches, where `lever_switches` names it."""
+    if cfg.get("ppo", {}).get("value_clip", True) or UNCLIPPED in key.recipe:
+        return key
+    recipe = (
+        key.recipe[:-1] + f", {UNCLIPPED}}}"
+        if key.recipe.endswith("}")
+        else f"{key.recipe} {{{UNCLIPPED}}}".strip()
+    )
+    return dataclasses.replace(key, recipe=recipe)
 
 
 def pretrain_id(store: RunStore, run: str) -> str:
@@ -246,7 +271,9 @@ def pretrain_key(store: RunStore, run: str) -> AgentKey:
     row = store.get(run)
     shipped = (row["summary"] or {}).get("shipped")
     if shipped is not None and shipped.get("branched_from"):
-        return AgentKey.parse(str(shipped["model"]))  # the stages before it are not in this registry
+        # The stages before it are not in this registry; a switch named since it shipped is read
+        # from its own config (every stage of a lineage trained with the same value loss).
+        return named_since(AgentKey.parse(str(shipped["model"])), row["config"])
     # An unbranched shipped agent is its own lineage: its key is made from its config by today's
     # rule, as a registry or pack that imported it under an older rule would not say.
     return agent_key(lineage_config(lineage_stages(store, run)))

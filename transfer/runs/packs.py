@@ -23,6 +23,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TypeVar
 
+from transfer.config import stored_config
 from transfer.errors import UserError
 from transfer.io import atomic_write_bytes
 from transfer.runs.folders import CheckpointError, checkpoint_dir, copy_checkpoint, read_verified, to_json
@@ -145,13 +146,25 @@ def read_pack(folder: Path) -> dict[str, Any]:
     return {"run": run, "step": step, "runs": runs, "metrics": metrics}
 
 
+def stored_row(row: dict[str, Any]) -> dict[str, Any]:
+    """A run row from a pack, its config as a registry of this version holds it (a pack written before a
+    config key existed says what its runs trained with: transfer.config.legacy); text stays text."""
+    cfg = row.get("config")
+    if cfg is None:
+        return row
+    new = stored_config(json.loads(cfg) if isinstance(cfg, str) else cfg)
+    return {**row, "config": to_json(new) if isinstance(cfg, str) else new}
+
+
 def same_run(mine: dict[str, Any], theirs: dict[str, Any]) -> bool:
     """Whether two registry rows (config parsed or as stored) are one run: IDENTITY agrees."""
 
     def value(row: dict[str, Any], k: str) -> Any:
         v = row.get(k)
-        # parsed: key order cannot tell two equal configs apart
-        return json.loads(v) if k == "config" and isinstance(v, str) else v
+        if k != "config" or v is None:
+            return v
+        # parsed (key order cannot tell two equal configs apart), and read as the registry reads it
+        return stored_config(json.loads(v) if isinstance(v, str) else v)
 
     return all(value(mine, k) == value(theirs, k) for k in IDENTITY)
 
@@ -189,7 +202,7 @@ def unpack(store: RunStore, folder: Path) -> tuple[str, int]:
     try:
         # One write transaction: rows, metrics and the checkpoint's row land together or not at all.
         with store.write() as w:
-            for theirs in pack["runs"]:
+            for theirs in map(stored_row, pack["runs"]):
                 if theirs["id"] not in present:
                     w["runs"].insert(
                         {

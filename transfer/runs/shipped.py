@@ -25,7 +25,7 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, ValidationError
 
-from transfer.config import Config
+from transfer.config import Config, stored_config
 from transfer.errors import UserError
 from transfer.metric_names import TRAIN_SR
 from transfer.runs.folders import (
@@ -153,7 +153,7 @@ def read_shipped(ref: str) -> tuple[Provenance, Path, int, dict[str, Any]]:
             f"{ref}: refused, its checkpoint is at step {meta['step']} but its provenance says {prov.env_steps} env steps"
         )
     try:
-        config = Config.model_validate(json.loads(blobs[CONFIG])).model_dump(mode="json")
+        config = Config.model_validate(stored_config(json.loads(blobs[CONFIG]))).model_dump(mode="json")
     except (ValueError, ValidationError) as e:
         why = (str(e).splitlines() or [type(e).__name__])[0]
         raise UserError(

@@ -25,6 +25,7 @@ from typing import Any, Literal, get_args
 from sqlite_utils import Database
 from sqlite_utils.migrations import Migrations
 
+from transfer.config import stored_config
 from transfer.errors import UserError, write_refused
 from transfer.runs.folders import is_complete
 from transfer.runs.folders import to_json as _json
@@ -90,6 +91,17 @@ def drop_inert_kickstart(db: Database) -> None:
         if ppo.get("kickstart_coef", 0) and not ppo.get("imitation_steps", 0):
             ppo["kickstart_coef"] = 0.0
             db.execute("UPDATE runs SET config = ? WHERE id = ?", [_json(cfg), run])
+
+
+@migrations()
+def name_the_plain_value_loss(db: Database) -> None:
+    # Until 2026-12-25 every run trained with the plain squared value error; ppo.value_clip (the
+    # paper's clipped value loss) is the default since. Their stored configs say what they trained
+    # with (transfer.config.legacy), so that a resume trains as they did and tables name it.
+    for run, text in db.execute("SELECT id, config FROM runs").fetchall():
+        cfg = json.loads(text)
+        if (new := stored_config(cfg)) is not cfg:
+            db.execute("UPDATE runs SET config = ? WHERE id = ?", [_json(new), run])
 
 
 def _not_writable(path: Path, e: sqlite3.OperationalError) -> bool:

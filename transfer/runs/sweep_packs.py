@@ -36,7 +36,7 @@ from transfer.runs.folders import (
     read_verified,
     to_json,
 )
-from transfer.runs.packs import PACK, read_doc, same_run, write_pack
+from transfer.runs.packs import PACK, read_doc, same_run, stored_row, write_pack
 from transfer.runs.refs import branch_lineage, choose_checkpoint, split_ref
 from transfer.runs.shipped import PREFIX, read_shipped
 from transfer.runs.store import RunStore
@@ -310,7 +310,7 @@ def unpack_sweep(store: RunStore, folder: Path) -> tuple[str, int, bool]:
         with store.write() as w:
             for r in doc["runs"]:
                 if r["id"] in new:
-                    w["runs"].insert(keep(r, "runs"))
+                    w["runs"].insert(keep(stored_row(r), "runs"))
             w["metrics"].insert_all(
                 [
                     {"run": r, "step": int(s), "name": n, "value": v}

@@ -19,6 +19,19 @@ class LossTerms:
     clip_fraction: torch.Tensor
 
 
+@dataclass(frozen=True)
+class LossCoefs:
+    """The clipped objective's settings (a run's ppo.clip, value_coef, entropy_coef, value_clip)."""
+
+    clip: float
+    value_coef: float
+    entropy_coef: float
+    # Clip the value prediction's move to +-clip around the value the rollout recorded, and take the
+    # larger of the clipped and unclipped errors: the paper's PPO (procthor-rl trains with allenact's
+    # PPO loss, allenact/algorithms/onpolicy_sync/losses/ppo.py: use_clipped_value_loss=True).
+    value_clip: bool = False
+
+
 Reduce = Callable[[torch.Tensor], torch.Tensor]  # a sum over every rank's batch (identity in one process)
 
 
@@ -53,28 +66,40 @@ def ppo_loss(
     values: torch.Tensor,
     returns: torch.Tensor,
     entropy: torch.Tensor,
-    clip: float,
-    value_coef: float,
-    entropy_coef: float,
+    coefs: LossCoefs,
     weights: torch.Tensor | None = None,
+    old_values: torch.Tensor | None = None,
 ) -> LossTerms:
     """Clipped surrogate + value error + entropy bonus, all means over the batch's elements.
 
     `advantages` come normalised (`normalize_advantages`): under DD-PPO over the whole job's
     batch, which this function cannot see. weights (0/1) make every mean a weighted one: rows a
-    cut-short rollout did not collect count 0.
+    cut-short rollout did not collect count 0. `old_values`, the values the rollout recorded, are
+    read only with `coefs.value_clip`.
     """
+    clip = coefs.clip
     mean = torch.mean if weights is None else (lambda x: (x * weights).sum() / weights.sum())
     ratio = torch.exp(new_logp - old_logp)
     surrogate = torch.min(ratio * advantages, torch.clamp(ratio, 1 - clip, 1 + clip) * advantages)
     policy = -mean(surrogate)
-    value = 0.5 * mean((returns - values).pow(2))
+    error = (returns - values).pow(2)
+    if coefs.value_clip:
+        if old_values is None:
+            raise ValueError("value_clip needs the rollout's old_values")
+        moved = old_values + (values - old_values).clamp(-clip, clip)
+        error = torch.max(error, (returns - moved).pow(2))
+    value = 0.5 * mean(error)
     ent = mean(entropy)
     with torch.no_grad():
         approx_kl = mean((ratio - 1) - (new_logp - old_logp))
         clip_fraction = mean(((ratio - 1).abs() > clip).float())
     return LossTerms(
-        policy + value_coef * value - entropy_coef * ent, policy, value, ent, approx_kl, clip_fraction
+        policy + coefs.value_coef * value - coefs.entropy_coef * ent,
+        policy,
+        value,
+        ent,
+        approx_kl,
+        clip_fraction,
     )
 
 

@@ -73,6 +73,8 @@ class Rollout:
             "masks": self.masks[:, idx],
             "actions": self.actions[:, idx],
             "logp": self.logp[:, idx],
+            # what the critic said while acting: the clipped value loss's anchor
+            "values": self.values[:-1, idx],
             "hidden0": self.hidden0[idx],
             "expert": self.expert[:, idx],
             "labels": self.labels[:, idx],

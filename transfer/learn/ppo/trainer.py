@@ -28,7 +28,7 @@ from transfer.config import Config, PPOConfig, rollout_length
 from transfer.errors import UserError
 from transfer.learn.ppo import distributed
 from transfer.learn.ppo.gae import compute_gae
-from transfer.learn.ppo.loss import normalize_advantages, ppo_loss
+from transfer.learn.ppo.loss import LossCoefs, normalize_advantages, ppo_loss
 from transfer.learn.ppo.rollout import Rollout
 from transfer.learn.ppo.sampler import STOP_BIT, VIEW_BIT, Sampler
 from transfer.learn.ppo.terms import Minibatch, Phase, compose, phase_of, phase_terms
@@ -322,6 +322,7 @@ class Trainer:
             group["lr"] = phase_lr(p, ro.imitation, began)
         n, world = ro.goal.shape[1], distributed.world_size()
         reduce = distributed.allreduce_sum if world > 1 else None
+        coefs = LossCoefs(p.clip, p.value_coef, p.entropy_coef, p.value_clip)
         sums: defaultdict[str, float] = defaultdict(float)
         count = 0
         for _ in range(p.epochs):
@@ -344,10 +345,9 @@ class Trainer:
                     out.value.float(),
                     ret[:, idx],
                     entropy,
-                    p.clip,
-                    p.value_coef,
-                    p.entropy_coef,
+                    coefs,
                     weights=weights,
+                    old_values=mb["values"],
                 )
                 batch = Minibatch(
                     logp_all, stats, mb["expert"], mb["labels"], mb["views"], out.conditioned, weights
