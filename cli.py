@@ -16,7 +16,7 @@ from typing import Annotated, Any, NoReturn, TypeVar
 
 import typer
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TaskID, TextColumn, TimeElapsedColumn
+from rich.progress import Progress
 from rich.table import Table
 
 from transfer import api
@@ -177,10 +177,23 @@ def eval_cmd(
     as_json: Annotated[
         bool, typer.Option("--json", help="Print one JSON object instead of a table.")
     ] = False,
+    videos: Annotated[
+        int,
+        typer.Option(
+            help="With --run: videos (MP4 and GIF) of the first K episodes, replayed from the record."
+        ),
+    ] = 0,
+    video_dir: Annotated[
+        Path, typer.Option(help="Where --videos writes: VIDEO_DIR/EVAL_RUN/episode-NNN.mp4.")
+    ] = Path("outputs/videos"),
 ) -> None:
     """Evaluate an agent: SR, EL, SPL, SEL, curvature, invalid actions, action histogram."""
+    api.check_videos(videos, run is not None, video_dir)
     if run is not None:
-        eval_id, summary = api.eval_run(run, api.open_registry(db), domain, split, episodes, checkpoint, seed)
+        store = api.open_registry(db)
+        eval_id, summary = api.eval_run(run, store, domain, split, episodes, checkpoint, seed)
+        for path in api.eval_videos(store, eval_id, videos, video_dir / eval_id):
+            err.print(f"wrote {path}", markup=False)
         if as_json:
             sys.stdout.write(
                 json.dumps({"run": run, "eval_run": eval_id, "split": split, "metrics": summary}) + "\n"
@@ -189,16 +202,8 @@ def eval_cmd(
             _metrics_table(summary, f"run {run} ({eval_id}) / {split}")
         return
     domain = domain or "pybullet-houses"
-    with Progress(
-        TextColumn("[bold]eval"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeElapsedColumn(),
-        console=err,
-        transient=True,
-        disable=as_json or not err.is_terminal,
-    ) as bar:
-        task = bar.add_task("episodes", total=episodes)
+    with api.progress(err, enabled=not as_json) as bar:
+        task: Any = bar.add_task("eval episodes", total=episodes)
         partial: api.EvalIncomplete | None = None
         try:
             result = api.evaluate(
@@ -270,12 +275,20 @@ def render_cmd(
         Path | None, typer.Option(help="Render this house spec (JSON) instead of a generated one.")
     ] = None,
     goals: Goals = None,
+    video: Annotated[
+        bool,
+        typer.Option(
+            "--video", help="Also episode.mp4 and episode.gif: the view beside the map, step by step."
+        ),
+    ] = False,
 ) -> None:
     """Run one episode in a house and write its egocentric frames and a top-down map as PNG."""
-    r = api.render(domain, out_dir, house, split, agent, resolution, seed, house_json, _goals(goals))
+    r = api.render(domain, out_dir, house, split, agent, resolution, seed, house_json, _goals(goals), video)
     rec = r.record
     out.print(f"goal {rec.goal}: {'success' if rec.success else 'failure'} in {rec.length} steps")
     out.print(f"wrote {len(r.frames)} frames to {r.out / 'frames'}, {r.strip}, {r.topdown}")
+    if video:
+        out.print(f"wrote {r.out / 'episode.mp4'} and {r.out / 'episode.gif'}", markup=False)
 
 
 @command("house")
@@ -305,21 +318,13 @@ def gap_cmd(
     out.print(f"wrote {path}")
 
 
-def _progress(total: int) -> tuple[Progress, TaskID]:
-    bar = Progress(
-        TextColumn("[bold]{task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TextColumn("{task.fields[info]}"),
-        TimeElapsedColumn(),
-        console=err,
-        transient=False,
-        disable=not err.is_terminal or not MAIN_RANK,
-    )
+def _progress(total: int) -> tuple[Progress | api.Lines, Any]:
+    """Env steps of a training run: a bar with rate and ETA, or a line every 30 s without a terminal."""
+    bar = api.progress(err, enabled=MAIN_RANK, info=True)
     return bar, bar.add_task("train", total=total, info="")
 
 
-def _on_update(bar: Progress, task: TaskID) -> Callable[[Any], None]:
+def _on_update(bar: Progress | api.Lines, task: Any) -> Callable[[Any], None]:
     def update(stats: Any) -> None:  # a transfer.learn.ppo.trainer.UpdateStats
         m = stats.metrics
         info = f"{stats.fps:.0f} steps/s  SR {m.get('train/success_rate', 0):.2f}  return {m.get('train/episode_return', 0):.2f}"
@@ -898,6 +903,25 @@ def curve_cmd(
                 markup=False,
             )
     out.print(f"wrote {png} and {doc}", markup=False)
+
+
+@command("tensorboard")
+def tensorboard_cmd(
+    runs: Annotated[
+        list[str] | None,
+        typer.Argument(help="Pretrain or adapt run ids (see `transfer runs`).", show_default=False),
+    ] = None,
+    db: Db = DEFAULT_DB,
+) -> None:
+    """Write TensorBoard event files, from the registry, for runs that have none yet (runs made
+    before their training wrote them); then `tensorboard --logdir` the registry's folder."""
+    store = api.open_registry(db, must_exist=True)
+    for run, folder, steps in api.tensorboard(store, runs or []):
+        if folder is None:
+            out.print(f"{run}: has event files already; left as they are", markup=False)
+        else:
+            out.print(f"{run}: {steps} steps written to {folder}", markup=False)
+    out.print(f"see them with: tensorboard --logdir {Path(db).resolve().parent}", markup=False)
 
 
 @command("plot")

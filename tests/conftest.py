@@ -52,6 +52,7 @@ FAST_MODULES = {
     "test_manifest",
     "test_metrics",
     "test_plots",
+    "test_progress",
     "test_policy",
     "test_ppo_math",
     "test_refs",

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from test_events import assert_scalars_are_the_registrys, read_events
 from typer.testing import CliRunner
 
 from cli import app
@@ -157,6 +158,9 @@ def test_killed_run_is_crashed_and_resume_completes_it(tmp_path: Path) -> None:
     assert run["status"] == "crashed"
     killed_at = store.checkpoints(run["id"])[-1]["step"]
     assert killed_at < 1024
+    # the killed process's view holds its steps up to a checkpoint at least (flushed at each)
+    before = read_events(db, run["id"])["scalars"]["train/fps"]
+    assert before and max(s for s, _ in before) >= store.checkpoints(run["id"])[-2]["step"]
     result = runner.invoke(app, ["resume", run["id"], "--db", str(db)])
     assert result.exit_code == 0, result.output
     done = RunStore.open(db).get(run["id"])
@@ -166,6 +170,9 @@ def test_killed_run_is_crashed_and_resume_completes_it(tmp_path: Path) -> None:
     assert len(keys) == len(set(keys))  # no duplicated metric rows
     steps = sorted({r["step"] for r in rows if r["name"] == "train/fps"})
     assert steps[-1] == 1024 and steps == sorted(set(steps))
+    # Its TensorBoard view, written by the killed process and then the resumed one, reads as the
+    # registry: each metric at the registry's steps, none twice.
+    assert_scalars_are_the_registrys(db, run["id"])
     again = runner.invoke(app, ["resume", run["id"], "--db", str(db)])
     assert again.exit_code == 2 and "is finished" in again.stderr
 

@@ -24,6 +24,7 @@ from transfer.jobs.agents import AGENTS
 from transfer.jobs.episodes import EvalResult, evaluate
 from transfer.jobs.experiments import check_export, export, plot
 from transfer.jobs.render import RenderResult, check_out, domain_gap, export_house, load_house, render
+from transfer.report.progress import Lines, progress
 from transfer.report.table import FORMATS
 from transfer.requests import GROUPS, AdaptRequest, SweepSpec, parse_floats, parse_ints
 from transfer.runs import packs, sweep_packs
@@ -42,6 +43,8 @@ AGENT_NAMES: tuple[str, ...] = tuple(AGENTS)
 EXPORT_FORMATS: tuple[str, ...] = tuple(FORMATS)
 
 __all__ = [
+    "Lines",
+    "progress",
     "AGENT_NAMES",
     "DOMAIN_NAMES",
     "EXPORT_FORMATS",
@@ -191,6 +194,28 @@ def eval_run(
     return evaluation.eval_run(run, store, domain, split, episodes, checkpoint, seed)
 
 
+def check_videos(count: int, with_run: bool, out_dir: Path) -> None:
+    """`eval --videos K`: K >= 0, only of a recorded evaluation (the videos replay its record), and
+    a folder to write them to; checked before anything is played."""
+    from transfer.jobs.videos import check_videos as check
+
+    check(count)
+    if count and not with_run:
+        raise UserError(
+            "--videos replays a recorded evaluation; allowed: with --run (or use `transfer render --video`)"
+        )
+    if count:
+        check_out(Path(out_dir), folder=True)
+
+
+def eval_videos(store: RunStore, eval_run: str, count: int, out_dir: Path) -> list[Path]:
+    """Videos of an eval run's first `count` episodes, at the resolution its agent played."""
+    from transfer.jobs import videos
+
+    scored = store.get(store.get(eval_run)["config"]["run"])
+    return videos.eval_videos(store, eval_run, count, out_dir, int(scored["config"]["domain"]["resolution"]))
+
+
 def spawn(argv: list[str], nproc: int) -> None:
     """Run this CLI command as `nproc` local ranks (torch's elastic launcher); RanksFailed if one fails."""
     from transfer.jobs import launch
@@ -263,6 +288,15 @@ def curve(
     doc = Path(out).with_suffix(".json")
     atomic_write_bytes(doc, json.dumps({"png": str(png), "curves": drawn}, indent=1).encode())
     return png, doc, drawn
+
+
+def tensorboard(store: RunStore, runs: list[str]) -> list[tuple[str, Path | None, int]]:
+    """`transfer tensorboard RUN...`: TensorBoard event files from the registry for runs that have none."""
+    from transfer.report.events import backfill
+
+    if not runs:
+        raise UserError("no run given; allowed: one or more pretrain or adapt run ids (see `transfer runs`)")
+    return backfill(store, runs)
 
 
 # -- representation analyses (torch) -------------------------------------------------------------

@@ -34,6 +34,7 @@ from transfer.config import Config, observation_of
 from transfer.errors import UserError
 from transfer.jobs.episodes import open_env, run_episode
 from transfer.learn.policy import EmbCLIPPolicy, build_policy
+from transfer.report.events import append_eval
 from transfer.report.table import score_from_record
 from transfer.runs.checkpoints import load_checkpoint
 from transfer.runs.refs import choose_checkpoint, split_ref
@@ -335,6 +336,7 @@ def record_eval(
         store.fail(eval_id, f"{type(e).__name__}: {e}".splitlines()[0])
         raise
     store.finish(eval_id, summary)
+    append_eval(store, run, step, domain, split, summary)  # the scored run's TensorBoard view
     return eval_id, summary
 
 

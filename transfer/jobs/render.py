@@ -18,6 +18,7 @@ from domains.spec import GOAL_CATEGORIES, House, SpecError
 from transfer.errors import UserError
 from transfer.io import atomic_write_bytes
 from transfer.jobs.episodes import make_agent, open_env, run_episode
+from transfer.jobs.videos import draw_episode
 from transfer.report.pictures import draw_topdown, frame_strip, save_frames
 
 
@@ -62,8 +63,10 @@ def render(
     seed: int = 0,
     house_json: Path | None = None,
     goals: tuple[str, ...] | None = None,
+    video: bool = False,
 ) -> RenderResult:
-    """One episode in one house: egocentric frames, a contact sheet and a top-down map, as PNG.
+    """One episode in one house: egocentric frames, a contact sheet and a top-down map, as PNG;
+    with `video`, also episode.mp4 and episode.gif (transfer.jobs.videos).
 
     Everything is written to a temporary folder beside `out` and moved in at the end, so an
     interrupted render leaves nothing half-written in `out`.
@@ -104,6 +107,11 @@ def render(
                 free_cell=scene.grid.cell,
             )
             (tmp / "house.json").write_text(scene.house.to_json())
+            if video:
+                title = f"{agent} in house {scene.house.seed} ({split})"
+                draw_episode(
+                    scene, frames, poses, labels[1:], record.goal, record.success, tmp / "episode", title
+                )
             out.mkdir(exist_ok=True)
             # frames/ is replaced whole, so no frame of an earlier, longer episode survives.
             shutil.rmtree(out / "frames", ignore_errors=True)

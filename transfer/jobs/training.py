@@ -28,6 +28,7 @@ from transfer.learn.policy import EmbCLIPPolicy, build_policy
 from transfer.learn.ppo import distributed
 from transfer.learn.ppo.sampler import Sampler
 from transfer.learn.ppo.trainer import RANK_SEED_STRIDE, Trainer, UpdateStats
+from transfer.report.events import RunEvents, open_events
 from transfer.requests import stored_groups
 from transfer.runs.checkpoints import load_checkpoint, save_checkpoint
 from transfer.runs.folders import checkpoint_dir
@@ -217,6 +218,7 @@ def train_run(
     run = distributed.broadcast_object(run)
     sampler = None
     trainer: Trainer | None = None
+    events: RunEvents | None = None
     try:
         envs, first_env, workers = distributed.shard(cfg.ppo.num_envs, cfg.ppo.workers)
         policy.to(distributed.resolve_device(cfg.run.device))
@@ -243,6 +245,12 @@ def train_run(
         next_save = (trainer.step // every + 1) * every
         saved_at = trainer.step if start is not None else -1
         folder = checkpoint_dir(store.file(), run) if store is not None else None
+        # The run's TensorBoard view, written by rank 0 beside the registry (transfer.report.events).
+        events = (
+            open_events(store, run, trainer.step if start is not None else None)
+            if store is not None
+            else None
+        )
 
         def save(metrics: dict[str, float]) -> None:
             nonlocal saved_at
@@ -259,12 +267,16 @@ def train_run(
                 )
                 store.add_checkpoint(run, trainer.step, path, metrics)
                 prune(store, run, cfg.run.keep_checkpoints)
+                if events is not None:
+                    events.flush()  # on disk up to the checkpoint a resume starts from, at least
             saved_at = trainer.step
 
         def step(stats: UpdateStats) -> None:
             nonlocal next_save
             if store is not None and stats.update % cfg.run.log_every == 0:
                 store.log_metrics(run, stats.step, stats.metrics)
+                if events is not None:
+                    events.scalars(stats.step, stats.metrics)
             if stats.step >= next_save:
                 save(stats.metrics)
                 next_save = (stats.step // every + 1) * every
@@ -314,5 +326,7 @@ def train_run(
             store.fail(run, f"{type(e).__name__}: {e}".splitlines()[0])
         raise
     finally:
+        if events is not None:
+            events.close()
         if sampler is not None:
             sampler.close()

@@ -8,8 +8,9 @@ from __future__ import annotations
 
 import io
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from matplotlib import colormaps
@@ -49,19 +50,14 @@ def _label_y(
     return y
 
 
-def draw_topdown(
+def _house_figure(
     house: House,
-    trajectory: Sequence[tuple[float, float, float]],
-    out: Path,
-    *,
-    goal_category: str | None = None,
-    success: bool | None = None,
-    free: np.ndarray | None = None,
-    free_origin: tuple[float, float] = (0, 0),
-    free_cell: float = 0.05,
-    title: str | None = None,
-) -> Path:
-    """A top-down PNG of `house` with the agent's (x, y, yaw_deg) path; returns `out`."""
+    goal_category: str | None,
+    free: np.ndarray | None,
+    free_origin: tuple[float, float],
+    free_cell: float,
+) -> tuple[Figure, Any]:
+    """A figure with `house` drawn from above (rooms, walls, furniture, goals): the map under a path."""
     bx0, by0, bx1, by1 = house.bounds
     w, h = bx1 - bx0, by1 - by0
     scale = 8.0 / max(w, h)
@@ -197,6 +193,23 @@ def draw_topdown(
                 zorder=7,
                 bbox=dict(boxstyle="round,pad=0.1", facecolor="white", alpha=0.6, edgecolor="none"),
             )
+    return fig, ax
+
+
+def draw_topdown(
+    house: House,
+    trajectory: Sequence[tuple[float, float, float]],
+    out: Path,
+    *,
+    goal_category: str | None = None,
+    success: bool | None = None,
+    free: np.ndarray | None = None,
+    free_origin: tuple[float, float] = (0, 0),
+    free_cell: float = 0.05,
+    title: str | None = None,
+) -> Path:
+    """A top-down PNG of `house` with the agent's (x, y, yaw_deg) path; returns `out`."""
+    fig, ax = _house_figure(house, goal_category, free, free_origin, free_cell)
     handles: list[Patch | Line2D] = []
     traj = np.asarray(trajectory, dtype=float).reshape(-1, 3)
     if len(traj):
@@ -258,6 +271,45 @@ def draw_topdown(
     fig.savefig(buf, format="png")
     fig.clear()
     return atomic_write_bytes(Path(out), buf.getvalue())
+
+
+def topdown_canvas(
+    house: House,
+    goal_category: str | None,
+    title: str,
+    free: np.ndarray | None = None,
+    free_origin: tuple[float, float] = (0, 0),
+    free_cell: float = 0.05,
+) -> tuple[np.ndarray, Callable[[float, float], tuple[float, float]]]:
+    """The map of `draw_topdown` without a path, as an (H, W, 3) uint8 image, and the function from
+    metres (x, y) to its pixels (column, row): what a video draws each step's path onto."""
+    fig, ax = _house_figure(house, goal_category, free, free_origin, free_cell)
+    handles = [Patch(facecolor=OTHER_COLOR, label="furniture / distractor")]
+    if goal_category is not None:
+        handles.insert(
+            0,
+            Patch(
+                facecolor=_category_color(goal_category),
+                edgecolor=GOLD,
+                lw=2.5,
+                label=f"goal: {goal_category}",
+            ),
+        )
+    fig.legend(handles=handles, loc="lower center", ncol=len(handles), fontsize=7, frameon=False)
+    ax.set_title(title, fontsize=10)
+    fig.tight_layout(rect=(0.0, 0.3 / fig.get_figheight(), 1.0, 1.0))
+    canvas = fig.canvas
+    canvas.draw()
+    rgb = np.asarray(canvas.buffer_rgba())[:, :, :3].copy()  # type: ignore[attr-defined]
+    height = rgb.shape[0]
+    transform = ax.transData.frozen()  # display pixels, origin at the bottom left
+    fig.clear()
+
+    def to_pixels(x: float, y: float) -> tuple[float, float]:
+        px, py = transform.transform((x, y))
+        return float(px), float(height - py)
+
+    return rgb, to_pixels
 
 
 def _to_rgb(frame: np.ndarray) -> np.ndarray:
