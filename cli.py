@@ -924,6 +924,34 @@ def tensorboard_cmd(
     out.print(f"see them with: tensorboard --logdir {Path(db).resolve().parent}", markup=False)
 
 
+@command("report")
+def report_cmd(
+    sweep: Annotated[list[str], typer.Option("--sweep", help="A finished sweep (repeatable).")],
+    out_dir: Annotated[
+        Path, typer.Option("--out", help="Writes OUT/index.html and its files beside it.")
+    ] = Path("outputs/report"),
+    db: Db = DEFAULT_DB,
+) -> None:
+    """One self-contained page of an experiment: the table with paired differences, curves, maps,
+    codebook diagnostics, a video per adapted agent, and the commands and commit behind them."""
+    out.print(f"wrote {api.report(api.open_registry(db, must_exist=True), sweep, out_dir)}", markup=False)
+
+
+@command("videos")
+def videos_cmd(
+    sweep: Annotated[list[str], typer.Option("--sweep", help="A finished sweep (repeatable).")],
+    count: Annotated[int, typer.Option(help="Test episodes a sweep: its first K.")] = 1,
+    out_dir: Annotated[Path, typer.Option("--out", help="Writes OUT/SWEEP/episode-NNN.mp4 and .gif.")] = Path(
+        "outputs/videos"
+    ),
+    db: Db = DEFAULT_DB,
+) -> None:
+    """Episode videos of each sweep's adapted agent (its best lr's test evaluation), replayed from the
+    registry: the view beside the map with the path so far and each action, as MP4 and GIF."""
+    for path in api.sweep_videos(api.open_registry(db, must_exist=True), sweep, count, out_dir):
+        out.print(f"wrote {path}", markup=False)
+
+
 @command("plot")
 def plot_cmd(
     sweep: Annotated[list[str], typer.Option("--sweep", help="A finished sweep (repeatable).")],

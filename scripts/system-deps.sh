@@ -4,7 +4,8 @@ set -euo pipefail
 
 need=()
 # libjemalloc2: large-tensor updates (the coming PPO trainer) ran 1.6-2.2x faster with it than with glibc malloc here.
-for pkg in libjemalloc2; do
+# chromium: the browser the tests open `transfer report`'s page in (headless), as a reader would.
+for pkg in libjemalloc2 chromium; do
   dpkg-query -W -f='${Status}' "$pkg" 2>/dev/null | grep -q "install ok installed" || need+=("$pkg")
 done
 

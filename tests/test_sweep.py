@@ -548,6 +548,89 @@ def test_export_by_goal_cuts_each_row_into_its_goals(resumed: dict) -> None:
 # --- plots --------------------------------------------------------------------------------------
 
 
+def test_videos_replay_the_adapted_agents_test_episodes(resumed: dict, tmp_path: Path) -> None:
+    """`transfer videos`: the best lr's adapted agent on its first test episode, in SAPIEN, from the
+    registry alone; an unfinished or unknown sweep is refused in one line before any video."""
+    import imageio.v2 as imageio
+
+    db, sweep = str(resumed["db"]), resumed["sweep"]
+    out = tmp_path / "videos"
+    result = runner.invoke(app, ["videos", "--sweep", sweep, "--count", "1", "--out", str(out), "--db", db])
+    assert result.exit_code == 0, result.output
+    (best,) = _raw(resumed["db"]).execute("SELECT best_lr FROM sweeps WHERE id = ?", [sweep]).fetchone()
+    (trial,) = [t for t in _trial_rows(resumed["db"]) if t["lr"] == best]
+    (episode, *_) = RunStore.open(resumed["db"]).episodes(trial["test_eval"])
+    with imageio.get_reader(out / sweep / "episode-000.mp4") as reader:
+        frames = sum(1 for _ in reader.iter_data())
+    assert frames == len(episode["actions"]) + 1 and (out / sweep / "episode-000.gif").exists()
+    bad = runner.invoke(app, ["videos", "--sweep", "s-00000000", "--out", str(tmp_path / "no"), "--db", db])
+    assert bad.exit_code == 2 and len(bad.stderr.strip().splitlines()) == 1 and not (tmp_path / "no").exists()
+
+
+def _chromium(*args: str) -> str:
+    """Debian's chromium (scripts/system-deps.sh installs it), headless, with time for the page's script."""
+    cmd = [
+        "chromium",
+        "--headless",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--hide-scrollbars",
+        "--virtual-time-budget=10000",
+    ]
+    done = subprocess.run([*cmd, *args], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    return done.stdout
+
+
+def test_report_is_one_page_a_browser_loads_whole_with_the_exported_numbers(
+    resumed: dict, tmp_path: Path
+) -> None:
+    db, sweep = str(resumed["db"]), resumed["sweep"]
+    out = tmp_path / "report"
+    result = runner.invoke(app, ["report", "--sweep", sweep, "--out", str(out), "--db", db])
+    assert result.exit_code == 0, result.output
+    page = out / "index.html"
+    text = page.read_text()
+    assert "://" not in text.replace(page.as_uri(), "")  # offline: relative links only
+    assert "transfer sweep --from" in text and f"transfer report --sweep {sweep}" in text
+    dom = _chromium("--dump-dom", page.as_uri())
+    found = re.search(r'<pre id="resource-check"[^>]*>(.*?)</pre>', dom)
+    assert found, dom[-2000:]
+    check = json.loads(found.group(1))
+    shown = text.count("<img ") + text.count("<video ")
+    assert check == {"resources": shown, "failed": []} and shown >= 4, check
+    doc = json.loads((out / "table.json").read_text())
+    for kind, want in (("row", doc["rows"]), ("difference", doc["differences"])):
+        got = [
+            dict(re.findall(r'data-key="(\w+)" data-mean="([^"]+)"', tr))
+            for tr in re.findall(rf'<tr class="{kind}">(.*?)</tr>', dom, re.S)
+        ]
+        assert len(got) == len(want) and (got or kind == "difference"), kind  # one model here: no pair
+        for g, w in zip(got, want):
+            assert {k: float(v) for k, v in g.items()} == {k: c["mean"] for k, c in w["cells"].items()}, kind
+    shot = tmp_path / "shot.png"
+    _chromium(f"--screenshot={shot}", "--window-size=1280,2000", page.as_uri())
+    with Image.open(shot) as im:
+        assert (
+            im.size == (1280, 2000)
+            and len(np.unique(np.asarray(im.convert("RGB")).reshape(-1, 3), axis=0)) > 50
+        )
+    # Bad input: one line, exit 2, and nothing written or removed.
+    (tmp_path / "file").write_text("x")
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("keep")
+    for args, fragment in (
+        (["--sweep", "s-00000000", "--out", str(tmp_path / "new")], "s-00000000"),
+        (["--sweep", sweep, "--out", str(tmp_path / "file")], "exists and is not a folder"),
+        (["--sweep", sweep, "--out", str(tmp_path / "mine")], "is a folder with no index.html"),
+    ):
+        bad = runner.invoke(app, ["report", *args, "--db", db])
+        assert bad.exit_code == 2 and fragment in bad.stderr and len(bad.stderr.strip().splitlines()) == 1, (
+            args
+        )
+    assert not (tmp_path / "new").exists() and (tmp_path / "mine" / "notes.txt").read_text() == "keep"
+
+
 def test_plot_writes_pngs_and_codebook_stats(resumed: dict, tmp_path: Path) -> None:
     db, sweep = str(resumed["db"]), resumed["sweep"]
     out = tmp_path / "plots"

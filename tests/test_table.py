@@ -636,6 +636,34 @@ def test_a_pair_of_labelled_twins_writes_what_they_share_once() -> None:
     ) and "Recipe of every row: [sem\\_cnn] + DAgger \\{lr=0.001" in to_latex(t)
 
 
+def test_the_html_table_carries_the_jsons_numbers_and_escapes_its_labels() -> None:
+    """`transfer report`'s table: every number cell of the rows and the paired differences carries its
+    key and mean as the JSON has them, the best mean bold, and labels are escaped, not markup."""
+    import re
+
+    from transfer.report.table import to_html
+
+    rng = np.random.default_rng(3)
+    switches = " [sem_cnn] + DAgger {lr=0.001, a<b}"
+    t = build_table(
+        [
+            random_row(rng, 20, 0.3, seeds=1, model="EmbCLIP" + switches),
+            random_row(rng, 20, 0.6, seeds=1, model="EmbCLIP-Codebook" + switches),
+        ],
+        resamples=100,
+    )
+    page, doc = to_html(t), json.loads(to_json(t))
+    for kind, want in (("row", doc["rows"]), ("difference", doc["differences"])):
+        got = [
+            {k: float(v) for k, v in re.findall(r'data-key="(\w+)" data-mean="([^"]+)"', tr)}
+            for tr in re.findall(rf'<tr class="{kind}">(.*?)</tr>', page)
+        ]
+        assert got == [{k: c["mean"] for k, c in w["cells"].items()} for w in want] and got, kind
+    best = next(c for c in t.rows[1].cells.values() if c.best)
+    assert f"<b>{best.mean}</b>" in page
+    assert "a&lt;b" in page and "a<b" not in page
+
+
 def _goal(e: EpisodeScore, goal: str) -> EpisodeScore:
     return EpisodeScore(e.episode, e.success, e.length, e.spl, e.sel, e.invalid, e.curvature, goal)
 

@@ -216,6 +216,23 @@ def eval_videos(store: RunStore, eval_run: str, count: int, out_dir: Path) -> li
     return videos.eval_videos(store, eval_run, count, out_dir, int(scored["config"]["domain"]["resolution"]))
 
 
+def sweep_videos(store: RunStore, sweeps: list[str], count: int, out_dir: Path) -> list[Path]:
+    """`transfer videos`: each finished sweep's adapted agent (best lr) on its first test episodes."""
+    from transfer.jobs import videos
+
+    if not sweeps:
+        raise UserError("no sweep given; allowed: --sweep SWEEP (repeatable; see `transfer runs`)")
+    check_out(Path(out_dir), folder=True)
+    return videos.sweep_videos(store, sweeps, count, out_dir)
+
+
+def report(store: RunStore, sweeps: list[str], out: Path) -> Path:
+    """`transfer report`: one page (OUT/index.html) of the sweeps' table, curves, videos and commands."""
+    from transfer.jobs import sharing
+
+    return sharing.report(store, sweeps, out)
+
+
 def spawn(argv: list[str], nproc: int) -> None:
     """Run this CLI command as `nproc` local ranks (torch's elastic launcher); RanksFailed if one fails."""
     from transfer.jobs import launch

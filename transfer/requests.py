@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import shlex
 from dataclasses import asdict, dataclass
 
 from transfer.errors import UserError
@@ -108,6 +109,21 @@ class SweepSpec:
 
     def trial_count(self) -> int:
         return len(self.lrs) * len(self.choice_seeds()) + len(self.later_seeds())
+
+    def command(self) -> str:
+        """The `transfer sweep` command that opens (or resumes) this sweep, as a shell line."""
+        parts = ["transfer", "sweep", "--from", self.source, "--domain", self.domain, "--freeze", self.freeze]
+        parts += [a for g in self.unfreeze for a in ("--unfreeze", g)]
+        parts += ["--lrs", ",".join(f"{lr:g}" for lr in self.lrs), "--seeds", ",".join(map(str, self.seeds))]
+        if self.lr_seeds:
+            parts += ["--lr-seeds", ",".join(map(str, self.lr_seeds))]
+        if self.preset:
+            parts += ["--preset", self.preset]
+        parts += [a for kv in self.overrides for a in ("--set", kv)]
+        parts += ["--val-episodes", str(self.val_episodes), "--test-episodes", str(self.test_episodes)]
+        if self.allow_oracle:
+            parts.append("--allow-oracle")
+        return shlex.join(parts)
 
     def key(self) -> str:
         fields = asdict(self)

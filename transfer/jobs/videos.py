@@ -18,6 +18,7 @@ from transfer.jobs.episodes import open_env
 from transfer.report.pictures import topdown_canvas
 from transfer.report.video import compose, write_video
 from transfer.runs.store import RunStore
+from transfer.runs.sweeps import sweep_row, trials
 
 
 @dataclass(frozen=True)
@@ -107,4 +108,24 @@ def eval_videos(store: RunStore, eval_run: str, count: int, out_dir: Path, resol
             written += episode_video(env, played, Path(out_dir) / f"episode-{r['episode']:03d}", title)
     finally:
         env.close()
+    return written
+
+
+def sweep_videos(store: RunStore, sweeps: Sequence[str], count: int, out_dir: Path) -> list[Path]:
+    """Videos of each sweep's adapted agent: the first `count` test episodes of its trial at the best lr
+    (its lowest seed), in OUT_DIR/<sweep>/. Every sweep is checked before any video is written."""
+    check_videos(count)
+    chosen = []
+    for sweep in sweeps:
+        row = sweep_row(store, sweep)  # an unknown sweep fails here, naming the ones there are
+        done = [t for t in trials(store, sweep) if t["lr"] == row["best_lr"] and t["test_eval"]]
+        if row["status"] != "finished" or not done:
+            raise UserError(
+                f"sweep {sweep} is not finished; allowed: a finished sweep (its best lr's test evaluation)"
+            )
+        chosen.append((sweep, min(done, key=lambda t: t["seed"])))
+    written: list[Path] = []
+    for sweep, trial in chosen:
+        resolution = int(store.get(trial["run"])["config"]["domain"]["resolution"])
+        written += eval_videos(store, trial["test_eval"], count, Path(out_dir) / sweep, resolution)
     return written

@@ -10,6 +10,7 @@ disagree. Pure functions: no files, no database.
 from __future__ import annotations
 
 import csv
+import html
 import io
 import json
 import math
@@ -707,6 +708,49 @@ def to_json(t: Table) -> str:
         "difference": "model minus baseline, paired over seeds and manifest episodes (the same bootstrap draws for both rows)",
     }
     return json.dumps(doc, indent=2, ensure_ascii=False) + "\n"
+
+
+def to_html(t: Table) -> str:
+    """The markdown's table as HTML (`transfer report`): the best mean in <b>, each number cell
+    carrying its key and mean as data attributes (what a reader of the page checks against JSON)."""
+    key = legend([r.agent for r in t.rows] + [d.baseline_key for d in t.differences])
+
+    def cell(k: str, c: Cell, bold: bool) -> str:
+        mean = f"<b>{c.mean}</b>" if bold else c.mean
+        return (
+            f'<td class="num" data-key="{k}" data-mean="{c.mean}">{mean} <small>[{c.lo}, {c.hi}]</small></td>'
+        )
+
+    head = "".join(
+        f"<th>{html.escape(h)}</th>" for h in (*LABELS, *(c.header for c in t.columns), "n", "seeds")
+    )
+    out = ['<table class="results"><thead><tr>' + head + "</tr></thead><tbody>"]
+    for r in t.rows:
+        labels = "".join(
+            f"<td>{html.escape(x)}</td>" for x in (r.benchmark, r.finetuned, key.cell(r.agent), r.lr_text)
+        )
+        nums = "".join(cell(c.key, r.cells[c.key], r.cells[c.key].best) for c in t.columns)
+        out.append(f'<tr class="row">{labels}{nums}<td>{r.episodes}</td><td>{r.seeds}</td></tr>')
+    out.append("</tbody></table>")
+    if t.differences:
+        out.append(
+            "<p>Paired difference, each codebook agent minus its EmbCLIP twin (same seeds and episodes), 95% interval:</p>"
+        )
+        head = "".join(
+            f"<th>{h}</th>"
+            for h in ("Benchmark", "Fine-tuned", "Model", *(c.header for c in t.columns), "pairs")
+        )
+        out.append('<table class="differences"><thead><tr>' + head + "</tr></thead><tbody>")
+        for d in t.differences:
+            labels = "".join(
+                f"<td>{html.escape(x)}</td>"
+                for x in (d.benchmark, d.finetuned, key.pair(d.model_key, d.baseline_key))
+            )
+            nums = "".join(cell(c.key, d.cells[c.key], False) for c in t.columns)
+            out.append(f'<tr class="difference">{labels}{nums}<td>{d.episodes}</td></tr>')
+        out.append("</tbody></table>")
+    out += [f'<p class="recipe">{html.escape(line)}</p>' for line in key.lines()]
+    return "\n".join(out) + "\n"
 
 
 FORMATS: dict[str, Callable[[Table], str]] = {
