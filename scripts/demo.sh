@@ -76,6 +76,6 @@ echo "== the comparison table (sapien-scenes test episodes)"
 "$T" export "${sweeps[@]}" --format latex --out "$OUT/table.tex" --db "$DB"
 "$T" export "${sweeps[@]}" --format csv --out "$OUT/table.csv" --db "$DB"
 "$T" export "${sweeps[@]}" --format json --out "$OUT/table.json" --db "$DB"
-"$T" videos "${sweeps[@]}" --count 1 --out "$OUT/videos" --db "$DB"
+"$T" report "${sweeps[@]}" --out "$OUT/report" --db "$DB"  # one page, with a video of each adapted agent
 "$T" plot "${sweeps[@]}" --out "$OUT/plots" --db "$DB"
-echo "demo outputs in $OUT/: table.md, table.tex, table.csv, table.json, plots/*.png, videos/*/episode-000.mp4 and .gif, tensorboard/ (tensorboard --logdir $OUT), runs.db (transfer runs --db $DB)"
+echo "demo outputs in $OUT/: table.md, table.tex, table.csv, table.json, plots/*.png, report/index.html (with report/videos/), tensorboard/ (tensorboard --logdir $OUT), runs.db (transfer runs --db $DB)"

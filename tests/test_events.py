@@ -15,6 +15,7 @@ from typer.testing import CliRunner
 
 from cli import app
 from transfer.report.events import EVENTS, find_folder, folder_name
+from transfer.report.video import gif_frames
 from transfer.runs.store import RunStore
 
 runner = CliRunner()
@@ -171,7 +172,7 @@ def test_render_video_is_one_frame_a_step_plus_the_first(tmp_path: Path) -> None
     assert result.exit_code == 0, result.output
     steps = len(list((out / "frames").glob("*.png"))) - 1  # frames/ holds the start and one a step
     count, shape, gif_count = _decoded(out / "episode.mp4", out / "episode.gif")
-    assert count == gif_count == steps + 1 and steps > 0
+    assert count == steps + 1 and gif_count == len(gif_frames(count)) and steps > 0
     assert shape[2] == 3 and shape[0] % 16 == 0 and shape[1] % 16 == 0 and shape[1] > shape[0]
 
 
@@ -204,7 +205,7 @@ def test_eval_videos_replay_the_recorded_episodes(trained: Path, tmp_path: Path)
     for ep in played:
         mp4 = videos / evaluation["id"] / f"episode-{ep['episode']:03d}.mp4"
         count, _, gif_count = _decoded(mp4, mp4.with_suffix(".gif"))
-        assert count == gif_count == len(ep["actions"]) + 1, ep["episode"]
+        assert count == len(ep["actions"]) + 1 and gif_count == len(gif_frames(count)), ep["episode"]
     # A record its replay does not walk again is refused, and nothing is written for it.
     with sqlite3.connect(db) as con:
         (text,) = con.execute(
@@ -242,3 +243,10 @@ def test_bad_video_options_exit_2_in_one_line_before_any_episode(
         result.exit_code == 2 and fragment in result.stderr and len(result.stderr.strip().splitlines()) == 1
     )
     assert len(RunStore.open(db).list_runs("eval")) == evals  # nothing was played
+
+
+def test_a_long_episodes_gif_keeps_every_kth_frame_and_the_last() -> None:
+    assert gif_frames(17) == list(range(17))
+    assert gif_frames(501) == list(range(0, 501, 4))  # the last frame falls on the stride
+    assert gif_frames(502) == [*range(0, 502, 4), 501] and len(gif_frames(502)) <= 150 + 1
+    assert gif_frames(300) == [*range(0, 300, 2), 299]

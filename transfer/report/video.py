@@ -56,11 +56,21 @@ def compose(
     return _pad(np.asarray(page))
 
 
+GIF_FRAMES = 150  # a GIF past this keeps every k-th frame (and the last): megabytes, not tens
+
+
+def gif_frames(count: int, most: int = GIF_FRAMES) -> list[int]:
+    """Which of `count` video frames the GIF keeps: all up to `most`, else every k-th and the last."""
+    step = max(1, -(-count // most))
+    kept = list(range(0, count, step))
+    return kept if kept[-1] == count - 1 else [*kept, count - 1]
+
+
 def write_video(
     frames: Sequence[np.ndarray], mp4: Path, gif: Path | None = None, fps: int = FPS
 ) -> list[Path]:
     """Write `frames` (equal (H, W, 3) uint8, sides multiples of 16) as an MP4, and as a half-size GIF
-    where asked; each written beside its final path first, then moved in (never half a file)."""
+    (`gif_frames` of them) where asked; each written beside its final path first, then moved in (never half a file)."""
     import imageio.v2 as imageio  # an MP4 writer only where a video is written
 
     written = []
@@ -78,11 +88,15 @@ def write_video(
             os.unlink(tmp)
     written.append(mp4)
     if gif is not None:
-        small = [Image.fromarray(f).reduce(2) for f in frames]
+        keep = gif_frames(len(frames))
+        small = [Image.fromarray(frames[i]).reduce(2) for i in keep]
+        step = keep[1] - keep[0] if len(keep) > 1 else 1  # the same pace as the video
         fd, tmp = tempfile.mkstemp(prefix=f".{gif.stem}.", suffix=".gif", dir=gif.parent)
         os.close(fd)
         try:
-            small[0].save(tmp, save_all=True, append_images=small[1:], duration=int(1000 / fps), loop=0)
+            small[0].save(
+                tmp, save_all=True, append_images=small[1:], duration=int(1000 * step / fps), loop=0
+            )
             os.chmod(tmp, 0o644)
             os.replace(tmp, gif)
         finally:
