@@ -196,6 +196,25 @@ def _house_figure(
     return fig, ax
 
 
+def _finish_map(
+    fig: Figure, ax: Any, handles: list[Patch | Line2D], goal_category: str | None, title: str
+) -> None:
+    """A map's legend (`handles`, then the goal's and the furniture's patches) below it, and its title."""
+    if goal_category is not None:
+        handles.append(
+            Patch(
+                facecolor=_category_color(goal_category),
+                edgecolor=GOLD,
+                lw=2.5,
+                label=f"goal: {goal_category}",
+            )
+        )
+    handles.append(Patch(facecolor=OTHER_COLOR, label="furniture / distractor"))
+    fig.legend(handles=handles, loc="lower center", ncol=len(handles), fontsize=7, frameon=False)
+    ax.set_title(title, fontsize=10)
+    fig.tight_layout(rect=(0.0, 0.3 / fig.get_figheight(), 1.0, 1.0))  # room for the legend below
+
+
 def draw_topdown(
     house: House,
     trajectory: Sequence[tuple[float, float, float]],
@@ -251,22 +270,10 @@ def draw_topdown(
                 zorder=12,
                 arrowprops=dict(arrowstyle="-|>", color="black", lw=1.5, mutation_scale=12),
             )
-    if goal_category is not None:
-        handles.append(
-            Patch(
-                facecolor=_category_color(goal_category),
-                edgecolor=GOLD,
-                lw=2.5,
-                label=f"goal: {goal_category}",
-            )
-        )
-    handles.append(Patch(facecolor=OTHER_COLOR, label="furniture / distractor"))
-    fig.legend(handles=handles, loc="lower center", ncol=len(handles), fontsize=7, frameon=False)
     if title is None:
         outcome = {True: "success", False: "failure", None: "outcome n/a"}[success]
         title = f"house {house.seed} ({house.split})  |  goal: {goal_category or '-'}  |  {outcome}  |  {max(len(traj) - 1, 0)} steps"
-    ax.set_title(title, fontsize=10)
-    fig.tight_layout(rect=(0.0, 0.3 / fig.get_figheight(), 1.0, 1.0))  # room for the legend below
+    _finish_map(fig, ax, handles, goal_category, title)
     buf = io.BytesIO()
     fig.savefig(buf, format="png")
     fig.clear()
@@ -284,20 +291,7 @@ def topdown_canvas(
     """The map of `draw_topdown` without a path, as an (H, W, 3) uint8 image, and the function from
     metres (x, y) to its pixels (column, row): what a video draws each step's path onto."""
     fig, ax = _house_figure(house, goal_category, free, free_origin, free_cell)
-    handles = [Patch(facecolor=OTHER_COLOR, label="furniture / distractor")]
-    if goal_category is not None:
-        handles.insert(
-            0,
-            Patch(
-                facecolor=_category_color(goal_category),
-                edgecolor=GOLD,
-                lw=2.5,
-                label=f"goal: {goal_category}",
-            ),
-        )
-    fig.legend(handles=handles, loc="lower center", ncol=len(handles), fontsize=7, frameon=False)
-    ax.set_title(title, fontsize=10)
-    fig.tight_layout(rect=(0.0, 0.3 / fig.get_figheight(), 1.0, 1.0))
+    _finish_map(fig, ax, [], goal_category, title)
     canvas = fig.canvas
     canvas.draw()
     rgb = np.asarray(canvas.buffer_rgba())[:, :, :3].copy()  # type: ignore[attr-defined]
