@@ -9,6 +9,7 @@ import json
 import os
 import sqlite3
 import sys
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -656,9 +657,26 @@ def sweep_cmd(
         allow_oracle=allow_oracle,
         lr_seeds=api.parse_ints(lr_seeds, "--lr-seeds") if lr_seeds is not None else (),
     )
-    result = api.sweep(
-        api.open_registry(db), spec, jobs, on_sweep=lambda s, n: out.print(f"sweep {s}: {n} trials")
-    )
+    bar = api.progress(err, info=True)
+    task: Any = bar.add_task("sweep trials", total=spec.trial_count(), info="")
+    stop = threading.Event()
+
+    def watch(sweep: str) -> None:  # its own connection: trials may run in other processes
+        store = api.open_registry(db)
+        while not stop.wait(2.0):
+            done, info = api.sweep_progress(store, sweep)
+            bar.update(task, completed=done, info=info)
+
+    def started(sweep: str, n: int) -> None:
+        out.print(f"sweep {sweep}: {n} trials")
+        threading.Thread(target=watch, args=(sweep,), daemon=True).start()
+
+    try:
+        with bar:
+            result = api.sweep(api.open_registry(db), spec, jobs, on_sweep=started)
+            bar.update(task, completed=sum(t["status"] == "finished" for t in result.trials), info="")
+    finally:
+        stop.set()
     for t in result.trials:
         out.print(
             f"  lr {t['lr']:g} seed {t['seed']}: {t['status']}, val SR {t['val_sr']:.3f} SPL {t['val_spl']:.3f} (run {t['run']})"

@@ -821,6 +821,24 @@ def test_sweep_keys_stay_what_registries_hold() -> None:
     assert every.key() == "bcf12e3f6dfec2d59c33e2d0490465691ba032765faa266ea7f05d7e2672ca85"
 
 
+def test_a_sweeps_progress_is_read_from_the_registry() -> None:
+    """What the progress line says, whichever process runs the trials: finished ones, and where each running one is."""
+    from transfer import api
+    from transfer.runs.sweeps import set_trial
+
+    store = RunStore.open(":memory:")
+    sweep = open_sweep(store, SweepSpec("r-1", "sapien-scenes", "none", (1e-4, 3e-4), (0,)))
+    assert api.sweep_progress(store, sweep) == (0, "")
+    lr, seed = claim_trial(store, sweep)  # type: ignore[misc]
+    run = store.create_run("adapt", {}, seed=0)
+    store.log_metrics(run, 12288, {"train/fps": 1.0})
+    set_trial(store, sweep, lr, seed, {"run": run})
+    assert api.sweep_progress(store, sweep) == (0, "lr 0.0001 seed 0 at step 12,288")
+    with store.write() as db:
+        db.execute("UPDATE trials SET status = 'finished' WHERE sweep = ? AND lr = ?", [sweep, lr])
+    assert api.sweep_progress(store, sweep) == (1, "")
+
+
 def test_claims_are_exclusive_and_reopening_requeues_only_dead_trials() -> None:
     store = RunStore.open(":memory:")
     spec = SweepSpec("r-1", "sapien-scenes", "none", (1e-4, 3e-4), (0, 1))

@@ -274,6 +274,20 @@ def sweep(
     )
 
 
+def sweep_progress(store: RunStore, sweep: str) -> tuple[int, str]:
+    """(trials finished, what the running ones are at), read from the registry: what a sweep's
+    progress line shows, whichever process runs its trials."""
+    from transfer.runs import sweeps
+
+    rows = sweeps.trials(store, sweep)
+    running = []
+    for t in rows:
+        if t["status"] == "running" and t["run"]:
+            step = store.db.execute("SELECT MAX(step) FROM metrics WHERE run = ?", [t["run"]]).fetchone()[0]
+            running.append(f"lr {t['lr']:g} seed {t['seed']} at step {step or 0:,}")
+    return sum(t["status"] == "finished" for t in rows), "; ".join(running)
+
+
 # -- val curves (torch) ---------------------------------------------------------------------------
 
 
