@@ -24,7 +24,7 @@ from tensorboard.compat.proto import event_pb2, summary_pb2, tensor_pb2, tensor_
 from tensorboard.summary.writer.event_file_writer import EventFileWriter
 
 from transfer.errors import UserError
-from transfer.report.collect import adapted_label, model_key
+from transfer.report.collect import adapted_label, finetuned_label, model_key
 from transfer.runs.store import RunStore
 
 EVENTS = "tensorboard"
@@ -149,8 +149,11 @@ def run_label(store: RunStore, run: str) -> tuple[str, str]:
     row = store.get(run)
     key = model_key(store, run)
     adapt = row["config"].get("adapt")
-    part = f", {adapted_label(row['config'])}" if adapt else ""
-    return f"{key.name}{part}", f"{key.label}{part}"
+    if not adapt:
+        return key.name, key.label
+    # the folder names the fine-tuned parts; their switches are in the full label
+    short = finetuned_label(adapt["trainable"], adapt.get("frozen", ()))
+    return f"{key.name}, {short}", f"{key.label}, {adapted_label(row['config'])}"
 
 
 def score_tags(store: RunStore, run: str, domain: str, split: str) -> str:
