@@ -848,7 +848,19 @@ def probe_cmd(
     db: Db = DEFAULT_DB,
 ) -> None:
     """Linear probes of E and Ê (the paper's Table 4): object and goal presence, goal visibility, distance to goal."""
-    result, paths = api.probe(api.open_registry(db), agents, domain, split, frames, seed, out_dir)
+    bar = api.progress(err)
+    task: Any = bar.add_task("probe fits", total=1)
+    with bar:
+        result, paths = api.probe(
+            api.open_registry(db),
+            agents,
+            domain,
+            split,
+            frames,
+            seed,
+            out_dir,
+            on_fit=lambda done, total: bar.update(task, completed=done, total=total),
+        )
     sys.stdout.write((out_dir / "probe.md").read_text())
     for path in paths:
         out.print(f"wrote {path}")

@@ -59,6 +59,14 @@ def test_a_failed_or_unfinished_task_prints_no_last_line() -> None:
     assert buf.getvalue() == "" and buf2.getvalue() == ""
 
 
+def test_a_slow_task_counts_by_the_minute() -> None:
+    bar, _, now = _lines()
+    task = bar.add_task("sweep trials", total=4)
+    now.now = 120.0
+    bar.update(task, completed=1)
+    assert bar.line(task) == "sweep trials 1/4 (25%), 0.5/min, elapsed 2m00s, ETA 6m00s"
+
+
 def test_eta_and_clock_read_as_people_read_them() -> None:
     assert eta(0, 10, 5.0) is None and eta(5, 10, 5.0) == 5.0 and eta(10, 10, 3.0) == 0.0
     assert [clock(s) for s in (0, 12.4, 65, 3725)] == ["0s", "12s", "1m05s", "1h02m"]

@@ -837,6 +837,9 @@ def test_a_sweeps_progress_is_read_from_the_registry() -> None:
     with store.write() as db:
         db.execute("UPDATE trials SET status = 'finished' WHERE sweep = ? AND lr = ?", [sweep, lr])
     assert api.sweep_progress(store, sweep) == (1, "")
+    with store.write() as db:
+        db.execute("UPDATE trials SET status = 'finished' WHERE sweep = ?", [sweep])
+    assert api.sweep_progress(store, sweep) == (2, "finalising: the zero-shot and test evaluations")
 
 
 def test_claims_are_exclusive_and_reopening_requeues_only_dead_trials() -> None:

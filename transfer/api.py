@@ -285,7 +285,10 @@ def sweep_progress(store: RunStore, sweep: str) -> tuple[int, str]:
         if t["status"] == "running" and t["run"]:
             step = store.db.execute("SELECT MAX(step) FROM metrics WHERE run = ?", [t["run"]]).fetchone()[0]
             running.append(f"lr {t['lr']:g} seed {t['seed']} at step {step or 0:,}")
-    return sum(t["status"] == "finished" for t in rows), "; ".join(running)
+    done = sum(t["status"] == "finished" for t in rows)
+    if rows and done == len(rows) and sweeps.sweep_row(store, sweep)["status"] != "finished":
+        return done, "finalising: the zero-shot and test evaluations"
+    return done, "; ".join(running)
 
 
 # -- val curves (torch) ---------------------------------------------------------------------------
@@ -345,13 +348,20 @@ def _analysis_target(domain: str, split: str, out: Path, agents: str) -> list[st
 
 
 def probe(
-    store: RunStore, agents: str, domain: str, split: str, frames: int, seed: int, out: Path
+    store: RunStore,
+    agents: str,
+    domain: str,
+    split: str,
+    frames: int,
+    seed: int,
+    out: Path,
+    on_fit: Callable[[int, int], None] | None = None,
 ) -> tuple[dict, list[Path]]:
     """`transfer probe`: the paper's four linear probes of each agent's E and Ê; the table as md, LaTeX and JSON under `out`."""
     from transfer.analysis import jobs
 
     refs = _analysis_target(domain, split, out, agents)
-    result = jobs.probe_agents(store, refs, domain, split, frames, seed)
+    result = jobs.probe_agents(store, refs, domain, split, frames, seed, on_fit)
     return result, jobs.write_probe_table(result, out)
 
 

@@ -10,6 +10,7 @@ action, a zero GRU state), as the paper's frame-by-frame analyses do.
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -122,9 +123,16 @@ def tasks(frames: FrameSet) -> list[tuple[str, Kind, np.ndarray, np.ndarray, int
 
 
 def probe_agents(
-    store: RunStore, refs: list[str], domain: str, split: str, n_frames: int, seed: int = 0
+    store: RunStore,
+    refs: list[str],
+    domain: str,
+    split: str,
+    n_frames: int,
+    seed: int = 0,
+    on_fit: Callable[[int, int], None] | None = None,
 ) -> dict:
-    """`transfer probe`: the four linear probes of every column, fitted on half the frame set's houses and scored on the rest."""
+    """`transfer probe`: the four linear probes of every column, fitted on half the frame set's houses and
+    scored on the rest; `on_fit(done, total)` after each probe fitted (a progress bar's)."""
     agents = load_agents(store, refs, domain)
     frames = collect_frames(domain, split, n_frames, seed, agents[0].cfg.domain.resolution)
     fit = frames.fit_mask()
@@ -134,7 +142,9 @@ def probe_agents(
         )
     embedded = {a.ref: embed(a, frames) for a in agents}
     rows = []
-    for name, kind, labels, applies, classes in tasks(frames):
+    todo, done = list(tasks(frames)), 0
+    total = len(todo) * len(list(columns_of(agents)))
+    for name, kind, labels, applies, classes in todo:
         fit_rows, score_rows = applies & fit, applies & ~fit
         y_all = np.asarray(labels)
         y = torch.from_numpy(y_all)
@@ -151,6 +161,9 @@ def probe_agents(
             probe = fit_probe(x[fit_rows], y[fit_rows], kind, classes, seed)
             score = score_probe(predict(probe, x[score_rows], kind), y_all[score_rows], kind, classes, seed)
             cells[label] = asdict(score)
+            done += 1
+            if on_fit:
+                on_fit(done, total)
         rows.append(
             {
                 "task": name,

@@ -89,8 +89,10 @@ class Lines:
         parts = [f"{t['name']} {t['done']:,.0f}/{t['total']:,.0f}"]
         if t["total"]:
             parts[0] += f" ({100 * t['done'] / t['total']:.0f}%)"
+        # trials come by the minute
+        pace = f"{rate:,.1f}/s" if rate >= 1 or rate == 0 else f"{rate * 60:,.1f}/min"
         parts += [
-            f"{rate:,.1f}/s",
+            pace,
             f"elapsed {clock(elapsed)}",
             f"ETA {clock(left) if left is not None else '?'}",
         ]
