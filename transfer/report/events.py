@@ -156,22 +156,23 @@ def run_label(store: RunStore, run: str) -> tuple[str, str]:
     return f"{key.name}, {short}", f"{key.label}, {adapted_label(row['config'])}"
 
 
-def score_tags(store: RunStore, run: str, domain: str, split: str) -> str:
-    """The tag prefix of an evaluation's scores: `val` for the run's own domain's val split (the curve
-    people watch), else `<split>/<domain>` (a zero-shot score, a test score)."""
-    own = store.get(run)["config"]["domain"]["name"]
+def score_tags(own: str, domain: str, split: str) -> str:
+    """The tag prefix of an evaluation's scores: `val` for the run's own domain (`own`) and val split
+    (the curve people watch), else `<split>/<domain>` (a zero-shot score, a test score)."""
     return split if (domain, split) == (own, "val") else f"{split}/{domain}"
+
+
+def _own_domain(store: RunStore, run: str) -> str:
+    return str(store.get(run)["config"]["domain"]["name"])
 
 
 def _eval_points(store: RunStore, run: str) -> list[tuple[int, str, dict]]:
     """(step, tag prefix, summary) of every finished evaluation of `run`, oldest first."""
-    out = []
+    out, own = [], _own_domain(store, run)  # read once, not once an evaluation
     for row in store.list_runs("eval"):
         c = row["config"]
         if c.get("run") == run and row["status"] == "finished" and row["summary"]:
-            out.append(
-                (int(c["checkpoint"]), score_tags(store, run, c["domain"], c["split"]), row["summary"])
-            )
+            out.append((int(c["checkpoint"]), score_tags(own, c["domain"], c["split"]), row["summary"]))
     return sorted(out, key=lambda p: p[0])
 
 
@@ -221,10 +222,10 @@ def append_eval(store: RunStore, run: str, step: int, domain: str, split: str, s
     if store.path is None:
         return
     folder = find_folder(store.path, run)
-    if not has_events(folder) or folder is None:
+    if folder is None or not has_events(folder):
         return
     with RunEvents(folder) as events:
-        write_scores(events, step, score_tags(store, run, domain, split), summary)
+        write_scores(events, step, score_tags(_own_domain(store, run), domain, split), summary)
 
 
 def backfill(store: RunStore, runs: Sequence[str]) -> list[tuple[str, Path | None, int]]:
