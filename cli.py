@@ -632,7 +632,24 @@ def sweep_cmd(
             help="Comma list: choose the lr on these seeds only, then run the other --seeds at the chosen lr alone (default: every lr at every seed)."
         ),
     ] = None,
-    jobs: Annotated[int, typer.Option(help="Trials run at once, each in its own process.")] = 1,
+    jobs: Annotated[
+        int, typer.Option(help="Trials run at once, each in its own process (the local backend's).")
+    ] = 1,
+    backend: Annotated[
+        str,
+        typer.Option(
+            help="Where trials run: local (processes here) or ray (tasks on a Ray cluster; this process alone writes --db)."
+        ),
+    ] = "local",
+    address: Annotated[
+        str | None,
+        typer.Option(
+            help="--backend ray: the cluster's head, HOST:PORT as `ray start --head` printed it (default: a Ray instance started here)."
+        ),
+    ] = None,
+    cpus_per_trial: Annotated[
+        int, typer.Option(help="--backend ray: the CPUs each trial declares (and its torch threads).")
+    ] = 1,
     preset: Preset = None,
     sets: Sets = None,
     val_episodes: Annotated[int, typer.Option(help="Val manifest episodes per trial (chooses the lr).")] = 20,
@@ -642,7 +659,8 @@ def sweep_cmd(
     db: Db = DEFAULT_DB,
     allow_oracle: AllowOracle = False,
 ) -> None:
-    """Sweep adaptation learning rates over seeds; re-running the same command resumes it."""
+    """Sweep adaptation learning rates over seeds; re-running the same command resumes it (on either backend)."""
+    where = api.Backend(backend, address, cpus_per_trial)
     spec = api.SweepSpec(
         source,
         domain,
@@ -673,7 +691,7 @@ def sweep_cmd(
 
     try:
         with bar:
-            result = api.sweep(api.open_registry(db), spec, jobs, on_sweep=started)
+            result = api.sweep(api.open_registry(db), spec, jobs, on_sweep=started, backend=where)
             bar.update(task, completed=sum(t["status"] == "finished" for t in result.trials), info="")
     finally:
         stop.set()

@@ -26,7 +26,7 @@ from transfer.jobs.experiments import check_export, export, plot
 from transfer.jobs.render import RenderResult, check_out, domain_gap, export_house, load_house, render
 from transfer.report.progress import Lines, progress
 from transfer.report.table import FORMATS
-from transfer.requests import GROUPS, AdaptRequest, SweepSpec, parse_floats, parse_ints
+from transfer.requests import GROUPS, AdaptRequest, Backend, SweepSpec, parse_floats, parse_ints
 from transfer.runs import packs, sweep_packs
 from transfer.runs.shipped import PREFIX, Provenance, read_shipped, shipped_names, shipped_root
 from transfer.runs.store import RunStore, unreadable_registry
@@ -52,6 +52,7 @@ __all__ = [
     "MODELS",
     "PRESET_NAMES",
     "AdaptRequest",
+    "Backend",
     "SweepSpec",
     "parse_floats",
     "parse_ints",
@@ -264,13 +265,22 @@ def adapt(
 
 
 def sweep(
-    store: RunStore, spec: SweepSpec, jobs: int = 1, on_sweep: Callable[[str, int], None] | None = None
+    store: RunStore,
+    spec: SweepSpec,
+    jobs: int = 1,
+    on_sweep: Callable[[str, int], None] | None = None,
+    backend: Backend | None = None,
 ) -> SweepResult:
-    """`transfer sweep`: create or resume the sweep of these settings, run its trials, finalise it; `on_sweep(id, trials)` is told the sweep first."""
+    """`transfer sweep`: create or resume the sweep of these settings, run its trials (on `backend`:
+    local processes by default), finalise it; `on_sweep(id, trials)` is told the sweep first."""
     from transfer.jobs import sweep as sw
 
     return sw.run_sweep(
-        store, spec, jobs, on_sweep=(lambda s: on_sweep(s, spec.trial_count())) if on_sweep else None
+        store,
+        spec,
+        jobs,
+        on_sweep=(lambda s: on_sweep(s, spec.trial_count())) if on_sweep else None,
+        backend=backend or Backend(),
     )
 
 

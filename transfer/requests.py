@@ -36,6 +36,32 @@ def stored_groups(
     return tuple(sorted(frozen, key=order.get)), tuple(sorted(trainable, key=order.get))  # type: ignore[arg-type]
 
 
+BACKENDS: tuple[str, ...] = ("local", "ray")
+
+
+@dataclass(frozen=True)
+class Backend:
+    """Where a sweep's trials run (`transfer sweep --backend`). `local`: processes on this machine,
+    claiming trials from the registry file (`--jobs`). `ray`: tasks on a Ray cluster (`--address`
+    its head, none: a Ray instance started here), each declaring `cpus_per_trial` CPUs and retried
+    up to `max_retries` times when its worker dies; this process alone writes the registry."""
+
+    name: str = "local"
+    address: str | None = None
+    cpus_per_trial: int = 1
+    max_retries: int = 3
+
+    def __post_init__(self) -> None:
+        if self.name not in BACKENDS:
+            raise UserError(f"--backend {self.name!r}: unknown; allowed: {', '.join(BACKENDS)}")
+        if self.address is not None and self.name != "ray":
+            raise UserError(f"--address {self.address}: a Ray cluster's; allowed: with --backend ray")
+        if self.cpus_per_trial < 1:
+            raise UserError(f"--cpus-per-trial {self.cpus_per_trial}: allowed: 1 or more")
+        if self.max_retries < 0:
+            raise UserError(f"--max-retries {self.max_retries}: allowed: 0 or more")
+
+
 @dataclass(frozen=True)
 class AdaptRequest:
     """`transfer adapt`: a pretrained agent carried into `domain`, finetuning what `freeze` leaves trainable."""

@@ -12,22 +12,27 @@ trial is done, one process (the finaliser, also claimed) picks the best learning
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing as mp
 import os
 import time
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field, replace
-from typing import Any
 
 import torch
 
 from transfer.errors import UserError
-from transfer.jobs.adaptation import adapt, build_adapted, plan_adaptation
+from transfer.jobs import cluster
+from transfer.jobs.adaptation import build_adapted, plan_adaptation
 from transfer.jobs.evaluation import load_run_policy, record_eval, stored_eval
-from transfer.requests import SweepSpec
+from transfer.jobs.trials import run_trial, spec_from_fields
+from transfer.requests import Backend, SweepSpec
 from transfer.runs import sweeps
 from transfer.runs.refs import split_ref
 from transfer.runs.shipped import resolve_shipped
 from transfer.runs.store import RunStore
+
+LOCAL = Backend()
 
 
 @dataclass
@@ -49,40 +54,6 @@ def open_sweep(store: RunStore, spec: SweepSpec) -> str:
 
 
 # -- trials ----------------------------------------------------------------------------------
-
-
-def run_trial(store: RunStore, spec: SweepSpec, sweep: str, lr: float, seed: int) -> None:
-    """Adapt with (lr, seed), score the result on val, record both on the trial row."""
-    try:
-        # The adapt run's own end-of-training evaluation is the trial's val score (its last checkpoint).
-        overrides = [*spec.overrides, f"run.eval_episodes={spec.val_episodes}"]
-        plan = plan_adaptation(store, spec.adapt_request(lr, seed, tuple(overrides)))
-        run = adapt(plan, store, on_start=lambda r: sweeps.set_trial(store, sweep, lr, seed, {"run": r}))
-        eval_id = store.get(run)["summary"]["val_eval"]
-        summary = store.get(eval_id)["summary"]
-    except Exception as e:
-        sweeps.set_trial(
-            store,
-            sweep,
-            lr,
-            seed,
-            {"status": "crashed", "ended": time.time(), "error": f"{type(e).__name__}: {e}".splitlines()[0]},
-        )
-        raise
-    # One transaction: a trial is finished with its val score, or not finished at all.
-    sweeps.set_trial(
-        store,
-        sweep,
-        lr,
-        seed,
-        {
-            "status": "finished",
-            "ended": time.time(),
-            "val_eval": eval_id,
-            "val_sr": summary["success_rate"],
-            "val_spl": summary["spl"],
-        },
-    )
 
 
 def work(store: RunStore, spec: SweepSpec, sweep: str) -> int:
@@ -107,9 +78,7 @@ def trial_threads(jobs: int, cpus: int | None = None) -> int:
 def _worker(db: str, spec: dict, sweep: str, threads: int) -> None:
     """A trial process: its own connection to the registry file, opened once."""
     torch.set_num_threads(threads)
-    # tuples, as the frozen spec holds them
-    fields: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in spec.items()}
-    work(RunStore.open(db), SweepSpec(**fields), sweep)
+    work(RunStore.open(db), spec_from_fields(spec), sweep)
 
 
 # -- the sweep -------------------------------------------------------------------------------
@@ -198,28 +167,55 @@ def _val_means(rows: list[dict], spec: SweepSpec) -> dict[float, dict[str, float
 
 
 def run_sweep(
-    store: RunStore, spec: SweepSpec, jobs: int = 1, on_sweep=None, wait_s: float = 3600.0
+    store: RunStore,
+    spec: SweepSpec,
+    jobs: int = 1,
+    on_sweep=None,
+    wait_s: float = 3600.0,
+    backend: Backend = LOCAL,
+    on_trial: cluster.OnTrial | None = None,
 ) -> SweepResult:
-    """Create or resume the sweep, run its trials `jobs` at a time, then finalise it."""
+    """Create or resume the sweep, run its trials on `backend` (locally, `jobs` at a time), then
+    finalise it here. `on_trial`: told each Ray trial's timings as it is merged."""
     if jobs < 1:
         raise UserError(f"--jobs must be at least 1, got {jobs}")
+    if backend.name != "local" and jobs != 1:
+        raise UserError(
+            f"--jobs {jobs}: the local backend's; allowed: --jobs 1 with --backend {backend.name} "
+            "(the cluster's CPUs and --cpus-per-trial set how many trials run at once)"
+        )
     # A shipped agent's name becomes its run id here, so the sweep's key, its trials and the
     # table all name the run (and a rerun of the same command finds the same sweep).
     spec = replace(spec, source=resolve_shipped(store, spec.source))
     # bad input (and a checkpoint of another architecture) fails here
     build_adapted(plan_adaptation(store, spec.adapt_request(spec.lrs[0])))
-    sweep = open_sweep(store, spec)
-    if on_sweep:
-        on_sweep(sweep)
-    run_trials(store, spec, sweep, jobs)
-    if spec.later_seeds():
-        # The lr is chosen once every trial it is chosen on is done; then the later seeds run at it.
-        # Two processes on one sweep add the same rows (the insert ignores the second).
-        sweeps.add_trials(
-            store, sweep, (chosen_lr(_settled(store, sweep, wait_s), spec),), spec.later_seeds()
-        )
-        run_trials(store, spec, sweep, jobs)
+    # connected before the sweep's row exists: an unreachable cluster leaves nothing written
+    with _runner(backend, jobs, on_trial) as run_trials:
+        sweep = open_sweep(store, spec)
+        if on_sweep:
+            on_sweep(sweep)
+        run_trials(store, spec, sweep)
+        if spec.later_seeds():
+            # The lr is chosen once every trial it is chosen on is done; then the later seeds run at it.
+            # Two processes on one sweep add the same rows (the insert ignores the second).
+            sweeps.add_trials(
+                store, sweep, (chosen_lr(_settled(store, sweep, wait_s), spec),), spec.later_seeds()
+            )
+            run_trials(store, spec, sweep)
     return _finish(store, spec, sweep, wait_s)
+
+
+RunTrials = Callable[[RunStore, SweepSpec, str], None]
+
+
+@contextlib.contextmanager
+def _runner(backend: Backend, jobs: int, on_trial: cluster.OnTrial | None) -> Iterator[RunTrials]:
+    """What runs a sweep's pending trials: local processes, or tasks on the Ray cluster it connects to."""
+    if backend.name == "local":
+        yield lambda store, spec, sweep: run_trials(store, spec, sweep, jobs)
+        return
+    with cluster.session(backend) as ray:
+        yield lambda store, spec, sweep: cluster.run_trials(ray, store, spec, sweep, backend, on_trial)
 
 
 def run_trials(store: RunStore, spec: SweepSpec, sweep: str, jobs: int) -> None:

@@ -187,8 +187,9 @@ def resume(run: str, store: RunStore | None, on_update: OnUpdate | None = None) 
         policy, after = build_policy(cfg), None
         if cfg.adapt is not None:
             # An adaptation resumes under its own freeze plan, checked bit for bit against the checkpoint it resumes from.
-            if start is not None:
+            if start is not None and distributed.is_main():
                 policy.load_state_dict(load_checkpoint(start).model_state)
+            distributed.broadcast_parameters(policy)  # rank 0 read the checkpoint; the others get its weights
             after = freeze_guard(
                 policy,
                 policy.parameter_groups(),
@@ -236,10 +237,15 @@ def train_run(
         )
         trainer = Trainer(cfg, policy, sampler)
         if start is not None:
-            # every rank reads the same folder (a shared filesystem across machines)
-            ck = load_checkpoint(start)
-            policy.load_state_dict(ck.model_state)
-            trainer.load_state(ck.extra, ck.optimizer_state)
+            # Rank 0 reads its checkpoint and sends the rest what it holds: another node needs
+            # neither the registry nor its folders (no shared file system).
+            ck = load_checkpoint(start) if distributed.is_main() else None
+            if ck is not None:
+                policy.load_state_dict(ck.model_state)
+            extra, optimizer = distributed.broadcast_object(
+                (ck.extra, ck.optimizer_state) if ck is not None else None
+            )
+            trainer.load_state(extra, optimizer)
         distributed.broadcast_parameters(policy)  # rank 0's weights everywhere, checksums compared
         every = cfg.run.checkpoint_every
         next_save = (trainer.step // every + 1) * every

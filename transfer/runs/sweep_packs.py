@@ -26,6 +26,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from sqlite_utils import Database
+
 from transfer.errors import UserError
 from transfer.runs import sweeps
 from transfer.runs.folders import (
@@ -66,15 +68,18 @@ def _select(store: RunStore, table: str, column: str, ids: list[str]) -> list[di
     return [dict(zip(cols, r)) for r in cur.fetchall()]
 
 
-def sweep_rows(store: RunStore, sweep: str) -> dict[str, Any]:
+def sweep_rows(store: RunStore, sweep: str, only: set[tuple[float, int]] | None = None) -> dict[str, Any]:
     """The pack document of `sweep` (without checkpoint files): its rows and the rows behind them.
-    A sweep with a trial still running is refused: packed as pending, it would run twice."""
+    A sweep with a trial still running is refused: packed as pending, it would run twice.
+
+    `only`: the (lr, seed) trials to carry, the others left out with everything behind them (a
+    cluster backend's pieces: the source alone for a worker, `set()`, and one trial back)."""
     sweeps.sweep_row(store, sweep)  # a one-line error naming the sweeps there are
     sweeps.mark_dead(store, sweep)  # a trial whose worker died here is crashed, not running
     (row,) = _select(store, "sweeps", "id", [sweep])
     config = json.loads(row["config"])
     source, step_text = split_ref(config["source"])
-    found = sweeps.trials(store, sweep)
+    found = [t for t in sweeps.trials(store, sweep) if only is None or (t["lr"], t["seed"]) in only]
     running = [t for t in found if t["status"] == "running"]
     if running:
         t = running[0]
@@ -161,16 +166,25 @@ def sweep_rows(store: RunStore, sweep: str) -> dict[str, Any]:
     }
 
 
-def pack_sweep(store: RunStore, sweep: str, out: Path) -> tuple[str, int, int, Path]:
+def pack_sweep(
+    store: RunStore,
+    sweep: str,
+    out: Path,
+    only: set[tuple[float, int]] | None = None,
+    carry_source: bool = True,
+) -> tuple[str, int, int, Path]:
     """Write `sweep` (finished or not) as the pack folder `out`; returns (sweep, finished trials,
-    checkpoints carried, folder). Nothing is left at `out` if it fails."""
+    checkpoints carried, folder). Nothing is left at `out` if it fails. `only`: as sweep_rows's;
+    `carry_source=False` leaves the source's checkpoint out (a trial going back to a registry
+    that has it)."""
     out = Path(out)
     if out.exists():
         raise UserError(f"--out {out}: exists; allowed: a path that does not exist yet")
-    doc = sweep_rows(store, sweep)
+    doc = sweep_rows(store, sweep, only)
     carry: dict[str, Path] = {}
     source_path = Path(doc["source"].pop("path"))  # where it lies here says nothing elsewhere
-    if doc["source"]["imported"] is None:  # a shipped source ships there too: only others travel
+    # a shipped source ships there too: only others travel
+    if carry_source and doc["source"]["imported"] is None:
         if not is_complete(source_path):
             raise UserError(
                 f"sweep {sweep}: its source checkpoint {source_path} is missing or fails its sha256 check; allowed: a sweep whose source is intact"
@@ -268,13 +282,7 @@ def unpack_sweep(store: RunStore, folder: Path) -> tuple[str, int, bool]:
         raise UserError(
             f"--db {store.path}: already holds sweep {sweep} with other finished trials; allowed: a registry without it (or the same pack again)"
         )
-    present = {r["id"]: r for r in _select(store, "runs", "id", [r["id"] for r in doc["runs"]])}
-    for theirs in doc["runs"]:
-        mine = present.get(theirs["id"])
-        if mine is not None and not same_run(mine, theirs):
-            raise UserError(
-                f"--db {store.path}: holds another run {theirs['id']} (its config, commit or start differ from the pack's); allowed: a registry without it"
-            )
+    present = present_runs(store, doc)
     source, step, imported = doc["source"]["run"], int(doc["source"]["step"]), doc["source"]["imported"]
     copies: dict[str, tuple[Path, int]] = {}  # run -> (checkpoint folder to copy in, step)
     if source not in present:
@@ -299,57 +307,78 @@ def unpack_sweep(store: RunStore, folder: Path) -> tuple[str, int, bool]:
             meta, _ = read_verified(folder / TRIALS / t["run"])
             copies[t["run"]] = (folder / TRIALS / t["run"], int(meta["step"]))
     new = {r["id"] for r in doc["runs"] if r["id"] not in present}
-    columns = {t: set(_columns(store, t)) for t in ("runs", "checkpoints", "sweeps", "trials", "episodes")}
-
-    def keep(row: dict[str, Any], table: str) -> dict[str, Any]:
-        return {k: v for k, v in row.items() if k in columns[table]}
-
     made: list[Path] = []
     try:
         # One write transaction: rows and copied checkpoints land together or not at all.
         with store.write() as w:
-            for r in doc["runs"]:
-                if r["id"] in new:
-                    w["runs"].insert(keep(stored_row(r), "runs"))
-            w["metrics"].insert_all(
-                [
-                    {"run": r, "step": int(s), "name": n, "value": v}
-                    for r, s, n, v in doc["metrics"]
-                    if r in new
-                ],
-                replace=True,
-            )
-            w["episodes"].insert_all(
-                [keep(e, "episodes") for e in doc["episodes"] if e["run"] in new], replace=True
-            )
-            for c in doc["checkpoints"]:
-                if c["run"] in new:
-                    path = checkpoint_dir(store.path, c["run"]) / f"step-{int(c['step']):012d}"
-                    w["checkpoints"].insert({**keep(c, "checkpoints"), "path": str(path)}, replace=True)
-            for run, (src, at) in copies.items():
-                final = checkpoint_dir(store.path, run) / f"step-{at:012d}"
-                if final.exists():
-                    raise UserError(
-                        f"{final} exists but the registry does not list it (an unpack killed midway?); allowed: remove that folder, then unpack again"
-                    )
-                copied = copy_checkpoint(src, final.parent, at)
-                made.append(copied)
-                read_verified(copied)  # the copy is what was packed, or nothing is committed
-                if run == source:  # a trial's row came with the pack, naming this same folder
-                    w["checkpoints"].insert(
-                        {
-                            "run": run,
-                            "step": at,
-                            "path": str(copied),
-                            "metrics": to_json({}),
-                            "created": time.time(),
-                        },
-                        replace=True,
-                    )
-            w["sweeps"].insert(keep(doc["sweep"], "sweeps"))
-            w["trials"].insert_all([keep(t, "trials") for t in doc["trials"]])
+            write_rows(w, store, doc, new, copies, made)
+            w["sweeps"].insert(keep(store, doc["sweep"], "sweeps"))
+            w["trials"].insert_all([keep(store, t, "trials") for t in doc["trials"]])
     except BaseException:
         for path in made:
             shutil.rmtree(path, ignore_errors=True)
         raise
     return sweep, len(finished), True
+
+
+def keep(store: RunStore, row: dict[str, Any], table: str) -> dict[str, Any]:
+    """`row`'s columns that `table` has here (a pack of an older registry may carry fewer, never more)."""
+    columns = set(_columns(store, table))
+    return {k: v for k, v in row.items() if k in columns}
+
+
+def write_rows(
+    w: Database,
+    store: RunStore,
+    doc: dict[str, Any],
+    new: set[str],
+    copies: dict[str, tuple[Path, int]],
+    made: list[Path],
+) -> None:
+    """Inside the caller's write transaction: the pack's rows of the runs in `new` (runs, metrics,
+    episodes, checkpoint rows pointing into this registry's folders) and each checkpoint in
+    `copies` (run -> (folder, step)) copied in and checked. Each folder made is appended to `made`
+    as it is made, for the caller to remove if its transaction fails."""
+    source = doc["source"]["run"]
+    if store.path is None:
+        raise UserError("a pack is unpacked into a registry file; allowed: --db PATH")
+    for r in doc["runs"]:
+        if r["id"] in new:
+            w["runs"].insert(keep(store, stored_row(r), "runs"))
+    w["metrics"].insert_all(
+        [{"run": r, "step": int(s), "name": n, "value": v} for r, s, n, v in doc["metrics"] if r in new],
+        replace=True,
+    )
+    w["episodes"].insert_all(
+        [keep(store, e, "episodes") for e in doc["episodes"] if e["run"] in new], replace=True
+    )
+    for c in doc["checkpoints"]:
+        if c["run"] in new:
+            path = checkpoint_dir(store.path, c["run"]) / f"step-{int(c['step']):012d}"
+            w["checkpoints"].insert({**keep(store, c, "checkpoints"), "path": str(path)}, replace=True)
+    for run, (src, at) in copies.items():
+        final = checkpoint_dir(store.path, run) / f"step-{at:012d}"
+        if final.exists():
+            raise UserError(
+                f"{final} exists but the registry does not list it (an unpack killed midway?); allowed: remove that folder, then unpack again"
+            )
+        copied = copy_checkpoint(src, final.parent, at)
+        made.append(copied)
+        read_verified(copied)  # the copy is what was packed, or nothing is committed
+        if run == source:  # a trial's row came with the pack, naming this same folder
+            w["checkpoints"].insert(
+                {"run": run, "step": at, "path": str(copied), "metrics": to_json({}), "created": time.time()},
+                replace=True,
+            )
+
+
+def present_runs(store: RunStore, doc: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """The pack's runs this registry holds already, by id; UserError if one of them is another run."""
+    present = {r["id"]: r for r in _select(store, "runs", "id", [r["id"] for r in doc["runs"]])}
+    for theirs in doc["runs"]:
+        mine = present.get(theirs["id"])
+        if mine is not None and not same_run(mine, theirs):
+            raise UserError(
+                f"--db {store.path}: holds another run {theirs['id']} (its config, commit or start differ from the pack's); allowed: a registry without it"
+            )
+    return present
