@@ -43,7 +43,8 @@ from transfer.runs.trial_packs import bytes_folder, folder_bytes, merge_trial
 
 EXTRA = "pip install 'transfer[ray]'"
 CONNECT_TIMEOUT_S = 5.0
-# (lr, seed, seconds by part: unpack_s, trial_s, pack_s on the worker; wait_s, merge_s on the head)
+# (lr, seed, timings): seconds unpack_s, trial_s, pack_s on the worker, wait_s (submitted to returned)
+# and merge_s on the head; the wall clock at submitted_at, began_at, ended_at, received_at; bytes back
 OnTrial = Callable[[float, int, dict[str, float]], None]
 
 
@@ -101,6 +102,7 @@ def remote_trial(
 ) -> tuple[bytes, dict[str, float]]:
     """A Ray task, on a worker node: trial (lr, seed) of `sweep` run in a scratch registry of its own,
     returned as a trial pack's bytes with the seconds each part took. Nothing here reads the head's disk."""
+    began_at = time.time()  # wall clock, comparable with the head's on one machine only
     torch.set_num_threads(threads)  # the CPUs the task declared (Ray sets OMP_NUM_THREADS to match)
     with tempfile.TemporaryDirectory(prefix="transfer-trial-") as tmp:
         root = Path(tmp)
@@ -118,7 +120,13 @@ def remote_trial(
         pack_sweep(scratch, sweep, root / "back", only={(lr, seed)}, carry_source=False)
         blob = folder_bytes(root / "back")
         packed = time.perf_counter()
-    return blob, {"unpack_s": unpacked - began, "trial_s": trained - unpacked, "pack_s": packed - trained}
+    return blob, {
+        "unpack_s": unpacked - began,
+        "trial_s": trained - unpacked,
+        "pack_s": packed - trained,
+        "began_at": began_at,
+        "ended_at": time.time(),
+    }
 
 
 def _error(e: BaseException) -> str:
@@ -147,7 +155,7 @@ def run_trials(
     pending: dict[Any, tuple[float, int, float]] = {}
     while (trial := sweeps.claim_trial(store, sweep)) is not None:
         ref = task.remote(source, fields, sweep, *trial, backend.cpus_per_trial)
-        pending[ref] = (*trial, time.perf_counter())
+        pending[ref] = (*trial, time.time())
     while pending:
         (ref,), _ = ray.wait(list(pending), num_returns=1)
         lr, seed, submitted = pending.pop(ref)
@@ -158,16 +166,19 @@ def run_trials(
                 store, sweep, lr, seed, {"status": "crashed", "ended": time.time(), "error": _error(e)}
             )
             continue
-        received = time.perf_counter()
+        received = time.time()
         with tempfile.TemporaryDirectory(prefix="transfer-back-") as tmp:
             run = merge_trial(store, sweep, lr, seed, bytes_folder(blob, Path(tmp) / "trial"))
+        merged = time.time()
         if store.path is not None:
             backfill(store, [run])  # the worker's TensorBoard view stayed on its disk: written here
         timings = {
             **timings,
             "wait_s": received - submitted,
-            "merge_s": time.perf_counter() - received,
+            "merge_s": merged - received,
             "bytes": float(len(blob)),
+            "submitted_at": submitted,
+            "received_at": received,
         }
         if on_trial:
             on_trial(lr, seed, timings)
