@@ -140,8 +140,10 @@ def main() -> None:
     per_trial = []
     for t in timings:
         # Ray's start of the task: scheduling, a worker process started and its imports (torch, the
-        # simulators), the source's bytes fetched; paid once per worker process, not per trial
-        start = t["began_at"] - t["submitted_at"]
+        # simulators), the source's bytes fetched; paid once per worker process, not per trial. A task
+        # queued behind another counts from when a worker freed up (the last end before it began).
+        freed = [o["ended_at"] for o in timings if o["ended_at"] <= t["began_at"]]
+        start = t["began_at"] - max([t["submitted_at"], *freed])
         # the rest of what the trial itself does not need: the worker's unpack and pack, the bytes
         # back to the head, the head's merge (its import in one transaction)
         back = t["received_at"] - t["ended_at"]
