@@ -319,10 +319,11 @@ def gap_cmd(
     out.print(f"wrote {path}")
 
 
-def _progress(total: int) -> tuple[Progress | api.Lines, Any]:
-    """Env steps of a training run: a bar with rate and ETA, or a line every 30 s without a terminal."""
+def _progress(total: int, done: int = 0) -> tuple[Progress | api.Lines, Any]:
+    """Env steps of a training run: a bar with rate and ETA, or a line every 30 s without a terminal.
+    `done`: the step a resume or branch starts from, not counted in the rate (nor in the ETA)."""
     bar = api.progress(err, enabled=MAIN_RANK, info=True)
-    return bar, bar.add_task("train", total=total, info="")
+    return bar, bar.add_task("train", total=total, completed=done, info="")
 
 
 def _on_update(bar: Progress | api.Lines, task: Any) -> Callable[[Any], None]:
@@ -381,7 +382,7 @@ def pretrain_cmd(
         api.check_scale_out(cfg, nproc)
         return _spawn(ctx, nproc, db)
     store = _main_registry(db)
-    bar, task = _progress(cfg.ppo.total_steps)
+    bar, task = _progress(cfg.ppo.total_steps, api.starting_step(store, branch=branch))
     with bar:
         run = api.pretrain(
             cfg,
@@ -488,7 +489,9 @@ def resume_cmd(
         return _spawn(ctx, nproc, db, run)
     store = _main_registry(db)
     row = {r["id"]: r for r in api.list_runs(store)}.get(run) if store is not None else None
-    bar, task = _progress(row["config"]["ppo"]["total_steps"] if row else 1)
+    bar, task = _progress(
+        row["config"]["ppo"]["total_steps"] if row else 1, api.starting_step(store, run=run)
+    )
     with bar:
         api.resume(run, store, on_update=_on_update(bar, task))
     if store is not None:

@@ -67,6 +67,16 @@ def test_a_slow_task_counts_by_the_minute() -> None:
     assert bar.line(task) == "sweep trials 1/4 (25%), 0.5/min, elapsed 2m00s, ETA 6m00s"
 
 
+def test_a_resumed_run_counts_its_rate_and_eta_from_where_it_resumed() -> None:
+    # 100,000 of 300,000 steps done before the resume, 6,000 more in this process's first 30 s:
+    # 200/s and 16m10s left, not 3,533/s from the run's first step
+    bar, _, now = _lines()
+    task = bar.add_task("train", total=300_000, completed=100_000)
+    now.now = 30.0
+    bar.update(task, completed=106_000)
+    assert bar.line(task) == "train 106,000/300,000 (35%), 200.0/s, elapsed 30s, ETA 16m10s"
+
+
 def test_eta_and_clock_read_as_people_read_them() -> None:
     assert eta(0, 10, 5.0) is None and eta(5, 10, 5.0) == 5.0 and eta(10, 10, 3.0) == 0.0
     assert [clock(s) for s in (0, 12.4, 65, 3725)] == ["0s", "12s", "1m05s", "1h02m"]

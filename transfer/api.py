@@ -173,6 +173,24 @@ def pretrain(
     return training.pretrain(cfg, store, on_update, on_start, branch)
 
 
+def starting_step(store: RunStore | None, run: str | None = None, branch: str | None = None) -> int:
+    """The env step a resume of `run`, or a pretrain branched at `branch` (RUN[:STEP]), starts from:
+    what its progress line counts from. 0 off rank 0, for a new run, or where the reference is bad
+    (the job itself then says why, in one line)."""
+    from transfer.runs.refs import choose_checkpoint, split_ref
+
+    if store is None or (run is None and branch is None):
+        return 0
+    try:
+        if run is not None:
+            found = store.latest_checkpoint(run)
+            return int(found["step"]) if found else 0
+        ref, step = split_ref(branch or "")
+        return int(choose_checkpoint(store, ref, step, "--branch")["step"])
+    except UserError:
+        return 0
+
+
 def resume(run: str, store: RunStore | None, on_update: OnUpdate | None = None) -> str:
     """Continue a crashed or failed run from its newest complete checkpoint (`store`: None off rank 0)."""
     from transfer.jobs import training

@@ -52,13 +52,18 @@ class Lines:
         self.tasks: dict[int, dict[str, Any]] = {}
         self.clock: Callable[[], float] = time.monotonic
 
-    def add_task(self, description: str, total: float | None = None, **fields: Any) -> int:
+    def add_task(
+        self, description: str, total: float | None = None, completed: float = 0, **fields: Any
+    ) -> int:
+        """As rich's: `completed` is done before this process began (a resumed run's steps), so
+        the rate and the ETA count from there."""
         now = self.clock()
         task = len(self.tasks)
         self.tasks[task] = {
             "name": description,
             "total": total or 0,
-            "done": 0.0,
+            "done": float(completed),
+            "base": float(completed),
             "start": now,
             "said": now,
             **fields,
@@ -84,8 +89,8 @@ class Lines:
     def line(self, task: int) -> str:
         t = self.tasks[task]
         elapsed = self.clock() - t["start"]
-        left = eta(t["done"], t["total"], elapsed)
-        rate = t["done"] / elapsed if elapsed > 0 else 0.0
+        left = eta(t["done"] - t["base"], t["total"] - t["base"], elapsed)
+        rate = (t["done"] - t["base"]) / elapsed if elapsed > 0 else 0.0
         parts = [f"{t['name']} {t['done']:,.0f}/{t['total']:,.0f}"]
         if t["total"]:
             parts[0] += f" ({100 * t['done'] / t['total']:.0f}%)"
