@@ -69,10 +69,16 @@ def source(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
 @pytest.fixture(scope="module")
 def ray_cluster() -> Iterator[str]:
     """A head with no CPUs (it only schedules) and two worker nodes of one CPU each: the head's address."""
+    saved = {k: os.environ.get(k) for k in LOOPBACK_ONLY}
+    # before Ray's first import: it reads the switch once (ray_constants), and a driver in this
+    # process that missed it would look for the cluster at the machine's address and wait forever
+    os.environ.update(LOOPBACK_ONLY)
+    from ray._private import ray_constants
     from ray.cluster_utils import Cluster
 
-    saved = {k: os.environ.get(k) for k in LOOPBACK_ONLY}
-    os.environ.update(LOOPBACK_ONLY)
+    assert not ray_constants.ENABLE_RAY_CLUSTER, (
+        "ray was imported in this process before the fixture set its mode"
+    )
     memory = 100 * 1024 * 1024  # object store per node: a trial's pack is a few MB
     loop = {"node_ip_address": "127.0.0.1", "object_store_memory": memory}
     cluster = Cluster(
@@ -407,3 +413,35 @@ def test_a_node_lost_mid_run_is_resumed_on_two_nodes_from_its_last_checkpoint(tm
     steps = sorted({m["step"] for m in store.metrics(run) if m["name"] == "train/fps"})
     assert steps[0] == 64 and steps[-1] == 4096 and len(steps) == len(set(steps))
     assert any(s > lost_at for s in steps)
+
+
+def test_a_trial_that_fails_on_its_worker_is_crashed_with_its_own_error(
+    source: tuple[Path, str], ray_cluster: str, tmp_path: Path
+) -> None:
+    from transfer.jobs import cluster
+    from transfer.jobs.sweep import SweepSpec, open_sweep
+    from transfer.requests import Backend
+    from transfer.runs.sweeps import trials
+
+    src_db, src = source
+    store = RunStore.open(_copy(src_db, tmp_path / "fails"))
+    # A key the config does not have: `transfer sweep` refuses it on the head before any task; given
+    # straight to the backend, it fails inside the worker's plan, the way a trial's own bug would.
+    spec = SweepSpec(
+        src,
+        "sapien-scenes",
+        "policy,codebook",
+        (1e-4,),
+        (0,),
+        preset="smoke",
+        overrides=("ppo.no_such_key=1",),
+    )
+    sweep = open_sweep(store, spec)
+    backend = Backend("ray", ray_cluster)
+    with cluster.session(backend) as ray:
+        cluster.run_trials(ray, store, spec, sweep, backend)
+    (t,) = trials(store, sweep)
+    assert t["status"] == "crashed" and t["run"] is None and store.list_runs("adapt") == []
+    assert t["error"].startswith("UserError: ") and "no_such_key" in t["error"] and "\n" not in t["error"]
+    open_sweep(store, spec)  # the same command again: the crashed trial is pending, to run once more
+    assert [r["status"] for r in trials(store, sweep)] == ["pending"]
