@@ -43,8 +43,8 @@ def timed_trials(db: Path, spec: sweep_mod.SweepSpec, jobs: int) -> tuple[float,
     return round(wall, 1), [round(r["ended"] - r["started"], 1) for r in rows]
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def add_arguments(ap: argparse.ArgumentParser) -> None:
+    """The sweep a benchmark times: a shipped agent, a domain, a trial's size (sweep_scaling.py shares them)."""
     ap.add_argument("--agent", default="pretrained:codebook-2m", help="a shipped agent")
     ap.add_argument("--domain", default="sapien-scenes", choices=["pybullet-houses", "sapien-scenes"])
     ap.add_argument("--steps", type=int, default=8192, help="PPO steps a trial")
@@ -54,7 +54,10 @@ def main() -> None:
         action="store_true",
         help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)",
     )
-    args = ap.parse_args()
+
+
+def sweep_spec(args: argparse.Namespace, seeds: tuple[int, ...] = (0,)) -> sweep_mod.SweepSpec:
+    """Two lrs (1e-4, 4e-4) at `seeds` of the arguments' agent, domain and size (`--smoke`: tiny ones)."""
     preset = None
     if args.smoke:
         args.agent, args.domain, args.steps, args.val_episodes, preset = (
@@ -64,17 +67,24 @@ def main() -> None:
             2,
             "smoke",
         )
-    spec = sweep_mod.SweepSpec(
+    return sweep_mod.SweepSpec(
         source=args.agent,
         domain=args.domain,
         freeze="policy,codebook",
         lrs=(1e-4, 4e-4),
-        seeds=(0,),
+        seeds=seeds,
         preset=preset,
         # the smoke trains in the trial process itself: a sampler process would cost seconds to start
         overrides=(f"ppo.total_steps={args.steps}", *(("ppo.workers=0",) if args.smoke else ())),
         val_episodes=args.val_episodes,
     )
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_arguments(ap)
+    args = ap.parse_args()
+    spec = sweep_spec(args)
     out: dict[str, object] = {
         "agent": args.agent,
         "domain": args.domain,

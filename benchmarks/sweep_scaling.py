@@ -26,6 +26,8 @@ from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
+from sweep_jobs import add_arguments, sweep_spec
+
 from transfer.jobs import cluster as ray_backend
 from transfer.jobs import sweep as sweep_mod
 from transfer.requests import Backend
@@ -56,38 +58,11 @@ def timed(
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--agent", default="pretrained:codebook-2m", help="a shipped agent")
-    ap.add_argument("--domain", default="sapien-scenes", choices=["pybullet-houses", "sapien-scenes"])
-    ap.add_argument("--steps", type=int, default=8192, help="PPO steps a trial")
-    ap.add_argument("--val-episodes", type=int, default=10)
+    add_arguments(ap)
     ap.add_argument("--seeds", default="0", help="comma list; trials are 2 lrs x these seeds")
-    ap.add_argument(
-        "--smoke",
-        action="store_true",
-        help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)",
-    )
     args = ap.parse_args()
-    preset = None
-    if args.smoke:
-        args.agent, args.domain, args.steps, args.val_episodes, preset = (
-            "pretrained:codebook",
-            "pybullet-houses",
-            64,
-            2,
-            "smoke",
-        )
     seeds = tuple(int(s) for s in args.seeds.split(","))
-    spec = sweep_mod.SweepSpec(
-        source=args.agent,
-        domain=args.domain,
-        freeze="policy,codebook",
-        lrs=(1e-4, 4e-4),
-        seeds=seeds,
-        preset=preset,
-        # trials train in their own process (a sampler process would cost seconds to start in the smoke)
-        overrides=(f"ppo.total_steps={args.steps}", *(("ppo.workers=0",) if args.smoke else ())),
-        val_episodes=args.val_episodes,
-    )
+    spec = sweep_spec(args, seeds)
     out: dict[str, object] = {
         "agent": args.agent,
         "domain": args.domain,

@@ -23,9 +23,11 @@ from pathlib import Path
 
 import pytest
 import torch
+from registries import copy_registry, rank_pid, smoke_source
 from typer.testing import CliRunner
 
 from cli import app
+from transfer.errors import UserError
 from transfer.runs.store import RunStore
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -54,16 +56,7 @@ SMALL = [
 @pytest.fixture(scope="module")
 def source(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
     """One finished smoke pretrain: (db, run id). Tests copy the db."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        db = tmp_path_factory.mktemp("source") / "runs.db"
-        result = runner.invoke(app, ["pretrain", "--preset", "smoke", "--db", str(db)])
-        assert result.exit_code == 0, result.output
-    finally:
-        torch.set_num_threads(before)
-    (run,) = RunStore.open(db).list_runs("pretrain")
-    return db, run["id"]
+    return smoke_source(tmp_path_factory.mktemp("source"))
 
 
 @pytest.fixture(scope="module")
@@ -98,12 +91,7 @@ def ray_cluster() -> Iterator[str]:
                 os.environ[k] = v
 
 
-def _copy(db: Path, folder: Path) -> Path:
-    folder.mkdir(parents=True, exist_ok=True)
-    dst = folder / "runs.db"
-    with sqlite3.connect(db) as a, sqlite3.connect(dst) as b:
-        a.backup(b)
-    return dst
+_copy = copy_registry
 
 
 def _sweep(db: Path, src: str, *extra: str) -> list[str]:
@@ -227,6 +215,10 @@ def test_bad_backend_input_is_one_line_and_writes_nothing(source: tuple[Path, st
                 _sweep(db, src, "--address", "127.0.0.1:1"),
                 "allowed: with --backend ray",
             ),
+            "cpus without ray": (
+                _sweep(db, src, "--cpus-per-trial", "2"),
+                "--cpus-per-trial 2: a Ray task's",
+            ),
         }
         for what, (cmd, message) in cases.items():
             done = subprocess.run(cmd, cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=60)
@@ -345,21 +337,6 @@ def test_ddppo_across_two_nodes_equals_two_ranks_on_one(tmp_path: Path) -> None:
     json.dumps(m2)  # plain numbers, as the registry holds them
 
 
-def _child_with_rank(launcher: int, rank: int) -> int | None:
-    """The launcher's child process whose environment says RANK=rank."""
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            ppid = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
-            env = (entry / "environ").read_bytes().split(b"\0")
-        except (OSError, IndexError, ValueError):
-            continue
-        if ppid == launcher and f"RANK={rank}".encode() in env:
-            return int(entry.name)
-    return None
-
-
 def test_a_node_lost_mid_run_is_resumed_on_two_nodes_from_its_last_checkpoint(tmp_path: Path) -> None:
     import socket
 
@@ -386,7 +363,7 @@ def test_a_node_lost_mid_run_is_resumed_on_two_nodes_from_its_last_checkpoint(tm
     assert run is not None and store is not None, "the run never reached two checkpoints"
     # Node 1 is lost: its launcher and its rank at once (torch's elastic agent starts each rank in a
     # session of its own, so the launcher's process group alone would leave the rank running).
-    rank = _child_with_rank(other.pid, 1)
+    rank = rank_pid(other.pid, 1)
     assert rank is not None, "node 1's rank process was not found"
     for pid in (other.pid, rank):
         os.kill(pid, signal.SIGKILL)
@@ -439,6 +416,10 @@ def test_a_trial_that_fails_on_its_worker_is_crashed_with_its_own_error(
     sweep = open_sweep(store, spec)
     backend = Backend("ray", ray_cluster)
     with cluster.session(backend) as ray:
+        # more CPUs than any node has: refused, where Ray would hold the task forever
+        with pytest.raises(UserError, match=r"--cpus-per-trial 2: no node .* allowed: 1 to 1$"):
+            cluster.run_trials(ray, store, spec, sweep, Backend("ray", ray_cluster, cpus_per_trial=2))
+        assert [r["status"] for r in trials(store, sweep)] == ["pending"]
         cluster.run_trials(ray, store, spec, sweep, backend)
     (t,) = trials(store, sweep)
     assert t["status"] == "crashed" and t["run"] is None and store.list_runs("adapt") == []

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from registries import rank_pid
 from typer.testing import CliRunner
 
 from cli import app
@@ -186,21 +187,6 @@ def test_world_size_that_does_not_divide_the_envs_is_one_line_and_no_run(tmp_pat
     assert not db.exists() or RunStore.open(db).list_runs() == []
 
 
-def _rank_pid(launcher: int, rank: int) -> int | None:
-    """The launched rank's process: a child of the launcher whose environment says RANK=rank."""
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            ppid = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
-            env = (entry / "environ").read_bytes().split(b"\0")
-        except (OSError, IndexError, ValueError):
-            continue
-        if ppid == launcher and f"RANK={rank}".encode() in env:
-            return int(entry.name)
-    return None
-
-
 def test_killed_rank_crashes_the_run_and_resume_on_two_ranks_completes_it(tmp_path: Path) -> None:
     db = tmp_path / "runs.db"
     args = ["--db", str(db)]
@@ -226,7 +212,7 @@ def test_killed_rank_crashes_the_run_and_resume_on_two_ranks_completes_it(tmp_pa
         if db.exists():
             runs = RunStore.open(db).list_runs()
             if runs and len(RunStore.open(db).checkpoints(runs[0]["id"])) >= 2:
-                victim = _rank_pid(proc.pid, 1)
+                victim = rank_pid(proc.pid, 1)
         time.sleep(0.2)
     assert victim is not None, "rank 1 never reached two checkpoints"
     os.kill(victim, signal.SIGKILL)  # a worker rank dies mid-run

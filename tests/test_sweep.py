@@ -28,6 +28,7 @@ import numpy as np
 import pytest
 import torch
 from PIL import Image
+from registries import copy_registry, smoke_source
 from typer.testing import CliRunner
 
 from cli import app
@@ -66,24 +67,10 @@ LRS = "1e-4,3e-4"
 @pytest.fixture(scope="module")
 def source(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
     """One finished smoke pretrain shared by the module: (db, run id). Tests copy the db."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        db = tmp_path_factory.mktemp("source") / "runs.db"
-        result = runner.invoke(app, ["pretrain", "--preset", "smoke", "--db", str(db)])
-        assert result.exit_code == 0, result.output
-    finally:
-        torch.set_num_threads(before)
-    (run,) = RunStore.open(db).list_runs("pretrain")
-    return db, run["id"]
+    return smoke_source(tmp_path_factory.mktemp("source"))
 
 
-def _copy(db: Path, folder: Path) -> Path:
-    """A consistent copy of the registry (checkpoint paths are absolute, so they stay valid)."""
-    dst = folder / "runs.db"
-    with sqlite3.connect(db) as a, sqlite3.connect(dst) as b:
-        a.backup(b)
-    return dst
+_copy = copy_registry
 
 
 def _raw(db: Path) -> sqlite3.Connection:

@@ -58,8 +58,12 @@ class Backend:
             raise UserError(f"--address {self.address}: a Ray cluster's; allowed: with --backend ray")
         if self.cpus_per_trial < 1:
             raise UserError(f"--cpus-per-trial {self.cpus_per_trial}: allowed: 1 or more")
+        if self.cpus_per_trial != 1 and self.name != "ray":
+            raise UserError(
+                f"--cpus-per-trial {self.cpus_per_trial}: a Ray task's; allowed: with --backend ray (locally, --jobs shares the cores)"
+            )
         if self.max_retries < 0:
-            raise UserError(f"--max-retries {self.max_retries}: allowed: 0 or more")
+            raise UserError(f"Backend.max_retries {self.max_retries}: allowed: 0 or more")
 
 
 @dataclass(frozen=True)

@@ -88,8 +88,13 @@ def session(backend: Backend) -> Iterator[ModuleType]:
     if backend.address is not None:
         ray.init(address=backend.address, log_to_driver=False, logging_level="WARNING")
     else:
+        # "local": a new instance even where RAY_ADDRESS or a `ray start` on this machine names one
         ray.init(
-            num_cpus=os.cpu_count(), include_dashboard=False, log_to_driver=False, logging_level="WARNING"
+            address="local",
+            num_cpus=os.cpu_count(),
+            include_dashboard=False,
+            log_to_driver=False,
+            logging_level="WARNING",
         )
     try:
         yield ray
@@ -107,19 +112,19 @@ def remote_trial(
     with tempfile.TemporaryDirectory(prefix="transfer-trial-") as tmp:
         root = Path(tmp)
         began = time.perf_counter()
-        scratch = RunStore.open(root / "registry" / "runs.db")
-        unpack_sweep(scratch, bytes_folder(source, root / "source"))
-        sweeps.add_trials(scratch, sweep, (lr,), (seed,))
-        if sweeps.claim_trial(scratch, sweep) != (lr, seed):
-            raise RuntimeError(
-                f"the scratch registry's sweep {sweep} holds other trials than lr {lr:g} seed {seed}"
-            )
-        unpacked = time.perf_counter()
-        run_trial(scratch, spec_from_fields(spec), sweep, lr, seed)  # its exception fails the task
-        trained = time.perf_counter()
-        pack_sweep(scratch, sweep, root / "back", only={(lr, seed)}, carry_source=False)
-        blob = folder_bytes(root / "back")
-        packed = time.perf_counter()
+        with RunStore.open(root / "registry" / "runs.db") as scratch:  # closed: Ray reuses this process
+            unpack_sweep(scratch, bytes_folder(source, root / "source"))
+            sweeps.add_trials(scratch, sweep, (lr,), (seed,))
+            if sweeps.claim_trial(scratch, sweep) != (lr, seed):
+                raise RuntimeError(
+                    f"the scratch registry's sweep {sweep} holds other trials than lr {lr:g} seed {seed}"
+                )
+            unpacked = time.perf_counter()
+            run_trial(scratch, spec_from_fields(spec), sweep, lr, seed)  # its exception fails the task
+            trained = time.perf_counter()
+            pack_sweep(scratch, sweep, root / "back", only={(lr, seed)}, carry_source=False)
+            blob = folder_bytes(root / "back")
+            packed = time.perf_counter()
     return blob, {
         "unpack_s": unpacked - began,
         "trial_s": trained - unpacked,
@@ -144,7 +149,15 @@ def run_trials(
     backend: Backend,
     on_trial: OnTrial | None = None,
 ) -> None:
-    """Claim every pending trial of `sweep`, run each as a Ray task, merge each result as it comes back."""
+    """Claim every pending trial of `sweep`, run each as a Ray task, merge each result as it comes back.
+    A trial that fails (in its task, or in its merge here) is recorded crashed with its error and the
+    others go on; if this process stops early, the tasks still out are cancelled and their trials
+    recorded crashed, so the same command runs them again."""
+    if store.path is None:
+        raise UserError(
+            "--backend ray merges trials' checkpoints into the registry's folder; allowed: a registry file, not :memory:"
+        )
+    check_cpus(ray, backend)
     with tempfile.TemporaryDirectory(prefix="transfer-source-") as tmp:
         pack_sweep(store, sweep, Path(tmp) / "source", only=set())
         source = ray.put(folder_bytes(Path(tmp) / "source"))
@@ -153,32 +166,54 @@ def run_trials(
     )
     fields = asdict(spec)
     pending: dict[Any, tuple[float, int, float]] = {}
-    while (trial := sweeps.claim_trial(store, sweep)) is not None:
-        ref = task.remote(source, fields, sweep, *trial, backend.cpus_per_trial)
-        pending[ref] = (*trial, time.time())
-    while pending:
-        (ref,), _ = ray.wait(list(pending), num_returns=1)
-        lr, seed, submitted = pending.pop(ref)
-        try:
-            blob, timings = ray.get(ref)
-        except Exception as e:  # the trial's exception, or its worker gone past max_retries
-            sweeps.set_trial(
-                store, sweep, lr, seed, {"status": "crashed", "ended": time.time(), "error": _error(e)}
-            )
-            continue
-        received = time.time()
-        with tempfile.TemporaryDirectory(prefix="transfer-back-") as tmp:
-            run = merge_trial(store, sweep, lr, seed, bytes_folder(blob, Path(tmp) / "trial"))
-        merged = time.time()
-        if store.path is not None:
+    try:
+        while (trial := sweeps.claim_trial(store, sweep)) is not None:
+            ref = task.remote(source, fields, sweep, *trial, backend.cpus_per_trial)
+            pending[ref] = (*trial, time.time())
+        while pending:
+            (ref,), _ = ray.wait(list(pending), num_returns=1)
+            lr, seed, submitted = pending.pop(ref)
+            try:
+                blob, timings = ray.get(ref)
+                received = time.time()
+                with tempfile.TemporaryDirectory(prefix="transfer-back-") as tmp:
+                    run = merge_trial(store, sweep, lr, seed, bytes_folder(blob, Path(tmp) / "trial"))
+                merged = time.time()
+            except Exception as e:  # the trial's exception, its worker gone past max_retries, or its merge
+                _crashed(store, sweep, lr, seed, _error(e))
+                continue
             backfill(store, [run])  # the worker's TensorBoard view stayed on its disk: written here
-        timings = {
-            **timings,
-            "wait_s": received - submitted,
-            "merge_s": merged - received,
-            "bytes": float(len(blob)),
-            "submitted_at": submitted,
-            "received_at": received,
-        }
-        if on_trial:
-            on_trial(lr, seed, timings)
+            if on_trial:
+                on_trial(
+                    lr,
+                    seed,
+                    {
+                        **timings,
+                        "wait_s": received - submitted,
+                        "merge_s": merged - received,
+                        "bytes": float(len(blob)),
+                        "submitted_at": submitted,
+                        "received_at": received,
+                    },
+                )
+    finally:
+        for ref, (lr, seed, _) in pending.items():  # stopped early (Ctrl-C, an error here)
+            ray.cancel(ref, force=True)
+            _crashed(store, sweep, lr, seed, "the head stopped before the trial came back")
+
+
+def _crashed(store: RunStore, sweep: str, lr: float, seed: int, error: str) -> None:
+    sweeps.set_trial(store, sweep, lr, seed, {"status": "crashed", "ended": time.time(), "error": error})
+
+
+def check_cpus(ray: ModuleType, backend: Backend) -> None:
+    """A UserError when no live node has the CPUs a trial declares: Ray would hold the task forever."""
+    most = max((n["Resources"].get("CPU", 0.0) for n in ray.nodes() if n["Alive"]), default=0.0)
+    if most < 1:
+        raise UserError(
+            "--backend ray: no node of the cluster has a CPU to run trials on; allowed: a cluster with worker nodes (`ray start --address HEAD:PORT`)"
+        )
+    if backend.cpus_per_trial > most:
+        raise UserError(
+            f"--cpus-per-trial {backend.cpus_per_trial}: no node of the cluster has that many CPUs; allowed: 1 to {int(most)}"
+        )

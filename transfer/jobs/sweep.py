@@ -184,13 +184,14 @@ def run_sweep(
             f"--jobs {jobs}: the local backend's; allowed: --jobs 1 with --backend {backend.name} "
             "(the cluster's CPUs and --cpus-per-trial set how many trials run at once)"
         )
-    # A shipped agent's name becomes its run id here, so the sweep's key, its trials and the
-    # table all name the run (and a rerun of the same command finds the same sweep).
-    spec = replace(spec, source=resolve_shipped(store, spec.source))
-    # bad input (and a checkpoint of another architecture) fails here
-    build_adapted(plan_adaptation(store, spec.adapt_request(spec.lrs[0])))
-    # connected before the sweep's row exists: an unreachable cluster leaves nothing written
+    # Connected first: a missing Ray or an unreachable cluster leaves nothing written, not even
+    # the import of a shipped source.
     with _runner(backend, jobs, on_trial) as run_trials:
+        # A shipped agent's name becomes its run id here, so the sweep's key, its trials and the
+        # table all name the run (and a rerun of the same command finds the same sweep).
+        spec = replace(spec, source=resolve_shipped(store, spec.source))
+        # bad input (and a checkpoint of another architecture) fails here
+        build_adapted(plan_adaptation(store, spec.adapt_request(spec.lrs[0])))
         sweep = open_sweep(store, spec)
         if on_sweep:
             on_sweep(sweep)

@@ -30,8 +30,8 @@ from transfer.learn.ppo.sampler import Sampler
 from transfer.learn.ppo.trainer import RANK_SEED_STRIDE, Trainer, UpdateStats
 from transfer.report.events import RunEvents, open_events
 from transfer.requests import stored_groups
-from transfer.runs.checkpoints import load_checkpoint, save_checkpoint
-from transfer.runs.folders import checkpoint_dir
+from transfer.runs.checkpoints import Checkpoint, load_checkpoint, save_checkpoint
+from transfer.runs.folders import CheckpointError, checkpoint_dir
 from transfer.runs.refs import branch_checkpoint, run_of
 from transfer.runs.retention import prune
 from transfer.runs.store import RunStore
@@ -187,8 +187,8 @@ def resume(run: str, store: RunStore | None, on_update: OnUpdate | None = None) 
         policy, after = build_policy(cfg), None
         if cfg.adapt is not None:
             # An adaptation resumes under its own freeze plan, checked bit for bit against the checkpoint it resumes from.
-            if start is not None and distributed.is_main():
-                policy.load_state_dict(load_checkpoint(start).model_state)
+            if start is not None and (ck := read_on_main(start)) is not None:
+                policy.load_state_dict(ck.model_state)
             distributed.broadcast_parameters(policy)  # rank 0 read the checkpoint; the others get its weights
             after = freeze_guard(
                 policy,
@@ -200,6 +200,22 @@ def resume(run: str, store: RunStore | None, on_update: OnUpdate | None = None) 
         )
     finally:
         distributed.shutdown()
+
+
+def read_on_main(start: Path) -> Checkpoint | None:
+    """The checkpoint `start`, read on rank 0 (None on the others), called by every rank at once: a
+    checkpoint that fails its check there is the same one-line error on every rank, not rank 0's
+    error while the others wait in the next collective until it times out."""
+    ck, error = None, None
+    if distributed.is_main():
+        try:
+            ck = load_checkpoint(start)
+        except CheckpointError as e:
+            error = str(e)
+    error = distributed.broadcast_object(error)
+    if error is not None:
+        raise CheckpointError(error)
+    return ck
 
 
 def train_run(
@@ -239,7 +255,7 @@ def train_run(
         if start is not None:
             # Rank 0 reads its checkpoint and sends the rest what it holds: another node needs
             # neither the registry nor its folders (no shared file system).
-            ck = load_checkpoint(start) if distributed.is_main() else None
+            ck = read_on_main(start)
             if ck is not None:
                 policy.load_state_dict(ck.model_state)
             extra, optimizer = distributed.broadcast_object(

@@ -313,7 +313,7 @@ def unpack_sweep(store: RunStore, folder: Path) -> tuple[str, int, bool]:
         with store.write() as w:
             write_rows(w, store, doc, new, copies, made)
             w["sweeps"].insert(keep(store, doc["sweep"], "sweeps"))
-            w["trials"].insert_all([keep(store, t, "trials") for t in doc["trials"]])
+            w["trials"].insert_all(keep_all(store, doc["trials"], "trials"))
     except BaseException:
         for path in made:
             shutil.rmtree(path, ignore_errors=True)
@@ -322,9 +322,15 @@ def unpack_sweep(store: RunStore, folder: Path) -> tuple[str, int, bool]:
 
 
 def keep(store: RunStore, row: dict[str, Any], table: str) -> dict[str, Any]:
-    """`row`'s columns that `table` has here (a pack of an older registry may carry fewer, never more)."""
-    columns = set(_columns(store, table))
+    """`row` without the columns `table` lacks here (a pack from a newer registry may carry more)."""
+    columns = store.db[table].columns_dict  # sqlite-utils reads the schema: one query a call
     return {k: v for k, v in row.items() if k in columns}
+
+
+def keep_all(store: RunStore, rows: list[dict[str, Any]], table: str) -> list[dict[str, Any]]:
+    """keep() of many rows of one table, the schema read once."""
+    columns = store.db[table].columns_dict
+    return [{k: v for k, v in row.items() if k in columns} for row in rows]
 
 
 def write_rows(
@@ -350,12 +356,11 @@ def write_rows(
         replace=True,
     )
     w["episodes"].insert_all(
-        [keep(store, e, "episodes") for e in doc["episodes"] if e["run"] in new], replace=True
+        keep_all(store, [e for e in doc["episodes"] if e["run"] in new], "episodes"), replace=True
     )
-    for c in doc["checkpoints"]:
-        if c["run"] in new:
-            path = checkpoint_dir(store.path, c["run"]) / f"step-{int(c['step']):012d}"
-            w["checkpoints"].insert({**keep(store, c, "checkpoints"), "path": str(path)}, replace=True)
+    for c in keep_all(store, [c for c in doc["checkpoints"] if c["run"] in new], "checkpoints"):
+        path = checkpoint_dir(store.path, c["run"]) / f"step-{int(c['step']):012d}"
+        w["checkpoints"].insert({**c, "path": str(path)}, replace=True)
     for run, (src, at) in copies.items():
         final = checkpoint_dir(store.path, run) / f"step-{at:012d}"
         if final.exists():

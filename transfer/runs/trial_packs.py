@@ -48,14 +48,18 @@ def merge_trial(store: RunStore, sweep: str, lr: float, seed: int, folder: Path)
     doc = read_sweep_pack(folder)
     key = store.db.execute("SELECT key FROM sweeps WHERE id = ?", [sweep]).fetchone()
     if key is None or doc["sweep"]["key"] != key[0]:
-        raise UserError(f"{folder}: a trial of another sweep than {sweep}; allowed: one of {sweep}'s trials")
+        raise UserError(f"{folder}: a trial of another sweep than {sweep}; allowed: a trial pack of {sweep}")
     got = [t for t in doc["trials"] if t["status"] == "finished"]
     if len(doc["trials"]) != 1 or len(got) != 1 or (got[0]["lr"], got[0]["seed"]) != (lr, seed):
-        raise UserError(f"{folder}: does not carry trial lr {lr:g} seed {seed} finished, and nothing else")
+        raise UserError(
+            f"{folder}: does not carry trial lr {lr:g} seed {seed} finished, and nothing else; allowed: that trial's pack"
+        )
     trial = got[0]
     present = present_runs(store, doc)
     if doc["source"]["run"] not in present:
-        raise UserError(f"{folder}: its source {doc['source']['run']} is not in {store.path}")
+        raise UserError(
+            f"{folder}: its source {doc['source']['run']} is not in {store.path}; allowed: the registry the trial was sent from"
+        )
     held = store.db.execute(
         "SELECT status, pid FROM trials WHERE sweep = ? AND lr = ? AND seed = ?", [sweep, lr, seed]
     ).fetchone()
@@ -65,11 +69,15 @@ def merge_trial(store: RunStore, sweep: str, lr: float, seed: int, folder: Path)
         )
     run = trial["run"]
     meta, _ = read_verified(folder / TRIALS / run)
+    step = int(meta["step"])
+    # The trial's last checkpoint alone travels (a finaliser scores it); rows for the others would
+    # name folders that exist on the worker's disk only, so they are left out.
+    doc = {**doc, "checkpoints": [c for c in doc["checkpoints"] if c["run"] != run or int(c["step"]) == step]}
     new = {r["id"] for r in doc["runs"] if r["id"] not in present}
     made: list[Path] = []
     try:
         with store.write() as w:
-            write_rows(w, store, doc, new, {run: (folder / TRIALS / run, int(meta["step"]))}, made)
+            write_rows(w, store, doc, new, {run: (folder / TRIALS / run, step)}, made)
             done = w.execute(
                 "UPDATE trials SET status = 'finished', run = ?, val_eval = ?, val_sr = ?, val_spl = ?, "
                 "started = ?, ended = ?, host = ?, error = NULL "
