@@ -44,16 +44,15 @@ def timed_trials(db: Path, spec: sweep_mod.SweepSpec, jobs: int) -> tuple[float,
 
 
 def add_arguments(ap: argparse.ArgumentParser) -> None:
-    """The sweep a benchmark times: a shipped agent, a domain, a trial's size (sweep_scaling.py shares them)."""
+    """The sweep a benchmark times: a shipped agent, a domain, a trial's size (sweep_scaling.py shares
+    them; each script declares its own --smoke)."""
     ap.add_argument("--agent", default="pretrained:codebook-2m", help="a shipped agent")
     ap.add_argument("--domain", default="sapien-scenes", choices=["pybullet-houses", "sapien-scenes"])
     ap.add_argument("--steps", type=int, default=8192, help="PPO steps a trial")
     ap.add_argument("--val-episodes", type=int, default=10)
-    ap.add_argument(
-        "--smoke",
-        action="store_true",
-        help="tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)",
-    )
+
+
+SMOKE_HELP = "tiny sizes, seconds: checks that the script still runs (tests/test_benchmarks.py)"
 
 
 def sweep_spec(args: argparse.Namespace, seeds: tuple[int, ...] = (0,)) -> sweep_mod.SweepSpec:
@@ -83,6 +82,7 @@ def sweep_spec(args: argparse.Namespace, seeds: tuple[int, ...] = (0,)) -> sweep
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_arguments(ap)
+    ap.add_argument("--smoke", action="store_true", help=SMOKE_HELP)
     args = ap.parse_args()
     spec = sweep_spec(args)
     out: dict[str, object] = {

@@ -26,7 +26,7 @@ from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
-from sweep_jobs import add_arguments, sweep_spec
+from sweep_jobs import SMOKE_HELP, add_arguments, sweep_spec
 
 from transfer.jobs import cluster as ray_backend
 from transfer.jobs import sweep as sweep_mod
@@ -59,6 +59,7 @@ def timed(
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_arguments(ap)
+    ap.add_argument("--smoke", action="store_true", help=SMOKE_HELP)
     ap.add_argument("--seeds", default="0", help="comma list; trials are 2 lrs x these seeds")
     args = ap.parse_args()
     seeds = tuple(int(s) for s in args.seeds.split(","))

@@ -9,10 +9,12 @@ Vulkan device (~5 s) every time the last scene of a process is closed.
 
 from __future__ import annotations
 
+import sqlite3
 from pathlib import Path
 
 import pytest
 import torch
+from registries import copy_registry
 from typer.testing import CliRunner
 
 from adapters.errors import AdaptError
@@ -405,3 +407,18 @@ def test_the_plan_shows_the_reward_the_adapted_run_trains_with(source: tuple[Pat
         lines["reward.shaping"].status,
     ) == ("l2_positive_only", "positive_only", "changed")
     assert (lines["reward.failed_stop"].source, lines["reward.failed_stop"].target) == (0.0, -0.1)
+
+
+def test_an_adaptation_stopped_before_its_first_checkpoint_is_not_resumed_from_untrained_weights(
+    source: tuple[Path, str], tmp_path: Path
+) -> None:
+    db, src = source
+    copy = copy_registry(db, tmp_path)
+    run = _adapt(copy, src, "--set", "run.eval_episodes=0")
+    with sqlite3.connect(copy) as con:  # as a kill before the first checkpoint leaves it
+        con.execute("UPDATE runs SET status = 'crashed' WHERE id = ?", [run])
+        con.execute("DELETE FROM checkpoints WHERE run = ?", [run])
+    result = runner.invoke(app, ["resume", run, "--db", str(copy)])
+    assert result.exit_code == 2, result.output
+    assert "stopped before its first checkpoint" in result.stderr and result.stderr.count("\n") == 1
+    assert RunStore.open(copy).get(run)["status"] == "crashed"  # left as it was

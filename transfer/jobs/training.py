@@ -156,6 +156,13 @@ def check_resume(run: str, store: RunStore, world: int | None = None) -> dict:
         raise UserError(f"run {run} is finished; nothing to resume")
     if row["status"] == "running":
         raise UserError(f"run {run} is still running (pid {row['pid']}); resume it after it stops")
+    if row["kind"] == "adapt" and store.latest_checkpoint(run) is None:
+        # A pretrain run with no checkpoint starts again from its seed; an adaptation would start
+        # from untrained weights, not the source's, and still be labelled an adaptation of it.
+        raise UserError(
+            f"run {run}: an adaptation stopped before its first checkpoint, so there is nothing to resume; "
+            "allowed: its `transfer adapt` command again (a new run), or `transfer sweep` again for a sweep's trial"
+        )
     check_scale_out(Config.model_validate(row["config"]), world)
     return row
 
