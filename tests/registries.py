@@ -12,6 +12,22 @@ from typer.testing import CliRunner
 from cli import app
 from transfer.runs.store import RunStore
 
+# A smoke-sized sweep trial: its own process for sampling, 128 RL steps, one seed, few episodes.
+SMOKE_TRIALS = [
+    "--preset",
+    "smoke",
+    "--set",
+    "ppo.workers=0",
+    "--set",
+    "ppo.total_steps=128",
+    "--seeds",
+    "0",
+    "--val-episodes",
+    "2",
+    "--test-episodes",
+    "3",
+]
+
 
 def smoke_source(folder: Path) -> tuple[Path, str]:
     """A finished smoke pretrain in `folder/runs.db`, trained with one torch thread: (db, run id)."""

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from registries import copy_registry, rank_pid, smoke_source
+from registries import SMOKE_TRIALS, copy_registry, rank_pid, smoke_source
 from typer.testing import CliRunner
 
 from cli import app
@@ -35,22 +35,7 @@ runner = CliRunner()
 LOOPBACK_ONLY = {"RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "RAY_USAGE_STATS_ENABLED": "0"}
 ENV = {**os.environ, **LOOPBACK_ONLY, "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
 TASK = "ray::remote_trial"  # the process title of a Ray worker running a trial
-SMALL = [
-    "--preset",
-    "smoke",
-    "--set",
-    "ppo.workers=0",
-    "--set",
-    "ppo.total_steps=128",
-    "--lrs",
-    "1e-4,3e-4",
-    "--seeds",
-    "0",
-    "--val-episodes",
-    "2",
-    "--test-episodes",
-    "3",
-]
+SMALL = [*SMOKE_TRIALS, "--lrs", "1e-4,3e-4"]
 
 
 @pytest.fixture(scope="module")

@@ -28,7 +28,7 @@ import numpy as np
 import pytest
 import torch
 from PIL import Image
-from registries import copy_registry, smoke_source
+from registries import SMOKE_TRIALS, copy_registry, smoke_source
 from typer.testing import CliRunner
 
 from cli import app
@@ -45,22 +45,7 @@ ROOT = Path(__file__).resolve().parents[1]
 runner = CliRunner()
 LAUNCH = "import sapien; _keep = sapien.render.RenderSystem(); from cli import main; main()"
 ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
-SMALL = [
-    "--preset",
-    "smoke",
-    "--set",
-    "ppo.workers=0",
-    "--set",
-    "ppo.total_steps=128",
-    "--seeds",
-    "0",
-    "--val-episodes",
-    "2",
-    "--test-episodes",
-    "3",
-    "--jobs",
-    "1",
-]
+SMALL = [*SMOKE_TRIALS, "--jobs", "1"]
 LRS = "1e-4,3e-4"
 
 

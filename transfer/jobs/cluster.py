@@ -180,7 +180,7 @@ def run_trials(
                     run = merge_trial(store, sweep, lr, seed, bytes_folder(blob, Path(tmp) / "trial"))
                 merged = time.time()
             except Exception as e:  # the trial's exception, its worker gone past max_retries, or its merge
-                _crashed(store, sweep, lr, seed, _error(e))
+                sweeps.crash_trial(store, sweep, lr, seed, _error(e))
                 continue
             backfill(store, [run])  # the worker's TensorBoard view stayed on its disk: written here
             if on_trial:
@@ -199,11 +199,7 @@ def run_trials(
     finally:
         for ref, (lr, seed, _) in pending.items():  # stopped early (Ctrl-C, an error here)
             ray.cancel(ref, force=True)
-            _crashed(store, sweep, lr, seed, "the head stopped before the trial came back")
-
-
-def _crashed(store: RunStore, sweep: str, lr: float, seed: int, error: str) -> None:
-    sweeps.set_trial(store, sweep, lr, seed, {"status": "crashed", "ended": time.time(), "error": error})
+            sweeps.crash_trial(store, sweep, lr, seed, "the head stopped before the trial came back")
 
 
 def check_cpus(ray: ModuleType, backend: Backend) -> None:

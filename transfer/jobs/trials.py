@@ -29,13 +29,7 @@ def run_trial(store: RunStore, spec: SweepSpec, sweep: str, lr: float, seed: int
         eval_id = store.get(run)["summary"]["val_eval"]
         summary = store.get(eval_id)["summary"]
     except Exception as e:
-        sweeps.set_trial(
-            store,
-            sweep,
-            lr,
-            seed,
-            {"status": "crashed", "ended": time.time(), "error": f"{type(e).__name__}: {e}".splitlines()[0]},
-        )
+        sweeps.crash_trial(store, sweep, lr, seed, f"{type(e).__name__}: {e}".splitlines()[0])
         raise
     # One transaction: a trial is finished with its val score, or not finished at all.
     sweeps.set_trial(

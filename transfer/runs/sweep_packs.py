@@ -321,16 +321,16 @@ def unpack_sweep(store: RunStore, folder: Path) -> tuple[str, int, bool]:
     return sweep, len(finished), True
 
 
-def keep(store: RunStore, row: dict[str, Any], table: str) -> dict[str, Any]:
-    """`row` without the columns `table` lacks here (a pack from a newer registry may carry more)."""
-    columns = store.db[table].columns_dict  # sqlite-utils reads the schema: one query a call
-    return {k: v for k, v in row.items() if k in columns}
-
-
 def keep_all(store: RunStore, rows: list[dict[str, Any]], table: str) -> list[dict[str, Any]]:
-    """keep() of many rows of one table, the schema read once."""
+    """`rows` without the columns `table` lacks here (a pack from a newer registry may carry more);
+    the schema read once (sqlite-utils queries it on every `columns_dict`)."""
     columns = store.db[table].columns_dict
     return [{k: v for k, v in row.items() if k in columns} for row in rows]
+
+
+def keep(store: RunStore, row: dict[str, Any], table: str) -> dict[str, Any]:
+    """keep_all() of one row."""
+    return keep_all(store, [row], table)[0]
 
 
 def write_rows(

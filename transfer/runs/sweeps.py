@@ -96,6 +96,11 @@ def set_trial(store: RunStore, sweep: str, lr: float, seed: int, values: dict[st
         )
 
 
+def crash_trial(store: RunStore, sweep: str, lr: float, seed: int, error: str) -> None:
+    """This process's trial recorded crashed, with its one-line error (the same command reruns it)."""
+    set_trial(store, sweep, lr, seed, {"status": "crashed", "ended": time.time(), "error": error})
+
+
 def set_test_eval(store: RunStore, sweep: str, lr: float, seed: int, eval_run: str) -> None:
     with store.write() as db:
         db.execute(
