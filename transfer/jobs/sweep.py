@@ -8,6 +8,9 @@ or two sweeps on one file, never run a trial twice. A trial whose worker died is
 and rerun when the same command is run again; a finished trial is never rerun. When every
 trial is done, one process (the finaliser, also claimed) picks the best learning rate on val SR
 (SPL breaks ties), scores it on test, and scores the source agent zero-shot on test.
+
+Where trials run is the backend's (`--backend`): local processes as above, or Ray tasks claimed
+and merged by this process alone (transfer.jobs.cluster); the rest is the same for both.
 """
 
 from __future__ import annotations
